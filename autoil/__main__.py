@@ -1,0 +1,5 @@
+import sys
+
+from autoil.cli import main
+
+sys.exit(main())

@@ -1,0 +1,50 @@
+"""The ``autoil`` command: one subcommand per service and tool.
+
+Subcommand modules are imported only when chosen, so ``autoil --help`` stays fast and no
+service's dependencies load for another's command.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("router", "bus.router", "run a Zenoh router for a multi-machine fleet"),
+    ("status", "autoil.status", "list the processes on the bus and their heartbeats"),
+)
+
+
+def usage() -> str:
+    width = max(len(name) for name, _, _ in COMMANDS)
+    lines = [
+        "usage: autoil COMMAND [options]   (autoil COMMAND --help for its options)",
+        "",
+        "autoil: autonomous imitation-learning data collection at fleet scale.",
+        "",
+        "commands:",
+    ]
+    lines += [f"  {name:<{width}}  {text}" for name, _, text in COMMANDS]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(usage())
+        return 0 if argv else 2
+    if argv[0] == "--version":
+        from importlib.metadata import version
+
+        print(f"autoil {version('autoil')}")
+        return 0
+    table = {name: module for name, module, _ in COMMANDS}
+    module = table.get(argv[0])
+    if module is None:
+        print(f"autoil: unknown command {argv[0]!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    return int(importlib.import_module(module).main(argv[1:]) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

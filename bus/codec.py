@@ -1,0 +1,300 @@
+"""The msgpack codec: frozen dataclasses <-> bytes, driven by the dataclasses' type hints.
+
+Wire form: a msgpack map ``{"v": schema_version, "type": type_name, "body": {field: value}}``.
+Numpy arrays travel as ``[dtype_str, shape, raw_bytes]`` (little-endian, C order); decoding wraps
+the received bytes with ``np.frombuffer`` (zero-copy, read-only). Because the codec knows each
+field's type from the schema, arrays need no marker and nothing on the wire can make the decoder
+build an object it was not asked for (no pickle, no ext types).
+
+Pure functions: :func:`encode`, :func:`decode`. Every failure raises a :class:`bus.errors.MessageError`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Literal, TypeVar, Union
+
+import msgpack
+import numpy as np
+
+from bus.errors import DecodeError, LimitError, MessageError, SchemaError, ValidationError
+
+T = TypeVar("T")
+
+ALLOWED_DTYPES = frozenset(
+    np.dtype(d).str
+    for d in ("bool", "u1", "i1", "u2", "i2", "u4", "i4", "u8", "i8", "f2", "f4", "f8")
+)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Size limits applied on decode (everything an outsider controls is bounded)."""
+
+    max_message_bytes: int = 256 * 2**20
+    """Largest encoded message accepted, bytes."""
+    max_array_bytes: int = 128 * 2**20
+    """Largest single array, bytes."""
+    max_array_ndim: int = 6
+    """Most dimensions of one array."""
+    max_str_len: int = 4 * 2**20
+    """Longest string, characters (model XML of a scene can be ~1 MB)."""
+    max_items: int = 100_000
+    """Most entries of one list or map."""
+
+
+DEFAULT_LIMITS = Limits()
+
+
+@dataclass(frozen=True)
+class _Schema:
+    cls: type
+    hints: Mapping[str, Any]
+    required: frozenset[str]
+
+
+def schema_of(cls: type) -> _Schema:
+    """The resolved field types of a message dataclass (computed per call; cheap enough)."""
+    if not dataclasses.is_dataclass(cls):
+        raise SchemaError(f"{cls!r} is not a message dataclass")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: hints[f.name] for f in dataclasses.fields(cls) if f.init}
+    required = frozenset(
+        f.name
+        for f in dataclasses.fields(cls)
+        if f.init
+        and f.default is dataclasses.MISSING
+        and f.default_factory is dataclasses.MISSING
+    )
+    return _Schema(cls, types.MappingProxyType(fields), required)
+
+
+# ---------------------------------------------------------------------------------------------
+# encoding
+# ---------------------------------------------------------------------------------------------
+def _encode_value(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        arr = value
+        if arr.dtype.byteorder == ">":
+            arr = arr.astype(arr.dtype.newbyteorder("<"))
+        if arr.dtype.str not in ALLOWED_DTYPES:
+            raise SchemaError(f"array dtype {arr.dtype} cannot travel on the bus")
+        arr = np.ascontiguousarray(arr)
+        return [arr.dtype.str, list(arr.shape), memoryview(arr).cast("B") if arr.size else b""]
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _encode_value(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, (tuple, list)):
+        return [_encode_value(v) for v in value]
+    if isinstance(value, Mapping):
+        return {k: _encode_value(v) for k, v in value.items()}
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def encode(msg: Any) -> bytes:
+    """Encode a message dataclass (with ``TYPE`` and ``SCHEMA`` class attributes) to bytes."""
+    cls = type(msg)
+    type_name = getattr(cls, "TYPE", None)
+    version = getattr(cls, "SCHEMA", None)
+    if not type_name or not isinstance(version, int):
+        raise SchemaError(f"{cls.__name__} is not a bus message (needs TYPE and SCHEMA)")
+    envelope = {"v": version, "type": type_name, "body": _encode_value(msg)}
+    return msgpack.packb(envelope, use_bin_type=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# decoding
+# ---------------------------------------------------------------------------------------------
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp)
+
+
+def _decode_array(raw: Any, path: str, limits: Limits) -> np.ndarray:
+    if not isinstance(raw, list) or len(raw) != 3:
+        raise SchemaError(f"{path}: expected an array [dtype, shape, bytes]")
+    dtype_s, shape, data = raw
+    if not isinstance(dtype_s, str) or dtype_s not in ALLOWED_DTYPES:
+        raise SchemaError(f"{path}: dtype {dtype_s!r} is not allowed")
+    if (
+        not isinstance(shape, list)
+        or len(shape) > limits.max_array_ndim
+        or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)
+    ):
+        raise SchemaError(f"{path}: bad array shape {shape!r}")
+    if not isinstance(data, bytes):
+        raise SchemaError(f"{path}: array data must be bytes")
+    dtype = np.dtype(dtype_s)
+    n_bytes = math.prod(shape) * dtype.itemsize
+    if n_bytes > limits.max_array_bytes:
+        raise LimitError(f"{path}: array of {n_bytes} bytes exceeds {limits.max_array_bytes}")
+    if len(data) != n_bytes:
+        raise SchemaError(f"{path}: {len(data)} data bytes do not fill shape {shape} of {dtype}")
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+def _decode_value(raw: Any, tp: Any, path: str, limits: Limits) -> Any:  # noqa: C901
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return raw
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(tp)
+        if raw is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _decode_value(raw, arg, path, limits)
+            except MessageError as exc:
+                errors.append(str(exc))
+        raise SchemaError(f"{path}: matches none of {tp}: {'; '.join(errors)}")
+    if origin is Literal:
+        if raw not in typing.get_args(tp) or isinstance(raw, bool) != any(
+            isinstance(a, bool) for a in typing.get_args(tp)
+        ):
+            raise SchemaError(f"{path}: {raw!r} is not one of {typing.get_args(tp)}")
+        return raw
+    if tp is np.ndarray:
+        return _decode_array(raw, path, limits)
+    if dataclasses.is_dataclass(tp):
+        return _decode_fields(raw, schema_of(tp), path, limits)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(raw, list):
+            raise SchemaError(f"{path}: expected a list, got {type(raw).__name__}")
+        if len(raw) > limits.max_items:
+            raise LimitError(f"{path}: {len(raw)} items exceed {limits.max_items}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_decode_value(v, args[0], f"{path}[{i}]", limits) for i, v in enumerate(raw))
+        if len(args) != len(raw):
+            raise SchemaError(f"{path}: expected {len(args)} items, got {len(raw)}")
+        return tuple(_decode_value(v, a, f"{path}[{i}]", limits) for i, (v, a) in enumerate(zip(args, raw)))
+    if origin in (dict, Mapping, typing.Mapping) or tp is dict:
+        key_t, val_t = typing.get_args(tp) or (str, Any)
+        if not isinstance(raw, dict):
+            raise SchemaError(f"{path}: expected a map, got {type(raw).__name__}")
+        if len(raw) > limits.max_items:
+            raise LimitError(f"{path}: {len(raw)} entries exceed {limits.max_items}")
+        out = {}
+        for k, v in raw.items():
+            k2 = _decode_value(k, key_t, f"{path}.<key>", limits)
+            out[k2] = _decode_value(v, val_t, f"{path}.{k2}", limits)
+        return types.MappingProxyType(out)
+    return _decode_scalar(raw, tp, path, limits)
+
+
+def _decode_scalar(raw: Any, tp: Any, path: str, limits: Limits) -> Any:
+    if tp is bool:
+        if not isinstance(raw, bool):
+            raise SchemaError(f"{path}: expected bool, got {type(raw).__name__}")
+        return raw
+    if tp is int:
+        if not isinstance(raw, int) or isinstance(raw, bool):
+            raise SchemaError(f"{path}: expected int, got {type(raw).__name__}")
+        return raw
+    if tp is float:
+        if isinstance(raw, bool) or not isinstance(raw, (int, float)):
+            raise SchemaError(f"{path}: expected float, got {type(raw).__name__}")
+        return float(raw)
+    if tp is str:
+        if not isinstance(raw, str):
+            raise SchemaError(f"{path}: expected str, got {type(raw).__name__}")
+        if len(raw) > limits.max_str_len:
+            raise LimitError(f"{path}: string of {len(raw)} characters exceeds {limits.max_str_len}")
+        return raw
+    if tp is bytes:
+        if not isinstance(raw, bytes):
+            raise SchemaError(f"{path}: expected bytes, got {type(raw).__name__}")
+        return raw
+    raise SchemaError(f"{path}: the codec cannot decode type {_type_name(tp)}")
+
+
+def _decode_fields(raw: Any, schema: _Schema, path: str, limits: Limits) -> Any:
+    if not isinstance(raw, dict):
+        raise SchemaError(f"{path}: expected a map of fields, got {type(raw).__name__}")
+    unknown = set(raw) - set(schema.hints)
+    if unknown:
+        raise SchemaError(f"{path}: unknown field(s) {sorted(map(str, unknown))}")
+    missing = schema.required - set(raw)
+    if missing:
+        raise SchemaError(f"{path}: missing field(s) {sorted(missing)}")
+    kwargs = {
+        name: _decode_value(value, schema.hints[name], f"{path}.{name}", limits)
+        for name, value in raw.items()
+    }
+    try:
+        return schema.cls(**kwargs)
+    except MessageError:
+        raise
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise ValidationError(f"{path}: {exc}") from exc
+
+
+def _unpack(data: bytes | bytearray | memoryview, limits: Limits) -> Any:
+    if len(data) > limits.max_message_bytes:
+        raise LimitError(f"message of {len(data)} bytes exceeds {limits.max_message_bytes}")
+
+    def no_ext(code: int, _data: bytes) -> Any:
+        raise DecodeError(f"msgpack ext type {code} is not allowed")
+
+    try:
+        return msgpack.unpackb(
+            data,
+            raw=False,
+            use_list=True,
+            strict_map_key=False,
+            ext_hook=no_ext,
+            max_str_len=limits.max_str_len,
+            max_bin_len=limits.max_array_bytes,
+            max_array_len=limits.max_items,
+            max_map_len=limits.max_items,
+        )
+    except MessageError:
+        raise
+    except (ValueError, TypeError, msgpack.UnpackException, RecursionError) as exc:
+        raise DecodeError(f"not a msgpack message: {type(exc).__name__}: {exc}") from exc
+
+
+def decode(
+    data: bytes | bytearray | memoryview,
+    expected: type[T] | tuple[type, ...] | None = None,
+    *,
+    registry: Mapping[tuple[str, int], type] | None = None,
+    limits: Limits = DEFAULT_LIMITS,
+) -> T:
+    """Decode bytes into a message.
+
+    ``expected``: the message class (or classes) the caller accepts; anything else is a
+    SchemaError. ``registry`` maps (type, version) to classes; by default :data:`bus.messages.REGISTRY`.
+    Raises a :class:`MessageError` subclass on any problem; never anything else.
+    """
+    if registry is None:
+        from bus.messages import REGISTRY as registry  # noqa: N811 - late import avoids a cycle
+    envelope = _unpack(data, limits)
+    if not isinstance(envelope, dict) or set(envelope) != {"v", "type", "body"}:
+        raise DecodeError("not an autoil envelope {v, type, body}")
+    type_name, version = envelope["type"], envelope["v"]
+    if not isinstance(type_name, str) or not isinstance(version, int) or isinstance(version, bool):
+        raise DecodeError("envelope type must be a string and v an integer")
+    cls = registry.get((type_name, version))
+    if cls is None:
+        known = sorted(v for (t, v) in registry if t == type_name)
+        if known:
+            raise SchemaError(f"{type_name} schema version {version} unknown (known: {known})")
+        raise SchemaError(f"unknown message type {type_name[:60]!r}")
+    if expected is not None:
+        allowed = expected if isinstance(expected, tuple) else (expected,)
+        if cls not in allowed:
+            names = ", ".join(c.__name__ for c in allowed)
+            raise SchemaError(f"expected {names}, got {type_name}")
+    try:
+        return _decode_fields(envelope["body"], schema_of(cls), type_name, limits)
+    except RecursionError as exc:
+        raise DecodeError(f"{type_name}: nested too deeply") from exc

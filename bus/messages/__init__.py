@@ -1,0 +1,53 @@
+"""Every message that crosses a process: frozen dataclasses with ``TYPE`` and ``SCHEMA``.
+
+:data:`REGISTRY` maps ``(TYPE, SCHEMA)`` to the class; it is a read-only constant. A schema
+change bumps ``SCHEMA`` and keeps the old class decodable (or documents the migration).
+"""
+
+from __future__ import annotations
+
+import types
+
+from bus.messages.episode import (
+    SOURCES,
+    EpisodeChunk,
+    EpisodeCommitted,
+    EpisodeMeta,
+    IngestAck,
+    InitialState,
+    StepBlock,
+)
+from bus.messages.fleet import (
+    CellStatus,
+    Heartbeat,
+    Metrics,
+    OperatorRequest,
+    OperatorResolution,
+    ResetPlan,
+    ResetResult,
+    Tag,
+    Telemetry,
+)
+from bus.messages.policy import CheckpointAnnouncement, PolicySpec, TensorSpec, TrainRequest, TrainResult
+from bus.messages.store import (
+    BlobChunk,
+    BlobPut,
+    BlobRead,
+    EpisodeList,
+    EpisodeQuery,
+    EpisodeRow,
+    ErrorReply,
+    Ok,
+)
+
+MESSAGE_TYPES: tuple[type, ...] = (
+    InitialState, EpisodeMeta, StepBlock, EpisodeChunk, IngestAck, EpisodeCommitted,
+    EpisodeQuery, EpisodeRow, EpisodeList, BlobRead, BlobChunk, BlobPut, Ok, ErrorReply,
+    TensorSpec, PolicySpec, CheckpointAnnouncement, TrainRequest, TrainResult,
+    Tag, ResetPlan, ResetResult, CellStatus, OperatorRequest, OperatorResolution,
+    Telemetry, Heartbeat, Metrics,
+)  # fmt: skip
+
+REGISTRY = types.MappingProxyType({(c.TYPE, c.SCHEMA): c for c in MESSAGE_TYPES})
+
+__all__ = [c.__name__ for c in MESSAGE_TYPES] + ["MESSAGE_TYPES", "REGISTRY", "SOURCES"]

@@ -1,0 +1,158 @@
+"""Store queries and replies: listing, reading episodes, checkpoint blobs, error replies."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import ClassVar, Literal
+
+from bus import checks
+from bus.errors import ValidationError
+from bus.keys import check_id
+from bus.messages.episode import SOURCES, Source
+
+MAX_BLOB_CHUNK = 16 * 2**20
+_SHA256_RE = re.compile(r"[0-9a-f]{64}")
+
+
+def check_sha256(value: str, what: str = "sha256") -> None:
+    if not isinstance(value, str) or not _SHA256_RE.fullmatch(value):
+        raise ValidationError(f"{what} must be 64 lowercase hex characters")
+
+
+@dataclass(frozen=True)
+class EpisodeQuery:
+    """List committed episodes; every filter is optional; rows are ordered by commit time."""
+
+    TYPE: ClassVar[str] = "EpisodeQuery"
+    SCHEMA: ClassVar[int] = 1
+    task: str | None = None
+    source: Source | None = None
+    round: int | None = None
+    label: Literal["success", "failure", "error", "untagged"] | None = None
+    """Newest tag label (``success``, ``failure``, ``error``, or ``untagged``)."""
+    policy_version: str | None = None
+    since_unix_ns: int | None = None
+    until_unix_ns: int | None = None
+    offset: int = 0
+    limit: int = 1000
+
+    def __post_init__(self) -> None:
+        if self.task is not None:
+            check_id(self.task, "task")
+        if self.source is not None:
+            checks.one_of(self.source, SOURCES, "source")
+        if self.label is not None:
+            checks.one_of(self.label, ("success", "failure", "error", "untagged"), "label")
+        if self.policy_version is not None:
+            check_id(self.policy_version, "policy_version")
+        checks.non_negative_int(self.offset, "offset")
+        if not isinstance(self.limit, int) or not 1 <= self.limit <= 10_000:
+            raise ValidationError("limit must be an int in [1, 10000]")
+
+
+@dataclass(frozen=True)
+class EpisodeRow:
+    """One index row: the episode's metadata fields plus its newest tag."""
+
+    TYPE: ClassVar[str] = "EpisodeRow"
+    SCHEMA: ClassVar[int] = 1
+    episode_id: str
+    task: str
+    cell: str
+    source: str
+    round: int
+    policy_version: str
+    n_steps: int
+    env_success: bool | None
+    seed: int | None
+    committed_unix_ns: int
+    size_bytes: int
+    sha256: str
+    label: str | None = None
+    score: float | None = None
+    detector: str | None = None
+
+
+@dataclass(frozen=True)
+class EpisodeList:
+    TYPE: ClassVar[str] = "EpisodeList"
+    SCHEMA: ClassVar[int] = 1
+    rows: tuple[EpisodeRow, ...]
+    total: int
+    """Rows matching the filters in all (``rows`` is one page of them)."""
+
+
+@dataclass(frozen=True)
+class BlobRead:
+    """Ask for ``length`` bytes at ``offset`` of an episode file or a checkpoint blob."""
+
+    TYPE: ClassVar[str] = "BlobRead"
+    SCHEMA: ClassVar[int] = 1
+    name: str
+    """Episode id, or ``{policy}.{version}`` for a checkpoint."""
+    offset: int = 0
+    length: int = 4 * 2**20
+
+    def __post_init__(self) -> None:
+        check_id(self.name, "name")
+        checks.non_negative_int(self.offset, "offset")
+        if not isinstance(self.length, int) or not 1 <= self.length <= MAX_BLOB_CHUNK:
+            raise ValidationError(f"length must be in [1, {MAX_BLOB_CHUNK}]")
+
+
+@dataclass(frozen=True)
+class BlobChunk:
+    """Bytes of a blob; ``sha256`` and ``total_bytes`` describe the whole blob."""
+
+    TYPE: ClassVar[str] = "BlobChunk"
+    SCHEMA: ClassVar[int] = 1
+    name: str
+    offset: int
+    data: bytes
+    total_bytes: int
+    sha256: str
+
+    def __post_init__(self) -> None:
+        check_id(self.name, "name")
+        check_sha256(self.sha256)
+        if len(self.data) > MAX_BLOB_CHUNK:
+            raise ValidationError(f"blob chunk over {MAX_BLOB_CHUNK} bytes")
+
+
+@dataclass(frozen=True)
+class BlobPut:
+    """Upload one chunk of a checkpoint blob; the one reaching ``total_bytes`` completes it."""
+
+    TYPE: ClassVar[str] = "BlobPut"
+    SCHEMA: ClassVar[int] = 1
+    name: str
+    offset: int
+    data: bytes
+    total_bytes: int
+    sha256: str
+    sidecar_json: str = ""
+
+    def __post_init__(self) -> None:
+        BlobChunk.__post_init__(self)  # type: ignore[arg-type]
+        if self.offset + len(self.data) > self.total_bytes:
+            raise ValidationError("chunk runs past total_bytes")
+
+
+@dataclass(frozen=True)
+class Ok:
+    """A positive reply with an optional short detail."""
+
+    TYPE: ClassVar[str] = "Ok"
+    SCHEMA: ClassVar[int] = 1
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class ErrorReply:
+    """Every queryable answers bad input with this: ``code`` is stable, ``message`` for people."""
+
+    TYPE: ClassVar[str] = "ErrorReply"
+    SCHEMA: ClassVar[int] = 1
+    code: str
+    message: str

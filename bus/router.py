@@ -1,0 +1,62 @@
+"""``autoil router``: a Zenoh router for fleets (a Python session in router mode).
+
+Listens on ``tcp/127.0.0.1:7447`` unless told otherwise (``--listen``, or a JSON5 file from
+``broker_cfg/``), holds the liveliness token ``autoil/{fleet}/alive/router/{id}`` and a heartbeat,
+and runs until SIGINT/SIGTERM. The official ``zenohd`` (or its container image) is an equivalent
+alternative: autoil needs no router plugins.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import socket
+import threading
+from dataclasses import replace
+
+from bus.errors import BusError, ConfigError
+from bus.flags import add_bus_flags, resolve, setup_logging
+from bus.liveness import Heartbeat
+from bus.session import Bus
+
+log = logging.getLogger("autoil.router")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="autoil router", description=__doc__.split("\n\n")[0])
+    p.add_argument("--id", default=f"{socket.gethostname()}-{os.getpid()}", help="router id")
+    add_bus_flags(p)
+    return p
+
+
+def serve(bus: Bus, stop: threading.Event) -> None:
+    """Keep the router's heartbeat ticking until ``stop`` is set."""
+    hb = Heartbeat(bus)
+    try:
+        while not stop.wait(bus.cfg.heartbeat_interval_s / 2):
+            hb.tick()
+    finally:
+        hb.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    try:
+        resolved = resolve(args)
+        cfg = replace(resolved.bus, mode="router")
+        node_id = args.id.replace("_", "-")
+        with Bus(cfg, "router", node_id) as bus:
+            _, listen = cfg.endpoints()
+            print(f"autoil router {node_id} listening on {', '.join(listen) or '(zenoh config)'}",
+                  flush=True)  # fmt: skip
+            stop = threading.Event()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop.set())
+            serve(bus, stop)
+    except (BusError, ConfigError) as exc:
+        print(f"autoil router: {exc}")
+        return 2
+    return 0

@@ -1,0 +1,249 @@
+"""The Zenoh session wrapper: typed publish/subscribe, query/queryable, liveliness.
+
+``Bus`` owns one ``zenoh.Session`` built from a :class:`bus.config.BusConfig`. Everything it
+sends is a message dataclass encoded by :mod:`bus.codec`; everything it receives is decoded and
+validated before a handler sees it. A message that fails is logged, counted in
+``bus.errors_by_code`` and dropped (subscribers) or answered with an ``ErrorReply`` (queryables);
+it never reaches the handler and never crashes the process. A handler that raises is logged and
+counted too.
+
+Handlers run on Zenoh's threads: keep them short, or hand work to a queue.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import threading
+import weakref
+from collections.abc import Callable, Iterator
+from typing import Any, TypeVar
+
+import zenoh
+
+from bus import codec
+from bus.config import BusConfig
+from bus.errors import BusError, BusTimeout, ConfigError, MessageError, SchemaError
+from bus.keys import Keys
+from bus.messages import ErrorReply
+
+log = logging.getLogger("autoil.bus")
+M = TypeVar("M")
+
+
+class RemoteError(BusError):
+    """The other side answered a query with an ``ErrorReply``."""
+
+    def __init__(self, reply: ErrorReply):
+        super().__init__(f"{reply.code}: {reply.message}")
+        self.code = reply.code
+        self.reply = reply
+
+
+def zenoh_config(cfg: BusConfig) -> zenoh.Config:
+    """A ``zenoh.Config``: the JSON5 file first (if any), then mode, endpoints and scouting."""
+    try:
+        zc = zenoh.Config.from_file(cfg.zenoh_config) if cfg.zenoh_config else zenoh.Config()
+    except Exception as exc:  # zenoh raises its own ZError for unreadable or invalid files
+        raise ConfigError(f"cannot read Zenoh config {cfg.zenoh_config}: {exc}") from exc
+    connect, listen = cfg.endpoints()
+    zc.insert_json5("mode", json.dumps(cfg.mode))
+    if connect:
+        zc.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        zc.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    zc.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    zc.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
+    return zc
+
+
+def _close_session(session: zenoh.Session) -> None:
+    if not session.is_closed():
+        session.close()
+
+
+class Bus:
+    """One process's connection to the fleet. Use as a context manager."""
+
+    def __init__(self, cfg: BusConfig, role: str, node_id: str):
+        self.cfg = cfg
+        self.keys = Keys(cfg.fleet)
+        self.role = role
+        self.node_id = node_id
+        self.errors_by_code: collections.Counter[str] = collections.Counter()
+        self._lock = threading.Lock()
+        self._declared: list[Any] = []
+        try:
+            self.session = zenoh.open(zenoh_config(cfg))
+        except ConfigError:
+            raise
+        except Exception as exc:
+            connect, listen = cfg.endpoints()
+            raise BusError(
+                f"cannot open a Zenoh {cfg.mode} session (connect={list(connect)}, "
+                f"listen={list(listen)}): {exc}"
+            ) from exc
+        self._token = self.session.liveliness().declare_token(self.keys.alive(role, node_id))
+        # An open Zenoh session keeps the interpreter from exiting: close it at exit at the latest.
+        self._finalizer = weakref.finalize(self, _close_session, self.session)
+
+    # --- lifecycle ---------------------------------------------------------------------------
+    def close(self) -> None:
+        """Undeclare everything and close the session; idempotent."""
+        with self._lock:
+            declared, self._declared = self._declared, []
+        for entity in reversed(declared):
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with the session
+                pass
+        if not self.session.is_closed():
+            self._token.undeclare()
+            self.session.close()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _keep(self, entity: Any) -> Any:
+        with self._lock:
+            self._declared.append(entity)
+        return entity
+
+    def count_error(self, code: str, where: str, detail: str) -> None:
+        """Count and log one rejected input (``code`` from the MessageError family)."""
+        with self._lock:
+            self.errors_by_code[code] += 1
+        log.warning("rejected input on %s [%s]: %s", where, code, detail[:300])
+
+    # --- publish / subscribe -----------------------------------------------------------------
+    def put(self, key: str, msg: Any, *, best_effort: bool = False) -> None:
+        """Publish one message. ``best_effort``: dropped rather than blocking under congestion."""
+        cc = zenoh.CongestionControl.DROP if best_effort else zenoh.CongestionControl.BLOCK
+        self.session.put(key, codec.encode(msg), congestion_control=cc)
+
+    def publisher(self, key: str, *, best_effort: bool = False) -> Callable[[Any], None]:
+        """A declared publisher for repeated puts on one key: returns ``send(msg)``."""
+        cc = zenoh.CongestionControl.DROP if best_effort else zenoh.CongestionControl.BLOCK
+        pub = self._keep(self.session.declare_publisher(key, congestion_control=cc))
+        return lambda msg: pub.put(codec.encode(msg))
+
+    def subscribe(
+        self, key: str, expected: type[M] | tuple[type, ...], handler: Callable[[str, M], None]
+    ) -> None:
+        """Call ``handler(key, msg)`` for every valid message of the expected type on ``key``."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            k = str(sample.key_expr)
+            try:
+                msg = codec.decode(sample.payload.to_bytes(), expected)
+            except MessageError as exc:
+                self.count_error(exc.code, k, str(exc))
+                return
+            try:
+                handler(k, msg)
+            except Exception as exc:  # a handler bug must not kill Zenoh's thread
+                self.count_error("handler", k, f"{type(exc).__name__}: {exc}")
+                log.exception("subscriber handler failed on %s", k)
+
+        self._keep(self.session.declare_subscriber(key, on_sample))
+
+    # --- query / queryable -------------------------------------------------------------------
+    def queryable(
+        self,
+        key: str,
+        expected: type[M] | tuple[type, ...] | None,
+        handler: Callable[[str, M | None], Any],
+        *,
+        complete: bool = True,
+    ) -> None:
+        """Answer queries on ``key``: ``handler(key, request_or_None) -> reply message``.
+
+        Undecodable requests are answered with an ``ErrorReply`` without calling the handler. A
+        handler may raise ``MessageError`` to answer with an ``ErrorReply`` of that code.
+        """
+
+        concrete = "*" not in key and "$" not in key
+
+        def on_query(query: zenoh.Query) -> None:
+            k = key if concrete else str(query.key_expr)
+            try:
+                request = None
+                if query.payload is not None and expected is not None:
+                    request = codec.decode(query.payload.to_bytes(), expected)
+                elif expected is not None:
+                    raise SchemaError("this query needs a payload")
+                reply = handler(k, request)
+            except MessageError as exc:
+                self.count_error(exc.code, k, str(exc))
+                reply = ErrorReply(code=exc.code, message=str(exc)[:2000])
+            except Exception as exc:
+                self.count_error("handler", k, f"{type(exc).__name__}: {exc}")
+                log.exception("queryable handler failed on %s", k)
+                reply = ErrorReply(code="internal", message=f"{type(exc).__name__}: {exc}"[:2000])
+            if reply is not None:
+                try:
+                    query.reply(k, codec.encode(reply))
+                except Exception as exc:  # the querier may be gone
+                    log.debug("reply on %s failed: %s", k, exc)
+
+        self._keep(self.session.declare_queryable(key, on_query, complete=complete))
+
+    def query_all(
+        self, key: str, msg: Any | None = None, timeout_s: float | None = None
+    ) -> Iterator[tuple[str, bytes]]:
+        """Raw ``(key, payload)`` of every reply to a query (for fan-in queries such as status)."""
+        payload = codec.encode(msg) if msg is not None else None
+        timeout = self.cfg.query_timeout_s if timeout_s is None else timeout_s
+        replies = self.session.get(key, payload=payload, timeout=timeout)
+        for reply in replies:
+            if reply.ok is not None:
+                yield str(reply.ok.key_expr), reply.ok.payload.to_bytes()
+
+    def query(
+        self, key: str, msg: Any | None, expected: type[M], timeout_s: float | None = None
+    ) -> M:
+        """One query, the first valid reply decoded as ``expected``.
+
+        Raises BusTimeout when nobody answers in time, RemoteError on an ``ErrorReply``, and a
+        MessageError when the reply does not decode.
+        """
+        for key_out, payload in self.query_all(key, msg, timeout_s):
+            reply = codec.decode(payload, (expected, ErrorReply))
+            if isinstance(reply, ErrorReply):
+                raise RemoteError(reply)
+            return reply  # type: ignore[return-value]
+        timeout = self.cfg.query_timeout_s if timeout_s is None else timeout_s
+        raise BusTimeout(f"no reply on {key} within {timeout:.1f} s")
+
+    # --- liveliness --------------------------------------------------------------------------
+    def alive(self, timeout_s: float = 1.0) -> list[tuple[str, str]]:
+        """``(role, id)`` of every process holding a liveliness token in this fleet."""
+        out = []
+        for reply in self.session.liveliness().get(self.keys.alive_all(), timeout=timeout_s):
+            if reply.ok is not None:
+                try:
+                    out.append(self.keys.parse_alive(str(reply.ok.key_expr)))
+                except MessageError as exc:
+                    self.count_error(exc.code, "liveliness", str(exc))
+        return sorted(set(out))
+
+    def on_liveliness(self, handler: Callable[[str, str, bool], None]) -> None:
+        """``handler(role, id, alive)`` whenever a token appears or disappears (with history)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                role, node = self.keys.parse_alive(str(sample.key_expr))
+            except MessageError as exc:
+                self.count_error(exc.code, "liveliness", str(exc))
+                return
+            handler(role, node, sample.kind == zenoh.SampleKind.PUT)
+
+        self._keep(
+            self.session.liveliness().declare_subscriber(
+                self.keys.alive_all(), on_sample, history=True
+            )
+        )
