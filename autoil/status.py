@@ -3,6 +3,10 @@
 Lists every autoil process holding a liveliness token in the fleet, with the state of its
 application heartbeat (``hung`` when the token lives but the main loop stopped answering).
 Exits 0 when anybody answered, 1 when nobody is reachable.
+
+``status`` joins as a Zenoh *client* unless ``--mode`` says otherwise: a client sees the whole
+fleet through the router or peer it connects to, without opening links to every peer (a frozen
+peer would stall those links).
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import replace
 
 from bus.errors import BusError, ConfigError
 from bus.flags import add_bus_flags, resolve, setup_logging
@@ -42,12 +47,18 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose - 1)
     try:
         cfg = resolve(args).bus
+    except ConfigError as exc:
+        print(f"autoil status: {exc}", file=sys.stderr)
+        return 2
+    if args.mode is None and cfg.mode == "peer":
+        cfg = replace(cfg, mode="client")
+    try:
         with Bus(cfg, "status", f"status-{os.getpid()}") as bus:
             time.sleep(args.wait)
             members = survey(bus, timeout_s=args.timeout)
-    except (BusError, ConfigError) as exc:
+    except BusError as exc:  # a client finds no router or peer at its endpoints
         print(f"autoil status: {exc}", file=sys.stderr)
-        return 2
+        members = []
     if not members:
         connect, listen = cfg.endpoints()
         print(

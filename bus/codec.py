@@ -258,7 +258,11 @@ def _unpack(data: bytes | bytearray | memoryview, limits: Limits) -> Any:
         )
     except MessageError:
         raise
-    except (ValueError, TypeError, msgpack.UnpackException, RecursionError) as exc:
+    except ValueError as exc:
+        if "exceeds max_" in str(exc):
+            raise LimitError(f"message too large: {exc}") from exc
+        raise DecodeError(f"not a msgpack message: {exc}") from exc
+    except (TypeError, msgpack.UnpackException, RecursionError) as exc:
         raise DecodeError(f"not a msgpack message: {type(exc).__name__}: {exc}") from exc
 
 

@@ -51,9 +51,13 @@ class BusConfig:
     """Default timeout of a query, seconds."""
 
     def __post_init__(self) -> None:
+        from bus.errors import InvalidId
         from bus.keys import check_id  # late import: keys imports errors only
 
-        check_id(self.fleet, "fleet")
+        try:
+            check_id(self.fleet, "fleet")
+        except InvalidId as exc:
+            raise ConfigError(f"bus.fleet: {exc}") from exc
         if self.mode not in ("peer", "client", "router"):
             raise ConfigError(f"bus.mode must be peer, client or router, got {self.mode!r}")
         if not 0.01 <= self.heartbeat_interval_s <= 600:

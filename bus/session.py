@@ -59,8 +59,11 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
 
 
 def _close_session(session: zenoh.Session) -> None:
-    if not session.is_closed():
-        session.close()
+    try:
+        if not session.is_closed():
+            session.close()
+    except Exception:  # at interpreter exit nothing is left to tell
+        pass
 
 
 class Bus:
@@ -99,8 +102,11 @@ class Bus:
             except Exception:  # already gone with the session
                 pass
         if not self.session.is_closed():
-            self._token.undeclare()
-            self.session.close()
+            try:
+                self._token.undeclare()
+                self.session.close()
+            except Exception as exc:  # e.g. a peer that stopped answering: closing timed out
+                log.warning("closing the Zenoh session: %s", exc)
 
     def __enter__(self) -> Bus:
         return self
