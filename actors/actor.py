@@ -1,0 +1,155 @@
+"""``autoil actor``: one process per cell — run a policy, record episodes, stream them to the store.
+
+    autoil actor --cell cell-0 --env Lift --policy scripted --episodes 100 --connect tcp/H:7447
+
+The loop per episode: reset (a seeded draw from the env's own initial-state distribution) ->
+get_obs -> policy -> exec_actions, with action chunking (the policy predicts T actions, Ta are
+executed) -> record -> stream chunks through the disk spool to the store. The control loop never
+waits for the bus or the disk: chunks go through a bounded pipe to the spool, a deliverer thread
+sends them, the heartbeat thread reports the loop's progress, cell status is published best effort.
+
+Config: the ``[actor]`` table of a TOML file (see :class:`ActorConfig`), then command-line flags.
+SIGINT/SIGTERM finish the running episode, wait ``--deliver-timeout`` seconds for the store, and
+exit; whatever is not yet acknowledged stays in the spool and is sent on the next start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, replace
+
+from actors.collect import Collector, CollectorIdentity
+from actors.demonstrators import DemoConfig
+from actors.policies import ScriptedPolicy
+from actors.recorder import EpisodeRecorder
+from actors.runner import EpisodeLimits
+from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
+from actors.sinks import StoreDelivery, default_spool_dir
+from bus import config as cfglib
+from bus.errors import BusError, ConfigError
+from bus.flags import add_bus_flags, resolve, setup_logging
+from bus.keys import check_id
+from bus.liveness import Heartbeat
+from bus.messages import CellStatus
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    """One cell's actor."""
+
+    cell: str = "cell-0"
+    """Cell id: liveliness ``alive/actor/{cell}``, recorded in every episode."""
+    task: str = "Lift"
+    """robosuite env name of the simulated cell."""
+    policy: str = "scripted"
+    """``scripted`` (demonstrator; episodes are source=human), ``keyboard``/``spacemouse``."""
+    source: str = ""
+    """Recorded source; empty: ``human`` for scripted/teleop policies, else ``autonomous``."""
+    quality: float = 0.9
+    """Scripted demonstrator quality."""
+    episodes: int = 0
+    """Episodes to collect; 0 = until stopped."""
+    seed: int = 0
+    """Episode i starts from the initial state drawn with seed ``seed + i``."""
+    cameras: tuple[str, ...] = ()
+    image_hw: tuple[int, int] = (84, 84)
+    cheap_render: bool = True
+    n_action_steps: int = 8
+    """Ta: actions executed per prediction of an action-chunking policy."""
+    chunk_steps: int = 50
+    """Steps per episode chunk sent to the store."""
+    round: int = 0
+    run_id: str = "adhoc"
+    spool_dir: str = ""
+    """Spool directory; empty: the per-cell default (``$AUTOIL_SPOOL_DIR`` or the state dir)."""
+    spool_max_bytes: int = 2 * 2**30
+    deliver_timeout_s: float = 60.0
+    """At shutdown, how long to wait for the store to acknowledge the last episodes."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="autoil actor", description=__doc__.split("\n\n")[0])
+    p.add_argument("--cell", help="cell id")
+    p.add_argument("--env", dest="task", help="robosuite task")
+    p.add_argument("--policy", choices=("scripted", "keyboard", "spacemouse"))
+    p.add_argument("--episodes", type=int, help="episodes to collect (0: until stopped)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--spool", dest="spool_dir", help="spool directory")
+    p.add_argument("--deliver-timeout", dest="deliver_timeout_s", type=float)
+    add_bus_flags(p)
+    return p
+
+
+def _config(args: argparse.Namespace, data: dict) -> ActorConfig:
+    cfg = cfglib.load(ActorConfig, data, "actor")
+    flags = {k: v for k in ("cell", "task", "policy", "episodes", "seed", "spool_dir",
+                            "deliver_timeout_s") if (v := getattr(args, k)) is not None}  # fmt: skip
+    cfg = replace(cfg, **flags)
+    check_id(cfg.cell, "cell")
+    return cfg
+
+
+def _make_policy(cfg: ActorConfig, cell: RobosuiteCell) -> object:
+    if cfg.policy == "scripted":
+        demo = DemoConfig(quality=cfg.quality, seed=cfg.seed, control_hz=cell.control_hz)
+        return ScriptedPolicy(cfg.task, demo, cell.privileged)
+    from actors.teleop import TeleopPolicy, open_device
+
+    return TeleopPolicy(open_device(cfg.policy, cell.env), cell.env)
+
+
+def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash: str) -> int:
+    """Collect until ``cfg.episodes`` are done or ``stop`` is set; returns episodes collected."""
+    bus = store.bus
+    hb = Heartbeat(bus, state="starting")
+    send_status = bus.publisher(bus.keys.cell_status(cfg.cell), best_effort=True)
+    cell = RobosuiteCell(SimCellConfig(task=cfg.task, cameras=cfg.cameras, camera_hw=cfg.image_hw,
+                                       cheap_render=cfg.cheap_render, seed=cfg.seed))  # fmt: skip
+    try:
+        policy = _make_policy(cfg, cell)
+        source = cfg.source or ("human" if cfg.policy in ("scripted", "keyboard", "spacemouse")
+                                else "autonomous")  # fmt: skip
+        identity = CollectorIdentity(cfg.cell, source, cfg.run_id, cfg.round, cfg_hash)
+        recorder = EpisodeRecorder(store.pipe, cfg.chunk_steps)
+        limits = EpisodeLimits(max_steps=cell.horizon, n_action_steps=cfg.n_action_steps)
+        collector = Collector(cell, policy, recorder, identity, limits, on_step=hb.tick)
+        done = 0
+        while not stop.is_set() and (cfg.episodes == 0 or done < cfg.episodes):
+            send_status(CellStatus(cell=cfg.cell, state="running", t_unix_ns=time.time_ns()))
+            hb.tick("running")
+            summary = collector.run_one(seed=cfg.seed + done)
+            done += 1
+            hb.tick("ready", episodes=str(done), last=summary.episode_id)
+            send_status(CellStatus(cell=cfg.cell, state="ready", episode_id=summary.episode_id,
+                                   t_unix_ns=time.time_ns()))  # fmt: skip
+            print(f"{cfg.cell}: episode {done} {summary.episode_id} success={summary.env_success} "
+                  f"steps={summary.n_steps}", flush=True)  # fmt: skip
+        return done
+    finally:
+        hb.stop()
+        cell.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        resolved = resolve(args)
+        cfg = _config(args, resolved.data)
+        spool = cfg.spool_dir or str(default_spool_dir(cfg.cell))
+        with StoreDelivery(resolved.bus, cfg.cell, spool, cfg.spool_max_bytes) as store:
+            n = run(cfg, store, stop, cfglib.config_hash(cfg))
+            delivered = store.wait_delivered(cfg.deliver_timeout_s)
+    except (BusError, ConfigError, ValueError, KeyError, RuntimeError, OSError) as exc:
+        print(f"autoil actor: {exc}", file=sys.stderr)
+        return 2
+    print(f"autoil actor: {n} episodes collected, "
+          f"{'all delivered' if delivered else 'some still spooled'}", flush=True)  # fmt: skip
+    return 0 if delivered else 3

@@ -1,0 +1,119 @@
+"""Collecting episodes in one cell: reset -> capture the initial state -> run -> record -> finish.
+
+Shared by ``autoil demo`` (scripted or teleoperated "human" demonstrations) and ``autoil actor``
+(any policy, fed by reset plans). The collector builds each episode's metadata (unique episode id
+chosen here, source, round, policy version, simulator ground truth, operator time, the cell config
+as JSON so that ``autoil episodes replay`` can rebuild the cell).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import secrets
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from actors.recorder import EpisodeRecorder
+from actors.runner import EpisodeLimits, EpisodeOutcome, run_episode
+from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
+from actors.sim.wire import from_wire, to_wire
+from bus import messages as m
+from bus.keys import check_id
+
+
+def new_episode_id(cell: str) -> str:
+    """Unique across cells, processes and restarts: cell, wall-clock ms, 48 random bits."""
+    return check_id(f"{cell}-{time.time_ns() // 1_000_000:x}-{secrets.token_hex(6)}", "episode_id")
+
+
+def cell_config_json(config: SimCellConfig) -> str:
+    return json.dumps(dataclasses.asdict(config), sort_keys=True)
+
+
+def cell_config_from_json(text: str) -> SimCellConfig:
+    """Rebuild a SimCellConfig from an episode's ``extra["cell_config"]`` (lists -> tuples)."""
+    raw = json.loads(text)
+    fields = {f.name for f in dataclasses.fields(SimCellConfig)}
+    unknown = set(raw) - fields
+    if unknown:
+        raise ValueError(f"cell config has unknown keys {sorted(unknown)}")
+    for key in ("cameras", "camera_hw"):
+        if key in raw:
+            raw[key] = tuple(raw[key])
+    return SimCellConfig(**raw)
+
+
+@dataclass(frozen=True)
+class EpisodeSummary:
+    episode_id: str
+    n_steps: int
+    env_success: bool | None
+    operator_s: float
+    wall_s: float
+    seed: int | None
+
+
+@dataclass(frozen=True)
+class CollectorIdentity:
+    """Who collects: recorded in every episode's metadata."""
+
+    cell: str
+    source: str = "human"
+    run_id: str = "adhoc"
+    round: int = 0
+    config_hash: str = ""
+
+
+class Collector:
+    """Runs and records episodes of one policy in one simulated cell."""
+
+    def __init__(self, cell: RobosuiteCell, policy: Any, recorder: EpisodeRecorder,
+                 identity: CollectorIdentity, limits: EpisodeLimits,
+                 on_step: Callable[[], None] | None = None):  # fmt: skip
+        self.cell, self.policy, self.recorder = cell, policy, recorder
+        self.identity, self.limits, self.on_step = identity, limits, on_step
+
+    def run_one(self, *, seed: int | None = None,
+                initial_state: m.InitialState | None = None) -> EpisodeSummary:  # fmt: skip
+        """One episode from ``initial_state`` (restored exactly) or drawn with ``seed``."""
+        if initial_state is not None:
+            self.cell.reset(from_wire(initial_state))
+        else:
+            self.cell.reset(seed=seed)
+        init = to_wire(self.cell.capture_initial_state())
+        if hasattr(self.policy, "reseed") and seed is not None:
+            self.policy.reseed(seed)
+        episode_id = new_episode_id(self.identity.cell)
+        started = time.time_ns()
+        self.recorder.begin(episode_id)
+        try:
+            outcome = run_episode(self.cell, self.policy, self.recorder, self.limits,
+                                  on_step=self.on_step)
+        except BaseException:
+            self.recorder.abandon()
+            raise
+        meta = self._meta(episode_id, outcome, init, started)
+        self.recorder.finish(meta, init)
+        return EpisodeSummary(episode_id, outcome.n_steps, outcome.env_success,
+                              meta.operator_s, outcome.wall_s, init.seed)  # fmt: skip
+
+    def _meta(self, episode_id: str, outcome: EpisodeOutcome, init: m.InitialState,
+              started: int) -> m.EpisodeMeta:  # fmt: skip
+        ident = self.identity
+        operator_s = getattr(self.policy, "operator_seconds", None)
+        if operator_s is None:  # a person at a teleop device: wall time is their time
+            operator_s = outcome.wall_s if ident.source == "human" else 0.0
+        return m.EpisodeMeta(
+            episode_id=episode_id, task=self.cell.config.task, cell=ident.cell,
+            source=ident.source, n_steps=outcome.n_steps,
+            policy_version=getattr(self.policy, "version", "none"),
+            env_success=outcome.env_success, seed=init.seed, round=ident.round,
+            run_id=ident.run_id, config_hash=ident.config_hash,
+            control_hz=self.cell.control_hz, operator_s=float(operator_s),
+            started_unix_ns=started, ended_unix_ns=time.time_ns(),
+            extra={"cell_config": cell_config_json(self.cell.config),
+                   "policy_s": f"{outcome.policy_s:.4f}", "wall_s": f"{outcome.wall_s:.4f}"},
+        )  # fmt: skip

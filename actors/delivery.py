@@ -1,0 +1,308 @@
+"""Delivery of spooled episodes to the store, and the actor's EpisodeSink on top of it.
+
+The actor's control loop only ever calls :meth:`DeliverySink.submit`, which writes the chunks to
+the :class:`actors.spool.Spool` (a disk write, no bus) and wakes the :class:`Deliverer`. The
+deliverer's daemon thread sends every sealed episode, oldest first, as ``EpisodeChunk`` queries on
+``Keys.ingest(episode_id, seq)`` and acts on the store's ``IngestAck``:
+
+- ``stored`` / ``duplicate``: next chunk. After the final chunk they mean "not committed yet":
+  back off and send the final chunk again.
+- ``committed``: the episode is durable; :meth:`Spool.mark_committed` ends its spool entry.
+- ``incomplete``: resend the ``missing`` seqs, then the final chunk again.
+- ``rejected``: the episode moves to ``SPOOL/rejected/`` with the reason (logged, counted).
+- no answer (``BusTimeout``), ``RemoteError``, an undecodable or mismatched reply, any other
+  failure: back off (exponential with jitter) and retry the same chunk, forever.
+
+Delivery is at-least-once; the store's ingest is idempotent on (episode_id, seq).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import random
+import threading
+from typing import Any
+
+from bus import codec
+from bus.errors import MessageError
+from bus.messages import EpisodeChunk, EpisodeMeta, IngestAck, InitialState, StepBlock
+from bus.session import Bus
+
+from actors.spool import Spool
+
+log = logging.getLogger("autoil.actors.delivery")
+
+
+class _EpisodeDone(Exception):
+    """Internal: the current episode's spool entry ended (committed or rejected)."""
+
+
+class Deliverer:
+    """A daemon thread that empties the spool into the store; never blocks its callers."""
+
+    def __init__(
+        self,
+        bus: Bus,
+        spool: Spool,
+        *,
+        timeout_s: float = 10.0,
+        backoff_initial_s: float = 0.2,
+        backoff_max_s: float = 5.0,
+        idle_poll_s: float = 1.0,
+        rng: random.Random | None = None,
+    ):
+        """``timeout_s``: per-chunk query timeout; backoff doubles from ``backoff_initial_s`` up
+        to ``backoff_max_s`` (each delay scaled by a random factor in [0.5, 1)); ``idle_poll_s``:
+        how often an idle deliverer looks at the spool without being woken."""
+        if not 0 < backoff_initial_s <= backoff_max_s:
+            raise ValueError("need 0 < backoff_initial_s <= backoff_max_s")
+        self.bus, self.spool = bus, spool
+        self.timeout_s = timeout_s
+        self.backoff_initial_s, self.backoff_max_s = backoff_initial_s, backoff_max_s
+        self.idle_poll_s = idle_poll_s
+        self._rng = rng or random.Random()
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._idle = threading.Condition()
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._failing = False
+        self._counts = {
+            "sent_chunks": 0, "committed_episodes": 0, "rejected_episodes": 0, "retries": 0,
+            "incomplete_acks": 0,
+        }  # fmt: skip
+        self._last_error = ""
+
+    # --- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the delivery thread (daemon); returns at once."""
+        if self._thread is not None:
+            raise RuntimeError("Deliverer already started")
+        self._thread = threading.Thread(target=self._run, name="autoil-deliverer", daemon=True)
+        self._thread.start()
+
+    def wake(self) -> None:
+        """Look at the spool now (called after an append); never blocks."""
+        self._wake.set()
+
+    def stop(self, drain_timeout_s: float = 0) -> bool:
+        """Optionally wait up to ``drain_timeout_s`` for an empty spool, then stop the thread.
+
+        Returns True when nothing was pending at stop. An in-flight query may delay the join by
+        up to ``timeout_s``. Whatever is left stays in the spool for the next start. Idempotent.
+        """
+        drained = self.wait_idle(drain_timeout_s) if drain_timeout_s > 0 else self._empty()
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(self.timeout_s + self.backoff_max_s + 1.0)
+        return drained
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Block up to ``timeout_s`` until no sealed episode is pending; True when none is."""
+        with self._idle:
+            return self._idle.wait_for(self._empty, timeout=timeout_s)
+
+    def _empty(self) -> bool:
+        return not self.spool.pending()
+
+    def stats(self) -> dict[str, Any]:
+        """Counters, the last error and the backlog (episodes, bytes), for telemetry."""
+        with self._lock:
+            out: dict[str, Any] = dict(self._counts, last_error=self._last_error)
+        out["backlog_episodes"] = len(self.spool.pending())
+        out["backlog_bytes"] = self.spool.size_bytes()
+        out["store_reachable"] = not self._failing  # False while the latest attempt failed
+        return out
+
+    # --- the loop ----------------------------------------------------------------------------
+    def _run(self) -> None:
+        errors = 0  # consecutive unexpected failures (disk...), for their backoff
+        while not self._stop.is_set():
+            pending = self.spool.pending()
+            if not pending:
+                self._notify_idle()
+                self._wake.wait(self.idle_poll_s)
+                self._wake.clear()
+                continue
+            for episode_id in pending:
+                if self._stop.is_set():
+                    break
+                try:
+                    self._deliver(episode_id)
+                    errors = 0
+                except _EpisodeDone:
+                    errors = 0
+                except Exception as exc:  # a disk error etc. must not kill the thread
+                    log.exception("delivering episode %s failed", episode_id)
+                    self._failed(f"{type(exc).__name__}: {exc}", attempt=errors)
+                    errors += 1
+                self._notify_idle()
+        self._notify_idle()
+
+    def _notify_idle(self) -> None:
+        with self._idle:
+            self._idle.notify_all()
+
+    def _deliver(self, episode_id: str) -> None:
+        """Send one sealed episode until its spool entry ends (raises _EpisodeDone) or stop."""
+        seqs, final_seq = self.spool.seqs(episode_id)
+        assert final_seq is not None, "pending episodes are sealed"
+        for seq in seqs:
+            if seq != final_seq:
+                self._send(episode_id, seq, final=False)
+        rounds = 0
+        while not self._stop.is_set():
+            ack = self._send(episode_id, final_seq, final=True)
+            if ack is None:
+                return
+            rounds += 1
+            if rounds > 1:  # the store keeps answering incomplete or stored: do not spin
+                self._failed(f"episode {episode_id}: final chunk answered {ack.status!r}", rounds)
+            if ack.status == "incomplete":
+                self._resend_missing(episode_id, ack.missing, seqs)
+
+    def _resend_missing(self, episode_id: str, missing: tuple[int, ...], seqs: list[int]) -> None:
+        with self._lock:
+            self._counts["incomplete_acks"] += 1
+        final_seq = seqs[-1]
+        unknown = sorted(set(missing) - set(seqs))
+        if unknown:
+            self._reject(episode_id, f"store reports seqs {unknown} missing, the spool lacks them")
+        log.info("store is missing seqs %s of episode %s: resending", list(missing), episode_id)
+        for seq in sorted(set(missing) - {final_seq}):
+            self._send(episode_id, seq, final=False)
+
+    def _send(self, episode_id: str, seq: int, *, final: bool) -> IngestAck | None:
+        """Send one chunk until the store answers it; None when stopping.
+
+        Raises _EpisodeDone after ``committed`` or ``rejected`` (the spool entry has ended).
+        """
+        try:
+            chunk = codec.decode(self.spool.read(episode_id, seq), EpisodeChunk)
+        except MessageError as exc:
+            self._reject(episode_id, f"spooled chunk {seq} is unreadable: {exc}")
+        key = self.bus.keys.ingest(episode_id, seq)
+        attempt = 0
+        while not self._stop.is_set():
+            try:
+                ack = self.bus.query(key, chunk, IngestAck, timeout_s=self.timeout_s)
+                if ack.episode_id != episode_id or ack.seq != seq:
+                    raise MessageError(f"ack for {ack.episode_id}/{ack.seq} answers {key}")
+            except Exception as exc:  # BusTimeout, RemoteError, MessageError, Zenoh errors
+                self._failed(f"{key}: {type(exc).__name__}: {exc}", attempt)
+                attempt += 1
+                continue
+            self._answered(attempt)
+            if ack.status == "committed":
+                self._commit(episode_id)
+            if ack.status == "rejected":
+                self._reject(episode_id, ack.reason or "(no reason given)")
+            if ack.status == "incomplete" and not final:
+                log.warning("store answered incomplete to non-final chunk %s; going on", key)
+            return ack
+        return None
+
+    # --- outcomes ----------------------------------------------------------------------------
+    def _commit(self, episode_id: str) -> None:
+        self.spool.mark_committed(episode_id)
+        with self._lock:
+            self._counts["committed_episodes"] += 1
+        log.info("episode %s committed by the store", episode_id)
+        raise _EpisodeDone
+
+    def _reject(self, episode_id: str, reason: str) -> None:
+        dest = self.spool.mark_rejected(episode_id, reason)
+        with self._lock:
+            self._counts["rejected_episodes"] += 1
+        log.error("episode %s rejected: %s (kept in %s)", episode_id, reason, dest)
+        raise _EpisodeDone
+
+    def _answered(self, attempts: int) -> None:
+        with self._lock:
+            self._counts["sent_chunks"] += 1
+        if self._failing:
+            log.info("store answering again after %d retries", attempts)
+            self._failing = False
+
+    def _failed(self, error: str, attempt: int) -> None:
+        """Count one failure and sleep its backoff (interrupted by stop)."""
+        with self._lock:
+            self._counts["retries"] += 1
+            self._last_error = error[:500]
+        if not self._failing:
+            log.warning("delivery failing, retrying with backoff: %s", error[:300])
+            self._failing = True
+        else:
+            log.debug("delivery retry %d: %s", attempt, error[:300])
+        delay = min(self.backoff_max_s, self.backoff_initial_s * 2 ** min(attempt, 30))
+        self._stop.wait(delay * (0.5 + 0.5 * self._rng.random()))
+
+
+class DeliverySink:
+    """The actor's EpisodeSink (``autoil.core``): spool an episode's chunks, wake the deliverer."""
+
+    def __init__(self, spool: Spool, deliverer: Deliverer):
+        self.spool, self.deliverer = spool, deliverer
+
+    def submit(self, episode_chunks: list[EpisodeChunk]) -> None:
+        """Spool one whole episode (seqs 0..k, only k final); blocks on disk writes only.
+
+        Raises SpoolFull (nothing written) or ValueError on a malformed chunk list.
+        """
+        chunks = list(episode_chunks)
+        if not chunks or len({c.episode_id for c in chunks}) != 1:
+            raise ValueError("submit takes the chunks of exactly one episode")
+        if sorted(c.seq for c in chunks) != list(range(len(chunks))):
+            raise ValueError(f"chunk seqs must be 0..{len(chunks) - 1} without gaps")
+        if [c.final for c in sorted(chunks, key=lambda c: c.seq)][-1:] != [True] or sum(
+            c.final for c in chunks
+        ) != 1:
+            raise ValueError("exactly the last chunk of an episode must be final")
+        self.spool.append_episode(chunks)
+        self.deliverer.wake()
+
+
+def _slice_steps(steps: StepBlock, a: int, b: int) -> StepBlock:
+    """Rows a..b (exclusive) of a step block (numpy views, no copy)."""
+    return StepBlock(
+        t_ns=steps.t_ns[a:b],
+        actions=steps.actions[a:b],
+        obs={k: v[a:b] for k, v in steps.obs.items()},
+        states=None if steps.states is None else steps.states[a:b],
+        rewards=None if steps.rewards is None else steps.rewards[a:b],
+    )
+
+
+def make_chunks(
+    meta: EpisodeMeta,
+    steps: StepBlock,
+    initial_state: InitialState | None,
+    chunk_steps: int = 50,
+) -> list[EpisodeChunk]:
+    """Split an episode's n steps into ceil(n / chunk_steps) chunks, seq 0..k.
+
+    The last chunk is final and carries ``meta`` and ``initial_state``; 0 steps give one final
+    chunk with the (empty) block. Raises ValueError when ``meta.n_steps`` differs from n.
+    """
+    if chunk_steps < 1:
+        raise ValueError(f"chunk_steps must be >= 1, got {chunk_steps}")
+    n = steps.n_steps
+    if meta.n_steps != n:
+        raise ValueError(f"meta.n_steps is {meta.n_steps} but the step block has {n} steps")
+    k = max(1, math.ceil(n / chunk_steps))
+    out = []
+    for seq in range(k):
+        last = seq == k - 1
+        out.append(
+            EpisodeChunk(
+                episode_id=meta.episode_id,
+                seq=seq,
+                final=last,
+                steps=_slice_steps(steps, seq * chunk_steps, min(n, (seq + 1) * chunk_steps)),
+                meta=meta if last else None,
+                initial_state=initial_state if last else None,
+            )
+        )
+    return out

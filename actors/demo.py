@@ -1,0 +1,151 @@
+"""``autoil demo``: collect human demonstrations (scripted demonstrator, or a person at a device).
+
+    autoil demo --env Lift --episodes 20 --out DIR           # MCAP files in DIR
+    autoil demo --env Lift --episodes 10 --connect tcp/H:P   # streamed to the store
+
+Scripted demonstrators stand in for skilled but imperfect human teleoperators (``--quality``);
+``--device keyboard|spacemouse`` puts a person in the loop instead. Episode ``i`` starts from the
+initial state drawn with seed ``S + i`` and its operator style is drawn from the same seed, so a
+run is reproducible. Every episode is ``source=human`` and records its operator time.
+
+With ``--connect``/``--listen`` the episodes go through a disk spool to the store; the command
+ends when the store has acknowledged every one (or after ``--deliver-timeout`` seconds, leaving
+the rest in the spool for the next run). A one-line JSON summary goes to stdout at the end;
+progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import sys
+import time
+from pathlib import Path
+
+from actors.collect import Collector, CollectorIdentity, EpisodeSummary
+from actors.demonstrators import DemoConfig
+from actors.policies import ScriptedPolicy
+from actors.recorder import ChunkPipe, EpisodeRecorder
+from actors.runner import EpisodeLimits
+from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
+from actors.sinks import DirectorySink, StoreDelivery, default_spool_dir
+from bus.config import config_hash
+from bus.errors import BusError, ConfigError
+from bus.flags import add_bus_flags, resolve, setup_logging
+from bus.keys import check_id
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="autoil demo", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("--env", required=True, help="robosuite task, e.g. Lift, NutAssemblySquare")
+    p.add_argument("--episodes", type=int, default=10, help="number of demonstrations")
+    p.add_argument("--out", type=Path, help="write MCAP files here (no bus)")
+    p.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED+i")
+    p.add_argument("--quality", type=float, default=DemoConfig.quality,
+                   help="scripted operator skill: 1 crisp expert, lower = slower, sloppier")  # fmt: skip
+    p.add_argument("--device", choices=("scripted", "keyboard", "spacemouse"), default="scripted")
+    p.add_argument("--cameras", nargs="*", default=[], metavar="CAM",
+                   help="cameras to record, e.g. agentview robot0_eye_in_hand")  # fmt: skip
+    p.add_argument("--image-size", type=int, nargs=2, default=(84, 84), metavar=("H", "W"))
+    p.add_argument("--no-cheap-render", action="store_true", help="robosuite's default rendering")
+    p.add_argument("--max-steps", type=int, help="horizon (default: the task's)")
+    p.add_argument("--cell", default=f"demo-{socket.gethostname()}".replace("_", "-"),
+                   help="cell id recorded in the episodes")  # fmt: skip
+    p.add_argument("--round", type=int, default=0)
+    p.add_argument("--run-id", default="adhoc")
+    p.add_argument("--chunk-steps", type=int, default=50, help="steps per episode chunk")
+    p.add_argument(
+        "--spool", type=Path, help="spool directory (default: per cell, in the state dir)"
+    )
+    p.add_argument("--spool-max-bytes", type=int, default=2 * 2**30)
+    p.add_argument("--deliver-timeout", type=float, default=600.0,
+                   help="seconds to wait for the store to acknowledge the last episodes")  # fmt: skip
+    add_bus_flags(p)
+    return p
+
+
+def _progress(i: int, n: int, s: EpisodeSummary) -> None:
+    verdict = {True: "success", False: "failure", None: "no ground truth"}[s.env_success]
+    print(f"episode {i + 1}/{n} {s.episode_id}: {verdict}, {s.n_steps} steps, "
+          f"operator {s.operator_s:.1f} s, wall {s.wall_s:.1f} s", file=sys.stderr, flush=True)  # fmt: skip
+
+
+def make_policy(args: argparse.Namespace, cell: RobosuiteCell) -> object:
+    if args.device == "scripted":
+        return ScriptedPolicy(args.env, DemoConfig(quality=args.quality, seed=args.seed,
+                                                   control_hz=cell.control_hz), cell.privileged)  # fmt: skip
+    from actors.teleop import TeleopPolicy, open_device
+
+    return TeleopPolicy(open_device(args.device, cell.env), cell.env)
+
+
+def collect(args: argparse.Namespace, pipe: ChunkPipe, cfg_hash: str) -> list[EpisodeSummary]:
+    cell_cfg = SimCellConfig(task=args.env, cameras=tuple(args.cameras),
+                             camera_hw=tuple(args.image_size), cheap_render=not args.no_cheap_render,
+                             seed=args.seed, horizon=args.max_steps)  # fmt: skip
+    cell = RobosuiteCell(cell_cfg)
+    try:
+        policy = make_policy(args, cell)
+        recorder = EpisodeRecorder(pipe, chunk_steps=args.chunk_steps)
+        identity = CollectorIdentity(cell=args.cell, source="human", run_id=args.run_id,
+                                     round=args.round, config_hash=cfg_hash)  # fmt: skip
+        limits = EpisodeLimits(max_steps=cell.horizon, n_action_steps=1, n_obs_steps=1)
+        collector = Collector(cell, policy, recorder, identity, limits)
+        out = []
+        for i in range(args.episodes):
+            summary = collector.run_one(seed=args.seed + i)
+            _progress(i, args.episodes, summary)
+            out.append(summary)
+        pipe.flush()
+        return out
+    finally:
+        cell.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose - 1)
+    to_bus = bool(args.connect or args.listen)
+    if bool(args.out) == to_bus:
+        print("autoil demo: give either --out DIR (files) or --connect/--listen (the store)",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    try:
+        check_id(args.cell, "cell")
+        resolved = resolve(args)
+        cfg_hash = config_hash(vars(args) | {"out": str(args.out), "spool": str(args.spool)})
+        t0 = time.monotonic()
+        if to_bus:
+            spool_dir = args.spool or default_spool_dir(args.cell)
+            with StoreDelivery(resolved.bus, args.cell, spool_dir, args.spool_max_bytes) as store:
+                summaries = collect(args, store.pipe, cfg_hash)
+                delivered = store.wait_delivered(args.deliver_timeout)
+            target = {"store": list(resolved.bus.endpoints()[0] or resolved.bus.endpoints()[1]),
+                      "spool": str(spool_dir), "delivered": delivered}  # fmt: skip
+        else:
+            pipe = ChunkPipe(DirectorySink(args.out))
+            try:
+                summaries = collect(args, pipe, cfg_hash)
+            finally:
+                pipe.close()
+            delivered, target = True, {"out": str(args.out)}
+    except (BusError, ConfigError, ValueError, KeyError, RuntimeError, OSError) as exc:
+        print(f"autoil demo: {exc}", file=sys.stderr)
+        return 2
+    successes = sum(1 for s in summaries if s.env_success)
+    print(json.dumps({
+        "task": args.env, "episodes": len(summaries), "successes": successes,
+        "success_rate": successes / max(1, len(summaries)),
+        "mean_steps": sum(s.n_steps for s in summaries) / max(1, len(summaries)),
+        "operator_s": round(sum(s.operator_s for s in summaries), 2),
+        "wall_s": round(time.monotonic() - t0, 2), **target,
+        "episode_ids": [s.episode_id for s in summaries],
+    }))  # fmt: skip
+    return 0 if delivered else 3
+
+
+if __name__ == "__main__":
+    sys.exit(main())
