@@ -135,6 +135,19 @@ class Keys:
     def operator_resolutions_all(self) -> str:
         return f"{self.root}/operator/resolved/*"
 
+    # --- real robots (see docs/robot-contract.md) -----------------------------------------
+    def robot_obs(self, cell: str) -> str:
+        """Observations from a robot driver (best effort, latest wins)."""
+        return f"{self.root}/robot/{check_id(cell, 'cell')}/obs"
+
+    def robot_actions(self, cell: str) -> str:
+        """Timestamped action chunks to a robot driver."""
+        return f"{self.root}/robot/{check_id(cell, 'cell')}/actions"
+
+    def robot_estop(self, cell: str) -> str:
+        """Emergency stop engage/release, from either side."""
+        return f"{self.root}/robot/{check_id(cell, 'cell')}/estop"
+
     # --- telemetry and liveliness ----------------------------------------------------------
     def telemetry(self, cell: str, stream: str) -> str:
         """Best-effort telemetry of ``cell`` (or a service id) on ``stream``."""

@@ -29,6 +29,7 @@ from bus.messages.fleet import (
     Telemetry,
 )
 from bus.messages.policy import CheckpointAnnouncement, PolicySpec, TensorSpec, TrainRequest, TrainResult
+from bus.messages.robot import RobotActions, RobotEStop, RobotObs
 from bus.messages.store import (
     BlobChunk,
     BlobPut,
@@ -45,7 +46,7 @@ MESSAGE_TYPES: tuple[type, ...] = (
     EpisodeQuery, EpisodeRow, EpisodeList, BlobRead, BlobChunk, BlobPut, Ok, ErrorReply,
     TensorSpec, PolicySpec, CheckpointAnnouncement, TrainRequest, TrainResult,
     Tag, ResetPlan, ResetResult, CellStatus, OperatorRequest, OperatorResolution,
-    Telemetry, Heartbeat, Metrics,
+    Telemetry, Heartbeat, Metrics, RobotObs, RobotActions, RobotEStop,
 )  # fmt: skip
 
 REGISTRY = types.MappingProxyType({(c.TYPE, c.SCHEMA): c for c in MESSAGE_TYPES})

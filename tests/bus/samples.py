@@ -81,6 +81,10 @@ SAMPLES: tuple = (
     m.Heartbeat(role="actor", node_id="cell-0", seq=3, interval_s=1.0, unix_ns=5,
                 info={"k": "v"}),  # fmt: skip
     m.Metrics(role="learner", node_id="l-0", step=10, values={"losses/train": 0.25}),
+    m.RobotObs(cell="cell-0", seq=4, t_ns=123, obs={"eef_pos": np.array([0.1, 0.2, 0.3])}),
+    m.RobotActions(cell="cell-0", seq=2, actions=np.zeros((2, 7), np.float32),
+                   t_ns=np.array([10, 20], dtype=np.int64), obs_seq=4),  # fmt: skip
+    m.RobotEStop(cell="cell-0", engage=True, reason="operator pressed stop", source="operator"),
 )
 
 

@@ -53,6 +53,17 @@ def step_blocks(draw: Any) -> m.StepBlock:
     )
 
 
+@st.composite
+def robot_actions(draw: Any) -> m.RobotActions:
+    n = draw(st.integers(0, 8))
+    start = draw(st.integers(0, 2**40))
+    return m.RobotActions(
+        cell=draw(IDS), seq=draw(st.integers(0, 100)), actions=draw(arrays(n, "<f4", 2)),
+        t_ns=start + np.arange(n, dtype=np.int64) * draw(st.integers(1, 10**8)),
+        obs_seq=draw(st.integers(0, 100)),
+    )
+
+
 def initial_states() -> st.SearchStrategy:
     return st.builds(
         m.InitialState,
@@ -110,6 +121,8 @@ def messages_of(cls: type) -> st.SearchStrategy:
         return step_blocks()
     if cls is m.InitialState:
         return initial_states()
+    if cls is m.RobotActions:
+        return robot_actions()
     hints = typing.get_type_hints(cls)
     fields = {
         f.name: (

@@ -1,0 +1,1 @@
+"""Rollout actors: cells (robosuite sim, real robots), demonstrators, the actor process."""

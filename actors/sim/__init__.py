@@ -1,0 +1,1 @@
+"""Simulated cells: robosuite envs behind the ``Cell`` protocol, exact initial states, replay."""

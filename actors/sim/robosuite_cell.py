@@ -1,0 +1,302 @@
+"""A robosuite environment as an autoil ``Cell``.
+
+Observation keys (``get_obs``) follow robosuite's names:
+
+* robot keys as robosuite makes them (``robot0_eef_pos``, ``robot0_eef_quat`` (x,y,z,w),
+  ``robot0_gripper_qpos``, ``robot0_joint_pos`` ...), float32;
+* ``object``: robosuite's ``object-state`` vector (robomimic's name), float32. The per-object keys
+  it concatenates (``cube_pos`` ...) and the ``robot0_proprio-state`` concatenation are dropped as
+  redundant;
+* ``<camera>_image``: (H,W,3) uint8, upright (robosuite renders bottom row first; we flip).
+
+All low-dim observations are float32; ``sim_state`` and ``privileged`` are float64. Actions are
+robosuite's (Da,) in [-1, 1]; for Panda + OSC_POSE, Da = 7: delta position (x 0.05 m per step),
+delta axis-angle (x 0.5 rad per step), gripper (-1 open, +1 close), in the robot base frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from actors.sim import initial_state as _initial_state
+from actors.sim.initial_state import InitialState
+from actors.sim.render import apply_cheap_render, upright
+
+_HORIZONS = {"Lift": 200, "NutAssemblySquare": 400, "PickPlaceCan": 400, "Stack": 300}
+
+
+def default_horizon(task: str) -> int:
+    """Max steps per episode at 20 Hz for ``task`` (about 3x a scripted expert's episode)."""
+    return _HORIZONS.get(task, 400)
+
+
+@dataclass(frozen=True)
+class SimCellConfig:
+    """How to build one robosuite cell."""
+
+    task: str = "Lift"
+    """Any robosuite env name: Lift, NutAssemblySquare, PickPlaceCan, Stack ..."""
+    robot: str = "Panda"
+    """robosuite robot name."""
+    controller: str = "OSC_POSE"
+    """Arm part controller; OSC_POSE takes delta actions."""
+    control_hz: float = 20.0
+    """Policy steps per second (one env.step each)."""
+    horizon: int | None = None
+    """Max steps per episode; None: ``default_horizon(task)``. ``exec_actions`` raises past it."""
+    cameras: tuple[str, ...] = ()
+    """Camera names, e.g. ("agentview", "robot0_eye_in_hand"); empty: low-dim only, no renderer."""
+    camera_hw: tuple[int, int] = (84, 84)
+    """(height, width) of every camera image in pixels."""
+    cheap_render: bool = True
+    """Shadows, multisampling and reflections off (~4x faster rendering, STACK.md)."""
+    seed: int = 0
+    """Seeds the env's rng: the same seed gives the same sequence of unseeded resets."""
+    hard_reset: bool = True
+    """Rebuild the model on every reset (robosuite's default; 0.2-2 s). Needed for model-level
+    randomisation such as Lift's cube size; False: soft reset in ms, model fixed at construction."""
+
+    @property
+    def resolved_horizon(self) -> int:
+        """``horizon`` or the task's default."""
+        return default_horizon(self.task) if self.horizon is None else int(self.horizon)
+
+
+def _controller_config(robot: str, controller: str) -> dict[str, Any]:
+    from robosuite.controllers import load_composite_controller_config, load_part_controller_config
+
+    config = load_composite_controller_config(controller="BASIC", robot=robot)
+    for name, part in config["body_parts"].get("arms", {}).items():
+        if part["type"] != controller:
+            new = load_part_controller_config(default_controller=controller)
+            new["gripper"] = part.get("gripper", {"type": "GRIP"})
+            config["body_parts"]["arms"][name] = new
+    return config
+
+
+def make_env(config: SimCellConfig) -> Any:
+    """A robosuite env for ``config`` (blocks ~0.5-2 s while the model compiles)."""
+    import robosuite
+
+    with_cameras = bool(config.cameras)
+    height, width = config.camera_hw
+    return robosuite.make(
+        config.task,
+        robots=config.robot,
+        controller_configs=_controller_config(config.robot, config.controller),
+        has_renderer=False,
+        has_offscreen_renderer=with_cameras,
+        use_camera_obs=with_cameras,
+        camera_names=list(config.cameras) if with_cameras else "agentview",
+        camera_heights=height,
+        camera_widths=width,
+        control_freq=config.control_hz,
+        horizon=config.resolved_horizon,
+        ignore_done=True,
+        hard_reset=config.hard_reset,
+        seed=config.seed,
+    )
+
+
+class RobosuiteCell:
+    """One robosuite env behind the ``Cell`` protocol; steps actions immediately, in order."""
+
+    def __init__(self, config: SimCellConfig):
+        self.config = config
+        self.env = make_env(config)
+        self._model_xml: str = self.env.model.get_xml()
+        self._raw_obs: dict[str, Any] | None = None
+        self._obs_spec: dict[str, tuple[tuple[int, ...], str]] | None = None
+        self._seed: int | None = None
+        self._cheap_sim: Any = None
+        self.steps = 0
+        """Actions executed since the last reset."""
+
+    # -- properties ---------------------------------------------------------------------------
+    @property
+    def control_hz(self) -> float:
+        """Policy steps per second."""
+        return float(self.config.control_hz)
+
+    @property
+    def horizon(self) -> int:
+        """Max steps per episode."""
+        return self.config.resolved_horizon
+
+    @property
+    def action_dim(self) -> int:
+        """Da: length of one action."""
+        return int(self.env.action_dim)
+
+    @property
+    def obs_spec(self) -> dict[str, tuple[tuple[int, ...], str]]:
+        """Observation key -> (shape, dtype name), exactly what ``get_obs`` returns."""
+        if self._obs_spec is None:
+            raw = self._raw_obs if self._raw_obs is not None else self.env.observation_spec()
+            obs = self._convert(raw)
+            self._obs_spec = {k: (tuple(v.shape), v.dtype.name) for k, v in obs.items()}
+        return dict(self._obs_spec)
+
+    spec = obs_spec
+
+    # -- episode control ----------------------------------------------------------------------
+    def reset(
+        self, initial_state: InitialState | None = None, *, seed: int | None = None
+    ) -> dict[str, np.ndarray]:
+        """Start an episode; returns its first observation. Blocks for the reset (ms to ~2 s).
+
+        ``initial_state`` None: draw one from the env's own distribution, from the running rng
+        stream or, when ``seed`` is given, from ``seed`` alone (reproducible per episode).
+        Otherwise restore ``initial_state`` exactly (``seed`` must then be None).
+        """
+        if initial_state is None:
+            if seed is not None:
+                self.env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+            self.env.reset()
+            _initial_state.settle(self.env)
+            if self.config.hard_reset:
+                self._model_xml = self.env.model.get_xml()
+            self._seed = seed
+        else:
+            if seed is not None:
+                raise ValueError("pass either initial_state or seed, not both")
+            if initial_state.task != self.config.task:
+                raise ValueError(
+                    f"initial state of {initial_state.task!r} in a {self.config.task!r} cell"
+                )
+            self._model_xml = _initial_state.restore(self.env, initial_state, self._model_xml)
+            self._seed = initial_state.seed
+        if self.config.cameras and self.config.cheap_render and self.env.sim is not self._cheap_sim:
+            apply_cheap_render(self.env.sim)  # once per sim: hard resets build a new one
+            self._cheap_sim = self.env.sim
+        self.steps = 0
+        self._raw_obs = self.env._get_observations(force_update=True)
+        return self.get_obs()
+
+    def capture_initial_state(self) -> InitialState:
+        """The current state as an ``InitialState``; call right after ``reset``."""
+        if self.steps != 0:
+            raise RuntimeError(
+                f"capture_initial_state after {self.steps} steps; call it after reset"
+            )
+        return _initial_state.capture(self.env, self.config.task, self._model_xml, self._seed)
+
+    def get_obs(self) -> dict[str, np.ndarray]:
+        """Latest observation (see module docstring); never blocks."""
+        if self._raw_obs is None:
+            raise RuntimeError("get_obs before reset")
+        return self._convert(self._raw_obs)
+
+    def exec_actions(self, actions: np.ndarray, timestamps_ns: np.ndarray) -> None:
+        """Step ``actions`` (Ta,Da) now, one env.step each; ``timestamps_ns`` (Ta,) int64 unused.
+
+        Raises ValueError on a shape mismatch or non-finite action, RuntimeError past the horizon.
+        """
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.ndim != 2 or actions.shape[1] != self.action_dim:
+            raise ValueError(f"actions shape {actions.shape}, expected (Ta, {self.action_dim})")
+        if np.shape(timestamps_ns) != (actions.shape[0],):
+            raise ValueError(
+                f"timestamps_ns shape {np.shape(timestamps_ns)} != ({actions.shape[0]},)"
+            )
+        if not np.all(np.isfinite(actions)):
+            raise ValueError("non-finite action")
+        if self._raw_obs is None:
+            raise RuntimeError("exec_actions before reset")
+        if self.steps + len(actions) > self.horizon:
+            raise RuntimeError(f"{self.steps} + {len(actions)} steps exceed horizon {self.horizon}")
+        for action in actions:
+            self._raw_obs, _, _, _ = self.env.step(action)
+            self.steps += 1
+
+    def sim_state(self) -> np.ndarray:
+        """(1 + nq + nv,) float64 flat MuJoCo state [time, qpos, qvel]."""
+        return self.env.sim.get_state().flatten()
+
+    def env_success(self) -> bool:
+        """robosuite's own success check (``env._check_success()``)."""
+        return bool(self.env._check_success())
+
+    def privileged(self) -> dict[str, np.ndarray]:
+        """True (noise-free) poses for demonstrators, float64, quaternions (x,y,z,w), metres.
+
+        Always ``eef_pos`` (3,), ``eef_quat`` (4,), ``gripper_qpos`` (2,); per physical object
+        ``<name>_pos``, ``<name>_quat``, ``<name>_size`` (half extents of its first geom) and one
+        ``<name>_<site>_pos`` per named site; task fixtures (``peg1_pos``/``peg1_size`` and the
+        same for peg2 in nut assembly, ``target_pos`` for PickPlace bins).
+        """
+        return _privileged(self.env)
+
+    def close(self) -> None:
+        """Release the env and its render context."""
+        self.env.close()
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _convert(self, raw: dict[str, Any]) -> dict[str, np.ndarray]:
+        out: dict[str, np.ndarray] = {}
+        cams = {f"{c}_image" for c in self.config.cameras}
+        modality = {name: o.modality for name, o in self.env._observables.items()}
+        for key, value in raw.items():
+            if key in cams:
+                out[key] = upright(value)
+            elif key == "object-state":
+                out["object"] = np.asarray(value, dtype=np.float32)
+            elif key.endswith("-state") or modality.get(key) in ("object", "image"):
+                continue
+            else:
+                out[key] = np.asarray(value, dtype=np.float32).reshape(-1)
+        return out
+
+
+def _quat_xyzw(wxyz: np.ndarray) -> np.ndarray:
+    return np.array([wxyz[1], wxyz[2], wxyz[3], wxyz[0]], dtype=np.float64)
+
+
+def _privileged(env: Any) -> dict[str, np.ndarray]:
+    sim, robot = env.sim, env.robots[0]
+    model, data = sim.model, sim.data
+    eef_site = robot.eef_site_id["right"]
+    out = {
+        "eef_pos": np.array(data.site_xpos[eef_site], dtype=np.float64),
+        "eef_quat": _quat_xyzw(_site_quat(model, data, eef_site)),
+        "gripper_qpos": np.array(data.qpos[robot._ref_gripper_joint_pos_indexes["right"]]),
+    }
+    for obj in env.model.mujoco_objects:
+        if obj.name.startswith("Visual"):
+            continue
+        bid = model.body_name2id(obj.root_body)
+        out[f"{obj.name}_pos"] = np.array(data.body_xpos[bid])
+        out[f"{obj.name}_quat"] = _quat_xyzw(data.body_xquat[bid])
+        geoms = np.flatnonzero(model.geom_bodyid == bid)
+        if len(geoms):
+            out[f"{obj.name}_size"] = np.array(model.geom_size[geoms[0]])
+        for sid in range(model.nsite):
+            name = model.site_id2name(sid)
+            if (
+                name
+                and name.startswith(f"{obj.name}_")
+                and name.endswith("_site")
+                and "default" not in name
+            ):
+                out[f"{name[:-5]}_pos"] = np.array(data.site_xpos[sid])
+    for peg in ("peg1", "peg2"):
+        if hasattr(env, f"{peg}_body_id"):
+            bid = getattr(env, f"{peg}_body_id")
+            out[f"{peg}_pos"] = np.array(data.body_xpos[bid])
+            out[f"{peg}_size"] = np.array(
+                model.geom_size[np.flatnonzero(model.geom_bodyid == bid)[0]]
+            )
+    if hasattr(env, "target_bin_placements") and getattr(env, "object_id", None) is not None:
+        out["target_pos"] = np.array(env.target_bin_placements[env.object_id], dtype=np.float64)
+    return out
+
+
+def _site_quat(model: Any, data: Any, site_id: int) -> np.ndarray:
+    import mujoco
+
+    quat = np.empty(4)
+    mujoco.mju_mat2Quat(quat, np.asarray(data.site_xmat[site_id], dtype=np.float64))
+    return quat

@@ -1,0 +1,87 @@
+"""The real-robot contract: what a robot driver (ROS 2 bridge, vendor SDK script) exchanges with
+an autoil actor. See ``docs/robot-contract.md``.
+
+Times: every ``t_ns`` is the *driver's* monotonic clock. The actor schedules actions relative to
+the observation it acted on, so no clock synchronisation between machines is needed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import ClassVar, Literal
+
+import numpy as np
+
+from bus import checks
+from bus.errors import ValidationError
+from bus.keys import check_id
+
+
+@dataclass(frozen=True)
+class RobotObs:
+    """Driver -> actor, on ``Keys.robot_obs(cell)`` at the control rate (best effort)."""
+
+    TYPE: ClassVar[str] = "RobotObs"
+    SCHEMA: ClassVar[int] = 1
+    cell: str
+    seq: int
+    """Increments by one per observation; a gap means observations were dropped."""
+    t_ns: int
+    """Driver monotonic time at which the observation was taken."""
+    obs: Mapping[str, np.ndarray]
+    estopped: bool = False
+    """The driver is in emergency stop: it executes no actions until released."""
+
+    def __post_init__(self) -> None:
+        check_id(self.cell, "cell")
+        checks.non_negative_int(self.seq, "seq")
+        for key, arr in self.obs.items():
+            check_id(key, "observation key")
+            checks.array(arr, f"obs[{key!r}]", finite=True)
+
+
+@dataclass(frozen=True)
+class RobotActions:
+    """Actor -> driver, on ``Keys.robot_actions(cell)``: a chunk of timestamped actions.
+
+    ``t_ns[i]`` is when (driver clock) ``actions[i]`` should take effect. A newer chunk replaces
+    what older ones scheduled at or after its first timestamp; earlier actions still run. After
+    the last scheduled timestamp the driver holds still.
+    """
+
+    TYPE: ClassVar[str] = "RobotActions"
+    SCHEMA: ClassVar[int] = 1
+    cell: str
+    seq: int
+    actions: np.ndarray
+    """(Ta, Da) float, finite."""
+    t_ns: np.ndarray
+    """(Ta,) int64, increasing, driver monotonic clock."""
+    obs_seq: int = 0
+    """The observation these actions were computed from (latency accounting)."""
+
+    def __post_init__(self) -> None:
+        check_id(self.cell, "cell")
+        checks.non_negative_int(self.seq, "seq")
+        checks.array(self.actions, "actions", ndim=2, kinds="f", finite=True)
+        checks.array(self.t_ns, "t_ns", ndim=1, kinds="iu")
+        if self.t_ns.shape[0] != self.actions.shape[0]:
+            raise ValidationError("actions and t_ns differ in length")
+        if self.t_ns.shape[0] > 1 and not bool(np.all(np.diff(self.t_ns) > 0)):
+            raise ValidationError("t_ns must increase")
+
+
+@dataclass(frozen=True)
+class RobotEStop:
+    """Either side, on ``Keys.robot_estop(cell)``: engage (or release) the emergency stop."""
+
+    TYPE: ClassVar[str] = "RobotEStop"
+    SCHEMA: ClassVar[int] = 1
+    cell: str
+    engage: bool
+    reason: str = ""
+    source: Literal["actor", "driver", "operator"] = "actor"
+
+    def __post_init__(self) -> None:
+        check_id(self.cell, "cell")

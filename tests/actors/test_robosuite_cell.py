@@ -1,0 +1,94 @@
+"""RobosuiteCell against the real robosuite (low-dim Lift, one small camera cell)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig, default_horizon
+from autoil.core import Cell
+
+
+@pytest.fixture(scope="module")
+def lift_cell():
+    cell = RobosuiteCell(SimCellConfig(task="Lift", hard_reset=False))
+    yield cell
+    cell.close()
+
+
+@pytest.fixture(scope="module")
+def camera_cell():
+    cell = RobosuiteCell(
+        SimCellConfig(task="Lift", cameras=("agentview",), camera_hw=(48, 48), hard_reset=False)
+    )
+    yield cell
+    cell.close()
+
+
+def _step(cell: RobosuiteCell, action: np.ndarray, n: int = 1) -> None:
+    cell.exec_actions(np.tile(action, (n, 1)), np.zeros(n, dtype=np.int64))
+
+
+def test_is_a_cell_with_spec(lift_cell):
+    assert isinstance(lift_cell, Cell)
+    assert lift_cell.action_dim == 7
+    assert lift_cell.control_hz == 20.0
+    assert lift_cell.horizon == default_horizon("Lift") == 200
+    obs = lift_cell.reset(seed=0)
+    spec = lift_cell.obs_spec
+    assert {k: (v.shape, v.dtype.name) for k, v in obs.items()} == spec
+    for key in ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"):
+        assert spec[key][1] == "float32"
+    assert "robot0_proprio-state" not in spec and "object-state" not in spec
+    _step(lift_cell, np.zeros(7), 2)
+    assert {k: (v.shape, v.dtype.name) for k, v in lift_cell.get_obs().items()} == spec
+
+
+def test_seeded_resets_repeat_and_differ(lift_cell):
+    lift_cell.reset(seed=5)
+    a = lift_cell.sim_state()
+    lift_cell.reset(seed=6)
+    b = lift_cell.sim_state()
+    lift_cell.reset(seed=5)
+    np.testing.assert_array_equal(lift_cell.sim_state(), a)
+    assert np.abs(a - b).max() > 1e-3
+
+
+def test_exec_actions_moves_and_validates(lift_cell):
+    lift_cell.reset(seed=0)
+    start = lift_cell.privileged()["eef_pos"]
+    _step(lift_cell, np.array([0, 0, 1.0, 0, 0, 0, -1]), 5)
+    assert lift_cell.privileged()["eef_pos"][2] > start[2] + 0.02
+    assert lift_cell.steps == 5
+    with pytest.raises(ValueError):
+        lift_cell.exec_actions(np.zeros((1, 6)), np.zeros(1, dtype=np.int64))
+    with pytest.raises(ValueError):
+        lift_cell.exec_actions(np.full((1, 7), np.nan), np.zeros(1, dtype=np.int64))
+    with pytest.raises(ValueError):
+        lift_cell.exec_actions(np.zeros((2, 7)), np.zeros(1, dtype=np.int64))
+    with pytest.raises(RuntimeError):
+        _step(lift_cell, np.zeros(7), lift_cell.horizon)
+
+
+def test_privileged_and_success(lift_cell):
+    lift_cell.reset(seed=0)
+    p = lift_cell.privileged()
+    for key in ("eef_pos", "eef_quat", "gripper_qpos", "cube_pos", "cube_quat", "cube_size"):
+        assert p[key].dtype == np.float64
+    assert abs(np.linalg.norm(p["cube_quat"]) - 1.0) < 1e-9
+    assert 0.019 < p["cube_size"][0] < 0.023
+    assert lift_cell.env_success() is False
+
+
+def test_images_upright_and_restorable(camera_cell):
+    obs = camera_cell.reset(seed=0)
+    img = obs["agentview_image"]
+    assert img.shape == (48, 48, 3) and img.dtype == np.uint8
+    raw = camera_cell.env.sim.render(camera_name="agentview", width=48, height=48)
+    np.testing.assert_array_equal(img, raw[::-1])  # robosuite's OpenGL rows flipped
+    # agentview looks over the table at the robot: bright table at the bottom, robot on top
+    assert img[-12:].mean() > img[:12].mean()
+    state = camera_cell.capture_initial_state()
+    _step(camera_cell, np.array([0.5, 0, 0, 0, 0, 0, 1.0]), 3)
+    again = camera_cell.reset(state)
+    np.testing.assert_array_equal(again["agentview_image"], img)

@@ -1,0 +1,75 @@
+"""RobotCell against a simulated robot driver process that speaks the documented contract."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from actors.recorder import ChunkPipe, EpisodeRecorder
+from actors.robot.cell import RobotCell, RobotLost
+from actors.runner import EpisodeLimits, run_episode
+from actors.sinks import DirectorySink
+from bus.config import BusConfig
+from bus.messages import EpisodeMeta
+from bus.session import Bus
+from episodes.format import read_episode
+from tests.conftest import Procs, free_port
+
+
+class PushX:
+    """Per-step policy: move +x at half speed, gripper closed."""
+
+    def reset(self) -> None:
+        pass
+
+    def predict_action(self, obs_history: list) -> np.ndarray:
+        return np.array([[0.5, 0, 0, 0, 0, 0, 1.0]], dtype=np.float32)
+
+
+def test_episode_on_a_simulated_robot(procs: Procs, tmp_path: Path) -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    driver = procs.start("-m", "actors.robot.sim_driver", "--cell", "arm-0", "--hz", "50",
+                         "--listen", ep, wait_for="sim robot")  # fmt: skip
+    with Bus(BusConfig(connect=(ep,)), "actor", "arm-0") as bus:
+        cell = RobotCell(bus, "arm-0", control_hz=50, timeout_s=0.5)
+        cell.wait_ready(10)
+        start = np.array(cell.get_obs()["eef_pos"])
+        pipe = ChunkPipe(DirectorySink(tmp_path))
+        rec = EpisodeRecorder(pipe, chunk_steps=10)
+        rec.begin("robot-ep-1")
+        t0 = time.monotonic()
+        out = run_episode(cell, PushX(), rec, EpisodeLimits(max_steps=25, n_action_steps=1))
+        wall = time.monotonic() - t0
+        rec.finish(EpisodeMeta(episode_id="robot-ep-1", task="PushX", cell="arm-0",
+                               source="autonomous", n_steps=out.n_steps), None)  # fmt: skip
+        pipe.close()
+        time.sleep(0.2)
+        moved = float(cell.get_obs()["eef_pos"][0] - start[0])
+        assert out.n_steps == 25 and out.env_success is None
+        assert 0.4 < wall < 3.0  # paced by the robot's 50 Hz observations, not free-running
+        assert moved == pytest.approx(25 * 0.5 * 0.05, abs=0.05)  # every action was applied
+        episode = read_episode(tmp_path / "robot-ep-1.mcap")
+        assert episode.steps.obs["eef_pos"].shape == (25, 3)
+        assert np.all(np.diff(episode.steps.t_ns) > 0)
+
+        cell.estop("test")
+        with pytest.raises(RobotLost, match="emergency stop"):
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline:
+                cell.get_obs()
+        cell.release_estop()
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            try:
+                cell.get_obs()
+                break
+            except RobotLost:
+                time.sleep(0.05)
+        driver.kill()
+        with pytest.raises(RobotLost, match="silent"):
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline:
+                cell.get_obs()
