@@ -13,7 +13,7 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("router", "bus.router", "run a Zenoh router for a multi-machine fleet"),
     ("status", "autoil.status", "list the processes on the bus and their heartbeats"),
     ("store", "replay_store.service", "run the replay store (episodes, tags, checkpoints)"),
-    ("episodes", "replay_store.cli", "list, show, verify and reindex a store's episodes"),
+    ("episodes", "autoil.episodes_cmd", "list, show, verify and reindex a store's episodes"),
     ("actor", "actors.actor", "run one cell: policy, recording, streaming to the store"),
     ("demo", "actors.demo", "collect human demonstrations (scripted demonstrator or teleop)"),
 )

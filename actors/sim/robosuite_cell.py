@@ -23,6 +23,7 @@ import numpy as np
 
 from actors.sim import initial_state as _initial_state
 from actors.sim.initial_state import InitialState
+from actors.sim.quiet import import_robosuite
 from actors.sim.render import apply_cheap_render, upright
 
 _HORIZONS = {"Lift": 200, "NutAssemblySquare": 400, "PickPlaceCan": 400, "Stack": 300}
@@ -66,6 +67,7 @@ class SimCellConfig:
 
 
 def _controller_config(robot: str, controller: str) -> dict[str, Any]:
+    import_robosuite()
     from robosuite.controllers import load_composite_controller_config, load_part_controller_config
 
     config = load_composite_controller_config(controller="BASIC", robot=robot)
@@ -79,8 +81,7 @@ def _controller_config(robot: str, controller: str) -> dict[str, Any]:
 
 def make_env(config: SimCellConfig) -> Any:
     """A robosuite env for ``config`` (blocks ~0.5-2 s while the model compiles)."""
-    import robosuite
-
+    robosuite = import_robosuite()
     with_cameras = bool(config.cameras)
     height, width = config.camera_hw
     return robosuite.make(

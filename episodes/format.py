@@ -1,0 +1,268 @@
+"""Episode files: one MCAP file per episode (see ``docs/episode-format.md``).
+
+Layout: one channel per observation key (``/obs/<key>``), ``/action``, ``/state`` and ``/reward``
+when present; message encoding ``msgpack``, one message per step holding that step's array as
+``[dtype, shape, bytes]``; log_time = publish_time = the step's monotonic ``t_ns``, sequence =
+step index; zstd chunks; the initial state as the attachment ``initial_state`` (bytes of
+``bus.codec.encode(InitialState)``); the metadata record ``episode`` (see
+:mod:`episodes.meta_record`). Other channels (e.g. ``/events``) are ignored by the reader.
+
+Writing is atomic (``.partial`` -> fsync -> rename -> fsync dir). Reading uses the official
+``mcap`` reader and batches each channel into one array; every problem with a file raises
+:class:`EpisodeFileError`, never anything else.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO
+
+import msgpack
+import numpy as np
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from bus import codec
+from bus.errors import MessageError, ValidationError
+from bus.messages import EpisodeMeta, InitialState, StepBlock
+from episodes.blocks import concat_blocks
+from episodes.meta_record import FORMAT_VERSION, RECORD_NAME, meta_from_record, meta_to_record
+
+__all__ = [
+    "FORMAT_VERSION", "Episode", "EpisodeFileError", "concat_blocks", "episode_bytes",
+    "episode_from_bytes", "read_episode", "read_meta", "write_bytes_atomic", "write_episode",
+]  # fmt: skip
+
+ENCODING = "msgpack"
+PROFILE = "autoil"
+INITIAL_STATE = "initial_state"
+INITIAL_STATE_MEDIA = "application/vnd.autoil.initial-state+msgpack"
+CHUNK_BYTES = 4 * 2**20
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
+
+
+class EpisodeFileError(MessageError):
+    """An episode file that cannot be read: missing, truncated, garbage, or inconsistent."""
+
+    code = "episode_file"
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One whole episode: metadata, all steps (n = meta.n_steps) and the initial state."""
+
+    meta: EpisodeMeta
+    steps: StepBlock
+    initial_state: InitialState | None = None
+
+
+# ---------------------------------------------------------------------------------------------
+# writing
+# ---------------------------------------------------------------------------------------------
+def _channels(steps: StepBlock) -> list[tuple[str, np.ndarray]]:
+    out = [(f"/obs/{k}", v) for k, v in sorted(steps.obs.items())]
+    out.append(("/action", steps.actions))
+    if steps.states is not None:
+        out.append(("/state", steps.states))
+    if steps.rewards is not None:
+        out.append(("/reward", steps.rewards))
+    return out
+
+
+def _write_mcap(stream: IO[bytes], episode: Episode, compression: str) -> None:
+    meta, steps = episode.meta, episode.steps
+    if steps.n_steps != meta.n_steps:
+        raise ValidationError(f"meta.n_steps={meta.n_steps} but the steps hold {steps.n_steps}")
+    if compression not in _COMPRESSION:
+        raise ValidationError(f"compression must be one of {sorted(_COMPRESSION)}")
+    t_ns = steps.t_ns.astype(np.int64)
+    if t_ns.size and int(t_ns.min()) < 0:
+        raise ValidationError("t_ns must be non-negative (MCAP log times are unsigned)")
+    writer = Writer(stream, chunk_size=CHUNK_BYTES, compression=_COMPRESSION[compression])
+    writer.start(profile=PROFILE, library=f"autoil-episodes/{FORMAT_VERSION}")
+    series = []
+    for topic, arr in _channels(steps):
+        arr = np.ascontiguousarray(arr)
+        if arr.dtype.byteorder == ">":
+            arr = arr.astype(arr.dtype.newbyteorder("<"))
+        dtype, shape = arr.dtype.str, list(arr.shape[1:])
+        if dtype not in codec.ALLOWED_DTYPES:
+            raise ValidationError(f"{topic}: dtype {arr.dtype} is not allowed")
+        cid = writer.register_channel(
+            topic, ENCODING, 0, {"dtype": dtype, "shape": json.dumps(shape)}
+        )
+        series.append((cid, dtype, shape, arr))
+    for i, t in enumerate(t_ns.tolist()):
+        for cid, dtype, shape, arr in series:
+            data = msgpack.packb([dtype, shape, arr[i].tobytes()], use_bin_type=True)
+            writer.add_message(cid, log_time=t, data=data, publish_time=t, sequence=i)
+    if episode.initial_state is not None:
+        t0 = max(meta.started_unix_ns, 0)
+        blob = codec.encode(episode.initial_state)
+        writer.add_attachment(t0, t0, INITIAL_STATE, INITIAL_STATE_MEDIA, blob)
+    writer.add_metadata(RECORD_NAME, meta_to_record(meta))
+    writer.finish()
+
+
+def episode_bytes(episode: Episode, *, compression: str = "zstd") -> bytes:
+    """The whole MCAP file of ``episode`` in memory (deterministic for equal episodes)."""
+    buf = io.BytesIO()
+    _write_mcap(buf, episode, compression)
+    return buf.getvalue()
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> int:
+    """Write ``data`` to ``path`` atomically: ``path.partial``, fsync, rename, fsync the dir.
+
+    Creates parent directories. A crash leaves either the old file, no file, or a ``.partial``
+    that is never read as an episode. Returns the number of bytes written.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    with open(partial, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.rename(partial, path)
+    _fsync_dir(path.parent)
+    return len(data)
+
+
+def write_episode(path: Path, episode: Episode, *, compression: str = "zstd") -> int:
+    """Write ``episode`` to ``path`` atomically (see :func:`write_bytes_atomic`); bytes written.
+
+    Raises ValidationError when the episode is inconsistent (n_steps, negative t_ns, dtype).
+    """
+    return write_bytes_atomic(Path(path), episode_bytes(episode, compression=compression))
+
+
+# ---------------------------------------------------------------------------------------------
+# reading
+# ---------------------------------------------------------------------------------------------
+def _meta_of(reader) -> EpisodeMeta:  # noqa: ANN001 - mcap.reader.McapReader
+    records = [m for m in reader.iter_metadata() if m.name == RECORD_NAME]
+    if len(records) != 1:
+        raise EpisodeFileError(f"expected one '{RECORD_NAME}' metadata record, got {len(records)}")
+    return meta_from_record(dict(records[0].metadata))
+
+
+def _stack(topic: str, channel_meta: dict[str, str], datas: list[bytes], n: int) -> np.ndarray:
+    """One channel's messages -> an (n, ...) array (one np.frombuffer over joined payloads)."""
+    dtype_s = channel_meta.get("dtype", "")
+    if dtype_s not in codec.ALLOWED_DTYPES:
+        raise EpisodeFileError(f"{topic}: dtype {dtype_s!r} not allowed")
+    shape = json.loads(channel_meta.get("shape", "null"))
+    if not isinstance(shape, list) or not all(isinstance(d, int) and d >= 0 for d in shape):
+        raise EpisodeFileError(f"{topic}: bad shape {shape!r}")
+    if len(datas) != n:
+        raise EpisodeFileError(f"{topic}: {len(datas)} messages for {n} steps")
+    raws = []
+    for data in datas:
+        d, s, raw = msgpack.unpackb(data, raw=False)
+        if d != dtype_s or s != shape:
+            raise EpisodeFileError(
+                f"{topic}: a message has {d}{s}, the channel says {dtype_s}{shape}"
+            )
+        raws.append(raw)
+    flat = np.frombuffer(b"".join(raws), dtype=np.dtype(dtype_s))
+    return flat.reshape([n, *shape])
+
+
+def _steps_of(reader, n: int) -> StepBlock:  # noqa: ANN001
+    summary = reader.get_summary()
+    if summary is None:
+        raise EpisodeFileError("no summary section (file not finished)")
+    channels = summary.channels
+    datas: dict[int, list[bytes]] = {cid: [] for cid in channels}
+    seqs: dict[int, list[int]] = {cid: [] for cid in channels}
+    times: dict[int, list[int]] = {cid: [] for cid in channels}
+    for _schema, channel, message in reader.iter_messages(log_time_order=False):
+        datas[channel.id].append(message.data)
+        seqs[channel.id].append(message.sequence)
+        times[channel.id].append(message.log_time)
+    by_topic = {}
+    for cid, ch in channels.items():
+        order = seqs[cid]
+        if order != list(range(len(order))):  # written in step order; re-sort if a tool did not
+            perm = np.argsort(np.asarray(order, dtype=np.int64), kind="stable")
+            datas[cid] = [datas[cid][i] for i in perm]
+            times[cid] = [times[cid][i] for i in perm]
+        by_topic[ch.topic] = cid
+    if "/action" not in by_topic:
+        raise EpisodeFileError("no /action channel")
+
+    def arr(topic: str) -> np.ndarray:
+        cid = by_topic[topic]
+        return _stack(topic, dict(channels[cid].metadata), datas[cid], n)
+
+    obs = {t[len("/obs/") :]: arr(t) for t in sorted(by_topic) if t.startswith("/obs/")}
+    return StepBlock(
+        t_ns=np.asarray(times[by_topic["/action"]], dtype=np.int64),
+        actions=arr("/action"),
+        obs=obs,
+        states=arr("/state") if "/state" in by_topic else None,
+        rewards=arr("/reward") if "/reward" in by_topic else None,
+    )
+
+
+def _initial_state_of(reader) -> InitialState | None:  # noqa: ANN001
+    found = [a for a in reader.iter_attachments() if a.name == INITIAL_STATE]
+    if not found:
+        return None
+    if len(found) > 1:
+        raise EpisodeFileError("more than one initial_state attachment")
+    return codec.decode(bytes(found[0].data), InitialState)
+
+
+def _read_stream(stream: IO[bytes], what: str, *, meta_only: bool = False) -> Episode | EpisodeMeta:
+    try:
+        reader = make_reader(stream, validate_crcs=True)
+        meta = _meta_of(reader)
+        if meta_only:
+            return meta
+        steps = _steps_of(reader, meta.n_steps)
+        return Episode(meta=meta, steps=steps, initial_state=_initial_state_of(reader))
+    except EpisodeFileError:
+        raise
+    except Exception as exc:  # the contract: anything wrong with a file is an EpisodeFileError
+        raise EpisodeFileError(f"{what}: {type(exc).__name__}: {exc}"[:1000]) from exc
+
+
+def read_episode(path: Path) -> Episode:
+    """The whole episode in ``path``. Arrays are read-only views. Raises EpisodeFileError."""
+    try:
+        with open(path, "rb") as f:
+            return _read_stream(f, str(path))  # type: ignore[return-value]
+    except OSError as exc:
+        raise EpisodeFileError(f"{path}: {exc}") from exc
+
+
+def read_meta(path: Path) -> EpisodeMeta:
+    """Only the ``episode`` metadata record (seeks via the summary; no message is decoded)."""
+    try:
+        with open(path, "rb") as f:
+            return _read_stream(f, str(path), meta_only=True)  # type: ignore[return-value]
+    except OSError as exc:
+        raise EpisodeFileError(f"{path}: {exc}") from exc
+
+
+def episode_from_bytes(data: bytes, what: str = "episode bytes") -> Episode:
+    """Parse a whole MCAP file held in memory (e.g. fetched from the store)."""
+    return _read_stream(io.BytesIO(data), what)  # type: ignore[return-value]

@@ -1,0 +1,176 @@
+"""Client calls of the store, for actors, the learner and tools (everything over ``Bus.query``).
+
+Every function blocks until the store answered (``timeout_s`` per query, default the bus's).
+Errors: ``bus.errors.BusTimeout`` (no store answered), ``bus.session.RemoteError`` (the store
+refused; ``.code`` says why, ``busy``/``io`` are transient), ``bus.errors.MessageError``
+(a reply or blob that does not verify).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import replace
+from typing import Any
+
+from bus.errors import ValidationError
+from bus.messages import (
+    BlobChunk,
+    BlobPut,
+    BlobRead,
+    EpisodeChunk,
+    EpisodeList,
+    EpisodeQuery,
+    EpisodeRow,
+    IngestAck,
+    Ok,
+    StepBlock,
+)
+from bus.messages.store import MAX_BLOB_CHUNK
+from bus.session import Bus
+from episodes.format import Episode, episode_from_bytes
+
+DEFAULT_CHUNK_BYTES = 4 * 2**20
+
+
+def list_episodes(
+    bus: Bus, query: EpisodeQuery | None = None, *, max_rows: int | None = None,
+    timeout_s: float | None = None,
+) -> list[EpisodeRow]:  # fmt: skip
+    """Every row matching ``query`` from ``query.offset`` on, paged by ``query.limit`` rows."""
+    q = query or EpisodeQuery()
+    rows: list[EpisodeRow] = []
+    while max_rows is None or len(rows) < max_rows:
+        page = bus.query(bus.keys.store_episodes("list"), q, EpisodeList, timeout_s)
+        rows.extend(page.rows)
+        if not page.rows or q.offset + len(page.rows) >= page.total:
+            break
+        q = replace(q, offset=q.offset + len(page.rows))
+    return rows if max_rows is None else rows[:max_rows]
+
+
+def _fetch_blob(bus: Bus, key: str, name: str, chunk_bytes: int, timeout_s: float | None) -> bytes:
+    """Reassemble a blob from ``BlobChunk`` replies and verify its sha256 (ValidationError)."""
+    parts: list[bytes] = []
+    offset, total, sha = 0, None, None
+    while total is None or offset < total:
+        chunk = bus.query(key, BlobRead(name=name, offset=offset, length=chunk_bytes), BlobChunk,
+                          timeout_s)  # fmt: skip
+        if chunk.offset != offset or (total is not None and (chunk.total_bytes, chunk.sha256)
+                                      != (total, sha)):  # fmt: skip
+            raise ValidationError(f"{name}: the blob changed while it was read")
+        total, sha = chunk.total_bytes, chunk.sha256
+        if not chunk.data and offset < total:
+            raise ValidationError(f"{name}: empty chunk at {offset} of {total}")
+        parts.append(chunk.data)
+        offset += len(chunk.data)
+    data = b"".join(parts)
+    if len(data) != total or hashlib.sha256(data).hexdigest() != sha:
+        raise ValidationError(f"{name}: {len(data)} bytes do not match sha256 {sha}")
+    return data
+
+
+def fetch_episode_bytes(
+    bus: Bus, episode_id: str, *, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    timeout_s: float | None = None,
+) -> bytes:  # fmt: skip
+    """The committed episode's MCAP file, verified against its sha256."""
+    key = bus.keys.store_episodes("read")
+    return _fetch_blob(bus, key, episode_id, min(chunk_bytes, MAX_BLOB_CHUNK), timeout_s)
+
+
+def fetch_episode(
+    bus: Bus, episode_id: str, *, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    timeout_s: float | None = None,
+) -> Episode:  # fmt: skip
+    """The committed episode, fetched in chunks, sha256-verified and parsed."""
+    data = fetch_episode_bytes(bus, episode_id, chunk_bytes=chunk_bytes, timeout_s=timeout_s)
+    return episode_from_bytes(data, episode_id)
+
+
+def put_checkpoint(
+    bus: Bus, name: str, data: bytes, sidecar_json: str, *,
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES, timeout_s: float | None = None,
+) -> Ok:  # fmt: skip
+    """Upload checkpoint ``name`` (``<policy>.<version>``): safetensors bytes + JSON sidecar.
+
+    Returns the final ``Ok`` (detail ``stored`` or ``exists``). Resumable: re-uploading sends
+    chunks the store already has as ``duplicate``.
+    """
+    sha = hashlib.sha256(data).hexdigest()
+    key = bus.keys.store_checkpoints("put")
+    step = min(chunk_bytes, MAX_BLOB_CHUNK)
+    reply = Ok()
+    for offset in range(0, max(len(data), 1), step):
+        put = BlobPut(name=name, offset=offset, data=data[offset : offset + step],
+                      total_bytes=len(data), sha256=sha, sidecar_json=sidecar_json)  # fmt: skip
+        reply = bus.query(key, put, Ok, timeout_s)
+        if reply.detail == "exists":
+            break
+    return reply
+
+
+def get_checkpoint(
+    bus: Bus, name: str, *, chunk_bytes: int = DEFAULT_CHUNK_BYTES, timeout_s: float | None = None
+) -> bytes:
+    """The checkpoint blob ``<policy>.<version>``, verified against its sha256."""
+    key = bus.keys.store_checkpoints("get")
+    return _fetch_blob(bus, key, name, min(chunk_bytes, MAX_BLOB_CHUNK), timeout_s)
+
+
+def list_checkpoints(bus: Bus, timeout_s: float | None = None) -> list[dict[str, Any]]:
+    """[{policy, version, sha256, size_bytes, created_unix_ns}] of every stored checkpoint."""
+    reply = bus.query(bus.keys.store_checkpoints("list"), None, Ok, timeout_s)
+    return list(json.loads(reply.detail))
+
+
+def episode_chunks(episode: Episode, steps_per_chunk: int = 100) -> list[EpisodeChunk]:
+    """Split an episode into chunks 0..final of at most ``steps_per_chunk`` steps (>= 1 chunk)."""
+    s, n = episode.steps, episode.steps.n_steps
+    bounds = list(range(0, n, steps_per_chunk)) or [0]
+    chunks = []
+    for seq, lo in enumerate(bounds):
+        hi = min(lo + steps_per_chunk, n)
+        block = StepBlock(
+            t_ns=s.t_ns[lo:hi], actions=s.actions[lo:hi],
+            obs={k: v[lo:hi] for k, v in s.obs.items()},
+            states=None if s.states is None else s.states[lo:hi],
+            rewards=None if s.rewards is None else s.rewards[lo:hi],
+        )  # fmt: skip
+        final = seq == len(bounds) - 1
+        chunks.append(EpisodeChunk(
+            episode_id=episode.meta.episode_id, seq=seq, final=final, steps=block,
+            meta=episode.meta if final else None,
+            initial_state=episode.initial_state if final else None,
+        ))  # fmt: skip
+    return chunks
+
+
+def send_chunk(bus: Bus, chunk: EpisodeChunk, timeout_s: float | None = None) -> IngestAck:
+    """Send one chunk; the store's ack (raises BusTimeout / RemoteError, e.g. ``busy``)."""
+    return bus.query(bus.keys.ingest(chunk.episode_id, chunk.seq), chunk, IngestAck, timeout_s)
+
+
+def send_episode(
+    bus: Bus, episode: Episode, *, steps_per_chunk: int = 100, timeout_s: float | None = None
+) -> IngestAck:
+    """Send every chunk, then any the store reports ``missing``; returns the last ack.
+
+    The ack is ``committed`` on success, or ``rejected``. Transport errors propagate: the caller
+    retries the whole episode (ingest is idempotent).
+    """
+    chunks = episode_chunks(episode, steps_per_chunk)
+    ack = None
+    for chunk in chunks:
+        ack = send_chunk(bus, chunk, timeout_s)
+        if ack.status in ("committed", "rejected"):
+            return ack
+    for _ in range(3):
+        if ack is None or ack.status != "incomplete":
+            break
+        for seq in (*ack.missing, chunks[-1].seq):
+            ack = send_chunk(bus, chunks[seq], timeout_s)
+            if ack.status in ("committed", "rejected"):
+                return ack
+    assert ack is not None
+    return ack

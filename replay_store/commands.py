@@ -1,0 +1,149 @@
+"""The ``autoil episodes list|show|verify|reindex`` subcommands (dispatched by :mod:`autoil.episodes_cmd`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from bus.errors import MessageError
+from bus.messages import EpisodeQuery
+from episodes.format import read_episode
+from replay_store.config import Layout
+from replay_store.index import Index, meta_of_row
+from replay_store.rebuild import episode_files, reindex, sha256_file
+
+
+def _parser(name: str, doc: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"autoil episodes {name}", description=doc)
+    p.add_argument("--root", required=True, type=Path, help="store directory")
+    return p
+
+
+def _open_index(root: Path) -> Index:
+    path = Layout(root).index_path
+    if not path.exists():
+        raise SystemExit(f"autoil episodes: no index at {path} (try: autoil episodes reindex)")
+    return Index(path)
+
+
+def _query(args: argparse.Namespace) -> EpisodeQuery:
+    try:
+        return EpisodeQuery(
+            task=args.task, source=args.source, round=args.round, label=args.label,
+            policy_version=args.policy_version, since_unix_ns=args.since_ns,
+            until_unix_ns=args.until_ns, offset=args.offset, limit=args.limit,
+        )  # fmt: skip
+    except MessageError as exc:
+        raise SystemExit(f"autoil episodes list: {exc}") from exc
+
+
+def list_main(argv: list[str]) -> int:
+    p = _parser("list", "List indexed episodes, oldest commit first.")
+    p.add_argument("--json", action="store_true", help="one JSON object per line")
+    filters = [("--task", str), ("--source", str), ("--round", int), ("--label", str),
+               ("--policy-version", str), ("--since-ns", int), ("--until-ns", int)]  # fmt: skip
+    for flag, tp in filters:
+        p.add_argument(flag, type=tp)
+    p.add_argument("--offset", type=int, default=0)
+    p.add_argument("--limit", type=int, default=10_000)
+    args = p.parse_args(argv)
+    with _open_index(args.root) as index:
+        rows, total = index.query(_query(args))
+    if args.json:
+        for row in rows:
+            print(json.dumps(row, sort_keys=True))
+        return 0
+    print(f"{'EPISODE':<32} {'TASK':<12} {'SOURCE':<10} {'RND':>3} {'STEPS':>6} {'LABEL':<8} PATH")
+    for r in rows:
+        label = (r["latest_tag"] or {}).get("label", "-")
+        print(f"{r['episode_id']:<32} {r['task']:<12} {r['source']:<10} {r['round']:>3} "
+              f"{r['n_steps']:>6} {label:<8} {r['path']}")  # fmt: skip
+    print(f"({len(rows)} of {total})")
+    return 0
+
+
+def show_main(argv: list[str]) -> int:
+    p = _parser("show", "Show one episode: metadata, tag history, steps, keys and shapes.")
+    p.add_argument("episode_id")
+    args = p.parse_args(argv)
+    with _open_index(args.root) as index:
+        row, tags = index.episode(args.episode_id), index.tags(args.episode_id)
+    if row is None:
+        print(f"autoil episodes show: no episode {args.episode_id!r}", file=sys.stderr)
+        return 1
+    out: dict[str, Any] = {"index": row, "tags": tags}
+    try:
+        ep = read_episode(Path(args.root) / row["path"])
+        s = ep.steps
+        arrays = {f"obs/{k}": v for k, v in s.obs.items()} | {"action": s.actions}
+        arrays |= {"state": s.states} if s.states is not None else {}
+        arrays |= {"reward": s.rewards} if s.rewards is not None else {}
+        out["steps"] = s.n_steps
+        out["arrays"] = {
+            k: {"dtype": v.dtype.str, "shape": list(v.shape)} for k, v in arrays.items()
+        }
+        out["initial_state"] = ep.initial_state is not None
+    except MessageError as exc:
+        out["error"] = str(exc)
+    print(json.dumps(out, indent=1, sort_keys=True))
+    return 0 if "error" not in out else 1
+
+
+def _verify_row(root: Path, row: dict[str, Any]) -> list[str]:
+    eid, path = row["episode_id"], root / row["path"]
+    if not path.exists():
+        return [f"{eid}: file {row['path']} is missing"]
+    problems = []
+    try:
+        ep = read_episode(path)
+        if ep.meta != meta_of_row(row):
+            problems.append(f"{eid}: file metadata differs from the index")
+    except MessageError as exc:
+        problems.append(f"{eid}: {exc}")
+    if path.stat().st_size != row["size_bytes"] or sha256_file(path) != row["sha256"]:
+        problems.append(f"{eid}: size or sha256 differs from the index")
+    return problems
+
+
+def verify_main(argv: list[str]) -> int:
+    p = _parser("verify", "Check every episode and checkpoint file against the index.")
+    args = p.parse_args(argv)
+    root, problems = Path(args.root), []
+    with _open_index(root) as index:
+        rows, _ = index.query(EpisodeQuery(limit=10_000))
+        offset = 0
+        while rows:
+            for row in rows:
+                problems += _verify_row(root, row)
+            offset += len(rows)
+            rows, _ = index.query(EpisodeQuery(offset=offset, limit=10_000))
+        indexed = {r["path"] for r in [index.episode(e) for e in index.episode_ids()] if r}
+        for ck in index.checkpoints():
+            path = root / ck["path"]
+            if not path.exists() or sha256_file(path) != ck["sha256"]:
+                problems.append(f"checkpoint {ck['policy']}.{ck['version']}: missing or bad sha256")
+    layout = Layout(root)
+    problems += [f"{layout.relative(f)}: not in the index" for f in episode_files(layout)
+                 if layout.relative(f) not in indexed]  # fmt: skip
+    problems += [f"{layout.relative(f)}: leftover partial file" for f in root.rglob("*.partial")
+                 if layout.quarantine_dir not in f.parents]  # fmt: skip
+    for line in problems:
+        print(line)
+    print(f"verify: {offset} episode(s), {len(problems)} problem(s)")
+    return 1 if problems else 0
+
+
+def reindex_main(argv: list[str]) -> int:
+    p = _parser("reindex", "Rebuild index.sqlite from the files and tags.jsonl (store stopped).")
+    args = p.parse_args(argv)
+    report = reindex(Path(args.root))
+    for rel in report.quarantined:
+        print(f"quarantined {rel}")
+    for line in report.problems:
+        print(f"problem: {line}")
+    print(f"reindex: {report.episodes} episode(s), {report.tags} tag(s), "
+          f"{report.checkpoints} checkpoint(s), {len(report.quarantined)} quarantined")  # fmt: skip
+    return 0

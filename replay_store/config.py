@@ -1,0 +1,104 @@
+"""``[store]`` configuration of ``autoil store`` and the on-disk layout of a store root."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from bus.errors import ConfigError, InvalidId
+from bus.keys import check_id
+
+
+@dataclass(frozen=True)
+class StoreConfig:
+    """The store service's settings (TOML table ``[store]``; ``--root`` overrides ``root``)."""
+
+    root: str = "store"
+    """Directory holding ``episodes/``, ``checkpoints/``, ``quarantine/``, ``index.sqlite`` and
+    ``tags.jsonl``."""
+    node_id: str = "store-0"
+    """Id of this store on the bus (liveliness token ``alive/store/{node_id}``)."""
+    compression: str = "zstd"
+    """MCAP chunk compression of written episodes: ``zstd``, ``lz4`` or ``none``."""
+    max_pending_episodes: int = 256
+    """Most uncommitted episodes held in memory at once; more are answered ``busy``."""
+    max_pending_bytes: int = 2 * 2**30
+    """Most bytes of uncommitted chunks held in memory in all; more are answered ``busy``."""
+    max_episode_bytes: int = 1 * 2**30
+    """Largest episode (sum of its chunks' arrays), bytes; a larger one is ``rejected``."""
+    max_chunk_bytes: int = 128 * 2**20
+    """Largest chunk (sum of its arrays), bytes; a larger one is ``rejected``."""
+    pending_ttl_s: float = 3600.0
+    """An uncommitted episode that received nothing for this long is dropped from memory (its
+    actor still holds the chunks in its spool and resends them)."""
+    max_checkpoint_bytes: int = 2 * 2**30
+    """Largest checkpoint blob accepted by ``checkpoints/put``, bytes."""
+    max_uploads: int = 4
+    """Most checkpoint uploads in progress at once."""
+
+    def __post_init__(self) -> None:
+        check_id(self.node_id, "store.node_id")
+        if self.compression not in ("zstd", "lz4", "none"):
+            raise ConfigError("store.compression must be zstd, lz4 or none")
+        for name in ("max_pending_episodes", "max_pending_bytes", "max_episode_bytes",
+                     "max_chunk_bytes", "max_checkpoint_bytes", "max_uploads"):  # fmt: skip
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ConfigError(f"store.{name} must be a positive int, got {value!r}")
+        if self.max_episode_bytes > self.max_pending_bytes:
+            raise ConfigError("store.max_episode_bytes must not exceed store.max_pending_bytes")
+        if not self.pending_ttl_s > 0:
+            raise ConfigError("store.pending_ttl_s must be positive")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Paths inside one store root. Ids are checked (they become file names)."""
+
+    root: Path
+
+    @property
+    def episodes_dir(self) -> Path:
+        return self.root / "episodes"
+
+    @property
+    def checkpoints_dir(self) -> Path:
+        return self.root / "checkpoints"
+
+    @property
+    def quarantine_dir(self) -> Path:
+        return self.root / "quarantine"
+
+    @property
+    def index_path(self) -> Path:
+        return self.root / "index.sqlite"
+
+    @property
+    def tags_log(self) -> Path:
+        return self.root / "tags.jsonl"
+
+    def episode(self, task: str, episode_id: str) -> Path:
+        """``episodes/<task>/<episode_id>.mcap``."""
+        name = f"{check_id(episode_id, 'episode_id')}.mcap"
+        return self.episodes_dir / check_id(task, "task") / name
+
+    def checkpoint(self, policy: str, version: str) -> Path:
+        """``checkpoints/<policy>/<version>.safetensors`` (the sidecar: same with ``.json``)."""
+        name = f"{check_id(version, 'version')}.safetensors"
+        return self.checkpoints_dir / check_id(policy, "policy") / name
+
+    def relative(self, path: Path) -> str:
+        return str(Path(path).relative_to(self.root))
+
+    def make_dirs(self) -> None:
+        for d in (self.root, self.episodes_dir, self.checkpoints_dir, self.quarantine_dir):
+            d.mkdir(parents=True, exist_ok=True)
+
+
+def split_checkpoint_name(name: str) -> tuple[str, str]:
+    """``"<policy>.<version>"`` -> (policy, version), split at the first ``.``; InvalidId if bad."""
+    check_id(name, "checkpoint name")
+    policy, sep, version = name.partition(".")
+    if not sep:
+        raise InvalidId(f"checkpoint name {name[:40]!r} must look like <policy>.<version>")
+    return check_id(policy, "policy"), check_id(version, "version")

@@ -1,0 +1,229 @@
+"""Episode ingest: idempotent chunks in memory until the final one commits the episode.
+
+Contract (per chunk, keyed by ``(episode_id, seq)``; see ``bus.messages.IngestAck``):
+
+- already committed episode -> ``committed`` (idempotent re-ack: an actor whose ack was lost ends);
+- key differs from the chunk's (episode_id, seq), chunk over ``max_chunk_bytes``, episode over
+  ``max_episode_bytes``, same seq with different bytes, a second final seq, a seq past the final,
+  steps that do not concatenate or do not add up to ``meta.n_steps`` -> ``rejected`` (counted);
+- same seq and same bytes -> ``duplicate``; a new chunk -> ``stored``;
+- once the final chunk and every seq 0..final are in: write the file (``.partial``, fsync,
+  rename), index it, reply ``committed`` (to whichever chunk completed it), then announce it;
+- final chunk in but seqs missing -> ``incomplete`` with ``missing``;
+- memory full (``max_pending_episodes`` / ``max_pending_bytes``) -> ``StoreError("busy")``, i.e.
+  an ``ErrorReply(code="busy")``: transient, retry later. A disk error -> ``StoreError("io")``.
+
+Pending chunks live in memory only: the actor keeps its spool until ``committed``, so a store crash
+loses nothing acknowledged. Thread-safe: one lock for the table, one per episode for its chunks.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bus import codec
+from bus.errors import MessageError
+from bus.keys import Keys
+from bus.messages import EpisodeChunk, EpisodeCommitted, IngestAck
+from episodes.format import Episode, concat_blocks, episode_bytes, write_bytes_atomic
+from replay_store.config import Layout, StoreConfig
+from replay_store.errors import StoreError
+from replay_store.index import Index
+
+log = logging.getLogger("autoil.store")
+
+
+@dataclass
+class _Pending:
+    chunks: dict[int, EpisodeChunk] = field(default_factory=dict)
+    final_seq: int | None = None
+    nbytes: int = 0
+    last_s: float = field(default_factory=time.monotonic)
+    done: bool = False
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+def _same_arrays(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    if a is None or b is None:
+        return a is b
+    return a.dtype == b.dtype and a.shape == b.shape and bool(np.array_equal(a, b))
+
+
+def same_chunk(a: EpisodeChunk, b: EpisodeChunk) -> bool:
+    """Whether two chunks hold the same data (the idempotency check; no hashing on the hot path)."""
+    sa, sb = a.steps, b.steps
+    if (a.final, a.meta) != (b.final, b.meta) or sorted(sa.obs) != sorted(sb.obs):
+        return False
+    if (a.initial_state is None) != (b.initial_state is None) or (
+        a.initial_state is not None
+        and codec.encode(a.initial_state) != codec.encode(b.initial_state)
+    ):
+        return False
+    pairs = [(sa.t_ns, sb.t_ns), (sa.actions, sb.actions), (sa.states, sb.states),
+             (sa.rewards, sb.rewards)] + [(sa.obs[k], sb.obs[k]) for k in sa.obs]  # fmt: skip
+    return all(_same_arrays(x, y) for x, y in pairs)
+
+
+def chunk_nbytes(chunk: EpisodeChunk) -> int:
+    """Bytes of a chunk's arrays (what holding it in memory costs)."""
+    s = chunk.steps
+    arrays = [s.t_ns, s.actions, *s.obs.values(), s.states, s.rewards]
+    n = sum(a.nbytes for a in arrays if a is not None)
+    if chunk.initial_state is not None:
+        n += chunk.initial_state.flat_state.nbytes + len(chunk.initial_state.model_xml)
+    return n
+
+
+class Ingestor:
+    """Turns chunks into committed episodes. ``announce(EpisodeCommitted)`` must not block."""
+
+    def __init__(
+        self,
+        cfg: StoreConfig,
+        keys: Keys,
+        index: Index,
+        announce: Callable[[EpisodeCommitted], None],
+        count_error: Callable[[str, str, str], None],
+    ):
+        self.cfg = cfg
+        self.keys = keys
+        self.layout = Layout(Path(cfg.root))
+        self.index = index
+        self.announce = announce
+        self.count_error = count_error
+        self.committed = 0
+        self._lock = threading.Lock()
+        self._pending: dict[str, _Pending] = {}
+        self._pending_bytes = 0
+
+    # --- table -------------------------------------------------------------------------------
+    def stats(self) -> dict[str, int]:
+        with self._lock:
+            return {"pending": len(self._pending), "pending_bytes": self._pending_bytes,
+                    "committed": self.committed}  # fmt: skip
+
+    def expire(self, now_s: float | None = None) -> int:
+        """Drop pending episodes idle for ``pending_ttl_s``; returns how many."""
+        now_s = time.monotonic() if now_s is None else now_s
+        with self._lock:
+            old = [e for e, p in self._pending.items() if now_s - p.last_s > self.cfg.pending_ttl_s]
+            for eid in old:
+                self._pending_bytes -= self._pending.pop(eid).nbytes
+        for eid in old:
+            log.info("dropped idle pending episode %s (its actor resends)", eid)
+        return len(old)
+
+    def _entry(self, eid: str, nbytes: int) -> _Pending:
+        with self._lock:
+            p = self._pending.get(eid)
+            if p is None and len(self._pending) >= self.cfg.max_pending_episodes:
+                raise StoreError("busy", f"{len(self._pending)} episodes pending; retry later")
+            if self._pending_bytes + nbytes > self.cfg.max_pending_bytes:
+                raise StoreError("busy", f"{self._pending_bytes} bytes pending; retry later")
+            if p is None:
+                p = self._pending[eid] = _Pending()
+            return p
+
+    def _account(self, p: _Pending, nbytes: int) -> None:
+        with self._lock:
+            p.nbytes += nbytes
+            self._pending_bytes += nbytes
+
+    def _drop(self, eid: str, p: _Pending) -> None:
+        with self._lock:
+            if self._pending.get(eid) is p:
+                del self._pending[eid]
+                self._pending_bytes -= p.nbytes
+
+    # --- one chunk -----------------------------------------------------------------------------
+    def _reject(self, chunk: EpisodeChunk, code: str, key: str, reason: str) -> IngestAck:
+        self.count_error(code, key, reason)
+        return IngestAck(chunk.episode_id, chunk.seq, "rejected", reason=reason)
+
+    def handle(self, key: str, chunk: EpisodeChunk) -> IngestAck:
+        """Answer one chunk received on ``key`` (see the module docstring)."""
+        eid, seq = chunk.episode_id, chunk.seq
+        if key != self.keys.ingest(eid, seq):
+            return self._reject(chunk, "key_mismatch", key, f"key does not match chunk {eid}/{seq}")
+        if self.index.episode(eid) is not None:
+            return IngestAck(eid, seq, "committed")
+        nbytes = chunk_nbytes(chunk)
+        if nbytes > self.cfg.max_chunk_bytes:
+            return self._reject(chunk, "limit", key, f"chunk of {nbytes} bytes exceeds "
+                                f"max_chunk_bytes={self.cfg.max_chunk_bytes}")  # fmt: skip
+        p = self._entry(eid, nbytes)
+        with p.lock:
+            if p.done:
+                return IngestAck(eid, seq, "committed")
+            p.last_s = time.monotonic()
+            status = self._add(p, chunk, nbytes, key)
+            if isinstance(status, IngestAck):
+                return status
+            missing = tuple(i for i in range(p.final_seq + 1) if i not in p.chunks) \
+                if p.final_seq is not None else ()  # fmt: skip
+            if p.final_seq is None or (missing and not chunk.final):
+                return IngestAck(eid, seq, status)
+            if missing:
+                return IngestAck(eid, seq, "incomplete", missing=missing,
+                                 reason=f"{len(missing)} chunk(s) missing")  # fmt: skip
+            return self._commit(key, eid, seq, p)
+
+    def _add(self, p: _Pending, chunk: EpisodeChunk, nbytes: int, key: str) -> str | IngestAck:
+        """Put the chunk into ``p``: ``stored``/``duplicate``, or a ``rejected`` ack."""
+        seq = chunk.seq
+        have = p.chunks.get(seq)
+        if have is not None:
+            if not same_chunk(have, chunk):
+                return self._reject(
+                    chunk, "conflict", key, f"seq {seq} resent with different bytes"
+                )
+            return "duplicate"
+        if chunk.final and p.final_seq is not None and p.final_seq != seq:
+            return self._reject(chunk, "conflict", key, f"final seq {seq}, earlier {p.final_seq}")
+        if p.final_seq is not None and seq > p.final_seq:
+            return self._reject(chunk, "conflict", key, f"seq {seq} after final {p.final_seq}")
+        if p.nbytes + nbytes > self.cfg.max_episode_bytes:
+            self._drop(chunk.episode_id, p)
+            return self._reject(chunk, "limit", key, f"episode exceeds max_episode_bytes="
+                                f"{self.cfg.max_episode_bytes}")  # fmt: skip
+        p.chunks[seq] = chunk
+        if chunk.final:
+            p.final_seq = seq
+        self._account(p, nbytes)
+        return "stored"
+
+    def _commit(self, key: str, eid: str, seq: int, p: _Pending) -> IngestAck:
+        """All chunks are in: write, fsync, rename, index, then ``committed``. Holds ``p.lock``."""
+        final = p.chunks[p.final_seq]
+        try:
+            steps = concat_blocks([p.chunks[i].steps for i in range(p.final_seq + 1)])
+            episode = Episode(meta=final.meta, steps=steps, initial_state=final.initial_state)
+            data = episode_bytes(episode, compression=self.cfg.compression)
+        except MessageError as exc:
+            self._drop(eid, p)
+            self.count_error("rejected", key, f"episode {eid}: {exc}")
+            return IngestAck(eid, seq, "rejected", reason=f"episode does not assemble: {exc}"[:500])
+        path = self.layout.episode(final.meta.task, eid)
+        sha = hashlib.sha256(data).hexdigest()
+        try:
+            write_bytes_atomic(path, data)
+        except OSError as exc:
+            raise StoreError("io", f"cannot write {eid}: {exc}") from exc
+        now_ns = time.time_ns()
+        self.index.add_episode(final.meta, self.layout.relative(path), len(data), sha, now_ns)
+        p.done = True
+        self._drop(eid, p)
+        with self._lock:
+            self.committed += 1
+        log.info("committed %s (%d steps, %d bytes)", eid, final.meta.n_steps, len(data))
+        self.announce(EpisodeCommitted(meta=final.meta, size_bytes=len(data), sha256=sha,
+                                       committed_unix_ns=now_ns))  # fmt: skip
+        return IngestAck(eid, seq, "committed")

@@ -1,0 +1,161 @@
+"""``autoil store``: the replay store service.
+
+Serves, on the bus of ``--fleet``:
+
+- ``store/ingest/*/*`` (``EpisodeChunk`` -> ``IngestAck``; see :mod:`replay_store.ingest`),
+- ``store/episodes/list`` (``EpisodeQuery`` -> ``EpisodeList``) and ``store/episodes/read``
+  (``BlobRead(name=episode_id)`` -> ``BlobChunk`` of the MCAP file),
+- ``store/checkpoints/put|get|list`` (``BlobPut`` -> ``Ok``; ``BlobRead`` -> ``BlobChunk``;
+  anything -> ``Ok`` with a JSON list),
+- records every ``Tag`` on ``tags/*`` (``tags.jsonl``, then the index), and announces
+  ``EpisodeCommitted`` on ``store/committed/{id}`` after the commit ack.
+
+Bad input anywhere is answered with an ``ErrorReply`` / ``IngestAck(rejected)`` and counted
+(``Bus.errors_by_code``); the store keeps serving. Runs until SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from bus import config as cfglib
+from bus.errors import BusError, ConfigError
+from bus.flags import add_bus_flags, resolve, setup_logging
+from bus.liveness import Heartbeat
+from bus.messages import (
+    BlobPut,
+    BlobRead,
+    EpisodeChunk,
+    EpisodeCommitted,
+    EpisodeList,
+    EpisodeQuery,
+    Tag,
+)  # fmt: skip
+from bus.session import Bus
+from replay_store.blobs import Blobs
+from replay_store.config import Layout, StoreConfig
+from replay_store.index import Index, to_episode_row
+from replay_store.ingest import Ingestor
+from replay_store.rebuild import TagLog, startup_scan
+
+log = logging.getLogger("autoil.store")
+
+
+class StoreService:
+    """The store's bus endpoints over one root: ``start()``, then ``run(stop)`` (main thread)."""
+
+    def __init__(self, cfg: StoreConfig, bus: Bus):
+        self.cfg = cfg
+        self.bus = bus
+        self.layout = Layout(Path(cfg.root))
+        self.layout.make_dirs()
+        self.index = Index(self.layout.index_path)
+        self.tag_log = TagLog(self.layout.tags_log)
+        self._announcements: queue.SimpleQueue[EpisodeCommitted] = queue.SimpleQueue()
+        self.ingestor = Ingestor(
+            cfg, bus.keys, self.index, self._announcements.put, bus.count_error
+        )
+        self.blobs = Blobs(cfg, self.index)
+        self.tags_recorded = 0
+
+    def start(self) -> None:
+        """Recover the root (quarantine ``.partial``, index stray files), then declare endpoints."""
+        report = startup_scan(self.layout, self.index)
+        if report.quarantined or report.episodes or report.problems:
+            log.warning("start-up: quarantined %s; indexed %d stray file(s); problems: %s",
+                        report.quarantined, report.episodes, report.problems)  # fmt: skip
+        k, b = self.bus.keys, self.bus
+        b.queryable(k.ingest_all(), EpisodeChunk, self.ingestor.handle, complete=False)
+        b.queryable(k.store_episodes("list"), EpisodeQuery, self._list)
+        b.queryable(k.store_episodes("read"), BlobRead, lambda _k, r: self.blobs.read_episode(r))
+        b.queryable(k.store_checkpoints("put"), BlobPut, lambda _k, r: self.blobs.put_checkpoint(r))
+        b.queryable(
+            k.store_checkpoints("get"), BlobRead, lambda _k, r: self.blobs.read_checkpoint(r)
+        )
+        b.queryable(k.store_checkpoints("list"), None, lambda _k, _r: self.blobs.list_checkpoints())
+        b.subscribe(k.tags_all(), Tag, self._on_tag)
+
+    def _list(self, _key: str, q: EpisodeQuery) -> EpisodeList:
+        rows, total = self.index.query(q)
+        return EpisodeList(rows=tuple(to_episode_row(r) for r in rows), total=total)
+
+    def _on_tag(self, key: str, tag: Tag) -> None:
+        """Record a tag (also for episodes not committed yet: commit and tag events race)."""
+        if key != self.bus.keys.tag(tag.episode_id):
+            self.bus.count_error("key_mismatch", key, f"tag for {tag.episode_id} on another key")
+            return
+        received_ns = time.time_ns()
+        self.tag_log.append(tag, received_ns)
+        self.index.add_tag(tag, received_ns)
+        self.tags_recorded += 1
+
+    def run(self, stop: threading.Event) -> None:
+        """Main loop until ``stop``: announce commits, expire idle pending state, tick heartbeat."""
+        hb = Heartbeat(self.bus)
+        period_s = min(0.25, self.bus.cfg.heartbeat_interval_s / 2)
+        try:
+            while not stop.is_set():
+                try:
+                    msg = self._announcements.get(timeout=period_s)
+                    self.bus.put(self.bus.keys.committed(msg.meta.episode_id), msg)
+                except queue.Empty:
+                    self.ingestor.expire()
+                    self.blobs.expire(self.cfg.pending_ttl_s)
+                stats = self.ingestor.stats()
+                hb.tick(**{k: str(v) for k, v in stats.items()}, tags=str(self.tags_recorded))
+        finally:
+            hb.stop()
+
+    def close(self) -> None:
+        self.index.close()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="autoil store", description=__doc__.split("\n\n")[0])
+    p.add_argument("--root", help="store directory (overrides [store] root)")
+    p.add_argument("--id", help="node id (overrides [store] node_id)")
+    add_bus_flags(p)
+    return p
+
+
+def load_config(args: argparse.Namespace) -> tuple[StoreConfig, object]:
+    resolved = resolve(args)
+    cfg = cfglib.load(StoreConfig, resolved.data, "store")
+    changes = {k: v for k, v in (("root", args.root), ("node_id", args.id)) if v}
+    try:
+        return replace(cfg, **changes), resolved.bus
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    try:
+        cfg, bus_cfg = load_config(args)
+        with Bus(bus_cfg, "store", cfg.node_id) as bus:
+            service = StoreService(cfg, bus)
+            resolved = {"store": cfglib.to_plain(cfg), "bus": cfglib.to_plain(bus_cfg)}
+            (Path(cfg.root) / "store_config.json").write_text(json.dumps(resolved, indent=1))
+            stop = threading.Event()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop.set())
+            try:
+                service.start()
+                print(f"autoil store {cfg.node_id} serving {cfg.root}", flush=True)
+                service.run(stop)
+            finally:
+                bus.close()  # no handler runs past this point
+                service.close()
+    except (BusError, ConfigError) as exc:
+        print(f"autoil store: {exc}")
+        return 2
+    return 0
