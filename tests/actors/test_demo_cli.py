@@ -1,0 +1,51 @@
+"""``autoil demo`` as a user runs it: files the official mcap reader opens, with ground truth,
+that ``autoil episodes replay --check`` reproduces exactly (the issue's "done means")."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from tests.conftest import REPO
+
+
+def autoil(*args: str, timeout_s: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "autoil.cli", *args], cwd=REPO, text=True,
+                          capture_output=True, timeout=timeout_s)  # fmt: skip
+
+
+def official_metadata(path: Path) -> dict[str, str]:
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        records = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        n_messages = sum(1 for _ in reader.iter_messages())
+    assert n_messages > 0
+    return records["episode"]
+
+
+@pytest.mark.parametrize(("task", "n", "min_ok"), [("Lift", 20, 19), ("NutAssemblySquare", 10, 9)])
+def test_demo_writes_replayable_successful_episodes(tmp_path: Path, task: str, n: int,
+                                                    min_ok: int) -> None:  # fmt: skip
+    out = autoil("demo", "--env", task, "--episodes", str(n), "--out", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-3000:]
+    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    files = sorted(tmp_path.glob("*.mcap"))
+    assert len(files) == n == summary["episodes"]
+    metas = [official_metadata(f) for f in files]
+    assert all(m["source"] == "human" and m["task"] == task for m in metas)
+    assert sum(m["env_success"] == "true" for m in metas) >= min_ok
+    assert summary["successes"] == sum(m["env_success"] == "true" for m in metas)
+    check = autoil("episodes", "replay", "--check", "--json", *map(str, files[:5]))
+    assert check.returncode == 0, check.stdout + check.stderr[-2000:]
+    reports = [json.loads(line) for line in check.stdout.splitlines()]
+    assert len(reports) == 5 and all(r["max_deviation"] < 1e-6 for r in reports)
+
+
+def test_demo_needs_a_destination() -> None:
+    out = autoil("demo", "--env", "Lift", "--episodes", "1")
+    assert out.returncode == 2 and "--out" in out.stderr
