@@ -1,0 +1,57 @@
+"""``make bench``: run every benchmark in bench/ in turn and print what each measured.
+
+Benchmarks are not tests: they print figures (and what they were compared against); the figures
+that were recorded, with the machine, are in bench/RESULTS.md. Scripts that need a GPU skip the
+GPU part when none is present. ``--quick`` uses smaller sizes (for a smoke check).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parent
+REPO = BENCH.parent
+
+# (script, full args, quick args)
+SUITE: tuple[tuple[str, list[str], list[str]], ...] = (
+    ("codec.py", [], ["--repeat", "3"]),
+    ("demonstrator_success.py", ["--task", "Lift", "--episodes", "50"], ["--task", "Lift", "--episodes", "5"]),
+    ("demonstrator_success.py", ["--task", "NutAssemblySquare", "--episodes", "50"],
+     ["--task", "NutAssemblySquare", "--episodes", "3"]),
+    ("actor_overhead.py", ["--episodes", "3", "--repeats", "3"], ["--episodes", "1", "--repeats", "1"]),
+    ("store_ingest.py", [], ["--episodes", "4"]),
+    ("train_step.py", [], []),
+    ("inference.py", [], []),
+)  # fmt: skip
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--only", help="run only scripts whose name contains this")
+    args = p.parse_args()
+    env = dict(os.environ, PYTHONPATH=str(REPO), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    failed = 0
+    for script, full, quick in SUITE:
+        if args.only and args.only not in script:
+            continue
+        path = BENCH / script
+        if not path.exists():
+            print(f"== {script}: not present yet, skipped", flush=True)
+            continue
+        argv = quick if args.quick else full
+        print(f"== {script} {' '.join(argv)}", flush=True)
+        t0 = time.monotonic()
+        rc = subprocess.call([sys.executable, str(path), *argv], cwd=REPO, env=env)
+        print(f"== {script}: exit {rc} in {time.monotonic() - t0:.0f} s", flush=True)
+        failed += rc != 0
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
