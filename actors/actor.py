@@ -29,6 +29,7 @@ from actors.recorder import EpisodeRecorder
 from actors.runner import EpisodeLimits
 from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
 from actors.sinks import StoreDelivery, default_spool_dir
+from actors.spool import SpoolFull, SpoolLocked
 from bus import config as cfglib
 from bus.errors import BusError, ConfigError
 from bus.flags import add_bus_flags, resolve, setup_logging
@@ -147,7 +148,10 @@ def main(argv: list[str] | None = None) -> int:
         with StoreDelivery(resolved.bus, cfg.cell, spool, cfg.spool_max_bytes) as store:
             n = run(cfg, store, stop, cfglib.config_hash(cfg))
             delivered = store.wait_delivered(cfg.deliver_timeout_s)
-    except (BusError, ConfigError, ValueError, KeyError, RuntimeError, OSError) as exc:
+    except SpoolFull as exc:  # collection stops; everything spooled so far is kept
+        print(f"autoil actor: collection stopped: {exc}", file=sys.stderr)
+        return 4
+    except (BusError, ConfigError, ValueError, KeyError, RuntimeError, OSError, SpoolLocked) as exc:
         print(f"autoil actor: {exc}", file=sys.stderr)
         return 2
     print(f"autoil actor: {n} episodes collected, "

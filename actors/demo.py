@@ -10,8 +10,9 @@ run is reproducible. Every episode is ``source=human`` and records its operator 
 
 With ``--connect``/``--listen`` the episodes go through a disk spool to the store; the command
 ends when the store has acknowledged every one (or after ``--deliver-timeout`` seconds, leaving
-the rest in the spool for the next run). A one-line JSON summary goes to stdout at the end;
-progress goes to stderr.
+the rest in the spool for the next run). A full spool (the store unreachable for long) stops
+collection with exit code 4 and a message; nothing spooled is lost. A one-line JSON summary goes
+to stdout at the end; progress goes to stderr.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from actors.recorder import ChunkPipe, EpisodeRecorder
 from actors.runner import EpisodeLimits
 from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
 from actors.sinks import DirectorySink, StoreDelivery, default_spool_dir
+from actors.spool import SpoolFull, SpoolLocked
 from bus.config import config_hash
 from bus.errors import BusError, ConfigError
 from bus.flags import add_bus_flags, resolve, setup_logging
@@ -132,7 +134,10 @@ def main(argv: list[str] | None = None) -> int:
             finally:
                 pipe.close()
             delivered, target = True, {"out": str(args.out)}
-    except (BusError, ConfigError, ValueError, KeyError, RuntimeError, OSError) as exc:
+    except SpoolFull as exc:  # collection stops; everything spooled so far is kept
+        print(f"autoil demo: collection stopped: {exc}", file=sys.stderr)
+        return 4
+    except (BusError, ConfigError, ValueError, KeyError, RuntimeError, OSError, SpoolLocked) as exc:
         print(f"autoil demo: {exc}", file=sys.stderr)
         return 2
     successes = sum(1 for s in summaries if s.env_success)

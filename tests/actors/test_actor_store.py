@@ -76,3 +76,18 @@ def test_actor_streams_to_the_store(procs: Procs, tmp_path: Path) -> None:
     rows = listed(root)
     assert len(rows) == 3 and {r["cell"] for r in rows} == {"cell-7"}
     assert [r["seed"] for r in sorted(rows, key=lambda r: r["committed_unix_ns"])] == [0, 1, 2]
+
+
+def test_full_spool_stops_collection_with_a_clear_message(tmp_path: Path) -> None:
+    spool = tmp_path / "spool"
+    out = subprocess.run(
+        [sys.executable, "-m", "autoil.cli", "demo", "--env", "Lift", "--episodes", "20",
+         "--connect", f"tcp/127.0.0.1:{free_port()}", "--spool", str(spool),
+         "--spool-max-bytes", "150000"],
+        cwd=REPO, text=True, capture_output=True, timeout=240,
+    )  # fmt: skip
+    assert out.returncode == 4, out.stderr[-2000:]
+    assert "collection stopped" in out.stderr and "is full" in out.stderr
+    assert "--spool-max-bytes" in out.stderr
+    chunks = list((spool / "episodes").glob("*/*.chunk"))
+    assert chunks and not list(spool.rglob("*.tmp"))  # what was spooled is intact
