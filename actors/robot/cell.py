@@ -40,6 +40,7 @@ class RobotCell:
         self._received_ns = 0
         self._consumed_seq = -1
         self._action_seq = 0
+        self._last_driver_t = -(2**62)
         self.dropped_obs = 0
         self._send_actions = bus.publisher(bus.keys.robot_actions(cell))
         self._send_estop = bus.publisher(bus.keys.robot_estop(cell))
@@ -87,6 +88,10 @@ class RobotCell:
         if latest is None:
             raise RobotLost("exec_actions before the first observation")
         driver_t = latest.t_ns + (np.asarray(timestamps_ns, dtype=np.int64) - received)
+        # Latency jitter can map a later action before an earlier one; keep times increasing so
+        # a new chunk never replaces actions the driver has not run yet.
+        driver_t = np.maximum(driver_t, self._last_driver_t + 1 + np.arange(len(driver_t)))
+        self._last_driver_t = int(driver_t[-1])
         self._action_seq += 1
         self._send_actions(RobotActions(cell=self.cell, seq=self._action_seq,
                                         actions=np.asarray(actions, dtype=np.float32),

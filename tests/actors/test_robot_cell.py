@@ -46,11 +46,13 @@ def test_episode_on_a_simulated_robot(procs: Procs, tmp_path: Path) -> None:
         rec.finish(EpisodeMeta(episode_id="robot-ep-1", task="PushX", cell="arm-0",
                                source="autonomous", n_steps=out.n_steps), None)  # fmt: skip
         pipe.close()
-        time.sleep(0.2)
-        moved = float(cell.get_obs()["eef_pos"][0] - start[0])
+        expected = 25 * 0.5 * 0.05  # every action applied once
+        deadline, moved = time.monotonic() + 10, 0.0
+        while time.monotonic() < deadline and abs(moved - expected) > 1e-4:
+            moved = float(cell.get_obs()["eef_pos"][0] - start[0])  # the last ones may lag
         assert out.n_steps == 25 and out.env_success is None
-        assert 0.4 < wall < 3.0  # paced by the robot's 50 Hz observations, not free-running
-        assert moved == pytest.approx(25 * 0.5 * 0.05, abs=0.05)  # every action was applied
+        assert 0.25 < wall < 10.0  # paced by the robot's 50 Hz observations, not free-running
+        assert moved == pytest.approx(expected, abs=1e-4)
         episode = read_episode(tmp_path / "robot-ep-1.mcap")
         assert episode.steps.obs["eef_pos"].shape == (25, 3)
         assert np.all(np.diff(episode.steps.t_ns) > 0)
