@@ -8,16 +8,12 @@ refused; ``.code`` says why, ``busy``/``io`` are transient), ``bus.errors.Messag
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import replace
 from typing import Any
 
-from bus.errors import ValidationError
+from bus.blobs import fetch_blob, put_blob
 from bus.messages import (
-    BlobChunk,
-    BlobPut,
-    BlobRead,
     EpisodeChunk,
     EpisodeList,
     EpisodeQuery,
@@ -50,24 +46,7 @@ def list_episodes(
 
 
 def _fetch_blob(bus: Bus, key: str, name: str, chunk_bytes: int, timeout_s: float | None) -> bytes:
-    """Reassemble a blob from ``BlobChunk`` replies and verify its sha256 (ValidationError)."""
-    parts: list[bytes] = []
-    offset, total, sha = 0, None, None
-    while total is None or offset < total:
-        chunk = bus.query(key, BlobRead(name=name, offset=offset, length=chunk_bytes), BlobChunk,
-                          timeout_s)  # fmt: skip
-        if chunk.offset != offset or (total is not None and (chunk.total_bytes, chunk.sha256)
-                                      != (total, sha)):  # fmt: skip
-            raise ValidationError(f"{name}: the blob changed while it was read")
-        total, sha = chunk.total_bytes, chunk.sha256
-        if not chunk.data and offset < total:
-            raise ValidationError(f"{name}: empty chunk at {offset} of {total}")
-        parts.append(chunk.data)
-        offset += len(chunk.data)
-    data = b"".join(parts)
-    if len(data) != total or hashlib.sha256(data).hexdigest() != sha:
-        raise ValidationError(f"{name}: {len(data)} bytes do not match sha256 {sha}")
-    return data
+    return fetch_blob(bus, key, name, chunk_bytes=chunk_bytes, timeout_s=timeout_s)
 
 
 def fetch_episode_bytes(
@@ -97,17 +76,8 @@ def put_checkpoint(
     Returns the final ``Ok`` (detail ``stored`` or ``exists``). Resumable: re-uploading sends
     chunks the store already has as ``duplicate``.
     """
-    sha = hashlib.sha256(data).hexdigest()
-    key = bus.keys.store_checkpoints("put")
-    step = min(chunk_bytes, MAX_BLOB_CHUNK)
-    reply = Ok()
-    for offset in range(0, max(len(data), 1), step):
-        put = BlobPut(name=name, offset=offset, data=data[offset : offset + step],
-                      total_bytes=len(data), sha256=sha, sidecar_json=sidecar_json)  # fmt: skip
-        reply = bus.query(key, put, Ok, timeout_s)
-        if reply.detail == "exists":
-            break
-    return reply
+    return put_blob(bus, bus.keys.store_checkpoints("put"), name, data, sidecar_json,
+                    chunk_bytes=chunk_bytes, timeout_s=timeout_s)
 
 
 def get_checkpoint(
