@@ -13,6 +13,10 @@ deliverer's daemon thread sends every sealed episode, oldest first, as ``Episode
 - no answer (``BusTimeout``), ``RemoteError``, an undecodable or mismatched reply, any other
   failure: back off (exponential with jitter) and retry the same chunk, forever.
 
+Up to ``max_in_flight`` non-final chunks of an episode are in flight at once (pipelined
+queries; the final chunk goes once all of them are answered). Spooled bytes are checked by
+decoding them and then sent as they are (no re-encoding).
+
 Delivery is at-least-once; the store's ingest is idempotent on (episode_id, seq).
 """
 
@@ -22,6 +26,7 @@ import logging
 import math
 import random
 import threading
+from collections import deque
 from typing import Any
 
 from bus import codec
@@ -51,12 +56,17 @@ class Deliverer:
         backoff_max_s: float = 5.0,
         idle_poll_s: float = 1.0,
         rng: random.Random | None = None,
+        max_in_flight: int = 4,
     ):
         """``timeout_s``: per-chunk query timeout; backoff doubles from ``backoff_initial_s`` up
         to ``backoff_max_s`` (each delay scaled by a random factor in [0.5, 1)); ``idle_poll_s``:
-        how often an idle deliverer looks at the spool without being woken."""
+        how often an idle deliverer looks at the spool without being woken; ``max_in_flight``:
+        most chunk queries of one episode awaiting their ack at once (1: one at a time)."""
         if not 0 < backoff_initial_s <= backoff_max_s:
             raise ValueError("need 0 < backoff_initial_s <= backoff_max_s")
+        if max_in_flight < 1:
+            raise ValueError("max_in_flight must be >= 1")
+        self.max_in_flight = max_in_flight
         self.bus, self.spool = bus, spool
         self.timeout_s = timeout_s
         self.backoff_initial_s, self.backoff_max_s = backoff_initial_s, backoff_max_s
@@ -149,9 +159,7 @@ class Deliverer:
         """Send one sealed episode until its spool entry ends (raises _EpisodeDone) or stop."""
         seqs, final_seq = self.spool.seqs(episode_id)
         assert final_seq is not None, "pending episodes are sealed"
-        for seq in seqs:
-            if seq != final_seq:
-                self._send(episode_id, seq, final=False)
+        self._send_pipelined(episode_id, [seq for seq in seqs if seq != final_seq])
         rounds = 0
         while not self._stop.is_set():
             ack = self._send(episode_id, final_seq, final=True)
@@ -174,20 +182,65 @@ class Deliverer:
         for seq in sorted(set(missing) - {final_seq}):
             self._send(episode_id, seq, final=False)
 
+    def _payload(self, episode_id: str, seq: int) -> bytes:
+        """The spooled bytes of one chunk, checked by decoding (unreadable: rejected locally)."""
+        data = self.spool.read(episode_id, seq)
+        try:
+            chunk = codec.decode(data, EpisodeChunk)
+            if (chunk.episode_id, chunk.seq) != (episode_id, seq):
+                raise MessageError(f"the file holds chunk {chunk.episode_id}/{chunk.seq}")
+        except MessageError as exc:
+            self._reject(episode_id, f"spooled chunk {seq} is unreadable: {exc}")
+        return data
+
+    def _send_pipelined(self, episode_id: str, seqs: list[int]) -> None:
+        """Send non-final chunks with up to ``max_in_flight`` queries awaiting their acks.
+
+        A chunk whose pipelined query fails is sent again by :meth:`_send` (backoff, retries).
+        """
+        in_flight: deque[tuple[int, Any]] = deque()
+
+        def settle() -> None:
+            seq, pending = in_flight.popleft()
+            try:
+                ack = pending.result()
+                if ack.episode_id != episode_id or ack.seq != seq:
+                    raise MessageError(f"ack for {ack.episode_id}/{ack.seq} answers {pending.key}")
+            except Exception as exc:  # BusTimeout, RemoteError, MessageError, Zenoh errors
+                self._failed(f"{pending.key}: {type(exc).__name__}: {exc}", 0)
+                self._send(episode_id, seq, final=False)
+                return
+            self._answered(0)
+            self._outcome(episode_id, seq, ack, final=False)
+
+        for seq in seqs:
+            if self._stop.is_set():
+                return
+            if len(in_flight) >= self.max_in_flight:
+                settle()
+            key = self.bus.keys.ingest(episode_id, seq)
+            payload = self._payload(episode_id, seq)
+            try:
+                pending = self.bus.query_bytes_async(key, payload, IngestAck, self.timeout_s)
+            except Exception as exc:  # a Zenoh error at send: the blocking path retries
+                self._failed(f"{key}: {type(exc).__name__}: {exc}", 0)
+                self._send(episode_id, seq, final=False)
+                continue
+            in_flight.append((seq, pending))
+        while in_flight and not self._stop.is_set():
+            settle()
+
     def _send(self, episode_id: str, seq: int, *, final: bool) -> IngestAck | None:
         """Send one chunk until the store answers it; None when stopping.
 
         Raises _EpisodeDone after ``committed`` or ``rejected`` (the spool entry has ended).
         """
-        try:
-            chunk = codec.decode(self.spool.read(episode_id, seq), EpisodeChunk)
-        except MessageError as exc:
-            self._reject(episode_id, f"spooled chunk {seq} is unreadable: {exc}")
+        payload = self._payload(episode_id, seq)
         key = self.bus.keys.ingest(episode_id, seq)
         attempt = 0
         while not self._stop.is_set():
             try:
-                ack = self.bus.query(key, chunk, IngestAck, timeout_s=self.timeout_s)
+                ack = self.bus.query_bytes(key, payload, IngestAck, timeout_s=self.timeout_s)
                 if ack.episode_id != episode_id or ack.seq != seq:
                     raise MessageError(f"ack for {ack.episode_id}/{ack.seq} answers {key}")
             except Exception as exc:  # BusTimeout, RemoteError, MessageError, Zenoh errors
@@ -195,14 +248,19 @@ class Deliverer:
                 attempt += 1
                 continue
             self._answered(attempt)
-            if ack.status == "committed":
-                self._commit(episode_id)
-            if ack.status == "rejected":
-                self._reject(episode_id, ack.reason or "(no reason given)")
-            if ack.status == "incomplete" and not final:
-                log.warning("store answered incomplete to non-final chunk %s; going on", key)
-            return ack
+            return self._outcome(episode_id, seq, ack, final=final)
         return None
+
+    def _outcome(self, episode_id: str, seq: int, ack: IngestAck, *, final: bool) -> IngestAck:
+        """Act on one ack (raises _EpisodeDone on ``committed`` / ``rejected``)."""
+        if ack.status == "committed":
+            self._commit(episode_id)
+        if ack.status == "rejected":
+            self._reject(episode_id, ack.reason or "(no reason given)")
+        if ack.status == "incomplete" and not final:
+            log.warning("store answered incomplete to non-final chunk %s/%s; going on",
+                        episode_id, seq)  # fmt: skip
+        return ack
 
     # --- outcomes ----------------------------------------------------------------------------
     def _commit(self, episode_id: str) -> None:

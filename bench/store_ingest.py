@@ -1,23 +1,30 @@
 """Store ingest and read throughput: via the bus vs raw MCAP writes of the same episodes.
 
-    PYTHONPATH=. python bench/store_ingest.py [--episodes 20] [--steps 200] [--images 2] [--dir D]
+    PYTHONPATH=. python bench/store_ingest.py [--episodes 20] [--steps 200] [--images 2]
+                                              [--repeats 3] [--dir D]
 
-Measures, on the same disk (``--dir``, default a temp dir under /tmp):
+Measures, on the same disk (``--dir``, default a temp dir under /tmp), each repeat running every
+mode once in turn (interleaved, so that a noisy neighbour hits all modes alike), medians reported:
 
 1. raw: ``episodes.format.write_episode`` of each episode (zstd, fsync, rename) — the ceiling;
-2. bus: the same episodes sent as chunks (``--steps-per-chunk``) to an ``autoil store``
-   subprocess over Zenoh on loopback, one client, one episode at a time — throughput and commit
-   latency (final chunk sent -> ``committed`` ack: concat + MCAP encode + fsync + rename + index);
-3. read: ``read_episode`` of every stored file (page cache warm), and ``fetch_episode`` over the
-   bus (chunked BlobRead + sha256 + parse).
+2. bus, sequential client: ``replay_store.client.send_chunk`` one chunk at a time to an
+   ``autoil store`` subprocess over Zenoh on loopback — also commit latency (final chunk sent ->
+   ``committed`` ack: finish the MCAP file + fsync + rename + index);
+3. bus, actor path: ``actors.delivery.Deliverer`` draining a pre-filled ``Spool`` (pipelined
+   chunk queries, spooled bytes sent as they are), 1 client, and 2 clients (two sessions and
+   spools, half the episodes each) — timed from start until every episode is committed;
+4. read: ``read_episode`` of every stored file (page cache warm), and ``fetch_episode`` over the
+   bus (chunked BlobRead + sha256 + parse), once.
 
 MB = 10^6 bytes of raw step arrays unless it says "file MB". Images are smooth moving patterns
-(noise-free like rendered sim frames: compressible, unlike random bytes).
+(noise-free like rendered sim frames: compressible, unlike random bytes). Every mode writes new
+episode ids, so the store never answers from its index.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import socket
 import subprocess
@@ -29,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from actors.delivery import Deliverer, make_chunks
+from actors.spool import Spool
 from bus.config import BusConfig
 from bus.errors import BusTimeout
 from bus.messages import EpisodeList, EpisodeQuery
@@ -84,7 +93,14 @@ def wait_ready(bus: Bus, timeout_s: float = 30) -> None:
                 raise
 
 
+def renamed(episodes: list[Episode], tag: str) -> list[Episode]:
+    """The same episodes under new ids (``<id>-<tag>``)."""
+    return [replace(ep, meta=replace(ep.meta, episode_id=f"{ep.meta.episode_id}-{tag}"))
+            for ep in episodes]  # fmt: skip
+
+
 def bench_raw(episodes: list[Episode], out: Path) -> float:
+    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     for ep in episodes:
         write_episode(out / f"{ep.meta.episode_id}.mcap", ep)
@@ -104,10 +120,36 @@ def bench_bus(bus: Bus, episodes: list[Episode], steps_per_chunk: int) -> tuple[
     return time.perf_counter() - t0, latencies
 
 
+def bench_deliverers(
+    buses: list[Bus], parts: list[list[Episode]], spool_dir: Path, steps_per_chunk: int,
+    max_in_flight: int,
+) -> float:  # fmt: skip
+    """Pre-fill one spool per client (not timed), then time their deliverers draining them."""
+    spools, deliverers = [], []
+    for i, (bus, part) in enumerate(zip(buses, parts)):
+        spool = Spool(spool_dir / f"client{i}")
+        for ep in part:
+            spool.append_episode(make_chunks(ep.meta, ep.steps, ep.initial_state, steps_per_chunk))
+        spools.append(spool)
+        deliverers.append(Deliverer(bus, spool, timeout_s=30, max_in_flight=max_in_flight))
+    t0 = time.perf_counter()
+    for d in deliverers:
+        d.start()
+    for d in deliverers:
+        assert d.wait_idle(600), "delivery did not finish"
+    elapsed = time.perf_counter() - t0
+    for d, spool in zip(deliverers, spools):
+        d.stop()
+        assert not spool.pending(), "episodes left in the spool"
+        spool.close()
+    shutil.rmtree(spool_dir)
+    return elapsed
+
+
 def report(what: str, seconds: float, n: int, mb: float, file_mb: float | None = None) -> None:
-    extra = f", {file_mb / seconds:7.1f} file MB/s" if file_mb is not None else ""
-    rates = f"{n / seconds:7.1f} episodes/s  {mb / seconds:7.1f} MB/s{extra}"
-    print(f"{what:<44} {seconds:7.3f} s  {rates}")
+    extra = f", {file_mb / seconds:6.1f} file MB/s" if file_mb is not None else ""
+    rates = f"{n / seconds:6.1f} episodes/s  {mb / seconds:6.1f} MB/s{extra}"
+    print(f"{what:<46} {seconds:7.3f} s  {rates}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,47 +159,69 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--images", type=int, default=2, help="cameras per step")
     p.add_argument("--image-hw", type=int, default=84)
     p.add_argument("--steps-per-chunk", type=int, default=50)
+    p.add_argument("--repeats", type=int, default=3, help="interleaved repeats of every mode")
+    p.add_argument("--in-flight", type=int, default=4, help="Deliverer.max_in_flight")
     p.add_argument("--dir", type=Path, help="work directory (its disk is measured); default /tmp")
     args = p.parse_args(argv)
     base = Path(tempfile.mkdtemp(prefix="store-bench-", dir=args.dir))
     episodes = make_episodes(args)
     mb = sum(map(raw_bytes, episodes)) / 1e6
-    n = len(episodes)
-    hw = args.image_hw
+    n, hw = len(episodes), args.image_hw
     print(f"{n} episodes x {args.steps} steps, {args.images} camera(s) {hw}x{hw}, {mb:.1f} MB raw;"
-          f" chunks of {args.steps_per_chunk} steps; dir {base}")  # fmt: skip
-    (base / "raw").mkdir()
-    t_raw = bench_raw(episodes, base / "raw")
-    file_mb = sum(f.stat().st_size for f in (base / "raw").glob("*.mcap")) / 1e6
+          f" chunks of {args.steps_per_chunk} steps; {args.repeats} interleaved repeats; "
+          f"dir {base}; load average {os.getloadavg()[0]:.2f}")  # fmt: skip
     port, fleet = free_port(), "bench"
     cmd = [sys.executable, "-m", "autoil.cli", "store", "--root", str(base / "store"),
            "--listen", f"tcp/127.0.0.1:{port}", "--fleet", fleet]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    times: dict[str, list[float]] = {m: [] for m in ("raw", "seq", "deliver1", "deliver2")}
+    latencies: list[float] = []
     try:
         cfg = BusConfig(connect=(f"tcp/127.0.0.1:{port}",), fleet=fleet, query_timeout_s=30)
-        with Bus(cfg, "bench", "store-bench") as bus:
+        with Bus(cfg, "bench", "store-bench") as bus, Bus(cfg, "bench", "store-bench-2") as bus2:
             wait_ready(bus)
             sc.send_episode(bus, synthetic_episode("warmup", 10))
-            t_bus, lat = bench_bus(bus, episodes, args.steps_per_chunk)
+            for r in range(args.repeats):
+                times["raw"].append(bench_raw(renamed(episodes, f"raw{r}"), base / "raw"))
+                t, lat = bench_bus(bus, renamed(episodes, f"seq{r}"), args.steps_per_chunk)
+                times["seq"].append(t)
+                latencies += lat
+                times["deliver1"].append(bench_deliverers(
+                    [bus], [renamed(episodes, f"d1r{r}")], base / "spool", args.steps_per_chunk,
+                    args.in_flight))  # fmt: skip
+                eps2 = renamed(episodes, f"d2r{r}")
+                times["deliver2"].append(bench_deliverers(
+                    [bus, bus2], [eps2[::2], eps2[1::2]], base / "spool", args.steps_per_chunk,
+                    args.in_flight))  # fmt: skip
             t0 = time.perf_counter()
-            for ep in episodes:
+            for ep in renamed(episodes, "seq0"):
                 sc.fetch_episode(bus, ep.meta.episode_id)
             t_fetch = time.perf_counter() - t0
     finally:
         proc.terminate()
         proc.wait(10)
-    files = sorted((base / "store" / "episodes").rglob("bench-*.mcap"))
+    file_mb = sum(f.stat().st_size for f in (base / "raw").glob("*-raw0.mcap")) / 1e6
+    files = sorted((base / "store" / "episodes").rglob("bench-*-seq0.mcap"))
     t0 = time.perf_counter()
     for f in files:
         read_episode(f)
     t_read = time.perf_counter() - t0
-    print(f"compressed files: {file_mb:.1f} MB ({mb / file_mb:.1f}x)")
-    report("raw write_episode (zstd+fsync+rename)", t_raw, n, mb, file_mb)
-    report("ingest via bus -> autoil store (1 client)", t_bus, n, mb, file_mb)
-    print(f"  bus ingest / raw write throughput: {t_raw / t_bus:.2f}")
-    ms = np.array(lat) * 1e3
+    med = {m: float(np.median(v)) for m, v in times.items()}
+    print(f"compressed files: {file_mb:.1f} MB ({mb / file_mb:.1f}x); medians of {args.repeats}:")
+    report("raw write_episode (zstd+fsync+rename)", med["raw"], n, mb, file_mb)
+    labels = {"seq": "bus, sequential send_chunk (1 client)",
+              "deliver1": f"bus, Deliverer in-flight {args.in_flight} (1 client)",
+              "deliver2": f"bus, Deliverer in-flight {args.in_flight} (2 clients)"}  # fmt: skip
+    for m, label in labels.items():
+        report(label, med[m], n, mb, file_mb)
+        paired = np.median([tr / tm for tr, tm in zip(times["raw"], times[m])])
+        print(f"  / raw write throughput: {med['raw'] / med[m]:.2f} (median of paired repeats "
+              f"{paired:.2f}; per repeat {', '.join(f'{t:.3f}' for t in times[m])} s)")  # fmt: skip
+    print(f"  raw per repeat: {', '.join(f'{t:.3f}' for t in times['raw'])} s")
+    ms = np.array(latencies) * 1e3
     p50, p99 = np.percentile(ms, 50), np.percentile(ms, 99)
-    print(f"  commit latency: p50 {p50:.1f} ms  p99 {p99:.1f} ms  max {ms.max():.1f} ms")
+    print(f"commit latency (sequential client, {len(ms)} episodes): p50 {p50:.1f} ms  "
+          f"p99 {p99:.1f} ms  max {ms.max():.1f} ms")  # fmt: skip
     report("read_episode from disk (page cache warm)", t_read, n, mb, file_mb)
     report("fetch_episode via bus (BlobRead+sha+parse)", t_fetch, n, mb, file_mb)
     shutil.rmtree(base)

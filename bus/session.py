@@ -18,7 +18,7 @@ import logging
 import threading
 import weakref
 from collections.abc import Callable, Iterator
-from typing import Any, TypeVar
+from typing import Any, Generic, TypeVar
 
 import zenoh
 
@@ -39,6 +39,23 @@ class RemoteError(BusError):
         super().__init__(f"{reply.code}: {reply.message}")
         self.code = reply.code
         self.reply = reply
+
+
+class PendingReply(Generic[M]):
+    """A query in flight (see :meth:`Bus.query_bytes_async`); ``result()`` once."""
+
+    def __init__(self, key: str, replies: Any, expected: type[M], timeout_s: float):
+        self.key, self._replies, self._expected, self._timeout_s = key, replies, expected, timeout_s
+
+    def result(self) -> M:
+        """Block for the first valid reply, decoded as ``expected`` (raises as ``Bus.query``)."""
+        for reply in self._replies:
+            if reply.ok is not None:
+                msg = codec.decode(reply.ok.payload.to_bytes(), (self._expected, ErrorReply))
+                if isinstance(msg, ErrorReply):
+                    raise RemoteError(msg)
+                return msg  # type: ignore[return-value]
+        raise BusTimeout(f"no reply on {self.key} within {self._timeout_s:.1f} s")
 
 
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
@@ -224,6 +241,25 @@ class Bus:
             return reply  # type: ignore[return-value]
         timeout = self.cfg.query_timeout_s if timeout_s is None else timeout_s
         raise BusTimeout(f"no reply on {key} within {timeout:.1f} s")
+
+    def query_bytes_async(
+        self, key: str, payload: bytes, expected: type[M], timeout_s: float | None = None
+    ) -> PendingReply[M]:
+        """Send a query whose payload is already encoded (e.g. spooled ``codec.encode`` bytes).
+
+        Returns at once; ``result()`` of the returned :class:`PendingReply` blocks for the answer.
+        Several may be in flight at once (pipelining). The payload is sent as is: the receiver
+        validates it on decode like any other message.
+        """
+        timeout = self.cfg.query_timeout_s if timeout_s is None else timeout_s
+        replies = self.session.get(key, payload=payload, timeout=timeout)
+        return PendingReply(key, replies, expected, timeout)
+
+    def query_bytes(
+        self, key: str, payload: bytes, expected: type[M], timeout_s: float | None = None
+    ) -> M:
+        """:meth:`query` with an already-encoded payload; raises as :meth:`query` does."""
+        return self.query_bytes_async(key, payload, expected, timeout_s).result()
 
     # --- liveliness --------------------------------------------------------------------------
     def alive(self, timeout_s: float = 1.0) -> list[tuple[str, str]]:

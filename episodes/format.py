@@ -17,6 +17,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
@@ -24,17 +25,20 @@ from typing import IO
 import msgpack
 import numpy as np
 from mcap.reader import make_reader
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from bus import codec
 from bus.errors import MessageError, ValidationError
 from bus.messages import EpisodeMeta, InitialState, StepBlock
-from episodes.blocks import concat_blocks
+from episodes.blocks import _check_same, concat_blocks
 from episodes.meta_record import FORMAT_VERSION, RECORD_NAME, meta_from_record, meta_to_record
 
 __all__ = [
-    "FORMAT_VERSION", "Episode", "EpisodeFileError", "concat_blocks", "episode_bytes",
-    "episode_from_bytes", "read_episode", "read_meta", "write_bytes_atomic", "write_episode",
+    "FORMAT_VERSION", "Episode", "EpisodeFileError", "EpisodeWriter", "concat_blocks",
+    "episode_bytes", "episode_from_bytes", "read_episode", "read_meta", "write_bytes_atomic",
+    "write_episode",
 ]  # fmt: skip
 
 ENCODING = "msgpack"
@@ -42,6 +46,8 @@ PROFILE = "autoil"
 INITIAL_STATE = "initial_state"
 INITIAL_STATE_MEDIA = "application/vnd.autoil.initial-state+msgpack"
 CHUNK_BYTES = 4 * 2**20
+_FAST_MCAP = True
+"""Write messages straight into mcap's chunk builder (see _add_messages); False: add_message."""
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,
     "lz4": CompressionType.LZ4,
@@ -77,39 +83,153 @@ def _channels(steps: StepBlock) -> list[tuple[str, np.ndarray]]:
     return out
 
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, times
+_MESSAGE_FIXED = 2 + 4 + 8 + 8
+
+
+def _series(topic: str, arr: np.ndarray) -> tuple[str, str, list[int], np.ndarray]:
+    arr = np.ascontiguousarray(arr)
+    if arr.dtype.byteorder == ">":
+        arr = arr.astype(arr.dtype.newbyteorder("<"))
+    dtype, shape = arr.dtype.str, list(arr.shape[1:])
+    if dtype not in codec.ALLOWED_DTYPES:
+        raise ValidationError(f"{topic}: dtype {arr.dtype} is not allowed")
+    return topic, dtype, shape, arr
+
+
+class EpisodeWriter:
+    """Builds one episode's MCAP file in memory, step block by step block.
+
+    ``add_block`` encodes a block's steps as they come (the store feeds chunks in seq order);
+    ``finish(meta, initial_state)`` checks ``meta.n_steps`` and returns the file's bytes, which
+    equal ``episode_bytes`` of the concatenated episode. Every block must match the first one's
+    observation keys, dtypes and per-step shapes (ValidationError otherwise, as concat_blocks).
+    Not thread-safe; one writer per episode.
+    """
+
+    def __init__(self, compression: str = "zstd"):
+        if compression not in _COMPRESSION:
+            raise ValidationError(f"compression must be one of {sorted(_COMPRESSION)}")
+        self._buf = io.BytesIO()
+        self._writer = Writer(self._buf, chunk_size=CHUNK_BYTES,
+                              compression=_COMPRESSION[compression])  # fmt: skip
+        self._first: StepBlock | None = None
+        self._cids: list[int] = []
+        self._blocks = 0
+        self.n_steps = 0
+
+    def _start(self, steps: StepBlock) -> None:
+        self._writer.start(profile=PROFILE, library=f"autoil-episodes/{FORMAT_VERSION}")
+        for topic, dtype, shape, _arr in (_series(t, a) for t, a in _channels(steps)):
+            meta = {"dtype": dtype, "shape": json.dumps(shape)}
+            self._cids.append(self._writer.register_channel(topic, ENCODING, 0, meta))
+        self._first = steps
+
+    def add_block(self, steps: StepBlock) -> None:
+        """Append ``steps`` (n >= 0 steps) to the episode. Raises ValidationError."""
+        if self._first is not None:
+            try:
+                _check_same([self._first, steps])
+            except ValidationError as exc:
+                raise ValidationError(f"block {self._blocks}: {exc}") from exc
+        t_ns = steps.t_ns.astype(np.int64)
+        if t_ns.size and int(t_ns.min()) < 0:
+            raise ValidationError("t_ns must be non-negative (MCAP log times are unsigned)")
+        series = [_series(t, a) for t, a in _channels(steps)]
+        if self._first is None:
+            self._start(steps)
+        rows = []
+        for cid, (_topic, dtype, shape, arr) in zip(self._cids, series):
+            step_bytes = arr[:1].nbytes if arr.shape[0] else 0
+            head = msgpack.packb([dtype, shape, bytes(step_bytes)], use_bin_type=True)
+            rows.append((cid, head[: len(head) - step_bytes], step_bytes, arr))
+        _add_messages(self._writer, t_ns.tolist(), self.n_steps, rows)
+        self.n_steps += steps.n_steps
+        self._blocks += 1
+
+    def finish(self, meta: EpisodeMeta, initial_state: InitialState | None) -> bytes:
+        """The whole file. Raises ValidationError when ``meta.n_steps`` differs from the steps."""
+        if self._first is None:
+            raise ValidationError("no step block was added")
+        if self.n_steps != meta.n_steps:
+            raise ValidationError(f"meta.n_steps={meta.n_steps} but the steps hold {self.n_steps}")
+        writer = self._writer
+        if initial_state is not None:
+            t0 = max(meta.started_unix_ns, 0)
+            blob = codec.encode(initial_state)
+            writer.add_attachment(t0, t0, INITIAL_STATE, INITIAL_STATE_MEDIA, blob)
+        writer.add_metadata(RECORD_NAME, meta_to_record(meta))
+        writer.finish()
+        return self._buf.getvalue()
+
+
+def _add_messages(writer: Writer, times: list[int], seq0: int, rows: list) -> None:
+    """One message per step and channel, in step order: ``Writer.add_message``'s exact effect.
+
+    ``rows``: (channel id, msgpack head of [dtype, shape, bin], bytes per step, (n, ...) array).
+    mcap 1.6's per-message path costs ~20 us in Python; this writes the same records into the
+    writer's chunk builder directly (same bytes, same chunk boundaries, indexes and statistics).
+    Where the writer's internals differ (another mcap version), it falls back to add_message.
+    """
+    flats = [(cid, head, size, memoryview(arr.reshape(-1).view(np.uint8)))
+             for cid, head, size, arr in rows]  # fmt: skip
+    try:
+        stats = writer._Writer__statistics  # noqa: SLF001 - checked fallback below
+        builder = writer._Writer__chunk_builder  # noqa: SLF001
+        limit = writer._Writer__chunk_size  # noqa: SLF001
+        finalize = writer._Writer__finalize_chunk  # noqa: SLF001
+        builder.record_writer._buffer.tell  # noqa: B018, SLF001
+        fast = _FAST_MCAP and builder is not None
+    except AttributeError:
+        fast = False
+    if not fast:
+        for i, t in enumerate(times):
+            for cid, head, size, flat in flats:
+                data = head + flat[i * size : (i + 1) * size].tobytes()
+                writer.add_message(cid, log_time=t, data=data, publish_time=t, sequence=seq0 + i)
+        return
+    if not times:
+        return
+    pack, fixed, msg_op = _MESSAGE_HEAD.pack, _MESSAGE_FIXED, int(Opcode.MESSAGE)
+    buf = builder.record_writer._buffer  # noqa: SLF001
+    indices = builder.message_indices
+    for i, t in enumerate(times):
+        seq = seq0 + i
+        for cid, head, size, flat in flats:
+            if builder.num_messages == 0:
+                builder.message_start_time = t
+            elif t < builder.message_start_time:
+                builder.message_start_time = t
+            if t > builder.message_end_time:
+                builder.message_end_time = t
+            index = indices.get(cid)
+            if not index:
+                index = indices[cid] = MessageIndex(channel_id=cid, records=[])
+            offset = buf.tell()
+            index.records.append((t, offset))
+            builder.num_messages += 1
+            buf.write(pack(msg_op, fixed + len(head) + size, cid, seq, t, t))
+            buf.write(head)
+            buf.write(flat[i * size : (i + 1) * size])
+            if offset + 9 + fixed + len(head) + size > limit:
+                finalize()
+                buf = builder.record_writer._buffer  # noqa: SLF001 - reset() made a new one
+    counts = stats.channel_message_counts
+    for cid, *_rest in flats:
+        counts[cid] += len(times)
+    lo, hi = min(times), max(times)
+    stats.message_start_time = lo if stats.message_count == 0 else min(lo, stats.message_start_time)
+    stats.message_end_time = max(hi, stats.message_end_time)
+    stats.message_count += len(times) * len(flats)
+
+
 def _write_mcap(stream: IO[bytes], episode: Episode, compression: str) -> None:
     meta, steps = episode.meta, episode.steps
     if steps.n_steps != meta.n_steps:
         raise ValidationError(f"meta.n_steps={meta.n_steps} but the steps hold {steps.n_steps}")
-    if compression not in _COMPRESSION:
-        raise ValidationError(f"compression must be one of {sorted(_COMPRESSION)}")
-    t_ns = steps.t_ns.astype(np.int64)
-    if t_ns.size and int(t_ns.min()) < 0:
-        raise ValidationError("t_ns must be non-negative (MCAP log times are unsigned)")
-    writer = Writer(stream, chunk_size=CHUNK_BYTES, compression=_COMPRESSION[compression])
-    writer.start(profile=PROFILE, library=f"autoil-episodes/{FORMAT_VERSION}")
-    series = []
-    for topic, arr in _channels(steps):
-        arr = np.ascontiguousarray(arr)
-        if arr.dtype.byteorder == ">":
-            arr = arr.astype(arr.dtype.newbyteorder("<"))
-        dtype, shape = arr.dtype.str, list(arr.shape[1:])
-        if dtype not in codec.ALLOWED_DTYPES:
-            raise ValidationError(f"{topic}: dtype {arr.dtype} is not allowed")
-        cid = writer.register_channel(
-            topic, ENCODING, 0, {"dtype": dtype, "shape": json.dumps(shape)}
-        )
-        series.append((cid, dtype, shape, arr))
-    for i, t in enumerate(t_ns.tolist()):
-        for cid, dtype, shape, arr in series:
-            data = msgpack.packb([dtype, shape, arr[i].tobytes()], use_bin_type=True)
-            writer.add_message(cid, log_time=t, data=data, publish_time=t, sequence=i)
-    if episode.initial_state is not None:
-        t0 = max(meta.started_unix_ns, 0)
-        blob = codec.encode(episode.initial_state)
-        writer.add_attachment(t0, t0, INITIAL_STATE, INITIAL_STATE_MEDIA, blob)
-    writer.add_metadata(RECORD_NAME, meta_to_record(meta))
-    writer.finish()
+    writer = EpisodeWriter(compression)
+    writer.add_block(steps)
+    stream.write(writer.finish(meta, episode.initial_state))
 
 
 def episode_bytes(episode: Episode, *, compression: str = "zstd") -> bytes:

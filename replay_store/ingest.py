@@ -9,6 +9,8 @@ Contract (per chunk, keyed by ``(episode_id, seq)``; see ``bus.messages.IngestAc
 - same seq and same bytes -> ``duplicate``; a new chunk -> ``stored``;
 - once the final chunk and every seq 0..final are in: write the file (``.partial``, fsync,
   rename), index it, reply ``committed`` (to whichever chunk completed it), then announce it;
+  chunks are MCAP-encoded as soon as they are next in seq order (``EpisodeWriter``), so the
+  commit only finishes the file; the bytes equal ``episode_bytes`` of the whole episode;
 - final chunk in but seqs missing -> ``incomplete`` with ``missing``;
 - memory full (``max_pending_episodes`` / ``max_pending_bytes``) -> ``StoreError("busy")``, i.e.
   an ``ErrorReply(code="busy")``: transient, retry later. A disk error -> ``StoreError("io")``.
@@ -30,10 +32,10 @@ from pathlib import Path
 import numpy as np
 
 from bus import codec
-from bus.errors import MessageError
+from bus.errors import MessageError, ValidationError
 from bus.keys import Keys
 from bus.messages import EpisodeChunk, EpisodeCommitted, IngestAck
-from episodes.format import Episode, concat_blocks, episode_bytes, write_bytes_atomic
+from episodes.format import EpisodeWriter, write_bytes_atomic
 from replay_store.config import Layout, StoreConfig
 from replay_store.errors import StoreError
 from replay_store.index import Index
@@ -44,6 +46,14 @@ log = logging.getLogger("autoil.store")
 @dataclass
 class _Pending:
     chunks: dict[int, EpisodeChunk] = field(default_factory=dict)
+    """Every chunk received (kept for the duplicate check until the commit)."""
+    writer: EpisodeWriter | None = None
+    encoded: int = 0
+    """Seqs 0..encoded-1 are in ``writer``."""
+    error: str = ""
+    """Why the blocks do not assemble (reported when the final chunk completes the episode)."""
+    data: bytes | None = None
+    """The finished file (kept so that a commit retried after a disk error writes it again)."""
     final_seq: int | None = None
     nbytes: int = 0
     last_s: float = field(default_factory=time.monotonic)
@@ -198,15 +208,30 @@ class Ingestor:
         if chunk.final:
             p.final_seq = seq
         self._account(p, nbytes)
+        self._encode_ready(p)
         return "stored"
+
+    def _encode_ready(self, p: _Pending) -> None:
+        """MCAP-encode the chunks that are next in seq order (holds ``p.lock``)."""
+        while not p.error and p.encoded in p.chunks:
+            try:
+                if p.writer is None:
+                    p.writer = EpisodeWriter(self.cfg.compression)
+                p.writer.add_block(p.chunks[p.encoded].steps)
+            except MessageError as exc:
+                p.error, p.writer = str(exc), None
+                return
+            p.encoded += 1
 
     def _commit(self, key: str, eid: str, seq: int, p: _Pending) -> IngestAck:
         """All chunks are in: write, fsync, rename, index, then ``committed``. Holds ``p.lock``."""
         final = p.chunks[p.final_seq]
         try:
-            steps = concat_blocks([p.chunks[i].steps for i in range(p.final_seq + 1)])
-            episode = Episode(meta=final.meta, steps=steps, initial_state=final.initial_state)
-            data = episode_bytes(episode, compression=self.cfg.compression)
+            if p.data is None:
+                if p.error or p.writer is None or p.encoded != p.final_seq + 1:
+                    raise ValidationError(p.error or "the blocks were not all encoded")
+                p.data, p.writer = p.writer.finish(final.meta, final.initial_state), None
+            data = p.data
         except MessageError as exc:
             self._drop(eid, p)
             self.count_error("rejected", key, f"episode {eid}: {exc}")

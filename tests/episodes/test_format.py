@@ -159,3 +159,18 @@ def test_corrupted_byte_never_raises_anything_else(pos: int, byte: int) -> None:
         episode_from_bytes(bytes(data))
     except EpisodeFileError:
         pass
+
+
+def test_fast_mcap_path_writes_the_same_bytes_as_the_public_api(monkeypatch) -> None:
+    """The fast writer feeds mcap's chunk builder directly (private API of mcap 1.6): its output
+    must equal what mcap's public ``add_message`` path writes, byte for byte."""
+    from episodes import format as fmt
+    from episodes.synthetic import synthetic_episode
+
+    for n_steps, images in ((0, ()), (37, ()), (120, ("agentview",))):
+        ep = synthetic_episode(f"fast-{n_steps}", n_steps, images=images)
+        fast = fmt.episode_bytes(ep)
+        monkeypatch.setattr(fmt, "_FAST_MCAP", False)
+        slow = fmt.episode_bytes(ep)
+        monkeypatch.setattr(fmt, "_FAST_MCAP", True)
+        assert fast == slow
