@@ -22,6 +22,7 @@ import threading
 import time
 from dataclasses import dataclass, replace
 
+from actors.checkpoints import CheckpointFollower
 from actors.collect import Collector, CollectorIdentity
 from actors.demonstrators import DemoConfig
 from actors.policies import ScriptedPolicy
@@ -47,7 +48,11 @@ class ActorConfig:
     task: str = "Lift"
     """robosuite env name of the simulated cell."""
     policy: str = "scripted"
-    """``scripted`` (demonstrator; episodes are source=human), ``keyboard``/``spacemouse``."""
+    """``scripted`` (demonstrator; episodes are source=human), ``keyboard``/``spacemouse``
+    (a person), or ``learned``: follow the checkpoints announced for ``checkpoint_policy`` and
+    hot-swap each verified one in between episodes (source=autonomous)."""
+    checkpoint_policy: str = "dp"
+    """Policy name whose announcements a ``learned`` actor follows."""
     source: str = ""
     """Recorded source; empty: ``human`` for scripted/teleop policies, else ``autonomous``."""
     quality: float = 0.9
@@ -76,7 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autoil actor", description=__doc__.split("\n\n")[0])
     p.add_argument("--cell", help="cell id")
     p.add_argument("--env", dest="task", help="robosuite task")
-    p.add_argument("--policy", choices=("scripted", "keyboard", "spacemouse"))
+    p.add_argument("--policy", choices=("scripted", "keyboard", "spacemouse", "learned"))
+    p.add_argument("--checkpoint-policy", dest="checkpoint_policy",
+                   help="policy name to follow (with --policy learned)")  # fmt: skip
     p.add_argument("--episodes", type=int, help="episodes to collect (0: until stopped)")
     p.add_argument("--seed", type=int)
     p.add_argument("--spool", dest="spool_dir", help="spool directory")
@@ -88,7 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _config(args: argparse.Namespace, data: dict) -> ActorConfig:
     cfg = cfglib.load(ActorConfig, data, "actor")
     flags = {k: v for k in ("cell", "task", "policy", "episodes", "seed", "spool_dir",
-                            "deliver_timeout_s") if (v := getattr(args, k)) is not None}  # fmt: skip
+                            "deliver_timeout_s", "checkpoint_policy")
+             if (v := getattr(args, k)) is not None}  # fmt: skip
     cfg = replace(cfg, **flags)
     check_id(cfg.cell, "cell")
     return cfg
@@ -111,15 +119,22 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
     cell = RobosuiteCell(SimCellConfig(task=cfg.task, cameras=cfg.cameras, camera_hw=cfg.image_hw,
                                        cheap_render=cfg.cheap_render, seed=cfg.seed))  # fmt: skip
     try:
-        policy = _make_policy(cfg, cell)
-        source = cfg.source or ("human" if cfg.policy in ("scripted", "keyboard", "spacemouse")
-                                else "autonomous")  # fmt: skip
+        follower = None
+        if cfg.policy == "learned":
+            follower = CheckpointFollower(bus, cfg.checkpoint_policy, cell.obs_spec, cell.action_dim)
+            follower.start()
+            policy = None
+        else:
+            policy = _make_policy(cfg, cell)
+        source = cfg.source or ("autonomous" if cfg.policy == "learned" else "human")
         identity = CollectorIdentity(cfg.cell, source, cfg.run_id, cfg.round, cfg_hash)
         recorder = EpisodeRecorder(store.pipe, cfg.chunk_steps)
         limits = EpisodeLimits(max_steps=cell.horizon, n_action_steps=cfg.n_action_steps)
         collector = Collector(cell, policy, recorder, identity, limits, on_step=hb.tick)
         done = 0
         while not stop.is_set() and (cfg.episodes == 0 or done < cfg.episodes):
+            if follower is not None and not _swap(collector, follower, hb, stop, cfg):
+                break
             send_status(CellStatus(cell=cfg.cell, state="running", t_unix_ns=time.time_ns()))
             hb.tick("running")
             summary = collector.run_one(seed=cfg.seed + done)
@@ -131,8 +146,34 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
                   f"steps={summary.n_steps}", flush=True)  # fmt: skip
         return done
     finally:
+        if follower is not None:
+            follower.stop()
         hb.stop()
         cell.close()
+
+
+def _swap(collector: Collector, follower: CheckpointFollower, hb: Heartbeat,
+          stop: threading.Event, cfg: ActorConfig) -> bool:  # fmt: skip
+    """Between episodes: take the newest verified checkpoint (waiting for the first one).
+    Returns False when stopped while waiting."""
+    waited = 0.0
+    while (latest := follower.latest()) is None:
+        hb.tick("waiting_for_checkpoint")
+        if waited % 10 == 0:
+            print(f"{cfg.cell}: waiting for a checkpoint of {cfg.checkpoint_policy!r}"
+                  f"{' (' + follower.last_error + ')' if follower.last_error else ''}", flush=True)  # fmt: skip
+        if stop.wait(0.5):
+            return False
+        waited += 0.5
+    version, policy = latest
+    if collector.policy is not policy:
+        old = getattr(collector.policy, "version", None)
+        spec = policy.spec
+        collector.policy = policy
+        collector.limits = replace(collector.limits, n_obs_steps=spec.n_obs_steps,
+                                   n_action_steps=spec.n_action_steps)  # fmt: skip
+        print(f"{cfg.cell}: swapped policy {old} -> {version}", flush=True)
+    return True
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,129 @@
+"""Hot-swapping learned policies: follow checkpoint announcements, fetch, verify, load, swap.
+
+:class:`CheckpointFollower` is the actor's ``PolicySource`` for one policy name. It subscribes to
+``Keys.checkpoint(policy)`` (and asks that key once at start, so a late joiner gets the latest
+announcement), checks the announced spec against the cell *before* fetching, fetches the blob
+from the store in chunks on its own thread, verifies its sha256 against the announcement, loads
+it and checks the loaded spec again. Only then does :meth:`latest` offer it; the actor swaps it in
+between episodes. Anything refused (spec mismatch, hash mismatch, unloadable) is logged with its
+reason and counted, and the last good policy stays in use.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from bus import codec
+from bus.blobs import fetch_blob
+from bus.errors import BusError, MessageError
+from bus.messages import CheckpointAnnouncement
+from bus.session import Bus
+
+log = logging.getLogger("autoil.actor.checkpoints")
+
+Loader = Callable[[bytes, str], Any]
+"""(blob, sha256) -> a Policy with ``version`` and ``check_cell(obs_spec, action_dim)``."""
+
+
+def diffusion_loader(blob: bytes, sha256: str) -> Any:
+    from policies.runtime import DiffusionRuntime  # torch loads only when a checkpoint does
+
+    return DiffusionRuntime.from_bytes(blob, sha256)
+
+
+class CheckpointFollower:
+    """``autoil.core.PolicySource`` over the bus for one policy name."""
+
+    def __init__(self, bus: Bus, policy: str, obs_spec: Mapping[str, tuple[tuple[int, ...], str]],
+                 action_dim: int, *, loader: Loader = diffusion_loader,
+                 fetch_timeout_s: float = 30.0):  # fmt: skip
+        self.bus, self.policy_name = bus, policy
+        self.obs_spec, self.action_dim = dict(obs_spec), int(action_dim)
+        self.loader, self.fetch_timeout_s = loader, fetch_timeout_s
+        self.stats = {"announcements": 0, "loaded": 0, "refused": 0, "errors": 0}
+        self.last_error = ""
+        self._ready: tuple[str, Any] | None = None
+        self._ready_t = 0
+        self._seen: set[str] = set()
+        self._lock = threading.Lock()
+        self._todo: queue.Queue[CheckpointAnnouncement | None] = queue.Queue(maxsize=16)
+        self._thread = threading.Thread(target=self._run, name="checkpoints", daemon=True)
+
+    def start(self) -> None:
+        key = self.bus.keys.checkpoint(self.policy_name)
+        self.bus.subscribe(key, CheckpointAnnouncement, lambda _k, ann: self._offer(ann))
+        self._thread.start()
+        try:  # a late joiner asks for the newest announcement
+            for _key, payload in self.bus.query_all(key, None, timeout_s=2.0):
+                self._offer(codec.decode(payload, CheckpointAnnouncement))
+        except (BusError, MessageError) as exc:
+            log.info("no current checkpoint announcement for %s yet: %s", self.policy_name, exc)
+
+    def stop(self) -> None:
+        self._todo.put(None)
+        self._thread.join(timeout=5)
+
+    def latest(self) -> tuple[str, Any] | None:
+        """(version, policy) of the newest verified checkpoint, or None; never blocks."""
+        with self._lock:
+            return self._ready
+
+    def _offer(self, ann: CheckpointAnnouncement) -> None:
+        if ann.policy != self.policy_name:
+            return
+        with self._lock:
+            if ann.version in self._seen:
+                return
+            self._seen.add(ann.version)
+        self.stats["announcements"] += 1
+        try:
+            self._todo.put_nowait(ann)
+        except queue.Full:
+            self._refuse(ann, "too many announcements queued")
+
+    def _refuse(self, ann: CheckpointAnnouncement, reason: str) -> None:
+        self.stats["refused"] += 1
+        self.last_error = f"{ann.version}: {reason}"
+        log.error("refused checkpoint %s/%s: %s", ann.policy, ann.version, reason)
+
+    def _run(self) -> None:
+        while (ann := self._todo.get()) is not None:
+            try:
+                self._load(ann)
+            except Exception as exc:  # a bad checkpoint must never take the actor down
+                self.stats["errors"] += 1
+                self._refuse(ann, f"{type(exc).__name__}: {exc}")
+
+    def _load(self, ann: CheckpointAnnouncement) -> None:
+        spec_problem = _spec_problem(ann, self.obs_spec, self.action_dim)
+        if spec_problem:
+            self._refuse(ann, spec_problem)
+            return
+        blob = fetch_blob(self.bus, self.bus.keys.store_checkpoints("get"),
+                          f"{ann.policy}.{ann.version}", timeout_s=self.fetch_timeout_s,
+                          expected_sha256=ann.sha256)  # fmt: skip
+        policy = self.loader(blob, ann.sha256)
+        policy.check_cell(self.obs_spec, self.action_dim)
+        with self._lock:  # announcements may arrive out of order: keep the newest
+            if self._ready is None or ann.t_unix_ns >= self._ready_t:
+                self._ready, self._ready_t = (ann.version, policy), ann.t_unix_ns
+        self.stats["loaded"] += 1
+        log.info("checkpoint %s/%s verified and ready (step %d)", ann.policy, ann.version, ann.step)
+
+
+def _spec_problem(ann: CheckpointAnnouncement, obs_spec: Mapping[str, tuple[tuple[int, ...], str]],
+                  action_dim: int) -> str:  # fmt: skip
+    """Why the announced spec does not fit the cell ("" when it does)."""
+    if ann.spec.action_dim != action_dim:
+        return f"announced Da={ann.spec.action_dim}, the cell takes {action_dim}"
+    for key, want in ann.spec.obs.items():
+        if key not in obs_spec:
+            return f"announced observation {key!r} is not produced by the cell"
+        shape, dtype = obs_spec[key]
+        if tuple(shape) != tuple(want.shape) or str(dtype) != want.dtype:
+            return f"{key!r}: announced {want.shape}/{want.dtype}, the cell gives {tuple(shape)}/{dtype}"
+    return ""
