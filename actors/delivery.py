@@ -23,18 +23,17 @@ Delivery is at-least-once; the store's ingest is idempotent on (episode_id, seq)
 from __future__ import annotations
 
 import logging
-import math
 import random
 import threading
 from collections import deque
 from typing import Any
 
+from actors.spool import Spool
 from bus import codec
 from bus.errors import MessageError
-from bus.messages import EpisodeChunk, EpisodeMeta, IngestAck, InitialState, StepBlock
+from bus.messages import EpisodeChunk, IngestAck
 from bus.session import Bus
-
-from actors.spool import Spool
+from episodes.chunks import split_episode
 
 log = logging.getLogger("autoil.actors.delivery")
 
@@ -322,45 +321,5 @@ class DeliverySink:
         self.deliverer.wake()
 
 
-def _slice_steps(steps: StepBlock, a: int, b: int) -> StepBlock:
-    """Rows a..b (exclusive) of a step block (numpy views, no copy)."""
-    return StepBlock(
-        t_ns=steps.t_ns[a:b],
-        actions=steps.actions[a:b],
-        obs={k: v[a:b] for k, v in steps.obs.items()},
-        states=None if steps.states is None else steps.states[a:b],
-        rewards=None if steps.rewards is None else steps.rewards[a:b],
-    )
-
-
-def make_chunks(
-    meta: EpisodeMeta,
-    steps: StepBlock,
-    initial_state: InitialState | None,
-    chunk_steps: int = 50,
-) -> list[EpisodeChunk]:
-    """Split an episode's n steps into ceil(n / chunk_steps) chunks, seq 0..k.
-
-    The last chunk is final and carries ``meta`` and ``initial_state``; 0 steps give one final
-    chunk with the (empty) block. Raises ValueError when ``meta.n_steps`` differs from n.
-    """
-    if chunk_steps < 1:
-        raise ValueError(f"chunk_steps must be >= 1, got {chunk_steps}")
-    n = steps.n_steps
-    if meta.n_steps != n:
-        raise ValueError(f"meta.n_steps is {meta.n_steps} but the step block has {n} steps")
-    k = max(1, math.ceil(n / chunk_steps))
-    out = []
-    for seq in range(k):
-        last = seq == k - 1
-        out.append(
-            EpisodeChunk(
-                episode_id=meta.episode_id,
-                seq=seq,
-                final=last,
-                steps=_slice_steps(steps, seq * chunk_steps, min(n, (seq + 1) * chunk_steps)),
-                meta=meta if last else None,
-                initial_state=initial_state if last else None,
-            )
-        )
-    return out
+make_chunks = split_episode
+"""Kept under its old name for callers: see :func:`episodes.chunks.split_episode`."""

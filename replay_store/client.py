@@ -20,10 +20,10 @@ from bus.messages import (
     EpisodeRow,
     IngestAck,
     Ok,
-    StepBlock,
 )
 from bus.messages.store import MAX_BLOB_CHUNK
 from bus.session import Bus
+from episodes.chunks import split_episode
 from episodes.format import Episode, episode_from_bytes
 
 DEFAULT_CHUNK_BYTES = 4 * 2**20
@@ -96,24 +96,7 @@ def list_checkpoints(bus: Bus, timeout_s: float | None = None) -> list[dict[str,
 
 def episode_chunks(episode: Episode, steps_per_chunk: int = 100) -> list[EpisodeChunk]:
     """Split an episode into chunks 0..final of at most ``steps_per_chunk`` steps (>= 1 chunk)."""
-    s, n = episode.steps, episode.steps.n_steps
-    bounds = list(range(0, n, steps_per_chunk)) or [0]
-    chunks = []
-    for seq, lo in enumerate(bounds):
-        hi = min(lo + steps_per_chunk, n)
-        block = StepBlock(
-            t_ns=s.t_ns[lo:hi], actions=s.actions[lo:hi],
-            obs={k: v[lo:hi] for k, v in s.obs.items()},
-            states=None if s.states is None else s.states[lo:hi],
-            rewards=None if s.rewards is None else s.rewards[lo:hi],
-        )  # fmt: skip
-        final = seq == len(bounds) - 1
-        chunks.append(EpisodeChunk(
-            episode_id=episode.meta.episode_id, seq=seq, final=final, steps=block,
-            meta=episode.meta if final else None,
-            initial_state=episode.initial_state if final else None,
-        ))  # fmt: skip
-    return chunks
+    return split_episode(episode.meta, episode.steps, episode.initial_state, steps_per_chunk)
 
 
 def send_chunk(bus: Bus, chunk: EpisodeChunk, timeout_s: float | None = None) -> IngestAck:

@@ -76,8 +76,9 @@ def test_final_first_is_incomplete_then_commits(store_factory) -> None:  # noqa:
 def test_bad_episodes_are_rejected(store_factory) -> None:  # noqa: ANN001
     s = store_factory(max_chunk_bytes=20_000)
     ep = synthetic_episode("ep-d", 10)
-    wrong_n = dataclasses.replace(ep, meta=dataclasses.replace(ep.meta, n_steps=11))
-    assert sc.send_episode(s.client, wrong_n).status == "rejected"
+    (final,) = sc.episode_chunks(ep, 10)  # a sender that lies about n_steps
+    wrong_n = dataclasses.replace(final, meta=dataclasses.replace(ep.meta, n_steps=11))
+    assert sc.send_chunk(s.client, wrong_n).status == "rejected"
     (chunk,) = sc.episode_chunks(synthetic_episode("ep-e", 10), 10)
     ack = s.client.query(s.client.keys.ingest("ep-other", 0), chunk, IngestAck)
     assert ack.status == "rejected" and "key" in ack.reason
