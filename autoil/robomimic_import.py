@@ -54,7 +54,7 @@ from bus.keys import check_id
 from bus.messages import SOURCES, EpisodeMeta, StepBlock
 from bus.session import Bus
 from episodes.format import Episode, write_episode
-from replay_store.client import send_episode
+from episodes.store_client import send_episode
 from replay_store.config import Layout
 from replay_store.index import Index
 from replay_store.rebuild import index_episode_file

@@ -7,7 +7,7 @@ Measures, on the same disk (``--dir``, default a temp dir under /tmp), each repe
 mode once in turn (interleaved, so that a noisy neighbour hits all modes alike), medians reported:
 
 1. raw: ``episodes.format.write_episode`` of each episode (zstd, fsync, rename) — the ceiling;
-2. bus, sequential client: ``replay_store.client.send_chunk`` one chunk at a time to an
+2. bus, sequential client: ``episodes.store_client.send_chunk`` one chunk at a time to an
    ``autoil store`` subprocess over Zenoh on loopback — also commit latency (final chunk sent ->
    ``committed`` ack: finish the MCAP file + fsync + rename + index);
 3. bus, actor path: ``actors.delivery.Deliverer`` draining a pre-filled ``Spool`` (pipelined
@@ -44,7 +44,7 @@ from bus.messages import EpisodeList, EpisodeQuery
 from bus.session import Bus
 from episodes.format import Episode, read_episode, write_episode
 from episodes.synthetic import synthetic_episode
-from replay_store import client as sc
+from episodes import store_client as sc
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -18,7 +18,7 @@ from autoil.episodes_cmd import main as episodes_main
 from autoil.robomimic_io import RobomimicFileError, cell_config_from_env_args, sorted_demo_names
 from bus.messages import Tag
 from episodes.format import Episode, read_episode, write_episode
-from replay_store.client import fetch_episode, list_episodes
+from episodes.store_client import fetch_episode, list_episodes
 from replay_store.config import Layout
 from replay_store.index import Index
 from replay_store.rebuild import TagLog

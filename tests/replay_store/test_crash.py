@@ -20,7 +20,7 @@ from bus.messages import EpisodeQuery
 from bus.session import Bus
 from episodes.format import read_episode
 from episodes.synthetic import synthetic_episode
-from replay_store import client as sc
+from episodes import store_client as sc
 from autoil.episodes_cmd import main as episodes_main
 from replay_store.index import Index
 from tests.replay_store.conftest import client_config, free_port, wait_for_store

@@ -11,7 +11,7 @@ import msgpack
 from bus import codec
 from bus.messages import ErrorReply, IngestAck, Tag
 from episodes.synthetic import synthetic_episode
-from replay_store import client as sc
+from episodes import store_client as sc
 
 
 def raw_replies(bus, key: str, payload: bytes | None) -> list[bytes]:  # noqa: ANN001

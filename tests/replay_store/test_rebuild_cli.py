@@ -13,7 +13,7 @@ from bus.messages import EpisodeQuery, Tag
 from episodes.format import write_episode
 from episodes.synthetic import synthetic_episode
 from autoil.episodes_cmd import main as episodes_main
-from replay_store.client import episode_chunks
+from episodes.store_client import episode_chunks
 from replay_store.config import Layout, StoreConfig
 from replay_store.index import Index
 from replay_store.ingest import Ingestor

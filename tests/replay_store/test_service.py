@@ -16,7 +16,7 @@ from bus.messages import EpisodeCommitted, EpisodeQuery, IngestAck, Tag
 from bus.session import RemoteError
 from episodes.format import read_episode
 from episodes.synthetic import synthetic_episode
-from replay_store import client as sc
+from episodes import store_client as sc
 
 
 def wait_until(predicate, timeout_s: float = 5.0) -> None:  # noqa: ANN001

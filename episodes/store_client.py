@@ -1,4 +1,7 @@
-"""Client calls of the store, for actors, the learner and tools (everything over ``Bus.query``).
+"""The store's client calls for actors, the learner, tools and tests (all over ``Bus.query``).
+
+It lives in the shared ``episodes`` package (not in ``replay_store``) so that services can use it
+without importing the store service: it needs only the wire contract and the episode format.
 
 Every function blocks until the store answered (``timeout_s`` per query, default the bus's).
 Errors: ``bus.errors.BusTimeout`` (no store answered), ``bus.session.RemoteError`` (the store
