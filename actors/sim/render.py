@@ -33,6 +33,16 @@ def apply_cheap_render(sim: Any) -> None:
     ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
 
 
+def release_render_context(ctx: Any) -> None:
+    """Free an offscreen render context's MuJoCo and GL resources now (before a hard reset
+    drops its sim); it must not be used afterwards."""
+    try:
+        ctx.con.free()
+        ctx.gl_ctx.free()
+    except Exception:  # already freed, or the GL library is shutting down
+        pass
+
+
 def upright(image: np.ndarray) -> np.ndarray:
     """robosuite's OpenGL-convention (H,W,C) image, bottom row first -> (H,W,C) uint8, top first."""
     return np.ascontiguousarray(image[::-1], dtype=np.uint8)

@@ -16,6 +16,7 @@ delta axis-angle (x 0.5 rad per step), gripper (-1 open, +1 close), in the robot
 
 from __future__ import annotations
 
+import gc
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,7 +25,7 @@ import numpy as np
 from actors.sim import initial_state as _initial_state
 from actors.sim.initial_state import InitialState
 from actors.sim.quiet import import_robosuite
-from actors.sim.render import apply_cheap_render, upright
+from actors.sim.render import apply_cheap_render, release_render_context, upright
 
 _HORIZONS = {"Lift": 200, "NutAssemblySquare": 400, "PickPlaceCan": 400, "Stack": 300}
 
@@ -113,6 +114,7 @@ class RobosuiteCell:
         self._obs_spec: dict[str, tuple[tuple[int, ...], str]] | None = None
         self._seed: int | None = None
         self._cheap_sim: Any = None
+        self._cheap_ctx: Any = None
         self.steps = 0
         """Actions executed since the last reset."""
 
@@ -153,6 +155,13 @@ class RobosuiteCell:
         stream or, when ``seed`` is given, from ``seed`` alone (reproducible per episode).
         Otherwise restore ``initial_state`` exactly (``seed`` must then be None).
         """
+        hard = self.config.hard_reset if initial_state is None else (
+            initial_state.model_xml != self._model_xml)  # fmt: skip
+        if hard and self._cheap_ctx is not None:
+            # robosuite builds a new sim and render context; the one we rebuilt for cheap
+            # rendering is otherwise never released (measured: ~250 MB leaked per reset).
+            release_render_context(self._cheap_ctx)
+            self._cheap_ctx = None
         if initial_state is None:
             if seed is not None:
                 self.env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
@@ -170,9 +179,14 @@ class RobosuiteCell:
                 )
             self._model_xml = _initial_state.restore(self.env, initial_state, self._model_xml)
             self._seed = initial_state.seed
+        if hard:
+            # The old sim and its render context sit in reference cycles holding hundreds of MB
+            # of C memory that never trigger Python's collector on their own.
+            gc.collect()
         if self.config.cameras and self.config.cheap_render and self.env.sim is not self._cheap_sim:
             apply_cheap_render(self.env.sim)  # once per sim: hard resets build a new one
             self._cheap_sim = self.env.sim
+            self._cheap_ctx = self.env.sim._render_context_offscreen
         self.steps = 0
         self._raw_obs = self.env._get_observations(force_update=True)
         return self.get_obs()

@@ -92,3 +92,24 @@ def test_images_upright_and_restorable(camera_cell):
     _step(camera_cell, np.array([0.5, 0, 0, 0, 0, 0, 1.0]), 3)
     again = camera_cell.reset(state)
     np.testing.assert_array_equal(again["agentview_image"], img)
+
+
+def test_hard_resets_with_a_camera_do_not_leak_memory():
+    """Each hard reset builds a new sim and GL context; the old ones must be released
+    (a leak of ~250 MB per reset was measured before the fix)."""
+    import os
+
+    def rss_mb() -> float:
+        with open(f"/proc/{os.getpid()}/status") as f:
+            return int(f.read().split("VmRSS:")[1].split()[0]) / 1024
+
+    cell = RobosuiteCell(SimCellConfig(task="Lift", cameras=("agentview",), camera_hw=(32, 32)))
+    try:
+        for i in range(3):
+            cell.reset(seed=i)
+        before = rss_mb()
+        for i in range(6):
+            cell.reset(seed=10 + i)
+        assert rss_mb() - before < 150, f"grew {rss_mb() - before:.0f} MB over 6 hard resets"
+    finally:
+        cell.close()
