@@ -15,7 +15,12 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("store", "replay_store.service", "run the replay store (episodes, tags, checkpoints)"),
     ("episodes", "autoil.episodes_cmd", "list, show, verify and reindex a store's episodes"),
     ("actor", "actors.actor", "run one cell: policy, recording, streaming to the store"),
+    ("learner", "learner.service", "the learner service: train on request, store and announce checkpoints"),
     ("demo", "actors.demo", "collect human demonstrations (scripted demonstrator or teleop)"),
+    ("train", "learner.train_cli", "train a policy (Diffusion Policy) on a store's episodes"),
+    ("eval", "autoil.eval_cmd", "evaluate a checkpoint in simulation: success rate with a 95% CI"),
+    ("success", "success.cli", "tag committed episodes; train, audit and watch success detectors"),
+    ("label", "success.label_cmd", "label episodes by hand (the human success detector's queue)"),
 )
 
 

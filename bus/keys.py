@@ -102,6 +102,13 @@ class Keys:
         """Query to the learner asking it to train; the reply is a ``TrainResult``."""
         return f"{self.root}/learner/train"
 
+    def train_result(self, request_id: str) -> str:
+        """Event: the learner finished (or failed) a train request."""
+        return f"{self.root}/learner/results/{check_id(request_id, 'request_id')}"
+
+    def train_results_all(self) -> str:
+        return f"{self.root}/learner/results/*"
+
     def metrics(self, role: str, node_id: str) -> str:
         return f"{self.root}/metrics/{check_id(role, 'role')}/{check_id(node_id, 'id')}"
 
@@ -183,3 +190,18 @@ class Keys:
     def parse_last(self, key: str, what: str = "id") -> str:
         """The last level of ``key``, checked as an id (e.g. the episode id of a tag key)."""
         return check_id(str(key).rsplit("/", 1)[-1], what)
+
+    # --- success detection (issue 6) -------------------------------------------------------
+    def success_alarms(self, node_id: str) -> str:
+        """Event: a ``StationarityAlarm`` raised or cleared by the success service ``node_id``."""
+        return f"{self.root}/success/alarms/{check_id(node_id, 'id')}"
+
+    def success_alarms_all(self) -> str:
+        return f"{self.root}/success/alarms/*"
+
+    def success_status(self, node_id: str) -> str:
+        """Queryable of one success service: the reply is a ``SuccessStatus``."""
+        return f"{self.root}/success/status/{check_id(node_id, 'id')}"
+
+    def success_status_all(self) -> str:
+        return f"{self.root}/success/status/*"

@@ -1,0 +1,151 @@
+"""``autoil eval``: success rate of a checkpoint in simulation, with a 95% Wilson interval.
+
+    autoil eval --checkpoint run/checkpoints/V.safetensors --env Lift --trials 50 [--actors 2]
+
+Trial i starts from the initial state drawn with seed S+i (the same starts for every
+checkpoint) and its sampling noise is seeded with S+i too. Each trial is one
+``actors.runner.run_episode`` with the checkpoint's To/Ta, up to the task's horizon; success is
+the simulator's ``env_success``. Nothing is recorded: the recorder's chunks go to a null sink.
+``--actors K`` runs K spawned worker processes, one cell each. Prints a summary line, or with
+``--json`` one JSON object {"trials", "successes", "success_rate", "ci95": [lo, hi], ...}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing
+import os
+import sys
+import time
+from pathlib import Path
+
+from bus.messages import EpisodeChunk
+
+
+class NullSink:
+    """A ChunkSink that keeps nothing (evaluation rollouts are not stored)."""
+
+    def put(self, chunk: EpisodeChunk) -> None:
+        pass
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion (trials >= 1)."""
+    if trials <= 0:
+        return (0.0, 1.0)
+    p = successes / trials
+    denom = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def rollouts(checkpoint: str, task: str, seeds: list[int], max_steps: int | None,
+             sampler: str | None, steps: int | None, threads: int) -> list[dict]:  # fmt: skip
+    """Run one trial per seed in this process; [{seed, success, n_steps, wall_s}]."""
+    import torch
+
+    from actors.recorder import ChunkPipe, EpisodeRecorder
+    from actors.runner import EpisodeLimits, run_episode
+    from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
+    from policies.runtime import DiffusionRuntime
+
+    torch.set_num_threads(threads)
+    runtime = DiffusionRuntime.from_path(
+        Path(checkpoint), sampler=sampler, num_inference_steps=steps
+    )
+    cams = runtime.policy.config.cameras
+    hw = runtime.spec.obs[f"{cams[0]}_image"].shape[:2] if cams else (84, 84)
+    cell = RobosuiteCell(SimCellConfig(task=task, cameras=cams, camera_hw=hw, seed=seeds[0]))
+    pipe = ChunkPipe(NullSink())
+    try:
+        runtime.check_cell(cell.obs_spec, cell.action_dim)
+        recorder = EpisodeRecorder(pipe)
+        limits = EpisodeLimits(max_steps=max_steps or cell.horizon,
+                               n_action_steps=runtime.spec.n_action_steps,
+                               n_obs_steps=runtime.spec.n_obs_steps)  # fmt: skip
+        out = []
+        for seed in seeds:
+            cell.reset(seed=seed)
+            runtime.reset(seed=seed)
+            recorder.begin(f"eval-{seed}")
+            result = run_episode(cell, runtime, recorder, limits, record_state=False)
+            recorder.abandon()
+            out.append({"seed": seed, "success": bool(result.env_success),
+                        "n_steps": result.n_steps, "wall_s": round(result.wall_s, 3)})  # fmt: skip
+        return out
+    finally:
+        pipe.close()
+        cell.close()
+
+
+def _worker(job: tuple) -> list[dict]:
+    return rollouts(*job)
+
+
+def evaluate(checkpoint: str, task: str, trials: int, seed: int = 0, actors: int = 1,
+             max_steps: int | None = None, sampler: str | None = None,
+             steps: int | None = None) -> dict:  # fmt: skip
+    """Roll out ``trials`` seeded trials over ``actors`` processes; the summary dict."""
+    seeds = [seed + i for i in range(trials)]
+    t0 = time.monotonic()
+    if actors <= 1:
+        results = rollouts(checkpoint, task, seeds, max_steps, sampler, steps, 1)
+    else:
+        os.environ.setdefault("LP_NUM_THREADS", "1")
+        jobs = [(checkpoint, task, seeds[k::actors], max_steps, sampler, steps, 1)
+                for k in range(actors) if seeds[k::actors]]  # fmt: skip
+        with multiprocessing.get_context("spawn").Pool(len(jobs)) as pool:
+            results = [r for part in pool.map(_worker, jobs) for r in part]
+    results.sort(key=lambda r: r["seed"])
+    k = sum(r["success"] for r in results)
+    lo, hi = wilson_interval(k, len(results))
+    return {
+        "trials": len(results), "successes": k, "success_rate": k / max(1, len(results)),
+        "ci95": [round(lo, 4), round(hi, 4)], "task": task, "checkpoint": checkpoint,
+        "seed": seed, "mean_steps": sum(r["n_steps"] for r in results) / max(1, len(results)),
+        "wall_s": round(time.monotonic() - t0, 2),
+    }  # fmt: skip
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="autoil eval", description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True, help="X.safetensors (with X.json beside it)")
+    p.add_argument("--env", required=True, help="robosuite task, e.g. Lift")
+    p.add_argument("--trials", type=int, default=50)
+    p.add_argument("--actors", type=int, default=1, help="worker processes (spawned)")
+    p.add_argument("--seed", type=int, default=100_000, help="trial i uses seed SEED+i")
+    p.add_argument("--max-steps", type=int, help="horizon (default: the task's)")
+    p.add_argument("--sampler", choices=("ddpm", "ddim"), help="override the checkpoint's sampler")
+    p.add_argument("--inference-steps", type=int, help="override the number of reverse steps")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.trials < 1 or args.actors < 1:
+        print("autoil eval: --trials and --actors must be >= 1", file=sys.stderr)
+        return 2
+    from policies.checkpoint import CheckpointError
+
+    try:
+        summary = evaluate(args.checkpoint, args.env, args.trials, args.seed, args.actors,
+                           args.max_steps, args.sampler, args.inference_steps)  # fmt: skip
+    except (CheckpointError, ValueError, OSError) as exc:
+        print(f"autoil eval: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        lo, hi = summary["ci95"]
+        print(f"{args.env}: {summary['successes']}/{summary['trials']} successes, "
+              f"rate {summary['success_rate']:.3f} (95% CI {lo:.3f}-{hi:.3f}), "
+              f"{summary['wall_s']} s")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,204 @@
+"""``autoil learner``: the learner service — trains when asked, stores and announces checkpoints.
+
+    autoil learner --config configs/lift_smoke.toml --work-dir runs/learner --connect tcp/H:7447
+
+A ``TrainRequest`` (query on ``Keys.train_request()``) is acknowledged at once (``TrainResult``
+with ``reason="queued"``) and run by the main loop: list the store's episodes over the bus
+(human demonstrations, and autonomous rollouts kept by the filter F: ``label = success`` by the
+success service's tags, or all), fetch the ones not cached yet (sha256-verified) into
+``WORK/cache``, train with the experiment config (``[policy] [train] [data]`` of the same TOML),
+upload the checkpoint to the store in chunks, announce it on ``Keys.checkpoint(policy)`` and
+publish the final ``TrainResult`` on ``Keys.train_result(request_id)``. The newest announcement
+is also served on ``Keys.checkpoint(policy)`` as a queryable, so actors that join late get it.
+With ``learner.auto_train_every = N``, it also trains by itself whenever N new filtered episodes
+are in. Training blocks the main loop for minutes, so its heartbeat allows long stalls.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from bus import config as cfglib
+from bus.blobs import put_blob
+from bus.errors import BusError, ConfigError, MessageError
+from bus.flags import add_bus_flags, resolve, setup_logging
+from bus.liveness import Heartbeat
+from bus.messages import CheckpointAnnouncement, EpisodeQuery, TrainRequest, TrainResult
+from bus.session import Bus
+from episodes.format import write_bytes_atomic
+from episodes.store_client import fetch_episode_bytes, list_episodes
+from learner.dataset import WindowDataset, load_episodes
+from learner.train import ExperimentConfig, load_experiment, train, with_steps
+from policies.checkpoint import sidecar_json
+
+log = logging.getLogger("autoil.learner")
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """The ``[learner]`` table."""
+
+    node_id: str = "learner-0"
+    """Liveliness id ``alive/learner/{node_id}``."""
+    work_dir: str = "runs/learner"
+    """Episode cache (``cache/``) and training runs (``round-<r>-<request>/``)."""
+    autonomous_filter: str = "success"
+    """Filter F on autonomous episodes by their newest tag: ``success`` or ``all``."""
+    auto_train_every: int = 0
+    """Train by itself after this many new filtered episodes (0: only when asked)."""
+    stall_after_s: float = 600.0
+    """Heartbeat: the main loop may go this long without a tick while training."""
+
+
+class Learner:
+    """The service's state: the experiment, the bus, the newest announcement."""
+
+    def __init__(self, bus: Bus, cfg: LearnerConfig, experiment: ExperimentConfig):
+        self.bus, self.cfg, self.experiment = bus, cfg, experiment
+        self.policy = experiment.policy.name
+        self.work = Path(cfg.work_dir)
+        self.cache = self.work / "cache"
+        self.cache.mkdir(parents=True, exist_ok=True)
+        self.requests: queue.Queue[TrainRequest] = queue.Queue(maxsize=16)
+        self.latest: CheckpointAnnouncement | None = None
+        self.latest_path: Path | None = None
+        self.hb = Heartbeat(bus, state="idle", stall_after_s=cfg.stall_after_s)
+        bus.queryable(bus.keys.train_request(), TrainRequest, self._on_request)
+        bus.queryable(bus.keys.checkpoint(self.policy), None, lambda _k, _r: self.latest)
+
+    def _on_request(self, _key: str, req: TrainRequest) -> TrainResult:
+        if req.policy != self.policy:
+            return TrainResult(request_id=req.request_id, ok=False,
+                               reason=f"this learner trains {self.policy!r}, not {req.policy!r}")  # fmt: skip
+        try:
+            self.requests.put_nowait(req)
+        except queue.Full:
+            return TrainResult(request_id=req.request_id, ok=False, reason="busy: queue full")
+        return TrainResult(request_id=req.request_id, ok=True, reason="queued")
+
+    def sync_episodes(self) -> int:
+        """Fetch every episode the filter admits that the cache lacks; returns how many exist."""
+        task = self.experiment.data.tasks[0] if len(self.experiment.data.tasks) == 1 else None
+        queries = [EpisodeQuery(task=task, source="human")]
+        label = "success" if self.cfg.autonomous_filter == "success" else None
+        queries.append(EpisodeQuery(task=task, source="autonomous", label=label))
+        rows = [r for q in queries for r in list_episodes(self.bus, q)]
+        for row in rows:
+            path = self.cache / f"{row.episode_id}.mcap"
+            if not path.exists():
+                write_bytes_atomic(path, fetch_episode_bytes(self.bus, row.episode_id))
+            self.hb.tick()
+        wanted = {f"{r.episode_id}.mcap" for r in rows}
+        for stale in self.cache.glob("*.mcap"):  # e.g. an autonomous episode re-tagged failure
+            if stale.name not in wanted:
+                stale.unlink()
+        return len(rows)
+
+    def run_request(self, req: TrainRequest) -> TrainResult:
+        """Train for ``req`` and announce the checkpoint; never raises for bad data."""
+        self.hb.tick("training", request=req.request_id)
+        n = self.sync_episodes()
+        exp = with_steps(self.experiment, req.steps)
+        if req.mode == "finetune" and self.latest_path is not None:
+            exp = replace(exp, train=replace(exp.train, mode="finetune",
+                                             init_checkpoint=str(self.latest_path)))  # fmt: skip
+        # the tags already applied filter F: keep every cached autonomous episode
+        exp = replace(exp, data=replace(exp.data, autonomous_filter="all"))
+        episodes = load_episodes(self.cache, exp.data)
+        if not episodes:
+            return TrainResult(request_id=req.request_id, ok=False,
+                               reason=f"no episodes to train on ({n} listed)")  # fmt: skip
+        p = exp.policy
+        dataset = WindowDataset(episodes, p.input_keys, p.horizon, p.n_obs_steps, p.n_action_steps)
+        out = self.work / f"round-{req.round}-{req.request_id}"
+        result = train(exp, dataset, out, progress=False, log=lambda m: self.hb.tick())
+        ck = result.checkpoint
+        path = out / "checkpoints" / f"{ck.version}.safetensors"
+        put_blob(self.bus, self.bus.keys.store_checkpoints("put"), f"{ck.policy}.{ck.version}",
+                 path.read_bytes(), sidecar_json(ck))  # fmt: skip
+        self.latest = CheckpointAnnouncement(
+            policy=ck.policy, version=ck.version, sha256=ck.sha256, size_bytes=ck.size_bytes,
+            spec=ck.spec, step=ck.step, round=req.round, parents=tuple(ck.parents),
+            t_unix_ns=time.time_ns())  # fmt: skip
+        self.latest_path = path
+        self.bus.put(self.bus.keys.checkpoint(ck.policy), self.latest)
+        log.info("announced %s/%s (%d episodes, %.0f s)", ck.policy, ck.version, len(episodes),
+                 result.wall_s)  # fmt: skip
+        metrics = dict(result.metrics, **{"data/episodes": float(len(episodes)),
+                                          "timing/train_s": result.wall_s})  # fmt: skip
+        return TrainResult(request_id=req.request_id, ok=True, version=ck.version, metrics=metrics)
+
+    def serve(self, stop: threading.Event) -> None:
+        """Main loop: take requests (and auto-train triggers) until ``stop`` is set."""
+        seen = self.sync_episodes() if self.cfg.auto_train_every else 0
+        last_check = time.monotonic()
+        while not stop.is_set():
+            self.hb.tick("idle")
+            try:
+                req = self.requests.get(timeout=0.5)
+            except queue.Empty:
+                req = self._auto_request(seen, last_check)
+                if req is None:
+                    continue
+            try:
+                result = self.run_request(req)
+            except (BusError, MessageError, ConfigError, OSError, ValueError) as exc:
+                log.error("training for %s failed: %s", req.request_id, exc)
+                result = TrainResult(request_id=req.request_id, ok=False, reason=str(exc)[:2000])
+            self.bus.put(self.bus.keys.train_result(req.request_id), result)
+            if self.cfg.auto_train_every:
+                seen, last_check = self.sync_episodes(), time.monotonic()
+
+    def _auto_request(self, seen: int, last_check: float) -> TrainRequest | None:
+        if not self.cfg.auto_train_every or time.monotonic() - last_check < 10:
+            return None
+        if self.sync_episodes() - seen < self.cfg.auto_train_every:
+            return None
+        rnd = self.latest.round + 1 if self.latest else 0
+        return TrainRequest(request_id=f"auto-{time.time_ns():x}", policy=self.policy, round=rnd)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="autoil learner", description=__doc__.split("\n\n")[0])
+    p.add_argument("--work-dir", help="episode cache and training runs")
+    p.add_argument("--id", dest="node_id", help="learner id")
+    add_bus_flags(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        resolved = resolve(args)
+        if not resolved.toml_files:
+            raise ConfigError("give the experiment with --config FILE.toml ([policy] [train] [data])")
+        data = dict(resolved.data)
+        cfg = cfglib.load(LearnerConfig, data, "learner")
+        cfg = replace(cfg, **{k: v for k in ("work_dir", "node_id") if (v := getattr(args, k))})
+        experiment = load_experiment({k: v for k, v in data.items() if k in ("policy", "train", "data")})
+        with Bus(resolved.bus, "learner", cfg.node_id) as bus:
+            learner = Learner(bus, cfg, experiment)
+            print(f"autoil learner {cfg.node_id} serving policy {learner.policy!r}", flush=True)
+            learner.serve(stop)
+            learner.hb.stop()
+    except (BusError, ConfigError, MessageError, OSError) as exc:
+        print(f"autoil learner: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+

@@ -1,0 +1,244 @@
+"""The Diffusion Policy training loop (CleanRL style: config, setup, loop, logging).
+
+    episodes -> WindowDataset -> MixtureSampler -> compute_loss -> AdamW -> EMA -> checkpoints
+
+Modes: ``scratch``; ``finetune`` (weights and normaliser from ``init_checkpoint``; the data's
+spec must match it); ``pretrain_finetune`` (``pretrain_steps`` on the autonomous episodes only,
+then ``steps`` on the mixture; the warm-up + cosine schedule restarts at the switch, the
+optimizer state carries over). The EMA weights are what is evaluated and saved. Training is
+resumable: rerunning with the same OUT continues from ``OUT/state`` (same config hash required).
+Metrics: ``losses/train``, ``charts/lr``, ``charts/ema_decay``, ``timing/samples_per_s``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from bus.config import ConfigError, config_hash, load, to_plain
+from learner.dataset import DataConfig, WindowDataset
+from learner.sampler import MixtureSampler, SampleWeight
+from learner.state import load_state, save_state
+from policies.checkpoint import CheckpointMeta, check_spec, load_checkpoint, save_checkpoint
+from policies.diffusion import DiffusionConfig, DiffusionPolicy
+from policies.diffusion.ema import EMA
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The ``[train]`` table."""
+
+    mode: Literal["scratch", "finetune", "pretrain_finetune"] = "scratch"
+    """scratch | finetune (from ``init_checkpoint``) | pretrain_finetune (autonomous, then mix)."""
+    init_checkpoint: str = ""
+    """finetune: the parent checkpoint (.safetensors with its .json)."""
+    steps: int = 1000
+    """Gradient steps (the finetuning phase's in pretrain_finetune)."""
+    pretrain_steps: int = 0
+    """pretrain_finetune: gradient steps on the autonomous episodes first."""
+    batch_size: int = 256
+    """Windows per gradient step (reference: 256 low-dim, 64 image)."""
+    lr: float = 1e-4
+    """AdamW peak learning rate."""
+    betas: tuple[float, float] = (0.95, 0.999)
+    """AdamW betas."""
+    weight_decay: float = 1e-6
+    """AdamW weight decay."""
+    lr_warmup_steps: int = 500
+    """Linear warm-up steps before the cosine decay to 0."""
+    ema_power: float = 0.75
+    """EMA warm-up power."""
+    ema_max_decay: float = 0.9999
+    """EMA maximum decay."""
+    seed: int = 42
+    """Seeds weights, noise and the sampler."""
+    device: Literal["cpu", "cuda", "auto"] = "cpu"
+    """Where to train; auto: cuda when available."""
+    bf16: bool = True
+    """On CUDA: bf16 autocast for the forward pass (weights stay float32)."""
+    compile: bool = False
+    """On CUDA: torch.compile the U-Net."""
+    num_threads: int = 2
+    """torch CPU threads (0: torch's default)."""
+    checkpoint_every: int = 0
+    """Write a checkpoint (and resumable state) every N steps (0: only at the end)."""
+    log_every: int = 50
+    """Steps between metric records."""
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """One experiment = one TOML file with tables [policy], [train], [data]."""
+
+    policy: DiffusionConfig = field(default_factory=DiffusionConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+
+
+def load_experiment(data: Mapping[str, Any]) -> ExperimentConfig:
+    """ExperimentConfig from parsed TOML; an unknown table or key is a ConfigError."""
+    unknown = sorted(set(data) - {"policy", "train", "data"})
+    if unknown:
+        raise ConfigError(f"unknown config table [{unknown[0]}] (known: policy, train, data)")
+    return ExperimentConfig(load(DiffusionConfig, data, "policy"), load(TrainConfig, data, "train"),
+                            load(DataConfig, data, "data"))  # fmt: skip
+
+
+def lr_factor(step: int, warmup: int, total: int) -> float:
+    """Linear warm-up to 1 over ``warmup`` steps, then cosine to 0 at ``total``."""
+    if step < warmup:
+        return step / max(1, warmup)
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def to_torch(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
+    obs = {k: torch.from_numpy(np.ascontiguousarray(v)).to(device, non_blocking=True)
+           for k, v in batch["obs"].items()}  # fmt: skip
+    return {"obs": obs, "action": torch.from_numpy(batch["action"]).to(device)}
+
+
+def make_sampler(dataset: WindowDataset, cfg: DataConfig, seed: int, only: str | None = None,
+                 sample_weight: SampleWeight | None = None) -> MixtureSampler:  # fmt: skip
+    """The mixture of ``cfg``; ``only`` restricts it to one source (pretraining)."""
+    if only is not None:
+        if not np.any(dataset.window_source == only):
+            raise ValueError(f"no {only} episodes to pretrain on")
+        base = sample_weight or (lambda ids: np.ones(len(ids)))
+        return MixtureSampler(dataset.window_source, seed=seed,
+                              sample_weight=lambda ids: base(ids) * (dataset.window_source[ids] == only))  # fmt: skip
+    weights = dict(cfg.weights) if cfg.mixture == "weighted" else None
+    return MixtureSampler(
+        dataset.window_source, weights=weights, sample_weight=sample_weight, seed=seed
+    )
+
+
+def build_policy(
+    cfg: ExperimentConfig, dataset: WindowDataset
+) -> tuple[DiffusionPolicy, tuple[str, ...]]:
+    """(policy, parents): fresh with the normaliser fitted on the data, or the finetune parent."""
+    spec = dataset.spec(cfg.policy.image_keys)
+    if cfg.train.mode != "finetune":
+        policy = DiffusionPolicy(cfg.policy, spec)
+        stats = dataset.stats_data()
+        policy.normalizer.fit({k: stats[k] for k in policy.normalized_keys})
+        return policy, ()
+    if not cfg.train.init_checkpoint:
+        raise ConfigError("train.mode = finetune needs train.init_checkpoint")
+    parent, meta = load_checkpoint(Path(cfg.train.init_checkpoint))
+    check_spec(meta.spec, {k: (v.shape, v.dtype) for k, v in spec.obs.items()}, spec.action_dim)
+    if parent.config.input_keys != cfg.policy.input_keys:
+        raise ConfigError("finetune: [policy] keys differ from the parent checkpoint's")
+    return parent.train(), (meta.version,)
+
+
+@dataclass
+class TrainResult:
+    checkpoint: CheckpointMeta
+    metrics: dict[str, float]
+    wall_s: float
+
+
+def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
+          sample_weight: SampleWeight | None = None, progress: bool = True,
+          log: Callable[[dict[str, float]], None] | None = None) -> TrainResult:  # fmt: skip
+    """Train on ``dataset``; checkpoints go to ``OUT/checkpoints``. Blocks until done."""
+    tc = cfg.train
+    # --- setup ---------------------------------------------------------------------------
+    if tc.num_threads:
+        torch.set_num_threads(tc.num_threads)
+    torch.manual_seed(tc.seed)
+    device = pick_device(tc.device)
+    policy, parents = build_policy(cfg, dataset)
+    policy.to(device).train()
+    ema = EMA(policy, power=tc.ema_power, max_value=tc.ema_max_decay)
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=tc.lr, betas=tc.betas,
+                                  weight_decay=tc.weight_decay)  # fmt: skip
+    pre = tc.pretrain_steps if tc.mode == "pretrain_finetune" else 0
+    samplers = {"mix": make_sampler(dataset, cfg.data, tc.seed, None, sample_weight)}
+    if pre:
+        samplers["pre"] = make_sampler(dataset, cfg.data, tc.seed + 1, "autonomous", sample_weight)
+    total, chash = pre + tc.steps, resume_hash(cfg)
+    out_dir = Path(out_dir)
+    step = 0
+    info = load_state(out_dir, policy, ema.averaged, optimizer)
+    if info is not None:
+        if info["config_hash"] != chash:
+            raise ConfigError(f"{out_dir}/state belongs to another config; use a new --out")
+        step, ema.optimization_step = info["step"], info["ema_step"]
+        for name, s in info["samplers"].items():
+            samplers[name].set_state(s)
+    cuda = device.type == "cuda"
+    if cuda and tc.compile:
+        policy.model.compile()
+    autocast = torch.autocast("cuda", torch.bfloat16, enabled=cuda and tc.bf16)
+    # --- loop ----------------------------------------------------------------------------
+    t0, window_t, window_loss, window_n = time.monotonic(), time.monotonic(), 0.0, 0
+    metrics: dict[str, float] = {}
+    bar = tqdm(total=total, initial=step, disable=not progress, desc="train", unit="step")
+
+    def snapshot() -> CheckpointMeta:
+        save_state(out_dir, policy, ema.averaged, optimizer, {
+            "step": step, "ema_step": ema.optimization_step, "config_hash": chash,
+            "samplers": {n: s.state() for n, s in samplers.items()}})  # fmt: skip
+        return save_checkpoint(out_dir / "checkpoints", ema.averaged, step=step, parents=parents,
+                               config=to_plain(cfg), metrics=metrics)  # fmt: skip
+
+    checkpoint = None
+    while step < total:
+        phase_step, phase_total = (step, pre) if step < pre else (step - pre, tc.steps)
+        for group in optimizer.param_groups:
+            group["lr"] = tc.lr * lr_factor(phase_step, tc.lr_warmup_steps, phase_total)
+        sampler = samplers["pre" if step < pre else "mix"]
+        batch = to_torch(dataset.batch(sampler.sample(tc.batch_size)), device)
+        with autocast:
+            loss = policy.compute_loss(batch)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        ema.step(policy)
+        step += 1
+        window_loss += loss.item()
+        window_n += 1
+        bar.update(1)
+        if step % tc.log_every == 0 or step == total:
+            now = time.monotonic()
+            metrics = {"losses/train": window_loss / window_n,
+                       "charts/lr": optimizer.param_groups[0]["lr"],
+                       "charts/ema_decay": ema.decay(ema.optimization_step - 1),
+                       "charts/step": float(step),
+                       "timing/samples_per_s": window_n * tc.batch_size / max(now - window_t, 1e-9)}  # fmt: skip
+            bar.set_postfix(loss=f"{metrics['losses/train']:.4f}", lr=f"{metrics['charts/lr']:.1e}")
+            if log is not None:
+                log(metrics)
+            window_t, window_loss, window_n = now, 0.0, 0
+        if tc.checkpoint_every and step % tc.checkpoint_every == 0 and step < total:
+            checkpoint = snapshot()
+    bar.close()
+    if checkpoint is None or checkpoint.step != step:
+        checkpoint = snapshot()
+    return TrainResult(checkpoint, metrics, time.monotonic() - t0)
+
+
+def resume_hash(cfg: ExperimentConfig) -> str:
+    """Hash of everything but ``train.steps``: more steps on the same OUT continue the run (the
+    cosine schedule then stretches to the new total)."""
+    return config_hash(replace(cfg, train=replace(cfg.train, steps=0)))
+
+
+def with_steps(cfg: ExperimentConfig, steps: int | None) -> ExperimentConfig:
+    """``cfg`` with ``train.steps`` overridden (None: unchanged)."""
+    return cfg if steps is None else replace(cfg, train=replace(cfg.train, steps=steps))

@@ -1,0 +1,216 @@
+"""Checkpoint format: ``<version>.safetensors`` (weights, normaliser stats) + ``<version>.json``.
+
+The safetensors file is self-describing: its header metadata ``autoil`` holds the JSON of
+everything needed to rebuild the policy (``policy``, ``algorithm``, ``spec``, ``config``,
+``step``, ``parents``, ``metrics``, ``n_parameters``); its tensors are the (EMA) policy's state
+dict, normaliser statistics included as ``normalizer.<key>__{scale,offset,min,max}``. The JSON
+sidecar repeats that metadata and adds ``version``, ``sha256`` (of the .safetensors bytes) and
+``size_bytes``. The version is derived from the bytes: ``<policy>-s<step>-<sha256[:12]>``.
+
+Loading verifies the sha256, rebuilds the policy from ``config`` and ``spec``, installs the
+statistics (missing ones are an error) and loads the weights strictly. ``check_spec`` compares a
+checkpoint's spec with a cell's observation spec and action dim. No pickle anywhere.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+
+from bus.config import build, to_plain
+from bus.errors import ConfigError
+from bus.messages import PolicySpec, TensorSpec
+from episodes.format import write_bytes_atomic
+from policies.diffusion.policy import ALGORITHM, DiffusionConfig, DiffusionPolicy
+
+FORMAT = "autoil-checkpoint"
+FORMAT_VERSION = 1
+META_KEY = "autoil"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used: unreadable, tampered with, or inconsistent."""
+
+
+class ChecksumMismatch(CheckpointError):
+    """The .safetensors bytes do not hash to the sha256 that the sidecar or announcement names."""
+
+
+class SpecMismatch(CheckpointError):
+    """The checkpoint's spec does not fit the cell; ``key`` names the mismatching entry."""
+
+    def __init__(self, key: str, message: str):
+        super().__init__(f"spec mismatch at {key!r}: {message}")
+        self.key = key
+
+
+@dataclass(frozen=True)
+class CheckpointMeta:
+    """What the sidecar says about one checkpoint."""
+
+    policy: str
+    version: str
+    sha256: str
+    size_bytes: int
+    spec: PolicySpec
+    config: Mapping[str, Any]
+    step: int = 0
+    parents: tuple[str, ...] = ()
+    metrics: Mapping[str, float] = field(default_factory=dict)
+    n_parameters: int = 0
+    algorithm: str = ALGORITHM
+
+
+def spec_to_json(spec: PolicySpec) -> dict[str, Any]:
+    return {
+        "obs": {k: {"shape": list(v.shape), "dtype": v.dtype} for k, v in spec.obs.items()},
+        "action_dim": spec.action_dim, "n_obs_steps": spec.n_obs_steps, "horizon": spec.horizon,
+        "n_action_steps": spec.n_action_steps, "algorithm": spec.algorithm,
+    }  # fmt: skip
+
+
+def spec_from_json(data: Mapping[str, Any]) -> PolicySpec:
+    try:
+        obs = {k: TensorSpec(tuple(int(n) for n in v["shape"]), str(v["dtype"]))
+               for k, v in data["obs"].items()}  # fmt: skip
+        return PolicySpec(obs=obs, **{k: data[k] for k in (
+            "action_dim", "n_obs_steps", "horizon", "n_action_steps", "algorithm")})  # fmt: skip
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise CheckpointError(f"bad spec in checkpoint: {exc}") from exc
+
+
+def version_of(policy: str, step: int, sha256: str) -> str:
+    return f"{policy}-s{step:07d}-{sha256[:12]}"
+
+
+def checkpoint_bytes(policy: DiffusionPolicy, *, step: int, config: Mapping[str, Any],
+                     parents: Sequence[str] = (), metrics: Mapping[str, float] | None = None) -> bytes:  # fmt: skip
+    """The .safetensors bytes of ``policy`` (pass the EMA copy); ``config`` must hold ``policy``."""
+    meta = {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "policy": policy.config.name,
+        "algorithm": ALGORITHM, "spec": spec_to_json(policy.spec),
+        "config": {**to_plain(dict(config)), "policy": to_plain(policy.config)},
+        "step": int(step), "parents": list(parents),
+        "metrics": {k: float(v) for k, v in (metrics or {}).items()},
+        "n_parameters": sum(p.numel() for p in policy.model.parameters()),
+        "n_parameters_total": sum(p.numel() for p in policy.parameters()),
+    }  # fmt: skip
+    tensors = {
+        k: v.detach().to("cpu", copy=True).contiguous() for k, v in policy.state_dict().items()
+    }
+    return st_save(tensors, metadata={META_KEY: json.dumps(meta, sort_keys=True)})
+
+
+def save_checkpoint(out_dir: Path, policy: DiffusionPolicy, **kwargs: Any) -> CheckpointMeta:
+    """Write ``OUT/<version>.safetensors`` and ``OUT/<version>.json`` atomically; returns the meta.
+
+    ``kwargs`` as for :func:`checkpoint_bytes`. The sidecar is written last: a checkpoint
+    whose sidecar exists is complete.
+    """
+    blob = checkpoint_bytes(policy, **kwargs)
+    meta = _meta_of(blob, hashlib.sha256(blob).hexdigest())
+    out_dir = Path(out_dir)
+    write_bytes_atomic(out_dir / f"{meta.version}.safetensors", blob)
+    write_bytes_atomic(out_dir / f"{meta.version}.json", sidecar_json(meta).encode())
+    return meta
+
+
+def sidecar_json(meta: CheckpointMeta) -> str:
+    return json.dumps({
+        "format": FORMAT, "format_version": FORMAT_VERSION, "policy": meta.policy,
+        "version": meta.version, "algorithm": meta.algorithm, "sha256": meta.sha256,
+        "size_bytes": meta.size_bytes, "n_parameters": meta.n_parameters,
+        "spec": spec_to_json(meta.spec), "config": to_plain(meta.config), "step": meta.step,
+        "parents": list(meta.parents), "metrics": dict(meta.metrics),
+    }, indent=1, sort_keys=True)  # fmt: skip
+
+
+def _header_meta(blob: bytes) -> dict[str, Any]:
+    """The ``autoil`` metadata of a safetensors file, parsed from its JSON header."""
+    try:
+        (n,) = struct.unpack("<Q", blob[:8])
+        header = json.loads(blob[8 : 8 + n])
+        meta = json.loads(header["__metadata__"][META_KEY])
+    except (struct.error, ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"not an autoil checkpoint: {exc}") from exc
+    if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"unsupported checkpoint format {meta.get('format')!r} v{meta.get('format_version')}"
+        )
+    return meta
+
+
+def _meta_of(blob: bytes, sha256: str) -> CheckpointMeta:
+    m = _header_meta(blob)
+    return CheckpointMeta(
+        policy=m["policy"], version=version_of(m["policy"], m["step"], sha256), sha256=sha256,
+        size_bytes=len(blob), spec=spec_from_json(m["spec"]), config=m["config"], step=m["step"],
+        parents=tuple(m["parents"]), metrics=m["metrics"], n_parameters=m["n_parameters"],
+        algorithm=m["algorithm"],
+    )  # fmt: skip
+
+
+def load_bytes(blob: bytes, expected_sha256: str | None = None,
+               device: str | torch.device = "cpu") -> tuple[DiffusionPolicy, CheckpointMeta]:  # fmt: skip
+    """Policy (eval mode) and meta from .safetensors bytes; ChecksumMismatch when the hash differs."""
+    sha = hashlib.sha256(blob).hexdigest()
+    if expected_sha256 is not None and sha != expected_sha256:
+        raise ChecksumMismatch(f"checkpoint sha256 {sha} != expected {expected_sha256}")
+    meta = _meta_of(blob, sha)
+    if meta.algorithm != ALGORITHM:
+        raise CheckpointError(f"algorithm {meta.algorithm!r} is not {ALGORITHM!r}")
+    try:
+        config = build(DiffusionConfig, meta.config["policy"], "policy")
+    except (ConfigError, KeyError) as exc:
+        raise CheckpointError(f"bad policy config in checkpoint: {exc}") from exc
+    policy = DiffusionPolicy(config, meta.spec)
+    tensors = st_load(blob)
+    prefix = "normalizer."
+    policy.normalizer.load_tensors({k[len(prefix):]: v for k, v in tensors.items()
+                                    if k.startswith(prefix)}, policy.normalized_keys)  # fmt: skip
+    try:
+        policy.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:
+        raise CheckpointError(f"weights do not fit the policy: {exc}") from exc
+    return policy.to(device).eval(), meta
+
+
+def load_checkpoint(
+    path: Path, device: str | torch.device = "cpu"
+) -> tuple[DiffusionPolicy, CheckpointMeta]:
+    """Load ``X.safetensors`` (or its ``X.json``); the sidecar's sha256 must match the bytes."""
+    path = Path(path)
+    weights, sidecar = path.with_suffix(".safetensors"), path.with_suffix(".json")
+    try:
+        expected = json.loads(sidecar.read_text())["sha256"]
+        blob = weights.read_bytes()
+    except (OSError, ValueError, KeyError) as exc:
+        raise CheckpointError(f"cannot read checkpoint {weights}: {exc}") from exc
+    return load_bytes(blob, expected, device)
+
+
+def check_spec(spec: PolicySpec, obs_spec: Mapping[str, tuple[tuple[int, ...], str]],
+               action_dim: int) -> None:  # fmt: skip
+    """Raise SpecMismatch unless every key the policy reads is in ``obs_spec`` (key -> (shape,
+    dtype name), as ``Cell.obs_spec`` gives it) with the same shape and dtype, and Da agrees."""
+    for key, want in spec.obs.items():
+        if key not in obs_spec:
+            raise SpecMismatch(key, f"the cell has no such observation (it has {sorted(obs_spec)})")
+        shape, dtype = obs_spec[key]
+        if tuple(shape) != tuple(want.shape):
+            raise SpecMismatch(key, f"policy expects shape {want.shape}, cell gives {tuple(shape)}")
+        if str(dtype) != want.dtype:
+            raise SpecMismatch(key, f"policy expects dtype {want.dtype}, cell gives {dtype}")
+    if int(action_dim) != spec.action_dim:
+        raise SpecMismatch(
+            "action", f"policy outputs Da={spec.action_dim}, cell takes {action_dim}"
+        )

@@ -1,0 +1,102 @@
+"""The learner service end to end with real processes: store, learner, a learned actor.
+
+A train request makes the learner fetch the store's episodes over the bus, train a tiny policy,
+upload and announce it; the actor (already running, waiting) swaps it in; a second request
+(finetune) produces v2 and the same actor process swaps again without restarting.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from bus.config import BusConfig
+from bus.messages import TrainRequest, TrainResult
+from bus.session import Bus
+from tests.conftest import REPO, Procs, free_port
+
+TINY = """
+[policy]
+name = "tiny-lift"
+down_dims = [16, 32]
+diffusion_step_embed_dim = 16
+sampler = "ddim"
+num_inference_steps = 2
+[train]
+steps = 4
+batch_size = 16
+lr_warmup_steps = 2
+log_every = 2
+[data]
+mixture = "aggregate"
+[learner]
+node_id = "learner-t"
+"""
+
+
+def autoil(*args: str, timeout_s: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "autoil.cli", *args], cwd=REPO, text=True,
+                          capture_output=True, timeout=timeout_s)  # fmt: skip
+
+
+def train(bus: Bus, request_id: str, round_: int, mode: str = "scratch") -> TrainResult:
+    done = threading.Event()
+    results: list[TrainResult] = []
+    bus.subscribe(bus.keys.train_result(request_id), TrainResult,
+                  lambda _k, r: (results.append(r), done.set()))  # fmt: skip
+    ack = bus.query(bus.keys.train_request(),
+                    TrainRequest(request_id=request_id, policy="tiny-lift", round=round_, mode=mode),
+                    TrainResult, timeout_s=30)  # fmt: skip
+    assert ack.ok and ack.reason == "queued", ack
+    assert done.wait(240), "no train result"
+    return results[0]
+
+
+def test_train_announce_and_hot_swap(procs: Procs, tmp_path: Path) -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    root = tmp_path / "store"
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY)
+    procs.start("-m", "autoil.cli", "store", "--root", str(root), "--listen", ep, wait_for="serving")
+    demo = autoil("demo", "--env", "Lift", "--episodes", "2", "--connect", ep,
+                  "--spool", str(tmp_path / "demo-spool"))  # fmt: skip
+    assert demo.returncode == 0, demo.stderr[-2000:]
+    procs.start("-m", "autoil.cli", "learner", "--config", str(cfg), "--work-dir",
+                str(tmp_path / "learner"), "--connect", ep, wait_for="serving")  # fmt: skip
+    actor = procs.start("-m", "autoil.cli", "actor", "--cell", "cell-l", "--env", "Lift",
+                        "--policy", "learned", "--checkpoint-policy", "tiny-lift", "--episodes", "0",
+                        "--connect", ep, "--spool", str(tmp_path / "actor-spool"),
+                        wait_for="waiting for a checkpoint")  # fmt: skip
+    with Bus(BusConfig(connect=(ep,)), "test", "t") as bus:
+        deadline = time.monotonic() + 30  # peers find each other through the store (gossip)
+        while ("learner", "learner-t") not in bus.alive() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        r1 = train(bus, "req-1", 0)
+        assert r1.ok and r1.version.startswith("tiny-lift-"), r1
+        lines = []
+
+        def read_until(text: str, timeout_s: float) -> bool:
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                line = actor.stdout.readline()
+                lines.append(line)
+                if text in line:
+                    return True
+            return False
+
+        assert read_until(f"-> {r1.version}", 120), "".join(lines)
+        assert read_until("episode 1 ", 120), "".join(lines)
+        r2 = train(bus, "req-2", 1, mode="finetune")
+        assert r2.ok and r2.version != r1.version
+        assert read_until(f"{r1.version} -> {r2.version}", 180), "".join(lines)
+        assert read_until("success=", 180), "".join(lines)  # an episode with v2 finished
+    actor.terminate()
+    actor.wait(60)
+    rows = [json.loads(x) for x in autoil("episodes", "list", "--root", str(root), "--json").stdout.splitlines()]
+    auto = [r for r in rows if r["source"] == "autonomous"]
+    assert {r["policy_version"] for r in auto} >= {r1.version, r2.version}
+    assert all(r["cell"] == "cell-l" for r in auto)

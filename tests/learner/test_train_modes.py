@@ -1,0 +1,62 @@
+"""Training modes on synthetic episodes with a tiny model: finetune and pretrain_finetune."""
+
+from dataclasses import replace
+
+import pytest
+
+from episodes.synthetic import synthetic_episode
+from learner.dataset import DataConfig, WindowDataset
+from learner.train import ExperimentConfig, TrainConfig, lr_factor, train
+from policies.diffusion import DiffusionConfig
+
+POLICY = DiffusionConfig(name="tiny", obs_keys=("robot0_eef_pos", "robot0_eef_quat"), down_dims=(16, 32),
+                         diffusion_step_embed_dim=16, sampler="ddim", num_inference_steps=2)  # fmt: skip
+
+
+def dataset(sources: tuple[str, ...]) -> WindowDataset:
+    eps = [synthetic_episode(f"e{i}", 20, seed=i, source=s) for i, s in enumerate(sources)]
+    return WindowDataset(eps, POLICY.obs_keys)
+
+
+def cfg(**train_kw) -> ExperimentConfig:
+    tc = TrainConfig(
+        steps=3, batch_size=8, lr_warmup_steps=1, log_every=1, num_threads=1, **train_kw
+    )
+    return ExperimentConfig(POLICY, tc, DataConfig(mixture="weighted",
+                                                   weights={"human": 0.5, "autonomous": 0.5}))  # fmt: skip
+
+
+def test_finetune_records_its_parent(tmp_path):
+    data = dataset(("human", "autonomous"))
+    parent = train(cfg(), data, tmp_path / "a", progress=False).checkpoint
+    path = tmp_path / "a" / "checkpoints" / f"{parent.version}.safetensors"
+    child = train(cfg(mode="finetune", init_checkpoint=str(path)), data, tmp_path / "b",
+                  progress=False).checkpoint  # fmt: skip
+    assert child.parents == (parent.version,) and child.step == 3
+
+
+def test_pretrain_then_finetune(tmp_path):
+    seen = []
+    result = train(cfg(mode="pretrain_finetune", pretrain_steps=2), dataset(("human", "autonomous")),
+                   tmp_path, progress=False, log=lambda m: seen.append(m["charts/lr"]))  # fmt: skip
+    assert result.checkpoint.step == 5
+    assert seen[2] == pytest.approx(0.0)  # warm-up restarts at the switch: step 0 of phase 2
+    with pytest.raises(ValueError, match="autonomous"):
+        train(cfg(mode="pretrain_finetune", pretrain_steps=2), dataset(("human",)), tmp_path / "x",
+              progress=False)  # fmt: skip
+
+
+def test_lr_schedule():
+    assert lr_factor(0, 10, 100) == 0 and lr_factor(10, 10, 100) == 1
+    assert lr_factor(55, 10, 100) == pytest.approx(0.5) and lr_factor(
+        100, 10, 100
+    ) == pytest.approx(0)
+
+
+def test_resume_refuses_another_config(tmp_path):
+    data = dataset(("human",))
+    train(cfg(), data, tmp_path, progress=False)
+    from bus.errors import ConfigError
+
+    with pytest.raises(ConfigError):
+        train(replace(cfg(), train=replace(cfg().train, lr=1.0)), data, tmp_path, progress=False)
