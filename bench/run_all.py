@@ -25,8 +25,11 @@ SUITE: tuple[tuple[str, list[str], list[str]], ...] = (
      ["--task", "NutAssemblySquare", "--episodes", "3"]),
     ("actor_overhead.py", ["--episodes", "3", "--repeats", "3"], ["--episodes", "1", "--repeats", "1"]),
     ("store_ingest.py", [], ["--episodes", "4"]),
-    ("train_step.py", [], []),
-    ("inference.py", [], []),
+    ("train_step.py", [], ["--iters", "2"]),
+    ("inference.py", [], ["--repeat", "3"]),
+    ("data_loading.py", [], ["--batches", "20", "--steps", "2"]),
+    ("checkpoint_propagation.py", [], ["--actors", "1"]),
+    ("success_detectors.py", [], []),
 )  # fmt: skip
 
 
