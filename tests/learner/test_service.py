@@ -100,3 +100,22 @@ def test_train_announce_and_hot_swap(procs: Procs, tmp_path: Path) -> None:
     auto = [r for r in rows if r["source"] == "autonomous"]
     assert {r["policy_version"] for r in auto} >= {r1.version, r2.version}
     assert all(r["cell"] == "cell-l" for r in auto)
+
+
+def test_trains_by_itself_when_enough_new_episodes_are_in(procs: Procs, tmp_path: Path) -> None:
+    from bus.messages import CheckpointAnnouncement
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY + "auto_train_every = 2\n")
+    procs.start("-m", "autoil.cli", "store", "--root", str(tmp_path / "store"), "--listen", ep,
+                wait_for="serving")  # fmt: skip
+    procs.start("-m", "autoil.cli", "learner", "--config", str(cfg), "--work-dir",
+                str(tmp_path / "learner"), "--connect", ep, wait_for="serving")  # fmt: skip
+    with Bus(BusConfig(connect=(ep,)), "test", "t2") as bus:
+        got = threading.Event()
+        bus.subscribe(bus.keys.checkpoint("tiny-lift"), CheckpointAnnouncement, lambda _k, _m: got.set())
+        demo = autoil("demo", "--env", "Lift", "--episodes", "2", "--connect", ep,
+                      "--spool", str(tmp_path / "spool"))  # fmt: skip
+        assert demo.returncode == 0, demo.stderr[-2000:]
+        assert got.wait(180), "the learner did not train on its own"
