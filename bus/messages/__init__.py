@@ -40,6 +40,7 @@ from bus.messages.store import (
     ErrorReply,
     Ok,
 )
+from bus.messages.success import StationarityAlarm, SuccessRate, SuccessStatus
 
 MESSAGE_TYPES: tuple[type, ...] = (
     InitialState, EpisodeMeta, StepBlock, EpisodeChunk, IngestAck, EpisodeCommitted,
@@ -47,6 +48,7 @@ MESSAGE_TYPES: tuple[type, ...] = (
     TensorSpec, PolicySpec, CheckpointAnnouncement, TrainRequest, TrainResult,
     Tag, ResetPlan, ResetResult, CellStatus, OperatorRequest, OperatorResolution,
     Telemetry, Heartbeat, Metrics, RobotObs, RobotActions, RobotEStop,
+    StationarityAlarm, SuccessRate, SuccessStatus,
 )  # fmt: skip
 
 REGISTRY = types.MappingProxyType({(c.TYPE, c.SCHEMA): c for c in MESSAGE_TYPES})

@@ -41,6 +41,13 @@ _SPEC = m.PolicySpec(
     obs={"robot0_eef_pos": m.TensorSpec(shape=(3,), dtype="float32")}, action_dim=7
 )
 SHA = "0" * 63 + "1"
+_ALARM = m.StationarityAlarm(
+    scope="cell", scope_id="cell-0", policy_version="v3", detector="env", state="raised",
+    baseline_successes=40, baseline_n=50, recent_successes=20, recent_n=50, z=4.2,
+    rule="z>=2.33 drop>=0.1 n>=20", episode_id="ep-0001", t_unix_ns=5,
+)  # fmt: skip
+_RATE = m.SuccessRate(scope="policy", scope_id="all", policy_version="v3", successes=20, n=50,
+                      total=120)  # fmt: skip
 
 SAMPLES: tuple = (
     _INIT,
@@ -85,6 +92,10 @@ SAMPLES: tuple = (
     m.RobotActions(cell="cell-0", seq=2, actions=np.zeros((2, 7), np.float32),
                    t_ns=np.array([10, 20], dtype=np.int64), obs_seq=4),  # fmt: skip
     m.RobotEStop(cell="cell-0", engage=True, reason="operator pressed stop", source="operator"),
+    _ALARM,
+    _RATE,
+    m.SuccessStatus(node_id="success-0", tagged=10, errors=1, queue_depth=0, overflows=0,
+                    rates=(_RATE,), alarms=(_ALARM,), t_unix_ns=5),  # fmt: skip
 )
 
 

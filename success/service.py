@@ -1,0 +1,211 @@
+"""``autoil success``: tags every committed episode with its task's detector.
+
+Listens on ``store/committed/*`` (``EpisodeCommitted``); a short handler puts a job on a bounded
+queue; one worker thread fetches the episode from the store (``store/episodes/read``), runs the
+detector and publishes a ``Tag`` on ``tags/{episode_id}``, feeding the stationarity monitor,
+whose alarm changes go out as ``StationarityAlarm`` on ``success/alarms/{id}``. The main loop
+ticks the heartbeat, publishes rolling rates as ``Telemetry`` on ``telemetry/{id}/success_rates``
+and runs catch-up passes (the store's untagged episodes) at start and after a queue overflow.
+``success/status/{id}`` answers a ``SuccessStatus``. Holds ``alive/success/{id}``.
+
+Bad episodes get an ``error`` tag and the service keeps running. Runs until SIGINT/SIGTERM.
+Subcommands: ``autoil success train|audit|status`` (see ``autoil success COMMAND --help``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import signal
+import threading
+import time
+from dataclasses import replace
+from typing import Any
+
+from bus import config as cfglib
+from bus.errors import BusError, ConfigError
+from bus.flags import add_bus_flags, resolve, setup_logging
+from bus.liveness import Heartbeat
+from bus.messages import EpisodeCommitted, EpisodeList, EpisodeQuery, SuccessStatus, Telemetry
+from bus.session import Bus
+from success.config import SuccessConfig
+from success.detectors import make_detectors
+from success.stationarity import StationarityMonitor
+from success.tagger import Job, Tagger
+
+log = logging.getLogger("autoil.success")
+
+
+class SuccessService:
+    """``start()`` declares endpoints and starts the worker; ``run(stop)`` is the main loop."""
+
+    def __init__(self, cfg: SuccessConfig, bus: Bus, detectors: dict[str, Any]):
+        self.cfg, self.bus = cfg, bus
+        self.tagger = Tagger(cfg, bus, detectors)
+        self.monitor = StationarityMonitor(cfg.stationarity)
+        self.jobs: queue.Queue[Job] = queue.Queue(maxsize=cfg.queue_size)
+        self.tagged = self.errors = self.overflows = 0
+        self._need_backfill = threading.Event()
+        self._stop = threading.Event()
+        self._worker = threading.Thread(target=self._work, name="success-worker", daemon=True)
+        self._publish_alarm = bus.publisher(bus.keys.success_alarms(cfg.node_id))
+        self._publish_rates = bus.publisher(bus.keys.telemetry(cfg.node_id, "success_rates"),
+                                            best_effort=True)  # fmt: skip
+
+    def start(self) -> None:
+        k = self.bus.keys
+        self.bus.subscribe(k.committed_all(), EpisodeCommitted, self._on_committed)
+        self.bus.queryable(k.success_status(self.cfg.node_id), None, lambda *_: self.status())
+        if self.cfg.backfill_on_start:
+            self._need_backfill.set()
+        self._worker.start()
+
+    def _on_committed(self, key: str, msg: EpisodeCommitted) -> None:
+        """Zenoh thread: enqueue, never block; a full queue is counted and caught up later."""
+        if self.bus.keys.committed(msg.meta.episode_id) != key:
+            self.bus.count_error("key_mismatch", key, f"commit of {msg.meta.episode_id}")
+            return
+        try:
+            self.jobs.put_nowait(Job.of_commit(msg))
+        except queue.Full:
+            self.overflows += 1
+            self._need_backfill.set()
+            log.warning("job queue full (%d): %s left for catch-up", self.cfg.queue_size,
+                        msg.meta.episode_id)  # fmt: skip
+
+    def process(self, job: Job) -> None:
+        """Tag one job, publish the tag and any alarm changes (worker thread)."""
+        if not self.tagger.wants(job):
+            return
+        tag = self.tagger.tag(job)
+        self.bus.put(self.bus.keys.tag(job.episode_id), tag)
+        self.tagged += 1
+        self.errors += tag.label == "error"
+        for alarm in self.monitor.observe(tag):
+            log.warning("stationarity alarm %s: %s %s %s %d/%d -> %d/%d (z=%.2f)", alarm.state,
+                        alarm.scope, alarm.scope_id, alarm.policy_version,
+                        alarm.baseline_successes, alarm.baseline_n, alarm.recent_successes,
+                        alarm.recent_n, alarm.z)  # fmt: skip
+            self._publish_alarm(alarm)
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            try:
+                job = self.jobs.get(timeout=0.2)
+            except queue.Empty:
+                if self._need_backfill.is_set():
+                    self._need_backfill.clear()
+                    self.backfill()
+                continue
+            self.process(job)
+
+    def backfill(self) -> int:
+        """Tag the store's untagged episodes (one paged pass); how many were tagged."""
+        q, done = EpisodeQuery(label="untagged", limit=500), 0
+        while not self._stop.is_set():
+            try:
+                page = self.bus.query(self.bus.keys.store_episodes("list"), q, EpisodeList,
+                                      self.cfg.fetch_timeout_s)  # fmt: skip
+            except BusError as exc:
+                log.info("catch-up: no store answered (%s)", exc)
+                return done
+            for row in page.rows:
+                self.process(Job.of_row(row))
+                done += 1
+            if not page.rows or q.offset + len(page.rows) >= page.total:
+                break
+            q = replace(q, offset=q.offset + len(page.rows))
+        if done:
+            log.info("catch-up tagged %d untagged episode(s)", done)
+        return done
+
+    def status(self) -> SuccessStatus:
+        return SuccessStatus(node_id=self.cfg.node_id, tagged=self.tagged, errors=self.errors,
+                             queue_depth=self.jobs.qsize(), overflows=self.overflows,
+                             rates=tuple(self.monitor.rates()),
+                             alarms=tuple(self.monitor.active_alarms()),
+                             t_unix_ns=time.time_ns())  # fmt: skip
+
+    def rates_telemetry(self) -> Telemetry:
+        scalars: dict[str, float] = {}
+        for r in self.monitor.rates():
+            base = f"{r.scope}/{r.scope_id}/{r.policy_version}"
+            scalars[f"{base}/rate"], scalars[f"{base}/n"] = r.rate, float(r.n)
+        return Telemetry(source=self.cfg.node_id, stream="success_rates",
+                         t_ns=time.monotonic_ns(), scalars=scalars,
+                         text=self.monitor.rule)  # fmt: skip
+
+    def run(self, stop: threading.Event) -> None:
+        """Main loop until ``stop``: heartbeat, rate telemetry; then stops the worker."""
+        hb = Heartbeat(self.bus)
+        period_s = min(0.25, self.bus.cfg.heartbeat_interval_s / 2)
+        next_rates = time.monotonic()
+        try:
+            while not stop.wait(period_s):
+                if time.monotonic() >= next_rates:
+                    self._publish_rates(self.rates_telemetry())
+                    next_rates = time.monotonic() + self.cfg.stationarity.publish_every_s
+                state = "ok" if self._worker.is_alive() else "worker_dead"
+                hb.tick(state, tagged=str(self.tagged), errors=str(self.errors),
+                        queue=str(self.jobs.qsize()), overflows=str(self.overflows))  # fmt: skip
+        finally:
+            self.stop()
+            hb.stop()
+
+    def stop(self) -> None:
+        """Stop the worker after its current job (blocks up to one fetch); idempotent."""
+        self._stop.set()
+        if self._worker.is_alive():
+            self._worker.join(timeout=self.cfg.fetch_timeout_s + 2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="autoil success", description=__doc__.split("\n\n")[0])
+    p.add_argument("--id", help="node id (overrides [success] node_id)")
+    p.add_argument("--detector", action="append", default=[], metavar="TASK=NAME",
+                   help="detector of a task, e.g. Lift=pixel (repeatable; overrides the config)")  # fmt: skip
+    add_bus_flags(p)
+    return p
+
+
+def load_config(args: argparse.Namespace) -> tuple[SuccessConfig, Any]:
+    resolved = resolve(args)
+    data = dict(resolved.data)
+    table = dict(data.get("success", {}))
+    if args.detector:
+        detectors = dict(table.get("detectors", {}))
+        for item in args.detector:
+            task, sep, name = item.partition("=")
+            if not sep:
+                raise ConfigError(f"--detector {item!r} must look like TASK=NAME")
+            detectors[task] = name
+        table["detectors"] = detectors
+    if args.id:
+        table["node_id"] = args.id
+    data["success"] = table
+    return cfglib.load(SuccessConfig, data, "success"), resolved.bus
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    try:
+        cfg, bus_cfg = load_config(args)
+        detectors = make_detectors(cfg)
+    except (ConfigError, ValueError) as exc:
+        print(f"autoil success: {exc}")
+        return 2
+    try:
+        with Bus(bus_cfg, "success", cfg.node_id) as bus:
+            service = SuccessService(cfg, bus, detectors)
+            stop = threading.Event()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop.set())
+            service.start()
+            print(f"autoil success {cfg.node_id} tagging {dict(cfg.detectors)}", flush=True)
+            service.run(stop)
+    except BusError as exc:
+        print(f"autoil success: {exc}")
+        return 2
+    return 0

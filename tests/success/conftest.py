@@ -1,0 +1,64 @@
+"""Fixtures: a small fleet of real robosuite Lift episodes (made once, cached), as a store root.
+
+The episodes come from ``autoil demo`` (scripted operator, quality 0.2, 120-step horizon, agentview
+64x64), so some succeed and some fail. They are cached in ``$AUTOIL_SUCCESS_DATA`` (default
+``/tmp/success_data/tests``); a cold cache costs one ~1-2 minute run of the simulator.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from episodes.format import read_meta
+from replay_store.rebuild import reindex
+from tests.conftest import REPO
+from tests.replay_store.conftest import store_factory  # noqa: F401 - the in-process store
+
+N_EPISODES = 8
+
+
+def cached_lift_episodes() -> list[Path]:
+    cache = Path(os.environ.get("AUTOIL_SUCCESS_DATA", "/tmp/success_data/tests"))
+    files = sorted(cache.glob("*.mcap"))
+    if len(files) < N_EPISODES:
+        shutil.rmtree(cache, ignore_errors=True)
+        subprocess.run(
+            [sys.executable, "-m", "autoil.cli", "demo", "--env", "Lift", "--episodes",
+             str(N_EPISODES), "--out", str(cache), "--quality", "0.2", "--seed", "500",
+             "--cell", "cell-t", "--max-steps", "120", "--cameras", "agentview",
+             "--image-size", "64", "64"],
+            cwd=REPO, check=True, capture_output=True, timeout=900,
+            env=dict(os.environ, PYTHONPATH=str(REPO), LP_NUM_THREADS="1"),
+        )  # fmt: skip
+        files = sorted(cache.glob("*.mcap"))
+    return files[:N_EPISODES]
+
+
+@pytest.fixture(scope="session")
+def lift_files() -> list[Path]:
+    files = cached_lift_episodes()
+    truths = {read_meta(p).env_success for p in files}
+    assert truths == {True, False}, "the cached fleet needs successes and failures"
+    return files
+
+
+def make_root(root: Path, files: list[Path]) -> Path:
+    """A store root holding ``files`` (copied into episodes/<task>/) with a rebuilt index."""
+    for path in files:
+        meta = read_meta(path)
+        dest = root / "episodes" / meta.task / f"{meta.episode_id}.mcap"
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(path, dest)
+    reindex(root)
+    return root
+
+
+@pytest.fixture
+def lift_root(tmp_path: Path, lift_files: list[Path]) -> Path:
+    return make_root(tmp_path / "store", lift_files)
