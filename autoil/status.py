@@ -1,7 +1,8 @@
 """``autoil status``: who is on the bus.
 
 Lists every autoil process holding a liveliness token in the fleet, with the state of its
-application heartbeat (``hung`` when the token lives but the main loop stopped answering).
+application heartbeat (``hung`` when the token lives but the main loop stopped answering), and
+the success services' active stationarity (drift) alarms.
 Exits 0 when anybody answered, 1 when nobody is reachable.
 
 ``status`` joins as a Zenoh *client* unless ``--mode`` says otherwise: a client sees the whole
@@ -18,9 +19,11 @@ import sys
 import time
 from dataclasses import replace
 
-from bus.errors import BusError, ConfigError
+from bus import codec
+from bus.errors import BusError, ConfigError, MessageError
 from bus.flags import add_bus_flags, resolve, setup_logging
 from bus.liveness import Member, survey
+from bus.messages.success import SuccessStatus
 from bus.session import Bus
 
 
@@ -31,6 +34,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait", type=float, default=0.5, help="seconds to let the session connect")
     add_bus_flags(p)
     return p
+
+
+def success_alarms(bus: Bus, timeout_s: float) -> list[dict]:
+    """Active stationarity alarms of every success service (one query, empty when none)."""
+    out = []
+    for key, payload in bus.query_all(bus.keys.success_status_all(), None, timeout_s):
+        try:
+            status = codec.decode(payload, SuccessStatus)
+        except MessageError as exc:
+            bus.count_error(exc.code, key, str(exc))
+            continue
+        out += [{"service": status.node_id, "scope": f"{a.scope}:{a.scope_id}",
+                 "policy_version": a.policy_version,
+                 "baseline": f"{a.baseline_successes}/{a.baseline_n}",
+                 "recent": f"{a.recent_successes}/{a.recent_n}", "z": round(a.z, 2)}
+                for a in status.alarms]  # fmt: skip
+    return out
 
 
 def render(members: list[Member]) -> str:
@@ -56,9 +76,11 @@ def main(argv: list[str] | None = None) -> int:
         with Bus(cfg, "status", f"status-{os.getpid()}") as bus:
             time.sleep(args.wait)
             members = survey(bus, timeout_s=args.timeout)
+            alarms = (success_alarms(bus, args.timeout)
+                      if any(m.role == "success" for m in members) else [])  # fmt: skip
     except BusError as exc:  # a client finds no router or peer at its endpoints
         print(f"autoil status: {exc}", file=sys.stderr)
-        members = []
+        members, alarms = [], []
     if not members:
         connect, listen = cfg.endpoints()
         print(
@@ -69,5 +91,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             print("[]")
         return 1
-    print(json.dumps([m.to_json() for m in members]) if args.json else render(members))
+    if args.json:
+        print(json.dumps([dict(m.to_json(), **({"alarms": alarms} if m.role == "success" else {}))
+                          for m in members]))  # fmt: skip
+        return 0
+    print(render(members))
+    for a in alarms:
+        print(f"DRIFT ALARM ({a['service']}): {a['scope']} policy {a['policy_version']}: success "
+              f"{a['baseline']} earlier -> {a['recent']} recently (z={a['z']})")  # fmt: skip
     return 0

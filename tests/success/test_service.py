@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import dataclasses
 import threading
 import time
@@ -75,7 +77,7 @@ def test_store_and_success_subprocesses_tag_episodes(
                                for t in tags))  # fmt: skip
 
 
-def test_injected_drop_raises_an_alarm_on_the_bus(store_factory) -> None:  # noqa: ANN001
+def test_injected_drop_raises_an_alarm_on_the_bus(store_factory, capsys) -> None:  # noqa: ANN001
     s = store_factory()
     cfg = SuccessConfig(detectors={"Lift": "env"}, backfill_on_start=False,
                         stationarity=StationarityConfig(window=10, min_count=6,
@@ -105,6 +107,14 @@ def test_injected_drop_raises_an_alarm_on_the_bus(store_factory) -> None:  # noq
         (status,) = collect(s.client, 2.0)
         assert status.tagged == len(outcomes) and len(status.alarms) == 2
         assert any(r.scope == "policy" and r.n == 10 for r in status.rates)
+        from autoil.status import main as fleet_status
+
+        capsys.readouterr()
+        assert fleet_status(["--json", "--connect", f"tcp/127.0.0.1:{s.port}", "--fleet",
+                             s.client.cfg.fleet]) == 0  # fmt: skip
+        members = json.loads(capsys.readouterr().out)
+        (success,) = [m for m in members if m["role"] == "success"]
+        assert len(success["alarms"]) == 2  # `autoil status` shows the drift alarms
         stop.set()
         main_loop.join(timeout=5)
     assert status_main(["--connect", f"tcp/127.0.0.1:{s.port}", "--fleet", s.client.cfg.fleet,
