@@ -119,7 +119,17 @@ class Learner:
         p = exp.policy
         dataset = WindowDataset(episodes, p.input_keys, p.horizon, p.n_obs_steps, p.n_action_steps)
         out = self.work / f"round-{req.round}-{req.request_id}"
-        result = train(exp, dataset, out, progress=False, log=lambda m: self.hb.tick())
+        total = exp.train.steps + (exp.train.pretrain_steps if exp.train.mode == "pretrain_finetune" else 0)
+
+        def progress(m: dict[str, float]) -> None:
+            self.hb.tick()
+            log.info("%s: step %d/%d loss %.4f lr %.2e %.0f samples/s", req.request_id,
+                     int(m["charts/step"]), total, m["losses/train"], m["charts/lr"],
+                     m["timing/samples_per_s"])  # fmt: skip
+
+        log.info("%s: training %s on %d episodes (%d windows) for %d steps", req.request_id,
+                 self.policy, len(episodes), len(dataset), total)  # fmt: skip
+        result = train(exp, dataset, out, progress=False, log=progress)
         ck = result.checkpoint
         path = out / "checkpoints" / f"{ck.version}.safetensors"
         put_blob(self.bus, self.bus.keys.store_checkpoints("put"), f"{ck.policy}.{ck.version}",
