@@ -20,13 +20,21 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, replace
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 
 from actors.checkpoints import CheckpointFollower
-from actors.collect import Collector, CollectorIdentity
+from actors.collect import CollectorIdentity
 from actors.demonstrators import DemoConfig
 from actors.policies import ScriptedPolicy
 from actors.recorder import EpisodeRecorder
+from actors.reset_exec import (
+    PRIMITIVES,
+    PlanInbox,
+    PlannedCollector,
+    ResetExecConfig,
+    ResetExecutor,
+)
 from actors.runner import EpisodeLimits
 from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
 from actors.sinks import StoreDelivery, default_spool_dir
@@ -75,6 +83,13 @@ class ActorConfig:
     spool_max_bytes: int = 2 * 2**30
     deliver_timeout_s: float = 60.0
     """At shutdown, how long to wait for the store to acknowledge the last episodes."""
+    follow_resets: bool = False
+    """Start every episode only after running the reset plan the reset service sent for this
+    cell (``autoil reset``), from the state it verified; no plan, no episode."""
+    reset_fail_prob: float = 0.0
+    """Simulation: injected failure probability of every reset primitive but ``operator``."""
+    reset_fail_probs: Mapping[str, float] = field(default_factory=dict)
+    """Per-primitive injected failure probabilities (override ``reset_fail_prob``)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -88,6 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int)
     p.add_argument("--spool", dest="spool_dir", help="spool directory")
     p.add_argument("--deliver-timeout", dest="deliver_timeout_s", type=float)
+    p.add_argument("--follow-resets", dest="follow_resets", action="store_true", default=None,
+                   help="run the reset service's plans before every episode")  # fmt: skip
+    p.add_argument("--reset-fail-prob", dest="reset_fail_prob", type=float,
+                   help="simulation: injected failure probability of reset primitives")  # fmt: skip
     add_bus_flags(p)
     return p
 
@@ -95,7 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _config(args: argparse.Namespace, data: dict) -> ActorConfig:
     cfg = cfglib.load(ActorConfig, data, "actor")
     flags = {k: v for k in ("cell", "task", "policy", "episodes", "seed", "spool_dir",
-                            "deliver_timeout_s", "checkpoint_policy")
+                            "deliver_timeout_s", "checkpoint_policy", "follow_resets",
+                            "reset_fail_prob")
              if (v := getattr(args, k)) is not None}  # fmt: skip
     cfg = replace(cfg, **flags)
     check_id(cfg.cell, "cell")
@@ -130,7 +150,9 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
         identity = CollectorIdentity(cfg.cell, source, cfg.run_id, cfg.round, cfg_hash)
         recorder = EpisodeRecorder(store.pipe, cfg.chunk_steps)
         limits = EpisodeLimits(max_steps=cell.horizon, n_action_steps=cfg.n_action_steps)
-        collector = Collector(cell, policy, recorder, identity, limits, on_step=hb.tick)
+        collector = PlannedCollector(cell, policy, recorder, identity, limits, on_step=hb.tick)
+        if cfg.follow_resets:
+            return _follow_resets(cfg, bus, cell, collector, hb, stop, follower)
         done = 0
         while not stop.is_set() and (cfg.episodes == 0 or done < cfg.episodes):
             if follower is not None and not _swap(collector, follower, hb, stop, cfg):
@@ -152,7 +174,47 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
         cell.close()
 
 
-def _swap(collector: Collector, follower: CheckpointFollower, hb: Heartbeat,
+def _follow_resets(cfg: ActorConfig, bus: object, cell: RobosuiteCell,
+                   collector: PlannedCollector, hb: Heartbeat, stop: threading.Event,
+                   follower: CheckpointFollower | None) -> int:  # fmt: skip
+    """The loop of a cell that follows reset plans: wait for a plan (reporting ``ready``), run and
+    verify it, answer ``ResetResult``, and only after a verified reset run one episode from the
+    verified state; then report ``awaiting_tag``. Returns episodes collected."""
+    probs = {p: cfg.reset_fail_prob for p in PRIMITIVES if p != "operator"}
+    executor = ResetExecutor(cell, cfg.cell, ResetExecConfig(
+        fail_probs={**probs, **cfg.reset_fail_probs}, seed=cfg.seed))  # fmt: skip
+    inbox = PlanInbox(bus, cfg.cell)
+    send_status = bus.publisher(bus.keys.cell_status(cfg.cell))  # reliable: it sequences resets
+    status = lambda state, ep=None: send_status(CellStatus(  # noqa: E731
+        cell=cfg.cell, state=state, episode_id=ep, t_unix_ns=time.time_ns()))
+    done, last = 0, None
+    while not stop.is_set() and (cfg.episodes == 0 or done < cfg.episodes):
+        plan = inbox.wait(stop, lambda: (hb.tick("waiting_for_plan"), status("ready", last)))
+        if plan is None:
+            break
+        status("resetting")
+        outcome = executor.run(plan)
+        bus.put(bus.keys.reset_result(cfg.cell), outcome.result)
+        print(f"{cfg.cell}: reset {plan.plan_id} {plan.primitive} -> {plan.target_id}: "
+              f"ok={outcome.result.ok} verified={outcome.result.verified} "
+              f"{outcome.result.reason}", flush=True)  # fmt: skip
+        if outcome.state is None:
+            continue
+        if follower is not None and not _swap(collector, follower, hb, stop, cfg):
+            break
+        status("running")
+        hb.tick("running")
+        collector.reset_extra = {"reset_target": plan.target_id, "reset_plan": plan.plan_id}
+        summary = collector.run_one(initial_state=outcome.state)
+        done, last = done + 1, summary.episode_id
+        status("awaiting_tag", last)
+        hb.tick("awaiting_tag", episodes=str(done), last=last)
+        print(f"{cfg.cell}: episode {done} {last} success={summary.env_success} "
+              f"steps={summary.n_steps} target={plan.target_id}", flush=True)  # fmt: skip
+    return done
+
+
+def _swap(collector: PlannedCollector, follower: CheckpointFollower, hb: Heartbeat,
           stop: threading.Event, cfg: ActorConfig) -> bool:  # fmt: skip
     """Between episodes: take the newest verified checkpoint (waiting for the first one).
     Returns False when stopped while waiting."""

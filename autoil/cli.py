@@ -21,6 +21,8 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("eval", "autoil.eval_cmd", "evaluate a checkpoint in simulation: success rate with a 95% CI"),
     ("success", "success.cli", "tag committed episodes; train, audit and watch success detectors"),
     ("label", "success.label_cmd", "label episodes by hand (the human success detector's queue)"),
+    ("reset", "reset_service.service", "the reset service: per-cell reset plans, retries, operator escalation"),
+    ("operator", "reset_service.operator_cmd", "list open operator requests; mark one resolved"),
 )
 
 

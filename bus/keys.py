@@ -205,3 +205,12 @@ class Keys:
 
     def success_status_all(self) -> str:
         return f"{self.root}/success/status/*"
+
+    # --- resets (issue 7) ------------------------------------------------------------------
+    def reset_plans_all(self) -> str:
+        """Every cell's reset plans (observers: tests, dashboards)."""
+        return f"{self.root}/reset/*/plan"
+
+    def operator_queue(self) -> str:
+        """Queryable of the reset service: the reply is an ``OperatorQueue`` of open requests."""
+        return f"{self.root}/operator/queue"

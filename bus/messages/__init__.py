@@ -40,6 +40,7 @@ from bus.messages.store import (
     ErrorReply,
     Ok,
 )
+from bus.messages.reset import OperatorQueue
 from bus.messages.success import StationarityAlarm, SuccessRate, SuccessStatus
 
 MESSAGE_TYPES: tuple[type, ...] = (
@@ -49,6 +50,7 @@ MESSAGE_TYPES: tuple[type, ...] = (
     Tag, ResetPlan, ResetResult, CellStatus, OperatorRequest, OperatorResolution,
     Telemetry, Heartbeat, Metrics, RobotObs, RobotActions, RobotEStop,
     StationarityAlarm, SuccessRate, SuccessStatus,
+    OperatorQueue,
 )  # fmt: skip
 
 REGISTRY = types.MappingProxyType({(c.TYPE, c.SCHEMA): c for c in MESSAGE_TYPES})

@@ -96,6 +96,9 @@ SAMPLES: tuple = (
     _RATE,
     m.SuccessStatus(node_id="success-0", tagged=10, errors=1, queue_depth=0, overflows=0,
                     rates=(_RATE,), alarms=(_ALARM,), t_unix_ns=5),  # fmt: skip
+    m.OperatorQueue(node_id="reset-0", requests=(m.OperatorRequest(
+        request_id="op-1", cell="cell-0", kind="reset_failed", reason="3 attempts failed",
+        t_unix_ns=5),), t_unix_ns=6),  # fmt: skip
 )
 
 

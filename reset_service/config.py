@@ -1,0 +1,82 @@
+"""The ``[reset]`` table: :class:`ResetConfig` (one frozen dataclass, a docstring per field)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+from bus.keys import check_id
+
+_PRIMITIVES = ("restore_state", "replay_trajectory", "pick_and_place", "retrieve")
+
+
+@dataclass(frozen=True)
+class ResetConfig:
+    """The reset service of one fleet."""
+
+    node_id: str = "reset-0"
+    """Liveliness ``alive/reset/{node_id}``; prefix of plan and operator-request ids."""
+    cells: tuple[str, ...] = ()
+    """Cells to coordinate; empty: every cell whose actor reports a status (``--follow-resets``)."""
+    task: str = "Lift"
+    """Task of every cell not named in ``cell_tasks``."""
+    cell_tasks: Mapping[str, str] = field(default_factory=dict)
+    """Per-cell task, e.g. ``{ cell-3 = "NutAssemblySquare" }``."""
+    on_success: str = "replay_trajectory"
+    """Primitive after a success tag (e.g. replay the "remove from goal" trajectory)."""
+    on_failure: str = "pick_and_place"
+    """Primitive after a failure (or error, or no tag in time): randomise the placement."""
+    first: str = "restore_state"
+    """Primitive of a cell's first reset and after an aborted episode."""
+    task_primitives: Mapping[str, str] = field(default_factory=dict)
+    """Per-task overrides, keys ``TASK.success`` / ``TASK.failure`` / ``TASK.first``."""
+    timeout_s: float = 20.0
+    """Bound of one plan (the actor fails it past this); the service waits 5 s longer."""
+    max_retries: int = 2
+    """Failed plans retried (same target) before an ``OperatorRequest``."""
+    tag_timeout_s: float = 120.0
+    """Reset anyway (as after a failure) when an episode's tag is this late."""
+    episode_timeout_s: float = 900.0
+    """An episode that never ends in this long is treated as aborted and the cell reset."""
+    seed: int = 0
+    """Seeds the mixture draws; rho_0 seeds are ``seed0 + k``."""
+    seed0: int = 1_000_000
+    """First seed of the env distribution (unique per draw within one service run)."""
+    explicit_fraction: float = 0.0
+    """Probability of targeting an explicit state (when the task has any)."""
+    explicit_episode_files: tuple[str, ...] = ()
+    """MCAP episode files whose initial states are explicit states (``target_id = ep-ID``)."""
+    explicit_from_failures: bool = False
+    """Add the initial state of every failed episode (fetched from the store) to its task's
+    explicit states: resets revisit the states the policy failed from."""
+    variant_scale: float = 0.0
+    """rho'_0: when > 0, ``variant_fraction`` of rho_0 draws scale the object's table offset by
+    this factor (``object_xy_scale``)."""
+    variant_fraction: float = 0.0
+    accounting_path: str = "reset_accounting.json"
+    """JSON file of per-cell reset accounting, rewritten on every change (the recipe reads it)."""
+    metrics_interval_s: float = 2.0
+    """Period of the ``Metrics`` publication on ``metrics/reset/{node_id}``."""
+
+    def __post_init__(self) -> None:
+        check_id(self.node_id, "node_id")
+        for cell in (*self.cells, *self.cell_tasks):
+            check_id(cell, "cell")
+        for name in ("on_success", "on_failure", "first"):
+            if getattr(self, name) not in _PRIMITIVES:
+                raise ValueError(f"{name} must be one of {_PRIMITIVES}, got {getattr(self, name)!r}")
+        for key, prim in self.task_primitives.items():
+            task, _, when = key.partition(".")
+            if not task or when not in ("success", "failure", "first") or prim not in _PRIMITIVES:
+                raise ValueError(f"task_primitives {key!r} = {prim!r}: keys TASK.success|failure|"
+                                 f"first, values one of {_PRIMITIVES}")  # fmt: skip
+        if not 0 < self.timeout_s <= 3600 or self.max_retries < 0:
+            raise ValueError("timeout_s must lie in (0, 3600] and max_retries be >= 0")
+
+    def task_of(self, cell: str) -> str:
+        return self.cell_tasks.get(cell, self.task)
+
+    def primitive(self, task: str, when: str) -> str:
+        """The primitive for ``when`` in ``success``/``failure``/``first`` of ``task``."""
+        default = {"success": self.on_success, "failure": self.on_failure, "first": self.first}
+        return self.task_primitives.get(f"{task}.{when}", default[when])
