@@ -16,7 +16,6 @@ exit; whatever is not yet acknowledged stays in the spool and is sent on the nex
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 import time
@@ -41,7 +40,7 @@ from actors.sinks import StoreDelivery, default_spool_dir
 from actors.spool import SpoolFull, SpoolLocked
 from bus import config as cfglib
 from bus.errors import BusError, ConfigError
-from bus.flags import add_bus_flags, resolve, setup_logging
+from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
 from bus.keys import check_id
 from bus.liveness import Heartbeat
 from bus.messages import CellStatus
@@ -241,9 +240,7 @@ def _swap(collector: PlannedCollector, follower: CheckpointFollower, hb: Heartbe
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         resolved = resolve(args)
         cfg = _config(args, resolved.data)

@@ -11,13 +11,12 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import socket
 import threading
 from dataclasses import replace
 
 from bus.errors import BusError, ConfigError
-from bus.flags import add_bus_flags, resolve, setup_logging
+from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
 from bus.liveness import Heartbeat
 from bus.session import Bus
 
@@ -52,9 +51,7 @@ def main(argv: list[str] | None = None) -> int:
             _, listen = cfg.endpoints()
             print(f"autoil router {node_id} listening on {', '.join(listen) or '(zenoh config)'}",
                   flush=True)  # fmt: skip
-            stop = threading.Event()
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: stop.set())
+            stop = stop_on_signals()
             serve(bus, stop)
     except (BusError, ConfigError) as exc:
         print(f"autoil router: {exc}")

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import signal
 import sys
 import threading
 import time
@@ -29,7 +28,7 @@ from pathlib import Path
 from bus import config as cfglib
 from bus.blobs import put_blob
 from bus.errors import BusError, ConfigError, MessageError
-from bus.flags import add_bus_flags, resolve, setup_logging
+from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
 from bus.liveness import Heartbeat
 from bus.messages import CheckpointAnnouncement, EpisodeQuery, TrainRequest, TrainResult
 from bus.session import Bus
@@ -187,9 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         resolved = resolve(args)
         if not resolved.toml_files:

@@ -20,7 +20,6 @@ import argparse
 import json
 import logging
 import queue
-import signal
 import threading
 import time
 from dataclasses import replace
@@ -28,7 +27,7 @@ from pathlib import Path
 
 from bus import config as cfglib
 from bus.errors import BusError, ConfigError
-from bus.flags import add_bus_flags, resolve, setup_logging
+from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
 from bus.liveness import Heartbeat
 from bus.messages import (
     BlobPut,
@@ -145,9 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             service = StoreService(cfg, bus)
             resolved = {"store": cfglib.to_plain(cfg), "bus": cfglib.to_plain(bus_cfg)}
             (Path(cfg.root) / "store_config.json").write_text(json.dumps(resolved, indent=1))
-            stop = threading.Event()
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: stop.set())
+            stop = stop_on_signals()
             try:
                 service.start()
                 print(f"autoil store {cfg.node_id} serving {cfg.root}", flush=True)

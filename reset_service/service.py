@@ -17,7 +17,6 @@ import collections
 import logging
 import queue
 import secrets
-import signal
 import sys
 import threading
 import time
@@ -27,7 +26,7 @@ from typing import Any
 from bus import config as cfglib
 from bus import messages as m
 from bus.errors import BusError, ConfigError
-from bus.flags import add_bus_flags, resolve, setup_logging
+from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
 from bus.liveness import Heartbeat
 from bus.session import Bus
 from reset_service import cell_fsm as fsm
@@ -302,9 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         resolved = resolve(args)
         cfg = cfglib.load(ResetConfig, resolved.data, "reset")

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import signal
 import threading
 import time
 from dataclasses import replace
@@ -25,7 +24,7 @@ from typing import Any
 
 from bus import config as cfglib
 from bus.errors import BusError, ConfigError
-from bus.flags import add_bus_flags, resolve, setup_logging
+from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
 from bus.liveness import Heartbeat
 from bus.messages import EpisodeCommitted, EpisodeList, EpisodeQuery, SuccessStatus, Telemetry
 from bus.session import Bus
@@ -199,9 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with Bus(bus_cfg, "success", cfg.node_id) as bus:
             service = SuccessService(cfg, bus, detectors)
-            stop = threading.Event()
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: stop.set())
+            stop = stop_on_signals()
             service.start()
             print(f"autoil success {cfg.node_id} tagging {dict(cfg.detectors)}", flush=True)
             service.run(stop)

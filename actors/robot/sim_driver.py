@@ -12,14 +12,13 @@ one, and obeys emergency stops. Its ``Heartbeat`` makes it visible in ``autoil s
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 import time
 
 import numpy as np
 
-from bus.flags import add_bus_flags, resolve, setup_logging
+from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
 from bus.liveness import Heartbeat
 from bus.messages import RobotActions, RobotEStop, RobotObs
 from bus.session import Bus
@@ -71,9 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     add_bus_flags(p)
     args = p.parse_args(argv)
     setup_logging(args.verbose)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     with Bus(resolve(args).bus, "robot-driver", args.cell) as bus:
         robot, hb = SimRobot(bus, args.cell, args.hz), Heartbeat(bus)
         print(f"sim robot {args.cell} at {args.hz} Hz", flush=True)
