@@ -23,14 +23,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
 from actors.checkpoints import CheckpointFollower
-from actors.collect import CollectorIdentity
+from actors.collect import Collector, CollectorIdentity
 from actors.demonstrators import DemoConfig
 from actors.policies import ScriptedPolicy
 from actors.recorder import EpisodeRecorder
 from actors.reset_exec import (
     PRIMITIVES,
     PlanInbox,
-    PlannedCollector,
     ResetExecConfig,
     ResetExecutor,
 )
@@ -149,7 +148,7 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
         identity = CollectorIdentity(cfg.cell, source, cfg.run_id, cfg.round, cfg_hash)
         recorder = EpisodeRecorder(store.pipe, cfg.chunk_steps)
         limits = EpisodeLimits(max_steps=cell.horizon, n_action_steps=cfg.n_action_steps)
-        collector = PlannedCollector(cell, policy, recorder, identity, limits, on_step=hb.tick)
+        collector = Collector(cell, policy, recorder, identity, limits, on_step=hb.tick)
         if cfg.follow_resets:
             return _follow_resets(cfg, bus, cell, collector, hb, stop, follower)
         done = 0
@@ -174,7 +173,7 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
 
 
 def _follow_resets(cfg: ActorConfig, bus: object, cell: RobosuiteCell,
-                   collector: PlannedCollector, hb: Heartbeat, stop: threading.Event,
+                   collector: Collector, hb: Heartbeat, stop: threading.Event,
                    follower: CheckpointFollower | None) -> int:  # fmt: skip
     """The loop of a cell that follows reset plans: wait for a plan (reporting ``ready``), run and
     verify it, answer ``ResetResult``, and only after a verified reset run one episode from the
@@ -203,8 +202,8 @@ def _follow_resets(cfg: ActorConfig, bus: object, cell: RobosuiteCell,
             break
         status("running")
         hb.tick("running")
-        collector.reset_extra = {"reset_target": plan.target_id, "reset_plan": plan.plan_id}
-        summary = collector.run_one(initial_state=outcome.state)
+        summary = collector.run_one(initial_state=outcome.state, extra={
+            "reset_target": plan.target_id, "reset_plan": plan.plan_id})  # fmt: skip
         done, last = done + 1, summary.episode_id
         status("awaiting_tag", last)
         hb.tick("awaiting_tag", episodes=str(done), last=last)
@@ -213,7 +212,7 @@ def _follow_resets(cfg: ActorConfig, bus: object, cell: RobosuiteCell,
     return done
 
 
-def _swap(collector: PlannedCollector, follower: CheckpointFollower, hb: Heartbeat,
+def _swap(collector: Collector, follower: CheckpointFollower, hb: Heartbeat,
           stop: threading.Event, cfg: ActorConfig) -> bool:  # fmt: skip
     """Between episodes: take the newest verified checkpoint (waiting for the first one).
     Returns False when stopped while waiting."""

@@ -12,7 +12,7 @@ import dataclasses
 import json
 import secrets
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -76,9 +76,10 @@ class Collector:
         self.cell, self.policy, self.recorder = cell, policy, recorder
         self.identity, self.limits, self.on_step = identity, limits, on_step
 
-    def run_one(self, *, seed: int | None = None,
-                initial_state: m.InitialState | None = None) -> EpisodeSummary:  # fmt: skip
-        """One episode from ``initial_state`` (restored exactly) or drawn with ``seed``."""
+    def run_one(self, *, seed: int | None = None, initial_state: m.InitialState | None = None,
+                extra: Mapping[str, str] | None = None) -> EpisodeSummary:  # fmt: skip
+        """One episode from ``initial_state`` (restored exactly) or drawn with ``seed``;
+        ``extra`` entries are added to the episode's ``meta.extra`` (e.g. its reset plan)."""
         if initial_state is not None:
             self.cell.reset(from_wire(initial_state))
         else:
@@ -95,13 +96,13 @@ class Collector:
         except BaseException:
             self.recorder.abandon()
             raise
-        meta = self._meta(episode_id, outcome, init, started)
+        meta = self._meta(episode_id, outcome, init, started, extra or {})
         self.recorder.finish(meta, init)
         return EpisodeSummary(episode_id, outcome.n_steps, outcome.env_success,
                               meta.operator_s, outcome.wall_s, init.seed)  # fmt: skip
 
     def _meta(self, episode_id: str, outcome: EpisodeOutcome, init: m.InitialState,
-              started: int) -> m.EpisodeMeta:  # fmt: skip
+              started: int, extra: Mapping[str, str]) -> m.EpisodeMeta:  # fmt: skip
         ident = self.identity
         operator_s = getattr(self.policy, "operator_seconds", None)
         if operator_s is None:  # a person at a teleop device: wall time is their time
@@ -115,5 +116,6 @@ class Collector:
             control_hz=self.cell.control_hz, operator_s=float(operator_s),
             started_unix_ns=started, ended_unix_ns=time.time_ns(),
             extra={"cell_config": cell_config_json(self.cell.config),
-                   "policy_s": f"{outcome.policy_s:.4f}", "wall_s": f"{outcome.wall_s:.4f}"},
+                   "policy_s": f"{outcome.policy_s:.4f}", "wall_s": f"{outcome.wall_s:.4f}",
+                   **extra},
         )  # fmt: skip

@@ -33,7 +33,6 @@ from bus import codec
 from bus.errors import MessageError
 from bus.messages import EpisodeChunk, IngestAck
 from bus.session import Bus
-from episodes.chunks import split_episode
 
 log = logging.getLogger("autoil.actors.delivery")
 
@@ -321,5 +320,3 @@ class DeliverySink:
         self.deliverer.wake()
 
 
-make_chunks = split_episode
-"""Kept under its old name for callers: see :func:`episodes.chunks.split_episode`."""

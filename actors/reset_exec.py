@@ -26,7 +26,6 @@ the restore; MuJoCo's reset itself cannot be interrupted.
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 from collections.abc import Mapping
@@ -35,7 +34,6 @@ from typing import Any
 
 import numpy as np
 
-from actors.collect import Collector
 from actors.sim.robosuite_cell import RobosuiteCell
 from actors.sim.wire import from_wire, to_wire
 from bus import messages as m
@@ -195,14 +193,3 @@ class PlanInbox:
             if plan is not None:
                 return plan
         return None
-
-
-class PlannedCollector(Collector):
-    """A :class:`Collector` that records which reset plan and target each episode started from
-    (``meta.extra["reset_target"]``, ``["reset_plan"]``)."""
-
-    reset_extra: Mapping[str, str] = {}
-
-    def _meta(self, *args: Any, **kwargs: Any) -> m.EpisodeMeta:
-        meta = super()._meta(*args, **kwargs)
-        return dataclasses.replace(meta, extra={**meta.extra, **self.reset_extra})

@@ -15,7 +15,7 @@ import json
 from dataclasses import replace
 from typing import Any
 
-from bus.blobs import fetch_blob, put_blob
+from bus.blobs import DEFAULT_CHUNK_BYTES, fetch_blob, put_blob
 from bus.messages import (
     EpisodeChunk,
     EpisodeList,
@@ -24,12 +24,9 @@ from bus.messages import (
     IngestAck,
     Ok,
 )
-from bus.messages.store import MAX_BLOB_CHUNK
 from bus.session import Bus
 from episodes.chunks import split_episode
 from episodes.format import Episode, episode_from_bytes
-
-DEFAULT_CHUNK_BYTES = 4 * 2**20
 
 
 def list_episodes(
@@ -48,17 +45,13 @@ def list_episodes(
     return rows if max_rows is None else rows[:max_rows]
 
 
-def _fetch_blob(bus: Bus, key: str, name: str, chunk_bytes: int, timeout_s: float | None) -> bytes:
-    return fetch_blob(bus, key, name, chunk_bytes=chunk_bytes, timeout_s=timeout_s)
-
-
 def fetch_episode_bytes(
     bus: Bus, episode_id: str, *, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
     timeout_s: float | None = None,
 ) -> bytes:  # fmt: skip
     """The committed episode's MCAP file, verified against its sha256."""
-    key = bus.keys.store_episodes("read")
-    return _fetch_blob(bus, key, episode_id, min(chunk_bytes, MAX_BLOB_CHUNK), timeout_s)
+    return fetch_blob(bus, bus.keys.store_episodes("read"), episode_id, chunk_bytes=chunk_bytes,
+                      timeout_s=timeout_s)  # fmt: skip
 
 
 def fetch_episode(
@@ -87,8 +80,8 @@ def get_checkpoint(
     bus: Bus, name: str, *, chunk_bytes: int = DEFAULT_CHUNK_BYTES, timeout_s: float | None = None
 ) -> bytes:
     """The checkpoint blob ``<policy>.<version>``, verified against its sha256."""
-    key = bus.keys.store_checkpoints("get")
-    return _fetch_blob(bus, key, name, min(chunk_bytes, MAX_BLOB_CHUNK), timeout_s)
+    return fetch_blob(bus, bus.keys.store_checkpoints("get"), name, chunk_bytes=chunk_bytes,
+                      timeout_s=timeout_s)  # fmt: skip
 
 
 def list_checkpoints(bus: Bus, timeout_s: float | None = None) -> list[dict[str, Any]]:

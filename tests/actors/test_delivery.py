@@ -19,12 +19,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from actors.delivery import Deliverer, DeliverySink, make_chunks
+from actors.delivery import Deliverer, DeliverySink
 from actors.spool import Spool, SpoolFull
 from bus import codec
 from bus.config import BusConfig
 from bus.messages import EpisodeChunk, EpisodeMeta, IngestAck, InitialState, StepBlock
 from bus.session import Bus
+from episodes.chunks import split_episode as make_chunks
 
 FAST = dict(timeout_s=0.5, backoff_initial_s=0.05, backoff_max_s=0.4, idle_poll_s=0.2)
 

@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from actors.delivery import make_chunks
 from actors.spool import Spool, SpoolFull, SpoolLocked
 from bus import codec
 from bus.errors import InvalidId
 from bus.messages import EpisodeChunk, EpisodeMeta, InitialState, StepBlock
+from episodes.chunks import split_episode as make_chunks
 
 
 def episode(episode_id: str, n_steps: int = 12, chunk_steps: int = 5) -> list[EpisodeChunk]:
