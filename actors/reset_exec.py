@@ -1,27 +1,43 @@
-"""Running reset plans on a simulated cell: primitive -> verification -> ``ResetResult``.
+"""Running reset plans on a simulated cell: primitive -> exact restore -> verification.
 
-Primitives (``ResetPlan.primitive``), as implemented in simulation:
+Primitives (``ResetPlan.primitive``), as implemented in simulation. Every plan names its target
+state: an exact ``plan.target``, or a draw of the env's distribution with ``params["seed"]``
+(optionally the ``object_xy_scale`` variant rho'_0: every object's offset from its placement
+sampler's reference point scaled by ``params["scale"]``, i.e. expanded placement ranges).
 
-* ``restore_state``: restore ``plan.target`` exactly, or draw from the env's distribution with
-  ``params["seed"]`` (optionally the ``object_xy_scale`` variant: the object's offset from the
-  table centre scaled by ``params["scale"]``, i.e. an expanded placement range, rho'_0);
-* ``replay_trajectory`` (after a success: "remove the object from the goal"), ``pick_and_place``
-  and ``retrieve`` (after a failure: randomise the object's placement): a short scripted arm motion
-  (open the gripper, retract upwards; ``motion_steps`` env steps) from wherever the last episode
-  left the arm, then the same restore/draw as ``restore_state``. The motion stands in for the real
-  skill; the reached state is the restore's, not the motion's. A real cell runs the real skill;
-* ``operator``: a person has reset the cell; in simulation the exact restore/draw, never failed by
+* ``restore_state``: restore the target exactly (or draw it), nothing physical.
+* ``pick_and_place`` (after a failure: put the object at the planned pose): the target state is
+  computed first (a second, camera-less copy of the env, the *planner*, draws or restores it and
+  reads where the task's main object rests there); then the cell's arm grasps the object where
+  the cell's observation says it is and puts it down at that position (``place_skill``, closed
+  loop; a crisp scripted operator). The primitive fails when the object is out of reach, when the
+  skill does not finish in ``skill_steps`` steps, or lands the object more than
+  ``place_tolerance_m`` from the planned xy (``details["place_error_m"]`` says how far). The
+  object's yaw, the arm's joints and any other object are then set by the exact restore.
+* ``retrieve``: like ``pick_and_place``, but an object outside the workspace is first pulled back
+  to its sampler's reference point by instrumentation (``details["retrieved"] = "1"``).
+* ``replay_trajectory`` (after a success, e.g. take the object off the hook): the recorded
+  trajectory of the task (``trajectories[task]``: ``.npy`` actions or an episode ``.mcap``) is
+  replayed open loop from wherever the episode left the cell; the built-in default opens the
+  gripper and retracts upwards for ``motion_steps`` steps. Then the exact restore.
+* ``operator``: a person has reset the cell; in simulation the exact restore, never failed by
   injection.
 
-Verification before answering: the cell is at step 0 of a fresh reset; every physical object lies
-on the table (inside its extents, its height within ``[top - 0.01, top + 0.15]`` m); an exact target
-was reached bit-exactly (flat state and model equal); a seeded draw carries its seed. Failure
-injection: ``fail_probs[primitive]`` is the probability that the primitive reports ``ok=False``
-(reason ``injected failure``), drawn from the executor's own seeded generator.
+Tasks without a pick skill (``actors.sim.reset_skills.MAIN_OBJECT``; e.g. the square nut) run the
+built-in retract instead of the pick and say so (``details["skill"] = "none"``).
 
-Everything blocks the caller (the actor's loop between episodes) for the reset: ms for a soft
-restore, up to ~2 s for a model rebuild. ``timeout_s`` is checked between motion steps and after
-the restore; MuJoCo's reset itself cannot be interrupted.
+Verification before answering: the cell is at step 0 of a fresh reset; its state equals the
+target bit-exactly (flat state and model; for seeded draws the planner's draw, else the restore
+of ``plan.target``); a seeded draw carries its seed; every active object's centre lies in its
+placement sampler's box (scaled for the variant; 1 cm slack for settling) and the arm's joints
+are within 0.15 rad of the robot's home pose. Explicit targets are checked for exactness only
+(they may come from anywhere, e.g. a failed rollout of a variant).
+
+Failure injection: ``fail_probs[primitive]`` is the probability that the primitive reports
+``ok=False`` (reason ``injected failure``), drawn from the executor's own seeded generator before
+anything moves. Everything blocks the actor's loop between episodes: ms for a soft restore, up to
+~1.5 s with a pick-and-place and a model rebuild. ``timeout_s`` is checked between skill steps and
+after the restore; MuJoCo's reset itself cannot be interrupted.
 """
 
 from __future__ import annotations
@@ -29,17 +45,26 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
+from actors.sim import reset_skills as skills
 from actors.sim.robosuite_cell import RobosuiteCell
 from actors.sim.wire import from_wire, to_wire
 from bus import messages as m
 
 PRIMITIVES = ("restore_state", "replay_trajectory", "pick_and_place", "retrieve", "operator")
-_MOTION = ("replay_trajectory", "pick_and_place", "retrieve")
+_PICK = ("pick_and_place", "retrieve")
+HOME_TOLERANCE_RAD = 0.15
+"""Max |joint - home| of the arm in a valid initial state (robosuite's noise: 0.02 rad std)."""
+BOX_SLACK_M = 0.01
+"""Slack of the placement-box check (objects settle by a few mm after placement)."""
+
+
+class PrimitiveFailed(Exception):
+    """The primitive could not do its job; the message says why."""
 
 
 @dataclass(frozen=True)
@@ -47,9 +72,18 @@ class ResetExecConfig:
     fail_probs: Mapping[str, float] = field(default_factory=dict)
     """Injected failure probability per primitive name (``operator`` is never failed)."""
     motion_steps: int = 10
-    """Env steps of the scripted retract motion of the motion primitives."""
+    """Env steps of the built-in release-and-retract trajectory."""
+    trajectories: Mapping[str, str] = field(default_factory=dict)
+    """task -> recorded trajectory file replayed by ``replay_trajectory`` (.npy or .mcap)."""
+    skill_steps: int = 300
+    """Step budget of one pick-and-place (15 s at 20 Hz)."""
+    place_tolerance_m: float = 0.02
+    """Max xy distance of the placed object from the planned position."""
+    reach_m: float = 0.3
+    """An object farther than this (xy) from its sampler's reference point, or off its table, is
+    out of reach: ``pick_and_place`` fails, ``retrieve`` pulls it back first."""
     seed: int = 0
-    """Seeds the failure-injection generator."""
+    """Seeds the failure-injection generator and the skill's motion noise."""
 
 
 @dataclass(frozen=True)
@@ -64,10 +98,20 @@ class ResetExecutor:
 
     def __init__(self, cell: RobosuiteCell, cell_id: str, config: ResetExecConfig):
         self.cell, self.cell_id, self.config = cell, cell_id, config
-        self._rng = np.random.default_rng(config.seed)
+        self._rng = np.random.default_rng(config.seed)  # injection only: plans fail reproducibly
+        self._skill_rng = np.random.default_rng([config.seed, 1])
+        self._planner: RobosuiteCell | None = None
         unknown = set(config.fail_probs) - set(PRIMITIVES)
         if unknown:
             raise ValueError(f"fail_probs for unknown primitives {sorted(unknown)}")
+        self._trajectory = None
+        if (path := config.trajectories.get(cell.config.task)) is not None:
+            self._trajectory = skills.load_trajectory(path, cell.action_dim)  # fail at start
+
+    def close(self) -> None:
+        if self._planner is not None:
+            self._planner.close()
+            self._planner = None
 
     def run(self, plan: m.ResetPlan) -> ResetOutcome:
         """Run ``plan`` (blocks, see module docstring); never raises for a bad plan.
@@ -76,93 +120,170 @@ class ResetExecutor:
         verification passed too, and only then is ``state`` set.
         """
         t0 = time.monotonic()
+        details: dict[str, str] = {}
+        ok, reason, state, expected = True, "", None, None
         try:
-            ok, reason = self._primitive(plan, t0)
-            state = to_wire(self.cell.capture_initial_state()) if ok else None
-        except (ValueError, KeyError, RuntimeError) as exc:
-            ok, reason, state = False, f"{type(exc).__name__}: {exc}", None
+            expected = self._primitive(plan, t0 + plan.timeout_s, details)
+            state = to_wire(self.cell.capture_initial_state())
+        except PrimitiveFailed as exc:
+            ok, reason = False, str(exc)
+        except (ValueError, KeyError, RuntimeError, LookupError) as exc:
+            ok, reason = False, f"{type(exc).__name__}: {exc}"
         duration = time.monotonic() - t0
         if ok and duration > plan.timeout_s:
             ok, reason, state = False, f"took {duration:.2f} s > timeout {plan.timeout_s:.2f} s", None
-        if state is not None and (problem := self.verify(plan, state)):
+        if state is not None and (problem := self.verify(plan, state, expected)):
             reason, state = f"verification failed: {problem}", None
         result = m.ResetResult(plan_id=plan.plan_id, cell=self.cell_id, ok=ok,
                                verified=state is not None, duration_s=duration, reason=reason,
-                               t_unix_ns=time.time_ns())  # fmt: skip
+                               t_unix_ns=time.time_ns(), details=details)  # fmt: skip
         return ResetOutcome(result, state)
 
-    def _primitive(self, plan: m.ResetPlan, t0: float) -> tuple[bool, str]:
+    # -- primitives ---------------------------------------------------------------------------
+    def _primitive(self, plan: m.ResetPlan, deadline: float,
+                   details: dict[str, str]) -> m.InitialState | None:  # fmt: skip
+        """Run the primitive; the exact state the cell must now be in (None: only checks)."""
         if plan.primitive not in PRIMITIVES:
-            return False, f"unknown primitive {plan.primitive!r}"
+            raise PrimitiveFailed(f"unknown primitive {plan.primitive!r}")
         p = self.config.fail_probs.get(plan.primitive, 0.0)
         if plan.primitive != "operator" and p > 0 and self._rng.random() < p:
-            return False, f"injected failure (p={p:g}) in {plan.primitive}"
-        if plan.primitive in _MOTION and not self._retract(t0 + plan.timeout_s):
-            return False, "scripted motion ran past the plan timeout"
-        if plan.target is not None:
-            self.cell.reset(from_wire(plan.target))
+            raise PrimitiveFailed(f"injected failure (p={p:g}) in {plan.primitive}")
+        if plan.primitive in ("restore_state", "operator"):
+            details["skill"] = "restore"
+            self._reach(self.cell, plan)
+            return None
+        task = self.cell.config.task
+        target = self._reach(self.planner, plan)  # the state to reach, computed off-cell
+        if plan.primitive in _PICK and task in skills.MAIN_OBJECT:
+            self._pick_and_place(target, plan.primitive == "retrieve", deadline, details)
         else:
-            self.cell.reset(seed=int(plan.params["seed"]))
-            if plan.params.get("variant") == "object_xy_scale":
-                self._scale_objects(float(plan.params.get("scale", "1")))
-        return True, ""
+            traj = self._trajectory if plan.primitive == "replay_trajectory" else None
+            details["skill"] = "trajectory" if traj is not None else (
+                "retract" if plan.primitive == "replay_trajectory" else "none")  # fmt: skip
+            if traj is None:
+                traj = skills.release_and_retract(self.cell.action_dim, self.config.motion_steps)
+            self._play(traj, deadline)
+        self.cell.reset(from_wire(target))
+        return target
 
-    def verify(self, plan: m.ResetPlan, state: m.InitialState) -> str:
+    def _reach(self, cell: RobosuiteCell, plan: m.ResetPlan) -> m.InitialState:
+        """Put ``cell`` into the plan's target (restore or seeded draw + variant); its state."""
+        if plan.target is not None:
+            cell.reset(from_wire(plan.target))
+        else:
+            cell.reset(seed=int(plan.params["seed"]))
+            if plan.params.get("variant") == "object_xy_scale":
+                _scale_objects(cell, float(plan.params.get("scale", "1")))
+        return to_wire(cell.capture_initial_state())
+
+    @property
+    def planner(self) -> RobosuiteCell:
+        """A camera-less copy of the cell's env that computes target states (built on first use,
+        ~0.3-2 s)."""
+        if self._planner is None:
+            self._planner = RobosuiteCell(replace(self.cell.config, cameras=()))
+        return self._planner
+
+    def _pick_and_place(self, target: m.InitialState, retrieve: bool, deadline: float,
+                        details: dict[str, str]) -> None:  # fmt: skip
+        task = self.cell.config.task
+        name = skills.MAIN_OBJECT[task]
+        goal = self.planner.privileged()[f"{name}_pos"]  # planner holds the target state
+        env = self.cell.env
+        pos = self.cell.privileged().get(f"{name}_pos")  # where the cell sees the object
+        if pos is None:
+            raise PrimitiveFailed(f"{name} not found in the cell's observation")
+        details.update(skill="pick_and_place", object=name,
+                       target_xy=",".join(f"{v:.4f}" for v in goal[:2]))  # fmt: skip
+        ref = skills.sampler_reference(env).get(name, goal)
+        if not self._in_reach(name, pos, ref):
+            if not retrieve:
+                raise PrimitiveFailed(f"{name} at {np.round(pos, 3).tolist()} is out of reach "
+                                      "(retrieve it first)")  # fmt: skip
+            skills.pull_back(env, name, np.array([ref[0], ref[1], goal[2] + 0.01]))
+            self._play(np.zeros((5, self.cell.action_dim)), deadline)  # let it settle
+            details["retrieved"] = "1"
+        skill = skills.place_skill(task, goal, self._skill_rng)
+        steps = 0
+        while not skill.done:
+            if steps >= self.config.skill_steps:
+                raise PrimitiveFailed(f"pick-and-place did not finish in {steps} steps "
+                                      f"(phase {skill.phase})")  # fmt: skip
+            if time.monotonic() > deadline:
+                raise PrimitiveFailed(f"pick-and-place ran past the plan timeout ({steps} steps)")
+            env.step(skill.act(self.cell.privileged(), {}))
+            steps += 1
+        placed = self.cell.privileged()[f"{name}_pos"]
+        error = float(np.linalg.norm(placed[:2] - goal[:2]))
+        details.update(steps=str(steps), place_error_m=f"{error:.4f}")
+        if error > self.config.place_tolerance_m:
+            raise PrimitiveFailed(f"placed {name} {error:.3f} m from the target "
+                                  f"(tolerance {self.config.place_tolerance_m:g} m)")  # fmt: skip
+
+    def _in_reach(self, name: str, pos: np.ndarray, ref: np.ndarray) -> bool:
+        near = float(np.linalg.norm(pos[:2] - ref[:2])) <= self.config.reach_m
+        return near and ref[2] - 0.05 <= float(pos[2]) <= ref[2] + 0.4
+
+    def _play(self, actions: np.ndarray, deadline: float) -> None:
+        for action in actions:
+            if time.monotonic() > deadline:
+                raise PrimitiveFailed("motion ran past the plan timeout")
+            self.cell.env.step(action)
+
+    # -- verification -------------------------------------------------------------------------
+    def verify(self, plan: m.ResetPlan, state: m.InitialState,
+               expected: m.InitialState | None = None) -> str:  # fmt: skip
         """Empty when the cell is in a valid initial state for ``plan``; else what is wrong."""
         if self.cell.steps != 0:
             return f"cell at step {self.cell.steps}, not at a fresh reset"
-        if plan.target is not None:
-            t = plan.target
-            if t.model_xml != state.model_xml or not np.array_equal(t.flat_state, state.flat_state):
-                diff = float(np.max(np.abs(t.flat_state - state.flat_state))) if (
-                    t.flat_state.shape == state.flat_state.shape) else float("inf")  # fmt: skip
+        exact = plan.target if plan.target is not None else expected
+        if exact is not None:
+            if exact.model_xml != state.model_xml or not np.array_equal(
+                    exact.flat_state, state.flat_state):  # fmt: skip
+                diff = float(np.max(np.abs(exact.flat_state - state.flat_state))) if (
+                    exact.flat_state.shape == state.flat_state.shape) else float("inf")  # fmt: skip
                 return f"state differs from target {plan.target_id} (max |d| {diff:.3g})"
-        elif "seed" in plan.params and state.seed != int(plan.params["seed"]):
+        if plan.target is not None:
+            return ""  # explicit states: exactness only
+        if "seed" in plan.params and state.seed != int(plan.params["seed"]):
             return f"drawn with seed {state.seed}, plan names {plan.params['seed']}"
-        return self._objects_on_table()
+        scale = float(plan.params.get("scale", "1")) if (
+            plan.params.get("variant") == "object_xy_scale") else 1.0  # fmt: skip
+        return self.in_distribution(scale)
 
-    def _objects_on_table(self) -> str:
+    def in_distribution(self, scale: float = 1.0) -> str:
+        """Empty when every active object lies in its placement box (x ``scale``) and the arm is
+        at home; else what is wrong."""
         env = self.cell.env
-        if not hasattr(env, "table_offset") or not hasattr(env, "table_full_size"):
-            return ""  # tasks without one table: only the exactness checks apply
-        centre = np.asarray(env.table_offset, dtype=np.float64)
-        half = np.asarray(env.table_full_size, dtype=np.float64)[:2] / 2
         priv = self.cell.privileged()
-        for obj in env.model.mujoco_objects:
-            pos = priv.get(f"{obj.name}_pos")
-            if pos is None:
-                continue
-            if np.any(np.abs(pos[:2] - centre[:2]) > half) or not (
-                    centre[2] - 0.01 <= pos[2] <= centre[2] + 0.15):  # fmt: skip
-                return f"{obj.name} at {np.round(pos, 3).tolist()} is not on the table"
+        for name, box in skills.placement_bounds(env, scale).items():
+            pos = priv.get(f"{name}_pos")
+            if pos is not None and not box.contains(pos, BOX_SLACK_M):
+                return (f"{name} at {np.round(pos, 3).tolist()} outside its initial-state range "
+                        f"x {np.round([box.lo[0], box.hi[0]], 3).tolist()} "
+                        f"y {np.round([box.lo[1], box.hi[1]], 3).tolist()}")  # fmt: skip
+        robot = env.robots[0]
+        joints = env.sim.data.qpos[robot._ref_joint_pos_indexes]
+        far = float(np.max(np.abs(joints - robot.init_qpos)))
+        if far > HOME_TOLERANCE_RAD:
+            return f"arm {far:.3f} rad from its home pose"
         return ""
 
-    def _retract(self, deadline_s: float) -> bool:
-        """Open the gripper and move up for ``motion_steps`` env steps; False past the deadline."""
-        env = self.cell.env
-        action = np.zeros(self.cell.action_dim)
-        action[2], action[-1] = 0.5, -1.0
-        for _ in range(self.config.motion_steps):
-            if time.monotonic() > deadline_s:
-                return False
-            env.step(action)
-        return True
 
-    def _scale_objects(self, scale: float) -> None:
-        """rho'_0: move each object's xy offset from the table centre by ``scale``; re-settle."""
-        from actors.sim.initial_state import settle
+def _scale_objects(cell: RobosuiteCell, scale: float) -> None:
+    """rho'_0: scale each object's xy offset from its sampler's reference point; re-settle."""
+    from actors.sim.initial_state import settle
 
-        env = self.cell.env
-        centre = np.asarray(getattr(env, "table_offset", np.zeros(3)), dtype=np.float64)
-        for obj in env.model.mujoco_objects:
-            if not obj.joints:
-                continue
-            addr = env.sim.model.get_joint_qpos_addr(obj.joints[0])
-            start = addr[0] if isinstance(addr, tuple) else addr
-            qpos = env.sim.data.qpos
-            qpos[start:start + 2] = centre[:2] + scale * (qpos[start:start + 2] - centre[:2])
-        settle(env)
-        self.cell.reset(self.cell.capture_initial_state())  # public path: refreshes observations
+    env = cell.env
+    refs = skills.sampler_reference(env)
+    for name in skills.active_objects(env):
+        start = skills.object_qpos_start(env, name)
+        if start is None or name not in refs:
+            continue
+        qpos, centre = env.sim.data.qpos, refs[name][:2]
+        qpos[start:start + 2] = centre + scale * (qpos[start:start + 2] - centre)
+    settle(env)
+    cell.reset(cell.capture_initial_state())  # public path: refreshes observations
 
 
 class PlanInbox:

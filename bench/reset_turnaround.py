@@ -5,8 +5,9 @@ scripted quality 0.0 so that failed episodes feed the explicit-state list) with 
 failures, tags published from the commit events, an operator who answers every request after
 0.2 s. Measured two ways: by the service (tag received -> verified result, its accounting) and by
 the observer (tag published -> the verified ``ResetResult``'s timestamp), p50/p99 over all resets
-that followed a tag. The turnaround includes the scripted retract motion, the model rebuild of a
-seeded Lift draw (hard reset) and the bus round trips; retries and operator waits are in the tail.
+that followed a tag. The turnaround includes the pick-and-place or retract motion, the planner and
+cell model rebuilds of a seeded Lift draw (hard reset) and the bus round trips; retries and operator
+waits are in the tail.
 
 Run: ``.venv/bin/python bench/reset_turnaround.py [--episodes 100]``.
 """
@@ -50,6 +51,11 @@ def main(argv: list[str] | None = None) -> int:
            for _, r in seen.results if r.ok and r.verified and r.plan_id in plans
            and plans[r.plan_id].after_episode_id in tag_t]  # fmt: skip
     total = acct["total"]
+    picks = [float(r.details["place_error_m"]) for _, r in seen.results
+             if r.details.get("skill") == "pick_and_place" and "place_error_m" in r.details]
+    natural = [r.reason for _, r in seen.results
+               if not (r.ok and r.verified) and "injected" not in r.reason]  # fmt: skip
+    skills = sorted({r.details.get("skill", "?") for _, r in seen.results})
     out = {
         "host": f"{platform.node()} {os.cpu_count()} cpus",
         "episodes": total["episodes"], "resets": total["resets"], "plans": total["plans"],
@@ -60,7 +66,11 @@ def main(argv: list[str] | None = None) -> int:
         "service_turnaround_p99_s": round(total["turnaround_p99_s"], 3),
         "observer_turnaround_p50_s": round(float(np.percentile(obs, 50)), 3) if obs else None,
         "observer_turnaround_p99_s": round(float(np.percentile(obs, 99)), 3) if obs else None,
-        "observer_n": len(obs), "wall_s": round(wall, 1),
+        "observer_n": len(obs), "wall_s": round(wall, 1), "skills": skills,
+        "pick_and_place_n": len(picks),
+        "place_error_p50_m": round(float(np.median(picks)), 4) if picks else None,
+        "place_error_max_m": round(max(picks), 4) if picks else None,
+        "failures_not_injected": natural,
     }  # fmt: skip
     print(json.dumps(out, indent=1))
     return 0

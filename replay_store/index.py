@@ -61,7 +61,7 @@ ON t.id = m.mid
 
 def _episode_where(q: EpisodeQuery) -> tuple[str, list[Any]]:
     clauses, args = [], []
-    for name in ("task", "source", "round", "policy_version"):
+    for name in ("task", "source", "round", "policy_version", "run_id"):
         value = getattr(q, name)
         if value is not None:
             clauses.append(f"e.{name} = ?")
@@ -221,5 +221,6 @@ def to_episode_row(row: dict[str, Any]) -> EpisodeRow:
         env_success=row["env_success"], seed=row["seed"],
         committed_unix_ns=row["committed_unix_ns"], size_bytes=row["size_bytes"],
         sha256=row["sha256"], label=tag.get("label"), score=tag.get("score"),
-        detector=tag.get("detector"),
+        detector=tag.get("detector"), run_id=row["run_id"], operator_s=row["operator_s"],
+        started_unix_ns=row["started_unix_ns"], ended_unix_ns=row["ended_unix_ns"],
     )  # fmt: skip

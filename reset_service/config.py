@@ -28,6 +28,9 @@ class ResetConfig:
     """Primitive after a failure (or error, or no tag in time): randomise the placement."""
     first: str = "restore_state"
     """Primitive of a cell's first reset and after an aborted episode."""
+    pick_retry: str = "retrieve"
+    """Primitive of a retry after a failed ``pick_and_place`` (``retrieve`` first pulls back an
+    object that left the workspace; ``pick_and_place`` repeats the same attempt)."""
     task_primitives: Mapping[str, str] = field(default_factory=dict)
     """Per-task overrides, keys ``TASK.success`` / ``TASK.failure`` / ``TASK.first``."""
     timeout_s: float = 20.0
@@ -62,7 +65,7 @@ class ResetConfig:
         check_id(self.node_id, "node_id")
         for cell in (*self.cells, *self.cell_tasks):
             check_id(cell, "cell")
-        for name in ("on_success", "on_failure", "first"):
+        for name in ("on_success", "on_failure", "first", "pick_retry"):
             if getattr(self, name) not in _PRIMITIVES:
                 raise ValueError(f"{name} must be one of {_PRIMITIVES}, got {getattr(self, name)!r}")
         for key, prim in self.task_primitives.items():

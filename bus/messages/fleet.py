@@ -79,7 +79,7 @@ class ResetResult:
     """From the cell back to the reset service after running a plan."""
 
     TYPE: ClassVar[str] = "ResetResult"
-    SCHEMA: ClassVar[int] = 1
+    SCHEMA: ClassVar[int] = 2  # 2: details
     plan_id: str
     cell: str
     ok: bool
@@ -87,11 +87,16 @@ class ResetResult:
     duration_s: float
     reason: str = ""
     t_unix_ns: int = 0
+    details: Mapping[str, str] = field(default_factory=dict)
+    """What the primitive did, e.g. ``skill``, ``steps``, ``place_error_m``, ``retrieved``."""
 
     def __post_init__(self) -> None:
         check_id(self.plan_id, "plan_id")
         check_id(self.cell, "cell")
         checks.finite_float(self.duration_s, "duration_s", 0.0)
+        checks.str_map(self.details, "details", max_len=256)
+        if len(self.details) > 32:
+            raise checks.ValidationError("details: at most 32 entries")
 
 
 CellState = Literal["ready", "running", "awaiting_tag", "resetting", "verifying", "operator", "down"]

@@ -25,13 +25,15 @@ class EpisodeQuery:
     """List committed episodes; every filter is optional; rows are ordered by commit time."""
 
     TYPE: ClassVar[str] = "EpisodeQuery"
-    SCHEMA: ClassVar[int] = 1
+    SCHEMA: ClassVar[int] = 2  # 2: run_id
     task: str | None = None
     source: Source | None = None
     round: int | None = None
     label: Literal["success", "failure", "error", "untagged"] | None = None
     """Newest tag label (``success``, ``failure``, ``error``, or ``untagged``)."""
     policy_version: str | None = None
+    run_id: str | None = None
+    """Only episodes recorded by this run (``EpisodeMeta.run_id``)."""
     since_unix_ns: int | None = None
     until_unix_ns: int | None = None
     offset: int = 0
@@ -46,6 +48,8 @@ class EpisodeQuery:
             checks.one_of(self.label, ("success", "failure", "error", "untagged"), "label")
         if self.policy_version is not None:
             check_id(self.policy_version, "policy_version")
+        if self.run_id is not None:
+            check_id(self.run_id, "run_id")
         checks.non_negative_int(self.offset, "offset")
         if not isinstance(self.limit, int) or not 1 <= self.limit <= 10_000:
             raise ValidationError("limit must be an int in [1, 10000]")
@@ -56,7 +60,7 @@ class EpisodeRow:
     """One index row: the episode's metadata fields plus its newest tag."""
 
     TYPE: ClassVar[str] = "EpisodeRow"
-    SCHEMA: ClassVar[int] = 1
+    SCHEMA: ClassVar[int] = 2  # 2: run_id, operator_s, started/ended
     episode_id: str
     task: str
     cell: str
@@ -72,6 +76,11 @@ class EpisodeRow:
     label: str | None = None
     score: float | None = None
     detector: str | None = None
+    run_id: str = ""
+    operator_s: float = 0.0
+    """Human operator seconds of a demonstration (0 for autonomous rollouts)."""
+    started_unix_ns: int = 0
+    ended_unix_ns: int = 0
 
 
 @dataclass(frozen=True)

@@ -58,10 +58,11 @@ SAMPLES: tuple = (
                    initial_state=_INIT),  # fmt: skip
     m.IngestAck(episode_id="ep-0001", seq=1, status="incomplete", missing=(0,), reason="gap"),
     m.EpisodeCommitted(meta=_META, size_bytes=1234, sha256=SHA, committed_unix_ns=5),
-    m.EpisodeQuery(task="Lift", source="human", round=1, label="success", limit=10),
+    m.EpisodeQuery(task="Lift", source="human", round=1, label="success", run_id="run-1", limit=10),
     m.EpisodeRow(episode_id="ep-0001", task="Lift", cell="cell-0", source="human", round=1,
                  policy_version="v3", n_steps=2, env_success=True, seed=7, committed_unix_ns=5,
-                 size_bytes=1234, sha256=SHA, label="success", score=0.9, detector="env"),  # fmt: skip
+                 size_bytes=1234, sha256=SHA, label="success", score=0.9, detector="env",
+                 run_id="run-1", operator_s=12.5, started_unix_ns=1, ended_unix_ns=2),  # fmt: skip
     m.EpisodeList(rows=(), total=0),
     m.BlobRead(name="ep-0001", offset=0, length=1024),
     m.BlobChunk(name="ep-0001", offset=0, data=b"\x00\x01", total_bytes=2, sha256=SHA),
@@ -79,7 +80,8 @@ SAMPLES: tuple = (
           t_unix_ns=5, cell="cell-0", policy_version="v3"),  # fmt: skip
     m.ResetPlan(plan_id="p-1", cell="cell-0", primitive="restore_state", target_id="s-1",
                 target=_INIT, timeout_s=5.0, attempt=1, after_episode_id="ep-0001"),  # fmt: skip
-    m.ResetResult(plan_id="p-1", cell="cell-0", ok=True, verified=True, duration_s=0.5),
+    m.ResetResult(plan_id="p-1", cell="cell-0", ok=True, verified=True, duration_s=0.5,
+                  details={"skill": "pick_and_place"}),
     m.CellStatus(cell="cell-0", state="running", episode_id="ep-0002", policy_version="v3"),
     m.OperatorRequest(request_id="op-1", cell="cell-0", kind="reset_failed", reason="stuck"),
     m.OperatorResolution(request_id="op-1", operator="alice", seconds=42.0, note="done"),

@@ -39,6 +39,11 @@ def test_two_cells_follow_resets(procs: Procs, tmp_path) -> None:
     assert total["failures"] == n_failed and total["episodes"] == 2 * PER_CELL
     assert total["resets"] == sum(r.ok and r.verified for _, r in results.values())
 
+    # the physical primitives really ran: failures were followed by a pick-and-place that put the
+    # cube down within tolerance of the planned position before the exact restore
+    picks = [r for _, r in results.values() if r.details.get("skill") == "pick_and_place"]
+    assert picks and all(float(r.details["place_error_m"]) <= 0.02 for r in picks if r.ok)
+
     explicit = 0
     for ep in episodes:
         meta, init = ep.meta, ep.initial_state
