@@ -9,6 +9,7 @@ overrides one TOML value.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import signal
 import threading
@@ -86,11 +87,28 @@ def resolve(args: argparse.Namespace, base_data: dict[str, Any] | None = None) -
         changes["fleet"] = args.fleet
     if zenoh_files:
         changes["zenoh_config"] = zenoh_files[0]
+        file_mode = _mode_of_zenoh_file(zenoh_files[0])
+        if file_mode and not args.mode and "mode" not in (data.get("bus") or {}):
+            changes["mode"] = file_mode  # e.g. broker_cfg/lan-secure-client.json5 says client
     try:
         bus = replace(bus, **changes)
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
     return Resolved(bus=bus, data=data, toml_files=tuple(toml_files))
+
+
+def _mode_of_zenoh_file(path: str) -> str | None:
+    """The ``mode`` a Zenoh JSON5 file sets (None when it sets none or cannot be read here; an
+    unreadable file is reported when the session opens). A file's mode is honoured unless
+    ``--mode`` or ``bus.mode`` says otherwise: a client config must not silently become a peer
+    (peers gossip and connect to each other directly, past the router's access control)."""
+    import zenoh  # late import: ``autoil --help`` and the TOML-only paths stay light
+
+    try:
+        mode = json.loads(zenoh.Config.from_file(path).get_json("mode"))  # null when unset
+    except Exception:  # zenoh raises its own error type for invalid files
+        return None
+    return mode if mode in ("peer", "client", "router") else None
 
 
 def setup_logging(verbosity: int) -> None:

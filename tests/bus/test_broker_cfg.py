@@ -1,7 +1,14 @@
-"""Every JSON5 file in broker_cfg/ loads as a Zenoh config; the loopback one runs a router."""
+"""Every JSON5 file in broker_cfg/ loads as a Zenoh config; the loopback one runs a router; the
+secure LAN configs (TLS, user/password, access control) refuse and filter what they should."""
 
 from __future__ import annotations
 
+import json
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -38,3 +45,114 @@ def test_bad_zenoh_file_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="bad.json5"):
         zenoh_config(BusConfig(zenoh_config=str(f)))
     assert zenoh  # imported for the real library
+
+
+# --- the secure LAN fleet: TLS, user/password authentication, access control ------------------
+
+SECRETS = REPO / "broker_cfg" / "make_fleet_secrets.py"
+
+
+@pytest.fixture(scope="module")
+def secure(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
+    """Secrets made by broker_cfg/make_fleet_secrets.py for a router on a free loopback port."""
+    if shutil.which("openssl") is None:
+        pytest.skip("the openssl command is needed to make certificates")
+    out, port = tmp_path_factory.mktemp("fleet-secrets"), free_port()
+    res = subprocess.run([sys.executable, str(SECRETS), "--out", str(out), "--host", "127.0.0.1",
+                          "--host", "localhost", "--port", str(port)],
+                         capture_output=True, text=True)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    return out, port
+
+
+def _client(secure: tuple[Path, int], role: str, edit: Callable[[str], str] | None = None) -> Bus:
+    """A client session from the generated ``client-ROLE.json5``, optionally edited first."""
+    out, _ = secure
+    path = out / f"client-{role}.json5"
+    if edit is not None:
+        edited = out / f"client-{role}-edited.json5"
+        edited.write_text(edit(path.read_text()))
+        path = edited
+    return Bus(BusConfig(mode="client", zenoh_config=str(path)), role, f"{role}-test")
+
+
+def test_secrets_and_secure_templates(secure: tuple[Path, int]) -> None:
+    out, port = secure
+    users = dict(line.split(":", 1) for line in (out / "users.txt").read_text().splitlines())
+    assert set(users) == {"actor", "store", "success", "reset", "learner", "operator"}
+    assert len(set(users.values())) == len(users)
+    for name in ("router.key", "ca.key", "users.txt", "client-actor.json5"):
+        assert (out / name).stat().st_mode & 0o077 == 0, name
+    router = zenoh.Config.from_file(str(out / "router.json5"))
+    assert json.loads(router.get_json("listen/endpoints")) == [f"tls/0.0.0.0:{port}"]
+    assert json.loads(router.get_json("access_control/enabled")) is True
+    client = zenoh.Config.from_file(str(out / "client-learner.json5"))
+    assert json.loads(client.get_json("transport/auth/usrpwd/password")) == users["learner"]
+    assert json.loads(client.get_json("mode")) == "client"
+
+
+@pytest.fixture
+def secure_router(secure: tuple[Path, int]) -> Iterator[None]:
+    out, port = secure
+    text = (out / "router.json5").read_text().replace("tls/0.0.0.0:", "tls/127.0.0.1:")
+    (out / "router-loopback.json5").write_text(text)
+    with Bus(BusConfig(mode="router", zenoh_config=str(out / "router-loopback.json5")),
+             "router", "secure-r"):  # fmt: skip
+        yield
+
+
+def test_tls_and_passwords(secure: tuple[Path, int], secure_router: None) -> None:
+    from bus.errors import BusError
+
+    out, port = secure
+    with _client(secure, "actor") as actor:
+        assert ("router", "secure-r") in actor.alive()
+    refused: dict[str, Callable[[str], str]] = {
+        "a wrong password": lambda t: t.replace('password: "', 'password: "x'),
+        "an unknown user": lambda t: t.replace('user: "actor"', 'user: "intruder"'),
+        "no credentials": lambda t: "\n".join(x for x in t.splitlines() if "usrpwd" not in x),
+        "plain tcp": lambda t: t.replace('"tls/127.0.0.1', '"tcp/127.0.0.1'),
+        "another CA": lambda t: t.replace(f"{out}/ca.pem", str(out / "other-ca.pem")),
+    }
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt",
+                    "ec_paramgen_curve:prime256v1", "-nodes", "-keyout", str(out / "other-ca.key"),
+                    "-out", str(out / "other-ca.pem"), "-days", "2", "-subj", "/CN=other"],
+                   check=True, capture_output=True)  # fmt: skip
+    for why, edit in refused.items():
+        with pytest.raises(BusError):
+            _client(secure, "actor", edit).close()
+            pytest.fail(f"a client with {why} connected")
+
+
+def test_access_control(secure: tuple[Path, int], secure_router: None) -> None:
+    """Actors publish episodes' telemetry but cannot announce checkpoints, resolve operator
+    requests or publish tags; learners announce, operators resolve."""
+    got: list[tuple[str, bytes]] = []
+    with _client(secure, "operator") as watcher, _client(secure, "actor") as actor, _client(
+        secure, "learner"
+    ) as learner:
+        k = watcher.keys
+        watcher.session.declare_subscriber(f"{k.root}/**", lambda s: got.append(
+            (str(s.key_expr), s.payload.to_bytes())))  # fmt: skip
+        time.sleep(0.5)
+        actor.session.put(k.checkpoint("dp"), b"actor-announce")
+        actor.session.put(k.operator_resolution("req-1"), b"actor-resolve")
+        actor.session.put(k.tag("ep-1"), b"actor-tag")
+        actor.session.put(k.telemetry("cell-0", "steps"), b"actor-telemetry")
+        learner.session.put(k.checkpoint("dp"), b"learner-announce")
+        learner.session.put(k.operator_resolution("req-1"), b"learner-resolve")
+        watcher.session.put(k.operator_resolution("req-2"), b"operator-resolve")
+        deadline = time.monotonic() + 5
+        while len(got) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        learner.session.declare_queryable(k.checkpoint("dp"), lambda q: q.reply(
+            k.checkpoint("dp"), b"learner-latest"))  # fmt: skip
+        actor.session.declare_queryable(k.checkpoint("dp"), lambda q: q.reply(
+            k.checkpoint("dp"), b"actor-latest"))  # fmt: skip
+        time.sleep(0.5)
+        replies = {r.ok.payload.to_bytes() for r in watcher.session.get(k.checkpoint("dp"),
+                                                                        timeout=2) if r.ok}  # fmt: skip
+    payloads = {p for _, p in got}
+    assert payloads == {b"actor-telemetry", b"learner-announce", b"operator-resolve"}, got
+    assert replies == {b"learner-latest"}

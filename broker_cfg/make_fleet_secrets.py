@@ -1,0 +1,146 @@
+"""Make the secrets of a secure fleet: a CA, the router's TLS certificate, one password per role,
+and the filled-in router and client configurations.
+
+    python broker_cfg/make_fleet_secrets.py --out fleet-secrets --host 10.0.0.5 [--host hub.lan]
+
+writes into ``--out``:
+
+    ca.pem, ca.key          the fleet CA (keep ca.key off the fleet machines)
+    router.pem, router.key  the router's certificate (subjectAltName: every --host) and key
+    users.txt               ``role:password``, one line per role (the router's dictionary)
+    router.json5            broker_cfg/lan-secure-router.json5 with its paths set to --config-dir
+    client-ROLE.json5       broker_cfg/lan-secure-client.json5 filled in for each role
+
+Every file but the certificates is mode 0600. Files are read at run time from ``--config-dir``
+(default: the absolute ``--out`` folder; use ``/etc/autoil/zenoh`` when you copy the folder there).
+Running it again keeps the CA and the existing passwords (new roles get new ones) and re-issues the
+router certificate, so adding a host name is one command. Needs the ``openssl`` command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import os
+import secrets
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROLES = ("actor", "store", "success", "reset", "learner", "operator")
+TEMPLATE_DIR = "/etc/autoil/zenoh"
+DAYS = 825
+
+
+def _openssl(*args: str) -> None:
+    res = subprocess.run(["openssl", *args], capture_output=True, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"openssl {' '.join(args[:2])} failed: {res.stderr.strip()[-500:]}")
+
+
+def _private(path: Path, text: str) -> None:
+    path.write_text(text)
+    path.chmod(0o600)
+
+
+def make_ca(out: Path, name: str) -> None:
+    """A self-signed EC CA in ``out/ca.pem`` + ``out/ca.key``, unless one is there already."""
+    if (out / "ca.pem").exists() and (out / "ca.key").exists():
+        return
+    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+             "-nodes", "-keyout", str(out / "ca.key"), "-out", str(out / "ca.pem"),
+             "-days", str(DAYS), "-subj", f"/CN={name}",
+             "-addext", "basicConstraints=critical,CA:TRUE",
+             "-addext", "keyUsage=critical,keyCertSign,cRLSign")  # fmt: skip
+    (out / "ca.key").chmod(0o600)
+
+
+def make_router_cert(out: Path, hosts: list[str]) -> None:
+    """``out/router.pem`` + ``router.key`` signed by the CA, naming every host (DNS or IP)."""
+    sans = []
+    for h in hosts:
+        try:
+            ipaddress.ip_address(h)
+            sans.append(f"IP:{h}")
+        except ValueError:
+            sans.append(f"DNS:{h}")
+    ext = out / "router.ext"
+    ext.write_text(f"subjectAltName={','.join(sans)}\nbasicConstraints=CA:FALSE\n"
+                   "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth\n")  # fmt: skip
+    csr = out / "router.csr"
+    _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
+             "-keyout", str(out / "router.key"), "-out", str(csr), "-subj", f"/CN={hosts[0]}")  # fmt: skip
+    _openssl("x509", "-req", "-in", str(csr), "-CA", str(out / "ca.pem"), "-CAkey",
+             str(out / "ca.key"), "-CAcreateserial", "-out", str(out / "router.pem"),
+             "-days", str(DAYS), "-extfile", str(ext))  # fmt: skip
+    (out / "router.key").chmod(0o600)
+    csr.unlink()
+    ext.unlink()
+
+
+def passwords(out: Path, roles: tuple[str, ...]) -> dict[str, str]:
+    """The role -> password table in ``out/users.txt``: existing lines kept, new roles added."""
+    table: dict[str, str] = {}
+    users = out / "users.txt"
+    if users.exists():
+        for line in users.read_text().splitlines():
+            if ":" in line:
+                user, pw = line.split(":", 1)
+                table[user] = pw
+    for role in roles:
+        table.setdefault(role, secrets.token_urlsafe(24))
+    _private(users, "".join(f"{u}:{p}\n" for u, p in table.items()))
+    return table
+
+
+def write_configs(out: Path, config_dir: str, connect_host: str, port: int,
+                  table: dict[str, str]) -> None:  # fmt: skip
+    """router.json5 and client-ROLE.json5 from the templates next to this script."""
+    router = (HERE / "lan-secure-router.json5").read_text()
+    router = router.replace(TEMPLATE_DIR, config_dir).replace("tls/0.0.0.0:7447",
+                                                              f"tls/0.0.0.0:{port}")  # fmt: skip
+    _private(out / "router.json5", router)
+    client = (HERE / "lan-secure-client.json5").read_text().replace(TEMPLATE_DIR, config_dir)
+    client = client.replace('"tls/ROUTER_HOST:7447"', f'"tls/{connect_host}:{port}"')
+    for role, pw in table.items():
+        text = client.replace('user: "ROLE"', f'user: "{role}"')
+        _private(out / f"client-{role}.json5", text.replace('password: "PASSWORD"',
+                                                            f'password: "{pw}"'))  # fmt: skip
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="make_fleet_secrets.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True, type=Path, help="output folder (created)")
+    p.add_argument("--host", action="append", required=True,
+                   help="a name or IP clients use to reach the router (repeatable; the first "
+                        "one goes into the client configs unless --connect-host)")  # fmt: skip
+    p.add_argument("--connect-host", help="router host written into the client configs")
+    p.add_argument("--port", type=int, default=7447, help="router TLS port")
+    p.add_argument("--config-dir", help="where the files will be read at run time "
+                                        "(default: the absolute --out folder)")  # fmt: skip
+    p.add_argument("--role", action="append", help=f"roles (default: {', '.join(ROLES)})")
+    p.add_argument("--ca-name", default="autoil fleet CA", help="CA common name")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    config_dir = args.config_dir or str(out.resolve())
+    try:
+        make_ca(out, args.ca_name)
+        make_router_cert(out, args.host)
+    except (RuntimeError, FileNotFoundError) as exc:
+        print(f"make_fleet_secrets: {exc}", file=sys.stderr)
+        return 2
+    table = passwords(out, tuple(args.role or ROLES))
+    write_configs(out, config_dir, args.connect_host or args.host[0], args.port, table)
+    names = sorted(os.listdir(out))
+    print(f"wrote {out}: {', '.join(names)} (files read from {config_dir} at run time)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

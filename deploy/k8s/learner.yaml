@@ -1,0 +1,45 @@
+# The learner: trains on request on one GPU, uploads and announces checkpoints.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: learner
+spec:
+  replicas: 1
+  strategy: { type: Recreate }
+  selector:
+    matchLabels: { app: learner }
+  template:
+    metadata:
+      labels: { app: learner }
+    spec:
+      securityContext: { runAsUser: 10001, fsGroup: 10001 }
+      containers:
+        - name: learner
+          image: autoil-cuda
+          args: ["learner", "--config", "/app/configs/lift.toml", "--work-dir", "/data/learner",
+                 "--config", "/etc/autoil/zenoh/client-learner.json5"]
+          resources:
+            requests: { cpu: "4", memory: 16Gi }
+            limits: { nvidia.com/gpu: 1 }
+          volumeMounts:
+            - { name: work, mountPath: /data }
+            - { name: zenoh, mountPath: /etc/autoil/zenoh, readOnly: true }
+      volumes:
+        - name: work
+          persistentVolumeClaim: { claimName: learner-work }
+        - name: zenoh
+          secret:
+            secretName: autoil-zenoh
+            defaultMode: 0440
+            items:
+              - { key: client-learner.json5, path: client-learner.json5 }
+              - { key: ca.pem, path: ca.pem }
+---
+apiVersion: v1
+kind: PersistentVolumeClaim
+metadata:
+  name: learner-work
+spec:
+  accessModes: ["ReadWriteOnce"]
+  resources:
+    requests: { storage: 100Gi }

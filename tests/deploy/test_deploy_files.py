@@ -1,0 +1,213 @@
+"""deploy/ is checked against the code: every service of the compose file, the Kubernetes
+manifests and the systemd units runs a real ``autoil`` subcommand with flags its own argparse
+parser accepts, its bus configuration resolves (with secrets made by
+broker_cfg/make_fleet_secrets.py), images are the ones deploy/ builds, and ports match the
+router's broker config. (No Docker daemon or cluster is needed: the files are parsed.)"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+import yaml
+
+from autoil.cli import COMMANDS
+from bus.flags import resolve
+from bus.session import zenoh_config
+from tests.conftest import REPO
+
+DEPLOY = REPO / "deploy"
+ZENOH_DIR = "/etc/autoil/zenoh"
+# Subcommands whose module dispatches to tools first; their service parser lives elsewhere.
+SERVICE_PARSER = {"success": "success.service"}
+ROLE_OF = {"router": "router", "status": "operator", "operator": "operator"}
+IMAGES = {"autoil:0.1.0": "Dockerfile", "autoil-cuda:0.1.0": "Dockerfile.cuda"}
+
+
+def _router_port() -> int:
+    import zenoh
+
+    zc = zenoh.Config.from_file(str(REPO / "broker_cfg" / "lan-secure-router.json5"))
+    (endpoint,) = json.loads(zc.get_json("listen/endpoints"))
+    return int(endpoint.rsplit(":", 1)[1])
+
+
+@pytest.fixture(scope="module")
+def secrets_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    if shutil.which("openssl") is None:
+        pytest.skip("the openssl command is needed to make the fleet's secrets")
+    out = tmp_path_factory.mktemp("secrets")
+    subprocess.run([sys.executable, str(REPO / "broker_cfg" / "make_fleet_secrets.py"), "--out",
+                    str(out), "--host", "router"], check=True, capture_output=True)  # fmt: skip
+    return out
+
+
+def _parser(command: str) -> argparse.ArgumentParser:
+    modules = {name: module for name, module, _ in COMMANDS}
+    assert command in modules, f"{command!r} is not an autoil subcommand ({sorted(modules)})"
+    module = importlib.import_module(SERVICE_PARSER.get(command, modules[command]))
+    return module.build_parser()
+
+
+def check_autoil_argv(argv: list[str], secrets_dir: Path, where: str) -> argparse.Namespace:
+    """``argv`` = [SUBCOMMAND, flags...]: parsed by that subcommand's parser, its files mapped
+    into this checkout / the generated secrets, and its bus config resolved."""
+    command, flags = argv[0], argv[1:]
+    try:
+        args = _parser(command).parse_args(flags)
+    except SystemExit as exc:
+        pytest.fail(f"{where}: autoil {shlex.join(argv)} is rejected by its parser ({exc})")
+    role = ROLE_OF.get(command, command)
+    mapped = []
+    for path in args.config:
+        if path.startswith(ZENOH_DIR):
+            name = Path(path).name
+            want = "router.json5" if role == "router" else f"client-{role}.json5"
+            assert name == want, f"{where}: autoil {command} uses {name}, expected {want}"
+            mapped.append(str(secrets_dir / name))
+        elif path.startswith(("/app/", "/opt/autoil/")):  # the image's / the hosts' checkout
+            local = REPO / path.removeprefix("/app/").removeprefix("/opt/autoil/")
+            assert local.exists(), f"{where}: {path} is not in the image ({local} missing)"
+            mapped.append(str(local))
+        else:
+            pytest.fail(f"{where}: config {path} is neither in the image nor a fleet secret")
+    args.config = mapped
+    bus = resolve(args).bus
+    assert bus.mode == ("router" if role == "router" else "client"), f"{where}: mode {bus.mode}"
+    zenoh_config(bus)  # the Zenoh config builds
+    return args
+
+
+# --- compose ---------------------------------------------------------------------------------
+
+
+def _compose() -> dict:
+    return yaml.safe_load((DEPLOY / "compose.yaml").read_text())
+
+
+def _compose_argv(name: str, svc: dict) -> list[str]:
+    cmd = svc["command"]
+    if svc.get("entrypoint") == ["/bin/sh", "-c"]:
+        (script,) = cmd
+        words = shlex.split(script.replace("$${HOSTNAME}", "0123456789ab"))
+        assert words[:2] == ["exec", "autoil"], f"compose {name}: {script!r}"
+        return words[2:]
+    assert "entrypoint" not in svc, f"compose {name}: the image's entrypoint is autoil"
+    return list(cmd)
+
+
+def test_compose_services(secrets_dir: Path) -> None:
+    services = _compose()["services"]
+    assert {"router", "store", "success", "reset", "learner", "actor"} <= set(services)
+    for name, svc in services.items():
+        assert svc["image"] in IMAGES, f"compose {name}: image {svc['image']}"
+        args = check_autoil_argv(_compose_argv(name, svc), secrets_dir, f"compose {name}")
+        mounts = [v.split(":")[1] for v in svc.get("volumes", [])]
+        assert ZENOH_DIR in mounts, f"compose {name}: no {ZENOH_DIR} mount"
+        if name == "store":
+            assert any(args.root.startswith(m + "/") for m in mounts if m != ZENOH_DIR)
+    assert services["learner"]["image"] == "autoil-cuda:0.1.0"
+    assert services["learner"]["deploy"]["resources"]["reservations"]["devices"][0]["capabilities"] == ["gpu"]  # noqa: E501
+    assert "replicas" in services["actor"]["deploy"]
+    assert services["router"]["ports"] == [f"{_router_port()}:{_router_port()}"]
+
+
+# --- Kubernetes -------------------------------------------------------------------------------
+
+
+def _k8s_docs() -> list[dict]:
+    docs = []
+    for f in sorted((DEPLOY / "k8s").glob("*.yaml")):
+        if f.name != "kustomization.yaml":
+            docs += [d for d in yaml.safe_load_all(f.read_text()) if d]
+    return docs
+
+
+def test_kustomization_lists_every_manifest() -> None:
+    kust = yaml.safe_load((DEPLOY / "k8s" / "kustomization.yaml").read_text())
+    files = {f.name for f in (DEPLOY / "k8s").glob("*.yaml")} - {"kustomization.yaml"}
+    assert set(kust["resources"]) == files
+    assert {i["name"] for i in kust["images"]} == {t.split(":")[0] for t in IMAGES}
+    assert {f"{i['newName']}:{i['newTag']}" for i in kust["images"]} == set(IMAGES)
+    if shutil.which("kubectl"):  # renders offline; a server-side dry run needs a cluster
+        res = subprocess.run(["kubectl", "kustomize", str(DEPLOY / "k8s")], capture_output=True,
+                             text=True)  # fmt: skip
+        assert res.returncode == 0, res.stderr
+        kinds = sorted(d["kind"] for d in yaml.safe_load_all(res.stdout) if d)
+        assert kinds == sorted(d["kind"] for d in _k8s_docs())
+
+
+def test_k8s_workloads(secrets_dir: Path) -> None:
+    docs = _k8s_docs()
+    workloads = {d["metadata"]["name"]: d for d in docs if d["kind"] in ("Deployment", "StatefulSet")}
+    assert set(workloads) == {"router", "store", "success", "reset", "learner", "actor"}
+    port = _router_port()
+    for name, w in workloads.items():
+        (c,) = w["spec"]["template"]["spec"]["containers"]
+        assert c["image"] in ("autoil", "autoil-cuda"), f"k8s {name}: image {c['image']}"
+        env = {e["name"] for e in c.get("env", [])}
+        argv = [re.sub(r"\$\((\w+)\)", lambda m: "pod-0" if m.group(1) in env else m.group(0), a)
+                for a in c["args"]]  # fmt: skip
+        assert not any("$(" in a for a in argv), f"k8s {name}: undefined variable in {argv}"
+        args = check_autoil_argv(argv, secrets_dir, f"k8s {name}")
+        volumes = {v["name"]: v for v in w["spec"]["template"]["spec"].get("volumes", [])}
+        secret_items = {i["path"] for i in volumes["zenoh"]["secret"]["items"]}
+        for path in args.config:
+            if path.startswith(str(secrets_dir)):
+                assert Path(path).name in secret_items, f"k8s {name}: {path} not mounted"
+        assert "ca.pem" in secret_items
+    assert workloads["store"]["kind"] == "StatefulSet"
+    claim = workloads["store"]["spec"]["volumeClaimTemplates"][0]["metadata"]["name"]
+    (store_c,) = workloads["store"]["spec"]["template"]["spec"]["containers"]
+    mount = next(m["mountPath"] for m in store_c["volumeMounts"] if m["name"] == claim)
+    assert store_c["args"][store_c["args"].index("--root") + 1].startswith(mount + "/")
+    (learner_c,) = workloads["learner"]["spec"]["template"]["spec"]["containers"]
+    assert learner_c["image"] == "autoil-cuda" and learner_c["resources"]["limits"]["nvidia.com/gpu"] == 1  # noqa: E501
+    assert workloads["actor"]["kind"] == "Deployment" and workloads["actor"]["spec"]["replicas"] >= 1
+    (router_c,) = workloads["router"]["spec"]["template"]["spec"]["containers"]
+    assert [p["containerPort"] for p in router_c["ports"]] == [port]
+    services = [d for d in docs if d["kind"] == "Service" and d["spec"].get("selector") == {"app": "router"}]  # noqa: E501
+    assert services and all(p["port"] == port for s in services for p in s["spec"]["ports"])
+
+
+# --- systemd, images, broker configs ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("unit", sorted((DEPLOY / "systemd").glob("*.service")), ids=lambda p: p.name)
+def test_systemd_units(unit: Path, secrets_dir: Path) -> None:
+    lines = unit.read_text().splitlines()
+    (exec_start,) = [ln.split("=", 1)[1] for ln in lines if ln.startswith("ExecStart=")]
+    words = shlex.split(exec_start.replace("%i", "cell-3").replace("$AUTOIL_ACTOR_ARGS",
+                                                                   "--env=Lift"))  # fmt: skip
+    assert words[0] == "/opt/autoil/.venv/bin/autoil", exec_start
+    check_autoil_argv(words[1:], secrets_dir, unit.name)
+    assert "[Install]" in lines and any(ln.startswith("Restart=") for ln in lines)
+
+
+@pytest.mark.parametrize("name", sorted(IMAGES.values()))
+def test_dockerfiles(name: str) -> None:
+    text = (DEPLOY / name).read_text()
+    meta = tomllib.loads((REPO / "pyproject.toml").read_text())
+    for pattern in meta["tool"]["setuptools"]["packages"]["find"]["include"]:
+        pkg = pattern.rstrip("*")
+        assert f"COPY {pkg} ./{pkg}" in text, f"{name} does not copy package {pkg}"
+    torch_pin = next(d for d in meta["project"]["dependencies"] if d.startswith("torch=="))
+    assert f"pip install --index-url ${{TORCH_INDEX}} {torch_pin}" in text
+    assert 'ENTRYPOINT ["autoil"]' in text
+    assert (DEPLOY / f"{name}.dockerignore").exists()
+    if name == "Dockerfile":
+        assert f"EXPOSE {_router_port()}" in text
+
+
+def test_secure_client_template_points_at_router_port() -> None:
+    text = (REPO / "broker_cfg" / "lan-secure-client.json5").read_text()
+    assert f'"tls/ROUTER_HOST:{_router_port()}"' in text
