@@ -6,11 +6,13 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup run test bench clean help
+.PHONY: setup run test test-multihost test-faults bench clean help
 
 help:
-	@echo "make run    - set up .venv, then run the embedded default job"
+	@echo "make run    - set up .venv, then run the recipe on configs/lift_smoke.toml (~10 min)"
 	@echo "make test   - set up .venv, then run the test suite"
+	@echo "make test-multihost - the multi-host tests on network namespaces, long variant (root)"
+	@echo "make test-faults - fault injection, fuzzing, security: long variants; rewrites RELIABILITY.md"
 	@echo "make bench  - set up .venv, then run the benchmarks in bench/"
 
 $(STAMP): pyproject.toml Makefile
@@ -25,11 +27,24 @@ $(STAMP): pyproject.toml Makefile
 
 setup: $(STAMP)
 
+RUN_CONFIG ?= configs/lift_smoke.toml
+RUN_OUT ?= runs/lift-smoke
+
+# A second `make run` resumes (or, when finished, just rewrites the report of) the first.
 run: $(STAMP)
-	$(BIN)/python -m autoil.embedded_default
+	$(BIN)/python -m autoil.cli run $(RUN_CONFIG) --out $(RUN_OUT) \
+		$(if $(wildcard $(RUN_OUT)/state.json),--resume,)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# Router, store and actor hosts as Linux network namespaces (needs root; skips otherwise).
+test-multihost: $(STAMP)
+	AUTOIL_MULTIHOST_LONG=1 $(BIN)/python -m pytest -q -m multihost tests/multihost
+
+# Long fault-injection / fuzzing runs; the suite renders RELIABILITY.md from what it ran.
+test-faults: $(STAMP)
+	AUTOIL_LONG_FAULTS=1 AUTOIL_WRITE_RELIABILITY=1 $(BIN)/python -m pytest -q tests/faults
 
 bench: $(STAMP)
 	$(BIN)/python bench/run_all.py

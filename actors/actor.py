@@ -43,6 +43,7 @@ from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
 from bus.keys import check_id
 from bus.liveness import Heartbeat
 from bus.messages import CellStatus
+from bus.signing import Verifier
 
 
 @dataclass(frozen=True)
@@ -59,6 +60,12 @@ class ActorConfig:
     hot-swap each verified one in between episodes (source=autonomous)."""
     checkpoint_policy: str = "dp"
     """Policy name whose announcements a ``learned`` actor follows."""
+    checkpoint_public_key: str = ""
+    """The learner's Ed25519 public key (PEM): a ``learned`` actor then accepts only checkpoint
+    announcements signed with its private key (pinned versions too); empty: no signature check."""
+    checkpoint_version: str = ""
+    """Pin a ``learned`` actor to this version (fetched from the store; announcements of other
+    versions ignored); empty: follow the newest announcement."""
     source: str = ""
     """Recorded source; empty: ``human`` for scripted/teleop policies, else ``autonomous``."""
     quality: float = 0.9
@@ -67,6 +74,10 @@ class ActorConfig:
     """Episodes to collect; 0 = until stopped."""
     seed: int = 0
     """Episode i starts from the initial state drawn with seed ``seed + i``."""
+    horizon: int = 0
+    """Max steps per episode; 0: the task's default."""
+    torch_threads: int = 1
+    """Intra-op threads of a learned policy's inference."""
     cameras: tuple[str, ...] = ()
     image_hw: tuple[int, int] = (84, 84)
     cheap_render: bool = True
@@ -81,6 +92,13 @@ class ActorConfig:
     spool_max_bytes: int = 2 * 2**30
     deliver_timeout_s: float = 60.0
     """At shutdown, how long to wait for the store to acknowledge the last episodes."""
+    telemetry: bool = False
+    """Publish live telemetry on ``telemetry/{cell}/*`` (camera frames, end-effector pose and
+    path, actions, outcomes, policy version, spool backlog); best effort, never blocks."""
+    telemetry_step_hz: float = 20.0
+    """Pose/action telemetry samples per second at most."""
+    telemetry_image_hz: float = 5.0
+    """Camera telemetry samples per second at most."""
     follow_resets: bool = False
     """Start every episode only after running the reset plan the reset service sent for this
     cell (``autoil reset``), from the state it verified; no plan, no episode."""
@@ -88,6 +106,9 @@ class ActorConfig:
     """Simulation: injected failure probability of every reset primitive but ``operator``."""
     reset_fail_probs: Mapping[str, float] = field(default_factory=dict)
     """Per-primitive injected failure probabilities (override ``reset_fail_prob``)."""
+    reset_trajectory: str = ""
+    """Recorded trajectory (``.npy`` actions or an episode ``.mcap``) that ``replay_trajectory``
+    plays, e.g. "take the object off the hook"; empty: release the gripper and retract."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,14 +118,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", choices=("scripted", "keyboard", "spacemouse", "learned"))
     p.add_argument("--checkpoint-policy", dest="checkpoint_policy",
                    help="policy name to follow (with --policy learned)")  # fmt: skip
+    p.add_argument("--checkpoint-version", dest="checkpoint_version",
+                   help="pin that checkpoint version (with --policy learned)")  # fmt: skip
     p.add_argument("--episodes", type=int, help="episodes to collect (0: until stopped)")
     p.add_argument("--seed", type=int)
     p.add_argument("--spool", dest="spool_dir", help="spool directory")
     p.add_argument("--deliver-timeout", dest="deliver_timeout_s", type=float)
+    p.add_argument("--telemetry", action="store_true", help="publish live telemetry (autoil viewer)")
     p.add_argument("--follow-resets", dest="follow_resets", action="store_true", default=None,
                    help="run the reset service's plans before every episode")  # fmt: skip
     p.add_argument("--reset-fail-prob", dest="reset_fail_prob", type=float,
                    help="simulation: injected failure probability of reset primitives")  # fmt: skip
+    p.add_argument("--reset-trajectory", dest="reset_trajectory",
+                   help="trajectory file (.npy or episode .mcap) replay_trajectory plays")  # fmt: skip
     add_bus_flags(p)
     return p
 
@@ -112,10 +138,12 @@ def build_parser() -> argparse.ArgumentParser:
 def _config(args: argparse.Namespace, data: dict) -> ActorConfig:
     cfg = cfglib.load(ActorConfig, data, "actor")
     flags = {k: v for k in ("cell", "task", "policy", "episodes", "seed", "spool_dir",
-                            "deliver_timeout_s", "checkpoint_policy", "follow_resets",
-                            "reset_fail_prob")
+                            "deliver_timeout_s", "checkpoint_policy", "checkpoint_version",
+                            "follow_resets", "reset_fail_prob", "reset_trajectory")
              if (v := getattr(args, k)) is not None}  # fmt: skip
     cfg = replace(cfg, **flags)
+    if args.telemetry:
+        cfg = replace(cfg, telemetry=True)
     check_id(cfg.cell, "cell")
     return cfg
 
@@ -135,11 +163,19 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
     hb = Heartbeat(bus, state="starting")
     send_status = bus.publisher(bus.keys.cell_status(cfg.cell), best_effort=True)
     cell = RobosuiteCell(SimCellConfig(task=cfg.task, cameras=cfg.cameras, camera_hw=cfg.image_hw,
-                                       cheap_render=cfg.cheap_render, seed=cfg.seed))  # fmt: skip
+                                       cheap_render=cfg.cheap_render, seed=cfg.seed,
+                                       horizon=cfg.horizon or None))  # fmt: skip
+    collector = None
     try:
         follower = None
         if cfg.policy == "learned":
-            follower = CheckpointFollower(bus, cfg.checkpoint_policy, cell.obs_spec, cell.action_dim)
+            import torch  # one intra-op thread: cells share cores, and spinning OpenMP threads
+            torch.set_num_threads(max(1, cfg.torch_threads))  # of several cells starve each other
+            verifier = Verifier.from_file(cfg.checkpoint_public_key) if (
+                cfg.checkpoint_public_key) else None  # fmt: skip
+            follower = CheckpointFollower(bus, cfg.checkpoint_policy, cell.obs_spec, cell.action_dim,
+                                          pinned=cfg.checkpoint_version or None,
+                                          verifier=verifier)  # fmt: skip
             follower.start()
             policy = None
         else:
@@ -148,7 +184,9 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
         identity = CollectorIdentity(cfg.cell, source, cfg.run_id, cfg.round, cfg_hash)
         recorder = EpisodeRecorder(store.pipe, cfg.chunk_steps)
         limits = EpisodeLimits(max_steps=cell.horizon, n_action_steps=cfg.n_action_steps)
-        collector = Collector(cell, policy, recorder, identity, limits, on_step=hb.tick)
+        tel = _telemetry(cfg, store) if cfg.telemetry else None
+        collector = Collector(cell, policy, recorder, identity, limits, on_step=hb.tick,
+                              telemetry=tel)  # fmt: skip
         if cfg.follow_resets:
             return _follow_resets(cfg, bus, cell, collector, hb, stop, follower)
         done = 0
@@ -168,8 +206,19 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
     finally:
         if follower is not None:
             follower.stop()
+        if collector is not None and collector.telemetry is not None:
+            collector.telemetry.close()
         hb.stop()
         cell.close()
+
+
+def _telemetry(cfg: ActorConfig, store: StoreDelivery) -> object:
+    from telemetry.actor import ActorTelemetryConfig, actor_telemetry
+
+    tel = actor_telemetry(store.bus, cfg.cell, cfg.cameras, ActorTelemetryConfig(
+        step_hz=cfg.telemetry_step_hz, image_hz=cfg.telemetry_image_hz))  # fmt: skip
+    tel.watch_spool(store.deliverer.stats)
+    return tel
 
 
 def _follow_resets(cfg: ActorConfig, bus: object, cell: RobosuiteCell,
@@ -180,35 +229,39 @@ def _follow_resets(cfg: ActorConfig, bus: object, cell: RobosuiteCell,
     verified state; then report ``awaiting_tag``. Returns episodes collected."""
     probs = {p: cfg.reset_fail_prob for p in PRIMITIVES if p != "operator"}
     executor = ResetExecutor(cell, cfg.cell, ResetExecConfig(
-        fail_probs={**probs, **cfg.reset_fail_probs}, seed=cfg.seed))  # fmt: skip
+        fail_probs={**probs, **cfg.reset_fail_probs}, seed=cfg.seed,
+        trajectories={cfg.task: cfg.reset_trajectory} if cfg.reset_trajectory else {}))  # fmt: skip
     inbox = PlanInbox(bus, cfg.cell)
     send_status = bus.publisher(bus.keys.cell_status(cfg.cell))  # reliable: it sequences resets
     status = lambda state, ep=None: send_status(CellStatus(  # noqa: E731
         cell=cfg.cell, state=state, episode_id=ep, t_unix_ns=time.time_ns()))
     done, last = 0, None
-    while not stop.is_set() and (cfg.episodes == 0 or done < cfg.episodes):
-        plan = inbox.wait(stop, lambda: (hb.tick("waiting_for_plan"), status("ready", last)))
-        if plan is None:
-            break
-        status("resetting")
-        outcome = executor.run(plan)
-        bus.put(bus.keys.reset_result(cfg.cell), outcome.result)
-        print(f"{cfg.cell}: reset {plan.plan_id} {plan.primitive} -> {plan.target_id}: "
-              f"ok={outcome.result.ok} verified={outcome.result.verified} "
-              f"{outcome.result.reason}", flush=True)  # fmt: skip
-        if outcome.state is None:
-            continue
-        if follower is not None and not _swap(collector, follower, hb, stop, cfg):
-            break
-        status("running")
-        hb.tick("running")
-        summary = collector.run_one(initial_state=outcome.state, extra={
-            "reset_target": plan.target_id, "reset_plan": plan.plan_id})  # fmt: skip
-        done, last = done + 1, summary.episode_id
-        status("awaiting_tag", last)
-        hb.tick("awaiting_tag", episodes=str(done), last=last)
-        print(f"{cfg.cell}: episode {done} {last} success={summary.env_success} "
-              f"steps={summary.n_steps} target={plan.target_id}", flush=True)  # fmt: skip
+    try:
+        while not stop.is_set() and (cfg.episodes == 0 or done < cfg.episodes):
+            plan = inbox.wait(stop, lambda: (hb.tick("waiting_for_plan"), status("ready", last)))
+            if plan is None:
+                break
+            status("resetting")
+            outcome = executor.run(plan)
+            bus.put(bus.keys.reset_result(cfg.cell), outcome.result)
+            print(f"{cfg.cell}: reset {plan.plan_id} {plan.primitive} -> {plan.target_id}: "
+                  f"ok={outcome.result.ok} verified={outcome.result.verified} "
+                  f"{outcome.result.reason}", flush=True)  # fmt: skip
+            if outcome.state is None:
+                continue
+            if follower is not None and not _swap(collector, follower, hb, stop, cfg):
+                break
+            status("running")
+            hb.tick("running")
+            summary = collector.run_one(initial_state=outcome.state, extra={
+                "reset_target": plan.target_id, "reset_plan": plan.plan_id})  # fmt: skip
+            done, last = done + 1, summary.episode_id
+            status("awaiting_tag", last)
+            hb.tick("awaiting_tag", episodes=str(done), last=last)
+            print(f"{cfg.cell}: episode {done} {last} success={summary.env_success} "
+                  f"steps={summary.n_steps} target={plan.target_id}", flush=True)  # fmt: skip
+    finally:
+        executor.close()
     return done
 
 

@@ -7,10 +7,24 @@ from the store in chunks on its own thread, verifies its sha256 against the anno
 it and checks the loaded spec again. Only then does :meth:`latest` offer it; the actor swaps it in
 between episodes. Anything refused (spec mismatch, hash mismatch, unloadable) is logged with its
 reason and counted, and the last good policy stays in use.
+
+With ``pinned=VERSION`` the follower serves that one version only (the recipe conductor pins the
+policy of each collection round): it fetches ``<policy>.<VERSION>`` from the store at start
+(retrying until the store has it) and ignores announcements of other versions.
+
+With a ``verifier`` (the learner's public key, :mod:`bus.signing`) only announcements signed by
+the learner are accepted: an unsigned or tampered one is refused (counted in
+``stats["bad_signature"]``, logged) *before* its version is marked seen, so a forged
+announcement cannot shadow the real one. A pinned version is verified through the signed
+announcement the learner stored in the checkpoint's sidecar (``store/checkpoints/list``); a
+stored checkpoint without one is refused.
 """
 
 from __future__ import annotations
 
+import collections
+import hashlib
+import json
 import logging
 import queue
 import threading
@@ -20,10 +34,14 @@ from typing import Any
 from bus import codec
 from bus.blobs import fetch_blob
 from bus.errors import BusError, MessageError
-from bus.messages import CheckpointAnnouncement
+from bus.messages import CheckpointAnnouncement, Ok
 from bus.session import Bus
+from bus.signing import SignatureError, Verifier
 
 log = logging.getLogger("autoil.actor.checkpoints")
+
+MAX_SEEN_VERSIONS = 4096
+"""Versions remembered for de-duplication (oldest forgotten first): a bounded set."""
 
 Loader = Callable[[bytes, str], Any]
 """(blob, sha256) -> a Policy with ``version`` and ``check_cell(obs_spec, action_dim)``."""
@@ -40,20 +58,27 @@ class CheckpointFollower:
 
     def __init__(self, bus: Bus, policy: str, obs_spec: Mapping[str, tuple[tuple[int, ...], str]],
                  action_dim: int, *, loader: Loader = diffusion_loader,
-                 fetch_timeout_s: float = 30.0):  # fmt: skip
-        self.bus, self.policy_name = bus, policy
+                 fetch_timeout_s: float = 30.0, pinned: str | None = None,
+                 verifier: Verifier | None = None):  # fmt: skip
+        self.bus, self.policy_name, self.pinned = bus, policy, pinned
         self.obs_spec, self.action_dim = dict(obs_spec), int(action_dim)
         self.loader, self.fetch_timeout_s = loader, fetch_timeout_s
-        self.stats = {"announcements": 0, "loaded": 0, "refused": 0, "errors": 0}
+        self.verifier = verifier
+        self.stats = {"announcements": 0, "loaded": 0, "refused": 0, "errors": 0,
+                      "bad_signature": 0}  # fmt: skip
         self.last_error = ""
         self._ready: tuple[str, Any] | None = None
         self._ready_t = 0
-        self._seen: set[str] = set()
+        self._seen: collections.OrderedDict[str, None] = collections.OrderedDict()
         self._lock = threading.Lock()
         self._todo: queue.Queue[CheckpointAnnouncement | None] = queue.Queue(maxsize=16)
         self._thread = threading.Thread(target=self._run, name="checkpoints", daemon=True)
+        self._stopped = threading.Event()
 
     def start(self) -> None:
+        if self.pinned is not None:
+            threading.Thread(target=self._fetch_pinned, name="checkpoint-pin", daemon=True).start()
+            return
         key = self.bus.keys.checkpoint(self.policy_name)
         self.bus.subscribe(key, CheckpointAnnouncement, lambda _k, ann: self._offer(ann))
         self._thread.start()
@@ -64,8 +89,68 @@ class CheckpointFollower:
             log.info("no current checkpoint announcement for %s yet: %s", self.policy_name, exc)
 
     def stop(self) -> None:
+        self._stopped.set()
         self._todo.put(None)
-        self._thread.join(timeout=5)
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
+
+    def _fetch_pinned(self, retry_s: float = 2.0) -> None:
+        name = f"{self.policy_name}.{self.pinned}"
+        while not self._stopped.is_set():
+            try:
+                expected = self._pinned_sha256() if self.verifier is not None else None
+                blob = fetch_blob(self.bus, self.bus.keys.store_checkpoints("get"), name,
+                                  timeout_s=self.fetch_timeout_s, expected_sha256=expected)  # fmt: skip
+                policy = self.loader(blob, hashlib.sha256(blob).hexdigest())
+                policy.check_cell(self.obs_spec, self.action_dim)
+            except SignatureError as exc:  # unsigned or forged: waiting will not fix it
+                self.stats["refused"] += 1
+                self.stats["bad_signature"] += 1
+                self.last_error = f"{name}: {exc}"
+                log.error("pinned checkpoint %s refused: %s", name, exc)
+                return
+            except (BusError, MessageError) as exc:  # not stored (yet), or the store is away
+                self.last_error = f"{name}: {exc}"
+                self._stopped.wait(retry_s)
+                continue
+            except Exception as exc:  # unloadable or unfit: waiting will not fix it
+                self.stats["errors"] += 1
+                self.last_error = f"{name}: {type(exc).__name__}: {exc}"
+                log.error("pinned checkpoint %s refused: %s", name, self.last_error)
+                return
+            with self._lock:
+                self._ready = (str(self.pinned), policy)
+            self.stats["loaded"] += 1
+            log.info("pinned checkpoint %s verified and ready", name)
+            return
+
+    def _pinned_sha256(self) -> str:
+        """The sha256 the learner signed for the pinned version (from the store's listing).
+        Raises BusError/MessageError while it is not stored, SignatureError when it is but its
+        stored announcement is missing, forged or names another checkpoint."""
+        assert self.verifier is not None
+        reply = self.bus.query(self.bus.keys.store_checkpoints("list"), None, Ok,
+                               timeout_s=self.fetch_timeout_s)  # fmt: skip
+        try:
+            rows = [r for r in json.loads(reply.detail) if isinstance(r, dict)
+                    and (r.get("policy"), r.get("version")) == (self.policy_name, self.pinned)]  # fmt: skip
+        except ValueError as exc:
+            raise BusError(f"unreadable checkpoint listing: {exc}") from exc
+        if not rows:
+            raise BusError(f"{self.policy_name}.{self.pinned} is not in the store (yet)")
+        raw = rows[0].get("announcement") or ""
+        if not raw:
+            raise SignatureError(f"{self.policy_name}.{self.pinned}: stored without a signed "
+                                 "announcement")  # fmt: skip
+        try:
+            ann = codec.decode(bytes.fromhex(raw), CheckpointAnnouncement)
+        except (ValueError, TypeError) as exc:
+            raise SignatureError(f"{self.policy_name}.{self.pinned}: bad stored announcement: {exc}") from exc
+        self.verifier.verify(ann)
+        if (ann.policy, ann.version) != (self.policy_name, self.pinned):
+            raise SignatureError(f"the stored announcement names {ann.policy}/{ann.version}, "
+                                 f"not {self.policy_name}/{self.pinned}")  # fmt: skip
+        return ann.sha256
 
     def latest(self) -> tuple[str, Any] | None:
         """(version, policy) of the newest verified checkpoint, or None; never blocks."""
@@ -75,10 +160,19 @@ class CheckpointFollower:
     def _offer(self, ann: CheckpointAnnouncement) -> None:
         if ann.policy != self.policy_name:
             return
+        if self.verifier is not None:
+            try:
+                self.verifier.verify(ann)
+            except SignatureError as exc:  # before _seen: a forgery cannot shadow the real one
+                self.stats["bad_signature"] += 1
+                self._refuse(ann, str(exc))
+                return
         with self._lock:
             if ann.version in self._seen:
                 return
-            self._seen.add(ann.version)
+            self._seen[ann.version] = None
+            while len(self._seen) > MAX_SEEN_VERSIONS:
+                self._seen.popitem(last=False)
         self.stats["announcements"] += 1
         try:
             self._todo.put_nowait(ann)

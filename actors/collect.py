@@ -72,9 +72,14 @@ class Collector:
 
     def __init__(self, cell: RobosuiteCell, policy: Any, recorder: EpisodeRecorder,
                  identity: CollectorIdentity, limits: EpisodeLimits,
-                 on_step: Callable[[], None] | None = None):  # fmt: skip
+                 on_step: Callable[[], None] | None = None,
+                 telemetry: Any | None = None):  # fmt: skip
+        """``telemetry``: an optional hook with ``begin(episode_id, policy_version)``,
+        ``step(i, obs, action)`` and ``end(episode_id, n_steps, env_success, wall_s)``
+        (``telemetry.actor.ActorTelemetry``); None costs nothing."""
         self.cell, self.policy, self.recorder = cell, policy, recorder
         self.identity, self.limits, self.on_step = identity, limits, on_step
+        self.telemetry = telemetry
 
     def run_one(self, *, seed: int | None = None, initial_state: m.InitialState | None = None,
                 extra: Mapping[str, str] | None = None) -> EpisodeSummary:  # fmt: skip
@@ -90,12 +95,17 @@ class Collector:
         episode_id = new_episode_id(self.identity.cell)
         started = time.time_ns()
         self.recorder.begin(episode_id)
+        tel = self.telemetry
+        if tel is not None:
+            tel.begin(episode_id, getattr(self.policy, "version", "none"))
         try:
             outcome = run_episode(self.cell, self.policy, self.recorder, self.limits,
-                                  on_step=self.on_step)
+                                  on_step=self.on_step, telemetry=tel)
         except BaseException:
             self.recorder.abandon()
             raise
+        if tel is not None:
+            tel.end(episode_id, outcome.n_steps, outcome.env_success, outcome.wall_s)
         meta = self._meta(episode_id, outcome, init, started, extra or {})
         self.recorder.finish(meta, init)
         return EpisodeSummary(episode_id, outcome.n_steps, outcome.env_success,

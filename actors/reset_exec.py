@@ -8,7 +8,9 @@ sampler's reference point scaled by ``params["scale"]``, i.e. expanded placement
 * ``restore_state``: restore the target exactly (or draw it), nothing physical.
 * ``pick_and_place`` (after a failure: put the object at the planned pose): the target state is
   computed first (a second, camera-less copy of the env, the *planner*, draws or restores it and
-  reads where the task's main object rests there); then the cell's arm grasps the object where
+  reads where the task's main object rests there); then the cell's arm lets go, lifts clear and
+  goes home (sim: its joints are set to the home pose, a real cell's joint-space homing move),
+  grasps the object where
   the cell's observation says it is and puts it down at that position (``place_skill``, closed
   loop; a crisp scripted operator). The primitive fails when the object is out of reach, when the
   skill does not finish in ``skill_steps`` steps, or lands the object more than
@@ -203,6 +205,11 @@ class ResetExecutor:
             skills.pull_back(env, name, np.array([ref[0], ref[1], goal[2] + 0.01]))
             self._play(np.zeros((5, self.cell.action_dim)), deadline)  # let it settle
             details["retrieved"] = "1"
+        # let go and lift clear of the object, then home the arm (a learned policy may leave
+        # the wrist where the Cartesian skill cannot recover it)
+        self._play(skills.release_and_retract(self.cell.action_dim, self.config.motion_steps),
+                   deadline)  # fmt: skip
+        skills.home_arm(env)
         skill = skills.place_skill(task, goal, self._skill_rng)
         steps = 0
         while not skill.done:

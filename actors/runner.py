@@ -12,11 +12,17 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from actors.recorder import EpisodeRecorder
+
+
+class StepTelemetry(Protocol):
+    """Sees every executed action (e.g. ``telemetry.actor.ActorTelemetry``); never blocks."""
+
+    def step(self, step: int, obs: dict[str, np.ndarray], action: np.ndarray) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -51,12 +57,14 @@ def _obs_history(buf: deque, n: int) -> list:
 
 def run_episode(cell: Any, policy: Any, recorder: EpisodeRecorder, limits: EpisodeLimits,
                 *, record_state: bool = True,
-                on_step: Callable[[], None] | None = None) -> EpisodeOutcome:  # fmt: skip
+                on_step: Callable[[], None] | None = None,
+                telemetry: StepTelemetry | None = None) -> EpisodeOutcome:  # fmt: skip
     """Run one episode from the cell's current (freshly reset) state; blocks until it ends.
 
     ``cell`` is a Cell; ``sim_state()`` and ``env_success()`` are used when it has them.
     ``recorder`` must have been ``begin``-ed; the caller ``finish``-es it with the metadata.
     ``on_step`` is called after every executed action (e.g. a heartbeat tick); keep it cheap.
+    ``telemetry.step(i, obs, action)`` likewise (it must not block; None: no cost at all).
     """
     sim_state = getattr(cell, "sim_state", None) if record_state else None
     success_fn = getattr(cell, "env_success", None)
@@ -87,6 +95,8 @@ def run_episode(cell: Any, policy: Any, recorder: EpisodeRecorder, limits: Episo
             steps += 1
             if on_step is not None:
                 on_step()
+            if telemetry is not None:
+                telemetry.step(steps, obs, action)
             if success_fn is not None:
                 success = bool(success_fn())
             if not has_done or policy.done:  # a scripted operator must also say it is done

@@ -10,6 +10,7 @@ import importlib
 import sys
 
 COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("run", "autoil.run_cmd", "run the recipe: demos -> train -> rounds of autonomous data -> report"),
     ("router", "bus.router", "run a Zenoh router for a multi-machine fleet"),
     ("status", "autoil.status", "list the processes on the bus and their heartbeats"),
     ("store", "replay_store.service", "run the replay store (episodes, tags, checkpoints)"),
@@ -23,6 +24,9 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("label", "success.label_cmd", "label episodes by hand (the human success detector's queue)"),
     ("reset", "reset_service.service", "the reset service: per-cell reset plans, retries, operator escalation"),
     ("operator", "reset_service.operator_cmd", "list open operator requests; mark one resolved"),
+    ("viewer", "autoil.viewer_cmd", "bridge the fleet's live telemetry into Rerun (--spawn, --web, --save)"),
+    ("view", "autoil.view_cmd", "play one stored episode into Rerun (images, trajectory, actions, tag)"),
+    ("plot", "autoil.plot_cmd", "the study's figures as PNGs: initial states, end-effector paths"),
 )
 
 

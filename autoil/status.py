@@ -5,6 +5,11 @@ application heartbeat (``hung`` when the token lives but the main loop stopped a
 the success services' active stationarity (drift) alarms.
 Exits 0 when anybody answered, 1 when nobody is reachable.
 
+``--watch``: a live dashboard, refreshed every ``--interval`` seconds until Ctrl-C (or
+``--count`` screens): cells (alive, state, policy, episodes, last outcome, steps/s, spool),
+episodes/s, success rates, learner state and loss, store size, open operator requests (see
+:mod:`telemetry.dashboard`; actors show frames and steps/s only with ``--telemetry``).
+
 ``status`` joins as a Zenoh *client* unless ``--mode`` says otherwise: a client sees the whole
 fleet through the router or peer it connects to, without opening links to every peer (a frozen
 peer would stall those links).
@@ -32,6 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print a JSON list of members")
     p.add_argument("--timeout", type=float, default=1.5, help="seconds to wait for answers")
     p.add_argument("--wait", type=float, default=0.5, help="seconds to let the session connect")
+    p.add_argument("--watch", action="store_true", help="live dashboard until Ctrl-C")
+    p.add_argument("--interval", type=float, default=2.0, help="--watch: seconds per refresh")
+    p.add_argument("--count", type=int, default=0, help="--watch: stop after N screens (0: never)")
     add_bus_flags(p)
     return p
 
@@ -72,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.mode is None and cfg.mode == "peer":
         cfg = replace(cfg, mode="client")
+    if args.watch:
+        return watch(cfg, args)
     try:
         with Bus(cfg, "status", f"status-{os.getpid()}") as bus:
             time.sleep(args.wait)
@@ -99,4 +109,44 @@ def main(argv: list[str] | None = None) -> int:
     for a in alarms:
         print(f"DRIFT ALARM ({a['service']}): {a['scope']} policy {a['policy_version']}: success "
               f"{a['baseline']} earlier -> {a['recent']} recently (z={a['z']})")  # fmt: skip
+    return 0
+
+
+def operator_requests(bus: Bus, timeout_s: float) -> list:
+    """Open operator requests of every reset service (empty when none answers)."""
+    from bus.messages import OperatorQueue
+
+    out = []
+    for key, payload in bus.query_all(bus.keys.operator_queue(), None, timeout_s):
+        try:
+            out += list(codec.decode(payload, OperatorQueue).requests)
+        except MessageError as exc:
+            bus.count_error(exc.code, key, str(exc))
+    return out
+
+
+def watch(cfg: object, args: argparse.Namespace) -> int:
+    """The ``--watch`` loop: one screen per ``--interval``; clears the terminal when it is one."""
+    from bus.flags import stop_on_signals
+    from telemetry.dashboard import FleetWatch, render
+
+    stop, view, shown = stop_on_signals(), FleetWatch(), 0
+    clear = "\x1b[H\x1b[2J" if sys.stdout.isatty() else ""
+    try:
+        with Bus(cfg, "status", f"status-{os.getpid()}") as bus:
+            view.attach(bus)
+            time.sleep(args.wait)
+            while not stop.is_set():
+                members = survey(bus, timeout_s=min(args.timeout, args.interval))
+                requests = (operator_requests(bus, args.timeout)
+                            if any(m.role == "reset" for m in members) else [])  # fmt: skip
+                print(clear + render(view, members, requests, cfg.fleet), flush=True)
+                shown += 1
+                if args.count and shown >= args.count:
+                    break
+                print("", flush=True)
+                stop.wait(args.interval)
+    except BusError as exc:
+        print(f"autoil status: {exc}", file=sys.stderr)
+        return 1
     return 0

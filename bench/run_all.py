@@ -30,6 +30,9 @@ SUITE: tuple[tuple[str, list[str], list[str]], ...] = (
     ("data_loading.py", [], ["--batches", "20", "--steps", "2"]),
     ("checkpoint_propagation.py", [], ["--actors", "1"]),
     ("success_detectors.py", [], []),
+    ("reset_turnaround.py", [], ["--episodes", "10"]),
+    ("telemetry_overhead.py", ["--episodes", "3", "--repeats", "4"], ["--episodes", "1", "--repeats", "1"]),
+    ("scaling.py", [], ["--actors", "1", "--followers", "1", "--clients", "1", "--episodes", "2"]),
 )  # fmt: skip
 
 

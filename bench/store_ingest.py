@@ -36,12 +36,13 @@ from pathlib import Path
 
 import numpy as np
 
-from actors.delivery import Deliverer, make_chunks
+from actors.delivery import Deliverer
 from actors.spool import Spool
 from bus.config import BusConfig
 from bus.errors import BusTimeout
 from bus.messages import EpisodeList, EpisodeQuery
 from bus.session import Bus
+from episodes.chunks import split_episode
 from episodes.format import Episode, read_episode, write_episode
 from episodes.synthetic import synthetic_episode
 from episodes import store_client as sc
@@ -129,7 +130,7 @@ def bench_deliverers(
     for i, (bus, part) in enumerate(zip(buses, parts)):
         spool = Spool(spool_dir / f"client{i}")
         for ep in part:
-            spool.append_episode(make_chunks(ep.meta, ep.steps, ep.initial_state, steps_per_chunk))
+            spool.append_episode(split_episode(ep.meta, ep.steps, ep.initial_state, steps_per_chunk))
         spools.append(spool)
         deliverers.append(Deliverer(bus, spool, timeout_s=30, max_in_flight=max_in_flight))
     t0 = time.perf_counter()

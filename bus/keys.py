@@ -163,6 +163,10 @@ class Keys:
     def telemetry_all(self) -> str:
         return f"{self.root}/telemetry/**"
 
+    def telemetry_stream_all(self, stream: str) -> str:
+        """``stream`` of every cell and service, e.g. every learner's ``train`` progress."""
+        return f"{self.root}/telemetry/*/{check_id(stream, 'stream')}"
+
     def alive(self, role: str, node_id: str) -> str:
         """Liveliness token of one process."""
         return f"{self.root}/alive/{check_id(role, 'role')}/{check_id(node_id, 'id')}"

@@ -17,6 +17,7 @@ are in. Training blocks the main loop for minutes, so its heartbeat allows long 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import queue
 import sys
@@ -25,6 +26,7 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from bus import codec
 from bus import config as cfglib
 from bus.blobs import put_blob
 from bus.errors import BusError, ConfigError, MessageError
@@ -32,11 +34,15 @@ from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
 from bus.liveness import Heartbeat
 from bus.messages import CheckpointAnnouncement, EpisodeQuery, TrainRequest, TrainResult
 from bus.session import Bus
+from bus.signing import Signer
 from episodes.format import write_bytes_atomic
-from episodes.store_client import fetch_episode_bytes, list_episodes
+from episodes.store_client import fetch_episode_bytes, get_checkpoint, list_episodes
 from learner.dataset import WindowDataset, load_episodes
 from learner.train import ExperimentConfig, load_experiment, train, with_steps
-from policies.checkpoint import sidecar_json
+from bus.keys import check_id
+from policies.checkpoint import meta_of_bytes, sidecar_json
+from telemetry.publisher import TelemetryPublisher
+from telemetry.services import LearnerTelemetry
 
 log = logging.getLogger("autoil.learner")
 
@@ -55,6 +61,10 @@ class LearnerConfig:
     """Train by itself after this many new filtered episodes (0: only when asked)."""
     stall_after_s: float = 600.0
     """Heartbeat: the main loop may go this long without a tick while training."""
+    signing_key: str = ""
+    """Ed25519 private key (PEM; ``python -m bus.signing --out DIR``) that signs every
+    checkpoint announcement; empty: announcements go out unsigned (actors that hold a public
+    key refuse them)."""
 
 
 class Learner:
@@ -67,11 +77,34 @@ class Learner:
         self.cache = self.work / "cache"
         self.cache.mkdir(parents=True, exist_ok=True)
         self.requests: queue.Queue[TrainRequest] = queue.Queue(maxsize=16)
+        self.signer = Signer.from_file(cfg.signing_key) if cfg.signing_key else None
         self.latest: CheckpointAnnouncement | None = None
         self.latest_path: Path | None = None
+        self._recover_latest()
+        self.selection: list[str] = []
+        """Episode ids of the newest training selection."""
         self.hb = Heartbeat(bus, state="idle", stall_after_s=cfg.stall_after_s)
+        self.telemetry = LearnerTelemetry(TelemetryPublisher(bus, cfg.node_id))
         bus.queryable(bus.keys.train_request(), TrainRequest, self._on_request)
         bus.queryable(bus.keys.checkpoint(self.policy), None, lambda _k, _r: self.latest)
+
+    def _latest_file(self) -> Path:
+        return self.work / f"latest-{self.policy}.announcement"
+
+    def _recover_latest(self) -> None:
+        """After a restart: serve the newest announcement again (late joiners get it) and
+        fine-tune from its checkpoint, when its weights are still in the work dir."""
+        try:
+            ann = codec.decode(self._latest_file().read_bytes(), CheckpointAnnouncement)
+        except FileNotFoundError:
+            return
+        except (OSError, MessageError) as exc:
+            log.error("ignoring unreadable %s: %s", self._latest_file(), exc)
+            return
+        path = next(self.work.glob(f"round-*/checkpoints/{ann.version}.safetensors"), None)
+        if ann.policy == self.policy and path is not None:
+            self.latest, self.latest_path = ann, path
+            log.info("recovered the last announced checkpoint %s/%s", ann.policy, ann.version)
 
     def _on_request(self, _key: str, req: TrainRequest) -> TrainResult:
         if req.policy != self.policy:
@@ -83,32 +116,67 @@ class Learner:
             return TrainResult(request_id=req.request_id, ok=False, reason="busy: queue full")
         return TrainResult(request_id=req.request_id, ok=True, reason="queued")
 
-    def sync_episodes(self) -> int:
-        """Fetch every episode the filter admits that the cache lacks; returns how many exist."""
+    def sync_episodes(self, req: TrainRequest | None = None) -> dict[str, int]:
+        """Fetch every episode the request's selection admits that the cache lacks, and drop the
+        cached ones it does not; returns the counts per source.
+
+        Selection: human demonstrations and autonomous rollouts kept by filter F (``success``:
+        the newest tag says success; ``all``), restricted by ``req.params``: ``run_id`` (only
+        that run's episodes), ``max_round`` (autonomous rollouts of rounds <= it) and ``filter``
+        (overrides ``autonomous_filter``).
+        """
+        params = dict(req.params) if req is not None else {}
         task = self.experiment.data.tasks[0] if len(self.experiment.data.tasks) == 1 else None
-        queries = [EpisodeQuery(task=task, source="human")]
-        label = "success" if self.cfg.autonomous_filter == "success" else None
-        queries.append(EpisodeQuery(task=task, source="autonomous", label=label))
-        rows = [r for q in queries for r in list_episodes(self.bus, q)]
+        run_id = params.get("run_id") or None
+        filt = params.get("filter", self.cfg.autonomous_filter)
+        if filt not in ("success", "all"):
+            raise ValueError(f"filter must be 'success' or 'all', got {filt!r}")
+        label = "success" if filt == "success" else None
+        human = list_episodes(self.bus, EpisodeQuery(task=task, source="human", run_id=run_id))
+        auto = list_episodes(self.bus, EpisodeQuery(task=task, source="autonomous", label=label,
+                                                    run_id=run_id))  # fmt: skip
+        if "max_round" in params:
+            auto = [r for r in auto if r.round <= int(params["max_round"])]
+        rows = human + auto
         for row in rows:
             path = self.cache / f"{row.episode_id}.mcap"
             if not path.exists():
                 write_bytes_atomic(path, fetch_episode_bytes(self.bus, row.episode_id))
             self.hb.tick()
         wanted = {f"{r.episode_id}.mcap" for r in rows}
-        for stale in self.cache.glob("*.mcap"):  # e.g. an autonomous episode re-tagged failure
+        for stale in self.cache.glob("*.mcap"):  # outside this selection, or re-tagged failure
             if stale.name not in wanted:
                 stale.unlink()
-        return len(rows)
+        self.selection = sorted(r.episode_id for r in rows)
+        return {"human": len(human), "autonomous": len(auto)}
+
+    def checkpoint_file(self, version: str) -> Path:
+        """The local ``.safetensors`` of this policy's ``version``: trained here, or fetched from
+        the store (with a sidecar written from the blob's own header)."""
+        check_id(version, "init_version")
+        for path in self.work.glob(f"round-*/checkpoints/{version}.safetensors"):
+            return path
+        blob = get_checkpoint(self.bus, f"{self.policy}.{version}")
+        path = self.work / "parents" / f"{version}.safetensors"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_bytes_atomic(path, blob)
+        path.with_suffix(".json").write_text(sidecar_json(meta_of_bytes(blob)))
+        return path
 
     def run_request(self, req: TrainRequest) -> TrainResult:
         """Train for ``req`` and announce the checkpoint; never raises for bad data."""
         self.hb.tick("training", request=req.request_id)
-        n = self.sync_episodes()
+        self.telemetry.state(f"training {req.request_id}", round=float(req.round))
+        counts = self.sync_episodes(req)
+        n = sum(counts.values())
         exp = with_steps(self.experiment, req.steps)
-        if req.mode == "finetune" and self.latest_path is not None:
+        if req.mode == "finetune":
+            init = self.checkpoint_file(req.params["init_version"]) if (
+                "init_version" in req.params) else self.latest_path  # fmt: skip
+            if init is None:
+                raise ValueError("finetune needs a parent: params.init_version or an earlier round")
             exp = replace(exp, train=replace(exp.train, mode="finetune",
-                                             init_checkpoint=str(self.latest_path)))  # fmt: skip
+                                             init_checkpoint=str(init)))  # fmt: skip
         # the tags already applied filter F: keep every cached autonomous episode
         exp = replace(exp, data=replace(exp.data, autonomous_filter="all"))
         episodes = load_episodes(self.cache, exp.data)
@@ -122,6 +190,7 @@ class Learner:
 
         def progress(m: dict[str, float]) -> None:
             self.hb.tick()
+            self.telemetry.progress(m)
             log.info("%s: step %d/%d loss %.4f lr %.2e %.0f samples/s", req.request_id,
                      int(m["charts/step"]), total, m["losses/train"], m["charts/lr"],
                      m["timing/samples_per_s"])  # fmt: skip
@@ -131,23 +200,33 @@ class Learner:
         result = train(exp, dataset, out, progress=False, log=progress)
         ck = result.checkpoint
         path = out / "checkpoints" / f"{ck.version}.safetensors"
-        put_blob(self.bus, self.bus.keys.store_checkpoints("put"), f"{ck.policy}.{ck.version}",
-                 path.read_bytes(), sidecar_json(ck))  # fmt: skip
-        self.latest = CheckpointAnnouncement(
+        ann = CheckpointAnnouncement(
             policy=ck.policy, version=ck.version, sha256=ck.sha256, size_bytes=ck.size_bytes,
             spec=ck.spec, step=ck.step, round=req.round, parents=tuple(ck.parents),
             t_unix_ns=time.time_ns())  # fmt: skip
-        self.latest_path = path
+        ann = self.signer.sign(ann) if self.signer is not None else ann
+        # the sidecar carries the (signed) announcement: pinned actors verify it from the store
+        sidecar = json.dumps({**json.loads(sidecar_json(ck)), "announcement": codec.encode(ann).hex()})
+        put_blob(self.bus, self.bus.keys.store_checkpoints("put"), f"{ck.policy}.{ck.version}",
+                 path.read_bytes(), sidecar)  # fmt: skip
+        write_bytes_atomic(self._latest_file(), codec.encode(ann))
+        self.latest, self.latest_path = ann, path
         self.bus.put(self.bus.keys.checkpoint(ck.policy), self.latest)
+        self.telemetry.state(f"announced {ck.version}", checkpoint_step=float(ck.step),
+                             round=float(req.round))  # fmt: skip
         log.info("announced %s/%s (%d episodes, %.0f s)", ck.policy, ck.version, len(episodes),
                  result.wall_s)  # fmt: skip
         metrics = dict(result.metrics, **{"data/episodes": float(len(episodes)),
+                                          "data/human_episodes": float(counts["human"]),
+                                          "data/autonomous_episodes": float(counts["autonomous"]),
                                           "timing/train_s": result.wall_s})  # fmt: skip
+        (out / "data.json").write_text(json.dumps({"request": req.request_id, "round": req.round,
+                                                   "episodes": self.selection}, indent=1))  # fmt: skip
         return TrainResult(request_id=req.request_id, ok=True, version=ck.version, metrics=metrics)
 
     def serve(self, stop: threading.Event) -> None:
         """Main loop: take requests (and auto-train triggers) until ``stop`` is set."""
-        seen = self.sync_episodes() if self.cfg.auto_train_every else 0
+        seen = sum(self.sync_episodes().values()) if self.cfg.auto_train_every else 0
         last_check = time.monotonic()
         while not stop.is_set():
             self.hb.tick("idle")
@@ -163,13 +242,14 @@ class Learner:
                 log.error("training for %s failed: %s", req.request_id, exc)
                 result = TrainResult(request_id=req.request_id, ok=False, reason=str(exc)[:2000])
             self.bus.put(self.bus.keys.train_result(req.request_id), result)
+            self.telemetry.state("idle" if result.ok else f"failed {req.request_id}")
             if self.cfg.auto_train_every:
-                seen, last_check = self.sync_episodes(), time.monotonic()
+                seen, last_check = sum(self.sync_episodes().values()), time.monotonic()
 
     def _auto_request(self, seen: int, last_check: float) -> TrainRequest | None:
         if not self.cfg.auto_train_every or time.monotonic() - last_check < 10:
             return None
-        if self.sync_episodes() - seen < self.cfg.auto_train_every:
+        if sum(self.sync_episodes().values()) - seen < self.cfg.auto_train_every:
             return None
         rnd = self.latest.round + 1 if self.latest else 0
         return TrainRequest(request_id=f"auto-{time.time_ns():x}", policy=self.policy, round=rnd)
@@ -200,6 +280,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"autoil learner {cfg.node_id} serving policy {learner.policy!r}", flush=True)
             learner.serve(stop)
             learner.hb.stop()
+            learner.telemetry.close()
     except (BusError, ConfigError, MessageError, OSError) as exc:
         print(f"autoil learner: {exc}", file=sys.stderr)
         return 2

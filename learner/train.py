@@ -83,11 +83,16 @@ class ExperimentConfig:
     data: DataConfig = field(default_factory=DataConfig)
 
 
+SERVICE_TABLES = ("recipe", "bus", "actor", "store", "success", "learner", "reset", "viewer")
+"""Tables of one experiment file that belong to other components (each checks its own)."""
+
+
 def load_experiment(data: Mapping[str, Any]) -> ExperimentConfig:
     """ExperimentConfig from parsed TOML; an unknown table or key is a ConfigError."""
-    unknown = sorted(set(data) - {"policy", "train", "data"})
+    unknown = sorted(set(data) - {"policy", "train", "data", *SERVICE_TABLES})
     if unknown:
-        raise ConfigError(f"unknown config table [{unknown[0]}] (known: policy, train, data)")
+        raise ConfigError(f"unknown config table [{unknown[0]}] (known: policy, train, data, "
+                          f"{', '.join(SERVICE_TABLES)})")  # fmt: skip
     return ExperimentConfig(load(DiffusionConfig, data, "policy"), load(TrainConfig, data, "train"),
                             load(DataConfig, data, "data"))  # fmt: skip
 

@@ -159,6 +159,11 @@ def _meta_of(blob: bytes, sha256: str) -> CheckpointMeta:
     )  # fmt: skip
 
 
+def meta_of_bytes(blob: bytes) -> CheckpointMeta:
+    """The metadata in a checkpoint blob's safetensors header (weights not loaded)."""
+    return _meta_of(blob, hashlib.sha256(blob).hexdigest())
+
+
 def load_bytes(blob: bytes, expected_sha256: str | None = None,
                device: str | torch.device = "cpu") -> tuple[DiffusionPolicy, CheckpointMeta]:  # fmt: skip
     """Policy (eval mode) and meta from .safetensors bytes; ChecksumMismatch when the hash differs."""

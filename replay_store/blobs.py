@@ -55,6 +55,15 @@ def check_safetensors(data: bytes | bytearray) -> None:
         raise StoreError("bad_request", "safetensors header is not a JSON object")
 
 
+def _announcement_hex(sidecar: str | None) -> str:
+    """The learner's (signed) announcement kept in a checkpoint's sidecar, hex; "" if none."""
+    try:
+        value = json.loads(sidecar or "{}").get("announcement", "")
+    except (ValueError, AttributeError):
+        return ""
+    return value if isinstance(value, str) else ""
+
+
 class Blobs:
     """Episode/checkpoint reads and checkpoint uploads for one store root. Thread-safe."""
 
@@ -96,7 +105,9 @@ class Blobs:
 
     def list_checkpoints(self) -> Ok:
         """``Ok`` whose detail is a JSON list of {policy, version, sha256, size_bytes, ...}."""
-        rows = [{k: r[k] for k in ("policy", "version", "sha256", "size_bytes", "created_unix_ns")}
+        rows = [{**{k: r[k] for k in ("policy", "version", "sha256", "size_bytes",
+                                      "created_unix_ns")},
+                 "announcement": _announcement_hex(r["sidecar_json"])}
                 for r in self.index.checkpoints()]  # fmt: skip
         return Ok(detail=json.dumps(rows))
 

@@ -44,6 +44,8 @@ from replay_store.config import Layout, StoreConfig
 from replay_store.index import Index, to_episode_row
 from replay_store.ingest import Ingestor
 from replay_store.rebuild import TagLog, startup_scan
+from telemetry.publisher import TelemetryPublisher
+from telemetry.services import StoreTelemetry
 
 log = logging.getLogger("autoil.store")
 
@@ -64,6 +66,7 @@ class StoreService:
         )
         self.blobs = Blobs(cfg, self.index)
         self.tags_recorded = 0
+        self.telemetry = StoreTelemetry(TelemetryPublisher(bus, cfg.node_id), self.layout.root)
 
     def start(self) -> None:
         """Recover the root (quarantine ``.partial``, index stray files), then declare endpoints."""
@@ -105,13 +108,16 @@ class StoreService:
                 try:
                     msg = self._announcements.get(timeout=period_s)
                     self.bus.put(self.bus.keys.committed(msg.meta.episode_id), msg)
+                    self.telemetry.committed(msg.size_bytes)
                 except queue.Empty:
                     self.ingestor.expire()
                     self.blobs.expire(self.cfg.pending_ttl_s)
                 stats = self.ingestor.stats()
                 hb.tick(**{k: str(v) for k, v in stats.items()}, tags=str(self.tags_recorded))
+                self.telemetry.tick(stats, self.tags_recorded)
         finally:
             hb.stop()
+            self.telemetry.close()
 
     def close(self) -> None:
         self.index.close()

@@ -33,6 +33,8 @@ from reset_service import cell_fsm as fsm
 from reset_service.accounting import Accounting
 from reset_service.config import ResetConfig
 from reset_service.distributions import ObjectXYScale, Target, TaskDistribution
+from telemetry.publisher import TelemetryPublisher
+from telemetry.services import ResetTelemetry
 
 log = logging.getLogger("autoil.reset")
 _SLACK_S = 5.0
@@ -59,6 +61,7 @@ class ResetService:
         """Cells whose ``running`` report came while a plan was outstanding: the report may have
         overtaken the plan's result (different keys are not ordered); judged when it arrives."""
         self._fetcher: queue.Queue[str] = queue.Queue(maxsize=1000)
+        self.telemetry = ResetTelemetry(TelemetryPublisher(bus, cfg.node_id))
         for cell in cfg.cells:
             self._fsm(cell)
 
@@ -149,6 +152,7 @@ class ResetService:
             if msg.label == "failure" and self.cfg.explicit_from_failures:
                 self._queue_fetch(msg.episode_id)
         elif kind == "result" and msg.cell in self.cells:
+            self.telemetry.result(msg)
             self._apply(msg.cell, self.cells[msg.cell].on_result(
                 msg.plan_id, msg.ok, msg.verified, msg.reason, now))  # fmt: skip
             if self.cells[msg.cell].phase != "resetting" and msg.cell in self.deferred_start:
@@ -177,6 +181,7 @@ class ResetService:
         req = self.open_requests.pop(res.request_id, None)
         if req is None:
             return
+        self.telemetry.operator(len(self.open_requests))
         acc = self.accounting.cell(req.cell)
         acc.operator_resolutions += 1
         acc.operator_s += res.seconds
@@ -224,11 +229,14 @@ class ResetService:
             primitive = self.cfg.primitive(task, "first")
         else:
             primitive = self.cfg.primitive(task, "success" if a.label == "success" else "failure")
+        if a.attempt > 0 and primitive == "pick_and_place":
+            primitive = self.cfg.pick_retry
         plan = m.ResetPlan(plan_id=a.plan_id, cell=cell, primitive=primitive,
                            target_id=target.target_id, target=target.state,
                            timeout_s=self.cfg.timeout_s, attempt=a.attempt,
                            after_episode_id=a.after_episode_id, params=dict(target.params))  # fmt: skip
         self.bus.put(self.bus.keys.reset_plan(cell), plan)
+        self.telemetry.plan(plan)
         log.info("%s: plan %s %s -> %s (attempt %d, after %s %s)", cell, a.plan_id, primitive,
                  target.target_id, a.attempt, a.after_episode_id, a.label)  # fmt: skip
 
@@ -237,6 +245,7 @@ class ResetService:
                                 reason=a.reason[:500], t_unix_ns=time.time_ns())  # fmt: skip
         self.open_requests[a.request_id] = req
         self.bus.put(self.bus.keys.operator_request(a.request_id), req)
+        self.telemetry.operator(len(self.open_requests), req)
         log.warning("%s: operator needed (%s): %s", cell, a.request_id, a.reason)
 
     # --- explicit states ---------------------------------------------------------------------------
@@ -287,6 +296,7 @@ class ResetService:
             self.accounting.dirty = True
             self.accounting.write()
             hb.stop()
+            self.telemetry.close()
 
 
 def build_parser() -> argparse.ArgumentParser:

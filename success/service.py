@@ -32,6 +32,8 @@ from success.config import SuccessConfig
 from success.detectors import make_detectors
 from success.stationarity import StationarityMonitor
 from success.tagger import Job, Tagger
+from telemetry.publisher import TelemetryPublisher
+from telemetry.services import SuccessTelemetry
 
 log = logging.getLogger("autoil.success")
 
@@ -51,6 +53,7 @@ class SuccessService:
         self._publish_alarm = bus.publisher(bus.keys.success_alarms(cfg.node_id))
         self._publish_rates = bus.publisher(bus.keys.telemetry(cfg.node_id, "success_rates"),
                                             best_effort=True)  # fmt: skip
+        self.telemetry = SuccessTelemetry(TelemetryPublisher(bus, cfg.node_id))
 
     def start(self) -> None:
         k = self.bus.keys
@@ -81,12 +84,14 @@ class SuccessService:
         self.bus.put(self.bus.keys.tag(job.episode_id), tag)
         self.tagged += 1
         self.errors += tag.label == "error"
+        self.telemetry.tag(tag)
         for alarm in self.monitor.observe(tag):
             log.warning("stationarity alarm %s: %s %s %s %d/%d -> %d/%d (z=%.2f)", alarm.state,
                         alarm.scope, alarm.scope_id, alarm.policy_version,
                         alarm.baseline_successes, alarm.baseline_n, alarm.recent_successes,
                         alarm.recent_n, alarm.z)  # fmt: skip
             self._publish_alarm(alarm)
+            self.telemetry.alarm(alarm)
 
     def _work(self) -> None:
         while not self._stop.is_set():
@@ -157,6 +162,7 @@ class SuccessService:
         self._stop.set()
         if self._worker.is_alive():
             self._worker.join(timeout=self.cfg.fetch_timeout_s + 2)
+        self.telemetry.close()
 
 
 def build_parser() -> argparse.ArgumentParser:

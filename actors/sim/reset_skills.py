@@ -143,6 +143,17 @@ def pull_back(env: Any, name: str, to: np.ndarray) -> None:
     env.sim.forward()
 
 
+def home_arm(env: Any) -> None:
+    """Put the arm at its home joint pose, at rest (the object stays where it is). In a real cell
+    this is a joint-space homing move; the Cartesian skills cannot undo a twisted wrist."""
+    from actors.sim.initial_state import settle
+
+    robot = env.robots[0]
+    env.sim.data.qpos[robot._ref_joint_pos_indexes] = robot.init_qpos
+    env.sim.data.qvel[robot._ref_joint_vel_indexes] = 0.0
+    settle(env)
+
+
 def load_trajectory(path: str | Path, action_dim: int) -> np.ndarray:
     """(T, action_dim) float64 actions from an ``.npy`` array or an episode ``.mcap``."""
     p = Path(path)

@@ -20,7 +20,11 @@ def raw_replies(bus, key: str, payload: bytes | None) -> list[bytes]:  # noqa: A
 
 
 def envelope(type_name: str, body: dict) -> bytes:
-    return msgpack.packb({"v": 1, "type": type_name, "body": body}, use_bin_type=True)
+    """A hand-made envelope of the current schema version of ``type_name``."""
+    from bus.messages import MESSAGE_TYPES
+
+    version = next(t.SCHEMA for t in MESSAGE_TYPES if t.TYPE == type_name)
+    return msgpack.packb({"v": version, "type": type_name, "body": body}, use_bin_type=True)
 
 
 def error_code(replies: list[bytes]) -> str:

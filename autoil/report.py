@@ -1,0 +1,229 @@
+"""The report of one ``autoil run``: ``DIR/report.json``, ``DIR/report.md`` and two PNG plots.
+
+``report.json`` (``schema = 1``)::
+
+    {
+      "schema": 1, "run_id": str, "task": str, "generated_unix": float,
+      "policies": [                        # one per trained policy, by round
+        {"round": int, "policy": str, "version": str, "mode": "scratch|finetune|...",
+         "data": {"human": int, "autonomous": int, "autonomous_by_round": {"1": int, ...},
+                  "human_ids": [str], "autonomous_ids": [str]},
+         "training": {"steps": int, "final_loss": float, "train_s": float, "metrics": {...}},
+         "evaluation": {"trials": int, "successes": int, "success_rate": float,
+                        "ci95": [lo, hi], "seeds": [first, last], "tag_agreement": float,
+                        "episode_ids": [str]}}          # null until evaluated
+      ],
+      "collection": [{"round": int, "policy_version": str, "rollouts": int,
+                      "tagged_success": int, "env_success": int, "wall_s": float}],
+      "effort": {"human_demos": int, "human_demo_s": float,
+                 "operator_interventions": int, "operator_s": float,
+                 "reset_failures": int, "resets": int,
+                 "autonomous_rollouts": int, "autonomous_collection_s": float,
+                 "autonomous_robot_s": float, "compute_train_s": float, "compute_eval_s": float,
+                 "compute_s": float, "wall_s": float},
+      "stages": {name: {"wall_s": float, "started_unix": float, ...}},
+      "config": {"recipe": {...}, "policy": {...}, "train": {...}, "data": {...}, "toml": str}
+    }
+
+Every count names its episodes: ``human_ids`` / ``autonomous_ids`` are the exact training set of
+a policy (the learner's own count is checked against them), ``evaluation.episode_ids`` the
+rollouts scored (``source = evaluation`` in the store, one per seed). ``autoil episodes show ID``
+opens any of them. Operator figures come from the reset service's accounting files
+(``DIR/stages/*/reset_accounting.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from bus import config as cfglib
+
+SCHEMA = 1
+
+
+def _accounting(out: Path) -> dict[str, float]:
+    total: dict[str, float] = {"operator_requests": 0, "operator_s": 0.0, "failures": 0,
+                               "resets": 0}  # fmt: skip
+    for path in sorted(out.glob("stages/*/reset_accounting.json")):
+        try:
+            t = json.loads(path.read_text()).get("total", {})
+        except (OSError, ValueError):
+            continue
+        for k in total:
+            total[k] += float(t.get(k, 0))
+    return total
+
+
+def build(c: Any) -> dict[str, Any]:
+    """The report of conductor ``c`` (its bus must be open: durations come from the store)."""
+    st, r = c.state.stages, c.recipe
+    policies = []
+    for rnd in range(r.rounds + 1):
+        tr = st.get(f"train-{rnd}")
+        if tr is None:
+            continue
+        ev = st.get(f"eval-{rnd}")
+        m = tr["metrics"]
+        policies.append({
+            "round": rnd, "policy": c.policy, "version": tr["version"], "mode": tr["mode"],
+            "data": {"human": len(tr["human_ids"]), "autonomous": len(tr["autonomous_ids"]),
+                     "autonomous_by_round": tr["autonomous_by_round"],
+                     "human_ids": tr["human_ids"], "autonomous_ids": tr["autonomous_ids"]},
+            "training": {"steps": tr["steps"], "final_loss": m.get("losses/train"),
+                         "train_s": m.get("timing/train_s"), "metrics": m},
+            "evaluation": None if ev is None else {k: ev[k] for k in (
+                "trials", "successes", "success_rate", "ci95", "seeds", "tag_agreement",
+                "episode_ids")},
+        })  # fmt: skip
+    collection = [{"round": i, **{k: st[f"collect-{i}"][k] for k in (
+        "policy_version", "rollouts", "tagged_success", "env_success", "wall_s")}}
+        for i in range(1, r.rounds + 1) if f"collect-{i}" in st]  # fmt: skip
+    auto_rows = c.rows(source="autonomous")
+    acct = _accounting(c.out)
+    train_s = sum(float(p["training"]["train_s"] or 0) for p in policies)
+    eval_s = sum(st[s]["wall_s"] for s in st if s.startswith("eval-"))
+    effort = {
+        "human_demos": st.get("human", {}).get("episodes", 0),
+        "human_demo_s": st.get("human", {}).get("operator_s", 0.0),
+        "operator_interventions": int(acct["operator_requests"]),
+        "operator_s": round(acct["operator_s"], 2),
+        "reset_failures": int(acct["failures"]), "resets": int(acct["resets"]),
+        "autonomous_rollouts": len(auto_rows),
+        "autonomous_collection_s": round(sum(x["wall_s"] for x in collection), 2),
+        "autonomous_robot_s": round(sum(max(0, x.ended_unix_ns - x.started_unix_ns)
+                                        for x in auto_rows) / 1e9, 2),
+        "compute_train_s": round(train_s, 2), "compute_eval_s": round(eval_s, 2),
+        "compute_s": round(train_s + eval_s, 2),
+        "wall_s": round(sum(v["wall_s"] for v in st.values()), 2),
+    }  # fmt: skip
+    return {
+        "schema": SCHEMA, "run_id": c.state.run_id, "task": r.task,
+        "generated_unix": time.time(), "policies": policies, "collection": collection,
+        "effort": effort,
+        "stages": {k: {kk: v[kk] for kk in ("wall_s", "started_unix")} for k, v in st.items()},
+        "config": {"recipe": cfglib.to_plain(r),
+                   **{k: cfglib.to_plain(getattr(c.experiment, k)) for k in ("policy", "train",
+                                                                            "data")},
+                   "toml": c.config_path.read_text()},
+    }  # fmt: skip
+
+
+def markdown(rep: dict[str, Any]) -> str:
+    e = rep["effort"]
+    lines = [f"# autoil run `{rep['run_id']}` — {rep['task']}", "",
+             "| policy | round | mode | human demos | autonomous (kept, by round) | success rate "
+             "[95% CI] | trials |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for p in rep["policies"]:
+        ev, d = p["evaluation"], p["data"]
+        by = ", ".join(f"r{k}: {v}" for k, v in d["autonomous_by_round"].items()) or "-"
+        rate = "not evaluated" if ev is None else (
+            f"**{ev['success_rate']:.2f}** [{ev['ci95'][0]:.2f}, {ev['ci95'][1]:.2f}]")  # fmt: skip
+        trials = "-" if ev is None else f"{ev['successes']}/{ev['trials']}"
+        lines.append(f"| `{p['version']}` | {p['round']} | {p['mode']} | {d['human']} | "
+                     f"{d['autonomous']} ({by}) | {rate} | {trials} |")  # fmt: skip
+    lines += ["", "Success: the simulator's ground truth on seeded trials (the same starts for "
+              "every policy); interval: Wilson 95%. Autonomous data: rollouts kept by filter "
+              f"`{rep['config']['recipe']['filter']}` (the success service's tags).", ""]
+    if rep["collection"]:
+        lines += ["## Autonomous collection", "",
+                  "| round | policy | rollouts | kept (tag success) | env success | wall s |",
+                  "|---|---|---|---|---|---|"]  # fmt: skip
+        lines += [f"| {x['round']} | `{x['policy_version']}` | {x['rollouts']} | "
+                  f"{x['tagged_success']} | {x['env_success']} | {x['wall_s']:.0f} |"
+                  for x in rep["collection"]]  # fmt: skip
+        lines.append("")
+    lines += ["## Effort", "", "| | |", "|---|---|",
+              f"| human demonstrations | {e['human_demos']} ({e['human_demo_s']:.0f} operator s) |",
+              f"| operator interventions (resets) | {e['operator_interventions']} "
+              f"({e['operator_s']:.0f} s) |",
+              f"| resets / failed reset attempts | {e['resets']} / {e['reset_failures']} |",
+              f"| autonomous rollouts | {e['autonomous_rollouts']} ({e['autonomous_robot_s']:.0f} "
+              f"robot s; collection stages {e['autonomous_collection_s']:.0f} s) |",
+              f"| compute | train {e['compute_train_s']:.0f} s, eval {e['compute_eval_s']:.0f} s |",
+              f"| wall time of all stages | {e['wall_s']:.0f} s |", "",
+              "## Stages", "", "| stage | wall s |", "|---|---|"]  # fmt: skip
+    lines += [f"| {k} | {v['wall_s']:.1f} |" for k, v in rep["stages"].items()]
+    lines += ["", "![success per round](success_per_round.png) "
+              "![data per round](data_per_round.png)", "",
+              "Every figure traces to episodes: `report.json` lists the ids (`autoil episodes show "
+              "ID --root store`).", ""]  # fmt: skip
+    return "\n".join(lines)
+
+
+def plots(rep: dict[str, Any], out: Path) -> list[Path]:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pol = [p for p in rep["policies"]]
+    paths = []
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ev = [p for p in pol if p["evaluation"]]
+    if ev:
+        x = [p["round"] for p in ev]
+        y = [p["evaluation"]["success_rate"] for p in ev]
+        lo = [y_ - p["evaluation"]["ci95"][0] for y_, p in zip(y, ev)]
+        hi = [p["evaluation"]["ci95"][1] - y_ for y_, p in zip(y, ev)]
+        ax.errorbar(x, y, yerr=[lo, hi], fmt="o-", capsize=4)
+        for xi, yi, p in zip(x, y, ev):
+            ax.annotate(f"{p['evaluation']['successes']}/{p['evaluation']['trials']}", (xi, yi),
+                        textcoords="offset points", xytext=(6, 6), fontsize=8)  # fmt: skip
+    ax.set(xlabel="round", ylabel="success rate (95% CI)", ylim=(0, 1.05),
+           title=f"{rep['task']}: success per round")  # fmt: skip
+    ax.set_xticks([p["round"] for p in pol] or [0])
+    fig.tight_layout()
+    paths.append(out / "success_per_round.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    x = [p["round"] for p in pol]
+    human = [p["data"]["human"] for p in pol]
+    auto = [p["data"]["autonomous"] for p in pol]
+    ax.bar(x, human, label="human demonstrations")
+    ax.bar(x, auto, bottom=human, label="autonomous (kept)")
+    ax.set(xlabel="round", ylabel="training episodes", title="data per round")
+    ax.set_xticks(x or [0])
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "data_per_round.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths
+
+
+def store_figures(root: Path, out: Path, task: str) -> list[Path]:
+    """The study's qualitative figures from a local store (``autoil plot``): initial object
+    positions of human demos vs autonomous rollouts, end-effector paths per source."""
+    from autoil.plot_cmd import load_samples, plot_initial_states, plot_trajectories
+
+    samples = load_samples(root, task)
+    if not samples:
+        return []
+    return [plot_initial_states(samples, out / "initial_states.png", failures=True),
+            plot_trajectories(samples, out / "trajectories.png")]
+
+
+def write(rep: dict[str, Any], out: Path, store_root: Path | None = None) -> list[Path]:
+    """Write report.json, report.md and the plots into ``out`` (with the figures of a local
+    ``store_root``); returns their paths."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "report.json", out / "report.md"]
+    tmp = paths[0].with_suffix(".tmp")
+    tmp.write_text(json.dumps(rep, indent=1))
+    os.replace(tmp, paths[0])
+    figures = plots(rep, out)
+    if store_root is not None and store_root.is_dir():
+        figures += store_figures(store_root, out, rep["task"])
+    text = markdown(rep)
+    if any(f.name == "initial_states.png" for f in figures):
+        text += ("\n![initial states](initial_states.png)\n\n"
+                 "![end-effector paths](trajectories.png)\n")  # fmt: skip
+    paths[1].write_text(text)
+    return paths + figures

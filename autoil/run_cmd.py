@@ -1,0 +1,85 @@
+"""``autoil run``: the whole recipe on one config, with a report.
+
+    autoil run configs/lift_smoke.toml --out runs/smoke            # everything on this machine
+    autoil run configs/lift_smoke.toml --out runs/smoke --resume   # after a crash or Ctrl-C
+    autoil run configs/lift.toml --out runs/lift --connect tcp/ROUTER:7447   # a running fleet
+
+Embedded (default): the store, success service and learner start as local processes on a
+loopback Zenoh peer network (multicast scouting off); the run's cells and a reset service per
+collection stage start and stop as the stages need them. ``--connect``: store, success and
+learner already run on the fleet (``deploy/README.md``); only the cells and reset services run
+here. The stages and what each produces: :mod:`autoil.recipe`; the report's schema:
+:mod:`autoil.report`. Output: ``DIR/report.json``, ``DIR/report.md``, ``DIR/*.png``,
+``DIR/state.json`` (finished stages), ``DIR/store/`` (embedded store), ``DIR/logs/``.
+Exit status: 0 done, 2 bad config or arguments, 3 a stage could not proceed (the message says
+what to do; ``--resume`` continues after the last finished stage).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from bus.errors import BusError, ConfigError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="autoil run", description=__doc__.split("\n\n")[0])
+    p.add_argument("config", type=Path, help="recipe TOML ([recipe] [policy] [train] [data] ...)")
+    p.add_argument("--out", type=Path, help="run directory (default runs/<recipe.name>)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT",
+                   help="use the services of a running fleet at ENDPOINT (e.g. its router)")
+    p.add_argument("--zenoh-config", metavar="FILE.json5",
+                   help="Zenoh config for every process (e.g. broker_cfg/lan-secure-client.json5)")
+    p.add_argument("--telemetry", action="store_true",
+                   help="cells publish live telemetry (watch with autoil viewer --spawn)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from autoil.recipe import Conductor, RecipeError, say
+
+    try:
+        from bus import config as cfglib
+
+        if not args.config.is_file():
+            raise ConfigError(f"{args.config}: no such config file")
+        name = cfglib.read_toml(str(args.config)).get("recipe", {}).get("name", "run")
+        out = args.out or Path("runs") / str(name)
+        bus_args = ("--config", args.zenoh_config) if args.zenoh_config else ()
+        c = Conductor(args.config, out, resume=args.resume, connect=tuple(args.connect),
+                      telemetry=args.telemetry, bus_args=bus_args)  # fmt: skip
+    except (ConfigError, ValueError, TypeError, OSError) as exc:
+        print(f"autoil run: {exc}", file=sys.stderr)
+        return 2
+    except RecipeError as exc:
+        print(f"autoil run: {exc}", file=sys.stderr)
+        return 3
+    try:
+        rep = c.run()
+    except KeyboardInterrupt:
+        c.close()
+        print(f"\nautoil run: interrupted; continue with: autoil run {args.config} --out {out} "
+              "--resume", file=sys.stderr)  # fmt: skip
+        return 130
+    except (RecipeError, BusError) as exc:
+        print(f"autoil run: {exc}", file=sys.stderr)
+        return 3
+    for p in rep["policies"]:
+        ev = p["evaluation"]
+        if ev:
+            say(f"round {p['round']} {p['version']}: {ev['successes']}/{ev['trials']} = "
+                f"{ev['success_rate']:.2f} [{ev['ci95'][0]:.2f}, {ev['ci95'][1]:.2f}] "
+                f"({p['data']['human']} human + {p['data']['autonomous']} autonomous episodes)")
+    say(f"report: {out / 'report.md'} (and report.json, success_per_round.png, "
+        "data_per_round.png)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
