@@ -1,0 +1,116 @@
+"""The secure LAN configs of broker_cfg/ enforced on a running fleet: TLS on loopback with
+certificates the test makes (broker_cfg/make_fleet_secrets.py), a password per role, the ACL.
+
+Real processes: ``autoil router`` (lan-secure-router.json5 as generated) and ``autoil store``
+(client-store.json5); in-process clients with the generated client configs act as the actor,
+the learner and outsiders.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from actors.checkpoints import CheckpointFollower
+from bus import codec
+from bus.blobs import put_blob
+from bus.config import BusConfig
+from bus.errors import BusError
+from bus.messages import CheckpointAnnouncement, EpisodeQuery
+from bus.session import Bus
+from bus.signing import Signer, Verifier, generate_keypair
+from episodes import store_client as sc
+from episodes.synthetic import synthetic_episode
+from tests.actors.test_checkpoint_follower import OBS_SPEC, FakePolicy, blob, wait
+from tests.conftest import REPO, Procs, free_port
+from tests.faults.test_signing import ann_of
+
+FLEET = "secure"
+
+
+@pytest.fixture
+def secure(tmp_path: Path, procs: Procs) -> Path:
+    if shutil.which("openssl") is None:
+        pytest.skip("the openssl command is needed to make certificates")
+    out, port = tmp_path / "secrets", free_port()
+    res = subprocess.run([sys.executable, str(REPO / "broker_cfg" / "make_fleet_secrets.py"),
+                          "--out", str(out), "--host", "127.0.0.1", "--port", str(port)],
+                         capture_output=True, text=True)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    text = (out / "router.json5").read_text().replace("tls/0.0.0.0:", "tls/127.0.0.1:")
+    (out / "router-loopback.json5").write_text(text)
+    procs.start("-m", "autoil.cli", "router", "--config", str(out / "router-loopback.json5"),
+                "--fleet", FLEET, timeout_s=20)  # fmt: skip
+    time.sleep(1.0)
+    procs.start("-m", "autoil.cli", "store", "--root", str(tmp_path / "store"), "--mode", "client",
+                "--config", str(out / "client-store.json5"), "--fleet", FLEET,
+                wait_for="serving", timeout_s=30)  # fmt: skip
+    return out
+
+
+def client(out: Path, role: str, edit=None, node: str = "t") -> Bus:  # noqa: ANN001
+    path = out / f"client-{role}.json5"
+    if edit is not None:
+        path.with_name(f"edited-{role}.json5").write_text(edit(path.read_text()))
+        path = path.with_name(f"edited-{role}.json5")
+    return Bus(BusConfig(mode="client", zenoh_config=str(path), fleet=FLEET, query_timeout_s=3.0),
+               role, f"{role}-{node}")  # fmt: skip
+
+
+def test_acl_tls_and_signatures_on_a_running_fleet(secure: Path, tmp_path: Path, record) -> None:
+    out = secure
+    signer = Signer.from_file(generate_keypair(tmp_path / "k")[0])
+    verifier = Verifier.from_file(tmp_path / "k" / "checkpoint-signing.pub")
+    refused = {
+        "no credentials": lambda t: "\n".join(x for x in t.splitlines() if "usrpwd" not in x),
+        "a wrong password": lambda t: t.replace('password: "', 'password: "x'),
+        "plain tcp": lambda t: t.replace('"tls/', '"tcp/'),
+    }
+    for why, edit in refused.items():  # outsiders cannot even open a session, so cannot publish
+        with pytest.raises(BusError):
+            client(out, "actor", edit).close()
+            pytest.fail(f"a session with {why} joined the fleet")
+    with client(out, "actor") as actor, client(out, "learner") as learner, \
+            client(out, "actor", node="cell-2") as other_actor:  # fmt: skip
+        deadline = time.monotonic() + 20
+        while ("store", "store-0") not in actor.alive() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        ack = sc.send_episode(actor, synthetic_episode("sec-ep-1", 10), timeout_s=5)
+        assert ack.status == "committed", ack  # the actor's own job works over TLS + ACL
+        # the follower runs on another actor's session: what the router forwards is what counts
+        follower = CheckpointFollower(other_actor, "dp", OBS_SPEC, 7, loader=FakePolicy,
+                                      verifier=verifier)  # fmt: skip
+        follower.start()
+        # an actor's credentials cannot upload checkpoint blobs nor announce checkpoints
+        evil = blob(66)
+        with pytest.raises(BusError):
+            put_blob(actor, actor.keys.store_checkpoints("put"), "dp.evil", evil, "{}", timeout_s=2)
+        actor.put(actor.keys.checkpoint("dp"), signer.sign(ann_of("evil", evil)))  # even signed
+        time.sleep(1.5)
+        assert follower.stats["announcements"] == 0 and follower.latest() is None, follower.stats
+        assert not sc.list_checkpoints(learner), "an actor stored a checkpoint"
+        # the learner's credentials can; its signed announcement reaches the actor and loads
+        good = blob(1)
+        put_blob(learner, learner.keys.store_checkpoints("put"), "dp.v1", good, json.dumps(
+            {"announcement": codec.encode(signer.sign(ann_of("v1", good))).hex()}))  # fmt: skip
+        learner.put(learner.keys.checkpoint("dp"), signer.sign(ann_of("v1", good)))
+        assert wait(lambda: follower.latest() is not None), follower.stats
+        assert follower.latest()[0] == "v1"
+        rows = sc.list_episodes(learner, EpisodeQuery())
+        assert [r.episode_id for r in rows] == ["sec-ep-1"]
+        follower.stop()
+    record("security", "outsiders and an actor's credentials on the secure LAN fleet",
+           "router + store processes on broker_cfg/lan-secure-*.json5 as generated (TLS on loopback, "
+           "test-made CA, usrpwd, ACL); clients with no credentials, a wrong password, plain tcp; "
+           "actor credentials uploading a checkpoint blob and announcing a (validly signed) checkpoint",
+           "the 3 outsiders cannot open a session (so cannot publish episodes); the actor's upload "
+           "got no reply and stored nothing, its announcement never reached any follower; the "
+           "actor's episode and the learner's signed checkpoint went through", acked=1, present=1,
+           lost=0, inputs=len(refused) + 2)

@@ -1,0 +1,101 @@
+"""Signed checkpoint announcements against a real store: the learner signs, actors verify.
+
+Unsigned, tampered (version, sha256, step, signature bytes) and foreign-key announcements are
+refused and counted before their version is marked seen, so a forgery sent first cannot shadow
+the real announcement; the last good policy stays in use. Pinned versions are verified through
+the signed announcement stored in the checkpoint's sidecar.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from actors.checkpoints import CheckpointFollower
+from bus import codec
+from bus.blobs import put_blob
+from bus.config import BusConfig
+from bus.messages import CheckpointAnnouncement, PolicySpec, TensorSpec
+from bus.session import Bus
+from bus.signing import Signer, Verifier, generate_keypair
+from tests.actors.test_checkpoint_follower import OBS_SPEC, FakePolicy, blob, wait
+
+SPEC = PolicySpec(obs={"robot0_eef_pos": TensorSpec((3,), "float32")}, action_dim=7)
+
+
+def ann_of(version: str, data: bytes) -> CheckpointAnnouncement:
+    return CheckpointAnnouncement(policy="dp", version=version, sha256=hashlib.sha256(data).hexdigest(),
+                                  size_bytes=len(data), spec=SPEC, t_unix_ns=time.time_ns())  # fmt: skip
+
+
+def test_tampered_or_unsigned_announcements_are_refused(store_factory, tmp_path: Path, record) -> None:  # noqa: ANN001
+    s = store_factory()
+    signer = Signer.from_file(generate_keypair(tmp_path / "k")[0])
+    other = Signer.from_file(generate_keypair(tmp_path / "other")[0])
+    verifier = Verifier.from_file(tmp_path / "k" / "checkpoint-signing.pub")
+    learner = s.client
+    with Bus(BusConfig(connect=(f"tcp/127.0.0.1:{s.port}",), fleet=learner.cfg.fleet), "actor", "a0") as actor:
+        follower = CheckpointFollower(actor, "dp", OBS_SPEC, 7, loader=FakePolicy, verifier=verifier)
+        follower.start()
+        key = learner.keys.checkpoint("dp")
+        b1, b2 = blob(1), blob(2)
+        for name, data in (("dp.v1", b1), ("dp.v2", b2)):
+            put_blob(learner, learner.keys.store_checkpoints("put"), name, data, "{}")
+        good1 = signer.sign(ann_of("v1", b1))
+        learner.put(key, good1)
+        assert wait(lambda: follower.latest() is not None) and follower.latest()[0] == "v1"
+        good2 = signer.sign(ann_of("v2", b2))
+        flipped = bytearray(good2.signature)
+        flipped[5] ^= 1
+        attacks = {
+            "unsigned": ann_of("v2", b2),
+            "signed by another key": other.sign(ann_of("v2", b2)),
+            "version changed after signing": replace(good1, version="v2"),
+            "sha256 changed after signing": replace(good2, sha256=hashlib.sha256(b1).hexdigest()),
+            "step changed after signing": replace(good2, step=999),
+            "one signature bit flipped": replace(good2, signature=bytes(flipped)),
+            "truncated signature": replace(good2, signature=good2.signature[:10]),
+        }
+        for forged in attacks.values():  # all name v2 before the real v2 arrives
+            learner.put(key, forged)
+        assert wait(lambda: follower.stats["bad_signature"] >= len(attacks)), follower.stats
+        assert follower.latest()[0] == "v1", "a forged announcement was swapped in"
+        assert "signature" in follower.last_error or "signed" in follower.last_error
+        learner.put(key, good2)  # the real v2 is not shadowed by the forgeries
+        assert wait(lambda: follower.latest()[0] == "v2"), follower.stats
+        assert follower.stats["loaded"] == 2 and follower.stats["bad_signature"] == len(attacks)
+        follower.stop()
+    record("security", "tampered, forged or unsigned checkpoint announcement",
+           f"{len(attacks)} forgeries of v2 ({', '.join(attacks)}) put on checkpoints/dp before the "
+           "real signed v2, to an actor's follower holding the learner's Ed25519 public key",
+           f"all {len(attacks)} refused and counted (bad_signature), v1 kept in use, then the real "
+           "v2 loaded (forgeries cannot shadow it)", inputs=len(attacks))
+
+
+def test_pinned_versions_are_verified_from_the_store(store_factory, tmp_path: Path, record) -> None:  # noqa: ANN001
+    s = store_factory()
+    signer = Signer.from_file(generate_keypair(tmp_path / "k")[0])
+    other = Signer.from_file(generate_keypair(tmp_path / "o")[0])
+    verifier = Verifier.from_file(tmp_path / "k" / "checkpoint-signing.pub")
+    c = s.client
+    cases = {"v1": ("signed", signer), "v2": ("unsigned", None), "v3": ("foreign key", other)}
+    for i, (version, (_, who)) in enumerate(cases.items()):
+        data = blob(10 + i)
+        ann = ann_of(version, data)
+        sidecar = {"announcement": codec.encode(who.sign(ann)).hex()} if who else {}
+        put_blob(c, c.keys.store_checkpoints("put"), f"dp.{version}", data, json.dumps(sidecar))
+    outcome = {}
+    for version in cases:
+        f = CheckpointFollower(c, "dp", OBS_SPEC, 7, loader=FakePolicy, pinned=version,
+                               verifier=verifier, fetch_timeout_s=3)  # fmt: skip
+        f.start()
+        assert wait(lambda: f.latest() is not None or f.stats["bad_signature"] > 0)  # noqa: B023
+        outcome[version] = "loaded" if f.latest() else "refused"
+        f.stop()
+    assert outcome == {"v1": "loaded", "v2": "refused", "v3": "refused"}, outcome
+    record("security", "pinned checkpoint without a valid signature",
+           "actors pinned to v1 (signed sidecar announcement), v2 (none), v3 (another key)",
+           "v1 loaded; v2 and v3 refused and counted", inputs=3)
