@@ -144,28 +144,9 @@ def bench_fanout(ks: list[int]) -> None:
 
 def _drain(buses: list, parts: list[list], spool_dir: Path) -> float:
     """Pre-fill one spool per client (not timed); time their Deliverers until all committed."""
-    from actors.delivery import Deliverer
-    from actors.spool import Spool
-    from episodes.store_client import episode_chunks
+    from bench.store_ingest import bench_deliverers
 
-    spools, deliverers = [], []
-    for i, (bus, part) in enumerate(zip(buses, parts)):
-        spool = Spool(spool_dir / f"client{i}")
-        for ep in part:
-            spool.append_episode(episode_chunks(ep, 50))
-        spools.append(spool)
-        deliverers.append(Deliverer(bus, spool, timeout_s=30, max_in_flight=8))
-    t0 = time.perf_counter()
-    for d in deliverers:
-        d.start()
-    for d in deliverers:
-        assert d.wait_idle(600), "delivery did not finish"
-    elapsed = time.perf_counter() - t0
-    for d, spool in zip(deliverers, spools):
-        d.stop()
-        assert not spool.pending(), "episodes left in the spool"
-        spool.close()
-    return elapsed
+    return bench_deliverers(buses, parts, spool_dir, steps_per_chunk=50, max_in_flight=8)
 
 
 def bench_ingest(ns: list[int], per_client: int) -> None:

@@ -125,8 +125,9 @@ def test_tls_and_passwords(secure: tuple[Path, int], secure_router: None) -> Non
 
 
 def test_access_control(secure: tuple[Path, int], secure_router: None) -> None:
-    """Actors publish episodes' telemetry but cannot announce checkpoints, resolve operator
-    requests or publish tags; learners announce, operators resolve."""
+    """Actors publish telemetry and reset results but cannot announce checkpoints or commits,
+    resolve or raise operator requests, publish tags, plans or training results; learners
+    announce, operators resolve."""
     got: list[tuple[str, bytes]] = []
     with _client(secure, "operator") as watcher, _client(secure, "actor") as actor, _client(
         secure, "learner"
@@ -139,11 +140,16 @@ def test_access_control(secure: tuple[Path, int], secure_router: None) -> None:
         actor.session.put(k.operator_resolution("req-1"), b"actor-resolve")
         actor.session.put(k.tag("ep-1"), b"actor-tag")
         actor.session.put(k.telemetry("cell-0", "steps"), b"actor-telemetry")
+        actor.session.put(k.committed("ep-1"), b"actor-commit")
+        actor.session.put(k.reset_plan("cell-1"), b"actor-plan")
+        actor.session.put(k.operator_request("req-3"), b"actor-request")
+        actor.session.put(k.train_result("r-1"), b"actor-train-result")
+        actor.session.put(k.reset_result("cell-0"), b"actor-reset-result")
         learner.session.put(k.checkpoint("dp"), b"learner-announce")
         learner.session.put(k.operator_resolution("req-1"), b"learner-resolve")
         watcher.session.put(k.operator_resolution("req-2"), b"operator-resolve")
         deadline = time.monotonic() + 5
-        while len(got) < 2 and time.monotonic() < deadline:
+        while len(got) < 4 and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.5)
         learner.session.declare_queryable(k.checkpoint("dp"), lambda q: q.reply(
@@ -154,5 +160,6 @@ def test_access_control(secure: tuple[Path, int], secure_router: None) -> None:
         replies = {r.ok.payload.to_bytes() for r in watcher.session.get(k.checkpoint("dp"),
                                                                         timeout=2) if r.ok}  # fmt: skip
     payloads = {p for _, p in got}
-    assert payloads == {b"actor-telemetry", b"learner-announce", b"operator-resolve"}, got
+    assert payloads == {b"actor-telemetry", b"actor-reset-result", b"learner-announce",
+                        b"operator-resolve"}, got
     assert replies == {b"learner-latest"}
