@@ -248,7 +248,7 @@ class Conductor:
 
     def __init__(self, config_path: Path, out: Path, *, resume: bool = False,
                  connect: tuple[str, ...] = (), telemetry: bool = False,
-                 bus_args: tuple[str, ...] = ()):  # fmt: skip
+                 bus_args: tuple[str, ...] = (), secrets: Path | None = None):  # fmt: skip
         self.config_path, self.out = Path(config_path), Path(out)
         self.data = cfglib.read_toml(str(self.config_path))
         self.recipe = cfglib.load(RecipeConfig, self.data, "recipe")
@@ -258,6 +258,13 @@ class Conductor:
                                            if k in ("policy", "train", "data")})  # fmt: skip
         self.policy = self.experiment.policy.name
         self.connect, self.telemetry, self.bus_args = connect, telemetry, bus_args
+        self.secrets = Path(secrets) if secrets is not None else None
+        if self.secrets is not None:
+            missing = [r for r in ("actor", "reset", "operator")
+                       if not (self.secrets / f"client-{r}.json5").is_file()]  # fmt: skip
+            if missing:
+                raise ConfigError(f"--fleet-secrets {self.secrets}: no client-{missing[0]}.json5 "
+                                  "(make them with broker_cfg/make_fleet_secrets.py)")  # fmt: skip
         self.out.mkdir(parents=True, exist_ok=True)
         self.state_path = self.out / "state.json"
         chash = cfglib.config_hash({"recipe": self.recipe, "experiment": self.experiment})
@@ -282,7 +289,11 @@ class Conductor:
         """The newest ``train`` telemetry of the learner (step, loss, samples/s)."""
 
     # -- services -------------------------------------------------------------------------------
-    def _bus_flags(self) -> list[str]:
+    def _bus_flags(self, role: str = "operator") -> list[str]:
+        """Bus flags of a child of ``role``: its own client config with ``--fleet-secrets``."""
+        if self.secrets is not None:
+            return ["--connect", self.endpoint, "--config",
+                    str(self.secrets / f"client-{role}.json5")]  # fmt: skip
         return ["--connect", self.endpoint, *self.bus_args]
 
     def start_services(self) -> None:
@@ -302,13 +313,15 @@ class Conductor:
             fleet = cfglib.load(BusConfig, self.data, "bus").fleet
             self.procs.start("viewer", *viewer_args(self.endpoint, fleet, self.state.run_id,
                                                     save=self.out / "telemetry.rrd"),
-                             *self.bus_args, wait_for="recording")  # fmt: skip
+                             *self._bus_flags()[2:], wait_for="recording")  # fmt: skip
             say(f"telemetry: {self.out / 'telemetry.rrd'} (live: autoil viewer --spawn "
                 f"--connect {self.endpoint})")  # fmt: skip
         from bus.messages import OperatorRequest, Telemetry
         from bus.session import Bus
 
         zcfg = self.bus_args[1] if self.bus_args[:1] == ("--config",) else None
+        if self.secrets is not None:
+            zcfg = str(self.secrets / "client-operator.json5")
         bus_cfg = BusConfig(connect=(self.endpoint,), mode="client" if self.connect else "peer",
                             zenoh_config=zcfg)  # fmt: skip
         self.bus = Bus(bus_cfg, "recipe", f"recipe-{os.getpid()}")
@@ -413,7 +426,7 @@ class Conductor:
         if resets:
             seed0 = 1_000_000 * (rnd + 1) + 100_000 * int(stage.startswith("human")) + int(
                 time.time()) % 100_000  # fresh rho_0 seeds per stage and attempt  # fmt: skip
-            self.procs.start(f"reset-{stage}", "reset", *self._bus_flags(), "--config",
+            self.procs.start(f"reset-{stage}", "reset", *self._bus_flags("reset"), "--config",
                              str(self.config_path), "--accounting",
                              str(stage_dir / "reset_accounting.json"), "--set",
                              f"reset.seed0={seed0}", "--set", f'reset.task="{self.recipe.task}"',
@@ -429,7 +442,7 @@ class Conductor:
                     str(self.config_path), "--spool", str(self.out / "spool" / f"cell-{k}"),
                     "--set", f'actor.run_id="{self.state.run_id}"', "--set", f"actor.round={rnd}",
                     "--set", f'actor.source="{source}"', "--set",
-                    f"actor.quality={self.recipe.demo_quality}", *self._bus_flags()]  # fmt: skip
+                    f"actor.quality={self.recipe.demo_quality}", *self._bus_flags("actor")]  # fmt: skip
             if policy == "learned":
                 args += ["--checkpoint-policy", self.policy, "--checkpoint-version", version]
             if resets:

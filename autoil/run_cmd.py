@@ -34,6 +34,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="use the services of a running fleet at ENDPOINT (e.g. its router)")
     p.add_argument("--zenoh-config", metavar="FILE.json5",
                    help="Zenoh config for every process (e.g. broker_cfg/lan-secure-client.json5)")
+    p.add_argument("--fleet-secrets", type=Path, metavar="DIR",
+                   help="with --connect to a secure fleet: per-role client configs made by "
+                        "broker_cfg/make_fleet_secrets.py (cells: actor, reset service: reset, "
+                        "the conductor: operator)")  # fmt: skip
     p.add_argument("--telemetry", action="store_true",
                    help="cells publish live telemetry (watch with autoil viewer --spawn)")
     return p
@@ -53,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out or Path("runs") / str(name)
         bus_args = ("--config", args.zenoh_config) if args.zenoh_config else ()
         c = Conductor(args.config, out, resume=args.resume, connect=tuple(args.connect),
-                      telemetry=args.telemetry, bus_args=bus_args)  # fmt: skip
+                      telemetry=args.telemetry, bus_args=bus_args,
+                      secrets=args.fleet_secrets)  # fmt: skip
     except (ConfigError, ValueError, TypeError, OSError) as exc:
         print(f"autoil run: {exc}", file=sys.stderr)
         return 2

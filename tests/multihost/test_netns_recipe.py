@@ -17,19 +17,24 @@ TINY = REPO / "tests" / "recipe" / "tiny_recipe.toml"
 
 @pytest.mark.multihost
 @pytest.mark.skipif(not LONG, reason="~3 min: make test-multihost (AUTOIL_MULTIHOST_LONG=1)")
-def test_tiny_recipe_across_hosts(fleet_factory) -> None:
-    fleet: Fleet = fleet_factory("tcp")
+@pytest.mark.parametrize("transport", ["tls", "tcp"])
+def test_tiny_recipe_across_hosts(fleet_factory, transport: str) -> None:
+    fleet: Fleet = fleet_factory(transport)
     fleet.start_services(success=True)
     t = fleet.transport
     fleet.start("learner", fleet.lan["store"],
                 autoil("learner", "--config", str(TINY), "--work-dir", str(fleet.work / "learner"),
                        *t.client_flags("learner")), "serving")  # fmt: skip
-    flags = t.client_flags("actor")  # ["--config", lan-client.json5, "--connect", tcp/ROUTER]
-    zcfg, endpoint = flags[flags.index("--config") + 1], flags[flags.index("--connect") + 1]
+    if transport == "tls":  # one identity per role: cells actor, reset service reset, us operator
+        bus = ["--fleet-secrets", str(fleet.work / "secrets")]
+        router = f"tls/{fleet.lan['router'].ip}:7447"
+    else:
+        flags = t.client_flags("actor")  # ["--config", lan-client.json5, "--connect", ENDPOINT]
+        bus = ["--zenoh-config", flags[flags.index("--config") + 1]]
+        router = flags[flags.index("--connect") + 1]
     out = fleet.work / "run"
     run = fleet.start("run", fleet.lan["actor-a"],
-                      autoil("run", str(TINY), "--out", str(out), "--connect", endpoint,
-                             "--zenoh-config", zcfg))  # fmt: skip
+                      autoil("run", str(TINY), "--out", str(out), "--connect", router, *bus))
     assert run.wait(timeout=600) == 0, fleet.tail("run", 6000)
     rep = json.loads((out / "report.json").read_text())
     assert [p["round"] for p in rep["policies"]] == [0, 1]
