@@ -249,7 +249,8 @@ class Conductor:
     def __init__(self, config_path: Path, out: Path, *, resume: bool = False,
                  connect: tuple[str, ...] = (), telemetry: bool = False,
                  bus_args: tuple[str, ...] = (), secrets: Path | None = None):  # fmt: skip
-        self.config_path, self.out = Path(config_path), Path(out)
+        # absolute: the children run in the repository, not in the caller's directory
+        self.config_path, self.out = Path(config_path).resolve(), Path(out).resolve()
         self.data = cfglib.read_toml(str(self.config_path))
         self.recipe = cfglib.load(RecipeConfig, self.data, "recipe")
         from learner.train import load_experiment
@@ -257,6 +258,8 @@ class Conductor:
         self.experiment = load_experiment({k: v for k, v in self.data.items()
                                            if k in ("policy", "train", "data")})  # fmt: skip
         self.policy = self.experiment.policy.name
+        self.human_file = str(Path(self.recipe.human_file).resolve()) if (
+            self.recipe.human_file) else ""  # fmt: skip
         self.connect, self.telemetry, self.bus_args = connect, telemetry, bus_args
         self.secrets = Path(secrets) if secrets is not None else None
         if self.secrets is not None:
@@ -285,6 +288,8 @@ class Conductor:
         self.endpoint = connect[0] if connect else f"tcp/127.0.0.1:{_free_port()}"
         self.services: list[str] = []
         self.bus: Any = None
+        self.public_key: Path | None = None
+        """Embedded runs: the learner signs checkpoints, the cells accept only signed ones."""
         self.train_progress: dict[str, float] = {}
         """The newest ``train`` telemetry of the learner (step, loss, samples/s)."""
 
@@ -299,10 +304,18 @@ class Conductor:
     def start_services(self) -> None:
         cfg = ["--config", str(self.config_path)]
         if not self.connect:
+            # checkpoints signed by the run's learner, verified by its cells (Ed25519)
+            from bus.signing import KEY_NAME, generate_keypair
+
+            keys = self.out / "keys"
+            if not (keys / f"{KEY_NAME}.key").exists():
+                generate_keypair(keys)
+            self.public_key = keys / f"{KEY_NAME}.pub"
             self.procs.start("store", "store", "--root", str(self.out / "store"), "--listen",
                              self.endpoint, *self.bus_args, wait_for="serving")  # fmt: skip
             self.procs.start("success", "success", *self._bus_flags(), *cfg, wait_for="tagging")
             self.procs.start("learner", "learner", *cfg, "--work-dir", str(self.out / "learner"),
+                             "--set", f'learner.signing_key="{keys / (KEY_NAME + ".key")}"',
                              *self._bus_flags(), wait_for="serving")  # fmt: skip
             self.services = ["store", "success", "learner"]
             say(f"services up on {self.endpoint} (store {self.out / 'store'}, logs "
@@ -445,6 +458,8 @@ class Conductor:
                     f"actor.quality={self.recipe.demo_quality}", *self._bus_flags("actor")]  # fmt: skip
             if policy == "learned":
                 args += ["--checkpoint-policy", self.policy, "--checkpoint-version", version]
+                if self.public_key is not None:
+                    args += ["--set", f'actor.checkpoint_public_key="{self.public_key}"']
             if resets:
                 args += ["--follow-resets", "--reset-fail-prob", str(self.recipe.reset_fail_prob)]
             if self.telemetry:
@@ -497,11 +512,11 @@ class Conductor:
                 with log.open("a") as f:
                     code = subprocess.run(
                         [sys.executable, "-m", "autoil.cli", "episodes", "import", "--format",
-                         "robomimic", r.human_file, "--task", r.task, "--run-id", self.state.run_id,
+                         "robomimic", self.human_file, "--task", r.task, "--run-id", self.state.run_id,
                          *self._bus_flags()], stdout=f, stderr=subprocess.STDOUT, cwd=REPO,
                     ).returncode  # fmt: skip
                 if code != 0:
-                    raise RecipeError(f"importing {r.human_file} failed; see {log}")
+                    raise RecipeError(f"importing {self.human_file} failed; see {log}")
         else:
             have = len(self.rows(source="human"))
             missing = r.n_human - have
