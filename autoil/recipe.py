@@ -308,15 +308,16 @@ class Conductor:
             from bus.signing import KEY_NAME, generate_keypair
 
             keys = self.out / "keys"
-            if not (keys / f"{KEY_NAME}.key").exists():
-                generate_keypair(keys)
-            self.public_key = keys / f"{KEY_NAME}.pub"
+            if not (keys / f"{KEY_NAME}.key").exists() and not self.state.stages:
+                generate_keypair(keys)  # a new run (a run started unsigned stays unsigned)
+            signed = (keys / f"{KEY_NAME}.key").exists()
+            self.public_key = keys / f"{KEY_NAME}.pub" if signed else None
+            sign = ["--set", f'learner.signing_key="{keys / (KEY_NAME + ".key")}"'] if signed else []
             self.procs.start("store", "store", "--root", str(self.out / "store"), "--listen",
                              self.endpoint, *self.bus_args, wait_for="serving")  # fmt: skip
             self.procs.start("success", "success", *self._bus_flags(), *cfg, wait_for="tagging")
             self.procs.start("learner", "learner", *cfg, "--work-dir", str(self.out / "learner"),
-                             "--set", f'learner.signing_key="{keys / (KEY_NAME + ".key")}"',
-                             *self._bus_flags(), wait_for="serving")  # fmt: skip
+                             *sign, *self._bus_flags(), wait_for="serving")  # fmt: skip
             self.services = ["store", "success", "learner"]
             say(f"services up on {self.endpoint} (store {self.out / 'store'}, logs "
                 f"{self.procs.logs})")  # fmt: skip
@@ -561,7 +562,8 @@ class Conductor:
         # every rollout tagged (the success service may lag the last commits a little)
         self._wait_committed(lambda: count() - len(self.rows(source="autonomous", round=rnd,
                                                              label="untagged")),
-                             r.n_autonomous, "tagged rollouts")  # fmt: skip
+                             r.n_autonomous, "tagged rollouts (is the success service "
+                             "tagging? see its log)")  # fmt: skip
         rows = self.rows(source="autonomous", round=rnd)
         return {"policy_version": version, "rollouts": len(rows),
                 "tagged_success": sum(x.label == "success" for x in rows),
