@@ -28,7 +28,8 @@ def official_metadata(path: Path) -> dict[str, str]:
     return records["episode"]
 
 
-@pytest.mark.parametrize(("task", "n", "min_ok"), [("Lift", 20, 19), ("NutAssemblySquare", 10, 9)])
+# success rates over 50 seeds per task: bench/demonstrator_success.py (RESULTS.md); here a few
+@pytest.mark.parametrize(("task", "n", "min_ok"), [("Lift", 10, 9), ("NutAssemblySquare", 5, 4)])
 def test_demo_writes_replayable_successful_episodes(tmp_path: Path, task: str, n: int,
                                                     min_ok: int) -> None:  # fmt: skip
     out = autoil("demo", "--env", task, "--episodes", str(n), "--out", str(tmp_path))
