@@ -314,7 +314,7 @@ class Conductor:
             self.public_key = keys / f"{KEY_NAME}.pub" if signed else None
             sign = ["--set", f'learner.signing_key="{keys / (KEY_NAME + ".key")}"'] if signed else []
             self.procs.start("store", "store", "--root", str(self.out / "store"), "--listen",
-                             self.endpoint, *self.bus_args, wait_for="serving")  # fmt: skip
+                             self.endpoint, *cfg, *self.bus_args, wait_for="serving")  # fmt: skip
             self.procs.start("success", "success", *self._bus_flags(), *cfg, wait_for="tagging")
             self.procs.start("learner", "learner", *cfg, "--work-dir", str(self.out / "learner"),
                              *sign, *self._bus_flags(), wait_for="serving")  # fmt: skip
@@ -333,11 +333,12 @@ class Conductor:
         from bus.messages import OperatorRequest, Telemetry
         from bus.session import Bus
 
-        zcfg = self.bus_args[1] if self.bus_args[:1] == ("--config",) else None
+        zcfg = self.bus_args[1] if self.bus_args[:1] == ("--config",) else ""
         if self.secrets is not None:
             zcfg = str(self.secrets / "client-operator.json5")
-        bus_cfg = BusConfig(connect=(self.endpoint,), mode="client" if self.connect else "peer",
-                            zenoh_config=zcfg)  # fmt: skip
+        bus_cfg = dataclasses.replace(  # the file's [bus] table (e.g. the fleet name) too
+            cfglib.load(BusConfig, self.data, "bus"), connect=(self.endpoint,),
+            mode="client" if self.connect else "peer", zenoh_config=zcfg)  # fmt: skip
         self.bus = Bus(bus_cfg, "recipe", f"recipe-{os.getpid()}")
         self.bus.subscribe(self.bus.keys.telemetry_stream_all("train"), Telemetry,
                            lambda _k, t: self.train_progress.update(t.scalars))  # fmt: skip
