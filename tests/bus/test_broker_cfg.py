@@ -163,3 +163,27 @@ def test_access_control(secure: tuple[Path, int], secure_router: None) -> None:
     assert payloads == {b"actor-telemetry", b"actor-reset-result", b"learner-announce",
                         b"operator-resolve"}, got
     assert replies == {b"learner-latest"}
+
+
+def test_roles_cannot_pose_as_services(secure: tuple[Path, int], secure_router: None) -> None:
+    """An actor's credentials cannot hold a store's (or learner's) liveliness token; the store's
+    own token is seen."""
+    with _client(secure, "operator") as watcher, _client(secure, "actor") as actor, _client(
+        secure, "store"
+    ) as store:
+        k = watcher.keys
+        fake = actor.session.liveliness().declare_token(k.alive("store", "fake-store"))
+        fake_learner = actor.session.liveliness().declare_token(k.alive("learner", "fake"))
+        real = store.session.liveliness().declare_token(k.alive("store", "store-1"))
+        own = actor.session.liveliness().declare_token(k.alive("actor", "cell-0"))
+        deadline = time.monotonic() + 5
+        while ("store", "store-1") not in (seen := set(watcher.alive())):
+            assert time.monotonic() < deadline, seen
+            time.sleep(0.1)
+        time.sleep(0.5)
+        seen = set(watcher.alive())
+        for token in (fake, fake_learner, real, own):
+            token.undeclare()
+    assert ("store", "store-1") in seen and ("actor", "cell-0") in seen
+    assert ("store", "fake-store") not in seen and ("learner", "fake") not in seen
+
