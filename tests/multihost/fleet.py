@@ -7,9 +7,9 @@ actor. Two transports: ``tls`` (broker_cfg/lan-secure-*.json5 with secrets made 
 broker_cfg/make_fleet_secrets.py: TLS, user/password, access control) and ``tcp``
 (broker_cfg/lan-router.json5 / lan-client.json5 plus ``--connect``).
 
-What an actor host runs is one function, :data:`COLLECTORS`: today ``actor`` (``autoil actor
---policy scripted``); the smoke-recipe variant (``autoil run CONFIG --connect ...``, issue 8) is
-one more entry there returning that command line.
+What an actor host runs is one function, :data:`COLLECTORS`: ``actor`` (``autoil actor
+--policy scripted``). The recipe across hosts (``autoil run CONFIG --connect ...``, its own cells
+and reset services) is ``test_netns_recipe.py``.
 """
 
 from __future__ import annotations
