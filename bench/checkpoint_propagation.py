@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
-import socket
 import subprocess
 import sys
 import tempfile
@@ -22,14 +21,11 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from bus.config import free_port  # noqa: E402
 OBS_SPEC = {"object": ((10,), "float32"), "robot0_eef_pos": ((3,), "float32"),
             "robot0_eef_quat": ((4,), "float32"), "robot0_gripper_qpos": ((2,), "float32")}  # fmt: skip
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def make_blob() -> tuple[bytes, object]:

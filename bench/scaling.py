@@ -19,10 +19,12 @@ Everything shares this machine's cores: compare the rows with each other, not wi
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -36,11 +38,12 @@ def _rate(listing: list[dict]) -> tuple[int, float]:
 
 def collect_once(lan: object | None, k: int, episodes: int, work: Path) -> tuple[int, float, float]:
     """One run of K actors; returns (episodes committed, episodes/s, wall s)."""
+    from bus.config import free_port
     from tests.multihost.fleet import Fleet, Transport, autoil, store_listing
     from tests.multihost.netns import Host
 
     if lan is None:  # loopback: every "host" is the root namespace
-        port = _free_port()
+        port = free_port()
         local = Host("local", "", "127.0.0.1", "")
         local.cmd = lambda argv: list(argv)  # type: ignore[method-assign]
         hosts = {n: local for n in ("router", "store", *[f"actor-{i}" for i in range(k)])}
@@ -72,12 +75,24 @@ def collect_once(lan: object | None, k: int, episodes: int, work: Path) -> tuple
         fleet.stop()
 
 
-def _free_port() -> int:
-    import socket
+@contextlib.contextmanager
+def _store(root: str) -> Iterator[str]:
+    """An ``autoil store`` process on a free loopback port; yields its endpoint."""
+    import subprocess
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    from bus.config import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    store = subprocess.Popen([sys.executable, "-m", "autoil.cli", "store", "--root", root,
+                              "--listen", endpoint], cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)),
+                             stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        while "serving" not in (store.stdout.readline() or "serving"):
+            pass
+        yield endpoint
+    finally:
+        store.terminate()
+        store.wait(30)
 
 
 def bench_collect(episodes: int, ks: list[int]) -> None:
@@ -104,8 +119,6 @@ def bench_collect(episodes: int, ks: list[int]) -> None:
 
 
 def bench_fanout(ks: list[int]) -> None:
-    import subprocess
-
     import checkpoint_propagation as cp
     import numpy as np
 
@@ -124,22 +137,11 @@ def bench_fanout(ks: list[int]) -> None:
                            "action": rng.uniform(-1, 1, size=(64, 7))})  # fmt: skip
     blob = checkpoint_bytes(policy, step=1, config={})
     print(f"fanout: checkpoint {len(blob) / 1e6:.1f} MB (configs/lift_smoke.toml)", flush=True)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    with tempfile.TemporaryDirectory() as root:
-        store = subprocess.Popen([sys.executable, "-m", "autoil.cli", "store", "--root", root,
-                                  "--listen", endpoint], cwd=REPO, env=env,
-                                 stdout=subprocess.PIPE, text=True)  # fmt: skip
-        try:
-            while "serving" not in (store.stdout.readline() or "serving"):
-                pass
-            for i, k in enumerate(ks):
-                first, last = cp.run(k, endpoint, blob, spec, f"v{i}")
-                print(f"fanout K={k}: announcement -> first ready {first:.2f} s, "
-                      f"all ready {last:.2f} s", flush=True)  # fmt: skip
-        finally:
-            store.terminate()
-            store.wait(30)
+    with tempfile.TemporaryDirectory() as root, _store(root) as endpoint:
+        for i, k in enumerate(ks):
+            first, last = cp.run(k, endpoint, blob, spec, f"v{i}")
+            print(f"fanout K={k}: announcement -> first ready {first:.2f} s, "
+                  f"all ready {last:.2f} s", flush=True)  # fmt: skip
 
 
 def _drain(buses: list, parts: list[list], spool_dir: Path) -> float:
@@ -150,47 +152,28 @@ def _drain(buses: list, parts: list[list], spool_dir: Path) -> float:
 
 
 def bench_ingest(ns: list[int], per_client: int) -> None:
-    import subprocess
-
     from bus.config import BusConfig
-    from bus.errors import BusTimeout
-    from bus.messages import EpisodeList, EpisodeQuery
     from bus.session import Bus
+    from episodes.store_client import wait_for_store
     from episodes.synthetic import synthetic_episode
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    with tempfile.TemporaryDirectory() as root, tempfile.TemporaryDirectory() as spools:
-        store = subprocess.Popen([sys.executable, "-m", "autoil.cli", "store", "--root", root,
-                                  "--listen", endpoint], cwd=REPO, env=env,
-                                 stdout=subprocess.PIPE, text=True)  # fmt: skip
-        try:
-            while "serving" not in (store.stdout.readline() or "serving"):
-                pass
-            for j, n in enumerate(ns):
-                buses = [Bus(BusConfig(connect=(endpoint,)), "actor", f"ingest-{j}-{i}")
-                         for i in range(n)]  # fmt: skip
-                for _ in range(40):  # every session reaches the store
-                    try:
-                        buses[-1].query(buses[-1].keys.store_episodes("list"),
-                                        EpisodeQuery(limit=1), EpisodeList, 0.5)  # fmt: skip
-                        break
-                    except BusTimeout:
-                        pass
-                parts = [[synthetic_episode(f"ing-{j}-{i}-{e}", 200, seed=e)
-                          for e in range(per_client)] for i in range(n)]  # fmt: skip
-                mb = sum(ep.steps.actions.nbytes + ep.steps.states.nbytes
-                         + sum(a.nbytes for a in ep.steps.obs.values())
-                         for part in parts for ep in part) / 1e6  # fmt: skip
-                secs = _drain(buses, parts, Path(spools) / f"r{j}")
-                for b in buses:
-                    b.close()
-                total = n * per_client
-                print(f"ingest N={n:2d} clients: {total} episodes in {secs:5.2f} s = "
-                      f"{total / secs:6.1f} episodes/s, {mb / secs:5.1f} MB/s", flush=True)  # fmt: skip
-        finally:
-            store.terminate()
-            store.wait(30)
+    with tempfile.TemporaryDirectory() as root, tempfile.TemporaryDirectory() as spools, \
+            _store(root) as endpoint:
+        for j, n in enumerate(ns):
+            buses = [Bus(BusConfig(connect=(endpoint,)), "actor", f"ingest-{j}-{i}")
+                     for i in range(n)]  # fmt: skip
+            wait_for_store(buses[-1], 20)  # every session reaches the store
+            parts = [[synthetic_episode(f"ing-{j}-{i}-{e}", 200, seed=e)
+                      for e in range(per_client)] for i in range(n)]  # fmt: skip
+            mb = sum(ep.steps.actions.nbytes + ep.steps.states.nbytes
+                     + sum(a.nbytes for a in ep.steps.obs.values())
+                     for part in parts for ep in part) / 1e6  # fmt: skip
+            secs = _drain(buses, parts, Path(spools) / f"r{j}")
+            for b in buses:
+                b.close()
+            total = n * per_client
+            print(f"ingest N={n:2d} clients: {total} episodes in {secs:5.2f} s = "
+                  f"{total / secs:6.1f} episodes/s, {mb / secs:5.1f} MB/s", flush=True)  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:

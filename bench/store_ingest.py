@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -38,12 +37,11 @@ import numpy as np
 
 from actors.delivery import Deliverer
 from actors.spool import Spool
-from bus.config import BusConfig
-from bus.errors import BusTimeout
-from bus.messages import EpisodeList, EpisodeQuery
+from bus.config import BusConfig, free_port
 from bus.session import Bus
 from episodes.chunks import split_episode
 from episodes.format import Episode, read_episode, write_episode
+from episodes.store_client import wait_for_store
 from episodes.synthetic import synthetic_episode
 from episodes import store_client as sc
 
@@ -75,23 +73,6 @@ def raw_bytes(ep: Episode) -> int:
     return sum(
         a.nbytes for a in (s.t_ns, s.actions, s.states, s.rewards, *s.obs.values()) if a is not None
     )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_ready(bus: Bus, timeout_s: float = 30) -> None:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            bus.query(bus.keys.store_episodes("list"), EpisodeQuery(limit=1), EpisodeList, 0.5)
-            return
-        except BusTimeout:
-            if time.monotonic() > deadline:
-                raise
 
 
 def renamed(episodes: list[Episode], tag: str) -> list[Episode]:
@@ -180,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = BusConfig(connect=(f"tcp/127.0.0.1:{port}",), fleet=fleet, query_timeout_s=30)
         with Bus(cfg, "bench", "store-bench") as bus, Bus(cfg, "bench", "store-bench-2") as bus2:
-            wait_ready(bus)
+            wait_for_store(bus, 30)
             sc.send_episode(bus, synthetic_episode("warmup", 10))
             for r in range(args.repeats):
                 times["raw"].append(bench_raw(renamed(episodes, f"raw{r}"), base / "raw"))

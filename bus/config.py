@@ -26,6 +26,15 @@ C = TypeVar("C")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now (for loopback endpoints)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 @dataclass(frozen=True)
 class BusConfig:
     """How a process joins the Zenoh bus (the same flags on every ``autoil`` subcommand)."""

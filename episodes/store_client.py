@@ -12,10 +12,12 @@ refused; ``.code`` says why, ``busy``/``io`` are transient), ``bus.errors.Messag
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import replace
 from typing import Any
 
 from bus.blobs import DEFAULT_CHUNK_BYTES, fetch_blob, put_blob
+from bus.errors import BusTimeout
 from bus.messages import (
     EpisodeChunk,
     EpisodeList,
@@ -27,6 +29,19 @@ from bus.messages import (
 from bus.session import Bus
 from episodes.chunks import split_episode
 from episodes.format import Episode, episode_from_bytes
+
+
+def wait_for_store(bus: Bus, timeout_s: float = 10.0) -> None:
+    """Block until a store answers a list query; BusTimeout after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            bus.query(bus.keys.store_episodes("list"), EpisodeQuery(limit=1), EpisodeList, 0.5)
+            return
+        except BusTimeout:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
 
 
 def list_episodes(

@@ -11,7 +11,6 @@ from __future__ import annotations
 import collections
 import functools
 import random
-import socket
 import threading
 import time
 from pathlib import Path
@@ -22,18 +21,12 @@ import pytest
 from actors.delivery import Deliverer, DeliverySink
 from actors.spool import Spool, SpoolFull
 from bus import codec
-from bus.config import BusConfig
+from bus.config import BusConfig, free_port
 from bus.messages import EpisodeChunk, EpisodeMeta, IngestAck, InitialState, StepBlock
 from bus.session import Bus
 from episodes.chunks import split_episode as make_chunks
 
 FAST = dict(timeout_s=0.5, backoff_initial_s=0.05, backoff_max_s=0.4, idle_poll_s=0.2)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def episode(episode_id: str, n_steps: int = 7, chunk_steps: int = 3) -> list[EpisodeChunk]:

@@ -219,7 +219,7 @@ def test_bad_input_writes_nothing(
 
 
 def test_import_to_running_store(
-    store: tuple[Path, list[Episode]], exported: Path, store_factory: Any
+    store: tuple[Path, list[Episode]], exported: Path, store_factory: Any  # noqa: F811
 ) -> None:
     _, episodes = store
     running = store_factory()

@@ -8,7 +8,6 @@ the learner and outsiders.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import subprocess
@@ -23,7 +22,7 @@ from bus import codec
 from bus.blobs import put_blob
 from bus.config import BusConfig
 from bus.errors import BusError
-from bus.messages import CheckpointAnnouncement, EpisodeQuery
+from bus.messages import EpisodeQuery
 from bus.session import Bus
 from bus.signing import Signer, Verifier, generate_keypair
 from episodes import store_client as sc

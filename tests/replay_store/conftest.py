@@ -2,40 +2,18 @@
 
 from __future__ import annotations
 
-import socket
 import threading
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
-from bus.config import BusConfig
-from bus.errors import BusTimeout
-from bus.messages import EpisodeList, EpisodeQuery
+from bus.config import BusConfig, free_port
 from bus.session import Bus
+from episodes.store_client import wait_for_store  # noqa: F401  (tests import it from here)
 from replay_store.config import StoreConfig
 from replay_store.service import StoreService
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for_store(bus: Bus, timeout_s: float = 10.0) -> None:
-    """Block until the store answers a list query."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            bus.query(bus.keys.store_episodes("list"), EpisodeQuery(limit=1), EpisodeList, 0.5)
-            return
-        except BusTimeout:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.05)
 
 
 @dataclass
