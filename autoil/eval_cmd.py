@@ -53,12 +53,9 @@ def rollouts(checkpoint: str, task: str, seeds: list[int], max_steps: int | None
     from policies.runtime import DiffusionRuntime
 
     torch.set_num_threads(threads)
-    path = Path(checkpoint)
-    if path.with_suffix(".json").exists():
-        runtime = DiffusionRuntime.from_path(path, sampler=sampler, num_inference_steps=steps)
-    else:  # a blob as the store serves it: the safetensors header carries the metadata
-        runtime = DiffusionRuntime.from_bytes(path.read_bytes(), sampler=sampler,
-                                              num_inference_steps=steps)  # fmt: skip
+    runtime = DiffusionRuntime.from_path(
+        Path(checkpoint), sampler=sampler, num_inference_steps=steps
+    )
     cams = runtime.policy.config.cameras
     hw = runtime.spec.obs[f"{cams[0]}_image"].shape[:2] if cams else (84, 84)
     cell = RobosuiteCell(SimCellConfig(task=task, cameras=cams, camera_hw=hw, seed=seeds[0]))

@@ -161,7 +161,7 @@ def plots(rep: dict[str, Any], out: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    pol = [p for p in rep["policies"]]
+    pol = rep["policies"]
     paths = []
     fig, ax = plt.subplots(figsize=(5, 3.5))
     ev = [p for p in pol if p["evaluation"]]

@@ -1,0 +1,282 @@
+"""The :class:`Conductor`: services, cells and reset services of one run directory, and the
+loop over its stages (:mod:`autoil.recipe.stages`)."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from autoil.recipe import stages as stages_mod
+from autoil.recipe.config import RecipeConfig, RecipeError, RunState
+from autoil.recipe.procs import Procs, say
+from bus import config as cfglib
+from bus.config import BusConfig, free_port
+from bus.errors import BusError, ConfigError
+
+
+class Conductor:
+    """Runs the stages of one run directory."""
+
+    def __init__(self, config_path: Path, out: Path, *, resume: bool = False,
+                 connect: tuple[str, ...] = (), telemetry: bool = False,
+                 bus_args: tuple[str, ...] = (), secrets: Path | None = None):  # fmt: skip
+        # absolute: the children run in the repository, not in the caller's directory
+        self.config_path, self.out = Path(config_path).resolve(), Path(out).resolve()
+        self.data = cfglib.read_toml(str(self.config_path))
+        self.recipe = cfglib.load(RecipeConfig, self.data, "recipe")
+        from learner.train import load_experiment
+
+        self.experiment = load_experiment({k: v for k, v in self.data.items()
+                                           if k in ("policy", "train", "data")})  # fmt: skip
+        self.policy = self.experiment.policy.name
+        self.human_file = str(Path(self.recipe.human_file).resolve()) if (
+            self.recipe.human_file) else ""  # fmt: skip
+        self.connect, self.telemetry, self.bus_args = connect, telemetry, bus_args
+        self.secrets = Path(secrets) if secrets is not None else None
+        if self.secrets is not None:
+            missing = [r for r in ("actor", "reset", "operator")
+                       if not (self.secrets / f"client-{r}.json5").is_file()]  # fmt: skip
+            if missing:
+                raise ConfigError(f"--fleet-secrets {self.secrets}: no client-{missing[0]}.json5 "
+                                  "(make them with broker_cfg/make_fleet_secrets.py)")  # fmt: skip
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.state_path = self.out / "state.json"
+        chash = cfglib.config_hash({"recipe": self.recipe, "experiment": self.experiment})
+        if self.state_path.exists():
+            if not resume:
+                raise RecipeError(f"{self.out} already holds a run (state.json): pass --resume to "
+                                  "continue it, or choose another --out")  # fmt: skip
+            self.state = RunState.load(self.state_path)
+            if self.state.config_hash != chash:
+                raise RecipeError(f"{self.config_path} differs from the config this run started "
+                                  f"with (hash {self.state.config_hash}, now {chash}); resume "
+                                  "with the same file, or start a new --out")  # fmt: skip
+        else:
+            self.state = RunState(f"{self.recipe.name}-{time.strftime('%Y%m%d-%H%M%S')}", chash)
+            self.state.save(self.state_path)
+        (self.out / "config.toml").write_text(self.config_path.read_text())
+        self.procs = Procs(self.out / "logs")
+        self.endpoint = connect[0] if connect else f"tcp/127.0.0.1:{free_port()}"
+        self.services: list[str] = []
+        self.bus: Any = None
+        self.public_key: Path | None = None
+        """Embedded runs: the learner signs checkpoints, the cells accept only signed ones."""
+        self.train_progress: dict[str, float] = {}
+        """The newest ``train`` telemetry of the learner (step, loss, samples/s)."""
+
+    # -- services -------------------------------------------------------------------------------
+    def bus_flags(self, role: str = "operator") -> list[str]:
+        """Bus flags of a child of ``role``: its own client config with ``--fleet-secrets``."""
+        if self.secrets is not None:
+            return ["--connect", self.endpoint, "--config",
+                    str(self.secrets / f"client-{role}.json5")]  # fmt: skip
+        return ["--connect", self.endpoint, *self.bus_args]
+
+    def start_services(self) -> None:
+        cfg = ["--config", str(self.config_path)]
+        if not self.connect:
+            # checkpoints signed by the run's learner, verified by its cells (Ed25519)
+            from bus.signing import KEY_NAME, generate_keypair
+
+            keys = self.out / "keys"
+            if not (keys / f"{KEY_NAME}.key").exists() and not self.state.stages:
+                generate_keypair(keys)  # a new run (a run started unsigned stays unsigned)
+            signed = (keys / f"{KEY_NAME}.key").exists()
+            self.public_key = keys / f"{KEY_NAME}.pub" if signed else None
+            sign = ["--set", f'learner.signing_key="{keys / (KEY_NAME + ".key")}"'] if signed else []
+            self.procs.start("store", "store", "--root", str(self.out / "store"), "--listen",
+                             self.endpoint, *cfg, *self.bus_args, wait_for="serving")  # fmt: skip
+            self.procs.start("success", "success", *self.bus_flags(), *cfg, wait_for="tagging")
+            self.procs.start("learner", "learner", *cfg, "--work-dir", str(self.out / "learner"),
+                             *sign, *self.bus_flags(), wait_for="serving")  # fmt: skip
+            self.services = ["store", "success", "learner"]
+            say(f"services up on {self.endpoint} (store {self.out / 'store'}, logs "
+                f"{self.procs.logs})")  # fmt: skip
+        if self.telemetry:  # one Rerun recording of the whole run: DIR/telemetry.rrd
+            from telemetry.embedded import viewer_args
+
+            fleet = cfglib.load(BusConfig, self.data, "bus").fleet
+            self.procs.start("viewer", *viewer_args(self.endpoint, fleet, self.state.run_id,
+                                                    save=self.out / "telemetry.rrd"),
+                             *self.bus_flags()[2:], wait_for="recording")  # fmt: skip
+            say(f"telemetry: {self.out / 'telemetry.rrd'} (live: autoil viewer --spawn "
+                f"--connect {self.endpoint})")  # fmt: skip
+        from bus.messages import OperatorRequest, Telemetry
+        from bus.session import Bus
+
+        zcfg = self.bus_args[1] if self.bus_args[:1] == ("--config",) else ""
+        if self.secrets is not None:
+            zcfg = str(self.secrets / "client-operator.json5")
+        bus_cfg = dataclasses.replace(  # the file's [bus] table (e.g. the fleet name) too
+            cfglib.load(BusConfig, self.data, "bus"), connect=(self.endpoint,),
+            mode="client" if self.connect else "peer", zenoh_config=zcfg)  # fmt: skip
+        self.bus = Bus(bus_cfg, "recipe", f"recipe-{os.getpid()}")
+        self.bus.subscribe(self.bus.keys.telemetry_stream_all("train"), Telemetry,
+                           lambda _k, t: self.train_progress.update(t.scalars))  # fmt: skip
+        self.bus.subscribe(self.bus.keys.operator_requests_all(), OperatorRequest,
+                           lambda _k, req: self._operator_needed(req))  # fmt: skip
+        self._wait_for_roles(("store", "learner", "success"))
+
+    def _operator_needed(self, req: Any) -> None:
+        """Print the request; in simulation, resolve it after ``sim_operator_s``."""
+        s = self.recipe.sim_operator_s
+        say(f"  operator needed at {req.cell}: {req.reason[:200]} ("
+            + (f"a simulated operator resolves it in {s:g} s)" if s else
+               f"resolve it with: autoil operator --resolve {req.request_id} --seconds S "
+               f"--connect {self.endpoint})"))  # fmt: skip
+        if s:
+            timer = threading.Timer(s, self._resolve, (req.request_id, s))
+            timer.daemon = True
+            timer.start()
+
+    def _resolve(self, request_id: str, seconds: float) -> None:
+        from bus.messages import OperatorResolution
+
+        if self.bus is None:
+            return
+        with contextlib.suppress(BusError, AttributeError):
+            self.bus.put(self.bus.keys.operator_resolution(request_id), OperatorResolution(
+                request_id=request_id, operator="simulated-operator", seconds=seconds,
+                note="autoil run: recipe.sim_operator_s", t_unix_ns=time.time_ns()))  # fmt: skip
+
+    def _wait_for_roles(self, roles: tuple[str, ...], timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            alive = {role for role, _ in self.bus.alive()}
+            missing = [r for r in roles if r not in alive]
+            if not missing:
+                return
+            self.procs.check(self.services)
+            if time.monotonic() > deadline:
+                raise RecipeError(f"no {', '.join(missing)} on the bus at {self.endpoint} after "
+                                  f"{timeout_s:.0f} s: start them (see deploy/README.md) or run "
+                                  "without --connect")  # fmt: skip
+            time.sleep(0.3)
+
+    def close(self) -> None:
+        self.procs.stop_all()
+        if self.bus is not None:
+            self.bus.close()
+            self.bus = None
+
+    # -- the run --------------------------------------------------------------------------------
+    def run(self) -> dict[str, Any]:
+        """Every stage not finished yet, then the report; returns the report."""
+        from autoil import report
+
+        stages = self.recipe.stages()
+        done = [s for s in stages if s in self.state.stages]
+        if done:
+            say(f"resuming {self.state.run_id}: finished {', '.join(done)}")
+        else:
+            say(f"run {self.state.run_id}: {' -> '.join(stages)}; out {self.out}")
+        try:
+            self.start_services()
+            for stage in stages:
+                if stage in self.state.stages:
+                    continue
+                kind, _, rnd = stage.partition("-")
+                t0, started = time.monotonic(), time.time()
+                say(f"stage {stage}: started")
+                record = stages_mod.STAGES[kind](self, int(rnd or 0))
+                record.update(started_unix=started, wall_s=round(time.monotonic() - t0, 2))
+                self.state.stages[stage] = record
+                self.state.save(self.state_path)
+                say(f"stage {stage}: done in {record['wall_s']:.0f} s")
+            rep = report.build(self)
+        finally:
+            self.close()
+        report.write(rep, self.out, None if self.connect else self.out / "store")
+        return rep
+
+    # -- for the stages --------------------------------------------------------------------------
+    def rows(self, **query: Any) -> list[Any]:
+        from bus.messages import EpisodeQuery
+        from episodes.store_client import list_episodes
+
+        return list_episodes(self.bus, EpisodeQuery(task=self.recipe.task,
+                                                    run_id=self.state.run_id, **query))  # fmt: skip
+
+    def split(self, n: int) -> list[int]:
+        k = self.recipe.actors
+        return [n // k + (1 if i < n % k else 0) for i in range(k)]
+
+    def run_cells(self, stage: str, rnd: int, policy: str, counts: list[int],
+                  progress: Callable[[], str], *, source: str, seeds: list[int],
+                  version: str = "", resets: bool = False) -> None:  # fmt: skip
+        """Run cell k for ``counts[k]`` episodes (seeds ``seeds[k] + j`` unless following
+        resets) and wait for all, printing ``progress()`` every few seconds."""
+        stage_dir = self.out / "stages" / stage
+        stage_dir.mkdir(parents=True, exist_ok=True)
+        names: list[str] = []
+        if resets:
+            seed0 = 1_000_000 * (rnd + 1) + 100_000 * int(stage.startswith("human")) + int(
+                time.time()) % 100_000  # fresh rho_0 seeds per stage and attempt  # fmt: skip
+            self.procs.start(f"reset-{stage}", "reset", *self.bus_flags("reset"), "--config",
+                             str(self.config_path), "--accounting",
+                             str(stage_dir / "reset_accounting.json"), "--set",
+                             f"reset.seed0={seed0}", "--set", f'reset.task="{self.recipe.task}"',
+                             wait_for="serving")  # fmt: skip
+            names.append(f"reset-{stage}")
+        cells = []
+        for k, n in enumerate(counts):
+            if n <= 0:
+                continue
+            name = f"{stage}-cell-{k}"
+            args = ["actor", "--cell", f"cell-{k}", "--env", self.recipe.task, "--policy", policy,
+                    "--episodes", str(n), "--seed", str(seeds[k]), "--config",
+                    str(self.config_path), "--spool", str(self.out / "spool" / f"cell-{k}"),
+                    "--set", f'actor.run_id="{self.state.run_id}"', "--set", f"actor.round={rnd}",
+                    "--set", f'actor.source="{source}"', "--set",
+                    f"actor.quality={self.recipe.demo_quality}", *self.bus_flags("actor")]  # fmt: skip
+            if policy == "learned":
+                args += ["--checkpoint-policy", self.policy, "--checkpoint-version", version]
+                if self.public_key is not None:
+                    args += ["--set", f'actor.checkpoint_public_key="{self.public_key}"']
+            if resets:
+                args += ["--follow-resets", "--reset-fail-prob", str(self.recipe.reset_fail_prob)]
+            if self.telemetry:
+                args += ["--telemetry"]
+            self.procs.start(name, *args, death_signal=signal.SIGKILL)
+            cells.append(name)
+        deadline = time.monotonic() + self.recipe.stage_timeout_s
+        last = 0.0
+        try:
+            while any(self.procs.running[c].poll() is None for c in cells):
+                self.procs.check(self.services + names)
+                if time.monotonic() > deadline:
+                    raise RecipeError(f"stage {stage} ran past recipe.stage_timeout_s; logs in "
+                                      f"{self.procs.logs}")  # fmt: skip
+                if time.monotonic() - last > 10:
+                    last = time.monotonic()
+                    with contextlib.suppress(BusError):
+                        say(f"  {stage}: {progress()}")
+                time.sleep(0.5)
+            for c in cells:
+                code = self.procs.stop(c)
+                if code != 0:
+                    raise self.procs.failure(c, code)
+        finally:
+            for c in cells:
+                self.procs.stop(c)
+            for n in names:
+                self.procs.stop(n)
+
+    def wait_committed(self, count: Callable[[], int], want: int, what: str,
+                       timeout_s: float = 60.0) -> None:  # fmt: skip
+        """Wait until ``count() >= want`` (the last commits and tags reach the index)."""
+        deadline = time.monotonic() + timeout_s
+        while (n := count()) < want:
+            if time.monotonic() > deadline:
+                raise RecipeError(f"only {n} of {want} {what} reached the store in time; see "
+                                  f"{self.procs.logs}")  # fmt: skip
+            time.sleep(0.5)
+
+    # -- stages ---------------------------------------------------------------------------------

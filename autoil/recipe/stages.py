@@ -1,0 +1,183 @@
+"""The stages of the recipe, each ``stage(conductor, round) -> record`` (the record goes into
+``DIR/state.json``); :data:`STAGES` maps a stage name's kind (``human-0`` -> ``human``) to it."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import threading
+import time
+from typing import TYPE_CHECKING, Any
+
+from autoil.recipe.config import RecipeError
+from autoil.recipe.procs import REPO, say
+
+if TYPE_CHECKING:
+    from autoil.recipe.conductor import Conductor
+
+
+def human(c: Conductor, _rnd: int) -> dict[str, Any]:
+    r = c.recipe
+    if r.human == "robomimic":
+        if not c.rows(source="human"):
+            log = c.procs.logs / "import.log"
+            with log.open("a") as f:
+                code = subprocess.run(
+                    [sys.executable, "-m", "autoil.cli", "episodes", "import", "--format",
+                     "robomimic", c.human_file, "--task", r.task, "--run-id", c.state.run_id,
+                     *c.bus_flags()], stdout=f, stderr=subprocess.STDOUT, cwd=REPO,
+                ).returncode  # fmt: skip
+            if code != 0:
+                raise RecipeError(f"importing {c.human_file} failed; see {log}")
+    else:
+        have = len(c.rows(source="human"))
+        missing = r.n_human - have
+        if missing > 0:
+            if have:
+                say(f"  human: {have} demonstrations already stored, collecting {missing}")
+
+            def progress() -> str:
+                rows = c.rows(source="human")
+                ok = sum(bool(x.env_success) for x in rows)
+                return f"{len(rows)}/{r.n_human} demonstrations ({ok} successful)"
+
+            seeds = [10_000 * k + have for k in range(r.actors)]
+            c.run_cells("human", 0, "scripted", c.split(missing), progress,
+                            source="human", seeds=seeds, resets=r.resets)  # fmt: skip
+        c.wait_committed(lambda: len(c.rows(source="human")), r.n_human, "demos")
+    rows = c.rows(source="human")
+    if not rows:
+        raise RecipeError("no human demonstrations: nothing to train on")
+    return {"episodes": len(rows), "successes": sum(bool(x.env_success) for x in rows),
+            "operator_s": round(sum(x.operator_s for x in rows), 2)}  # fmt: skip
+
+def collect(c: Conductor, rnd: int) -> dict[str, Any]:
+    r = c.recipe
+    version = c.state.stages[f"train-{rnd - 1}"]["version"]
+
+    def count() -> int:
+        return len(c.rows(source="autonomous", round=rnd))
+
+    def progress() -> str:
+        rows = c.rows(source="autonomous", round=rnd)
+        ok = sum(x.label == "success" for x in rows)
+        return f"{len(rows)}/{r.n_autonomous} rollouts of {version} ({ok} tagged success)"
+
+    have = count()
+    if have < r.n_autonomous:
+        seeds = [2_000_000 + 100_000 * rnd + 10_000 * k + have for k in range(r.actors)]
+        c.run_cells(f"collect-{rnd}", rnd, "learned", c.split(r.n_autonomous - have),
+                        progress, source="autonomous", seeds=seeds, version=version,
+                        resets=r.resets)  # fmt: skip
+    c.wait_committed(count, r.n_autonomous, "rollouts")
+    # every rollout tagged (the success service may lag the last commits a little)
+    c.wait_committed(lambda: count() - len(c.rows(source="autonomous", round=rnd,
+                                                         label="untagged")),
+                         r.n_autonomous, "tagged rollouts (is the success service "
+                         "tagging? see its log)")  # fmt: skip
+    rows = c.rows(source="autonomous", round=rnd)
+    return {"policy_version": version, "rollouts": len(rows),
+            "tagged_success": sum(x.label == "success" for x in rows),
+            "env_success": sum(bool(x.env_success) for x in rows)}  # fmt: skip
+
+def train(c: Conductor, rnd: int) -> dict[str, Any]:
+    from bus.messages import TrainRequest, TrainResult
+
+    r = c.recipe
+    mode = "scratch" if rnd == 0 else r.train_mode
+    steps = (r.steps_first if rnd == 0 else r.steps) or c.experiment.train.steps
+    params = {"run_id": c.state.run_id, "max_round": str(rnd), "filter": r.filter}
+    if mode == "finetune":
+        params["init_version"] = c.state.stages[f"train-{rnd - 1}"]["version"]
+    request_id = f"{c.state.run_id}-train-{rnd}-{int(time.time())}"
+    results: list[TrainResult] = []
+    done = threading.Event()
+
+    def on_result(_k: str, res: TrainResult) -> None:
+        results.append(res)
+        done.set()
+
+    c.bus.subscribe(c.bus.keys.train_result(request_id), TrainResult, on_result)
+    c.train_progress.clear()
+    req = TrainRequest(request_id=request_id, policy=c.policy, round=rnd, mode=mode,
+                       steps=steps, params=params)  # fmt: skip
+    ack = c.bus.query(c.bus.keys.train_request(), req, TrainResult, timeout_s=30)
+    if not ack.ok:
+        raise RecipeError(f"the learner refused round {rnd}: {ack.reason}")
+    t0 = time.monotonic()
+    last = 0.0
+    while not done.wait(1.0):
+        c.procs.check(c.services)
+        if time.monotonic() - t0 > r.stage_timeout_s:
+            raise RecipeError(f"training round {rnd} ran past recipe.stage_timeout_s")
+        if time.monotonic() - last > 15:
+            last = time.monotonic()
+            elapsed = time.monotonic() - t0
+            say(f"  train-{rnd}: {train_progress(c.train_progress, steps, elapsed)}")
+    res = results[0]
+    if not res.ok:
+        raise RecipeError(f"training round {rnd} failed: {res.reason}; see "
+                          f"{c.procs.logs / 'learner.log'}")  # fmt: skip
+    human = c.rows(source="human")
+    label = "success" if r.filter == "success" else None
+    auto = [x for x in c.rows(source="autonomous", label=label) if x.round <= rnd]
+    m = dict(res.metrics)
+    if int(m.get("data/episodes", -1)) != len(human) + len(auto):
+        raise RecipeError(f"the learner trained on {m.get('data/episodes')} episodes, the "
+                          f"store lists {len(human) + len(auto)} for round {rnd}")  # fmt: skip
+    return {"version": res.version, "mode": mode, "steps": steps, "request_id": request_id,
+            "metrics": m, "human_ids": sorted(x.episode_id for x in human),
+            "autonomous_ids": sorted(x.episode_id for x in auto),
+            "autonomous_by_round": {str(i): sum(x.round == i for x in auto)
+                                    for i in range(1, rnd + 1)}}  # fmt: skip
+
+def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
+    r = c.recipe
+    version = c.state.stages[f"train-{rnd}"]["version"]
+    wanted = set(range(r.eval_seed, r.eval_seed + r.eval_trials))
+
+    def firsts() -> dict[int, Any]:
+        out: dict[int, Any] = {}
+        for x in c.rows(source="evaluation", policy_version=version):
+            if x.seed in wanted and x.seed not in out:
+                out[x.seed] = x
+        return out
+
+    def progress() -> str:
+        f = firsts()
+        ok = sum(bool(x.env_success) for x in f.values())
+        return f"{len(f)}/{r.eval_trials} trials of {version} ({ok} successes)"
+
+    have = firsts()
+    if len(have) < r.eval_trials:
+        # cell k: a contiguous block of the trial seeds (the whole set again on resume;
+        # only the first rollout per seed counts)
+        counts = c.split(r.eval_trials)
+        seeds = [r.eval_seed + sum(counts[:k]) for k in range(r.actors)]
+        c.run_cells(f"eval-{rnd}", rnd, "learned", counts, progress, source="evaluation",
+                        seeds=seeds, version=version)  # fmt: skip
+    c.wait_committed(lambda: len(firsts()), r.eval_trials, "evaluation trials")
+    f = firsts()
+    from autoil.eval_cmd import wilson_interval
+
+    ok = sum(bool(x.env_success) for x in f.values())
+    lo, hi = wilson_interval(ok, len(f))
+    return {"policy_version": version, "trials": len(f), "successes": ok,
+            "success_rate": ok / len(f), "ci95": [round(lo, 4), round(hi, 4)],
+            "seeds": [r.eval_seed, r.eval_seed + r.eval_trials - 1],
+            "tag_agreement": sum((x.label == "success") == bool(x.env_success)
+                                 for x in f.values()) / len(f),
+            "episode_ids": [f[s].episode_id for s in sorted(f)]}  # fmt: skip
+
+
+def train_progress(p: dict[str, float], steps: int, elapsed: float) -> str:
+    step = int(p.get("charts/step", 0))
+    if not step:
+        return f"{elapsed:.0f} s (fetching episodes / building the dataset)"
+    eta = elapsed / step * max(0, steps - step)
+    return (f"step {step}/{steps} loss {p.get('losses/train', math.nan):.4f} "
+            f"{p.get('timing/samples_per_s', 0):.0f} samples/s, ETA {eta:.0f} s")
+
+
+STAGES = {"human": human, "collect": collect, "train": train, "eval": evaluate}
