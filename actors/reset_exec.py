@@ -29,8 +29,8 @@ Tasks without a pick skill (``actors.sim.reset_skills.MAIN_OBJECT``; e.g. the sq
 built-in retract instead of the pick and say so (``details["skill"] = "none"``).
 
 Verification before answering: the cell is at step 0 of a fresh reset; its state equals the
-target bit-exactly (flat state and model; for seeded draws the planner's draw, else the restore
-of ``plan.target``); a seeded draw carries its seed; every active object's centre lies in its
+target bit-exactly (``plan.target``, or after a pick-and-place of a seeded draw the planner's
+draw); a seeded draw carries its seed; every active object's centre lies in its
 placement sampler's box (scaled for the variant; 1 cm slack for settling) and the arm's joints
 are within 0.15 rad of the robot's home pose. Explicit targets are checked for exactness only
 (they may come from anywhere, e.g. a failed rollout of a variant).
@@ -154,19 +154,19 @@ class ResetExecutor:
             details["skill"] = "restore"
             self._reach(self.cell, plan)
             return None
-        task = self.cell.config.task
-        target = self._reach(self.planner, plan)  # the state to reach, computed off-cell
-        if plan.primitive in _PICK and task in skills.MAIN_OBJECT:
-            self._pick_and_place(target, plan.primitive == "retrieve", deadline, details)
-        else:
-            traj = self._trajectory if plan.primitive == "replay_trajectory" else None
-            details["skill"] = "trajectory" if traj is not None else (
-                "retract" if plan.primitive == "replay_trajectory" else "none")  # fmt: skip
-            if traj is None:
-                traj = skills.release_and_retract(self.cell.action_dim, self.config.motion_steps)
-            self._play(traj, deadline)
-        self.cell.reset(from_wire(target))
-        return target
+        if plan.primitive in _PICK and self.cell.config.task in skills.MAIN_OBJECT:
+            target = self._reach(self.planner, plan)  # the state to reach, computed off-cell
+            self._pick_and_place(plan.primitive == "retrieve", deadline, details)
+            self.cell.reset(from_wire(target))
+            return target
+        traj = self._trajectory if plan.primitive == "replay_trajectory" else None
+        details["skill"] = "trajectory" if traj is not None else (
+            "retract" if plan.primitive == "replay_trajectory" else "none")  # fmt: skip
+        if traj is None:
+            traj = skills.release_and_retract(self.cell.action_dim, self.config.motion_steps)
+        self._play(traj, deadline)
+        self._reach(self.cell, plan)  # no object to place: the exact restore / draw on the cell
+        return None
 
     def _reach(self, cell: RobosuiteCell, plan: m.ResetPlan) -> m.InitialState:
         """Put ``cell`` into the plan's target (restore or seeded draw + variant); its state."""
@@ -186,8 +186,9 @@ class ResetExecutor:
             self._planner = RobosuiteCell(replace(self.cell.config, cameras=()))
         return self._planner
 
-    def _pick_and_place(self, target: m.InitialState, retrieve: bool, deadline: float,
+    def _pick_and_place(self, retrieve: bool, deadline: float,
                         details: dict[str, str]) -> None:  # fmt: skip
+        """Grasp the main object where the cell sees it, put it where the planner holds it."""
         task = self.cell.config.task
         name = skills.MAIN_OBJECT[task]
         goal = self.planner.privileged()[f"{name}_pos"]  # planner holds the target state
