@@ -4,6 +4,13 @@ The loop is the same for simulated and real cells. For every executed action it 
 observation that preceded it (with its monotonic time) and, in simulation, the flat simulator
 state before the action. Action chunking: the policy returns (k, Da); at most
 ``n_action_steps`` of them are executed before the policy is asked again (DP's Ta).
+
+Success rules (``EpisodeLimits.success_rule``): ``any`` counts an episode a success when the
+simulator reports success at any step within the horizon and stops it there (robomimic's rollout
+loop breaks on the first success; Diffusion Policy's runners score the max reward over the
+rollout: the same outcome); ``final`` is the success at the last executed step, the episode
+stopping once ``success_steps`` consecutive steps succeeded (this project's original rule, still
+the collection default: it keeps a few frames after success).
 """
 
 from __future__ import annotations
@@ -12,7 +19,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -36,18 +43,36 @@ class EpisodeLimits:
     n_obs_steps: int = 2
     """To: observations handed to the policy (oldest first; padded by repeating the first)."""
     success_steps: int = 3
-    """Stop once the simulator reports success for this many consecutive steps (0: never)."""
+    """``final``: stop once the simulator reports success for this many consecutive steps
+    (0: never)."""
     give_up_steps: int = 40
     """A policy that says it is done without success gets this many more steps."""
+    success_rule: Literal["any", "final"] = "final"
+    """``any``: success at any step, stopping at the first; ``final``: success at the last step
+    (see the module docstring)."""
+
+    def __post_init__(self) -> None:
+        if self.success_rule not in SUCCESS_RULES:
+            raise ValueError(f"success_rule must be one of {SUCCESS_RULES}, got "
+                             f"{self.success_rule!r}")  # fmt: skip
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+
+
+SUCCESS_RULES = ("any", "final")
+"""The success rules an episode can be scored by (module docstring)."""
 
 
 @dataclass(frozen=True)
 class EpisodeOutcome:
     n_steps: int
     env_success: bool | None
+    """Success by the limits' rule; None when the cell cannot tell."""
     wall_s: float
     policy_s: float
     """Time spent inside ``predict_action``, seconds."""
+    success_step: int | None = None
+    """The first step (1-based) after which the simulator reported success; None: never."""
 
 
 def _obs_history(buf: deque, n: int) -> list:
@@ -74,6 +99,8 @@ def run_episode(cell: Any, policy: Any, recorder: EpisodeRecorder, limits: Episo
     t_start = time.monotonic()
     policy_s, steps, streak, done_steps = 0.0, 0, 0, 0
     success: bool | None = None
+    first: int | None = None
+    any_rule = limits.success_rule == "any"
     while steps < limits.max_steps:
         obs = cell.get_obs()
         history.append(obs)
@@ -99,14 +126,18 @@ def run_episode(cell: Any, policy: Any, recorder: EpisodeRecorder, limits: Episo
                 telemetry.step(steps, obs, action)
             if success_fn is not None:
                 success = bool(success_fn())
+                if success and first is None:
+                    first = steps
             if not has_done or policy.done:  # a scripted operator must also say it is done
                 done_steps += 1
                 streak = streak + 1 if success else 0
-            stop = (limits.success_steps > 0 and streak >= limits.success_steps) or (
-                has_done and streak == 0 and done_steps >= limits.give_up_steps
-            )
+            stop = (any_rule and first is not None) or (
+                limits.success_steps > 0 and streak >= limits.success_steps) or (
+                has_done and streak == 0 and done_steps >= limits.give_up_steps)  # fmt: skip
             if stop or steps >= limits.max_steps:
                 break
         if stop:
             break
-    return EpisodeOutcome(steps, success, time.monotonic() - t_start, policy_s)
+    if any_rule and success is not None:
+        success = first is not None
+    return EpisodeOutcome(steps, success, time.monotonic() - t_start, policy_s, first)

@@ -3,11 +3,17 @@
     autoil eval --checkpoint run/checkpoints/V.safetensors --env Lift --trials 50 [--actors 2]
 
 Trial i starts from the initial state drawn with seed S+i (the same starts for every
-checkpoint) and its sampling noise is seeded with S+i too. Each trial is one
-``actors.runner.run_episode`` with the checkpoint's To/Ta, up to the task's horizon; success is
-the simulator's ``env_success``. Nothing is recorded: the recorder's chunks go to a null sink.
-``--actors K`` runs K spawned worker processes, one cell each. Prints a summary line, or with
-``--json`` one JSON object {"trials", "successes", "success_rate", "ci95": [lo, hi], ...}.
+checkpoint) and its sampling noise is reseeded with S+i too, so two evaluations of one
+checkpoint on the same seeds give the same result. Each trial is one
+``actors.runner.run_episode`` with the checkpoint's To/Ta, up to the horizon (default: the
+reference protocol's, ``actors.sim.robosuite_cell.REFERENCE_HORIZONS``: 400 steps for Lift, Can,
+Square); success by ``--success-rule``: ``any`` (default: success at any step within the
+horizon, the reference's and robomimic's rule) or ``final`` (success at the last step, stopping
+after 3 consecutive successes: this project's original rule). Nothing is recorded: the recorder's
+chunks go to a null sink. ``--actors K`` runs K spawned worker processes, one cell each. Prints a
+summary line, or with ``--json`` one JSON object {"trials", "successes", "success_rate",
+"ci95": [lo, hi], "success_rule", "horizon", "per_trial": [{seed, success, n_steps,
+success_step}], ...}.
 """
 
 from __future__ import annotations
@@ -42,9 +48,10 @@ def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def rollouts(checkpoint: str, task: str, seeds: list[int], max_steps: int | None,
+def rollouts(checkpoint: str, task: str, seeds: list[int], horizon: int, success_rule: str,
              sampler: str | None, steps: int | None, threads: int) -> list[dict]:  # fmt: skip
-    """Run one trial per seed in this process; [{seed, success, n_steps, wall_s}]."""
+    """Run one trial per seed in this process (initial state and sampling noise both seeded
+    with it); [{seed, success, n_steps, success_step, wall_s}]."""
     import torch
 
     from actors.recorder import ChunkPipe, EpisodeRecorder
@@ -58,23 +65,25 @@ def rollouts(checkpoint: str, task: str, seeds: list[int], max_steps: int | None
     )
     cams = runtime.policy.config.cameras
     hw = runtime.spec.obs[f"{cams[0]}_image"].shape[:2] if cams else (84, 84)
-    cell = RobosuiteCell(SimCellConfig(task=task, cameras=cams, camera_hw=hw, seed=seeds[0]))
+    cell = RobosuiteCell(SimCellConfig(task=task, cameras=cams, camera_hw=hw, seed=seeds[0],
+                                       horizon=horizon))  # fmt: skip
     pipe = ChunkPipe(NullSink())
     try:
         runtime.check_cell(cell.obs_spec, cell.action_dim)
         recorder = EpisodeRecorder(pipe)
-        limits = EpisodeLimits(max_steps=max_steps or cell.horizon,
-                               n_action_steps=runtime.spec.n_action_steps,
-                               n_obs_steps=runtime.spec.n_obs_steps)  # fmt: skip
+        limits = EpisodeLimits(max_steps=horizon, n_action_steps=runtime.spec.n_action_steps,
+                               n_obs_steps=runtime.spec.n_obs_steps,
+                               success_rule=success_rule)  # type: ignore[arg-type]  # fmt: skip
         out = []
         for seed in seeds:
             cell.reset(seed=seed)
-            runtime.reset(seed=seed)
+            runtime.reseed(seed)
             recorder.begin(f"eval-{seed}")
             result = run_episode(cell, runtime, recorder, limits, record_state=False)
             recorder.abandon()
             out.append({"seed": seed, "success": bool(result.env_success),
-                        "n_steps": result.n_steps, "wall_s": round(result.wall_s, 3)})  # fmt: skip
+                        "n_steps": result.n_steps, "success_step": result.success_step,
+                        "wall_s": round(result.wall_s, 3)})  # fmt: skip
         return out
     finally:
         pipe.close()
@@ -87,15 +96,22 @@ def _worker(job: tuple) -> list[dict]:
 
 def evaluate(checkpoint: str, task: str, trials: int, seed: int = 0, actors: int = 1,
              max_steps: int | None = None, sampler: str | None = None,
-             steps: int | None = None) -> dict:  # fmt: skip
-    """Roll out ``trials`` seeded trials over ``actors`` processes; the summary dict."""
+             steps: int | None = None, success_rule: str = "any") -> dict:  # fmt: skip
+    """Roll out ``trials`` seeded trials over ``actors`` processes; the summary dict.
+    ``max_steps`` None: the task's reference horizon (ValueError for a task without one)."""
+    from actors.runner import SUCCESS_RULES
+    from actors.sim.robosuite_cell import reference_horizon
+
+    if success_rule not in SUCCESS_RULES:
+        raise ValueError(f"success rule must be one of {SUCCESS_RULES}, got {success_rule!r}")
+    horizon = int(max_steps) if max_steps else reference_horizon(task)
     seeds = [seed + i for i in range(trials)]
     t0 = time.monotonic()
     if actors <= 1:
-        results = rollouts(checkpoint, task, seeds, max_steps, sampler, steps, 1)
+        results = rollouts(checkpoint, task, seeds, horizon, success_rule, sampler, steps, 1)
     else:
         os.environ.setdefault("LP_NUM_THREADS", "1")
-        jobs = [(checkpoint, task, seeds[k::actors], max_steps, sampler, steps, 1)
+        jobs = [(checkpoint, task, seeds[k::actors], horizon, success_rule, sampler, steps, 1)
                 for k in range(actors) if seeds[k::actors]]  # fmt: skip
         with multiprocessing.get_context("spawn").Pool(len(jobs)) as pool:
             results = [r for part in pool.map(_worker, jobs) for r in part]
@@ -106,6 +122,9 @@ def evaluate(checkpoint: str, task: str, trials: int, seed: int = 0, actors: int
         "trials": len(results), "successes": k, "success_rate": k / max(1, len(results)),
         "ci95": [round(lo, 4), round(hi, 4)], "task": task, "checkpoint": checkpoint,
         "seed": seed, "mean_steps": sum(r["n_steps"] for r in results) / max(1, len(results)),
+        "success_rule": success_rule, "horizon": horizon, "noise_seeds": "trial seed",
+        "per_trial": [{k: r[k] for k in ("seed", "success", "n_steps", "success_step")}
+                      for r in results],
         "wall_s": round(time.monotonic() - t0, 2),
     }  # fmt: skip
 
@@ -117,7 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trials", type=int, default=50)
     p.add_argument("--actors", type=int, default=1, help="worker processes (spawned)")
     p.add_argument("--seed", type=int, default=100_000, help="trial i uses seed SEED+i")
-    p.add_argument("--max-steps", type=int, help="horizon (default: the task's)")
+    p.add_argument("--max-steps", type=int,
+                   help="horizon (default: the task's reference horizon, e.g. 400 for Lift)")
+    p.add_argument("--success-rule", choices=("any", "final"), default="any",
+                   help="any: success at any step within the horizon (robomimic's; default); "
+                        "final: success at the last step, stopping after 3 in a row")  # fmt: skip
     p.add_argument("--sampler", choices=("ddpm", "ddim"), help="override the checkpoint's sampler")
     p.add_argument("--inference-steps", type=int, help="override the number of reverse steps")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -133,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         summary = evaluate(args.checkpoint, args.env, args.trials, args.seed, args.actors,
-                           args.max_steps, args.sampler, args.inference_steps)  # fmt: skip
+                           args.max_steps, args.sampler, args.inference_steps,
+                           args.success_rule)  # fmt: skip
     except (CheckpointError, ValueError, OSError) as exc:
         print(f"autoil eval: {exc}", file=sys.stderr)
         return 2
@@ -143,6 +167,7 @@ def main(argv: list[str] | None = None) -> int:
         lo, hi = summary["ci95"]
         print(f"{args.env}: {summary['successes']}/{summary['trials']} successes, "
               f"rate {summary['success_rate']:.3f} (95% CI {lo:.3f}-{hi:.3f}), "
+              f"rule {summary['success_rule']}, horizon {summary['horizon']}, "
               f"{summary['wall_s']} s")  # fmt: skip
     return 0
 

@@ -4,7 +4,8 @@
 a shorter history is padded by repeating its first entry, as at an episode start), stacks each
 key the policy reads into (1,To,...) tensors, samples one action chunk and returns (Ta,Da)
 float32 numpy actions. Sampling noise comes from a generator seeded at construction and on every
-``reset(seed)``, so a run is reproducible. Blocks for one sampling pass (ms to ~1 s on a CPU).
+``reset(seed)`` / ``reseed(seed)``; an actor's ``Collector`` reseeds it with every episode's seed
+(as ``autoil eval`` does per trial), so a rollout is a function of (checkpoint, seed). Blocks for one sampling pass (ms to ~1 s on a CPU).
 """
 
 from __future__ import annotations
@@ -57,7 +58,13 @@ class DiffusionRuntime:
     def reset(self, seed: int | None = None) -> None:
         """Forget the episode (the runtime keeps no history itself); reseed the sampler if given."""
         if seed is not None:
-            self._gen.manual_seed(seed)
+            self.reseed(seed)
+
+    def reseed(self, seed: int) -> None:
+        """Seed the sampling noise of the next episode (``actors.collect.Collector`` calls this
+        with the episode's seed before every episode)."""
+        self._seed = int(seed)
+        self._gen.manual_seed(self._seed)
 
     def predict_action(self, obs_history: list[Mapping[str, np.ndarray]]) -> np.ndarray:
         """To observations (oldest first) -> (Ta, Da) float32 actions to execute from now on."""

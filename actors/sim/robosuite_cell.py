@@ -35,6 +35,23 @@ def default_horizon(task: str) -> int:
     return _HORIZONS.get(task, 400)
 
 
+REFERENCE_HORIZONS = {"Lift": 400, "PickPlaceCan": 400, "NutAssemblySquare": 400, "Stack": 400}
+"""Evaluation horizons (steps at 20 Hz) of the reference protocol. Lift, Can, Square: Diffusion
+Policy's ``env_runner.max_steps`` for robomimic's proficient-human (ph) datasets
+(``diffusion_policy/config/task/{lift,can,square}_lowdim.yaml``: 400 for ph, 500 for mh), equal
+to robomimic's default ``experiment.rollout.horizon`` (400, ``robomimic/config/base_config.py``).
+Stack has no robomimic dataset: robomimic's default rollout horizon, 400."""
+
+
+def reference_horizon(task: str) -> int:
+    """The reference protocol's evaluation horizon of ``task``; ValueError for a task it does not
+    define (name the horizon explicitly then)."""
+    if task not in REFERENCE_HORIZONS:
+        raise ValueError(f"no reference evaluation horizon for task {task!r} (known: "
+                         f"{', '.join(sorted(REFERENCE_HORIZONS))}); give one explicitly")  # fmt: skip
+    return REFERENCE_HORIZONS[task]
+
+
 @dataclass(frozen=True)
 class SimCellConfig:
     """How to build one robosuite cell."""

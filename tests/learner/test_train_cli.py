@@ -64,6 +64,8 @@ def test_train_then_resume_then_eval(demos, tmp_path, capsys):
                      "--max-steps", "16", "--json"]) == 0  # fmt: skip
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["trials"] == 2 and 0 <= result["successes"] <= 2
+    assert result["success_rule"] == "any" and result["horizon"] == 16  # recorded protocol
+    assert [t["seed"] for t in result["per_trial"]] == [100_000, 100_001]
     lo, hi = result["ci95"]
     assert 0 <= lo <= result["success_rate"] <= hi <= 1
 
