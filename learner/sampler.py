@@ -3,7 +3,9 @@ per-sample weight hook (e.g. novelty weights from an ensemble), all from one see
 
 ``aggregate``: window i is drawn with probability proportional to w_i (w = 1 without a hook).
 ``weighted``: a source s is drawn with probability weights[s] (normalised over the sources
-present), then a window of s proportionally to w_i. Draws are with replacement, batch by batch.
+with weight > 0), then a window of s proportionally to w_i. A source with weight > 0 but no
+windows is an error, never a quiet renormalisation over the others. Draws are with replacement,
+batch by batch.
 """
 
 from __future__ import annotations
@@ -36,10 +38,15 @@ class MixtureSampler:
             self._source_p = np.ones(1)
             self._groups.append((np.arange(n), w / w.sum()))
             return
-        unknown = [s for s in weights if s not in set(window_source.tolist())]
-        present = {s: float(p) for s, p in weights.items() if s not in unknown and p > 0}
+        have = set(window_source.tolist())
+        empty = [s for s, p in weights.items() if p > 0 and s not in have]
+        if empty:
+            raise ValueError(f"weighted mixture: source {empty[0]!r} (weight "
+                             f"{weights[empty[0]]:g}) has no windows (sources with windows: "
+                             f"{sorted(have)})")  # fmt: skip
+        present = {s: float(p) for s, p in weights.items() if p > 0}
         if not present:
-            raise ValueError(f"none of the weighted sources {sorted(weights)} has windows")
+            raise ValueError(f"weighted mixture: every weight of {sorted(weights)} is 0")
         other = sorted(set(window_source.tolist()) - set(weights))
         if other:
             raise ValueError(f"windows of source {other[0]!r} have no mixture weight")

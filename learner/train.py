@@ -126,9 +126,25 @@ def make_sampler(dataset: WindowDataset, cfg: DataConfig, seed: int, only: str |
         return MixtureSampler(dataset.window_source, seed=seed,
                               sample_weight=lambda ids: base(ids) * (dataset.window_source[ids] == only))  # fmt: skip
     weights = dict(cfg.weights) if cfg.mixture == "weighted" else None
+    if weights:
+        check_weighted_sources(dataset, cfg)
     return MixtureSampler(
         dataset.window_source, weights=weights, sample_weight=sample_weight, seed=seed
     )
+
+
+def check_weighted_sources(dataset: WindowDataset, cfg: DataConfig) -> None:
+    """ValueError naming the source and the selection when a source with weight > 0 has no
+    episodes in ``dataset`` (a weighted mixture is never quietly renormalised)."""
+    have = {str(s): int(np.sum(dataset.window_source == s))
+            for s in sorted(set(dataset.window_source.tolist()))}  # fmt: skip
+    for source, w in cfg.weights.items():
+        if w > 0 and not have.get(source):
+            raise ValueError(
+                f"data.mixture = 'weighted': source {source!r} (weight {w:g}) has no episodes in "
+                f"the selection (data.sources = {list(cfg.sources)}, data.tasks = "
+                f"{list(cfg.tasks) or 'all'}, data.autonomous_filter = {cfg.autonomous_filter!r}; "
+                f"windows per source: {have or 'none'}): collect some, or set its weight to 0")  # fmt: skip
 
 
 def build_policy(
@@ -193,7 +209,8 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
     # --- loop ----------------------------------------------------------------------------
     t0, window_t, window_loss, window_n = time.monotonic(), time.monotonic(), 0.0, 0
     metrics: dict[str, float] = {}
-    bar = tqdm(total=total, initial=step, disable=not progress, desc="train", unit="step")
+    # no tqdm object at all without progress: even a disabled bar starts tqdm's monitor thread
+    bar = tqdm(total=total, initial=step, desc="train", unit="step") if progress else None
 
     def snapshot() -> CheckpointMeta:
         save_state(out_dir, policy, ema.averaged, optimizer, {
@@ -218,7 +235,8 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
         step += 1
         window_loss += loss.item()
         window_n += 1
-        bar.update(1)
+        if bar is not None:
+            bar.update(1)
         if step % tc.log_every == 0 or step == total:
             now = time.monotonic()
             metrics = {"losses/train": window_loss / window_n,
@@ -226,13 +244,15 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
                        "charts/ema_decay": ema.decay(ema.optimization_step - 1),
                        "charts/step": float(step),
                        "timing/samples_per_s": window_n * tc.batch_size / max(now - window_t, 1e-9)}  # fmt: skip
-            bar.set_postfix(loss=f"{metrics['losses/train']:.4f}", lr=f"{metrics['charts/lr']:.1e}")
+            if bar is not None:
+                bar.set_postfix(loss=f"{metrics['losses/train']:.4f}", lr=f"{metrics['charts/lr']:.1e}")
             if log is not None:
                 log(metrics)
             window_t, window_loss, window_n = now, 0.0, 0
         if tc.checkpoint_every and step % tc.checkpoint_every == 0 and step < total:
             checkpoint = snapshot()
-    bar.close()
+    if bar is not None:
+        bar.close()
     if checkpoint is None or checkpoint.step != step:
         checkpoint = snapshot()
     return TrainResult(checkpoint, metrics, time.monotonic() - t0)

@@ -2,6 +2,7 @@
 
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from episodes.synthetic import synthetic_episode
@@ -54,9 +55,22 @@ def test_lr_schedule():
 
 
 def test_resume_refuses_another_config(tmp_path):
-    data = dataset(("human",))
+    data = dataset(("human", "autonomous"))
     train(cfg(), data, tmp_path, progress=False)
     from bus.errors import ConfigError
 
     with pytest.raises(ConfigError):
         train(replace(cfg(), train=replace(cfg().train, lr=1.0)), data, tmp_path, progress=False)
+
+
+def test_weighted_mixture_with_an_empty_source_is_an_error(tmp_path):
+    with pytest.raises(ValueError, match=r"source 'autonomous' \(weight 0.5\) has no episodes.*"
+                                         r"data.sources = \['human', 'autonomous'\]"):
+        train(cfg(), dataset(("human", "human")), tmp_path, progress=False)
+    from learner.sampler import MixtureSampler
+
+    with pytest.raises(ValueError, match="source 'autonomous'"):
+        MixtureSampler(np.array(["human"] * 4), weights={"human": 0.5, "autonomous": 0.5})
+    # weight 0 says "not this source": no error, and never drawn
+    ok = MixtureSampler(np.array(["human"] * 4), weights={"human": 1.0, "autonomous": 0.0})
+    assert set(ok.sample(16).tolist()) <= {0, 1, 2, 3}
