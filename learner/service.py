@@ -122,8 +122,8 @@ class Learner:
 
         Selection: human demonstrations and autonomous rollouts kept by filter F (``success``:
         the newest tag says success; ``all``), restricted by ``req.params``: ``run_id`` (only
-        that run's episodes), ``max_round`` (autonomous rollouts of rounds <= it) and ``filter``
-        (overrides ``autonomous_filter``).
+        that run's episodes), ``max_round`` (autonomous rollouts of rounds <= it), ``filter``
+        (overrides ``autonomous_filter``) and ``sources`` (comma-separated, e.g. ``human``).
         """
         params = dict(req.params) if req is not None else {}
         task = self.experiment.data.tasks[0] if len(self.experiment.data.tasks) == 1 else None
@@ -137,6 +137,10 @@ class Learner:
                                                     run_id=run_id))  # fmt: skip
         if "max_round" in params:
             auto = [r for r in auto if r.round <= int(params["max_round"])]
+        if params.get("sources"):  # e.g. round 0 of the recipe: human demonstrations only
+            wanted_sources = params["sources"].split(",")
+            human = human if "human" in wanted_sources else []
+            auto = auto if "autonomous" in wanted_sources else []
         rows = human + auto
         for row in rows:
             path = self.cache / f"{row.episode_id}.mcap"
@@ -169,14 +173,11 @@ class Learner:
         self.telemetry.state(f"training {req.request_id}", round=float(req.round))
         counts = self.sync_episodes(req)
         n = sum(counts.values())
-        exp = with_steps(self.experiment, req.steps)
+        parent = None
         if req.mode == "finetune":
-            init = self.checkpoint_file(req.params["init_version"]) if (
+            parent = self.checkpoint_file(req.params["init_version"]) if (
                 "init_version" in req.params) else self.latest_path  # fmt: skip
-            if init is None:
-                raise ValueError("finetune needs a parent: params.init_version or an earlier round")
-            exp = replace(exp, train=replace(exp.train, mode="finetune",
-                                             init_checkpoint=str(init)))  # fmt: skip
+        exp = request_experiment(self.experiment, req, parent)
         # the tags already applied filter F: keep every cached autonomous episode
         exp = replace(exp, data=replace(exp.data, autonomous_filter="all"))
         episodes = load_episodes(self.cache, exp.data)
@@ -186,7 +187,8 @@ class Learner:
         p = exp.policy
         dataset = WindowDataset(episodes, p.input_keys, p.horizon, p.n_obs_steps, p.n_action_steps)
         out = self.work / f"round-{req.round}-{req.request_id}"
-        total = exp.train.steps + (exp.train.pretrain_steps if exp.train.mode == "pretrain_finetune" else 0)
+        pre = exp.train.pretrain_steps if exp.train.mode == "pretrain_finetune" else 0
+        total = exp.train.steps + pre
 
         def progress(m: dict[str, float]) -> None:
             self.hb.tick()
@@ -195,8 +197,9 @@ class Learner:
                      int(m["charts/step"]), total, m["losses/train"], m["charts/lr"],
                      m["timing/samples_per_s"])  # fmt: skip
 
-        log.info("%s: training %s on %d episodes (%d windows) for %d steps", req.request_id,
-                 self.policy, len(episodes), len(dataset), total)  # fmt: skip
+        log.info("%s: training %s (%s) on %d episodes (%d windows) for %d steps (%d pre-training on "
+                 "the autonomous episodes)", req.request_id, self.policy, exp.train.mode,
+                 len(episodes), len(dataset), total, pre)  # fmt: skip
         result = train(exp, dataset, out, progress=False, log=progress)
         ck = result.checkpoint
         path = out / "checkpoints" / f"{ck.version}.safetensors"
@@ -220,6 +223,7 @@ class Learner:
                                           "data/human_episodes": float(counts["human"]),
                                           "data/autonomous_episodes": float(counts["autonomous"]),
                                           "timing/train_s": result.wall_s})  # fmt: skip
+        metrics["train/steps"] = float(exp.train.steps)
         (out / "data.json").write_text(json.dumps({"request": req.request_id, "round": req.round,
                                                    "episodes": self.selection}, indent=1))  # fmt: skip
         return TrainResult(request_id=req.request_id, ok=True, version=ck.version, metrics=metrics)
@@ -253,6 +257,48 @@ class Learner:
             return None
         rnd = self.latest.round + 1 if self.latest else 0
         return TrainRequest(request_id=f"auto-{time.time_ns():x}", policy=self.policy, round=rnd)
+
+
+REQUEST_MODES = ("scratch", "finetune", "pretrain_finetune")
+
+
+def request_experiment(exp: ExperimentConfig, req: TrainRequest,
+                       parent: Path | None) -> ExperimentConfig:  # fmt: skip
+    """The experiment ``req`` asks for; ValueError for what it cannot honour.
+
+    ``req.mode`` and ``req.steps`` override ``[train]``: ``finetune`` from ``parent`` (required);
+    ``pretrain_finetune`` with ``params["pretrain_steps"]`` (required, >= 1) pre-training steps on
+    the autonomous episodes before ``steps`` on the mixture. ``params["sources"]``
+    (comma-separated) trains on those sources only; with one source the mixture is that source
+    (e.g. round 0 of the recipe: pi_0 on D_H alone, whatever weights ``[data]`` gives the mix).
+    """
+    if req.mode not in REQUEST_MODES:
+        raise ValueError(f"unknown training mode {req.mode!r} (known: {', '.join(REQUEST_MODES)})")
+    tc = replace(with_steps(exp, req.steps).train, mode=req.mode)
+    if req.mode == "finetune":
+        if parent is None:
+            raise ValueError("finetune needs a parent: params.init_version or an earlier round")
+        tc = replace(tc, init_checkpoint=str(parent))
+    if req.mode == "pretrain_finetune":
+        try:
+            pre = int(req.params.get("pretrain_steps", "0"))
+        except ValueError as exc:
+            raise ValueError(f"params.pretrain_steps must be an integer: {exc}") from exc
+        if pre < 1:
+            raise ValueError("pretrain_finetune needs params.pretrain_steps >= 1 (the steps of the "
+                             "pre-training phase on the autonomous episodes)")  # fmt: skip
+        tc = replace(tc, pretrain_steps=pre)
+    data = exp.data
+    if req.params.get("sources"):
+        sources = tuple(s for s in req.params["sources"].split(",") if s)
+        unknown = [s for s in sources if s not in data.sources]
+        if unknown:
+            raise ValueError(f"params.sources: {unknown[0]!r} is not in data.sources "
+                             f"{list(data.sources)}")  # fmt: skip
+        data = replace(data, sources=sources)
+        if len(sources) == 1:
+            data = replace(data, mixture="aggregate", weights={})
+    return replace(exp, train=tc, data=data)
 
 
 def build_parser() -> argparse.ArgumentParser:

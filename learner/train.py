@@ -3,9 +3,11 @@
     episodes -> WindowDataset -> MixtureSampler -> compute_loss -> AdamW -> EMA -> checkpoints
 
 Modes: ``scratch``; ``finetune`` (weights and normaliser from ``init_checkpoint``; the data's
-spec must match it); ``pretrain_finetune`` (``pretrain_steps`` on the autonomous episodes only,
-then ``steps`` on the mixture; the warm-up + cosine schedule restarts at the switch, the
-optimizer state carries over). The EMA weights are what is evaluated and saved. Training is
+spec must match it); ``pretrain_finetune`` (``pretrain_steps`` from scratch on the autonomous
+episodes only, normaliser fitted on the whole dataset; at the switch the pre-trained EMA weights
+are written as a checkpoint of their own, and ``steps`` on the mixture fine-tune from exactly
+those weights with a fresh optimizer, EMA and warm-up + cosine schedule, as ``finetune`` from
+that checkpoint would; the final checkpoint names it as its parent). The EMA weights are what is evaluated and saved. Training is
 resumable: rerunning with the same OUT continues from ``OUT/state`` (same config hash required).
 Metrics: ``losses/train``, ``charts/lr``, ``charts/ema_decay``, ``timing/samples_per_s``.
 """
@@ -189,6 +191,8 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
     optimizer = torch.optim.AdamW(policy.parameters(), lr=tc.lr, betas=tc.betas,
                                   weight_decay=tc.weight_decay)  # fmt: skip
     pre = tc.pretrain_steps if tc.mode == "pretrain_finetune" else 0
+    if tc.mode == "pretrain_finetune" and pre < 1:
+        raise ConfigError("train.mode = pretrain_finetune needs train.pretrain_steps >= 1")
     samplers = {"mix": make_sampler(dataset, cfg.data, tc.seed, None, sample_weight)}
     if pre:
         samplers["pre"] = make_sampler(dataset, cfg.data, tc.seed + 1, "autonomous", sample_weight)
@@ -215,12 +219,23 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
     def snapshot() -> CheckpointMeta:
         save_state(out_dir, policy, ema.averaged, optimizer, {
             "step": step, "ema_step": ema.optimization_step, "config_hash": chash,
+            "parents": list(parents), "phase": phase,
             "samplers": {n: s.state() for n, s in samplers.items()}})  # fmt: skip
         return save_checkpoint(out_dir / "checkpoints", ema.averaged, step=step, parents=parents,
                                config=to_plain(cfg), metrics=metrics)  # fmt: skip
 
+    phase = "pretrain" if pre else "train"
+    if info is not None:
+        parents, phase = tuple(info.get("parents", parents)), info.get("phase", phase)
     checkpoint = None
     while step < total:
+        if phase == "pretrain" and step == pre:
+            pretrained = snapshot()  # the pre-trained EMA weights, a checkpoint of their own
+            policy.load_state_dict(ema.averaged.state_dict())  # fine-tune from exactly those
+            ema = EMA(policy, power=tc.ema_power, max_value=tc.ema_max_decay)
+            optimizer = torch.optim.AdamW(policy.parameters(), lr=tc.lr, betas=tc.betas,
+                                          weight_decay=tc.weight_decay)  # fmt: skip
+            parents, phase = (pretrained.version,), "finetune"
         phase_step, phase_total = (step, pre) if step < pre else (step - pre, tc.steps)
         for group in optimizer.param_groups:
             group["lr"] = tc.lr * lr_factor(phase_step, tc.lr_warmup_steps, phase_total)
@@ -253,6 +268,8 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
             checkpoint = snapshot()
     if bar is not None:
         bar.close()
+    if pre:
+        metrics = {**metrics, "train/pretrain_steps": float(pre), "train/finetune_steps": float(tc.steps)}
     if checkpoint is None or checkpoint.step != step:
         checkpoint = snapshot()
     return TrainResult(checkpoint, metrics, time.monotonic() - t0)

@@ -1,10 +1,12 @@
 """Training modes on synthetic episodes with a tiny model: finetune and pretrain_finetune."""
 
+import json
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from bus.errors import ConfigError
 from episodes.synthetic import synthetic_episode
 from learner.dataset import DataConfig, WindowDataset
 from learner.train import ExperimentConfig, TrainConfig, lr_factor, train
@@ -42,6 +44,16 @@ def test_pretrain_then_finetune(tmp_path):
                    tmp_path, progress=False, log=lambda m: seen.append(m["charts/lr"]))  # fmt: skip
     assert result.checkpoint.step == 5
     assert seen[2] == pytest.approx(0.0)  # warm-up restarts at the switch: step 0 of phase 2
+    # the pre-trained weights are a checkpoint of their own, and the fine-tune's parent
+    (parent,) = result.checkpoint.parents
+    pre = json.loads((tmp_path / "checkpoints" / f"{parent}.json").read_text())
+    assert pre["step"] == 2 and pre["parents"] == []
+    final = json.loads((tmp_path / "checkpoints" / f"{result.checkpoint.version}.json").read_text())
+    assert final["config"]["train"]["mode"] == "pretrain_finetune"
+    assert final["metrics"]["train/pretrain_steps"] == 2 and final["metrics"]["train/finetune_steps"] == 3
+    with pytest.raises(ConfigError, match="pretrain_steps"):
+        train(cfg(mode="pretrain_finetune"), dataset(("human", "autonomous")), tmp_path / "y",
+              progress=False)  # fmt: skip
     with pytest.raises(ValueError, match="autonomous"):
         train(cfg(mode="pretrain_finetune", pretrain_steps=2), dataset(("human",)), tmp_path / "x",
               progress=False)  # fmt: skip
@@ -57,8 +69,6 @@ def test_lr_schedule():
 def test_resume_refuses_another_config(tmp_path):
     data = dataset(("human", "autonomous"))
     train(cfg(), data, tmp_path, progress=False)
-    from bus.errors import ConfigError
-
     with pytest.raises(ConfigError):
         train(replace(cfg(), train=replace(cfg().train, lr=1.0)), data, tmp_path, progress=False)
 
