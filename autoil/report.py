@@ -11,6 +11,7 @@
          "training": {"steps": int, "final_loss": float, "train_s": float, "metrics": {...}},
          "evaluation": {"trials": int, "successes": int, "success_rate": float,
                         "ci95": [lo, hi], "seeds": [first, last], "tag_agreement": float,
+                        "success_rule": "final", "horizon": int, "noise_seeds": str,
                         "episode_ids": [str]}}          # null until evaluated
       ],
       "collection": [{"round": int, "policy_version": str, "rollouts": int,
@@ -77,7 +78,7 @@ def build(c: Any) -> dict[str, Any]:
                          "train_s": m.get("timing/train_s"), "metrics": m},
             "evaluation": None if ev is None else {k: ev[k] for k in (
                 "trials", "successes", "success_rate", "ci95", "seeds", "tag_agreement",
-                "episode_ids")},
+                "episode_ids")} | {k: ev.get(k) for k in ("success_rule", "horizon", "noise_seeds")},
         })  # fmt: skip
     collection = [{"round": i, **{k: st[f"collect-{i}"][k] for k in (
         "policy_version", "rollouts", "tagged_success", "env_success", "wall_s")}}
@@ -125,8 +126,11 @@ def markdown(rep: dict[str, Any]) -> str:
         trials = "-" if ev is None else f"{ev['successes']}/{ev['trials']}"
         lines.append(f"| `{p['version']}` | {p['round']} | {p['mode']} | {d['human']} | "
                      f"{d['autonomous']} ({by}) | {rate} | {trials} |")  # fmt: skip
-    lines += ["", "Success: the simulator's ground truth on seeded trials (the same starts for "
-              "every policy); interval: Wilson 95%. Autonomous data: rollouts kept by filter "
+    protocol = next((p["evaluation"] for p in rep["policies"] if p["evaluation"]), None) or {}
+    lines += ["", "Success: the simulator's ground truth on seeded trials (the same starts and "
+              "sampling-noise seeds for every policy), scored by rule "
+              f"`{protocol.get('success_rule')}` within a horizon of {protocol.get('horizon')} "
+              "steps; interval: Wilson 95%. Autonomous data: rollouts kept by filter "
               f"`{rep['config']['recipe']['filter']}` (the success service's tags).", ""]
     if rep["collection"]:
         lines += ["## Autonomous collection", "",

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from autoil.recipe import stages as stages_mod
-from autoil.recipe.config import RecipeConfig, RecipeError, RunState
+from autoil.recipe.config import RecipeConfig, RecipeError, RunState, stage_reset_seed0
 from autoil.recipe.procs import Procs, say
 from bus import config as cfglib
 from bus.config import BusConfig, free_port
@@ -36,6 +36,10 @@ class Conductor:
         self.experiment = load_experiment({k: v for k, v in self.data.items()
                                            if k in ("policy", "train", "data")})  # fmt: skip
         self.policy = self.experiment.policy.name
+        from actors.sim.robosuite_cell import reference_horizon
+
+        self.eval_horizon = self.recipe.eval_horizon or reference_horizon(self.recipe.task)
+        """Steps of every evaluation trial (recorded in the evaluation records)."""
         self.human_file = str(Path(self.recipe.human_file).resolve()) if (
             self.recipe.human_file) else ""  # fmt: skip
         self.connect, self.telemetry, self.bus_args = connect, telemetry, bus_args
@@ -210,15 +214,16 @@ class Conductor:
 
     def run_cells(self, stage: str, rnd: int, policy: str, counts: list[int],
                   progress: Callable[[], str], *, source: str, seeds: list[int],
-                  version: str = "", resets: bool = False) -> None:  # fmt: skip
+                  version: str = "", resets: bool = False, horizon: int = 0) -> None:  # fmt: skip
         """Run cell k for ``counts[k]`` episodes (seeds ``seeds[k] + j`` unless following
-        resets) and wait for all, printing ``progress()`` every few seconds."""
+        resets; ``horizon`` steps at most, 0: the task's default) and wait for all, printing
+        ``progress()`` every few seconds."""
         stage_dir = self.out / "stages" / stage
         stage_dir.mkdir(parents=True, exist_ok=True)
         names: list[str] = []
         if resets:
-            seed0 = 1_000_000 * (rnd + 1) + 100_000 * int(stage.startswith("human")) + int(
-                time.time()) % 100_000  # fresh rho_0 seeds per stage and attempt  # fmt: skip
+            # fresh rho_0 seeds per stage and attempt (config.seed_ranges owns the layout)
+            seed0 = stage_reset_seed0(rnd, stage.startswith("human")) + int(time.time()) % 100_000
             self.procs.start(f"reset-{stage}", "reset", *self.bus_flags("reset"), "--config",
                              str(self.config_path), "--accounting",
                              str(stage_dir / "reset_accounting.json"), "--set",
@@ -236,6 +241,8 @@ class Conductor:
                     "--set", f'actor.run_id="{self.state.run_id}"', "--set", f"actor.round={rnd}",
                     "--set", f'actor.source="{source}"', "--set",
                     f"actor.quality={self.recipe.demo_quality}", *self.bus_flags("actor")]  # fmt: skip
+            if horizon:
+                args += ["--set", f"actor.horizon={horizon}"]
             if policy == "learned":
                 args += ["--checkpoint-policy", self.policy, "--checkpoint-version", version]
                 if self.public_key is not None:

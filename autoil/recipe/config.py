@@ -45,11 +45,23 @@ class RecipeConfig:
     steps_first: int = 0
     """Gradient steps of round 0 (0: ``[train].steps``)."""
     steps: int = 0
-    """Gradient steps of rounds >= 1 (0: ``[train].steps``)."""
+    """Gradient steps of rounds >= 1 (0: ``[train].steps``); with ``pretrain_finetune`` the
+    fine-tuning phase's."""
+    pretrain_steps: int = 0
+    """``pretrain_finetune``: gradient steps of the pre-training phase on the autonomous
+    episodes of rounds <= i before fine-tuning on the mixture (required, >= 1, for that mode)."""
     eval_trials: int = 200
     """Seeded evaluation trials per policy."""
     eval_seed: int = 100_000
-    """Trial i starts from seed ``eval_seed + i``."""
+    """Trial i starts from seed ``eval_seed + i`` (initial state and sampling noise)."""
+    eval_horizon: int = 0
+    """Steps per evaluation trial; 0: the task's reference horizon
+    (``actors.sim.robosuite_cell.REFERENCE_HORIZONS``, 400 for Lift, Can, Square)."""
+    eval_success_rule: str = "final"
+    """How an evaluation trial is scored; recorded in every evaluation record. ``final``
+    (success at the last step, the trial stopping after 3 consecutive successes) is what the
+    run's ``autoil actor`` cells do today; ``any`` (``autoil eval``'s default) is refused until
+    the actor takes a success rule (TODO(#16): ``actor.success_rule``)."""
     actors: int = 2
     """K: cells (``autoil actor`` processes) of the run."""
     resets: bool = True
@@ -83,12 +95,80 @@ class RecipeConfig:
             raise ValueError("recipe.sim_operator_s must lie in [0, 3600]")
         if not 0.0 <= self.reset_fail_prob < 1.0:
             raise ValueError("recipe.reset_fail_prob must lie in [0, 1)")
+        if self.train_mode == "pretrain_finetune" and self.rounds and self.pretrain_steps < 1:
+            raise ValueError("recipe.train_mode = 'pretrain_finetune' needs recipe.pretrain_steps "
+                             ">= 1 (the pre-training phase's gradient steps)")  # fmt: skip
+        if self.eval_success_rule != "final":
+            raise ValueError(f"recipe.eval_success_rule = {self.eval_success_rule!r}: the run's "
+                             "actor cells score evaluation trials by the 'final' rule only "
+                             "(autoil eval --success-rule any scores a checkpoint by the other)")  # fmt: skip
+        if self.eval_horizon < 0:
+            raise ValueError("recipe.eval_horizon must be >= 0 (0: the task's reference horizon)")
+        check_seed_ranges(seed_ranges(self))
 
     def stages(self) -> list[str]:
         out = ["human", "train-0", "eval-0"]
         for i in range(1, self.rounds + 1):
             out += [f"collect-{i}", f"train-{i}", f"eval-{i}"]
         return out
+
+
+HUMAN_SEED0, HUMAN_CELL_STRIDE = 0, 10_000
+"""Human demonstrations without resets: cell k's episode j starts from seed 10,000 k + j."""
+AUTO_SEED0, AUTO_ROUND_STRIDE, AUTO_CELL_STRIDE = 2_000_000, 100_000, 10_000
+"""Autonomous rollouts without resets: round i, cell k, episode j: 2,000,000 + 100,000 i +
+10,000 k + j."""
+RESET_STAGE_SEED0, RESET_CELL_STRIDE, RESET_STAGE_SEEDS = 1_000_000, 10_000_000, 900_000
+"""With resets, a stage's reset service draws rho_0 seeds from ``stage_reset_seed0`` + an attempt
+offset (< 100,000) on, one per draw; cell k's distribution is offset by 10,000,000 k (``autoil
+reset``); a stage owns the 900,000 seeds from its base per cell (the offset plus 800,000 draws)."""
+
+
+def human_seed(k: int, have: int) -> int:
+    """First seed of human cell ``k`` (no resets) when ``have`` demonstrations are stored."""
+    return HUMAN_SEED0 + HUMAN_CELL_STRIDE * k + have
+
+
+def auto_seed(rnd: int, k: int, have: int) -> int:
+    """First seed of autonomous cell ``k`` of round ``rnd`` (no resets)."""
+    return AUTO_SEED0 + AUTO_ROUND_STRIDE * rnd + AUTO_CELL_STRIDE * k + have
+
+
+def stage_reset_seed0(rnd: int, human: bool) -> int:
+    """Base of a stage's rho_0 seeds (before the attempt offset)."""
+    return RESET_STAGE_SEED0 * (rnd + 1) + 100_000 * int(human)
+
+
+def seed_ranges(r: RecipeConfig) -> list[tuple[str, int, int]]:
+    """Every seed range [lo, hi) the run's episodes can start from: (name, lo, hi)."""
+    out = [("evaluation", r.eval_seed, r.eval_seed + r.eval_trials)]
+    # a cell's range spans the stage's whole count: a resumed stage starts after what is stored
+    stages = ([("human", 0, r.n_human)] if r.human == "scripted" else []) + [
+        (f"autonomous round {i}", i, r.n_autonomous) for i in range(1, r.rounds + 1)]
+    for name, rnd, n in stages:
+        for k in range(r.actors):
+            if r.resets:
+                lo = stage_reset_seed0(rnd, name == "human") + RESET_CELL_STRIDE * k
+                out.append((f"{name} cell {k} (reset draws)", lo, lo + RESET_STAGE_SEEDS))
+            else:
+                lo = human_seed(k, 0) if name == "human" else auto_seed(rnd, k, 0)
+                out.append((f"{name} cell {k}", lo, lo + n))
+    return out
+
+
+def check_seed_ranges(ranges: list[tuple[str, int, int]]) -> None:
+    """ValueError naming the first two ranges that overlap."""
+    spans = sorted((lo, hi, name) for name, lo, hi in ranges if hi > lo)
+    if not spans:
+        return
+    widest = spans[0]  # of the ranges so far, the one reaching furthest
+    for lo, hi, name in spans[1:]:
+        if lo < widest[1]:
+            raise ValueError(f"seed ranges overlap: {widest[2]} [{widest[0]}, {widest[1]}) and "
+                             f"{name} [{lo}, {hi}); change recipe.eval_seed, recipe.actors or the "
+                             "episode counts")  # fmt: skip
+        if hi > widest[1]:
+            widest = (lo, hi, name)
 
 
 @dataclass

@@ -10,7 +10,7 @@ import threading
 import time
 from typing import TYPE_CHECKING, Any
 
-from autoil.recipe.config import RecipeError
+from autoil.recipe.config import RecipeError, auto_seed, human_seed
 from autoil.recipe.procs import REPO, say
 
 if TYPE_CHECKING:
@@ -42,7 +42,7 @@ def human(c: Conductor, _rnd: int) -> dict[str, Any]:
                 ok = sum(bool(x.env_success) for x in rows)
                 return f"{len(rows)}/{r.n_human} demonstrations ({ok} successful)"
 
-            seeds = [10_000 * k + have for k in range(r.actors)]
+            seeds = [human_seed(k, have) for k in range(r.actors)]
             c.run_cells("human", 0, "scripted", c.split(missing), progress,
                             source="human", seeds=seeds, resets=r.resets)  # fmt: skip
         c.wait_committed(lambda: len(c.rows(source="human")), r.n_human, "demos")
@@ -66,7 +66,7 @@ def collect(c: Conductor, rnd: int) -> dict[str, Any]:
 
     have = count()
     if have < r.n_autonomous:
-        seeds = [2_000_000 + 100_000 * rnd + 10_000 * k + have for k in range(r.actors)]
+        seeds = [auto_seed(rnd, k, have) for k in range(r.actors)]
         c.run_cells(f"collect-{rnd}", rnd, "learned", c.split(r.n_autonomous - have),
                         progress, source="autonomous", seeds=seeds, version=version,
                         resets=r.resets)  # fmt: skip
@@ -88,8 +88,12 @@ def train(c: Conductor, rnd: int) -> dict[str, Any]:
     mode = "scratch" if rnd == 0 else r.train_mode
     steps = (r.steps_first if rnd == 0 else r.steps) or c.experiment.train.steps
     params = {"run_id": c.state.run_id, "max_round": str(rnd), "filter": r.filter}
+    if rnd == 0:  # pi_0 <- A on D_H: the human demonstrations are the whole mixture
+        params["sources"] = "human"
     if mode == "finetune":
         params["init_version"] = c.state.stages[f"train-{rnd - 1}"]["version"]
+    if mode == "pretrain_finetune":
+        params["pretrain_steps"] = str(r.pretrain_steps)
     request_id = f"{c.state.run_id}-train-{rnd}-{int(time.time())}"
     results: list[TrainResult] = []
     done = threading.Event()
@@ -127,6 +131,7 @@ def train(c: Conductor, rnd: int) -> dict[str, Any]:
         raise RecipeError(f"the learner trained on {m.get('data/episodes')} episodes, the "
                           f"store lists {len(human) + len(auto)} for round {rnd}")  # fmt: skip
     return {"version": res.version, "mode": mode, "steps": steps, "request_id": request_id,
+            "pretrain_steps": r.pretrain_steps if mode == "pretrain_finetune" else 0,
             "metrics": m, "human_ids": sorted(x.episode_id for x in human),
             "autonomous_ids": sorted(x.episode_id for x in auto),
             "autonomous_by_round": {str(i): sum(x.round == i for x in auto)
@@ -156,7 +161,7 @@ def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
         counts = c.split(r.eval_trials)
         seeds = [r.eval_seed + sum(counts[:k]) for k in range(r.actors)]
         c.run_cells(f"eval-{rnd}", rnd, "learned", counts, progress, source="evaluation",
-                        seeds=seeds, version=version)  # fmt: skip
+                        seeds=seeds, version=version, horizon=c.eval_horizon)  # fmt: skip
     c.wait_committed(lambda: len(firsts()), r.eval_trials, "evaluation trials")
     f = firsts()
     from autoil.eval_cmd import wilson_interval
@@ -165,7 +170,8 @@ def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
     lo, hi = wilson_interval(ok, len(f))
     return {"policy_version": version, "trials": len(f), "successes": ok,
             "success_rate": ok / len(f), "ci95": [round(lo, 4), round(hi, 4)],
-            "seeds": [r.eval_seed, r.eval_seed + r.eval_trials - 1],
+            "seeds": [r.eval_seed, r.eval_seed + r.eval_trials - 1], "noise_seeds": "trial seed",
+            "success_rule": r.eval_success_rule, "horizon": c.eval_horizon,
             "tag_agreement": sum((x.label == "success") == bool(x.env_success)
                                  for x in f.values()) / len(f),
             "episode_ids": [f[s].episode_id for s in sorted(f)]}  # fmt: skip
