@@ -197,9 +197,9 @@ class Learner:
                      int(m["charts/step"]), total, m["losses/train"], m["charts/lr"],
                      m["timing/samples_per_s"])  # fmt: skip
 
-        log.info("%s: training %s (%s) on %d episodes (%d windows) for %d steps (%d pre-training on "
-                 "the autonomous episodes)", req.request_id, self.policy, exp.train.mode,
-                 len(episodes), len(dataset), total, pre)  # fmt: skip
+        log.info("%s: training %s on %d episodes (%d windows) for %d steps (mode %s, %d of them "
+                 "pre-training on the autonomous episodes)", req.request_id, self.policy,
+                 len(episodes), len(dataset), total, exp.train.mode, pre)  # fmt: skip
         result = train(exp, dataset, out, progress=False, log=progress)
         ck = result.checkpoint
         path = out / "checkpoints" / f"{ck.version}.safetensors"
