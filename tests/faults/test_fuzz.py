@@ -120,15 +120,18 @@ def test_atheris_coverage_guided(record, tmp_path) -> None:  # noqa: ANN001
     pytest.importorskip("atheris", reason="atheris does not install on this platform")
     runs = 200_000 if LONG else 20_000
     res = subprocess.run([sys.executable, str(ATHERIS_HARNESS), f"-runs={runs}",
-                          f"-max_total_time={300 if LONG else 40}", "-rss_limit_mb=2048",
-                          "-timeout=5"], cwd=tmp_path, capture_output=True, text=True, timeout=600)  # fmt: skip
+                          f"-max_total_time={300 if LONG else 40}", "-timeout=5"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=600)  # fmt: skip
     out = res.stdout + res.stderr
     assert res.returncode == 0, out[-3000:]
     done = re.findall(r"Done (\d+) runs", out)
     n = int(done[-1]) if done else runs
     cov = re.findall(r"cov: (\d+)", out)
+    limit = re.search(r"baseline RSS (\d+) MB; -rss_limit_mb=(\d+)", out)
+    assert limit, out[-3000:]  # the harness measured its own baseline (not the parent's peak)
     record("fuzz", "coverage-guided fuzzing (atheris / libFuzzer)",
            "codec.decode (every type), episode_from_bytes, checkpoint header parser, seeded with "
            "valid encodings of every message",
-           f"0 crashes, 0 timeouts (libFuzzer -timeout=5 s); {cov[-1] if cov else '?'} coverage "
+           f"0 crashes, 0 timeouts (libFuzzer -timeout=5 s), 0 OOMs (RSS limit {limit[2]} MB = "
+           f"the harness's own {limit[1]} MB + headroom); {cov[-1] if cov else '?'} coverage "
            "edges reached", inputs=n)
