@@ -13,6 +13,7 @@ import json
 import secrets
 import time
 from collections.abc import Callable, Mapping
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any
 
@@ -67,29 +68,46 @@ class CollectorIdentity:
     config_hash: str = ""
 
 
+RESET_MAX_S = 120.0
+"""Longest a reset (a hard reset rebuilds the simulator and its render context) may take before a
+heartbeat reports the cell stalled; seconds on a quiet machine, several times that on a loaded one."""
+FINISH_MAX_S = 120.0
+"""Likewise for encoding an episode and handing it to the spool (fsync included)."""
+
+BusyHook = Callable[[str, float], AbstractContextManager[None]]
+
+
+def _not_watched(_state: str, _max_s: float) -> AbstractContextManager[None]:
+    return nullcontext()
+
+
 class Collector:
     """Runs and records episodes of one policy in one simulated cell."""
 
     def __init__(self, cell: RobosuiteCell, policy: Any, recorder: EpisodeRecorder,
                  identity: CollectorIdentity, limits: EpisodeLimits,
                  on_step: Callable[[], None] | None = None,
-                 telemetry: Any | None = None):  # fmt: skip
+                 telemetry: Any | None = None, busy: BusyHook | None = None):  # fmt: skip
         """``telemetry``: an optional hook with ``begin(episode_id, policy_version)``,
         ``step(i, obs, action)`` and ``end(episode_id, n_steps, env_success, wall_s)``
-        (``telemetry.actor.ActorTelemetry``); None costs nothing."""
+        (``telemetry.actor.ActorTelemetry``); None costs nothing. ``on_step`` runs after every
+        action; ``busy(state, max_s)`` wraps the steps that cannot call it (reset, finishing the
+        episode), e.g. ``bus.liveness.Heartbeat.busy``."""
         self.cell, self.policy, self.recorder = cell, policy, recorder
         self.identity, self.limits, self.on_step = identity, limits, on_step
         self.telemetry = telemetry
+        self.busy = busy or _not_watched
 
     def run_one(self, *, seed: int | None = None, initial_state: m.InitialState | None = None,
                 extra: Mapping[str, str] | None = None) -> EpisodeSummary:  # fmt: skip
         """One episode from ``initial_state`` (restored exactly) or drawn with ``seed``;
         ``extra`` entries are added to the episode's ``meta.extra`` (e.g. its reset plan)."""
-        if initial_state is not None:
-            self.cell.reset(from_wire(initial_state))
-        else:
-            self.cell.reset(seed=seed)
-        init = to_wire(self.cell.capture_initial_state())
+        with self.busy("resetting", RESET_MAX_S):
+            if initial_state is not None:
+                self.cell.reset(from_wire(initial_state))
+            else:
+                self.cell.reset(seed=seed)
+            init = to_wire(self.cell.capture_initial_state())
         if hasattr(self.policy, "reseed") and seed is not None:
             self.policy.reseed(seed)
         episode_id = new_episode_id(self.identity.cell)
@@ -107,7 +125,8 @@ class Collector:
         if tel is not None:
             tel.end(episode_id, outcome.n_steps, outcome.env_success, outcome.wall_s)
         meta = self._meta(episode_id, outcome, init, started, extra or {})
-        self.recorder.finish(meta, init)
+        with self.busy("recording", FINISH_MAX_S):
+            self.recorder.finish(meta, init)
         return EpisodeSummary(episode_id, outcome.n_steps, outcome.env_success,
                               meta.operator_s, outcome.wall_s, init.seed)  # fmt: skip
 

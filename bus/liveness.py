@@ -11,12 +11,19 @@ token forever (Zenoh's threads keep running). So every process also has a :class
 If the process holds the GIL forever, neither the thread nor the queryable can answer, and
 observers see the silence; if it blocks without the GIL, they see ``stalled``. Either way
 :func:`survey` flags it ``hung``.
+
+A loop with a long step that cannot tick (a simulator's hard reset, writing an episode) declares it
+with :meth:`Heartbeat.busy`: for that phase the process reports the phase's state and counts as
+stalled only once the phase outlasts the bound it declared. A slow machine then shows a busy cell,
+not a hung one, and a phase stuck for real is still reported.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 from bus import codec
@@ -35,6 +42,7 @@ class Heartbeat:
         self.state = state
         self.info: dict[str, str] = {}
         self._last_tick = time.monotonic()
+        self._busy_s: float | None = None
         self._seq = 0
         self._stop = threading.Event()
         key = bus.keys.heartbeat(bus.role, bus.node_id)
@@ -51,9 +59,23 @@ class Heartbeat:
         if info:
             self.info.update(info)
 
+    @contextmanager
+    def busy(self, state: str, max_s: float) -> Iterator[None]:
+        """A phase that makes progress without ticking for up to ``max_s`` seconds: reports
+        ``state`` meanwhile and ``stalled`` only past ``max_s``; ticks again when it ends."""
+        previous = self.state
+        self.tick(state)
+        self._busy_s = max_s
+        try:
+            yield
+        finally:
+            self._busy_s = None
+            self.tick(previous)
+
     def message(self) -> HeartbeatMsg:
         age = time.monotonic() - self._last_tick
-        state = "stalled" if age > self.stall_after_s else self.state
+        limit = self._busy_s if self._busy_s is not None else self.stall_after_s
+        state = "stalled" if age > limit else self.state
         self._seq += 1
         info = dict(self.info, tick_age_s=f"{age:.3f}")
         return HeartbeatMsg(
