@@ -33,7 +33,7 @@ from actors.reset_exec import (
     ResetExecConfig,
     ResetExecutor,
 )
-from actors.runner import EpisodeLimits
+from actors.runner import SUCCESS_RULES, EpisodeLimits
 from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
 from actors.sinks import StoreDelivery, default_spool_dir
 from actors.spool import SpoolFull, SpoolLocked
@@ -44,6 +44,12 @@ from bus.keys import check_id
 from bus.liveness import Heartbeat
 from bus.messages import CellStatus
 from bus.signing import Verifier
+
+STARTUP_MAX_S = 300.0
+"""Building the simulated cell (model compile, render contexts) without heartbeat ticks: seconds on
+a quiet machine; a bound, so a cell stuck starting up is still reported stalled."""
+RESET_PLAN_MAX_S = 300.0
+"""Running one reset plan (pick-and-place, retrieve, trajectory replay, retries included)."""
 
 
 @dataclass(frozen=True)
@@ -83,6 +89,11 @@ class ActorConfig:
     cheap_render: bool = True
     n_action_steps: int = 8
     """Ta: actions executed per prediction of an action-chunking policy."""
+    success_rule: str = "final"
+    """How an episode's ``env_success`` is scored (``actors.runner.SUCCESS_RULES``): ``final``
+    (success at the last step; the episode stops after 3 successful steps in a row, keeping a few
+    frames after success) or ``any`` (success at any step within the horizon, stopping at the
+    first: the reference evaluation protocol, which ``autoil run`` uses for evaluation cells)."""
     chunk_steps: int = 50
     """Steps per episode chunk sent to the store."""
     round: int = 0
@@ -109,6 +120,11 @@ class ActorConfig:
     reset_trajectory: str = ""
     """Recorded trajectory (``.npy`` actions or an episode ``.mcap``) that ``replay_trajectory``
     plays, e.g. "take the object off the hook"; empty: release the gripper and retract."""
+
+    def __post_init__(self) -> None:
+        if self.success_rule not in SUCCESS_RULES:
+            raise ConfigError(f"actor.success_rule must be one of {SUCCESS_RULES}, got "
+                              f"{self.success_rule!r}")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -162,9 +178,10 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
     bus = store.bus
     hb = Heartbeat(bus, state="starting")
     send_status = bus.publisher(bus.keys.cell_status(cfg.cell), best_effort=True)
-    cell = RobosuiteCell(SimCellConfig(task=cfg.task, cameras=cfg.cameras, camera_hw=cfg.image_hw,
-                                       cheap_render=cfg.cheap_render, seed=cfg.seed,
-                                       horizon=cfg.horizon or None))  # fmt: skip
+    with hb.busy("starting", STARTUP_MAX_S):
+        cell = RobosuiteCell(SimCellConfig(
+            task=cfg.task, cameras=cfg.cameras, camera_hw=cfg.image_hw,
+            cheap_render=cfg.cheap_render, seed=cfg.seed, horizon=cfg.horizon or None))  # fmt: skip
     collector = None
     try:
         follower = None
@@ -183,10 +200,11 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
         source = cfg.source or ("autonomous" if cfg.policy == "learned" else "human")
         identity = CollectorIdentity(cfg.cell, source, cfg.run_id, cfg.round, cfg_hash)
         recorder = EpisodeRecorder(store.pipe, cfg.chunk_steps)
-        limits = EpisodeLimits(max_steps=cell.horizon, n_action_steps=cfg.n_action_steps)
+        limits = EpisodeLimits(max_steps=cell.horizon, n_action_steps=cfg.n_action_steps,
+                               success_rule=cfg.success_rule)  # fmt: skip
         tel = _telemetry(cfg, store) if cfg.telemetry else None
         collector = Collector(cell, policy, recorder, identity, limits, on_step=hb.tick,
-                              telemetry=tel)  # fmt: skip
+                              telemetry=tel, busy=hb.busy)  # fmt: skip
         if cfg.follow_resets:
             return _follow_resets(cfg, bus, cell, collector, hb, stop, follower)
         done = 0
@@ -242,7 +260,8 @@ def _follow_resets(cfg: ActorConfig, bus: object, cell: RobosuiteCell,
             if plan is None:
                 break
             status("resetting")
-            outcome = executor.run(plan)
+            with hb.busy("resetting", RESET_PLAN_MAX_S):
+                outcome = executor.run(plan)
             bus.put(bus.keys.reset_result(cfg.cell), outcome.result)
             print(f"{cfg.cell}: reset {plan.plan_id} {plan.primitive} -> {plan.target_id}: "
                   f"ok={outcome.result.ok} verified={outcome.result.verified} "

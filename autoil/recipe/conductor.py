@@ -214,10 +214,12 @@ class Conductor:
 
     def run_cells(self, stage: str, rnd: int, policy: str, counts: list[int],
                   progress: Callable[[], str], *, source: str, seeds: list[int],
-                  version: str = "", resets: bool = False, horizon: int = 0) -> None:  # fmt: skip
+                  version: str = "", resets: bool = False, horizon: int = 0,
+                  success_rule: str = "") -> None:  # fmt: skip
         """Run cell k for ``counts[k]`` episodes (seeds ``seeds[k] + j`` unless following
-        resets; ``horizon`` steps at most, 0: the task's default) and wait for all, printing
-        ``progress()`` every few seconds."""
+        resets; ``horizon`` steps at most, 0: the task's default; ``success_rule``: how episodes
+        are scored, empty: the actor's default) and wait for all, printing ``progress()`` every
+        few seconds."""
         stage_dir = self.out / "stages" / stage
         stage_dir.mkdir(parents=True, exist_ok=True)
         names: list[str] = []
@@ -243,6 +245,8 @@ class Conductor:
                     f"actor.quality={self.recipe.demo_quality}", *self.bus_flags("actor")]  # fmt: skip
             if horizon:
                 args += ["--set", f"actor.horizon={horizon}"]
+            if success_rule:
+                args += ["--set", f'actor.success_rule="{success_rule}"']
             if policy == "learned":
                 args += ["--checkpoint-policy", self.policy, "--checkpoint-version", version]
                 if self.public_key is not None:

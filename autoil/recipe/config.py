@@ -57,11 +57,10 @@ class RecipeConfig:
     eval_horizon: int = 0
     """Steps per evaluation trial; 0: the task's reference horizon
     (``actors.sim.robosuite_cell.REFERENCE_HORIZONS``, 400 for Lift, Can, Square)."""
-    eval_success_rule: str = "final"
-    """How an evaluation trial is scored; recorded in every evaluation record. ``final``
-    (success at the last step, the trial stopping after 3 consecutive successes) is what the
-    run's ``autoil actor`` cells do today; ``any`` (``autoil eval``'s default) is refused until
-    the actor takes a success rule (TODO(#16): ``actor.success_rule``)."""
+    eval_success_rule: str = "any"
+    """How an evaluation trial is scored, recorded in every evaluation record: ``any`` (success at
+    any step within the horizon, the reference protocol and ``autoil eval``'s default) or
+    ``final`` (success at the last step, the trial stopping after 3 consecutive successes)."""
     actors: int = 2
     """K: cells (``autoil actor`` processes) of the run."""
     resets: bool = True
@@ -98,10 +97,9 @@ class RecipeConfig:
         if self.train_mode == "pretrain_finetune" and self.rounds and self.pretrain_steps < 1:
             raise ValueError("recipe.train_mode = 'pretrain_finetune' needs recipe.pretrain_steps "
                              ">= 1 (the pre-training phase's gradient steps)")  # fmt: skip
-        if self.eval_success_rule != "final":
-            raise ValueError(f"recipe.eval_success_rule = {self.eval_success_rule!r}: the run's "
-                             "actor cells score evaluation trials by the 'final' rule only "
-                             "(autoil eval --success-rule any scores a checkpoint by the other)")  # fmt: skip
+        if self.eval_success_rule not in ("any", "final"):
+            raise ValueError(f"recipe.eval_success_rule must be 'any' or 'final', got "
+                             f"{self.eval_success_rule!r}")  # fmt: skip
         if self.eval_horizon < 0:
             raise ValueError("recipe.eval_horizon must be >= 0 (0: the task's reference horizon)")
         check_seed_ranges(seed_ranges(self))

@@ -161,7 +161,8 @@ def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
         counts = c.split(r.eval_trials)
         seeds = [r.eval_seed + sum(counts[:k]) for k in range(r.actors)]
         c.run_cells(f"eval-{rnd}", rnd, "learned", counts, progress, source="evaluation",
-                        seeds=seeds, version=version, horizon=c.eval_horizon)  # fmt: skip
+                    seeds=seeds, version=version, horizon=c.eval_horizon,
+                    success_rule=r.eval_success_rule)  # fmt: skip
     c.wait_committed(lambda: len(firsts()), r.eval_trials, "evaluation trials")
     f = firsts()
     from autoil.eval_cmd import wilson_interval

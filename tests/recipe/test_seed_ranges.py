@@ -33,4 +33,5 @@ def test_pretrain_finetune_needs_its_steps():
         RecipeConfig(train_mode="pretrain_finetune")
     assert RecipeConfig(train_mode="pretrain_finetune", pretrain_steps=100).pretrain_steps == 100
     with pytest.raises(ValueError, match="eval_success_rule"):
-        RecipeConfig(eval_success_rule="any")
+        RecipeConfig(eval_success_rule="last")
+    assert RecipeConfig().eval_success_rule == "any"  # the reference protocol by default
