@@ -1,16 +1,20 @@
-"""Shared fixtures: free loopback ports, subprocess helpers for real autoil processes."""
+"""Shared fixtures: free loopback ports, subprocess helpers for real autoil processes, and the
+session-wide check that no test leaves processes, threads or Zenoh sessions behind for the next."""
 
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from bus.config import free_port
 
@@ -68,3 +72,129 @@ def procs() -> Iterator[Procs]:
         yield p
     finally:
         p.stop_all()
+
+
+# --- nothing outlives its test -------------------------------------------------------------------
+
+LEFTOVER_GRACE_S = 10.0
+"""How long a test's children and threads may take to finish after its teardown (a process that
+got SIGTERM a moment ago is still shutting down) before they count as left behind."""
+PR_SET_CHILD_SUBREAPER = 36
+PERSISTENT_THREADS = ("TMonitor",)  # tqdm's monitor: one per process, by design
+
+
+def _children() -> dict[int, str]:
+    """Live (non-zombie) children of this process: pid -> command line."""
+    me, out = os.getpid(), {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                stat = f.read()
+            fields = stat[stat.rindex(")") + 2 :].split()
+            if int(fields[1]) != me or fields[0] == "Z":
+                continue
+            with open(f"/proc/{d}/cmdline", "rb") as f:
+                out[int(d)] = f.read().replace(b"\0", b" ").decode(errors="replace")[:200]
+        except (OSError, ValueError):
+            continue
+    return out
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _own_state_dirs(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Default spools (``$XDG_STATE_HOME/autoil/spool/<cell>``) of this session's processes live in
+    its temp dir: not in the user's home, and not shared by parallel workers or runs."""
+    os.environ["XDG_STATE_HOME"] = str(tmp_path_factory.mktemp("state"))
+    os.environ.pop("AUTOIL_SPOOL_DIR", None)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _track_sessions() -> Iterator[list]:
+    """Every Zenoh session opened in this process (in tests or the code they call), recorded so a
+    test that leaves one open fails; also: orphaned grandchildren are re-parented to pytest
+    (Linux child subreaper), so a service whose parent was killed is seen and stopped too."""
+    opened: list = []
+    real_open = zenoh.open
+
+    def recording_open(*args: object, **kwargs: object) -> object:
+        session = real_open(*args, **kwargs)
+        opened.append(session)
+        return session
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+    zenoh.open = recording_open
+    try:
+        yield opened
+    finally:
+        zenoh.open = real_open
+
+
+@pytest.fixture(autouse=True)
+def _nothing_left_behind(request: pytest.FixtureRequest, _track_sessions: list) -> Iterator[None]:
+    """Fails the test that leaves a child process, a thread or an open Zenoh session behind (after
+    ``LEFTOVER_GRACE_S``), and cleans up after it so the next test starts on a quiet machine."""
+    before_children = set(_children())
+    before_threads = set(threading.enumerate())
+    _track_sessions.clear()
+    yield
+    problems = []
+    deadline = time.monotonic() + LEFTOVER_GRACE_S
+    while time.monotonic() < deadline:
+        left = {p: c for p, c in _children().items() if p not in before_children}
+        threads = [t for t in threading.enumerate() if t not in before_threads and t.is_alive()
+                   and not t.name.startswith(PERSISTENT_THREADS)]  # fmt: skip
+        if not left and not threads:
+            break
+        time.sleep(0.1)
+    for pid, cmd in left.items():
+        problems.append(f"process {pid} still running: {cmd}")
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    problems += [f"thread {t.name!r} still running" for t in threads]
+    for session in _track_sessions:
+        if not session.is_closed():
+            problems.append("a Zenoh session was left open")
+            session.close()
+    _track_sessions.clear()
+    if problems:
+        pytest.fail(f"{request.node.nodeid} left behind: " + "; ".join(problems), pytrace=False)
+
+
+# --- parallel runs (pytest-xdist, ``make test``) ------------------------------------------------
+
+SHARED_SESSION_FIXTURES = {"lift_files": "lift-episodes"}
+"""Expensive session fixtures: every test that uses one runs on the same xdist worker, so the
+fixture is built once per run, not once per worker."""
+SLOW_FIRST = (
+    "tests/recipe/test_run.py", "tests/success/", "tests/learner/test_service.py",
+    "tests/recipe/test_run_robomimic.py", "tests/reset_service/test_fleet_e2e.py",
+    "tests/actors/test_actor_store.py", "tests/telemetry/test_viewer_fleet.py", "tests/multihost/",
+    "tests/faults/test_fleet_kills.py", "tests/faults/test_learner_faults.py",
+    "tests/telemetry/test_figures_and_view.py", "tests/actors/test_demo_cli.py",
+    "tests/actors/test_robosuite_cell.py", "tests/reset_service/test_primitives.py",
+    "tests/autoil/test_robomimic.py",
+)
+"""Modules that take longest (``--durations``), scheduled first so no worker starts one last."""
+
+
+@pytest.hookimpl(tryfirst=True)  # before xdist's own hook turns the groups into node ids
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under ``--dist loadgroup`` a module's tests stay on one worker (its module fixtures are
+    built once), tests sharing an expensive session fixture stay together, slow modules go first."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            shared = [g for f, g in SHARED_SESSION_FIXTURES.items() if f in item.fixturenames]
+            item.add_marker(pytest.mark.xdist_group(shared[0] if shared else item.module.__name__))
+
+    def rank(item: pytest.Item) -> int:
+        path = item.nodeid.split("::")[0]
+        return next((i for i, p in enumerate(SLOW_FIRST) if path.startswith(p)), len(SLOW_FIRST))
+
+    items.sort(key=rank)  # stable: file order within a module is kept

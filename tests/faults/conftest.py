@@ -23,7 +23,10 @@ from tests.replay_store.conftest import store_factory  # noqa: F401 - the shared
 
 LONG = os.environ.get("AUTOIL_LONG_FAULTS") == "1"
 RESULTS = Path(os.environ.get("AUTOIL_FAULTS_RESULTS") or REPO / "runs" / "faults")
-RECORDS = RESULTS / "results.jsonl"
+WORKER = os.environ.get("PYTEST_XDIST_WORKER")
+"""Set when ``make test`` runs the suite on several pytest-xdist workers: each keeps its own
+records (and partial report), so no worker truncates or renders another's."""
+RECORDS = RESULTS / (f"results-{WORKER}.jsonl" if WORKER else "results.jsonl")
 _recorded: set[str] = set()
 
 
@@ -41,8 +44,8 @@ def _fault_session() -> Iterator[None]:
     from tests.faults.report import render
 
     text = render(RECORDS, long=LONG)
-    (RESULTS / "RELIABILITY.md").write_text(text)
-    if os.environ.get("AUTOIL_WRITE_RELIABILITY") == "1":
+    (RESULTS / (f"RELIABILITY-{WORKER}.md" if WORKER else "RELIABILITY.md")).write_text(text)
+    if os.environ.get("AUTOIL_WRITE_RELIABILITY") == "1" and not WORKER:
         (REPO / "RELIABILITY.md").write_text(text)
 
 
