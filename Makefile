@@ -6,11 +6,12 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup run test test-multihost test-faults bench clean help
+.PHONY: setup run test test-long test-multihost test-faults bench clean help
 
 help:
 	@echo "make run    - set up .venv, then run the recipe on configs/lift_smoke.toml (~10 min)"
-	@echo "make test   - set up .venv, then run the test suite"
+	@echo "make test   - set up .venv, then run the test suite (TEST_WORKERS=2 parallel workers)"
+	@echo "make test-long - the long variants that make test leaves out (marker: long)"
 	@echo "make test-multihost - the multi-host tests on network namespaces, long variant (root)"
 	@echo "make test-faults - fault injection, fuzzing, security: long variants; rewrites RELIABILITY.md"
 	@echo "make bench  - set up .venv, then run the benchmarks in bench/"
@@ -35,8 +36,16 @@ run: $(STAMP)
 	$(BIN)/python -m autoil.cli run $(RUN_CONFIG) --out $(RUN_OUT) \
 		$(if $(wildcard $(RUN_OUT)/state.json),--resume,)
 
+# Two workers: most tests wait on processes, the bus or the simulator of another process, so two
+# keep a 2-core machine busy (docs/testing.md has the measurements).
+TEST_WORKERS ?= 2
+PYTEST_PAR := -n $(TEST_WORKERS) --dist loadgroup
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(PYTEST_PAR) -m "not long" --durations=30
+
+test-long: $(STAMP)
+	$(BIN)/python -m pytest -q $(PYTEST_PAR) -m long --durations=30
 
 # Router, store and actor hosts as Linux network namespaces (needs root; skips otherwise).
 test-multihost: $(STAMP)

@@ -1,5 +1,6 @@
 """Demos and actors streaming into a real ``autoil store`` over loopback Zenoh; a store that is
-down for 20 s in the middle loses nothing."""
+killed in the middle and stays down while episodes pile up in the spool loses nothing (for 20 s
+and 10 episodes in ``make test-long``)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import pytest
 
 from tests.conftest import REPO, Procs, free_port
 
@@ -30,22 +33,36 @@ def wait_for(pred, timeout_s: float) -> bool:
     return False
 
 
-def test_store_down_for_20s_loses_nothing(procs: Procs, tmp_path: Path) -> None:
+def sealed_in_spool(spool: Path) -> int:
+    """Episodes the demo finished and still keeps (sealed: final chunk on disk, not committed)."""
+    return len(list((spool / "episodes").glob("*/*.final.chunk")))
+
+
+@pytest.mark.parametrize(("episodes", "down_s"), [
+    (5, 0.0), pytest.param(10, 20.0, marks=pytest.mark.long)])  # fmt: skip
+def test_store_down_loses_nothing(procs: Procs, tmp_path: Path, episodes: int,
+                                  down_s: float) -> None:  # fmt: skip
+    """The store is killed after 2 commits and restarted only once 2 more episodes are sealed in
+    the spool (and ``down_s`` has passed)."""
     ep = f"tcp/127.0.0.1:{free_port()}"
-    root = tmp_path / "store"
+    root, spool = tmp_path / "store", tmp_path / "spool"
     store = procs.start("-m", "autoil.cli", "store", "--root", str(root), "--listen", ep,
                         wait_for="serving")  # fmt: skip
     demo = subprocess.Popen(
-        [sys.executable, "-m", "autoil.cli", "demo", "--env", "Lift", "--episodes", "10",
-         "--connect", ep, "--spool", str(tmp_path / "spool"), "--cell", "demo-0"],
+        [sys.executable, "-m", "autoil.cli", "demo", "--env", "Lift", "--episodes", str(episodes),
+         "--connect", ep, "--spool", str(spool), "--cell", "demo-0"],
         cwd=REPO, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         env=dict(os.environ, PYTHONUNBUFFERED="1"),
     )  # fmt: skip
     try:
-        assert wait_for(lambda: len(listed(root)) >= 2, 120), "no episode committed"
+        committed = lambda: len(list(root.glob("episodes/*/*.mcap")))  # noqa: E731
+        assert wait_for(lambda: committed() >= 2, 120), "no episode committed"
         store.send_signal(signal.SIGKILL)
         store.wait(10)
-        time.sleep(20)  # the demo keeps collecting into its spool meanwhile
+        down_until = time.monotonic() + down_s
+        # the demo keeps collecting into its spool meanwhile
+        assert wait_for(lambda: sealed_in_spool(spool) >= 2 and time.monotonic() >= down_until,
+                        120 + down_s), "the demo did not go on collecting into its spool"  # fmt: skip
         procs.start("-m", "autoil.cli", "store", "--root", str(root), "--listen", ep,
                     wait_for="serving")  # fmt: skip
         stdout, stderr = demo.communicate(timeout=240)
@@ -56,7 +73,7 @@ def test_store_down_for_20s_loses_nothing(procs: Procs, tmp_path: Path) -> None:
     summary = json.loads(stdout.strip().splitlines()[-1])
     rows = listed(root)
     ids = [r["episode_id"] for r in rows]
-    assert sorted(ids) == sorted(summary["episode_ids"]) and len(set(ids)) == 10
+    assert sorted(ids) == sorted(summary["episode_ids"]) and len(set(ids)) == episodes
     assert all(r["source"] == "human" for r in rows)
     verify = subprocess.run([sys.executable, "-m", "autoil.cli", "episodes", "verify", "--root",
                              str(root)], cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip

@@ -29,7 +29,8 @@ def official_metadata(path: Path) -> dict[str, str]:
 
 
 # success rates over 50 seeds per task: bench/demonstrator_success.py (RESULTS.md); here a few
-@pytest.mark.parametrize(("task", "n", "min_ok"), [("Lift", 10, 9), ("NutAssemblySquare", 5, 4)])
+@pytest.mark.parametrize(("task", "n", "min_ok"), [
+    ("Lift", 3, 3), pytest.param("NutAssemblySquare", 5, 4, marks=pytest.mark.long)])
 def test_demo_writes_replayable_successful_episodes(tmp_path: Path, task: str, n: int,
                                                     min_ok: int) -> None:  # fmt: skip
     out = autoil("demo", "--env", task, "--episodes", str(n), "--out", str(tmp_path))
@@ -41,10 +42,10 @@ def test_demo_writes_replayable_successful_episodes(tmp_path: Path, task: str, n
     assert all(m["source"] == "human" and m["task"] == task for m in metas)
     assert sum(m["env_success"] == "true" for m in metas) >= min_ok
     assert summary["successes"] == sum(m["env_success"] == "true" for m in metas)
-    check = autoil("episodes", "replay", "--check", "--json", *map(str, files[:5]))
+    check = autoil("episodes", "replay", "--check", "--json", *map(str, files[:2]))
     assert check.returncode == 0, check.stdout + check.stderr[-2000:]
     reports = [json.loads(line) for line in check.stdout.splitlines()]
-    assert len(reports) == 5 and all(r["max_deviation"] < 1e-6 for r in reports)
+    assert len(reports) == 2 and all(r["max_deviation"] < 1e-6 for r in reports)
 
 
 def test_demo_needs_a_destination() -> None:

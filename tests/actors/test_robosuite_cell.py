@@ -105,11 +105,11 @@ def test_hard_resets_with_a_camera_do_not_leak_memory():
 
     cell = RobosuiteCell(SimCellConfig(task="Lift", cameras=("agentview",), camera_hw=(32, 32)))
     try:
-        for i in range(3):
+        for i in range(2):
             cell.reset(seed=i)
         before = rss_mb()
-        for i in range(6):
+        for i in range(3):  # the leak this guards against: ~750 MB over these 3
             cell.reset(seed=10 + i)
-        assert rss_mb() - before < 150, f"grew {rss_mb() - before:.0f} MB over 6 hard resets"
+        assert rss_mb() - before < 150, f"grew {rss_mb() - before:.0f} MB over 3 hard resets"
     finally:
         cell.close()

@@ -46,7 +46,7 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
     toml = tmp_path / "fleet.toml"
     toml.write_text("[actor]\nquality = 0.9\n[reset]\ntimeout_s = 15.0\n")
     client = ("--mode", "client", "--connect", ep, "--set", "bus.heartbeat_interval_s=0.5")
-    n_eps = 10 if LONG else 5
+    n_eps = 10 if LONG else 3
     args = {
         "router": ("router", "--listen", ep),
         "store": ("store", "--root", str(root), *client),
@@ -61,6 +61,15 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
 
     def start(name: str) -> None:
         procs[name] = spawn(logs / f"{name}.log", *args[name])
+
+    def restart(name: str) -> None:
+        """cell-0 starts with 4x the episodes so it is still collecting at its kill point; once
+        restarted, n_eps more are enough to show it delivers its spool and goes on."""
+        if name == "cell-0":
+            argv = list(args[name])
+            argv[argv.index("--episodes") + 1] = str(n_eps)
+            args[name] = tuple(argv)
+        start(name)
 
     killed: list[str] = []
     try:
@@ -92,7 +101,7 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
             procs[name].wait(10)
             killed.append(name)
             time.sleep(rng.uniform(0.0, 2.0))
-            start(name)
+            restart(name)
         assert "cell-0" in killed, "the actor finished before its kill point"
         for cell in ("cell-0", "cell-1"):
             rc = procs[cell].wait(timeout=600 if LONG else 400)
@@ -130,7 +139,8 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
     record("crash", "kill -9 of each service of a running fleet; a hung actor",
            f"router + store, success, reset and 2 Lift actors (follow resets) as client processes; "
            f"SIGKILL at random points (seed {seed}) of {', '.join(killed)}, each restarted with the "
-           "same arguments; before that, cell-1 SIGSTOPped mid-collection",
+           "same arguments (cell-0 asked for fewer episodes the second time); before that, "
+           "cell-1 SIGSTOPped mid-collection",
            f"every service came back by itself; the hung actor was reported hung by autoil status "
            f"after {hung_after_s:.1f} s and resumed on SIGCONT; both actors ended 'all delivered'; "
            f"all {len(reported)} reported episodes stored once, readable (episodes verify) and tagged",

@@ -33,6 +33,8 @@ lr_warmup_steps = 2
 log_every = 2
 [data]
 mixture = "aggregate"
+[actor]
+horizon = 40  # an untrained policy's episodes run to the horizon: keep them short
 [learner]
 node_id = "learner-t"
 """

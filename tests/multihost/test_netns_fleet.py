@@ -1,5 +1,6 @@
 """Across hosts: router, store (+ success) and two actor hosts, each its own network namespace
-and address; one actor host's cable is pulled for 20 s mid-collection and plugged back in.
+and address; one actor host's cable is pulled for 12 s (20 s in the long variant) mid-collection
+and plugged back in.
 Every episode each actor reported is then in the store exactly once, readable and tagged.
 
 Needs root (skips otherwise). ``make test`` runs the TLS + password + access-control fleet;
@@ -16,7 +17,8 @@ import pytest
 from tests.multihost.conftest import LONG
 from tests.multihost.fleet import Fleet, store_listing, store_verify
 
-CUT_S = 20.0
+CUT_S = 20.0 if LONG else 12.0
+"""Longer than Zenoh's 10 s lease either way: the sessions really drop and reconnect."""
 
 
 def _wait_episodes(fleet: Fleet, cell: str, n: int, timeout_s: float) -> None:
@@ -33,7 +35,7 @@ def _wait_episodes(fleet: Fleet, cell: str, n: int, timeout_s: float) -> None:
 def test_cut_actor_link_loses_no_episode(fleet_factory, transport: str) -> None:
     fleet: Fleet = fleet_factory(transport)
     root = fleet.start_services(success=True)
-    n_a, n_b = (12, 40) if LONG else (6, 16)
+    n_a, n_b = (12, 40) if LONG else (4, 12)
     fleet.start_collector("actor-a", "cell-a", n_a, seed=0)
     fleet.start_collector("actor-b", "cell-b", n_b, seed=1000)
 

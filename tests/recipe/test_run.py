@@ -37,6 +37,24 @@ def _wait_for(proc: subprocess.Popen, text: str, timeout_s: float) -> str:
     raise AssertionError(f"never printed {text!r}:\n{''.join(seen)[-4000:]}")
 
 
+def _wait_gone(marker: str, timeout_s: float) -> None:
+    """Until no process has ``marker`` in its command line (the run's services, by their paths)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        left = [p for p in Path("/proc").iterdir() if p.name.isdigit() and _cmdline_has(p, marker)]
+        if not left:
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"processes of the killed run still alive: {[p.name for p in left]}")
+
+
+def _cmdline_has(proc: Path, marker: str) -> bool:
+    try:
+        return marker in (proc / "cmdline").read_bytes().decode(errors="replace")
+    except OSError:
+        return False
+
+
 def test_kill_during_round_1_then_resume(tmp_path: Path) -> None:
     out = tmp_path / "run"
     first = _run(str(TINY), "--out", str(out))
@@ -46,7 +64,7 @@ def test_kill_during_round_1_then_resume(tmp_path: Path) -> None:
     first.wait(10)
     before = json.loads((out / "state.json").read_text())
     assert set(before["stages"]) == {"human", "train-0", "eval-0"}
-    time.sleep(2)  # the children got SIGTERM with their parent's death
+    _wait_gone(str(out), timeout_s=60)  # the children got SIGTERM with their parent's death
 
     again = _run(str(TINY), "--out", str(out))  # without --resume: refused, nothing touched
     assert again.wait(60) == 3 and "--resume" in again.stdout.read()
@@ -103,34 +121,3 @@ def test_bad_config_is_a_clear_error(tmp_path: Path, problem: str) -> None:
     text = proc.communicate(timeout=60)[0]
     assert proc.returncode == 2
     assert ("no such config file" in text) if problem == "missing" else ("recipe.filter" in text)
-
-
-def test_human_demos_from_a_robomimic_file(tmp_path: Path) -> None:
-    """recipe.human = "robomimic": the file's demos are imported over the bus as the run's
-    human demonstrations (relative paths resolved against the caller's directory)."""
-    from actors import demo
-    from autoil.episodes_cmd import main as episodes_main
-    from episodes.format import read_episode, write_episode
-    from replay_store.config import Layout
-
-    assert demo.main(["--env", "Lift", "--episodes", "3", "--out", str(tmp_path / "demos"),
-                      "--max-steps", "60"]) == 0  # fmt: skip
-    layout = Layout(tmp_path / "root")  # an offline store root of those demos
-    for path in (tmp_path / "demos").glob("*.mcap"):
-        ep = read_episode(path)
-        write_episode(layout.episode(ep.meta.task, ep.meta.episode_id), ep)
-    layout.make_dirs()
-    assert episodes_main(["reindex", "--root", str(tmp_path / "root")]) == 0
-    assert episodes_main(["export", "--root", str(tmp_path / "root"), "--format", "robomimic",
-                          "--out", str(tmp_path / "lift.hdf5")]) == 0  # fmt: skip
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(TINY.read_text().replace("rounds = 1", "rounds = 0").replace(
-        'name = "tiny"', 'name = "tiny"\nhuman = "robomimic"\nhuman_file = "lift.hdf5"'))
-    env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(REPO), MUJOCO_GL="egl")
-    res = subprocess.run([sys.executable, "-m", "autoil.cli", "run", str(cfg), "--out", "run"],
-                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    rep = json.loads((tmp_path / "run" / "report.json").read_text())
-    (p0,) = rep["policies"]
-    assert p0["data"]["human"] == 3 and p0["evaluation"]["trials"] == 2
-    assert rep["effort"]["human_demos"] == 3

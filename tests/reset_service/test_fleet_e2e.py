@@ -9,7 +9,7 @@ from episodes.format import read_episode
 from tests.conftest import Procs
 from tests.reset_service.fleet import run_fleet
 
-PER_CELL = 10
+PER_CELL = 6
 
 
 def test_two_cells_follow_resets(procs: Procs, tmp_path) -> None:

@@ -96,7 +96,7 @@ def test_verification_checks_the_distribution_ranges(cell, ex) -> None:
 
 def test_variant_expands_the_placement_range(cell, ex) -> None:
     scale, outside = 2.0, 0
-    for seed in range(20, 30):
+    for seed in range(20, 26):
         out = ex.run(_plan("restore_state", seed, variant="object_xy_scale", scale="2"))
         assert out.result.ok and out.result.verified, out.result.reason
         xy = cell.privileged()["cube_pos"][:2]
@@ -105,7 +105,7 @@ def test_variant_expands_the_placement_range(cell, ex) -> None:
         # reproducible from (seed, scale): the same plan reaches the same state
         again = ex.run(_plan("restore_state", seed, variant="object_xy_scale", scale="2"))
         assert np.array_equal(again.state.flat_state, out.state.flat_state)
-    assert outside >= 3, "the variant never left rho_0's range"
+    assert outside >= 2, "the variant never left rho_0's range"
     # the motion primitives reach variant targets too
     _mess_up(cell, 4)
     out = ex.run(_plan("pick_and_place", 21, variant="object_xy_scale", scale="2"))

@@ -1,8 +1,9 @@
 """Fixtures: a small fleet of real robosuite Lift episodes (made once, cached), as a store root.
 
-The episodes come from ``autoil demo`` (scripted operator, quality 0.2, 120-step horizon, agentview
-64x64), so some succeed and some fail. They are cached in ``$AUTOIL_SUCCESS_DATA`` (default
-``/tmp/success_data/tests``); a cold cache costs one ~1-2 minute run of the simulator.
+The episodes come from ``autoil demo`` (scripted operator, quality 0.5, a 62-step horizon that
+cuts the slower demonstrations short, agentview 64x64), so some succeed and some fail. They are
+made once per test session (about 30 s of simulation); ``$AUTOIL_SUCCESS_DATA`` names a folder to
+keep them in across sessions instead (for working on the success tests alone).
 """
 
 from __future__ import annotations
@@ -20,11 +21,10 @@ from replay_store.rebuild import reindex
 from tests.conftest import REPO
 from tests.replay_store.conftest import store_factory  # noqa: F401 - the in-process store
 
-N_EPISODES = 8
+N_EPISODES = 6
 
 
-def cached_lift_episodes() -> list[Path]:
-    cache = Path(os.environ.get("AUTOIL_SUCCESS_DATA", "/tmp/success_data/tests"))
+def lift_episodes(cache: Path) -> list[Path]:
     files = sorted(cache.glob("*.mcap"))
     if len(files) < N_EPISODES:
         shutil.rmtree(cache, ignore_errors=True)
@@ -41,8 +41,9 @@ def cached_lift_episodes() -> list[Path]:
 
 
 @pytest.fixture(scope="session")
-def lift_files() -> list[Path]:
-    files = cached_lift_episodes()
+def lift_files(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    keep = os.environ.get("AUTOIL_SUCCESS_DATA")
+    files = lift_episodes(Path(keep) if keep else tmp_path_factory.mktemp("lift-episodes"))
     truths = {read_meta(p).env_success for p in files}
     assert truths == {True, False}, "the cached fleet needs successes and failures"
     return files

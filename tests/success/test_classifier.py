@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from episodes.format import read_episode
+from tests.success.conftest import N_EPISODES
 from success.audit import main as audit_main
 from success.detectors.classifier import ClassifierDetector
 from success.train import main as train_main
@@ -22,7 +23,7 @@ def test_train_save_load_detect(
                      "--val-fraction", "0.25"])  # fmt: skip
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["n"] == 8 and summary["n_val"] >= 2
+    assert summary["n"] == N_EPISODES and summary["n_val"] >= 2
     assert 0.0 <= summary["val_error_at_0.5"] <= 1.0 and 0.0 <= summary["threshold"] <= 1.0
     sidecar = json.loads(out.with_suffix(".json").read_text())
     assert sidecar["image_hw"] == [32, 32]
@@ -33,7 +34,7 @@ def test_train_save_load_detect(
     assert audit_main(["--root", str(lift_root), "--detector", "classifier", "--task", "Lift",
                        "--checkpoint", str(out.with_suffix(".safetensors")),
                        "--json"]) == 0  # fmt: skip
-    assert json.loads(capsys.readouterr().out.strip())["n"] == 8
+    assert json.loads(capsys.readouterr().out.strip())["n"] == N_EPISODES
 
 
 def test_tampered_checkpoint_is_refused(lift_root: Path) -> None:

@@ -18,6 +18,7 @@ from success.detectors import DetectorError
 from success.detectors.env import EnvDetector
 from success.detectors.pixel import PixelRule, rgb_to_hsv
 from success.store_root import StoreRoot
+from tests.success.conftest import N_EPISODES
 
 
 def framed(frame: np.ndarray, gripper: float, n: int = 8) -> Episode:
@@ -66,11 +67,11 @@ def test_env_detector_needs_ground_truth(lift_files: list[Path]) -> None:
 def test_env_and_pixel_audits_on_the_fleet(lift_root: Path, capsys) -> None:  # noqa: ANN001
     root = StoreRoot(lift_root)
     env = audit(root, "env", SuccessConfig(), truth="env")
-    assert env["n"] == 8 and env["error"] == 0.0 and env["fp"] == env["fn"] == 0
+    assert env["n"] == N_EPISODES and env["error"] == 0.0 and env["fp"] == env["fn"] == 0
     pixel = audit(root, "pixel", SuccessConfig(), truth="env")
     print(f"pixel on {pixel['n']} Lift episodes: FP {pixel['fp']}/{pixel['fp'] + pixel['tn']}, "
           f"FN {pixel['fn']}/{pixel['fn'] + pixel['tp']}")  # fmt: skip
-    assert pixel["n"] == 8 and pixel["errors"] == 0 and pixel["error"] <= 0.25
+    assert pixel["n"] == N_EPISODES and pixel["errors"] == 0 and pixel["error"] <= 0.25
     assert audit_main(["--root", str(lift_root), "--detector", "pixel", "--json"]) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report["source"] == "offline" and report["let_in_wrongly"] == pixel["fp"]

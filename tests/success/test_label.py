@@ -9,6 +9,7 @@ from success.audit import audit
 from success.config import SuccessConfig
 from success.label_cmd import main as label_main
 from success.store_root import StoreRoot
+from tests.success.conftest import N_EPISODES
 
 
 def test_labels_from_stdin(lift_root: Path, tmp_path: Path) -> None:
@@ -29,7 +30,7 @@ def test_labels_from_stdin(lift_root: Path, tmp_path: Path) -> None:
     first = out2.getvalue().split("episode ", 2)[1].split(":")[0]
     assert first not in human
     report = audit(StoreRoot(lift_root), "human", SuccessConfig())
-    assert report["truth"] == "env" and report["n"] == 2 and report["untagged"] == 6
+    assert report["truth"] == "env" and report["n"] == 2 and report["untagged"] == N_EPISODES - 2
 
 
 def test_labels_published_on_the_bus_reach_the_store(

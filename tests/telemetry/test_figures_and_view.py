@@ -24,7 +24,7 @@ from tests.telemetry.store_builder import build_store
 @pytest.fixture(scope="module")
 def store(tmp_path_factory) -> tuple[Path, list[str]]:
     root = tmp_path_factory.mktemp("plots") / "store"
-    ids = build_store(root, 2, 2, cameras=("agentview",), max_steps=70)
+    ids = build_store(root, 2, 2, cameras=("agentview",), max_steps=40)
     return root, ids
 
 

@@ -74,7 +74,7 @@ def test_viewer_saves_fleet_telemetry_and_status_watch_shows_it(procs: Procs, tm
     procs.start("-m", "autoil.cli", "learner", "--config", str(cfg), "--work-dir",
                 str(tmp_path / "learner"), "--connect", ep, wait_for="serving", timeout_s=60)  # fmt: skip
     actor = procs.start("-m", "autoil.cli", "actor", "--cell", "cell-t", "--env", "Lift",
-                        "--episodes", "4", "--telemetry", "--config", str(cfg), "--connect", ep,
+                        "--episodes", "3", "--telemetry", "--config", str(cfg), "--connect", ep,
                         "--spool", str(tmp_path / "spool"), wait_for="episode 1 ", timeout_s=90)  # fmt: skip
     watch = subprocess.run(  # while the cell collects its next episodes
         [sys.executable, "-m", "autoil.cli", "status", "--watch", "--count", "3", "--interval",
@@ -104,6 +104,7 @@ def test_viewer_saves_fleet_telemetry_and_status_watch_shows_it(procs: Procs, tm
     screen = watch.stdout
     rows = [line.split() for line in screen.splitlines() if line.startswith("cell-t ")]
     assert any(r[1] == "yes" for r in rows), screen[-3000:]  # the cell is alive ...
-    assert any(r[2] in ("running", "ready") for r in rows), screen[-3000:]  # ... and collecting
+    # ... and collecting: a step of the episode loop, not starting, silent or stalled
+    assert any(r[2] in ("running", "ready", "resetting", "recording") for r in rows), screen[-3000:]
     for text in ("learner learner-t", "store store-0", "episodes/s", "open operator requests"):
         assert text in screen, screen[-3000:]
