@@ -39,7 +39,7 @@ run: $(STAMP)
 # Two workers: most tests wait on processes, the bus or the simulator of another process, so two
 # keep a 2-core machine busy (docs/testing.md has the measurements).
 TEST_WORKERS ?= 2
-PYTEST_PAR := -n $(TEST_WORKERS) --dist loadgroup
+PYTEST_PAR := -n $(TEST_WORKERS) --dist loadscope  # scopes: tests/conftest.py (pytest_xdist_make_scheduler)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_PAR) -m "not long" --durations=30

@@ -88,6 +88,7 @@ class TelemetryPublisher:
         self.bus, self.source = bus, check_id(source, "source")
         self.cfg = cfg or PublisherConfig()
         self.sent = self.dropped = self.rate_limited = self.errors = 0
+        self._q_lock = threading.Lock()
         self._q: collections.deque[_Sample] = collections.deque(maxlen=max(1, self.cfg.capacity))
         self._next: dict[str, float] = {}
         self._polls: list[_Poll] = []
@@ -119,10 +120,12 @@ class TelemetryPublisher:
         if self._stop.is_set():
             return
         small = {k: downscale(v, self.cfg.max_image_side) for k, v in (images or {}).items()}
-        if len(self._q) == self._q.maxlen:
-            self.dropped += 1  # the deque drops the oldest sample on append
-        self._q.append(_Sample(scope or self.source, stream, time.monotonic_ns(),
-                               dict(scalars or {}), dict(arrays or {}), text, small))  # fmt: skip
+        sample = _Sample(scope or self.source, stream, time.monotonic_ns(), dict(scalars or {}),
+                         dict(arrays or {}), text, small)  # fmt: skip
+        with self._q_lock:  # the check and the append as one: the drain thread pops meanwhile
+            if len(self._q) == self._q.maxlen:
+                self.dropped += 1  # the deque drops the oldest sample on append
+            self._q.append(sample)
         self._wake.set()
 
     def every(self, interval_s: float, stream: str, fn: Callable[[], Mapping[str, float]]) -> None:
@@ -170,7 +173,8 @@ class TelemetryPublisher:
     def _drain(self) -> None:
         while True:
             try:
-                s = self._q.popleft()
+                with self._q_lock:
+                    s = self._q.popleft()
             except IndexError:
                 return
             try:

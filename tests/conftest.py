@@ -169,9 +169,9 @@ def _nothing_left_behind(request: pytest.FixtureRequest, _track_sessions: list) 
 
 # --- parallel runs (pytest-xdist, ``make test``) ------------------------------------------------
 
-SHARED_SESSION_FIXTURES = {"lift_files": "lift-episodes"}
-"""Expensive session fixtures: every test that uses one runs on the same xdist worker, so the
-fixture is built once per run, not once per worker."""
+SHARED_SCOPES = {"tests/success/": "lift-episodes"}
+"""Modules whose tests share an expensive session fixture (``lift_files``): one xdist scope, so
+the fixture is built once per run, not once per worker."""
 SLOW_FIRST = (
     "tests/recipe/test_run.py", "tests/success/", "tests/learner/test_service.py",
     "tests/recipe/test_run_robomimic.py", "tests/reset_service/test_fleet_e2e.py",
@@ -184,17 +184,26 @@ SLOW_FIRST = (
 """Modules that take longest (``--durations``), scheduled first so no worker starts one last."""
 
 
-@pytest.hookimpl(tryfirst=True)  # before xdist's own hook turns the groups into node ids
+def _rank(nodeid: str) -> int:
+    path = nodeid.split("::")[0]
+    return next((i for i, p in enumerate(SLOW_FIRST) if path.startswith(p)), len(SLOW_FIRST))
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Under ``--dist loadgroup`` a module's tests stay on one worker (its module fixtures are
-    built once), tests sharing an expensive session fixture stay together, slow modules go first."""
-    for item in items:
-        if item.get_closest_marker("xdist_group") is None:
-            shared = [g for f, g in SHARED_SESSION_FIXTURES.items() if f in item.fixturenames]
-            item.add_marker(pytest.mark.xdist_group(shared[0] if shared else item.module.__name__))
+    """Slow modules first (stable: file order within a module is kept)."""
+    items.sort(key=lambda item: _rank(item.nodeid))
 
-    def rank(item: pytest.Item) -> int:
-        path = item.nodeid.split("::")[0]
-        return next((i for i, p in enumerate(SLOW_FIRST) if path.startswith(p)), len(SLOW_FIRST))
 
-    items.sort(key=rank)  # stable: file order within a module is kept
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config: pytest.Config, log: object) -> object:
+    """A module's tests on one worker (its module fixtures built once), the modules of
+    ``SHARED_SCOPES`` together. (xdist's own ``loadgroup`` marks do not reach its scheduler with
+    pytest 9.2, which no longer takes a node id from ``item._nodeid``.)"""
+    from xdist.scheduler import LoadScopeScheduling
+
+    class ByModule(LoadScopeScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            path = nodeid.split("::", 1)[0]
+            return next((g for p, g in SHARED_SCOPES.items() if path.startswith(p)), path)
+
+    return ByModule(config, log)
