@@ -130,12 +130,21 @@ def _decode_array(raw: Any, path: str, limits: Limits) -> np.ndarray:
     if not isinstance(data, bytes):
         raise SchemaError(f"{path}: array data must be bytes")
     dtype = np.dtype(dtype_s)
+    # every dimension on its own must fit the limit: a zero-size array may otherwise claim a
+    # dimension numpy cannot hold ([0, 2**63-1]), which the product below would not catch
+    widest = max(shape, default=0) * dtype.itemsize
+    if widest > limits.max_array_bytes:
+        raise LimitError(f"{path}: array dimension of {widest} bytes exceeds "
+                         f"{limits.max_array_bytes} (shape {shape})")  # fmt: skip
     n_bytes = math.prod(shape) * dtype.itemsize
     if n_bytes > limits.max_array_bytes:
         raise LimitError(f"{path}: array of {n_bytes} bytes exceeds {limits.max_array_bytes}")
     if len(data) != n_bytes:
         raise SchemaError(f"{path}: {len(data)} data bytes do not fill shape {shape} of {dtype}")
-    return np.frombuffer(data, dtype=dtype).reshape(shape)
+    try:
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    except ValueError as exc:  # not reachable with the checks above; the contract holds anyway
+        raise SchemaError(f"{path}: shape {shape} of {dtype}: {exc}") from exc
 
 
 def _decode_value(raw: Any, tp: Any, path: str, limits: Limits) -> Any:  # noqa: C901
