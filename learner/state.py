@@ -2,8 +2,10 @@
 
 Tensors: ``model.*`` (training weights), ``ema.*`` (EMA weights), ``optim.<i>.{exp_avg,
 exp_avg_sq,step}`` (AdamW moments per parameter, in ``parameters()`` order), ``rng.torch``
-(CPU generator state). JSON: step, EMA step, sampler rng state, the config hash it belongs to.
-Written atomically (the JSON last), so a crash leaves the previous complete state.
+(CPU generator state); header metadata ``format = policies.checkpoint.TRAINING_STATE_FORMAT``,
+so a checkpoint loader handed this file by mistake says what it is. JSON: step, EMA step,
+sampler rng state, the config hash it belongs to. Written atomically (the JSON last), so a crash
+leaves the previous complete state. Not a policy checkpoint: those are ``OUT/checkpoints/``.
 """
 
 from __future__ import annotations
@@ -16,6 +18,9 @@ import torch
 from safetensors.torch import load_file, save
 
 from episodes.format import write_bytes_atomic
+from policies.checkpoint_header import TRAINING_STATE_FORMAT
+
+FORMAT_VERSION = "1"
 
 
 def state_paths(out_dir: Path) -> tuple[Path, Path]:
@@ -35,7 +40,8 @@ def save_state(out_dir: Path, model: torch.nn.Module, ema_model: torch.nn.Module
             tensors[f"optim.{i}.{name}"] = torch.as_tensor(value).detach().cpu().clone()
     tensors["rng.torch"] = torch.get_rng_state()
     weights, meta = state_paths(out_dir)
-    write_bytes_atomic(weights, save(tensors))
+    marker = {"format": TRAINING_STATE_FORMAT, "format_version": FORMAT_VERSION}
+    write_bytes_atomic(weights, save(tensors, metadata=marker))
     write_bytes_atomic(meta, json.dumps(info, sort_keys=True).encode())
 
 

@@ -10,19 +10,25 @@ sidecar repeats that metadata and adds ``version``, ``sha256`` (of the .safetens
 Loading verifies the sha256, rebuilds the policy from ``config`` and ``spec``, installs the
 statistics (missing ones are an error) and loads the weights strictly. ``check_spec`` compares a
 checkpoint's spec with a cell's observation spec and action dim. No pickle anywhere.
+
+Every parser here raises only :class:`CheckpointError` on any bytes. A safetensors file that is
+not a policy checkpoint is a :class:`NotACheckpoint` that says what it is: the learner's resumable
+training state (``RUN/state/last.safetensors``, marked ``format = TRAINING_STATE_FORMAT`` in its
+header metadata by :mod:`learner.state`) or a file without autoil's policy metadata; loading by
+path then names the checkpoints to pass instead (``RUN/checkpoints/<version>.safetensors``).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
@@ -30,15 +36,12 @@ from bus.config import build, to_plain
 from bus.errors import ConfigError
 from bus.messages import PolicySpec, TensorSpec
 from episodes.format import write_bytes_atomic
+from policies.checkpoint_header import (  # noqa: F401 - re-exported: the format's one API
+    FORMAT, FORMAT_VERSION, META_KEY, TRAINING_STATE_FORMAT, CheckpointError, NotACheckpoint,
+    safetensors_header,
+)
+from policies.checkpoint_header import header_meta as _header_meta
 from policies.diffusion.policy import ALGORITHM, DiffusionConfig, DiffusionPolicy
-
-FORMAT = "autoil-checkpoint"
-FORMAT_VERSION = 1
-META_KEY = "autoil"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used: unreadable, tampered with, or inconsistent."""
 
 
 class ChecksumMismatch(CheckpointError):
@@ -84,8 +87,8 @@ def spec_from_json(data: Mapping[str, Any]) -> PolicySpec:
                for k, v in data["obs"].items()}  # fmt: skip
         return PolicySpec(obs=obs, **{k: data[k] for k in (
             "action_dim", "n_obs_steps", "horizon", "n_action_steps", "algorithm")})  # fmt: skip
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise CheckpointError(f"bad spec in checkpoint: {exc}") from exc
+    except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as exc:
+        raise CheckpointError(f"bad spec in checkpoint: {type(exc).__name__}: {exc}") from exc
 
 
 def version_of(policy: str, step: int, sha256: str) -> str:
@@ -134,21 +137,6 @@ def sidecar_json(meta: CheckpointMeta) -> str:
     }, indent=1, sort_keys=True)  # fmt: skip
 
 
-def _header_meta(blob: bytes) -> dict[str, Any]:
-    """The ``autoil`` metadata of a safetensors file, parsed from its JSON header."""
-    try:
-        (n,) = struct.unpack("<Q", blob[:8])
-        header = json.loads(blob[8 : 8 + n])
-        meta = json.loads(header["__metadata__"][META_KEY])
-    except (struct.error, ValueError, KeyError, TypeError) as exc:
-        raise CheckpointError(f"not an autoil checkpoint: {exc}") from exc
-    if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(
-            f"unsupported checkpoint format {meta.get('format')!r} v{meta.get('format_version')}"
-        )
-    return meta
-
-
 def _meta_of(blob: bytes, sha256: str) -> CheckpointMeta:
     m = _header_meta(blob)
     return CheckpointMeta(
@@ -178,7 +166,10 @@ def load_bytes(blob: bytes, expected_sha256: str | None = None,
     except (ConfigError, KeyError) as exc:
         raise CheckpointError(f"bad policy config in checkpoint: {exc}") from exc
     policy = DiffusionPolicy(config, meta.spec)
-    tensors = st_load(blob)
+    try:
+        tensors = st_load(blob)
+    except SafetensorError as exc:
+        raise CheckpointError(f"checkpoint tensors cannot be read: {exc}") from exc
     prefix = "normalizer."
     policy.normalizer.load_tensors({k[len(prefix):]: v for k, v in tensors.items()
                                     if k.startswith(prefix)}, policy.normalized_keys)  # fmt: skip
@@ -192,15 +183,50 @@ def load_bytes(blob: bytes, expected_sha256: str | None = None,
 def load_checkpoint(
     path: Path, device: str | torch.device = "cpu"
 ) -> tuple[DiffusionPolicy, CheckpointMeta]:
-    """Load ``X.safetensors`` (or its ``X.json``); the sidecar's sha256 must match the bytes."""
+    """Load ``X.safetensors`` (or its ``X.json``); the sidecar's sha256 must match the bytes.
+
+    CheckpointError in words on anything else: a missing file, the learner's training state or
+    another safetensors file (:class:`NotACheckpoint`, naming the checkpoints to pass instead),
+    a missing or malformed sidecar.
+    """
     path = Path(path)
     weights, sidecar = path.with_suffix(".safetensors"), path.with_suffix(".json")
     try:
-        expected = json.loads(sidecar.read_text())["sha256"]
         blob = weights.read_bytes()
-    except (OSError, ValueError, KeyError) as exc:
-        raise CheckpointError(f"cannot read checkpoint {weights}: {exc}") from exc
+    except OSError as exc:
+        raise CheckpointError(f"cannot read checkpoint {weights}: {exc.strerror or exc}") from exc
+    try:
+        _header_meta(blob)
+    except NotACheckpoint as exc:
+        raise NotACheckpoint(exc.kind, f"{weights}: {exc}; {_instead(weights, exc.kind)}") from exc
+    except CheckpointError as exc:
+        raise CheckpointError(f"{weights}: {exc}") from exc
+    try:
+        expected = json.loads(sidecar.read_text())["sha256"]
+    except OSError as exc:
+        raise CheckpointError(f"cannot read the sidecar {sidecar} that the learner writes beside "
+                              f"{weights.name}: {exc.strerror or exc}") from exc  # fmt: skip
+    except (ValueError, RecursionError) as exc:
+        raise CheckpointError(f"sidecar {sidecar} is not JSON ({type(exc).__name__})") from exc
+    except (KeyError, TypeError) as exc:
+        raise CheckpointError(f"sidecar {sidecar} names no 'sha256' of the weights (not a "
+                              "checkpoint sidecar?)") from exc  # fmt: skip
+    if not isinstance(expected, str):
+        raise CheckpointError(f"sidecar {sidecar}: 'sha256' must be a hex string")
     return load_bytes(blob, expected, device)
+
+
+def _instead(weights: Path, kind: str) -> str:
+    """What to pass instead of ``weights``: the run's checkpoints, newest first, when found."""
+    run = weights.parent.parent if kind == "training_state" else weights.parent
+    found = sorted((p for d in {run / "checkpoints", weights.parent / "checkpoints"} if d.is_dir()
+                    for p in d.glob("*.safetensors") if p.with_suffix(".json").exists()),
+                   key=lambda p: p.stat().st_mtime, reverse=True)  # fmt: skip
+    if found:
+        more = f" (or one of {len(found) - 1} older ones beside it)" if len(found) > 1 else ""
+        return f"pass a policy checkpoint instead, e.g. the newest: {found[0]}{more}"
+    return (f"pass a policy checkpoint instead: {run / 'checkpoints'}/<version>.safetensors "
+            "(with its .json sidecar), as `autoil train` and the learner write them")  # fmt: skip
 
 
 def check_spec(spec: PolicySpec, obs_spec: Mapping[str, tuple[tuple[int, ...], str]],

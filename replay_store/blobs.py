@@ -49,7 +49,7 @@ def check_safetensors(data: bytes | bytearray) -> None:
         raise StoreError("bad_request", "safetensors header length runs past the blob")
     try:
         header = json.loads(bytes(data[8 : 8 + n]))
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, RecursionError):  # RecursionError: nested too deeply
         raise StoreError("bad_request", "safetensors header is not JSON") from None
     if not isinstance(header, dict):
         raise StoreError("bad_request", "safetensors header is not a JSON object")

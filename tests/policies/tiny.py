@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -30,3 +32,20 @@ def tiny_policy(seed: int = 0, config: DiffusionConfig = CONFIG) -> DiffusionPol
 def obs_batch(b: int, to: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     return {k: torch.randn((b, to, *v.shape), generator=g) for k, v in SPEC.obs.items()}
+
+
+def tiny_run(run: Path) -> Path:
+    """A real tiny training run's files: the learner's resumable state in ``RUN/state`` (after one
+    real optimizer step) and an EMA checkpoint in ``RUN/checkpoints``; the checkpoint's path."""
+    from learner.state import save_state
+    from policies.checkpoint import save_checkpoint
+    from policies.diffusion.ema import EMA
+
+    policy = tiny_policy()
+    ema = EMA(policy)
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    sum(p.sum() for p in policy.parameters()).backward()
+    optimizer.step()
+    save_state(run, policy, ema.averaged, optimizer, {"step": 1, "ema_step": 1})
+    meta = save_checkpoint(run / "checkpoints", ema.averaged, step=1, config={})
+    return run / "checkpoints" / f"{meta.version}.safetensors"
