@@ -35,7 +35,7 @@ from actors.reset_exec import (
 )
 from actors.runner import SUCCESS_RULES, EpisodeLimits
 from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
-from actors.sinks import StoreDelivery, default_spool_dir
+from actors.sinks import StoreDelivery, conflict_message, default_spool_dir
 from actors.spool import SpoolFull, SpoolLocked
 from bus import config as cfglib
 from bus.errors import BusError, ConfigError
@@ -322,7 +322,10 @@ def main(argv: list[str] | None = None) -> int:
     except SpoolFull as exc:  # collection stops; everything spooled so far is kept
         print(f"autoil actor: collection stopped: {exc}", file=sys.stderr)
         return 4
-    except (BusError, ConfigError, ValueError, KeyError, RuntimeError, OSError, SpoolLocked) as exc:
+    except SpoolLocked as exc:
+        print(f"autoil actor: {conflict_message(exc)}", file=sys.stderr)
+        return 2
+    except (BusError, ConfigError, ValueError, KeyError, RuntimeError, OSError) as exc:
         print(f"autoil actor: {exc}", file=sys.stderr)
         return 2
     print(f"autoil actor: {n} episodes collected, "

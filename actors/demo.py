@@ -8,7 +8,13 @@ Scripted demonstrators stand in for skilled but imperfect human teleoperators (`
 initial state drawn with seed ``S + i`` and its operator style is drawn from the same seed, so a
 run is reproducible. Every episode is ``source=human`` and records its operator time.
 
-With ``--connect``/``--listen`` the episodes go through a disk spool to the store; the command
+With ``--connect``/``--listen`` the episodes go through a disk spool to the store. Without
+``--cell`` and ``--spool``, each worker takes the first free slot of this host: cell id
+``demo-<host>-<k>`` (k = 0, 1, ...) and its spool ``<state dir>/autoil/spool/demo-<host>-<k>``
+("free": no running worker holds that spool's lock), so N workers started the same way on one
+machine do not collide, and a restarted worker takes a slot back and first delivers what its spool
+still holds. An explicit ``--cell`` (or ``--spool``) that another worker holds is an error naming
+the fix. With ``--out`` (no spool) the default cell id is ``demo-<host>``. The command
 ends when the store has acknowledged every one (or after ``--deliver-timeout`` seconds, leaving
 the rest in the spool for the next run). A full spool (the store unreachable for long) stops
 collection with exit code 4 and a message; nothing spooled is lost. A one-line JSON summary goes
@@ -30,8 +36,10 @@ from actors.policies import ScriptedPolicy
 from actors.recorder import ChunkPipe, EpisodeRecorder
 from actors.runner import EpisodeLimits
 from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
-from actors.sinks import DirectorySink, StoreDelivery, default_spool_dir
-from actors.spool import SpoolFull, SpoolLocked
+from actors.sinks import (
+    DirectorySink, StoreDelivery, claim_slot, conflict_message, default_spool_dir,
+)  # fmt: skip
+from actors.spool import Spool, SpoolFull, SpoolLocked
 from bus.config import config_hash
 from bus.errors import BusError, ConfigError
 from bus.flags import add_bus_flags, resolve, setup_logging
@@ -53,13 +61,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, nargs=2, default=(84, 84), metavar=("H", "W"))
     p.add_argument("--no-cheap-render", action="store_true", help="robosuite's default rendering")
     p.add_argument("--max-steps", type=int, help="horizon (default: the task's)")
-    p.add_argument("--cell", default=f"demo-{socket.gethostname()}".replace("_", "-"),
-                   help="cell id recorded in the episodes")  # fmt: skip
+    p.add_argument("--cell", help="cell id recorded in the episodes (default: with the store, "
+                   "the first free slot demo-<host>-<k>; with --out, demo-<host>)")  # fmt: skip
     p.add_argument("--round", type=int, default=0)
     p.add_argument("--run-id", default="adhoc")
     p.add_argument("--chunk-steps", type=int, default=50, help="steps per episode chunk")
     p.add_argument(
-        "--spool", type=Path, help="spool directory (default: per cell, in the state dir)"
+        "--spool", type=Path, help="spool directory (default: the cell's, in the state dir)"
     )
     p.add_argument("--spool-max-bytes", type=int, default=2 * 2**30)
     p.add_argument("--deliver-timeout", type=float, default=600.0,
@@ -106,6 +114,20 @@ def collect(args: argparse.Namespace, pipe: ChunkPipe, cfg_hash: str) -> list[Ep
         cell.close()
 
 
+def host_cell() -> str:
+    """``demo-<host>``: this machine's cell id prefix (``_`` is not allowed in ids)."""
+    return check_id(f"demo-{socket.gethostname()}".replace("_", "-"), "cell")
+
+
+def _cell_and_spool(args: argparse.Namespace) -> tuple[str, Spool | Path]:
+    """The cell id and spool of a worker streaming to the store: the first free slot of this
+    host when neither ``--cell`` nor ``--spool`` is given (see the module docstring)."""
+    if args.cell is None and args.spool is None:
+        return claim_slot(host_cell(), args.spool_max_bytes)
+    cell = args.cell or host_cell()
+    return cell, args.spool or default_spool_dir(cell)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose - 1)
@@ -115,18 +137,22 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
     try:
-        check_id(args.cell, "cell")
+        if args.cell is not None:
+            check_id(args.cell, "cell")
         resolved = resolve(args)
         cfg_hash = config_hash(vars(args) | {"out": str(args.out), "spool": str(args.spool)})
         t0 = time.monotonic()
         if to_bus:
-            spool_dir = args.spool or default_spool_dir(args.cell)
-            with StoreDelivery(resolved.bus, args.cell, spool_dir, args.spool_max_bytes) as store:
+            args.cell, spool = _cell_and_spool(args)
+            with StoreDelivery(resolved.bus, args.cell, spool, args.spool_max_bytes) as store:
+                spool_dir = store.spool.root
                 summaries = collect(args, store.pipe, cfg_hash)
                 delivered = store.wait_delivered(args.deliver_timeout)
             target = {"store": list(resolved.bus.endpoints()[0] or resolved.bus.endpoints()[1]),
-                      "spool": str(spool_dir), "delivered": delivered}  # fmt: skip
+                      "cell": args.cell, "spool": str(spool_dir),
+                      "delivered": delivered}  # fmt: skip
         else:
+            args.cell = args.cell or host_cell()
             pipe = ChunkPipe(DirectorySink(args.out))
             try:
                 summaries = collect(args, pipe, cfg_hash)
@@ -136,7 +162,10 @@ def main(argv: list[str] | None = None) -> int:
     except SpoolFull as exc:  # collection stops; everything spooled so far is kept
         print(f"autoil demo: collection stopped: {exc}", file=sys.stderr)
         return 4
-    except (BusError, ConfigError, ValueError, KeyError, RuntimeError, OSError, SpoolLocked) as exc:
+    except SpoolLocked as exc:
+        print(f"autoil demo: {conflict_message(exc)}", file=sys.stderr)
+        return 2
+    except (BusError, ConfigError, ValueError, KeyError, RuntimeError, OSError) as exc:
         print(f"autoil demo: {exc}", file=sys.stderr)
         return 2
     successes = sum(1 for s in summaries if s.env_success)

@@ -16,7 +16,7 @@ from typing import Any
 
 from actors.delivery import Deliverer
 from actors.recorder import ChunkPipe
-from actors.spool import Spool
+from actors.spool import Spool, SpoolLocked
 from bus.config import BusConfig
 from bus.keys import check_id
 from bus.messages import EpisodeChunk, StepBlock
@@ -34,6 +34,35 @@ def default_spool_dir(cell: str) -> Path:
         return Path(os.environ["AUTOIL_SPOOL_DIR"]) / cell
     state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
     return Path(state) / "autoil" / "spool" / cell
+
+
+MAX_SLOTS = 64
+"""Most default worker slots ``<prefix>-<k>`` tried on one host."""
+
+
+def claim_slot(prefix: str, max_bytes: int, max_slots: int = MAX_SLOTS) -> tuple[str, Spool]:
+    """The first free worker slot on this host: cell id ``<prefix>-<k>`` (k = 0, 1, ...) with
+    its default spool (:func:`default_spool_dir`) opened and locked; (cell, spool).
+
+    "Free" means its spool lock can be taken, so N workers started the same way each get a slot
+    of their own, and a restarted worker takes back the lowest free one and delivers what that
+    spool still holds. SpoolLocked when all ``max_slots`` are held. Does not block.
+    """
+    for k in range(max_slots):
+        cell = check_id(f"{prefix}-{k}", "cell")
+        try:
+            return cell, Spool(default_spool_dir(cell), max_bytes=max_bytes)
+        except SpoolLocked:
+            continue
+    root = default_spool_dir(f"{prefix}-0").parent
+    raise SpoolLocked(root, f"all {max_slots} worker slots {prefix}-0..{max_slots - 1} (spools "
+                            f"in {root}) are held by running workers")  # fmt: skip
+
+
+def conflict_message(exc: SpoolLocked) -> str:
+    """A SpoolLocked error with the fix, for a command's stderr."""
+    return (f"{exc}: another worker holds it; pass --cell NAME (a cell id of its own, with its "
+            "own spool) or --spool DIR, or stop that worker")  # fmt: skip
 
 
 class DirectorySink:
@@ -75,15 +104,17 @@ class SpoolSink:
 class StoreDelivery:
     """Bus session + spool + deliverer + pipe for one cell. Use as a context manager."""
 
-    def __init__(self, bus_cfg: BusConfig, cell: str, spool_dir: Path, spool_max_bytes: int,
+    def __init__(self, bus_cfg: BusConfig, cell: str, spool: Spool | Path, spool_max_bytes: int,
                  *, role: str = "actor", bus: Bus | None = None):  # fmt: skip
+        """``spool``: an open Spool (this object then owns it: see :func:`claim_slot`) or the
+        directory of one; SpoolLocked (before any bus session opens) when another holds it."""
+        self.spool = spool if isinstance(spool, Spool) else Spool(Path(spool), spool_max_bytes)
+        spool_dir = self.spool.root
         self._own_bus = bus is None
-        self.bus = bus or Bus(bus_cfg, role, cell)
         try:
-            self.spool = Spool(Path(spool_dir), max_bytes=spool_max_bytes)
+            self.bus = bus or Bus(bus_cfg, role, cell)
         except BaseException:
-            if self._own_bus:
-                self.bus.close()
+            self.spool.close()
             raise
         self.deliverer = Deliverer(self.bus, self.spool)
         self.deliverer.start()

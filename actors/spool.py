@@ -57,7 +57,14 @@ class SpoolFull(Exception):
 
 
 class SpoolLocked(Exception):
-    """Another Spool (in this or another process) already owns this directory."""
+    """Another Spool (in this or another process) already owns this directory (``root``).
+
+    The lock is an ``flock`` on ``ROOT/.lock``: it goes with the process that held it, so a
+    restarted worker takes its spool back; the file names the holder's pid for the message."""
+
+    def __init__(self, root: Path, message: str):
+        super().__init__(message)
+        self.root = root
 
 
 @dataclass
@@ -117,8 +124,14 @@ class Spool:
         try:
             fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            holder = os.read(self._lock_fd, 32).decode(errors="replace").strip()
             os.close(self._lock_fd)
-            raise SpoolLocked(f"spool {self.root} is in use by another Spool (close it first)")
+            by = f"process {holder}" if holder.isdigit() else "another process"
+            by += " (this one)" if holder == str(os.getpid()) else ""
+            raise SpoolLocked(self.root, f"spool {self.root} is in use by another Spool "
+                                         f"(held by {by})")  # fmt: skip
+        os.ftruncate(self._lock_fd, 0)
+        os.pwrite(self._lock_fd, f"{os.getpid()}\n".encode(), 0)  # who holds it, for the message
         self._lock = threading.Lock()
         self._write_lock = threading.Lock()
         self._index: dict[str, _Entry] = {}
