@@ -131,7 +131,9 @@ def evaluate(checkpoint: str, task: str, trials: int, seed: int = 0, actors: int
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autoil eval", description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True, help="X.safetensors (with X.json beside it)")
+    p.add_argument("--checkpoint", required=True,
+                   help="a policy checkpoint, RUN/checkpoints/V.safetensors (with V.json beside "
+                        "it); not RUN/state/last.safetensors, the resumable training state")  # fmt: skip
     p.add_argument("--env", required=True, help="robosuite task, e.g. Lift")
     p.add_argument("--trials", type=int, default=50)
     p.add_argument("--actors", type=int, default=1, help="worker processes (spawned)")
