@@ -12,6 +12,7 @@ import argparse
 import json
 import logging
 import signal
+import sys
 import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -118,10 +119,35 @@ def setup_logging(verbosity: int) -> None:
         logging.getLogger("zenoh").setLevel(logging.WARNING)
 
 
-def stop_on_signals() -> threading.Event:
+def stop_on_signals(shutdown_grace_s: float | None = None) -> threading.Event:
     """An event that SIGINT and SIGTERM set: a service's main loop runs until it is set, then
-    finishes what it is doing and closes cleanly. Call from the main thread."""
+    finishes what it is doing and closes cleanly. Call from the main thread.
+
+    ``shutdown_grace_s``: a service that must be gone soon after it is told to stop (one with no
+    data of its own to deliver, e.g. the learner) is ended that many seconds after the signal if
+    it is still running, with every thread's stack on stderr and exit status 70 — so a shutdown
+    stuck somewhere (a session close, a thread nobody joins) cannot leave an orphan that keeps
+    loading the machine, and its log says where it was stuck."""
     stop = threading.Event()
+
+    def on_signal(*_: object) -> None:
+        if shutdown_grace_s is not None and not stop.is_set():
+            threading.Thread(target=_end_after, args=(shutdown_grace_s,), name="shutdown-watchdog",
+                             daemon=True).start()  # fmt: skip
+        stop.set()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, on_signal)
     return stop
+
+
+def _end_after(grace_s: float) -> None:
+    import faulthandler
+    import os
+    import time
+
+    time.sleep(grace_s)
+    print(f"shutdown did not finish {grace_s:.0f} s after the stop signal; the stacks, then exit 70:",
+          file=sys.stderr, flush=True)  # fmt: skip
+    faulthandler.dump_traceback(all_threads=True)
+    os._exit(70)

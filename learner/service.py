@@ -44,6 +44,10 @@ from policies.checkpoint import meta_of_bytes, sidecar_json
 from telemetry.publisher import TelemetryPublisher
 from telemetry.services import LearnerTelemetry
 
+SHUTDOWN_GRACE_S = 30.0
+"""After SIGTERM/SIGINT the service ends within this long, also when its shutdown is stuck
+(``bus.flags.stop_on_signals``): it holds no data that a later stop would still deliver."""
+
 log = logging.getLogger("autoil.learner")
 
 
@@ -312,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
-    stop = stop_on_signals()
+    stop = stop_on_signals(shutdown_grace_s=SHUTDOWN_GRACE_S)
     try:
         resolved = resolve(args)
         if not resolved.toml_files:

@@ -36,6 +36,10 @@ from reset_service.distributions import ObjectXYScale, Target, TaskDistribution
 from telemetry.publisher import TelemetryPublisher
 from telemetry.services import ResetTelemetry
 
+SHUTDOWN_GRACE_S = 30.0
+"""After SIGTERM/SIGINT the service ends within this long, also when its shutdown is stuck
+(``bus.flags.stop_on_signals``): it holds no data that a later stop would still deliver."""
+
 log = logging.getLogger("autoil.reset")
 _SLACK_S = 5.0
 
@@ -311,7 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
-    stop = stop_on_signals()
+    stop = stop_on_signals(shutdown_grace_s=SHUTDOWN_GRACE_S)
     try:
         resolved = resolve(args)
         cfg = cfglib.load(ResetConfig, resolved.data, "reset")

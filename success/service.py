@@ -35,6 +35,10 @@ from success.tagger import Job, Tagger
 from telemetry.publisher import TelemetryPublisher
 from telemetry.services import SuccessTelemetry
 
+SHUTDOWN_GRACE_S = 30.0
+"""After SIGTERM/SIGINT the service ends within this long, also when its shutdown is stuck
+(``bus.flags.stop_on_signals``): it holds no data that a later stop would still deliver."""
+
 log = logging.getLogger("autoil.success")
 
 
@@ -204,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with Bus(bus_cfg, "success", cfg.node_id) as bus:
             service = SuccessService(cfg, bus, detectors)
-            stop = stop_on_signals()
+            stop = stop_on_signals(shutdown_grace_s=SHUTDOWN_GRACE_S)
             service.start()
             print(f"autoil success {cfg.node_id} tagging {dict(cfg.detectors)}", flush=True)
             service.run(stop)
