@@ -125,29 +125,21 @@ def stop_on_signals(shutdown_grace_s: float | None = None) -> threading.Event:
 
     ``shutdown_grace_s``: a service that must be gone soon after it is told to stop (one with no
     data of its own to deliver, e.g. the learner) is ended that many seconds after the signal if
-    it is still running, with every thread's stack on stderr and exit status 70 — so a shutdown
-    stuck somewhere (a session close, a thread nobody joins) cannot leave an orphan that keeps
-    loading the machine, and its log says where it was stuck."""
+    it is still running: faulthandler's watchdog (a C thread that needs no GIL, so it also fires
+    when a shutdown is stuck inside a native call holding the GIL) writes every thread's stack to
+    stderr and exits with status 1. An orphan whose shutdown sticks can then not live on loading
+    the machine, and its log says where it was stuck."""
     stop = threading.Event()
 
-    def on_signal(*_: object) -> None:
+    def on_signal(signum: int, _frame: object) -> None:
         if shutdown_grace_s is not None and not stop.is_set():
-            threading.Thread(target=_end_after, args=(shutdown_grace_s,), name="shutdown-watchdog",
-                             daemon=True).start()  # fmt: skip
+            import faulthandler
+
+            print(f"signal {signum}: stopping (ended in {shutdown_grace_s:.0f} s with the stacks "
+                  "of all threads if the shutdown is stuck)", file=sys.stderr, flush=True)  # fmt: skip
+            faulthandler.dump_traceback_later(shutdown_grace_s, exit=True)
         stop.set()
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)
     return stop
-
-
-def _end_after(grace_s: float) -> None:
-    import faulthandler
-    import os
-    import time
-
-    time.sleep(grace_s)
-    print(f"shutdown did not finish {grace_s:.0f} s after the stop signal; the stacks, then exit 70:",
-          file=sys.stderr, flush=True)  # fmt: skip
-    faulthandler.dump_traceback(all_threads=True)
-    os._exit(70)

@@ -1,5 +1,6 @@
 """``stop_on_signals(shutdown_grace_s=...)``: a service whose shutdown is stuck is ended after the
-grace period with its threads' stacks on stderr (exit 70), instead of living on as an orphan."""
+grace period with its threads' stacks on stderr (exit 1), instead of living on as an orphan —
+also when the shutdown is stuck in a native call that holds the GIL."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import signal
 import subprocess
 import sys
 import time
+
+import pytest
 
 from tests.conftest import REPO
 
@@ -17,12 +20,18 @@ stop = stop_on_signals(shutdown_grace_s=GRACE)
 print("ready", flush=True)
 stop.wait()
 print("stopping", flush=True)
-threading.Event().wait()  # a shutdown that never finishes
+STUCK_CALL  # a shutdown that never finishes
 """
 
 
-def _run(grace: str) -> tuple[int, str, float]:
-    proc = subprocess.Popen([sys.executable, "-c", STUCK.replace("GRACE", grace)], cwd=REPO,
+GIL_FREE = "threading.Event().wait()"
+GIL_HELD = "import ctypes; ctypes.PyDLL(None).sleep(3600)"
+"""``PyDLL`` keeps the GIL during the call: no Python thread can run until it returns."""
+
+
+def _run(grace: str, stuck: str) -> tuple[int, str, float]:
+    code = STUCK.replace("GRACE", grace).replace("STUCK_CALL", stuck)
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO,
                             text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
     try:
         assert proc.stdout.readline().strip() == "ready"
@@ -36,16 +45,18 @@ def _run(grace: str) -> tuple[int, str, float]:
             proc.wait()
 
 
-def test_stuck_shutdown_is_ended_with_its_stacks() -> None:
-    rc, text, took_s = _run("1.0")
-    assert rc == 70, text
-    assert "stopping" in text and "shutdown did not finish 1 s after the stop signal" in text
-    assert "Thread" in text and "in wait" in text  # faulthandler's dump names where it was stuck
+@pytest.mark.parametrize("stuck", [GIL_FREE, GIL_HELD], ids=["waiting", "native-call-with-gil"])
+def test_stuck_shutdown_is_ended_with_its_stacks(stuck: str) -> None:
+    rc, text, took_s = _run("1.0", stuck)
+    assert rc == 1, text
+    assert "stopping (ended in 1 s" in text and "Timeout (0:00:01)!" in text, text
+    assert "Thread" in text and "<string>" in text  # faulthandler's dump: where it was stuck
     assert 0.9 <= took_s < 20
 
 
 def test_without_a_grace_a_signal_only_sets_the_event() -> None:
-    proc = subprocess.Popen([sys.executable, "-c", STUCK.replace("GRACE", "None")], cwd=REPO,
+    code = STUCK.replace("GRACE", "None").replace("STUCK_CALL", GIL_FREE)
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO,
                             text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
     try:
         assert proc.stdout.readline().strip() == "ready"
