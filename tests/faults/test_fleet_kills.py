@@ -44,7 +44,7 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
     root, logs = tmp_path / "store", tmp_path / "logs"
     logs.mkdir()
     toml = tmp_path / "fleet.toml"
-    toml.write_text("[actor]\nquality = 0.9\n[reset]\ntimeout_s = 15.0\n")
+    toml.write_text("[actor]\nquality = 0.9\n[reset]\ntimeout_s = 60.0\n")  # wall clock: loaded 2 cores
     client = ("--mode", "client", "--connect", ep, "--set", "bus.heartbeat_interval_s=0.5")
     n_eps = 10 if LONG else 3
     args = {

@@ -23,7 +23,7 @@ quality = 0.0
 [reset]
 explicit_from_failures = true
 explicit_fraction = 0.4
-timeout_s = 15.0
+timeout_s = 60.0  # a wall-clock bound: pick-and-place takes >15 s on a loaded 2-core machine
 metrics_interval_s = 0.5
 """
 
