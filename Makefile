@@ -39,7 +39,8 @@ run: $(STAMP)
 # Two workers: most tests wait on processes, the bus or the simulator of another process, so two
 # keep a 2-core machine busy (docs/testing.md has the measurements).
 TEST_WORKERS ?= 2
-PYTEST_PAR := -n $(TEST_WORKERS) --dist loadscope  # scopes: tests/conftest.py (pytest_xdist_make_scheduler)
+PYTEST_PAR := -n $(TEST_WORKERS) --dist loadscope --no-loadscope-reorder
+# scopes: tests/conftest.py (pytest_xdist_make_scheduler); order: its SLOW_FIRST (xdist would sort by test count)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_PAR) -m "not long" --durations=30
