@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import io
 import json
-import math
 import os
 import struct
 from dataclasses import dataclass
@@ -31,9 +30,11 @@ from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from bus import codec
-from bus.errors import MessageError, ValidationError
+from bus.errors import ValidationError
 from bus.messages import EpisodeMeta, InitialState, StepBlock
 from episodes.blocks import _check_same, concat_blocks
+from episodes.channels import stack_channel
+from episodes.errors import EpisodeFileError
 from episodes.meta_record import FORMAT_VERSION, RECORD_NAME, meta_from_record, meta_to_record
 
 __all__ = [
@@ -54,12 +55,6 @@ _COMPRESSION = {
     "lz4": CompressionType.LZ4,
     "none": CompressionType.NONE,
 }
-
-
-class EpisodeFileError(MessageError):
-    """An episode file that cannot be read: missing, truncated, garbage, or inconsistent."""
-
-    code = "episode_file"
 
 
 @dataclass(frozen=True)
@@ -284,45 +279,6 @@ def _meta_of(reader) -> EpisodeMeta:  # noqa: ANN001 - mcap.reader.McapReader
     return meta_from_record(dict(records[0].metadata))
 
 
-def _stack(topic: str, channel_meta: dict[str, str], datas: list[bytes], n: int) -> np.ndarray:
-    """One channel's messages -> an (n, ...) array (one np.frombuffer over joined payloads)."""
-    dtype_s = channel_meta.get("dtype", "")
-    if dtype_s not in codec.ALLOWED_DTYPES:
-        raise EpisodeFileError(f"{topic}: dtype {dtype_s!r} not allowed")
-    shape = json.loads(channel_meta.get("shape", "null"))
-    limits, itemsize = codec.DEFAULT_LIMITS, np.dtype(dtype_s).itemsize
-    dims_ok = isinstance(shape, list) and len(shape) < limits.max_array_ndim and all(
-        isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)  # fmt: skip
-    if not dims_ok:
-        raise EpisodeFileError(f"{topic}: bad per-step shape {shape!r}")
-    if max(shape, default=1) * itemsize > limits.max_array_bytes:
-        raise EpisodeFileError(f"{topic}: per-step shape {shape} exceeds the array limit "
-                               f"of {limits.max_array_bytes} bytes")  # fmt: skip
-    if len(datas) != n:
-        raise EpisodeFileError(f"{topic}: {len(datas)} messages for {n} steps")
-    step_bytes = math.prod(shape) * itemsize
-    raws = []
-    for data in datas:
-        try:
-            msg = msgpack.unpackb(data, raw=False, max_bin_len=step_bytes,
-                                  max_array_len=limits.max_array_ndim,
-                                  max_map_len=0, max_str_len=16, max_ext_len=0)  # fmt: skip
-        except (ValueError, TypeError, msgpack.UnpackException, RecursionError) as exc:
-            raise EpisodeFileError(f"{topic}: a message is no [dtype, shape, bytes] of the "
-                                   f"channel's {step_bytes} bytes per step ({exc})") from exc  # fmt: skip
-        if not (isinstance(msg, list) and len(msg) == 3 and isinstance(msg[2], bytes)):
-            raise EpisodeFileError(f"{topic}: a message is not [dtype, shape, bytes]")
-        d, s, raw = msg
-        if d != dtype_s or s != shape or len(raw) != step_bytes:
-            raise EpisodeFileError(
-                f"{topic}: a message has {d}{s} ({len(raw)} bytes), the channel says "
-                f"{dtype_s}{shape} ({step_bytes} bytes)"
-            )
-        raws.append(raw)
-    flat = np.frombuffer(b"".join(raws), dtype=np.dtype(dtype_s))
-    return flat.reshape([n, *shape])
-
-
 def _steps_of(reader, n: int) -> StepBlock:  # noqa: ANN001
     summary = reader.get_summary()
     if summary is None:
@@ -348,7 +304,7 @@ def _steps_of(reader, n: int) -> StepBlock:  # noqa: ANN001
 
     def arr(topic: str) -> np.ndarray:
         cid = by_topic[topic]
-        return _stack(topic, dict(channels[cid].metadata), datas[cid], n)
+        return stack_channel(topic, dict(channels[cid].metadata), datas[cid], n)
 
     obs = {t[len("/obs/") :]: arr(t) for t in sorted(by_topic) if t.startswith("/obs/")}
     return StepBlock(
