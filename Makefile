@@ -18,12 +18,13 @@ help:
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
+	# --no-compile: byte-compiling every file of torch took ~85 of its ~110 s of install here;
+	# Python compiles what it imports, on first import.
 	# CPU torch first, pinned: a looser request would pull a multi-GB CUDA build.
-	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e ".[test]"
+	$(BIN)/python -m pip install -q --no-compile torch==2.13.0
+	$(BIN)/python -m pip install -q --no-compile -e ".[test]"
 	# robosuite without its numpy<2 pin (mink); its run-time needs are in pyproject.toml.
-	$(BIN)/python -m pip install -q --no-deps robosuite==1.5.2
+	$(BIN)/python -m pip install -q --no-compile --no-deps robosuite==1.5.2
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -7,7 +7,15 @@ service's dependencies load for another's command.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+# libgomp's threads (torch's intra-op pool) spin-wait between parallel regions by default. With
+# simulators, a learner and actors sharing a few cores, the spinning burns the cores the others
+# need: a small conv net's training step at 2 threads beside one busy process took 35 s of CPU
+# instead of 5.8 s with PASSIVE (docs/testing.md). Set before anything imports torch; a value
+# the user set wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("run", "autoil.run_cmd", "run the recipe: demos -> train -> rounds of autonomous data -> report"),

@@ -13,10 +13,15 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import pytest
-import zenoh
+# Before anything imports torch, here and in every process a test starts (they inherit it): two
+# workers on two cores, each with torch's spinning thread pool, wasted most of their CPU
+# (autoil/cli.py sets the same for every autoil command).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from bus.config import free_port
+import pytest  # noqa: E402
+import zenoh  # noqa: E402
+
+from bus.config import free_port  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

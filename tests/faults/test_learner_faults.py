@@ -9,6 +9,8 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
+
 from actors.checkpoints import CheckpointFollower
 from bus.config import BusConfig
 from bus.messages import TrainRequest, TrainResult
@@ -37,6 +39,7 @@ def ask(bus: Bus, rid: str, rnd: int, steps: int, mode: str = "scratch") -> thre
     return done
 
 
+@pytest.mark.long  # ~90 s; make test-faults runs it (tests/learner covers training resume)
 def test_learner_killed_mid_training(procs: Procs, tmp_path: Path, record) -> None:  # noqa: ANN001
     ep = f"tcp/127.0.0.1:{free_port()}"
     priv, pub = generate_keypair(tmp_path / "keys")

@@ -9,10 +9,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from tests.conftest import REPO
 from tests.recipe.test_run import TINY
 
 
+@pytest.mark.long  # a second whole recipe run (~100 s): test_run.py is make test's end to end
 def test_human_demos_from_a_robomimic_file(tmp_path: Path) -> None:
     """recipe.human = "robomimic": the file's demos are imported over the bus as the run's
     human demonstrations (relative paths resolved against the caller's directory)."""

@@ -1,8 +1,8 @@
 """Fixtures: a small fleet of real robosuite Lift episodes (made once, cached), as a store root.
 
-The episodes come from ``autoil demo`` (scripted operator, quality 0.5, a 62-step horizon that
-cuts the slower demonstrations short, agentview 64x64), so some succeed and some fail. They are
-made once per test session (about 30 s of simulation); ``$AUTOIL_SUCCESS_DATA`` names a folder to
+The episodes come from ``autoil demo`` (scripted operator, quality 0.3, a 100-step horizon that
+cuts the slower demonstrations short, agentview 64x64): seed 500 gives 2 successes and 2
+failures. They are made once per test session (about 50 s of CPU); ``$AUTOIL_SUCCESS_DATA`` names a folder to
 keep them in across sessions instead (for working on the success tests alone).
 """
 
@@ -21,7 +21,7 @@ from replay_store.rebuild import reindex
 from tests.conftest import REPO
 from tests.replay_store.conftest import store_factory  # noqa: F401 - the in-process store
 
-N_EPISODES = 6
+N_EPISODES = 4
 
 
 def lift_episodes(cache: Path) -> list[Path]:
@@ -30,8 +30,8 @@ def lift_episodes(cache: Path) -> list[Path]:
         shutil.rmtree(cache, ignore_errors=True)
         subprocess.run(
             [sys.executable, "-m", "autoil.cli", "demo", "--env", "Lift", "--episodes",
-             str(N_EPISODES), "--out", str(cache), "--quality", "0.2", "--seed", "500",
-             "--cell", "cell-t", "--max-steps", "120", "--cameras", "agentview",
+             str(N_EPISODES), "--out", str(cache), "--quality", "0.3", "--seed", "500",
+             "--cell", "cell-t", "--max-steps", "100", "--cameras", "agentview",
              "--image-size", "64", "64"],
             cwd=REPO, check=True, capture_output=True, timeout=900,
             env=dict(os.environ, PYTHONPATH=str(REPO), LP_NUM_THREADS="1"),

@@ -20,7 +20,7 @@ def test_train_save_load_detect(
     out = lift_root / "clf" / "lift"
     rc = train_main(["--root", str(lift_root), "--out", str(out), "--camera", "agentview",
                      "--image-size", "32", "32", "--epochs", "3",
-                     "--val-fraction", "0.25"])  # fmt: skip
+                     "--val-fraction", "0.5"])  # fmt: skip
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["n"] == N_EPISODES and summary["n_val"] >= 2
