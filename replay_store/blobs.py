@@ -22,6 +22,7 @@ from pathlib import Path
 from bus.messages import BlobChunk, BlobPut, BlobRead, Ok
 from episodes.format import write_bytes_atomic
 from replay_store.config import Layout, StoreConfig, split_checkpoint_name
+from replay_store.durable import DurableDirs
 from replay_store.errors import StoreError
 from replay_store.index import Index
 
@@ -67,9 +68,10 @@ def _announcement_hex(sidecar: str | None) -> str:
 class Blobs:
     """Episode/checkpoint reads and checkpoint uploads for one store root. Thread-safe."""
 
-    def __init__(self, cfg: StoreConfig, index: Index):
+    def __init__(self, cfg: StoreConfig, index: Index, dirs: DurableDirs | None = None):
         self.cfg = cfg
         self.layout = Layout(Path(cfg.root))
+        self.dirs = dirs or DurableDirs(self.layout.root)
         self.index = index
         self._lock = threading.Lock()
         self._uploads: dict[tuple[str, str], _Upload] = {}
@@ -158,6 +160,7 @@ class Blobs:
                 raise StoreError("bad_request", "sidecar_json is not JSON") from None
         path = self.layout.checkpoint(policy, version)
         try:
+            self.dirs.ensure(path.parent)  # a new policy's directory is fsynced in its parent
             write_bytes_atomic(path.with_suffix(".json"), up.sidecar_json.encode())
             write_bytes_atomic(path, bytes(up.buf))
         except OSError as exc:

@@ -12,6 +12,7 @@ from bus.errors import MessageError
 from bus.messages import EpisodeQuery
 from episodes.format import read_episode
 from replay_store.config import Layout
+from replay_store.durable import StoreLocked
 from replay_store.index import Index, meta_of_row
 from replay_store.rebuild import episode_files, reindex, sha256_file
 
@@ -139,7 +140,10 @@ def verify_main(argv: list[str]) -> int:
 def reindex_main(argv: list[str]) -> int:
     p = _parser("reindex", "Rebuild index.sqlite from the files and tags.jsonl (store stopped).")
     args = p.parse_args(argv)
-    report = reindex(Path(args.root))
+    try:
+        report = reindex(Path(args.root))
+    except StoreLocked as exc:
+        raise SystemExit(f"autoil episodes reindex: {exc}") from exc
     for rel in report.quarantined:
         print(f"quarantined {rel}")
     for line in report.problems:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from bus.errors import ConfigError, InvalidId
 from bus.keys import check_id
+from replay_store.durable import DurableDirs
 
 
 @dataclass(frozen=True)
@@ -90,9 +91,11 @@ class Layout:
     def relative(self, path: Path) -> str:
         return str(Path(path).relative_to(self.root))
 
-    def make_dirs(self) -> None:
+    def make_dirs(self, dirs: DurableDirs | None = None) -> None:
+        """Create the root and its top directories durably (each fsynced in its parent)."""
+        dirs = dirs or DurableDirs(self.root)
         for d in (self.root, self.episodes_dir, self.checkpoints_dir, self.quarantine_dir):
-            d.mkdir(parents=True, exist_ok=True)
+            dirs.ensure(d)
 
 
 def split_checkpoint_name(name: str) -> tuple[str, str]:

@@ -2,13 +2,18 @@
 
 Contract (per chunk, keyed by ``(episode_id, seq)``; see ``bus.messages.IngestAck``):
 
-- already committed episode -> ``committed`` (idempotent re-ack: an actor whose ack was lost ends);
+- already committed episode: the chunk is compared with the committed file
+  (:mod:`replay_store.resend`). The same data -> ``duplicate`` (``committed`` for the final
+  chunk: an actor whose ack was lost sends the rest, then ends); different data (another episode
+  under a used id) -> ``rejected`` with a reason starting ``conflict:`` (counted as ``conflict``);
+  the committed episode stays as it is and the actor keeps its episode (spool ``rejected/``);
 - key differs from the chunk's (episode_id, seq), chunk over ``max_chunk_bytes``, episode over
   ``max_episode_bytes``, same seq with different bytes, a second final seq, a seq past the final,
   steps that do not concatenate or do not add up to ``meta.n_steps`` -> ``rejected`` (counted);
 - same seq and same bytes -> ``duplicate``; a new chunk -> ``stored``;
-- once the final chunk and every seq 0..final are in: write the file (``.partial``, fsync,
-  rename), index it, reply ``committed`` (to whichever chunk completed it), then announce it;
+- once the final chunk and every seq 0..final are in: create any new directory durably (each
+  fsynced in its parent, up to the root), write the file (``.partial``, fsync, rename, fsync
+  the directory), index it, reply ``committed`` (to whichever chunk completed it), then announce it;
   chunks are MCAP-encoded as soon as they are next in seq order (``EpisodeWriter``), so the
   commit only finishes the file; the bytes equal ``episode_bytes`` of the whole episode;
 - final chunk in but seqs missing -> ``incomplete`` with ``missing``;
@@ -37,8 +42,10 @@ from bus.keys import Keys
 from bus.messages import EpisodeChunk, EpisodeCommitted, IngestAck
 from episodes.format import EpisodeWriter, write_bytes_atomic
 from replay_store.config import Layout, StoreConfig
+from replay_store.durable import DurableDirs
 from replay_store.errors import StoreError
 from replay_store.index import Index
+from replay_store.resend import ResendCheck
 
 log = logging.getLogger("autoil.store")
 
@@ -102,10 +109,13 @@ class Ingestor:
         index: Index,
         announce: Callable[[EpisodeCommitted], None],
         count_error: Callable[[str, str, str], None],
+        dirs: DurableDirs | None = None,
     ):
         self.cfg = cfg
         self.keys = keys
         self.layout = Layout(Path(cfg.root))
+        self.dirs = dirs or DurableDirs(self.layout.root)
+        self.resends = ResendCheck(self.layout.root, keep_bytes=cfg.max_episode_bytes)
         self.index = index
         self.announce = announce
         self.count_error = count_error
@@ -163,16 +173,17 @@ class Ingestor:
         eid, seq = chunk.episode_id, chunk.seq
         if key != self.keys.ingest(eid, seq):
             return self._reject(chunk, "key_mismatch", key, f"key does not match chunk {eid}/{seq}")
-        if self.index.episode(eid) is not None:
-            return IngestAck(eid, seq, "committed")
+        row = self.index.episode(eid)
+        if row is not None:
+            return self._resent(key, chunk, row)
         nbytes = chunk_nbytes(chunk)
         if nbytes > self.cfg.max_chunk_bytes:
             return self._reject(chunk, "limit", key, f"chunk of {nbytes} bytes exceeds "
                                 f"max_chunk_bytes={self.cfg.max_chunk_bytes}")  # fmt: skip
         p = self._entry(eid, nbytes)
         with p.lock:
-            if p.done:
-                return IngestAck(eid, seq, "committed")
+            if p.done:  # committed while this chunk waited for the lock
+                return self._resent(key, chunk, self.index.episode(eid))
             p.last_s = time.monotonic()
             status = self._add(p, chunk, nbytes, key)
             if isinstance(status, IngestAck):
@@ -185,6 +196,22 @@ class Ingestor:
                 return IngestAck(eid, seq, "incomplete", missing=missing,
                                  reason=f"{len(missing)} chunk(s) missing")  # fmt: skip
             return self._commit(key, eid, seq, p)
+
+    def _resent(self, key: str, chunk: EpisodeChunk, row: dict | None) -> IngestAck:
+        """A chunk for a committed episode: ``duplicate``/``committed`` if it is the same data,
+        else ``rejected`` (conflict). StoreError("io") when the committed file cannot be read."""
+        eid, seq = chunk.episode_id, chunk.seq
+        if row is None:  # not reachable: a done entry is indexed before it is marked done
+            raise StoreError("busy", f"episode {eid} is being committed; retry later")
+        why = self.resends.differs(chunk, row)
+        if chunk.final or why:  # the sender ends here: no more chunks to compare
+            self.resends.forget(eid)
+        if why:
+            return self._reject(chunk, "conflict", key, (
+                f"conflict: episode id {eid} is already committed (sha256 {row['sha256'][:16]}) "
+                f"with different content: chunk {seq}: {why}. The store keeps the committed "
+                "episode; send this one under a new episode id"))  # fmt: skip
+        return IngestAck(eid, seq, "committed" if chunk.final else "duplicate")
 
     def _add(self, p: _Pending, chunk: EpisodeChunk, nbytes: int, key: str) -> str | IngestAck:
         """Put the chunk into ``p``: ``stored``/``duplicate``, or a ``rejected`` ack."""
@@ -239,6 +266,7 @@ class Ingestor:
         path = self.layout.episode(final.meta.task, eid)
         sha = hashlib.sha256(data).hexdigest()
         try:
+            self.dirs.ensure(path.parent)  # a new task's directory is fsynced in episodes/
             write_bytes_atomic(path, data)
         except OSError as exc:
             raise StoreError("io", f"cannot write {eid}: {exc}") from exc

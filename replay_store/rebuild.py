@@ -2,11 +2,16 @@
 
 - A ``*.partial`` file under the root is what a crash mid-write leaves; it is never indexed. At
   start-up and on reindex it is moved to ``quarantine/<same relative path>`` and reported.
+- A finished file is quarantined only when it fails *validation* (not an episode, or not where
+  its metadata says). A file that cannot be *read* (an OSError: EIO, EMFILE, a slow mount) is
+  retried with doubling backoff; if it still fails it is reported (``Report.unreadable``, logged
+  as an error) and left in place, neither indexed nor quarantined: the next start tries again.
 - ``tags.jsonl`` is the durable, append-only tag log (one JSON object per line: every ``Tag``
   field plus ``received_ns``; appended and fsynced before the index row). Tags cannot be rebuilt
   from episode files, so a reindex replays this log; a torn last line is skipped and reported.
 - :func:`reindex` rebuilds ``index.sqlite`` from the files alone into a temporary file and
-  renames it into place. Run it with the store stopped. Commit times are taken from the old index
+  renames it into place. It takes the root's lock (:class:`replay_store.durable.StoreLock`), so
+  it refuses to run beside a store. Commit times are taken from the old index
   when it has the episode, else from the file's modification time.
 """
 
@@ -27,6 +32,7 @@ from bus.errors import MessageError
 from bus.messages import Tag
 from episodes.format import EpisodeFileError, read_meta
 from replay_store.config import Layout
+from replay_store.durable import DurableDirs, StoreLock, fsync_dir
 from replay_store.index import Index
 
 log = logging.getLogger("autoil.store")
@@ -49,6 +55,8 @@ class Report:
     checkpoints: int = 0
     quarantined: list[str] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
+    unreadable: list[str] = field(default_factory=list)
+    """Files that could not be read after the retries: left in place, not indexed."""
 
 
 def quarantine(layout: Layout, path: Path, report: Report) -> None:
@@ -57,8 +65,10 @@ def quarantine(layout: Layout, path: Path, report: Report) -> None:
     dest = layout.quarantine_dir / rel
     if dest.exists():
         dest = dest.with_name(f"{dest.name}.{time.time_ns()}")
-    dest.parent.mkdir(parents=True, exist_ok=True)
+    DurableDirs(layout.root).ensure(dest.parent)
     os.rename(path, dest)
+    fsync_dir(dest.parent)
+    fsync_dir(path.parent)
     report.quarantined.append(rel)
     log.warning("quarantined %s -> %s", rel, layout.relative(dest))
 
@@ -76,6 +86,7 @@ class TagLog:
     def __init__(self, path: Path):
         self.path = Path(path)
         self._lock = threading.Lock()
+        self._dir_synced = False
 
     def append(self, tag: Tag, received_ns: int) -> None:
         row = dataclasses.asdict(tag) | {"received_ns": received_ns}
@@ -84,6 +95,9 @@ class TagLog:
             f.write(line)
             f.flush()
             os.fsync(f.fileno())
+            if not self._dir_synced:  # the log's name itself, if this append created it
+                fsync_dir(self.path.parent)
+                self._dir_synced = True
 
     def read(self, report: Report | None = None) -> Iterator[tuple[Tag, int]]:
         """Every valid tag with its received_ns, in log order; bad lines are reported, skipped."""
@@ -109,12 +123,59 @@ def index_episode_file(layout: Layout, index: Index, path: Path, committed_ns: i
                       committed_ns)  # fmt: skip
 
 
+def _read_error(exc: BaseException | None) -> OSError | None:
+    """The OSError behind a failed read (the readers wrap it in EpisodeFileError), or None."""
+    while exc is not None:
+        if isinstance(exc, OSError):
+            return exc
+        exc = exc.__cause__
+    return None
+
+
+def index_or_quarantine(
+    layout: Layout, index: Index, path: Path, committed_ns: int, report: Report, *,
+    read_attempts: int = 4, backoff_s: float = 0.1,
+) -> bool:  # fmt: skip
+    """Index one finished file; True when indexed. Quarantines it only when it is invalid; an
+    OSError is retried ``read_attempts`` times (sleeping ``backoff_s``, doubling), then the file
+    is reported in ``report.unreadable`` and left where it is. Blocks for the retries."""
+    rel, delay_s = layout.relative(path), backoff_s
+    for attempt in range(1, read_attempts + 1):
+        try:
+            index_episode_file(layout, index, path, committed_ns)
+            return True
+        except (OSError, EpisodeFileError) as exc:
+            err = _read_error(exc)
+            if err is None:
+                report.problems.append(str(exc))
+                quarantine(layout, path, report)
+                return False
+            if attempt == read_attempts:
+                msg = (f"{rel}: cannot be read after {read_attempts} attempts ({err}); left in "
+                       "place, not indexed, not quarantined: fix the cause and restart the "
+                       "store")
+                log.error("%s", msg)
+                report.unreadable.append(rel)
+                report.problems.append(msg)
+                return False
+            log.warning("%s: read failed (%s); retry %d of %d in %.2f s", rel, err, attempt,
+                        read_attempts - 1, delay_s)  # fmt: skip
+            time.sleep(delay_s)
+            delay_s *= 2
+    return False
+
+
 def episode_files(layout: Layout) -> list[Path]:
     return sorted(layout.episodes_dir.glob("*/*.mcap")) if layout.episodes_dir.exists() else []
 
 
-def startup_scan(layout: Layout, index: Index) -> Report:
-    """Quarantine leftovers; index finished files the index lacks (crash after the rename)."""
+def startup_scan(
+    layout: Layout, index: Index, *, read_attempts: int = 4, backoff_s: float = 0.1
+) -> Report:
+    """Quarantine leftovers; index finished files the index lacks (crash after the rename).
+
+    Invalid files are quarantined; unreadable ones retried, then reported and left in place.
+    """
     report = Report()
     layout.make_dirs()
     quarantine_partials(layout, report)
@@ -122,13 +183,10 @@ def startup_scan(layout: Layout, index: Index) -> Report:
     for path in episode_files(layout):
         if path.stem in known:
             continue
-        try:
-            index_episode_file(layout, index, path, time.time_ns())
+        if index_or_quarantine(layout, index, path, time.time_ns(), report,
+                               read_attempts=read_attempts, backoff_s=backoff_s):  # fmt: skip
             report.episodes += 1
             log.info("indexed %s found on disk", layout.relative(path))
-        except EpisodeFileError as exc:
-            report.problems.append(str(exc))
-            quarantine(layout, path, report)
     return report
 
 
@@ -155,9 +213,16 @@ def _checkpoints_into(layout: Layout, index: Index, report: Report) -> None:
         report.checkpoints += 1
 
 
-def reindex(root: Path) -> Report:
-    """Rebuild ``root/index.sqlite`` from the episode and checkpoint files and ``tags.jsonl``."""
-    layout = Layout(Path(root))
+def reindex(root: Path, *, read_attempts: int = 4, backoff_s: float = 0.1) -> Report:
+    """Rebuild ``root/index.sqlite`` from the episode and checkpoint files and ``tags.jsonl``.
+
+    Holds the root's lock throughout (StoreLocked while a store runs on it).
+    """
+    with StoreLock(Path(root)):
+        return _reindex(Layout(Path(root)), read_attempts, backoff_s)
+
+
+def _reindex(layout: Layout, read_attempts: int, backoff_s: float) -> Report:
     report = Report()
     layout.make_dirs()
     quarantine_partials(layout, report)
@@ -168,13 +233,12 @@ def reindex(root: Path) -> Report:
     with Index(tmp) as index:
         for path in episode_files(layout):
             try:
-                index_episode_file(
-                    layout, index, path, times.get(path.stem, path.stat().st_mtime_ns)
-                )
+                committed_ns = times.get(path.stem) or path.stat().st_mtime_ns
+            except OSError:
+                committed_ns = time.time_ns()  # index_or_quarantine retries and reports it
+            if index_or_quarantine(layout, index, path, committed_ns, report,
+                                   read_attempts=read_attempts, backoff_s=backoff_s):  # fmt: skip
                 report.episodes += 1
-            except EpisodeFileError as exc:
-                report.problems.append(str(exc))
-                quarantine(layout, path, report)
         _checkpoints_into(layout, index, report)
         for tag, received_ns in TagLog(layout.tags_log).read(report):
             index.add_tag(tag, received_ns)

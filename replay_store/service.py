@@ -10,6 +10,10 @@ Serves, on the bus of ``--fleet``:
 - records every ``Tag`` on ``tags/*`` (``tags.jsonl``, then the index), and announces
   ``EpisodeCommitted`` on ``store/committed/{id}`` after the commit ack.
 
+One store per root: the service holds the root's lock (``store.lock``, an ``flock`` the kernel
+releases when the process dies); a second store on the same root exits with an error naming the
+holder (pid, host). ``main`` takes the lock before it joins the bus.
+
 Bad input anywhere is answered with an ``ErrorReply`` / ``IngestAck(rejected)`` and counted
 (``Bus.errors_by_code``); the store keeps serving. Runs until SIGINT/SIGTERM.
 """
@@ -41,6 +45,7 @@ from bus.messages import (
 from bus.session import Bus
 from replay_store.blobs import Blobs
 from replay_store.config import Layout, StoreConfig
+from replay_store.durable import DurableDirs, StoreLock, StoreLocked
 from replay_store.index import Index, to_episode_row
 from replay_store.ingest import Ingestor
 from replay_store.rebuild import TagLog, startup_scan
@@ -53,18 +58,25 @@ log = logging.getLogger("autoil.store")
 class StoreService:
     """The store's bus endpoints over one root: ``start()``, then ``run(stop)`` (main thread)."""
 
-    def __init__(self, cfg: StoreConfig, bus: Bus):
+    def __init__(self, cfg: StoreConfig, bus: Bus, lock: StoreLock | None = None):
+        """Takes the root's lock (or ``lock``, already held; StoreLocked when another holds it)."""
         self.cfg = cfg
         self.bus = bus
         self.layout = Layout(Path(cfg.root))
-        self.layout.make_dirs()
-        self.index = Index(self.layout.index_path)
+        self.lock = lock or StoreLock(self.layout.root)
+        try:
+            self.dirs = DurableDirs(self.layout.root)
+            self.layout.make_dirs(self.dirs)
+            self.index = Index(self.layout.index_path)
+        except BaseException:
+            self.lock.release()
+            raise
         self.tag_log = TagLog(self.layout.tags_log)
         self._announcements: queue.SimpleQueue[EpisodeCommitted] = queue.SimpleQueue()
         self.ingestor = Ingestor(
-            cfg, bus.keys, self.index, self._announcements.put, bus.count_error
+            cfg, bus.keys, self.index, self._announcements.put, bus.count_error, self.dirs
         )
-        self.blobs = Blobs(cfg, self.index)
+        self.blobs = Blobs(cfg, self.index, self.dirs)
         self.tags_recorded = 0
         self.telemetry = StoreTelemetry(TelemetryPublisher(bus, cfg.node_id), self.layout.root)
 
@@ -74,6 +86,10 @@ class StoreService:
         if report.quarantined or report.episodes or report.problems:
             log.warning("start-up: quarantined %s; indexed %d stray file(s); problems: %s",
                         report.quarantined, report.episodes, report.problems)  # fmt: skip
+        if report.unreadable:
+            log.error("start-up: %d file(s) could not be read and were left in place, not "
+                      "indexed (the next start retries): %s", len(report.unreadable),
+                      report.unreadable)  # fmt: skip
         k, b = self.bus.keys, self.bus
         b.queryable(k.ingest_all(), EpisodeChunk, self.ingestor.handle, complete=False)
         b.queryable(k.store_episodes("list"), EpisodeQuery, self._list)
@@ -120,7 +136,11 @@ class StoreService:
             self.telemetry.close()
 
     def close(self) -> None:
-        self.index.close()
+        """Close the index, then release the root's lock."""
+        try:
+            self.index.close()
+        finally:
+            self.lock.release()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -146,8 +166,9 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose)
     try:
         cfg, bus_cfg = load_config(args)
-        with Bus(bus_cfg, "store", cfg.node_id) as bus:
-            service = StoreService(cfg, bus)
+        lock = StoreLock(Path(cfg.root))  # before the bus: a refused store never joins it
+        with lock, Bus(bus_cfg, "store", cfg.node_id) as bus:
+            service = StoreService(cfg, bus, lock)
             resolved = {"store": cfglib.to_plain(cfg), "bus": cfglib.to_plain(bus_cfg)}
             (Path(cfg.root) / "store_config.json").write_text(json.dumps(resolved, indent=1))
             stop = stop_on_signals()
@@ -158,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
             finally:
                 bus.close()  # no handler runs past this point
                 service.close()
-    except (BusError, ConfigError) as exc:
+    except (BusError, ConfigError, StoreLocked) as exc:
         print(f"autoil store: {exc}")
         return 2
     return 0

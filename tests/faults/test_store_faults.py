@@ -204,11 +204,14 @@ def test_duplicated_reordered_replayed_chunks(store_factory, data, record_once) 
     for ep in eps:  # whichever chunk completed it got 'committed'
         if not any(a.status == "committed" for a in acks[ep.meta.episode_id]):
             pytest.fail(f"{ep.meta.episode_id} never committed: {acks[ep.meta.episode_id][-3:]}")
-    # replays after the commit: the same chunks again, and a forged chunk of a committed id
+    # replays after the commit: the same chunks again (a re-send: "committed" for the final
+    # chunk, "duplicate" before it), and a forged chunk of a committed id (refused, never acked)
     for c in random.Random(k).sample(chunks, min(4, len(chunks))):
-        assert sc.send_chunk(s.client, c, timeout_s=5).status == "committed"
+        status = sc.send_chunk(s.client, c, timeout_s=5).status
+        assert status == ("committed" if c.final else "duplicate"), (c.seq, c.final, status)
     forged = sc.episode_chunks(synthetic_episode(eps[0].meta.episode_id, 5, seed=999), 5)[0]
-    assert sc.send_chunk(s.client, forged, timeout_s=5).status == "committed"
+    ack = sc.send_chunk(s.client, forged, timeout_s=5)
+    assert ack.status == "rejected" and ack.reason.startswith("conflict:"), ack
     ids = {ep.meta.episode_id for ep in eps}
     record_once.add(len(sends) + 5, ids, {ep.meta.episode_id: ep for ep in eps})
     assert_exactly_once(s.root, record_once.episodes, record_once.ids)
@@ -248,6 +251,6 @@ def record_once(record):  # noqa: ANN001, ANN201
            f"{across.n} generated cases (hypothesis): 1-3 episodes of 1-30 steps split into 1-8 "
            "step chunks, each chunk sent 1-3 times in a random interleaving; after the commit 4 "
            "chunks replayed and a forged chunk with a committed id sent",
-           "every episode committed once; replays and the forgery re-acked 'committed', files "
-           "unchanged", acked=len(across.ids), present=present, lost=len(across.ids) - present,
+           "every episode committed once; replays re-acked ('committed' on the final chunk, "
+           "'duplicate' before it), the forgery refused ('rejected', conflict), files unchanged", acked=len(across.ids), present=present, lost=len(across.ids) - present,
            inputs=across.sent)
