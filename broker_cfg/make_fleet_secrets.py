@@ -1,7 +1,8 @@
 """Make the secrets of a secure fleet: a CA, the router's TLS certificate, one password per role,
 and the filled-in router and client configurations.
 
-    python broker_cfg/make_fleet_secrets.py --out fleet-secrets --host 10.0.0.5 [--host hub.lan]
+    python broker_cfg/make_fleet_secrets.py --out fleet-secrets --host 10.0.0.5 [--host hub.lan] \
+        [--fleet NAME]
 
 writes into ``--out``:
 
@@ -9,6 +10,7 @@ writes into ``--out``:
     router.pem, router.key  the router's certificate (subjectAltName: every --host) and key
     users.txt               ``role:password``, one line per role (the router's dictionary)
     router.json5            broker_cfg/lan-secure-router.json5 with its paths set to --config-dir
+                            (and, with --fleet, its access control bound to that one fleet)
     client-ROLE.json5       broker_cfg/lan-secure-client.json5 filled in for each role
 
 Every file but the certificates is mode 0600. Files are read at run time from ``--config-dir``
@@ -22,6 +24,7 @@ from __future__ import annotations
 import argparse
 import ipaddress
 import os
+import re
 import secrets
 import subprocess
 import sys
@@ -31,6 +34,7 @@ HERE = Path(__file__).resolve().parent
 ROLES = ("actor", "store", "success", "reset", "learner", "operator")
 TEMPLATE_DIR = "/etc/autoil/zenoh"
 DAYS = 825
+FLEET_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")  # bus/keys.py's check_id
 
 
 def _openssl(*args: str) -> None:
@@ -94,12 +98,23 @@ def passwords(out: Path, roles: tuple[str, ...]) -> dict[str, str]:
     return table
 
 
+def bind_fleet(router: str, fleet: str | None) -> str:
+    """The router config with every ACL rule on ``autoil/*/...`` narrowed to ``autoil/FLEET/...``
+    (the template's rules allow each role's keys in any fleet)."""
+    if fleet is None:
+        return router
+    if not FLEET_RE.fullmatch(fleet) or ".." in fleet:
+        raise ValueError(f"--fleet {fleet!r}: letters, digits, '.', '_' and '-' only")
+    return router.replace('"autoil/*/', f'"autoil/{fleet}/')
+
+
 def write_configs(out: Path, config_dir: str, connect_host: str, port: int,
-                  table: dict[str, str]) -> None:  # fmt: skip
+                  table: dict[str, str], fleet: str | None = None) -> None:  # fmt: skip
     """router.json5 and client-ROLE.json5 from the templates next to this script."""
     router = (HERE / "lan-secure-router.json5").read_text()
     router = router.replace(TEMPLATE_DIR, config_dir).replace("tls/0.0.0.0:7447",
                                                               f"tls/0.0.0.0:{port}")  # fmt: skip
+    router = bind_fleet(router, fleet)
     _private(out / "router.json5", router)
     client = (HERE / "lan-secure-client.json5").read_text().replace(TEMPLATE_DIR, config_dir)
     client = client.replace('"tls/ROUTER_HOST:7447"', f'"tls/{connect_host}:{port}"')
@@ -121,12 +136,19 @@ def build_parser() -> argparse.ArgumentParser:
                                         "(default: the absolute --out folder)")  # fmt: skip
     p.add_argument("--role", action="append", help=f"roles (default: {', '.join(ROLES)})")
     p.add_argument("--ca-name", default="autoil fleet CA", help="CA common name")
+    p.add_argument("--fleet", help="bind the router's access control to one fleet name "
+                                   "(bus.fleet; default: any fleet)")  # fmt: skip
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     out: Path = args.out
+    try:
+        bind_fleet("", args.fleet)
+    except ValueError as exc:
+        print(f"make_fleet_secrets: {exc}", file=sys.stderr)
+        return 2
     out.mkdir(parents=True, exist_ok=True)
     config_dir = args.config_dir or str(out.resolve())
     try:
@@ -136,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"make_fleet_secrets: {exc}", file=sys.stderr)
         return 2
     table = passwords(out, tuple(args.role or ROLES))
-    write_configs(out, config_dir, args.connect_host or args.host[0], args.port, table)
+    write_configs(out, config_dir, args.connect_host or args.host[0], args.port, table, args.fleet)
     names = sorted(os.listdir(out))
     print(f"wrote {out}: {', '.join(names)} (files read from {config_dir} at run time)")
     return 0

@@ -1,0 +1,218 @@
+"""A secure fleet on loopback for the ACL tests, and the test's own statement of who may do what.
+
+The router runs the shipped ``broker_cfg/lan-secure-router.json5`` as
+``broker_cfg/make_fleet_secrets.py`` fills it in, in this process (a Python session in router
+mode, as in tests/bus/test_broker_cfg.py); every role joins as a TLS client with its generated
+credentials. The router's own session is the **witness**: it is not behind the ACL, so a
+subscriber and a queryable on ``autoil/**`` there see every put and query that the router let in.
+
+The tables below (``PUT``, ``QUERY``, ``SERVE``, ``RECEIVE``) are written from the design
+(DESIGN.md's key table, bus/keys.py), not read from the config: they say which roles may do
+what on each privileged key, so a test built on them fails when the config is opened up.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from bus.config import BusConfig
+from bus.keys import Keys
+from bus.session import Bus
+from tests.conftest import REPO, free_port
+
+FLEET = "acl"
+K = Keys(FLEET)
+ROLES = ("actor", "store", "success", "reset", "learner", "operator")
+VICTIM_CELL = "cell-1"
+"""The other cell: the attacking actor (cell-0) must not reach its channels."""
+
+PUT: dict[str, set[str]] = {
+    K.checkpoint("dp"): {"learner"},
+    K.committed("ep-1"): {"store"},
+    K.tag("ep-1"): {"success", "operator"},
+    K.reset_plan(VICTIM_CELL): {"reset"},
+    K.operator_request("req-1"): {"reset"},
+    K.operator_resolution("req-1"): {"operator"},
+    K.train_result("r-1"): {"learner"},
+    K.robot_actions(VICTIM_CELL): {"actor"},
+    K.robot_estop(VICTIM_CELL): {"actor", "operator"},
+    K.robot_obs(VICTIM_CELL): {"actor"},
+    K.success_alarms("s-0"): {"success"},
+    K.heartbeat("store", "store-0"): {"store"},
+    K.heartbeat("learner", "learner-0"): {"learner"},
+}
+"""Privileged key -> the roles that may publish on it."""
+
+QUERY: dict[str, set[str]] = {
+    K.store_checkpoints("put"): {"learner"},
+    K.train_request(): {"operator"},
+    K.ingest("ep-1", 0): {"actor"},
+}
+"""Privileged query key -> the roles that may send queries to it."""
+
+SERVE: dict[str, set[str]] = {
+    K.ingest("ep-1", 0): {"store"},
+    K.store_episodes("list"): {"store"},
+    K.store_episodes("read"): {"store"},
+    K.store_checkpoints("put"): {"store"},
+    K.store_checkpoints("get"): {"store"},
+    K.store_checkpoints("list"): {"store"},
+    K.checkpoint("dp"): {"learner"},
+    K.train_request(): {"learner"},
+    K.operator_queue(): {"reset"},
+    K.success_status("s-0"): {"success"},
+    K.heartbeat("store", "store-0"): {"store"},
+}
+"""Privileged queryable key -> the roles that may answer queries on it."""
+
+RECEIVE: dict[str, set[str]] = {
+    K.checkpoint("dp"): {"actor", "operator"},
+    K.committed("ep-1"): {"success", "reset", "learner", "operator"},
+    K.tag("ep-1"): {"store", "reset", "learner", "operator"},
+    K.reset_plan(VICTIM_CELL): {"actor", "operator"},
+    K.reset_result(VICTIM_CELL): {"reset", "operator"},
+    K.cell_status(VICTIM_CELL): {"reset", "operator"},
+    K.operator_request("req-1"): {"operator"},
+    K.operator_resolution("req-1"): {"reset", "operator"},
+    K.train_result("r-1"): {"operator"},
+    K.robot_actions(VICTIM_CELL): {"actor"},
+    K.robot_estop(VICTIM_CELL): {"actor", "operator"},
+    K.robot_obs(VICTIM_CELL): {"actor"},
+    K.telemetry(VICTIM_CELL, "steps"): {"operator"},
+    K.success_alarms("s-0"): {"operator"},
+}
+"""Key -> the roles whose subscribers may be handed its samples."""
+
+
+def forms(key: str) -> list[str]:
+    """``key`` and its wildcard forms: ``*`` at every level, ``**`` from every level,
+    ``autoil/**``, an interior ``**``, and prefix/suffix ``$*`` forms of the last level."""
+    parts = key.split("/")
+    out = [key, "autoil/**", "/".join([parts[0], "*", *parts[2:]])]
+    for i in range(1, len(parts)):
+        out.append("/".join([*parts[:i], "*", *parts[i + 1 :]]))
+        out.append("/".join([*parts[:i], "**"]))
+    out.append("/".join([parts[0], "*", *["*"] * (len(parts) - 2)]))
+    out.append("/".join([*parts[:2], "**", parts[-1]]))
+    last = parts[-1]
+    out.append("/".join([*parts[:-1], last[0] + "$*"]))
+    out.append("/".join([*parts[:-1], "$*" + last[-1]]))
+    return sorted({str(zenoh.KeyExpr(f)) for f in out})
+
+
+def attack_forms(table: dict[str, set[str]], role: str) -> list[tuple[str, str]]:
+    """(key, form) pairs that ``role`` must be refused: every form of a key it does not own,
+    and the ``**`` forms (wider than any allow rule) of the keys it does own."""
+    pairs = set()
+    for key, owners in table.items():
+        for f in forms(key):
+            if role not in owners or "**" in f:
+                pairs.add((key, f))
+    return sorted(pairs)
+
+
+def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.02) -> None:
+    """Poll ``cond`` until it holds; fail naming ``what`` at the deadline."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        time.sleep(poll_s)
+
+
+class Recorder:
+    """Thread-safe list of (tag, key, payload) from Zenoh callbacks."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.items: list[tuple[str, str, bytes]] = []
+
+    def add(self, tag: str, key: str, payload: bytes) -> None:
+        with self._lock:
+            self.items.append((tag, key, payload))
+
+    def sample(self, tag: str) -> Callable[[zenoh.Sample], None]:
+        return lambda s: self.add(tag, str(s.key_expr), s.payload.to_bytes())
+
+    def query(self, tag: str, reply: bytes | None = None) -> Callable[[zenoh.Query], None]:
+        def on_query(q: zenoh.Query) -> None:
+            self.add(tag, str(q.key_expr), q.payload.to_bytes() if q.payload else b"")
+            if reply is not None:
+                q.reply(q.key_expr, reply)
+
+        return on_query
+
+    def snapshot(self) -> list[tuple[str, str, bytes]]:
+        with self._lock:
+            return list(self.items)
+
+    def has(self, pred: Callable[[tuple[str, str, bytes]], bool]) -> bool:
+        return any(pred(x) for x in self.snapshot())
+
+
+class SecureFleet:
+    """The router (with its witness) and one client session per role, plus the victim cell."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        text = (out / "router.json5").read_text().replace("tls/0.0.0.0:", "tls/127.0.0.1:")
+        (out / "router-loopback.json5").write_text(text)
+        cfg = BusConfig(mode="router", zenoh_config=str(out / "router-loopback.json5"),
+                        fleet=FLEET)  # fmt: skip
+        self.router = Bus(cfg, "router", "acl-r")
+        self.witness = Recorder()
+        self.router.session.declare_subscriber("autoil/**", self.witness.sample("put"))
+        self.router.session.declare_queryable("autoil/**", self.witness.query("query"),
+                                              complete=False)  # fmt: skip
+        self._declared: list[Any] = []
+        self.buses: dict[str, Bus] = {}
+        for role in ROLES:
+            self.buses[role] = self.client(role, role)  # node id = role name
+        self.victim = self.client("actor", VICTIM_CELL)
+        """A second actor session: the cell the attacking actor (``buses['actor']``) targets."""
+
+    def subscribe(self, bus: Bus, key: str, cb: Callable[[zenoh.Sample], None]) -> None:
+        """A raw subscriber of ``bus`` on ``key``, undeclared by :meth:`undeclare_all`."""
+        self._declared.append(bus.session.declare_subscriber(key, cb))
+
+    def serve(self, bus: Bus, key: str, cb: Callable[[zenoh.Query], None], *,
+              complete: bool = True) -> None:  # fmt: skip
+        """A raw queryable of ``bus`` on ``key``, undeclared by :meth:`undeclare_all`."""
+        self._declared.append(bus.session.declare_queryable(key, cb, complete=complete))
+
+    def undeclare_all(self) -> None:
+        """Undeclare what the test declared (their callback threads end with them)."""
+        declared, self._declared = self._declared, []
+        for entity in declared:
+            entity.undeclare()
+
+    def client(self, role: str, node: str) -> Bus:
+        path = self.out / f"client-{role}.json5"
+        return Bus(BusConfig(mode="client", zenoh_config=str(path), fleet=FLEET), role, node)
+
+    def close(self) -> None:
+        for bus in [self.victim, *self.buses.values()]:
+            bus.close()
+        self.router.close()
+
+
+def make_secrets(out: Path) -> int:
+    """Run broker_cfg/make_fleet_secrets.py into ``out`` for a router on a free port."""
+    if shutil.which("openssl") is None:
+        pytest.skip("the openssl command is needed to make certificates")
+    port = free_port()
+    res = subprocess.run([sys.executable, str(REPO / "broker_cfg" / "make_fleet_secrets.py"),
+                          "--out", str(out), "--host", "127.0.0.1", "--port", str(port)],
+                         capture_output=True, text=True)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    return port
