@@ -35,6 +35,7 @@ from bus import codec
 from bus.errors import MessageError
 from bus.keys import check_id
 from bus.messages import EpisodeChunk
+from episodes.format import fsync_dir
 
 log = logging.getLogger("autoil.actors.spool")
 
@@ -76,14 +77,6 @@ class _Entry:
     """When the final chunk was spooled (file mtime, ns since the epoch): pending order."""
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _write_atomic(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` so that a crash leaves the whole file or none of it."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -96,7 +89,7 @@ def _write_atomic(path: Path, data: bytes) -> None:
     finally:
         os.close(fd)
     os.rename(tmp, path)
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def _chunk_name(seq: int, final: bool) -> str:
@@ -252,7 +245,7 @@ class Spool:
         ep_dir = self._episodes / chunk.episode_id
         if not ep_dir.is_dir():
             ep_dir.mkdir()
-            _fsync_dir(self._episodes)
+            fsync_dir(self._episodes)
         path = ep_dir / _chunk_name(chunk.seq, chunk.final)
         _write_atomic(path, data)
         with self._lock:
@@ -315,8 +308,8 @@ class Spool:
             n += 1
             dest = dest_root / f"{episode_id}~{n}"
         os.rename(self._episodes / episode_id, dest)
-        _fsync_dir(dest_root)
-        _fsync_dir(self._episodes)
+        fsync_dir(dest_root)
+        fsync_dir(self._episodes)
         if reason is not None:
             _write_atomic(dest / "reason.txt", reason.encode("utf-8", "replace"))
         return dest

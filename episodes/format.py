@@ -235,8 +235,9 @@ def episode_bytes(episode: Episode, *, compression: str = "zstd") -> bytes:
     return buf.getvalue()
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
+def fsync_dir(path: Path) -> None:
+    """fsync the directory ``path``: the names created in it are durable after this."""
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
     try:
         os.fsync(fd)
     finally:
@@ -257,7 +258,7 @@ def write_bytes_atomic(path: Path, data: bytes) -> int:
         f.flush()
         os.fsync(f.fileno())
     os.rename(partial, path)
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
     return len(data)
 
 

@@ -19,16 +19,9 @@ import threading
 import time
 from pathlib import Path
 
+from episodes.format import fsync_dir  # noqa: F401 - re-exported for replay_store.rebuild
+
 LOCK_NAME = "store.lock"
-
-
-def fsync_dir(path: Path) -> None:
-    """fsync the directory ``path`` (makes the names in it durable). Blocks on the disk."""
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class DurableDirs:
