@@ -10,7 +10,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 # Before anything imports torch, here and in every process a test starts (they inherit it): two
@@ -24,6 +24,15 @@ import zenoh  # noqa: E402
 from bus.config import free_port  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.02) -> None:
+    """Poll ``cond`` until it holds; fail naming ``what`` at the deadline."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        time.sleep(poll_s)
 
 
 @pytest.fixture

@@ -17,7 +17,6 @@ import shutil
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -28,7 +27,7 @@ import zenoh
 from bus.config import BusConfig
 from bus.keys import Keys
 from bus.session import Bus
-from tests.conftest import REPO, free_port
+from tests.conftest import REPO, free_port, wait_for  # noqa: F401 - wait_for re-exported
 
 FLEET = "acl"
 K = Keys(FLEET)
@@ -119,15 +118,6 @@ def attack_forms(table: dict[str, set[str]], role: str) -> list[tuple[str, str]]
             if role not in owners or "**" in f:
                 pairs.add((key, f))
     return sorted(pairs)
-
-
-def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.02) -> None:
-    """Poll ``cond`` until it holds; fail naming ``what`` at the deadline."""
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s:.0f} s waiting for {what}")
-        time.sleep(poll_s)
 
 
 class Recorder:

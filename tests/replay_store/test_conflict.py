@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import time
 from pathlib import Path
 
 import numpy as np
@@ -17,13 +16,7 @@ from bus import codec
 from episodes import store_client as sc
 from episodes.format import Episode
 from episodes.synthetic import synthetic_episode
-
-
-def wait_until(predicate, timeout_s: float, what: str) -> None:  # noqa: ANN001
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.02)
+from tests.conftest import wait_for
 
 
 def with_action(ep: Episode, step: int) -> Episode:
@@ -65,7 +58,7 @@ def test_conflicting_episode_is_refused_and_kept_in_the_spool(
     try:
         for eid in resent:
             sink.submit(chunks[eid])
-        wait_until(lambda: not spool.pending(), 60, "the spool to settle")
+        wait_for(lambda: not spool.pending(), 60, "the spool to settle")
         stats = deliverer.stats()
     finally:
         deliverer.stop()
