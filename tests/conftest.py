@@ -181,6 +181,23 @@ def _nothing_left_behind(request: pytest.FixtureRequest, _track_sessions: list) 
         pytest.fail(f"{request.node.nodeid} left behind: " + "; ".join(problems), pytrace=False)
 
 
+# --- where the suite's CPU goes (``AUTOIL_TEST_CPU_LOG=FILE``) -----------------------------------
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: object) -> Iterator[None]:
+    """With ``AUTOIL_TEST_CPU_LOG`` set, append one line per test: its CPU seconds (this process
+    plus the children it reaped: the services and cells it started) and wall seconds."""
+    log = os.environ.get("AUTOIL_TEST_CPU_LOG")
+    t0, w0 = os.times(), time.monotonic()
+    yield
+    if log:
+        t1 = os.times()
+        cpu = sum(t1[:4]) - sum(t0[:4])
+        with open(log, "a") as f:
+            f.write(f"{cpu:8.1f} {time.monotonic() - w0:8.1f} {item.nodeid}\n")
+
+
 # --- parallel runs (pytest-xdist, ``make test``) ------------------------------------------------
 
 SHARED_SCOPES = {"tests/success/": "lift-episodes"}

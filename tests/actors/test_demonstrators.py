@@ -34,6 +34,7 @@ def test_lift_succeeds(lift_cell, seed):
     np.testing.assert_array_equal(r.states[0], r.initial_state.flat_state)
 
 
+@pytest.mark.long  # a second robot model to compile (~14 CPU-s); make test keeps Lift and Stack
 def test_square_succeeds_and_replays():
     cell = RobosuiteCell(SimCellConfig(task="NutAssemblySquare", hard_reset=False))
     try:
@@ -75,7 +76,7 @@ def test_unknown_task():
         make_demonstrator("Door", DemoConfig())
 
 
-@pytest.mark.parametrize("task", ["Stack", "PickPlaceCan"])
+@pytest.mark.parametrize("task", ["Stack", pytest.param("PickPlaceCan", marks=pytest.mark.long)])
 def test_pick_place_tasks_succeed(task):
     cell = RobosuiteCell(SimCellConfig(task=task, hard_reset=False))
     try:

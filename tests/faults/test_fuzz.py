@@ -118,9 +118,9 @@ ATHERIS_HARNESS = REPO / "tests" / "faults" / "atheris_decoders.py"
 
 def test_atheris_coverage_guided(record, tmp_path) -> None:  # noqa: ANN001
     pytest.importorskip("atheris", reason="atheris does not install on this platform")
-    runs = 200_000 if LONG else 20_000
+    runs = 200_000 if LONG else 5_000  # make test: a smoke run; make test-faults: 200,000
     res = subprocess.run([sys.executable, str(ATHERIS_HARNESS), f"-runs={runs}",
-                          f"-max_total_time={300 if LONG else 40}", "-timeout=5"],
+                          f"-max_total_time={300 if LONG else 20}", "-timeout=5"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=600)  # fmt: skip
     out = res.stdout + res.stderr
     assert res.returncode == 0, out[-3000:]

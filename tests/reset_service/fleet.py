@@ -14,7 +14,7 @@ from pathlib import Path
 from bus import messages as m
 from bus.config import BusConfig
 from bus.session import Bus
-from tests.conftest import Procs, free_port
+from tests.conftest import Procs, free_port, wait_for
 
 FLEET_TOML = """
 [actor]
@@ -82,14 +82,26 @@ class Observer:
         self.bus.close()
 
 
+def _accounted(path: Path, episodes: int, observer: Observer) -> bool:
+    try:
+        total = json.loads(path.read_text())["total"]
+    except (OSError, ValueError, KeyError):
+        return False
+    with observer.seen.lock:
+        n_results = len(observer.seen.results)
+    return total["episodes"] >= episodes and total["resets"] + total["failures"] >= n_results
+
+
 def run_fleet(procs: Procs, tmp: Path, *, episodes_per_cell: int, fail_prob: float,
               seeds: tuple[int, ...] = (0, 11), extra_set: tuple[str, ...] = (),
-              timeout_s: float = 300.0) -> tuple[Observed, dict, Path]:  # fmt: skip
-    """Run the fleet until every actor is done; returns (observed, accounting JSON, store root)."""
+              timeout_s: float = 300.0, horizon: int = 0) -> tuple[Observed, dict, Path]:  # fmt: skip
+    """Run the fleet until every actor is done; returns (observed, accounting JSON, store root).
+    ``horizon``: the actors' episode length in steps (0: the task's default)."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     root, acct = tmp / "store", tmp / "reset_accounting.json"
     toml = tmp / "fleet.toml"
-    toml.write_text(FLEET_TOML)
+    toml.write_text(FLEET_TOML.replace("quality = 0.0\n", f"quality = 0.0\nhorizon = {horizon}\n")
+                    if horizon else FLEET_TOML)  # fmt: skip
     procs.start("-m", "autoil.cli", "store", "--root", str(root), "--listen", ep, wait_for="serving")
     sets = [a for s in extra_set for a in ("--set", s)]
     service = procs.start("-m", "autoil.cli", "reset", "--connect", ep, "--config", str(toml),
@@ -105,7 +117,10 @@ def run_fleet(procs: Procs, tmp: Path, *, episodes_per_cell: int, fail_prob: flo
         deadline = time.monotonic() + timeout_s
         for a in actors:
             a.wait(timeout=max(1.0, deadline - time.monotonic()))
-        time.sleep(1.5)  # the last tags and results reach the service
+        # the last tags and results reach the service (its accounting file, rewritten every
+        # metrics interval, counts every episode and every result the observer saw)
+        want = episodes_per_cell * len(seeds)
+        wait_for(lambda: _accounted(acct, want, observer), 30.0, "the reset accounting")
         service.terminate()
         service.wait(timeout=20)
         seen_log = service.stdout.read()

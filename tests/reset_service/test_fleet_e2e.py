@@ -10,13 +10,15 @@ from tests.conftest import Procs
 from tests.reset_service.fleet import run_fleet
 
 PER_CELL = 6
+HORIZON = 60  # steps: the failed episodes (targeted by explicit resets) need not run Lift's 200
 
 
 def test_two_cells_follow_resets(procs: Procs, tmp_path) -> None:
     # actor seeds 0 and 11 make the seeded 5% injection fail cell-0's plans 3 and 4 (escalated
     # with max_retries=1) and cell-1's plan 4 (retried): both paths run deterministically.
     seen, acct, root = run_fleet(procs, tmp_path, episodes_per_cell=PER_CELL, fail_prob=0.05,
-                                 extra_set=("reset.max_retries=1",), timeout_s=300)  # fmt: skip
+                                 extra_set=("reset.max_retries=1",), timeout_s=300,
+                                 horizon=HORIZON)  # fmt: skip
     episodes = [read_episode(p) for p in sorted(root.rglob("*.mcap"))]
     assert len(episodes) == 2 * PER_CELL
     plans = {p.plan_id: (t, p) for t, p in seen.plans}
