@@ -29,8 +29,14 @@ def wait_for(pred, timeout_s: float) -> bool:
     while time.monotonic() < deadline:
         if pred():
             return True
-        time.sleep(0.5)
+        time.sleep(0.1)
     return False
+
+
+SHORT = ("--max-steps", "25", "--chunk-steps", "10")
+"""Short demos: what these tests check is delivery, not the demonstration, and a 25-step episode
+in 10-step chunks spools, streams and commits like a full one (several chunks, a final one) at
+less than half the simulator time of the scripted operator's ~70 steps."""
 
 
 def sealed_in_spool(spool: Path) -> int:
@@ -50,7 +56,7 @@ def test_store_down_loses_nothing(procs: Procs, tmp_path: Path, episodes: int,
                         wait_for="serving")  # fmt: skip
     demo = subprocess.Popen(
         [sys.executable, "-m", "autoil.cli", "demo", "--env", "Lift", "--episodes", str(episodes),
-         "--connect", ep, "--spool", str(spool), "--cell", "demo-0"],
+         "--connect", ep, "--spool", str(spool), "--cell", "demo-0", *SHORT],
         cwd=REPO, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         env=dict(os.environ, PYTHONUNBUFFERED="1"),
     )  # fmt: skip
@@ -84,9 +90,10 @@ def test_actor_streams_to_the_store(procs: Procs, tmp_path: Path) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
     root = tmp_path / "store"
     procs.start("-m", "autoil.cli", "store", "--root", str(root), "--listen", ep, wait_for="serving")
-    out = subprocess.run(
+    out = subprocess.run(  # short episodes in several chunks, like SHORT
         [sys.executable, "-m", "autoil.cli", "actor", "--cell", "cell-7", "--env", "Lift",
-         "--episodes", "3", "--connect", ep, "--spool", str(tmp_path / "spool")],
+         "--episodes", "3", "--connect", ep, "--spool", str(tmp_path / "spool"),
+         "--set", "actor.horizon=25", "--set", "actor.chunk_steps=10"],
         cwd=REPO, text=True, capture_output=True, timeout=240,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr[-3000:]
@@ -96,11 +103,13 @@ def test_actor_streams_to_the_store(procs: Procs, tmp_path: Path) -> None:
 
 
 def test_full_spool_stops_collection_with_a_clear_message(tmp_path: Path) -> None:
+    """The limit holds one 10-step chunk (~6 kB) but not two: the first chunk is spooled, the
+    second does not fit, so collection stops 20 steps into the first episode."""
     spool = tmp_path / "spool"
     out = subprocess.run(
         [sys.executable, "-m", "autoil.cli", "demo", "--env", "Lift", "--episodes", "20",
          "--connect", f"tcp/127.0.0.1:{free_port()}", "--spool", str(spool),
-         "--spool-max-bytes", "150000"],
+         "--chunk-steps", "10", "--spool-max-bytes", "10000"],
         cwd=REPO, text=True, capture_output=True, timeout=240,
     )  # fmt: skip
     assert out.returncode == 4, out.stderr[-2000:]

@@ -46,7 +46,10 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
     toml = tmp_path / "fleet.toml"
     toml.write_text("[actor]\nquality = 0.9\n[reset]\ntimeout_s = 60.0\n")  # wall clock: loaded 2 cores
     client = ("--mode", "client", "--connect", ep, "--set", "bus.heartbeat_interval_s=0.5")
-    n_eps = 10 if LONG else 3
+    n_eps = 10 if LONG else 2  # cell-1: stopped after its first, collects its second meanwhile
+    # cell-0's first run asks for more than it can collect before its kill point (it is killed
+    # whatever it asked for, so the surplus costs nothing); after the restart, n_after
+    first_eps, n_after = (40, 10) if LONG else (20, 1)
     args = {
         "router": ("router", "--listen", ep),
         "store": ("store", "--root", str(root), *client),
@@ -54,7 +57,7 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
         "reset": ("reset", "--config", str(toml), "--cell", "cell-0", "--cell", "cell-1",
                   "--accounting", str(tmp_path / "reset_accounting.json"), *client),
         **{f"cell-{i}": ("actor", "--cell", f"cell-{i}", "--env", "Lift", "--follow-resets",
-                         "--episodes", str(n_eps * (4 if i == 0 else 1)), "--seed", str(100 * i), "--config", str(toml),
+                         "--episodes", str(first_eps if i == 0 else n_eps), "--seed", str(100 * i), "--config", str(toml),
                          "--spool", str(tmp_path / f"spool-{i}"), *client) for i in range(2)},
     }  # fmt: skip
     procs: dict[str, subprocess.Popen] = {}
@@ -63,11 +66,11 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
         procs[name] = spawn(logs / f"{name}.log", *args[name])
 
     def restart(name: str) -> None:
-        """cell-0 starts with 4x the episodes so it is still collecting at its kill point; once
-        restarted, n_eps more are enough to show it delivers its spool and goes on."""
+        """cell-0 starts with more episodes than it collects before its kill point; once
+        restarted, n_after more (one is enough) show it delivers its spool and goes on."""
         if name == "cell-0":
             argv = list(args[name])
-            argv[argv.index("--episodes") + 1] = str(n_eps)
+            argv[argv.index("--episodes") + 1] = str(n_after)
             args[name] = tuple(argv)
         start(name)
 
@@ -94,13 +97,13 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
         rng.shuffle(victims)
         victims.insert(rng.randrange(len(victims) + 1), "cell-0")
         for name in victims:
-            time.sleep(rng.uniform(0.5, 6.0))
+            time.sleep(rng.uniform(0.5, 6.0 if LONG else 3.0))  # while the fleet collects
             if procs[name].poll() is not None:
                 continue  # an actor that already finished
             procs[name].kill()
             procs[name].wait(10)
             killed.append(name)
-            time.sleep(rng.uniform(0.0, 2.0))
+            time.sleep(rng.uniform(0.0, 2.0 if LONG else 1.0))
             restart(name)
         assert "cell-0" in killed, "the actor finished before its kill point"
         for cell in ("cell-0", "cell-1"):

@@ -1,8 +1,9 @@
 """The learner service end to end with real processes: store, learner, a learned actor.
 
-A train request makes the learner fetch the store's episodes over the bus, train a tiny policy,
-upload and announce it; the actor (already running, waiting) swaps it in; a second request
-(finetune) produces v2 and the same actor process swaps again without restarting.
+Two synthetic demonstrations are committed to the store; a train request makes the learner fetch
+the store's episodes over the bus, train a tiny policy, upload and announce it; the actor (already
+running, waiting) swaps it in; a second request (finetune) produces v2 and the same actor process
+swaps again without restarting.
 """
 
 from __future__ import annotations
@@ -12,12 +13,17 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 from bus.config import BusConfig
 from bus.messages import TrainRequest, TrainResult
 from bus.session import Bus
-from tests.conftest import REPO, Procs, free_port
+from episodes import store_client as sc
+from episodes.synthetic import synthetic_episode
+from tests.conftest import REPO, Procs, free_port, wait_for
 
 TINY = """
 [policy]
@@ -64,19 +70,20 @@ def test_train_announce_and_hot_swap(procs: Procs, tmp_path: Path) -> None:
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY)
     procs.start("-m", "autoil.cli", "store", "--root", str(root), "--listen", ep, wait_for="serving")
-    demo = autoil("demo", "--env", "Lift", "--episodes", "2", "--connect", ep,
-                  "--spool", str(tmp_path / "demo-spool"))  # fmt: skip
-    assert demo.returncode == 0, demo.stderr[-2000:]
+    with Bus(BusConfig(connect=(ep,)), "test", "t0") as bus:
+        send_demos(bus, "demo")
     procs.start("-m", "autoil.cli", "learner", "--config", str(cfg), "--work-dir",
                 str(tmp_path / "learner"), "--connect", ep, wait_for="serving")  # fmt: skip
+    # --config: TINY's [actor] horizon, or the untrained policy's episodes run 200 steps
     actor = procs.start("-m", "autoil.cli", "actor", "--cell", "cell-l", "--env", "Lift",
                         "--policy", "learned", "--checkpoint-policy", "tiny-lift", "--episodes", "0",
-                        "--connect", ep, "--spool", str(tmp_path / "actor-spool"),
+                        "--config", str(cfg), "--connect", ep,
+                        "--spool", str(tmp_path / "actor-spool"),
                         wait_for="waiting for a checkpoint")  # fmt: skip
     with Bus(BusConfig(connect=(ep,)), "test", "t") as bus:
-        deadline = time.monotonic() + 30  # peers find each other through the store (gossip)
-        while ("learner", "learner-t") not in bus.alive() and time.monotonic() < deadline:
-            time.sleep(0.2)
+        # peers find each other through the store (gossip)
+        wait_for(lambda: ("learner", "learner-t") in bus.alive(), 30, "the learner on the bus",
+                 poll_s=0.2)  # fmt: skip
         r1 = train(bus, "req-1", 0)
         assert r1.ok and r1.version.startswith("tiny-lift-"), r1
         lines = []
@@ -104,6 +111,21 @@ def test_train_announce_and_hot_swap(procs: Procs, tmp_path: Path) -> None:
     assert all(r["cell"] == "cell-l" for r in auto)
 
 
+def send_demos(bus: Bus, prefix: str, n: int = 2) -> None:
+    """Commit ``n`` synthetic human demonstrations of Lift's shape (the low-dim keys the policy
+    reads, float32 like the cell's) to the store. What these tests check is what the learner
+    and the actor do with committed episodes, not where they came from; sending them from here
+    costs no simulator process (``autoil demo``: ~10 CPU-s to start)."""
+    sc.wait_for_store(bus, 30)
+    for i in range(n):
+        ep = synthetic_episode(f"{prefix}-{i:03d}", 40, seed=i, source="human")
+        obs = {**ep.steps.obs, "object": np.random.default_rng(i).standard_normal((40, 10))}
+        obs = {k: v.astype(np.float32) for k, v in obs.items()}
+        ep = replace(ep, steps=replace(ep.steps, obs=obs))
+        ack = sc.send_episode(bus, ep, steps_per_chunk=20)
+        assert ack.status == "committed", ack
+
+
 def test_trains_by_itself_when_enough_new_episodes_are_in(procs: Procs, tmp_path: Path) -> None:
     from bus.messages import CheckpointAnnouncement
 
@@ -117,7 +139,5 @@ def test_trains_by_itself_when_enough_new_episodes_are_in(procs: Procs, tmp_path
     with Bus(BusConfig(connect=(ep,)), "test", "t2") as bus:
         got = threading.Event()
         bus.subscribe(bus.keys.checkpoint("tiny-lift"), CheckpointAnnouncement, lambda _k, _m: got.set())
-        demo = autoil("demo", "--env", "Lift", "--episodes", "2", "--connect", ep,
-                      "--spool", str(tmp_path / "spool"))  # fmt: skip
-        assert demo.returncode == 0, demo.stderr[-2000:]
+        send_demos(bus, "auto-train")
         assert got.wait(180), "the learner did not train on its own"

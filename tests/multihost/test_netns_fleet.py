@@ -15,10 +15,20 @@ import time
 import pytest
 
 from tests.multihost.conftest import LONG
-from tests.multihost.fleet import Fleet, store_listing, store_verify
+from tests.multihost.fleet import Fleet, actor_collector, store_listing, store_verify
 
 CUT_S = 20.0 if LONG else 12.0
 """Longer than Zenoh's 10 s lease either way: the sessions really drop and reconnect."""
+HORIZON = 30
+"""Steps per episode (the scripted operator needs ~70 to lift): what is checked is delivery
+across the cut, and short episodes keep several of them in flight during it for less CPU."""
+
+
+def _start_actor(fleet: Fleet, host: str, cell: str, episodes: int, seed: int) -> None:
+    """``fleet.start_collector(host, cell, ...)`` with episodes of ``HORIZON`` steps."""
+    flags = [*fleet.transport.client_flags("actor"), "--set", f"actor.horizon={HORIZON}"]
+    argv = actor_collector(cell, episodes, seed, fleet.work / f"spool-{cell}", flags)
+    fleet.start(cell, fleet.lan[host], argv)
 
 
 def _wait_episodes(fleet: Fleet, cell: str, n: int, timeout_s: float) -> None:
@@ -35,9 +45,10 @@ def _wait_episodes(fleet: Fleet, cell: str, n: int, timeout_s: float) -> None:
 def test_cut_actor_link_loses_no_episode(fleet_factory, transport: str) -> None:
     fleet: Fleet = fleet_factory(transport)
     root = fleet.start_services(success=True)
-    n_a, n_b = (12, 40) if LONG else (4, 12)
-    fleet.start_collector("actor-a", "cell-a", n_a, seed=0)
-    fleet.start_collector("actor-b", "cell-b", n_b, seed=1000)
+    # cell-b: 2 episodes before the cut, several during it (~1.5-2 s each), any rest after it
+    n_a, n_b = (12, 40) if LONG else (2, 8)
+    _start_actor(fleet, "actor-a", "cell-a", n_a, seed=0)
+    _start_actor(fleet, "actor-b", "cell-b", n_b, seed=1000)
 
     _wait_episodes(fleet, "cell-b", 2, timeout_s=90)
     cut_at = len(fleet.episodes_reported("cell-b"))

@@ -15,13 +15,14 @@ from pathlib import Path
 from rerun.chunk import RrdReader
 
 from bus.config import BusConfig
-from bus.messages import TrainRequest, TrainResult
+from bus.messages import Telemetry, TrainRequest, TrainResult
 from bus.session import Bus
-from tests.conftest import REPO, Procs, free_port
+from tests.conftest import REPO, Procs, free_port, wait_for
 
 FLEET = """
 [actor]
 cameras = ["agentview"]
+horizon = 30  # what is checked is telemetry, not lifting: short episodes (~70 steps to lift)
 [success.stationarity]
 publish_every_s = 0.5
 [policy]
@@ -73,17 +74,27 @@ def test_viewer_saves_fleet_telemetry_and_status_watch_shows_it(procs: Procs, tm
                 "--config", str(cfg), wait_for="tagging")  # fmt: skip
     procs.start("-m", "autoil.cli", "learner", "--config", str(cfg), "--work-dir",
                 str(tmp_path / "learner"), "--connect", ep, wait_for="serving", timeout_s=60)  # fmt: skip
+    # collects until stopped: the first episode ends (its path, its tag) before the dashboard
+    # looks, and the cell is still collecting however long the dashboard takes
     actor = procs.start("-m", "autoil.cli", "actor", "--cell", "cell-t", "--env", "Lift",
-                        "--episodes", "3", "--telemetry", "--config", str(cfg), "--connect", ep,
+                        "--episodes", "0", "--telemetry", "--config", str(cfg), "--connect", ep,
                         "--spool", str(tmp_path / "spool"), wait_for="episode 1 ", timeout_s=90)  # fmt: skip
     watch = subprocess.run(  # while the cell collects its next episodes
         [sys.executable, "-m", "autoil.cli", "status", "--watch", "--count", "3", "--interval",
          "1", "--connect", ep], cwd=REPO, text=True, capture_output=True, timeout=60)  # fmt: skip
+    actor.send_signal(signal.SIGTERM)  # finishes its episode, delivers, exits 0
     assert actor.wait(90) == 0, actor.stdout.read()[-3000:]
     with Bus(BusConfig(connect=(ep,)), "test", "t") as bus:
+        rates: list[Telemetry] = []  # the success service's rate samples that cover cell-t
+        bus.subscribe(bus.keys.telemetry("success-0", "success_rates"), Telemetry,
+                      lambda _k, t: rates.append(t) if any(k.startswith("cell/cell-t/")
+                                                           for k in t.scalars) else None)  # fmt: skip
         wait_alive(bus, {("learner", "learner-t"), ("success", "success-0")}, 30)
         assert train(bus).ok
-    time.sleep(1.5)  # the last rates reach the viewer
+        # the viewer, subscribed all along, gets them as this process does: two more rate
+        # samples after the train result (published every 0.5 s) and the last ones are in
+        n = len(rates)
+        wait_for(lambda: len(rates) >= n + 2, 30, "cell-t's success rates after training")
     viewer.send_signal(signal.SIGTERM)
     out, _ = viewer.communicate(timeout=30)
     assert viewer.returncode == 0, out[-3000:]
