@@ -1,5 +1,9 @@
 """``autoil demo`` as a user runs it: files the official mcap reader opens, with ground truth,
-that ``autoil episodes replay --check`` reproduces exactly (the issue's "done means")."""
+that ``autoil episodes replay --check`` reproduces exactly (the issue's "done means").
+
+The two commands run through ``autoil.cli.main`` in the test's process (what ``autoil`` runs;
+a fresh process would add ~10 CPU-s of imports and mesh compiling each); the argument error
+runs as a real process, exit code and all."""
 
 from __future__ import annotations
 
@@ -11,6 +15,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from autoil import cli
 from tests.conftest import REPO
 
 
@@ -32,19 +37,19 @@ def official_metadata(path: Path) -> dict[str, str]:
 @pytest.mark.parametrize(("task", "n", "min_ok"), [
     ("Lift", 3, 3), pytest.param("NutAssemblySquare", 5, 4, marks=pytest.mark.long)])
 def test_demo_writes_replayable_successful_episodes(tmp_path: Path, task: str, n: int,
-                                                    min_ok: int) -> None:  # fmt: skip
-    out = autoil("demo", "--env", task, "--episodes", str(n), "--out", str(tmp_path))
-    assert out.returncode == 0, out.stderr[-3000:]
-    summary = json.loads(out.stdout.strip().splitlines()[-1])
+                                                    min_ok: int, capsys) -> None:  # fmt: skip
+    assert cli.main(["demo", "--env", task, "--episodes", str(n), "--out", str(tmp_path)]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     files = sorted(tmp_path.glob("*.mcap"))
     assert len(files) == n == summary["episodes"]
     metas = [official_metadata(f) for f in files]
     assert all(m["source"] == "human" and m["task"] == task for m in metas)
     assert sum(m["env_success"] == "true" for m in metas) >= min_ok
     assert summary["successes"] == sum(m["env_success"] == "true" for m in metas)
-    check = autoil("episodes", "replay", "--check", "--json", *map(str, files[:2]))
-    assert check.returncode == 0, check.stdout + check.stderr[-2000:]
-    reports = [json.loads(line) for line in check.stdout.splitlines()]
+    code = cli.main(["episodes", "replay", "--check", "--json", *map(str, files[:2])])
+    out = capsys.readouterr()
+    assert code == 0, out.out + out.err[-2000:]
+    reports = [json.loads(line) for line in out.out.splitlines()]
     assert len(reports) == 2 and all(r["max_deviation"] < 1e-6 for r in reports)
 
 

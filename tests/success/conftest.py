@@ -10,15 +10,13 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
+from actors import demo
 from episodes.format import read_meta
 from replay_store.rebuild import reindex
-from tests.conftest import REPO
 from tests.replay_store.conftest import store_factory  # noqa: F401 - the in-process store
 
 N_EPISODES = 4
@@ -28,14 +26,12 @@ def lift_episodes(cache: Path) -> list[Path]:
     files = sorted(cache.glob("*.mcap"))
     if len(files) < N_EPISODES:
         shutil.rmtree(cache, ignore_errors=True)
-        subprocess.run(
-            [sys.executable, "-m", "autoil.cli", "demo", "--env", "Lift", "--episodes",
-             str(N_EPISODES), "--out", str(cache), "--quality", "0.3", "--seed", "500",
-             "--cell", "cell-t", "--max-steps", "100", "--cameras", "agentview",
-             "--image-size", "64", "64"],
-            cwd=REPO, check=True, capture_output=True, timeout=900,
-            env=dict(os.environ, PYTHONPATH=str(REPO), LP_NUM_THREADS="1"),
-        )  # fmt: skip
+        # in this process (``autoil demo``'s own entry point): a fresh process would add ~10 CPU-s
+        # of imports and mesh compiling
+        code = demo.main(["--env", "Lift", "--episodes", str(N_EPISODES), "--out", str(cache),
+                          "--quality", "0.3", "--seed", "500", "--cell", "cell-t", "--max-steps",
+                          "100", "--cameras", "agentview", "--image-size", "64", "64"])  # fmt: skip
+        assert code == 0, "autoil demo failed making the success tests' episodes"
         files = sorted(cache.glob("*.mcap"))
     return files[:N_EPISODES]
 

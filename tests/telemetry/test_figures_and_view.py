@@ -14,6 +14,7 @@ import pytest
 from PIL import Image
 from rerun.chunk import RrdReader
 
+from autoil import cli
 from autoil.plot_cmd import load_samples
 from bus.messages import Tag
 from success.store_root import StoreRoot
@@ -46,8 +47,8 @@ def test_both_figures_render_from_a_store(store, tmp_path: Path) -> None:
     assert all(s.object_xy.shape == (2,) and s.eef_path.shape[1] == 3 for s in samples)
     for figure in ("initial-states", "trajectories"):
         out = tmp_path / f"{figure}.png"
-        r = autoil("plot", figure, "--root", str(root), "--out", str(out), "--failures")
-        assert r.returncode == 0, r.stderr[-2000:]
+        # in this process: ``autoil plot`` is pure matplotlib (a fresh process: ~4 CPU-s of imports)
+        assert cli.main(["plot", figure, "--root", str(root), "--out", str(out), "--failures"]) == 0
         img = np.asarray(Image.open(out).convert("RGB"))
         assert img.shape[0] > 300 and img.shape[1] > 300
         assert (img.std(axis=(0, 1)) > 10).all()  # something was drawn, not a blank page
