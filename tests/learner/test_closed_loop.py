@@ -10,15 +10,23 @@ weights, sampler, evaluation starts and sampling noise), so the result is a func
 
 Why the bound is real: lifting the cube needs reaching it, closing the gripper on it and rising,
 which no policy does by chance within the horizon. Measured 2026-12-16 on this project's 2-core
-machine (loaded by other test runs), trials seeds 100000..100007:
-  trained (demo seeds 0..9)                             6/8 in 3 runs (2 compared: same weights)
-  the same with demo seeds 100..109 / 200..209          5/8 / 7/8
-  untrained ([train] steps = 5, loss 1.08)              0/8
-  observation keys concatenated in reverse at eval      0/8
-  the same weights sampled with DDIM-8 instead          0/8 (hence DDPM-100, the paper's sampler)
-CPU: 154-173 s user+sys for ``pytest tests/learner/test_closed_loop.py`` there (imports
-included; ~40 ms per simulator step then, STACK.md measured ~5 ms): 10 demos, 800 steps at batch
-32 and 8 trials of up to 100 steps are what it takes to pass with margin at this size.
+machine (loaded by other test runs), trials seeds 100000..100007, ``CONFIG`` as below unless
+said otherwise:
+  trained (demo seeds 0..9)                             6/8, successes at steps 41-47
+  the same with demo seeds 100..109 / 200..209          6/8 / 5/8, successes at steps 37-45
+  untrained ([train] steps = 5)                         0/8
+  400 steps but 8 demos (seeds 0.. / 100.. / 200..)     3/8 / 6/8 / 1/8 (hence 10 demos)
+  10 demos but 300 steps (seeds 0..)                    3/8 (hence 400 steps)
+  the old settings (800 steps, DDPM-100, horizon 100)   6/8 with demo seeds 0..9; the same
+    weights sampled with DDPM-20 / DDPM-10: 5/8 / 6/8, so 10 reverse steps (K = 100, every
+    10th timestep) sample as well; DDIM-8 had scored 0/8 with them (a separate open finding)
+Every success came by step 47, so a horizon of 60 leaves margin and cuts the failed trials short.
+CPU: 76-82 s user+sys for this test in ``AUTOIL_TEST_CPU_LOG`` there (85 s for the whole ``pytest
+tests/learner/test_closed_loop.py`` process, imports included; one torch thread: the test runs
+beside another pytest worker on 2 cores), down from 154-173 s with 800 steps, DDPM-100, horizon
+100 and two threads (one thread alone saved little). Most of what is left is simulator steps
+(~47 ms each there): ~600 in the 10 demos and up to 480 in the evaluation; training costs ~70 ms
+a step at batch 32 (~97 ms at 64: per-op overhead, so fewer steps, not smaller batches, pay).
 """
 
 from __future__ import annotations
@@ -32,7 +40,7 @@ from autoil import cli
 
 N_DEMOS = 10
 TRIALS = 8
-HORIZON = 100
+HORIZON = 60
 MIN_SUCCESSES = 3
 
 CONFIG = """
@@ -44,16 +52,16 @@ horizon = 16
 n_action_steps = 8
 down_dims = [64]                 # one level: loss 0.10 after 200 steps; [32, 64]: 0.43
 diffusion_step_embed_dim = 32
-sampler = "ddpm"                 # DDIM-8: 0/8 with the same weights
-num_inference_steps = 100
+sampler = "ddpm"                 # DDIM-8: 0/8 with the old weights
+num_inference_steps = 10         # of num_train_timesteps = 100: every 10th; DDPM-100 no better
 [train]
-steps = 800
+steps = 400                      # 300: 3/8
 batch_size = 32
 lr = 3e-3
 lr_warmup_steps = 20
-log_every = 200
+log_every = 100
 seed = 42
-num_threads = 2
+num_threads = 1                  # beside another pytest worker on 2 cores
 [data]
 mixture = "aggregate"
 """
