@@ -119,6 +119,10 @@ class SuccessConfig:
     """Timeout of each blob query when fetching an episode."""
     backfill_on_start: bool = True
     """At start (and after an overflow) tag the store's untagged episodes."""
+    reconcile_every_s: float = 10.0
+    """Also list the store's untagged episodes this often and tag (or re-publish the tag of)
+    each: a tag put while no store was up, or a catch-up no store answered, is not lost (tags
+    are at-least-once). 0: only at start and after an overflow."""
 
     def __post_init__(self) -> None:
         check_id(self.node_id, "success.node_id")
@@ -134,6 +138,8 @@ class SuccessConfig:
             raise ConfigError("success.default_detector must be \"\" or \"env\"")
         if self.queue_size < 1 or self.fetch_timeout_s <= 0:
             raise ConfigError("success.queue_size >= 1 and fetch_timeout_s > 0 required")
+        if self.reconcile_every_s < 0:
+            raise ConfigError("success.reconcile_every_s must be >= 0 (0: off)")
 
     def detector_for(self, task: str) -> str | None:
         """The detector name for ``task``; None when it has none."""

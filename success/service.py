@@ -5,7 +5,10 @@ queue; one worker thread fetches the episode from the store (``store/episodes/re
 detector and publishes a ``Tag`` on ``tags/{episode_id}``, feeding the stationarity monitor,
 whose alarm changes go out as ``StationarityAlarm`` on ``success/alarms/{id}``. The main loop
 ticks the heartbeat, publishes rolling rates as ``Telemetry`` on ``telemetry/{id}/success_rates``
-and runs catch-up passes (the store's untagged episodes) at start and after a queue overflow.
+and runs catch-up passes (the store's untagged episodes) at start, after a queue overflow, until
+one is answered, and every ``reconcile_every_s``: a tag is put without an acknowledgement, so
+one sent while no store was up is sent again (the tags this process made are kept, bounded, and
+re-published, never re-detected or counted twice by the stationarity monitor).
 ``success/status/{id}`` answers a ``SuccessStatus``. Holds ``alive/success/{id}``.
 
 Bad episodes get an ``error`` tag and the service keeps running. Runs until SIGINT/SIGTERM.
@@ -19,6 +22,7 @@ import logging
 import queue
 import threading
 import time
+from collections import OrderedDict
 from dataclasses import replace
 from typing import Any
 
@@ -26,7 +30,14 @@ from bus import config as cfglib
 from bus.errors import BusError, ConfigError
 from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
 from bus.liveness import Heartbeat
-from bus.messages import EpisodeCommitted, EpisodeList, EpisodeQuery, SuccessStatus, Telemetry
+from bus.messages import (
+    EpisodeCommitted,
+    EpisodeList,
+    EpisodeQuery,
+    SuccessStatus,
+    Tag,
+    Telemetry,
+)
 from bus.session import Bus
 from success.config import SuccessConfig
 from success.detectors import make_detectors
@@ -38,6 +49,9 @@ from telemetry.services import SuccessTelemetry
 SHUTDOWN_GRACE_S = 30.0
 """After SIGTERM/SIGINT the service ends within this long, also when its shutdown is stuck
 (``bus.flags.stop_on_signals``): it holds no data that a later stop would still deliver."""
+
+RECENT_TAGS = 8192
+"""Tags this process made that it keeps to re-publish (oldest dropped first)."""
 
 log = logging.getLogger("autoil.success")
 
@@ -52,6 +66,9 @@ class SuccessService:
         self.jobs: queue.Queue[Job] = queue.Queue(maxsize=cfg.queue_size)
         self.tagged = self.errors = self.overflows = 0
         self._need_backfill = threading.Event()
+        self._next_reconcile = 0.0
+        self._recent: OrderedDict[str, tuple[int, Tag]] = OrderedDict()  # id -> (commit ns, tag)
+        self.republished = self.catchup_failures = 0
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._work, name="success-worker", daemon=True)
         self._publish_alarm = bus.publisher(bus.keys.success_alarms(cfg.node_id))
@@ -81,10 +98,21 @@ class SuccessService:
                         msg.meta.episode_id)  # fmt: skip
 
     def process(self, job: Job) -> None:
-        """Tag one job, publish the tag and any alarm changes (worker thread)."""
+        """Tag one job, publish the tag and any alarm changes (worker thread). A commit this
+        process tagged already (the same episode and commit time: its commit event after a
+        catch-up, or a tag the store never received) gets the same tag again."""
         if not self.tagger.wants(job):
             return
+        old = self._recent.get(job.episode_id)
+        if old is not None and old[0] == job.committed_unix_ns:
+            self.bus.put(self.bus.keys.tag(job.episode_id), old[1])
+            self.republished += 1
+            return
         tag = self.tagger.tag(job)
+        self._recent[job.episode_id] = (job.committed_unix_ns, tag)
+        self._recent.move_to_end(job.episode_id)
+        if len(self._recent) > RECENT_TAGS:
+            self._recent.popitem(last=False)
         self.bus.put(self.bus.keys.tag(job.episode_id), tag)
         self.tagged += 1
         self.errors += tag.label == "error"
@@ -102,30 +130,37 @@ class SuccessService:
             try:
                 job = self.jobs.get(timeout=0.2)
             except queue.Empty:
-                if self._need_backfill.is_set():
+                due = self.cfg.reconcile_every_s and time.monotonic() >= self._next_reconcile
+                if self._need_backfill.is_set() or due:
                     self._need_backfill.clear()
-                    self.backfill()
+                    if self.backfill() is None:  # no store answered: again on the next idle tick
+                        self._need_backfill.set()
+                    self._next_reconcile = time.monotonic() + self.cfg.reconcile_every_s
                 continue
             self.process(job)
 
-    def backfill(self) -> int:
-        """Tag the store's untagged episodes (one paged pass); how many were tagged."""
+    def backfill(self) -> int | None:
+        """Tag the store's untagged episodes (one paged pass): how many were sent a tag, None
+        when no store answered."""
         q, done = EpisodeQuery(label="untagged", limit=500), 0
         while not self._stop.is_set():
             try:
                 page = self.bus.query(self.bus.keys.store_episodes("list"), q, EpisodeList,
                                       self.cfg.fetch_timeout_s)  # fmt: skip
             except BusError as exc:
-                log.info("catch-up: no store answered (%s)", exc)
-                return done
+                self.catchup_failures += 1
+                log.info("catch-up: no store answered (%s); trying again", exc)
+                return None if done == 0 else done
             for row in page.rows:
-                self.process(Job.of_row(row))
-                done += 1
+                job = Job.of_row(row)
+                if self.tagger.wants(job):
+                    self.process(job)
+                    done += 1
             if not page.rows or q.offset + len(page.rows) >= page.total:
                 break
             q = replace(q, offset=q.offset + len(page.rows))
         if done:
-            log.info("catch-up tagged %d untagged episode(s)", done)
+            log.info("catch-up: sent tags for %d untagged episode(s)", done)
         return done
 
     def status(self) -> SuccessStatus:

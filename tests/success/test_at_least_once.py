@@ -1,0 +1,92 @@
+"""Tags are at-least-once: a catch-up that no store answered is tried again, and a tag the store
+never got is sent again (from the service's memory: the detector does not run twice)."""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+from bus.config import BusConfig, free_port
+from bus.messages import EpisodeQuery, Tag
+from bus.session import Bus
+from episodes.store_client import list_episodes, send_episode
+from episodes.synthetic import synthetic_episode
+from replay_store.config import StoreConfig
+from replay_store.service import StoreService
+from success.config import SuccessConfig
+from success.detectors import make_detectors
+from success.service import SuccessService
+from tests.conftest import wait_for
+from tests.replay_store.conftest import wait_for_store
+
+
+@contextlib.contextmanager
+def store_at(root: Path, port: int, fleet: str) -> Iterator[Bus]:
+    """A store serving ``root`` on ``port`` (in this process) and a client bus to it."""
+    bus = Bus(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), fleet=fleet, heartbeat_interval_s=0.2),
+              "store", "store-0")  # fmt: skip
+    service, stop = StoreService(StoreConfig(root=str(root)), bus), threading.Event()
+    service.start()
+    thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    thread.start()
+    client = Bus(BusConfig(connect=(f"tcp/127.0.0.1:{port}",), fleet=fleet, query_timeout_s=5.0),
+                 "test", f"client-{port}")  # fmt: skip
+    try:
+        wait_for_store(client)
+        yield client
+    finally:
+        client.close()
+        stop.set()
+        thread.join(timeout=5)
+        bus.close()
+        service.close()
+
+
+@contextlib.contextmanager
+def success_service(port: int, fleet: str, **cfg: object) -> Iterator[SuccessService]:
+    config = SuccessConfig(detectors={"Lift": "env"}, fetch_timeout_s=0.5, **cfg)  # type: ignore[arg-type]
+    with Bus(BusConfig(connect=(f"tcp/127.0.0.1:{port}",), fleet=fleet), "success", "s-1") as bus:
+        service = SuccessService(config, bus, make_detectors(config))
+        service.start()
+        try:
+            yield service
+        finally:
+            service.stop()
+
+
+def untagged(client: Bus) -> list[str]:
+    return [r.episode_id for r in list_episodes(client, EpisodeQuery(label="untagged"))]
+
+
+def test_catch_up_no_store_answered_is_tried_again(tmp_path: Path) -> None:
+    port, fleet, root = free_port(), "alo-1", tmp_path / "store"
+    with store_at(root, port, fleet) as client:  # committed while no success service runs
+        for i in range(2):
+            assert send_episode(client, synthetic_episode(f"early-{i}", 5, seed=i)).status == "committed"
+    # the service starts while the store is down (killed, restarting): its catch-up fails...
+    with success_service(port, fleet, reconcile_every_s=0.0) as service:
+        wait_for(lambda: service.catchup_failures >= 1, 30, "a failed catch-up")
+        with store_at(root, port, fleet) as client:  # ...and is tried again once a store is back
+            wait_for(lambda: not untagged(client), 60, "both episodes tagged", poll_s=0.2)
+        assert service.tagged == 2
+
+
+def test_a_tag_the_store_lost_is_sent_again(tmp_path: Path) -> None:
+    port, fleet, a, b = free_port(), "alo-2", tmp_path / "a", tmp_path / "b"
+    with store_at(a, port, fleet) as client:
+        assert send_episode(client, synthetic_episode("ep-0", 5, seed=1)).status == "committed"
+    shutil.copytree(a, b)  # the store as it is before the tag: committed, untagged
+    seen: list[Tag] = []
+    with success_service(port, fleet, reconcile_every_s=0.3) as service:
+        with store_at(a, port, fleet) as client:
+            client.subscribe(client.keys.tags_all(), Tag, lambda _k, t: seen.append(t))
+            wait_for(lambda: not untagged(client) and seen, 30, "the tag", poll_s=0.2)
+        assert service.tagged == 1 and service.republished == 0
+        # a store that never got the tag (as if it had been put while no store was up): the
+        # reconciliation sends the tag this process made, without detecting again
+        with store_at(b, port, fleet) as client:
+            wait_for(lambda: not untagged(client), 30, "the tag sent again", poll_s=0.2)
+        assert service.tagged == 1 and service.republished >= 1
