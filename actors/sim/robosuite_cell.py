@@ -25,7 +25,12 @@ import numpy as np
 from actors.sim import initial_state as _initial_state
 from actors.sim.initial_state import InitialState
 from actors.sim.quiet import import_robosuite
-from actors.sim.render import apply_cheap_render, release_render_context, upright
+from actors.sim.render import (
+    apply_cheap_render,
+    cheap_render_xml,
+    release_render_context,
+    upright,
+)
 
 _HORIZONS = {"Lift": 200, "NutAssemblySquare": 400, "PickPlaceCan": 400, "Stack": 300}
 
@@ -102,7 +107,7 @@ def make_env(config: SimCellConfig) -> Any:
     robosuite = import_robosuite()
     with_cameras = bool(config.cameras)
     height, width = config.camera_hw
-    return robosuite.make(
+    env = robosuite.make(
         config.task,
         robots=config.robot,
         controller_configs=_controller_config(config.robot, config.controller),
@@ -118,6 +123,9 @@ def make_env(config: SimCellConfig) -> Any:
         hard_reset=config.hard_reset,
         seed=config.seed,
     )
+    if with_cameras and config.cheap_render:  # every sim built from now on renders cheaply
+        env.set_xml_processor(cheap_render_xml)
+    return env
 
 
 class RobosuiteCell:
@@ -131,7 +139,6 @@ class RobosuiteCell:
         self._obs_spec: dict[str, tuple[tuple[int, ...], str]] | None = None
         self._seed: int | None = None
         self._cheap_sim: Any = None
-        self._cheap_ctx: Any = None
         self.steps = 0
         """Actions executed since the last reset."""
 
@@ -174,11 +181,12 @@ class RobosuiteCell:
         """
         hard = self.config.hard_reset if initial_state is None else (
             initial_state.model_xml != self._model_xml)  # fmt: skip
-        if hard and self._cheap_ctx is not None:
-            # robosuite builds a new sim and render context; the one we rebuilt for cheap
-            # rendering is otherwise never released (measured: ~250 MB leaked per reset).
-            release_render_context(self._cheap_ctx)
-            self._cheap_ctx = None
+        if hard and self.config.cameras and self.env.sim is not None:
+            # robosuite builds a new sim and render context. Free the old context now, with it
+            # current: left to the collector it is freed later with the *new* context current,
+            # deleting the new one's GL objects (garbage frames), and one rebuilt for cheap
+            # rendering was never freed at all (measured: ~250 MB leaked per reset).
+            release_render_context(self.env.sim._render_context_offscreen)
         if initial_state is None:
             if seed is not None:
                 self.env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
@@ -201,9 +209,9 @@ class RobosuiteCell:
             # of C memory that never trigger Python's collector on their own.
             gc.collect()
         if self.config.cameras and self.config.cheap_render and self.env.sim is not self._cheap_sim:
-            apply_cheap_render(self.env.sim)  # once per sim: hard resets build a new one
+            # once per sim: hard resets build a new one
+            apply_cheap_render(self.env.sim)
             self._cheap_sim = self.env.sim
-            self._cheap_ctx = self.env.sim._render_context_offscreen
         self.steps = 0
         self._raw_obs = self.env._get_observations(force_update=True)
         return self.get_obs()

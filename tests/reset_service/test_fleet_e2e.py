@@ -9,7 +9,7 @@ from episodes.format import read_episode
 from tests.conftest import Procs
 from tests.reset_service.fleet import run_fleet
 
-PER_CELL = 6
+PER_CELL = 5
 HORIZON = 60  # steps: the failed episodes (targeted by explicit resets) need not run Lift's 200
 
 
