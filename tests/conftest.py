@@ -205,9 +205,8 @@ SHARED_SCOPES = {"tests/success/": "lift-episodes"}
 the fixture is built once per run, not once per worker."""
 SLOW_FIRST = (
     "tests/recipe/test_run.py", "tests/success/", "tests/learner/test_closed_loop.py",
-    "tests/learner/test_service.py", "tests/reset_service/test_fleet_e2e.py",
-    "tests/actors/test_actor_store.py", "tests/telemetry/test_viewer_fleet.py", "tests/multihost/",
-    "tests/faults/test_fleet_kills.py",
+    "tests/faults/test_fleet_kills.py", "tests/learner/test_service.py",
+    "tests/telemetry/test_viewer_fleet.py", "tests/multihost/", "tests/actors/test_actor_store.py",
     "tests/telemetry/test_figures_and_view.py", "tests/actors/test_demo_cli.py",
     "tests/actors/test_robosuite_cell.py", "tests/reset_service/test_primitives.py",
     "tests/autoil/test_robomimic.py",

@@ -57,9 +57,9 @@ def test_seeds_vary_and_repeat(lift_cell):
 
 
 def test_lower_quality_is_slower(lift_cell):
-    crisp = [_run(lift_cell, "Lift", s, quality=1.0)[1].operator_seconds for s in (3, 4)]
-    sloppy = [_run(lift_cell, "Lift", s, quality=0.4)[1].operator_seconds for s in (3, 4)]
-    assert np.mean(sloppy) > np.mean(crisp)
+    crisp = _run(lift_cell, "Lift", 3, quality=1.0)[1].operator_seconds
+    sloppy = _run(lift_cell, "Lift", 3, quality=0.4)[1].operator_seconds
+    assert sloppy > crisp, (sloppy, crisp)  # same seed, same start: only the style differs
 
 
 def test_plan_turn_never_points_handle_away():

@@ -4,6 +4,7 @@ injected reset failures, tags from the committed events, an operator who resolve
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from episodes.format import read_episode
 from tests.conftest import Procs
@@ -13,6 +14,7 @@ PER_CELL = 5
 HORIZON = 60  # steps: the failed episodes (targeted by explicit resets) need not run Lift's 200
 
 
+@pytest.mark.long  # ~75 CPU-s; make test keeps the reset service end to end in the recipe and kill tests
 def test_two_cells_follow_resets(procs: Procs, tmp_path) -> None:
     # actor seeds 0 and 11 make the seeded 5% injection fail cell-0's plans 3 and 4 (escalated
     # with max_retries=1) and cell-1's plan 4 (retried): both paths run deterministically.
