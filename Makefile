@@ -25,6 +25,13 @@ $(STAMP): pyproject.toml Makefile
 	$(BIN)/python -m pip install -q --no-compile -e ".[test]"
 	# robosuite without its numpy<2 pin (mink); its run-time needs are in pyproject.toml.
 	$(BIN)/python -m pip install -q --no-compile --no-deps robosuite==1.5.2
+	# Bytecode, once, on all cores (~50 s here): machines of this kind set
+	# PYTHONDONTWRITEBYTECODE=1, so no process ever writes a .pyc, and without this every process
+	# compiled every module it imported (measured: imports of a simulator cell 13 CPU-s, 5.7
+	# compiled). Skipped: test folders and torch's py3.12-only test helpers.
+	$(BIN)/python -m compileall -q -j 0 -x '/tests/|/torch/testing/_internal/' \
+		"$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" \
+		autoil actors bus episodes learner policies replay_store reset_service success telemetry
 	touch $(STAMP)
 
 setup: $(STAMP)
