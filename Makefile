@@ -16,22 +16,27 @@ help:
 	@echo "make test-faults - fault injection, fuzzing, security: long variants; rewrites RELIABILITY.md"
 	@echo "make bench  - set up .venv, then run the benchmarks in bench/"
 
+PACKAGES := autoil actors bus episodes learner policies replay_store reset_service success telemetry
+WARM_IMPORTS := torch, torch.optim, safetensors.torch, robosuite, mujoco, zenoh, rerun, numpy, \
+	scipy.spatial, matplotlib.pyplot, mcap.reader, PIL.Image, msgpack, zstandard, hypothesis, \
+	pytest, xdist, autoil.cli, autoil.run_cmd, autoil.eval_cmd, actors.actor, actors.demo, \
+	learner.service, learner.train_cli, success.service, replay_store.service, reset_service.service
+
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	# --no-compile: byte-compiling every file of torch took ~85 of its ~110 s of install here;
-	# Python compiles what it imports, on first import.
+	# the bytecode step below compiles what is imported.
 	# CPU torch first, pinned: a looser request would pull a multi-GB CUDA build.
 	$(BIN)/python -m pip install -q --no-compile torch==2.13.0
 	$(BIN)/python -m pip install -q --no-compile -e ".[test]"
 	# robosuite without its numpy<2 pin (mink); its run-time needs are in pyproject.toml.
 	$(BIN)/python -m pip install -q --no-compile --no-deps robosuite==1.5.2
-	# Bytecode, once, on all cores (~50 s here): machines of this kind set
-	# PYTHONDONTWRITEBYTECODE=1, so no process ever writes a .pyc, and without this every process
-	# compiled every module it imported (measured: imports of a simulator cell 13 CPU-s, 5.7
-	# compiled). Skipped: test folders and torch's py3.12-only test helpers.
-	$(BIN)/python -m compileall -q -j 0 -x '/tests/|/torch/testing/_internal/' \
-		"$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" \
-		autoil actors bus episodes learner policies replay_store reset_service success telemetry
+	# Bytecode, once: machines of this kind set PYTHONDONTWRITEBYTECODE=1, so no process ever
+	# writes a .pyc, and without this every process compiled every module it imported (measured:
+	# a simulator cell's imports 13 CPU-s, 5.7 compiled). Our packages: all of them; the
+	# dependencies: what the services import (compiling all of site-packages took ~50 s).
+	$(BIN)/python -m compileall -q -j 0 $(PACKAGES)
+	env -u PYTHONDONTWRITEBYTECODE $(BIN)/python -c "import $(WARM_IMPORTS)"
 	touch $(STAMP)
 
 setup: $(STAMP)
