@@ -150,7 +150,7 @@ class SuccessService:
             except BusError as exc:
                 self.catchup_failures += 1
                 log.info("catch-up: no store answered (%s); trying again", exc)
-                return None if done == 0 else done
+                return None
             for row in page.rows:
                 job = Job.of_row(row)
                 if self.tagger.wants(job):

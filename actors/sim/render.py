@@ -35,10 +35,9 @@ def cheap_render_xml(xml: str) -> str:
     return out if n else xml
 
 
-def apply_cheap_render(sim: Any) -> bool:
-    """No shadows, no multisampling, no reflections on ``sim``'s offscreen render context;
-    True when the context had to be rebuilt (``sim`` was not compiled through
-    ``cheap_render_xml``).
+def apply_cheap_render(sim: Any) -> None:
+    """No shadows, no multisampling, no reflections on ``sim``'s offscreen render context (its
+    context is rebuilt only when ``sim`` was not compiled through ``cheap_render_xml``).
 
     ``sim`` is a robosuite ``MjSim``. Physics is untouched.
     """
@@ -48,14 +47,13 @@ def apply_cheap_render(sim: Any) -> bool:
     quality.offsamples = 0
     ctx = sim._render_context_offscreen
     if ctx is None:
-        return False
+        return
     ctx.gl_ctx.make_current()  # robosuite renders into whichever context is current
     if rebuild:
         ctx.con.free()
         ctx._set_mujoco_context_and_buffers()
     ctx.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
     ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-    return rebuild
 
 
 def release_render_context(ctx: Any) -> None:
