@@ -40,8 +40,13 @@ $(STAMP): pyproject.toml Makefile $(LOCKS)
 	# writes a .pyc, and without this every process compiled every module it imported (measured:
 	# a simulator cell's imports 13 CPU-s, 5.7 compiled). Our packages: all of them; the
 	# dependencies: what the services import (compiling all of site-packages took ~50 s).
-	$(BIN)/python -m compileall -q -j 0 $(PACKAGES)
-	env -u PYTHONDONTWRITEBYTECODE $(BIN)/python -c "import $(WARM_IMPORTS)"
+	# robosuite's numba kernels, compiled once and cached beside its source (actors/sim/warm.py):
+	# without the cache each new simulator process spent ~22 CPU-s compiling them. Runs beside
+	# the bytecode step.
+	$(BIN)/python -m actors.sim.warm & warm=$$!; \
+	$(BIN)/python -m compileall -q -j 0 $(PACKAGES) && \
+	env -u PYTHONDONTWRITEBYTECODE $(BIN)/python -c "import $(WARM_IMPORTS)"; rc=$$?; \
+	wait $$warm && test $$rc -eq 0
 	touch $(STAMP)
 
 setup: $(STAMP)
