@@ -140,6 +140,27 @@ def comparisons(policies: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def training_lines(rep: dict[str, Any]) -> list[str]:
+    """The loss curve of every policy (mean loss per tenth of its steps) and what training
+    applied on its machine: whether the loss has flattened is read here."""
+    lines = ["## Training", "", "Mean training loss per tenth of the gradient steps (level last "
+             "tenths: the loss had flattened; \"last / 5th tenth\" near 1: the second half of "
+             "training changed it little), and what the learner applied.", "",
+             "| policy | steps | loss, tenths 1-10 | last / 5th tenth | bf16 | compiled | threads |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for p in rep["policies"]:
+        m = p["training"]["metrics"]
+        tenths = [m.get(f"losses/tenth_{i}") for i in range(1, 11)]
+        curve = " ".join("-" if x is None else f"{x:.3f}" for x in tenths)
+        ratio = "-" if None in (tenths[9], tenths[4]) else f"{tenths[9] / tenths[4]:.2f}"
+        flags = ["-" if m.get(k) is None else ("yes" if m[k] else "no")
+                 for k in ("train/bf16", "train/compiled")]  # fmt: skip
+        threads = "-" if m.get("train/threads") is None else f"{m['train/threads']:.0f}"
+        lines.append(f"| `{p['version']}` | {p['training']['steps']} | {curve} | {ratio} | "
+                     f"{flags[0]} | {flags[1]} | {threads} |")  # fmt: skip
+    return [*lines, ""]
+
+
 def markdown(rep: dict[str, Any]) -> str:
     e = rep["effort"]
     lines = [f"# autoil run `{rep['run_id']}` — {rep['task']}", "",
@@ -187,7 +208,7 @@ def markdown(rep: dict[str, Any]) -> str:
                   f"{x['tagged_success']} | {x['env_success']} | {x['wall_s']:.0f} |"
                   for x in rep["collection"]]  # fmt: skip
         lines.append("")
-    lines += ["## Effort", "", "| | |", "|---|---|",
+    lines += training_lines(rep) + ["## Effort", "", "| | |", "|---|---|",
               f"| human demonstrations | {e['human_demos']} ({e['human_demo_s']:.0f} operator s) |",
               f"| operator interventions (resets) | {e['operator_interventions']} "
               f"({e['operator_s']:.0f} s) |",
@@ -198,6 +219,12 @@ def markdown(rep: dict[str, Any]) -> str:
               f"| wall time of all stages | {e['wall_s']:.0f} s |", "",
               "## Stages", "", "| stage | wall s |", "|---|---|"]  # fmt: skip
     lines += [f"| {k} | {v['wall_s']:.1f} |" for k, v in rep["stages"].items()]
+    lines += ["", "## Configuration", "",
+              "Every setting the learner and the recipe read, defaults included (the TOML as "
+              "written is in `report.json`):", ""]  # fmt: skip
+    for table in ("recipe", "policy", "train", "data"):
+        values = ", ".join(f"{k} = {json.dumps(v)}" for k, v in rep["config"][table].items())
+        lines.append(f"- `[{table}]` {values}")
     lines += ["", "![success per round](success_per_round.png) "
               "![data per round](data_per_round.png)", "",
               "Every figure traces to episodes: `report.json` lists the ids (`autoil episodes show "

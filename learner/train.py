@@ -64,10 +64,13 @@ class TrainConfig:
     """Seeds weights, noise and the sampler."""
     device: Literal["cpu", "cuda", "auto"] = "cpu"
     """Where to train; auto: cuda when available."""
-    bf16: bool = True
-    """On CUDA: bf16 autocast for the forward pass (weights stay float32)."""
-    compile: bool = False
-    """On CUDA: torch.compile the U-Net."""
+    bf16: bool | Literal["auto"] = "auto"
+    """bf16 autocast of the forward pass (weights stay float32): true on any device (on a CPU
+    without bf16 units it is slow, not wrong), false never, "auto" on CUDA only. The choice made
+    is in the checkpoint's metrics (``train/bf16``)."""
+    compile: bool | Literal["auto"] = False
+    """torch.compile the U-Net: true on any device (an error if the compiler cannot), false
+    never, "auto" on CUDA only. Recorded as ``train/compiled``."""
     num_threads: int = 2
     """torch CPU threads (0: torch's default)."""
     checkpoint_every: int = 0
@@ -110,6 +113,11 @@ def pick_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
+
+
+def resolve_switch(value: bool | str, device: torch.device) -> bool:
+    """A ``bool | "auto"`` setting on ``device``: "auto" means on CUDA only."""
+    return device.type == "cuda" if value == "auto" else bool(value)
 
 
 def to_torch(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
@@ -157,7 +165,7 @@ def build_policy(
     if cfg.train.mode != "finetune":
         policy = DiffusionPolicy(cfg.policy, spec)
         stats = dataset.stats_data()
-        policy.normalizer.fit({k: stats[k] for k in policy.normalized_keys})
+        policy.normalizer.fit({k: stats[k] for k in policy.normalized_keys}, cfg.policy.normalization)
         return policy, ()
     if not cfg.train.init_checkpoint:
         raise ConfigError("train.mode = finetune needs train.init_checkpoint")
@@ -206,27 +214,31 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
         step, ema.optimization_step = info["step"], info["ema_step"]
         for name, s in info["samplers"].items():
             samplers[name].set_state(s)
-    cuda = device.type == "cuda"
-    if cuda and tc.compile:
+    use_bf16, use_compile = resolve_switch(tc.bf16, device), resolve_switch(tc.compile, device)
+    if use_compile:
         policy.model.compile()
-    autocast = torch.autocast("cuda", torch.bfloat16, enabled=cuda and tc.bf16)
+    autocast = torch.autocast(device.type, torch.bfloat16, enabled=use_bf16)
+    applied = {"train/bf16": float(use_bf16), "train/compiled": float(use_compile),
+               "train/threads": float(torch.get_num_threads())}
     # --- loop ----------------------------------------------------------------------------
     t0, window_t, window_loss, window_n = time.monotonic(), time.monotonic(), 0.0, 0
-    metrics: dict[str, float] = {}
+    metrics: dict[str, float] = dict(applied)
     # no tqdm object at all without progress: even a disabled bar starts tqdm's monitor thread
     bar = tqdm(total=total, initial=step, desc="train", unit="step") if progress else None
 
     def snapshot() -> CheckpointMeta:
         save_state(out_dir, policy, ema.averaged, optimizer, {
             "step": step, "ema_step": ema.optimization_step, "config_hash": chash,
-            "parents": list(parents), "phase": phase,
+            "parents": list(parents), "phase": phase, "loss_curve": curve,
             "samplers": {n: s.state() for n, s in samplers.items()}})  # fmt: skip
         return save_checkpoint(out_dir / "checkpoints", ema.averaged, step=step, parents=parents,
                                config=to_plain(cfg), metrics=metrics)  # fmt: skip
 
     phase = "pretrain" if pre else "train"
+    curve = [[0.0, 0] for _ in range(10)]  # loss sum and count per tenth of the steps
     if info is not None:
         parents, phase = tuple(info.get("parents", parents)), info.get("phase", phase)
+        curve = info.get("loss_curve", curve)
     checkpoint = None
     while step < total:
         if phase == "pretrain" and step == pre:
@@ -247,14 +259,17 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
         loss.backward()
         optimizer.step()
         ema.step(policy)
+        value, tenth = loss.item(), curve[min(9, step * 10 // total)]
         step += 1
-        window_loss += loss.item()
+        tenth[0] += value
+        tenth[1] += 1
+        window_loss += value
         window_n += 1
         if bar is not None:
             bar.update(1)
         if step % tc.log_every == 0 or step == total:
             now = time.monotonic()
-            metrics = {"losses/train": window_loss / window_n,
+            metrics = {**applied, "losses/train": window_loss / window_n,
                        "charts/lr": optimizer.param_groups[0]["lr"],
                        "charts/ema_decay": ema.decay(ema.optimization_step - 1),
                        "charts/step": float(step),
@@ -268,6 +283,8 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
             checkpoint = snapshot()
     if bar is not None:
         bar.close()
+    # the loss curve, so a report can show whether training reached a plateau
+    metrics = {**metrics, **{f"losses/tenth_{i + 1}": sum_ / n for i, (sum_, n) in enumerate(curve) if n}}
     if pre:
         metrics = {**metrics, "train/pretrain_steps": float(pre), "train/finetune_steps": float(tc.steps)}
     if checkpoint is None or checkpoint.step != step:

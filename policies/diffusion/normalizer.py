@@ -1,8 +1,14 @@
-"""Per-dimension linear normaliser, Diffusion Policy's "limits" mode: data min..max -> [-1, 1].
+"""Linear normaliser ``normalize(x) = x * scale + offset``, one rule per key (``MODES``):
 
-``normalize(x) = x * scale + offset``; a dimension whose range is below ``range_eps`` is shifted
-to 0 instead of scaled (as the reference does). Statistics are tensors so that a checkpoint
-carries them in its safetensors file; a key without statistics is an error, never passed through.
+- ``limits`` (the default): per dimension, data min..max -> [-1, 1]; a dimension whose range is
+  below ``range_eps`` is shifted to 0 instead of scaled (as the reference does);
+- ``max_abs``: the reference's low-dim observation rule: no offset and one scale, 1 / max |x|,
+  shared by every key with this mode (the reference normalises the concatenated obs vector);
+- ``identity``: scale 1, offset 0: quaternions, and delta actions already in [-1, 1] (fitting
+  ``identity`` to data outside [-1, 1] is an error: the sampler clips to that range).
+
+Statistics are tensors so that a checkpoint carries them in its safetensors file; a key without
+statistics is an error, never passed through. The mode only decides how they are fitted.
 """
 
 from __future__ import annotations
@@ -30,6 +36,16 @@ def fit_limits(data: np.ndarray, range_eps: float = 1e-4) -> dict[str, torch.Ten
     return {"scale": scale, "offset": offset, "min": lo, "max": hi}
 
 
+MODES = ("limits", "max_abs", "identity")
+
+
+def fit_fixed(data: np.ndarray, scale: float) -> dict[str, torch.Tensor]:
+    """Statistics with one scale for every dimension and no offset (``max_abs``, ``identity``)."""
+    x = torch.as_tensor(np.asarray(data), dtype=torch.float32)
+    lo, hi = x.min(dim=0).values, x.max(dim=0).values
+    return {"scale": torch.full_like(lo, scale), "offset": torch.zeros_like(lo), "min": lo, "max": hi}
+
+
 class LinearNormalizer(nn.Module):
     """key -> per-dimension scale/offset of that key's per-step shape; use on (..., *shape)."""
 
@@ -46,9 +62,26 @@ class LinearNormalizer(nn.Module):
         if key not in self.keys:
             self.keys.append(key)
 
-    def fit(self, data: Mapping[str, np.ndarray]) -> None:
+    def fit(self, data: Mapping[str, np.ndarray], modes: Mapping[str, str] | None = None) -> None:
+        """Fit every key of ``data`` by its mode in ``modes`` (default ``limits``)."""
+        modes = dict(modes or {})
+        unknown = {k: m for k, m in modes.items() if m not in MODES}
+        if unknown:
+            raise ValueError(f"normalisation modes must be one of {MODES}, got {unknown}")
+        shared = [np.asarray(data[k]) for k in data if modes.get(k) == "max_abs"]
+        peak = max((float(np.abs(x).max()) for x in shared if x.size), default=0.0)
         for key, value in data.items():
-            self.set_stats(key, fit_limits(value))
+            mode = modes.get(key, "limits")
+            if mode == "limits":
+                self.set_stats(key, fit_limits(value))
+            elif mode == "max_abs":
+                self.set_stats(key, fit_fixed(value, 1.0 / peak if peak > 0 else 1.0))
+            else:
+                outside = float(np.abs(np.asarray(value)).max(initial=0.0))
+                if outside > 1.0 + 1e-6:
+                    raise ValueError(f"normalisation identity for {key!r}: its data reach "
+                                     f"{outside:.3g}, outside [-1, 1] (use limits or max_abs)")  # fmt: skip
+                self.set_stats(key, fit_fixed(value, 1.0))
 
     def stats(self, key: str) -> dict[str, torch.Tensor]:
         if key not in self.keys:

@@ -15,7 +15,7 @@ Observations condition the U-Net globally (FiLM): the To per-step features are f
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import torch
@@ -78,6 +78,10 @@ class DiffusionConfig:
     """Reverse process at inference (DDPM: the paper's sim numbers; DDIM: fast path)."""
     num_inference_steps: int = 100
     """Reverse steps at inference (divides K; DDIM typically 8-16)."""
+    normalization: Mapping[str, Literal["limits", "max_abs", "identity"]] = field(default_factory=dict)
+    """Per key (an obs key or ``action``): limits (the default: per-dimension min-max to
+    [-1, 1]), max_abs (one scale shared by all such keys: the reference's low-dim obs rule) or
+    identity (quaternions; delta actions already in [-1, 1]). See normalizer.py."""
 
     def __post_init__(self) -> None:
         if self.horizon % 2 ** (len(self.down_dims) - 1):
@@ -86,6 +90,11 @@ class DiffusionConfig:
             raise ValueError("n_obs_steps + n_action_steps - 1 must not exceed the horizon")
         if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
             raise ValueError("num_inference_steps must lie in [1, num_train_timesteps]")
+        object.__setattr__(self, "normalization", dict(self.normalization))  # a plain, copyable dict
+        stray = sorted(set(self.normalization) - {*self.obs_keys, "action"})
+        if stray:
+            raise ValueError(f"normalization names {stray[0]!r}, which is neither an obs key nor "
+                             f"'action' (obs_keys: {list(self.obs_keys)})")  # fmt: skip
 
     @property
     def image_keys(self) -> tuple[str, ...]:

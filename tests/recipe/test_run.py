@@ -106,6 +106,12 @@ def test_kill_during_round_1_then_resume(tmp_path: Path) -> None:
     md = (out / "report.md").read_text()
     assert "## Paired comparison" in md and "| round 1 vs round 0 | 2 |" in md
     assert "| `" + r1["version"] + "` | 1 | finetune | 4 | 2" in md
+    # what training applied and its loss curve, per policy; every setting, defaults included
+    for p in (r0, r1):
+        m = p["training"]["metrics"]
+        assert m["train/bf16"] == 0.0 and m["train/compiled"] == 0.0 and "losses/tenth_10" in m
+        assert f"| `{p['version']}` | {p['training']['steps']} | " in md.split("## Training")[1]
+    assert "## Configuration" in md and "- `[train]` mode = " in md and "bf16 = \"auto\"" in md
     assert (out / "success_per_round.png").stat().st_size > 1000
     assert (out / "data_per_round.png").stat().st_size > 1000
     assert (out / "initial_states.png").exists() and (out / "trajectories.png").exists()
