@@ -58,6 +58,13 @@ class BusConfig:
     """Period of the application heartbeat every process publishes."""
     query_timeout_s: float = 10.0
     """Default timeout of a query, seconds."""
+    verify_repliers: bool | Literal["auto"] = "auto"
+    """Accept a reply only from a session of the role that serves its key (the store's ingest
+    and episode replies, the learner's training answers ...; ``bus.keys.replier_role``): the
+    replier's Zenoh id must be one that answers the role's heartbeat queryable, which on a secure
+    fleet only that role's credential may declare. "auto": on when the Zenoh config authenticates
+    (a user/password or TLS); true: always; false: never (design notes, "Authenticated
+    replies")."""
 
     def __post_init__(self) -> None:
         from bus.errors import InvalidId

@@ -16,6 +16,10 @@ from bus.errors import InvalidId
 PREFIX = "autoil"
 ID_MAX_LEN = 128
 _ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+REPLIERS = (("store", "store"), ("learner/train", "learner"), ("checkpoints", "learner"),
+            ("success/status", "success"), ("operator/queue", "reset"))  # fmt: skip
+"""Key prefix under a fleet's root -> the role whose queryables answer there (``replier_role``).
+Heartbeats are absent on purpose: their replies are how a role's sessions are learnt."""
 
 
 def check_id(value: object, what: str = "id") -> str:
@@ -180,6 +184,16 @@ class Keys:
 
     def heartbeats_all(self) -> str:
         return f"{self.root}/heartbeat/**"
+
+    def replier_role(self, key: str) -> str | None:
+        """The role whose sessions answer queries on ``key`` (None: any, or not this fleet's)."""
+        if not key.startswith(f"{self.root}/"):
+            return None
+        rest = key[len(self.root) + 1 :]
+        for prefix, role in REPLIERS:
+            if rest == prefix or rest.startswith(f"{prefix}/"):
+                return role
+        return None
 
     def parse_alive(self, key: str) -> tuple[str, str]:
         """``(role, id)`` of an alive or heartbeat key of this fleet; InvalidId otherwise."""

@@ -16,6 +16,7 @@ import collections
 import json
 import logging
 import threading
+import time
 import weakref
 from collections.abc import Callable, Iterator
 from typing import Any, Generic, TypeVar
@@ -25,7 +26,7 @@ import zenoh
 from bus import codec
 from bus.config import BusConfig
 from bus.errors import BusError, BusTimeout, ConfigError, MessageError, SchemaError
-from bus.keys import Keys
+from bus.keys import Keys, check_id
 from bus.messages import ErrorReply
 
 log = logging.getLogger("autoil.bus")
@@ -44,13 +45,15 @@ class RemoteError(BusError):
 class PendingReply(Generic[M]):
     """A query in flight (see :meth:`Bus.query_bytes_async`); ``result()`` once."""
 
-    def __init__(self, key: str, replies: Any, expected: type[M], timeout_s: float):
+    def __init__(self, key: str, replies: Any, expected: type[M], timeout_s: float,
+                 accept: Callable[[Any], bool] = lambda _reply: True):  # fmt: skip
         self.key, self._replies, self._expected, self._timeout_s = key, replies, expected, timeout_s
+        self._accept = accept
 
     def result(self) -> M:
         """Block for the first valid reply, decoded as ``expected`` (raises as ``Bus.query``)."""
         for reply in self._replies:
-            if reply.ok is not None:
+            if reply.ok is not None and self._accept(reply):
                 msg = codec.decode(reply.ok.payload.to_bytes(), (self._expected, ErrorReply))
                 if isinstance(msg, ErrorReply):
                     raise RemoteError(msg)
@@ -73,6 +76,19 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     zc.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     zc.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
     return zc
+
+
+def authenticates(cfg: BusConfig) -> bool:
+    """Whether ``cfg``'s Zenoh config authenticates this session (user/password or TLS)."""
+    if not cfg.zenoh_config:
+        return False
+    try:
+        zc = zenoh.Config.from_file(cfg.zenoh_config)
+        user = json.loads(zc.get_json("transport/auth/usrpwd/user") or "null")
+        endpoints = zc.get_json("connect/endpoints") + zc.get_json("listen/endpoints")
+    except Exception as exc:
+        raise ConfigError(f"cannot read Zenoh config {cfg.zenoh_config}: {exc}") from exc
+    return bool(user) or '"tls/' in endpoints or '"quic/' in endpoints  # endpoints: JSON text
 
 
 def _close_session(session: zenoh.Session) -> None:
@@ -105,6 +121,10 @@ class Bus:
                 f"listen={list(listen)}): {exc}"
             ) from exc
         self._token = self.session.liveliness().declare_token(self.keys.alive(role, node_id))
+        self.verify_repliers = (authenticates(cfg) if cfg.verify_repliers == "auto"
+                                else bool(cfg.verify_repliers))  # fmt: skip
+        self._role_zids: dict[str, set[str]] = {}
+        self._role_refreshed: dict[str, float] = {}
         # An open Zenoh session keeps the interpreter from exiting: close it at exit at the latest.
         self._finalizer = weakref.finalize(self, _close_session, self.session)
 
@@ -215,15 +235,56 @@ class Bus:
 
         self._keep(self.session.declare_queryable(key, on_query, complete=complete))
 
+    # --- authenticated replies (design notes, "Authenticated replies") -----------------------
+    def role_zids(self, role: str, refresh: bool = False) -> set[str]:
+        """Zenoh ids of the sessions answering ``heartbeat/<role>/*`` (cached; ``refresh``
+        asks again, at most once a second per role)."""
+        now = time.monotonic()
+        stale = refresh and now - self._role_refreshed.get(role, -1e9) >= 1.0
+        if stale or role not in self._role_zids:
+            self._role_refreshed[role] = now
+            key = f"{self.keys.root}/heartbeat/{check_id(role, 'role')}/*"
+            timeout = min(2.0, self.cfg.query_timeout_s)
+            zids = {str(r.replier_id.zid) for r in self.session.get(key, timeout=timeout)
+                    if r.ok is not None and r.replier_id is not None}  # fmt: skip
+            self._role_zids[role] = zids
+        return self._role_zids[role]
+
+    def _accept(self, key: str) -> Callable[[Any], bool]:
+        """A check of one query's replies: from a session of ``keys.replier_role(key)``."""
+        role = self.keys.replier_role(key) if self.verify_repliers else None
+        if role is None:
+            return lambda _reply: True
+
+        def accept(reply: Any) -> bool:
+            rid = reply.replier_id
+            zid = str(rid.zid) if rid is not None else "unknown"
+            if zid in self.role_zids(role) or zid in self.role_zids(role, refresh=True):
+                return True
+            self.count_error("forged_reply", key, f"a reply from Zenoh id {zid}, which is no "
+                             f"{role} (no heartbeat/{role}/* answer from it): dropped")  # fmt: skip
+            return False
+
+        return accept
+
+    def _routing(self, key: str) -> dict[str, Any]:
+        """Verified queries go to every matching queryable, unconsolidated: a rogue one answering
+        first (or alone being picked) must not hide the real replier's answer."""
+        if not self.verify_repliers or self.keys.replier_role(key) is None:
+            return {}
+        return {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
+
     def query_all(
         self, key: str, msg: Any | None = None, timeout_s: float | None = None
     ) -> Iterator[tuple[str, bytes]]:
-        """Raw ``(key, payload)`` of every reply to a query (for fan-in queries such as status)."""
+        """Raw ``(key, payload)`` of every reply to a query (for fan-in queries such as status);
+        with ``verify_repliers``, only replies from the role that serves ``key``."""
         payload = codec.encode(msg) if msg is not None else None
         timeout = self.cfg.query_timeout_s if timeout_s is None else timeout_s
-        replies = self.session.get(key, payload=payload, timeout=timeout)
+        accept = self._accept(key)
+        replies = self.session.get(key, payload=payload, timeout=timeout, **self._routing(key))
         for reply in replies:
-            if reply.ok is not None:
+            if reply.ok is not None and accept(reply):
                 yield str(reply.ok.key_expr), reply.ok.payload.to_bytes()
 
     def query(
@@ -252,8 +313,9 @@ class Bus:
         validates it on decode like any other message.
         """
         timeout = self.cfg.query_timeout_s if timeout_s is None else timeout_s
-        replies = self.session.get(key, payload=payload, timeout=timeout)
-        return PendingReply(key, replies, expected, timeout)
+        accept = self._accept(key)
+        replies = self.session.get(key, payload=payload, timeout=timeout, **self._routing(key))
+        return PendingReply(key, replies, expected, timeout, accept)
 
     def query_bytes(
         self, key: str, payload: bytes, expected: type[M], timeout_s: float | None = None
