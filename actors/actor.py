@@ -15,6 +15,7 @@ exit; whatever is not yet acknowledged stays in the spool and is sent on the nex
 
 from __future__ import annotations
 
+import logging
 import argparse
 import sys
 import threading
@@ -43,7 +44,9 @@ from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
 from bus.keys import check_id
 from bus.liveness import Heartbeat
 from bus.messages import CellStatus
-from bus.signing import Verifier
+from bus.signing import Verifier, require_signing
+
+log = logging.getLogger("autoil.actor")
 
 STARTUP_MAX_S = 300.0
 """Building the simulated cell (model compile, render contexts) without heartbeat ticks: seconds on
@@ -69,6 +72,9 @@ class ActorConfig:
     checkpoint_public_key: str = ""
     """The learner's Ed25519 public key (PEM): a ``learned`` actor then accepts only checkpoint
     announcements signed with its private key (pinned versions too); empty: no signature check."""
+    allow_unsigned_checkpoints: bool = False
+    """On a fleet whose Zenoh config authenticates, a ``learned`` actor without
+    ``checkpoint_public_key`` is an error unless this is true (then warned at start)."""
     checkpoint_version: str = ""
     """Pin a ``learned`` actor to this version (fetched from the store; announcements of other
     versions ignored); empty: follow the newest announcement."""
@@ -176,6 +182,11 @@ def _make_policy(cfg: ActorConfig, cell: RobosuiteCell) -> object:
 def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash: str) -> int:
     """Collect until ``cfg.episodes`` are done or ``stop`` is set; returns episodes collected."""
     bus = store.bus
+    if cfg.policy == "learned":  # before the simulator is built: fail fast
+        require_signing(bus.authenticated, bool(cfg.checkpoint_public_key),
+                        cfg.allow_unsigned_checkpoints, "a learned actor needs "
+                        "actor.checkpoint_public_key (the learner's public key)",
+                        "actor.allow_unsigned_checkpoints", log)  # fmt: skip
     hb = Heartbeat(bus, state="starting")
     send_status = bus.publisher(bus.keys.cell_status(cfg.cell), best_effort=True)
     with hb.busy("starting", STARTUP_MAX_S):

@@ -65,7 +65,8 @@ class CheckpointFollower:
         self.loader, self.fetch_timeout_s = loader, fetch_timeout_s
         self.verifier = verifier
         self.stats = {"announcements": 0, "loaded": 0, "refused": 0, "errors": 0,
-                      "bad_signature": 0}  # fmt: skip
+                      "bad_signature": 0, "replayed": 0}  # fmt: skip
+        self._newest_t = 0  # the newest announcement time offered: older ones are replays
         self.last_error = ""
         self._ready: tuple[str, Any] | None = None
         self._ready_t = 0
@@ -146,7 +147,7 @@ class CheckpointFollower:
             ann = codec.decode(bytes.fromhex(raw), CheckpointAnnouncement)
         except (ValueError, TypeError) as exc:
             raise SignatureError(f"{self.policy_name}.{self.pinned}: bad stored announcement: {exc}") from exc
-        self.verifier.verify(ann)
+        self.verifier.verify(ann, self.bus.cfg.fleet)
         if (ann.policy, ann.version) != (self.policy_name, self.pinned):
             raise SignatureError(f"the stored announcement names {ann.policy}/{ann.version}, "
                                  f"not {self.policy_name}/{self.pinned}")  # fmt: skip
@@ -162,7 +163,7 @@ class CheckpointFollower:
             return
         if self.verifier is not None:
             try:
-                self.verifier.verify(ann)
+                self.verifier.verify(ann, self.bus.cfg.fleet)
             except SignatureError as exc:  # before _seen: a forgery cannot shadow the real one
                 self.stats["bad_signature"] += 1
                 self._refuse(ann, str(exc))
@@ -170,9 +171,17 @@ class CheckpointFollower:
         with self._lock:
             if ann.version in self._seen:
                 return
-            self._seen[ann.version] = None
-            while len(self._seen) > MAX_SEEN_VERSIONS:
-                self._seen.popitem(last=False)
+            replay = ann.t_unix_ns < self._newest_t  # signed, but older than one offered before
+            if not replay:
+                self._newest_t = ann.t_unix_ns
+                self._seen[ann.version] = None
+                while len(self._seen) > MAX_SEEN_VERSIONS:
+                    self._seen.popitem(last=False)
+        if replay:
+            self.stats["replayed"] += 1
+            self._refuse(ann, "announced before the newest announcement this actor has seen: a "
+                              "replay of an old one")  # fmt: skip
+            return
         self.stats["announcements"] += 1
         try:
             self._todo.put_nowait(ann)

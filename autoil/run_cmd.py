@@ -38,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --connect to a secure fleet: per-role client configs made by "
                         "broker_cfg/make_fleet_secrets.py (cells: actor, reset service: reset, "
                         "the conductor: operator)")  # fmt: skip
+    p.add_argument("--checkpoint-public-key", type=Path, metavar="FILE.pub",
+                   help="with --connect: the fleet learner's Ed25519 public key; the run's cells "
+                        "accept only checkpoints it signed (default with --fleet-secrets: "
+                        "DIR/checkpoint-signing.pub; required on an authenticated fleet)")  # fmt: skip
     p.add_argument("--telemetry", action="store_true",
                    help="cells publish live telemetry (watch with autoil viewer --spawn)")
     return p
@@ -58,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
         bus_args = ("--config", args.zenoh_config) if args.zenoh_config else ()
         c = Conductor(args.config, out, resume=args.resume, connect=tuple(args.connect),
                       telemetry=args.telemetry, bus_args=bus_args,
-                      secrets=args.fleet_secrets)  # fmt: skip
+                      secrets=args.fleet_secrets,
+                      public_key=args.checkpoint_public_key)  # fmt: skip
     except (ConfigError, ValueError, TypeError, OSError) as exc:
         print(f"autoil run: {exc}", file=sys.stderr)
         return 2

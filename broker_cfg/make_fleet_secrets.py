@@ -12,9 +12,13 @@ writes into ``--out``:
     router.json5            broker_cfg/lan-secure-router.json5 with its paths set to --config-dir
                             (and, with --fleet, its access control bound to that one fleet)
     client-ROLE.json5       broker_cfg/lan-secure-client.json5 filled in for each role
+    checkpoint-signing.key  the learner's Ed25519 key for checkpoint announcements, and .pub:
+    checkpoint-signing.pub  a secure fleet requires signed checkpoints (bus/signing.py)
     roles/ROLE/             what one role's machine or container mounts, and nothing else:
                             client-ROLE.json5 + ca.pem (roles/router/: router.json5,
-                            router.pem, router.key, users.txt, ca.pem). No bundle holds ca.key.
+                            router.pem, router.key, users.txt, ca.pem); the learner's bundle
+                            holds checkpoint-signing.key, the actor's and the operator's the
+                            .pub (for `autoil run --fleet-secrets`). No bundle holds ca.key.
 
 Every file but the certificates is mode 0600 from the moment it is created (folders 0700). Files
 are read at run time from ``--config-dir`` (default: the absolute ``--out`` folder; use
@@ -137,9 +141,24 @@ def write_configs(out: Path, config_dir: str, connect_host: str, port: int,
 ROUTER_FILES = ("router.json5", "router.pem", "router.key", "users.txt", "ca.pem")
 
 
+SIGNING_KEY, SIGNING_PUB = "checkpoint-signing.key", "checkpoint-signing.pub"
+
+
 def bundle_files(role: str) -> tuple[str, ...]:
     """The files of ``roles/ROLE/``: what that role reads at run time."""
-    return ROUTER_FILES if role == "router" else (f"client-{role}.json5", "ca.pem")
+    if role == "router":
+        return ROUTER_FILES
+    extra = {"learner": (SIGNING_KEY,), "actor": (SIGNING_PUB,), "operator": (SIGNING_PUB,)}
+    return (f"client-{role}.json5", "ca.pem", *extra.get(role, ()))
+
+
+def make_signing_key(out: Path) -> None:
+    """``out/checkpoint-signing.{key,pub}`` once (kept on later runs: actors hold the .pub)."""
+    if not (out / SIGNING_KEY).exists():
+        sys.path.insert(0, str(HERE.parent))
+        from bus.signing import generate_keypair
+
+        generate_keypair(out)
 
 
 def write_bundles(out: Path, roles: list[str]) -> None:
@@ -155,7 +174,7 @@ def write_bundles(out: Path, roles: list[str]) -> None:
                 stale.unlink()
         for name in keep:
             text = (out / name).read_text()
-            if name.endswith(".pem"):
+            if name.endswith((".pem", ".pub")):
                 (folder / name).write_text(text)
                 (folder / name).chmod(0o644)
             else:
@@ -193,6 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         make_ca(out, args.ca_name)
         make_router_cert(out, args.host)
+        make_signing_key(out)
     except (RuntimeError, FileNotFoundError) as exc:
         print(f"make_fleet_secrets: {exc}", file=sys.stderr)
         return 2

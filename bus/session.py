@@ -121,7 +121,9 @@ class Bus:
                 f"listen={list(listen)}): {exc}"
             ) from exc
         self._token = self.session.liveliness().declare_token(self.keys.alive(role, node_id))
-        self.verify_repliers = (authenticates(cfg) if cfg.verify_repliers == "auto"
+        self.authenticated = authenticates(cfg)
+        """The Zenoh config authenticates this session (a secure fleet: signing is required)."""
+        self.verify_repliers = (self.authenticated if cfg.verify_repliers == "auto"
                                 else bool(cfg.verify_repliers))  # fmt: skip
         self._role_zids: dict[str, set[str]] = {}
         self._role_refreshed: dict[str, float] = {}

@@ -2,10 +2,13 @@
 
 The learner holds the fleet's private key (PEM, PKCS#8, mode 0600); every actor holds the
 matching public key. What is signed is the announcement's encoded bytes with ``signature``
-empty, behind a domain-separation prefix, so the signature covers the policy name, the version,
-the blob's sha256 and size, the spec, the step, the round, the parents and the time. Because the
-sha256 is signed, the blob is bound too: a store (or anyone on the bus) that swaps the weights
-or edits the announcement is caught by :meth:`Verifier.verify`.
+empty, behind a domain-separation prefix and the fleet's name, so the signature covers the
+fleet, the policy name, the version, the blob's sha256 and size, the spec, the step, the round,
+the parents and the time. Because the sha256 is signed, the blob is bound too: a store (or
+anyone on the bus) that swaps the weights or edits the announcement is caught by
+:meth:`Verifier.verify`, and an announcement signed for one fleet does not verify on another.
+Replays of an older announcement of the same fleet are refused by the follower (its time must
+not go back: ``actors/checkpoints.py``).
 
     python -m bus.signing --out DIR      # DIR/checkpoint-signing.key (0600) + .pub
 
@@ -15,6 +18,7 @@ Pure functions of their inputs; keys go in through constructors (no global key r
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 from dataclasses import replace
@@ -24,7 +28,7 @@ from bus import codec
 from bus.errors import ConfigError, ValidationError
 from bus.messages import CheckpointAnnouncement
 
-DOMAIN = b"autoil/checkpoint-announcement/v1\x00"
+DOMAIN = b"autoil/checkpoint-announcement/v2\x00"
 SIGNATURE_BYTES = 64
 KEY_NAME = "checkpoint-signing"
 
@@ -35,9 +39,10 @@ class SignatureError(ValidationError):
     code = "signature"
 
 
-def signed_bytes(ann: CheckpointAnnouncement) -> bytes:
-    """The bytes a signature covers: the prefix + the announcement encoded without signature."""
-    return DOMAIN + codec.encode(replace(ann, signature=b""))
+def signed_bytes(ann: CheckpointAnnouncement, fleet: str) -> bytes:
+    """The bytes a signature covers: the prefix, the fleet's name and the announcement encoded
+    without its signature."""
+    return DOMAIN + fleet.encode() + b"\x00" + codec.encode(replace(ann, signature=b""))
 
 
 def _crypto():  # noqa: ANN202 - imported where used: only signing processes need it
@@ -66,9 +71,9 @@ class Signer:
             raise ConfigError(f"{path} is not an Ed25519 private key")
         return cls(key)
 
-    def sign(self, ann: CheckpointAnnouncement) -> CheckpointAnnouncement:
-        """``ann`` with its ``signature`` set."""
-        return replace(ann, signature=self._key.sign(signed_bytes(ann)))
+    def sign(self, ann: CheckpointAnnouncement, fleet: str) -> CheckpointAnnouncement:
+        """``ann`` with its ``signature`` set, for ``fleet``."""
+        return replace(ann, signature=self._key.sign(signed_bytes(ann, fleet)))
 
 
 class Verifier:
@@ -88,8 +93,9 @@ class Verifier:
             raise ConfigError(f"{path} is not an Ed25519 public key")
         return cls(key)
 
-    def verify(self, ann: CheckpointAnnouncement) -> None:
-        """Return if ``ann`` carries a valid signature of this key; else raise SignatureError."""
+    def verify(self, ann: CheckpointAnnouncement, fleet: str) -> None:
+        """Return if ``ann`` carries a valid signature of this key for ``fleet``; else raise
+        SignatureError."""
         from cryptography.exceptions import InvalidSignature
 
         if not ann.signature:
@@ -98,10 +104,24 @@ class Verifier:
             raise SignatureError(f"{ann.policy}/{ann.version}: signature of "
                                  f"{len(ann.signature)} bytes, expected {SIGNATURE_BYTES}")  # fmt: skip
         try:
-            self._key.verify(ann.signature, signed_bytes(ann))
+            self._key.verify(ann.signature, signed_bytes(ann, fleet))
         except InvalidSignature:
-            raise SignatureError(f"{ann.policy}/{ann.version}: bad signature (tampered, or "
-                                 "signed by another key)") from None  # fmt: skip
+            raise SignatureError(f"{ann.policy}/{ann.version}: bad signature (tampered, signed "
+                                 f"by another key, or for a fleet other than {fleet!r})") from None  # fmt: skip
+
+
+def require_signing(authenticated: bool, has_key: bool, allowed: bool, need: str,
+                    allow_key: str, log: logging.Logger) -> None:  # fmt: skip
+    """Signing by default on secure fleets: on an ``authenticated`` fleet, running without a key
+    (``need`` says which) is a ConfigError unless ``allowed`` (the config key ``allow_key``);
+    then a loud warning at start."""
+    if has_key or not authenticated:
+        return
+    if not allowed:
+        raise ConfigError(f"this fleet authenticates its sessions, so {need}; set {allow_key} = "
+                          "true to run with unsigned checkpoints anyway")  # fmt: skip
+    log.warning("UNSIGNED CHECKPOINTS on an authenticated fleet (%s = true): any session allowed "
+                "to announce checkpoints can make this fleet's cells run its weights", allow_key)
 
 
 def generate_keypair(out_dir: str | Path, name: str = KEY_NAME) -> tuple[Path, Path]:

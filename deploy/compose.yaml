@@ -58,8 +58,10 @@ services:
   learner:
     <<: *autoil
     image: autoil-cuda:0.1.0
+    # signs every checkpoint announcement: a secure fleet accepts only signed checkpoints
     command: ["learner", "--config", "/app/configs/lift.toml", "--work-dir", "/data/learner",
-              "--config", "/etc/autoil/zenoh/client-learner.json5"]
+              "--config", "/etc/autoil/zenoh/client-learner.json5",
+              "--set", "learner.signing_key=\"/etc/autoil/zenoh/checkpoint-signing.key\""]
     volumes:
       - ./fleet-secrets/roles/learner:/etc/autoil/zenoh:ro
       - learner-data:/data
@@ -83,6 +85,7 @@ services:
         exec autoil actor --cell sim-$${HOSTNAME} --env Lift --policy scripted
         --follow-resets --spool /var/lib/autoil/spool
         --config /etc/autoil/zenoh/client-actor.json5
+        --set actor.checkpoint_public_key=\"/etc/autoil/zenoh/checkpoint-signing.pub\"
     volumes:
       - ./fleet-secrets/roles/actor:/etc/autoil/zenoh:ro
     stop_grace_period: 90s

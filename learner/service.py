@@ -34,7 +34,7 @@ from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
 from bus.liveness import Heartbeat
 from bus.messages import CheckpointAnnouncement, EpisodeQuery, TrainRequest, TrainResult
 from bus.session import Bus
-from bus.signing import Signer
+from bus.signing import Signer, require_signing
 from episodes.format import write_bytes_atomic
 from episodes.store_client import fetch_episode_bytes, get_checkpoint, list_episodes
 from learner.dataset import WindowDataset, load_episodes
@@ -68,7 +68,10 @@ class LearnerConfig:
     signing_key: str = ""
     """Ed25519 private key (PEM; ``python -m bus.signing --out DIR``) that signs every
     checkpoint announcement; empty: announcements go out unsigned (actors that hold a public
-    key refuse them)."""
+    key refuse them) -- on a fleet whose Zenoh config authenticates, an error unless
+    ``allow_unsigned``."""
+    allow_unsigned: bool = False
+    """On an authenticated fleet, announce unsigned checkpoints anyway (warned at start)."""
 
 
 class Learner:
@@ -81,6 +84,8 @@ class Learner:
         self.cache = self.work / "cache"
         self.cache.mkdir(parents=True, exist_ok=True)
         self.requests: queue.Queue[TrainRequest] = queue.Queue(maxsize=16)
+        require_signing(bus.authenticated, bool(cfg.signing_key), cfg.allow_unsigned,
+                        "the learner needs learner.signing_key", "learner.allow_unsigned", log)  # fmt: skip
         self.signer = Signer.from_file(cfg.signing_key) if cfg.signing_key else None
         self.latest: CheckpointAnnouncement | None = None
         self.latest_path: Path | None = None
@@ -223,7 +228,7 @@ class Learner:
             policy=ck.policy, version=ck.version, sha256=ck.sha256, size_bytes=ck.size_bytes,
             spec=ck.spec, step=ck.step, round=req.round, parents=tuple(ck.parents),
             t_unix_ns=time.time_ns())  # fmt: skip
-        ann = self.signer.sign(ann) if self.signer is not None else ann
+        ann = self.signer.sign(ann, self.bus.cfg.fleet) if self.signer is not None else ann
         # the sidecar carries the (signed) announcement: pinned actors verify it from the store
         sidecar = json.dumps({**json.loads(sidecar_json(ck)), "announcement": codec.encode(ann).hex()})
         put_blob(self.bus, self.bus.keys.store_checkpoints("put"), f"{ck.policy}.{ck.version}",

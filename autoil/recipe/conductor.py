@@ -26,7 +26,8 @@ class Conductor:
 
     def __init__(self, config_path: Path, out: Path, *, resume: bool = False,
                  connect: tuple[str, ...] = (), telemetry: bool = False,
-                 bus_args: tuple[str, ...] = (), secrets: Path | None = None):  # fmt: skip
+                 bus_args: tuple[str, ...] = (), secrets: Path | None = None,
+                 public_key: Path | None = None):  # fmt: skip
         # absolute: the children run in the repository, not in the caller's directory
         self.config_path, self.out = Path(config_path).resolve(), Path(out).resolve()
         self.data = cfglib.read_toml(str(self.config_path))
@@ -71,7 +72,15 @@ class Conductor:
         self.services: list[str] = []
         self.bus: Any = None
         self.public_key: Path | None = None
-        """Embedded runs: the learner signs checkpoints, the cells accept only signed ones."""
+        """The cells accept only checkpoints signed by this key's learner: an embedded run's own
+        key; with --connect the fleet learner's (``--checkpoint-public-key``, or the one in
+        ``--fleet-secrets``)."""
+        if connect:
+            fleet_pub = self.secrets / "checkpoint-signing.pub" if self.secrets else None
+            self.public_key = public_key or (fleet_pub if fleet_pub and fleet_pub.is_file() else None)
+            if self.public_key is not None and not Path(self.public_key).is_file():
+                raise ConfigError(f"--checkpoint-public-key {self.public_key}: no such file")
+            self.public_key = Path(self.public_key).resolve() if self.public_key else None
         self.train_progress: dict[str, float] = {}
         """The newest ``train`` telemetry of the learner (step, loss, samples/s)."""
 

@@ -24,7 +24,8 @@ spec:
               valueFrom: { fieldRef: { fieldPath: metadata.name } }
           args: ["actor", "--cell", "sim-$(POD_NAME)", "--env", "Lift", "--policy", "scripted",
                  "--follow-resets", "--spool", "/var/lib/autoil/spool",
-                 "--config", "/etc/autoil/zenoh/client-actor.json5"]
+                 "--config", "/etc/autoil/zenoh/client-actor.json5",
+                 "--set", "actor.checkpoint_public_key=\"/etc/autoil/zenoh/checkpoint-signing.pub\""]
           resources:
             requests: { cpu: "1", memory: 1Gi }
             limits: { memory: 2Gi }

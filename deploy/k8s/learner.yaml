@@ -17,7 +17,8 @@ spec:
         - name: learner
           image: autoil-cuda
           args: ["learner", "--config", "/app/configs/lift.toml", "--work-dir", "/data/learner",
-                 "--config", "/etc/autoil/zenoh/client-learner.json5"]
+                 "--config", "/etc/autoil/zenoh/client-learner.json5",
+                 "--set", "learner.signing_key=\"/etc/autoil/zenoh/checkpoint-signing.key\""]
           resources:
             requests: { cpu: "4", memory: 16Gi }
             limits: { nvidia.com/gpu: 1 }

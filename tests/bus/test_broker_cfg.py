@@ -94,11 +94,19 @@ def test_secrets_and_secure_templates(secure: tuple[Path, int]) -> None:
         assert folder.stat().st_mode & 0o077 == 0, role
         for f in folder.iterdir():
             assert f.read_bytes() == (out / f.name).read_bytes(), f
-            if not f.name.endswith(".pem"):
+            if not f.name.endswith((".pem", ".pub")):
                 assert f.stat().st_mode & 0o077 == 0, f
         if role != "router":
             text = "".join(f.read_text() for f in folder.iterdir())
             assert [r for r, pw in users.items() if pw in text] == [role], role
+    # the checkpoint signing pair: the learner signs, actors and operators verify
+    assert "checkpoint-signing.key" in bundle_files("learner")
+    assert {"actor", "operator"} == {r for r in bundles if "checkpoint-signing.pub" in bundle_files(r)}
+    from bus.signing import Signer, Verifier
+    from tests.faults.test_signing import ann_of
+
+    ann = Signer.from_file(bundles["learner"] / "checkpoint-signing.key").sign(ann_of("v1", b"x"), "f")
+    Verifier.from_file(bundles["actor"] / "checkpoint-signing.pub").verify(ann, "f")
     router = zenoh.Config.from_file(str(out / "router.json5"))
     assert json.loads(router.get_json("listen/endpoints")) == [f"tls/0.0.0.0:{port}"]
     assert json.loads(router.get_json("access_control/enabled")) is True

@@ -84,6 +84,14 @@ def check_autoil_argv(argv: list[str], secrets_dir: Path, where: str) -> argpars
         else:
             pytest.fail(f"{where}: config {path} is neither in the image nor a fleet secret")
     args.config = mapped
+    # key files named by --set come from the role's own bundle; a secure fleet signs checkpoints
+    settings = dict(s.partition("=")[::2] for s in args.set)
+    for value in settings.values():
+        if value.strip('"').startswith(ZENOH_DIR):
+            name = Path(value.strip('"')).name
+            assert name in bundle_files(role), f"{where}: {name} is not in the {role} bundle"
+    need = {"learner": "learner.signing_key", "actor": "actor.checkpoint_public_key"}.get(command)
+    assert need is None or need in settings, f"{where}: autoil {command} without --set {need}"
     bus = resolve(args).bus
     assert bus.mode == ("router" if role == "router" else "client"), f"{where}: mode {bus.mode}"
     zenoh_config(bus)  # the Zenoh config builds

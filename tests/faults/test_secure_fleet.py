@@ -91,15 +91,15 @@ def test_acl_tls_and_signatures_on_a_running_fleet(secure: Path, tmp_path: Path,
         evil = blob(66)
         with pytest.raises(BusError):
             put_blob(actor, actor.keys.store_checkpoints("put"), "dp.evil", evil, "{}", timeout_s=2)
-        actor.put(actor.keys.checkpoint("dp"), signer.sign(ann_of("evil", evil)))  # even signed
+        actor.put(actor.keys.checkpoint("dp"), signer.sign(ann_of("evil", evil), learner.cfg.fleet))  # even signed
         time.sleep(1.5)
         assert follower.stats["announcements"] == 0 and follower.latest() is None, follower.stats
         assert not sc.list_checkpoints(learner), "an actor stored a checkpoint"
         # the learner's credentials can; its signed announcement reaches the actor and loads
         good = blob(1)
         put_blob(learner, learner.keys.store_checkpoints("put"), "dp.v1", good, json.dumps(
-            {"announcement": codec.encode(signer.sign(ann_of("v1", good))).hex()}))  # fmt: skip
-        learner.put(learner.keys.checkpoint("dp"), signer.sign(ann_of("v1", good)))
+            {"announcement": codec.encode(signer.sign(ann_of("v1", good), learner.cfg.fleet)).hex()}))  # fmt: skip
+        learner.put(learner.keys.checkpoint("dp"), signer.sign(ann_of("v1", good), learner.cfg.fleet))
         assert wait(lambda: follower.latest() is not None), follower.stats
         assert follower.latest()[0] == "v1"
         rows = sc.list_episodes(learner, EpisodeQuery())

@@ -37,6 +37,7 @@ def test_tampered_or_unsigned_announcements_are_refused(store_factory, tmp_path:
     other = Signer.from_file(generate_keypair(tmp_path / "other")[0])
     verifier = Verifier.from_file(tmp_path / "k" / "checkpoint-signing.pub")
     learner = s.client
+    FLEET = learner.cfg.fleet  # noqa: N806
     with Bus(BusConfig(connect=(f"tcp/127.0.0.1:{s.port}",), fleet=learner.cfg.fleet), "actor", "a0") as actor:
         follower = CheckpointFollower(actor, "dp", OBS_SPEC, 7, loader=FakePolicy, verifier=verifier)
         follower.start()
@@ -44,20 +45,21 @@ def test_tampered_or_unsigned_announcements_are_refused(store_factory, tmp_path:
         b1, b2 = blob(1), blob(2)
         for name, data in (("dp.v1", b1), ("dp.v2", b2)):
             put_blob(learner, learner.keys.store_checkpoints("put"), name, data, "{}")
-        good1 = signer.sign(ann_of("v1", b1))
+        good1 = signer.sign(ann_of("v1", b1), FLEET)
         learner.put(key, good1)
         assert wait(lambda: follower.latest() is not None) and follower.latest()[0] == "v1"
-        good2 = signer.sign(ann_of("v2", b2))
+        good2 = signer.sign(ann_of("v2", b2), FLEET)
         flipped = bytearray(good2.signature)
         flipped[5] ^= 1
         attacks = {
             "unsigned": ann_of("v2", b2),
-            "signed by another key": other.sign(ann_of("v2", b2)),
+            "signed by another key": other.sign(ann_of("v2", b2), FLEET),
             "version changed after signing": replace(good1, version="v2"),
             "sha256 changed after signing": replace(good2, sha256=hashlib.sha256(b1).hexdigest()),
             "step changed after signing": replace(good2, step=999),
             "one signature bit flipped": replace(good2, signature=bytes(flipped)),
             "truncated signature": replace(good2, signature=good2.signature[:10]),
+            "signed for another fleet": signer.sign(ann_of("v2", b2), "another-fleet"),
         }
         for forged in attacks.values():  # all name v2 before the real v2 arrives
             learner.put(key, forged)
@@ -68,11 +70,21 @@ def test_tampered_or_unsigned_announcements_are_refused(store_factory, tmp_path:
         assert wait(lambda: follower.latest()[0] == "v2"), follower.stats
         assert follower.stats["loaded"] == 2 and follower.stats["bad_signature"] == len(attacks)
         follower.stop()
+        # a replay: a fresh actor that has seen v2 is offered the older, validly signed v1
+        fresh = CheckpointFollower(actor, "dp", OBS_SPEC, 7, loader=FakePolicy, verifier=verifier)
+        fresh.start()
+        learner.put(key, good2)
+        assert wait(lambda: fresh.latest() is not None) and fresh.latest()[0] == "v2"
+        learner.put(key, good1)
+        assert wait(lambda: fresh.stats["replayed"] == 1), fresh.stats
+        assert fresh.latest()[0] == "v2" and "replay" in fresh.last_error
+        fresh.stop()
     record("security", "tampered, forged or unsigned checkpoint announcement",
            f"{len(attacks)} forgeries of v2 ({', '.join(attacks)}) put on checkpoints/dp before the "
            "real signed v2, to an actor's follower holding the learner's Ed25519 public key",
            f"all {len(attacks)} refused and counted (bad_signature), v1 kept in use, then the real "
-           "v2 loaded (forgeries cannot shadow it)", inputs=len(attacks))
+           "v2 loaded (forgeries cannot shadow it); a fresh actor that had v2 refused the replayed "
+           "older signed v1", inputs=len(attacks) + 1)
 
 
 def test_pinned_versions_are_verified_from_the_store(store_factory, tmp_path: Path, record) -> None:  # noqa: ANN001
@@ -85,7 +97,7 @@ def test_pinned_versions_are_verified_from_the_store(store_factory, tmp_path: Pa
     for i, (version, (_, who)) in enumerate(cases.items()):
         data = blob(10 + i)
         ann = ann_of(version, data)
-        sidecar = {"announcement": codec.encode(who.sign(ann)).hex()} if who else {}
+        sidecar = {"announcement": codec.encode(who.sign(ann, c.cfg.fleet)).hex()} if who else {}
         put_blob(c, c.keys.store_checkpoints("put"), f"dp.{version}", data, json.dumps(sidecar))
     outcome = {}
     for version in cases:
@@ -99,3 +111,38 @@ def test_pinned_versions_are_verified_from_the_store(store_factory, tmp_path: Pa
     record("security", "pinned checkpoint without a valid signature",
            "actors pinned to v1 (signed sidecar announcement), v2 (none), v3 (another key)",
            "v1 loaded; v2 and v3 refused and counted", inputs=3)
+
+
+def test_an_authenticated_fleet_requires_signing(tmp_path: Path, caplog) -> None:  # noqa: ANN001
+    """On a fleet whose Zenoh config authenticates, a learned actor without the learner's public
+    key and a learner without a signing key refuse to start, naming the key and the way out;
+    ``allow_unsigned...`` lets them, loudly."""
+    import logging
+    import threading
+    from types import SimpleNamespace
+
+    import pytest
+
+    from actors.actor import ActorConfig, run
+    from bus.errors import ConfigError
+    from bus.signing import require_signing
+    from learner.service import Learner, LearnerConfig
+    from learner.train import ExperimentConfig
+
+    secure = SimpleNamespace(bus=SimpleNamespace(authenticated=True))  # the actor reads store.bus
+    with pytest.raises(ConfigError, match=r"actor\.checkpoint_public_key.*allow_unsigned_checkpoints"):
+        run(ActorConfig(policy="learned"), secure, threading.Event(), "h")  # type: ignore[arg-type]
+    with Bus(BusConfig(listen=("tcp/127.0.0.1:0",)), "learner", "l0") as bus:
+        bus.authenticated = True
+        with pytest.raises(ConfigError, match=r"learner\.signing_key.*learner\.allow_unsigned"):
+            Learner(bus, LearnerConfig(work_dir=str(tmp_path / "w")), ExperimentConfig())
+        key = generate_keypair(tmp_path / "k")[0]
+        with caplog.at_level(logging.WARNING):
+            for cfg in (LearnerConfig(work_dir=str(tmp_path / "w"), signing_key=str(key)),
+                        LearnerConfig(work_dir=str(tmp_path / "w"), allow_unsigned=True)):  # fmt: skip
+                started = Learner(bus, cfg, ExperimentConfig())
+                started.hb.stop()
+                started.telemetry.close()
+        assert caplog.text.count("UNSIGNED CHECKPOINTS") == 1  # the allowed one only
+    log = logging.getLogger("t")
+    require_signing(False, False, False, "x", "a.b", log)  # an open fleet: nothing required

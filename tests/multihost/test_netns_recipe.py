@@ -22,9 +22,12 @@ def test_tiny_recipe_across_hosts(fleet_factory, transport: str) -> None:
     fleet: Fleet = fleet_factory(transport)
     fleet.start_services(success=True)
     t = fleet.transport
+    # a secure fleet requires signed checkpoints: the key make_fleet_secrets.py made
+    sign = (["--set", f'learner.signing_key="{fleet.work / "secrets" / "checkpoint-signing.key"}"']
+            if transport == "tls" else [])  # fmt: skip
     fleet.start("learner", fleet.lan["store"],
                 autoil("learner", "--config", str(TINY), "--work-dir", str(fleet.work / "learner"),
-                       *t.client_flags("learner")), "serving")  # fmt: skip
+                       *t.client_flags("learner"), *sign), "serving")  # fmt: skip
     if transport == "tls":  # one identity per role: cells actor, reset service reset, us operator
         bus = ["--fleet-secrets", str(fleet.work / "secrets")]
         router = f"tls/{fleet.lan['router'].ip}:7447"
