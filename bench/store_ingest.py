@@ -144,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3, help="interleaved repeats of every mode")
     p.add_argument("--in-flight", type=int, default=4, help="Deliverer.max_in_flight")
     p.add_argument("--dir", type=Path, help="work directory (its disk is measured); default /tmp")
+    p.add_argument("--ingest-workers", type=int, help="store.ingest_workers (default: the store's)")
     args = p.parse_args(argv)
     base = Path(tempfile.mkdtemp(prefix="store-bench-", dir=args.dir))
     episodes = make_episodes(args)
@@ -155,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     port, fleet = free_port(), "bench"
     cmd = [sys.executable, "-m", "autoil.cli", "store", "--root", str(base / "store"),
            "--listen", f"tcp/127.0.0.1:{port}", "--fleet", fleet]  # fmt: skip
+    if args.ingest_workers is not None:
+        cmd += ["--set", f"store.ingest_workers={args.ingest_workers}"]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     times: dict[str, list[float]] = {m: [] for m in ("raw", "seq", "deliver1", "deliver2")}
     latencies: list[float] = []

@@ -15,6 +15,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import queue
 import threading
 import time
 import weakref
@@ -76,6 +77,34 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     zc.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     zc.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
     return zc
+
+
+class _QueryWorkers:
+    """Threads answering queued queries (``Bus.queryable(workers=N)``); ``undeclare`` stops
+    them after the queries already queued."""
+
+    def __init__(self, answer: Callable[[Any], None], n: int, name: str, depth: int = 64):
+        self._answer, self._queue = answer, queue.Queue(maxsize=depth)
+        self._threads = [threading.Thread(target=self._run, name=f"{name} #{i}", daemon=True)
+                         for i in range(n)]  # fmt: skip
+        for t in self._threads:
+            t.start()
+
+    def put(self, query: Any) -> None:
+        self._queue.put(query)  # blocks Zenoh's thread while every worker is busy: backpressure
+
+    def _run(self) -> None:
+        while (query := self._queue.get()) is not None:
+            try:
+                self._answer(query)
+            finally:
+                del query  # dropping the query sends its final reply marker
+
+    def undeclare(self) -> None:
+        for _ in self._threads:
+            self._queue.put(None)
+        for t in self._threads:
+            t.join(timeout=5)
 
 
 def authenticates(cfg: BusConfig) -> bool:
@@ -204,16 +233,21 @@ class Bus:
         handler: Callable[[str, M | None], Any],
         *,
         complete: bool = True,
+        workers: int = 0,
     ) -> None:
         """Answer queries on ``key``: ``handler(key, request_or_None) -> reply message``.
 
         Undecodable requests are answered with an ``ErrorReply`` without calling the handler. A
-        handler may raise ``MessageError`` to answer with an ``ErrorReply`` of that code.
+        handler may raise ``MessageError`` to answer with an ``ErrorReply`` of that code. With
+        ``workers`` > 0 the queries are answered by that many threads of their own, fed by a
+        bounded queue, so Zenoh's receive thread goes back to reading the next query while one
+        is handled (the handler must then be thread-safe); a full queue holds Zenoh's thread
+        back (backpressure), it drops nothing.
         """
 
         concrete = "*" not in key and "$" not in key
 
-        def on_query(query: zenoh.Query) -> None:
+        def answer(query: zenoh.Query) -> None:
             k = key if concrete else str(query.key_expr)
             try:
                 request = None
@@ -235,6 +269,11 @@ class Bus:
                 except Exception as exc:  # the querier may be gone
                     log.debug("reply on %s failed: %s", k, exc)
 
+        on_query = answer
+        if workers > 0:
+            pool = _QueryWorkers(answer, workers, f"queryable {key}")
+            self._keep(pool)
+            on_query = pool.put
         self._keep(self.session.declare_queryable(key, on_query, complete=complete))
 
     # --- authenticated replies (design notes, "Authenticated replies") -----------------------

@@ -36,6 +36,9 @@ class StoreConfig:
     """Largest checkpoint blob accepted by ``checkpoints/put``, bytes."""
     max_uploads: int = 4
     """Most checkpoint uploads in progress at once."""
+    ingest_workers: int = 2
+    """Threads that handle ingest chunks, fed by a queue from Zenoh's receive thread (so the next
+    chunk is read while one is encoded and written); 0: on Zenoh's thread itself."""
 
     def __post_init__(self) -> None:
         check_id(self.node_id, "store.node_id")
@@ -46,6 +49,8 @@ class StoreConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ConfigError(f"store.{name} must be a positive int, got {value!r}")
+        if not isinstance(self.ingest_workers, int) or not 0 <= self.ingest_workers <= 64:
+            raise ConfigError(f"store.ingest_workers must be an int in [0, 64], got {self.ingest_workers!r}")
         if self.max_episode_bytes > self.max_pending_bytes:
             raise ConfigError("store.max_episode_bytes must not exceed store.max_pending_bytes")
         if not self.pending_ttl_s > 0:

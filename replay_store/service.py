@@ -91,7 +91,8 @@ class StoreService:
                       "indexed (the next start retries): %s", len(report.unreadable),
                       report.unreadable)  # fmt: skip
         k, b = self.bus.keys, self.bus
-        b.queryable(k.ingest_all(), EpisodeChunk, self.ingestor.handle, complete=False)
+        b.queryable(k.ingest_all(), EpisodeChunk, self.ingestor.handle, complete=False,
+                    workers=self.cfg.ingest_workers)  # fmt: skip
         b.queryable(k.store_episodes("list"), EpisodeQuery, self._list)
         b.queryable(k.store_episodes("read"), BlobRead, lambda _k, r: self.blobs.read_episode(r))
         b.queryable(k.store_checkpoints("put"), BlobPut, lambda _k, r: self.blobs.put_checkpoint(r))
