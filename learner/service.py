@@ -133,7 +133,8 @@ class Learner:
 
         Selection: human demonstrations and autonomous rollouts kept by filter F (``success``:
         the newest tag says success; ``all``), restricted by ``req.params``: ``run_id`` (only
-        that run's episodes), ``max_round`` (autonomous rollouts of rounds <= it), ``filter``
+        that run's episodes), ``max_round`` / ``min_round`` (autonomous rollouts of rounds <= /
+        >= it: the recipe's ``autonomous_data = "latest"`` sends both), ``filter``
         (overrides ``autonomous_filter``) and ``sources`` (comma-separated, e.g. ``human``).
         """
         params = dict(req.params) if req is not None else {}
@@ -149,6 +150,8 @@ class Learner:
         auto = list_episodes(self.bus, EpisodeQuery(task=task, source="autonomous", run_id=run_id))
         if "max_round" in params:
             auto = [r for r in auto if r.round <= int(params["max_round"])]
+        if "min_round" in params:
+            auto = [r for r in auto if r.round >= int(params["min_round"])]
         if params.get("sources"):  # e.g. round 0 of the recipe: human demonstrations only
             wanted_sources = params["sources"].split(",")
             human = human if "human" in wanted_sources else []

@@ -7,7 +7,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from bus.keys import check_id
 
@@ -36,6 +36,9 @@ class RecipeConfig:
     """Scripted demonstrator quality (1.0 crisp expert)."""
     rounds: int = 1
     """M: rounds of autonomous collection + retraining."""
+    autonomous_data: Literal["latest", "all"] = "latest"
+    """Which autonomous rollouts round i trains on, beside the human data: ``latest``, round
+    i's only (the study's protocol for M > 1), or ``all`` rounds 1..i accumulated."""
     n_autonomous: int = 20
     """N_A: autonomous rollouts collected per round (before the filter)."""
     filter: str = "success"

@@ -81,19 +81,28 @@ def collect(c: Conductor, rnd: int) -> dict[str, Any]:
             "tagged_success": sum(x.label == "success" for x in rows),
             "env_success": sum(bool(x.env_success) for x in rows)}  # fmt: skip
 
+def train_params(r: Any, rnd: int, run_id: str, parent: str = "") -> dict[str, str]:
+    """The learner's selection for round ``rnd`` of recipe ``r`` (``TrainRequest.params``)."""
+    params = {"run_id": run_id, "max_round": str(rnd), "filter": r.filter}
+    if rnd == 0:  # pi_0 <- A on D_H: the human demonstrations are the whole mixture
+        params["sources"] = "human"
+    elif r.autonomous_data == "latest":  # the study's: round i's rollouts only
+        params["min_round"] = str(rnd)
+    if parent:
+        params["init_version"] = parent
+    if rnd and r.train_mode == "pretrain_finetune":
+        params["pretrain_steps"] = str(r.pretrain_steps)
+    return params
+
+
 def train(c: Conductor, rnd: int) -> dict[str, Any]:
     from bus.messages import TrainRequest, TrainResult
 
     r = c.recipe
     mode = "scratch" if rnd == 0 else r.train_mode
     steps = (r.steps_first if rnd == 0 else r.steps) or c.experiment.train.steps
-    params = {"run_id": c.state.run_id, "max_round": str(rnd), "filter": r.filter}
-    if rnd == 0:  # pi_0 <- A on D_H: the human demonstrations are the whole mixture
-        params["sources"] = "human"
-    if mode == "finetune":
-        params["init_version"] = c.state.stages[f"train-{rnd - 1}"]["version"]
-    if mode == "pretrain_finetune":
-        params["pretrain_steps"] = str(r.pretrain_steps)
+    parent = c.state.stages[f"train-{rnd - 1}"]["version"] if mode == "finetune" else ""
+    params = train_params(r, rnd, c.state.run_id, parent)
     request_id = f"{c.state.run_id}-train-{rnd}-{int(time.time())}"
     results: list[TrainResult] = []
     done = threading.Event()
@@ -125,7 +134,8 @@ def train(c: Conductor, rnd: int) -> dict[str, Any]:
                           f"{c.procs.logs / 'learner.log'}")  # fmt: skip
     human = c.rows(source="human")
     label = "success" if r.filter == "success" else None
-    auto = [x for x in c.rows(source="autonomous", label=label) if x.round <= rnd]
+    first = rnd if r.autonomous_data == "latest" else 1
+    auto = [x for x in c.rows(source="autonomous", label=label) if first <= x.round <= rnd]
     m = dict(res.metrics)
     if int(m.get("data/episodes", -1)) != len(human) + len(auto):
         raise RecipeError(f"the learner trained on {m.get('data/episodes')} episodes, the "

@@ -1,0 +1,54 @@
+"""Which episodes the learner trains a round on: the recipe's ``autonomous_data`` rule.
+
+A real in-process store holds two human demonstrations and autonomous rollouts of rounds 1-3;
+the learner's selection for round 3 is all of them under ``all`` and round 3's rollouts only
+(beside the human data) under ``latest``, the study's protocol.
+"""
+
+from __future__ import annotations
+
+from autoil.recipe.config import RecipeConfig
+from bus.messages import TrainRequest
+from episodes.store_client import send_episode
+from episodes.synthetic import synthetic_episode
+from learner.service import Learner, LearnerConfig
+from learner.train import ExperimentConfig
+from tests.replay_store.conftest import store_factory  # noqa: F401 - the in-process store
+
+
+def test_latest_trains_on_the_newest_round_only(store_factory, tmp_path):  # noqa: F811
+    s = store_factory()
+    for i in range(2):
+        send_episode(s.client, synthetic_episode(f"h{i}", 10, seed=i, source="human"))
+    for rnd in (1, 2, 3):
+        for j in range(2):
+            send_episode(s.client, synthetic_episode(f"a{rnd}-{j}", 10, seed=10 * rnd + j,
+                                                     source="autonomous", round=rnd))  # fmt: skip
+    learner = Learner(s.client, LearnerConfig(work_dir=str(tmp_path / "w"), autonomous_filter="all"),
+                      ExperimentConfig())  # fmt: skip
+    try:
+        def selected(**params: str) -> list[str]:
+            learner.sync_episodes(TrainRequest(request_id="r", policy="dp", round=3, mode="scratch",
+                                               steps=1, params=params))  # fmt: skip
+            return learner.selection
+
+        assert selected(max_round="3") == ["a1-0", "a1-1", "a2-0", "a2-1", "a3-0", "a3-1", "h0", "h1"]
+        assert selected(max_round="3", min_round="3") == ["a3-0", "a3-1", "h0", "h1"]
+        assert selected(max_round="2", min_round="2") == ["a2-0", "a2-1", "h0", "h1"]
+    finally:
+        learner.hb.stop()
+        learner.telemetry.close()
+    assert RecipeConfig().autonomous_data == "latest"  # the study's protocol is the default
+
+
+def test_the_recipe_asks_for_what_autonomous_data_says():
+    from dataclasses import replace
+
+    from autoil.recipe.stages import train_params
+
+    latest = RecipeConfig(rounds=3)
+    assert train_params(latest, 0, "run")["sources"] == "human"
+    assert train_params(latest, 2, "run") == {"run_id": "run", "max_round": "2", "min_round": "2",
+                                                   "filter": "success"}  # fmt: skip
+    assert "min_round" not in train_params(replace(latest, autonomous_data="all"), 2, "run")
+    assert train_params(latest, 1, "run", parent="v0")["init_version"] == "v0"
