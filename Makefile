@@ -17,7 +17,7 @@ help:
 	@echo "make bench  - set up .venv, then run the benchmarks in bench/"
 
 PACKAGES := autoil actors bus episodes learner policies replay_store reset_service success telemetry
-WARM_IMPORTS := torch, torch.optim, safetensors.torch, robosuite, mujoco, zenoh, rerun, numpy, \
+WARM_IMPORTS := torch, torch.optim, safetensors.torch, mujoco, zenoh, rerun, numpy, \
 	scipy.spatial, matplotlib.pyplot, mcap.reader, PIL.Image, msgpack, zstandard, hypothesis, \
 	pytest, xdist, autoil.cli, autoil.run_cmd, autoil.eval_cmd, actors.actor, actors.demo, \
 	learner.service, learner.train_cli, success.service, replay_store.service, reset_service.service
@@ -45,7 +45,8 @@ $(STAMP): pyproject.toml Makefile $(LOCKS)
 	# the bytecode step.
 	$(BIN)/python -m actors.sim.warm & warm=$$!; \
 	$(BIN)/python -m compileall -q -j 0 $(PACKAGES) && \
-	env -u PYTHONDONTWRITEBYTECODE $(BIN)/python -c "import $(WARM_IMPORTS)"; rc=$$?; \
+	env -u PYTHONDONTWRITEBYTECODE $(BIN)/python -c "from actors.sim.quiet import import_robosuite; \
+	import_robosuite(); import $(WARM_IMPORTS)"; rc=$$?; \
 	wait $$warm && test $$rc -eq 0
 	touch $(STAMP)
 
