@@ -132,7 +132,8 @@ class Conductor:
             mode="client" if self.connect else "peer", zenoh_config=zcfg)  # fmt: skip
         self.bus = Bus(bus_cfg, "recipe", f"recipe-{os.getpid()}")
         self.bus.subscribe(self.bus.keys.telemetry_stream_all("train"), Telemetry,
-                           lambda _k, t: self.train_progress.update(t.scalars))  # fmt: skip
+                           lambda _k, t: self.train_progress.update(t.scalars,
+                                                                    _at=time.monotonic()))  # fmt: skip
         self.bus.subscribe(self.bus.keys.operator_requests_all(), OperatorRequest,
                            lambda _k, req: self._operator_needed(req))  # fmt: skip
         self._wait_for_roles(("store", "learner", "success"))

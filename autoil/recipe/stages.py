@@ -192,10 +192,13 @@ def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
 
 
 def train_progress(p: dict[str, float], steps: int, elapsed: float) -> str:
+    """One progress line; ``p`` is the newest learner telemetry, ``p["_at"]`` when it came."""
     step = int(p.get("charts/step", 0))
     if not step:
         return f"{elapsed:.0f} s (fetching episodes / building the dataset)"
-    eta = elapsed / step * max(0, steps - step)
+    since = max(0.0, time.monotonic() - p["_at"]) if "_at" in p else 0.0
+    at_step = max(1e-9, elapsed - since)  # the stage's time when that step was reported
+    eta = max(0.0, at_step / step * max(0, steps - step) - since)
     return (f"step {step}/{steps} loss {p.get('losses/train', math.nan):.4f} "
             f"{p.get('timing/samples_per_s', 0):.0f} samples/s, ETA {eta:.0f} s")
 
