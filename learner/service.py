@@ -63,6 +63,8 @@ class LearnerConfig:
     """Filter F on autonomous episodes by their newest tag: ``success`` or ``all``."""
     auto_train_every: int = 0
     """Train by itself after this many new filtered episodes (0: only when asked)."""
+    auto_train_check_s: float = 10.0
+    """With ``auto_train_every``: how often the store is asked for new episodes, seconds."""
     stall_after_s: float = 600.0
     """Heartbeat: the main loop may go this long without a tick while training."""
     signing_key: str = ""
@@ -263,7 +265,12 @@ class Learner:
             try:
                 req = self.requests.get(timeout=0.5)
             except queue.Empty:
-                req = self._auto_request(seen, last_check)
+                due = (self.cfg.auto_train_every
+                       and time.monotonic() - last_check >= self.cfg.auto_train_check_s)  # fmt: skip
+                if not due:
+                    continue
+                last_check = time.monotonic()  # asked once per interval, not every idle tick
+                req = self._auto_request(seen)
                 if req is None:
                     continue
             try:
@@ -276,9 +283,7 @@ class Learner:
             if self.cfg.auto_train_every:
                 seen, last_check = sum(self.sync_episodes().values()), time.monotonic()
 
-    def _auto_request(self, seen: int, last_check: float) -> TrainRequest | None:
-        if not self.cfg.auto_train_every or time.monotonic() - last_check < 10:
-            return None
+    def _auto_request(self, seen: int) -> TrainRequest | None:
         if sum(self.sync_episodes().values()) - seen < self.cfg.auto_train_every:
             return None
         rnd = self.latest.round + 1 if self.latest else 0

@@ -137,7 +137,7 @@ def test_trains_by_itself_when_enough_new_episodes_are_in(procs: Procs, tmp_path
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp_path / "tiny.toml"
-    cfg.write_text(TINY + "auto_train_every = 2\n")
+    cfg.write_text(TINY + "auto_train_every = 2\nauto_train_check_s = 1.0\n")
     procs.start("-m", "autoil.cli", "store", "--root", str(tmp_path / "store"), "--listen", ep,
                 wait_for="serving")  # fmt: skip
     procs.start("-m", "autoil.cli", "learner", "--config", str(cfg), "--work-dir",
