@@ -71,7 +71,7 @@ def compare(first: dict[int, bool], second: dict[int, bool], *, first_name: str 
     return {"pairs": len(seeds), "first": first_name, "second": second_name,
             "table": {"both": a, "only_second": b, "only_first": c, "neither": d},
             "difference": (b - c) / len(seeds), "ci95": [round(lo, 4), round(hi, 4)],
-            "mcnemar_p": round(mcnemar_exact_p(b, c), 6), "verdict": verdict,
+            "mcnemar_p": float(f"{mcnemar_exact_p(b, c):.3g}"), "verdict": verdict,  # 3 digits, not 6 places
             "method": "Newcombe hybrid score interval (paired); exact McNemar test",
             "unpaired_seeds": len(set(first) ^ set(second))}  # fmt: skip
 

@@ -45,6 +45,8 @@ def test_verdicts_follow_the_interval() -> None:
                      second_name="round 1")  # fmt: skip
     assert better["table"]["only_second"] == 25 and better["table"]["only_first"] == 0
     assert better["verdict"] == "helped" and better["mcnemar_p"] < 1e-6
+    assert better["mcnemar_p"] == pytest.approx(2 / 2**25, rel=1e-3)  # tiny, but not rounded to 0
+    assert "p = 5.96e-08" in sentence(better)
     assert "round 1 did better than round 0" in sentence(better) and "+0.250" in sentence(better)
     worse = compare({s: base[s] or s % 4 == 1 for s in seeds}, base)
     assert worse["verdict"] == "hurt" and worse["ci95"][1] < 0
