@@ -107,16 +107,14 @@ class _QueryWorkers:
             t.join(timeout=5)
 
 
-def authenticates(cfg: BusConfig) -> bool:
-    """Whether ``cfg``'s Zenoh config authenticates this session (user/password or TLS)."""
+def authenticates(cfg: BusConfig, zc: zenoh.Config | None = None) -> bool:
+    """Whether ``cfg``'s Zenoh config (``zc``: already built from it) authenticates the session
+    (a user/password or TLS endpoints)."""
     if not cfg.zenoh_config:
         return False
-    try:
-        zc = zenoh.Config.from_file(cfg.zenoh_config)
-        user = json.loads(zc.get_json("transport/auth/usrpwd/user") or "null")
-        endpoints = zc.get_json("connect/endpoints") + zc.get_json("listen/endpoints")
-    except Exception as exc:
-        raise ConfigError(f"cannot read Zenoh config {cfg.zenoh_config}: {exc}") from exc
+    zc = zc if zc is not None else zenoh_config(cfg)
+    user = json.loads(zc.get_json("transport/auth/usrpwd/user") or "null")
+    endpoints = zc.get_json("connect/endpoints") + zc.get_json("listen/endpoints")
     return bool(user) or '"tls/' in endpoints or '"quic/' in endpoints  # endpoints: JSON text
 
 
@@ -139,8 +137,11 @@ class Bus:
         self.errors_by_code: collections.Counter[str] = collections.Counter()
         self._lock = threading.Lock()
         self._declared: list[Any] = []
+        zc = zenoh_config(cfg)  # read once; ConfigError on a bad file
+        self.authenticated = authenticates(cfg, zc)
+        """The Zenoh config authenticates this session (a secure fleet: signing is required)."""
         try:
-            self.session = zenoh.open(zenoh_config(cfg))
+            self.session = zenoh.open(zc)
         except ConfigError:
             raise
         except Exception as exc:
@@ -150,8 +151,6 @@ class Bus:
                 f"listen={list(listen)}): {exc}"
             ) from exc
         self._token = self.session.liveliness().declare_token(self.keys.alive(role, node_id))
-        self.authenticated = authenticates(cfg)
-        """The Zenoh config authenticates this session (a secure fleet: signing is required)."""
         self.verify_repliers = (self.authenticated if cfg.verify_repliers == "auto"
                                 else bool(cfg.verify_repliers))  # fmt: skip
         self._role_zids: dict[str, set[str]] = {}

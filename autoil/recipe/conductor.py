@@ -75,12 +75,12 @@ class Conductor:
         """The cells accept only checkpoints signed by this key's learner: an embedded run's own
         key; with --connect the fleet learner's (``--checkpoint-public-key``, or the one in
         ``--fleet-secrets``)."""
-        if connect:
-            fleet_pub = self.secrets / "checkpoint-signing.pub" if self.secrets else None
-            self.public_key = public_key or (fleet_pub if fleet_pub and fleet_pub.is_file() else None)
-            if self.public_key is not None and not Path(self.public_key).is_file():
-                raise ConfigError(f"--checkpoint-public-key {self.public_key}: no such file")
-            self.public_key = Path(self.public_key).resolve() if self.public_key else None
+        if connect and public_key is not None:
+            if not Path(public_key).is_file():
+                raise ConfigError(f"--checkpoint-public-key {public_key}: no such file")
+            self.public_key = Path(public_key).resolve()
+        elif connect and self.secrets and (self.secrets / "checkpoint-signing.pub").is_file():
+            self.public_key = (self.secrets / "checkpoint-signing.pub").resolve()
         self.train_progress: dict[str, float] = {}
         """The newest ``train`` telemetry of the learner (step, loss, samples/s)."""
 
