@@ -71,9 +71,12 @@ def test_forged_reply_is_dropped_and_the_real_one_taken(fleet):
     client = fleet("actor", "cell-1")
     fleet("store", "store-1", serves=key, answer="real")
     fleet("actor", "rogue", serves=key, answer="forged")  # an actor's session posing as the store
-    for _ in range(5):  # whichever queryable answers first, only the store's reply counts
+    deadline = time.monotonic() + 30  # until the rogue's reply has reached the client, too
+    while True:  # whichever queryable answers first, only the store's reply counts
         assert _ask(client, key).detail == "real"
-    assert client.errors_by_code["forged_reply"] >= 1
+        if client.errors_by_code["forged_reply"] >= 1:
+            break
+        assert time.monotonic() < deadline, "the rogue's reply never arrived"
 
 
 def test_a_rogue_alone_is_never_believed(fleet):
