@@ -23,10 +23,10 @@ SUBCOMMANDS: tuple[tuple[str, str, str], ...] = (
     ("reindex", "replay_store.commands:reindex_main", "rebuild the index from the files"),
     ("replay", "actors.replay_check:main",
      "replay episode files from their initial states; --check the states match"),
-    ("export", "autoil.robomimic_export:main",
-     "episodes of a store root -> a robomimic HDF5 dataset (--format robomimic)"),
-    ("import", "autoil.robomimic_import:main",
-     "a robomimic HDF5 dataset -> human episodes in a store root or a running store"),
+    ("export", "autoil.formats_cmd:export_main",
+     "episodes -> robomimic HDF5, a LeRobot dataset or Foxglove-viewable MCAP (--format)"),
+    ("import", "autoil.formats_cmd:import_main",
+     "robomimic HDF5, a LeRobot dataset or a folder of episode files -> a store (--format)"),
 )  # fmt: skip
 
 

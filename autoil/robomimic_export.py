@@ -3,7 +3,7 @@
     autoil episodes export --root DIR --format robomimic --out lift.hdf5 \\
         [--task Lift] [--source human] [--label success] [--round 3] [--compress]
 
-Works on an offline store root: reads ``DIR/index.sqlite`` and the episode files, never the bus
+Works offline on a store root (its ``index.sqlite``) or any folder of episode files, never the bus
 (a running store may keep writing; the export sees the episodes indexed when it started). The
 layout is described in :mod:`autoil.robomimic_io`; demos are numbered in commit order.
 
@@ -36,11 +36,7 @@ from autoil.robomimic_io import FORMAT, RobomimicFileError, demo_name, env_args,
 from bus.errors import MessageError
 from bus.messages import SOURCES, EpisodeQuery
 from episodes.format import Episode, read_episode
-from replay_store.config import Layout
-from replay_store.index import Index
-
-PAGE = 10_000
-
+from replay_store.offline import open_index, query_all
 
 @dataclass
 class ExportReport:
@@ -53,18 +49,13 @@ class ExportReport:
 
 
 def select_rows(root: Path, query: EpisodeQuery) -> list[dict[str, Any]]:
-    """Index rows matching ``query`` (all pages), oldest commit first. RobomimicFileError if the
-    root has no index."""
-    path = Layout(Path(root)).index_path
-    if not path.exists():
-        raise RobomimicFileError(f"no index at {path} (try: autoil episodes reindex --root ...)")
-    rows: list[dict[str, Any]] = []
-    with Index(path) as index:
-        while True:
-            page, total = index.query(replace(query, offset=len(rows), limit=PAGE))
-            rows += page
-            if not page or len(rows) >= total:
-                return rows
+    """Index rows matching ``query`` (all pages), oldest commit first; ``root`` is a store root or
+    a folder of episode files (:mod:`replay_store.offline`). NotEpisodesError if it is neither or
+    a store root has no index; a folder's unreadable files are reported on stderr."""
+    with open_index(Path(root)) as off:
+        for line in off.unreadable:
+            print(f"skipped {line}", file=sys.stderr)
+        return query_all(off.index, query)
 
 
 def common_cell_config(rows: list[dict[str, Any]]) -> SimCellConfig:
@@ -186,7 +177,8 @@ def export_robomimic(root: Path, out: Path, query: EpisodeQuery, *,
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autoil episodes export", description=__doc__.split("\n\n")[0])
-    p.add_argument("--root", required=True, type=Path, help="store directory")
+    p.add_argument("--root", required=True, type=Path,
+                   help="store root, or any folder of episode files")  # fmt: skip
     p.add_argument("--format", required=True, choices=("robomimic",))
     p.add_argument("--out", required=True, type=Path, metavar="FILE.hdf5")
     p.add_argument("--task")
@@ -204,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
         query = EpisodeQuery(task=args.task, source=args.source, label=args.label,
                              round=args.round)  # fmt: skip
         report = export_robomimic(args.root, args.out, query, compress=args.compress)
-    except (RobomimicFileError, MessageError, OSError) as exc:
+    except (RobomimicFileError, MessageError, OSError) as exc:  # NotEpisodesError is an OSError
         print(f"autoil episodes export: {exc}", file=sys.stderr)
         return 2
     print(json.dumps({

@@ -23,7 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="autoil view", description=__doc__.split("\n\n")[0])
     p.add_argument("episode", help="an episode file (.mcap) or an episode id")
-    p.add_argument("--root", help="store root to look the episode id up in (offline)")
+    p.add_argument("--root", help="store root or folder of episode files to look the id up in")
     add_sink_flags(p)
     add_bus_flags(p)
     return p

@@ -1,33 +1,45 @@
-"""The ``autoil episodes list|show|verify|reindex`` subcommands (dispatched by :mod:`autoil.episodes_cmd`)."""
+"""The ``autoil episodes list|show|verify|reindex`` subcommands (dispatched by :mod:`autoil.episodes_cmd`).
+
+``list``, ``show`` and ``verify`` take a store root or any folder of episode files
+(:mod:`replay_store.offline`); ``reindex`` needs a store root."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from bus.errors import MessageError
 from bus.messages import EpisodeQuery
+from episodes.folders import HOW_TO_ADOPT, NotEpisodesError, is_store_root
 from episodes.format import read_episode
 from replay_store.config import Layout
 from replay_store.durable import StoreLocked
-from replay_store.index import Index, meta_of_row
+from replay_store.index import meta_of_row
+from replay_store.offline import OfflineIndex, open_index
 from replay_store.rebuild import episode_files, reindex, sha256_file
 
 
-def _parser(name: str, doc: str) -> argparse.ArgumentParser:
+ROOT_HELP = "store root, or any folder of episode files (episodes.folders)"
+
+
+def _parser(name: str, doc: str, root_help: str = ROOT_HELP) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"autoil episodes {name}", description=doc)
-    p.add_argument("--root", required=True, type=Path, help="store directory")
+    p.add_argument("--root", required=True, type=Path, help=root_help)
     return p
 
 
-def _open_index(root: Path) -> Index:
-    path = Layout(root).index_path
-    if not path.exists():
-        raise SystemExit(f"autoil episodes: no index at {path} (try: autoil episodes reindex)")
-    return Index(path)
+@contextmanager
+def _open_index(root: Path, name: str) -> Iterator[OfflineIndex]:
+    try:
+        with open_index(root) as off:
+            yield off
+    except NotEpisodesError as exc:
+        raise SystemExit(f"autoil episodes {name}: {exc}") from exc
 
 
 def _query(args: argparse.Namespace) -> EpisodeQuery:
@@ -51,8 +63,8 @@ def list_main(argv: list[str]) -> int:
     p.add_argument("--offset", type=int, default=0)
     p.add_argument("--limit", type=int, default=10_000)
     args = p.parse_args(argv)
-    with _open_index(args.root) as index:
-        rows, total = index.query(_query(args))
+    with _open_index(args.root, "list") as off:
+        rows, total = off.index.query(_query(args))
     if args.json:
         for row in rows:
             print(json.dumps(row, sort_keys=True))
@@ -70,8 +82,8 @@ def show_main(argv: list[str]) -> int:
     p = _parser("show", "Show one episode: metadata, tag history, steps, keys and shapes.")
     p.add_argument("episode_id")
     args = p.parse_args(argv)
-    with _open_index(args.root) as index:
-        row, tags = index.episode(args.episode_id), index.tags(args.episode_id)
+    with _open_index(args.root, "show") as off:
+        row, tags = off.index.episode(args.episode_id), off.index.tags(args.episode_id)
     if row is None:
         print(f"autoil episodes show: no episode {args.episode_id!r}", file=sys.stderr)
         return 1
@@ -113,7 +125,9 @@ def verify_main(argv: list[str]) -> int:
     p = _parser("verify", "Check every episode and checkpoint file against the index.")
     args = p.parse_args(argv)
     root, problems = Path(args.root), []
-    with _open_index(root) as index:
+    with _open_index(root, "verify") as off:
+        index = off.index
+        problems += off.unreadable
         rows, _ = index.query(EpisodeQuery(limit=10_000))
         offset = 0
         while rows:
@@ -138,8 +152,13 @@ def verify_main(argv: list[str]) -> int:
 
 
 def reindex_main(argv: list[str]) -> int:
-    p = _parser("reindex", "Rebuild index.sqlite from the files and tags.jsonl (store stopped).")
+    p = _parser("reindex", "Rebuild index.sqlite from the files and tags.jsonl (store stopped).",
+                "store root (a folder of episode files has no index to rebuild)")
     args = p.parse_args(argv)
+    root = Path(args.root)
+    if not is_store_root(root) and root.is_dir() and any(root.rglob("*.mcap")):
+        raise SystemExit(f"autoil episodes reindex: {root} is a folder of episode files, not a "
+                         f"store root; make one from it with: {HOW_TO_ADOPT}")  # fmt: skip
     try:
         report = reindex(Path(args.root))
     except StoreLocked as exc:

@@ -112,7 +112,8 @@ def render(report: dict[str, Any]) -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autoil success audit",
                                 description=__doc__.split("\n\n")[0])
-    p.add_argument("--root", required=True, type=Path, help="store root (read offline)")
+    p.add_argument("--root", required=True, type=Path,
+                   help="store root or any folder of episode files (read offline)")
     p.add_argument("--detector", required=True, choices=("env", "pixel", "classifier", "human"))
     p.add_argument("--truth", choices=("env", "human", "auto"), default="auto")
     p.add_argument("--task", help="only this task's episodes")

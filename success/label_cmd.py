@@ -138,7 +138,8 @@ def label_loop(root: StoreRoot, args: argparse.Namespace, record: Callable[[Tag]
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autoil label", description=__doc__.split("\n\n")[0])
-    p.add_argument("--root", required=True, type=Path, help="store root (read offline)")
+    p.add_argument("--root", required=True, type=Path,
+                   help="store root or any folder of episode files (read offline)")
     p.add_argument("--detector", default="human", help="tag detector name to record")
     p.add_argument("--task", help="only this task's episodes")
     p.add_argument("--camera", default="agentview_image")

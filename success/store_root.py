@@ -1,7 +1,9 @@
-"""Offline access to a store root's files, for ``audit``, ``train`` and ``label``.
+"""Offline access to a store root's files, for ``audit``, ``train``, ``label`` and ``view``.
 
 Reads ``ROOT/index.sqlite`` read-only (or, without an index, the episode files' metadata), the
 append-only tag log ``ROOT/tags.jsonl`` and the episode files ``ROOT/episodes/<task>/<id>.mcap``.
+``ROOT`` may also be any folder of episode files (:mod:`episodes.folders`): its episodes are the
+``*.mcap`` files below it, its tags ``FOLDER/tags.jsonl``.
 The tag log format is the store's (one JSON object per line: every ``Tag`` field plus
 ``received_ns``, sorted keys); :meth:`StoreRoot.append_tag` appends in that format and fsyncs. A
 running store does not re-read the log: its index learns appended tags on ``autoil episodes
@@ -21,6 +23,7 @@ from pathlib import Path
 
 from bus.errors import MessageError
 from bus.messages import Tag
+from episodes.folders import episode_files, is_store_root
 from episodes.format import Episode, EpisodeFileError, read_episode, read_meta
 
 
@@ -38,18 +41,19 @@ class EpisodeRef:
 
 
 class StoreRoot:
-    """A store directory, read offline. Raises FileNotFoundError when ``root`` is no store."""
+    """A store directory or a folder of episode files, read offline. Raises
+    :class:`episodes.folders.NotEpisodesError` (a FileNotFoundError) when ``root`` is neither."""
 
     def __init__(self, root: str | Path):
         self.root = Path(root)
-        if not (self.root / "episodes").is_dir():
-            raise FileNotFoundError(f"{self.root} is not a store root (no episodes/ directory)")
+        episode_files(self.root)  # NotEpisodesError unless a store root or a folder of files
         self.tags_path = self.root / "tags.jsonl"
 
     def episodes(self, task: str | None = None) -> list[EpisodeRef]:
         """Committed episodes in commit order (index order; file order without an index)."""
         index = self.root / "index.sqlite"
-        refs = self._from_index(index) if index.exists() else self._from_files()
+        use_index = index.exists() and is_store_root(self.root)
+        refs = self._from_index(index) if use_index else self._from_files()
         return [r for r in refs if task is None or r.task == task]
 
     def _from_index(self, index: Path) -> list[EpisodeRef]:
@@ -66,7 +70,7 @@ class StoreRoot:
 
     def _from_files(self) -> list[EpisodeRef]:
         out = []
-        for path in sorted((self.root / "episodes").glob("*/*.mcap")):
+        for path in episode_files(self.root):
             try:
                 m = read_meta(path)
             except EpisodeFileError:

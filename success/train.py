@@ -168,7 +168,8 @@ def train_classifier(samples: Samples, spec: ClassifierSpec, *, val_fraction: fl
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autoil success train",
                                 description=__doc__.split("\n\n")[0])
-    p.add_argument("--root", required=True, type=Path, help="store root (read offline)")
+    p.add_argument("--root", required=True, type=Path,
+                   help="store root or any folder of episode files (read offline)")
     p.add_argument("--out", type=Path,
                    help="checkpoint path (default ROOT/success/TASK.safetensors)")
     p.add_argument("--task", default="Lift")

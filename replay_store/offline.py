@@ -1,0 +1,81 @@
+"""The index of an offline ``--root``: a store root's ``index.sqlite`` or one built for a folder.
+
+``autoil episodes list|show|verify|export`` query an :class:`replay_store.index.Index`. A store root
+has one (``autoil episodes reindex`` rebuilds it). A folder of episode files
+(:mod:`episodes.folders`) has none, so :func:`open_index` builds a throw-away one in a temporary
+directory from the files' metadata (paths relative to the folder, commit time = file mtime) and
+``FOLDER/tags.jsonl`` when present; the folder itself is only read. Files that are not valid
+episodes are left out of that index and listed in :attr:`OfflineIndex.unreadable`.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from bus.messages import EpisodeQuery
+from episodes.folders import NotEpisodesError, episode_files, is_store_root
+from episodes.format import EpisodeFileError, read_meta
+from replay_store.config import Layout
+from replay_store.index import Index
+from replay_store.rebuild import TagLog, sha256_file
+
+
+@dataclass
+class OfflineIndex:
+    index: Index
+    folder: bool
+    """True when ``--root`` is a folder of episode files (the index is temporary)."""
+    unreadable: list[str] = field(default_factory=list)
+    """Folder files left out: ``"REL: why"``."""
+
+
+@contextmanager
+def open_index(root: str | Path) -> Iterator[OfflineIndex]:
+    """The index of ``root`` (see the module doc). NotEpisodesError when ``root`` is neither a
+    store root nor a folder of episode files, or a store root without ``index.sqlite``."""
+    root = Path(root)
+    files = episode_files(root)
+    if is_store_root(root):
+        path = Layout(root).index_path
+        if not path.exists():
+            raise NotEpisodesError(f"no index at {path} (try: autoil episodes reindex --root "
+                                   f"{root})")  # fmt: skip
+        with Index(path) as index:
+            yield OfflineIndex(index, folder=False)
+        return
+    with tempfile.TemporaryDirectory(prefix="autoil-folder-index-") as tmp:
+        with Index(Path(tmp) / "index.sqlite") as index:
+            out = OfflineIndex(index, folder=True)
+            seen: dict[str, str] = {}
+            for f in files:
+                rel = str(f.relative_to(root))
+                try:
+                    meta = read_meta(f)
+                except EpisodeFileError as exc:
+                    out.unreadable.append(f"{rel}: {exc}")
+                    continue
+                if meta.episode_id in seen:
+                    out.unreadable.append(f"{rel}: episode {meta.episode_id} again (first: "
+                                          f"{seen[meta.episode_id]}); left out")  # fmt: skip
+                    continue
+                seen[meta.episode_id] = rel
+                st = f.stat()
+                index.add_episode(meta, rel, st.st_size, sha256_file(f), st.st_mtime_ns)
+            for tag, received_ns in TagLog(root / "tags.jsonl").read():
+                index.add_tag(tag, received_ns)
+            yield out
+
+
+def query_all(index: Index, query: EpisodeQuery, page: int = 10_000) -> list[dict[str, Any]]:
+    """Every row matching ``query`` (paged past the query limit), oldest commit first."""
+    rows: list[dict[str, Any]] = []
+    while True:
+        got, total = index.query(replace(query, offset=len(rows), limit=page))
+        rows += got
+        if not got or len(rows) >= total:
+            return rows
