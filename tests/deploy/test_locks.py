@@ -40,7 +40,8 @@ def _locked() -> dict[str, str]:
 
 def test_every_pyproject_pin_is_locked_at_the_same_version() -> None:
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
-    wanted = _pins(project["dependencies"] + project["optional-dependencies"]["test"])
+    wanted = _pins(project["dependencies"] + project["optional-dependencies"]["test"]
+                   + project["optional-dependencies"]["lerobot"])
     wanted["robosuite"] = "1.5.2"  # installed without its dependencies: docs/dependencies.md
     locked = _locked()
     wrong = {n: (v, locked.get(n)) for n, v in wanted.items() if locked.get(n) != v}
