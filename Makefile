@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup run test test-long test-multihost test-faults bench clean help
+.PHONY: setup run test test-long test-multihost test-faults bench clean help lerobot-venv
 
 help:
 	@echo "make run    - set up .venv, then run the recipe on configs/lift_smoke.toml (~45 min)"
@@ -15,6 +15,7 @@ help:
 	@echo "make test-multihost - the multi-host tests on network namespaces, long variant (root)"
 	@echo "make test-faults - fault injection, fuzzing, security: long variants; rewrites RELIABILITY.md"
 	@echo "make bench  - set up .venv, then run the benchmarks in bench/"
+	@echo "make lerobot-venv - a side venv with lerobot 0.4.4 (~8 GB) for the LeRobot format tests"
 
 PACKAGES := autoil actors bus episodes learner policies replay_store reset_service success telemetry
 WARM_IMPORTS := torch, torch.optim, safetensors.torch, mujoco, zenoh, rerun, numpy, \
@@ -68,6 +69,13 @@ PYTEST_PAR := -n $(TEST_WORKERS) --dist loadscope --no-loadscope-reorder
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_PAR) -m "not long" --durations=30
+
+# lerobot's own LeRobotDataset, to check autoil's LeRobot export/import against it: a side venv
+# (lerobot 0.4.4 pins torch<2.11, which the registry serves as a CUDA build: ~8 GB, ~5 min; not
+# part of make test, whose lerobot tests then run instead of skipping). docs/formats.md
+lerobot-venv:
+	test -x .venv-lerobot/bin/python || $(PY) -m venv .venv-lerobot
+	.venv-lerobot/bin/pip install -q --no-compile lerobot==0.4.4
 
 test-long: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_PAR) -m long --durations=30

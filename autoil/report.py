@@ -15,7 +15,9 @@
                         "episode_ids": [str]}}          # null until evaluated
       ],
       "collection": [{"round": int, "policy_version": str, "rollouts": int,
-                      "tagged_success": int, "env_success": int, "wall_s": float}],
+                      "tagged_success": int, "env_success": int, "wall_s": float,
+                      "kept": int, "kept_for_training": int,
+                      "collection_success_rate": float, "batches": int}],
       "effort": {"human_demos": int, "human_demo_s": float,
                  "operator_interventions": int, "operator_s": float,
                  "reset_failures": int, "resets": int,
@@ -45,6 +47,11 @@ from autoil import stats
 from bus import config as cfglib
 
 SCHEMA = 1
+
+
+def _or(value: Any) -> str:
+    """A report cell: the value, or '-' where an older run did not record it."""
+    return "-" if value is None else str(value)
 
 
 def _accounting(out: Path) -> dict[str, float]:
@@ -83,7 +90,9 @@ def build(c: Any) -> dict[str, Any]:
                                                           "trial_seeds", "outcomes")},
         })  # fmt: skip
     collection = [{"round": i, **{k: st[f"collect-{i}"][k] for k in (
-        "policy_version", "rollouts", "tagged_success", "env_success", "wall_s")}}
+        "policy_version", "rollouts", "tagged_success", "env_success", "wall_s")},
+        **{k: st[f"collect-{i}"].get(k) for k in (
+            "kept", "kept_for_training", "collection_success_rate", "batches")}}
         for i in range(1, r.rounds + 1) if f"collect-{i}" in st]  # fmt: skip
     auto_rows = c.rows(source="autonomous")
     acct = _accounting(c.out)
@@ -202,10 +211,13 @@ def markdown(rep: dict[str, Any]) -> str:
         lines.append("")
     if rep["collection"]:
         lines += ["## Autonomous collection", "",
-                  "| round | policy | rollouts | kept (tag success) | env success | wall s |",
-                  "|---|---|---|---|---|---|"]  # fmt: skip
+                  "| round | policy | attempts | tagged success | kept by F (trained on) | "
+                  "collection rate | env success | batches | wall s |",
+                  "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         lines += [f"| {x['round']} | `{x['policy_version']}` | {x['rollouts']} | "
-                  f"{x['tagged_success']} | {x['env_success']} | {x['wall_s']:.0f} |"
+                  f"{x['tagged_success']} | {_or(x.get('kept'))} "
+                  f"({_or(x.get('kept_for_training'))}) | {_or(x.get('collection_success_rate'))} "
+                  f"| {x['env_success']} | {_or(x.get('batches'))} | {x['wall_s']:.0f} |"
                   for x in rep["collection"]]  # fmt: skip
         lines.append("")
     lines += training_lines(rep) + ["## Effort", "", "| | |", "|---|---|",

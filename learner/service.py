@@ -137,7 +137,9 @@ class Learner:
         the newest tag says success; ``all``), restricted by ``req.params``: ``run_id`` (only
         that run's episodes), ``max_round`` / ``min_round`` (autonomous rollouts of rounds <= /
         >= it: the recipe's ``autonomous_data = "latest"`` sends both), ``filter``
-        (overrides ``autonomous_filter``) and ``sources`` (comma-separated, e.g. ``human``).
+        (overrides ``autonomous_filter``), ``sources`` (comma-separated, e.g. ``human``) and
+        ``max_autonomous_per_round`` (the first K kept rollouts of each round by commit time:
+        the recipe's ``n_autonomous_kept``).
         """
         params = dict(req.params) if req is not None else {}
         task = self.experiment.data.tasks[0] if len(self.experiment.data.tasks) == 1 else None
@@ -162,6 +164,11 @@ class Learner:
         if filt == "success":
             untagged = [r for r in auto if r.label is None]
             auto = [r for r in auto if r.label == "success"]
+        if "max_autonomous_per_round" in params:  # recipe.n_autonomous_kept: the first K kept
+            cap, per_round = int(params["max_autonomous_per_round"]), {}
+            for r in auto:  # list_episodes: commit order
+                per_round.setdefault(r.round, []).append(r)
+            auto = [r for rows_of in per_round.values() for r in rows_of[:cap]]
         rows = human + auto
         for row in rows:
             path = self.cache / f"{row.episode_id}.mcap"

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from autoil.recipe import stages as stages_mod
-from autoil.recipe.config import RecipeConfig, RecipeError, RunState, stage_reset_seed0
+from autoil.recipe.config import RecipeConfig, RecipeError, RunState, batch_reset_seed0
 from autoil.recipe.procs import Procs, say
 from bus import config as cfglib
 from bus.config import BusConfig, free_port
@@ -225,17 +225,18 @@ class Conductor:
     def run_cells(self, stage: str, rnd: int, policy: str, counts: list[int],
                   progress: Callable[[], str], *, source: str, seeds: list[int],
                   version: str = "", resets: bool = False, horizon: int = 0,
-                  success_rule: str = "") -> None:  # fmt: skip
+                  success_rule: str = "", batch: int = 0) -> None:  # fmt: skip
         """Run cell k for ``counts[k]`` episodes (seeds ``seeds[k] + j`` unless following
         resets; ``horizon`` steps at most, 0: the task's default; ``success_rule``: how episodes
-        are scored, empty: the actor's default) and wait for all, printing ``progress()`` every
-        few seconds."""
+        are scored, empty: the actor's default; ``batch``: which of a stage's collection batches
+        this is, for disjoint reset seeds) and wait for all, printing ``progress()`` every few
+        seconds."""
         stage_dir = self.out / "stages" / stage
         stage_dir.mkdir(parents=True, exist_ok=True)
         names: list[str] = []
         if resets:
             # fresh rho_0 seeds per stage and attempt (config.seed_ranges owns the layout)
-            seed0 = stage_reset_seed0(rnd, stage.startswith("human")) + int(time.time()) % 100_000
+            seed0 = batch_reset_seed0(rnd, stage.startswith("human"), batch, time.time())
             self.procs.start(f"reset-{stage}", "reset", *self.bus_flags("reset"), "--config",
                              str(self.config_path), "--accounting",
                              str(stage_dir / "reset_accounting.json"), "--set",

@@ -40,7 +40,15 @@ class RecipeConfig:
     """Which autonomous rollouts round i trains on, beside the human data: ``latest``, round
     i's only (the study's protocol for M > 1), or ``all`` rounds 1..i accumulated."""
     n_autonomous: int = 20
-    """N_A: autonomous rollouts collected per round (before the filter)."""
+    """N_A: autonomous rollouts collected per round (before the filter); ignored when
+    ``n_autonomous_kept`` counts N_A in kept episodes."""
+    n_autonomous_kept: int = 0
+    """N_A counted as the study counts it: collect each round until this many rollouts pass
+    filter F (the first K by commit time are trained on), in batches sized by the collection's
+    success rate so far; 0: collect ``n_autonomous`` attempts instead."""
+    max_autonomous_attempts: int = 0
+    """With ``n_autonomous_kept``: the most rollouts a round may take to reach it (0: 10 x
+    n_autonomous_kept); reaching the cap stops the run, saying the policy is too weak."""
     filter: str = "success"
     """F on autonomous rollouts, by the success service's tags: ``success`` or ``all``."""
     train_mode: str = "scratch"
@@ -88,7 +96,8 @@ class RecipeConfig:
             raise ValueError(f"recipe.filter must be 'success' or 'all', got {self.filter!r}")
         if self.train_mode not in ("scratch", "finetune", "pretrain_finetune"):
             raise ValueError(f"recipe.train_mode: unknown mode {self.train_mode!r}")
-        for name in ("n_human", "rounds", "n_autonomous", "steps_first", "steps"):
+        for name in ("n_human", "rounds", "n_autonomous", "steps_first", "steps",
+                     "n_autonomous_kept", "max_autonomous_attempts"):
             if getattr(self, name) < 0:
                 raise ValueError(f"recipe.{name} must be >= 0")
         if self.eval_trials < 1 or self.actors < 1:
@@ -105,7 +114,17 @@ class RecipeConfig:
                              f"{self.eval_success_rule!r}")  # fmt: skip
         if self.eval_horizon < 0:
             raise ValueError("recipe.eval_horizon must be >= 0 (0: the task's reference horizon)")
+        if self.max_autonomous_attempts and self.max_autonomous_attempts < self.n_autonomous_kept:
+            raise ValueError("recipe.max_autonomous_attempts must be >= recipe.n_autonomous_kept")
         check_seed_ranges(seed_ranges(self))
+
+    @property
+    def attempts_per_round(self) -> int:
+        """The most rollouts a round collects: ``n_autonomous``, or with ``n_autonomous_kept``
+        its cap (``max_autonomous_attempts``, default 10 x the kept count)."""
+        if not self.n_autonomous_kept:
+            return self.n_autonomous
+        return self.max_autonomous_attempts or 10 * self.n_autonomous_kept
 
     def stages(self) -> list[str]:
         out = ["human", "train-0", "eval-0"]
@@ -140,12 +159,26 @@ def stage_reset_seed0(rnd: int, human: bool) -> int:
     return RESET_STAGE_SEED0 * (rnd + 1) + 100_000 * int(human)
 
 
+MAX_BATCHES = 8
+"""Collection batches of one stage (``n_autonomous_kept``): batch b's reset service draws from
+``stage_reset_seed0 + 100,000 b`` + an attempt offset below 50,000, so the batches never share a
+seed (each draws fewer than 50,000) and all stay inside the stage's 900,000."""
+
+
+def batch_reset_seed0(rnd: int, human: bool, batch: int, t: float) -> int:
+    """First rho_0 seed of ``batch`` of a stage started at wall time ``t`` (an attempt offset:
+    a resumed stage draws fresh seeds)."""
+    if not 0 <= batch < MAX_BATCHES:
+        raise ValueError(f"batch {batch} outside 0..{MAX_BATCHES - 1}")
+    return stage_reset_seed0(rnd, human) + int(t) % 50_000 + 100_000 * batch
+
+
 def seed_ranges(r: RecipeConfig) -> list[tuple[str, int, int]]:
     """Every seed range [lo, hi) the run's episodes can start from: (name, lo, hi)."""
     out = [("evaluation", r.eval_seed, r.eval_seed + r.eval_trials)]
     # a cell's range spans the stage's whole count: a resumed stage starts after what is stored
     stages = ([("human", 0, r.n_human)] if r.human == "scripted" else []) + [
-        (f"autonomous round {i}", i, r.n_autonomous) for i in range(1, r.rounds + 1)]
+        (f"autonomous round {i}", i, r.attempts_per_round) for i in range(1, r.rounds + 1)]
     for name, rnd, n in stages:
         for k in range(r.actors):
             if r.resets:

@@ -55,6 +55,8 @@ def human(c: Conductor, _rnd: int) -> dict[str, Any]:
 def collect(c: Conductor, rnd: int) -> dict[str, Any]:
     r = c.recipe
     version = c.state.stages[f"train-{rnd - 1}"]["version"]
+    if r.n_autonomous_kept:
+        return collect_kept(c, rnd, version)
 
     def count() -> int:
         return len(c.rows(source="autonomous", round=rnd))
@@ -70,16 +72,91 @@ def collect(c: Conductor, rnd: int) -> dict[str, Any]:
         c.run_cells(f"collect-{rnd}", rnd, "learned", c.split(r.n_autonomous - have),
                         progress, source="autonomous", seeds=seeds, version=version,
                         resets=r.resets)  # fmt: skip
-    c.wait_committed(count, r.n_autonomous, "rollouts")
-    # every rollout tagged (the success service may lag the last commits a little)
+    _wait_tagged(c, rnd, r.n_autonomous)
+    return _collect_record(c, rnd, version, batches=1)
+
+
+def _wait_tagged(c: Conductor, rnd: int, want: int) -> None:
+    """Wait until ``want`` rollouts of round ``rnd`` are committed and tagged (the success
+    service may lag the last commits a little)."""
+    def count() -> int:
+        return len(c.rows(source="autonomous", round=rnd))
+
+    c.wait_committed(count, want, "rollouts")
     c.wait_committed(lambda: count() - len(c.rows(source="autonomous", round=rnd,
                                                          label="untagged")),
-                         r.n_autonomous, "tagged rollouts (is the success service "
+                         want, "tagged rollouts (is the success service "
                          "tagging? see its log)")  # fmt: skip
+
+
+def _kept(r: Any, row: Any) -> bool:
+    """Does filter F keep this (tagged) rollout?"""
+    return r.filter == "all" or row.label == "success"
+
+
+def _collect_record(c: Conductor, rnd: int, version: str, batches: int) -> dict[str, Any]:
+    r = c.recipe
     rows = c.rows(source="autonomous", round=rnd)
+    kept = sum(_kept(r, x) for x in rows)
     return {"policy_version": version, "rollouts": len(rows),
             "tagged_success": sum(x.label == "success" for x in rows),
-            "env_success": sum(bool(x.env_success) for x in rows)}  # fmt: skip
+            "env_success": sum(bool(x.env_success) for x in rows), "kept": kept,
+            "kept_for_training": min(kept, r.n_autonomous_kept) if r.n_autonomous_kept else kept,
+            "collection_success_rate": round(kept / len(rows), 4) if rows else None,
+            "batches": batches}  # fmt: skip
+
+
+def next_batch(need: int, attempts: int, kept: int, cap: int, actors: int, last: bool,
+               keep_all: bool = False) -> int:  # fmt: skip
+    """Rollouts of the next batch: enough for ``need`` more kept ones at the rate seen so far
+    (at least 1 in 5 assumed, so a weak start does not ask for hundreds; every one when F keeps
+    all), a multiple of the cells, within the cap; the last allowed batch takes all that is
+    left."""
+    left = cap - attempts
+    if last:
+        return left
+    if keep_all:
+        return min(left, need)
+    rate = max(kept / attempts, 0.2) if attempts else 0.5
+    want = math.ceil(need / rate)
+    return max(1, min(left, math.ceil(want / actors) * actors))
+
+
+def collect_kept(c: Conductor, rnd: int, version: str) -> dict[str, Any]:
+    """Collect round ``rnd`` until ``n_autonomous_kept`` rollouts pass F, in batches
+    (:func:`next_batch`), at most ``attempts_per_round`` rollouts; RecipeError at the cap."""
+    from autoil.recipe.config import MAX_BATCHES
+
+    r = c.recipe
+    want, cap = r.n_autonomous_kept, r.attempts_per_round
+    batch = 0
+    while True:
+        rows = c.rows(source="autonomous", round=rnd)
+        attempts, kept = len(rows), sum(_kept(r, x) for x in rows if x.label is not None)
+        if kept >= want:
+            return _collect_record(c, rnd, version, batches=batch)
+        if attempts >= cap or batch >= MAX_BATCHES:
+            raise RecipeError(
+                f"round {rnd}: {kept} of the {want} kept rollouts wanted after {attempts} attempts "
+                f"(cap {cap}: recipe.max_autonomous_attempts) - policy {version} is too weak for "
+                "recipe.n_autonomous_kept; lower it, raise the cap, or train pi longer")
+        n = next_batch(want - kept, attempts, kept, cap, r.actors, last=batch == MAX_BATCHES - 1,
+                       keep_all=r.filter == "all")  # fmt: skip
+        say(f"  collect-{rnd}: batch {batch + 1}: {n} rollouts ({kept}/{want} kept after "
+            f"{attempts})")
+
+        def progress(base: int = attempts, n: int = n) -> str:
+            rows = c.rows(source="autonomous", round=rnd)
+            ok = sum(_kept(r, x) for x in rows if x.label is not None)
+            return f"{len(rows) - base}/{n} rollouts of batch ({ok}/{want} kept so far)"
+
+        seeds = [auto_seed(rnd, k, attempts) for k in range(r.actors)]
+        stage = f"collect-{rnd}" + (f"-b{batch}" if batch else "")
+        c.run_cells(stage, rnd, "learned", c.split(n), progress, source="autonomous",
+                    seeds=seeds, version=version, resets=r.resets, batch=batch)  # fmt: skip
+        _wait_tagged(c, rnd, attempts + n)
+        batch += 1
+
 
 def train_params(r: Any, rnd: int, run_id: str, parent: str = "") -> dict[str, str]:
     """The learner's selection for round ``rnd`` of recipe ``r`` (``TrainRequest.params``)."""
@@ -90,6 +167,8 @@ def train_params(r: Any, rnd: int, run_id: str, parent: str = "") -> dict[str, s
         params["min_round"] = str(rnd)
     if parent:
         params["init_version"] = parent
+    if rnd and r.n_autonomous_kept:  # the first K kept of each round, by commit time
+        params["max_autonomous_per_round"] = str(r.n_autonomous_kept)
     if rnd and r.train_mode == "pretrain_finetune":
         params["pretrain_steps"] = str(r.pretrain_steps)
     return params

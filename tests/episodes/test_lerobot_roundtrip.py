@@ -171,14 +171,19 @@ def test_a_foreign_dataset_is_checked_against_the_cell(tmp_path, capsys):
     assert rc == 2 and "--task" in err
 
 
+SIDE_VENV = Path(__file__).resolve().parents[2] / ".venv-lerobot" / "bin" / "python"
+
+
 def _lerobot_python() -> str | None:
-    return os.environ.get("AUTOIL_LEROBOT_PYTHON") or None
+    """AUTOIL_LEROBOT_PYTHON, else the side venv of ``make lerobot-venv`` when it exists."""
+    chosen = os.environ.get("AUTOIL_LEROBOT_PYTHON")
+    return chosen or (str(SIDE_VENV) if SIDE_VENV.exists() else None)
 
 
 @pytest.mark.skipif(_lerobot_python() is None, reason=(
-    "no Python with lerobot: lerobot 0.4.4 needs torch<2.11 and a torchvision built for it; the "
-    "registry here serves only CUDA builds of both (GBs), and the CUDA torchvision 0.28 does not "
-    "load beside torch 2.13+cpu. Set AUTOIL_LEROBOT_PYTHON to a venv's python that has lerobot "
+    "no Python with lerobot: lerobot 0.4.4 cannot share autoil's venv (it needs torch<2.11; the "
+    "CUDA torchvision 0.28 the registry serves for torch 2.13 does not load beside its CPU build); "
+    "`make lerobot-venv` builds a side venv for it (~8 GB, ~5 min), or set AUTOIL_LEROBOT_PYTHON "
     "(docs/formats.md, \"LeRobot\")"))  # fmt: skip
 def test_lerobots_own_loader_reads_the_export(store, tmp_path, capsys):
     root, eps = store
@@ -192,5 +197,29 @@ def test_lerobots_own_loader_reads_the_export(store, tmp_path, capsys):
     got = json.loads(proc.stdout.strip().splitlines()[-1])
     assert got["num_episodes"] == 3 and got["num_frames"] == sum(e.meta.n_steps for e in eps)
     assert got["frame_shapes"]["observation.images.agentview"] == [3, 48, 48]
-    assert got["stats_keys"] >= ["action", "observation.state"]
+    assert {"action", "observation.state", "observation.images.agentview"} <= set(got["stats_keys"])
     assert got["columns"]["autoil/source"] == ["human", "autonomous", "autonomous"]
+    assert got["columns"]["autoil/label"] == [None, "success", "failure"]
+    for ep, first in zip(eps, got["first_frames"]):  # lerobot decoded our frames, not others
+        np.testing.assert_allclose(first["action"], ep.steps.actions[0], rtol=1e-6)
+        mean = ep.steps.obs["agentview_image"][0].mean() / 255
+        assert abs(first["image_means"]["observation.images.agentview"] - mean) < 0.02
+
+
+@pytest.mark.skipif(_lerobot_python() is None, reason="no Python with lerobot (see above)")
+def test_a_dataset_lerobot_wrote_imports(tmp_path, capsys):
+    data = tmp_path / "lab"
+    proc = subprocess.run([_lerobot_python(), str(LOADER.with_name("lerobot_writer_check.py")),
+                           str(data)], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    wrote = json.loads(proc.stdout.strip().splitlines()[-1])
+    rc, summary, err = _cli(capsys, "import", "--format", "lerobot", str(data), "--root",
+                            str(tmp_path / "store"), "--task", "Lift")  # fmt: skip
+    assert rc == 0 and summary["imported"] == 2 and summary["checked_against_cell"], err
+    eps = sorted((read_episode(p) for p in (tmp_path / "store").rglob("*.mcap")),
+                 key=lambda e: e.meta.n_steps)  # fmt: skip
+    assert [e.meta.n_steps for e in eps] == [15, 20]
+    for ep, first in zip(eps, wrote["first_actions"]):
+        np.testing.assert_allclose(ep.steps.actions[0], first, rtol=1e-6)
+        assert ep.meta.source == "human" and ep.steps.obs["agentview_image"].shape[1:] == (84, 84, 3)
+        assert ep.steps.obs["robot0_gripper_qpos"].shape == (ep.meta.n_steps, 2)

@@ -7,6 +7,8 @@ the learner's selection for round 3 is all of them under ``all`` and round 3's r
 
 from __future__ import annotations
 
+import time
+
 from autoil.recipe.config import RecipeConfig
 from bus.messages import TrainRequest
 from episodes.store_client import send_episode
@@ -52,3 +54,37 @@ def test_the_recipe_asks_for_what_autonomous_data_says():
                                                    "filter": "success"}  # fmt: skip
     assert "min_round" not in train_params(replace(latest, autonomous_data="all"), 2, "run")
     assert train_params(latest, 1, "run", parent="v0")["init_version"] == "v0"
+
+
+def test_kept_count_trains_on_the_first_k_kept_of_each_round(store_factory, tmp_path):  # noqa: F811
+    """recipe.n_autonomous_kept = K: the learner takes the first K rollouts F keeps in each round
+    (commit order), not the ones a last batch added beyond K."""
+    from bus.messages import Tag
+
+    s = store_factory()
+    send_episode(s.client, synthetic_episode("h0", 10, seed=0, source="human"))
+    for rnd in (1, 2):
+        for j in range(4):
+            eid = f"a{rnd}-{j}"
+            send_episode(s.client, synthetic_episode(eid, 10, seed=10 * rnd + j,
+                                                     source="autonomous", round=rnd))  # fmt: skip
+            label = "failure" if j == 1 else "success"
+            s.client.put(s.client.keys.tag(eid), Tag(episode_id=eid, label=label, score=0.5,
+                                                     detector="env"))  # fmt: skip
+    learner = Learner(s.client, LearnerConfig(work_dir=str(tmp_path / "w")), ExperimentConfig())
+    try:
+        def selected(**params: str) -> list[str]:
+            learner.sync_episodes(TrainRequest(request_id="r", policy="dp", round=2, mode="scratch",
+                                               steps=1, params=params))  # fmt: skip
+            return learner.selection
+
+        deadline = time.monotonic() + 20
+        while len(selected(max_round="2")) < 7 and time.monotonic() < deadline:
+            time.sleep(0.1)  # the store indexes the tags
+        assert selected(max_round="2") == ["a1-0", "a1-2", "a1-3", "a2-0", "a2-2", "a2-3", "h0"]
+        assert selected(max_round="2", max_autonomous_per_round="2") == [
+            "a1-0", "a1-2", "a2-0", "a2-2", "h0"]
+        assert selected(max_round="2", min_round="2", max_autonomous_per_round="1") == ["a2-0", "h0"]
+    finally:
+        learner.hb.stop()
+        learner.telemetry.close()

@@ -99,6 +99,8 @@ def test_kill_during_round_1_then_resume(tmp_path: Path) -> None:
     assert cmp["difference"] == pytest.approx(r1["evaluation"]["success_rate"]
                                               - r0["evaluation"]["success_rate"])
     assert cmp["ci95"][0] <= cmp["difference"] <= cmp["ci95"][1]
+    (col,) = rep["collection"]  # recipe.n_autonomous_kept = 2, F = all: one batch of 2
+    assert (col["kept"], col["kept_for_training"], col["batches"]) == (2, 2, 1), col
     e = rep["effort"]
     assert e["human_demos"] == 4 and e["human_demo_s"] > 0 and e["autonomous_rollouts"] >= 2
     assert e["resets"] >= 6 and e["compute_s"] > 0 and "operator_interventions" in e
