@@ -1,0 +1,1 @@
+"""ACT (Action Chunking with Transformers): :mod:`policies.act.model`."""
