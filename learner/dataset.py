@@ -125,8 +125,9 @@ class WindowDataset:
         """Arrays to fit the normaliser on: every step of every low-dim key, and every action."""
         return {**self.obs, "action": self.actions}
 
-    def spec(self, image_keys: Sequence[str] = ()) -> PolicySpec:
-        """The PolicySpec of a policy trained on these windows (obs keys incl. ``image_keys``)."""
+    def spec(self, image_keys: Sequence[str] = (), algorithm: str = "diffusion") -> PolicySpec:
+        """The PolicySpec of an ``algorithm`` policy trained on these windows (obs keys incl.
+        ``image_keys``)."""
         obs = {k: TensorSpec(tuple(int(n) for n in v.shape[1:]), v.dtype.name)
                for k, v in self.obs.items() if k in self.obs_keys}  # fmt: skip
         missing = [k for k in image_keys if k not in obs]
@@ -134,4 +135,4 @@ class WindowDataset:
             raise KeyError(f"image key {missing[0]!r} is not among the dataset's keys")
         return PolicySpec(obs=obs, action_dim=int(self.actions.shape[1]),
                           n_obs_steps=self.n_obs_steps, horizon=self.horizon,
-                          n_action_steps=self.n_action_steps)  # fmt: skip
+                          n_action_steps=self.n_action_steps, algorithm=algorithm)  # fmt: skip

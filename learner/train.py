@@ -25,12 +25,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from bus.config import ConfigError, config_hash, load, to_plain
+from bus.config import ConfigError, build, config_hash, load, to_plain
 from learner.dataset import DataConfig, WindowDataset
 from learner.sampler import MixtureSampler, SampleWeight
 from learner.state import load_state, save_state
 from policies.checkpoint import CheckpointMeta, check_spec, load_checkpoint, save_checkpoint
-from policies.diffusion import DiffusionConfig, DiffusionPolicy
+from policies.act.policy import ACTConfig
+from policies.algorithms import algorithm_of, classes
+from policies.diffusion import DiffusionConfig
 from policies.diffusion.ema import EMA
 
 
@@ -83,7 +85,8 @@ class TrainConfig:
 class ExperimentConfig:
     """One experiment = one TOML file with tables [policy], [train], [data]."""
 
-    policy: DiffusionConfig = field(default_factory=DiffusionConfig)
+    policy: DiffusionConfig | ACTConfig = field(default_factory=DiffusionConfig)
+    """``[policy]``: its ``algorithm`` key (policies.algorithms) picks the class."""
     train: TrainConfig = field(default_factory=TrainConfig)
     data: DataConfig = field(default_factory=DataConfig)
 
@@ -98,8 +101,22 @@ def load_experiment(data: Mapping[str, Any]) -> ExperimentConfig:
     if unknown:
         raise ConfigError(f"unknown config table [{unknown[0]}] (known: policy, train, data, "
                           f"{', '.join(SERVICE_TABLES)})")  # fmt: skip
-    return ExperimentConfig(load(DiffusionConfig, data, "policy"), load(TrainConfig, data, "train"),
-                            load(DataConfig, data, "data"))  # fmt: skip
+    return ExperimentConfig(load_policy_config(data.get("policy", {})),
+                            load(TrainConfig, data, "train"), load(DataConfig, data, "data"))  # fmt: skip
+
+
+def load_policy_config(table: Mapping[str, Any]) -> DiffusionConfig | ACTConfig:
+    """The ``[policy]`` table: ``algorithm`` (default ``diffusion``) picks the config class, the
+    other keys are that class's (unknown keys are a ConfigError)."""
+    if not isinstance(table, Mapping):
+        raise ConfigError("[policy] must be a table")
+    rest = dict(table)
+    algorithm = rest.pop("algorithm", "diffusion")
+    try:
+        config_cls, _ = classes(algorithm)
+    except ValueError as exc:
+        raise ConfigError(f"policy.algorithm: {exc}") from exc
+    return build(config_cls, rest, "policy")
 
 
 def lr_factor(step: int, warmup: int, total: int) -> float:
@@ -157,13 +174,11 @@ def check_weighted_sources(dataset: WindowDataset, cfg: DataConfig) -> None:
                 f"windows per source: {have or 'none'}): collect some, or set its weight to 0")  # fmt: skip
 
 
-def build_policy(
-    cfg: ExperimentConfig, dataset: WindowDataset
-) -> tuple[DiffusionPolicy, tuple[str, ...]]:
+def build_policy(cfg: ExperimentConfig, dataset: WindowDataset) -> tuple[Any, tuple[str, ...]]:
     """(policy, parents): fresh with the normaliser fitted on the data, or the finetune parent."""
-    spec = dataset.spec(cfg.policy.image_keys)
+    spec = dataset.spec(cfg.policy.image_keys, algorithm_of(cfg.policy))
     if cfg.train.mode != "finetune":
-        policy = DiffusionPolicy(cfg.policy, spec)
+        policy = classes(algorithm_of(cfg.policy))[1](cfg.policy, spec)
         stats = dataset.stats_data()
         policy.normalizer.fit({k: stats[k] for k in policy.normalized_keys}, cfg.policy.normalization)
         return policy, ()
@@ -173,6 +188,9 @@ def build_policy(
     check_spec(meta.spec, {k: (v.shape, v.dtype) for k, v in spec.obs.items()}, spec.action_dim)
     if parent.config.input_keys != cfg.policy.input_keys:
         raise ConfigError("finetune: [policy] keys differ from the parent checkpoint's")
+    if parent.ALGORITHM != algorithm_of(cfg.policy):
+        raise ConfigError(f"finetune: the parent checkpoint is {parent.ALGORITHM!r}, [policy] "
+                          f"is {algorithm_of(cfg.policy)!r}")  # fmt: skip
     return parent.train(), (meta.version,)
 
 

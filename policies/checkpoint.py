@@ -41,7 +41,8 @@ from policies.checkpoint_header import (  # noqa: F401 - re-exported: the format
     safetensors_header,
 )
 from policies.checkpoint_header import header_meta as _header_meta
-from policies.diffusion.policy import ALGORITHM, DiffusionConfig, DiffusionPolicy
+from policies.algorithms import ALGORITHMS, classes
+from policies.diffusion.policy import ALGORITHM, DiffusionPolicy
 
 
 class ChecksumMismatch(CheckpointError):
@@ -97,11 +98,13 @@ def version_of(policy: str, step: int, sha256: str) -> str:
 
 def checkpoint_bytes(policy: DiffusionPolicy, *, step: int, config: Mapping[str, Any],
                      parents: Sequence[str] = (), metrics: Mapping[str, float] | None = None) -> bytes:  # fmt: skip
-    """The .safetensors bytes of ``policy`` (pass the EMA copy); ``config`` must hold ``policy``."""
+    """The .safetensors bytes of ``policy`` (any class of policies.algorithms; pass the EMA
+    copy); ``config`` must hold ``policy``."""
     meta = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "policy": policy.config.name,
-        "algorithm": ALGORITHM, "spec": spec_to_json(policy.spec),
-        "config": {**to_plain(dict(config)), "policy": to_plain(policy.config)},
+        "algorithm": policy.ALGORITHM, "spec": spec_to_json(policy.spec),
+        "config": {**to_plain(dict(config)),
+                   "policy": {"algorithm": policy.ALGORITHM, **to_plain(policy.config)}},
         "step": int(step), "parents": list(parents),
         "metrics": {k: float(v) for k, v in (metrics or {}).items()},
         "n_parameters": sum(p.numel() for p in policy.model.parameters()),
@@ -159,13 +162,18 @@ def load_bytes(blob: bytes, expected_sha256: str | None = None,
     if expected_sha256 is not None and sha != expected_sha256:
         raise ChecksumMismatch(f"checkpoint sha256 {sha} != expected {expected_sha256}")
     meta = _meta_of(blob, sha)
-    if meta.algorithm != ALGORITHM:
-        raise CheckpointError(f"algorithm {meta.algorithm!r} is not {ALGORITHM!r}")
+    if meta.algorithm not in ALGORITHMS:
+        raise CheckpointError(f"algorithm {meta.algorithm!r} is none of {', '.join(ALGORITHMS)}")
+    config_cls, policy_cls = classes(meta.algorithm)
     try:
-        config = build(DiffusionConfig, meta.config["policy"], "policy")
-    except (ConfigError, KeyError) as exc:
+        table = {k: v for k, v in meta.config["policy"].items() if k != "algorithm"}
+        config = build(config_cls, table, "policy")
+    except (ConfigError, KeyError, TypeError) as exc:
         raise CheckpointError(f"bad policy config in checkpoint: {exc}") from exc
-    policy = DiffusionPolicy(config, meta.spec)
+    try:
+        policy = policy_cls(config, meta.spec)
+    except (KeyError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint config and spec do not fit: {exc}") from exc
     try:
         tensors = st_load(blob)
     except SafetensorError as exc:

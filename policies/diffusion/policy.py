@@ -108,6 +108,8 @@ class DiffusionConfig:
 class DiffusionPolicy(nn.Module):
     """Obs encoder + noise-predicting U-Net + normaliser; built from a config and a spec."""
 
+    ALGORITHM = ALGORITHM
+
     def __init__(self, config: DiffusionConfig, spec: PolicySpec):
         super().__init__()
         missing = [k for k in config.input_keys if k not in spec.obs]
