@@ -33,8 +33,8 @@ from actors.collect import cell_config_from_json, new_episode_id
 from autoil.lerobot_format import LeRobotFormatError, write_dataset
 from autoil.lerobot_read import read_dataset
 from autoil.lerobot_map import KeyMap, Target, dim_names, from_lerobot, load_keymap, to_lerobot
-from autoil.robomimic_import import BusTarget, RootTarget
-from bus.errors import BusError, MessageError
+from autoil.import_sink import BusTarget, RootTarget, run_import
+from bus.errors import MessageError
 from bus.flags import add_bus_flags
 from bus.keys import check_id
 from bus.messages import SOURCES, EpisodeQuery, Tag
@@ -199,17 +199,11 @@ def import_main(argv: list[str] | None = None) -> int:
                    help="do not build the cell to check the features (no check)")  # fmt: skip
     add_bus_flags(p)
     args = p.parse_args(argv)
-    if bool(args.root) == bool(args.connect or args.listen):
-        print("autoil episodes import: give either --root DIR or --connect ENDPOINT",
-              file=sys.stderr)  # fmt: skip
-        return 2
-    try:
+
+    def run() -> dict[str, Any]:
         check_id(args.cell, "cell")
         check_id(args.run_id, "run_id")
-        summary = import_lerobot(args)
-    except (LeRobotFormatError, BusError, MessageError, OSError, ValueError, KeyError) as exc:
-        print(f"autoil episodes import: {exc}", file=sys.stderr)
-        return 2
-    print(json.dumps(summary))
-    return 0
+        return import_lerobot(args)
+
+    return run_import(args, run, (LeRobotFormatError, ValueError, KeyError))
 

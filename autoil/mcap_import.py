@@ -15,13 +15,12 @@ tag log and index. Progress on stderr, one JSON line on stdout.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
-from autoil.robomimic_import import BusTarget, RobomimicFileError, RootTarget
-from bus.errors import BusError, MessageError
+from autoil.import_sink import BusTarget, RootTarget, run_import
+from bus.errors import MessageError
 from bus.flags import add_bus_flags
 from episodes.folders import episode_files
 from episodes.format import read_episode, read_meta
@@ -75,14 +74,4 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if bool(args.root) == bool(args.connect or args.listen):
-        print("autoil episodes import: give either --root DIR or --connect ENDPOINT",
-              file=sys.stderr)  # fmt: skip
-        return 2
-    try:
-        summary = import_folder(args)
-    except (RobomimicFileError, BusError, MessageError, OSError) as exc:
-        print(f"autoil episodes import: {exc}", file=sys.stderr)
-        return 2
-    print(json.dumps(summary))
-    return 0
+    return run_import(args, lambda: import_folder(args), ())

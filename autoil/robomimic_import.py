@@ -29,9 +29,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
-import os
 import sys
 import time
 from collections import Counter
@@ -47,17 +45,12 @@ from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
 from actors.sim.wire import to_wire
 from autoil.robomimic_io import (Demo, RobomimicFileError, cell_config_from_env_args, check_file,
                                  parse_json_attr, read_demo, sorted_demo_names)  # fmt: skip
+from autoil.import_sink import BusTarget, RootTarget, run_import
 from autoil.robomimic_resim import OBS_FROM, localise_model_xml, resimulate
-from bus.errors import BusError
-from bus.flags import add_bus_flags, resolve
+from bus.flags import add_bus_flags
 from bus.keys import check_id
 from bus.messages import SOURCES, EpisodeMeta, StepBlock
-from bus.session import Bus
-from episodes.format import Episode, write_episode
-from episodes.store_client import send_episode
-from replay_store.config import Layout
-from replay_store.index import Index
-from replay_store.rebuild import index_episode_file
+from episodes.format import Episode
 
 
 def file_cell_config(data: h5py.Group, task: str | None) -> SimCellConfig:
@@ -115,58 +108,6 @@ def episode_of(demo: Demo, cfg: SimCellConfig, obs: dict[str, np.ndarray], init:
     t_ns = np.round(np.arange(n) * (1e9 / cfg.control_hz)).astype(np.int64)
     steps = StepBlock(t_ns=t_ns, actions=demo.actions, obs=obs, states=demo.states)
     return Episode(meta=meta, steps=steps, initial_state=init)
-
-
-class RootTarget:
-    """An offline store root: each episode written atomically, then indexed (store stopped)."""
-
-    def __init__(self, root: Path):
-        self.layout = Layout(Path(root))
-        self.index: Index | None = None
-
-    def __enter__(self) -> RootTarget:
-        self.layout.make_dirs()
-        self.index = Index(self.layout.index_path)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self.index is not None:
-            self.index.close()
-
-    def put(self, ep: Episode) -> None:
-        assert self.index is not None, "use RootTarget in a with block"
-        path = self.layout.episode(ep.meta.task, ep.meta.episode_id)
-        write_episode(path, ep)
-        index_episode_file(self.layout, self.index, path, time.time_ns())
-
-    def describe(self) -> dict[str, Any]:
-        return {"root": str(self.layout.root)}
-
-
-class BusTarget:
-    """A running store: each episode sent with ``send_episode`` and required to commit."""
-
-    def __init__(self, args: argparse.Namespace):
-        self.cfg = resolve(args).bus
-        self.bus: Bus | None = None
-
-    def __enter__(self) -> BusTarget:
-        self.bus = Bus(self.cfg, "import", f"import-{os.getpid()}")
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self.bus is not None:
-            self.bus.close()
-
-    def put(self, ep: Episode) -> None:
-        assert self.bus is not None, "use BusTarget in a with block"
-        ack = send_episode(self.bus, ep)
-        if ack.status != "committed":
-            raise RobomimicFileError(f"the store did not commit {ep.meta.episode_id}: "
-                                     f"{ack.status} {ack.reason}")  # fmt: skip
-
-    def describe(self) -> dict[str, Any]:
-        return {"store": list(self.cfg.connect or self.cfg.listen)}
 
 
 class Importer:
@@ -281,16 +222,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if bool(args.root) == bool(args.connect or args.listen):
-        print("autoil episodes import: give either --root DIR or --connect ENDPOINT",
-              file=sys.stderr)  # fmt: skip
-        return 2
-    try:
+
+    def run() -> dict[str, Any]:
         check_id(args.cell, "cell")
         check_id(args.run_id, "run_id")
-        summary = import_robomimic(args)
-    except (RobomimicFileError, BusError, ValueError, KeyError, RuntimeError, OSError) as exc:
-        print(f"autoil episodes import: {exc}", file=sys.stderr)
-        return 2
-    print(json.dumps(summary))
-    return 0
+        return import_robomimic(args)
+
+    return run_import(args, run, (RobomimicFileError, ValueError, KeyError, RuntimeError))

@@ -9,9 +9,36 @@ The checkpoint header records the algorithm; loading builds the class it names.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 ALGORITHMS = ("diffusion", "act")
+
+
+class ObservedKeys:
+    """What a ``[policy]`` config shares across algorithms: the keys it reads (``obs_keys`` low-dim,
+    ``cameras`` -> ``<camera>_image``) and the per-key ``normalization`` check."""
+
+    obs_keys: tuple[str, ...]
+    cameras: tuple[str, ...]
+    normalization: Mapping[str, str]
+
+    @property
+    def image_keys(self) -> tuple[str, ...]:
+        return tuple(f"{c}_image" for c in self.cameras)
+
+    @property
+    def input_keys(self) -> tuple[str, ...]:
+        return self.obs_keys + self.image_keys
+
+    def check_normalization(self) -> None:
+        """Make ``normalization`` a plain dict; ValueError for a key that is neither an obs key
+        nor ``action``."""
+        object.__setattr__(self, "normalization", dict(self.normalization))  # copyable
+        stray = sorted(set(self.normalization) - {*self.obs_keys, "action"})
+        if stray:
+            raise ValueError(f"normalization names {stray[0]!r}, which is neither an obs key nor "
+                             f"'action' (obs_keys: {list(self.obs_keys)})")  # fmt: skip
 
 
 def classes(algorithm: str) -> tuple[type, type]:

@@ -27,6 +27,7 @@ from torch import nn
 
 from bus.messages import PolicySpec
 from policies.act.model import ACTModel, ACTModelConfig, act_loss
+from policies.algorithms import ObservedKeys
 from policies.diffusion.normalizer import LinearNormalizer
 from policies.diffusion.obs_encoder import image_to_float
 from policies.diffusion.vision import crop
@@ -35,7 +36,7 @@ ALGORITHM = "act"
 
 
 @dataclass(frozen=True)
-class ACTConfig:
+class ACTConfig(ObservedKeys):
     """The ``[policy]`` table of ``algorithm = "act"``."""
 
     name: str = "act"
@@ -73,11 +74,7 @@ class ACTConfig:
             raise ValueError("n_action_steps must lie in [1, horizon]")
         if self.kl_weight < 0:
             raise ValueError("kl_weight must be >= 0")
-        object.__setattr__(self, "normalization", dict(self.normalization))
-        stray = sorted(set(self.normalization) - {*self.obs_keys, "action"})
-        if stray:
-            raise ValueError(f"normalization names {stray[0]!r}, which is neither an obs key nor "
-                             "'action'")  # fmt: skip
+        self.check_normalization()
         self.model_config()  # its own checks (heads divide dim_model ...)
 
     def model_config(self) -> ACTModelConfig:
@@ -86,14 +83,6 @@ class ACTConfig:
             dim_feedforward=self.dim_feedforward, n_encoder_layers=self.n_encoder_layers,
             n_decoder_layers=self.n_decoder_layers, n_vae_encoder_layers=self.n_vae_encoder_layers,
             latent_dim=self.latent_dim, dropout=self.dropout)  # fmt: skip
-
-    @property
-    def image_keys(self) -> tuple[str, ...]:
-        return tuple(f"{c}_image" for c in self.cameras)
-
-    @property
-    def input_keys(self) -> tuple[str, ...]:
-        return self.obs_keys + self.image_keys
 
 
 class ACTPolicy(nn.Module):

@@ -23,6 +23,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from bus.messages import PolicySpec
+from policies.algorithms import ObservedKeys
 from policies.diffusion.normalizer import LinearNormalizer
 from policies.diffusion.obs_encoder import ObsEncoder
 from policies.diffusion.scheduler import NoiseScheduler
@@ -32,7 +33,7 @@ ALGORITHM = "diffusion"
 
 
 @dataclass(frozen=True)
-class DiffusionConfig:
+class DiffusionConfig(ObservedKeys):
     """The ``[policy]`` table: what the policy sees and how big it is."""
 
     name: str = "dp"
@@ -90,19 +91,7 @@ class DiffusionConfig:
             raise ValueError("n_obs_steps + n_action_steps - 1 must not exceed the horizon")
         if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
             raise ValueError("num_inference_steps must lie in [1, num_train_timesteps]")
-        object.__setattr__(self, "normalization", dict(self.normalization))  # a plain, copyable dict
-        stray = sorted(set(self.normalization) - {*self.obs_keys, "action"})
-        if stray:
-            raise ValueError(f"normalization names {stray[0]!r}, which is neither an obs key nor "
-                             f"'action' (obs_keys: {list(self.obs_keys)})")  # fmt: skip
-
-    @property
-    def image_keys(self) -> tuple[str, ...]:
-        return tuple(f"{c}_image" for c in self.cameras)
-
-    @property
-    def input_keys(self) -> tuple[str, ...]:
-        return self.obs_keys + self.image_keys
+        self.check_normalization()
 
 
 class DiffusionPolicy(nn.Module):
