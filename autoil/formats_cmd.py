@@ -24,11 +24,12 @@ IMPORTS: dict[str, tuple[str, str]] = {
 
 def _dispatch(verb: str, table: dict[str, tuple[str, str]], argv: list[str]) -> int:
     peek = argparse.ArgumentParser(add_help=False)
-    peek.add_argument("--format", choices=sorted(table))
-    try:
-        known, _ = peek.parse_known_args(argv)
-    except SystemExit:
-        known = argparse.Namespace(format=None)
+    peek.add_argument("--format")
+    known, _ = peek.parse_known_args(argv)
+    if known.format is not None and known.format not in table:
+        print(f"autoil episodes {verb}: unknown --format {known.format!r} (formats: "
+              f"{', '.join(table)})", file=sys.stderr)  # fmt: skip
+        return 2
     if known.format is None:
         width = max(map(len, table))
         lines = "\n".join(f"  --format {n:<{width}}  {h}" for n, (_, h) in table.items())

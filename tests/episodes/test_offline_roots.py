@@ -124,3 +124,5 @@ def test_export_and_import_list_their_formats(capsys):
     assert rc == 2 and "--format lerobot" in err and "--format foxglove" in err
     rc, out, _ = run(capsys, "import", "--help")
     assert rc == 0 and "--format mcap" in out
+    rc, _, err = run(capsys, "export", "--format", "csv", "--root", ".")
+    assert rc == 2 and "unknown --format 'csv'" in err
