@@ -12,9 +12,10 @@ see docs/formats.md); features and per-episode columns follow the key map
 store root or folder (0-step ones skipped), all at one control rate (LeRobot's integer ``fps``),
 held in memory while the dataset is written (so: thousands of low-dim or hundreds of image
 episodes per call; narrow with the filters). Import: the whole dataset is read and every episode
-checked against the target cell first — its action size and every observation it makes, from a
-simulator cell built for ``--task`` (``--no-sim``: no check) — so a dataset that does not fit
-writes nothing; then each episode is written (``--root``, store stopped) or sent (``--connect``).
+checked against the target cell first — its action size, and every observation it has must be
+one the cell makes, in the cell's shape (a simulator cell built for ``--task`` without a renderer;
+its cameras checked by name; ``--no-sim``: no check) — so a dataset that does not fit writes
+nothing; then each episode is written (``--root``, store stopped) or sent (``--connect``).
 Episodes exported by autoil come back with their ids, metadata, tags, states and initial states;
 an id the root already has is skipped. Exit status 0, or 2 with the reason on stderr.
 """
@@ -107,12 +108,18 @@ def _target(args: argparse.Namespace, le_eps: list, fps: int) -> Target:
     else:
         raise ValueError("the dataset was not exported by autoil: pass --task (the robosuite "
                          "task its episodes fit) or --no-sim")  # fmt: skip
-    try:
-        cell = RobosuiteCell(cfg)
+    try:  # no renderer: the cameras' observations are (H, W, 3) uint8 by construction
+        cell = RobosuiteCell(dataclasses.replace(cfg, cameras=()))
     except Exception as exc:  # robosuite raises bare Exceptions for unknown envs
         raise ValueError(f"cannot build a {cfg.task!r} cell to check the dataset ({exc})") from exc
     try:
         spec = {k: (tuple(shape), dtype) for k, (shape, dtype) in cell.obs_spec.items()}
+        known = set(cell.env.sim.model.camera_names)
+        unknown = [c for c in cfg.cameras if c not in known]
+        if unknown:
+            raise ValueError(f"the {cfg.task!r} cell has no camera {unknown[0]!r} (its cameras: "
+                             f"{sorted(known)}); rename the video in the key map")  # fmt: skip
+        spec |= {f"{c}_image": ((*cfg.camera_hw, 3), "uint8") for c in cfg.cameras}
         return dataclasses.replace(base, task=args.task or cfg.task, obs_spec=spec,
                                    action_dim=cell.action_dim)  # fmt: skip
     finally:

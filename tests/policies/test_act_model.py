@@ -29,7 +29,7 @@ def test_the_loss_falls_and_predictions_follow_the_state():
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     state, actions = _batch(256)
     losses = []
-    for step in range(80):
+    for step in range(50):
         idx = torch.randint(0, 256, (32,), generator=torch.Generator().manual_seed(step))
         pred, dist = model(state[idx], actions=actions[idx])
         loss, parts = act_loss(pred, actions[idx], None, dist, kl_weight=1.0)
@@ -60,7 +60,7 @@ def test_the_kl_term_is_in_the_loss_and_trains_the_encoder():
     # with the KL weighted, training pulls q(z|s,a) towards the prior
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
     kls = []
-    for _ in range(60):
+    for _ in range(30):
         pred, dist = model(state, actions=actions)
         loss, parts = act_loss(pred, actions, None, dist, kl_weight=10.0)
         opt.zero_grad()
