@@ -23,7 +23,7 @@ from autoil.import_sink import BusTarget, RootTarget, run_import
 from bus.errors import MessageError
 from bus.flags import add_bus_flags
 from episodes.folders import episode_files
-from episodes.format import read_episode, read_meta
+from episodes.format import read_episode
 from replay_store.rebuild import TagLog
 
 
@@ -32,8 +32,7 @@ def import_folder(args: argparse.Namespace) -> dict:
     files = episode_files(folder)
     metas = {}
     for f in files:
-        read_episode(f)  # validates every array, not only the metadata
-        meta = read_meta(f)
+        meta = read_episode(f).meta  # validates every array, not only the metadata
         if meta.episode_id in metas:
             raise MessageError(f"{f}: episode {meta.episode_id} is in the folder twice")
         metas[meta.episode_id] = f

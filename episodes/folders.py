@@ -27,22 +27,24 @@ def is_store_root(root: Path) -> bool:
     return (Path(root) / "episodes").is_dir()
 
 
-def episode_files(root: str | Path) -> list[Path]:
-    """Every finished ``*.mcap`` of ``root``, sorted by path.
-
-    Store root: ``ROOT/episodes/**``; folder: everything below it. Raises NotEpisodesError when
-    ``root`` does not exist or is a folder without one episode file (an empty store root is fine).
-    """
+def check_root(root: str | Path) -> Path:
+    """``root`` as a Path; NotEpisodesError when it does not exist or is a folder without one
+    episode file (an empty store root is fine). Stops at the first file found."""
     root = Path(root)
     if not root.is_dir():
         raise NotEpisodesError(f"{root} is not a directory (want a store root or a folder of "
                                "episode files)")  # fmt: skip
-    if is_store_root(root):
-        return sorted(p for p in (root / "episodes").rglob("*.mcap") if p.is_file())
-    files = sorted(p for p in root.rglob("*.mcap") if p.is_file())
-    if not files:
+    if not is_store_root(root) and not any(p.is_file() for p in root.rglob("*.mcap")):
         raise NotEpisodesError(
             f"{root} is neither a store root (no episodes/ directory) nor a folder of episode "
             "files (no *.mcap below it)"
         )
-    return files
+    return root
+
+
+def episode_files(root: str | Path) -> list[Path]:
+    """Every finished ``*.mcap`` of ``root``, sorted by path: store root ``ROOT/episodes/**``,
+    folder everything below it (:func:`check_root` first)."""
+    root = check_root(root)
+    base = root / "episodes" if is_store_root(root) else root
+    return sorted(p for p in base.rglob("*.mcap") if p.is_file())

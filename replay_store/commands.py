@@ -116,7 +116,8 @@ def _verify_row(root: Path, row: dict[str, Any]) -> list[str]:
             problems.append(f"{eid}: file metadata differs from the index")
     except MessageError as exc:
         problems.append(f"{eid}: {exc}")
-    if path.stat().st_size != row["size_bytes"] or sha256_file(path) != row["sha256"]:
+    recorded = row["sha256"]  # "" for a folder's rows: nothing was recorded to check against
+    if path.stat().st_size != row["size_bytes"] or (recorded and sha256_file(path) != recorded):
         problems.append(f"{eid}: size or sha256 differs from the index")
     return problems
 

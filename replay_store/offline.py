@@ -4,8 +4,10 @@
 has one (``autoil episodes reindex`` rebuilds it). A folder of episode files
 (:mod:`episodes.folders`) has none, so :func:`open_index` builds a throw-away one in a temporary
 directory from the files' metadata (paths relative to the folder, commit time = file mtime) and
-``FOLDER/tags.jsonl`` when present; the folder itself is only read. Files that are not valid
-episodes are left out of that index and listed in :attr:`OfflineIndex.unreadable`.
+``FOLDER/tags.jsonl`` when present; the folder itself is only read, and only the files'
+metadata (no hashing: a folder has no recorded sha256 to check, so its rows carry ``""``). Files
+that are not valid episodes are left out of that index and listed in
+:attr:`OfflineIndex.unreadable`.
 """
 
 from __future__ import annotations
@@ -18,11 +20,11 @@ from pathlib import Path
 from typing import Any
 
 from bus.messages import EpisodeQuery
-from episodes.folders import NotEpisodesError, episode_files, is_store_root
+from episodes.folders import NotEpisodesError, check_root, episode_files, is_store_root
 from episodes.format import EpisodeFileError, read_meta
 from replay_store.config import Layout
 from replay_store.index import Index
-from replay_store.rebuild import TagLog, sha256_file
+from replay_store.rebuild import TagLog
 
 
 @dataclass
@@ -38,8 +40,7 @@ class OfflineIndex:
 def open_index(root: str | Path) -> Iterator[OfflineIndex]:
     """The index of ``root`` (see the module doc). NotEpisodesError when ``root`` is neither a
     store root nor a folder of episode files, or a store root without ``index.sqlite``."""
-    root = Path(root)
-    files = episode_files(root)
+    root = check_root(root)
     if is_store_root(root):
         path = Layout(root).index_path
         if not path.exists():
@@ -52,7 +53,7 @@ def open_index(root: str | Path) -> Iterator[OfflineIndex]:
         with Index(Path(tmp) / "index.sqlite") as index:
             out = OfflineIndex(index, folder=True)
             seen: dict[str, str] = {}
-            for f in files:
+            for f in episode_files(root):
                 rel = str(f.relative_to(root))
                 try:
                     meta = read_meta(f)
@@ -65,7 +66,7 @@ def open_index(root: str | Path) -> Iterator[OfflineIndex]:
                     continue
                 seen[meta.episode_id] = rel
                 st = f.stat()
-                index.add_episode(meta, rel, st.st_size, sha256_file(f), st.st_mtime_ns)
+                index.add_episode(meta, rel, st.st_size, "", st.st_mtime_ns)
             for tag, received_ns in TagLog(root / "tags.jsonl").read():
                 index.add_tag(tag, received_ns)
             yield out

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from bus.errors import MessageError
 from bus.messages import Tag
-from episodes.folders import episode_files, is_store_root
+from episodes.folders import check_root, episode_files, is_store_root
 from episodes.format import Episode, EpisodeFileError, read_episode, read_meta
 
 
@@ -46,7 +46,7 @@ class StoreRoot:
 
     def __init__(self, root: str | Path):
         self.root = Path(root)
-        episode_files(self.root)  # NotEpisodesError unless a store root or a folder of files
+        check_root(self.root)  # NotEpisodesError unless a store root or a folder of files
         self.tags_path = self.root / "tags.jsonl"
 
     def episodes(self, task: str | None = None) -> list[EpisodeRef]:

@@ -10,7 +10,7 @@ import threading
 import time
 from typing import TYPE_CHECKING, Any
 
-from autoil.recipe.config import RecipeError, auto_seed, human_seed
+from autoil.recipe.config import MAX_BATCHES, RecipeError, auto_seed, human_seed
 from autoil.recipe.procs import REPO, say
 
 if TYPE_CHECKING:
@@ -125,8 +125,6 @@ def next_batch(need: int, attempts: int, kept: int, cap: int, actors: int, last:
 def collect_kept(c: Conductor, rnd: int, version: str) -> dict[str, Any]:
     """Collect round ``rnd`` until ``n_autonomous_kept`` rollouts pass F, in batches
     (:func:`next_batch`), at most ``attempts_per_round`` rollouts; RecipeError at the cap."""
-    from autoil.recipe.config import MAX_BATCHES
-
     r = c.recipe
     want, cap = r.n_autonomous_kept, r.attempts_per_round
     batch = 0

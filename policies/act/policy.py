@@ -19,7 +19,8 @@ action rather than being masked as the reference masks it. Temporal ensembling i
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, fields
 from typing import Literal
 
 import torch
@@ -78,11 +79,10 @@ class ACTConfig(ObservedKeys):
         self.model_config()  # its own checks (heads divide dim_model ...)
 
     def model_config(self) -> ACTModelConfig:
-        return ACTModelConfig(
-            chunk_size=self.horizon, dim_model=self.dim_model, n_heads=self.n_heads,
-            dim_feedforward=self.dim_feedforward, n_encoder_layers=self.n_encoder_layers,
-            n_decoder_layers=self.n_decoder_layers, n_vae_encoder_layers=self.n_vae_encoder_layers,
-            latent_dim=self.latent_dim, dropout=self.dropout)  # fmt: skip
+        """The network's sizes: the fields both configs have, and the chunk (``horizon``)."""
+        sizes = {f.name: getattr(self, f.name) for f in fields(ACTModelConfig)
+                 if hasattr(self, f.name)}  # fmt: skip
+        return ACTModelConfig(**sizes, chunk_size=self.horizon)
 
 
 class ACTPolicy(nn.Module):
@@ -96,7 +96,7 @@ class ACTPolicy(nn.Module):
         if missing:
             raise KeyError(f"the spec has no observation key {missing[0]!r}")
         self.config, self.spec = config, spec
-        state_dim = sum(int(torch.tensor(spec.obs[k].shape).prod()) for k in config.obs_keys)
+        state_dim = sum(math.prod(spec.obs[k].shape) for k in config.obs_keys)
         self.model = ACTModel(config.model_config(), state_dim, spec.action_dim,
                               config.image_keys)  # fmt: skip
         self.normalizer = LinearNormalizer()

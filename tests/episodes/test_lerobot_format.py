@@ -202,8 +202,9 @@ def test_stats(written: tuple[Path, dict, list[LeEpisode]]) -> None:
     assert stats["frame_index"]["max"] == [29] and stats["index"]["max"] == [58]
     cam = {k: np.array(v) for k, v in stats[CAM].items()}
     assert cam["count"].tolist() == [12 + 30 + 17]  # all frames are sampled below 100 a episode
-    assert (0 <= cam["min"]).all() and (cam["max"] <= 1).all() and (cam["std"] > 0).all()
     pixels = np.concatenate([ep.videos[CAM] for ep in eps]).reshape(-1, 3) / 255.0
+    assert np.allclose(cam["min"].ravel(), pixels.min(0)) and np.allclose(
+        cam["max"].ravel(), pixels.max(0))
     assert np.allclose(cam["mean"].ravel(), pixels.mean(0)) and np.allclose(
         cam["std"].ravel(), pixels.std(0))
 

@@ -7,14 +7,13 @@ the learner's selection for round 3 is all of them under ``all`` and round 3's r
 
 from __future__ import annotations
 
-import time
-
 from autoil.recipe.config import RecipeConfig
 from bus.messages import TrainRequest
 from episodes.store_client import send_episode
 from episodes.synthetic import synthetic_episode
 from learner.service import Learner, LearnerConfig
 from learner.train import ExperimentConfig
+from tests.conftest import wait_for
 from tests.replay_store.conftest import store_factory  # noqa: F401 - the in-process store
 
 
@@ -78,9 +77,7 @@ def test_kept_count_trains_on_the_first_k_kept_of_each_round(store_factory, tmp_
                                                steps=1, params=params))  # fmt: skip
             return learner.selection
 
-        deadline = time.monotonic() + 20
-        while len(selected(max_round="2")) < 7 and time.monotonic() < deadline:
-            time.sleep(0.1)  # the store indexes the tags
+        wait_for(lambda: len(selected(max_round="2")) == 7, 20, "the store indexing the tags")
         assert selected(max_round="2") == ["a1-0", "a1-2", "a1-3", "a2-0", "a2-2", "a2-3", "h0"]
         assert selected(max_round="2", max_autonomous_per_round="2") == [
             "a1-0", "a1-2", "a2-0", "a2-2", "h0"]
