@@ -6,6 +6,7 @@
       "schema": 1, "run_id": str, "task": str, "generated_unix": float,
       "policies": [                        # one per trained policy, by round
         {"round": int, "policy": str, "version": str, "mode": "scratch|finetune|...",
+         "algorithm": "diffusion|act|idql",   # A for round 0, B ([policy_b]) after
          "data": {"human": int, "autonomous": int, "autonomous_by_round": {"1": int, ...},
                   "human_ids": [str], "autonomous_ids": [str]},
          "training": {"steps": int, "final_loss": float, "train_s": float, "metrics": {...}},
@@ -25,7 +26,8 @@
                  "autonomous_robot_s": float, "compute_train_s": float, "compute_eval_s": float,
                  "compute_s": float, "wall_s": float},
       "stages": {name: {"wall_s": float, "started_unix": float, ...}},
-      "config": {"recipe": {...}, "policy": {...}, "train": {...}, "data": {...}, "toml": str}
+      "config": {"recipe": {...}, "policy": {...}, "train": {...}, "data": {...}, "toml": str,
+                 "policy_b": {...}, "train_b": {...}}   # the last two with algorithm B only
     }
 
 Every count names its episodes: ``human_ids`` / ``autonomous_ids`` are the exact training set of
@@ -45,6 +47,7 @@ from typing import Any
 
 from autoil import stats
 from bus import config as cfglib
+from policies.algorithms import algorithm_of
 
 SCHEMA = 1
 
@@ -78,7 +81,8 @@ def build(c: Any) -> dict[str, Any]:
         ev = st.get(f"eval-{rnd}")
         m = tr["metrics"]
         policies.append({
-            "round": rnd, "policy": c.policy, "version": tr["version"], "mode": tr["mode"],
+            "round": rnd, "policy": c.policy_of(rnd), "version": tr["version"], "mode": tr["mode"],
+            "algorithm": algorithm_of(c.experiment_of(rnd).policy),
             "data": {"human": len(tr["human_ids"]), "autonomous": len(tr["autonomous_ids"]),
                      "autonomous_by_round": tr["autonomous_by_round"],
                      "human_ids": tr["human_ids"], "autonomous_ids": tr["autonomous_ids"]},
@@ -121,6 +125,8 @@ def build(c: Any) -> dict[str, Any]:
         "config": {"recipe": cfglib.to_plain(r),
                    **{k: cfglib.to_plain(getattr(c.experiment, k)) for k in ("policy", "train",
                                                                             "data")},
+                   **({"policy_b": cfglib.to_plain(c.experiment_b.policy),
+                       "train_b": cfglib.to_plain(c.experiment_b.train)} if c.experiment_b else {}),
                    "toml": c.config_path.read_text()},
     }  # fmt: skip
 
@@ -174,7 +180,7 @@ def markdown(rep: dict[str, Any]) -> str:
     e = rep["effort"]
     lines = [f"# autoil run `{rep['run_id']}` — {rep['task']}", "",
              "| policy | round | mode | human demos | autonomous (kept, by round) | success rate "
-             "[95% CI] | trials |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+             "[95% CI] | trials | algorithm |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for p in rep["policies"]:
         ev, d = p["evaluation"], p["data"]
         by = ", ".join(f"r{k}: {v}" for k, v in d["autonomous_by_round"].items()) or "-"
@@ -182,7 +188,8 @@ def markdown(rep: dict[str, Any]) -> str:
             f"**{ev['success_rate']:.2f}** [{ev['ci95'][0]:.2f}, {ev['ci95'][1]:.2f}]")  # fmt: skip
         trials = "-" if ev is None else f"{ev['successes']}/{ev['trials']}"
         lines.append(f"| `{p['version']}` | {p['round']} | {p['mode']} | {d['human']} | "
-                     f"{d['autonomous']} ({by}) | {rate} | {trials} |")  # fmt: skip
+                     f"{d['autonomous']} ({by}) | {rate} | {trials} | "
+                     f"{p.get('algorithm', 'diffusion')} |")  # fmt: skip
     protocol = next((p["evaluation"] for p in rep["policies"] if p["evaluation"]), None) or {}
     lines += ["", "Success: the simulator's ground truth on seeded trials (the same starts and "
               "sampling-noise seeds for every policy), scored by rule "
@@ -234,7 +241,9 @@ def markdown(rep: dict[str, Any]) -> str:
     lines += ["", "## Configuration", "",
               "Every setting the learner and the recipe read, defaults included (the TOML as "
               "written is in `report.json`):", ""]  # fmt: skip
-    for table in ("recipe", "policy", "train", "data"):
+    for table in ("recipe", "policy", "train", "data", "policy_b", "train_b"):
+        if table not in rep["config"]:
+            continue  # no algorithm B
         values = ", ".join(f"{k} = {json.dumps(v)}" for k, v in rep["config"][table].items())
         lines.append(f"- `[{table}]` {values}")
     lines += ["", "![success per round](success_per_round.png) "

@@ -307,22 +307,26 @@ class Bus:
 
         return accept
 
-    def _routing(self, key: str) -> dict[str, Any]:
+    def _routing(self, key: str, every: bool = False) -> dict[str, Any]:
         """Verified queries go to every matching queryable, unconsolidated: a rogue one answering
-        first (or alone being picked) must not hide the real replier's answer."""
-        if not self.verify_repliers or self.keys.replier_role(key) is None:
+        first (or alone being picked) must not hide the real replier's answer. ``every``: so
+        does this one (several servers of one key, e.g. a learner per policy)."""
+        if not every and (not self.verify_repliers or self.keys.replier_role(key) is None):
             return {}
         return {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
 
     def query_all(
-        self, key: str, msg: Any | None = None, timeout_s: float | None = None
+        self, key: str, msg: Any | None = None, timeout_s: float | None = None,
+        every: bool = False,
     ) -> Iterator[tuple[str, bytes]]:
         """Raw ``(key, payload)`` of every reply to a query (for fan-in queries such as status);
-        with ``verify_repliers``, only replies from the role that serves ``key``."""
+        with ``verify_repliers``, only replies from the role that serves ``key``. ``every``: ask
+        every matching queryable, whatever Zenoh's default target would pick."""
         payload = codec.encode(msg) if msg is not None else None
         timeout = self.cfg.query_timeout_s if timeout_s is None else timeout_s
         accept = self._accept(key)
-        replies = self.session.get(key, payload=payload, timeout=timeout, **self._routing(key))
+        replies = self.session.get(key, payload=payload, timeout=timeout,
+                                   **self._routing(key, every))  # fmt: skip
         for reply in replies:
             if reply.ok is not None and accept(reply):
                 yield str(reply.ok.key_expr), reply.ok.payload.to_bytes()

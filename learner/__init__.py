@@ -1,7 +1,8 @@
 """The learner: builds the human/autonomous training mixture from the store's episodes, trains
-(Diffusion Policy first; ACT and IDQL later) and writes checkpoints that actors hot-swap.
+(Diffusion Policy, ACT or IDQL: policies.algorithms) and writes checkpoints that actors hot-swap.
 
 * :mod:`learner.dataset` — training windows with Diffusion Policy's padding; episode selection;
+* :mod:`learner.transitions` — chunk transitions (sparse success rewards, terminals) for IDQL;
 * :mod:`learner.sampler` — per-source mixture weights, plain aggregation, per-sample weights;
 * :mod:`learner.train` — the training loop (scratch / finetune / pretrain_finetune), resumable;
 * :mod:`learner.train_cli` — ``autoil train`` (offline, on a directory of episode files);

@@ -6,7 +6,9 @@ clip(i + j, 0, L - 1) of its episode: before the start the first frame (observat
 is repeated, after the end the last. Observations are returned for the first To steps of a window
 only (the policy conditions on those), actions for all T.
 
-Batches are numpy: {"obs": {key: (B,To,...)}, "action": (B,T,Da) float32}.
+Batches are numpy: {"obs": {key: (B,To,...)}, "action": (B,T,Da) float32}. A policy with a
+critic (IDQL) also asks for ``transition_batch(ids)``: each window's chunk transition (sparse
+success reward, done, next observation window; :mod:`learner.transitions`), computed only then.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 
 from bus.messages import PolicySpec, TensorSpec
 from episodes.format import Episode, read_episode
+from learner.transitions import chunk_transitions, success_steps
 
 
 @dataclass(frozen=True)
@@ -74,7 +77,10 @@ class WindowDataset:
     """All windows of a list of episodes; ``batch(ids)`` gathers them (vectorised)."""
 
     def __init__(self, episodes: Sequence[Episode], obs_keys: Sequence[str], horizon: int = 16,
-                 n_obs_steps: int = 2, n_action_steps: int = 8):  # fmt: skip
+                 n_obs_steps: int = 2, n_action_steps: int = 8,
+                 labels: Mapping[str, str | None] | None = None):  # fmt: skip
+        """``labels``: the newest success tag by episode id, where known (the learner service's
+        selection): the critic's sparse reward follows it (learner.transitions)."""
         if not episodes:
             raise ValueError("no episodes to train on")
         self.obs_keys = tuple(obs_keys)
@@ -101,6 +107,8 @@ class WindowDataset:
         self.episode_source = np.array([ep.meta.source for ep in episodes])
         self.window_source = self.episode_source[self.window_episode]
         """(N,) source (``human`` ...) of each window."""
+        self.episode_success = success_steps(episodes, labels)
+        """(E,) step at which each episode succeeded, -1 for none (learner.transitions)."""
 
     def __len__(self) -> int:
         return len(self.window_first)
@@ -120,6 +128,17 @@ class WindowDataset:
             "obs": {k: v[obs_idx] for k, v in self.obs.items()},
             "action": self.actions[self._steps(ids, self.horizon)],
         }
+
+    def transition_batch(self, ids: np.ndarray) -> dict[str, object]:
+        """The chunk transitions of windows ``ids`` (B,) (learner.transitions.chunk_transitions):
+        {"reward_step", "bootstrap_steps", "done", "valid": (B,), "next_obs": {key: (B,To,...)}}."""
+        ids = np.asarray(ids, dtype=np.int64)
+        e = self.window_episode[ids]
+        current = self.window_first[ids] + self.n_obs_steps - 1
+        tr = chunk_transitions(current, self.episode_success[e], self.episode_length[e],
+                               self.n_obs_steps, self.horizon, self.n_action_steps)  # fmt: skip
+        flat = self.episode_start[e][:, None] + tr.pop("next_steps")
+        return {**tr, "next_obs": {k: v[flat] for k, v in self.obs.items()}}
 
     def stats_data(self) -> dict[str, np.ndarray]:
         """Arrays to fit the normaliser on: every step of every low-dim key, and every action."""

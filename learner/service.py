@@ -39,6 +39,7 @@ from episodes.format import write_bytes_atomic
 from episodes.store_client import fetch_episode_bytes, get_checkpoint, list_episodes
 from learner.dataset import WindowDataset, load_episodes
 from learner.train import ExperimentConfig, load_experiment, train, with_steps
+from learner.variants import experiment_tables
 from bus.keys import check_id
 from policies.checkpoint import meta_of_bytes, sidecar_json
 from telemetry.publisher import TelemetryPublisher
@@ -93,6 +94,7 @@ class Learner:
         self.latest_path: Path | None = None
         self._recover_latest()
         self.selection: list[str] = []
+        self.labels: dict[str, str] = {}
         """Episode ids of the newest training selection."""
         self.untagged_skipped: list[str] = []
         """Autonomous episodes the newest selection left out because no tag had reached them."""
@@ -180,6 +182,8 @@ class Learner:
             if stale.name not in wanted:
                 stale.unlink()
         self.selection = sorted(r.episode_id for r in rows)
+        self.labels = {r.episode_id: r.label for r in rows if r.label is not None}
+        """The newest tag of each selected episode (IDQL's rewards follow them)."""
         self.untagged_skipped = sorted(r.episode_id for r in untagged)
         if untagged:
             log.warning("%d autonomous episode(s) have no tag yet and are left out of this "
@@ -218,7 +222,8 @@ class Learner:
             return TrainResult(request_id=req.request_id, ok=False,
                                reason=f"no episodes to train on ({n} listed)")  # fmt: skip
         p = exp.policy
-        dataset = WindowDataset(episodes, p.input_keys, p.horizon, p.n_obs_steps, p.n_action_steps)
+        dataset = WindowDataset(episodes, p.input_keys, p.horizon, p.n_obs_steps, p.n_action_steps,
+                                labels=self.labels)  # fmt: skip
         out = self.work / f"round-{req.round}-{req.request_id}"
         pre = exp.train.pretrain_steps if exp.train.mode == "pretrain_finetune" else 0
         total = exp.train.steps + pre
@@ -343,6 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autoil learner", description=__doc__.split("\n\n")[0])
     p.add_argument("--work-dir", help="episode cache and training runs")
     p.add_argument("--id", dest="node_id", help="learner id")
+    p.add_argument("--variant", default="", choices=("", "b"),
+                   help="train the config's algorithm B ([policy_b], [train_b]: learner.variants)")
     add_bus_flags(p)
     return p
 
@@ -358,7 +365,7 @@ def main(argv: list[str] | None = None) -> int:
         data = dict(resolved.data)
         cfg = cfglib.load(LearnerConfig, data, "learner")
         cfg = replace(cfg, **{k: v for k in ("work_dir", "node_id") if (v := getattr(args, k))})
-        experiment = load_experiment({k: v for k, v in data.items() if k in ("policy", "train", "data")})
+        experiment = load_experiment(experiment_tables(data, args.variant))
         with Bus(resolved.bus, "learner", cfg.node_id) as bus:
             learner = Learner(bus, cfg, experiment)
             print(f"autoil learner {cfg.node_id} serving policy {learner.policy!r}", flush=True)

@@ -9,6 +9,10 @@ are written as a checkpoint of their own, and ``steps`` on the mixture fine-tune
 those weights with a fresh optimizer, EMA and warm-up + cosine schedule, as ``finetune`` from
 that checkpoint would; the final checkpoint names it as its parent). The EMA weights are what is evaluated and saved. Training is
 resumable: rerunning with the same OUT continues from ``OUT/state`` (same config hash required).
+Two optional policy hooks (policies.algorithms): a policy with ``NEEDS_TRANSITIONS = True`` gets
+``dataset.transition_batch(ids)`` merged into every batch, and ``policy.after_step()``, where
+defined, runs after every optimizer step (IDQL: Polyak update of its target networks). AdamW
+gets only the parameters that require gradients (target networks are parameters that do not).
 Metrics: ``losses/train``, ``charts/lr``, ``charts/ema_decay``, ``timing/samples_per_s``.
 """
 
@@ -34,6 +38,7 @@ from policies.act.policy import ACTConfig
 from policies.algorithms import algorithm_of, classes
 from policies.diffusion import DiffusionConfig
 from policies.diffusion.ema import EMA
+from policies.idql.policy import IDQLConfig
 
 
 @dataclass(frozen=True)
@@ -85,14 +90,16 @@ class TrainConfig:
 class ExperimentConfig:
     """One experiment = one TOML file with tables [policy], [train], [data]."""
 
-    policy: DiffusionConfig | ACTConfig = field(default_factory=DiffusionConfig)
+    policy: DiffusionConfig | ACTConfig | IDQLConfig = field(default_factory=DiffusionConfig)
     """``[policy]``: its ``algorithm`` key (policies.algorithms) picks the class."""
     train: TrainConfig = field(default_factory=TrainConfig)
     data: DataConfig = field(default_factory=DataConfig)
 
 
-SERVICE_TABLES = ("recipe", "bus", "actor", "store", "success", "learner", "reset", "viewer")
-"""Tables of one experiment file that belong to other components (each checks its own)."""
+SERVICE_TABLES = ("recipe", "bus", "actor", "store", "success", "learner", "reset", "viewer",
+                  "policy_b", "train_b")  # fmt: skip
+"""Tables of one experiment file that belong to other components (each checks its own; the
+recipe's algorithm B, learner.variants, is read by ``autoil learner --variant b``)."""
 
 
 def load_experiment(data: Mapping[str, Any]) -> ExperimentConfig:
@@ -105,7 +112,7 @@ def load_experiment(data: Mapping[str, Any]) -> ExperimentConfig:
                             load(TrainConfig, data, "train"), load(DataConfig, data, "data"))  # fmt: skip
 
 
-def load_policy_config(table: Mapping[str, Any]) -> DiffusionConfig | ACTConfig:
+def load_policy_config(table: Mapping[str, Any]) -> DiffusionConfig | ACTConfig | IDQLConfig:
     """The ``[policy]`` table: ``algorithm`` (default ``diffusion``) picks the config class, the
     other keys are that class's (unknown keys are a ConfigError)."""
     if not isinstance(table, Mapping):
@@ -138,9 +145,27 @@ def resolve_switch(value: bool | str, device: torch.device) -> bool:
 
 
 def to_torch(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
-    obs = {k: torch.from_numpy(np.ascontiguousarray(v)).to(device, non_blocking=True)
-           for k, v in batch["obs"].items()}  # fmt: skip
-    return {"obs": obs, "action": torch.from_numpy(batch["action"]).to(device)}
+    """Numpy arrays (and tables of them: ``obs``, ``next_obs``) -> tensors on ``device``."""
+    def one(v: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(v)).to(device, non_blocking=True)
+
+    return {k: {n: one(a) for n, a in v.items()} if isinstance(v, Mapping) else one(v)
+            for k, v in batch.items()}  # fmt: skip
+
+
+def make_optimizer(policy: torch.nn.Module, tc: TrainConfig) -> torch.optim.AdamW:
+    """AdamW over the parameters that require gradients (not IDQL's target networks)."""
+    params = [p for p in policy.parameters() if p.requires_grad]
+    return torch.optim.AdamW(params, lr=tc.lr, betas=tc.betas, weight_decay=tc.weight_decay)
+
+
+def next_batch(dataset: WindowDataset, ids: np.ndarray, policy: Any,
+               device: torch.device) -> dict[str, Any]:  # fmt: skip
+    """The windows ``ids`` as tensors, with their transitions if the policy needs them."""
+    batch = dataset.batch(ids)
+    if getattr(policy, "NEEDS_TRANSITIONS", False):
+        batch = {**batch, **dataset.transition_batch(ids)}
+    return to_torch(batch, device)
 
 
 def make_sampler(dataset: WindowDataset, cfg: DataConfig, seed: int, only: str | None = None,
@@ -214,8 +239,8 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
     policy, parents = build_policy(cfg, dataset)
     policy.to(device).train()
     ema = EMA(policy, power=tc.ema_power, max_value=tc.ema_max_decay)
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=tc.lr, betas=tc.betas,
-                                  weight_decay=tc.weight_decay)  # fmt: skip
+    optimizer = make_optimizer(policy, tc)
+    after_step = getattr(policy, "after_step", None)
     pre = tc.pretrain_steps if tc.mode == "pretrain_finetune" else 0
     if tc.mode == "pretrain_finetune" and pre < 1:
         raise ConfigError("train.mode = pretrain_finetune needs train.pretrain_steps >= 1")
@@ -263,19 +288,20 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
             pretrained = snapshot()  # the pre-trained EMA weights, a checkpoint of their own
             policy.load_state_dict(ema.averaged.state_dict())  # fine-tune from exactly those
             ema = EMA(policy, power=tc.ema_power, max_value=tc.ema_max_decay)
-            optimizer = torch.optim.AdamW(policy.parameters(), lr=tc.lr, betas=tc.betas,
-                                          weight_decay=tc.weight_decay)  # fmt: skip
+            optimizer = make_optimizer(policy, tc)
             parents, phase = (pretrained.version,), "finetune"
         phase_step, phase_total = (step, pre) if step < pre else (step - pre, tc.steps)
         for group in optimizer.param_groups:
             group["lr"] = tc.lr * lr_factor(phase_step, tc.lr_warmup_steps, phase_total)
         sampler = samplers["pre" if step < pre else "mix"]
-        batch = to_torch(dataset.batch(sampler.sample(tc.batch_size)), device)
+        batch = next_batch(dataset, sampler.sample(tc.batch_size), policy, device)
         with autocast:
             loss = policy.compute_loss(batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        if after_step is not None:
+            after_step()
         ema.step(policy)
         value, tenth = loss.item(), curve[min(9, step * 10 // total)]
         step += 1

@@ -1,10 +1,15 @@
 """The policy classes autoil trains and runs, by ``[policy] algorithm``.
 
-``diffusion`` (the default: Diffusion Policy, :mod:`policies.diffusion`) and ``act`` (ACT,
-:mod:`policies.act`). Each has a config dataclass (the rest of the ``[policy]`` table) and a
-module with ``ALGORITHM``, ``config``, ``spec``, ``model``, ``normalizer``, ``normalized_keys``,
-``compute_loss(batch)`` and ``predict_action(obs, generator, sampler, num_inference_steps)``.
-The checkpoint header records the algorithm; loading builds the class it names.
+``diffusion`` (the default: Diffusion Policy, :mod:`policies.diffusion`), ``act`` (ACT,
+:mod:`policies.act`) and ``idql`` (IDQL: a Diffusion Policy actor ranked by an IQL critic,
+:mod:`policies.idql`; its config subclasses Diffusion Policy's, so a config's class is matched
+exactly, not by isinstance). Each has a config dataclass (the rest of the ``[policy]`` table)
+and a module with ``ALGORITHM``, ``config``, ``spec``, ``model``, ``normalizer``,
+``normalized_keys``, ``compute_loss(batch)`` and ``predict_action(obs, generator, sampler,
+num_inference_steps)``; optionally ``NEEDS_TRANSITIONS = True`` (the learner adds
+``WindowDataset.transition_batch`` to every batch) and ``after_step()`` (the learner calls it
+after every optimizer step: IDQL's target networks). The checkpoint header records the
+algorithm; loading builds the class it names.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-ALGORITHMS = ("diffusion", "act")
+ALGORITHMS = ("diffusion", "act", "idql")
 
 
 class ObservedKeys:
@@ -51,12 +56,16 @@ def classes(algorithm: str) -> tuple[type, type]:
         from policies.act.policy import ACTConfig, ACTPolicy
 
         return ACTConfig, ACTPolicy
+    if algorithm == "idql":
+        from policies.idql.policy import IDQLConfig, IDQLPolicy
+
+        return IDQLConfig, IDQLPolicy
     raise ValueError(f"unknown policy algorithm {algorithm!r} (known: {', '.join(ALGORITHMS)})")
 
 
 def algorithm_of(config: Any) -> str:
     """The algorithm a ``[policy]`` config object belongs to."""
     for name in ALGORITHMS:
-        if isinstance(config, classes(name)[0]):
+        if type(config) is classes(name)[0]:
             return name
     raise TypeError(f"{type(config).__name__} is no policy config")

@@ -56,7 +56,11 @@ class DiffusionRuntime:
         check_spec(self.spec, obs_spec, action_dim)
 
     def reset(self, seed: int | None = None) -> None:
-        """Forget the episode (the runtime keeps no history itself); reseed the sampler if given."""
+        """Forget the episode (the runtime keeps no history; a policy that does, such as ACT's
+        temporal ensembling, forgets its own: ``reset_episode``); reseed the sampler if given."""
+        forget = getattr(self.policy, "reset_episode", None)
+        if forget is not None:
+            forget()
         if seed is not None:
             self.reseed(seed)
 

@@ -33,10 +33,15 @@ class Conductor:
         self.data = cfglib.read_toml(str(self.config_path))
         self.recipe = cfglib.load(RecipeConfig, self.data, "recipe")
         from learner.train import load_experiment
+        from learner.variants import experiment_tables
 
-        self.experiment = load_experiment({k: v for k, v in self.data.items()
-                                           if k in ("policy", "train", "data")})  # fmt: skip
+        self.experiment = load_experiment(experiment_tables(self.data))
         self.policy = self.experiment.policy.name
+        self.experiment_b = None
+        """Algorithm B (``[policy_b]``), trained by a second learner for rounds >= 1; None: A."""
+        if "policy_b" in self.data or "train_b" in self.data:
+            self.experiment_b = load_experiment(experiment_tables(self.data, "b"))
+            check_algorithm_b(self.recipe, self.experiment, self.experiment_b)
         from actors.sim.robosuite_cell import reference_horizon
 
         self.eval_horizon = self.recipe.eval_horizon or reference_horizon(self.recipe.task)
@@ -53,7 +58,8 @@ class Conductor:
                                   "(make them with broker_cfg/make_fleet_secrets.py)")  # fmt: skip
         self.out.mkdir(parents=True, exist_ok=True)
         self.state_path = self.out / "state.json"
-        chash = cfglib.config_hash({"recipe": self.recipe, "experiment": self.experiment})
+        chash = cfglib.config_hash({"recipe": self.recipe, "experiment": self.experiment}
+                                   | ({"b": self.experiment_b} if self.experiment_b else {}))
         if self.state_path.exists():
             if not resume:
                 raise RecipeError(f"{self.out} already holds a run (state.json): pass --resume to "
@@ -110,6 +116,11 @@ class Conductor:
             self.procs.start("learner", "learner", *cfg, "--work-dir", str(self.out / "learner"),
                              *sign, *self.bus_flags(), wait_for="serving")  # fmt: skip
             self.services = ["store", "success", "learner"]
+            if self.experiment_b is not None:  # algorithm B: a learner of its own
+                self.procs.start("learner-b", "learner", *cfg, "--variant", "b", "--id",
+                                 "learner-b", "--work-dir", str(self.out / "learner-b"), *sign,
+                                 *self.bus_flags(), wait_for="serving")  # fmt: skip
+                self.services.append("learner-b")
             say(f"services up on {self.endpoint} (store {self.out / 'store'}, logs "
                 f"{self.procs.logs})")  # fmt: skip
         if self.telemetry:  # one Rerun recording of the whole run: DIR/telemetry.rrd
@@ -218,19 +229,31 @@ class Conductor:
         return list_episodes(self.bus, EpisodeQuery(task=self.recipe.task,
                                                     run_id=self.state.run_id, **query))  # fmt: skip
 
+    def experiment_of(self, rnd: int) -> Any:
+        """The experiment (policy, train, data) that trains round ``rnd``'s policy: A for
+        pi_0, B (``[policy_b]``, when given) for rounds >= 1."""
+        return self.experiment_b if rnd and self.experiment_b is not None else self.experiment
+
+    def policy_of(self, rnd: int) -> str:
+        """The name of round ``rnd``'s policy (its checkpoints and announcements)."""
+        return self.experiment_of(rnd).policy.name
+
     def split(self, n: int) -> list[int]:
         k = self.recipe.actors
         return [n // k + (1 if i < n % k else 0) for i in range(k)]
 
     def run_cells(self, stage: str, rnd: int, policy: str, counts: list[int],
                   progress: Callable[[], str], *, source: str, seeds: list[int],
-                  version: str = "", resets: bool = False, horizon: int = 0,
-                  success_rule: str = "", batch: int = 0) -> None:  # fmt: skip
+                  version: str = "", version_round: int = -1, resets: bool = False,
+                  horizon: int = 0, success_rule: str = "", batch: int = 0) -> None:  # fmt: skip
         """Run cell k for ``counts[k]`` episodes (seeds ``seeds[k] + j`` unless following
-        resets; ``horizon`` steps at most, 0: the task's default; ``success_rule``: how episodes
+        resets; a ``learned`` policy runs checkpoint ``version`` of round ``version_round``'s
+        policy; ``horizon`` steps at most, 0: the task's default; ``success_rule``: how episodes
         are scored, empty: the actor's default; ``batch``: which of a stage's collection batches
         this is, for disjoint reset seeds) and wait for all, printing ``progress()`` every few
         seconds."""
+        if policy == "learned" and version_round < 0:
+            raise ValueError("run_cells: a learned policy needs version_round")
         stage_dir = self.out / "stages" / stage
         stage_dir.mkdir(parents=True, exist_ok=True)
         names: list[str] = []
@@ -259,7 +282,8 @@ class Conductor:
             if success_rule:
                 args += ["--set", f'actor.success_rule="{success_rule}"']
             if policy == "learned":
-                args += ["--checkpoint-policy", self.policy, "--checkpoint-version", version]
+                args += ["--checkpoint-policy", self.policy_of(version_round),
+                         "--checkpoint-version", version]  # fmt: skip
                 if self.public_key is not None:
                     args += ["--set", f'actor.checkpoint_public_key="{self.public_key}"']
             if resets:
@@ -302,3 +326,18 @@ class Conductor:
             time.sleep(0.5)
 
     # -- stages ---------------------------------------------------------------------------------
+
+
+def check_algorithm_b(recipe: RecipeConfig, a: Any, b: Any) -> None:
+    """ConfigError unless algorithm B can follow A: its own policy name (checkpoints and
+    announcements are keyed by it) and no fine-tuning across policies (round 1 would start B
+    from A's pi_0)."""
+    from policies.algorithms import algorithm_of
+
+    if b.policy.name == a.policy.name:
+        raise ConfigError(f"[policy_b] needs a name of its own (both are {a.policy.name!r})")
+    if recipe.train_mode == "finetune" and recipe.rounds:
+        raise ConfigError(
+            f"recipe.train_mode = 'finetune' with [policy_b]: round 1 would fine-tune B "
+            f"({algorithm_of(b.policy)} {b.policy.name!r}) from A's pi_0 ({algorithm_of(a.policy)} "
+            f"{a.policy.name!r}); use 'scratch' or 'pretrain_finetune'")  # fmt: skip

@@ -71,7 +71,7 @@ def collect(c: Conductor, rnd: int) -> dict[str, Any]:
         seeds = [auto_seed(rnd, k, have) for k in range(r.actors)]
         c.run_cells(f"collect-{rnd}", rnd, "learned", c.split(r.n_autonomous - have),
                         progress, source="autonomous", seeds=seeds, version=version,
-                        resets=r.resets)  # fmt: skip
+                        version_round=rnd - 1, resets=r.resets)  # fmt: skip
     _wait_tagged(c, rnd, r.n_autonomous)
     return _collect_record(c, rnd, version, batches=1)
 
@@ -151,7 +151,8 @@ def collect_kept(c: Conductor, rnd: int, version: str) -> dict[str, Any]:
         seeds = [auto_seed(rnd, k, attempts) for k in range(r.actors)]
         stage = f"collect-{rnd}" + (f"-b{batch}" if batch else "")
         c.run_cells(stage, rnd, "learned", c.split(n), progress, source="autonomous",
-                    seeds=seeds, version=version, resets=r.resets, batch=batch)  # fmt: skip
+                    seeds=seeds, version=version, version_round=rnd - 1, resets=r.resets,
+                    batch=batch)  # fmt: skip
         _wait_tagged(c, rnd, attempts + n)
         batch += 1
 
@@ -177,7 +178,7 @@ def train(c: Conductor, rnd: int) -> dict[str, Any]:
 
     r = c.recipe
     mode = "scratch" if rnd == 0 else r.train_mode
-    steps = (r.steps_first if rnd == 0 else r.steps) or c.experiment.train.steps
+    steps = (r.steps_first if rnd == 0 else r.steps) or c.experiment_of(rnd).train.steps
     parent = c.state.stages[f"train-{rnd - 1}"]["version"] if mode == "finetune" else ""
     params = train_params(r, rnd, c.state.run_id, parent)
     request_id = f"{c.state.run_id}-train-{rnd}-{int(time.time())}"
@@ -190,9 +191,9 @@ def train(c: Conductor, rnd: int) -> dict[str, Any]:
 
     c.bus.subscribe(c.bus.keys.train_result(request_id), TrainResult, on_result)
     c.train_progress.clear()
-    req = TrainRequest(request_id=request_id, policy=c.policy, round=rnd, mode=mode,
+    req = TrainRequest(request_id=request_id, policy=c.policy_of(rnd), round=rnd, mode=mode,
                        steps=steps, params=params)  # fmt: skip
-    ack = c.bus.query(c.bus.keys.train_request(), req, TrainResult, timeout_s=30)
+    ack = _ask_learners(c, req)
     if not ack.ok:
         raise RecipeError(f"the learner refused round {rnd}: {ack.reason}")
     t0 = time.monotonic()
@@ -248,7 +249,7 @@ def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
         counts = c.split(r.eval_trials)
         seeds = [r.eval_seed + sum(counts[:k]) for k in range(r.actors)]
         c.run_cells(f"eval-{rnd}", rnd, "learned", counts, progress, source="evaluation",
-                    seeds=seeds, version=version, horizon=c.eval_horizon,
+                    seeds=seeds, version=version, version_round=rnd, horizon=c.eval_horizon,
                     success_rule=r.eval_success_rule)  # fmt: skip
     c.wait_committed(lambda: len(firsts()), r.eval_trials, "evaluation trials")
     f = firsts()
@@ -266,6 +267,28 @@ def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
             # per trial, in seed order: what the report's paired comparisons are built from
             "trial_seeds": sorted(f),
             "outcomes": [int(bool(f[s].env_success)) for s in sorted(f)]}  # fmt: skip
+
+
+def _ask_learners(c: Conductor, req: Any) -> Any:
+    """Send ``req`` to the learners (with algorithm B there are two, each refusing the other's
+    policy): the acceptance of the one that trains ``req.policy``, else the first refusal."""
+    from bus import codec
+    from bus.errors import BusTimeout
+    from bus.messages import ErrorReply, TrainResult
+
+    replies = []
+    for _key, payload in c.bus.query_all(c.bus.keys.train_request(), req, timeout_s=30,
+                                         every=True):  # fmt: skip
+        reply = codec.decode(payload, (TrainResult, ErrorReply))
+        if isinstance(reply, TrainResult) and reply.ok:
+            return reply
+        replies.append(reply)
+    if not replies:
+        raise BusTimeout(f"no learner answered on {c.bus.keys.train_request()} within 30 s")
+    first = replies[0]
+    if isinstance(first, ErrorReply):
+        return TrainResult(request_id=req.request_id, ok=False, reason=first.message)
+    return first
 
 
 def train_progress(p: dict[str, float], steps: int, elapsed: float) -> str:

@@ -12,8 +12,15 @@ Observations: ``obs_keys`` concatenated into one low-dim state token, each of ``
 its own ResNet-18 (images cropped like Diffusion Policy's: random in training, centred in
 evaluation). One observation step (ACT conditions on the current one). Training windows are
 Diffusion Policy's (``learner.dataset``): a chunk running past the episode's end repeats the last
-action rather than being masked as the reference masks it. Temporal ensembling is not implemented
-(the study executed 8 of 16 actions per decision, which this does).
+action rather than being masked as the reference masks it.
+
+Temporal ensembling (ACT's, optional: ``temporal_ensemble = true``, which needs
+``n_action_steps = 1``): the policy predicts a chunk at every step and executes the weighted mean
+of every chunk's action for the current step, weights exp(-m i) with i = 0 the oldest prediction
+(ACT's convention: the oldest weighs most; m = ``temporal_ensemble_coeff``, the reference's 0.01).
+The predictions of an episode are forgotten at ``reset_episode()`` (the actors' runtime calls it
+at every episode start). The study executed 8 of the 16 actions per decision instead (the
+default).
 """
 
 from __future__ import annotations
@@ -66,6 +73,11 @@ class ACTConfig(ObservedKeys):
     """beta: weight of the KL term (the reference's 10)."""
     normalization: Mapping[str, Literal["limits", "max_abs", "identity"]] = field(default_factory=dict)
     """Per key, as for Diffusion Policy (policies.diffusion.normalizer); default limits."""
+    temporal_ensemble: bool = False
+    """ACT's temporal ensembling: a chunk every step, the weighted mean executed (needs
+    n_action_steps = 1)."""
+    temporal_ensemble_coeff: float = 0.01
+    """m of the weights exp(-m i), i = 0 the oldest prediction (>= 0; 0: a plain mean)."""
 
     n_obs_steps = 1
     """ACT conditions on the current observation only (not a config key)."""
@@ -75,6 +87,11 @@ class ACTConfig(ObservedKeys):
             raise ValueError("n_action_steps must lie in [1, horizon]")
         if self.kl_weight < 0:
             raise ValueError("kl_weight must be >= 0")
+        if self.temporal_ensemble and self.n_action_steps != 1:
+            raise ValueError("temporal_ensemble executes one action per prediction: set "
+                             f"n_action_steps = 1 (it is {self.n_action_steps})")  # fmt: skip
+        if self.temporal_ensemble_coeff < 0:
+            raise ValueError("temporal_ensemble_coeff must be >= 0")
         self.check_normalization()
         self.model_config()  # its own checks (heads divide dim_model ...)
 
@@ -100,6 +117,13 @@ class ACTPolicy(nn.Module):
         self.model = ACTModel(config.model_config(), state_dim, spec.action_dim,
                               config.image_keys)  # fmt: skip
         self.normalizer = LinearNormalizer()
+        self.ensembler = TemporalEnsembler(config.temporal_ensemble_coeff, config.horizon) if (
+            config.temporal_ensemble) else None  # fmt: skip
+
+    def reset_episode(self) -> None:
+        """Forget the episode's predictions (temporal ensembling); a no-op without it."""
+        if self.ensembler is not None:
+            self.ensembler.reset()
 
     @property
     def normalized_keys(self) -> list[str]:
@@ -130,4 +154,30 @@ class ACTPolicy(nn.Module):
             raise ValueError("ACT has no sampler or inference steps to set (diffusion only)")
         state, images = self._inputs(obs, generator)
         pred, _ = self.model(state, images)
-        return self.normalizer.unnormalize("action", pred)[:, : self.config.n_action_steps]
+        actions = self.normalizer.unnormalize("action", pred)
+        if self.ensembler is not None:
+            return self.ensembler.update(actions)
+        return actions[:, : self.config.n_action_steps]
+
+
+class TemporalEnsembler:
+    """ACT's temporal ensembling over the chunks of the last k calls (one call per step)."""
+
+    def __init__(self, coeff: float, chunk: int):
+        self.coeff, self.chunk = coeff, chunk
+        self.preds: list[torch.Tensor] = []
+        """The chunks (B,k,Da) of the last k calls, oldest first."""
+
+    def reset(self) -> None:
+        self.preds = []
+
+    def update(self, chunk: torch.Tensor) -> torch.Tensor:
+        """(B,k,Da) this step's chunk -> (B,1,Da): every kept chunk's action for this step
+        (chunk j of n, oldest first, was made n-1-j steps ago), weighted exp(-coeff j)."""
+        if self.preds and self.preds[-1].shape[0] != chunk.shape[0]:
+            self.reset()  # another batch: another set of episodes
+        self.preds = [*self.preds, chunk][-self.chunk :]
+        n = len(self.preds)
+        acts = torch.stack([p[:, n - 1 - j] for j, p in enumerate(self.preds)], dim=1)
+        w = torch.exp(-self.coeff * torch.arange(n, dtype=torch.float64)).to(acts.dtype)
+        return (acts * (w / w.sum()).to(acts.device)[None, :, None]).sum(1, keepdim=True)

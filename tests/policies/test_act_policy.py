@@ -101,3 +101,42 @@ def test_act_refuses_diffusion_sampler_settings():
     policy.normalizer.fit({"robot0_eef_pos": np.random.rand(10, 3), "action": np.random.rand(10, 2)}, {})
     with pytest.raises(ValueError, match="no sampler"):
         policy.predict_action({"robot0_eef_pos": torch.zeros(1, 1, 3)}, sampler="ddim")
+
+
+def test_temporal_ensembling_weights_every_chunks_action_for_this_step():
+    from policies.act.policy import TemporalEnsembler
+
+    ens = TemporalEnsembler(coeff=0.5, chunk=3)
+    c = [torch.full((1, 3, 2), 10.0 * (i + 1)) + torch.arange(3.0)[None, :, None] for i in range(4)]
+    np.testing.assert_allclose(ens.update(c[0]), [[[10.0, 10.0]]])  # alone: its first action
+    w = np.exp(-0.5 * np.arange(2))  # oldest first: chunk 0's action 1, chunk 1's action 0
+    np.testing.assert_allclose(ens.update(c[1])[0, 0, 0], (w @ [11.0, 20.0]) / w.sum(), rtol=1e-6)
+    w = np.exp(-0.5 * np.arange(3))
+    np.testing.assert_allclose(ens.update(c[2])[0, 0, 0], (w @ [12.0, 21.0, 30.0]) / w.sum(), rtol=1e-6)
+    # chunk 0 has no action left for step 3: chunks 1..3 remain
+    np.testing.assert_allclose(ens.update(c[3])[0, 0, 0], (w @ [22.0, 31.0, 40.0]) / w.sum(), rtol=1e-6)
+    ens.reset()
+    np.testing.assert_allclose(ens.update(c[3]), [[[40.0, 40.0]]])
+
+
+def test_temporal_ensembling_in_the_runtime_forgets_each_episode(tmp_path):
+    toml = {**TOML, "policy": {**TOML["policy"], "n_action_steps": 1, "temporal_ensemble": True}}
+    cfg = load_experiment(toml)
+    eps = [synthetic_episode(f"e{i}", 20, seed=i, source="human") for i in range(2)]
+    p = cfg.policy
+    dataset = WindowDataset(eps, p.input_keys, p.horizon, p.n_obs_steps, p.n_action_steps)
+    meta = train(cfg, dataset, tmp_path / "run", progress=False).checkpoint
+    runtime = DiffusionRuntime.from_path(tmp_path / "run" / "checkpoints" / f"{meta.version}.safetensors")
+    obs = [{k: np.asarray(v[i]) for k, v in eps[0].steps.obs.items()} for i in range(3)]
+    first = [runtime.predict_action([o]) for o in obs]
+    assert all(a.shape == (1, 7) for a in first) and len(runtime.policy.ensembler.preds) == 3
+    runtime.reset(seed=1)  # a new episode: the same steps give the same actions again
+    assert runtime.policy.ensembler.preds == []
+    for o, a in zip(obs, first):
+        np.testing.assert_allclose(runtime.predict_action([o]), a, rtol=1e-5, atol=1e-6)
+    own = runtime.policy.ensembler.preds[-1][0, 0].numpy()  # step 2's chunk alone would say
+    assert np.abs(own - first[2][0]).max() > 1e-4  # ... not what the ensemble executes
+    with pytest.raises(ValueError, match="n_action_steps = 1"):
+        ACTConfig(n_action_steps=2, temporal_ensemble=True)
+    with pytest.raises(ValueError, match="temporal_ensemble_coeff"):
+        ACTConfig(temporal_ensemble_coeff=-1.0)

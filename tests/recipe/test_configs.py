@@ -8,8 +8,11 @@ import pytest
 
 from actors.actor import ActorConfig
 from autoil.recipe import RecipeConfig
+from autoil.recipe.conductor import check_algorithm_b
 from bus.config import load, read_toml
 from learner.train import load_experiment
+from learner.variants import experiment_tables
+from policies.algorithms import algorithm_of
 from reset_service.config import ResetConfig
 
 CONFIGS = sorted((Path(__file__).resolve().parents[2] / "configs").glob("*.toml"))
@@ -24,6 +27,19 @@ def test_shipped_config_loads(path: Path) -> None:
     load(ResetConfig, data, "reset")
     assert recipe.stages()[:3] == ["human", "train-0", "eval-0"]
     assert exp.policy.name and recipe.eval_trials >= 50
+    if "policy_b" in data:  # algorithm B: what `autoil learner --variant b` and the recipe check
+        b = load_experiment(experiment_tables(data, "b"))
+        check_algorithm_b(recipe, exp, b)
+        if algorithm_of(b.policy) == "idql":
+            assert recipe.filter == "all"  # the critic needs the failures too
+
+
+def test_every_algorithm_is_shipped_as_b_and_sub() -> None:
+    algorithms = {p.stem: algorithm_of(load_experiment(experiment_tables(read_toml(str(p)), "b")).policy)
+                  for p in CONFIGS if "policy_b" in read_toml(str(p))}  # fmt: skip
+    assert algorithms == {"lift_smoke_act_b": "act", "lift_smoke_idql_b": "idql"}
+    sub = read_toml(str(CONFIGS[0].parent / "lift_smoke_sub.toml"))
+    assert sub["recipe"]["filter"] == "all" and "policy_b" not in sub
 
 
 def test_the_four_recipes_exist() -> None:

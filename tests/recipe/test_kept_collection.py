@@ -48,8 +48,9 @@ class FakeConductor:
         return [n // k + (1 if i < n % k else 0) for i in range(k)]
 
     def run_cells(self, stage, rnd, policy, counts, progress, *, source, seeds, version,
-                  resets, batch=0):  # fmt: skip
+                  version_round, resets, batch=0):  # fmt: skip
         assert policy == "learned" and version == "v0" and source == "autonomous"
+        assert version_round == rnd - 1  # round i collects with pi_{i-1}
         self.batches.append((stage, counts, seeds, batch))
         for _ in range(sum(counts)):
             j = len(self.rows(source="autonomous", round=rnd))

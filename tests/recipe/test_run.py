@@ -81,13 +81,19 @@ def test_kill_during_round_1_then_resume(tmp_path: Path) -> None:
     learner_log = (out / "logs" / "learner.log").read_text()
     trained = [x for x in learner_log.splitlines() if "training dp-tiny on" in x]
     assert sum("-train-0-" in x for x in trained) == 1, trained  # round 0 trained once
-    assert sum("-train-1-" in x for x in trained) >= 1
+    assert not any("-train-1-" in x for x in trained)  # algorithm B's learner trains round 1
+    b_log = (out / "logs" / "learner-b.log").read_text()
+    assert any("-train-1-" in x and "training idql-tiny on 6 episodes" in x
+               for x in b_log.splitlines()), b_log[-3000:]  # 4 human + both rollouts (F = all)
 
     rep = json.loads((out / "report.json").read_text())
     assert rep["schema"] == 1 and [p["round"] for p in rep["policies"]] == [0, 1]
     r0, r1 = rep["policies"]
     assert r0["data"]["human"] == 4 and r0["data"]["autonomous"] == 0
-    assert r1["data"]["human"] == 4 and r1["data"]["autonomous"] == 2 and r1["mode"] == "finetune"
+    assert r1["data"]["human"] == 4 and r1["data"]["autonomous"] == 2 and r1["mode"] == "scratch"
+    assert (r0["algorithm"], r1["algorithm"]) == ("diffusion", "idql")
+    assert r0["version"].startswith("dp-tiny-") and r1["version"].startswith("idql-tiny-")
+    assert r1["policy"] == "idql-tiny" and rep["config"]["policy_b"]["num_samples"] == 4
     for p in (r0, r1):
         ev = p["evaluation"]
         assert ev["trials"] == 2 and 0 <= ev["successes"] <= 2 and len(ev["episode_ids"]) == 2
@@ -107,7 +113,7 @@ def test_kill_during_round_1_then_resume(tmp_path: Path) -> None:
     assert rep["config"]["recipe"]["n_human"] == 4 and "[recipe]" in rep["config"]["toml"]
     md = (out / "report.md").read_text()
     assert "## Paired comparison" in md and "| round 1 vs round 0 | 2 |" in md
-    assert "| `" + r1["version"] + "` | 1 | finetune | 4 | 2" in md
+    assert "| `" + r1["version"] + "` | 1 | scratch | 4 | 2" in md and "| idql |" in md
     # what training applied and its loss curve, per policy; every setting, defaults included
     for p in (r0, r1):
         m = p["training"]["metrics"]

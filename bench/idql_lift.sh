@@ -1,0 +1,63 @@
+#!/usr/bin/env bash
+# IDQL beside Diffusion Policy on the same scripted Lift demos (successes *and* failures) and
+# the same seeded trials (issue 20): DP on the successes only, SUB (DP on successes + failures)
+# and IDQL (its DP actor on all, its critic ranking K proposals). Resumable: every step skips
+# what its output already holds. Logs and results under $OUT (default runs/bench-idql).
+#   bash bench/idql_lift.sh            # ~1 h on a 2-vCPU machine
+set -euo pipefail
+OUT=${OUT:-runs/bench-idql}
+PY=${PY:-.venv/bin/python}
+DEMOS=${DEMOS:-16}
+STEPS=${STEPS:-600}
+TRIALS=${TRIALS:-100}
+mkdir -p "$OUT"
+autoil() { "$PY" -m autoil.cli "$@"; }
+if [ ! -f "$OUT/demos.done" ]; then
+  rm -rf "$OUT/demos"
+  # quality 0.3 and a 100-step cut: slow, hesitant demonstrations, about half of them too slow
+  autoil demo --env Lift --episodes "$DEMOS" --out "$OUT/demos" --quality 0.3 --seed 0 \
+    --max-steps 100 | tail -1 > "$OUT/demos.json"
+  touch "$OUT/demos.done"
+fi
+mkdir -p "$OUT/successes"
+"$PY" - "$OUT" <<'PY'
+import shutil, sys
+from pathlib import Path
+from episodes.format import read_meta
+out = Path(sys.argv[1])
+for p in sorted((out / "demos").glob("*.mcap")):
+    if read_meta(p).env_success:
+        shutil.copy(p, out / "successes" / p.name)
+PY
+train() {  # name root config
+  if [ ! -f "$OUT/$1.done" ]; then
+    /usr/bin/time -f "%e s wall" -o "$OUT/$1.time" "$PY" -m autoil.cli train --root "$2" \
+      --config "$3" --out "$OUT/$1" --steps "$STEPS" --no-progress > "$OUT/$1.log" 2>&1
+    touch "$OUT/$1.done"
+  fi
+}
+evaluate() {  # name
+  ck=$(ls "$OUT/$1/checkpoints/"*.safetensors | sort | tail -1)
+  if [ ! -f "$OUT/eval-$1.json" ]; then
+    autoil eval --checkpoint "$ck" --env Lift --trials "$TRIALS" --seed 500000 --json \
+      > "$OUT/eval-$1.tmp" 2> "$OUT/eval-$1.log"
+    mv "$OUT/eval-$1.tmp" "$OUT/eval-$1.json"
+  fi
+}
+train dp-successes "$OUT/successes" configs/lift_smoke.toml
+train dp-sub "$OUT/demos" configs/lift_smoke.toml
+train idql "$OUT/demos" configs/lift_idql.toml
+for n in dp-successes dp-sub idql; do evaluate "$n"; done
+"$PY" - "$OUT" <<'PY'
+import json, sys
+from pathlib import Path
+from autoil import stats
+out = Path(sys.argv[1])
+runs = {}
+for n in ("dp-successes", "dp-sub", "idql"):
+    ev = json.loads((out / f"eval-{n}.json").read_text())
+    runs[n] = {t["seed"]: t["success"] for t in ev["per_trial"]}
+    print(f"{n}: {ev['successes']}/{ev['trials']} = {ev['success_rate']:.2f} {ev['ci95']}")
+for a, b in (("dp-successes", "idql"), ("dp-sub", "idql"), ("dp-successes", "dp-sub")):
+    print(stats.sentence(stats.compare(runs[a], runs[b], first_name=a, second_name=b)))
+PY
