@@ -146,5 +146,6 @@ class Collector:
             started_unix_ns=started, ended_unix_ns=time.time_ns(),
             extra={"cell_config": cell_config_json(self.cell.config),
                    "policy_s": f"{outcome.policy_s:.4f}", "wall_s": f"{outcome.wall_s:.4f}",
+                   **({"stages": outcome.stages} if outcome.stages is not None else {}),
                    **extra},
         )  # fmt: skip

@@ -24,6 +24,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from actors.recorder import EpisodeRecorder
+from actors.sim.stages import StageTracker, format_stages
 
 
 class StepTelemetry(Protocol):
@@ -73,6 +74,9 @@ class EpisodeOutcome:
     """Time spent inside ``predict_action``, seconds."""
     success_step: int | None = None
     """The first step (1-based) after which the simulator reported success; None: never."""
+    stages: str | None = None
+    """The task's stages reached, ``"grasped=12,lifted=30"`` (actors.sim.stages); None: the cell
+    has no stages to report."""
 
 
 def _obs_history(buf: deque, n: int) -> list:
@@ -93,6 +97,8 @@ def run_episode(cell: Any, policy: Any, recorder: EpisodeRecorder, limits: Episo
     """
     sim_state = getattr(cell, "sim_state", None) if record_state else None
     success_fn = getattr(cell, "env_success", None)
+    names = cell.stage_names() if hasattr(cell, "stage_names") else ()
+    tracker = StageTracker(names) if names else None
     has_done = hasattr(policy, "done")
     policy.reset()
     history: deque = deque(maxlen=limits.n_obs_steps)
@@ -124,6 +130,8 @@ def run_episode(cell: Any, policy: Any, recorder: EpisodeRecorder, limits: Episo
                 on_step()
             if telemetry is not None:
                 telemetry.step(steps, obs, action)
+            if tracker is not None:
+                tracker.update(steps, cell.stages())
             if success_fn is not None:
                 success = bool(success_fn())
                 if success and first is None:
@@ -140,4 +148,5 @@ def run_episode(cell: Any, policy: Any, recorder: EpisodeRecorder, limits: Episo
             break
     if any_rule and success is not None:
         success = first is not None
-    return EpisodeOutcome(steps, success, time.monotonic() - t_start, policy_s, first)
+    stages = None if tracker is None else format_stages(tracker.first, names)
+    return EpisodeOutcome(steps, success, time.monotonic() - t_start, policy_s, first, stages)

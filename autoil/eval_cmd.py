@@ -13,7 +13,8 @@ after 3 consecutive successes: this project's original rule). Nothing is recorde
 chunks go to a null sink. ``--actors K`` runs K spawned worker processes, one cell each. Prints a
 summary line, or with ``--json`` one JSON object {"trials", "successes", "success_rate",
 "ci95": [lo, hi], "success_rule", "horizon", "per_trial": [{seed, success, n_steps,
-success_step}], ...}.
+success_step, stages}], "stages": {stage: trials that reached it}, ...}: the task's stages
+(``actors.sim.stages``, e.g. Lift's grasped and lifted) beside success.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import sys
 import time
 from pathlib import Path
 
+from actors.sim.stages import stage_counts, stages_of
 from autoil.stats import wilson_interval
 from bus.messages import EpisodeChunk
 
@@ -72,7 +74,7 @@ def rollouts(checkpoint: str, task: str, seeds: list[int], horizon: int, success
             recorder.abandon()
             out.append({"seed": seed, "success": bool(result.env_success),
                         "n_steps": result.n_steps, "success_step": result.success_step,
-                        "wall_s": round(result.wall_s, 3)})  # fmt: skip
+                        "stages": result.stages, "wall_s": round(result.wall_s, 3)})  # fmt: skip
         return out
     finally:
         pipe.close()
@@ -112,8 +114,9 @@ def evaluate(checkpoint: str, task: str, trials: int, seed: int = 0, actors: int
         "ci95": [round(lo, 4), round(hi, 4)], "task": task, "checkpoint": checkpoint,
         "seed": seed, "mean_steps": sum(r["n_steps"] for r in results) / max(1, len(results)),
         "success_rule": success_rule, "horizon": horizon, "noise_seeds": "trial seed",
-        "per_trial": [{k: r[k] for k in ("seed", "success", "n_steps", "success_step")}
+        "per_trial": [{k: r[k] for k in ("seed", "success", "n_steps", "success_step", "stages")}
                       for r in results],
+        "stages": stage_counts([r["stages"] for r in results], stages_of(task)),
         "wall_s": round(time.monotonic() - t0, 2),
     }  # fmt: skip
 
@@ -160,6 +163,9 @@ def main(argv: list[str] | None = None) -> int:
               f"rate {summary['success_rate']:.3f} (95% CI {lo:.3f}-{hi:.3f}), "
               f"rule {summary['success_rule']}, horizon {summary['horizon']}, "
               f"{summary['wall_s']} s")  # fmt: skip
+        if summary["stages"]:
+            print("stages reached: " + ", ".join(f"{n} {k}/{summary['trials']}"
+                                                 for n, k in summary["stages"].items()))  # fmt: skip
     return 0
 
 

@@ -13,7 +13,9 @@
          "evaluation": {"trials": int, "successes": int, "success_rate": float,
                         "ci95": [lo, hi], "seeds": [first, last], "tag_agreement": float,
                         "success_rule": "final", "horizon": int, "noise_seeds": str,
-                        "episode_ids": [str]}}          # null until evaluated
+                        "episode_ids": [str],
+                        "stages": {"n": int, stage: int}}}  # null until evaluated; stages:
+                                    # trials reaching each of the task's (actors.sim.stages)
       ],
       "collection": [{"round": int, "policy_version": str, "rollouts": int,
                       "tagged_success": int, "env_success": int, "wall_s": float,
@@ -91,7 +93,7 @@ def build(c: Any) -> dict[str, Any]:
             "evaluation": None if ev is None else {k: ev[k] for k in (
                 "trials", "successes", "success_rate", "ci95", "seeds", "tag_agreement",
                 "episode_ids")} | {k: ev.get(k) for k in ("success_rule", "horizon", "noise_seeds",
-                                                          "trial_seeds", "outcomes")},
+                                                          "trial_seeds", "outcomes", "stages")},
         })  # fmt: skip
     collection = [{"round": i, **{k: st[f"collect-{i}"][k] for k in (
         "policy_version", "rollouts", "tagged_success", "env_success", "wall_s")},
@@ -153,6 +155,24 @@ def comparisons(policies: list[dict[str, Any]]) -> list[dict[str, Any]]:
                                                       first_name=f"round {q['round']}",
                                                       second_name=f"round {p['round']}")})
     return out
+
+
+def stage_lines(rep: dict[str, Any]) -> list[str]:
+    """The task's stages reached by each evaluated policy (actors.sim.stages), or nothing."""
+    rows = [(p, p["evaluation"]["stages"]) for p in rep["policies"]
+            if p["evaluation"] and p["evaluation"].get("stages")]  # fmt: skip
+    if not rows:
+        return []
+    names = [k for k in rows[0][1] if k != "n"]
+    lines = ["## Stages reached", "",
+             "How far each policy got in its evaluation trials (from the simulator at every step; "
+             "the last stage is success):", "",
+             "| policy | trials | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    for p, st in rows:
+        n = st["n"]
+        cells = [f"{st.get(k, 0)}/{n} ({st.get(k, 0) / n:.2f})" if n else "-" for k in names]
+        lines.append(f"| `{p['version']}` | {n} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def training_lines(rep: dict[str, Any]) -> list[str]:
@@ -227,7 +247,7 @@ def markdown(rep: dict[str, Any]) -> str:
                   f"| {x['env_success']} | {_or(x.get('batches'))} | {x['wall_s']:.0f} |"
                   for x in rep["collection"]]  # fmt: skip
         lines.append("")
-    lines += training_lines(rep) + ["## Effort", "", "| | |", "|---|---|",
+    lines += stage_lines(rep) + training_lines(rep) + ["## Effort", "", "| | |", "|---|---|",
               f"| human demonstrations | {e['human_demos']} ({e['human_demo_s']:.0f} operator s) |",
               f"| operator interventions (resets) | {e['operator_interventions']} "
               f"({e['operator_s']:.0f} s) |",

@@ -12,6 +12,8 @@ STEPS=${STEPS:-600}
 TRIALS=${TRIALS:-100}
 mkdir -p "$OUT"
 autoil() { "$PY" -m autoil.cli "$@"; }
+exec 8>"$OUT/demos.lock"
+flock 8
 if [ ! -f "$OUT/demos.done" ]; then
   rm -rf "$OUT/demos"
   # quality 0.3 and a 100-step cut: slow, hesitant demonstrations, about half of them too slow
@@ -19,6 +21,7 @@ if [ ! -f "$OUT/demos.done" ]; then
     --max-steps 100 | tail -1 > "$OUT/demos.json"
   touch "$OUT/demos.done"
 fi
+flock -u 8
 mkdir -p "$OUT/successes"
 "$PY" - "$OUT" <<'PY'
 import shutil, sys
@@ -29,25 +32,40 @@ for p in sorted((out / "demos").glob("*.mcap")):
     if read_meta(p).env_success:
         shutil.copy(p, out / "successes" / p.name)
 PY
+# Each step holds a lock on its output, so two runners share the work on a 2-core machine:
+#   bash bench/idql_lift.sh & REVERSE=1 bash bench/idql_lift.sh
 train() {  # name root config
+  exec 9>"$OUT/$1.lock"
+  flock 9
   if [ ! -f "$OUT/$1.done" ]; then
     /usr/bin/time -f "%e s wall" -o "$OUT/$1.time" "$PY" -m autoil.cli train --root "$2" \
       --config "$3" --out "$OUT/$1" --steps "$STEPS" --no-progress > "$OUT/$1.log" 2>&1
     touch "$OUT/$1.done"
   fi
+  flock -u 9
 }
 evaluate() {  # name
+  exec 9>"$OUT/eval-$1.lock"
+  flock 9
   ck=$(ls "$OUT/$1/checkpoints/"*.safetensors | sort | tail -1)
   if [ ! -f "$OUT/eval-$1.json" ]; then
-    autoil eval --checkpoint "$ck" --env Lift --trials "$TRIALS" --seed 500000 --json \
+    /usr/bin/time -f "%e s wall" -o "$OUT/eval-$1.time" "$PY" -m autoil.cli eval \
+      --checkpoint "$ck" --env Lift --trials "$TRIALS" --seed 500000 --json \
       > "$OUT/eval-$1.tmp" 2> "$OUT/eval-$1.log"
     mv "$OUT/eval-$1.tmp" "$OUT/eval-$1.json"
   fi
+  flock -u 9
 }
-train dp-successes "$OUT/successes" configs/lift_smoke.toml
-train dp-sub "$OUT/demos" configs/lift_smoke.toml
-train idql "$OUT/demos" configs/lift_idql.toml
-for n in dp-successes dp-sub idql; do evaluate "$n"; done
+NAMES="dp-successes dp-sub idql"
+[ -n "${REVERSE:-}" ] && NAMES="idql dp-sub dp-successes"
+for n in $NAMES; do
+  case $n in
+    dp-successes) train dp-successes "$OUT/successes" configs/lift_smoke.toml ;;
+    dp-sub) train dp-sub "$OUT/demos" configs/lift_smoke.toml ;;
+    idql) train idql "$OUT/demos" configs/lift_idql.toml ;;
+  esac
+done
+for n in $NAMES; do evaluate "$n"; done
 "$PY" - "$OUT" <<'PY'
 import json, sys
 from pathlib import Path

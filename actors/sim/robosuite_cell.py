@@ -260,6 +260,18 @@ class RobosuiteCell:
         """robosuite's own success check (``env._check_success()``)."""
         return bool(self.env._check_success())
 
+    def stage_names(self) -> tuple[str, ...]:
+        """The task's stages (actors.sim.stages), in order; empty: it has none."""
+        from actors.sim.stages import stages_of
+
+        return stages_of(self.config.task)
+
+    def stages(self) -> dict[str, bool]:
+        """Which of the task's stages hold now (actors.sim.stages.stage_flags)."""
+        from actors.sim.stages import stage_flags
+
+        return stage_flags(self.config.task, self.env)
+
     def privileged(self) -> dict[str, np.ndarray]:
         """True (noise-free) poses for demonstrators, float64, quaternions (x,y,z,w), metres.
 

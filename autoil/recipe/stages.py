@@ -256,6 +256,7 @@ def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
     from autoil.eval_cmd import wilson_interval
 
     ok = sum(bool(x.env_success) for x in f.values())
+    reached = _stages_reached(c, [f[s].episode_id for s in sorted(f)])
     lo, hi = wilson_interval(ok, len(f))
     return {"policy_version": version, "trials": len(f), "successes": ok,
             "success_rate": ok / len(f), "ci95": [round(lo, 4), round(hi, 4)],
@@ -266,7 +267,22 @@ def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
             "episode_ids": [f[s].episode_id for s in sorted(f)],
             # per trial, in seed order: what the report's paired comparisons are built from
             "trial_seeds": sorted(f),
-            "outcomes": [int(bool(f[s].env_success)) for s in sorted(f)]}  # fmt: skip
+            "outcomes": [int(bool(f[s].env_success)) for s in sorted(f)],
+            "stages": reached}  # fmt: skip
+
+
+def _stages_reached(c: Conductor, episode_ids: list[str]) -> dict[str, Any] | None:
+    """{"n": trials with recorded stages, stage: how many reached it} of the task's stages
+    (actors.sim.stages), from the episodes' metadata in the store; None for a task without."""
+    from actors.sim.stages import stage_counts, stages_of
+    from episodes.store_client import fetch_episode
+
+    names = stages_of(c.recipe.task)
+    if not names:
+        return None
+    entries = [fetch_episode(c.bus, eid).meta.extra.get("stages") for eid in episode_ids]
+    recorded = [e for e in entries if e is not None]  # episodes of a cell that records them
+    return {"n": len(recorded), **stage_counts(recorded, names)}
 
 
 def _ask_learners(c: Conductor, req: Any) -> Any:

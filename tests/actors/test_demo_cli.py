@@ -15,7 +15,9 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from actors.sim.stages import parse_stages, stages_of
 from autoil import cli
+from episodes.format import read_meta
 from tests.conftest import REPO
 
 
@@ -46,6 +48,11 @@ def test_demo_writes_replayable_successful_episodes(tmp_path: Path, task: str, n
     assert all(m["source"] == "human" and m["task"] == task for m in metas)
     assert sum(m["env_success"] == "true" for m in metas) >= min_ok
     assert summary["successes"] == sum(m["env_success"] == "true" for m in metas)
+    for f in files:  # staged success in every episode's metadata: a success passed every stage
+        meta = read_meta(f)
+        st = parse_stages(meta.extra["stages"])
+        if meta.env_success:
+            assert list(st) == list(stages_of(task)) and list(st.values()) == sorted(st.values())
     code = cli.main(["episodes", "replay", "--check", "--json", *map(str, files[:2])])
     out = capsys.readouterr()
     assert code == 0, out.out + out.err[-2000:]

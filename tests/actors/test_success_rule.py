@@ -10,6 +10,7 @@ from actors.policies import ScriptedPolicy
 from actors.recorder import ChunkPipe, EpisodeRecorder
 from actors.runner import EpisodeLimits, run_episode
 from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig, reference_horizon
+from actors.sim.stages import parse_stages, stage_counts, stages_of
 from autoil.eval_cmd import NullSink
 
 
@@ -63,6 +64,37 @@ def test_any_step_success_counts_a_success_that_is_lost_later(cell):
     final = run(cell, "final", horizon)
     assert final.success_step == anyr.success_step  # the same rollout up to there
     assert final.n_steps == horizon and final.env_success is False
+    # staged success (actors.sim.stages): grasped before lifted, lifted at the success step --
+    # and still reached in the "final" rollout whose cube fell back
+    for out in (anyr, final):
+        st = parse_stages(out.stages)
+        assert list(st) == ["grasped", "lifted"] and st["grasped"] < st["lifted"]
+        assert st["lifted"] == anyr.success_step
+
+
+def test_stages_not_reached_are_absent(cell):
+    cell.reset(seed=3)
+    pipe = ChunkPipe(NullSink())
+    try:
+        recorder = EpisodeRecorder(pipe)
+        recorder.begin("still")
+
+        class Still:  # never moves: nothing grasped, nothing lifted
+            def reset(self) -> None: ...
+
+            def predict_action(self, obs_history):
+                return np.zeros((1, 7))
+
+        out = run_episode(cell, Still(), recorder, EpisodeLimits(max_steps=5, n_action_steps=1),
+                          record_state=False)  # fmt: skip
+        recorder.abandon()
+    finally:
+        pipe.close()
+    assert out.stages == "" and out.env_success is False
+    assert stage_counts([out.stages, "grasped=3", "grasped=2,lifted=9"], stages_of("Lift")) == {
+        "grasped": 2, "lifted": 1}
+    with pytest.raises(ValueError, match="name=step"):
+        parse_stages("grasped")
 
 
 def test_rules_and_reference_horizons_are_checked():

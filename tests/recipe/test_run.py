@@ -100,6 +100,9 @@ def test_kill_during_round_1_then_resume(tmp_path: Path) -> None:
         assert 0.0 <= ev["ci95"][0] <= ev["success_rate"] <= ev["ci95"][1] <= 1.0
         assert ev["trial_seeds"] == r0["evaluation"]["trial_seeds"] and len(ev["outcomes"]) == 2
         assert sum(ev["outcomes"]) == ev["successes"]
+        st = ev["stages"]  # staged success from every trial's metadata (actors.sim.stages)
+        assert st["n"] == 2 and set(st) == {"n", "grasped", "lifted"}
+        assert st["lifted"] == ev["successes"] and st["grasped"] >= st["lifted"]
     (cmp,) = rep["comparisons"]  # round 1 against round 0, paired on the same two seeds
     assert cmp["name"] == "round 1 vs round 0" and cmp["pairs"] == 2
     assert cmp["difference"] == pytest.approx(r1["evaluation"]["success_rate"]
@@ -113,6 +116,7 @@ def test_kill_during_round_1_then_resume(tmp_path: Path) -> None:
     assert rep["config"]["recipe"]["n_human"] == 4 and "[recipe]" in rep["config"]["toml"]
     md = (out / "report.md").read_text()
     assert "## Paired comparison" in md and "| round 1 vs round 0 | 2 |" in md
+    assert "## Stages reached" in md and "| grasped | lifted |" in md
     assert "| `" + r1["version"] + "` | 1 | scratch | 4 | 2" in md and "| idql |" in md
     # what training applied and its loss curve, per policy; every setting, defaults included
     for p in (r0, r1):
