@@ -59,6 +59,10 @@ def _or(value: Any) -> str:
     return "-" if value is None else str(value)
 
 
+def _gain(value: float | None) -> str:
+    return "- (no human time added)" if value is None else f"{value:+.3f}"
+
+
 def _accounting(out: Path) -> dict[str, float]:
     total: dict[str, float] = {"operator_requests": 0, "operator_s": 0.0, "failures": 0,
                                "resets": 0}  # fmt: skip
@@ -121,7 +125,7 @@ def build(c: Any) -> dict[str, Any]:
     return {
         "schema": SCHEMA, "run_id": c.state.run_id, "task": r.task,
         "generated_unix": time.time(), "policies": policies, "collection": collection,
-        "comparisons": comparisons(policies),
+        "comparisons": comparisons(policies, round_human_s(c.out)),
         "effort": effort,
         "stages": {k: {kk: v[kk] for kk in ("wall_s", "started_unix")} for k, v in st.items()},
         "config": {"recipe": cfglib.to_plain(r),
@@ -133,9 +137,27 @@ def build(c: Any) -> dict[str, Any]:
     }  # fmt: skip
 
 
-def comparisons(policies: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def round_human_s(out: Path) -> dict[int, float]:
+    """Operator seconds spent by each round's collection (its reset services' accounting: the
+    interventions a person made so the autonomous rollouts could go on), by round."""
+    by: dict[int, float] = {}
+    for path in sorted(out.glob("stages/collect-*/reset_accounting.json")):
+        rnd = int(path.parent.name.split("-")[1])
+        try:
+            by[rnd] = by.get(rnd, 0.0) + float(json.loads(path.read_text()).get("total", {})
+                                               .get("operator_s", 0.0))  # fmt: skip
+        except (OSError, ValueError):
+            continue
+    return by
+
+
+def comparisons(policies: list[dict[str, Any]],
+                human_s: dict[int, float] | None = None) -> list[dict[str, Any]]:  # fmt: skip
     """Each round against round 0 (human data only) and against the round before it, paired on
-    the evaluation seeds both share (autoil/stats.py)."""
+    the evaluation seeds both share (autoil/stats.py), with the human effort the later one added
+    (``human_s``: operator seconds of each round's collection) and the success gained per
+    human-minute of it (None where no human time was added)."""
+    human_s = human_s or {}
 
     def outcomes(p: dict[str, Any]) -> dict[int, bool] | None:
         ev = p["evaluation"]
@@ -151,9 +173,12 @@ def comparisons(policies: list[dict[str, Any]]) -> list[dict[str, Any]]:
             if first is None or second is None:
                 out.append({"name": name, "error": "no per-trial outcomes recorded"})
                 continue
-            out.append({"name": name, **stats.compare(first, second,
-                                                      first_name=f"round {q['round']}",
-                                                      second_name=f"round {p['round']}")})
+            cmp = stats.compare(first, second, first_name=f"round {q['round']}",
+                                second_name=f"round {p['round']}")  # fmt: skip
+            added = sum(human_s.get(r, 0.0) for r in range(q["round"] + 1, p["round"] + 1))
+            out.append({"name": name, **cmp, "added_human_s": round(added, 2),
+                        "gain_per_human_minute": round(cmp["difference"] / (added / 60), 4)
+                        if added > 0 else None})  # fmt: skip
     return out
 
 
@@ -220,10 +245,12 @@ def markdown(rep: dict[str, Any]) -> str:
         lines += ["## Paired comparison", "",
                   "Every policy ran the same seeded trials, so each pair of policies is compared "
                   "seed by seed: the difference in success rate with its 95% interval (Newcombe's "
-                  "paired score interval) and the exact McNemar test.", "",
+                  "paired score interval) and the exact McNemar test; the human effort the later "
+                  "policy's data added (operator seconds of its rounds' collection) and the success "
+                  "it gained per human-minute.", "",
                   "| comparison | pairs | both / only later / only earlier / neither | "
-                  "difference [95% CI] | McNemar p | verdict |",
-                  "|---|---|---|---|---|---|"]  # fmt: skip
+                  "difference [95% CI] | McNemar p | verdict | human s added | gain per "
+                  "human-minute |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for x in rep["comparisons"]:
             if "error" in x:
                 lines.append(f"| {x['name']} | - | - | - | - | {x['error']} |")
@@ -232,7 +259,8 @@ def markdown(rep: dict[str, Any]) -> str:
             lines.append(f"| {x['name']} | {x['pairs']} | {t['both']} / {t['only_second']} / "
                          f"{t['only_first']} / {t['neither']} | **{x['difference']:+.2f}** "
                          f"[{x['ci95'][0]:+.2f}, {x['ci95'][1]:+.2f}] | {x['mcnemar_p']:.3g} | "
-                         f"{x['verdict']} |")  # fmt: skip
+                         f"{x['verdict']} | {x.get('added_human_s', '-')} | "
+                         f"{_gain(x.get('gain_per_human_minute'))} |")  # fmt: skip
         lines += [""] + [f"- {stats.sentence(x)}." for x in rep["comparisons"]
                          if "error" not in x]  # fmt: skip
         lines.append("")

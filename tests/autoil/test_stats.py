@@ -78,5 +78,12 @@ def test_the_report_pairs_each_round_with_round_0_and_the_one_before() -> None:
                                         "round 2 vs round 1"]  # fmt: skip
     assert [x["verdict"] for x in got] == ["helped", "cannot be told apart", "hurt"]
     assert got[0]["table"] == {"both": 50, "only_second": 50, "only_first": 0, "neither": 0}
+    assert [x["added_human_s"] for x in got] == [0.0, 0.0, 0.0]
+    assert all(x["gain_per_human_minute"] is None for x in got)  # no human time: no rate
+    # 30 operator s in round 1's collection, 90 in round 2's
+    paid = comparisons([_policy(0, r0), _policy(1, r1), _policy(2, r2)], {1: 30.0, 2: 90.0})
+    assert [x["added_human_s"] for x in paid] == [30.0, 120.0, 90.0]
+    assert paid[0]["gain_per_human_minute"] == pytest.approx(0.5 / 0.5)  # +0.5 in half a minute
+    assert paid[2]["gain_per_human_minute"] == pytest.approx(-0.5 / 1.5, abs=1e-4)
     old = comparisons([_policy(0, None), _policy(1, r1)])  # a state.json from before outcomes
     assert old == [{"name": "round 1 vs round 0", "error": "no per-trial outcomes recorded"}]
