@@ -75,6 +75,10 @@ def rollouts(checkpoint: str, task: str, seeds: list[int], horizon: int, success
             out.append({"seed": seed, "success": bool(result.env_success),
                         "n_steps": result.n_steps, "success_step": result.success_step,
                         "stages": result.stages, "wall_s": round(result.wall_s, 3)})  # fmt: skip
+            # progress on stderr (stdout carries the summary, --json included)
+            print(f"trial seed {seed}: {'success' if result.env_success else 'failure'} in "
+                  f"{result.n_steps} steps ({len(out)}/{len(seeds)} of this worker, "
+                  f"{sum(r['success'] for r in out)} successes)", file=sys.stderr, flush=True)
         return out
     finally:
         pipe.close()

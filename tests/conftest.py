@@ -17,6 +17,10 @@ from pathlib import Path
 # workers on two cores, each with torch's spinning thread pool, wasted most of their CPU
 # (autoil/cli.py sets the same for every autoil command).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# ... and one torch thread by default (a test or config that asks for more still gets them): with
+# two workers already on two cores a second thread only adds synchronisation (measured: the
+# learner and policy test files took 93 CPU-s with torch's default of two threads, 75 with one).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest  # noqa: E402
 import zenoh  # noqa: E402
