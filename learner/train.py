@@ -13,7 +13,8 @@ Two optional policy hooks (policies.algorithms): a policy with ``NEEDS_TRANSITIO
 ``dataset.transition_batch(ids)`` merged into every batch, and ``policy.after_step()``, where
 defined, runs after every optimizer step (IDQL: Polyak update of its target networks). AdamW
 gets only the parameters that require gradients (target networks are parameters that do not).
-Metrics: ``losses/train``, ``charts/lr``, ``charts/ema_decay``, ``timing/samples_per_s``.
+Metrics: ``losses/train``, ``charts/lr``, ``charts/ema_decay``, ``timing/samples_per_s``, and
+``losses/<term>`` for each term of a policy that exposes ``last_terms`` (IDQL: actor, v, q).
 """
 
 from __future__ import annotations
@@ -265,6 +266,7 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
                "train/threads": float(torch.get_num_threads())}
     # --- loop ----------------------------------------------------------------------------
     t0, window_t, window_loss, window_n = time.monotonic(), time.monotonic(), 0.0, 0
+    window_parts: dict[str, float] = {}  # a policy's loss terms (``policy.last_terms``)
     metrics: dict[str, float] = dict(applied)
     # no tqdm object at all without progress: even a disabled bar starts tqdm's monitor thread
     bar = tqdm(total=total, initial=step, desc="train", unit="step") if progress else None
@@ -309,11 +311,14 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
         tenth[1] += 1
         window_loss += value
         window_n += 1
+        for name, part in getattr(policy, "last_terms", {}).items():  # IDQL: actor, v, q
+            window_parts[name] = window_parts.get(name, 0.0) + float(part)
         if bar is not None:
             bar.update(1)
         if step % tc.log_every == 0 or step == total:
             now = time.monotonic()
             metrics = {**applied, "losses/train": window_loss / window_n,
+                       **{f"losses/{k}": v / window_n for k, v in window_parts.items()},
                        "charts/lr": optimizer.param_groups[0]["lr"],
                        "charts/ema_decay": ema.decay(ema.optimization_step - 1),
                        "charts/step": float(step),
@@ -322,7 +327,7 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
                 bar.set_postfix(loss=f"{metrics['losses/train']:.4f}", lr=f"{metrics['charts/lr']:.1e}")
             if log is not None:
                 log(metrics)
-            window_t, window_loss, window_n = now, 0.0, 0
+            window_t, window_loss, window_n, window_parts = now, 0.0, 0, {}
         if tc.checkpoint_every and step % tc.checkpoint_every == 0 and step < total:
             checkpoint = snapshot()
     if bar is not None:

@@ -108,6 +108,8 @@ class IDQLPolicy(DiffusionPolicy):
         obs_dim = config.n_obs_steps * sum(math.prod(spec.obs[k].shape) for k in config.obs_keys)
         self.critic = IQLCritic(obs_dim, config.n_action_steps * spec.action_dim,
                                 config.critic_hidden)  # fmt: skip
+        self.last_terms: dict[str, torch.Tensor] = {}
+        """The loss terms of the last ``compute_loss`` (actor, v, q), detached."""
 
     def critic_obs(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """{key: (B,>=To,...)} -> (B, To*Do): the first To steps, normalised, flattened."""
@@ -158,6 +160,7 @@ class IDQLPolicy(DiffusionPolicy):
                      generator: torch.Generator | None = None) -> torch.Tensor:  # fmt: skip
         """Windows + transitions -> actor loss + critic_weight * (v_loss + q_loss)."""
         t = self.loss_terms(batch, generator)
+        self.last_terms = {k: v.detach() for k, v in t.items()}  # the learner logs them
         return t["actor"] + self.config.critic_weight * (t["v"] + t["q"])
 
     @torch.no_grad()

@@ -113,8 +113,12 @@ def test_idql_trains_checkpoints_loads_and_picks_the_best_proposal(tmp_path):
                                      "log_every": 2, "num_threads": 1}})  # fmt: skip
     assert isinstance(cfg.policy, IDQLConfig) and algorithm_of(cfg.policy) == "idql"
     ds = dataset(n_starts=4)
-    meta = train(cfg, ds, tmp_path / "run", progress=False).checkpoint
+    result = train(cfg, ds, tmp_path / "run", progress=False)
+    meta, m = result.checkpoint, result.metrics
     assert meta.algorithm == "idql" and meta.spec.algorithm == "idql" and meta.step == 4
+    # each loss term logged beside the sum (whether actor and critic have flattened)
+    assert m["losses/train"] == pytest.approx(m["losses/actor"] + m["losses/v"] + m["losses/q"],
+                                              rel=1e-5)  # fmt: skip
     path = tmp_path / "run" / "checkpoints" / f"{meta.version}.safetensors"
     sidecar = json.loads(path.with_suffix(".json").read_text())
     assert sidecar["config"]["policy"]["algorithm"] == "idql"
