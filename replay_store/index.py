@@ -223,4 +223,5 @@ def to_episode_row(row: dict[str, Any]) -> EpisodeRow:
         sha256=row["sha256"], label=tag.get("label"), score=tag.get("score"),
         detector=tag.get("detector"), run_id=row["run_id"], operator_s=row["operator_s"],
         started_unix_ns=row["started_unix_ns"], ended_unix_ns=row["ended_unix_ns"],
+        stages=str(row["extra"].get("stages", "")),
     )  # fmt: skip

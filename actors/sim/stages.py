@@ -4,8 +4,9 @@ The study explains falling success rates by how far the policies get (e.g. NutAs
 nut grasped, moved near the peg, put on the peg). :func:`stage_flags` says which stages hold now;
 the runner records the first step each was reached (``actors.runner.run_episode``), the episode
 carries them in ``meta.extra["stages"]`` (:func:`format_stages`: ``"grasped=12,lifted=30"``,
-empty when none was reached; absent for a task without stages or a cell without a simulator)
-and the recipe's report gives every evaluated policy's rate per stage.
+empty when none was reached; absent for a task without stages or a cell without a simulator),
+the store's rows repeat it (``EpisodeRow.stages``), and the recipe's report gives every evaluated
+policy's rate per stage.
 
 Stages, in task order (the last one is robosuite's own success check):
 

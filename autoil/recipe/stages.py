@@ -256,7 +256,7 @@ def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
     from autoil.eval_cmd import wilson_interval
 
     ok = sum(bool(x.env_success) for x in f.values())
-    reached = _stages_reached(c, [f[s].episode_id for s in sorted(f)])
+    reached = _stages_reached(c.recipe.task, [f[s].stages for s in sorted(f)])
     lo, hi = wilson_interval(ok, len(f))
     return {"policy_version": version, "trials": len(f), "successes": ok,
             "success_rate": ok / len(f), "ci95": [round(lo, 4), round(hi, 4)],
@@ -271,18 +271,15 @@ def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
             "stages": reached}  # fmt: skip
 
 
-def _stages_reached(c: Conductor, episode_ids: list[str]) -> dict[str, Any] | None:
-    """{"n": trials with recorded stages, stage: how many reached it} of the task's stages
-    (actors.sim.stages), from the episodes' metadata in the store; None for a task without."""
+def _stages_reached(task: str, entries: list[str]) -> dict[str, Any] | None:
+    """{"n": trials, stage: how many reached it} of the task's stages (actors.sim.stages), from
+    the store's rows of the trials (``EpisodeRow.stages``); None for a task without stages."""
     from actors.sim.stages import stage_counts, stages_of
-    from episodes.store_client import fetch_episode
 
-    names = stages_of(c.recipe.task)
+    names = stages_of(task)
     if not names:
         return None
-    entries = [fetch_episode(c.bus, eid).meta.extra.get("stages") for eid in episode_ids]
-    recorded = [e for e in entries if e is not None]  # episodes of a cell that records them
-    return {"n": len(recorded), **stage_counts(recorded, names)}
+    return {"n": len(entries), **stage_counts(entries, names)}
 
 
 def _ask_learners(c: Conductor, req: Any) -> Any:

@@ -60,7 +60,7 @@ class EpisodeRow:
     """One index row: the episode's metadata fields plus its newest tag."""
 
     TYPE: ClassVar[str] = "EpisodeRow"
-    SCHEMA: ClassVar[int] = 2  # 2: run_id, operator_s, started/ended
+    SCHEMA: ClassVar[int] = 3  # 2: run_id, operator_s, started/ended; 3: stages
     episode_id: str
     task: str
     cell: str
@@ -81,6 +81,9 @@ class EpisodeRow:
     """Human operator seconds of a demonstration (0 for autonomous rollouts)."""
     started_unix_ns: int = 0
     ended_unix_ns: int = 0
+    stages: str = ""
+    """The task's stages the episode reached, ``"grasped=12,lifted=30"`` (its
+    ``meta.extra["stages"]``, actors.sim.stages); empty: none, or none recorded."""
 
 
 @dataclass(frozen=True)
