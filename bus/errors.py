@@ -48,6 +48,12 @@ class InvalidId(MessageError):
     code = "id"
 
 
+class KeyMismatch(MessageError):
+    """A request on another key than the one its endpoint answers (a wildcard that includes it)."""
+
+    code = "key_mismatch"
+
+
 class ConfigError(BusError):
     """A configuration file or override that does not fit its dataclass (names the key)."""
 

@@ -26,7 +26,7 @@ import zenoh
 
 from bus import codec
 from bus.config import BusConfig
-from bus.errors import BusError, BusTimeout, ConfigError, MessageError, SchemaError
+from bus.errors import BusError, BusTimeout, ConfigError, KeyMismatch, MessageError, SchemaError
 from bus.keys import Keys, check_id
 from bus.messages import ErrorReply
 
@@ -233,8 +233,12 @@ class Bus:
         *,
         complete: bool = True,
         workers: int = 0,
+        exact: bool = False,
     ) -> None:
         """Answer queries on ``key``: ``handler(key, request_or_None) -> reply message``.
+
+        ``exact``: a query on a wildcard that includes ``key`` (``store/checkpoints/*``) gets
+        an ErrorReply ``key_mismatch``, never the handler (for endpoints that change state).
 
         Undecodable requests are answered with an ``ErrorReply`` without calling the handler. A
         handler may raise ``MessageError`` to answer with an ``ErrorReply`` of that code. With
@@ -249,6 +253,9 @@ class Bus:
         def answer(query: zenoh.Query) -> None:
             k = key if concrete else str(query.key_expr)
             try:
+                if exact and str(query.key_expr) != key:
+                    raise KeyMismatch(f"{key} answers queries on its exact key only, not on "
+                                      f"{str(query.key_expr)[:200]!r}")  # fmt: skip
                 request = None
                 if query.payload is not None and expected is not None:
                     request = codec.decode(query.payload.to_bytes(), expected)
@@ -308,37 +315,31 @@ class Bus:
         return accept
 
     def _routing(self, key: str, every: bool = False) -> dict[str, Any]:
-        """Verified queries go to every matching queryable, unconsolidated: a rogue one answering
-        first (or alone being picked) must not hide the real replier's answer. ``every``: so
-        does this one (several servers of one key, e.g. a learner per policy)."""
+        """Verified (or ``every``: several servers of one key, a learner per policy) queries go to
+        every matching queryable, unconsolidated: a rogue one must not hide the real answer."""
         if not every and (not self.verify_repliers or self.keys.replier_role(key) is None):
             return {}
         return {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
 
-    def query_all(
-        self, key: str, msg: Any | None = None, timeout_s: float | None = None,
-        every: bool = False,
-    ) -> Iterator[tuple[str, bytes]]:
+    def query_all(self, key: str, msg: Any | None = None, timeout_s: float | None = None,
+                  every: bool = False) -> Iterator[tuple[str, bytes]]:  # fmt: skip
         """Raw ``(key, payload)`` of every reply to a query (for fan-in queries such as status);
         with ``verify_repliers``, only replies from the role that serves ``key``. ``every``: ask
         every matching queryable, whatever Zenoh's default target would pick."""
         payload = codec.encode(msg) if msg is not None else None
         timeout = self.cfg.query_timeout_s if timeout_s is None else timeout_s
         accept = self._accept(key)
-        replies = self.session.get(key, payload=payload, timeout=timeout,
-                                   **self._routing(key, every))  # fmt: skip
-        for reply in replies:
+        for reply in self.session.get(key, payload=payload, timeout=timeout,
+                                      **self._routing(key, every)):  # fmt: skip
             if reply.ok is not None and accept(reply):
                 yield str(reply.ok.key_expr), reply.ok.payload.to_bytes()
 
     def query(
         self, key: str, msg: Any | None, expected: type[M], timeout_s: float | None = None
     ) -> M:
-        """One query, the first valid reply decoded as ``expected``.
-
-        Raises BusTimeout when nobody answers in time, RemoteError on an ``ErrorReply``, and a
-        MessageError when the reply does not decode.
-        """
+        """One query, the first valid reply decoded as ``expected``. Raises BusTimeout when
+        nobody answers in time, RemoteError on an ``ErrorReply``, a MessageError when the reply
+        does not decode."""
         for key_out, payload in self.query_all(key, msg, timeout_s):
             reply = codec.decode(payload, (expected, ErrorReply))
             if isinstance(reply, ErrorReply):

@@ -95,7 +95,9 @@ class StoreService:
                     workers=self.cfg.ingest_workers)  # fmt: skip
         b.queryable(k.store_episodes("list"), EpisodeQuery, self._list)
         b.queryable(k.store_episodes("read"), BlobRead, lambda _k, r: self.blobs.read_episode(r))
-        b.queryable(k.store_checkpoints("put"), BlobPut, lambda _k, r: self.blobs.put_checkpoint(r))
+        # the one endpoint here that changes state from a single query: its exact key only
+        b.queryable(k.store_checkpoints("put"), BlobPut, lambda _k, r: self.blobs.put_checkpoint(r),
+                    exact=True)  # fmt: skip
         b.queryable(
             k.store_checkpoints("get"), BlobRead, lambda _k, r: self.blobs.read_checkpoint(r)
         )

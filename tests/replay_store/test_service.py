@@ -183,3 +183,25 @@ def test_concurrent_clients(store_factory) -> None:  # noqa: ANN001
         t.join()
     assert acks == ["committed"] * 20
     assert len(sc.list_episodes(s.client)) == 20
+
+
+def test_a_wildcard_cannot_reach_the_checkpoint_upload(store_factory) -> None:  # noqa: ANN001
+    """``store/checkpoints/put`` answers its exact key only: a BlobPut on a wildcard that
+    includes it (as a session with another role's credentials would try) stores nothing."""
+    from bus import codec
+    from bus.messages import BlobPut, ErrorReply
+
+    s = store_factory()
+    blob = safetensors_bytes(100)
+    put = BlobPut(name="dp.v7", offset=0, data=blob, total_bytes=len(blob),
+                  sha256=hashlib.sha256(blob).hexdigest(), sidecar_json="{}")  # fmt: skip
+    k = s.client.keys
+    for wild in (k.root + "/store/checkpoints/*", k.root + "/store/**", k.root + "/**"):
+        replies = [codec.decode(p) for key, p in s.client.query_all(wild, put, every=True)
+                   if key == k.store_checkpoints("put")]  # fmt: skip
+        assert replies and all(isinstance(r, ErrorReply) and r.code == "key_mismatch"
+                               for r in replies), (wild, replies)  # fmt: skip
+    assert sc.list_checkpoints(s.client) == []
+    assert not (s.root / "checkpoints" / "dp").exists()
+    # the exact key still takes it
+    assert sc.put_checkpoint(s.client, "dp.v7", blob, "{}").detail == "stored"
