@@ -24,7 +24,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from actors.recorder import EpisodeRecorder
-from actors.sim.stages import StageTracker, format_stages
+from actors.sim.stages import StageTracker
 
 
 class StepTelemetry(Protocol):
@@ -148,5 +148,5 @@ def run_episode(cell: Any, policy: Any, recorder: EpisodeRecorder, limits: Episo
             break
     if any_rule and success is not None:
         success = first is not None
-    stages = None if tracker is None else format_stages(tracker.first, names)
+    stages = None if tracker is None else tracker.text()
     return EpisodeOutcome(steps, success, time.monotonic() - t_start, policy_s, first, stages)

@@ -16,7 +16,8 @@ Stages, in task order (the last one is robosuite's own success check):
 * NutAssemblySquare: ``grasped`` (the square nut), ``near_peg`` (the nut within 5 cm of its peg
   in x and y, lifted: the approach), ``on_peg`` (success);
 * PickPlaceCan (and the other PickPlace tasks with one object): ``grasped``, ``lifted`` (5 cm
-  above the bin floor it started in), ``placed`` (success: in its target bin).
+  above where it rests on the floor of the bin it started in), ``placed`` (success: in its
+  target bin).
 """
 
 from __future__ import annotations
@@ -53,7 +54,9 @@ def _grasped(env: Any, geoms: Any) -> bool:
 
 def stage_flags(task: str, env: Any) -> dict[str, bool]:
     """Which stages of ``task`` hold in robosuite ``env`` now ({} for a task without stages)."""
-    success = bool(env._check_success()) if task in STAGES else False
+    if task not in STAGES:
+        return {}
+    success = bool(env._check_success())
     if task == "Lift":
         return {"grasped": _grasped(env, env.cube), "lifted": success}
     if task == "Stack":
@@ -66,11 +69,10 @@ def stage_flags(task: str, env: Any) -> dict[str, bool]:
         peg = np.asarray(env.sim.data.body_xpos[env.peg1_body_id])
         near = bool(np.all(np.abs(pos[:2] - peg[:2]) < 0.05)) and pos[2] > float(env.table_offset[2])
         return {"grasped": _grasped(env, nut), "near_peg": near, "on_peg": success}
-    if task.startswith("PickPlace") and task in STAGES:
-        obj = env.objects[env.object_id]
-        lifted = _height(env, env.obj_body_id[obj.name]) > float(env.bin1_pos[2]) + 0.05
-        return {"grasped": _grasped(env, obj), "lifted": lifted, "placed": success}
-    return {}
+    obj = env.objects[env.object_id]  # PickPlace*: it rests with its bottom on bin1's floor
+    rest = float(env.bin1_pos[2]) - float(obj.bottom_offset[2])
+    lifted = _height(env, env.obj_body_id[obj.name]) > rest + 0.05
+    return {"grasped": _grasped(env, obj), "lifted": lifted, "placed": success}
 
 
 class StageTracker:
@@ -84,6 +86,10 @@ class StageTracker:
         for name in self.names:
             if flags.get(name) and name not in self.first:
                 self.first[name] = step
+
+    def text(self) -> str:
+        """:func:`format_stages` of what this episode reached."""
+        return format_stages(self.first, self.names)
 
 
 def format_stages(first: Mapping[str, int], names: tuple[str, ...]) -> str:

@@ -103,3 +103,14 @@ def test_rules_and_reference_horizons_are_checked():
     assert reference_horizon("Lift") == 400 and reference_horizon("NutAssemblySquare") == 400
     with pytest.raises(ValueError, match="no reference evaluation horizon"):
         reference_horizon("Door")
+
+
+@pytest.mark.parametrize("task", ["Stack", "NutAssemblySquare", "PickPlaceCan"])
+def test_no_stage_holds_at_rest(task):
+    c = RobosuiteCell(SimCellConfig(task=task, seed=0, hard_reset=False))
+    try:
+        c.reset(seed=0)
+        flags = c.stages()
+        assert list(flags) == list(stages_of(task)) and not any(flags.values()), flags
+    finally:
+        c.close()
