@@ -14,7 +14,10 @@ chunks go to a null sink. ``--actors K`` runs K spawned worker processes, one ce
 summary line, or with ``--json`` one JSON object {"trials", "successes", "success_rate",
 "ci95": [lo, hi], "success_rule", "horizon", "per_trial": [{seed, success, n_steps,
 success_step, stages}], "stages": {stage: trials that reached it}, ...}: the task's stages
-(``actors.sim.stages``, e.g. Lift's grasped and lifted) beside success.
+(``actors.sim.stages``, e.g. Lift's grasped and lifted) beside success. ``--set KEY=VALUE``
+changes an inference-time field of the checkpoint's policy (IDQL's ``num_samples``,
+``selection``, ``temperature``: ``--set num_samples=1`` evaluates its actor alone); any other key
+is an error, and the summary records the overrides.
 """
 
 from __future__ import annotations
@@ -40,20 +43,24 @@ class NullSink:
 
 
 def rollouts(checkpoint: str, task: str, seeds: list[int], horizon: int, success_rule: str,
-             sampler: str | None, steps: int | None, threads: int) -> list[dict]:  # fmt: skip
+             sampler: str | None, steps: int | None, threads: int,
+             overrides: dict[str, str] | None = None) -> list[dict]:  # fmt: skip
     """Run one trial per seed in this process (initial state and sampling noise both seeded
-    with it); [{seed, success, n_steps, success_step, wall_s}]."""
+    with it); [{seed, success, n_steps, success_step, wall_s}]. ``overrides``: inference-time
+    config fields of the checkpoint's policy (:func:`policies.algorithms.set_inference`)."""
     import torch
 
     from actors.recorder import ChunkPipe, EpisodeRecorder
     from actors.runner import EpisodeLimits, run_episode
     from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
+    from policies.algorithms import set_inference
     from policies.runtime import DiffusionRuntime
 
     torch.set_num_threads(threads)
     runtime = DiffusionRuntime.from_path(
         Path(checkpoint), sampler=sampler, num_inference_steps=steps
     )
+    set_inference(runtime.policy, overrides or {})
     cams = runtime.policy.config.cameras
     hw = runtime.spec.obs[f"{cams[0]}_image"].shape[:2] if cams else (84, 84)
     cell = RobosuiteCell(SimCellConfig(task=task, cameras=cams, camera_hw=hw, seed=seeds[0],
@@ -91,9 +98,11 @@ def _worker(job: tuple) -> list[dict]:
 
 def evaluate(checkpoint: str, task: str, trials: int, seed: int = 0, actors: int = 1,
              max_steps: int | None = None, sampler: str | None = None,
-             steps: int | None = None, success_rule: str = "any") -> dict:  # fmt: skip
+             steps: int | None = None, success_rule: str = "any",
+             overrides: dict[str, str] | None = None) -> dict:  # fmt: skip
     """Roll out ``trials`` seeded trials over ``actors`` processes; the summary dict.
-    ``max_steps`` None: the task's reference horizon (ValueError for a task without one)."""
+    ``max_steps`` None: the task's reference horizon (ValueError for a task without one).
+    ``overrides``: {field: text} inference-time fields of the policy's config (``--set``)."""
     from actors.runner import SUCCESS_RULES
     from actors.sim.robosuite_cell import reference_horizon
 
@@ -103,11 +112,12 @@ def evaluate(checkpoint: str, task: str, trials: int, seed: int = 0, actors: int
     seeds = [seed + i for i in range(trials)]
     t0 = time.monotonic()
     if actors <= 1:
-        results = rollouts(checkpoint, task, seeds, horizon, success_rule, sampler, steps, 1)
+        results = rollouts(checkpoint, task, seeds, horizon, success_rule, sampler, steps, 1,
+                           overrides)  # fmt: skip
     else:
         os.environ.setdefault("LP_NUM_THREADS", "1")
-        jobs = [(checkpoint, task, seeds[k::actors], horizon, success_rule, sampler, steps, 1)
-                for k in range(actors) if seeds[k::actors]]  # fmt: skip
+        jobs = [(checkpoint, task, seeds[k::actors], horizon, success_rule, sampler, steps, 1,
+                 overrides) for k in range(actors) if seeds[k::actors]]  # fmt: skip
         with multiprocessing.get_context("spawn").Pool(len(jobs)) as pool:
             results = [r for part in pool.map(_worker, jobs) for r in part]
     results.sort(key=lambda r: r["seed"])
@@ -118,6 +128,7 @@ def evaluate(checkpoint: str, task: str, trials: int, seed: int = 0, actors: int
         "ci95": [round(lo, 4), round(hi, 4)], "task": task, "checkpoint": checkpoint,
         "seed": seed, "mean_steps": sum(r["n_steps"] for r in results) / max(1, len(results)),
         "success_rule": success_rule, "horizon": horizon, "noise_seeds": "trial seed",
+        "overrides": dict(overrides or {}),
         "per_trial": [{k: r[k] for k in ("seed", "success", "n_steps", "success_step", "stages")}
                       for r in results],
         "stages": stage_counts([r["stages"] for r in results], stages_of(task)),
@@ -141,8 +152,24 @@ def build_parser() -> argparse.ArgumentParser:
                         "final: success at the last step, stopping after 3 in a row")  # fmt: skip
     p.add_argument("--sampler", choices=("ddpm", "ddim"), help="override the checkpoint's sampler")
     p.add_argument("--inference-steps", type=int, help="override the number of reverse steps")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="change an inference-time field of the checkpoint's policy (repeatable); "
+                        "IDQL: num_samples (1 = its actor alone), selection, temperature")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
+
+
+def parse_overrides(items: list[str]) -> dict[str, str]:
+    """["k=v", ...] -> {k: v}; ValueError for an item without '=' or a key given twice."""
+    out: dict[str, str] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        if key.strip() in out:
+            raise ValueError(f"--set {key.strip()!r} given twice")
+        out[key.strip()] = value.strip()
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -155,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary = evaluate(args.checkpoint, args.env, args.trials, args.seed, args.actors,
                            args.max_steps, args.sampler, args.inference_steps,
-                           args.success_rule)  # fmt: skip
+                           args.success_rule, parse_overrides(args.overrides))  # fmt: skip
     except (CheckpointError, ValueError, OSError) as exc:
         print(f"autoil eval: {exc}", file=sys.stderr)
         return 2

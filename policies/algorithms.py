@@ -69,3 +69,26 @@ def algorithm_of(config: Any) -> str:
         if type(config) is classes(name)[0]:
             return name
     raise TypeError(f"{type(config).__name__} is no policy config")
+
+
+def set_inference(policy: Any, overrides: Mapping[str, str]) -> None:
+    """Replace inference-time fields of a loaded policy's config (``autoil eval --set K=V``):
+    only those its class names in ``INFERENCE_KEYS`` (IDQL: num_samples, selection,
+    temperature); each value is parsed as the field's current type and the new config is
+    validated as a fresh one. ValueError for any other key, naming the allowed ones."""
+    import dataclasses
+
+    allowed = tuple(getattr(type(policy), "INFERENCE_KEYS", ()))
+    algorithm = getattr(type(policy), "ALGORITHM", type(policy).__name__)
+    changes: dict[str, object] = {}
+    for key, text in overrides.items():
+        if key not in allowed:
+            raise ValueError(f"{key!r} cannot be set at inference for algorithm {algorithm!r} "
+                             f"(settable: {', '.join(allowed) or 'none'})")  # fmt: skip
+        current = getattr(policy.config, key)
+        try:
+            changes[key] = type(current)(text)
+        except ValueError as exc:
+            raise ValueError(f"{key}={text!r} is not a valid {type(current).__name__}") from exc
+    if changes:
+        policy.config = dataclasses.replace(policy.config, **changes)

@@ -102,6 +102,9 @@ class IDQLPolicy(DiffusionPolicy):
     ALGORITHM = ALGORITHM
     NEEDS_TRANSITIONS = True
     """The learner adds WindowDataset.transition_batch to every batch."""
+    INFERENCE_KEYS = ("num_samples", "selection", "temperature")
+    """Config fields ``autoil eval --set`` may change on a loaded checkpoint
+    (:func:`policies.algorithms.set_inference`): num_samples = 1 is the actor alone."""
 
     def __init__(self, config: IDQLConfig, spec: PolicySpec):
         super().__init__(config, spec)

@@ -16,7 +16,8 @@ from episodes.format import Episode
 from learner.dataset import WindowDataset
 from learner.train import TrainConfig, load_experiment, make_optimizer, next_batch, train
 from learner.train import to_torch, with_steps
-from policies.algorithms import algorithm_of
+from autoil.eval_cmd import parse_overrides
+from policies.algorithms import algorithm_of, set_inference
 from policies.checkpoint import load_checkpoint
 from policies.diffusion import DiffusionConfig, DiffusionPolicy
 from policies.diffusion.ema import EMA
@@ -148,6 +149,26 @@ def test_idql_trains_checkpoints_loads_and_picks_the_best_proposal(tmp_path):
     picks = {tuple(policy.select(scores, torch.Generator().manual_seed(s)).tolist())
              for s in range(20)}  # fmt: skip
     assert len(picks) > 1 and all(0 <= i < 4 for p in picks for i in p)
+    # autoil eval --set: K = 1 is the actor alone; only inference fields, each validated
+    set_inference(policy, {"num_samples": "1", "selection": "greedy"})
+    assert policy.config.num_samples == 1 and policy.config.temperature == 100.0
+    torch.testing.assert_close(policy.predict_action(obs, torch.Generator().manual_seed(7)),
+                               DiffusionPolicy.predict_action(policy, obs,
+                                                              torch.Generator().manual_seed(7)))  # fmt: skip
+    for bad, match in (({"horizon": "8"}, "cannot be set at inference"),
+                       ({"num_samples": "0"}, "num_samples must be >= 1"),
+                       ({"num_samples": "two"}, "is not a valid int"),
+                       ({"selection": "best"}, "selection must be one of")):  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            set_inference(policy, bad)
+    assert policy.config.num_samples == 1  # a refused change leaves the config as it was
+    with pytest.raises(ValueError, match="settable: none"):
+        set_inference(DiffusionPolicy(policy.config, policy.spec), {"num_samples": "2"})
+    assert parse_overrides(["num_samples=1", " selection = softmax"]) == {
+        "num_samples": "1", "selection": "softmax"}
+    for bad in (["num_samples"], ["=1"], ["k=1", "k=2"]):
+        with pytest.raises(ValueError, match="--set"):
+            parse_overrides(bad)
     # the actors' runtime: (Ta, Da) from the last To observations
     runtime = DiffusionRuntime.from_path(path, seed=3)
     first = [{"robot0_eef_pos": obs["robot0_eef_pos"][0, j].numpy()} for j in range(TO)]
