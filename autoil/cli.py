@@ -19,6 +19,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("run", "autoil.run_cmd", "run the recipe: demos -> train -> rounds of autonomous data -> report"),
+    ("experiment", "autoil.experiment", "a grid of recipe runs (shared stages once) and its tables"),
     ("router", "bus.router", "run a Zenoh router for a multi-machine fleet"),
     ("status", "autoil.status", "list the processes on the bus and their heartbeats"),
     ("store", "replay_store.service", "run the replay store (episodes, tags, checkpoints)"),

@@ -42,6 +42,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --connect: the fleet learner's Ed25519 public key; the run's cells "
                         "accept only checkpoints it signed (default with --fleet-secrets: "
                         "DIR/checkpoint-signing.pub; required on an authenticated fleet)")  # fmt: skip
+    p.add_argument("--fork-from", type=Path, metavar="SNAPSHOT",
+                   help="start --out as a copy of another run's first stages (a snapshot left by "
+                        "--snapshot-after; each of its stages must have this config's inputs); "
+                        "autoil experiment uses it to run shared stages once")  # fmt: skip
+    p.add_argument("--snapshot-after", action="append", default=[], metavar="STAGE=DIR",
+                   help="right after STAGE (e.g. eval-0), copy the run to DIR for forks "
+                        "(repeatable)")  # fmt: skip
     p.add_argument("--telemetry", action="store_true",
                    help="cells publish live telemetry (watch with autoil viewer --spawn)")
     return p
@@ -60,10 +67,17 @@ def main(argv: list[str] | None = None) -> int:
         name = cfglib.read_toml(str(args.config)).get("recipe", {}).get("name", "run")
         out = args.out or Path("runs") / str(name)
         bus_args = ("--config", args.zenoh_config) if args.zenoh_config else ()
+        snapshots = {}
+        for item in args.snapshot_after:
+            stage, sep, folder = item.partition("=")
+            if not sep or not stage or not folder:
+                raise ConfigError(f"--snapshot-after {item!r}: expected STAGE=DIR")
+            snapshots[stage] = Path(folder)
         c = Conductor(args.config, out, resume=args.resume, connect=tuple(args.connect),
                       telemetry=args.telemetry, bus_args=bus_args,
                       secrets=args.fleet_secrets,
-                      public_key=args.checkpoint_public_key)  # fmt: skip
+                      public_key=args.checkpoint_public_key, fork_from=args.fork_from,
+                      snapshots=snapshots)  # fmt: skip
     except (ConfigError, ValueError, TypeError, OSError) as exc:
         print(f"autoil run: {exc}", file=sys.stderr)
         return 2

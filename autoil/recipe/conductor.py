@@ -15,6 +15,7 @@ from typing import Any
 
 from autoil.recipe import stages as stages_mod
 from autoil.recipe.config import RecipeConfig, RecipeError, RunState, batch_reset_seed0
+from autoil.recipe.keys import copy_run, fork, stage_keys
 from autoil.recipe.procs import Procs, say
 from bus import config as cfglib
 from bus.config import BusConfig, free_port
@@ -27,7 +28,11 @@ class Conductor:
     def __init__(self, config_path: Path, out: Path, *, resume: bool = False,
                  connect: tuple[str, ...] = (), telemetry: bool = False,
                  bus_args: tuple[str, ...] = (), secrets: Path | None = None,
-                 public_key: Path | None = None):  # fmt: skip
+                 public_key: Path | None = None, fork_from: Path | None = None,
+                 snapshots: dict[str, Path] | None = None):  # fmt: skip
+        """``fork_from``: start a new run as a copy of that snapshot of another run's first
+        stages (:func:`autoil.recipe.keys.fork`); ``snapshots``: {stage: DIR}, leave a snapshot
+        of this run in DIR right after that stage (``autoil experiment`` shares it)."""
         # absolute: the children run in the repository, not in the caller's directory
         self.config_path, self.out = Path(config_path).resolve(), Path(out).resolve()
         self.data = cfglib.read_toml(str(self.config_path))
@@ -56,10 +61,21 @@ class Conductor:
             if missing:
                 raise ConfigError(f"--fleet-secrets {self.secrets}: no client-{missing[0]}.json5 "
                                   "(make them with broker_cfg/make_fleet_secrets.py)")  # fmt: skip
-        self.out.mkdir(parents=True, exist_ok=True)
         self.state_path = self.out / "state.json"
         chash = cfglib.config_hash({"recipe": self.recipe, "experiment": self.experiment}
                                    | ({"b": self.experiment_b} if self.experiment_b else {}))
+        self.keys = stage_keys(self.data, self.recipe.stages())
+        """{stage: key}: what each stage's outputs depend on (autoil.recipe.keys)."""
+        self.snapshots = {k: Path(v).resolve() for k, v in (snapshots or {}).items()}
+        unknown = sorted(set(self.snapshots) - set(self.keys))
+        if unknown:
+            raise ConfigError(f"--snapshot-after {unknown[0]}: not a stage of this run "
+                              f"({', '.join(self.keys)})")  # fmt: skip
+        if fork_from is not None and not self.state_path.exists():
+            brought = fork(Path(fork_from), self.out, self.keys, chash)
+            say(f"forked from {fork_from}: {', '.join(brought) or 'no stages'} shared")
+            resume = True
+        self.out.mkdir(parents=True, exist_ok=True)
         if self.state_path.exists():
             if not resume:
                 raise RecipeError(f"{self.out} already holds a run (state.json): pass --resume to "
@@ -202,6 +218,11 @@ class Conductor:
             say(f"resuming {self.state.run_id}: finished {', '.join(done)}")
         else:
             say(f"run {self.state.run_id}: {' -> '.join(stages)}; out {self.out}")
+        for stage in [s for s in self.snapshots if s in self.state.stages]:
+            if stage != done[-1]:  # the store holds later stages' episodes now
+                raise RecipeError(f"--snapshot-after {stage}: the run is past that stage "
+                                  f"({done[-1]} finished); it can no longer be snapshotted")  # fmt: skip
+            self.snapshot(stage)  # a crash came between the stage and its snapshot
         try:
             self.start_services()
             for stage in stages:
@@ -213,6 +234,8 @@ class Conductor:
                 record = stages_mod.STAGES[kind](self, int(rnd or 0))
                 record.update(started_unix=started, wall_s=round(time.monotonic() - t0, 2))
                 self.state.stages[stage] = record
+                self.state.stage_keys[stage] = self.keys[stage]
+                self.snapshot(stage)  # before state.json: a crash in between redoes the stage
                 self.state.save(self.state_path)
                 say(f"stage {stage}: done in {record['wall_s']:.0f} s")
             rep = report.build(self)
@@ -220,6 +243,13 @@ class Conductor:
             self.close()
         report.write(rep, self.out, None if self.connect else self.out / "store")
         return rep
+
+    def snapshot(self, stage: str) -> None:
+        """Leave the run as it is after ``stage`` in its ``--snapshot-after`` folder (once)."""
+        dst = self.snapshots.get(stage)
+        if dst is not None and not dst.exists():
+            copy_run(self.out, dst, dataclasses.asdict(self.state))
+            say(f"snapshot after {stage}: {dst}")
 
     # -- for the stages --------------------------------------------------------------------------
     def rows(self, **query: Any) -> list[Any]:

@@ -207,16 +207,19 @@ def check_seed_ranges(ranges: list[tuple[str, int, int]]) -> None:
 
 @dataclass
 class RunState:
-    """``DIR/state.json``: the run id, the config's hash and every finished stage's record."""
+    """``DIR/state.json``: the run id, the config's hash, every finished stage's record and
+    its key (:mod:`autoil.recipe.keys`: what a grid shares between runs)."""
 
     run_id: str
     config_hash: str
     stages: dict[str, dict[str, Any]] = field(default_factory=dict)
+    stage_keys: dict[str, str] = field(default_factory=dict)
 
     @classmethod
     def load(cls, path: Path) -> RunState:
         data = json.loads(path.read_text())
-        return cls(data["run_id"], data["config_hash"], dict(data["stages"]))
+        return cls(data["run_id"], data["config_hash"], dict(data["stages"]),
+                   dict(data.get("stage_keys", {})))  # fmt: skip
 
     def save(self, path: Path) -> None:
         tmp = path.with_suffix(".tmp")

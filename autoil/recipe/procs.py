@@ -104,5 +104,5 @@ def tail(path: Path, lines: int = 15) -> str:
         return "(no log)"
 
 
-def say(text: str) -> None:
-    print(f"[autoil run {time.strftime('%H:%M:%S')}] {text}", flush=True)
+def say(text: str, who: str = "autoil run") -> None:
+    print(f"[{who} {time.strftime('%H:%M:%S')}] {text}", flush=True)

@@ -1,5 +1,6 @@
-"""``autoil run`` end to end at toy size: every service as a real process on loopback, the run
-killed (-9) during round 1 and resumed without redoing round 0, the report checked."""
+"""``autoil run`` and ``autoil experiment`` end to end at toy size: every service a real process
+on loopback; a grid of two tiny recipes sharing round 0, one cell killed (-9) during its round 1
+and resumed without redoing round 0, every report and the grid's tables checked."""
 
 from __future__ import annotations
 
@@ -16,11 +17,12 @@ import pytest
 from tests.conftest import REPO
 
 TINY = REPO / "tests" / "recipe" / "tiny_recipe.toml"
+GRID = REPO / "tests" / "recipe" / "tiny_grid.toml"
 
 
-def _run(*args: str) -> subprocess.Popen:
+def _run(*args: str, command: str = "run") -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(REPO), MUJOCO_GL="egl")
-    return subprocess.Popen([sys.executable, "-m", "autoil.cli", "run", *args], cwd=REPO, env=env,
+    return subprocess.Popen([sys.executable, "-m", "autoil.cli", command, *args], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
 
 
@@ -55,38 +57,81 @@ def _cmdline_has(proc: Path, marker: str) -> bool:
         return False
 
 
-def test_kill_during_round_1_then_resume(tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    first = _run(str(TINY), "--out", str(out))
-    _wait_for(first, "stage collect-1: started", timeout_s=300)
+def _experiment(*args: str) -> subprocess.Popen:
+    return _run(*args, command="experiment")
+
+
+def _wait_in_file(path: Path, text: str, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"{path} never had {text!r}")
+
+
+def _pid_of(marker: str) -> int:
+    (pid,) = [int(p.name) for p in Path("/proc").iterdir()
+              if p.name.isdigit() and _cmdline_has(p, marker)]  # fmt: skip
+    return pid
+
+
+def test_grid_shares_round_0_and_resumes_a_cell_killed_in_round_1(tmp_path: Path) -> None:
+    """``autoil experiment`` on the tiny grid: c000 runs the tiny recipe (pi_0 = DP, B = IDQL);
+    c001 (one kept rollout instead of two) forks from c000's snapshot after eval-0, so pi_0 is
+    trained once; c001's ``autoil run`` is killed -9 during its round 1, the grid says so (exit
+    3), refuses to start again without --resume, and --resume finishes c001 without redoing
+    its round 0. Then each cell's report and the grid's tables are checked."""
+    out = tmp_path / "grid"
+    first = _experiment(str(GRID), "--out", str(out))
+    log = _wait_for(first, "cell c001 (n_autonomous_kept=1) started, forked after eval-0 of c000",
+                    400)  # fmt: skip
+    c001 = out / "cells" / "c001"
+    _wait_in_file(out / "cells" / "c001.log", "stage collect-1: started", 120)
     time.sleep(3)  # round 1's cells are collecting
-    os.kill(first.pid, signal.SIGKILL)
-    first.wait(10)
-    before = json.loads((out / "state.json").read_text())
+    os.kill(_pid_of(f"run\x00{out / 'cells' / 'c001.toml'}"), signal.SIGKILL)  # its conductor
+    log += _wait_for(first, "results:", 120)
+    assert first.wait(30) == 3 and "cell c001 FAILED" in log
+    assert "cell c000 (n_autonomous_kept=2) done" in log
+    before = json.loads((c001 / "state.json").read_text())
     assert set(before["stages"]) == {"human", "train-0", "eval-0"}
-    _wait_gone(str(out), timeout_s=60)  # the children got SIGTERM with their parent's death
+    _wait_gone(str(c001), timeout_s=60)  # the children got SIGTERM with their parent's death
 
-    again = _run(str(TINY), "--out", str(out))  # without --resume: refused, nothing touched
-    assert again.wait(60) == 3 and "--resume" in again.stdout.read()
+    again = _experiment(str(GRID), "--out", str(out))  # without --resume: refused, nothing touched
+    assert again.wait(60) == 2 and "--resume" in again.stdout.read()
 
-    resumed = _run(str(TINY), "--out", str(out), "--resume")
-    log = _wait_for(resumed, "report:", timeout_s=400)
+    resumed = _experiment(str(GRID), "--out", str(out), "--resume")
+    log = _wait_for(resumed, "results:", 400)
     assert resumed.wait(30) == 0, log
-    assert "resuming" in log and "stage human: started" not in log
-    assert "stage train-0: started" not in log and "stage eval-0: started" not in log
+    assert "1 done, 1 to run" in log and "cell c001 (n_autonomous_kept=1) done" in log
+    cell_log = (out / "cells" / "c001.log").read_text()
+    assert "forked from" in cell_log and "resuming" in cell_log
+    for stage in ("human", "train-0", "eval-0"):  # never run by c001: c000's, shared
+        assert f"stage {stage}: started" not in cell_log
 
-    state = json.loads((out / "state.json").read_text())
-    for stage in ("human", "train-0", "eval-0"):  # round 0 untouched
-        assert state["stages"][stage] == before["stages"][stage]
-    learner_log = (out / "logs" / "learner.log").read_text()
+    run = out / "cells" / "c000"
+    state, state1 = (json.loads((d / "state.json").read_text()) for d in (run, c001))
+    for stage in ("human", "train-0", "eval-0"):  # round 0 untouched, and the same in both
+        assert state1["stages"][stage] == before["stages"][stage] == state["stages"][stage]
+        assert state1["stage_keys"][stage] == state["stage_keys"][stage]
+    assert state1["stage_keys"]["collect-1"] != state["stage_keys"]["collect-1"]
+    learner_log = (run / "logs" / "learner.log").read_text()
     trained = [x for x in learner_log.splitlines() if "training dp-tiny on" in x]
     assert sum("-train-0-" in x for x in trained) == 1, trained  # round 0 trained once
     assert not any("-train-1-" in x for x in trained)  # algorithm B's learner trains round 1
-    b_log = (out / "logs" / "learner-b.log").read_text()
+    assert "training dp-tiny" not in (c001 / "logs" / "learner.log").read_text()  # not again
+    b_log = (run / "logs" / "learner-b.log").read_text()
     assert any("-train-1-" in x and "training idql-tiny on 6 episodes" in x
                for x in b_log.splitlines()), b_log[-3000:]  # 4 human + both rollouts (F = all)
+    b_log1 = (c001 / "logs" / "learner-b.log").read_text()
+    assert any("-train-1-" in x and "training idql-tiny on 5 episodes" in x
+               for x in b_log1.splitlines()), b_log1[-3000:]  # 4 human + its one rollout
 
-    rep = json.loads((out / "report.json").read_text())
+    rep = json.loads((run / "report.json").read_text())
+    rep1 = json.loads((c001 / "report.json").read_text())
+    assert rep1["policies"][0] == rep["policies"][0]  # the same pi_0, evaluated once
+    assert rep1["policies"][1]["data"]["autonomous"] == 1
+    assert rep1["run_id"] == rep["run_id"]  # a fork carries the episodes' run id
     assert rep["schema"] == 1 and [p["round"] for p in rep["policies"]] == [0, 1]
     r0, r1 = rep["policies"]
     assert r0["data"]["human"] == 4 and r0["data"]["autonomous"] == 0
@@ -114,7 +159,7 @@ def test_kill_during_round_1_then_resume(tmp_path: Path) -> None:
     assert e["human_demos"] == 4 and e["human_demo_s"] > 0 and e["autonomous_rollouts"] >= 2
     assert e["resets"] >= 6 and e["compute_s"] > 0 and "operator_interventions" in e
     assert rep["config"]["recipe"]["n_human"] == 4 and "[recipe]" in rep["config"]["toml"]
-    md = (out / "report.md").read_text()
+    md = (run / "report.md").read_text()
     assert "## Paired comparison" in md and "| round 1 vs round 0 | 2 |" in md
     assert "## Stages reached" in md and "| grasped | lifted |" in md
     assert "| `" + r1["version"] + "` | 1 | scratch | 4 | 2" in md and "| idql |" in md
@@ -124,18 +169,32 @@ def test_kill_during_round_1_then_resume(tmp_path: Path) -> None:
         assert m["train/bf16"] == 0.0 and m["train/compiled"] == 0.0 and "losses/tenth_10" in m
         assert f"| `{p['version']}` | {p['training']['steps']} | " in md.split("## Training")[1]
     assert "## Configuration" in md and "- `[train]` mode = " in md and "bf16 = \"auto\"" in md
-    assert (out / "success_per_round.png").stat().st_size > 1000
-    assert (out / "data_per_round.png").stat().st_size > 1000
-    assert (out / "initial_states.png").exists() and (out / "trajectories.png").exists()
-
+    assert (run / "success_per_round.png").stat().st_size > 1000
+    assert (run / "data_per_round.png").stat().st_size > 1000
+    assert (run / "initial_states.png").exists() and (run / "trajectories.png").exists()
     # every id in the report is an episode in the store
     listing = subprocess.run([sys.executable, "-m", "autoil.cli", "episodes", "list", "--root",
-                              str(out / "store"), "--json"], cwd=REPO, capture_output=True,
+                              str(run / "store"), "--json"], cwd=REPO, capture_output=True,
                              text=True, check=True)  # fmt: skip
     stored = {json.loads(x)["episode_id"] for x in listing.stdout.splitlines() if x.strip()}
     for p in (r0, r1):
         assert set(p["data"]["human_ids"] + p["data"]["autonomous_ids"]) <= stored
         assert set(p["evaluation"]["episode_ids"]) <= stored
+
+    # the grid's tables, from the two reports; rebuilt alike by `autoil experiment report`
+    res = json.loads((out / "results.json").read_text())
+    assert res["done"] == 2 and res["baseline"] == "c000" and res["sharing"] is True
+    c0, c1 = res["cells"]
+    assert c0["final"] == {k: r1["evaluation"][k] for k in ("successes", "trials",
+                                                           "success_rate", "ci95")}  # fmt: skip
+    assert c1["data"] == {"human": 4, "autonomous": 1} and c1["vs_baseline"]["pairs"] == 2
+    assert c1["round0"] == c0["round0"] and c0["human_s"] > 0
+    md = (out / "results.md").read_text()
+    assert "| c001 | 1 | 1 | " in md and "| baseline |" in md and (out / "success.png").exists()
+    rebuilt = subprocess.run([sys.executable, "-m", "autoil.cli", "experiment", "report",
+                              str(out)], cwd=REPO, capture_output=True, text=True)  # fmt: skip
+    assert rebuilt.returncode == 0 and "2/2 cells done" in rebuilt.stdout, rebuilt.stderr
+    assert json.loads((out / "results.json").read_text())["cells"] == res["cells"]
 
 
 @pytest.mark.parametrize("problem", ["missing", "bad"])

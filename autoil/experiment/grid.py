@@ -1,0 +1,220 @@
+"""A grid file: a base recipe config and the axes to vary; its cells and what they share.
+
+::
+
+    [experiment]
+    name = "lift-scales"                   # the grid's name (results, progress)
+    base = "../lift_smoke.toml"            # the recipe every cell starts from (relative to this file)
+    baseline = 0                           # the cell every other is compared with (its index)
+
+    [set]                                  # fixed overrides of every cell (optional)
+    "recipe.eval_trials" = 50
+
+    [axes]                                 # dotted keys of any table; the cells: their product
+    "recipe.n_autonomous_kept" = [0, 20, 80]
+    "train.seed" = [0, 1, 2]
+
+Cells are the product of the axes in the file's order (the last axis varies fastest), numbered
+from 0; each is one recipe run (``autoil run``) on the base config with ``[set]`` and its axis
+values applied. Every cell's config is checked (``[recipe]``, ``[policy]`` ``[train]``
+``[data]``, B's) before anything runs. :func:`plan` finds what cells share: cell c forks from
+the deepest stage whose key (:mod:`autoil.recipe.keys`) an earlier cell has too, and the first
+cell with that key leaves a snapshot of its run right after the stage.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from autoil.recipe.config import RecipeConfig
+from autoil.recipe.keys import stage_keys
+from bus import config as cfglib
+from bus.errors import ConfigError
+from bus.keys import check_id
+
+MAX_CELLS = 1000
+"""A grid larger than this is refused (a typo in an axis, most likely)."""
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One recipe run of the grid."""
+
+    index: int
+    axes: dict[str, Any]
+    """{dotted key: value} of this cell."""
+    data: dict[str, Any]
+    """The cell's whole config (base + [set] + axes), as parsed TOML."""
+    keys: dict[str, str]
+    """{stage: key} of its recipe's stages."""
+
+    @property
+    def id(self) -> str:
+        return f"c{self.index:03d}"
+
+    def label(self) -> str:
+        return ", ".join(f"{k.rsplit('.', 1)[-1]}={v}" for k, v in self.axes.items()) or "base"
+
+
+@dataclass(frozen=True)
+class Grid:
+    name: str
+    path: Path
+    base: Path
+    axes: dict[str, list[Any]]
+    cells: list[Cell]
+    baseline: int = 0
+    text: str = field(default="", repr=False)
+    """The grid file's text (recorded with the results)."""
+
+    def hash(self) -> str:
+        return cfglib.config_hash({"grid": self.text, "cells": [c.data for c in self.cells]})
+
+
+def set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
+    """``data["a"]["b"] = value`` for ``"a.b"``, making tables on the way; ConfigError where a
+    part is not a table."""
+    parts = [p for p in dotted.split(".") if p]
+    if len(parts) < 2:
+        raise ConfigError(f"axis {dotted!r}: name a table and a key, e.g. recipe.n_human")
+    node = data
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"axis {dotted!r}: {part} is not a table")
+    node[parts[-1]] = value
+
+
+def check_cell(data: Mapping[str, Any], where: str) -> RecipeConfig:
+    """The cell's recipe, after every table autoil run would check; ConfigError naming the cell."""
+    from autoil.recipe.conductor import check_algorithm_b
+    from learner.train import load_experiment
+    from learner.variants import experiment_tables
+
+    try:
+        recipe = cfglib.load(RecipeConfig, data, "recipe")
+        a = load_experiment(experiment_tables(data))
+        if "policy_b" in data or "train_b" in data:
+            check_algorithm_b(recipe, a, load_experiment(experiment_tables(data, "b")))
+    except (ConfigError, ValueError, TypeError) as exc:
+        raise ConfigError(f"{where}: {exc}") from exc
+    return recipe
+
+
+def load_grid(path: Path) -> Grid:
+    """Parse and expand a grid file; ConfigError for anything a user must fix."""
+    path = Path(path)
+    raw = cfglib.read_toml(path)
+    unknown = sorted(set(raw) - {"experiment", "set", "axes"})
+    if unknown:
+        raise ConfigError(f"{path}: unknown table [{unknown[0]}] (a grid has [experiment], [set], "
+                          "[axes])")  # fmt: skip
+    exp = raw.get("experiment", {})
+    bad = sorted(set(exp) - {"name", "base", "baseline"})
+    if bad:
+        raise ConfigError(f"{path}: unknown key experiment.{bad[0]} (known: name, base, baseline)")
+    if "base" not in exp:
+        raise ConfigError(f"{path}: experiment.base (the recipe config every cell starts from) "
+                          "is required")  # fmt: skip
+    base = (path.parent / str(exp["base"])).resolve()
+    base_data = cfglib.read_toml(base)
+    axes = raw.get("axes", {})
+    for key, values in axes.items():
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"{path}: axis {key!r} must be a non-empty list of values")
+        if len({json.dumps(v, sort_keys=True) for v in values}) != len(values):
+            raise ConfigError(f"{path}: axis {key!r} repeats a value")
+    n = math.prod(len(v) for v in axes.values())
+    if n > MAX_CELLS:
+        raise ConfigError(f"{path}: {n} cells (more than {MAX_CELLS}); check the axes")
+    cells = []
+    for i, combo in enumerate(itertools.product(*axes.values())):
+        data = json.loads(json.dumps(base_data))
+        for key, value in raw.get("set", {}).items():
+            set_dotted(data, key, value)
+        values = dict(zip(axes, combo))
+        for key, value in values.items():
+            set_dotted(data, key, value)
+        where = f"{path} cell c{i:03d} ({', '.join(f'{k}={v}' for k, v in values.items())})"
+        recipe = check_cell(data, where)
+        cells.append(Cell(i, values, data, stage_keys(data, recipe.stages())))
+    baseline = exp.get("baseline", 0)
+    if not isinstance(baseline, int) or not 0 <= baseline < len(cells):
+        raise ConfigError(f"{path}: experiment.baseline must be a cell index in [0, {len(cells)})")
+    name = str(exp.get("name", path.stem))
+    try:
+        check_id(name, "experiment.name")
+    except ValueError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+    return Grid(name, path.resolve(), base, dict(axes), cells, baseline, path.read_text())
+
+
+@dataclass(frozen=True)
+class Fork:
+    """Cell ``cell`` starts as a copy of the snapshot ``key`` (after ``stage``), which cell
+    ``source`` leaves."""
+
+    cell: int
+    stage: str
+    key: str
+    source: int
+
+
+def plan(cells: list[Cell]) -> tuple[dict[int, Fork], dict[int, dict[str, str]]]:
+    """(forks by cell, snapshots by cell: {stage: key}) — see the module docstring."""
+    owner: dict[str, int] = {}
+    forks: dict[int, Fork] = {}
+    snaps: dict[int, dict[str, str]] = {}
+    for cell in cells:
+        deepest = None
+        for stage, key in cell.keys.items():
+            if key not in owner:
+                break
+            deepest = Fork(cell.index, stage, key, owner[key])
+        if deepest is not None:
+            forks[cell.index] = deepest
+            snaps.setdefault(deepest.source, {})[deepest.stage] = deepest.key
+        for key in cell.keys.values():
+            owner.setdefault(key, cell.index)
+    return forks, snaps
+
+
+def dump_toml(data: Mapping[str, Any]) -> str:
+    """TOML text of plain parsed-TOML data (tables, str, int, float, bool, lists): a cell's
+    config file. Scalars of the top level first, then each table, sub-tables dotted."""
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v) if not isinstance(v, float) or math.isfinite(v) else (
+                "nan" if v != v else ("inf" if v > 0 else "-inf"))  # fmt: skip
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, Mapping):
+            return "{" + ", ".join(f"{key(k)} = {value(x)}" for k, x in v.items()) + "}"
+        raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+    def key(k: Any) -> str:
+        return str(k) if re.fullmatch(r"[A-Za-z0-9_-]+", str(k)) else json.dumps(str(k))
+
+    def table(prefix: str, t: Mapping[str, Any], out: list[str]) -> None:
+        scalars = {k: v for k, v in t.items() if not isinstance(v, Mapping)}
+        if prefix and (scalars or not t):
+            out.append(f"\n[{prefix}]")
+        out += [f"{key(k)} = {value(v)}" for k, v in scalars.items()]
+        for k, v in t.items():
+            if isinstance(v, Mapping):
+                table(f"{prefix}.{key(k)}" if prefix else key(k), v, out)
+
+    lines: list[str] = []
+    table("", data, lines)
+    return "\n".join(lines).lstrip("\n") + "\n"

@@ -1,0 +1,210 @@
+"""A grid's tables and figures: ``DIR/results.md``, ``DIR/results.json``, ``DIR/success.png``.
+
+Built from ``DIR/experiment.json`` and each cell's ``report.json`` alone (``autoil experiment
+report DIR`` rebuilds them). Per cell: the final round's policy on its seeded evaluation trials
+(successes / n with the 95 % Wilson interval), round 0's, the paired difference to the baseline
+cell on the trials both ran (the same seeds: every cell evaluates from ``eval_seed``), and the
+human effort (demonstration and operator seconds, resets) with the success per human-minute.
+A grid with a ``train.seed`` axis gets a second table: each setting of the other axes with the
+mean and standard deviation of its final success rate over the training seeds (and their n).
+A grid with exactly two other axes gets the study's layout as well: rows = the first axis,
+columns = the second.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+from autoil import stats
+
+SEED_AXIS = "train.seed"
+
+
+def _outcomes(ev: dict[str, Any] | None) -> dict[int, bool] | None:
+    if not ev or ev.get("outcomes") is None:
+        return None
+    return dict(zip(ev["trial_seeds"], map(bool, ev["outcomes"])))
+
+
+def _rate(ev: dict[str, Any] | None) -> dict[str, Any] | None:
+    if not ev:
+        return None
+    return {k: ev[k] for k in ("successes", "trials", "success_rate", "ci95")}
+
+
+def cell_result(out: Path, cell: dict[str, Any]) -> dict[str, Any]:
+    """One cell's row ({"id", "axes", "done": False} while it has no report)."""
+    path = out / "cells" / cell["id"] / "report.json"
+    row: dict[str, Any] = {"id": cell["id"], "axes": cell["axes"], "done": path.exists()}
+    if not row["done"]:
+        return row
+    rep = json.loads(path.read_text())
+    pols = rep["policies"]
+    final, first = pols[-1], pols[0]
+    eff = rep.get("effort", {})
+    human_s = float(eff.get("human_demo_s", 0.0)) + float(eff.get("operator_s", 0.0))
+    row.update(final_round=final["round"], version=final["version"],
+               algorithm=final.get("algorithm"), final=_rate(final["evaluation"]),
+               round0=_rate(first["evaluation"]), data=final["data"] and {
+                   k: final["data"][k] for k in ("human", "autonomous")},
+               human_s=round(human_s, 2), resets=eff.get("resets"),
+               operator_s=eff.get("operator_s"), demo_s=eff.get("human_demo_s"),
+               wall_s=eff.get("wall_s"), run_id=rep.get("run_id"))  # fmt: skip
+    fr = row["final"]
+    row["success_per_human_minute"] = (round(fr["success_rate"] / (human_s / 60), 4)
+                                       if fr and human_s > 0 else None)  # fmt: skip
+    row["_outcomes"] = _outcomes(final["evaluation"])
+    return row
+
+
+def seed_groups(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows grouped by every axis but ``train.seed``: mean, sd and n of the final rate."""
+    groups: dict[str, dict[str, Any]] = {}
+    for r in rows:
+        if not r["done"] or not r.get("final"):
+            continue
+        axes = {k: v for k, v in r["axes"].items() if k != SEED_AXIS}
+        g = groups.setdefault(json.dumps(axes, sort_keys=True), {"axes": axes, "rates": [],
+                                                                   "cells": []})  # fmt: skip
+        g["rates"].append(r["final"]["success_rate"])
+        g["cells"].append(r["id"])
+    out = []
+    for g in groups.values():
+        rates = g.pop("rates")
+        out.append({**g, "n_seeds": len(rates), "mean": round(statistics.fmean(rates), 4),
+                    "sd": round(statistics.stdev(rates), 4) if len(rates) > 1 else None})
+    return out
+
+
+def build(out: Path) -> dict[str, Any]:
+    out = Path(out)
+    man = json.loads((out / "experiment.json").read_text())
+    rows = [cell_result(out, c) for c in man["cells"]]
+    base = rows[man["baseline"]]
+    for r in rows:
+        if r is base or not r["done"] or not base["done"]:
+            continue
+        a, b = base.get("_outcomes"), r.get("_outcomes")
+        if a is None or b is None:
+            r["vs_baseline"] = {"error": "no per-trial outcomes recorded"}
+            continue
+        if not set(a) & set(b):
+            r["vs_baseline"] = {"error": "no evaluation seeds in common with the baseline"}
+            continue
+        r["vs_baseline"] = stats.compare(a, b, first_name=base["id"], second_name=r["id"])
+    for r in rows:
+        r.pop("_outcomes", None)
+    res = {"schema": 1, "name": man["name"], "generated_unix": time.time(), "axes": man["axes"],
+           "baseline": base["id"], "sharing": man["sharing"], "cells": rows,
+           "done": sum(r["done"] for r in rows)}  # fmt: skip
+    if SEED_AXIS in man["axes"]:
+        res["seed_groups"] = seed_groups(rows)
+    return res
+
+
+def _ci(x: dict[str, Any] | None) -> str:
+    if not x:
+        return "-"
+    return (f"{x['success_rate']:.2f} [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}] "
+            f"({x['successes']}/{x['trials']})")
+
+
+def _diff(d: dict[str, Any] | None) -> str:
+    if not d:
+        return "-"
+    if "error" in d:
+        return d["error"]
+    lo, hi = d["ci95"]
+    return f"{d['difference']:+.2f} [{lo:+.2f}, {hi:+.2f}] (n {d['pairs']}, p {d['mcnemar_p']:.3g})"
+
+
+def markdown(res: dict[str, Any]) -> str:
+    axes = list(res["axes"])
+    lines = [f"# Experiment {res['name']}", "",
+             f"{res['done']}/{len(res['cells'])} cells done; baseline {res['baseline']}; shared "
+             f"stages {'on' if res['sharing'] else 'off (--connect)'}. Success rates with their "
+             "95 % Wilson interval and (successes/n); differences paired on the evaluation seeds "
+             "both cells ran, with their 95 % interval, n and exact McNemar p.", "",
+             "| cell | " + " | ".join(axes) + " | final round | success | round 0 | vs baseline "
+             "| human + auto episodes | human s | success / human-min |",
+             "|" + "---|" * (len(axes) + 8)]  # fmt: skip
+    for r in res["cells"]:
+        vals = " | ".join(str(r["axes"].get(a)) for a in axes)
+        if not r["done"]:
+            lines.append(f"| {r['id']} | {vals} | not finished |" + " |" * 6)
+            continue
+        d = r.get("data") or {}
+        lines.append(f"| {r['id']} | {vals} | {r['final_round']} | {_ci(r['final'])} | "
+                     f"{_ci(r['round0'])} | {_diff(r.get('vs_baseline')) if r['id'] != res['baseline'] else 'baseline'} | "
+                     f"{d.get('human', '-')} + {d.get('autonomous', '-')} | {r['human_s']} | "
+                     f"{r['success_per_human_minute'] if r['success_per_human_minute'] is not None else '-'} |")  # fmt: skip
+    if res.get("seed_groups"):
+        others = [a for a in axes if a != SEED_AXIS]
+        lines += ["", "## Over training seeds", "",
+                  "| " + " | ".join(others or ["setting"]) + " | seeds | mean success | sd | cells |",
+                  "|" + "---|" * (max(1, len(others)) + 4)]  # fmt: skip
+        for g in res["seed_groups"]:
+            vals = " | ".join(str(g["axes"].get(a)) for a in others) or "base"
+            sd = "-" if g["sd"] is None else f"{g['sd']:.3f}"
+            lines.append(f"| {vals} | {g['n_seeds']} | {g['mean']:.3f} | {sd} | "
+                         f"{', '.join(g['cells'])} |")  # fmt: skip
+    others = [a for a in axes if a != SEED_AXIS]
+    if len(others) == 2 and SEED_AXIS not in axes:
+        rows_v, cols_v = res["axes"][others[0]], res["axes"][others[1]]
+        by = {(json.dumps(r["axes"][others[0]]), json.dumps(r["axes"][others[1]])): r
+              for r in res["cells"]}  # fmt: skip
+        lines += ["", f"## {others[0]} (rows) by {others[1]} (columns)", "",
+                  f"| {others[0]} | " + " | ".join(str(c) for c in cols_v) + " |",
+                  "|" + "---|" * (len(cols_v) + 1)]  # fmt: skip
+        for rv in rows_v:
+            cells = [by.get((json.dumps(rv), json.dumps(cv))) for cv in cols_v]
+            lines.append(f"| {rv} | " + " | ".join(_ci(c.get("final")) if c and c["done"]
+                                                   else "-" for c in cells) + " |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def plot(res: dict[str, Any], path: Path) -> Path | None:
+    """Bar chart of each finished cell's final success rate with its 95 % interval."""
+    done = [r for r in res["cells"] if r["done"] and r.get("final")]
+    if not done:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rates = [r["final"]["success_rate"] for r in done]
+    lo = [r - r0["final"]["ci95"][0] for r, r0 in zip(rates, done)]
+    hi = [r0["final"]["ci95"][1] - r for r, r0 in zip(rates, done)]
+    labels = [f"{r['id']}\n" + "\n".join(f"{k.rsplit('.', 1)[-1]}={v}" for k, v in r["axes"].items())
+              for r in done]  # fmt: skip
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.1 * len(done) + 1), 3.6))
+    ax.bar(range(len(done)), rates, yerr=[lo, hi], capsize=4, color="#4c72b0")
+    ax.set_xticks(range(len(done)), labels, fontsize=7)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (95% CI)")
+    ax.set_title(f"{res['name']}: final policy per cell")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write(out: Path) -> dict[str, Any]:
+    """Build and write results.json, results.md and success.png; returns the results."""
+    out = Path(out)
+    res = build(out)
+    png = plot(res, out / "success.png")
+    res["figures"] = [png.name] if png else []
+    for name, text in (("results.json", json.dumps(res, indent=1, sort_keys=True)),
+                       ("results.md", markdown(res) + (f"\n![success per cell]({png.name})\n"
+                                                        if png else ""))):  # fmt: skip
+        tmp = out / f".{name}.tmp"
+        tmp.write_text(text)
+        os.replace(tmp, out / name)
+    return res

@@ -1,0 +1,210 @@
+"""Runs a grid's cells: ``autoil run`` processes, J at once, forks from shared snapshots.
+
+``DIR`` holds ``experiment.json`` (the grid, its cells, their stage keys and the sharing
+plan), ``grid.toml`` (a copy of the grid file), ``cells/cNNN.toml`` (each cell's config),
+``cells/cNNN/`` (its run directory, as ``autoil run --out`` makes it), ``cells/cNNN.log`` (its
+output) and ``shared/<key>/`` (the snapshots forks start from). A cell is done when its
+``report.json`` exists; ``--resume`` runs the others (``autoil run --resume`` where a cell has
+started, a fork or a fresh run where it has not). A cell whose process fails stops only the
+cells that fork from a snapshot it has not left yet; the rest go on. Cells die with the
+runner (kill -9 included: each gets SIGTERM, its services with it), so a crashed experiment
+leaves no orphans and ``--resume`` continues it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from autoil.experiment.grid import Grid, dump_toml, plan
+from autoil.recipe.procs import REPO, _die_with_parent
+from autoil.recipe.procs import say as _say
+from bus.errors import ConfigError
+
+POLL_S = 1.0
+PROGRESS_EVERY_S = 60.0
+
+
+def say(text: str) -> None:
+    _say(text, "autoil experiment")
+
+
+class GridRunner:
+    def __init__(self, grid: Grid, out: Path, *, resume: bool = False, jobs: int = 1,
+                 connect: tuple[str, ...] = ()):  # fmt: skip
+        if jobs < 1:
+            raise ConfigError("--jobs must be >= 1")
+        self.grid, self.out, self.jobs, self.connect = grid, Path(out).resolve(), jobs, connect
+        self.sharing = not connect
+        """Stages are shared by copying run directories, which holds the episodes only where the
+        store is the run's own (embedded); with --connect every cell runs all its stages."""
+        self.forks, self.snaps = plan(grid.cells) if self.sharing else ({}, {})
+        manifest = self.out / "experiment.json"
+        if manifest.exists():
+            if not resume:
+                raise ConfigError(f"{self.out} already holds an experiment: pass --resume to "
+                                  "continue it, or choose another --out")  # fmt: skip
+            old = json.loads(manifest.read_text())
+            if old.get("grid_hash") != grid.hash():
+                raise ConfigError(f"{grid.path} differs from the grid this experiment started "
+                                  "with; resume with the same file, or start a new --out")  # fmt: skip
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "cells").mkdir(exist_ok=True)
+        (self.out / "grid.toml").write_text(grid.text)
+        for cell in grid.cells:
+            (self.out / "cells" / f"{cell.id}.toml").write_text(
+                f"# cell {cell.id} of grid {grid.name} ({grid.path.name}): {grid.base.name} with "
+                f"[set] and {cell.label()}; written by autoil experiment\n" + dump_toml(cell.data))
+        tmp = manifest.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.manifest(), indent=1, sort_keys=True))
+        os.replace(tmp, manifest)
+
+    def manifest(self) -> dict[str, Any]:
+        g = self.grid
+        return {"name": g.name, "grid": str(g.path), "base": str(g.base), "grid_hash": g.hash(),
+                "axes": g.axes, "baseline": g.baseline, "sharing": self.sharing,
+                "connect": list(self.connect),
+                "cells": [{"id": c.id, "index": c.index, "axes": c.axes, "keys": c.keys,
+                           "fork": vars(self.forks[c.index]) if c.index in self.forks else None,
+                           "snapshots": self.snaps.get(c.index, {})} for c in g.cells]}  # fmt: skip
+
+    # -- one cell ------------------------------------------------------------------------------
+    def run_dir(self, i: int) -> Path:
+        return self.out / "cells" / self.grid.cells[i].id
+
+    def snapshot_dir(self, key: str) -> Path:
+        return self.out / "shared" / key
+
+    def done(self, i: int) -> bool:
+        return (self.run_dir(i) / "report.json").exists()
+
+    def ready(self, i: int) -> bool:
+        fork = self.forks.get(i)
+        started = (self.run_dir(i) / "state.json").exists()
+        return started or fork is None or self.snapshot_dir(fork.key).exists()
+
+    def command(self, i: int) -> list[str]:
+        cell, run = self.grid.cells[i], self.run_dir(i)
+        cmd = [sys.executable, "-m", "autoil.cli", "run", str(self.out / "cells" / f"{cell.id}.toml"),
+               "--out", str(run)]  # fmt: skip
+        fork = self.forks.get(i)
+        if (run / "state.json").exists():
+            cmd.append("--resume")
+        elif fork is not None:
+            cmd += ["--fork-from", str(self.snapshot_dir(fork.key))]
+        for stage, key in self.snaps.get(i, {}).items():
+            cmd += ["--snapshot-after", f"{stage}={self.snapshot_dir(key)}"]
+        for ep in self.connect:
+            cmd += ["--connect", ep]
+        return cmd
+
+    def stage_of(self, i: int) -> str:
+        """The stage a running cell is in (the last 'stage X: started' of its log)."""
+        try:
+            with open(self.out / "cells" / f"{self.grid.cells[i].id}.log", "rb") as f:
+                f.seek(0, 2)
+                f.seek(max(0, f.tell() - 8192))
+                tail = f.read().decode(errors="replace").splitlines()
+        except OSError:
+            return "starting"
+        for line in reversed(tail):
+            if "stage " in line and line.endswith(": started"):
+                return line.rsplit("stage ", 1)[-1].split(":")[0]
+        return "starting"
+
+    # -- the grid ------------------------------------------------------------------------------
+    def run(self) -> list[int]:
+        """Run every cell not done; the indices of the cells that failed (or could not start
+        because a cell they fork from failed)."""
+        n = len(self.grid.cells)
+        queued = [i for i in range(n) if not self.done(i)]
+        say(f"grid {self.grid.name}: {n} cells, {n - len(queued)} done, {len(queued)} to run, "
+            f"{self.jobs} at a time; sharing {'on' if self.sharing else 'off (--connect)'}; "
+            f"out {self.out}")  # fmt: skip
+        running: dict[int, tuple[subprocess.Popen, float]] = {}
+        failed: list[int] = []
+        walls: list[float] = []
+        t0, last = time.monotonic(), 0.0
+        try:
+            while queued or running:
+                for i, (proc, started) in list(running.items()):
+                    if proc.poll() is None:
+                        continue
+                    del running[i]
+                    if proc.returncode == 0 and self.done(i):
+                        walls.append(time.monotonic() - started)
+                        say(f"cell {self.grid.cells[i].id} ({self.grid.cells[i].label()}) done "
+                            f"in {walls[-1]:.0f} s")  # fmt: skip
+                    else:
+                        failed.append(i)
+                        say(f"cell {self.grid.cells[i].id} FAILED (exit {proc.returncode}); "
+                            f"its log: {self.out / 'cells' / (self.grid.cells[i].id + '.log')}")  # fmt: skip
+                    last = 0.0
+                for i in [i for i in queued if self.blocked(i, failed)]:
+                    queued.remove(i)
+                    failed.append(i)
+                    say(f"cell {self.grid.cells[i].id} cannot start: cell "
+                        f"c{self.forks[i].source:03d}, whose snapshot it forks from, failed")  # fmt: skip
+                for i in [i for i in queued if self.ready(i)][: self.jobs - len(running)]:
+                    queued.remove(i)
+                    log = open(self.out / "cells" / f"{self.grid.cells[i].id}.log", "ab")  # noqa: SIM115
+                    env = dict(os.environ, PYTHONUNBUFFERED="1")
+                    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO),
+                                                                      env.get("PYTHONPATH")]))  # fmt: skip
+                    running[i] = (subprocess.Popen(self.command(i), stdout=log,
+                                                   stderr=subprocess.STDOUT, env=env,
+                                                   preexec_fn=_die_with_parent(signal.SIGTERM)),
+                                  time.monotonic())  # fmt: skip
+                    log.close()
+                    fork = self.forks.get(i)
+                    say(f"cell {self.grid.cells[i].id} ({self.grid.cells[i].label()}) started"
+                        + (f", forked after {fork.stage} of c{fork.source:03d}" if fork and not
+                           (self.run_dir(i) / 'state.json').exists() else ""))  # fmt: skip
+                    last = 0.0
+                if queued and not running and not any(self.ready(i) for i in queued):
+                    raise RuntimeError("no cell can start (a snapshot was never left); this is "
+                                       "a bug: run again with --resume")  # fmt: skip
+                now = time.monotonic()
+                if now - last >= PROGRESS_EVERY_S:
+                    self.progress(queued, running, failed, walls, now - t0)
+                    last = now
+                time.sleep(POLL_S)
+        except KeyboardInterrupt:
+            self.stop(running)
+            raise
+        return failed
+
+    def blocked(self, i: int, failed: list[int]) -> bool:
+        fork = self.forks.get(i)
+        return (fork is not None and fork.source in failed and not self.ready(i))
+
+    def progress(self, queued: list[int], running: dict, failed: list[int], walls: list[float],
+                 elapsed: float) -> None:  # fmt: skip
+        n = len(self.grid.cells)
+        done = sum(self.done(i) for i in range(n))
+        eta = "after the first cell"
+        if walls:
+            left = len(queued) + len(running)
+            eta = f"~{sum(walls) / len(walls) * left / max(1, min(self.jobs, left)) / 60:.0f} min"
+        now = ", ".join(f"{self.grid.cells[i].id} {self.stage_of(i)}" for i in running)
+        say(f"grid {self.grid.name}: {done}/{n} done, {len(running)} running"
+            f"{f' ({now})' if now else ''}, {len(queued)} queued, {len(failed)} failed; "
+            f"{elapsed / 60:.0f} min so far, ETA {eta}")  # fmt: skip
+
+    def stop(self, running: dict) -> None:
+        """Ctrl-C: every running cell gets SIGINT (its services stop; --resume continues)."""
+        for proc, _ in running.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + 60.0
+        for proc, _ in running.values():
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
