@@ -16,7 +16,9 @@ stage is shared only when every stage before it is too. What a stage reads is th
   (:data:`LATER_RECIPE_KEYS`), ``[policy_b]`` / ``[train_b]`` (algorithm B), and ``[data]``'s
   mixture, weights and autonomous filter (round 0 trains on the human source alone, where the
   learner replaces the mixture by that source: learner/service.py);
-* not by ``human`` and ``train-0``: the evaluation knobs (:data:`EVAL_RECIPE_KEYS`).
+* not by ``human`` and ``train-0``: the evaluation knobs (:data:`EVAL_RECIPE_KEYS`);
+* not by ``human``: the learner's ``[policy]``, ``[train]``, ``[data]`` (so every training seed
+  and policy of a grid trains on the same demonstrations).
 
 Anything else counts, so a key may miss a sharing it could have had, never invent one.
 """
@@ -40,6 +42,9 @@ EVAL_RECIPE_KEYS = ("eval_trials", "eval_seed", "eval_horizon", "eval_success_ru
 """``[recipe]`` keys read only by the evaluation stages."""
 ROUND0_DATA_KEYS = ("mixture", "weights", "autonomous_filter")
 """``[data]`` keys round 0 ignores (it trains on the human source alone)."""
+LEARNER_TABLES = ("policy", "train", "data")
+"""The learner's tables: the human demonstrations (recorded by the cells, as ``[actor]`` and
+``[reset]`` say, or imported) never read them."""
 NEVER = ("bus",)
 """Tables no stage's outputs depend on."""
 
@@ -61,6 +66,9 @@ def _view(data: Mapping[str, Any], stage: str) -> dict[str, Any]:
     if kind in ("human", "train") and round0:
         for k in EVAL_RECIPE_KEYS:
             recipe.pop(k, None)
+    if kind == "human":
+        for k in LEARNER_TABLES:
+            out.pop(k, None)
     return out
 
 

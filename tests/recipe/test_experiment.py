@@ -1,0 +1,216 @@
+"""``autoil experiment`` without processes: grid files, stage keys, the sharing plan, forks and
+snapshots, the tables. (The grid end to end, with a killed cell: tests/recipe/test_run.py.)"""
+
+from __future__ import annotations
+
+import json
+import os
+import sqlite3
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from autoil.experiment import main as experiment_main
+from autoil.experiment import results
+from autoil.experiment.grid import dump_toml, load_grid, plan
+from autoil.recipe.keys import copy_run, fork, stage_keys
+from bus.errors import ConfigError
+from tests.conftest import REPO
+
+TINY = REPO / "tests" / "recipe" / "tiny_recipe.toml"
+STAGES = ["human", "train-0", "eval-0", "collect-1", "train-1", "eval-1"]
+
+
+def _grid(tmp_path: Path, axes: str, extra: str = "") -> Path:
+    path = tmp_path / "grid.toml"
+    path.write_text(f'[experiment]\nname = "g"\nbase = "{TINY}"\n{extra}\n[axes]\n{axes}\n')
+    return path
+
+
+def _base() -> dict:
+    return tomllib.loads(TINY.read_text())
+
+
+def _shared(a: dict, b: dict) -> list[str]:
+    """The stages two configs share (equal keys, in order, up to the first that differs)."""
+    ka, kb = stage_keys(a, STAGES), stage_keys(b, STAGES)
+    out = []
+    for s in STAGES:
+        if ka[s] != kb[s]:
+            break
+        out.append(s)
+    return out
+
+
+@pytest.mark.parametrize(("table", "key", "value", "shared"), [
+    ("recipe", "n_autonomous_kept", 5, ["human", "train-0", "eval-0"]),  # data scales
+    ("recipe", "train_mode", "finetune", ["human", "train-0", "eval-0"]),
+    ("policy_b", "num_samples", 8, ["human", "train-0", "eval-0"]),     # another algorithm B
+    ("data", "mixture", "weighted", ["human", "train-0", "eval-0"]),    # round 0: human alone
+    ("recipe", "eval_trials", 3, ["human", "train-0"]),                 # a new evaluation
+    ("train", "seed", 1, ["human"]),                                    # another pi_0
+    ("policy", "down_dims", [8, 16], ["human"]),
+    ("recipe", "n_human", 5, []),
+    ("actor", "horizon", 50, []),
+    ("recipe", "name", "other", STAGES),                                # names change nothing
+    ("bus", "mode", "client", STAGES),
+])  # fmt: skip
+def test_stage_keys_share_exactly_what_a_change_leaves_alone(table, key, value, shared):
+    a, b = _base(), _base()
+    b.setdefault(table, {})[key] = value
+    assert _shared(a, b) == shared
+    assert stage_keys(a, STAGES) == stage_keys(_base(), STAGES)  # deterministic
+
+
+def test_plan_forks_each_cell_from_the_deepest_earlier_match(tmp_path):
+    grid = load_grid(_grid(tmp_path, '"train.seed" = [0, 1]\n"recipe.n_autonomous_kept" = [2, 1]'))
+    assert [c.axes for c in grid.cells] == [
+        {"train.seed": 0, "recipe.n_autonomous_kept": 2}, {"train.seed": 0, "recipe.n_autonomous_kept": 1},
+        {"train.seed": 1, "recipe.n_autonomous_kept": 2}, {"train.seed": 1, "recipe.n_autonomous_kept": 1}]  # fmt: skip
+    forks, snaps = plan(grid.cells)
+    assert {i: (f.stage, f.source) for i, f in forks.items()} == {
+        1: ("eval-0", 0), 2: ("human", 0), 3: ("eval-0", 2)}  # fmt: skip
+    assert snaps == {0: {"eval-0": forks[1].key, "human": forks[2].key},
+                     2: {"eval-0": forks[3].key}}  # fmt: skip
+    assert grid.cells[0].data["train"]["seed"] == 0 and grid.cells[3].data["recipe"]["n_autonomous_kept"] == 1
+    assert grid.hash() == load_grid(tmp_path / "grid.toml").hash()
+
+
+@pytest.mark.parametrize(("axes", "extra", "match"), [
+    ('"recipe.n_humans" = [1, 2]', "", "unknown config key recipe.'n_humans'"),
+    ('"recipe.filter" = ["success", "some"]', "", r"cell c001 \(recipe.filter=some\)"),
+    ('"recipe.n_human" = []', "", "non-empty list"),
+    ('"recipe.n_human" = [2, 2]', "", "repeats a value"),
+    ('"n_human" = [1]', "", "name a table and a key"),
+    ('"recipe.n_human" = [1]', "baseline = 3", "experiment.baseline"),
+    ('"recipe.n_human" = [1]', "jobs = 3", "unknown key experiment.jobs"),
+])  # fmt: skip
+def test_bad_grids_are_clear_errors(tmp_path, axes, extra, match):
+    with pytest.raises(ConfigError, match=match):
+        load_grid(_grid(tmp_path, axes, extra))
+
+
+def test_grid_cli_plan_and_refusals(tmp_path, capsys):
+    path = _grid(tmp_path, '"recipe.n_autonomous_kept" = [2, 1]')
+    assert experiment_main([str(path), "--plan"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == ["c000 n_autonomous_kept=2: runs every stage; snapshots after: eval-0",
+                     "c001 n_autonomous_kept=1: forks after eval-0 of c000; snapshots after: -"]  # fmt: skip
+    (tmp_path / "bad.toml").write_text('[experiment]\nname = "g"\n')
+    assert experiment_main([str(tmp_path / "bad.toml"), "--out", str(tmp_path / "o")]) == 2
+    assert "experiment.base" in capsys.readouterr().err
+    assert experiment_main(["report", str(tmp_path / "nothing")]) == 2
+
+
+def test_cell_configs_round_trip_through_toml():
+    data = _base()
+    data["data"] = {"weights": {"human": 0.25, "auto nomous": 0.75}, "sources": ["human"]}
+    data["x"] = {"f": float("inf"), "s": 'quote " and \\ backslash', "b": False,
+                 "nested": {"deeper": {"k": [1, 2.5]}}}  # fmt: skip
+    assert tomllib.loads(dump_toml(data)) == data
+
+
+def _run_dir(root: Path, keys: dict[str, str], done: list[str]) -> Path:
+    """A run directory as the conductor leaves one: state, an episode, an index with rows."""
+    (root / "store" / "episodes" / "Lift").mkdir(parents=True)
+    (root / "store" / "episodes" / "Lift" / "e1.mcap").write_bytes(b"mcap bytes")
+    db = sqlite3.connect(str(root / "store" / "index.sqlite"))
+    db.execute("PRAGMA journal_mode=WAL")
+    db.execute("CREATE TABLE t (x)")
+    db.execute("INSERT INTO t VALUES (1), (2)")
+    db.commit()
+    (root / "logs").mkdir()
+    (root / "logs" / "store.log").write_text("x")
+    state = {"run_id": "r-1", "config_hash": "h0", "stages": {s: {"wall_s": 1} for s in done},
+             "stage_keys": {s: keys[s] for s in done}}  # fmt: skip
+    (root / "state.json").write_text(json.dumps(state, sort_keys=True))
+    db.close()
+    return root
+
+
+def test_fork_copies_a_prefix_and_refuses_anything_else(tmp_path):
+    keys = stage_keys(_base(), STAGES)
+    src = _run_dir(tmp_path / "src", keys, ["human", "train-0", "eval-0"])
+    db = sqlite3.connect(str(src / "store" / "index.sqlite"))  # the store still has it open
+    db.execute("INSERT INTO t VALUES (3)")
+    db.commit()
+    snap = tmp_path / "shared" / "k"
+    copy_run(src, snap)
+    assert not (snap / "logs").exists() and not list(snap.rglob("*-wal"))
+    with pytest.raises(FileExistsError):
+        copy_run(src, snap)
+    got = sqlite3.connect(str(snap / "store" / "index.sqlite")).execute("SELECT x FROM t").fetchall()
+    assert sorted(got) == [(1,), (2,), (3,)]  # the backup holds what the WAL held
+    mcap = snap / "store" / "episodes" / "Lift" / "e1.mcap"
+    assert os.stat(mcap).st_ino == os.stat(src / "store/episodes/Lift/e1.mcap").st_ino  # linked
+
+    out = tmp_path / "cell"
+    assert fork(snap, out, keys, "h1") == ["human", "train-0", "eval-0"]
+    state = json.loads((out / "state.json").read_text())
+    assert state["config_hash"] == "h1" and state["run_id"] == "r-1"
+    other = _base()
+    other["recipe"]["n_human"] = 9  # another human stage: the snapshot is not this run's prefix
+    with pytest.raises(ValueError, match="stage eval-0 was made from other inputs"):
+        fork(snap, tmp_path / "c2", stage_keys(other, STAGES), "h2")
+    with pytest.raises(ValueError, match="not empty"):
+        fork(snap, out, keys, "h1")
+    gap = _run_dir(tmp_path / "gap", keys, ["human", "eval-0"])
+    with pytest.raises(ValueError, match="not the first stages"):
+        fork(gap, tmp_path / "c3", keys, "h3")
+    with pytest.raises(ValueError, match="no readable state.json"):
+        fork(tmp_path / "missing", tmp_path / "c4", keys, "h4")
+
+
+def _report(path: Path, outcomes0: list[int], outcomes: list[int], human_s: float) -> None:
+    def ev(o: list[int]) -> dict:
+        k = sum(o)
+        return {"successes": k, "trials": len(o), "success_rate": k / len(o), "ci95": [0.0, 1.0],
+                "trial_seeds": list(range(100, 100 + len(o))), "outcomes": o}  # fmt: skip
+
+    path.mkdir(parents=True)
+    rep = {"run_id": "r", "policies": [
+        {"round": 0, "version": "v0", "evaluation": ev(outcomes0), "data": {"human": 4, "autonomous": 0}},
+        {"round": 1, "version": "v1", "algorithm": "diffusion", "evaluation": ev(outcomes),
+         "data": {"human": 4, "autonomous": 2}}],
+        "effort": {"human_demo_s": human_s, "operator_s": 0.0, "resets": 3, "wall_s": 9.0}}  # fmt: skip
+    (path / "report.json").write_text(json.dumps(rep))
+
+
+def test_results_pair_each_cell_with_the_baseline_and_spread_over_seeds(tmp_path):
+    axes = {"recipe.n_autonomous_kept": [2, 8], "train.seed": [0, 1]}
+    cells = [{"id": f"c00{i}", "axes": {"recipe.n_autonomous_kept": n, "train.seed": s}}
+             for i, (n, s) in enumerate([(2, 0), (2, 1), (8, 0), (8, 1)])]  # fmt: skip
+    (tmp_path / "experiment.json").write_text(json.dumps(
+        {"name": "g", "axes": axes, "baseline": 0, "sharing": True, "cells": cells}))
+    _report(tmp_path / "cells" / "c000", [0, 0, 1, 0], [0, 1, 1, 0], 60.0)
+    _report(tmp_path / "cells" / "c001", [0, 0, 1, 0], [1, 1, 1, 0], 60.0)
+    _report(tmp_path / "cells" / "c002", [0, 0, 1, 0], [1, 1, 1, 1], 60.0)  # c003 unfinished
+    res = results.write(tmp_path)
+    c0, c1, c2, c3 = res["cells"]
+    assert res["done"] == 3 and not c3["done"] and "vs_baseline" not in c0
+    assert c2["vs_baseline"]["table"] == {"both": 2, "only_second": 2, "only_first": 0, "neither": 0}
+    assert c2["vs_baseline"]["difference"] == 0.5 and c2["success_per_human_minute"] == 1.0
+    assert c1["final"]["successes"] == 3 and c1["round0"]["successes"] == 1
+    groups = {g["axes"]["recipe.n_autonomous_kept"]: g for g in res["seed_groups"]}
+    assert groups[2]["n_seeds"] == 2 and groups[2]["mean"] == 0.625 and groups[2]["sd"] == pytest.approx(0.1768, abs=1e-4)
+    assert groups[8]["n_seeds"] == 1 and groups[8]["sd"] is None
+    md = (tmp_path / "results.md").read_text()
+    assert "| c003 | 8 | 1 | not finished |" in md and "## Over training seeds" in md
+    assert "+0.50 [" in md and (tmp_path / "success.png").stat().st_size > 1000
+
+
+def test_run_refuses_a_stage_it_lacks_and_a_foreign_snapshot(tmp_path, capsys):
+    from autoil.run_cmd import main as run_main
+
+    assert run_main([str(TINY), "--out", str(tmp_path / "a"), "--snapshot-after",
+                     f"collect-2={tmp_path / 's'}"]) == 2  # fmt: skip
+    assert "collect-2: not a stage of this run" in capsys.readouterr().err
+    assert run_main([str(TINY), "--out", str(tmp_path / "b"), "--snapshot-after", "eval-0"]) == 2
+    assert "expected STAGE=DIR" in capsys.readouterr().err
+    other = _base()
+    other["recipe"]["n_human"] = 9
+    snap = _run_dir(tmp_path / "snap", stage_keys(other, STAGES), ["human"])
+    assert run_main([str(TINY), "--out", str(tmp_path / "c"), "--fork-from", str(snap)]) == 2
+    assert "stage human was made from other inputs" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()  # nothing made
