@@ -33,6 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT",
                    help="every cell uses the services of a running fleet (stages are then not "
                         "shared: the fleet's store is not the cells' own)")  # fmt: skip
+    p.add_argument("--k8s", action="store_true",
+                   help="write DIR/k8s/{configmap,job}.json: the cells as a Kubernetes Indexed "
+                        "Job against the fleet at --connect (runs nothing here; "
+                        "autoil/experiment/k8s.py)")  # fmt: skip
     p.add_argument("--plan", action="store_true",
                    help="print the cells and what they share, run nothing")
     return p
@@ -77,8 +81,20 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{c.id} {c.label()}: {share}; snapshots after: {leave}")
             return 0
         out = args.out or Path("runs") / grid.name
+        if args.k8s and len(args.connect) != 1:
+            raise ConfigError("--k8s needs the fleet's router as one --connect ENDPOINT (e.g. "
+                              "tls/router:7447 inside the cluster)")  # fmt: skip
         runner = GridRunner(grid, out, resume=args.resume, jobs=args.jobs,
-                            connect=tuple(args.connect))  # fmt: skip
+                            connect=tuple(args.connect), layout="k8s" if args.k8s else "local")  # fmt: skip
+        if args.k8s:
+            from autoil.experiment import k8s
+
+            paths = k8s.write(grid, runner.out, args.connect[0], args.jobs)
+            print(f"wrote {', '.join(map(str, paths))}: {len(grid.cells)} cells, {args.jobs} at "
+                  f"a time. Run: kubectl -n autoil apply -f {paths[0].parent}/ ; then copy the "
+                  f"claim {k8s.CLAIM}'s cells/ into {runner.out / 'cells'}/ and run: autoil "
+                  f"experiment report {runner.out}")  # fmt: skip
+            return 0
     except (ConfigError, ValueError, OSError) as exc:
         print(f"autoil experiment: {exc}", file=sys.stderr)
         return 2

@@ -8,7 +8,8 @@ human effort (demonstration and operator seconds, resets) with the success per h
 A grid with a ``train.seed`` axis gets a second table: each setting of the other axes with the
 mean and standard deviation of its final success rate over the training seeds (and their n).
 A grid with exactly two other axes gets the study's layout as well: rows = the first axis,
-columns = the second.
+columns = the second. Each cell's own figures (initial states, end-effector paths, success and
+data per round) are linked per cell.
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ from typing import Any
 from autoil import stats
 
 SEED_AXIS = "train.seed"
+FIGURES = ("initial_states.png", "trajectories.png", "success_per_round.png", "data_per_round.png")
+"""A cell's own figures (its run's report and ``autoil plot``), linked from results.md."""
 
 
 def _outcomes(ev: dict[str, Any] | None) -> dict[int, bool] | None:
@@ -37,9 +40,20 @@ def _rate(ev: dict[str, Any] | None) -> dict[str, Any] | None:
     return {k: ev[k] for k in ("successes", "trials", "success_rate", "ci95")}
 
 
-def cell_result(out: Path, cell: dict[str, Any]) -> dict[str, Any]:
-    """One cell's row ({"id", "axes", "done": False} while it has no report)."""
-    path = out / "cells" / cell["id"] / "report.json"
+def cell_dir(man: dict[str, Any], cell: dict[str, Any]) -> str:
+    """A cell's run directory relative to the experiment's (by the manifest's layout)."""
+    if man.get("layout") == "k8s":
+        from autoil.experiment.k8s import run_dir
+
+        return run_dir(cell["index"])
+    return f"cells/{cell['id']}"
+
+
+def cell_result(out: Path, cell: dict[str, Any], rel: str = "") -> dict[str, Any]:
+    """One cell's row ({"id", "axes", "done": False} while it has no report); ``rel``: its run
+    directory under ``out`` (default cells/<id>)."""
+    rel = rel or f"cells/{cell['id']}"
+    path = out / rel / "report.json"
     row: dict[str, Any] = {"id": cell["id"], "axes": cell["axes"], "done": path.exists()}
     if not row["done"]:
         return row
@@ -59,6 +73,7 @@ def cell_result(out: Path, cell: dict[str, Any]) -> dict[str, Any]:
     row["success_per_human_minute"] = (round(fr["success_rate"] / (human_s / 60), 4)
                                        if fr and human_s > 0 else None)  # fmt: skip
     row["_outcomes"] = _outcomes(final["evaluation"])
+    row["figures"] = [f"{rel}/{f}" for f in FIGURES if (out / rel / f).exists()]
     return row
 
 
@@ -84,7 +99,7 @@ def seed_groups(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def build(out: Path) -> dict[str, Any]:
     out = Path(out)
     man = json.loads((out / "experiment.json").read_text())
-    rows = [cell_result(out, c) for c in man["cells"]]
+    rows = [cell_result(out, c, cell_dir(man, c)) for c in man["cells"]]
     base = rows[man["baseline"]]
     for r in rows:
         if r is base or not r["done"] or not base["done"]:
@@ -165,6 +180,14 @@ def markdown(res: dict[str, Any]) -> str:
             cells = [by.get((json.dumps(rv), json.dumps(cv))) for cv in cols_v]
             lines.append(f"| {rv} | " + " | ".join(_ci(c.get("final")) if c and c["done"]
                                                    else "-" for c in cells) + " |")  # fmt: skip
+    figs = [(r["id"], f) for r in res["cells"] for f in r.get("figures", [])]
+    if figs:
+        lines += ["", "## Each cell's figures", "",
+                  "Initial states and end-effector paths of each cell's episodes, and its "
+                  "success and data per round (`autoil plot`, written by its run):", ""]  # fmt: skip
+        for cid in dict.fromkeys(c for c, _ in figs):
+            lines.append(f"- {cid}: " + ", ".join(f"[{Path(f).stem}]({f})" for c, f in figs
+                                                  if c == cid))  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

@@ -37,10 +37,13 @@ def say(text: str) -> None:
 
 class GridRunner:
     def __init__(self, grid: Grid, out: Path, *, resume: bool = False, jobs: int = 1,
-                 connect: tuple[str, ...] = ()):  # fmt: skip
+                 connect: tuple[str, ...] = (), layout: str = "local"):  # fmt: skip
+        """``layout``: ``local`` (cells run here, DIR/cells/cNNN) or ``k8s`` (an Indexed Job
+        runs them, DIR/cells/k<i>: autoil.experiment.k8s); recorded in experiment.json."""
         if jobs < 1:
             raise ConfigError("--jobs must be >= 1")
         self.grid, self.out, self.jobs, self.connect = grid, Path(out).resolve(), jobs, connect
+        self.layout = layout
         self.sharing = not connect
         """Stages are shared by copying run directories, which holds the episodes only where the
         store is the run's own (embedded); with --connect every cell runs all its stages."""
@@ -69,6 +72,7 @@ class GridRunner:
         g = self.grid
         return {"name": g.name, "grid": str(g.path), "base": str(g.base), "grid_hash": g.hash(),
                 "axes": g.axes, "baseline": g.baseline, "sharing": self.sharing,
+                "layout": self.layout,
                 "connect": list(self.connect),
                 "cells": [{"id": c.id, "index": c.index, "axes": c.axes, "keys": c.keys,
                            "fork": vars(self.forks[c.index]) if c.index in self.forks else None,

@@ -228,3 +228,52 @@ def test_dockerfiles(name: str) -> None:
 def test_secure_client_template_points_at_router_port() -> None:
     text = (REPO / "broker_cfg" / "lan-secure-client.json5").read_text()
     assert f'"tls/ROUTER_HOST:{_router_port()}"' in text
+
+
+# --- autoil experiment --k8s: a grid as an Indexed Job -----------------------------------------
+def test_experiment_k8s_job_runs_each_cell_with_its_config_and_secrets(secrets_dir: Path,
+                                                                       tmp_path: Path) -> None:  # fmt: skip
+    from autoil.experiment import k8s
+    from autoil.experiment.grid import load_grid
+    from autoil.recipe import Conductor
+    from autoil.run_cmd import build_parser as run_parser
+
+    grid = load_grid(REPO / "tests" / "recipe" / "tiny_grid.toml")
+    config_map, job = k8s.resources(grid, "tls/router:7447", jobs=2)
+    spec = job["spec"]
+    assert (spec["completionMode"], spec["completions"], spec["parallelism"]) == ("Indexed", 2, 2)
+    pod = spec["template"]["spec"]
+    (c,) = pod["containers"]
+    assert c["image"] in {t.split(":")[0] for t in IMAGES}
+    (index_env,) = [e for e in c["env"] if e["name"] == "JOB_COMPLETION_INDEX"]
+    assert "job-completion-index" in index_env["valueFrom"]["fieldRef"]["fieldPath"]
+    mounts = {m["name"]: m["mountPath"] for m in c["volumeMounts"]}
+    volumes = {v["name"]: v for v in pod["volumes"]}
+    assert volumes["grid"]["configMap"]["name"] == config_map["metadata"]["name"]
+    assert volumes["runs"]["persistentVolumeClaim"]["claimName"] == k8s.CLAIM
+    mounted: dict[str, Path] = {}  # what the pod sees in the secrets folder, from which bundle
+    for source in volumes["zenoh"]["projected"]["sources"]:
+        role = source["secret"]["name"].removeprefix("autoil-zenoh-")
+        for item in source["secret"]["items"]:
+            assert item["key"] in bundle_files(role), f"{item['key']} is not in the {role} bundle"
+            assert item["path"] not in mounted, f"{item['path']} mounted twice"
+            mounted[item["path"]] = secrets_dir / "roles" / role / item["key"]
+    pod_secrets = tmp_path / "zenoh"
+    pod_secrets.mkdir()
+    for name, src in mounted.items():
+        shutil.copy(src, pod_secrets / name)
+    for i, cell in enumerate(grid.cells):
+        argv = [a.replace("$(JOB_COMPLETION_INDEX)", str(i)) for a in c["args"]]
+        args = run_parser().parse_args(argv[1:])
+        assert argv[0] == "run" and args.resume and args.connect == ["tls/router:7447"]
+        assert str(args.config).startswith(mounts["grid"] + "/")
+        assert str(args.out) == f"{mounts['runs']}/{k8s.run_dir(i)}"
+        text = config_map["data"][args.config.name]
+        assert tomllib.loads(text) == cell.data
+        assert str(args.fleet_secrets) == mounts["zenoh"]
+        cfg = tmp_path / args.config.name
+        cfg.write_text(text)
+        # the conductor accepts the pod's files: its three roles' configs and the signing key
+        cond = Conductor(cfg, tmp_path / f"run-{i}", connect=tuple(args.connect),
+                         secrets=pod_secrets)  # fmt: skip
+        assert cond.public_key == (pod_secrets / "checkpoint-signing.pub").resolve()

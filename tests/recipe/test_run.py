@@ -191,6 +191,7 @@ def test_grid_shares_round_0_and_resumes_a_cell_killed_in_round_1(tmp_path: Path
     assert c1["round0"] == c0["round0"] and c0["human_s"] > 0
     md = (out / "results.md").read_text()
     assert "| c001 | 1 | 1 | " in md and "| baseline |" in md and (out / "success.png").exists()
+    assert "[trajectories](cells/c001/trajectories.png)" in md and c1["figures"]
     rebuilt = subprocess.run([sys.executable, "-m", "autoil.cli", "experiment", "report",
                               str(out)], cwd=REPO, capture_output=True, text=True)  # fmt: skip
     assert rebuilt.returncode == 0 and "2/2 cells done" in rebuilt.stdout, rebuilt.stderr

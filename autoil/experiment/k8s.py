@@ -1,0 +1,94 @@
+"""A grid's cells as a Kubernetes Indexed Job against a running fleet (``--k8s``).
+
+``autoil experiment GRID --out DIR --k8s --connect tls/router:7447 [--jobs J]`` writes, and runs
+nothing:
+
+* ``DIR/k8s/configmap.json``: ConfigMap ``autoil-grid-<name>``, one key ``cell-<i>.toml`` per
+  cell (its whole config);
+* ``DIR/k8s/job.json``: Job ``autoil-grid-<name>``, ``completionMode: Indexed``, one completion
+  per cell, ``parallelism`` J; pod i runs ``autoil run /etc/autoil/grid/cell-<i>.toml --out
+  /var/lib/autoil/grid/cells/k<i> --resume --connect EP --fleet-secrets /etc/autoil/zenoh``
+  (``--resume``: a restarted pod continues its cell after the last finished stage; on a fresh
+  directory it starts). The conductor is the operator and starts the cell's actors and reset
+  services, so the pod mounts those three roles' client configs (secrets ``autoil-zenoh-actor``,
+  ``-reset``, ``-operator``, as deploy/README.md makes them) and the actor bundle's
+  ``checkpoint-signing.pub``; run directories go to the PersistentVolumeClaim
+  ``autoil-grid-runs`` (yours to provide, ReadWriteMany when J > 1);
+* ``DIR/experiment.json`` with ``layout = "k8s"`` (cell i's run: ``DIR/cells/k<i>``) and
+  ``sharing = false`` (the cells use the fleet's store).
+
+Then ``kubectl -n autoil apply -f DIR/k8s/``; when the Job completes, copy the claim's
+``cells/`` into ``DIR/cells/`` and ``autoil experiment report DIR`` writes the tables.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from autoil.experiment.grid import Grid, dump_toml
+
+IMAGE = "autoil"
+GRID_DIR, RUNS_DIR, SECRETS_DIR = "/etc/autoil/grid", "/var/lib/autoil/grid", "/etc/autoil/zenoh"
+CLAIM = "autoil-grid-runs"
+ROLE_ITEMS = {"actor": ("client-actor.json5", "ca.pem", "checkpoint-signing.pub"),
+              "reset": ("client-reset.json5",), "operator": ("client-operator.json5",)}
+"""What the conductor's pod mounts from each role's secret (ca.pem once)."""
+
+
+def run_dir(index: int) -> str:
+    """Cell ``index``'s run directory, relative to the experiment directory."""
+    return f"cells/k{index}"
+
+
+def resources(grid: Grid, endpoint: str, jobs: int, image: str = IMAGE) -> list[dict[str, Any]]:
+    """The ConfigMap and the Job of ``grid`` (plain dicts, as YAML would load them)."""
+    name = f"autoil-grid-{grid.name}".lower().replace("_", "-")[:52]
+    labels = {"app.kubernetes.io/part-of": "autoil", "autoil/grid": name}
+    config_map = {"apiVersion": "v1", "kind": "ConfigMap",
+                  "metadata": {"name": name, "labels": labels},
+                  "data": {f"cell-{c.index}.toml": dump_toml(c.data) for c in grid.cells}}  # fmt: skip
+    idx = "$(JOB_COMPLETION_INDEX)"
+    args = ["run", f"{GRID_DIR}/cell-{idx}.toml", "--out", f"{RUNS_DIR}/cells/k{idx}", "--resume",
+            "--connect", endpoint, "--fleet-secrets", SECRETS_DIR]  # fmt: skip
+    secrets = [{"secret": {"name": f"autoil-zenoh-{role}",
+                           "items": [{"key": k, "path": k} for k in items]}}
+               for role, items in ROLE_ITEMS.items()]  # fmt: skip
+    container = {
+        "name": "cell", "image": image, "args": args,
+        "env": [{"name": "JOB_COMPLETION_INDEX", "valueFrom": {"fieldRef": {
+            "fieldPath": "metadata.annotations['batch.kubernetes.io/job-completion-index']"}}},
+            {"name": "MUJOCO_GL", "value": "egl"}],
+        "resources": {"requests": {"cpu": "2", "memory": "4Gi"}, "limits": {"memory": "8Gi"}},
+        "volumeMounts": [{"name": "grid", "mountPath": GRID_DIR, "readOnly": True},
+                         {"name": "zenoh", "mountPath": SECRETS_DIR, "readOnly": True},
+                         {"name": "runs", "mountPath": RUNS_DIR}],
+    }  # fmt: skip
+    job = {"apiVersion": "batch/v1", "kind": "Job", "metadata": {"name": name, "labels": labels},
+           "spec": {"completionMode": "Indexed", "completions": len(grid.cells),
+                    "parallelism": max(1, min(jobs, len(grid.cells))),
+                    "backoffLimit": 3 * len(grid.cells),
+                    "template": {"metadata": {"labels": labels}, "spec": {
+                        "restartPolicy": "OnFailure",
+                        "securityContext": {"runAsUser": 10001, "fsGroup": 10001},
+                        "containers": [container],
+                        "volumes": [{"name": "grid", "configMap": {"name": name}},
+                                    {"name": "zenoh", "projected": {"sources": secrets,
+                                                                    "defaultMode": 0o440}},
+                                    {"name": "runs", "persistentVolumeClaim": {
+                                        "claimName": CLAIM}}]}}}}  # fmt: skip
+    return [config_map, job]
+
+
+def write(grid: Grid, out: Path, endpoint: str, jobs: int) -> list[Path]:
+    """``out/k8s/configmap.json`` and ``job.json`` (JSON, which kubectl reads as it reads YAML,
+    without a YAML library at run time); their paths."""
+    folder = Path(out) / "k8s"
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for doc, fname in zip(resources(grid, endpoint, jobs), ("configmap.json", "job.json")):
+        path = folder / fname
+        path.write_text(json.dumps(doc, indent=1) + "\n")
+        paths.append(path)
+    return paths
