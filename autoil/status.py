@@ -10,6 +10,9 @@ Exits 0 when anybody answered, 1 when nobody is reachable.
 episodes/s, success rates, learner state and loss, store size, open operator requests (see
 :mod:`telemetry.dashboard`; actors show frames and steps/s only with ``--telemetry``).
 
+``--experiment DIR`` (with or without ``--watch``): the progress of the ``autoil experiment`` grid
+in DIR (its runner's ``DIR/progress.json``), and whether its runner still runs.
+
 ``status`` joins as a Zenoh *client* unless ``--mode`` says otherwise: a client sees the whole
 fleet through the router or peer it connects to, without opening links to every peer (a frozen
 peer would stall those links).
@@ -23,6 +26,7 @@ import os
 import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 from bus import codec
 from bus.errors import BusError, ConfigError, MessageError
@@ -40,8 +44,48 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--watch", action="store_true", help="live dashboard until Ctrl-C")
     p.add_argument("--interval", type=float, default=2.0, help="--watch: seconds per refresh")
     p.add_argument("--count", type=int, default=0, help="--watch: stop after N screens (0: never)")
+    p.add_argument("--experiment", type=Path, metavar="DIR",
+                   help="show the progress of the grid in DIR (autoil experiment: cells done, "
+                        "running with their stage, queued, failed, ETA) instead of the bus")  # fmt: skip
     add_bus_flags(p)
     return p
+
+
+def experiment_status(args: argparse.Namespace) -> int:
+    """``--experiment DIR`` (``--watch``: every ``--interval``): the grid's progress.json."""
+    from autoil.experiment.runner import progress_line
+
+    path, shown = args.experiment / "progress.json", 0
+    while True:
+        try:
+            p = json.loads(path.read_text())
+        except (OSError, ValueError):
+            print(f"autoil status: {args.experiment} has no progress.json (not an experiment "
+                  "directory, or its runner has not started)", file=sys.stderr)  # fmt: skip
+            return 1
+        age = time.time() - float(p.get("updated_unix", 0))
+        alive = _pid_alive(int(p.get("pid", 0)))
+        line = progress_line(p) + f" (updated {age:.0f} s ago)"
+        if not alive and len(p["done"]) < p["cells"]:
+            line += (f"; its runner (pid {p.get('pid')}) is not running: continue with autoil "
+                     f"experiment GRID --out {args.experiment} --resume")  # fmt: skip
+        print(line, flush=True)
+        shown += 1
+        if not args.watch or (args.count and shown >= args.count):
+            return 0
+        time.sleep(args.interval)
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def success_alarms(bus: Bus, timeout_s: float) -> list[dict]:
@@ -72,6 +116,8 @@ def render(members: list[Member]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.experiment is not None:
+        return experiment_status(args)
     setup_logging(args.verbose - 1)
     try:
         cfg = resolve(args).bus

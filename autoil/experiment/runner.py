@@ -35,6 +35,16 @@ def say(text: str) -> None:
     _say(text, "autoil experiment")
 
 
+def progress_line(p: dict[str, Any]) -> str:
+    """One line of a grid's progress (``progress.json``'s fields)."""
+    eta = "after the first cell" if p.get("eta_s") is None else f"~{p['eta_s'] / 60:.0f} min"
+    now = ", ".join(f"{k} {v}" for k, v in p["running"].items())
+    so_far = f"{p['elapsed_s'] / 60:.0f} min so far, " if "elapsed_s" in p else ""
+    return (f"grid {p['name']}: {len(p['done'])}/{p['cells']} done, {len(p['running'])} running"
+            f"{f' ({now})' if now else ''}, {len(p['queued'])} queued, {len(p['failed'])} "
+            f"failed; {so_far}ETA {eta}")  # fmt: skip
+
+
 class GridRunner:
     def __init__(self, grid: Grid, out: Path, *, resume: bool = False, jobs: int = 1,
                  connect: tuple[str, ...] = (), layout: str = "local"):  # fmt: skip
@@ -178,7 +188,9 @@ class GridRunner:
                 if now - last >= PROGRESS_EVERY_S:
                     self.progress(queued, running, failed, walls, now - t0)
                     last = now
+                self.write_progress(queued, running, failed, walls)
                 time.sleep(POLL_S)
+            self.write_progress(queued, running, failed, walls)
         except KeyboardInterrupt:
             self.stop(running)
             raise
@@ -188,18 +200,33 @@ class GridRunner:
         fork = self.forks.get(i)
         return (fork is not None and fork.source in failed and not self.ready(i))
 
+    def eta_s(self, left: int, walls: list[float]) -> float | None:
+        """Seconds until the grid is done, from the mean wall of the cells finished so far."""
+        if not walls:
+            return None
+        return sum(walls) / len(walls) * left / max(1, min(self.jobs, left))
+
     def progress(self, queued: list[int], running: dict, failed: list[int], walls: list[float],
                  elapsed: float) -> None:  # fmt: skip
-        n = len(self.grid.cells)
-        done = sum(self.done(i) for i in range(n))
-        eta = "after the first cell"
-        if walls:
-            left = len(queued) + len(running)
-            eta = f"~{sum(walls) / len(walls) * left / max(1, min(self.jobs, left)) / 60:.0f} min"
-        now = ", ".join(f"{self.grid.cells[i].id} {self.stage_of(i)}" for i in running)
-        say(f"grid {self.grid.name}: {done}/{n} done, {len(running)} running"
-            f"{f' ({now})' if now else ''}, {len(queued)} queued, {len(failed)} failed; "
-            f"{elapsed / 60:.0f} min so far, ETA {eta}")  # fmt: skip
+        say(progress_line({**self.snapshot_of(queued, running, failed, walls),
+                           "elapsed_s": elapsed}))  # fmt: skip
+
+    def snapshot_of(self, queued: list[int], running: dict, failed: list[int],
+                    walls: list[float]) -> dict[str, Any]:  # fmt: skip
+        ids = [c.id for c in self.grid.cells]
+        return {"name": self.grid.name, "cells": len(ids), "pid": os.getpid(),
+                "done": [ids[i] for i in range(len(ids)) if self.done(i)],
+                "running": {ids[i]: self.stage_of(i) for i in running},
+                "queued": [ids[i] for i in queued], "failed": [ids[i] for i in failed],
+                "eta_s": self.eta_s(len(queued) + len(running), walls),
+                "updated_unix": time.time()}  # fmt: skip
+
+    def write_progress(self, queued: list[int], running: dict, failed: list[int],
+                       walls: list[float]) -> None:  # fmt: skip
+        """``DIR/progress.json`` (``autoil status --experiment DIR`` shows it)."""
+        tmp = self.out / ".progress.tmp"
+        tmp.write_text(json.dumps(self.snapshot_of(queued, running, failed, walls)))
+        os.replace(tmp, self.out / "progress.json")
 
     def stop(self, running: dict) -> None:
         """Ctrl-C: every running cell gets SIGINT (its services stop; --resume continues)."""

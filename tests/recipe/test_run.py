@@ -76,6 +76,24 @@ def _pid_of(marker: str) -> int:
     return pid
 
 
+def _status(out: Path) -> str:
+    """``autoil status --experiment OUT``'s line."""
+    res = subprocess.run([sys.executable, "-m", "autoil.cli", "status", "--experiment", str(out)],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    return res.stdout
+
+
+def _wait_status(out: Path, text: str, timeout_s: float) -> None:
+    deadline, line = time.monotonic() + timeout_s, ""
+    while time.monotonic() < deadline:
+        line = _status(out)
+        if text in line:
+            return
+        time.sleep(0.5)
+    raise AssertionError(f"autoil status --experiment never said {text!r}; last: {line}")
+
+
 def test_grid_shares_round_0_and_resumes_a_cell_killed_in_round_1(tmp_path: Path) -> None:
     """``autoil experiment`` on the tiny grid: c000 runs the tiny recipe (pi_0 = DP, B = IDQL);
     c001 (one kept rollout instead of two) forks from c000's snapshot after eval-0, so pi_0 is
@@ -85,14 +103,17 @@ def test_grid_shares_round_0_and_resumes_a_cell_killed_in_round_1(tmp_path: Path
     out = tmp_path / "grid"
     first = _experiment(str(GRID), "--out", str(out))
     log = _wait_for(first, "cell c001 (n_autonomous_kept=1) started, forked after eval-0 of c000",
-                    400)  # fmt: skip
+                    900)  # c000's whole recipe: ~2 min on 2 idle cores  # fmt: skip
     c001 = out / "cells" / "c001"
     _wait_in_file(out / "cells" / "c001.log", "stage collect-1: started", 120)
+    _wait_status(out, "1/2 done, 1 running (c001 collect-1), 0 queued, 0 failed", 30)
     time.sleep(3)  # round 1's cells are collecting
     os.kill(_pid_of(f"run\x00{out / 'cells' / 'c001.toml'}"), signal.SIGKILL)  # its conductor
     log += _wait_for(first, "results:", 120)
     assert first.wait(30) == 3 and "cell c001 FAILED" in log
     assert "cell c000 (n_autonomous_kept=2) done" in log
+    line = _status(out)
+    assert "1/2 done, 0 running, 0 queued, 1 failed" in line and "is not running: continue" in line
     before = json.loads((c001 / "state.json").read_text())
     assert set(before["stages"]) == {"human", "train-0", "eval-0"}
     _wait_gone(str(c001), timeout_s=60)  # the children got SIGTERM with their parent's death
@@ -101,9 +122,11 @@ def test_grid_shares_round_0_and_resumes_a_cell_killed_in_round_1(tmp_path: Path
     assert again.wait(60) == 2 and "--resume" in again.stdout.read()
 
     resumed = _experiment(str(GRID), "--out", str(out), "--resume")
-    log = _wait_for(resumed, "results:", 400)
+    log = _wait_for(resumed, "results:", 600)
     assert resumed.wait(30) == 0, log
     assert "1 done, 1 to run" in log and "cell c001 (n_autonomous_kept=1) done" in log
+    line = _status(out)
+    assert "2/2 done, 0 running" in line and "not running" not in line
     cell_log = (out / "cells" / "c001.log").read_text()
     assert "forked from" in cell_log and "resuming" in cell_log
     for stage in ("human", "train-0", "eval-0"):  # never run by c001: c000's, shared
