@@ -104,6 +104,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nautoil experiment: interrupted; continue with: autoil experiment {args.grid} "
               f"--out {out} --resume", file=sys.stderr)  # fmt: skip
         return 130
+    except RuntimeError as exc:  # no cell can start
+        print(f"autoil experiment: {exc}", file=sys.stderr)
+        return 3
     res = results.write(runner.out)
     say(f"results: {runner.out / 'results.md'} ({res['done']}/{len(res['cells'])} cells done)")
     if failed:

@@ -167,6 +167,8 @@ class GridRunner:
                         f"c{self.forks[i].source:03d}, whose snapshot it forks from, failed")  # fmt: skip
                 for i in [i for i in queued if self.ready(i)][: self.jobs - len(running)]:
                     queued.remove(i)
+                    fork = self.forks.get(i)
+                    forking = fork is not None and not (self.run_dir(i) / "state.json").exists()
                     log = open(self.out / "cells" / f"{self.grid.cells[i].id}.log", "ab")  # noqa: SIM115
                     env = dict(os.environ, PYTHONUNBUFFERED="1")
                     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO),
@@ -176,14 +178,17 @@ class GridRunner:
                                                    preexec_fn=_die_with_parent(signal.SIGTERM)),
                                   time.monotonic())  # fmt: skip
                     log.close()
-                    fork = self.forks.get(i)
                     say(f"cell {self.grid.cells[i].id} ({self.grid.cells[i].label()}) started"
-                        + (f", forked after {fork.stage} of c{fork.source:03d}" if fork and not
-                           (self.run_dir(i) / 'state.json').exists() else ""))  # fmt: skip
+                        + (f", forked after {fork.stage} of c{fork.source:03d}" if forking and
+                           fork else ""))  # fmt: skip
                     last = 0.0
                 if queued and not running and not any(self.ready(i) for i in queued):
-                    raise RuntimeError("no cell can start (a snapshot was never left); this is "
-                                       "a bug: run again with --resume")  # fmt: skip
+                    f = self.forks[queued[0]]
+                    raise RuntimeError(
+                        f"cell {self.grid.cells[queued[0]].id} waits for the snapshot "
+                        f"{self.snapshot_dir(f.key)} of cell c{f.source:03d} after {f.stage}, "
+                        f"which finished without it (was shared/ deleted?); remove "
+                        f"{self.run_dir(f.source)} and run again with --resume to redo that cell")  # fmt: skip
                 now = time.monotonic()
                 if now - last >= PROGRESS_EVERY_S:
                     self.progress(queued, running, failed, walls, now - t0)

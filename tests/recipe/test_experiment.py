@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import sqlite3
+import sys
 import tomllib
 from pathlib import Path
 
@@ -214,3 +215,69 @@ def test_run_refuses_a_stage_it_lacks_and_a_foreign_snapshot(tmp_path, capsys):
     assert run_main([str(TINY), "--out", str(tmp_path / "c"), "--fork-from", str(snap)]) == 2
     assert "stage human was made from other inputs" in capsys.readouterr().err
     assert not (tmp_path / "c").exists()  # nothing made
+
+
+class _FakeCells:
+    """GridRunner with each cell a tiny Python process instead of ``autoil run``: it makes its
+    run's state.json, then fails, or leaves the snapshots asked of it and writes a report."""
+
+    SCRIPT = """
+import json, os, sys, time
+run, snaps, fail = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3] == "1"
+os.makedirs(run, exist_ok=True)
+open(os.path.join(run, "state.json"), "w").write("{}")
+time.sleep(0.3)
+if fail:  # before its snapshots: the cells forking from them cannot start
+    sys.exit(5)
+for d in snaps:
+    os.makedirs(d, exist_ok=True)
+open(os.path.join(run, "report.json"), "w").write("{}")
+"""
+
+
+def _fake_runner(grid, out, fail=(), jobs=1, log=None):
+    import sys as _sys
+
+    from autoil.experiment.runner import GridRunner
+
+    class Runner(GridRunner):
+        def command(self, i):
+            log.append(("start", i, super().command(i)))
+            snaps = [str(self.snapshot_dir(k)) for k in self.snaps.get(i, {}).values()]
+            return [_sys.executable, "-c", _FakeCells.SCRIPT, str(self.run_dir(i)),
+                    json.dumps(snaps), "1" if i in fail else "0"]  # fmt: skip
+
+    return Runner(grid, out, jobs=jobs)
+
+
+def test_runner_schedules_forks_after_their_snapshot_and_stops_only_their_dependents(tmp_path, monkeypatch):
+    import autoil.experiment.runner as runner_mod
+
+    monkeypatch.setattr(runner_mod, "POLL_S", 0.05)
+    grid = load_grid(_grid(tmp_path, '"train.seed" = [0, 1]\n"recipe.n_autonomous_kept" = [2, 1]'))
+    log: list = []
+    # c002 (the seed-1 owner) fails: c003, which forks from its snapshot, cannot start; c001 runs
+    failed = _fake_runner(grid, tmp_path / "x", fail={2}, jobs=2, log=log).run()
+    assert sorted(failed) == [2, 3]
+    started = [i for _, i, _ in log]
+    assert started[0] == 0 and set(started) == {0, 1, 2}  # c003 never started
+    cmd1 = next(c for _, i, c in log if i == 1)
+    assert "--fork-from" in cmd1 and "--resume" not in cmd1
+    prog = json.loads((tmp_path / "x" / "progress.json").read_text())
+    assert prog["done"] == ["c000", "c001"] and sorted(prog["failed"]) == ["c002", "c003"]
+    # --resume: c002 (it has a state.json) resumes, then c003 forks from the snapshot it leaves
+    log.clear()
+    with pytest.raises(ConfigError, match="already holds an experiment"):
+        _fake_runner(grid, tmp_path / "x", log=log)
+    from autoil.experiment.runner import GridRunner
+
+    class Again(GridRunner):
+        def command(self, i):
+            log.append(("start", i, super().command(i)))
+            snaps = [str(self.snapshot_dir(k)) for k in self.snaps.get(i, {}).values()]
+            return [sys.executable, "-c", _FakeCells.SCRIPT, str(self.run_dir(i)),
+                    json.dumps(snaps), "0"]  # fmt: skip
+
+    assert Again(grid, tmp_path / "x", resume=True).run() == []
+    assert [i for _, i, _ in log] == [2, 3]
+    assert "--resume" in log[0][2] and "--fork-from" in log[1][2]
