@@ -63,14 +63,21 @@ def _gain(value: float | None) -> str:
     return "- (no human time added)" if value is None else f"{value:+.3f}"
 
 
-def _accounting(out: Path) -> dict[str, float]:
-    total: dict[str, float] = {"operator_requests": 0, "operator_s": 0.0, "failures": 0,
-                               "resets": 0}  # fmt: skip
+def stage_accounting(out: Path) -> dict[str, dict[str, Any]]:
+    """{stage: the ``total`` of its reset service's accounting file} (unreadable files left out)."""
+    by: dict[str, dict[str, Any]] = {}
     for path in sorted(out.glob("stages/*/reset_accounting.json")):
         try:
-            t = json.loads(path.read_text()).get("total", {})
+            by[path.parent.name] = json.loads(path.read_text()).get("total", {})
         except (OSError, ValueError):
             continue
+    return by
+
+
+def _accounting(by_stage: dict[str, dict[str, Any]]) -> dict[str, float]:
+    total: dict[str, float] = {"operator_requests": 0, "operator_s": 0.0, "failures": 0,
+                               "resets": 0}  # fmt: skip
+    for t in by_stage.values():
         for k in total:
             total[k] += float(t.get(k, 0))
     return total
@@ -105,7 +112,8 @@ def build(c: Any) -> dict[str, Any]:
             "kept", "kept_for_training", "collection_success_rate", "batches")}}
         for i in range(1, r.rounds + 1) if f"collect-{i}" in st]  # fmt: skip
     auto_rows = c.rows(source="autonomous")
-    acct = _accounting(c.out)
+    by_stage = stage_accounting(c.out)
+    acct = _accounting(by_stage)
     train_s = sum(float(p["training"]["train_s"] or 0) for p in policies)
     eval_s = sum(st[s]["wall_s"] for s in st if s.startswith("eval-"))
     effort = {
@@ -125,7 +133,7 @@ def build(c: Any) -> dict[str, Any]:
     return {
         "schema": SCHEMA, "run_id": c.state.run_id, "task": r.task,
         "generated_unix": time.time(), "policies": policies, "collection": collection,
-        "comparisons": comparisons(policies, round_human_s(c.out)),
+        "comparisons": comparisons(policies, round_human_s(by_stage)),
         "effort": effort,
         "stages": {k: {kk: v[kk] for kk in ("wall_s", "started_unix")} for k, v in st.items()},
         "config": {"recipe": cfglib.to_plain(r),
@@ -137,18 +145,19 @@ def build(c: Any) -> dict[str, Any]:
     }  # fmt: skip
 
 
-def round_human_s(out: Path) -> dict[int, float]:
+def round_human_s(by_stage: dict[str, dict[str, Any]]) -> dict[int, float]:
     """Operator seconds spent by each round's collection (its reset services' accounting: the
     interventions a person made so the autonomous rollouts could go on), by round."""
-    by: dict[int, float] = {}
-    for path in sorted(out.glob("stages/collect-*/reset_accounting.json")):
-        rnd = int(path.parent.name.split("-")[1])
-        try:
-            by[rnd] = by.get(rnd, 0.0) + float(json.loads(path.read_text()).get("total", {})
-                                               .get("operator_s", 0.0))  # fmt: skip
-        except (OSError, ValueError):
-            continue
-    return by
+    return {int(stage.split("-")[1]): float(t.get("operator_s", 0.0))
+            for stage, t in by_stage.items() if stage.startswith("collect-")}  # fmt: skip
+
+
+def outcomes(ev: dict[str, Any] | None) -> dict[int, bool] | None:
+    """{trial seed: success} of an evaluation record; None where there is none or it predates
+    per-trial outcomes."""
+    if not ev or ev.get("outcomes") is None:
+        return None
+    return dict(zip(ev["trial_seeds"], map(bool, ev["outcomes"])))
 
 
 def comparisons(policies: list[dict[str, Any]],
@@ -159,16 +168,10 @@ def comparisons(policies: list[dict[str, Any]],
     human-minute of it (None where no human time was added)."""
     human_s = human_s or {}
 
-    def outcomes(p: dict[str, Any]) -> dict[int, bool] | None:
-        ev = p["evaluation"]
-        if not ev or ev.get("outcomes") is None:
-            return None  # evaluated before trials were recorded one by one
-        return dict(zip(ev["trial_seeds"], map(bool, ev["outcomes"])))
-
     out = []
     for i, p in enumerate(policies[1:], start=1):
         for q in [policies[0]] + ([policies[i - 1]] if i > 1 else []):
-            first, second = outcomes(q), outcomes(p)
+            first, second = outcomes(q["evaluation"]), outcomes(p["evaluation"])
             name = f"round {p['round']} vs round {q['round']}"
             if first is None or second is None:
                 out.append({"name": name, "error": "no per-trial outcomes recorded"})

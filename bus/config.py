@@ -195,13 +195,19 @@ def merge(base: Mapping[str, Any], overrides: list[str]) -> dict[str, Any]:
     out = json.loads(json.dumps(base))  # deep copy of plain TOML data
     for text in overrides:
         path, value = parse_override(text)
-        node = out
-        for part in path[:-1]:
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"override {text!r}: {part} is not a table")
-        node[path[-1]] = value
+        set_path(out, path, value, f"override {text!r}")
     return out
+
+
+def set_path(data: dict[str, Any], path: list[str], value: Any, what: str) -> None:
+    """``data[p0][p1]... = value``, making tables on the way; ConfigError (starting with
+    ``what``) where a part is not a table."""
+    node = data
+    for part in path[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"{what}: {part} is not a table")
+    node[path[-1]] = value
 
 
 def load(cls: type[C], data: Mapping[str, Any], section: str | None = None) -> C:

@@ -84,12 +84,7 @@ def set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
     parts = [p for p in dotted.split(".") if p]
     if len(parts) < 2:
         raise ConfigError(f"axis {dotted!r}: name a table and a key, e.g. recipe.n_human")
-    node = data
-    for part in parts[:-1]:
-        node = node.setdefault(part, {})
-        if not isinstance(node, dict):
-            raise ConfigError(f"axis {dotted!r}: {part} is not a table")
-    node[parts[-1]] = value
+    cfglib.set_path(data, parts, value, f"axis {dotted!r}")
 
 
 def check_cell(data: Mapping[str, Any], where: str) -> RecipeConfig:
@@ -192,9 +187,10 @@ def dump_toml(data: Mapping[str, Any]) -> str:
     def value(v: Any) -> str:
         if isinstance(v, bool):
             return "true" if v else "false"
+        if isinstance(v, float) and not math.isfinite(v):
+            return "nan" if v != v else ("inf" if v > 0 else "-inf")
         if isinstance(v, (int, float)):
-            return repr(v) if not isinstance(v, float) or math.isfinite(v) else (
-                "nan" if v != v else ("inf" if v > 0 else "-inf"))  # fmt: skip
+            return repr(v)
         if isinstance(v, str):
             return json.dumps(v)
         if isinstance(v, list):

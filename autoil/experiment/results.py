@@ -22,16 +22,11 @@ from pathlib import Path
 from typing import Any
 
 from autoil import stats
+from autoil.report import outcomes
 
 SEED_AXIS = "train.seed"
 FIGURES = ("initial_states.png", "trajectories.png", "success_per_round.png", "data_per_round.png")
 """A cell's own figures (its run's report and ``autoil plot``), linked from results.md."""
-
-
-def _outcomes(ev: dict[str, Any] | None) -> dict[int, bool] | None:
-    if not ev or ev.get("outcomes") is None:
-        return None
-    return dict(zip(ev["trial_seeds"], map(bool, ev["outcomes"])))
 
 
 def _rate(ev: dict[str, Any] | None) -> dict[str, Any] | None:
@@ -72,7 +67,7 @@ def cell_result(out: Path, cell: dict[str, Any], rel: str = "") -> dict[str, Any
     fr = row["final"]
     row["success_per_human_minute"] = (round(fr["success_rate"] / (human_s / 60), 4)
                                        if fr and human_s > 0 else None)  # fmt: skip
-    row["_outcomes"] = _outcomes(final["evaluation"])
+    row["_outcomes"] = outcomes(final["evaluation"])
     row["figures"] = [f"{rel}/{f}" for f in FIGURES if (out / rel / f).exists()]
     return row
 

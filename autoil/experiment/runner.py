@@ -29,6 +29,8 @@ from bus.errors import ConfigError
 
 POLL_S = 1.0
 PROGRESS_EVERY_S = 60.0
+PROGRESS_FILE_S = 5.0
+"""DIR/progress.json is rewritten on every change and at least this often (running stages)."""
 
 
 def say(text: str) -> None:
@@ -144,7 +146,7 @@ class GridRunner:
         running: dict[int, tuple[subprocess.Popen, float]] = {}
         failed: list[int] = []
         walls: list[float] = []
-        t0, last = time.monotonic(), 0.0
+        t0, last, written = time.monotonic(), 0.0, 0.0
         try:
             while queued or running:
                 for i, (proc, started) in list(running.items()):
@@ -190,10 +192,12 @@ class GridRunner:
                         f"which finished without it (was shared/ deleted?); remove "
                         f"{self.run_dir(f.source)} and run again with --resume to redo that cell")  # fmt: skip
                 now = time.monotonic()
+                if last == 0.0 or now - written >= PROGRESS_FILE_S:  # a change, or a while since
+                    self.write_progress(queued, running, failed, walls)
+                    written = now
                 if now - last >= PROGRESS_EVERY_S:
                     self.progress(queued, running, failed, walls, now - t0)
                     last = now
-                self.write_progress(queued, running, failed, walls)
                 time.sleep(POLL_S)
             self.write_progress(queued, running, failed, walls)
         except KeyboardInterrupt:

@@ -106,7 +106,7 @@ def copy_run(src: Path, dst: Path, state: Mapping[str, Any] | None = None) -> No
             if name.endswith(("-wal", "-shm", ".partial")) or (state is not None and
                                                                a == src / "state.json"):  # fmt: skip
                 continue
-            if name.endswith(".sqlite") or name.endswith(".db"):
+            if name.endswith((".sqlite", ".db")):
                 source, target = sqlite3.connect(str(a)), sqlite3.connect(str(b))
                 try:
                     source.backup(target)

@@ -235,19 +235,17 @@ open(os.path.join(run, "report.json"), "w").write("{}")
 """
 
 
-def _fake_runner(grid, out, fail=(), jobs=1, log=None):
-    import sys as _sys
-
+def _fake_runner(grid, out, fail=(), jobs=1, log=None, resume=False):
     from autoil.experiment.runner import GridRunner
 
     class Runner(GridRunner):
         def command(self, i):
             log.append(("start", i, super().command(i)))
             snaps = [str(self.snapshot_dir(k)) for k in self.snaps.get(i, {}).values()]
-            return [_sys.executable, "-c", _FakeCells.SCRIPT, str(self.run_dir(i)),
+            return [sys.executable, "-c", _FakeCells.SCRIPT, str(self.run_dir(i)),
                     json.dumps(snaps), "1" if i in fail else "0"]  # fmt: skip
 
-    return Runner(grid, out, jobs=jobs)
+    return Runner(grid, out, jobs=jobs, resume=resume)
 
 
 def test_runner_schedules_forks_after_their_snapshot_and_stops_only_their_dependents(tmp_path, monkeypatch):
@@ -269,15 +267,6 @@ def test_runner_schedules_forks_after_their_snapshot_and_stops_only_their_depend
     log.clear()
     with pytest.raises(ConfigError, match="already holds an experiment"):
         _fake_runner(grid, tmp_path / "x", log=log)
-    from autoil.experiment.runner import GridRunner
-
-    class Again(GridRunner):
-        def command(self, i):
-            log.append(("start", i, super().command(i)))
-            snaps = [str(self.snapshot_dir(k)) for k in self.snaps.get(i, {}).values()]
-            return [sys.executable, "-c", _FakeCells.SCRIPT, str(self.run_dir(i)),
-                    json.dumps(snaps), "0"]  # fmt: skip
-
-    assert Again(grid, tmp_path / "x", resume=True).run() == []
+    assert _fake_runner(grid, tmp_path / "x", log=log, resume=True).run() == []
     assert [i for _, i, _ in log] == [2, 3]
     assert "--resume" in log[0][2] and "--fork-from" in log[1][2]

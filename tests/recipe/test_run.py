@@ -107,7 +107,7 @@ def test_grid_shares_round_0_and_resumes_a_cell_killed_in_round_1(tmp_path: Path
     c001 = out / "cells" / "c001"
     _wait_in_file(out / "cells" / "c001.log", "stage collect-1: started", 120)
     _wait_status(out, "1/2 done, 1 running (c001 collect-1), 0 queued, 0 failed", 30)
-    time.sleep(3)  # round 1's cells are collecting
+    _wait_in_file(c001 / "logs" / "collect-1-cell-0.log", "autoil actor", 60)  # collecting
     os.kill(_pid_of(f"run\x00{out / 'cells' / 'c001.toml'}"), signal.SIGKILL)  # its conductor
     log += _wait_for(first, "results:", 120)
     assert first.wait(30) == 3 and "cell c001 FAILED" in log
