@@ -80,10 +80,13 @@ def test_every_decoder_layer_shapes_the_output():
     act_loss(pred, actions, None, dist, kl_weight=1.0)[0].backward()
     for i, layer in enumerate(model.decoder):
         assert layer.ffn.lin2.weight.grad.abs().sum() > 0, f"decoder layer {i} gets no gradient"
-    with torch.no_grad():
-        before = model(state)[0]
-        model.decoder[-1].ffn.lin2.bias.add_(1.0)
-        assert not torch.allclose(before, model(state)[0])
+    with torch.no_grad():  # one channel of each layer's FFN moved: a uniform shift of all
+        before = model(state)[0]  # channels would be taken out again by the post-norm
+        for i, layer in enumerate(model.decoder):
+            layer.ffn.lin2.bias[0] += 1.0
+            after = model(state)[0]
+            assert (after - before).abs().max() > 1e-3, f"decoder layer {i} does not shape it"
+            layer.ffn.lin2.bias[0] -= 1.0
 
 
 def test_padded_steps_do_not_count():
