@@ -15,9 +15,9 @@ saved with initial states) is unchanged: the processor edits only what is compil
 
 from __future__ import annotations
 
-from typing import Any
-
+import hashlib
 import re
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -72,3 +72,81 @@ def release_render_context(ctx: Any) -> None:
 def upright(image: np.ndarray) -> np.ndarray:
     """robosuite's OpenGL-convention (H,W,C) image, bottom row first -> (H,W,C) uint8, top first."""
     return np.ascontiguousarray(image[::-1], dtype=np.uint8)
+
+
+# What ``mjr_makeContext`` builds a context from: textures, meshes, height fields, skins and
+# flexes (uploaded to GL), the visual settings (offscreen size, quality, fog and shadow scales)
+# and the model's extent (fog and shadow ranges). Everything else is read per frame.
+_ASSET_PREFIXES = ("tex_", "mesh_", "hfield_", "skin_", "flex_")
+_ASSET_COUNTS = ("ntex", "ntexdata", "nmesh", "nmeshvert", "nmeshface", "nhfield", "nskin", "nflex")
+
+
+def render_assets_key(model: Any) -> str:
+    """A digest of everything in ``model`` (a ``mujoco.MjModel`` or robosuite's wrapper) that a
+    MuJoCo render context is made from: two models with the same key render with one context."""
+    m = getattr(model, "_model", model)
+    h = hashlib.blake2b(digest_size=16)
+    for name in sorted(dir(m)):
+        if name.startswith(_ASSET_PREFIXES) or name in _ASSET_COUNTS:
+            value = getattr(m, name)
+            h.update(name.encode())
+            h.update(np.ascontiguousarray(value).data if isinstance(value, np.ndarray)
+                     else repr(value).encode())  # fmt: skip
+    for part in ("global_", "quality", "headlight", "map", "scale", "rgba"):
+        struct = getattr(m.vis, part)
+        for field in sorted(f for f in dir(struct) if not f.startswith("_")):
+            h.update(f"{part}.{field}={np.asarray(getattr(struct, field)).tolist()}".encode())
+    h.update(f"extent={m.stat.extent} center={np.asarray(m.stat.center).tolist()}".encode())
+    return h.hexdigest()
+
+
+class RenderContextKeeper:
+    """Keeps one robosuite env's offscreen render context across hard resets.
+
+    A hard reset builds a new sim, and robosuite a new render context for it: ~1 s of CPU per
+    episode on llvmpipe (MuJoCo uploads every mesh and ~20 MB of textures again), though Lift's
+    cube-size draw changes nothing a context holds. When the new model's ``render_assets_key`` is
+    the old one's, the old context (GL context, MuJoCo context, offscreen buffer) is bound to the
+    new sim with a new scene; otherwise it is freed (``release_render_context``) and robosuite
+    makes a new one. Installed by ``RobosuiteCell``; ``track`` after each reset.
+    """
+
+    def __init__(self, env: Any):
+        self.env = env
+        self.ctx: Any = None
+        self.key: str | None = None
+        self.reused = 0
+        """Hard resets that kept the context."""
+        original = env._initialize_sim
+
+        def initialize_sim(xml_string: str | None = None) -> None:
+            original(xml_string)
+            self._rebind(env.sim)
+
+        env._initialize_sim = initialize_sim
+
+    def track(self) -> None:
+        """Note the env's current context (call after every reset, once it is set up)."""
+        sim = self.env.sim
+        ctx = sim._render_context_offscreen if sim is not None else None
+        if ctx is not None and ctx is not self.ctx:
+            self.ctx, self.key = ctx, render_assets_key(sim.model)
+
+    def _rebind(self, sim: Any) -> None:
+        ctx, self.ctx = self.ctx, None
+        if ctx is None:
+            return
+        if self.key != render_assets_key(sim.model):
+            release_render_context(ctx)
+            return
+        ctx.gl_ctx.make_current()
+        ctx.sim, ctx.model, ctx.data = sim, sim.model, sim.data
+        ctx.scn = mujoco.MjvScene(sim.model._model, maxgeom=ctx.scn.maxgeom)
+        sim.add_render_context(ctx)
+        self.ctx = ctx
+        self.reused += 1
+
+    def release(self) -> None:
+        """Free the kept context (the env is being closed)."""
+        ctx, self.ctx = self.ctx, None
+        release_render_context(ctx)

@@ -28,6 +28,7 @@ from actors.sim.quiet import import_robosuite
 from actors.sim.render import (
     apply_cheap_render,
     cheap_render_xml,
+    RenderContextKeeper,
     release_render_context,
     upright,
 )
@@ -82,6 +83,10 @@ class SimCellConfig:
     hard_reset: bool = True
     """Rebuild the model on every reset (robosuite's default; 0.2-2 s). Needed for model-level
     randomisation such as Lift's cube size; False: soft reset in ms, model fixed at construction."""
+    keep_render_context: bool = True
+    """With cameras: a hard reset keeps the render context when the new model's meshes, textures
+    and visual settings are the old one's (``actors.sim.render.RenderContextKeeper``: ~1 s of CPU
+    less per episode on llvmpipe, the same pixels); False: a new context per hard reset."""
 
     @property
     def resolved_horizon(self) -> int:
@@ -139,6 +144,10 @@ class RobosuiteCell:
         self._obs_spec: dict[str, tuple[tuple[int, ...], str]] | None = None
         self._seed: int | None = None
         self._cheap_sim: Any = None
+        self._keeper = (RenderContextKeeper(self.env)
+                        if config.cameras and config.keep_render_context else None)  # fmt: skip
+        if self._keeper is not None:
+            self._keeper.track()
         self.steps = 0
         """Actions executed since the last reset."""
 
@@ -181,7 +190,7 @@ class RobosuiteCell:
         """
         hard = self.config.hard_reset if initial_state is None else (
             initial_state.model_xml != self._model_xml)  # fmt: skip
-        if hard and self.config.cameras and self.env.sim is not None:
+        if hard and self.config.cameras and self._keeper is None and self.env.sim is not None:
             # robosuite builds a new sim and render context. Free the old context now, with it
             # current: left to the collector it is freed later with the *new* context current,
             # deleting the new one's GL objects (garbage frames), and one rebuilt for cheap
@@ -212,6 +221,8 @@ class RobosuiteCell:
             # once per sim: hard resets build a new one
             apply_cheap_render(self.env.sim)
             self._cheap_sim = self.env.sim
+        if self._keeper is not None:
+            self._keeper.track()
         self.steps = 0
         self._raw_obs = self.env._get_observations(force_update=True)
         return self.get_obs()
@@ -284,6 +295,8 @@ class RobosuiteCell:
 
     def close(self) -> None:
         """Release the env and its render context."""
+        if self._keeper is not None:
+            self._keeper.release()
         self.env.close()
 
     # -- helpers ------------------------------------------------------------------------------

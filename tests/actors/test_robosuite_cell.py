@@ -94,22 +94,36 @@ def test_images_upright_and_restorable(camera_cell):
     np.testing.assert_array_equal(again["agentview_image"], img)
 
 
-def test_hard_resets_with_a_camera_do_not_leak_memory():
-    """Each hard reset builds a new sim and GL context; the old ones must be released
-    (a leak of ~250 MB per reset was measured before the fix)."""
+def test_hard_resets_with_a_camera_keep_the_pixels_and_leak_no_memory():
+    """Each hard reset builds a new sim. With ``keep_render_context`` (the default) the render
+    context is kept when the new model renders with it (Lift's cube-size draw), and the frames
+    are pixel for pixel those of a new context per reset; without it each reset's old context
+    must be released (a leak of ~250 MB per reset was measured before that fix). The two cells
+    run one after the other: robosuite renders into whichever GL context is current."""
     import os
 
     def rss_mb() -> float:
         with open(f"/proc/{os.getpid()}/status") as f:
             return int(f.read().split("VmRSS:")[1].split()[0]) / 1024
 
-    cell = RobosuiteCell(SimCellConfig(task="Lift", cameras=("agentview",), camera_hw=(32, 32)))
-    try:
-        for i in range(2):
-            cell.reset(seed=i)
-        before = rss_mb()
-        for i in range(3):  # the leak this guards against: ~750 MB over these 3
-            cell.reset(seed=10 + i)
-        assert rss_mb() - before < 150, f"grew {rss_mb() - before:.0f} MB over 3 hard resets"
-    finally:
-        cell.close()
+    frames = {}
+    for keep in (True, False):
+        cell = RobosuiteCell(SimCellConfig(task="Lift", cameras=("agentview",),
+                                           camera_hw=(32, 32), keep_render_context=keep))  # fmt: skip
+        try:
+            for i in range(2):
+                cell.reset(seed=i)
+            before, frames[keep] = rss_mb(), []
+            for i in range(3):  # the leak this guards against: ~750 MB over these 3
+                cell.reset(seed=10 + i)
+                _step(cell, np.array([0.4, -0.3, 0.2, 0, 0, 0, 1.0]), 2)
+                frames[keep].append(cell.get_obs()["agentview_image"])
+            grew = rss_mb() - before
+            assert grew < 150, f"keep={keep}: grew {grew:.0f} MB over 3 hard resets"
+            reused = cell._keeper.reused if keep else 0
+            assert reused == (4 if keep else 0)  # the first: robosuite.make's model differs
+        finally:
+            cell.close()
+    for i, (kept, new) in enumerate(zip(frames[True], frames[False])):
+        assert kept.std() > 10, "a blank frame"
+        np.testing.assert_array_equal(kept, new, err_msg=f"hard reset {i}")
