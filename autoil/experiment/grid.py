@@ -14,6 +14,16 @@
     "recipe.n_autonomous_kept" = [0, 20, 80]
     "train.seed" = [0, 1, 2]
 
+An axis named ``variant`` takes whole settings per value, for comparisons that differ in more
+than one key (the study's training modes; "Scratch Add" is scratch training without the 50-50
+mixture)::
+
+    variant = [{name = "scratch"},
+               {name = "scratch-add", "data.mixture" = "aggregate"},
+               {name = "finetune", "recipe.train_mode" = "finetune"}]
+
+Each value is a table: ``name`` (its label in the tables) and the dotted keys it sets.
+
 Cells are the product of the axes in the file's order (the last axis varies fastest), numbered
 from 0; each is one recipe run (``autoil run``) on the base config with ``[set]`` and its axis
 values applied. Every cell's config is checked (``[recipe]``, ``[policy]`` ``[train]``
@@ -120,12 +130,14 @@ def load_grid(path: Path) -> Grid:
                           "is required")  # fmt: skip
     base = (path.parent / str(exp["base"])).resolve()
     base_data = cfglib.read_toml(base)
-    axes = raw.get("axes", {})
-    for key, values in axes.items():
+    raw_axes = raw.get("axes", {})
+    for key, values in raw_axes.items():
         if not isinstance(values, list) or not values:
             raise ConfigError(f"{path}: axis {key!r} must be a non-empty list of values")
         if len({json.dumps(v, sort_keys=True) for v in values}) != len(values):
             raise ConfigError(f"{path}: axis {key!r} repeats a value")
+    variants = _variants(path, raw_axes.get(VARIANT, []))
+    axes = {k: (list(variants) if k == VARIANT else v) for k, v in raw_axes.items()}
     n = math.prod(len(v) for v in axes.values())
     if n > MAX_CELLS:
         raise ConfigError(f"{path}: {n} cells (more than {MAX_CELLS}); check the axes")
@@ -136,7 +148,8 @@ def load_grid(path: Path) -> Grid:
             set_dotted(data, key, value)
         values = dict(zip(axes, combo))
         for key, value in values.items():
-            set_dotted(data, key, value)
+            for k, v in (variants[value].items() if key == VARIANT else [(key, value)]):
+                set_dotted(data, k, v)
         where = f"{path} cell c{i:03d} ({', '.join(f'{k}={v}' for k, v in values.items())})"
         recipe = check_cell(data, where)
         cells.append(Cell(i, values, data, stage_keys(data, recipe.stages())))
@@ -149,6 +162,24 @@ def load_grid(path: Path) -> Grid:
     except ValueError as exc:
         raise ConfigError(f"{path}: {exc}") from exc
     return Grid(name, path.resolve(), base, dict(axes), cells, baseline, path.read_text())
+
+
+VARIANT = "variant"
+"""The axis whose values are named sets of settings (see the module docstring)."""
+
+
+def _variants(path: Path, values: list[Any]) -> dict[str, dict[str, Any]]:
+    """{name: {dotted key: value}} of a ``variant`` axis; ConfigError for a malformed one."""
+    out: dict[str, dict[str, Any]] = {}
+    for i, v in enumerate(values):
+        name = v.get("name") if isinstance(v, dict) else None
+        if not isinstance(name, str) or not name:
+            raise ConfigError(f"{path}: axis variant[{i}] must be a table with a name, e.g. "
+                              '{name = "scratch-add", "data.mixture" = "aggregate"}')  # fmt: skip
+        if name in out:
+            raise ConfigError(f"{path}: axis variant: two variants named {name!r}")
+        out[name] = {k: x for k, x in v.items() if k != "name"}
+    return out
 
 
 @dataclass(frozen=True)

@@ -86,10 +86,33 @@ def test_plan_forks_each_cell_from_the_deepest_earlier_match(tmp_path):
     ('"n_human" = [1]', "", "name a table and a key"),
     ('"recipe.n_human" = [1]', "baseline = 3", "experiment.baseline"),
     ('"recipe.n_human" = [1]', "jobs = 3", "unknown key experiment.jobs"),
+    ('variant = [{"recipe.train_mode" = "finetune"}]', "", r"variant\[0\] must be a table with a name"),
+    ('variant = ["scratch"]', "", "must be a table with a name"),
+    ('variant = [{name = "a"}, {name = "a", "recipe.n_human" = 2}]', "", "two variants named 'a'"),
+    ('variant = [{name = "a", "recipe.n_humans" = 2}]', "", "unknown config key recipe.'n_humans'"),
 ])  # fmt: skip
 def test_bad_grids_are_clear_errors(tmp_path, axes, extra, match):
     with pytest.raises(ConfigError, match=match):
         load_grid(_grid(tmp_path, axes, extra))
+
+
+def test_variant_axis_sets_several_keys_per_value(tmp_path):
+    """The study's training modes: its "Scratch" differs from "Scratch Add" (the tiny recipe:
+    aggregate) in the mixture only, pre-train + fine-tune in three keys."""
+    grid = load_grid(_grid(tmp_path, 'variant = [{name = "add"}, {name = "50-50", '
+                           '"data.mixture" = "weighted", "data.weights" = {human = 0.5, '
+                           'autonomous = 0.5}}, {name = "pretrain-ft", "recipe.pretrain_steps" = 5, '
+                           '"recipe.train_mode" = "pretrain_finetune", "train.lr" = 1e-4}]'))  # fmt: skip
+    assert [c.axes for c in grid.cells] == [{"variant": n} for n in ("add", "50-50", "pretrain-ft")]
+    assert grid.axes == {"variant": ["add", "50-50", "pretrain-ft"]}
+    assert [c.label() for c in grid.cells][1] == "variant=50-50"
+    base, mix, ft = (c.data for c in grid.cells)
+    assert base == _base() and mix["recipe"] == base["recipe"]
+    assert mix["data"]["mixture"] == "weighted" and mix["data"]["weights"]["autonomous"] == 0.5
+    assert ft["recipe"]["train_mode"] == "pretrain_finetune" and ft["train"]["lr"] == 1e-4
+    forks, _ = plan(grid.cells)
+    # 50-50 trains round 1 only: pi_0 is shared; [train] lr is round 0's too: the demos only
+    assert {i: f.stage for i, f in forks.items()} == {1: "eval-0", 2: "human"}
 
 
 def test_grid_cli_plan_and_refusals(tmp_path, capsys):
