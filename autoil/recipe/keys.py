@@ -17,6 +17,10 @@ stage is shared only when every stage before it is too. What a stage reads is th
   mixture, weights and autonomous filter (round 0 trains on the human source alone, where the
   learner replaces the mixture by that source: learner/service.py);
 * not by ``human`` and ``train-0``: the evaluation knobs (:data:`EVAL_RECIPE_KEYS`);
+* not by a collection (``collect-i``): how round i then trains (:data:`TRAIN_ONLY_RECIPE_KEYS`,
+  ``[data]``'s mixture and weights, ``[train_b]``) — it rolls out pi_{i-1}, whose own training
+  is in the key already through ``train-{i-1}``'s — so the study's data-weights and
+  training-modes comparisons share one autonomous round;
 * not by ``human``: the learner's ``[policy]``, ``[train]``, ``[data]`` (so every training seed
   and policy of a grid trains on the same demonstrations).
 
@@ -42,6 +46,10 @@ EVAL_RECIPE_KEYS = ("eval_trials", "eval_seed", "eval_horizon", "eval_success_ru
 """``[recipe]`` keys read only by the evaluation stages."""
 ROUND0_DATA_KEYS = ("mixture", "weights", "autonomous_filter")
 """``[data]`` keys round 0 ignores (it trains on the human source alone)."""
+TRAIN_ONLY_RECIPE_KEYS = ("rounds", "autonomous_data", "train_mode", "steps", "pretrain_steps")
+"""``[recipe]`` keys a collection stage does not read (they say how rounds train, and how many)."""
+TRAIN_ONLY_DATA_KEYS = ("mixture", "weights")
+"""``[data]`` keys a collection stage does not read."""
 LEARNER_TABLES = ("policy", "train", "data")
 """The learner's tables: the human demonstrations (recorded by the cells, as ``[actor]`` and
 ``[reset]`` say, or imported) never read them."""
@@ -66,6 +74,12 @@ def _view(data: Mapping[str, Any], stage: str) -> dict[str, Any]:
     if kind in ("human", "train") and round0:
         for k in EVAL_RECIPE_KEYS:
             recipe.pop(k, None)
+    if kind == "collect":
+        for k in TRAIN_ONLY_RECIPE_KEYS:
+            recipe.pop(k, None)
+        for k in TRAIN_ONLY_DATA_KEYS:
+            out.get("data", {}).pop(k, None)
+        out.pop("train_b", None)
     if kind == "human":
         for k in LEARNER_TABLES:
             out.pop(k, None)

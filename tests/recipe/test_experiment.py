@@ -46,9 +46,13 @@ def _shared(a: dict, b: dict) -> list[str]:
 
 @pytest.mark.parametrize(("table", "key", "value", "shared"), [
     ("recipe", "n_autonomous_kept", 5, ["human", "train-0", "eval-0"]),  # data scales
-    ("recipe", "train_mode", "finetune", ["human", "train-0", "eval-0"]),
-    ("policy_b", "num_samples", 8, ["human", "train-0", "eval-0"]),     # another algorithm B
-    ("data", "mixture", "weighted", ["human", "train-0", "eval-0"]),    # round 0: human alone
+    ("recipe", "train_mode", "finetune", STAGES[:4]),                   # one autonomous round
+    ("recipe", "steps", 5, STAGES[:4]),
+    ("train_b", "lr", 1e-4, STAGES[:4]),
+    ("data", "weights", {"human": 0.75, "autonomous": 0.25}, STAGES[:4]),
+    ("data", "mixture", "weighted", STAGES[:4]),                        # round 0: human alone
+    ("policy_b", "num_samples", 8, ["human", "train-0", "eval-0"]),     # B's policy: it may roll out
+    ("recipe", "filter", "success", ["human", "train-0", "eval-0"]),    # what the round keeps
     ("recipe", "eval_trials", 3, ["human", "train-0"]),                 # a new evaluation
     ("train", "seed", 1, ["human"]),                                    # another pi_0
     ("policy", "down_dims", [8, 16], ["human"]),
@@ -111,8 +115,9 @@ def test_variant_axis_sets_several_keys_per_value(tmp_path):
     assert mix["data"]["mixture"] == "weighted" and mix["data"]["weights"]["autonomous"] == 0.5
     assert ft["recipe"]["train_mode"] == "pretrain_finetune" and ft["train"]["lr"] == 1e-4
     forks, _ = plan(grid.cells)
-    # 50-50 trains round 1 only: pi_0 is shared; [train] lr is round 0's too: the demos only
-    assert {i: f.stage for i, f in forks.items()} == {1: "eval-0", 2: "human"}
+    # 50-50 changes how round 1 trains only: pi_0 and its rollouts are shared; [train] lr is
+    # round 0's too: the demos only
+    assert {i: f.stage for i, f in forks.items()} == {1: "collect-1", 2: "human"}
 
 
 def test_grid_cli_plan_and_refusals(tmp_path, capsys):
