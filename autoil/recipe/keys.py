@@ -21,8 +21,9 @@ stage is shared only when every stage before it is too. What a stage reads is th
   ``[data]``'s mixture and weights, ``[train_b]``) — it rolls out pi_{i-1}, whose own training
   is in the key already through ``train-{i-1}``'s — so the study's data-weights and
   training-modes comparisons share one autonomous round;
-* not by ``human``: the learner's ``[policy]``, ``[train]``, ``[data]`` (so every training seed
-  and policy of a grid trains on the same demonstrations).
+* not by ``human``: the learner's ``[policy]``, ``[train]``, ``[data]`` and round 0's gradient
+  steps (``recipe.steps_first``), so every training seed, length and policy of a grid trains on
+  the same demonstrations.
 
 Anything else counts, so a key may miss a sharing it could have had, never invent one.
 """
@@ -81,6 +82,7 @@ def _view(data: Mapping[str, Any], stage: str) -> dict[str, Any]:
             out.get("data", {}).pop(k, None)
         out.pop("train_b", None)
     if kind == "human":
+        recipe.pop("steps_first", None)
         for k in LEARNER_TABLES:
             out.pop(k, None)
     return out

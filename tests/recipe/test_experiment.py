@@ -55,6 +55,7 @@ def _shared(a: dict, b: dict) -> list[str]:
     ("recipe", "filter", "success", ["human", "train-0", "eval-0"]),    # what the round keeps
     ("recipe", "eval_trials", 3, ["human", "train-0"]),                 # a new evaluation
     ("train", "seed", 1, ["human"]),                                    # another pi_0
+    ("recipe", "steps_first", 30, ["human"]),
     ("policy", "down_dims", [8, 16], ["human"]),
     ("recipe", "n_human", 5, []),
     ("actor", "horizon", 50, []),
