@@ -98,7 +98,7 @@ class ExperimentConfig:
 
 
 SERVICE_TABLES = ("recipe", "bus", "actor", "store", "success", "learner", "reset", "viewer",
-                  "policy_b", "train_b")  # fmt: skip
+                  "policy_b", "train_b", "novelty")  # fmt: skip
 """Tables of one experiment file that belong to other components (each checks its own; the
 recipe's algorithm B, learner.variants, is read by ``autoil learner --variant b``)."""
 

@@ -8,6 +8,12 @@ and filtered by the ``[data]`` table. Checkpoints go to ``OUT/checkpoints/<versi
 + ``.json``, metrics (one JSON object per log interval) to ``OUT/metrics.jsonl``, the resolved
 config to ``OUT/config.json``. Rerunning with the same OUT resumes. Progress goes to stderr; the
 last stdout line is a JSON summary.
+
+``--novelty-ensemble CKPT ...`` (novelty reweighting, :mod:`learner.novelty`): the checkpoints
+of an ensemble (``[novelty] members`` of them, trained on the same data with different seeds)
+score every autonomous window by their disagreement (``[novelty] kind``), and training samples
+those windows with weight ``exp(novelty / beta)``; the scores and weights go to
+``OUT/novelty.npz`` and their summary (effective sample size ...) into the metrics.
 """
 
 from __future__ import annotations
@@ -17,9 +23,11 @@ import json
 import sys
 from pathlib import Path
 
+from bus import config as cfglib
 from bus.config import ConfigError, merge, read_toml, to_plain
 from bus.errors import MessageError
 from learner.dataset import WindowDataset, load_episodes
+from learner.novelty import NoveltyConfig, novelty_weights, save_scores, score_windows
 from learner.train import ExperimentConfig, load_experiment, train, with_steps
 from policies.checkpoint import CheckpointError
 
@@ -37,10 +45,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
                    help="override one config value (TOML syntax), e.g. --set train.batch_size=64")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--novelty-ensemble", nargs="+", type=Path, metavar="CKPT",
+                   help="reweight autonomous windows by this ensemble's disagreement "
+                        "(the [novelty] table: members, kind, beta, samples)")  # fmt: skip
     return p
 
 
-def run(cfg: ExperimentConfig, root: Path, out: Path, progress: bool = True) -> dict:
+def novelty_weighting(dataset: WindowDataset, episodes: list, ensemble: list[Path],
+                      ncfg: NoveltyConfig, out: Path) -> tuple[object, dict[str, float]]:  # fmt: skip
+    """(sample_weight, metrics): the ensemble's scores of the autonomous windows as weights,
+    written to ``OUT/novelty.npz``."""
+    import numpy as np
+
+    from policies.checkpoint import load_checkpoint
+
+    if len(ensemble) != ncfg.members:
+        raise ConfigError(f"--novelty-ensemble has {len(ensemble)} checkpoints, [novelty] "
+                          f"members = {ncfg.members}")  # fmt: skip
+    members = [load_checkpoint(p)[0] for p in ensemble]
+    for path, m in zip(ensemble, members):
+        missing = sorted(set(m.config.input_keys) - set(dataset.obs_keys))
+        if missing or m.config.n_obs_steps != dataset.n_obs_steps:
+            raise ValueError(f"ensemble member {path} needs observations {m.config.input_keys} "
+                             f"x {m.config.n_obs_steps} steps; the data has {dataset.obs_keys} "
+                             f"x {dataset.n_obs_steps}")  # fmt: skip
+    auto = np.flatnonzero(dataset.window_source == "autonomous")
+    if not len(auto):
+        raise ValueError("--novelty-ensemble: the selection has no autonomous windows to weight")
+    scores = score_windows(members, dataset, auto, ncfg)
+    weights = novelty_weights(dataset, scores, ncfg.beta)
+    metrics = save_scores(out / "novelty.npz", dataset, [e.meta.episode_id for e in episodes],
+                          scores, weights, ncfg)  # fmt: skip
+    return (lambda ids: weights[ids]), metrics
+
+
+def run(cfg: ExperimentConfig, root: Path, out: Path, progress: bool = True,
+        ensemble: list[Path] | None = None, ncfg: NoveltyConfig | None = None) -> dict:  # fmt: skip
     """Load the episodes, train, return the summary (also the CLI's last line)."""
     episodes = load_episodes(root, cfg.data)
     if not episodes:
@@ -49,27 +89,35 @@ def run(cfg: ExperimentConfig, root: Path, out: Path, progress: bool = True) -> 
                             cfg.policy.n_obs_steps, cfg.policy.n_action_steps)  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(to_plain(cfg), indent=1))
+    weight, extra = None, {}
+    if ensemble:
+        weight, extra = novelty_weighting(dataset, episodes, ensemble, ncfg, out)
     with (out / "metrics.jsonl").open("a") as mlog:
 
         def log(m: dict) -> None:
             mlog.write(json.dumps(m) + "\n")
             mlog.flush()
 
-        result = train(cfg, dataset, out, progress=progress, log=log)
+        result = train(cfg, dataset, out, sample_weight=weight, progress=progress, log=log)
     ck = result.checkpoint
     return {
         "version": ck.version, "checkpoint": str(out / "checkpoints" / f"{ck.version}.safetensors"),
         "sha256": ck.sha256, "step": ck.step, "n_parameters": ck.n_parameters,
         "episodes": len(episodes), "windows": len(dataset), "wall_s": round(result.wall_s, 2),
-        "metrics": result.metrics,
+        "metrics": {**result.metrics, **extra},
     }  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        cfg = with_steps(load_experiment(merge(read_toml(args.config), args.set)), args.steps)
-        summary = run(cfg, args.root, args.out, progress=not args.no_progress)
+        data = merge(read_toml(args.config), args.set)
+        cfg = with_steps(load_experiment(data), args.steps)
+        ncfg = None
+        if args.novelty_ensemble:
+            ncfg = cfglib.load(NoveltyConfig, data, "novelty")
+        summary = run(cfg, args.root, args.out, progress=not args.no_progress,
+                      ensemble=args.novelty_ensemble, ncfg=ncfg)  # fmt: skip
     except (ConfigError, CheckpointError, MessageError, ValueError, KeyError, OSError) as exc:
         print(f"autoil train: {exc}", file=sys.stderr)
         return 2
