@@ -289,7 +289,10 @@ class Conductor:
         names: list[str] = []
         if resets:
             # fresh rho_0 seeds per stage and attempt (config.seed_ranges owns the layout)
-            seed0 = batch_reset_seed0(rnd, stage.startswith("human"), batch, time.time())
+            counter = stage_dir / f"attempts-batch-{batch}"
+            attempt = int(counter.read_text()) if counter.exists() else 0
+            counter.write_text(str(attempt + 1))
+            seed0 = batch_reset_seed0(rnd, stage.startswith("human"), batch, attempt)
             self.procs.start(f"reset-{stage}", "reset", *self.bus_flags("reset"), "--config",
                              str(self.config_path), "--accounting",
                              str(stage_dir / "reset_accounting.json"), "--set",

@@ -163,14 +163,22 @@ MAX_BATCHES = 8
 """Collection batches of one stage (``n_autonomous_kept``): batch b's reset service draws from
 ``stage_reset_seed0 + 100,000 b`` + an attempt offset below 50,000, so the batches never share a
 seed (each draws fewer than 50,000) and all stay inside the stage's 900,000."""
+ATTEMPT_STRIDE = 5_000
+"""Attempt a of a batch (the stage started for the (a+1)-th time: a resume after a crash) draws
+from offset 5,000 (a mod 10): a resumed stage draws fresh seeds, and a run's seeds are a
+function of its config and history, not of the clock (the same config, the same demonstrations
+and rollouts). An attempt draws far fewer than 5,000 seeds unless its stage's attempts are set
+that high."""
 
 
-def batch_reset_seed0(rnd: int, human: bool, batch: int, t: float) -> int:
-    """First rho_0 seed of ``batch`` of a stage started at wall time ``t`` (an attempt offset:
-    a resumed stage draws fresh seeds)."""
+def batch_reset_seed0(rnd: int, human: bool, batch: int, attempt: int) -> int:
+    """First rho_0 seed of ``batch`` of a stage on its ``attempt``-th start (0 the first)."""
     if not 0 <= batch < MAX_BATCHES:
         raise ValueError(f"batch {batch} outside 0..{MAX_BATCHES - 1}")
-    return stage_reset_seed0(rnd, human) + int(t) % 50_000 + 100_000 * batch
+    if attempt < 0:
+        raise ValueError(f"attempt {attempt} < 0")
+    offset = ATTEMPT_STRIDE * (attempt % (50_000 // ATTEMPT_STRIDE))
+    return stage_reset_seed0(rnd, human) + offset + 100_000 * batch
 
 
 def seed_ranges(r: RecipeConfig) -> list[tuple[str, int, int]]:

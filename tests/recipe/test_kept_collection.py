@@ -120,8 +120,14 @@ def test_config_and_seed_layout():
     spans = {name: (lo, hi) for name, lo, hi in seed_ranges(r)}
     assert spans["autonomous round 1 cell 0"][1] - spans["autonomous round 1 cell 0"][0] == 300
     # reset seeds of a stage's batches: disjoint windows inside the stage's 900,000
-    starts = [batch_reset_seed0(1, False, b, 123_456.7) for b in range(MAX_BATCHES)]
+    starts = [batch_reset_seed0(1, False, b, 9) for b in range(MAX_BATCHES)]
     assert all(b - a == 100_000 for a, b in zip(starts, starts[1:]))
     assert starts[-1] + 50_000 <= batch_reset_seed0(1, False, 0, 0) + 900_000
+    # attempts: a resumed stage draws fresh seeds; the first attempt's are the config's alone
+    first = [batch_reset_seed0(1, True, 0, a) for a in range(11)]
+    assert first[0] == batch_reset_seed0(1, True, 0, 0) and len(set(first[:10])) == 10
+    assert max(first) < first[0] + 50_000 and first[10] == first[0]
     with pytest.raises(ValueError):
-        batch_reset_seed0(1, False, MAX_BATCHES, 0.0)
+        batch_reset_seed0(1, False, MAX_BATCHES, 0)
+    with pytest.raises(ValueError):
+        batch_reset_seed0(1, False, 0, -1)
