@@ -163,5 +163,13 @@ def test_compile_true_compiles_on_cpu(baseline, tmp_path, monkeypatch):
     import tqdm
 
     monkeypatch.setattr(tqdm.tqdm, "monitor_interval", 0)  # inductor's progress bars: no thread
-    got = run(configure("train", "compile", True), tmp_path)
+    try:
+        got = run(configure("train", "compile", True), tmp_path)
+    finally:  # inductor's compile workers (a learner keeps them for its life; a test must not)
+        from torch._inductor import async_compile as ac
+
+        ac.shutdown_compile_workers()
+        if ac.AsyncCompile.pool.cache_info().currsize:
+            ac.AsyncCompile.pool().shutdown(wait=True)
+            ac.AsyncCompile.pool.cache_clear()
     assert got["metrics"]["train/compiled"] == 1.0 and got["sidecar"]["config"]["train"]["compile"] is True
