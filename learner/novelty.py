@@ -134,15 +134,17 @@ def effective_sample_size(weights: np.ndarray) -> float:
     return float(w.sum() ** 2 / np.square(w).sum()) if len(w) else 0.0
 
 
-def save_scores(path: Path, dataset: WindowDataset, episode_ids: Sequence[str],
+def save_scores(path: Path | None, dataset: WindowDataset, episode_ids: Sequence[str],
                 scores: np.ndarray, weights: np.ndarray, cfg: NoveltyConfig) -> dict[str, float]:  # fmt: skip
     """Write the autonomous windows' episode id, first step, novelty and weight to ``path``
-    (``.npz``); returns summary figures (also the training record's ``novelty/*`` metrics)."""
+    (``.npz``; None: nothing written); returns summary figures (also the training record's
+    ``novelty/*`` metrics)."""
     auto = np.flatnonzero(dataset.window_source == "autonomous")
     ids = np.asarray(episode_ids)[dataset.window_episode[auto]]
-    np.savez(path, episode_id=ids, window_first=dataset.window_first[auto],
-             novelty=np.asarray(scores, dtype=np.float64), weight=weights[auto],
-             kind=cfg.kind, beta=cfg.beta)  # fmt: skip
+    if path is not None:
+        np.savez(path, episode_id=ids, window_first=dataset.window_first[auto],
+                 novelty=np.asarray(scores, dtype=np.float64), weight=weights[auto],
+                 kind=cfg.kind, beta=cfg.beta)  # fmt: skip
     w = weights[auto]
     return {
         "novelty/windows": float(len(auto)),

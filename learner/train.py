@@ -15,6 +15,8 @@ defined, runs after every optimizer step (IDQL: Polyak update of its target netw
 gets only the parameters that require gradients (target networks are parameters that do not).
 Metrics: ``losses/train``, ``charts/lr``, ``charts/ema_decay``, ``timing/samples_per_s``, and
 ``losses/<term>`` for each term of a policy that exposes ``last_terms`` (IDQL: actor, v, q).
+Under ``torchrun`` the loop runs data-parallel with the global batch of one process
+(learner.distributed).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from tqdm import tqdm
 
 from bus.config import ConfigError, build, config_hash, load, to_plain
 from learner.dataset import DataConfig, WindowDataset
+from learner.distributed import from_env, local_device
 from learner.sampler import MixtureSampler, SampleWeight
 from learner.state import load_state, save_state
 from policies.checkpoint import CheckpointMeta, check_spec, load_checkpoint, save_checkpoint
@@ -222,7 +225,8 @@ def build_policy(cfg: ExperimentConfig, dataset: WindowDataset) -> tuple[Any, tu
 
 @dataclass
 class TrainResult:
-    checkpoint: CheckpointMeta
+    checkpoint: CheckpointMeta | None
+    """The final checkpoint; None on the ranks > 0 of a torchrun group (rank 0 writes it)."""
     metrics: dict[str, float]
     wall_s: float
 
@@ -236,7 +240,12 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
     if tc.num_threads:
         torch.set_num_threads(tc.num_threads)
     torch.manual_seed(tc.seed)
-    device = pick_device(tc.device)
+    device = local_device(pick_device(tc.device))
+    dist = from_env(device)  # torchrun's data-parallel group, if any (learner.distributed)
+    if dist.active and algorithm_of(cfg.policy) != "diffusion":
+        raise ConfigError(f"data-parallel training (torchrun) supports Diffusion Policy only; "
+                          f"[policy] is {algorithm_of(cfg.policy)!r}: run one process")  # fmt: skip
+    lo, hi = dist.rows(tc.batch_size)
     policy, parents = build_policy(cfg, dataset)
     policy.to(device).train()
     ema = EMA(policy, power=tc.ema_power, max_value=tc.ema_max_decay)
@@ -251,7 +260,13 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
     total, chash = pre + tc.steps, resume_hash(cfg)
     out_dir = Path(out_dir)
     step = 0
-    info = load_state(out_dir, policy, ema.averaged, optimizer)
+    info = load_state(out_dir, policy, ema.averaged, optimizer) if dist.main else None
+    if dist.active:  # rank 0's weights, optimiser state and progress everywhere
+        info = dist.broadcast_object(info)
+        dist.broadcast_module(policy)
+        dist.broadcast_module(ema.averaged)
+        if info is not None:
+            optimizer.load_state_dict(dist.broadcast_object(optimizer.state_dict()))
     if info is not None:
         if info["config_hash"] != chash:
             raise ConfigError(f"{out_dir}/state belongs to another config; use a new --out")
@@ -269,9 +284,12 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
     window_parts: dict[str, float] = {}  # a policy's loss terms (``policy.last_terms``)
     metrics: dict[str, float] = dict(applied)
     # no tqdm object at all without progress: even a disabled bar starts tqdm's monitor thread
-    bar = tqdm(total=total, initial=step, desc="train", unit="step") if progress else None
+    bar = tqdm(total=total, initial=step, desc="train", unit="step") if progress and dist.main else None
+    params = [p for p in policy.parameters() if p.requires_grad]
 
-    def snapshot() -> CheckpointMeta:
+    def snapshot() -> CheckpointMeta | None:
+        if not dist.main:
+            return None
         save_state(out_dir, policy, ema.averaged, optimizer, {
             "step": step, "ema_step": ema.optimization_step, "config_hash": chash,
             "parents": list(parents), "phase": phase, "loss_curve": curve,
@@ -288,24 +306,31 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
     while step < total:
         if phase == "pretrain" and step == pre:
             pretrained = snapshot()  # the pre-trained EMA weights, a checkpoint of their own
+            version = pretrained.version if pretrained is not None else None
             policy.load_state_dict(ema.averaged.state_dict())  # fine-tune from exactly those
             ema = EMA(policy, power=tc.ema_power, max_value=tc.ema_max_decay)
             optimizer = make_optimizer(policy, tc)
-            parents, phase = (pretrained.version,), "finetune"
+            parents = (dist.broadcast_object(version) if dist.active else version,)
+            phase = "finetune"
         phase_step, phase_total = (step, pre) if step < pre else (step - pre, tc.steps)
         for group in optimizer.param_groups:
             group["lr"] = tc.lr * lr_factor(phase_step, tc.lr_warmup_steps, phase_total)
         sampler = samplers["pre" if step < pre else "mix"]
-        batch = next_batch(dataset, sampler.sample(tc.batch_size), policy, device)
+        ids = sampler.sample(tc.batch_size)  # the same global batch on every rank
+        batch = next_batch(dataset, ids[lo:hi], policy, device)
         with autocast:
-            loss = policy.compute_loss(batch)
+            loss = (policy.compute_loss(batch, rows=(lo, hi, tc.batch_size)) if dist.active
+                    else policy.compute_loss(batch))  # fmt: skip
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if dist.active:
+            dist.mean_gradients(params)
         optimizer.step()
         if after_step is not None:
             after_step()
         ema.step(policy)
-        value, tenth = loss.item(), curve[min(9, step * 10 // total)]
+        value = dist.mean(loss.item(), device) if dist.active else loss.item()
+        tenth = curve[min(9, step * 10 // total)]
         step += 1
         tenth[0] += value
         tenth[1] += 1
@@ -325,7 +350,7 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
                        "timing/samples_per_s": window_n * tc.batch_size / max(now - window_t, 1e-9)}  # fmt: skip
             if bar is not None:
                 bar.set_postfix(loss=f"{metrics['losses/train']:.4f}", lr=f"{metrics['charts/lr']:.1e}")
-            if log is not None:
+            if log is not None and dist.main:
                 log(metrics)
             window_t, window_loss, window_n, window_parts = now, 0.0, 0, {}
         if tc.checkpoint_every and step % tc.checkpoint_every == 0 and step < total:
@@ -336,7 +361,7 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
     metrics = {**metrics, **{f"losses/tenth_{i + 1}": sum_ / n for i, (sum_, n) in enumerate(curve) if n}}
     if pre:
         metrics = {**metrics, "train/pretrain_steps": float(pre), "train/finetune_steps": float(tc.steps)}
-    if checkpoint is None or checkpoint.step != step:
+    if dist.main and (checkpoint is None or checkpoint.step != step):
         checkpoint = snapshot()
     return TrainResult(checkpoint, metrics, time.monotonic() - t0)
 

@@ -6,7 +6,11 @@
 directory of episode files (e.g. ``autoil demo --out DIR``); every ``*.mcap`` below it is read
 and filtered by the ``[data]`` table. Checkpoints go to ``OUT/checkpoints/<version>.safetensors``
 + ``.json``, metrics (one JSON object per log interval) to ``OUT/metrics.jsonl``, the resolved
-config to ``OUT/config.json``. Rerunning with the same OUT resumes. Progress goes to stderr; the
+config to ``OUT/config.json``. Rerunning with the same OUT resumes. Data-parallel on W processes
+(learner.distributed: gloo on CPU, NCCL on GPUs, one global batch)::
+
+    torchrun --nproc-per-node W -m autoil.cli train --root STORE --config C.toml --out RUN
+ Progress goes to stderr; the
 last stdout line is a JSON summary.
 
 ``--novelty-ensemble CKPT ...`` (novelty reweighting, :mod:`learner.novelty`): the checkpoints
@@ -19,7 +23,9 @@ those windows with weight ``exp(novelty / beta)``; the scores and weights go to
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -52,9 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def novelty_weighting(dataset: WindowDataset, episodes: list, ensemble: list[Path],
-                      ncfg: NoveltyConfig, out: Path) -> tuple[object, dict[str, float]]:  # fmt: skip
+                      ncfg: NoveltyConfig, out: Path | None) -> tuple[object, dict[str, float]]:  # fmt: skip
     """(sample_weight, metrics): the ensemble's scores of the autonomous windows as weights,
-    written to ``OUT/novelty.npz``."""
+    written to ``OUT/novelty.npz`` (``out`` None: not written)."""
     import numpy as np
 
     from policies.checkpoint import load_checkpoint
@@ -74,8 +80,8 @@ def novelty_weighting(dataset: WindowDataset, episodes: list, ensemble: list[Pat
         raise ValueError("--novelty-ensemble: the selection has no autonomous windows to weight")
     scores = score_windows(members, dataset, auto, ncfg)
     weights = novelty_weights(dataset, scores, ncfg.beta)
-    metrics = save_scores(out / "novelty.npz", dataset, [e.meta.episode_id for e in episodes],
-                          scores, weights, ncfg)  # fmt: skip
+    metrics = save_scores(out / "novelty.npz" if out else None, dataset,
+                          [e.meta.episode_id for e in episodes], scores, weights, ncfg)  # fmt: skip
     return (lambda ids: weights[ids]), metrics
 
 
@@ -87,19 +93,25 @@ def run(cfg: ExperimentConfig, root: Path, out: Path, progress: bool = True,
         raise ValueError(f"no episodes under {root} pass the [data] selection")
     dataset = WindowDataset(episodes, cfg.policy.input_keys, cfg.policy.horizon,
                             cfg.policy.n_obs_steps, cfg.policy.n_action_steps)  # fmt: skip
+    main = os.environ.get("RANK", "0") == "0"  # torchrun: only rank 0 writes (learner.distributed)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(to_plain(cfg), indent=1))
+    if main:
+        (out / "config.json").write_text(json.dumps(to_plain(cfg), indent=1))
     weight, extra = None, {}
     if ensemble:
-        weight, extra = novelty_weighting(dataset, episodes, ensemble, ncfg, out)
-    with (out / "metrics.jsonl").open("a") as mlog:
+        weight, extra = novelty_weighting(dataset, episodes, ensemble, ncfg, out if main else None)
+    with contextlib.ExitStack() as stack:
+        mlog = stack.enter_context((out / "metrics.jsonl").open("a")) if main else None
 
         def log(m: dict) -> None:
-            mlog.write(json.dumps(m) + "\n")
-            mlog.flush()
+            if mlog is not None:
+                mlog.write(json.dumps(m) + "\n")
+                mlog.flush()
 
         result = train(cfg, dataset, out, sample_weight=weight, progress=progress, log=log)
     ck = result.checkpoint
+    if ck is None:  # a rank > 0 of a torchrun group: rank 0 wrote and reports
+        return {}
     return {
         "version": ck.version, "checkpoint": str(out / "checkpoints" / f"{ck.version}.safetensors"),
         "sha256": ck.sha256, "step": ck.step, "n_parameters": ck.n_parameters,
@@ -121,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, CheckpointError, MessageError, ValueError, KeyError, OSError) as exc:
         print(f"autoil train: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(summary))
+    if summary:
+        print(json.dumps(summary))
     return 0
 
 

@@ -138,15 +138,24 @@ class DiffusionPolicy(nn.Module):
         b = next(iter(obs.values())).shape[0]
         return self.obs_encoder(flat, generator).reshape(b, -1)
 
-    def compute_loss(self, batch: Mapping[str, object],
-                     generator: torch.Generator | None = None) -> torch.Tensor:  # fmt: skip
-        """{"obs": {key: (B,>=To,...)}, "action": (B,T,Da)} -> scalar epsilon-MSE loss."""
+    def compute_loss(self, batch: Mapping[str, object], generator: torch.Generator | None = None,
+                     rows: tuple[int, int, int] | None = None) -> torch.Tensor:  # fmt: skip
+        """{"obs": {key: (B,>=To,...)}, "action": (B,T,Da)} -> scalar epsilon-MSE loss.
+
+        ``rows`` (lo, hi, n): the batch is rows lo..hi of a global batch of n (data-parallel
+        training, learner.distributed): the noise and timesteps are drawn for all n rows and
+        sliced, so each process uses exactly the draws one process would have for its rows.
+        (Random crops of image keys are drawn per process: the same distribution, not the
+        same draws.)"""
         cond = self._global_cond(batch["obs"], generator)  # type: ignore[arg-type]
         action = self.normalizer.normalize("action", batch["action"].float())  # type: ignore[union-attr]
         dev = action.device
-        noise = torch.randn(action.shape, generator=generator).to(dev)
-        t = torch.randint(0, self.scheduler.num_train_timesteps, (action.shape[0],),
-                          generator=generator).to(dev)  # fmt: skip
+        lo, hi, n = rows if rows is not None else (0, action.shape[0], action.shape[0])
+        if hi - lo != action.shape[0]:
+            raise ValueError(f"rows {lo}..{hi} of {n} for a batch of {action.shape[0]}")
+        noise = torch.randn((n, *action.shape[1:]), generator=generator)[lo:hi].to(dev)
+        t = torch.randint(0, self.scheduler.num_train_timesteps, (n,),
+                          generator=generator)[lo:hi].to(dev)  # fmt: skip
         noisy = self.scheduler.add_noise(action, noise, t)
         return F.mse_loss(self.model(noisy, t, cond).float(), noise)
 
