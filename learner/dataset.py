@@ -68,6 +68,16 @@ def select_episodes(episodes: Sequence[Episode], cfg: DataConfig) -> list[Episod
     return out
 
 
+def first_kept_per_round(rows: Sequence, k: int) -> list:
+    """The first ``k`` of ``rows`` (index rows with a ``round``, in commit order) of each round:
+    ``recipe.n_autonomous_kept``'s selection (a collection batch may overshoot K), applied by
+    the learner service and checked by the recipe's conductor with this one function."""
+    per_round: dict[int, list] = {}
+    for row in rows:
+        per_round.setdefault(row.round, []).append(row)
+    return [row for rows_of in per_round.values() for row in rows_of[:k]]
+
+
 def load_episodes(root: Path, cfg: DataConfig) -> list[Episode]:
     """Read and select the episodes under ``root`` (see :func:`find_episode_files`)."""
     return select_episodes([read_episode(p) for p in find_episode_files(root)], cfg)

@@ -37,7 +37,7 @@ from bus.session import Bus
 from bus.signing import Signer, require_signing
 from episodes.format import write_bytes_atomic
 from episodes.store_client import fetch_episode_bytes, get_checkpoint, list_episodes
-from learner.dataset import WindowDataset, load_episodes
+from learner.dataset import WindowDataset, first_kept_per_round, load_episodes
 from learner.train import ExperimentConfig, load_experiment, train, with_steps
 from learner.variants import experiment_tables
 from bus.keys import check_id
@@ -167,10 +167,7 @@ class Learner:
             untagged = [r for r in auto if r.label is None]
             auto = [r for r in auto if r.label == "success"]
         if "max_autonomous_per_round" in params:  # recipe.n_autonomous_kept: the first K kept
-            cap, per_round = int(params["max_autonomous_per_round"]), {}
-            for r in auto:  # list_episodes: commit order
-                per_round.setdefault(r.round, []).append(r)
-            auto = [r for rows_of in per_round.values() for r in rows_of[:cap]]
+            auto = first_kept_per_round(auto, int(params["max_autonomous_per_round"]))
         rows = human + auto
         for row in rows:
             path = self.cache / f"{row.episode_id}.mcap"

@@ -214,6 +214,10 @@ def train(c: Conductor, rnd: int) -> dict[str, Any]:
     label = "success" if r.filter == "success" else None
     first = rnd if r.autonomous_data == "latest" else 1
     auto = [x for x in c.rows(source="autonomous", label=label) if first <= x.round <= rnd]
+    if r.n_autonomous_kept:  # the learner's first-K rule (train_params): a batch may overshoot
+        from learner.dataset import first_kept_per_round
+
+        auto = first_kept_per_round(auto, r.n_autonomous_kept)
     m = dict(res.metrics)
     if int(m.get("data/episodes", -1)) != len(human) + len(auto):
         raise RecipeError(f"the learner trained on {m.get('data/episodes')} episodes, the "

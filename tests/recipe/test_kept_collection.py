@@ -103,6 +103,20 @@ def test_fixed_attempts_are_unchanged():
     assert rec["rollouts"] == 7 and rec["kept"] == 4 and rec["batches"] == 1
 
 
+def test_first_k_kept_per_round_is_the_learners_and_the_conductors_rule():
+    """A batch overshoots K (6 successes in a batch of 10 for K = 5): the learner trains on the
+    first 5 of each round in commit order, and the conductor's check counts the same 5 (the
+    study grid's first cell had failed on "trained on 8 episodes, the store lists 9")."""
+    from learner.dataset import first_kept_per_round
+
+    rows = [Row(1, "success", True) for _ in range(6)] + [Row(2, "success", True) for _ in range(3)]
+    for i, r in enumerate(rows):
+        r.env_success = i  # a commit-order marker
+    kept = first_kept_per_round(rows, 5)
+    assert [r.env_success for r in kept] == [0, 1, 2, 3, 4, 6, 7, 8]
+    assert first_kept_per_round(rows, 0) == [] and first_kept_per_round([], 5) == []
+
+
 def test_next_batch_sizes():
     assert stages.next_batch(10, 0, 0, 100, 2, last=False) == 20  # first: half assumed
     assert stages.next_batch(10, 20, 2, 100, 2, last=False) == 50  # 1 in 10 seen: 1 in 5 assumed
