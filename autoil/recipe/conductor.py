@@ -218,10 +218,7 @@ class Conductor:
             say(f"resuming {self.state.run_id}: finished {', '.join(done)}")
         else:
             say(f"run {self.state.run_id}: {' -> '.join(stages)}; out {self.out}")
-        for stage in [s for s in self.snapshots if s in self.state.stages]:
-            if stage != done[-1]:  # the store holds later stages' episodes now
-                raise RecipeError(f"--snapshot-after {stage}: the run is past that stage "
-                                  f"({done[-1]} finished); it can no longer be snapshotted")  # fmt: skip
+        for stage in snapshots_owed(self.snapshots, done):
             self.snapshot(stage)  # a crash came between the stage and its snapshot
         try:
             self.start_services()
@@ -359,6 +356,19 @@ class Conductor:
             time.sleep(0.5)
 
     # -- stages ---------------------------------------------------------------------------------
+
+
+def snapshots_owed(snapshots: dict[str, Path], done: list[str]) -> list[str]:
+    """The ``--snapshot-after`` stages a resumed run must still leave (finished, folder not
+    made yet: a crash came in between); RecipeError for one it is past (the store holds later
+    stages' episodes now). A snapshot already left is not owed: its owner may fail later and
+    be resumed with the same flags."""
+    owed = [s for s in snapshots if s in done and not snapshots[s].exists()]
+    for stage in owed:
+        if stage != done[-1]:
+            raise RecipeError(f"--snapshot-after {stage}: the run is past that stage "
+                              f"({done[-1]} finished); it can no longer be snapshotted")  # fmt: skip
+    return owed
 
 
 def check_algorithm_b(recipe: RecipeConfig, a: Any, b: Any) -> None:

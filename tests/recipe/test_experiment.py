@@ -246,6 +246,21 @@ def test_run_refuses_a_stage_it_lacks_and_a_foreign_snapshot(tmp_path, capsys):
     assert not (tmp_path / "c").exists()  # nothing made
 
 
+def test_a_resumed_snapshot_owner_owes_only_the_snapshots_it_has_not_left(tmp_path):
+    """The data-scales grid's c000 failed in round 1 after leaving its eval-0 snapshot; its
+    resume (the same --snapshot-after) must go on, not refuse to snapshot a stage it is past."""
+    from autoil.recipe.conductor import snapshots_owed
+    from autoil.recipe.config import RecipeError
+
+    done = STAGES[:4]  # through collect-1
+    left, missing = tmp_path / "left", tmp_path / "missing"
+    left.mkdir()
+    assert snapshots_owed({"eval-0": left}, done) == []
+    assert snapshots_owed({"collect-1": missing}, done) == ["collect-1"]  # crashed in between
+    with pytest.raises(RecipeError, match="can no longer be snapshotted"):
+        snapshots_owed({"eval-0": missing}, done)
+
+
 class _FakeCells:
     """GridRunner with each cell a tiny Python process instead of ``autoil run``: it makes its
     run's state.json, then fails, or leaves the snapshots asked of it and writes a report."""
