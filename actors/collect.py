@@ -108,8 +108,11 @@ class Collector:
             else:
                 self.cell.reset(seed=seed)
             init = to_wire(self.cell.capture_initial_state())
-        if hasattr(self.policy, "reseed") and seed is not None:
-            self.policy.reseed(seed)
+        # a scripted operator's style follows the episode's start, not the cell's history: the
+        # same initial state gets the same demonstration whichever cell a reset plan reaches
+        start_seed = seed if seed is not None else init.seed
+        if hasattr(self.policy, "reseed") and start_seed is not None:
+            self.policy.reseed(start_seed)
         episode_id = new_episode_id(self.identity.cell)
         started = time.time_ns()
         self.recorder.begin(episode_id)

@@ -84,3 +84,45 @@ def test_pick_place_tasks_succeed(task):
         assert r.success and demo.done
     finally:
         cell.close()
+
+
+def test_a_reset_plans_demonstration_follows_its_state_not_the_cells_history(tmp_path):
+    """Two cells of a recipe take a stage's reset plans in arrival order; a scripted operator's
+    style is drawn from the plan's seed, so the same initial state gets the same demonstration
+    whichever cell, and whichever turn, it reaches (two grids had drawn the same seeds and
+    different demonstrations before)."""
+    from actors.collect import Collector, CollectorIdentity
+    from actors.policies import ScriptedPolicy
+    from actors.recorder import ChunkPipe, EpisodeRecorder
+    from actors.runner import EpisodeLimits
+    from actors.sim.wire import to_wire
+    from actors.sinks import DirectorySink
+    from episodes.format import read_episode
+
+    cell = RobosuiteCell(SimCellConfig(task="Lift", horizon=30, hard_reset=False))
+    try:
+        states = {}
+        for s in (7, 8):
+            cell.reset(seed=s)
+            states[s] = to_wire(cell.capture_initial_state())
+        actions = {}
+        for name, cell_seed, order in (("a", 0, (7, 8)), ("b", 99, (8, 7))):
+            out = tmp_path / name
+            pipe = ChunkPipe(DirectorySink(out))
+            policy = ScriptedPolicy("Lift", DemoConfig(quality=0.5, seed=cell_seed,
+                                                       control_hz=cell.control_hz), cell.privileged)  # fmt: skip
+            col = Collector(cell, policy, EpisodeRecorder(pipe, 50),
+                            CollectorIdentity(cell=f"cell-{name}", source="human"),
+                            EpisodeLimits(max_steps=30, n_action_steps=1, n_obs_steps=1))  # fmt: skip
+            for s in order:
+                col.run_one(initial_state=states[s])
+            pipe.flush()
+            pipe.close()
+            for path in out.glob("*.mcap"):
+                ep = read_episode(path)
+                actions[(name, ep.initial_state.seed)] = ep.steps.actions
+        for s in (7, 8):
+            np.testing.assert_array_equal(actions[("a", s)], actions[("b", s)], err_msg=f"seed {s}")
+        assert not np.array_equal(actions[("a", 7)][:20], actions[("a", 8)][:20])
+    finally:
+        cell.close()
