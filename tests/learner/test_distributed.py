@@ -17,19 +17,12 @@ from bus.errors import ConfigError
 from episodes.format import write_episode
 from learner.distributed import Dist
 from tests.conftest import REPO
-from tests.learner.test_novelty import _episode
+from tests.learner.test_novelty import POLICY, _episode
 
-CONFIG = """
+CONFIG = f"""
 [policy]
 name = "ddp"
-obs_keys = ["robot0_eef_pos"]
-n_obs_steps = 2
-horizon = 8
-n_action_steps = 4
-down_dims = [16, 32]
-diffusion_step_embed_dim = 16
-num_train_timesteps = 20
-num_inference_steps = 4
+{POLICY}
 [train]
 steps = 8
 batch_size = 16

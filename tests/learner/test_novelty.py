@@ -29,9 +29,7 @@ from learner.train import load_experiment, train
 from policies.checkpoint import load_checkpoint
 
 KEYS = ["robot0_eef_pos"]
-CONFIG = """
-[policy]
-name = "nov"
+POLICY = """
 obs_keys = ["robot0_eef_pos"]
 n_obs_steps = 2
 horizon = 8
@@ -41,6 +39,12 @@ diffusion_step_embed_dim = 16
 num_train_timesteps = 20
 sampler = "ddim"
 num_inference_steps = 4
+"""
+"""A tiny low-dim Diffusion Policy on ``_episode``'s data (also tests/learner/test_distributed.py)."""
+CONFIG = f"""
+[policy]
+name = "nov"
+{POLICY}
 [train]
 steps = 200
 batch_size = 32
