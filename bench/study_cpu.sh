@@ -6,13 +6,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
-for g in "${@:-scales strategies rounds}"; do
-  for name in $g; do
-    out=runs/study/lift-$name
-    resume=(); [ -f "$out/experiment.json" ] && resume=(--resume)
-    echo "== $(date +%T) lift_$name.toml -> $out ${resume[*]}"
-    start=$(date +%s)
-    "$PY" -m autoil.cli experiment "configs/study/lift_$name.toml" --out "$out" "${resume[@]}"
-    echo "== $(date +%T) lift_$name done in $(( $(date +%s) - start )) s"
-  done
+names=("$@")
+[ ${#names[@]} -gt 0 ] || names=(scales strategies rounds)
+for name in "${names[@]}"; do
+  out=runs/study/lift-$name
+  resume=(); [ -f "$out/experiment.json" ] && resume=(--resume)
+  echo "== $(date +%T) lift_$name.toml -> $out ${resume[*]}"
+  start=$(date +%s)
+  "$PY" -m autoil.cli experiment "configs/study/lift_$name.toml" --out "$out" "${resume[@]}"
+  echo "== $(date +%T) lift_$name done in $(( $(date +%s) - start )) s"
 done

@@ -96,6 +96,11 @@ class Dist:
         return box[0]
 
 
+def env_rank() -> int:
+    """This process's rank as torchrun sets it (0 outside torchrun)."""
+    return int(os.environ.get("RANK", "0"))
+
+
 def from_env(device: torch.device) -> Dist:
     """The process group torchrun describes in the environment (none: a single process)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -103,7 +108,7 @@ def from_env(device: torch.device) -> Dist:
         return Dist()
     import torch.distributed as tdist
 
-    rank = int(os.environ["RANK"])
+    rank = env_rank()
     if not tdist.is_initialized():
         backend = "nccl" if device.type == "cuda" else "gloo"
         if device.type == "cuda":

@@ -22,7 +22,7 @@ The scores and weights are written per window (:func:`save_scores`) so a report 
 with the weights' effective sample size.
 
 Configured by a ``[novelty]`` table (:class:`NoveltyConfig`); ``autoil train --novelty-ensemble
-CKPT ...`` applies it.
+CKPT ...`` applies it (:func:`weight_by_ensemble`).
 """
 
 from __future__ import annotations
@@ -154,3 +154,29 @@ def save_scores(path: Path | None, dataset: WindowDataset, episode_ids: Sequence
         "novelty/ess_fraction": effective_sample_size(w) / len(auto) if len(auto) else 0.0,
         "novelty/beta": float(cfg.beta),
     }
+
+
+def weight_by_ensemble(dataset: WindowDataset, episode_ids: Sequence[str], checkpoints: Sequence[Path],
+                       cfg: NoveltyConfig, path: Path | None) -> tuple[Any, dict[str, float]]:  # fmt: skip
+    """(sample_weight, metrics) for training on ``dataset``: the ensemble saved at
+    ``checkpoints`` (``cfg.members`` of them) scores its autonomous windows, the scores become
+    weights, and both are written to ``path`` (None: not written)."""
+    from policies.checkpoint import load_checkpoint
+
+    if len(checkpoints) != cfg.members:
+        raise ConfigError(f"--novelty-ensemble has {len(checkpoints)} checkpoints, [novelty] "
+                          f"members = {cfg.members}")  # fmt: skip
+    members = [load_checkpoint(p)[0] for p in checkpoints]
+    for ckpt, m in zip(checkpoints, members):
+        missing = sorted(set(m.config.input_keys) - set(dataset.obs_keys))
+        if missing or m.config.n_obs_steps != dataset.n_obs_steps:
+            raise ValueError(f"ensemble member {ckpt} needs observations {m.config.input_keys} "
+                             f"x {m.config.n_obs_steps} steps; the data has {dataset.obs_keys} "
+                             f"x {dataset.n_obs_steps}")  # fmt: skip
+    auto = np.flatnonzero(dataset.window_source == "autonomous")
+    if not len(auto):
+        raise ValueError("--novelty-ensemble: the selection has no autonomous windows to weight")
+    scores = score_windows(members, dataset, auto, cfg)
+    weights = novelty_weights(dataset, scores, cfg.beta)
+    metrics = save_scores(path, dataset, episode_ids, scores, weights, cfg)
+    return (lambda ids: weights[ids]), metrics

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -33,7 +32,8 @@ from bus import config as cfglib
 from bus.config import ConfigError, merge, read_toml, to_plain
 from bus.errors import MessageError
 from learner.dataset import WindowDataset, load_episodes
-from learner.novelty import NoveltyConfig, novelty_weights, save_scores, score_windows
+from learner.distributed import env_rank
+from learner.novelty import NoveltyConfig, weight_by_ensemble
 from learner.train import ExperimentConfig, load_experiment, train, with_steps
 from policies.checkpoint import CheckpointError
 
@@ -57,34 +57,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def novelty_weighting(dataset: WindowDataset, episodes: list, ensemble: list[Path],
-                      ncfg: NoveltyConfig, out: Path | None) -> tuple[object, dict[str, float]]:  # fmt: skip
-    """(sample_weight, metrics): the ensemble's scores of the autonomous windows as weights,
-    written to ``OUT/novelty.npz`` (``out`` None: not written)."""
-    import numpy as np
-
-    from policies.checkpoint import load_checkpoint
-
-    if len(ensemble) != ncfg.members:
-        raise ConfigError(f"--novelty-ensemble has {len(ensemble)} checkpoints, [novelty] "
-                          f"members = {ncfg.members}")  # fmt: skip
-    members = [load_checkpoint(p)[0] for p in ensemble]
-    for path, m in zip(ensemble, members):
-        missing = sorted(set(m.config.input_keys) - set(dataset.obs_keys))
-        if missing or m.config.n_obs_steps != dataset.n_obs_steps:
-            raise ValueError(f"ensemble member {path} needs observations {m.config.input_keys} "
-                             f"x {m.config.n_obs_steps} steps; the data has {dataset.obs_keys} "
-                             f"x {dataset.n_obs_steps}")  # fmt: skip
-    auto = np.flatnonzero(dataset.window_source == "autonomous")
-    if not len(auto):
-        raise ValueError("--novelty-ensemble: the selection has no autonomous windows to weight")
-    scores = score_windows(members, dataset, auto, ncfg)
-    weights = novelty_weights(dataset, scores, ncfg.beta)
-    metrics = save_scores(out / "novelty.npz" if out else None, dataset,
-                          [e.meta.episode_id for e in episodes], scores, weights, ncfg)  # fmt: skip
-    return (lambda ids: weights[ids]), metrics
-
-
 def run(cfg: ExperimentConfig, root: Path, out: Path, progress: bool = True,
         ensemble: list[Path] | None = None, ncfg: NoveltyConfig | None = None) -> dict:  # fmt: skip
     """Load the episodes, train, return the summary (also the CLI's last line)."""
@@ -93,13 +65,14 @@ def run(cfg: ExperimentConfig, root: Path, out: Path, progress: bool = True,
         raise ValueError(f"no episodes under {root} pass the [data] selection")
     dataset = WindowDataset(episodes, cfg.policy.input_keys, cfg.policy.horizon,
                             cfg.policy.n_obs_steps, cfg.policy.n_action_steps)  # fmt: skip
-    main = os.environ.get("RANK", "0") == "0"  # torchrun: only rank 0 writes (learner.distributed)
+    main = env_rank() == 0  # torchrun: only rank 0 writes (learner.distributed)
     out.mkdir(parents=True, exist_ok=True)
     if main:
         (out / "config.json").write_text(json.dumps(to_plain(cfg), indent=1))
     weight, extra = None, {}
     if ensemble:
-        weight, extra = novelty_weighting(dataset, episodes, ensemble, ncfg, out if main else None)
+        weight, extra = weight_by_ensemble(dataset, [e.meta.episode_id for e in episodes],
+                                           ensemble, ncfg, out / "novelty.npz" if main else None)
     with contextlib.ExitStack() as stack:
         mlog = stack.enter_context((out / "metrics.jsonl").open("a")) if main else None
 

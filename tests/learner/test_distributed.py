@@ -41,11 +41,6 @@ rank's own diffusion noise instead of its rows of the global draw moved them by 
 The bound leaves room for other CPUs' rounding."""
 
 
-def _train(args: list[str], env: dict) -> None:
-    res = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-
-
 def test_two_gloo_processes_train_what_one_does(tmp_path):
     root = tmp_path / "eps"
     for i in range(4):
@@ -57,8 +52,11 @@ def test_two_gloo_processes_train_what_one_does(tmp_path):
     env.pop("WORLD_SIZE", None)
     train = ["train", "--root", str(root), "--config", str(config), "--no-progress"]
     assert cli.main([*train, "--out", str(tmp_path / "one")]) == 0  # one process: this one
-    _train([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
-            "2", "-m", "autoil.cli", *train, "--out", str(tmp_path / "two")], env)  # fmt: skip
+    res = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
+                          "--nproc-per-node", "2", "-m", "autoil.cli", *train, "--out",
+                          str(tmp_path / "two")], cwd=REPO, env=env, capture_output=True,
+                         text=True, timeout=300)  # fmt: skip
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     curves = [[json.loads(x)["losses/train"] for x in (tmp_path / d / "metrics.jsonl").read_text().splitlines()]
               for d in ("one", "two")]  # fmt: skip
     assert len(curves[0]) == len(curves[1]) == 8

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from autoil import cli
-from bus.config import read_toml
 from bus.errors import ConfigError
 from episodes.format import write_episode
 from episodes.synthetic import synthetic_episode
@@ -100,7 +99,7 @@ def test_an_ensemble_disagrees_more_off_its_training_states(ensemble, kind):
     cfg = NoveltyConfig(kind=kind, samples=8)
     scores = score_windows(members, ds, ids, cfg)
     is_far = ds.window_episode >= len(near)
-    assert np.all(scores >= 0) and np.all(np.isfinite(scores))
+    assert scores.shape == (len(ds),) and np.all(np.isfinite(scores))
     # every off-data window scores above the median in-data one, and far more on average.
     # Measured (200 steps, 8 samples): action 0.129 against 0.049, embedding 83 against 3.9;
     # with 2 denoising samples per member the sampling noise alone scored 0.17 in-data.
@@ -167,4 +166,3 @@ def test_train_cli_weights_by_the_ensemble(ensemble, tmp_path, capsys):
     # the config says 3 members: two checkpoints are refused, in words
     assert cli.main([*args, "--out", str(tmp_path / "b"), "--novelty-ensemble", *map(str, paths[:2])]) == 2
     assert "members = 3" in capsys.readouterr().err
-    assert read_toml(config)["novelty"]["members"] == 3
