@@ -2,8 +2,9 @@
 
 Built from ``DIR/experiment.json`` and each cell's ``report.json`` alone (``autoil experiment
 report DIR`` rebuilds them). Per cell: the final round's policy on its seeded evaluation trials
-(successes / n with the 95 % Wilson interval), round 0's, the paired difference to the baseline
-cell on the trials both ran (the same seeds: every cell evaluates from ``eval_seed``), and the
+(successes / n with the 95 % Wilson interval), round 0's, the paired difference of the final
+round to the cell's own round 0 (the row's N_A = 0 policy, on the same seeds), the paired
+difference to the baseline cell on the trials both ran (the same seeds: every cell evaluates from ``eval_seed``), and the
 human effort (demonstration and operator seconds, resets) with the success per human-minute.
 A grid with a ``train.seed`` axis gets a second table: each setting of the other axes with the
 mean and standard deviation of its final success rate over the training seeds (and their n).
@@ -68,6 +69,10 @@ def cell_result(out: Path, cell: dict[str, Any], rel: str = "") -> dict[str, Any
     row["success_per_human_minute"] = (round(fr["success_rate"] / (human_s / 60), 4)
                                        if fr and human_s > 0 else None)  # fmt: skip
     row["_outcomes"] = outcomes(final["evaluation"])
+    o0 = outcomes(first["evaluation"])
+    if final is not first and o0 and row["_outcomes"] and set(o0) & set(row["_outcomes"]):
+        row["vs_round0"] = stats.compare(o0, row["_outcomes"], first_name="round 0",
+                                         second_name=f"round {final['round']}")  # fmt: skip
     row["figures"] = [f"{rel}/{f}" for f in FIGURES if (out / rel / f).exists()]
     return row
 
@@ -91,9 +96,27 @@ def seed_groups(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def axis_order(out: Path, man: dict[str, Any]) -> list[str]:
+    """The axes in the grid file's order: the manifest's ``axis_order``, else (manifests written
+    before it was recorded) the ``[axes]`` table of the ``grid.toml`` copied beside it. JSON with
+    sorted keys cannot keep it in ``axes`` itself."""
+    order = man.get("axis_order")
+    if order is None and (out / "grid.toml").exists():
+        import tomllib
+
+        order = list(tomllib.loads((out / "grid.toml").read_text()).get("axes", {}))
+    if sorted(order or ()) != sorted(man["axes"]):
+        order = sorted(man["axes"])
+    return order
+
+
 def build(out: Path) -> dict[str, Any]:
     out = Path(out)
     man = json.loads((out / "experiment.json").read_text())
+    order = axis_order(out, man)
+    man["axes"] = {k: man["axes"][k] for k in order}
+    for c in man["cells"]:
+        c["axes"] = {k: c["axes"][k] for k in order if k in c["axes"]}
     rows = [cell_result(out, c, cell_dir(man, c)) for c in man["cells"]]
     base = rows[man["baseline"]]
     for r in rows:
@@ -110,6 +133,7 @@ def build(out: Path) -> dict[str, Any]:
     for r in rows:
         r.pop("_outcomes", None)
     res = {"schema": 1, "name": man["name"], "generated_unix": time.time(), "axes": man["axes"],
+           "axis_order": order,
            "baseline": base["id"], "sharing": man["sharing"], "cells": rows,
            "done": sum(r["done"] for r in rows)}  # fmt: skip
     if SEED_AXIS in man["axes"]:
@@ -140,17 +164,18 @@ def markdown(res: dict[str, Any]) -> str:
              f"stages {'on' if res['sharing'] else 'off (--connect)'}. Success rates with their "
              "95 % Wilson interval and (successes/n); differences paired on the evaluation seeds "
              "both cells ran, with their 95 % interval, n and exact McNemar p.", "",
-             "| cell | " + " | ".join(axes) + " | final round | success | round 0 | vs baseline "
-             "| human + auto episodes | human s | success / human-min |",
-             "|" + "---|" * (len(axes) + 8)]  # fmt: skip
+             "| cell | " + " | ".join(axes) + " | final round | success | round 0 | vs round 0 "
+             "| vs baseline | human + auto episodes | human s | success / human-min |",
+             "|" + "---|" * (len(axes) + 9)]  # fmt: skip
     for r in res["cells"]:
         vals = " | ".join(str(r["axes"].get(a)) for a in axes)
         if not r["done"]:
-            lines.append(f"| {r['id']} | {vals} | not finished |" + " |" * 6)
+            lines.append(f"| {r['id']} | {vals} | not finished |" + " |" * 7)
             continue
         d = r.get("data") or {}
         lines.append(f"| {r['id']} | {vals} | {r['final_round']} | {_ci(r['final'])} | "
-                     f"{_ci(r['round0'])} | {_diff(r.get('vs_baseline')) if r['id'] != res['baseline'] else 'baseline'} | "
+                     f"{_ci(r['round0'])} | {_diff(r.get('vs_round0'))} | "
+                     f"{_diff(r.get('vs_baseline')) if r['id'] != res['baseline'] else 'baseline'} | "
                      f"{d.get('human', '-')} + {d.get('autonomous', '-')} | {r['human_s']} | "
                      f"{r['success_per_human_minute'] if r['success_per_human_minute'] is not None else '-'} |")  # fmt: skip
     if res.get("seed_groups"):

@@ -83,8 +83,8 @@ class GridRunner:
     def manifest(self) -> dict[str, Any]:
         g = self.grid
         return {"name": g.name, "grid": str(g.path), "base": str(g.base), "grid_hash": g.hash(),
-                "axes": g.axes, "baseline": g.baseline, "sharing": self.sharing,
-                "layout": self.layout,
+                "axes": g.axes, "axis_order": list(g.axes), "baseline": g.baseline,
+                "sharing": self.sharing, "layout": self.layout,
                 "connect": list(self.connect),
                 "cells": [{"id": c.id, "index": c.index, "axes": c.axes, "keys": c.keys,
                            "fork": vars(self.forks[c.index]) if c.index in self.forks else None,

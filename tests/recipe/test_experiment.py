@@ -222,11 +222,12 @@ def test_results_pair_each_cell_with_the_baseline_and_spread_over_seeds(tmp_path
     assert c2["vs_baseline"]["table"] == {"both": 2, "only_second": 2, "only_first": 0, "neither": 0}
     assert c2["vs_baseline"]["difference"] == 0.5 and c2["success_per_human_minute"] == 1.0
     assert c1["final"]["successes"] == 3 and c1["round0"]["successes"] == 1
+    assert c1["vs_round0"]["table"] == {"both": 1, "only_second": 2, "only_first": 0, "neither": 1}
     groups = {g["axes"]["recipe.n_autonomous_kept"]: g for g in res["seed_groups"]}
     assert groups[2]["n_seeds"] == 2 and groups[2]["mean"] == 0.625 and groups[2]["sd"] == pytest.approx(0.1768, abs=1e-4)
     assert groups[8]["n_seeds"] == 1 and groups[8]["sd"] is None
     md = (tmp_path / "results.md").read_text()
-    assert "| c003 | 8 | 1 | not finished |" in md and "## Over training seeds" in md
+    assert "| c003 | 8 | 1 | not finished |" + " |" * 7 in md and "## Over training seeds" in md
     assert "+0.50 [" in md and (tmp_path / "success.png").stat().st_size > 1000
 
 
@@ -314,3 +315,27 @@ def test_runner_schedules_forks_after_their_snapshot_and_stops_only_their_depend
     assert _fake_runner(grid, tmp_path / "x", log=log, resume=True).run() == []
     assert [i for _, i, _ in log] == [2, 3]
     assert "--resume" in log[0][2] and "--fork-from" in log[1][2]
+
+
+@pytest.mark.parametrize("recorded", [True, False])
+def test_the_study_layout_follows_the_grid_files_axis_order(tmp_path, recorded):
+    # n_human is the first axis in the file, so it must be the rows even though JSON sorts it last
+    axes = {"recipe.n_autonomous_kept": [5, 20], "recipe.n_human": [3, 8]}
+    cells = [{"id": f"c00{i}", "axes": {"recipe.n_human": h, "recipe.n_autonomous_kept": k}}
+             for i, (h, k) in enumerate([(3, 5), (3, 20), (8, 5), (8, 20)])]  # fmt: skip
+    man = {"name": "g", "axes": axes, "baseline": 0, "sharing": True, "cells": cells}
+    if recorded:
+        man["axis_order"] = ["recipe.n_human", "recipe.n_autonomous_kept"]
+    else:  # an older manifest: the order comes from the grid.toml copied beside it
+        (tmp_path / "grid.toml").write_text(
+            '[axes]\n"recipe.n_human" = [3, 8]\n"recipe.n_autonomous_kept" = [5, 20]\n')
+    (tmp_path / "experiment.json").write_text(json.dumps(man, sort_keys=True))
+    for i, o in enumerate(([0, 1], [1, 1], [0, 0], [1, 0])):
+        _report(tmp_path / "cells" / f"c00{i}", [0, 0], o, 60.0)
+    res = results.write(tmp_path)
+    assert list(res["axes"]) == ["recipe.n_human", "recipe.n_autonomous_kept"]
+    md = (tmp_path / "results.md").read_text()
+    assert "## recipe.n_human (rows) by recipe.n_autonomous_kept (columns)" in md
+    assert "| recipe.n_human | 5 | 20 |" in md and "| cell | recipe.n_human | recipe.n_autonomous_kept |" in md
+    row3 = next(line for line in md.splitlines() if line.startswith("| 3 | "))
+    assert row3.startswith("| 3 | 0.50 [") and "(2/2)" in row3  # c000 then c001
