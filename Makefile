@@ -17,8 +17,16 @@ help:
 	@echo "make bench  - set up .venv, then run the benchmarks in bench/"
 	@echo "make lerobot-venv - a side venv with lerobot 0.4.4 (~8 GB) for the LeRobot format tests"
 
+# Machines of this kind set PYTHONDONTWRITEBYTECODE=1, so no process writes a .pyc and every
+# process compiles every module it imports from source (measured: a simulator cell's imports 13
+# CPU-s, 5.7 of them compiling; a learner's first optimizer 7.1 CPU-s instead of 2.4, loading
+# torch._dynamo from source). Every command here writes them, once, into .venv and the
+# repository's __pycache__ (git-ignored); CPython writes each atomically, so concurrent
+# processes are safe.
+unexport PYTHONDONTWRITEBYTECODE
+
 PACKAGES := autoil actors bus episodes learner policies replay_store reset_service success telemetry
-WARM_IMPORTS := torch, torch.optim, safetensors.torch, mujoco, zenoh, rerun, numpy, \
+WARM_IMPORTS := torch, torch.optim, torch._dynamo, safetensors.torch, mujoco, zenoh, rerun, numpy, \
 	scipy.spatial, matplotlib.pyplot, mcap.reader, PIL.Image, msgpack, zstandard, hypothesis, \
 	pytest, xdist, autoil.cli, autoil.run_cmd, autoil.eval_cmd, actors.actor, actors.demo, \
 	learner.service, learner.train_cli, success.service, replay_store.service, reset_service.service
@@ -37,16 +45,17 @@ $(STAMP): pyproject.toml Makefile $(LOCKS)
 	$(BIN)/python -m pip install -q --no-compile --no-deps -r requirements/rest.lock; rest=$$?; \
 	wait $$heavy && test $$rest -eq 0
 	$(BIN)/python -m pip install -q --no-compile --no-deps --no-build-isolation -e .
-	# Bytecode, once: machines of this kind set PYTHONDONTWRITEBYTECODE=1, so no process ever
-	# writes a .pyc, and without this every process compiled every module it imported (measured:
-	# a simulator cell's imports 13 CPU-s, 5.7 compiled). Our packages: all of them; the
-	# dependencies: what the services import (compiling all of site-packages took ~50 s).
+	# Bytecode, once, for what the services import at start (compiling all of site-packages
+	# took ~50 s): our packages and the dependencies' modules, on the second core while the
+	# numba step runs. What is imported later (torch._dynamo, which torch.optim loads at the
+	# first optimizer; plotting, inductor) gets its .pyc from the first process that imports it:
+	# PYTHONDONTWRITEBYTECODE is unexported below.
 	# robosuite's numba kernels, compiled once and cached beside its source (actors/sim/warm.py):
 	# without the cache each new simulator process spent ~22 CPU-s compiling them. Runs beside
 	# the bytecode step.
 	$(BIN)/python -m actors.sim.warm & warm=$$!; \
 	$(BIN)/python -m compileall -q -j 0 $(PACKAGES) && \
-	env -u PYTHONDONTWRITEBYTECODE $(BIN)/python -c "from actors.sim.quiet import import_robosuite; \
+	$(BIN)/python -c "from actors.sim.quiet import import_robosuite; \
 	import_robosuite(); import $(WARM_IMPORTS)"; rc=$$?; \
 	wait $$warm && test $$rc -eq 0
 	touch $(STAMP)
