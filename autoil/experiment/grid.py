@@ -22,7 +22,13 @@ mixture)::
                {name = "scratch-add", "data.mixture" = "aggregate"},
                {name = "finetune", "recipe.train_mode" = "finetune"}]
 
-Each value is a table: ``name`` (its label in the tables) and the dotted keys it sets.
+Each value is a table: ``name`` (its label in the tables) and the dotted keys it sets, and
+optionally ``tables``: a TOML file (relative to the grid file) whose tables replace the cell's
+tables of the same names, whole, before the value's own keys apply — for a variant that is
+another policy class (``[policy]`` and ``[train]`` of ACT) or adds algorithm B
+(``[policy_b]``, ``[train_b]``)::
+
+    variant = [{name = "Diffusion Policy"}, {name = "ACT", tables = "act_cpu.toml"}]
 
 Cells are the product of the axes in the file's order (the last axis varies fastest), numbered
 from 0; each is one recipe run (``autoil run``) on the base config with ``[set]`` and its axis
@@ -149,7 +155,10 @@ def load_grid(path: Path) -> Grid:
         values = dict(zip(axes, combo))
         for key, value in values.items():
             for k, v in (variants[value].items() if key == VARIANT else [(key, value)]):
-                set_dotted(data, k, v)
+                if key == VARIANT and k == TABLES:  # first: its own dotted keys may refine them
+                    data.update(json.loads(json.dumps(v)))
+                else:
+                    set_dotted(data, k, v)
         where = f"{path} cell c{i:03d} ({', '.join(f'{k}={v}' for k, v in values.items())})"
         recipe = check_cell(data, where)
         cells.append(Cell(i, values, data, stage_keys(data, recipe.stages())))
@@ -166,6 +175,8 @@ def load_grid(path: Path) -> Grid:
 
 VARIANT = "variant"
 """The axis whose values are named sets of settings (see the module docstring)."""
+TABLES = "tables"
+"""A variant's key naming a file of whole tables it replaces."""
 
 
 def _variants(path: Path, values: list[Any]) -> dict[str, dict[str, Any]]:
@@ -178,8 +189,25 @@ def _variants(path: Path, values: list[Any]) -> dict[str, dict[str, Any]]:
                               '{name = "scratch-add", "data.mixture" = "aggregate"}')  # fmt: skip
         if name in out:
             raise ConfigError(f"{path}: axis variant: two variants named {name!r}")
-        out[name] = {k: x for k, x in v.items() if k != "name"}
+        out[name] = {k: x for k, x in v.items() if k not in ("name", TABLES)}
+        if TABLES in v:
+            out[name] = {TABLES: _tables(path, f"variant {name!r}", v[TABLES]), **out[name]}
     return out
+
+
+def _tables(path: Path, where: str, file: Any) -> dict[str, dict[str, Any]]:
+    """The tables of a variant's ``tables`` file; ConfigError naming what is wrong."""
+    if not isinstance(file, str) or not file:
+        raise ConfigError(f"{path}: {where}: tables must name a TOML file, e.g. \"act_cpu.toml\"")
+    target = path.parent / file
+    if not target.is_file():
+        raise ConfigError(f"{path}: {where}: tables file {target} does not exist")
+    data = cfglib.read_toml(target)
+    loose = sorted(k for k, v in data.items() if not isinstance(v, dict))
+    if loose or not data:
+        raise ConfigError(f"{target}: a variant's tables file holds only tables "
+                          f"({'found ' + repr(loose[0]) if loose else 'found none'})")  # fmt: skip
+    return data
 
 
 @dataclass(frozen=True)

@@ -18,9 +18,10 @@ stage is shared only when every stage before it is too. What a stage reads is th
   learner replaces the mixture by that source: learner/service.py);
 * not by ``human`` and ``train-0``: the evaluation knobs (:data:`EVAL_RECIPE_KEYS`);
 * not by a collection (``collect-i``): how round i then trains (:data:`TRAIN_ONLY_RECIPE_KEYS`,
-  ``[data]``'s mixture and weights, ``[train_b]``) — it rolls out pi_{i-1}, whose own training
-  is in the key already through ``train-{i-1}``'s — so the study's data-weights and
-  training-modes comparisons share one autonomous round;
+  ``[data]``'s mixture and weights, ``[policy_b]``, ``[train_b]``) — it rolls out pi_{i-1},
+  whose own training (B's included, from round 1 on) is in the key already through
+  ``train-{i-1}``'s — so the study's data-weights, training-modes and offline-RL comparisons
+  share one autonomous round;
 * not by ``human``: the learner's ``[policy]``, ``[train]``, ``[data]`` and round 0's gradient
   steps (``recipe.steps_first``), so every training seed, length and policy of a grid trains on
   the same demonstrations.
@@ -80,6 +81,7 @@ def _view(data: Mapping[str, Any], stage: str) -> dict[str, Any]:
             recipe.pop(k, None)
         for k in TRAIN_ONLY_DATA_KEYS:
             out.get("data", {}).pop(k, None)
+        out.pop("policy_b", None)
         out.pop("train_b", None)
     if kind == "human":
         recipe.pop("steps_first", None)

@@ -44,3 +44,21 @@ def test_every_algorithm_is_shipped_as_b_and_sub() -> None:
 
 def test_the_four_recipes_exist() -> None:
     assert {p.stem for p in CONFIGS} >= {"lift_smoke", "lift", "square", "square_image"}
+
+
+STUDY = CONFIGS[0].parent / "study"
+GRIDS = sorted(p for p in STUDY.glob("lift_*.toml") if "experiment" in read_toml(str(p)))
+
+
+@pytest.mark.parametrize("path", GRIDS, ids=[p.stem for p in GRIDS])
+def test_shipped_study_grid_loads(path: Path) -> None:
+    """Every cell of every shipped grid passes the checks `autoil experiment` makes first."""
+    from autoil.experiment.grid import load_grid
+
+    grid = load_grid(path)
+    assert grid.cells and grid.name == path.stem.replace("_", "-")
+
+
+def test_the_study_grids_are_shipped() -> None:
+    assert {p.stem for p in GRIDS} == {"lift_pilot", "lift_plateau", "lift_scales", "lift_strategies",
+                                       "lift_rounds", "lift_offline_rl", "lift_policies"}  # fmt: skip

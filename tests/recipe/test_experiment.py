@@ -51,7 +51,7 @@ def _shared(a: dict, b: dict) -> list[str]:
     ("train_b", "lr", 1e-4, STAGES[:4]),
     ("data", "weights", {"human": 0.75, "autonomous": 0.25}, STAGES[:4]),
     ("data", "mixture", "weighted", STAGES[:4]),                        # round 0: human alone
-    ("policy_b", "num_samples", 8, ["human", "train-0", "eval-0"]),     # B's policy: it may roll out
+    ("policy_b", "num_samples", 8, STAGES[:4]),                         # collect-1 rolls out A's pi_0
     ("recipe", "filter", "success", ["human", "train-0", "eval-0"]),    # what the round keeps
     ("recipe", "eval_trials", 3, ["human", "train-0"]),                 # a new evaluation
     ("train", "seed", 1, ["human"]),                                    # another pi_0
@@ -95,6 +95,8 @@ def test_plan_forks_each_cell_from_the_deepest_earlier_match(tmp_path):
     ('variant = ["scratch"]', "", "must be a table with a name"),
     ('variant = [{name = "a"}, {name = "a", "recipe.n_human" = 2}]', "", "two variants named 'a'"),
     ('variant = [{name = "a", "recipe.n_humans" = 2}]', "", "unknown config key recipe.'n_humans'"),
+    ('variant = [{name = "a", tables = "none.toml"}]', "", "tables file .*none.toml does not exist"),
+    ('variant = [{name = "a", tables = 3}]', "", "tables must name a TOML file"),
 ])  # fmt: skip
 def test_bad_grids_are_clear_errors(tmp_path, axes, extra, match):
     with pytest.raises(ConfigError, match=match):
@@ -119,6 +121,27 @@ def test_variant_axis_sets_several_keys_per_value(tmp_path):
     # 50-50 changes how round 1 trains only: pi_0 and its rollouts are shared; [train] lr is
     # round 0's too: the demos only
     assert {i: f.stage for i, f in forks.items()} == {1: "collect-1", 2: "human"}
+
+
+def test_a_variants_tables_file_replaces_whole_tables(tmp_path):
+    """The policy-class comparison: a variant whose [policy] and [train] are ACT's (DP's keys
+    gone, not merged), its own dotted keys applied after the file; nothing of round 0 shared."""
+    (tmp_path / "act.toml").write_text(
+        '[policy]\nalgorithm = "act"\nname = "act-tiny"\nobs_keys = ["object", "robot0_eef_pos"]\n'
+        'horizon = 8\nn_action_steps = 4\ndim_model = 16\nn_heads = 2\ndim_feedforward = 32\n'
+        'n_encoder_layers = 1\nn_decoder_layers = 1\nn_vae_encoder_layers = 1\nlatent_dim = 4\n'
+        '[train]\nsteps = 20\nbatch_size = 8\nlr = 1e-4\n')
+    grid = load_grid(_grid(tmp_path, 'variant = [{name = "DP"}, {name = "ACT", tables = "act.toml", '
+                                     '"train.lr" = 3e-4}]'))  # fmt: skip
+    dp, act = (c.data for c in grid.cells)
+    assert dp == _base() and act["policy"]["algorithm"] == "act"
+    assert "down_dims" not in act["policy"] and "num_threads" not in act["train"]  # replaced whole
+    assert act["train"]["lr"] == 3e-4 and act["recipe"] == dp["recipe"] and act["data"] == dp["data"]
+    forks, _ = plan(grid.cells)
+    assert {i: f.stage for i, f in forks.items()} == {1: "human"}  # the demos only
+    (tmp_path / "loose.toml").write_text('steps = 3\n[train]\nsteps = 4\n')
+    with pytest.raises(ConfigError, match="holds only tables .*'steps'"):
+        load_grid(_grid(tmp_path, 'variant = [{name = "x", tables = "loose.toml"}]'))
 
 
 def test_grid_cli_plan_and_refusals(tmp_path, capsys):
