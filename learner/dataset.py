@@ -78,9 +78,20 @@ def first_kept_per_round(rows: Sequence, k: int) -> list:
     return [row for rows_of in per_round.values() for row in rows_of[:k]]
 
 
+def training_order(episodes: Sequence[Episode]) -> list[Episode]:
+    """``episodes`` by (source, round, initial-state seed, id): an order that does not depend
+    on which cell committed first. Episode ids begin with their commit time, so in file order
+    two runs of one config (the same seeds, the same demonstrations) trained on the same
+    episodes in another order — and, with the same training seed, drew other windows (two study
+    grids' pi_0 on one config: 20/50 and 10/50). Episodes without a seed go last, by id."""
+    return sorted(episodes, key=lambda e: (e.meta.source, e.meta.round, e.meta.seed is None,
+                                           e.meta.seed or 0, e.meta.episode_id))  # fmt: skip
+
+
 def load_episodes(root: Path, cfg: DataConfig) -> list[Episode]:
-    """Read and select the episodes under ``root`` (see :func:`find_episode_files`)."""
-    return select_episodes([read_episode(p) for p in find_episode_files(root)], cfg)
+    """Read and select the episodes under ``root`` (see :func:`find_episode_files`), in
+    :func:`training_order`."""
+    return training_order(select_episodes([read_episode(p) for p in find_episode_files(root)], cfg))
 
 
 class WindowDataset:

@@ -85,3 +85,27 @@ def test_finds_files_in_a_store_root_and_a_plain_directory(tmp_path):
     plain = tmp_path / "plain"
     write_episode(plain / "c.mcap", episode("c", 4))
     assert [e.meta.episode_id for e in load_episodes(plain, DataConfig())] == ["c"]
+
+
+def test_training_order_does_not_follow_commit_order(tmp_path):
+    """Two runs of one config commit the same demonstrations in another order (the cells race),
+    so their ids (commit time first) sort differently; the learner must still see one order."""
+    from episodes.format import write_episode
+    from episodes.synthetic import synthetic_episode
+    from learner.dataset import load_episodes
+
+    seeds = [1100000, 1100001, 1100002]
+    for run, order in (("a", seeds), ("b", seeds[::-1])):
+        (tmp_path / run).mkdir()
+        for i, seed in enumerate(order):  # ids by commit time: the first committed sorts first
+            eid = f"cell-{seed % 2}-{i:03d}-{run}"
+            write_episode(tmp_path / run / f"{eid}.mcap",
+                          synthetic_episode(eid, 12 + seed % 3, seed=seed, source="human"))  # fmt: skip
+        write_episode(tmp_path / run / "cell-0-999-x.mcap",  # an autonomous one
+                      synthetic_episode("cell-0-999-x", 9, seed=5, round=1))  # fmt: skip
+    cfg = DataConfig(sources=("human", "autonomous"), autonomous_filter="all")
+    a, b = (load_episodes(tmp_path / run, cfg) for run in ("a", "b"))
+    assert [e.meta.seed for e in a] == [e.meta.seed for e in b] == [5] + seeds  # by source
+    keys = ["robot0_eef_pos"]
+    da, db = (WindowDataset(x, keys, 4, 2, 3) for x in (a, b))
+    assert np.array_equal(da.actions, db.actions) and np.array_equal(da.obs[keys[0]], db.obs[keys[0]])
