@@ -47,7 +47,7 @@ def test_the_four_recipes_exist() -> None:
 
 
 STUDY = CONFIGS[0].parent / "study"
-GRIDS = sorted(p for p in STUDY.glob("lift_*.toml") if "experiment" in read_toml(str(p)))
+GRIDS = sorted(p for p in STUDY.glob("*.toml") if "experiment" in read_toml(str(p)))
 
 
 @pytest.mark.parametrize("path", GRIDS, ids=[p.stem for p in GRIDS])
@@ -60,5 +60,6 @@ def test_shipped_study_grid_loads(path: Path) -> None:
 
 
 def test_the_study_grids_are_shipped() -> None:
-    assert {p.stem for p in GRIDS} == {"lift_pilot", "lift_plateau", "lift_scales", "lift_strategies",
-                                       "lift_rounds", "lift_offline_rl", "lift_policies"}  # fmt: skip
+    assert {p.stem for p in GRIDS} == {
+        "lift_pilot", "lift_plateau", "lift_scales", "lift_strategies", "lift_rounds",
+        "lift_offline_rl", "lift_policies", "lift_seeds", "square_image_scales"}  # fmt: skip
