@@ -153,13 +153,20 @@ def load_grid(path: Path) -> Grid:
         for key, value in raw.get("set", {}).items():
             set_dotted(data, key, value)
         values = dict(zip(axes, combo))
+        where = f"{path} cell c{i:03d} ({', '.join(f'{k}={v}' for k, v in values.items())})"
+        touched = {k.split(".")[0]: k for k in raw.get("set", {})}
         for key, value in values.items():
             for k, v in (variants[value].items() if key == VARIANT else [(key, value)]):
                 if key == VARIANT and k == TABLES:  # first: its own dotted keys may refine them
+                    lost = sorted(set(touched) & set(v))
+                    if lost:  # replacing the table would drop that setting without a word
+                        raise ConfigError(f"{where}: variant {value!r}'s tables file replaces "
+                                          f"[{lost[0]}], which {touched[lost[0]]} set before it; "
+                                          "set it in the variant or in the file")  # fmt: skip
                     data.update(json.loads(json.dumps(v)))
                 else:
                     set_dotted(data, k, v)
-        where = f"{path} cell c{i:03d} ({', '.join(f'{k}={v}' for k, v in values.items())})"
+                    touched.setdefault(k.split(".")[0], k)
         recipe = check_cell(data, where)
         cells.append(Cell(i, values, data, stage_keys(data, recipe.stages())))
     baseline = exp.get("baseline", 0)

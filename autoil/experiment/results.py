@@ -4,8 +4,9 @@ Built from ``DIR/experiment.json`` and each cell's ``report.json`` alone (``auto
 report DIR`` rebuilds them). Per cell: the final round's policy on its seeded evaluation trials
 (successes / n with the 95 % Wilson interval), round 0's, the paired difference of the final
 round to the cell's own round 0 (the row's N_A = 0 policy, on the same seeds), the paired
-difference to the baseline cell on the trials both ran (the same seeds: every cell evaluates from ``eval_seed``), and the
-human effort (demonstration and operator seconds, resets) with the success per human-minute.
+difference to the baseline cell on the trials both ran (the same seeds: every cell evaluates
+from ``eval_seed``), and the human effort (demonstration and operator seconds, resets) with the
+success per human-minute.
 A grid with a ``train.seed`` axis gets a second table: each setting of the other axes with the
 mean and standard deviation of its final success rate over the training seeds (and their n).
 A grid with exactly two other axes gets the study's layout as well: rows = the first axis,

@@ -139,6 +139,11 @@ def test_a_variants_tables_file_replaces_whole_tables(tmp_path):
     assert act["train"]["lr"] == 3e-4 and act["recipe"] == dp["recipe"] and act["data"] == dp["data"]
     forks, _ = plan(grid.cells)
     assert {i: f.stage for i, f in forks.items()} == {1: "human"}  # the demos only
+    with pytest.raises(ConfigError, match=r"replaces \[train\], which train.seed set before it"):
+        load_grid(_grid(tmp_path, '"train.seed" = [1]\nvariant = [{name = "ACT", tables = "act.toml"}]'))
+    with pytest.raises(ConfigError, match=r"replaces \[policy\], which policy.horizon set"):
+        load_grid(_grid(tmp_path, 'variant = [{name = "ACT", tables = "act.toml"}]',
+                        '[set]\n"policy.horizon" = 8'))  # fmt: skip
     (tmp_path / "loose.toml").write_text('steps = 3\n[train]\nsteps = 4\n')
     with pytest.raises(ConfigError, match="holds only tables .*'steps'"):
         load_grid(_grid(tmp_path, 'variant = [{name = "x", tables = "loose.toml"}]'))
