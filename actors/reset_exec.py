@@ -175,7 +175,7 @@ class ResetExecutor:
         else:
             cell.reset(seed=int(plan.params["seed"]))
             if plan.params.get("variant") == "object_xy_scale":
-                _scale_objects(cell, float(plan.params.get("scale", "1")))
+                scale_objects(cell, float(plan.params.get("scale", "1")))
         return to_wire(cell.capture_initial_state())
 
     @property
@@ -278,8 +278,9 @@ class ResetExecutor:
         return ""
 
 
-def _scale_objects(cell: RobosuiteCell, scale: float) -> None:
-    """rho'_0: scale each object's xy offset from its sampler's reference point; re-settle."""
+def scale_objects(cell: RobosuiteCell, scale: float) -> None:
+    """rho'_0: scale each object's xy offset from its sampler's reference point; re-settle
+    (reset plans with the ``object_xy_scale`` variant, and ``autoil eval --object-xy-scale``)."""
     from actors.sim.initial_state import settle
 
     env = cell.env

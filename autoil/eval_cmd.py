@@ -17,7 +17,10 @@ success_step, stages}], "stages": {stage: trials that reached it}, ...}: the tas
 (``actors.sim.stages``, e.g. Lift's grasped and lifted) beside success. ``--set KEY=VALUE``
 changes an inference-time field of the checkpoint's policy (IDQL's ``num_samples``,
 ``selection``, ``temperature``: ``--set num_samples=1`` evaluates its actor alone); any other key
-is an error, and the summary records the overrides.
+is an error, and the summary records the overrides. ``--object-xy-scale S`` evaluates out of
+distribution: every trial's objects start S times as far from their placement centres as the
+seed's own draw (the reset service's ``object_xy_scale`` variant, which collects from the same
+rho'_0), recorded as ``initial_states`` — the study's ID / OOD table, one command per column.
 """
 
 from __future__ import annotations
@@ -26,9 +29,11 @@ import argparse
 import json
 import multiprocessing
 import os
+import math
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from actors.sim.stages import stage_counts, stages_of
 from autoil.stats import wilson_interval
@@ -42,12 +47,25 @@ class NullSink:
         pass
 
 
+def trial_reset(cell: Any, seed: int, object_xy_scale: float = 1.0) -> None:
+    """Start trial ``seed``: the env's own initial-state draw from ``seed`` (rho_0), with each
+    object's offset from its placement centre scaled by ``object_xy_scale`` when it is not 1
+    (rho'_0, the reset service's ``object_xy_scale`` variant: out-of-distribution positions)."""
+    cell.reset(seed=seed)
+    if object_xy_scale != 1.0:
+        from actors.reset_exec import scale_objects
+
+        scale_objects(cell, object_xy_scale)
+
+
 def rollouts(checkpoint: str, task: str, seeds: list[int], horizon: int, success_rule: str,
              sampler: str | None, steps: int | None, threads: int,
-             overrides: dict[str, str] | None = None) -> list[dict]:  # fmt: skip
+             overrides: dict[str, str] | None = None,
+             object_xy_scale: float = 1.0) -> list[dict]:  # fmt: skip
     """Run one trial per seed in this process (initial state and sampling noise both seeded
     with it); [{seed, success, n_steps, success_step, wall_s}]. ``overrides``: inference-time
-    config fields of the checkpoint's policy (:func:`policies.algorithms.set_inference`)."""
+    config fields of the checkpoint's policy (:func:`policies.algorithms.set_inference`);
+    ``object_xy_scale``: see :func:`trial_reset`."""
     import torch
 
     from actors.recorder import ChunkPipe, EpisodeRecorder
@@ -74,7 +92,7 @@ def rollouts(checkpoint: str, task: str, seeds: list[int], horizon: int, success
                                success_rule=success_rule)  # type: ignore[arg-type]  # fmt: skip
         out = []
         for seed in seeds:
-            cell.reset(seed=seed)
+            trial_reset(cell, seed, object_xy_scale)
             runtime.reseed(seed)
             recorder.begin(f"eval-{seed}")
             result = run_episode(cell, runtime, recorder, limits, record_state=False)
@@ -99,25 +117,29 @@ def _worker(job: tuple) -> list[dict]:
 def evaluate(checkpoint: str, task: str, trials: int, seed: int = 0, actors: int = 1,
              max_steps: int | None = None, sampler: str | None = None,
              steps: int | None = None, success_rule: str = "any",
-             overrides: dict[str, str] | None = None) -> dict:  # fmt: skip
+             overrides: dict[str, str] | None = None,
+             object_xy_scale: float = 1.0) -> dict:  # fmt: skip
     """Roll out ``trials`` seeded trials over ``actors`` processes; the summary dict.
     ``max_steps`` None: the task's reference horizon (ValueError for a task without one).
-    ``overrides``: {field: text} inference-time fields of the policy's config (``--set``)."""
+    ``overrides``: {field: text} inference-time fields of the policy's config (``--set``).
+    ``object_xy_scale``: the initial distribution (1: rho_0; else :func:`trial_reset`)."""
     from actors.runner import SUCCESS_RULES
     from actors.sim.robosuite_cell import reference_horizon
 
     if success_rule not in SUCCESS_RULES:
         raise ValueError(f"success rule must be one of {SUCCESS_RULES}, got {success_rule!r}")
+    if not (math.isfinite(object_xy_scale) and object_xy_scale > 0):
+        raise ValueError(f"--object-xy-scale must be a positive number, got {object_xy_scale}")
     horizon = int(max_steps) if max_steps else reference_horizon(task)
     seeds = [seed + i for i in range(trials)]
     t0 = time.monotonic()
     if actors <= 1:
         results = rollouts(checkpoint, task, seeds, horizon, success_rule, sampler, steps, 1,
-                           overrides)  # fmt: skip
+                           overrides, object_xy_scale)  # fmt: skip
     else:
         os.environ.setdefault("LP_NUM_THREADS", "1")
         jobs = [(checkpoint, task, seeds[k::actors], horizon, success_rule, sampler, steps, 1,
-                 overrides) for k in range(actors) if seeds[k::actors]]  # fmt: skip
+                 overrides, object_xy_scale) for k in range(actors) if seeds[k::actors]]  # fmt: skip
         with multiprocessing.get_context("spawn").Pool(len(jobs)) as pool:
             results = [r for part in pool.map(_worker, jobs) for r in part]
     results.sort(key=lambda r: r["seed"])
@@ -129,6 +151,8 @@ def evaluate(checkpoint: str, task: str, trials: int, seed: int = 0, actors: int
         "seed": seed, "mean_steps": sum(r["n_steps"] for r in results) / max(1, len(results)),
         "success_rule": success_rule, "horizon": horizon, "noise_seeds": "trial seed",
         "overrides": dict(overrides or {}),
+        "initial_states": ("rho_0" if object_xy_scale == 1.0
+                           else f"object_xy_scale={object_xy_scale:g}"),  # fmt: skip
         "per_trial": [{k: r[k] for k in ("seed", "success", "n_steps", "success_step", "stages")}
                       for r in results],
         "stages": stage_counts([r["stages"] for r in results], stages_of(task)),
@@ -155,6 +179,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="change an inference-time field of the checkpoint's policy (repeatable); "
                         "IDQL: num_samples (1 = its actor alone), selection, temperature")  # fmt: skip
+    p.add_argument("--object-xy-scale", type=float, default=1.0, metavar="S",
+                   help="out-of-distribution initial states: each object's offset from its "
+                        "placement centre times S (the reset service's object_xy_scale variant; "
+                        "default 1: the task's own distribution)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
 
@@ -182,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary = evaluate(args.checkpoint, args.env, args.trials, args.seed, args.actors,
                            args.max_steps, args.sampler, args.inference_steps,
-                           args.success_rule, parse_overrides(args.overrides))  # fmt: skip
+                           args.success_rule, parse_overrides(args.overrides),
+                           args.object_xy_scale)  # fmt: skip
     except (CheckpointError, ValueError, OSError) as exc:
         print(f"autoil eval: {exc}", file=sys.stderr)
         return 2
@@ -193,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.env}: {summary['successes']}/{summary['trials']} successes, "
               f"rate {summary['success_rate']:.3f} (95% CI {lo:.3f}-{hi:.3f}), "
               f"rule {summary['success_rule']}, horizon {summary['horizon']}, "
+              f"initial states {summary['initial_states']}, "
               f"{summary['wall_s']} s")  # fmt: skip
         if summary["stages"]:
             print("stages reached: " + ", ".join(f"{n} {k}/{summary['trials']}"

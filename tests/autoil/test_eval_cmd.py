@@ -27,3 +27,31 @@ def test_eval_of_a_foreign_safetensors_file_says_so(tmp_path, capsys) -> None:
     rc = cli.main(["eval", "--checkpoint", str(other), "--env", "Lift", "--trials", "1"])
     err = capsys.readouterr().err
     assert rc == 2 and "without autoil's policy metadata" in err and "<version>.safetensors" in err
+
+
+def test_object_xy_scale_starts_trials_out_of_distribution(tmp_path, capsys) -> None:
+    """--object-xy-scale S: each trial's cube starts S times as far from its placement centre
+    as the seed's own draw (so some leave rho_0's box); a scale that is no scale is refused."""
+    from actors.sim import reset_skills as skills
+    from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
+    from autoil.eval_cmd import trial_reset
+
+    cell = RobosuiteCell(SimCellConfig(task="Lift"))
+    try:
+        centre = skills.sampler_reference(cell.env)["cube"][:2]
+        box = skills.placement_bounds(cell.env)["cube"]
+        outside = 0
+        for seed in range(100_000, 100_006):
+            trial_reset(cell, seed)
+            near = cell.privileged()["cube_pos"][:2] - centre
+            trial_reset(cell, seed, 3.0)
+            far = cell.privileged()["cube_pos"][:2]
+            assert np.allclose(far - centre, 3.0 * near, atol=2e-3)
+            outside += not box.contains(np.array([*far, box.z]), 0.0)
+        assert outside >= 2, "scaled starts never left rho_0's placement box"
+    finally:
+        cell.close()
+    checkpoint = tiny_run(tmp_path / "run")
+    rc = cli.main(["eval", "--checkpoint", str(checkpoint), "--env", "Lift", "--trials", "1",
+                   "--object-xy-scale", "0"])  # fmt: skip
+    assert rc == 2 and "--object-xy-scale must be a positive number" in capsys.readouterr().err
