@@ -27,9 +27,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing
 import os
-import math
 import sys
 import time
 from pathlib import Path

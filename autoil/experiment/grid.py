@@ -156,17 +156,16 @@ def load_grid(path: Path) -> Grid:
         where = f"{path} cell c{i:03d} ({', '.join(f'{k}={v}' for k, v in values.items())})"
         touched = {k.split(".")[0]: k for k in raw.get("set", {})}
         for key, value in values.items():
-            for k, v in (variants[value].items() if key == VARIANT else [(key, value)]):
-                if key == VARIANT and k == TABLES:  # first: its own dotted keys may refine them
-                    lost = sorted(set(touched) & set(v))
-                    if lost:  # replacing the table would drop that setting without a word
-                        raise ConfigError(f"{where}: variant {value!r}'s tables file replaces "
-                                          f"[{lost[0]}], which {touched[lost[0]]} set before it; "
-                                          "set it in the variant or in the file")  # fmt: skip
-                    data.update(json.loads(json.dumps(v)))
-                else:
-                    set_dotted(data, k, v)
-                    touched.setdefault(k.split(".")[0], k)
+            tables, settings = variants[value] if key == VARIANT else ({}, {key: value})
+            lost = sorted(set(touched) & set(tables))
+            if lost:  # replacing the table would drop that setting without a word
+                raise ConfigError(f"{where}: variant {value!r}'s tables file replaces "
+                                  f"[{lost[0]}], which {touched[lost[0]]} set before it; "
+                                  "set it in the variant or in the file")  # fmt: skip
+            data.update(json.loads(json.dumps(tables)))  # first: the settings may refine them
+            for k, v in settings.items():
+                set_dotted(data, k, v)
+                touched.setdefault(k.split(".")[0], k)
         recipe = check_cell(data, where)
         cells.append(Cell(i, values, data, stage_keys(data, recipe.stages())))
     baseline = exp.get("baseline", 0)
@@ -186,8 +185,10 @@ TABLES = "tables"
 """A variant's key naming a file of whole tables it replaces."""
 
 
-def _variants(path: Path, values: list[Any]) -> dict[str, dict[str, Any]]:
-    """{name: {dotted key: value}} of a ``variant`` axis; ConfigError for a malformed one."""
+def _variants(path: Path,
+              values: list[Any]) -> dict[str, tuple[dict[str, Any], dict[str, Any]]]:  # fmt: skip
+    """{name: (tables of its ``tables`` file, {dotted key: value})} of a ``variant`` axis;
+    ConfigError for a malformed one."""
     out: dict[str, dict[str, Any]] = {}
     for i, v in enumerate(values):
         name = v.get("name") if isinstance(v, dict) else None
@@ -196,9 +197,8 @@ def _variants(path: Path, values: list[Any]) -> dict[str, dict[str, Any]]:
                               '{name = "scratch-add", "data.mixture" = "aggregate"}')  # fmt: skip
         if name in out:
             raise ConfigError(f"{path}: axis variant: two variants named {name!r}")
-        out[name] = {k: x for k, x in v.items() if k not in ("name", TABLES)}
-        if TABLES in v:
-            out[name] = {TABLES: _tables(path, f"variant {name!r}", v[TABLES]), **out[name]}
+        tables = _tables(path, f"variant {name!r}", v[TABLES]) if TABLES in v else {}
+        out[name] = (tables, {k: x for k, x in v.items() if k not in ("name", TABLES)})
     return out
 
 

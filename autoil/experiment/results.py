@@ -103,9 +103,9 @@ def axis_order(out: Path, man: dict[str, Any]) -> list[str]:
     sorted keys cannot keep it in ``axes`` itself."""
     order = man.get("axis_order")
     if order is None and (out / "grid.toml").exists():
-        import tomllib
+        from bus.config import read_toml
 
-        order = list(tomllib.loads((out / "grid.toml").read_text()).get("axes", {}))
+        order = list(read_toml(out / "grid.toml").get("axes", {}))
     if sorted(order or ()) != sorted(man["axes"]):
         order = sorted(man["axes"])
     return order
