@@ -36,6 +36,7 @@ from actors.reset_exec import (
 )
 from actors.runner import SUCCESS_RULES, EpisodeLimits
 from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
+from actors.sim.variants import parse_variant
 from actors.sinks import StoreDelivery, conflict_message, default_spool_dir
 from actors.spool import SpoolFull, SpoolLocked
 from bus import config as cfglib
@@ -127,7 +128,27 @@ class ActorConfig:
     """Recorded trajectory (``.npy`` actions or an episode ``.mcap``) that ``replay_trajectory``
     plays, e.g. "take the object off the hook"; empty: release the gripper and retract."""
 
+    variant: str = ""
+    """Collect from an out-of-distribution variant (``actors.sim.variants``, e.g.
+    ``"object_mass_scale=3"``, ``"object_xy_scale=2"``); recorded as ``meta.extra["variant"]``.
+    A cell that follows resets gets positions from the reset service (``[reset] variant_scale``),
+    so only ``object_mass_scale`` is allowed with ``follow_resets``."""
+    collection: str = ""
+    """A label of what this collection is for (``meta.extra["collection"]``, ``EpisodeRow.collection``):
+    the recipe marks out-of-distribution evaluation and failure-guided episodes with it; empty:
+    an ordinary collection."""
+
     def __post_init__(self) -> None:
+        try:
+            variant = parse_variant(self.variant)
+        except ValueError as exc:
+            raise ConfigError(f"actor.variant: {exc}") from None
+        if self.follow_resets and "object_xy_scale" in variant:
+            raise ConfigError("actor.variant object_xy_scale with follow_resets: a cell that follows "
+                              "resets starts where the reset service's plan says; set [reset] "
+                              "variant_scale and variant_fraction instead")  # fmt: skip
+        if self.collection:
+            check_id(self.collection, "actor.collection")
         if self.success_rule not in SUCCESS_RULES:
             raise ConfigError(f"actor.success_rule must be one of {SUCCESS_RULES}, got "
                               f"{self.success_rule!r}")  # fmt: skip
@@ -190,9 +211,11 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
     hb = Heartbeat(bus, state="starting")
     send_status = bus.publisher(bus.keys.cell_status(cfg.cell), best_effort=True)
     with hb.busy("starting", STARTUP_MAX_S):
+        variant = parse_variant(cfg.variant)
         cell = RobosuiteCell(SimCellConfig(
             task=cfg.task, cameras=cfg.cameras, camera_hw=cfg.image_hw,
-            cheap_render=cfg.cheap_render, seed=cfg.seed, horizon=cfg.horizon or None))  # fmt: skip
+            cheap_render=cfg.cheap_render, seed=cfg.seed, horizon=cfg.horizon or None,
+            object_mass_scale=variant.get("object_mass_scale", 1.0)))  # fmt: skip
     collector = None
     try:
         follower = None
@@ -209,13 +232,15 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
         else:
             policy = _make_policy(cfg, cell)
         source = cfg.source or ("autonomous" if cfg.policy == "learned" else "human")
-        identity = CollectorIdentity(cfg.cell, source, cfg.run_id, cfg.round, cfg_hash)
+        identity = CollectorIdentity(cfg.cell, source, cfg.run_id, cfg.round, cfg_hash,
+                                     collection=cfg.collection, variant=cfg.variant)  # fmt: skip
         recorder = EpisodeRecorder(store.pipe, cfg.chunk_steps)
         limits = EpisodeLimits(max_steps=cell.horizon, n_action_steps=cfg.n_action_steps,
                                success_rule=cfg.success_rule)  # fmt: skip
         tel = _telemetry(cfg, store) if cfg.telemetry else None
         collector = Collector(cell, policy, recorder, identity, limits, on_step=hb.tick,
-                              telemetry=tel, busy=hb.busy)  # fmt: skip
+                              telemetry=tel, busy=hb.busy,
+                              object_xy_scale=variant.get("object_xy_scale", 1.0))  # fmt: skip
         if cfg.follow_resets:
             return _follow_resets(cfg, bus, cell, collector, hb, stop, follower)
         done = 0

@@ -66,6 +66,10 @@ class CollectorIdentity:
     run_id: str = "adhoc"
     round: int = 0
     config_hash: str = ""
+    collection: str = ""
+    """``meta.extra["collection"]`` when set (what the collection is for: ``actor.collection``)."""
+    variant: str = ""
+    """``meta.extra["variant"]`` when set (``actors.sim.variants``)."""
 
 
 RESET_MAX_S = 120.0
@@ -87,16 +91,19 @@ class Collector:
     def __init__(self, cell: RobosuiteCell, policy: Any, recorder: EpisodeRecorder,
                  identity: CollectorIdentity, limits: EpisodeLimits,
                  on_step: Callable[[], None] | None = None,
-                 telemetry: Any | None = None, busy: BusyHook | None = None):  # fmt: skip
+                 telemetry: Any | None = None, busy: BusyHook | None = None,
+                 object_xy_scale: float = 1.0):  # fmt: skip
         """``telemetry``: an optional hook with ``begin(episode_id, policy_version)``,
         ``step(i, obs, action)`` and ``end(episode_id, n_steps, env_success, wall_s)``
         (``telemetry.actor.ActorTelemetry``); None costs nothing. ``on_step`` runs after every
         action; ``busy(state, max_s)`` wraps the steps that cannot call it (reset, finishing the
-        episode), e.g. ``bus.liveness.Heartbeat.busy``."""
+        episode), e.g. ``bus.liveness.Heartbeat.busy``. ``object_xy_scale``: episodes drawn
+        with a seed start from rho'_0 (``actors.reset_exec.scale_objects``), not rho_0."""
         self.cell, self.policy, self.recorder = cell, policy, recorder
         self.identity, self.limits, self.on_step = identity, limits, on_step
         self.telemetry = telemetry
         self.busy = busy or _not_watched
+        self.object_xy_scale = float(object_xy_scale)
 
     def run_one(self, *, seed: int | None = None, initial_state: m.InitialState | None = None,
                 extra: Mapping[str, str] | None = None) -> EpisodeSummary:  # fmt: skip
@@ -107,6 +114,10 @@ class Collector:
                 self.cell.reset(from_wire(initial_state))
             else:
                 self.cell.reset(seed=seed)
+                if self.object_xy_scale != 1.0:
+                    from actors.reset_exec import scale_objects
+
+                    scale_objects(self.cell, self.object_xy_scale)
             init = to_wire(self.cell.capture_initial_state())
         # a scripted operator's style follows the episode's start, not the cell's history: the
         # same initial state gets the same demonstration whichever cell a reset plan reaches
@@ -150,5 +161,7 @@ class Collector:
             extra={"cell_config": cell_config_json(self.cell.config),
                    "policy_s": f"{outcome.policy_s:.4f}", "wall_s": f"{outcome.wall_s:.4f}",
                    **({"stages": outcome.stages} if outcome.stages is not None else {}),
+                   **({"collection": ident.collection} if ident.collection else {}),
+                   **({"variant": ident.variant} if ident.variant else {}),
                    **extra},
         )  # fmt: skip

@@ -36,7 +36,8 @@ Every count names its episodes: ``human_ids`` / ``autonomous_ids`` are the exact
 a policy (the learner's own count is checked against them), ``evaluation.episode_ids`` the
 rollouts scored (``source = evaluation`` in the store, one per seed). ``autoil episodes show ID``
 opens any of them. Operator figures come from the reset service's accounting files
-(``DIR/stages/*/reset_accounting.json``).
+(``DIR/stages/*/reset_accounting.json``). The strategies' entries (out-of-distribution
+evaluation, failure-guided collection, novelty reweighting): autoil.report_strategies.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from autoil import report_strategies as strategies
 from autoil import stats
 from bus import config as cfglib
 from policies.algorithms import algorithm_of
@@ -104,14 +106,15 @@ def build(c: Any) -> dict[str, Any]:
             "evaluation": None if ev is None else {k: ev[k] for k in (
                 "trials", "successes", "success_rate", "ci95", "seeds", "tag_agreement",
                 "episode_ids")} | {k: ev.get(k) for k in ("success_rule", "horizon", "noise_seeds",
-                                                          "trial_seeds", "outcomes", "stages")},
+                                                          "trial_seeds", "outcomes", "stages")}
+            | ({"variants": v} if (v := strategies.evaluation_variants(ev)) else {}),
         })  # fmt: skip
     collection = [{"round": i, **{k: st[f"collect-{i}"][k] for k in (
         "policy_version", "rollouts", "tagged_success", "env_success", "wall_s")},
         **{k: st[f"collect-{i}"].get(k) for k in (
             "kept", "kept_for_training", "collection_success_rate", "batches")}}
         for i in range(1, r.rounds + 1) if f"collect-{i}" in st]  # fmt: skip
-    auto_rows = c.rows(source="autonomous")
+    auto_rows = c.rows(source="autonomous", collection=None)
     by_stage = stage_accounting(c.out)
     acct = _accounting(by_stage)
     train_s = sum(float(p["training"]["train_s"] or 0) for p in policies)
@@ -130,10 +133,16 @@ def build(c: Any) -> dict[str, Any]:
         "compute_s": round(train_s + eval_s, 2),
         "wall_s": round(sum(v["wall_s"] for v in st.values()), 2),
     }  # fmt: skip
+    extra = strategies.build(st, r.rounds)
+    human_s = round_human_s(by_stage)
+    for rnd, secs in strategies.guided_human_s(extra).items():
+        human_s[rnd] = human_s.get(rnd, 0.0) + secs
+    effort["guided_human_demo_s"] = round(sum(strategies.guided_human_s(extra).values()), 2)
     return {
         "schema": SCHEMA, "run_id": c.state.run_id, "task": r.task,
         "generated_unix": time.time(), "policies": policies, "collection": collection,
-        "comparisons": comparisons(policies, round_human_s(by_stage)),
+        **extra,
+        "comparisons": comparisons(policies, human_s) + strategies.variant_comparisons(policies),
         "effort": effort,
         "stages": {k: {kk: v[kk] for kk in ("wall_s", "started_unix")} for k, v in st.items()},
         "config": {"recipe": cfglib.to_plain(r),
@@ -146,10 +155,16 @@ def build(c: Any) -> dict[str, Any]:
 
 
 def round_human_s(by_stage: dict[str, dict[str, Any]]) -> dict[int, float]:
-    """Operator seconds spent by each round's collection (its reset services' accounting: the
-    interventions a person made so the autonomous rollouts could go on), by round."""
-    return {int(stage.split("-")[1]): float(t.get("operator_s", 0.0))
-            for stage, t in by_stage.items() if stage.startswith("collect-")}  # fmt: skip
+    """Operator seconds spent by each round's collections (its reset services' accounting: the
+    interventions a person made so the rollouts could go on; the ordinary and the
+    failure-guided collection), by round."""
+    out: dict[int, float] = {}
+    for stage, t in by_stage.items():
+        kind, _, rest = stage.partition("-")
+        if kind in ("collect", "guide"):  # a collection's batches: collect-1, collect-1-b1
+            rnd = int(rest.split("-")[0])
+            out[rnd] = out.get(rnd, 0.0) + float(t.get("operator_s", 0.0))
+    return out
 
 
 def outcomes(ev: dict[str, Any] | None) -> dict[int, bool] | None:
@@ -278,7 +293,7 @@ def markdown(rep: dict[str, Any]) -> str:
                   f"| {x['env_success']} | {_or(x.get('batches'))} | {x['wall_s']:.0f} |"
                   for x in rep["collection"]]  # fmt: skip
         lines.append("")
-    lines += stage_lines(rep) + training_lines(rep) + ["## Effort", "", "| | |", "|---|---|",
+    lines += strategies.markdown_lines(rep) + stage_lines(rep) + training_lines(rep) + ["## Effort", "", "| | |", "|---|---|",
               f"| human demonstrations | {e['human_demos']} ({e['human_demo_s']:.0f} operator s) |",
               f"| operator interventions (resets) | {e['operator_interventions']} "
               f"({e['operator_s']:.0f} s) |",

@@ -10,7 +10,10 @@ success service's tags, or all), fetch the ones not cached yet (sha256-verified)
 upload the checkpoint to the store in chunks, announce it on ``Keys.checkpoint(policy)`` and
 publish the final ``TrainResult`` on ``Keys.train_result(request_id)``. The newest announcement
 is also served on ``Keys.checkpoint(policy)`` as a queryable, so actors that join late get it.
-With ``learner.auto_train_every = N``, it also trains by itself whenever N new filtered episodes
+A request may also name ``params["seed"]`` (the training seed), ``params["announce"] =
+"false"`` (store the checkpoint, announce nothing: a novelty ensemble's extra members) and
+``params["novelty_ensemble"]`` (versions whose disagreement weights the autonomous windows:
+``[novelty]``, learner.novelty). With ``learner.auto_train_every = N``, it also trains by itself whenever N new filtered episodes
 are in. Training blocks the main loop for minutes, so its heartbeat allows long stalls.
 """
 
@@ -37,7 +40,9 @@ from bus.session import Bus
 from bus.signing import Signer, require_signing
 from episodes.format import write_bytes_atomic
 from episodes.store_client import fetch_episode_bytes, get_checkpoint, list_episodes
-from learner.dataset import WindowDataset, first_kept_per_round, load_episodes
+from learner.dataset import WindowDataset, load_episodes
+from learner.novelty import NoveltyConfig
+from learner.selection import select_rows
 from learner.train import ExperimentConfig, load_experiment, train, with_steps
 from learner.variants import experiment_tables
 from bus.keys import check_id
@@ -80,8 +85,11 @@ class LearnerConfig:
 class Learner:
     """The service's state: the experiment, the bus, the newest announcement."""
 
-    def __init__(self, bus: Bus, cfg: LearnerConfig, experiment: ExperimentConfig):
+    def __init__(self, bus: Bus, cfg: LearnerConfig, experiment: ExperimentConfig,
+                 novelty: NoveltyConfig | None = None):  # fmt: skip
+        """``novelty``: the ``[novelty]`` table, for requests naming an ensemble."""
         self.bus, self.cfg, self.experiment = bus, cfg, experiment
+        self.novelty = novelty
         self.policy = experiment.policy.name
         self.work = Path(cfg.work_dir)
         self.cache = self.work / "cache"
@@ -136,38 +144,18 @@ class Learner:
         cached ones it does not; returns the counts per source.
 
         Selection: human demonstrations and autonomous rollouts kept by filter F (``success``:
-        the newest tag says success; ``all``), restricted by ``req.params``: ``run_id`` (only
-        that run's episodes), ``max_round`` / ``min_round`` (autonomous rollouts of rounds <= /
-        >= it: the recipe's ``autonomous_data = "latest"`` sends both), ``filter``
-        (overrides ``autonomous_filter``), ``sources`` (comma-separated, e.g. ``human``) and
-        ``max_autonomous_per_round`` (the first K kept rollouts of each round by commit time:
-        the recipe's ``n_autonomous_kept``).
+        the newest tag says success; ``all``), restricted by ``req.params``
+        (:func:`learner.selection.select_rows`).
         """
         params = dict(req.params) if req is not None else {}
         task = self.experiment.data.tasks[0] if len(self.experiment.data.tasks) == 1 else None
         run_id = params.get("run_id") or None
-        filt = params.get("filter", self.cfg.autonomous_filter)
-        if filt not in ("success", "all"):
-            raise ValueError(f"filter must be 'success' or 'all', got {filt!r}")
         human = list_episodes(self.bus, EpisodeQuery(task=task, source="human", run_id=run_id))
         # one listing of the autonomous episodes, split by their newest tag: filter F = success
         # keeps the successes, and an episode no tag has reached yet (its commit announcement
         # lost, the success service behind) is left out and said to be
         auto = list_episodes(self.bus, EpisodeQuery(task=task, source="autonomous", run_id=run_id))
-        if "max_round" in params:
-            auto = [r for r in auto if r.round <= int(params["max_round"])]
-        if "min_round" in params:
-            auto = [r for r in auto if r.round >= int(params["min_round"])]
-        if params.get("sources"):  # e.g. round 0 of the recipe: human demonstrations only
-            wanted_sources = params["sources"].split(",")
-            human = human if "human" in wanted_sources else []
-            auto = auto if "autonomous" in wanted_sources else []
-        untagged = []
-        if filt == "success":
-            untagged = [r for r in auto if r.label is None]
-            auto = [r for r in auto if r.label == "success"]
-        if "max_autonomous_per_round" in params:  # recipe.n_autonomous_kept: the first K kept
-            auto = first_kept_per_round(auto, int(params["max_autonomous_per_round"]))
+        human, auto, untagged = select_rows(human, auto, params, self.cfg.autonomous_filter)
         rows = human + auto
         for row in rows:
             path = self.cache / f"{row.episode_id}.mcap"
@@ -235,7 +223,8 @@ class Learner:
         log.info("%s: training %s on %d episodes (%d windows) for %d steps (mode %s, %d of them "
                  "pre-training on the autonomous episodes)", req.request_id, self.policy,
                  len(episodes), len(dataset), total, exp.train.mode, pre)  # fmt: skip
-        result = train(exp, dataset, out, progress=False, log=progress)
+        weight, novelty = self._novelty(req, dataset, [e.meta.episode_id for e in episodes], out)
+        result = train(exp, dataset, out, sample_weight=weight, progress=False, log=progress)
         ck = result.checkpoint
         path = out / "checkpoints" / f"{ck.version}.safetensors"
         ann = CheckpointAnnouncement(
@@ -247,14 +236,15 @@ class Learner:
         sidecar = json.dumps({**json.loads(sidecar_json(ck)), "announcement": codec.encode(ann).hex()})
         put_blob(self.bus, self.bus.keys.store_checkpoints("put"), f"{ck.policy}.{ck.version}",
                  path.read_bytes(), sidecar)  # fmt: skip
-        write_bytes_atomic(self._latest_file(), codec.encode(ann))
-        self.latest, self.latest_path = ann, path
-        self.bus.put(self.bus.keys.checkpoint(ck.policy), self.latest)
-        self.telemetry.state(f"announced {ck.version}", checkpoint_step=float(ck.step),
-                             round=float(req.round))  # fmt: skip
-        log.info("announced %s/%s (%d episodes, %.0f s)", ck.policy, ck.version, len(episodes),
+        if req.params.get("announce", "true") != "false":  # an ensemble member is only stored
+            write_bytes_atomic(self._latest_file(), codec.encode(ann))
+            self.latest, self.latest_path = ann, path
+            self.bus.put(self.bus.keys.checkpoint(ck.policy), self.latest)
+            self.telemetry.state(f"announced {ck.version}", checkpoint_step=float(ck.step),
+                                 round=float(req.round))  # fmt: skip
+        log.info("stored %s/%s (%d episodes, %.0f s)", ck.policy, ck.version, len(episodes),
                  result.wall_s)  # fmt: skip
-        metrics = dict(result.metrics, **{"data/episodes": float(len(episodes)),
+        metrics = dict(result.metrics, **novelty, **{"data/episodes": float(len(episodes)),
                                           "data/human_episodes": float(counts["human"]),
                                           "data/autonomous_episodes": float(counts["autonomous"]),
                                           "timing/train_s": result.wall_s})  # fmt: skip
@@ -264,6 +254,24 @@ class Learner:
             "request": req.request_id, "round": req.round, "episodes": self.selection,
             "untagged_skipped": self.untagged_skipped}, indent=1))  # fmt: skip
         return TrainResult(request_id=req.request_id, ok=True, version=ck.version, metrics=metrics)
+
+    def _novelty(self, req: TrainRequest, dataset: WindowDataset, episode_ids: list[str],
+                 out: Path) -> tuple:  # fmt: skip
+        """``params["novelty_ensemble"]`` (comma-separated versions of this policy, ``[novelty]
+        members`` of them): the ensemble's (sample_weight, metrics) for ``dataset``, the scores
+        in ``OUT/novelty.npz`` (learner.novelty); (None, {}) without it."""
+        versions = [v for v in req.params.get("novelty_ensemble", "").split(",") if v]
+        if not versions:
+            return None, {}
+        if self.novelty is None:
+            raise ConfigError("params.novelty_ensemble: this learner has no [novelty] table")
+        from learner.novelty import weight_by_ensemble
+
+        out.mkdir(parents=True, exist_ok=True)
+        files = [self.checkpoint_file(v) for v in versions]
+        log.info("%s: scoring %d autonomous windows with the ensemble %s", req.request_id,
+                 int((dataset.window_source == "autonomous").sum()), ", ".join(versions))  # fmt: skip
+        return weight_by_ensemble(dataset, episode_ids, files, self.novelty, out / "novelty.npz")
 
     def serve(self, stop: threading.Event) -> None:
         """Main loop: take requests (and auto-train triggers) until ``stop`` is set."""
@@ -306,7 +314,7 @@ def request_experiment(exp: ExperimentConfig, req: TrainRequest,
                        parent: Path | None) -> ExperimentConfig:  # fmt: skip
     """The experiment ``req`` asks for; ValueError for what it cannot honour.
 
-    ``req.mode`` and ``req.steps`` override ``[train]``: ``finetune`` from ``parent`` (required);
+    ``req.mode``, ``req.steps`` and ``params["seed"]`` override ``[train]``: ``finetune`` from ``parent`` (required);
     ``pretrain_finetune`` with ``params["pretrain_steps"]`` (required, >= 1) pre-training steps on
     the autonomous episodes before ``steps`` on the mixture. ``params["sources"]``
     (comma-separated) trains on those sources only; with one source the mixture is that source
@@ -315,6 +323,11 @@ def request_experiment(exp: ExperimentConfig, req: TrainRequest,
     if req.mode not in REQUEST_MODES:
         raise ValueError(f"unknown training mode {req.mode!r} (known: {', '.join(REQUEST_MODES)})")
     tc = replace(with_steps(exp, req.steps).train, mode=req.mode)
+    if "seed" in req.params:  # e.g. the members of a novelty ensemble: same data, other seeds
+        try:
+            tc = replace(tc, seed=int(req.params["seed"]))
+        except ValueError as exc:
+            raise ValueError(f"params.seed must be an integer: {exc}") from exc
     if req.mode == "finetune":
         if parent is None:
             raise ValueError("finetune needs a parent: params.init_version or an earlier round")
@@ -364,7 +377,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = replace(cfg, **{k: v for k in ("work_dir", "node_id") if (v := getattr(args, k))})
         experiment = load_experiment(experiment_tables(data, args.variant))
         with Bus(resolved.bus, "learner", cfg.node_id) as bus:
-            learner = Learner(bus, cfg, experiment)
+            novelty = cfglib.load(NoveltyConfig, data, "novelty") if "novelty" in data else None
+            learner = Learner(bus, cfg, experiment, novelty)
             print(f"autoil learner {cfg.node_id} serving policy {learner.policy!r}", flush=True)
             learner.serve(stop)
             learner.hb.stop()

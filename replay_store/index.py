@@ -224,4 +224,5 @@ def to_episode_row(row: dict[str, Any]) -> EpisodeRow:
         detector=tag.get("detector"), run_id=row["run_id"], operator_s=row["operator_s"],
         started_unix_ns=row["started_unix_ns"], ended_unix_ns=row["ended_unix_ns"],
         stages=str(row["extra"].get("stages", "")),
+        collection=str(row["extra"].get("collection", "")),
     )  # fmt: skip

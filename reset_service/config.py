@@ -49,6 +49,10 @@ class ResetConfig:
     """Probability of targeting an explicit state (when the task has any)."""
     explicit_episode_files: tuple[str, ...] = ()
     """MCAP episode files whose initial states are explicit states (``target_id = ep-ID``)."""
+    explicit_episode_ids: tuple[str, ...] = ()
+    """Stored episodes (fetched from the store over the bus at start) whose initial states are
+    explicit states (``target_id = ep-ID``): e.g. the recipe's failure-guided collection, from
+    the round's failed rollouts. A missing one is an error."""
     explicit_from_failures: bool = False
     """Add the initial state of every failed episode (fetched from the store) to its task's
     explicit states: resets revisit the states the policy failed from."""
@@ -73,6 +77,8 @@ class ResetConfig:
             if not task or when not in ("success", "failure", "first") or prim not in _PRIMITIVES:
                 raise ValueError(f"task_primitives {key!r} = {prim!r}: keys TASK.success|failure|"
                                  f"first, values one of {_PRIMITIVES}")  # fmt: skip
+        for episode_id in self.explicit_episode_ids:
+            check_id(episode_id, "explicit_episode_ids")
         if not 0 < self.timeout_s <= 3600 or self.max_retries < 0:
             raise ValueError("timeout_s must lie in (0, 3600] and max_retries be >= 0")
 

@@ -25,7 +25,7 @@ from typing import Any
 
 from bus import config as cfglib
 from bus import messages as m
-from bus.errors import BusError, ConfigError
+from bus.errors import BusError, ConfigError, MessageError
 from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
 from bus.liveness import Heartbeat
 from bus.session import Bus
@@ -86,6 +86,8 @@ class ResetService:
             t_unix_ns=time.time_ns()))  # fmt: skip
         for path in self.cfg.explicit_episode_files:
             self._add_explicit_file(path)
+        for episode_id in self.cfg.explicit_episode_ids:
+            self._add_explicit_episode(episode_id)
         if self.cfg.explicit_from_failures:
             threading.Thread(target=self._fetch_loop, name="reset-fetch", daemon=True).start()
 
@@ -260,6 +262,19 @@ class ResetService:
         if ep.initial_state is None:
             raise ConfigError(f"explicit_episode_files: {path} has no initial state")
         self._dist(ep.meta.task).explicit.add(f"ep-{ep.meta.episode_id}", ep.initial_state)
+
+    def _add_explicit_episode(self, episode_id: str) -> None:
+        """The initial state of a stored episode, fetched now (ConfigError when it cannot be)."""
+        from episodes.store_client import fetch_episode
+
+        try:
+            ep = fetch_episode(self.bus, episode_id, timeout_s=30.0)
+        except (BusError, MessageError, OSError, ValueError) as exc:
+            raise ConfigError(f"explicit_episode_ids: cannot fetch {episode_id} from the store: "
+                              f"{exc}") from exc  # fmt: skip
+        if ep.initial_state is None:
+            raise ConfigError(f"explicit_episode_ids: {episode_id} has no initial state")
+        self._dist(ep.meta.task).explicit.add(f"ep-{episode_id}", ep.initial_state)
 
     def _queue_fetch(self, episode_id: str) -> None:
         try:

@@ -87,6 +87,14 @@ class SimCellConfig:
     """With cameras: a hard reset keeps the render context when the new model's meshes, textures
     and visual settings are the old one's (``actors.sim.render.RenderContextKeeper``: ~1 s of CPU
     less per episode on llvmpipe, the same pixels); False: a new context per hard reset."""
+    object_mass_scale: float = 1.0
+    """A different object (``actors.sim.variants``): every active object's mass and inertia times
+    this after each reset, before the objects settle; 1: the task's own object."""
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.object_mass_scale) and self.object_mass_scale > 0):
+            raise ValueError(f"object_mass_scale must be a positive number, got "
+                             f"{self.object_mass_scale}")  # fmt: skip
 
     @property
     def resolved_horizon(self) -> int:
@@ -200,6 +208,7 @@ class RobosuiteCell:
             if seed is not None:
                 self.env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
             self.env.reset()
+            self._scale_mass()
             _initial_state.settle(self.env)
             if self.config.hard_reset:
                 self._model_xml = self.env.model.get_xml()
@@ -212,6 +221,7 @@ class RobosuiteCell:
                     f"initial state of {initial_state.task!r} in a {self.config.task!r} cell"
                 )
             self._model_xml = _initial_state.restore(self.env, initial_state, self._model_xml)
+            self._scale_mass()
             self._seed = initial_state.seed
         if hard:
             # The old sim and its render context sit in reference cycles holding hundreds of MB
@@ -226,6 +236,27 @@ class RobosuiteCell:
         self.steps = 0
         self._raw_obs = self.env._get_observations(force_update=True)
         return self.get_obs()
+
+    def _scale_mass(self) -> None:
+        """``object_mass_scale``: the active objects' bodies (a reset may have rebuilt the model,
+        so from the nominal values each time)."""
+        s = float(self.config.object_mass_scale)
+        if s == 1.0:
+            return
+        from actors.sim.reset_skills import active_objects
+
+        model = self.env.sim.model
+        names = {o.name: o.root_body for o in self.env.model.mujoco_objects}
+        nominal = getattr(self, "_nominal_mass", {})
+        if getattr(self, "_mass_model", None) is not model._model:  # a new model: new nominals
+            nominal = {}
+        for name in active_objects(self.env):
+            body = model.body_name2id(names[name])
+            m0, i0 = nominal.setdefault(body, (float(model.body_mass[body]),
+                                               np.array(model.body_inertia[body])))  # fmt: skip
+            model.body_mass[body] = m0 * s
+            model.body_inertia[body] = i0 * s
+        self._nominal_mass, self._mass_model = nominal, model._model
 
     def capture_initial_state(self) -> InitialState:
         """The current state as an ``InitialState``; call right after ``reset``."""

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from autoil.recipe import stages as stages_mod
+from autoil.recipe import strategies
 from autoil.recipe.config import RecipeConfig, RecipeError, RunState, batch_reset_seed0
 from autoil.recipe.keys import copy_run, fork, stage_keys
 from autoil.recipe.procs import Procs, say
@@ -47,6 +48,10 @@ class Conductor:
         if "policy_b" in self.data or "train_b" in self.data:
             self.experiment_b = load_experiment(experiment_tables(self.data, "b"))
             check_algorithm_b(self.recipe, self.experiment, self.experiment_b)
+        if self.recipe.novelty:  # the [novelty] table, checked before anything runs
+            from learner.novelty import NoveltyConfig
+
+            cfglib.load(NoveltyConfig, self.data, "novelty")
         from actors.sim.robosuite_cell import reference_horizon
 
         self.eval_horizon = self.recipe.eval_horizon or reference_horizon(self.recipe.task)
@@ -228,7 +233,7 @@ class Conductor:
                 kind, _, rnd = stage.partition("-")
                 t0, started = time.monotonic(), time.time()
                 say(f"stage {stage}: started")
-                record = stages_mod.STAGES[kind](self, int(rnd or 0))
+                record = {**stages_mod.STAGES, **strategies.STAGES}[kind](self, int(rnd or 0))
                 record.update(started_unix=started, wall_s=round(time.monotonic() - t0, 2))
                 self.state.stages[stage] = record
                 self.state.stage_keys[stage] = self.keys[stage]
@@ -249,12 +254,15 @@ class Conductor:
             say(f"snapshot after {stage}: {dst}")
 
     # -- for the stages --------------------------------------------------------------------------
-    def rows(self, **query: Any) -> list[Any]:
+    def rows(self, collection: str | None = "", **query: Any) -> list[Any]:
+        """The run's index rows matching ``query`` (``EpisodeQuery`` fields) of ``collection``
+        (``EpisodeRow.collection``; "" the ordinary collections; None every one)."""
         from bus.messages import EpisodeQuery
         from episodes.store_client import list_episodes
 
-        return list_episodes(self.bus, EpisodeQuery(task=self.recipe.task,
+        rows = list_episodes(self.bus, EpisodeQuery(task=self.recipe.task,
                                                     run_id=self.state.run_id, **query))  # fmt: skip
+        return rows if collection is None else [x for x in rows if x.collection == collection]
 
     def experiment_of(self, rnd: int) -> Any:
         """The experiment (policy, train, data) that trains round ``rnd``'s policy: A for
@@ -272,13 +280,22 @@ class Conductor:
     def run_cells(self, stage: str, rnd: int, policy: str, counts: list[int],
                   progress: Callable[[], str], *, source: str, seeds: list[int],
                   version: str = "", version_round: int = -1, resets: bool = False,
-                  horizon: int = 0, success_rule: str = "", batch: int = 0) -> None:  # fmt: skip
+                  horizon: int = 0, success_rule: str = "", batch: int = 0, variant: str = "",
+                  collection: str = "", explicit_ids: tuple[str, ...] = ()) -> None:  # fmt: skip
         """Run cell k for ``counts[k]`` episodes (seeds ``seeds[k] + j`` unless following
         resets; a ``learned`` policy runs checkpoint ``version`` of round ``version_round``'s
         policy; ``horizon`` steps at most, 0: the task's default; ``success_rule``: how episodes
         are scored, empty: the actor's default; ``batch``: which of a stage's collection batches
-        this is, for disjoint reset seeds) and wait for all, printing ``progress()`` every few
-        seconds."""
+        this is, for disjoint reset seeds; ``variant``: the cells' out-of-distribution variant,
+        actors.sim.variants, positions through the reset service when following resets;
+        ``collection``: the episodes' ``actor.collection`` label; ``explicit_ids``: the reset
+        service targets only the initial states of these stored episodes) and wait for all,
+        printing ``progress()`` every few seconds."""
+        from actors.sim.variants import parse_variant
+
+        var = parse_variant(variant)
+        mass = {k: v for k, v in var.items() if k != "object_xy_scale"}
+        cell_variant = variant if not resets else ",".join(f"{k}={v:g}" for k, v in mass.items())
         if policy == "learned" and version_round < 0:
             raise ValueError("run_cells: a learned policy needs version_round")
         stage_dir = self.out / "stages" / stage
@@ -290,11 +307,19 @@ class Conductor:
             attempt = int(counter.read_text()) if counter.exists() else 0
             counter.write_text(str(attempt + 1))
             seed0 = batch_reset_seed0(rnd, stage.startswith("human"), batch, attempt)
+            extra = []
+            if "object_xy_scale" in var:  # rho'_0 for every draw
+                extra += ["--set", f"reset.variant_scale={var['object_xy_scale']}", "--set",
+                          "reset.variant_fraction=1.0"]  # fmt: skip
+            if explicit_ids:  # only these initial states (failure-guided collection)
+                ids = ",".join(f'"{x}"' for x in explicit_ids)
+                extra += ["--set", f"reset.explicit_episode_ids=[{ids}]", "--set",
+                          "reset.explicit_fraction=1.0"]  # fmt: skip
             self.procs.start(f"reset-{stage}", "reset", *self.bus_flags("reset"), "--config",
                              str(self.config_path), "--accounting",
                              str(stage_dir / "reset_accounting.json"), "--set",
                              f"reset.seed0={seed0}", "--set", f'reset.task="{self.recipe.task}"',
-                             wait_for="serving")  # fmt: skip
+                             *extra, wait_for="serving")  # fmt: skip
             names.append(f"reset-{stage}")
         cells = []
         for k, n in enumerate(counts):
@@ -311,6 +336,10 @@ class Conductor:
                 args += ["--set", f"actor.horizon={horizon}"]
             if success_rule:
                 args += ["--set", f'actor.success_rule="{success_rule}"']
+            if cell_variant:
+                args += ["--set", f'actor.variant="{cell_variant}"']
+            if collection:
+                args += ["--set", f'actor.collection="{collection}"']
             if policy == "learned":
                 args += ["--checkpoint-policy", self.policy_of(version_round),
                          "--checkpoint-version", version]  # fmt: skip
@@ -377,6 +406,9 @@ def check_algorithm_b(recipe: RecipeConfig, a: Any, b: Any) -> None:
     from A's pi_0)."""
     from policies.algorithms import algorithm_of
 
+    if recipe.novelty:
+        raise ConfigError("recipe.novelty with [policy_b]: the ensemble of pi_{i-1} and the policy "
+                          "it weights for would be different algorithms; use one algorithm")  # fmt: skip
     if b.policy.name == a.policy.name:
         raise ConfigError(f"[policy_b] needs a name of its own (both are {a.policy.name!r})")
     if recipe.train_mode == "finetune" and recipe.rounds:

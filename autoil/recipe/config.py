@@ -61,6 +61,29 @@ class RecipeConfig:
     pretrain_steps: int = 0
     """``pretrain_finetune``: gradient steps of the pre-training phase on the autonomous
     episodes of rounds <= i before fine-tuning on the mixture (required, >= 1, for that mode)."""
+    guided: str = ""
+    """Failure-guided collection (the study's active learning), after each round's collection:
+    ``targeted_human`` / ``targeted_autonomous`` collect ``n_guided`` episodes (scripted
+    demonstrations / rollouts of pi_{i-1}) from the initial states of that collection's failed
+    rollouts (the reset service's explicit states), ``random_human`` / ``random_autonomous`` as
+    many from rho_0 (fresh seeds): the controls; empty: none. Needs ``resets``."""
+    n_guided: int = 0
+    """Episodes of each round's failure-guided collection (the same count for every mode)."""
+    guided_only: bool = False
+    """With ``guided``: round i trains on the human data and the guided episodes only (the round's
+    ordinary collection then only finds the failures), not on the ordinary rollouts too."""
+    novelty: bool = False
+    """Novelty reweighting: before round i trains, stage ``ensemble-i`` trains ``[novelty]
+    members - 1`` more policies on pi_{i-1}'s data (training seeds ``[train] seed + j``; stored,
+    not announced); with pi_{i-1} they are the ensemble whose disagreement weights round i's
+    autonomous windows (learner.novelty)."""
+    collect_variant: str = ""
+    """Collect the autonomous rounds from an out-of-distribution variant (``actors.sim.variants``:
+    ``"object_xy_scale=2"`` through the reset service's rho'_0, ``"object_mass_scale=3"`` a heavier
+    object); empty: rho_0. Evaluation stays on rho_0 (add it to ``eval_variants``)."""
+    eval_variants: tuple[str, ...] = ()
+    """Evaluate every policy also on these variants (same trial seeds; ``actors.sim.variants``),
+    reported beside the in-distribution rate with paired comparisons."""
     eval_trials: int = 200
     """Seeded evaluation trials per policy."""
     eval_seed: int = 100_000
@@ -116,6 +139,25 @@ class RecipeConfig:
             raise ValueError("recipe.eval_horizon must be >= 0 (0: the task's reference horizon)")
         if self.max_autonomous_attempts and self.max_autonomous_attempts < self.n_autonomous_kept:
             raise ValueError("recipe.max_autonomous_attempts must be >= recipe.n_autonomous_kept")
+        if self.guided not in GUIDED_MODES:
+            raise ValueError(f"recipe.guided must be one of {GUIDED_MODES}, got {self.guided!r}")
+        if self.guided and (self.n_guided < 1 or not self.resets):
+            raise ValueError("recipe.guided needs recipe.n_guided >= 1 and recipe.resets = true "
+                             "(its initial states go through the reset service)")  # fmt: skip
+        if self.guided_only and not self.guided:
+            raise ValueError("recipe.guided_only needs recipe.guided")
+        from actors.sim.variants import parse_variant
+
+        for name, spec in [("collect_variant", self.collect_variant),
+                           *(("eval_variants", v) for v in self.eval_variants)]:  # fmt: skip
+            if name == "eval_variants" and not parse_variant(spec):
+                raise ValueError("recipe.eval_variants: an empty variant is rho_0, evaluated anyway")
+            try:
+                parse_variant(spec)
+            except ValueError as exc:
+                raise ValueError(f"recipe.{name}: {exc}") from None
+        if len(set(self.eval_variants)) != len(self.eval_variants):
+            raise ValueError("recipe.eval_variants names a variant twice")
         check_seed_ranges(seed_ranges(self))
 
     @property
@@ -129,8 +171,13 @@ class RecipeConfig:
     def stages(self) -> list[str]:
         out = ["human", "train-0", "eval-0"]
         for i in range(1, self.rounds + 1):
-            out += [f"collect-{i}", f"train-{i}", f"eval-{i}"]
+            out += [f"collect-{i}", *([f"guide-{i}"] if self.guided else []),
+                    *([f"ensemble-{i}"] if self.novelty else []), f"train-{i}", f"eval-{i}"]  # fmt: skip
         return out
+
+
+GUIDED_MODES = ("", "targeted_human", "targeted_autonomous", "random_human", "random_autonomous")
+"""``recipe.guided``: failure-guided collection (or its random controls); empty: none."""
 
 
 HUMAN_SEED0, HUMAN_CELL_STRIDE = 0, 10_000
@@ -171,10 +218,15 @@ and rollouts). An attempt draws far fewer than 5,000 seeds unless its stage's at
 that high."""
 
 
+GUIDED_BATCH = MAX_BATCHES
+"""The failure-guided collection of round i draws its seeds as a ninth batch of the round's
+collection stage (offset 800,000: still inside the stage's 900,000)."""
+
+
 def batch_reset_seed0(rnd: int, human: bool, batch: int, attempt: int) -> int:
     """First rho_0 seed of ``batch`` of a stage on its ``attempt``-th start (0 the first)."""
-    if not 0 <= batch < MAX_BATCHES:
-        raise ValueError(f"batch {batch} outside 0..{MAX_BATCHES - 1}")
+    if not 0 <= batch <= GUIDED_BATCH:
+        raise ValueError(f"batch {batch} outside 0..{GUIDED_BATCH}")
     if attempt < 0:
         raise ValueError(f"attempt {attempt} < 0")
     offset = ATTEMPT_STRIDE * (attempt % (50_000 // ATTEMPT_STRIDE))

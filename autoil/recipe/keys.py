@@ -24,7 +24,12 @@ stage is shared only when every stage before it is too. What a stage reads is th
   share one autonomous round;
 * not by ``human``: the learner's ``[policy]``, ``[train]``, ``[data]`` and round 0's gradient
   steps (``recipe.steps_first``), so every training seed, length and policy of a grid trains on
-  the same demonstrations.
+  the same demonstrations;
+* the failure-guided knobs (``recipe.guided``, ``n_guided``, ``guided_only``) and novelty
+  (``recipe.novelty``, ``[novelty]``) are round >= 1 training inputs: round 0 and a collection
+  do not read them, so targeted / random, human / autonomous and novelty / plain cells share
+  pi_0 and the round's ordinary collection (``guide-i``, ``ensemble-i`` and ``train-i`` read
+  them).
 
 Anything else counts, so a key may miss a sharing it could have had, never invent one.
 """
@@ -42,13 +47,16 @@ from typing import Any
 
 LATER_RECIPE_KEYS = ("rounds", "autonomous_data", "n_autonomous", "n_autonomous_kept",
                      "max_autonomous_attempts", "filter", "train_mode", "steps",
-                     "pretrain_steps")  # fmt: skip
+                     "pretrain_steps", "guided", "n_guided", "guided_only",
+                     "collect_variant", "novelty")  # fmt: skip
 """``[recipe]`` keys read only by the stages of rounds >= 1."""
-EVAL_RECIPE_KEYS = ("eval_trials", "eval_seed", "eval_horizon", "eval_success_rule")
+EVAL_RECIPE_KEYS = ("eval_trials", "eval_seed", "eval_horizon", "eval_success_rule",
+                    "eval_variants")  # fmt: skip
 """``[recipe]`` keys read only by the evaluation stages."""
 ROUND0_DATA_KEYS = ("mixture", "weights", "autonomous_filter")
 """``[data]`` keys round 0 ignores (it trains on the human source alone)."""
-TRAIN_ONLY_RECIPE_KEYS = ("rounds", "autonomous_data", "train_mode", "steps", "pretrain_steps")
+TRAIN_ONLY_RECIPE_KEYS = ("rounds", "autonomous_data", "train_mode", "steps", "pretrain_steps",
+                          "guided", "n_guided", "guided_only", "novelty")  # fmt: skip
 """``[recipe]`` keys a collection stage does not read (they say how rounds train, and how many)."""
 TRAIN_ONLY_DATA_KEYS = ("mixture", "weights")
 """``[data]`` keys a collection stage does not read."""
@@ -71,6 +79,7 @@ def _view(data: Mapping[str, Any], stage: str) -> dict[str, Any]:
             recipe.pop(k, None)
         out.pop("policy_b", None)
         out.pop("train_b", None)
+        out.pop("novelty", None)
         for k in ROUND0_DATA_KEYS:
             out.get("data", {}).pop(k, None)
     if kind in ("human", "train") and round0:
@@ -83,6 +92,7 @@ def _view(data: Mapping[str, Any], stage: str) -> dict[str, Any]:
             out.get("data", {}).pop(k, None)
         out.pop("policy_b", None)
         out.pop("train_b", None)
+        out.pop("novelty", None)
     if kind == "human":
         recipe.pop("steps_first", None)
         for k in LEARNER_TABLES:

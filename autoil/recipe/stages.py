@@ -71,7 +71,8 @@ def collect(c: Conductor, rnd: int) -> dict[str, Any]:
         seeds = [auto_seed(rnd, k, have) for k in range(r.actors)]
         c.run_cells(f"collect-{rnd}", rnd, "learned", c.split(r.n_autonomous - have),
                         progress, source="autonomous", seeds=seeds, version=version,
-                        version_round=rnd - 1, resets=r.resets)  # fmt: skip
+                        version_round=rnd - 1, resets=r.resets,
+                        variant=r.collect_variant)  # fmt: skip
     _wait_tagged(c, rnd, r.n_autonomous)
     return _collect_record(c, rnd, version, batches=1)
 
@@ -152,7 +153,7 @@ def collect_kept(c: Conductor, rnd: int, version: str) -> dict[str, Any]:
         stage = f"collect-{rnd}" + (f"-b{batch}" if batch else "")
         c.run_cells(stage, rnd, "learned", c.split(n), progress, source="autonomous",
                     seeds=seeds, version=version, version_round=rnd - 1, resets=r.resets,
-                    batch=batch)  # fmt: skip
+                    batch=batch, variant=r.collect_variant)  # fmt: skip
         _wait_tagged(c, rnd, attempts + n)
         batch += 1
 
@@ -168,20 +169,49 @@ def train_params(r: Any, rnd: int, run_id: str, parent: str = "") -> dict[str, s
         params["init_version"] = parent
     if rnd and r.n_autonomous_kept:  # the first K kept of each round, by commit time
         params["max_autonomous_per_round"] = str(r.n_autonomous_kept)
+    if rnd and r.guided_only:  # the guided rollouts, not the ordinary ones
+        first = rnd if r.autonomous_data == "latest" else 1
+        params["autonomous_collections"] = ",".join(f"guided-{j}" for j in range(first, rnd + 1))
     if rnd and r.train_mode == "pretrain_finetune":
         params["pretrain_steps"] = str(r.pretrain_steps)
     return params
 
 
 def train(c: Conductor, rnd: int) -> dict[str, Any]:
-    from bus.messages import TrainRequest, TrainResult
-
     r = c.recipe
     mode = "scratch" if rnd == 0 else r.train_mode
     steps = (r.steps_first if rnd == 0 else r.steps) or c.experiment_of(rnd).train.steps
     parent = c.state.stages[f"train-{rnd - 1}"]["version"] if mode == "finetune" else ""
     params = train_params(r, rnd, c.state.run_id, parent)
-    request_id = f"{c.state.run_id}-train-{rnd}-{int(time.time())}"
+    if r.novelty and rnd:  # the ensemble of stage ensemble-rnd weights the autonomous windows
+        params["novelty_ensemble"] = ",".join(c.state.stages[f"ensemble-{rnd}"]["versions"])
+    res, request_id = request_training(c, rnd, mode, steps, params, f"train-{rnd}")
+    from learner.selection import select_rows
+
+    human, auto, _ = select_rows(c.rows(source="human", collection=None),
+                                 c.rows(source="autonomous", collection=None), params)  # fmt: skip
+    m = dict(res.metrics)
+    if int(m.get("data/episodes", -1)) != len(human) + len(auto):
+        raise RecipeError(f"the learner trained on {m.get('data/episodes')} episodes, the "
+                          f"store lists {len(human) + len(auto)} for round {rnd}")  # fmt: skip
+    return {"version": res.version, "mode": mode, "steps": steps, "request_id": request_id,
+            "params": params,
+            "pretrain_steps": r.pretrain_steps if mode == "pretrain_finetune" else 0,
+            "metrics": m, "human_ids": sorted(x.episode_id for x in human),
+            "autonomous_ids": sorted(x.episode_id for x in auto),
+            "autonomous_by_round": {str(i): sum(x.round == i for x in auto)
+                                    for i in range(1, rnd + 1)},
+            "guided_ids": sorted(x.episode_id for x in human + auto if x.collection)}  # fmt: skip
+
+
+def request_training(c: Conductor, rnd: int, mode: str, steps: int, params: dict[str, str],
+                     name: str) -> tuple[Any, str]:  # fmt: skip
+    """Ask the learners to train round ``rnd``'s policy and wait for the result, printing
+    progress; (the successful ``TrainResult``, its request id); RecipeError otherwise."""
+    from bus.messages import TrainRequest, TrainResult
+
+    r = c.recipe
+    request_id = f"{c.state.run_id}-{name}-{int(time.time())}"
     results: list[TrainResult] = []
     done = threading.Event()
 
@@ -195,48 +225,49 @@ def train(c: Conductor, rnd: int) -> dict[str, Any]:
                        steps=steps, params=params)  # fmt: skip
     ack = _ask_learners(c, req)
     if not ack.ok:
-        raise RecipeError(f"the learner refused round {rnd}: {ack.reason}")
+        raise RecipeError(f"the learner refused {name}: {ack.reason}")
     t0 = time.monotonic()
     last = 0.0
     while not done.wait(1.0):
         c.procs.check(c.services)
         if time.monotonic() - t0 > r.stage_timeout_s:
-            raise RecipeError(f"training round {rnd} ran past recipe.stage_timeout_s")
+            raise RecipeError(f"{name} ran past recipe.stage_timeout_s")
         if time.monotonic() - last > 15:
             last = time.monotonic()
             elapsed = time.monotonic() - t0
-            say(f"  train-{rnd}: {train_progress(c.train_progress, steps, elapsed)}")
+            say(f"  {name}: {train_progress(c.train_progress, steps, elapsed)}")
     res = results[0]
     if not res.ok:
-        raise RecipeError(f"training round {rnd} failed: {res.reason}; see "
+        raise RecipeError(f"{name} failed: {res.reason}; see "
                           f"{c.procs.logs / 'learner.log'}")  # fmt: skip
-    human = c.rows(source="human")
-    label = "success" if r.filter == "success" else None
-    first = rnd if r.autonomous_data == "latest" else 1
-    auto = [x for x in c.rows(source="autonomous", label=label) if first <= x.round <= rnd]
-    if r.n_autonomous_kept:  # the learner's first-K rule (train_params): a batch may overshoot
-        from learner.dataset import first_kept_per_round
+    return res, request_id
 
-        auto = first_kept_per_round(auto, r.n_autonomous_kept)
-    m = dict(res.metrics)
-    if int(m.get("data/episodes", -1)) != len(human) + len(auto):
-        raise RecipeError(f"the learner trained on {m.get('data/episodes')} episodes, the "
-                          f"store lists {len(human) + len(auto)} for round {rnd}")  # fmt: skip
-    return {"version": res.version, "mode": mode, "steps": steps, "request_id": request_id,
-            "pretrain_steps": r.pretrain_steps if mode == "pretrain_finetune" else 0,
-            "metrics": m, "human_ids": sorted(x.episode_id for x in human),
-            "autonomous_ids": sorted(x.episode_id for x in auto),
-            "autonomous_by_round": {str(i): sum(x.round == i for x in auto)
-                                    for i in range(1, rnd + 1)}}  # fmt: skip
 
 def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
+    """Round ``rnd``'s policy on the seeded trials from rho_0, then on each of
+    ``recipe.eval_variants`` (the same trial seeds, each variant's episodes marked by their
+    collection ``eval-<variant name>``)."""
+    from actors.sim.variants import variant_name
+
+    record = _evaluate_on(c, rnd, "", f"eval-{rnd}")
+    variants = {}
+    for spec in c.recipe.eval_variants:
+        name = variant_name(spec)
+        variants[spec] = _evaluate_on(c, rnd, spec, f"eval-{rnd}-{name}")
+    if variants:
+        record["variants"] = variants
+    return record
+
+
+def _evaluate_on(c: Conductor, rnd: int, variant: str, stage: str) -> dict[str, Any]:
     r = c.recipe
     version = c.state.stages[f"train-{rnd}"]["version"]
     wanted = set(range(r.eval_seed, r.eval_seed + r.eval_trials))
+    collection = "" if not variant else "eval-" + stage.split("-", 2)[2]
 
     def firsts() -> dict[int, Any]:
         out: dict[int, Any] = {}
-        for x in c.rows(source="evaluation", policy_version=version):
+        for x in c.rows(source="evaluation", policy_version=version, collection=collection):
             if x.seed in wanted and x.seed not in out:
                 out[x.seed] = x
         return out
@@ -252,9 +283,10 @@ def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
         # only the first rollout per seed counts)
         counts = c.split(r.eval_trials)
         seeds = [r.eval_seed + sum(counts[:k]) for k in range(r.actors)]
-        c.run_cells(f"eval-{rnd}", rnd, "learned", counts, progress, source="evaluation",
+        c.run_cells(stage, rnd, "learned", counts, progress, source="evaluation",
                     seeds=seeds, version=version, version_round=rnd, horizon=c.eval_horizon,
-                    success_rule=r.eval_success_rule)  # fmt: skip
+                    success_rule=r.eval_success_rule, variant=variant,
+                    collection=collection)  # fmt: skip
     c.wait_committed(lambda: len(firsts()), r.eval_trials, "evaluation trials")
     f = firsts()
     from autoil.eval_cmd import wilson_interval
@@ -266,6 +298,7 @@ def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
             "success_rate": ok / len(f), "ci95": [round(lo, 4), round(hi, 4)],
             "seeds": [r.eval_seed, r.eval_seed + r.eval_trials - 1], "noise_seeds": "trial seed",
             "success_rule": r.eval_success_rule, "horizon": c.eval_horizon,
+            "initial_states": variant or "rho_0",
             "tag_agreement": sum((x.label == "success") == bool(x.env_success)
                                  for x in f.values()) / len(f),
             "episode_ids": [f[s].episode_id for s in sorted(f)],
@@ -321,3 +354,4 @@ def train_progress(p: dict[str, float], steps: int, elapsed: float) -> str:
 
 
 STAGES = {"human": human, "collect": collect, "train": train, "eval": evaluate}
+"""The core stages; the strategies' (``guide``, ``ensemble``) are in autoil.recipe.strategies."""

@@ -60,7 +60,7 @@ class EpisodeRow:
     """One index row: the episode's metadata fields plus its newest tag."""
 
     TYPE: ClassVar[str] = "EpisodeRow"
-    SCHEMA: ClassVar[int] = 3  # 2: run_id, operator_s, started/ended; 3: stages
+    SCHEMA: ClassVar[int] = 4  # 2: run_id, operator_s, started/ended; 3: stages; 4: collection
     episode_id: str
     task: str
     cell: str
@@ -84,6 +84,9 @@ class EpisodeRow:
     stages: str = ""
     """The task's stages the episode reached, ``"grasped=12,lifted=30"`` (its
     ``meta.extra["stages"]``, actors.sim.stages); empty: none, or none recorded."""
+    collection: str = ""
+    """What the episode was collected for (its ``meta.extra["collection"]``: ``actor.collection``,
+    e.g. the recipe's ``guided-1`` or ``eval-object_xy_scale-2``); empty: an ordinary collection."""
 
 
 @dataclass(frozen=True)

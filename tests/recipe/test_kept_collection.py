@@ -14,8 +14,8 @@ from types import SimpleNamespace
 import pytest
 
 from autoil.recipe import stages
-from autoil.recipe.config import (MAX_BATCHES, RecipeConfig, RecipeError, batch_reset_seed0,
-                                  seed_ranges)  # fmt: skip
+from autoil.recipe.config import (GUIDED_BATCH, MAX_BATCHES, RecipeConfig, RecipeError,
+                                  batch_reset_seed0, seed_ranges)  # fmt: skip
 
 
 @dataclass
@@ -48,7 +48,7 @@ class FakeConductor:
         return [n // k + (1 if i < n % k else 0) for i in range(k)]
 
     def run_cells(self, stage, rnd, policy, counts, progress, *, source, seeds, version,
-                  version_round, resets, batch=0):  # fmt: skip
+                  version_round, resets, batch=0, variant=""):  # fmt: skip
         assert policy == "learned" and version == "v0" and source == "autonomous"
         assert version_round == rnd - 1  # round i collects with pi_{i-1}
         self.batches.append((stage, counts, seeds, batch))
@@ -141,7 +141,10 @@ def test_config_and_seed_layout():
     first = [batch_reset_seed0(1, True, 0, a) for a in range(11)]
     assert first[0] == batch_reset_seed0(1, True, 0, 0) and len(set(first[:10])) == 10
     assert max(first) < first[0] + 50_000 and first[10] == first[0]
+    # the round's failure-guided collection: a ninth window, still inside the stage's seeds
+    assert starts[-1] + 100_000 == batch_reset_seed0(1, False, GUIDED_BATCH, 9)
+    assert batch_reset_seed0(1, False, GUIDED_BATCH, 9) + 50_000 <= batch_reset_seed0(1, False, 0, 0) + 900_000
     with pytest.raises(ValueError):
-        batch_reset_seed0(1, False, MAX_BATCHES, 0)
+        batch_reset_seed0(1, False, GUIDED_BATCH + 1, 0)
     with pytest.raises(ValueError):
         batch_reset_seed0(1, False, 0, -1)

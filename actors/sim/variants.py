@@ -1,0 +1,47 @@
+"""Out-of-distribution variants of a simulated cell's initial distribution, named by one string.
+
+A variant spec is ``key=value[,key=value]`` with the keys
+
+* ``object_xy_scale`` (> 0): rho'_0 with every object's table offset from its placement centre
+  scaled by the value (an expanded ring of positions: 2 puts objects up to twice as far out);
+  the reset service's ``object_xy_scale`` variant for cells that follow resets;
+* ``object_mass_scale`` (> 0): a different object, the task's own with its mass (and inertia)
+  scaled by the value (``SimCellConfig.object_mass_scale``; robosuite builds Lift's cube from a
+  density, so a heavier cube is "another mass of the task's object").
+
+``""`` is rho_0 itself. Used by ``actor.variant``, ``recipe.eval_variants`` (evaluation in and out
+of distribution) and ``recipe.collect_variant`` (autonomous data from the variant).
+"""
+
+from __future__ import annotations
+
+import math
+
+KEYS = ("object_xy_scale", "object_mass_scale")
+
+
+def parse_variant(spec: str) -> dict[str, float]:
+    """{key: value} of a spec; ValueError naming what is wrong."""
+    out: dict[str, float] = {}
+    for part in filter(None, (p.strip() for p in spec.split(","))):
+        key, eq, value = part.partition("=")
+        key = key.strip()
+        if not eq or key not in KEYS:
+            raise ValueError(f"variant {spec!r}: {part!r} is not KEY=VALUE with KEY one of "
+                             f"{', '.join(KEYS)}")  # fmt: skip
+        if key in out:
+            raise ValueError(f"variant {spec!r}: {key} given twice")
+        try:
+            x = float(value)
+        except ValueError:
+            raise ValueError(f"variant {spec!r}: {key} = {value!r} is not a number") from None
+        if not (math.isfinite(x) and x > 0):
+            raise ValueError(f"variant {spec!r}: {key} must be a positive number, got {value}")
+        out[key] = x
+    return out
+
+
+def variant_name(spec: str) -> str:
+    """An id-safe name of a spec (``object_xy_scale-2``; several joined by ``+``; ``rho0``)."""
+    v = parse_variant(spec)
+    return "+".join(f"{k}-{v[k]:g}" for k in KEYS if k in v) or "rho0"

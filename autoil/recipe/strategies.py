@@ -1,0 +1,121 @@
+"""The study's strategies as recipe stages, each ``stage(conductor, round) -> record``.
+
+* ``guide-i`` (``recipe.guided``): failure-guided collection, the study's active learning. After
+  round i's ordinary collection, ``targeted_human`` / ``targeted_autonomous`` collect
+  ``recipe.n_guided`` scripted demonstrations / rollouts of pi_{i-1} from the initial states of
+  that collection's *failed* rollouts: the conductor names those episodes to a reset service of
+  the stage (``reset.explicit_episode_ids``, ``explicit_fraction = 1``), which fetches them from
+  the store and plans every reset to one of their initial states, in order, cycling. The
+  controls ``random_human`` / ``random_autonomous`` collect as many from rho_0 (fresh seeds of
+  the round, :data:`autoil.recipe.config.GUIDED_BATCH`). The episodes carry round i and the
+  collection label ``guided-i`` (``EpisodeRow.collection``); round i trains on them beside the
+  human data (and the ordinary rollouts, unless ``recipe.guided_only``). Human ones are human
+  demonstrations (their operator seconds count as human effort); autonomous ones pass filter F.
+  A real cell would show the operator the target state; in simulation the scripted demonstrator
+  starts from it.
+* ``ensemble-i`` (``recipe.novelty``): ``[novelty] members - 1`` more trainings of pi_{i-1}'s
+  request (same data, same steps and mode, training seeds ``[train] seed + j``; stored but not
+  announced, so no cell swaps to them); with pi_{i-1} they are the ensemble whose disagreement
+  weights round i's autonomous windows (``params["novelty_ensemble"]``, learner.novelty).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from autoil.recipe.config import GUIDED_BATCH, RecipeError, auto_seed
+from autoil.recipe.stages import request_training
+
+if TYPE_CHECKING:
+    from autoil.recipe.conductor import Conductor
+
+
+def guided_label(rnd: int) -> str:
+    """``EpisodeRow.collection`` of round ``rnd``'s failure-guided episodes."""
+    return f"guided-{rnd}"
+
+
+def failure_targets(rows: list[Any]) -> list[str]:
+    """The failed rollouts (newest tag ``failure``) among ``rows``, by (seed, id): the episodes
+    whose initial states a targeted collection starts from."""
+    failed = [x for x in rows if x.label == "failure"]
+    return [x.episode_id for x in sorted(failed, key=lambda x: (x.seed is None, x.seed or 0,
+                                                                 x.episode_id))]  # fmt: skip
+
+
+def guide(c: Conductor, rnd: int) -> dict[str, Any]:
+    r = c.recipe
+    human = r.guided.endswith("_human")
+    source, label = ("human" if human else "autonomous"), guided_label(rnd)
+    version = c.state.stages[f"train-{rnd - 1}"]["version"]
+    targets: list[str] = []
+    if r.guided.startswith("targeted"):
+        ordinary = c.rows(source="autonomous", round=rnd)
+        targets = failure_targets(ordinary)
+        if not targets:
+            raise RecipeError(
+                f"guide-{rnd}: none of round {rnd}'s {len(ordinary)} rollouts failed, so there is "
+                f"no initial state to target; collect more (recipe.n_autonomous) or use "
+                f"recipe.guided = \"random_{source if human else 'autonomous'}\"")  # fmt: skip
+
+    def rows() -> list[Any]:
+        return c.rows(source=source, round=rnd, collection=label)
+
+    def progress() -> str:
+        got = rows()
+        ok = sum(bool(x.env_success) for x in got)
+        return (f"{len(got)}/{r.n_guided} {r.guided} episodes ({ok} successful"
+                + (f", from {len(targets)} failed starts)" if targets else ")"))
+
+    have = len(rows())
+    if have < r.n_guided:
+        c.run_cells(f"guide-{rnd}", rnd, "scripted" if human else "learned",
+                    c.split(r.n_guided - have), progress, source=source,
+                    seeds=[auto_seed(rnd, k, have) for k in range(r.actors)],
+                    version="" if human else version, version_round=-1 if human else rnd - 1,
+                    resets=True, batch=GUIDED_BATCH, variant=r.collect_variant,
+                    collection=label, explicit_ids=tuple(targets))  # fmt: skip
+    c.wait_committed(lambda: len(rows()), r.n_guided, f"{r.guided} episodes")
+    if not human:
+        c.wait_committed(lambda: sum(x.label is not None for x in rows()), r.n_guided,
+                         "tagged guided rollouts (is the success service tagging?)")  # fmt: skip
+    got = rows()
+    return {"mode": r.guided, "source": source, "collection": label,
+            "policy_version": "none" if human else version, "episodes": len(got),
+            "env_success": sum(bool(x.env_success) for x in got),
+            "tagged_success": sum(x.label == "success" for x in got),
+            "kept": len(got) if human or r.filter == "all" else sum(
+                x.label == "success" for x in got),
+            "operator_s": round(sum(x.operator_s for x in got), 2) if human else 0.0,
+            "targets": targets, "reset_targets": _reset_targets(c, got)}  # fmt: skip
+
+
+def _reset_targets(c: Conductor, rows: list[Any]) -> dict[str, str]:
+    """{episode id: the reset target it started from} (``meta.extra["reset_target"]``:
+    ``ep-ID`` for an explicit state, ``seed-N`` for a rho_0 draw), read from the store."""
+    from episodes.store_client import fetch_episode
+
+    return {x.episode_id: fetch_episode(c.bus, x.episode_id, timeout_s=60.0).meta.extra.get(
+        "reset_target", "") for x in rows}  # fmt: skip
+
+
+def ensemble(c: Conductor, rnd: int) -> dict[str, Any]:
+    from bus import config as cfglib
+    from learner.novelty import NoveltyConfig
+
+    ncfg = cfglib.load(NoveltyConfig, c.data, "novelty")
+    prev = c.state.stages[f"train-{rnd - 1}"]
+    seed0 = c.experiment_of(rnd - 1).train.seed
+    params = {**prev["params"], "announce": "false"}
+    versions, seeds = [prev["version"]], [seed0]
+    for j in range(1, ncfg.members):
+        res, _ = request_training(c, rnd - 1, prev["mode"], prev["steps"],
+                                  {**params, "seed": str(seed0 + j)},
+                                  f"ensemble-{rnd}-member-{j}")  # fmt: skip
+        versions.append(res.version)
+        seeds.append(seed0 + j)
+    return {"members": ncfg.members, "versions": versions, "train_seeds": seeds,
+            "kind": ncfg.kind, "beta": ncfg.beta, "trained_like": f"train-{rnd - 1}"}
+
+
+STAGES = {"guide": guide, "ensemble": ensemble}

@@ -1,0 +1,289 @@
+"""The study's strategies, each shown by what it does to the data (autoil.recipe.strategies):
+
+* failure-guided collection starts every episode from a failed rollout's initial state (the
+  reset service fetches exactly those from a real store and plans to them), its random control
+  from fresh rho_0 seeds, and a round with nothing failed stops with a clear error;
+* its episodes enter round i's training (human ones too, never round 0's), outside the
+  first-K rule, and ``guided_only`` drops the ordinary rollouts;
+* the novelty ensemble is pi_{i-1}'s request again with other training seeds, not announced, and
+  the learner trains the next round with the ensemble's weights (a real in-process learner);
+* out-of-distribution variants parse strictly and start episodes where they say.
+The whole recipe with every strategy at once runs in tests/recipe/test_run_strategies.py.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from autoil.recipe import strategies
+from autoil.recipe.config import GUIDED_BATCH, RecipeConfig, RecipeError, batch_reset_seed0
+from autoil.recipe.stages import train_params
+from learner.selection import select_rows
+
+
+@dataclass
+class Row:
+    episode_id: str
+    source: str
+    round: int
+    label: str | None
+    seed: int | None = None
+    collection: str = ""
+    env_success: bool = False
+    operator_s: float = 0.0
+
+
+@dataclass
+class FakeConductor:
+    """The parts of the Conductor the guide and ensemble stages use."""
+
+    recipe: RecipeConfig
+    episodes: list[Row] = field(default_factory=list)
+    calls: list[dict] = field(default_factory=list)
+    data: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.state = SimpleNamespace(stages={"train-0": {"version": "v0"}})
+
+    def rows(self, collection: str | None = "", **q):
+        return [r for r in self.episodes if (collection is None or r.collection == collection)
+                and all(getattr(r, k) == v for k, v in q.items())]  # fmt: skip
+
+    def split(self, n: int) -> list[int]:
+        return [n]
+
+    def run_cells(self, stage, rnd, policy, counts, progress, **kw):
+        self.calls.append({"stage": stage, "policy": policy, **kw})
+        for j in range(sum(counts)):
+            self.episodes.append(Row(f"g{j}", kw["source"], rnd, "failure",
+                                     collection=kw["collection"], operator_s=6.0))  # fmt: skip
+        progress()
+
+    def wait_committed(self, count, want, what, timeout_s=60.0):
+        assert count() >= want, what
+
+
+def _collected(c: FakeConductor) -> None:
+    """Round 1's ordinary collection: 4 rollouts, two of them failed (seeds 7 and 3)."""
+    c.episodes += [Row("a", "autonomous", 1, "success", 5), Row("b", "autonomous", 1, "failure", 7),
+                   Row("c", "autonomous", 1, "failure", 3), Row("d", "autonomous", 1, "success", 1)]
+
+
+@pytest.mark.parametrize("mode", ["targeted_human", "targeted_autonomous", "random_human",
+                                  "random_autonomous"])  # fmt: skip
+def test_guided_collection_asks_for_the_failed_starts_or_fresh_draws(monkeypatch, mode):
+    monkeypatch.setattr(strategies, "_reset_targets", lambda c, rows: {})
+    c = FakeConductor(RecipeConfig(rounds=1, guided=mode, n_guided=3))
+    _collected(c)
+    rec = strategies.guide(c, 1)
+    (call,) = c.calls
+    human, targeted = mode.endswith("human"), mode.startswith("targeted")
+    assert call["explicit_ids"] == (("c", "b") if targeted else ())  # failed ones, by seed
+    assert call["resets"] and call["batch"] == GUIDED_BATCH and call["collection"] == "guided-1"
+    assert (call["source"], c.calls[0]["policy"]) == (
+        ("human", "scripted") if human else ("autonomous", "learned"))
+    if not human:
+        assert call["version"] == "v0" and call["version_round"] == 0  # pi_{i-1}
+    assert rec["episodes"] == 3 and rec["targets"] == (["c", "b"] if targeted else [])
+    assert rec["operator_s"] == (18.0 if human else 0.0)  # human seconds count as effort
+    # its seeds are the round's own, apart from every batch of the ordinary collection
+    firsts = {batch_reset_seed0(1, False, b, 0) for b in range(GUIDED_BATCH)}
+    assert batch_reset_seed0(1, False, GUIDED_BATCH, 0) not in firsts
+
+
+def test_targeting_a_round_without_failures_is_a_clear_error(monkeypatch):
+    c = FakeConductor(RecipeConfig(rounds=1, guided="targeted_human", n_guided=2))
+    c.episodes += [Row("a", "autonomous", 1, "success", 5)]
+    with pytest.raises(RecipeError, match="none of round 1's 1 rollouts failed.*random_human"):
+        strategies.guide(c, 1)
+    assert not c.calls
+
+
+@pytest.mark.parametrize("bad, match", [
+    ({"guided": "targeted"}, "recipe.guided must be one of"),
+    ({"guided": "targeted_human"}, "n_guided >= 1"),
+    ({"guided": "random_human", "n_guided": 2, "resets": False}, "resets = true"),
+    ({"guided_only": True}, "guided_only needs recipe.guided"),
+    ({"collect_variant": "object_xy_scale=0"}, "positive number"),
+    ({"eval_variants": ("colour=red",)}, "KEY=VALUE"),
+    ({"eval_variants": ("",)}, "empty variant is rho_0"),
+    ({"eval_variants": ("object_xy_scale=2", "object_xy_scale=2")}, "twice"),
+])  # fmt: skip
+def test_bad_strategy_settings_are_clear_errors(bad, match):
+    with pytest.raises(ValueError, match=match):
+        RecipeConfig(rounds=1, **bad)
+
+
+def test_guided_episodes_enter_their_round_and_only_it():
+    human = [Row("h0", "human", 0, None), Row("h1", "human", 1, None, collection="guided-1")]
+    auto = [Row("a1", "autonomous", 1, "success"), Row("a2", "autonomous", 1, "success"),
+            Row("g1", "autonomous", 1, "success", collection="guided-1"),
+            Row("g2", "autonomous", 1, "failure", collection="guided-1")]
+
+    def ids(rnd: int, **recipe) -> list[str]:
+        r = RecipeConfig(rounds=1, **recipe)
+        h, a, _ = select_rows(human, auto, train_params(r, rnd, "run"))
+        return sorted(x.episode_id for x in h + a)
+
+    assert ids(0) == ["h0"]  # pi_0: the original demonstrations only, never a later round's
+    assert ids(1, guided="random_human", n_guided=1) == ["a1", "a2", "g1", "h0", "h1"]
+    # N_A counted in kept rollouts: the first K ordinary ones, the guided ones beside them
+    assert ids(1, n_autonomous_kept=1) == ["a1", "g1", "h0", "h1"]
+    # guided_only: the round's ordinary rollouts only found the failures
+    assert ids(1, guided="targeted_autonomous", n_guided=2, guided_only=True) == ["g1", "h0", "h1"]
+
+
+def test_the_ensemble_is_the_rounds_request_again_with_other_seeds(monkeypatch):
+    asked = []
+
+    def fake_training(c, rnd, mode, steps, params, name):
+        asked.append((rnd, mode, steps, params, name))
+        return SimpleNamespace(version=f"v0-s{params['seed']}"), name
+
+    monkeypatch.setattr(strategies, "request_training", fake_training)
+    c = FakeConductor(RecipeConfig(rounds=2, novelty=True), data={"novelty": {"members": 3}})
+    c.experiment_of = lambda rnd: SimpleNamespace(train=SimpleNamespace(seed=42))
+    prev = {"version": "v1", "mode": "finetune", "steps": 50,
+            "params": {"run_id": "run", "max_round": "1", "init_version": "v0"}}  # fmt: skip
+    c.state.stages["train-1"] = prev
+    rec = strategies.ensemble(c, 2)
+    assert rec["versions"] == ["v1", "v0-s43", "v0-s44"] and rec["train_seeds"] == [42, 43, 44]
+    for rnd, mode, steps, params, _ in asked:  # the same request as train-1, seeds aside
+        assert (rnd, mode, steps) == (1, "finetune", 50)
+        assert params == {**prev["params"], "announce": "false", "seed": params["seed"]}
+
+
+def test_recipe_keys_share_round_0_and_the_collection_across_strategies():
+    from autoil.recipe.keys import stage_keys
+
+    base = tomllib.loads((Path(__file__).parent / "tiny_strategies.toml").read_text())
+    plain = {**base, "recipe": {k: v for k, v in base["recipe"].items()
+                                if k not in ("guided", "n_guided", "novelty")}}  # fmt: skip
+    plain.pop("novelty")
+    a = stage_keys(base, RecipeConfig(**base["recipe"]).stages())
+    b = stage_keys(plain, RecipeConfig(**plain["recipe"]).stages())
+    for stage in ("human", "train-0", "eval-0", "collect-1"):
+        assert a[stage] == b[stage], stage  # one pi_0 and one collection for both cells
+    assert a["train-1"] != b["train-1"]
+    other = {**base, "recipe": {**base["recipe"], "guided": "random_human"}}
+    c = stage_keys(other, RecipeConfig(**other["recipe"]).stages())
+    assert c["collect-1"] == a["collect-1"] and c["guide-1"] != a["guide-1"]
+
+
+def test_variants_parse_strictly():
+    from actors.sim.variants import parse_variant, variant_name
+
+    assert parse_variant("") == {}
+    assert parse_variant("object_xy_scale=2, object_mass_scale=0.5") == {
+        "object_xy_scale": 2.0, "object_mass_scale": 0.5}
+    assert variant_name("object_mass_scale=3,object_xy_scale=1.5") == (
+        "object_xy_scale-1.5+object_mass_scale-3")
+    for bad in ("object_xy_scale", "object_xy_scale=x", "object_xy_scale=-1", "size=2",
+                "object_xy_scale=2,object_xy_scale=3", "object_mass_scale=inf"):
+        with pytest.raises(ValueError):
+            parse_variant(bad)
+
+
+def test_reset_service_plans_to_exactly_the_named_stored_episodes(store_factory, tmp_path):  # noqa: F811
+    """``reset.explicit_episode_ids`` (what the conductor gives a targeted collection's reset
+    service): the initial states of those stored episodes, fetched over the bus, in order; an id
+    the store lacks stops the service at start."""
+    from bus.errors import ConfigError
+    from episodes.store_client import send_episode
+    from episodes.synthetic import synthetic_episode
+    from reset_service.config import ResetConfig
+    from reset_service.service import ResetService
+
+    s = store_factory()
+    eps = [synthetic_episode(f"f{i}", 5, seed=i) for i in range(3)]
+    for ep in eps:
+        send_episode(s.client, ep)
+
+    def draws(ids: tuple[str, ...]) -> list:
+        svc = ResetService(s.client, ResetConfig(explicit_episode_ids=ids, explicit_fraction=1.0,
+                                                 accounting_path=str(tmp_path / "acc.json")))  # fmt: skip
+        try:
+            svc.start()
+            return [svc._dist("Lift").draw() for _ in range(4)]
+        finally:
+            svc.telemetry.close()
+
+    got = draws(("f2", "f0"))
+    assert [d.target_id for d in got] == ["ep-f2", "ep-f0", "ep-f2", "ep-f0"]
+    np.testing.assert_array_equal(got[0].state.flat_state, eps[2].initial_state.flat_state)
+    np.testing.assert_array_equal(got[1].state.flat_state, eps[0].initial_state.flat_state)
+    with pytest.raises(ConfigError, match="cannot fetch nope"):
+        draws(("nope",))
+
+
+from tests.replay_store.conftest import store_factory  # noqa: E402,F401 - the in-process store
+
+
+class _Recorder:
+    """Keeps what the collector finishes an episode with."""
+
+    def begin(self, episode_id):
+        self.steps = 0
+
+    def add(self, *a):
+        self.steps += 1
+
+    def finish(self, meta, init):
+        self.meta, self.init = meta, init
+
+    def abandon(self):
+        pass
+
+
+class _Still:
+    """A policy that holds still (zero deltas, gripper open)."""
+
+    def reset(self):
+        pass
+
+    def predict_action(self, history):
+        return np.zeros((1, 7), np.float32)
+
+
+def test_variant_cells_start_out_of_distribution():
+    """A cell of variant ``object_xy_scale=3,object_mass_scale=3`` starts its seeded episodes
+    with the cube 3 times as far from the placement centre as rho_0 would (mostly outside
+    rho_0's box) and heavier, and records the variant and collection in the metadata."""
+    from actors.collect import Collector, CollectorIdentity
+    from actors.runner import EpisodeLimits
+    from actors.sim import reset_skills as skills
+    from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
+
+    plain = RobosuiteCell(SimCellConfig(task="Lift", hard_reset=False))
+    cell = RobosuiteCell(SimCellConfig(task="Lift", object_mass_scale=3.0, hard_reset=False))
+    try:
+        body = cell.env.sim.model.body_name2id(cell.env.cube.root_body)
+        rec = _Recorder()
+        collector = Collector(cell, _Still(), rec, CollectorIdentity(
+            "c", "autonomous", collection="eval-x", variant="object_xy_scale=3,object_mass_scale=3"),
+            EpisodeLimits(max_steps=1), object_xy_scale=3.0)  # fmt: skip
+        box = skills.placement_bounds(plain.env)["cube"]
+        ref = skills.sampler_reference(plain.env)["cube"][:2]
+        outside = 0
+        for seed in range(6):
+            plain.reset(seed=seed)
+            base = plain.privileged()["cube_pos"]
+            assert box.contains(base, 1e-6)
+            collector.run_one(seed=seed)
+            moved = cell.privileged()["cube_pos"]
+            np.testing.assert_allclose(moved[:2] - ref, 3.0 * (base[:2] - ref), atol=3e-3)
+            outside += not box.contains(moved, 0.0)
+            assert cell.env.sim.model.body_mass[body] == pytest.approx(
+                3.0 * plain.env.sim.model.body_mass[body])
+        assert outside >= 4, outside
+        assert rec.meta.extra["collection"] == "eval-x"
+        assert rec.meta.extra["variant"] == "object_xy_scale=3,object_mass_scale=3"
+    finally:
+        cell.close()
+        plain.close()
