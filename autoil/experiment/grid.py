@@ -105,7 +105,7 @@ def set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
 
 def check_cell(data: Mapping[str, Any], where: str) -> RecipeConfig:
     """The cell's recipe, after every table autoil run would check; ConfigError naming the cell."""
-    from autoil.recipe.conductor import check_algorithm_b
+    from autoil.recipe.config import check_algorithm_b
     from learner.train import load_experiment
     from learner.variants import experiment_tables
 

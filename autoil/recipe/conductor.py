@@ -15,8 +15,9 @@ from typing import Any
 
 from autoil.recipe import stages as stages_mod
 from autoil.recipe import strategies
-from autoil.recipe.config import RecipeConfig, RecipeError, RunState, batch_reset_seed0
-from autoil.recipe.keys import copy_run, fork, stage_keys
+from autoil.recipe.config import (RecipeConfig, RecipeError, RunState, batch_reset_seed0,
+                                  check_algorithm_b)  # fmt: skip
+from autoil.recipe.keys import copy_run, fork, snapshots_owed, stage_keys
 from autoil.recipe.procs import Procs, say
 from bus import config as cfglib
 from bus.config import BusConfig, free_port
@@ -385,34 +386,3 @@ class Conductor:
             time.sleep(0.5)
 
     # -- stages ---------------------------------------------------------------------------------
-
-
-def snapshots_owed(snapshots: dict[str, Path], done: list[str]) -> list[str]:
-    """The ``--snapshot-after`` stages a resumed run must still leave (finished, folder not
-    made yet: a crash came in between); RecipeError for one it is past (the store holds later
-    stages' episodes now). A snapshot already left is not owed: its owner may fail later and
-    be resumed with the same flags."""
-    owed = [s for s in snapshots if s in done and not snapshots[s].exists()]
-    for stage in owed:
-        if stage != done[-1]:
-            raise RecipeError(f"--snapshot-after {stage}: the run is past that stage "
-                              f"({done[-1]} finished); it can no longer be snapshotted")  # fmt: skip
-    return owed
-
-
-def check_algorithm_b(recipe: RecipeConfig, a: Any, b: Any) -> None:
-    """ConfigError unless algorithm B can follow A: its own policy name (checkpoints and
-    announcements are keyed by it) and no fine-tuning across policies (round 1 would start B
-    from A's pi_0)."""
-    from policies.algorithms import algorithm_of
-
-    if recipe.novelty:
-        raise ConfigError("recipe.novelty with [policy_b]: the ensemble of pi_{i-1} and the policy "
-                          "it weights for would be different algorithms; use one algorithm")  # fmt: skip
-    if b.policy.name == a.policy.name:
-        raise ConfigError(f"[policy_b] needs a name of its own (both are {a.policy.name!r})")
-    if recipe.train_mode == "finetune" and recipe.rounds:
-        raise ConfigError(
-            f"recipe.train_mode = 'finetune' with [policy_b]: round 1 would fine-tune B "
-            f"({algorithm_of(b.policy)} {b.policy.name!r}) from A's pi_0 ({algorithm_of(a.policy)} "
-            f"{a.policy.name!r}); use 'scratch' or 'pretrain_finetune'")  # fmt: skip

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from bus.errors import ConfigError
 from bus.keys import check_id
 
 
@@ -285,3 +286,20 @@ class RunState:
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True))
         os.replace(tmp, path)
+
+def check_algorithm_b(recipe: RecipeConfig, a: Any, b: Any) -> None:
+    """ConfigError unless algorithm B can follow A: its own policy name (checkpoints and
+    announcements are keyed by it) and no fine-tuning across policies (round 1 would start B
+    from A's pi_0)."""
+    from policies.algorithms import algorithm_of
+
+    if recipe.novelty:
+        raise ConfigError("recipe.novelty with [policy_b]: the ensemble of pi_{i-1} and the policy "
+                          "it weights for would be different algorithms; use one algorithm")  # fmt: skip
+    if b.policy.name == a.policy.name:
+        raise ConfigError(f"[policy_b] needs a name of its own (both are {a.policy.name!r})")
+    if recipe.train_mode == "finetune" and recipe.rounds:
+        raise ConfigError(
+            f"recipe.train_mode = 'finetune' with [policy_b]: round 1 would fine-tune B "
+            f"({algorithm_of(b.policy)} {b.policy.name!r}) from A's pi_0 ({algorithm_of(a.policy)} "
+            f"{a.policy.name!r}); use 'scratch' or 'pretrain_finetune'")  # fmt: skip

@@ -45,6 +45,8 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from autoil.recipe.config import RecipeError
+
 LATER_RECIPE_KEYS = ("rounds", "autonomous_data", "n_autonomous", "n_autonomous_kept",
                      "max_autonomous_attempts", "filter", "train_mode", "steps",
                      "pretrain_steps", "guided", "n_guided", "guided_only",
@@ -182,3 +184,15 @@ def fork(snapshot: Path, out: Path, keys: Mapping[str, str], config_hash: str) -
     out.parent.mkdir(parents=True, exist_ok=True)
     copy_run(snapshot, out, {**state, "config_hash": config_hash})
     return [s for s in order if s in done]
+
+def snapshots_owed(snapshots: dict[str, Path], done: list[str]) -> list[str]:
+    """The ``--snapshot-after`` stages a resumed run must still leave (finished, folder not
+    made yet: a crash came in between); RecipeError for one it is past (the store holds later
+    stages' episodes now). A snapshot already left is not owed: its owner may fail later and
+    be resumed with the same flags."""
+    owed = [s for s in snapshots if s in done and not snapshots[s].exists()]
+    for stage in owed:
+        if stage != done[-1]:
+            raise RecipeError(f"--snapshot-after {stage}: the run is past that stage "
+                              f"({done[-1]} finished); it can no longer be snapshotted")  # fmt: skip
+    return owed

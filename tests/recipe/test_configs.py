@@ -8,7 +8,7 @@ import pytest
 
 from actors.actor import ActorConfig
 from autoil.recipe import RecipeConfig
-from autoil.recipe.conductor import check_algorithm_b
+from autoil.recipe.config import check_algorithm_b
 from bus.config import load, read_toml
 from learner.train import load_experiment
 from learner.variants import experiment_tables
@@ -42,6 +42,17 @@ def test_every_algorithm_is_shipped_as_b_and_sub() -> None:
     assert sub["recipe"]["filter"] == "all" and "policy_b" not in sub
 
 
+def test_each_strategy_has_a_recipe() -> None:
+    """configs/lift_guided, lift_novelty, lift_ood: the study's strategies, one key apart from the
+    plain recipe (configs/lift_smoke.toml)."""
+    recipes = {p.stem: load(RecipeConfig, read_toml(str(p)), "recipe") for p in CONFIGS}
+    assert recipes["lift_guided"].guided == "targeted_human" and recipes["lift_guided"].n_guided
+    assert "guide-1" in recipes["lift_guided"].stages()
+    assert recipes["lift_novelty"].novelty and "ensemble-1" in recipes["lift_novelty"].stages()
+    ood = recipes["lift_ood"]
+    assert ood.collect_variant and len(ood.eval_variants) == 2
+
+
 def test_the_four_recipes_exist() -> None:
     assert {p.stem for p in CONFIGS} >= {"lift_smoke", "lift", "square", "square_image"}
 
@@ -62,4 +73,5 @@ def test_shipped_study_grid_loads(path: Path) -> None:
 def test_the_study_grids_are_shipped() -> None:
     assert {p.stem for p in GRIDS} == {
         "lift_pilot", "lift_plateau", "lift_scales", "lift_strategies", "lift_rounds",
-        "lift_offline_rl", "lift_policies", "lift_seeds", "square_image_scales"}  # fmt: skip
+        "lift_offline_rl", "lift_policies", "lift_seeds", "square_image_scales", "lift_guided",
+        "lift_novelty", "lift_ood"}  # fmt: skip

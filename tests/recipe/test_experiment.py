@@ -278,7 +278,7 @@ def test_run_refuses_a_stage_it_lacks_and_a_foreign_snapshot(tmp_path, capsys):
 def test_a_resumed_snapshot_owner_owes_only_the_snapshots_it_has_not_left(tmp_path):
     """The data-scales grid's c000 failed in round 1 after leaving its eval-0 snapshot; its
     resume (the same --snapshot-after) must go on, not refuse to snapshot a stage it is past."""
-    from autoil.recipe.conductor import snapshots_owed
+    from autoil.recipe.keys import snapshots_owed
     from autoil.recipe.config import RecipeError
 
     done = STAGES[:4]  # through collect-1
