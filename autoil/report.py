@@ -380,10 +380,10 @@ def write(rep: dict[str, Any], out: Path, store_root: Path | None = None) -> lis
     ``store_root``); returns their paths."""
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "report.json", out / "report.md"]
+    figures = plots(rep, out) + strategies.novelty_figures(rep, out)
     tmp = paths[0].with_suffix(".tmp")
     tmp.write_text(json.dumps(rep, indent=1))
     os.replace(tmp, paths[0])
-    figures = plots(rep, out)
     if store_root is not None and store_root.is_dir():
         figures += store_figures(store_root, out, rep["task"])
     text = markdown(rep)

@@ -11,12 +11,16 @@ failure-guided collection and novelty reweighting.
   rollouts targeted, every episode's reset target, human seconds);
 * ``novelty``: one record per round of ``recipe.novelty`` (the ensemble's versions and training
   seeds, and the learner's ``novelty/*`` figures: windows scored, mean / max novelty, effective
-  sample size of the weights).
+  sample size of the weights; ``figure``: ``novelty_round_<i>.png``, the histograms of the
+  scores and weights, when the learner's work directory is local).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from autoil import stats
 
@@ -95,20 +99,53 @@ def markdown_lines(rep: dict[str, Any]) -> list[str]:
                          f"{g['kept']} | {len(g['targets'])} | {hit} | {g['operator_s']:.0f} |")
         lines.append("")
     if rep.get("novelty"):
+        evals = {p["round"]: p["evaluation"] for p in rep["policies"]}
         lines += ["## Novelty reweighting", "",
                   "The ensemble (pi_{i-1} and its siblings: same data, other training seeds) "
                   "scores round i's autonomous windows; weights exp(novelty / beta), mean 1. "
-                  "Effective sample size (ESS) of the weights beside the windows weighted:", "",
+                  "Effective sample size (ESS) of the weights beside the windows weighted, and "
+                  "the round's success:", "",
                   "| round | members (train seeds) | kind | beta | windows | mean / max novelty | "
-                  "ESS (fraction) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "ESS (fraction) | success rate |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for n in rep["novelty"]:
             lines.append(
                 f"| {n['round']} | {n['members']} ({', '.join(map(str, n['train_seeds']))}) | "
                 f"{n['kind']} | {n['beta']:g} | {n.get('novelty/windows', 0):.0f} | "
                 f"{n.get('novelty/mean', 0):.4g} / {n.get('novelty/max', 0):.4g} | "
-                f"{n.get('novelty/ess', 0):.1f} ({n.get('novelty/ess_fraction', 0):.2f}) |")
+                f"{n.get('novelty/ess', 0):.1f} ({n.get('novelty/ess_fraction', 0):.2f}) | "
+                f"{_rate(evals.get(n['round']))} |")
         lines.append("")
+        if any(n.get("figure") for n in rep["novelty"]):
+            lines += [f"![novelty round {n['round']}]({n['figure']})" for n in rep["novelty"]
+                      if n.get("figure")] + [""]  # fmt: skip
     return lines
+
+
+def novelty_figures(rep: dict[str, Any], out: Path) -> list[Path]:
+    """Per novelty round, a histogram of the scores and the weights of its autonomous windows
+    from the learner's ``novelty.npz`` (an embedded run's ``DIR/learner``; none with
+    ``--connect``); each round's record names its figure (``figure``)."""
+    paths = []
+    for n in rep.get("novelty", []):
+        found = sorted((out / "learner").glob(f"round-{n['round']}-*train-{n['round']}-*/novelty.npz"))
+        if not found:
+            continue
+        import matplotlib.pyplot as plt
+
+        data = np.load(found[-1])
+        fig, axes = plt.subplots(1, 2, figsize=(8, 3))
+        axes[0].hist(data["novelty"], bins=40)
+        axes[0].set(xlabel=f"{n['kind']} novelty", ylabel="autonomous windows")
+        axes[1].hist(data["weight"], bins=40)
+        axes[1].set(xlabel=f"weight exp(novelty / {n['beta']:g}), mean 1", ylabel="windows")
+        fig.suptitle(f"round {n['round']}: ESS {n.get('novelty/ess', 0):.0f} of "
+                     f"{n.get('novelty/windows', 0):.0f} windows", fontsize=9)  # fmt: skip
+        fig.tight_layout()
+        paths.append(out / f"novelty_round_{n['round']}.png")
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
+        n["figure"] = paths[-1].name
+    return paths
 
 
 def _rate(ev: dict[str, Any] | None) -> str:

@@ -384,5 +384,3 @@ class Conductor:
                 raise RecipeError(f"only {n} of {want} {what} reached the store in time; see "
                                   f"{self.procs.logs}")  # fmt: skip
             time.sleep(0.5)
-
-    # -- stages ---------------------------------------------------------------------------------

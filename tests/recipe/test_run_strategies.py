@@ -63,6 +63,7 @@ def test_every_strategy_in_one_run(tmp_path: Path) -> None:
         assert ev["trials"] == 2 and ev["trial_seeds"] == st[f"eval-{rnd}"]["trial_seeds"]
         assert all(eps[i].meta.extra["collection"] == "eval-object_xy_scale-2"
                    for i in ev["episode_ids"])  # fmt: skip
+    assert (out / "novelty_round_1.png").is_file()  # the scores and weights, plotted
     md = (out / "report.md").read_text()
     for heading in ("## In and out of distribution", "## Failure-guided collection",
                     "## Novelty reweighting", "round 1 vs round 0 on object_xy_scale=2"):
