@@ -295,6 +295,7 @@ def markdown(rep: dict[str, Any]) -> str:
         lines.append("")
     lines += strategies.markdown_lines(rep) + stage_lines(rep) + training_lines(rep) + ["## Effort", "", "| | |", "|---|---|",
               f"| human demonstrations | {e['human_demos']} ({e['human_demo_s']:.0f} operator s) |",
+              *strategies.effort_lines(rep),
               f"| operator interventions (resets) | {e['operator_interventions']} "
               f"({e['operator_s']:.0f} s) |",
               f"| resets / failed reset attempts | {e['resets']} / {e['reset_failures']} |",

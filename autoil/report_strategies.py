@@ -73,6 +73,16 @@ def guided_human_s(rep: dict[str, Any]) -> dict[int, float]:
     return {g["round"]: float(g.get("operator_s", 0.0)) for g in rep.get("guided", [])}
 
 
+def effort_lines(rep: dict[str, Any]) -> list[str]:
+    """Rows of the report's effort table for the human demonstrations a failure-guided
+    collection added (none without one)."""
+    human = [g for g in rep.get("guided", []) if g["source"] == "human"]
+    if not human:
+        return []
+    n, secs = sum(g["episodes"] for g in human), sum(g["operator_s"] for g in human)
+    return [f"| failure-guided human demonstrations | {n} ({secs:.0f} operator s) |"]
+
+
 def markdown_lines(rep: dict[str, Any]) -> list[str]:
     lines: list[str] = []
     with_variants = [p for p in rep["policies"] if evaluation_variants(p["evaluation"])]

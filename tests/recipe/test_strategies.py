@@ -287,3 +287,38 @@ def test_variant_cells_start_out_of_distribution():
     finally:
         cell.close()
         plain.close()
+
+
+def test_report_pairs_each_variant_and_shows_each_strategy():
+    """The report's strategy parts from stage records: every later round against round 0 on
+    each evaluation variant, seed by seed; the guided and novelty tables."""
+    from autoil import report_strategies as rs
+
+    def ev(outcomes):
+        return {"trials": 4, "successes": sum(outcomes), "success_rate": sum(outcomes) / 4,
+                "ci95": [0.1, 0.9], "trial_seeds": [10, 11, 12, 13], "outcomes": outcomes,
+                "initial_states": "object_xy_scale=2"}  # fmt: skip
+
+    policies = [{"round": r, "version": f"v{r}", "evaluation": {
+        **ev(o), "variants": {"object_xy_scale=2": ev(v)}}}
+        for r, o, v in ((0, [0, 0, 1, 0], [0, 0, 0, 0]), (1, [1, 1, 1, 0], [1, 0, 1, 0]))]
+    (cmp,) = rs.variant_comparisons(policies)
+    assert cmp["variant"] == "object_xy_scale=2" and cmp["difference"] == 0.5
+    assert cmp["table"]["only_second"] == 2 and cmp["pairs"] == 4
+    st = {"guide-1": {"mode": "targeted_human", "source": "human", "episodes": 2, "env_success": 1,
+                      "kept": 2, "operator_s": 12.0, "targets": ["a", "b"],
+                      "reset_targets": {"g0": "ep-a", "g1": "seed-5"}},
+          "ensemble-1": {"members": 2, "versions": ["v0", "v0b"], "train_seeds": [42, 43],
+                         "kind": "action", "beta": 1.0},
+          "train-1": {"metrics": {"novelty/ess": 9.5, "novelty/windows": 10.0, "loss": 1.0}}}
+    extra = rs.build(st, 1)
+    assert extra["novelty"][0]["novelty/ess"] == 9.5 and "loss" not in extra["novelty"][0]
+    rep = {"policies": [{**p, "evaluation": {**p["evaluation"], "variants":
+                                            rs.evaluation_variants(p["evaluation"])}}
+                        for p in policies], **extra}  # fmt: skip
+    md = "\n".join(rs.markdown_lines(rep))
+    assert "| `v1` | 1 | **0.75** [0.10, 0.90] 3/4 | **0.50** [0.10, 0.90] 2/4 |" in md
+    assert "| 1 | targeted_human | 2 | 1 | 2 | 2 | 1 | 12 |" in md  # one of 2 from a failed start
+    assert "| 1 | 2 (42, 43) | action | 1 | 10 |" in md
+    assert rs.effort_lines(rep) == ["| failure-guided human demonstrations | 2 (12 operator s) |"]
+    assert rs.guided_human_s(rep) == {1: 12.0}
