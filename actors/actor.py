@@ -134,8 +134,8 @@ class ActorConfig:
     A cell that follows resets gets positions from the reset service (``[reset] variant_scale``),
     so only ``object_mass_scale`` is allowed with ``follow_resets``."""
     collection: str = ""
-    """A label of what this collection is for (``meta.extra["collection"]``, ``EpisodeRow.collection``):
-    the recipe marks out-of-distribution evaluation and failure-guided episodes with it; empty:
+    """A label of what this collection is for (``meta.extra["collection"]``,
+    ``EpisodeRow.collection``): the recipe marks out-of-distribution evaluation and failure-guided episodes with it; empty:
     an ordinary collection."""
 
     def __post_init__(self) -> None:
@@ -144,8 +144,8 @@ class ActorConfig:
         except ValueError as exc:
             raise ConfigError(f"actor.variant: {exc}") from None
         if self.follow_resets and "object_xy_scale" in variant:
-            raise ConfigError("actor.variant object_xy_scale with follow_resets: a cell that follows "
-                              "resets starts where the reset service's plan says; set [reset] "
+            raise ConfigError("actor.variant object_xy_scale with follow_resets: a cell that "
+                              "follows resets starts where the reset service's plan says; set [reset] "
                               "variant_scale and variant_fraction instead")  # fmt: skip
         if self.collection:
             check_id(self.collection, "actor.collection")

@@ -293,7 +293,8 @@ def markdown(rep: dict[str, Any]) -> str:
                   f"| {x['env_success']} | {_or(x.get('batches'))} | {x['wall_s']:.0f} |"
                   for x in rep["collection"]]  # fmt: skip
         lines.append("")
-    lines += strategies.markdown_lines(rep) + stage_lines(rep) + training_lines(rep) + ["## Effort", "", "| | |", "|---|---|",
+    lines += strategies.markdown_lines(rep) + stage_lines(rep) + training_lines(rep)
+    lines += ["## Effort", "", "| | |", "|---|---|",
               f"| human demonstrations | {e['human_demos']} ({e['human_demo_s']:.0f} operator s) |",
               *strategies.effort_lines(rep),
               f"| operator interventions (resets) | {e['operator_interventions']} "

@@ -116,7 +116,7 @@ def markdown_lines(rep: dict[str, Any]) -> list[str]:
                   "Effective sample size (ESS) of the weights beside the windows weighted, and "
                   "the round's success:", "",
                   "| round | members (train seeds) | kind | beta | windows | mean / max novelty | "
-                  "ESS (fraction) | success rate |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "ESS (fraction) | success rate |", "|" + "---|" * 8]  # fmt: skip
         for n in rep["novelty"]:
             lines.append(
                 f"| {n['round']} | {n['members']} ({', '.join(map(str, n['train_seeds']))}) | "
@@ -137,7 +137,8 @@ def novelty_figures(rep: dict[str, Any], out: Path) -> list[Path]:
     ``--connect``); each round's record names its figure (``figure``)."""
     paths = []
     for n in rep.get("novelty", []):
-        found = sorted((out / "learner").glob(f"round-{n['round']}-*train-{n['round']}-*/novelty.npz"))
+        rnd = n["round"]
+        found = sorted((out / "learner").glob(f"round-{rnd}-*train-{rnd}-*/novelty.npz"))
         if not found:
             continue
         import matplotlib.pyplot as plt

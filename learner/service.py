@@ -13,8 +13,8 @@ is also served on ``Keys.checkpoint(policy)`` as a queryable, so actors that joi
 A request may also name ``params["seed"]`` (the training seed), ``params["announce"] =
 "false"`` (store the checkpoint, announce nothing: a novelty ensemble's extra members) and
 ``params["novelty_ensemble"]`` (versions whose disagreement weights the autonomous windows:
-``[novelty]``, learner.novelty). With ``learner.auto_train_every = N``, it also trains by itself whenever N new filtered episodes
-are in. Training blocks the main loop for minutes, so its heartbeat allows long stalls.
+``[novelty]``, learner.novelty). With ``learner.auto_train_every = N``, it also trains by
+itself whenever N new filtered episodes are in. Training blocks the main loop for minutes, so its heartbeat allows long stalls.
 """
 
 from __future__ import annotations
@@ -269,8 +269,9 @@ class Learner:
 
         out.mkdir(parents=True, exist_ok=True)
         files = [self.checkpoint_file(v) for v in versions]
-        log.info("%s: scoring %d autonomous windows with the ensemble %s", req.request_id,
-                 int((dataset.window_source == "autonomous").sum()), ", ".join(versions))  # fmt: skip
+        n = int((dataset.window_source == "autonomous").sum())
+        log.info("%s: scoring %d autonomous windows with the ensemble %s", req.request_id, n,
+                 ", ".join(versions))  # fmt: skip
         return weight_by_ensemble(dataset, episode_ids, files, self.novelty, out / "novelty.npz")
 
     def serve(self, stop: threading.Event) -> None:
@@ -314,8 +315,8 @@ def request_experiment(exp: ExperimentConfig, req: TrainRequest,
                        parent: Path | None) -> ExperimentConfig:  # fmt: skip
     """The experiment ``req`` asks for; ValueError for what it cannot honour.
 
-    ``req.mode``, ``req.steps`` and ``params["seed"]`` override ``[train]``: ``finetune`` from ``parent`` (required);
-    ``pretrain_finetune`` with ``params["pretrain_steps"]`` (required, >= 1) pre-training steps on
+    ``req.mode``, ``req.steps`` and ``params["seed"]`` override ``[train]``: ``finetune`` from
+    ``parent`` (required); ``pretrain_finetune`` with ``params["pretrain_steps"]`` (required, >= 1) pre-training steps on
     the autonomous episodes before ``steps`` on the mixture. ``params["sources"]``
     (comma-separated) trains on those sources only; with one source the mixture is that source
     (e.g. round 0 of the recipe: pi_0 on D_H alone, whatever weights ``[data]`` gives the mix).

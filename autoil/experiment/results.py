@@ -58,7 +58,8 @@ def cell_result(out: Path, cell: dict[str, Any], rel: str = "") -> dict[str, Any
     pols = rep["policies"]
     final, first = pols[-1], pols[0]
     eff = rep.get("effort", {})
-    human_s = float(eff.get("human_demo_s", 0.0)) + float(eff.get("operator_s", 0.0))
+    human_s = sum(float(eff.get(k, 0.0)) for k in ("human_demo_s", "operator_s",
+                                                   "guided_human_demo_s"))  # fmt: skip
     row.update(final_round=final["round"], version=final["version"],
                algorithm=final.get("algorithm"), final=_rate(final["evaluation"]),
                round0=_rate(first["evaluation"]), data=final["data"] and {
@@ -75,6 +76,17 @@ def cell_result(out: Path, cell: dict[str, Any], rel: str = "") -> dict[str, Any
         row["vs_round0"] = stats.compare(o0, row["_outcomes"], first_name="round 0",
                                          second_name=f"round {final['round']}")  # fmt: skip
     row["figures"] = [f"{rel}/{f}" for f in FIGURES if (out / rel / f).exists()]
+    variants = (final["evaluation"] or {}).get("variants") or {}
+    row["variants"], row["_variant_outcomes"] = {}, {}
+    for spec, v in variants.items():
+        v0 = ((first["evaluation"] or {}).get("variants") or {}).get(spec)
+        o, o0 = outcomes(v), outcomes(v0)
+        row["variants"][spec] = {"final": _rate(v), "round0": _rate(v0)}
+        row["_variant_outcomes"][spec] = o
+        if final is not first and o and o0 and set(o) & set(o0):
+            row["variants"][spec]["vs_round0"] = stats.compare(
+                o0, o, first_name=f"round 0 on {spec}",
+                second_name=f"round {final['round']} on {spec}")  # fmt: skip
     return row
 
 
@@ -131,8 +143,14 @@ def build(out: Path) -> dict[str, Any]:
             r["vs_baseline"] = {"error": "no evaluation seeds in common with the baseline"}
             continue
         r["vs_baseline"] = stats.compare(a, b, first_name=base["id"], second_name=r["id"])
+        for spec, v in r.get("variants", {}).items():  # the same comparison per variant
+            a, b = base.get("_variant_outcomes", {}).get(spec), r["_variant_outcomes"].get(spec)
+            if a and b and set(a) & set(b):
+                v["vs_baseline"] = stats.compare(a, b, first_name=f"{base['id']} on {spec}",
+                                                 second_name=f"{r['id']} on {spec}")  # fmt: skip
     for r in rows:
         r.pop("_outcomes", None)
+        r.pop("_variant_outcomes", None)
     res = {"schema": 1, "name": man["name"], "generated_unix": time.time(), "axes": man["axes"],
            "axis_order": order,
            "baseline": base["id"], "sharing": man["sharing"], "cells": rows,
@@ -201,6 +219,7 @@ def markdown(res: dict[str, Any]) -> str:
             cells = [by.get((json.dumps(rv), json.dumps(cv))) for cv in cols_v]
             lines.append(f"| {rv} | " + " | ".join(_ci(c.get("final")) if c and c["done"]
                                                    else "-" for c in cells) + " |")  # fmt: skip
+    lines += variant_lines(res)
     figs = [(r["id"], f) for r in res["cells"] for f in r.get("figures", [])]
     if figs:
         lines += ["", "## Each cell's figures", "",
@@ -210,6 +229,30 @@ def markdown(res: dict[str, Any]) -> str:
             lines.append(f"- {cid}: " + ", ".join(f"[{Path(f).stem}]({f})" for c, f in figs
                                                   if c == cid))  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+def variant_lines(res: dict[str, Any]) -> list[str]:
+    """The cells' final policies on each evaluation variant (``recipe.eval_variants``): rate,
+    paired difference to the cell's round 0 and to the baseline cell on that variant."""
+    specs = list(dict.fromkeys(s for r in res["cells"] for s in r.get("variants", {})))
+    if not specs:
+        return []
+    axes = list(res["axes"])
+    lines = ["", "## Out of distribution", "",
+             "Each cell's final policy on the same seeded trials from each evaluation variant "
+             "(actors.sim.variants), with the paired differences on that variant's trials.", "",
+             "| cell | " + " | ".join(axes) + " | variant | success | round 0 | vs round 0 | "
+             "vs baseline |", "|" + "---|" * (len(axes) + 6)]  # fmt: skip
+    for r in res["cells"]:
+        for spec in specs:
+            v = r.get("variants", {}).get(spec)
+            if not r["done"] or v is None:
+                continue
+            vals = " | ".join(str(r["axes"].get(a)) for a in axes)
+            base = "baseline" if r["id"] == res["baseline"] else _diff(v.get("vs_baseline"))
+            lines.append(f"| {r['id']} | {vals} | `{spec}` | {_ci(v['final'])} | "
+                         f"{_ci(v['round0'])} | {_diff(v.get('vs_round0'))} | {base} |")
+    return lines
 
 
 def plot(res: dict[str, Any], path: Path) -> Path | None:

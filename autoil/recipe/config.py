@@ -152,7 +152,8 @@ class RecipeConfig:
         for name, spec in [("collect_variant", self.collect_variant),
                            *(("eval_variants", v) for v in self.eval_variants)]:  # fmt: skip
             if name == "eval_variants" and not parse_variant(spec):
-                raise ValueError("recipe.eval_variants: an empty variant is rho_0, evaluated anyway")
+                raise ValueError("recipe.eval_variants: an empty variant is rho_0, evaluated "
+                                 "anyway")  # fmt: skip
             try:
                 parse_variant(spec)
             except ValueError as exc:
@@ -173,7 +174,8 @@ class RecipeConfig:
         out = ["human", "train-0", "eval-0"]
         for i in range(1, self.rounds + 1):
             out += [f"collect-{i}", *([f"guide-{i}"] if self.guided else []),
-                    *([f"ensemble-{i}"] if self.novelty else []), f"train-{i}", f"eval-{i}"]  # fmt: skip
+                    *([f"ensemble-{i}"] if self.novelty else []), f"train-{i}",
+                    f"eval-{i}"]  # fmt: skip
         return out
 
 
@@ -294,8 +296,9 @@ def check_algorithm_b(recipe: RecipeConfig, a: Any, b: Any) -> None:
     from policies.algorithms import algorithm_of
 
     if recipe.novelty:
-        raise ConfigError("recipe.novelty with [policy_b]: the ensemble of pi_{i-1} and the policy "
-                          "it weights for would be different algorithms; use one algorithm")  # fmt: skip
+        raise ConfigError("recipe.novelty with [policy_b]: the ensemble of pi_{i-1} and the "
+                          "policy it weights for would be different algorithms; use one "
+                          "algorithm")  # fmt: skip
     if b.policy.name == a.policy.name:
         raise ConfigError(f"[policy_b] needs a name of its own (both are {a.policy.name!r})")
     if recipe.train_mode == "finetune" and recipe.rounds:

@@ -259,6 +259,35 @@ def test_results_pair_each_cell_with_the_baseline_and_spread_over_seeds(tmp_path
     assert "+0.50 [" in md and (tmp_path / "success.png").stat().st_size > 1000
 
 
+def test_results_compare_cells_on_each_evaluation_variant(tmp_path):
+    """A grid whose runs evaluate on variants (recipe.eval_variants) gets an out-of-distribution
+    table: each cell's final policy per variant, paired with its round 0 and the baseline cell
+    on that variant's trials; guided human seconds count as human effort."""
+    spec = "object_xy_scale=1.5"
+    cells = [{"id": f"c00{i}", "axes": {"variant": n}} for i, n in enumerate(("ID", "OOD"))]
+    (tmp_path / "experiment.json").write_text(json.dumps(
+        {"name": "g", "axes": {"variant": ["ID", "OOD"]}, "baseline": 0, "sharing": True,
+         "cells": cells}))  # fmt: skip
+    for cid, final_ood in (("c000", [0, 1, 0, 0]), ("c001", [1, 1, 1, 0])):
+        _report(tmp_path / "cells" / cid, [0, 0, 1, 0], [0, 1, 1, 0], 60.0)
+        path = tmp_path / "cells" / cid / "report.json"
+        rep = json.loads(path.read_text())
+        for p, o in zip(rep["policies"], ([0, 0, 0, 0], final_ood)):
+            p["evaluation"]["variants"] = {spec: {
+                "successes": sum(o), "trials": 4, "success_rate": sum(o) / 4, "ci95": [0.0, 1.0],
+                "trial_seeds": [100, 101, 102, 103], "outcomes": o}}  # fmt: skip
+        rep["effort"]["guided_human_demo_s"] = 60.0
+        path.write_text(json.dumps(rep))
+    res = results.write(tmp_path)
+    c0, c1 = res["cells"]
+    v = c1["variants"][spec]
+    assert v["final"]["successes"] == 3 and v["vs_round0"]["difference"] == 0.75
+    assert v["vs_baseline"]["table"] == {"both": 1, "only_second": 2, "only_first": 0, "neither": 1}
+    assert "vs_baseline" not in c0["variants"][spec] and c1["human_s"] == 120.0
+    md = (tmp_path / "results.md").read_text()
+    assert "## Out of distribution" in md and f"| c001 | OOD | `{spec}` | 0.75" in md
+
+
 def test_run_refuses_a_stage_it_lacks_and_a_foreign_snapshot(tmp_path, capsys):
     from autoil.run_cmd import main as run_main
 
