@@ -53,6 +53,9 @@ class SendPlan:
 class OperatorNeeded:
     request_id: str
     reason: str
+    kind: str = "reset_failed"
+    """``reset_failed`` (the retries ran out) or ``set_scene`` (a person sets the plan's target
+    up: :meth:`CellFSM.escalate`)."""
 
 
 @dataclass(frozen=True)
@@ -212,6 +215,18 @@ class CellFSM:
                               self._trigger_s, now_s)  # fmt: skip
         self._enter("ready", now_s, self.limits.episode_timeout_s)
         return [done]
+
+    def escalate(self, now_s: float, plan_id: str, reason: str) -> list[Action]:
+        """The plan just sent is a person's to carry out (e.g. set the scene to a named target
+        state on a cell that cannot restore one): ask the operator instead; their resolution
+        starts the ``operator`` check plan, as after failed retries. Ignored for a stale plan."""
+        if self.phase != "resetting" or plan_id != self.plan_id:
+            return []
+        self._n_requests += 1
+        self.request_id = f"{self.prefix}-{self.cell}-op{self._n_requests}"
+        self.plan_id = None
+        self._enter("operator", now_s, None)
+        return [OperatorNeeded(self.request_id, reason, kind="set_scene")]
 
     def _failed(self, now_s: float, reason: str, *, timed_out: bool) -> list[Action]:
         out: list[Action] = [PlanFailed(str(self.plan_id), self.attempt, reason, timed_out)]

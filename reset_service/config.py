@@ -53,6 +53,12 @@ class ResetConfig:
     """Stored episodes (fetched from the store over the bus at start) whose initial states are
     explicit states (``target_id = ep-ID``): e.g. the recipe's failure-guided collection, from
     the round's failed rollouts. A missing one is an error."""
+    explicit_by_operator: bool = False
+    """Explicit targets are set up by a person: instead of a plan, an ``OperatorRequest`` (kind
+    ``set_scene``) names the target state and its first observation's object and end-effector
+    positions (``autoil operator`` lists it); the resolution sends the ``operator`` check plan
+    (in simulation it restores the state). For cells that cannot restore a state (a real cell),
+    e.g. a failure-guided human collection (``recipe.guided_by_operator``)."""
     explicit_from_failures: bool = False
     """Add the initial state of every failed episode (fetched from the store) to its task's
     explicit states: resets revisit the states the policy failed from."""

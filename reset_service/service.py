@@ -65,6 +65,8 @@ class ResetService:
         """Cells whose ``running`` report came while a plan was outstanding: the report may have
         overtaken the plan's result (different keys are not ordered); judged when it arrives."""
         self._fetcher: queue.Queue[str] = queue.Queue(maxsize=1000)
+        self.scene_notes: dict[str, str] = {}
+        """What an operator is shown for an explicit target (``explicit_by_operator``)."""
         self.telemetry = ResetTelemetry(TelemetryPublisher(bus, cfg.node_id))
         for cell in cfg.cells:
             self._fsm(cell)
@@ -207,9 +209,9 @@ class ResetService:
         acc = self.accounting.cell(cell) if actions else None
         for a in actions:
             if isinstance(a, fsm.SendPlan):
-                self._send_plan(cell, a)
-                acc.plans += 1
-                acc.retries += a.attempt > 0
+                if self._send_plan(cell, a):
+                    acc.plans += 1
+                    acc.retries += a.attempt > 0
             elif isinstance(a, fsm.PlanFailed):
                 acc.failures += 1
                 acc.timeouts += a.timed_out
@@ -224,7 +226,8 @@ class ResetService:
                 acc.violations += 1
                 log.error("%s: sequencing violation: %s", cell, a.what)
 
-    def _send_plan(self, cell: str, a: fsm.SendPlan) -> None:
+    def _send_plan(self, cell: str, a: fsm.SendPlan) -> bool:
+        """Send the plan; False when a person carries it out instead (``explicit_by_operator``)."""
         task = self.cfg.task_of(cell)
         if a.new_target or cell not in self.targets:
             self.targets[cell] = self._dist(task).draw()
@@ -237,6 +240,13 @@ class ResetService:
             primitive = self.cfg.primitive(task, "success" if a.label == "success" else "failure")
         if a.attempt > 0 and primitive == "pick_and_place":
             primitive = self.cfg.pick_retry
+        if self.cfg.explicit_by_operator and not a.operator and target.state is not None:
+            # a person sets the scene to the named state; their resolution sends the check plan
+            why = (f"set the scene to {target.target_id}"
+                   + (f": {self.scene_notes[target.target_id]}"
+                      if target.target_id in self.scene_notes else ""))  # fmt: skip
+            self._apply(cell, self.cells[cell].escalate(self.clock(), a.plan_id, why))
+            return False
         plan = m.ResetPlan(plan_id=a.plan_id, cell=cell, primitive=primitive,
                            target_id=target.target_id, target=target.state,
                            timeout_s=self.cfg.timeout_s, attempt=a.attempt,
@@ -245,9 +255,10 @@ class ResetService:
         self.telemetry.plan(plan)
         log.info("%s: plan %s %s -> %s (attempt %d, after %s %s)", cell, a.plan_id, primitive,
                  target.target_id, a.attempt, a.after_episode_id, a.label)  # fmt: skip
+        return True
 
     def _request_operator(self, cell: str, a: fsm.OperatorNeeded) -> None:
-        req = m.OperatorRequest(request_id=a.request_id, cell=cell, kind="reset_failed",
+        req = m.OperatorRequest(request_id=a.request_id, cell=cell, kind=a.kind,
                                 reason=a.reason[:500], t_unix_ns=time.time_ns())  # fmt: skip
         self.open_requests[a.request_id] = req
         self.bus.put(self.bus.keys.operator_request(a.request_id), req)
@@ -262,6 +273,7 @@ class ResetService:
         if ep.initial_state is None:
             raise ConfigError(f"explicit_episode_files: {path} has no initial state")
         self._dist(ep.meta.task).explicit.add(f"ep-{ep.meta.episode_id}", ep.initial_state)
+        self.scene_notes[f"ep-{ep.meta.episode_id}"] = scene_note(ep)
 
     def _add_explicit_episode(self, episode_id: str) -> None:
         """The initial state of a stored episode, fetched now (ConfigError when it cannot be)."""
@@ -275,6 +287,7 @@ class ResetService:
         if ep.initial_state is None:
             raise ConfigError(f"explicit_episode_ids: {episode_id} has no initial state")
         self._dist(ep.meta.task).explicit.add(f"ep-{episode_id}", ep.initial_state)
+        self.scene_notes[f"ep-{episode_id}"] = scene_note(ep)
 
     def _queue_fetch(self, episode_id: str) -> None:
         try:
@@ -316,6 +329,19 @@ class ResetService:
             self.accounting.write()
             hb.stop()
             self.telemetry.close()
+
+
+def scene_note(ep: Any) -> str:
+    """The scene a stored episode started from, in words an operator can set up: its first
+    observation's object and end-effector positions (what the cell recorded)."""
+    parts = []
+    for key in ("object", "robot0_eef_pos"):
+        arr = ep.steps.obs.get(key)
+        if arr is not None and len(arr):
+            values = ", ".join(f"{v:.3f}" for v in arr[0][:3])
+            parts.append(f"{key}[:3] = ({values})")
+    where = "; ".join(parts) or "no positions recorded"
+    return f"the first observation of episode {ep.meta.episode_id} ({where})"
 
 
 def build_parser() -> argparse.ArgumentParser:

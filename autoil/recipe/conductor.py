@@ -282,7 +282,8 @@ class Conductor:
                   progress: Callable[[], str], *, source: str, seeds: list[int],
                   version: str = "", version_round: int = -1, resets: bool = False,
                   horizon: int = 0, success_rule: str = "", batch: int = 0, variant: str = "",
-                  collection: str = "", explicit_ids: tuple[str, ...] = ()) -> None:  # fmt: skip
+                  collection: str = "", explicit_ids: tuple[str, ...] = (),
+                  by_operator: bool = False) -> None:  # fmt: skip
         """Run cell k for ``counts[k]`` episodes (seeds ``seeds[k] + j`` unless following
         resets; a ``learned`` policy runs checkpoint ``version`` of round ``version_round``'s
         policy; ``horizon`` steps at most, 0: the task's default; ``success_rule``: how episodes
@@ -290,8 +291,8 @@ class Conductor:
         this is, for disjoint reset seeds; ``variant``: the cells' out-of-distribution variant,
         actors.sim.variants, positions through the reset service when following resets;
         ``collection``: the episodes' ``actor.collection`` label; ``explicit_ids``: the reset
-        service targets only the initial states of these stored episodes) and wait for all,
-        printing ``progress()`` every few seconds."""
+        service targets only the initial states of these stored episodes, set up by a person
+        with ``by_operator``) and wait for all, printing ``progress()`` every few seconds."""
         from actors.sim.variants import parse_variant
 
         var = parse_variant(variant)
@@ -315,7 +316,8 @@ class Conductor:
             if explicit_ids:  # only these initial states (failure-guided collection)
                 ids = ",".join(f'"{x}"' for x in explicit_ids)
                 extra += ["--set", f"reset.explicit_episode_ids=[{ids}]", "--set",
-                          "reset.explicit_fraction=1.0"]  # fmt: skip
+                          "reset.explicit_fraction=1.0", "--set",
+                          f"reset.explicit_by_operator={str(by_operator).lower()}"]  # fmt: skip
             self.procs.start(f"reset-{stage}", "reset", *self.bus_flags("reset"), "--config",
                              str(self.config_path), "--accounting",
                              str(stage_dir / "reset_accounting.json"), "--set",

@@ -70,6 +70,11 @@ class RecipeConfig:
     many from rho_0 (fresh seeds): the controls; empty: none. Needs ``resets``."""
     n_guided: int = 0
     """Episodes of each round's failure-guided collection (the same count for every mode)."""
+    guided_by_operator: bool = False
+    """A targeted collection's starts are set up by a person, as in a real cell: each one an
+    operator request naming the target state (``[reset] explicit_by_operator``; ``autoil
+    operator`` lists them; in simulation ``sim_operator_s`` answers and the cell restores the
+    state), its seconds counted as human effort; false: the cell restores it (simulation)."""
     guided_only: bool = False
     """With ``guided``: round i trains on the human data and the guided episodes only (the round's
     ordinary collection then only finds the failures), not on the ordinary rollouts too."""
@@ -147,6 +152,8 @@ class RecipeConfig:
                              "(its initial states go through the reset service)")  # fmt: skip
         if self.guided_only and not self.guided:
             raise ValueError("recipe.guided_only needs recipe.guided")
+        if self.guided_by_operator and not self.guided.startswith("targeted"):
+            raise ValueError("recipe.guided_by_operator needs a targeted recipe.guided mode")
         from actors.sim.variants import parse_variant
 
         for name, spec in [("collect_variant", self.collect_variant),

@@ -50,7 +50,7 @@ from autoil.recipe.config import RecipeError
 LATER_RECIPE_KEYS = ("rounds", "autonomous_data", "n_autonomous", "n_autonomous_kept",
                      "max_autonomous_attempts", "filter", "train_mode", "steps",
                      "pretrain_steps", "guided", "n_guided", "guided_only",
-                     "collect_variant", "novelty")  # fmt: skip
+                     "guided_by_operator", "collect_variant", "novelty")  # fmt: skip
 """``[recipe]`` keys read only by the stages of rounds >= 1."""
 EVAL_RECIPE_KEYS = ("eval_trials", "eval_seed", "eval_horizon", "eval_success_rule",
                     "eval_variants")  # fmt: skip
@@ -58,7 +58,8 @@ EVAL_RECIPE_KEYS = ("eval_trials", "eval_seed", "eval_horizon", "eval_success_ru
 ROUND0_DATA_KEYS = ("mixture", "weights", "autonomous_filter")
 """``[data]`` keys round 0 ignores (it trains on the human source alone)."""
 TRAIN_ONLY_RECIPE_KEYS = ("rounds", "autonomous_data", "train_mode", "steps", "pretrain_steps",
-                          "guided", "n_guided", "guided_only", "novelty")  # fmt: skip
+                          "guided", "n_guided", "guided_only", "guided_by_operator",
+                          "novelty")  # fmt: skip
 """``[recipe]`` keys a collection stage does not read (they say how rounds train, and how many)."""
 TRAIN_ONLY_DATA_KEYS = ("mixture", "weights")
 """``[data]`` keys a collection stage does not read."""

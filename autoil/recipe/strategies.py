@@ -11,8 +11,10 @@
   collection label ``guided-i`` (``EpisodeRow.collection``); round i trains on them beside the
   human data (and the ordinary rollouts, unless ``recipe.guided_only``). Human ones are human
   demonstrations (their operator seconds count as human effort); autonomous ones pass filter F.
-  A real cell would show the operator the target state; in simulation the scripted demonstrator
-  starts from it.
+  With ``recipe.guided_by_operator`` each targeted start is set up by a person, as a real cell
+  needs: the reset service sends an operator request naming the target state (``autoil
+  operator`` lists it) instead of a plan, and checks the cell after the resolution; in
+  simulation the scripted demonstrator then starts from the restored state.
 * ``ensemble-i`` (``recipe.novelty``): ``[novelty] members - 1`` more trainings of pi_{i-1}'s
   request (same data, same steps and mode, training seeds ``[train] seed + j``; stored but not
   announced, so no cell swaps to them); with pi_{i-1} they are the ensemble whose disagreement
@@ -74,7 +76,8 @@ def guide(c: Conductor, rnd: int) -> dict[str, Any]:
                     seeds=[auto_seed(rnd, k, have) for k in range(r.actors)],
                     version="" if human else version, version_round=-1 if human else rnd - 1,
                     resets=True, batch=GUIDED_BATCH, variant=r.collect_variant,
-                    collection=label, explicit_ids=tuple(targets))  # fmt: skip
+                    collection=label, explicit_ids=tuple(targets),
+                    by_operator=r.guided_by_operator)  # fmt: skip
     c.wait_committed(lambda: len(rows()), r.n_guided, f"{r.guided} episodes")
     if not human:
         c.wait_committed(lambda: sum(x.label is not None for x in rows()), r.n_guided,
@@ -87,7 +90,8 @@ def guide(c: Conductor, rnd: int) -> dict[str, Any]:
             "kept": len(got) if human or r.filter == "all" else sum(
                 x.label == "success" for x in got),
             "operator_s": round(sum(x.operator_s for x in got), 2) if human else 0.0,
-            "targets": targets, "reset_targets": _reset_targets(c, got)}  # fmt: skip
+            "by_operator": r.guided_by_operator, "targets": targets,
+            "reset_targets": _reset_targets(c, got)}  # fmt: skip
 
 
 def _reset_targets(c: Conductor, rows: list[Any]) -> dict[str, str]:

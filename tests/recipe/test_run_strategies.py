@@ -52,6 +52,9 @@ def test_every_strategy_in_one_run(tmp_path: Path) -> None:
     for e in guided_eps:  # started exactly where a failed rollout started
         src = eps[e.meta.extra["reset_target"][3:]]
         assert (e.initial_state.flat_state == src.initial_state.flat_state).all()
+    acct = json.loads((out / "stages" / "guide-1" / "reset_accounting.json").read_text())
+    cells = acct.get("cells", acct)
+    assert sum(c["operator_requests"] for c in cells.values()) >= 2  # a person set each start
     ids = {e.meta.episode_id for e in guided_eps}
     assert ids <= set(st["train-1"]["human_ids"]) and not ids & set(st["train-0"]["human_ids"])
     ens = st["ensemble-1"]

@@ -222,6 +222,48 @@ def test_reset_service_plans_to_exactly_the_named_stored_episodes(store_factory,
         draws(("nope",))
 
 
+def test_a_person_sets_up_each_targeted_start_when_asked(store_factory, tmp_path):  # noqa: F811
+    """``[reset] explicit_by_operator`` (``recipe.guided_by_operator``): no plan goes to the cell;
+    an operator request of kind ``set_scene`` names the target and its recorded positions, and
+    only the person's resolution sends the check plan, to exactly that state, their seconds in
+    the accounting."""
+    from bus import messages as m
+    from episodes.store_client import send_episode
+    from episodes.synthetic import synthetic_episode
+    from reset_service.config import ResetConfig
+    from reset_service.service import ResetService
+    from tests.conftest import wait_for
+
+    s = store_factory()
+    ep = synthetic_episode("f0", 5, seed=3)
+    send_episode(s.client, ep)
+    requests, plans = [], []
+    s.client.subscribe(s.client.keys.operator_requests_all(), m.OperatorRequest,
+                       lambda _k, r: requests.append(r))  # fmt: skip
+    s.client.subscribe(s.client.keys.reset_plan("cell-0"), m.ResetPlan, lambda _k, p: plans.append(p))
+    svc = ResetService(s.client, ResetConfig(
+        cells=("cell-0",), explicit_episode_ids=("f0",), explicit_fraction=1.0,
+        explicit_by_operator=True, accounting_path=str(tmp_path / "acc.json")))  # fmt: skip
+    try:
+        svc.start()
+        svc._handle("status", m.CellStatus(cell="cell-0", state="ready"))
+        wait_for(lambda: requests, 10, "the operator request")
+        (req,) = requests
+        assert req.kind == "set_scene" and "set the scene to ep-f0" in req.reason
+        assert "robot0_eef_pos[:3] = (" in req.reason  # what the person is to set up
+        assert svc.cells["cell-0"].phase == "operator" and not plans
+        svc._handle("resolved", m.OperatorResolution(request_id=req.request_id, operator="t",
+                                                     seconds=7.0))  # fmt: skip
+        wait_for(lambda: plans, 10, "the check plan")
+        (plan,) = plans
+        assert plan.primitive == "operator" and plan.target_id == "ep-f0"
+        np.testing.assert_array_equal(plan.target.flat_state, ep.initial_state.flat_state)
+        acc = svc.accounting.cell("cell-0")
+        assert acc.operator_s == 7.0 and acc.operator_requests == 1 and acc.plans == 1
+    finally:
+        svc.telemetry.close()
+
+
 from tests.replay_store.conftest import store_factory  # noqa: E402,F401 - the in-process store
 
 
