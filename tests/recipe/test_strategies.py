@@ -164,14 +164,16 @@ def test_recipe_keys_share_round_0_and_the_collection_across_strategies():
 
     base = tomllib.loads((Path(__file__).parent / "tiny_strategies.toml").read_text())
     plain = {**base, "recipe": {k: v for k, v in base["recipe"].items()
-                                if k not in ("guided", "n_guided", "novelty")}}  # fmt: skip
+                                if k not in ("guided", "n_guided", "novelty",
+                                             "guided_by_operator")}}  # fmt: skip
     plain.pop("novelty")
     a = stage_keys(base, RecipeConfig(**base["recipe"]).stages())
     b = stage_keys(plain, RecipeConfig(**plain["recipe"]).stages())
     for stage in ("human", "train-0", "eval-0", "collect-1"):
         assert a[stage] == b[stage], stage  # one pi_0 and one collection for both cells
     assert a["train-1"] != b["train-1"]
-    other = {**base, "recipe": {**base["recipe"], "guided": "random_human"}}
+    other = {**base, "recipe": {**base["recipe"], "guided": "random_human",
+                                "guided_by_operator": False}}
     c = stage_keys(other, RecipeConfig(**other["recipe"]).stages())
     assert c["collect-1"] == a["collect-1"] and c["guide-1"] != a["guide-1"]
 
