@@ -49,8 +49,9 @@ def variant_comparisons(policies: list[dict[str, Any]]) -> list[dict[str, Any]]:
             second = dict(zip(v["trial_seeds"], map(bool, v["outcomes"])))
             cmp = stats.compare(first, second, first_name=f"round 0 on {spec}",
                                 second_name=f"round {p['round']} on {spec}")  # fmt: skip
+            # human effort is the in-distribution row's: the same policies, the same data
             out.append({"name": f"round {p['round']} vs round 0 on {spec}", "variant": spec,
-                        **cmp, "added_human_s": None, "gain_per_human_minute": None})  # fmt: skip
+                        **cmp})  # fmt: skip
     return out
 
 
