@@ -71,12 +71,14 @@ def guide(c: Conductor, rnd: int) -> dict[str, Any]:
 
     have = len(rows())
     if have < r.n_guided:
+        # a resumed stage goes on with the next failed starts, not the first ones again
+        starts = targets[have % len(targets):] + targets[:have % len(targets)] if targets else []
         c.run_cells(f"guide-{rnd}", rnd, "scripted" if human else "learned",
                     c.split(r.n_guided - have), progress, source=source,
                     seeds=[auto_seed(rnd, k, have) for k in range(r.actors)],
                     version="" if human else version, version_round=-1 if human else rnd - 1,
                     resets=True, batch=GUIDED_BATCH, variant=r.collect_variant,
-                    collection=label, explicit_ids=tuple(targets),
+                    collection=label, explicit_ids=tuple(starts),
                     by_operator=r.guided_by_operator)  # fmt: skip
     c.wait_committed(lambda: len(rows()), r.n_guided, f"{r.guided} episodes")
     if not human:

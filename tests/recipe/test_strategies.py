@@ -97,6 +97,16 @@ def test_guided_collection_asks_for_the_failed_starts_or_fresh_draws(monkeypatch
     assert batch_reset_seed0(1, False, GUIDED_BATCH, 0) not in firsts
 
 
+def test_a_resumed_guided_collection_goes_on_with_the_next_failed_starts(monkeypatch):
+    monkeypatch.setattr(strategies, "_reset_targets", lambda c, rows: {})
+    c = FakeConductor(RecipeConfig(rounds=1, guided="targeted_human", n_guided=3))
+    _collected(c)
+    c.episodes.append(Row("g-old", "human", 1, None, collection="guided-1"))  # before a crash
+    strategies.guide(c, 1)
+    (call,) = c.calls
+    assert call["explicit_ids"] == ("b", "c")  # the second failed start (by seed) first
+
+
 def test_targeting_a_round_without_failures_is_a_clear_error(monkeypatch):
     c = FakeConductor(RecipeConfig(rounds=1, guided="targeted_human", n_guided=2))
     c.episodes += [Row("a", "autonomous", 1, "success", 5)]
