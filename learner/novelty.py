@@ -27,6 +27,7 @@ CKPT ...`` applies it (:func:`weight_by_ensemble`).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +40,11 @@ from bus.errors import ConfigError
 from learner.dataset import WindowDataset
 
 KINDS = ("action", "embedding")
+COLLAPSED_ESS_FRACTION = 0.05
+"""Weights whose effective sample size is below this fraction of the autonomous windows are
+said to have collapsed (a beta far below the novelty's spread): warned in the learner's log and
+flagged in the run's report."""
+log = logging.getLogger("autoil.learner.novelty")
 
 
 @dataclass(frozen=True)
@@ -153,6 +159,7 @@ def save_scores(path: Path | None, dataset: WindowDataset, episode_ids: Sequence
         "novelty/ess": effective_sample_size(w),
         "novelty/ess_fraction": effective_sample_size(w) / len(auto) if len(auto) else 0.0,
         "novelty/beta": float(cfg.beta),
+        "novelty/sd": float(np.std(scores)) if len(auto) else 0.0,
     }
 
 
@@ -179,4 +186,9 @@ def weight_by_ensemble(dataset: WindowDataset, episode_ids: Sequence[str], check
     scores = score_windows(members, dataset, auto, cfg)
     weights = novelty_weights(dataset, scores, cfg.beta)
     metrics = save_scores(path, dataset, episode_ids, scores, weights, cfg)
+    if metrics["novelty/ess_fraction"] < COLLAPSED_ESS_FRACTION:
+        log.warning("novelty weights collapsed: effective sample size %.1f of %d autonomous "
+                    "windows (novelty sd %.3g against beta %g); raise [novelty] beta to about "
+                    "the novelty's spread", metrics["novelty/ess"], len(auto),
+                    float(np.std(scores)), cfg.beta)  # fmt: skip
     return (lambda ids: weights[ids]), metrics
