@@ -241,7 +241,7 @@ def variant_lines(res: dict[str, Any]) -> list[str]:
     lines = ["", "## Out of distribution", "",
              "Each cell's final policy on the same seeded trials from each evaluation variant "
              "(actors.sim.variants), with the paired differences on that variant's trials.", "",
-             "| cell | " + " | ".join(axes) + " | variant | success | round 0 | vs round 0 | "
+             "| cell | " + " | ".join(axes) + " | evaluated on | success | round 0 | vs round 0 | "
              "vs baseline |", "|" + "---|" * (len(axes) + 6)]  # fmt: skip
     for r in res["cells"]:
         for spec in specs:
