@@ -36,7 +36,9 @@ def error_code(replies: list[bytes]) -> str:
 def test_hostile_inputs_everywhere(store_factory) -> None:  # noqa: ANN001
     s = store_factory()
     k, c = s.client.keys, s.client
-    garbage = os.urandom(300)
+    # random bytes after 0xc1, the one byte msgpack never uses: always a decode error (plain
+    # os.urandom(300) began with a huge array header now and then, a "limit" error instead)
+    garbage = b"\xc1" + os.urandom(299)
     tag = codec.encode(Tag(episode_id="e", label="success", score=1.0, detector="env"))
     sha0 = "0" * 64
     put_dots = {"name": "..", "offset": 0, "data": b"", "total_bytes": 0, "sha256": sha0}
