@@ -42,6 +42,7 @@ def parse_variant(spec: str) -> dict[str, float]:
 
 
 def variant_name(spec: str) -> str:
-    """An id-safe name of a spec (``object_xy_scale-2``; several joined by ``+``; ``rho0``)."""
+    """An id-safe name of a spec (``object_xy_scale-2``; several joined by ``-and-``; ``rho0``):
+    a stage, a log file and an episode's collection label are named by it."""
     v = parse_variant(spec)
-    return "+".join(f"{k}-{v[k]:g}" for k in KEYS if k in v) or "rho0"
+    return "-and-".join(f"{k}-{v[k]:g}".replace("+", "") for k in KEYS if k in v) or "rho0"

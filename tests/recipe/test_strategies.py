@@ -190,12 +190,16 @@ def test_recipe_keys_share_round_0_and_the_collection_across_strategies():
 
 def test_variants_parse_strictly():
     from actors.sim.variants import parse_variant, variant_name
+    from bus.keys import check_id
 
     assert parse_variant("") == {}
     assert parse_variant("object_xy_scale=2, object_mass_scale=0.5") == {
         "object_xy_scale": 2.0, "object_mass_scale": 0.5}
     assert variant_name("object_mass_scale=3,object_xy_scale=1.5") == (
-        "object_xy_scale-1.5+object_mass_scale-3")
+        "object_xy_scale-1.5-and-object_mass_scale-3")
+    for spec in ("object_xy_scale=1.5,object_mass_scale=0.25", "object_mass_scale=1e-3",
+                 "object_xy_scale=1e10"):
+        check_id("eval-" + variant_name(spec), "collection")  # a label an actor accepts
     for bad in ("object_xy_scale", "object_xy_scale=x", "object_xy_scale=-1", "size=2",
                 "object_xy_scale=2,object_xy_scale=3", "object_mass_scale=inf"):
         with pytest.raises(ValueError):
