@@ -134,10 +134,10 @@ def build(c: Any) -> dict[str, Any]:
         "wall_s": round(sum(v["wall_s"] for v in st.values()), 2),
     }  # fmt: skip
     extra = strategies.build(st, r.rounds)
-    human_s = round_human_s(by_stage)
-    for rnd, secs in strategies.guided_human_s(extra).items():
+    human_s, guided_s = round_human_s(by_stage), strategies.guided_human_s(extra)
+    for rnd, secs in guided_s.items():
         human_s[rnd] = human_s.get(rnd, 0.0) + secs
-    effort["guided_human_demo_s"] = round(sum(strategies.guided_human_s(extra).values()), 2)
+    effort["guided_human_demo_s"] = round(sum(guided_s.values()), 2)
     return {
         "schema": SCHEMA, "run_id": c.state.run_id, "task": r.task,
         "generated_unix": time.time(), "policies": policies, "collection": collection,

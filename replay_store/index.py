@@ -225,4 +225,5 @@ def to_episode_row(row: dict[str, Any]) -> EpisodeRow:
         started_unix_ns=row["started_unix_ns"], ended_unix_ns=row["ended_unix_ns"],
         stages=str(row["extra"].get("stages", "")),
         collection=str(row["extra"].get("collection", "")),
+        reset_target=str(row["extra"].get("reset_target", "")),
     )  # fmt: skip

@@ -269,11 +269,7 @@ class ResetService:
     def _add_explicit_file(self, path: str) -> None:
         from episodes.format import read_episode
 
-        ep = read_episode(path)
-        if ep.initial_state is None:
-            raise ConfigError(f"explicit_episode_files: {path} has no initial state")
-        self._dist(ep.meta.task).explicit.add(f"ep-{ep.meta.episode_id}", ep.initial_state)
-        self.scene_notes[f"ep-{ep.meta.episode_id}"] = scene_note(ep)
+        self._add_explicit(read_episode(path), f"explicit_episode_files: {path}")
 
     def _add_explicit_episode(self, episode_id: str) -> None:
         """The initial state of a stored episode, fetched now (ConfigError when it cannot be)."""
@@ -284,10 +280,16 @@ class ResetService:
         except (BusError, MessageError, OSError, ValueError) as exc:
             raise ConfigError(f"explicit_episode_ids: cannot fetch {episode_id} from the store: "
                               f"{exc}") from exc  # fmt: skip
+        self._add_explicit(ep, f"explicit_episode_ids: {episode_id}")
+
+    def _add_explicit(self, ep: Any, where: str) -> None:
+        """A stored episode's initial state as the explicit target ``ep-ID``, with what an
+        operator is shown for it; ConfigError naming ``where`` when it has none."""
         if ep.initial_state is None:
-            raise ConfigError(f"explicit_episode_ids: {episode_id} has no initial state")
-        self._dist(ep.meta.task).explicit.add(f"ep-{episode_id}", ep.initial_state)
-        self.scene_notes[f"ep-{episode_id}"] = scene_note(ep)
+            raise ConfigError(f"{where} has no initial state")
+        target_id = f"ep-{ep.meta.episode_id}"
+        self._dist(ep.meta.task).explicit.add(target_id, ep.initial_state)
+        self.scene_notes[target_id] = scene_note(ep)
 
     def _queue_fetch(self, episode_id: str) -> None:
         try:

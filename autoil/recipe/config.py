@@ -228,6 +228,11 @@ and rollouts). An attempt draws far fewer than 5,000 seeds unless its stage's at
 that high."""
 
 
+def guided_label(rnd: int) -> str:
+    """``EpisodeRow.collection`` of round ``rnd``'s failure-guided episodes."""
+    return f"guided-{rnd}"
+
+
 GUIDED_BATCH = MAX_BATCHES
 """The failure-guided collection of round i draws its seeds as a ninth batch of the round's
 collection stage (offset 800,000: still inside the stage's 900,000)."""

@@ -10,7 +10,7 @@ import threading
 import time
 from typing import TYPE_CHECKING, Any
 
-from autoil.recipe.config import MAX_BATCHES, RecipeError, auto_seed, human_seed
+from autoil.recipe.config import MAX_BATCHES, RecipeError, auto_seed, guided_label, human_seed
 from autoil.recipe.procs import REPO, say
 
 if TYPE_CHECKING:
@@ -171,7 +171,7 @@ def train_params(r: Any, rnd: int, run_id: str, parent: str = "") -> dict[str, s
         params["max_autonomous_per_round"] = str(r.n_autonomous_kept)
     if rnd and r.guided_only:  # the guided rollouts, not the ordinary ones
         first = rnd if r.autonomous_data == "latest" else 1
-        params["autonomous_collections"] = ",".join(f"guided-{j}" for j in range(first, rnd + 1))
+        params["autonomous_collections"] = ",".join(map(guided_label, range(first, rnd + 1)))
     if rnd and r.train_mode == "pretrain_finetune":
         params["pretrain_steps"] = str(r.pretrain_steps)
     return params
@@ -249,21 +249,21 @@ def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
     collection ``eval-<variant name>``)."""
     from actors.sim.variants import variant_name
 
-    record = _evaluate_on(c, rnd, "", f"eval-{rnd}")
+    record = _evaluate_on(c, rnd, "", f"eval-{rnd}", "")
     variants = {}
     for spec in c.recipe.eval_variants:
         name = variant_name(spec)
-        variants[spec] = _evaluate_on(c, rnd, spec, f"eval-{rnd}-{name}")
+        variants[spec] = _evaluate_on(c, rnd, spec, f"eval-{rnd}-{name}", f"eval-{name}")
     if variants:
         record["variants"] = variants
     return record
 
 
-def _evaluate_on(c: Conductor, rnd: int, variant: str, stage: str) -> dict[str, Any]:
+def _evaluate_on(c: Conductor, rnd: int, variant: str, stage: str,
+                 collection: str) -> dict[str, Any]:  # fmt: skip
     r = c.recipe
     version = c.state.stages[f"train-{rnd}"]["version"]
     wanted = set(range(r.eval_seed, r.eval_seed + r.eval_trials))
-    collection = "" if not variant else "eval-" + stage.split("-", 2)[2]
 
     def firsts() -> dict[int, Any]:
         out: dict[int, Any] = {}

@@ -25,16 +25,11 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from autoil.recipe.config import GUIDED_BATCH, RecipeError, auto_seed
+from autoil.recipe.config import GUIDED_BATCH, RecipeError, auto_seed, guided_label
 from autoil.recipe.stages import request_training
 
 if TYPE_CHECKING:
     from autoil.recipe.conductor import Conductor
-
-
-def guided_label(rnd: int) -> str:
-    """``EpisodeRow.collection`` of round ``rnd``'s failure-guided episodes."""
-    return f"guided-{rnd}"
 
 
 def failure_targets(rows: list[Any]) -> list[str]:
@@ -93,16 +88,7 @@ def guide(c: Conductor, rnd: int) -> dict[str, Any]:
                 x.label == "success" for x in got),
             "operator_s": round(sum(x.operator_s for x in got), 2) if human else 0.0,
             "by_operator": r.guided_by_operator, "targets": targets,
-            "reset_targets": _reset_targets(c, got)}  # fmt: skip
-
-
-def _reset_targets(c: Conductor, rows: list[Any]) -> dict[str, str]:
-    """{episode id: the reset target it started from} (``meta.extra["reset_target"]``:
-    ``ep-ID`` for an explicit state, ``seed-N`` for a rho_0 draw), read from the store."""
-    from episodes.store_client import fetch_episode
-
-    return {x.episode_id: fetch_episode(c.bus, x.episode_id, timeout_s=60.0).meta.extra.get(
-        "reset_target", "") for x in rows}  # fmt: skip
+            "reset_targets": {x.episode_id: x.reset_target for x in got}}  # fmt: skip
 
 
 def ensemble(c: Conductor, rnd: int) -> dict[str, Any]:

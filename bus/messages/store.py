@@ -60,7 +60,8 @@ class EpisodeRow:
     """One index row: the episode's metadata fields plus its newest tag."""
 
     TYPE: ClassVar[str] = "EpisodeRow"
-    SCHEMA: ClassVar[int] = 4  # 2: run_id, operator_s, started/ended; 3: stages; 4: collection
+    SCHEMA: ClassVar[int] = 4  # 2: run_id, operator_s, started/ended; 3: stages; 4: collection,
+    # reset_target
     episode_id: str
     task: str
     cell: str
@@ -87,6 +88,9 @@ class EpisodeRow:
     collection: str = ""
     """What the episode was collected for (its ``meta.extra["collection"]``: ``actor.collection``,
     e.g. the recipe's ``guided-1`` or ``eval-object_xy_scale-2``); empty: an ordinary collection."""
+    reset_target: str = ""
+    """The reset target the episode started from (its ``meta.extra["reset_target"]``: ``ep-ID``
+    for an explicit state, ``seed-N`` for a rho_0 draw); empty: not started by a reset plan."""
 
 
 @dataclass(frozen=True)

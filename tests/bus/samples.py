@@ -63,7 +63,8 @@ SAMPLES: tuple = (
                  policy_version="v3", n_steps=2, env_success=True, seed=7, committed_unix_ns=5,
                  size_bytes=1234, sha256=SHA, label="success", score=0.9, detector="env",
                  run_id="run-1", operator_s=12.5, started_unix_ns=1, ended_unix_ns=2,
-                 stages="grasped=1,lifted=2", collection="guided-1"),  # fmt: skip
+                 stages="grasped=1,lifted=2", collection="guided-1",
+                 reset_target="ep-0000"),  # fmt: skip
     m.EpisodeList(rows=(), total=0),
     m.BlobRead(name="ep-0001", offset=0, length=1024),
     m.BlobChunk(name="ep-0001", offset=0, data=b"\x00\x01", total_bytes=2, sha256=SHA),

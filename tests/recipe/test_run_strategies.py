@@ -49,6 +49,8 @@ def test_every_strategy_in_one_run(tmp_path: Path) -> None:
     assert len(guided_eps) == 2 and all(e.meta.source == "human" for e in guided_eps)
     starts = {f"ep-{t}" for t in guided["targets"]}
     assert all(e.meta.extra["reset_target"] in starts for e in guided_eps)
+    assert guided["reset_targets"] == {e.meta.episode_id: e.meta.extra["reset_target"]
+                                       for e in guided_eps}  # fmt: skip
     for e in guided_eps:  # started exactly where a failed rollout started
         src = eps[e.meta.extra["reset_target"][3:]]
         assert (e.initial_state.flat_state == src.initial_state.flat_state).all()

@@ -37,6 +37,7 @@ class Row:
     collection: str = ""
     env_success: bool = False
     operator_s: float = 0.0
+    reset_target: str = ""
 
 
 @dataclass
@@ -77,8 +78,7 @@ def _collected(c: FakeConductor) -> None:
 
 @pytest.mark.parametrize("mode", ["targeted_human", "targeted_autonomous", "random_human",
                                   "random_autonomous"])  # fmt: skip
-def test_guided_collection_asks_for_the_failed_starts_or_fresh_draws(monkeypatch, mode):
-    monkeypatch.setattr(strategies, "_reset_targets", lambda c, rows: {})
+def test_guided_collection_asks_for_the_failed_starts_or_fresh_draws(mode):
     c = FakeConductor(RecipeConfig(rounds=1, guided=mode, n_guided=3))
     _collected(c)
     rec = strategies.guide(c, 1)
@@ -97,8 +97,7 @@ def test_guided_collection_asks_for_the_failed_starts_or_fresh_draws(monkeypatch
     assert batch_reset_seed0(1, False, GUIDED_BATCH, 0) not in firsts
 
 
-def test_a_resumed_guided_collection_goes_on_with_the_next_failed_starts(monkeypatch):
-    monkeypatch.setattr(strategies, "_reset_targets", lambda c, rows: {})
+def test_a_resumed_guided_collection_goes_on_with_the_next_failed_starts():
     c = FakeConductor(RecipeConfig(rounds=1, guided="targeted_human", n_guided=3))
     _collected(c)
     c.episodes.append(Row("g-old", "human", 1, None, collection="guided-1"))  # before a crash
