@@ -10,7 +10,7 @@ export PYOPENGL_PLATFORM ?= egl
 
 help:
 	@echo "make run    - set up .venv, then run the recipe on configs/lift_smoke.toml (~45 min)"
-	@echo "make test   - set up .venv, then run the test suite (TEST_WORKERS=2 parallel workers)"
+	@echo "make test   - set up .venv, then run the test suite (TEST_WORKERS=3 parallel workers)"
 	@echo "make test-long - the long variants that make test leaves out (marker: long)"
 	@echo "make test-multihost - the multi-host tests on network namespaces, long variant (root)"
 	@echo "make test-faults - fault injection, fuzzing, security: long variants; rewrites RELIABILITY.md"
@@ -72,7 +72,7 @@ run: $(STAMP)
 
 # Two workers: most tests wait on processes, the bus or the simulator of another process, so two
 # keep a 2-core machine busy (docs/testing.md has the measurements).
-TEST_WORKERS ?= 2
+TEST_WORKERS ?= 3
 PYTEST_PAR := -n $(TEST_WORKERS) --dist loadscope --no-loadscope-reorder
 # scopes: tests/conftest.py (pytest_xdist_make_scheduler); order: its SLOW_FIRST (xdist would sort by test count)
 
