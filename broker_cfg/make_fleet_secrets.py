@@ -17,8 +17,9 @@ writes into ``--out``:
     roles/ROLE/             what one role's machine or container mounts, and nothing else:
                             client-ROLE.json5 + ca.pem (roles/router/: router.json5,
                             router.pem, router.key, users.txt, ca.pem); the learner's bundle
-                            holds checkpoint-signing.key, the actor's and the operator's the
-                            .pub (for `autoil run --fleet-secrets`). No bundle holds ca.key.
+                            holds checkpoint-signing.key; the actor's, the operator's (for
+                            `autoil run --fleet-secrets`) and the store's (it keeps only
+                            signed uploads) the .pub. No bundle holds ca.key.
 
 Every file but the certificates is mode 0600 from the moment it is created (folders 0700). Files
 are read at run time from ``--config-dir`` (default: the absolute ``--out`` folder; use
@@ -148,7 +149,8 @@ def bundle_files(role: str) -> tuple[str, ...]:
     """The files of ``roles/ROLE/``: what that role reads at run time."""
     if role == "router":
         return ROUTER_FILES
-    extra = {"learner": (SIGNING_KEY,), "actor": (SIGNING_PUB,), "operator": (SIGNING_PUB,)}
+    extra = {"learner": (SIGNING_KEY,), "actor": (SIGNING_PUB,), "operator": (SIGNING_PUB,),
+             "store": (SIGNING_PUB,)}  # fmt: skip
     return (f"client-{role}.json5", "ca.pem", *extra.get(role, ()))
 
 

@@ -110,18 +110,20 @@ class Verifier:
                                  f"by another key, or for a fleet other than {fleet!r})") from None  # fmt: skip
 
 
+RISK = "any session allowed to announce checkpoints can make this fleet's cells run its weights"
+
+
 def require_signing(authenticated: bool, has_key: bool, allowed: bool, need: str,
-                    allow_key: str, log: logging.Logger) -> None:  # fmt: skip
+                    allow_key: str, log: logging.Logger, risk: str = RISK) -> None:  # fmt: skip
     """Signing by default on secure fleets: on an ``authenticated`` fleet, running without a key
     (``need`` says which) is a ConfigError unless ``allowed`` (the config key ``allow_key``);
-    then a loud warning at start."""
+    then a loud warning at start that says the ``risk``."""
     if has_key or not authenticated:
         return
     if not allowed:
         raise ConfigError(f"this fleet authenticates its sessions, so {need}; set {allow_key} = "
                           "true to run with unsigned checkpoints anyway")  # fmt: skip
-    log.warning("UNSIGNED CHECKPOINTS on an authenticated fleet (%s = true): any session allowed "
-                "to announce checkpoints can make this fleet's cells run its weights", allow_key)
+    log.warning("UNSIGNED CHECKPOINTS on an authenticated fleet (%s = true): %s", allow_key, risk)
 
 
 def generate_keypair(out_dir: str | Path, name: str = KEY_NAME) -> tuple[Path, Path]:

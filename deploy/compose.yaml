@@ -36,7 +36,8 @@ services:
   store:
     <<: *autoil
     command: ["store", "--root", "/data/store",
-              "--config", "/etc/autoil/zenoh/client-store.json5"]
+              "--config", "/etc/autoil/zenoh/client-store.json5",
+              "--set", "store.checkpoint_public_key=\"/etc/autoil/zenoh/checkpoint-signing.pub\""]
     volumes:
       - ./fleet-secrets/roles/store:/etc/autoil/zenoh:ro
       - store-data:/data

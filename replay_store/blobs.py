@@ -6,7 +6,9 @@ appended in order in memory; the chunk that reaches ``total_bytes`` completes th
 verified, safetensors header and sidecar JSON checked, the sidecar then the weights written
 atomically to ``checkpoints/<policy>/<version>.{json,safetensors}``, indexed, ``Ok("stored")``.
 Checkpoints are immutable: a second upload with the same sha256 is ``Ok("exists")``, with another
-one ``conflict``. Refusals raise :class:`StoreError` (the bus answers an ``ErrorReply``).
+one ``conflict``. With the learner's public key (``store.checkpoint_public_key``) an upload is
+taken only if its sidecar carries an announcement that key signed for this fleet naming exactly
+this blob (``unauthorized`` otherwise). Refusals raise :class:`StoreError` (the bus answers an ``ErrorReply``).
 """
 
 from __future__ import annotations
@@ -19,7 +21,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bus.messages import BlobChunk, BlobPut, BlobRead, Ok
+from bus import codec
+from bus.messages import BlobChunk, BlobPut, BlobRead, CheckpointAnnouncement, Ok
+from bus.signing import SignatureError, Verifier
 from episodes.format import write_bytes_atomic
 from replay_store.config import Layout, StoreConfig, split_checkpoint_name
 from replay_store.durable import DurableDirs
@@ -68,8 +72,12 @@ def _announcement_hex(sidecar: str | None) -> str:
 class Blobs:
     """Episode/checkpoint reads and checkpoint uploads for one store root. Thread-safe."""
 
-    def __init__(self, cfg: StoreConfig, index: Index, dirs: DurableDirs | None = None):
+    def __init__(self, cfg: StoreConfig, index: Index, dirs: DurableDirs | None = None,
+                 verifier: Verifier | None = None, fleet: str = ""):  # fmt: skip
+        """``verifier``: uploads must carry an announcement its key signed for ``fleet``."""
         self.cfg = cfg
+        self.verifier = verifier
+        self.fleet = fleet
         self.layout = Layout(Path(cfg.root))
         self.dirs = dirs or DurableDirs(self.layout.root)
         self.index = index
@@ -132,6 +140,7 @@ class Blobs:
                     raise StoreError("out_of_order", f"upload of {req.name} must start at offset 0")
                 if len(self._uploads) >= self.cfg.max_uploads:
                     raise StoreError("busy", f"{len(self._uploads)} uploads in progress")
+                self._authorize(req, policy, version)  # before a byte is kept
                 up = self._uploads[key] = _Upload(req.total_bytes, req.sidecar_json)
             if up.total_bytes != req.total_bytes:
                 raise StoreError("conflict", "total_bytes differs from the upload's first chunk")
@@ -148,6 +157,32 @@ class Blobs:
                 return Ok(detail=f"{len(up.buf)}/{up.total_bytes}")
             del self._uploads[key]
         return self._finish(req, policy, version, up)
+
+    def _authorize(self, req: BlobPut, policy: str, version: str) -> None:
+        """With a verifier: the upload's sidecar must hold an announcement signed by the learner's
+        key for this fleet that names exactly this blob; else ``unauthorized``. The bus cannot
+        tell a queryable who is asking, so the signature is the uploader's credential."""
+        if self.verifier is None:
+            return
+        hexed = _announcement_hex(req.sidecar_json)
+        if not hexed:
+            raise StoreError("unauthorized", f"checkpoint {req.name}: its sidecar carries no "
+                             "signed announcement, and this store keeps only checkpoints its "
+                             "learner signed (store.checkpoint_public_key)")  # fmt: skip
+        try:  # MessageError is a ValueError, as is a bad hex digit
+            ann = codec.decode(bytes.fromhex(hexed), CheckpointAnnouncement)
+        except ValueError as exc:
+            raise StoreError("unauthorized", f"checkpoint {req.name}: the announcement in its "
+                             f"sidecar does not decode: {exc}") from None  # fmt: skip
+        try:
+            self.verifier.verify(ann, self.fleet)
+        except SignatureError as exc:
+            raise StoreError("unauthorized", f"checkpoint {req.name}: {exc}") from None
+        named = (ann.policy, ann.version, ann.sha256, ann.size_bytes)
+        if named != (policy, version, req.sha256, req.total_bytes):
+            raise StoreError("unauthorized", f"checkpoint {req.name}: the signed announcement "
+                             f"names {ann.policy}/{ann.version} sha256 {ann.sha256[:12]} of "
+                             f"{ann.size_bytes} bytes, not this upload")  # fmt: skip
 
     def _finish(self, req: BlobPut, policy: str, version: str, up: _Upload) -> Ok:
         if hashlib.sha256(up.buf).hexdigest() != req.sha256:

@@ -39,6 +39,15 @@ class StoreConfig:
     ingest_workers: int = 2
     """Threads that handle ingest chunks, fed by a queue from Zenoh's receive thread (so the next
     chunk is read while one is encoded and written); 0: on Zenoh's thread itself."""
+    checkpoint_public_key: str = ""
+    """The learner's Ed25519 public key (PEM, ``checkpoint-signing.pub``). With it,
+    ``checkpoints/put`` stores only uploads whose sidecar carries an announcement this key signed
+    for this fleet, naming the upload's policy, version, sha256 and size: only the learner, the
+    holder of the private key, can store checkpoints (``unauthorized`` otherwise). On a fleet
+    whose Zenoh config authenticates, a store without it refuses to start unless
+    ``allow_unsigned_uploads``."""
+    allow_unsigned_uploads: bool = False
+    """On an authenticated fleet, accept unsigned checkpoint uploads anyway (warned at start)."""
 
     def __post_init__(self) -> None:
         check_id(self.node_id, "store.node_id")

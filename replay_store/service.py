@@ -6,7 +6,8 @@ Serves, on the bus of ``--fleet``:
 - ``store/episodes/list`` (``EpisodeQuery`` -> ``EpisodeList``) and ``store/episodes/read``
   (``BlobRead(name=episode_id)`` -> ``BlobChunk`` of the MCAP file),
 - ``store/checkpoints/put|get|list`` (``BlobPut`` -> ``Ok``; ``BlobRead`` -> ``BlobChunk``;
-  anything -> ``Ok`` with a JSON list),
+  anything -> ``Ok`` with a JSON list); with ``store.checkpoint_public_key`` a ``put`` is taken
+  only under the learner's signature (required on an authenticated fleet),
 - records every ``Tag`` on ``tags/*`` (``tags.jsonl``, then the index), and announces
   ``EpisodeCommitted`` on ``store/committed/{id}`` after the commit ack.
 
@@ -43,6 +44,7 @@ from bus.messages import (
     Tag,
 )  # fmt: skip
 from bus.session import Bus
+from bus.signing import Verifier, require_signing
 from replay_store.blobs import Blobs
 from replay_store.config import Layout, StoreConfig
 from replay_store.durable import DurableDirs, StoreLock, StoreLocked
@@ -65,6 +67,13 @@ class StoreService:
         self.layout = Layout(Path(cfg.root))
         self.lock = lock or StoreLock(self.layout.root)
         try:
+            require_signing(bus.authenticated, bool(cfg.checkpoint_public_key),
+                            cfg.allow_unsigned_uploads, "the store needs "
+                            "store.checkpoint_public_key (the learner's checkpoint-signing.pub)",
+                            "store.allow_unsigned_uploads", log, "any session allowed to query "
+                            "store/checkpoints/put can store checkpoints")  # fmt: skip
+            verifier = (Verifier.from_file(cfg.checkpoint_public_key)
+                        if cfg.checkpoint_public_key else None)  # fmt: skip
             self.dirs = DurableDirs(self.layout.root)
             self.layout.make_dirs(self.dirs)
             self.index = Index(self.layout.index_path)
@@ -76,7 +85,7 @@ class StoreService:
         self.ingestor = Ingestor(
             cfg, bus.keys, self.index, self._announcements.put, bus.count_error, self.dirs
         )
-        self.blobs = Blobs(cfg, self.index, self.dirs)
+        self.blobs = Blobs(cfg, self.index, self.dirs, verifier, bus.cfg.fleet)
         self.tags_recorded = 0
         self.telemetry = StoreTelemetry(TelemetryPublisher(bus, cfg.node_id), self.layout.root)
 

@@ -18,7 +18,8 @@ spec:
         - name: store
           image: autoil
           args: ["store", "--root", "/data/store",
-                 "--config", "/etc/autoil/zenoh/client-store.json5"]
+                 "--config", "/etc/autoil/zenoh/client-store.json5",
+                 "--set", "store.checkpoint_public_key=\"/etc/autoil/zenoh/checkpoint-signing.pub\""]
           resources:
             requests: { cpu: "1", memory: 1Gi }
           volumeMounts:
@@ -32,6 +33,7 @@ spec:
             items:
               - { key: client-store.json5, path: client-store.json5 }
               - { key: ca.pem, path: ca.pem }
+              - { key: checkpoint-signing.pub, path: checkpoint-signing.pub }
   volumeClaimTemplates:
     - metadata:
         name: data

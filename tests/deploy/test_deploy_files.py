@@ -90,7 +90,8 @@ def check_autoil_argv(argv: list[str], secrets_dir: Path, where: str) -> argpars
         if value.strip('"').startswith(ZENOH_DIR):
             name = Path(value.strip('"')).name
             assert name in bundle_files(role), f"{where}: {name} is not in the {role} bundle"
-    need = {"learner": "learner.signing_key", "actor": "actor.checkpoint_public_key"}.get(command)
+    need = {"learner": "learner.signing_key", "actor": "actor.checkpoint_public_key",
+            "store": "store.checkpoint_public_key"}.get(command)  # fmt: skip
     assert need is None or need in settings, f"{where}: autoil {command} without --set {need}"
     bus = resolve(args).bus
     assert bus.mode == ("router" if role == "router" else "client"), f"{where}: mode {bus.mode}"

@@ -23,7 +23,7 @@ from bus.blobs import put_blob
 from bus.config import BusConfig
 from bus.errors import BusError
 from bus.messages import EpisodeQuery
-from bus.session import Bus
+from bus.session import Bus, RemoteError
 from bus.signing import Signer, Verifier, generate_keypair
 from episodes import store_client as sc
 from episodes.synthetic import synthetic_episode
@@ -49,7 +49,8 @@ def secure(tmp_path: Path, procs: Procs) -> Path:
                 "--fleet", FLEET, timeout_s=20)  # fmt: skip
     time.sleep(1.0)
     procs.start("-m", "autoil.cli", "store", "--root", str(tmp_path / "store"), "--mode", "client",
-                "--config", str(out / "client-store.json5"), "--fleet", FLEET,
+                "--config", str(out / "client-store.json5"), "--fleet", FLEET, "--set",
+                f'store.checkpoint_public_key="{out / "checkpoint-signing.pub"}"',
                 wait_for="serving", timeout_s=30)  # fmt: skip
     return out
 
@@ -65,13 +66,21 @@ def client(out: Path, role: str, edit=None, node: str = "t") -> Bus:  # noqa: AN
 
 def test_acl_tls_and_signatures_on_a_running_fleet(secure: Path, tmp_path: Path, record) -> None:
     out = secure
-    signer = Signer.from_file(generate_keypair(tmp_path / "k")[0])
-    verifier = Verifier.from_file(tmp_path / "k" / "checkpoint-signing.pub")
+    signer = Signer.from_file(out / "checkpoint-signing.key")  # the fleet's learner key
+    verifier = Verifier.from_file(out / "checkpoint-signing.pub")
+    stranger = Signer.from_file(generate_keypair(tmp_path / "k")[0])  # any other key
     refused = {
         "no credentials": lambda t: "\n".join(x for x in t.splitlines() if "usrpwd" not in x),
         "a wrong password": lambda t: t.replace('password: "', 'password: "x'),
         "plain tcp": lambda t: t.replace('"tls/', '"tcp/'),
     }
+    # a store on the secure fleet without the learner's public key does not start
+    res = subprocess.run([sys.executable, "-m", "autoil.cli", "store", "--root",
+                          str(tmp_path / "store-2"), "--mode", "client", "--config",
+                          str(out / "client-store.json5"), "--fleet", FLEET],
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    said = res.stdout + res.stderr
+    assert res.returncode == 2 and "store.checkpoint_public_key" in said, said[-2000:]
     for why, edit in refused.items():  # outsiders cannot even open a session, so cannot publish
         with pytest.raises(BusError):
             client(out, "actor", edit).close()
@@ -95,8 +104,23 @@ def test_acl_tls_and_signatures_on_a_running_fleet(secure: Path, tmp_path: Path,
         time.sleep(1.5)
         assert follower.stats["announcements"] == 0 and follower.latest() is None, follower.stats
         assert not sc.list_checkpoints(learner), "an actor stored a checkpoint"
-        # the learner's credentials can; its signed announcement reaches the actor and loads
+        # the learner's credentials alone do not store a checkpoint: the learner's key signs it
         good = blob(1)
+        forged = {  # sidecar -> what the store must refuse
+            "unsigned": "{}",
+            "signed by another key": json.dumps({"announcement": codec.encode(
+                stranger.sign(ann_of("v1", good), learner.cfg.fleet)).hex()}),
+            "signed for another blob": json.dumps({"announcement": codec.encode(
+                signer.sign(ann_of("v1", blob(2)), learner.cfg.fleet)).hex()}),
+            "signed for another fleet": json.dumps({"announcement": codec.encode(
+                signer.sign(ann_of("v1", good), "other-fleet")).hex()}),
+        }  # fmt: skip
+        for why, sidecar in forged.items():
+            with pytest.raises(RemoteError, match="unauthorized"):
+                put_blob(learner, learner.keys.store_checkpoints("put"), "dp.v1", good, sidecar)
+                pytest.fail(f"the store kept a checkpoint {why}")
+        assert not sc.list_checkpoints(learner), "the store kept an unsigned checkpoint"
+        # the learner's credentials and key can; its signed announcement reaches the actor, loads
         put_blob(learner, learner.keys.store_checkpoints("put"), "dp.v1", good, json.dumps(
             {"announcement": codec.encode(signer.sign(ann_of("v1", good), learner.cfg.fleet)).hex()}))  # fmt: skip
         learner.put(learner.keys.checkpoint("dp"), signer.sign(ann_of("v1", good), learner.cfg.fleet))
@@ -108,8 +132,11 @@ def test_acl_tls_and_signatures_on_a_running_fleet(secure: Path, tmp_path: Path,
     record("security", "outsiders and an actor's credentials on the secure LAN fleet",
            "router + store processes on broker_cfg/lan-secure-*.json5 as generated (TLS on loopback, "
            "test-made CA, usrpwd, ACL); clients with no credentials, a wrong password, plain tcp; "
-           "actor credentials uploading a checkpoint blob and announcing a (validly signed) checkpoint",
+           "actor credentials uploading a checkpoint blob and announcing a (validly signed) checkpoint; "
+           "learner credentials uploading a checkpoint unsigned, signed by another key, for another "
+           "blob, for another fleet",
            "the 3 outsiders cannot open a session (so cannot publish episodes); the actor's upload "
            "got no reply and stored nothing, its announcement never reached any follower; the "
-           "actor's episode and the learner's signed checkpoint went through", acked=1, present=1,
-           lost=0, inputs=len(refused) + 2)
+           "store refused the learner's 4 forged uploads (unauthorized); the actor's episode and "
+           "the learner's signed checkpoint went through", acked=1, present=1, lost=0,
+           inputs=len(refused) + 2 + len(forged))

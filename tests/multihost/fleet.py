@@ -113,8 +113,11 @@ class Fleet:
         t = self.transport
         self.start("router", self.lan["router"], autoil("router", *t.router_flags), "listening")
         root = self.work / "store"
+        pub = self.work / "secrets" / "checkpoint-signing.pub"  # tls: the store keeps only signed
+        keyed = ["--set", f'store.checkpoint_public_key="{pub}"'] if t.name == "tls" else []
         self.start("store", self.lan["store"],
-                   autoil("store", "--root", str(root), *t.client_flags("store")), "serving")  # fmt: skip
+                   autoil("store", "--root", str(root), *t.client_flags("store"), *keyed),
+                   "serving")  # fmt: skip
         if success:
             self.start("success", self.lan["store"], autoil("success", *t.client_flags("success")),
                        "tagging")  # fmt: skip
