@@ -12,6 +12,11 @@ writes into ``--out``:
     router.json5            broker_cfg/lan-secure-router.json5 with its paths set to --config-dir
                             (and, with --fleet, its access control bound to that one fleet)
     client-ROLE.json5       broker_cfg/lan-secure-client.json5 filled in for each role
+    client-actor-CELL.json5 with --cell CELL: that cell's own identity (user actor-CELL), which
+                            the router lets use only CELL's keys: its reset plans and results,
+                            status, telemetry, robot channels, heartbeat and episode ids
+                            ``CELL-...`` (the store, authenticated, commits an episode only
+                            under an id that begins with its cell id: store.cell_bound_ids)
     checkpoint-signing.key  the learner's Ed25519 key for checkpoint announcements, and .pub:
     checkpoint-signing.pub  a secure fleet requires signed checkpoints (bus/signing.py)
     roles/ROLE/             what one role's machine or container mounts, and nothing else:
@@ -32,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
+import json
 import os
 import re
 import secrets
@@ -123,13 +129,86 @@ def bind_fleet(router: str, fleet: str | None) -> str:
     return router.replace('"autoil/*/', f'"autoil/{fleet}/')
 
 
+CELL_SCOPED = {  # a key expression of the template's actor rules -> its per-cell form
+    '"autoil/*/reset/*/': '"autoil/*/reset/{cell}/',
+    '"autoil/*/telemetry/*/': '"autoil/*/telemetry/{cell}/',
+    '"autoil/*/robot/*/': '"autoil/*/robot/{cell}/',
+    '"autoil/*/heartbeat/actor/*"': '"autoil/*/heartbeat/actor/{cell}"',
+    '"autoil/*/alive/actor/*"': '"autoil/*/alive/actor/{cell}"',
+    '"autoil/*/heartbeat/robot-driver/*"': '"autoil/*/heartbeat/robot-driver/{cell}"',
+    '"autoil/*/alive/robot-driver/*"': '"autoil/*/alive/robot-driver/{cell}"',
+    '"autoil/*/store/ingest/*/*"': '"autoil/*/store/ingest/{cell}-$*/*"',  # episode ids
+}
+SHARED_BY_CELLS = ('"autoil/*/checkpoints/*"', '"autoil/*/store/checkpoints/get"',
+                   '"autoil/*/store/checkpoints/list"', '"autoil/*/heartbeat/import/*"',
+                   '"autoil/*/alive/import/*"')  # fmt: skip
+"""The actor rules' key expressions that stay fleet-wide for a cell: the checkpoints of the
+policies it follows, and the heartbeat of an import it runs."""
+RULE_RE = re.compile(r"^      \{\n(?:^(?!      \}).*\n)*?^      \},\n", re.M)
+
+
+def check_cells(cells: list[str]) -> None:
+    """Cell ids for per-cell identities: ids, and none a prefix of another's episode ids
+    (``cell-1`` sends ids ``cell-1-...``, so a cell ``cell-1-x`` could not be told apart)."""
+    for cell in cells:
+        if not FLEET_RE.fullmatch(cell) or ".." in cell:
+            raise ValueError(f"--cell {cell!r}: letters, digits, '.', '_' and '-' only")
+    for a in cells:
+        for b in cells:
+            if a != b and b.startswith(a + "-"):
+                raise ValueError(f"--cell {a} and --cell {b}: {a}'s episode ids (\"{a}-...\") "
+                                 f"would include {b}'s; rename one")  # fmt: skip
+
+
+def cell_identities(router: str, cells: list[str]) -> str:
+    """The router config with, per cell, a user ``actor-CELL`` whose rules are the actor
+    role's with every cell-scoped key expression narrowed to that cell: its own reset plans and
+    results, status, telemetry, robot channels, heartbeat, and episode ids ``CELL-...``."""
+    if not cells:
+        return router
+    check_cells(cells)
+    blocks = [b for b in RULE_RE.findall(router) if re.search(r'^        id: "actor-', b, re.M)]
+    if len(blocks) != 6:
+        raise ValueError(f"the router template has {len(blocks)} actor rules, expected 6")
+    rules, subjects, policies = [], [], []
+    for cell in cells:
+        ids = []
+        for block in blocks:
+            name = re.search(r'id: "(actor-[a-z-]+)"', block).group(1)  # type: ignore[union-attr]
+            text = block.replace(f'id: "{name}"', f'id: "{name}@{cell}"')
+            for wide, narrow in CELL_SCOPED.items():
+                text = text.replace(wide, narrow.format(cell=cell))
+            left = [e for e in re.findall(r'"autoil/[^"]*"', text)  # each names the cell
+                    if f"/{cell}" not in e and e not in SHARED_BY_CELLS]  # or is shared
+            if left:
+                raise ValueError(f"the actor rule {name} has key expressions no per-cell form "
+                                 f"covers: {left}")  # fmt: skip
+            rules.append(text)
+            ids.append(f"{name}@{cell}")
+        subjects.append(f'      {{ id: "actor-{cell}", usernames: ["actor-{cell}"] }},\n')
+        policies.append(f'      {{\n        id: "actor-{cell}",\n        subjects: ["actor-{cell}"],'
+                        f'\n        rules: {json.dumps(ids)},\n      }},\n')  # fmt: skip
+    anchors = ("    ],\n    subjects: [\n", "    ],\n    policies: [\n", "    ],\n  },\n}")
+    if not all(router.count(a) == 1 for a in anchors):
+        raise ValueError("the router template's access_control layout changed: cannot add cells")
+    everyone = '        subjects: ["actors", "store", "success", "reset", "learners", "operators"'
+    if router.count(everyone) != 1:
+        raise ValueError("the router template's 'everyone' policy changed: cannot add cells")
+    router = router.replace(everyone, everyone + "".join(f', "actor-{c}"' for c in cells))
+    for anchor, extra in zip(anchors, (rules, subjects, policies)):
+        router = router.replace(anchor, "".join(extra) + anchor)
+    return router
+
+
 def write_configs(out: Path, config_dir: str, connect_host: str, port: int,
-                  table: dict[str, str], fleet: str | None = None) -> None:  # fmt: skip
-    """router.json5 and client-ROLE.json5 from the templates next to this script."""
+                  table: dict[str, str], fleet: str | None = None,
+                  cells: list[str] = ()) -> None:  # type: ignore[assignment]  # fmt: skip
+    """router.json5 and client-ROLE.json5 (and client-actor-CELL.json5) from the templates next
+    to this script."""
     router = (HERE / "lan-secure-router.json5").read_text()
     router = router.replace(TEMPLATE_DIR, config_dir).replace("tls/0.0.0.0:7447",
                                                               f"tls/0.0.0.0:{port}")  # fmt: skip
-    router = bind_fleet(router, fleet)
+    router = bind_fleet(cell_identities(router, list(cells)), fleet)
     _private(out / "router.json5", router)
     client = (HERE / "lan-secure-client.json5").read_text().replace(TEMPLATE_DIR, config_dir)
     client = client.replace('"tls/ROUTER_HOST:7447"', f'"tls/{connect_host}:{port}"')
@@ -151,7 +230,8 @@ def bundle_files(role: str) -> tuple[str, ...]:
         return ROUTER_FILES
     extra = {"learner": (SIGNING_KEY,), "actor": (SIGNING_PUB,), "operator": (SIGNING_PUB,),
              "store": (SIGNING_PUB,)}  # fmt: skip
-    return (f"client-{role}.json5", "ca.pem", *extra.get(role, ()))
+    kind = "actor" if role.startswith("actor-") else role  # actor-CELL: one cell's identity
+    return (f"client-{role}.json5", "ca.pem", *extra.get(kind, ()))
 
 
 def make_signing_key(out: Path) -> None:
@@ -197,6 +277,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ca-name", default="autoil fleet CA", help="CA common name")
     p.add_argument("--fleet", help="bind the router's access control to one fleet name "
                                    "(bus.fleet; default: any fleet)")  # fmt: skip
+    p.add_argument("--cell", action="append", default=[],
+                   help="give this cell an identity of its own (repeatable): user actor-CELL, "
+                        "client-actor-CELL.json5, roles/actor-CELL/, allowed only its own cell's "
+                        "keys and episode ids; leave the shared actor role out of --role so no "
+                        "credential acts for every cell")  # fmt: skip
     return p
 
 
@@ -205,6 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     out: Path = args.out
     try:
         bind_fleet("", args.fleet)
+        check_cells(args.cell)
     except ValueError as exc:
         print(f"make_fleet_secrets: {exc}", file=sys.stderr)
         return 2
@@ -218,8 +304,14 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, FileNotFoundError) as exc:
         print(f"make_fleet_secrets: {exc}", file=sys.stderr)
         return 2
-    table = passwords(out, tuple(args.role or ROLES))
-    write_configs(out, config_dir, args.connect_host or args.host[0], args.port, table, args.fleet)
+    roles = tuple(args.role or ROLES) + tuple(f"actor-{c}" for c in args.cell)
+    table = passwords(out, roles)
+    try:
+        write_configs(out, config_dir, args.connect_host or args.host[0], args.port, table,
+                      args.fleet, args.cell)  # fmt: skip
+    except ValueError as exc:
+        print(f"make_fleet_secrets: {exc}", file=sys.stderr)
+        return 2
     write_bundles(out, list(table))
     names = sorted(os.listdir(out))
     print(f"wrote {out}: {', '.join(names)} (files read from {config_dir} at run time)")

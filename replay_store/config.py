@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 from pathlib import Path
 
 from bus.errors import ConfigError, InvalidId
@@ -48,6 +49,12 @@ class StoreConfig:
     ``allow_unsigned_uploads``."""
     allow_unsigned_uploads: bool = False
     """On an authenticated fleet, accept unsigned checkpoint uploads anyway (warned at start)."""
+    cell_bound_ids: bool | Literal["auto"] = "auto"
+    """True: commit an episode only if its id begins with its cell id and "-" (as every autoil
+    producer names them: ``actors.collect.new_episode_id``), else ``rejected``. With per-cell
+    identities (``make_fleet_secrets.py --cell``) the router lets a cell send chunks only under
+    ids that begin with its own cell id, so the check binds an episode's cell to its sender.
+    "auto": on where the Zenoh config authenticates; false: off."""
 
     def __post_init__(self) -> None:
         check_id(self.node_id, "store.node_id")
@@ -60,6 +67,9 @@ class StoreConfig:
                 raise ConfigError(f"store.{name} must be a positive int, got {value!r}")
         if not isinstance(self.ingest_workers, int) or not 0 <= self.ingest_workers <= 64:
             raise ConfigError(f"store.ingest_workers must be an int in [0, 64], got {self.ingest_workers!r}")
+        if self.cell_bound_ids not in (True, False, "auto"):
+            raise ConfigError(f"store.cell_bound_ids must be true, false or auto, got "
+                              f"{self.cell_bound_ids!r}")  # fmt: skip
         if self.max_episode_bytes > self.max_pending_bytes:
             raise ConfigError("store.max_episode_bytes must not exceed store.max_pending_bytes")
         if not self.pending_ttl_s > 0:

@@ -17,6 +17,9 @@ Contract (per chunk, keyed by ``(episode_id, seq)``; see ``bus.messages.IngestAc
   chunks are MCAP-encoded as soon as they are next in seq order (``EpisodeWriter``), so the
   commit only finishes the file; the bytes equal ``episode_bytes`` of the whole episode;
 - final chunk in but seqs missing -> ``incomplete`` with ``missing``;
+- with ``store.cell_bound_ids`` on, an episode whose id does not begin with its ``meta.cell`` and
+  "-" -> ``rejected`` (counted as ``cell_id``): per-cell router identities let a cell send chunks
+  only under ids that begin with its own cell id, and this binds the episode's cell to them;
 - memory full (``max_pending_episodes`` / ``max_pending_bytes``) -> ``StoreError("busy")``, i.e.
   an ``ErrorReply(code="busy")``: transient, retry later. A disk error -> ``StoreError("io")``.
 
@@ -110,8 +113,11 @@ class Ingestor:
         announce: Callable[[EpisodeCommitted], None],
         count_error: Callable[[str, str, str], None],
         dirs: DurableDirs | None = None,
+        cell_bound: bool = False,
     ):
+        """``cell_bound``: commit an episode only if its id begins with its cell id and "-"."""
         self.cfg = cfg
+        self.cell_bound = cell_bound
         self.keys = keys
         self.layout = Layout(Path(cfg.root))
         self.dirs = dirs or DurableDirs(self.layout.root)
@@ -253,6 +259,12 @@ class Ingestor:
     def _commit(self, key: str, eid: str, seq: int, p: _Pending) -> IngestAck:
         """All chunks are in: write, fsync, rename, index, then ``committed``. Holds ``p.lock``."""
         final = p.chunks[p.final_seq]
+        if self.cell_bound and not eid.startswith(final.meta.cell + "-"):
+            self._drop(eid, p)
+            return self._reject(final, "cell_id", key, (
+                f"episode {eid} says it is cell {final.meta.cell!r}'s, but its id does not begin "
+                f"with '{final.meta.cell}-' (store.cell_bound_ids: with per-cell identities a "
+                "cell may send only ids that begin with its own cell id)"))  # fmt: skip
         try:
             if p.data is None:
                 if p.error or p.writer is None or p.encoded != p.final_seq + 1:

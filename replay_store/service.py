@@ -82,9 +82,9 @@ class StoreService:
             raise
         self.tag_log = TagLog(self.layout.tags_log)
         self._announcements: queue.SimpleQueue[EpisodeCommitted] = queue.SimpleQueue()
-        self.ingestor = Ingestor(
-            cfg, bus.keys, self.index, self._announcements.put, bus.count_error, self.dirs
-        )
+        bound = bus.authenticated if cfg.cell_bound_ids == "auto" else cfg.cell_bound_ids
+        self.ingestor = Ingestor(cfg, bus.keys, self.index, self._announcements.put,
+                                 bus.count_error, self.dirs, cell_bound=bound)  # fmt: skip
         self.blobs = Blobs(cfg, self.index, self.dirs, verifier, bus.cfg.fleet)
         self.tags_recorded = 0
         self.telemetry = StoreTelemetry(TelemetryPublisher(bus, cfg.node_id), self.layout.root)

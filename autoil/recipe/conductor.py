@@ -113,11 +113,13 @@ class Conductor:
         """The newest ``train`` telemetry of the learner (step, loss, samples/s)."""
 
     # -- services -------------------------------------------------------------------------------
-    def bus_flags(self, role: str = "operator") -> list[str]:
-        """Bus flags of a child of ``role``: its own client config with ``--fleet-secrets``."""
+    def bus_flags(self, role: str = "operator", cell: str = "") -> list[str]:
+        """Bus flags of a child of ``role``: its own client config with ``--fleet-secrets`` (a
+        cell's own identity, ``client-actor-CELL.json5``, where the secrets have one)."""
         if self.secrets is not None:
-            return ["--connect", self.endpoint, "--config",
-                    str(self.secrets / f"client-{role}.json5")]  # fmt: skip
+            own = self.secrets / f"client-{role}-{cell}.json5"
+            path = own if cell and own.is_file() else self.secrets / f"client-{role}.json5"
+            return ["--connect", self.endpoint, "--config", str(path)]
         return ["--connect", self.endpoint, *self.bus_args]
 
     def start_services(self) -> None:
@@ -337,7 +339,8 @@ class Conductor:
                     str(self.config_path), "--spool", str(self.out / "spool" / f"cell-{k}"),
                     "--set", f'actor.run_id="{self.state.run_id}"', "--set", f"actor.round={rnd}",
                     "--set", f'actor.source="{source}"', "--set",
-                    f"actor.quality={self.recipe.demo_quality}", *self.bus_flags("actor")]  # fmt: skip
+                    f"actor.quality={self.recipe.demo_quality}",
+                    *self.bus_flags("actor", f"cell-{k}")]  # fmt: skip
             if horizon:
                 args += ["--set", f"actor.horizon={horizon}"]
             if success_rule:

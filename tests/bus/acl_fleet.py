@@ -34,6 +34,9 @@ K = Keys(FLEET)
 ROLES = ("actor", "store", "success", "reset", "learner", "operator")
 VICTIM_CELL = "cell-1"
 """The other cell: the attacking actor (cell-0) must not reach its channels."""
+ATTACKER_CELL = "cell-0"
+CELLS = (ATTACKER_CELL, VICTIM_CELL)
+"""Cells with identities of their own (``make_fleet_secrets.py --cell``): user ``actor-CELL``."""
 
 PUT: dict[str, set[str]] = {
     K.checkpoint("dp"): {"learner"},
@@ -170,6 +173,8 @@ class SecureFleet:
             self.buses[role] = self.client(role, role)  # node id = role name
         self.victim = self.client("actor", VICTIM_CELL)
         """A second actor session: the cell the attacking actor (``buses['actor']``) targets."""
+        self.cells = {cell: self.client("actor", cell, user=f"actor-{cell}") for cell in CELLS}
+        """One session per cell identity (user ``actor-CELL``), node id = the cell."""
 
     def subscribe(self, bus: Bus, key: str, cb: Callable[[zenoh.Sample], None]) -> None:
         """A raw subscriber of ``bus`` on ``key``, undeclared by :meth:`undeclare_all`."""
@@ -186,12 +191,12 @@ class SecureFleet:
         for entity in declared:
             entity.undeclare()
 
-    def client(self, role: str, node: str) -> Bus:
-        path = self.out / f"client-{role}.json5"
+    def client(self, role: str, node: str, user: str | None = None) -> Bus:
+        path = self.out / f"client-{user or role}.json5"
         return Bus(BusConfig(mode="client", zenoh_config=str(path), fleet=FLEET), role, node)
 
     def close(self) -> None:
-        for bus in [self.victim, *self.buses.values()]:
+        for bus in [self.victim, *self.buses.values(), *self.cells.values()]:
             bus.close()
         self.router.close()
 
@@ -201,8 +206,9 @@ def make_secrets(out: Path) -> int:
     if shutil.which("openssl") is None:
         pytest.skip("the openssl command is needed to make certificates")
     port = free_port()
+    cells = [arg for cell in CELLS for arg in ("--cell", cell)]
     res = subprocess.run([sys.executable, str(REPO / "broker_cfg" / "make_fleet_secrets.py"),
-                          "--out", str(out), "--host", "127.0.0.1", "--port", str(port)],
+                          "--out", str(out), "--host", "127.0.0.1", "--port", str(port), *cells],
                          capture_output=True, text=True)  # fmt: skip
     assert res.returncode == 0, res.stderr
     return port

@@ -99,9 +99,9 @@ def test_secrets_and_secure_templates(secure: tuple[Path, int]) -> None:
         if role != "router":
             text = "".join(f.read_text() for f in folder.iterdir())
             assert [r for r, pw in users.items() if pw in text] == [role], role
-    # the checkpoint signing pair: the learner signs, actors and operators verify
+    # the checkpoint signing pair: the learner signs; actors, operators and the store verify
     assert "checkpoint-signing.key" in bundle_files("learner")
-    assert {"actor", "operator"} == {r for r in bundles if "checkpoint-signing.pub" in bundle_files(r)}
+    assert {"actor", "operator", "store"} == {r for r in bundles if "checkpoint-signing.pub" in bundle_files(r)}
     from bus.signing import Signer, Verifier
     from tests.faults.test_signing import ann_of
 

@@ -90,8 +90,11 @@ def test_acl_tls_and_signatures_on_a_running_fleet(secure: Path, tmp_path: Path,
         deadline = time.monotonic() + 20
         while ("store", "store-0") not in actor.alive() and time.monotonic() < deadline:
             time.sleep(0.2)
-        ack = sc.send_episode(actor, synthetic_episode("sec-ep-1", 10), timeout_s=5)
+        ack = sc.send_episode(actor, synthetic_episode("cell-0-sec-1", 10), timeout_s=5)
         assert ack.status == "committed", ack  # the actor's own job works over TLS + ACL
+        # an authenticated store commits an episode only under an id that begins with its cell
+        ack = sc.send_episode(actor, synthetic_episode("sec-ep-2", 10), timeout_s=5)  # cell-0's
+        assert ack.status == "rejected" and "does not begin with 'cell-0-'" in ack.reason, ack
         # the follower runs on another actor's session: what the router forwards is what counts
         follower = CheckpointFollower(other_actor, "dp", OBS_SPEC, 7, loader=FakePolicy,
                                       verifier=verifier)  # fmt: skip
@@ -127,16 +130,17 @@ def test_acl_tls_and_signatures_on_a_running_fleet(secure: Path, tmp_path: Path,
         assert wait(lambda: follower.latest() is not None), follower.stats
         assert follower.latest()[0] == "v1"
         rows = sc.list_episodes(learner, EpisodeQuery())
-        assert [r.episode_id for r in rows] == ["sec-ep-1"]
+        assert [r.episode_id for r in rows] == ["cell-0-sec-1"]
         follower.stop()
     record("security", "outsiders and an actor's credentials on the secure LAN fleet",
            "router + store processes on broker_cfg/lan-secure-*.json5 as generated (TLS on loopback, "
            "test-made CA, usrpwd, ACL); clients with no credentials, a wrong password, plain tcp; "
            "actor credentials uploading a checkpoint blob and announcing a (validly signed) checkpoint; "
            "learner credentials uploading a checkpoint unsigned, signed by another key, for another "
-           "blob, for another fleet",
+           "blob, for another fleet; actor credentials sending an episode whose id does not begin "
+           "with its cell id",
            "the 3 outsiders cannot open a session (so cannot publish episodes); the actor's upload "
            "got no reply and stored nothing, its announcement never reached any follower; the "
-           "store refused the learner's 4 forged uploads (unauthorized); the actor's episode and "
-           "the learner's signed checkpoint went through", acked=1, present=1, lost=0,
-           inputs=len(refused) + 2 + len(forged))
+           "store refused the learner's 4 forged uploads (unauthorized) and the misnamed episode "
+           "(rejected: cell id); the actor's episode and the learner's signed checkpoint went "
+           "through", acked=1, present=1, lost=0, inputs=len(refused) + 3 + len(forged))

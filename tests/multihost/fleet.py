@@ -47,12 +47,23 @@ class Transport:
     client_flags: Callable[[str], list[str]]
     """role -> flags of a client process of that role."""
 
+    def cell_flags(self, cell: str) -> list[str]:
+        """Flags of the actor of ``cell``: its own identity where it has one (tls)."""
+        return self.client_flags(f"actor-{cell}" if self.name == "tls" and cell in CELL_IDENTITIES
+                                 else "actor")  # fmt: skip
+
+
+CELL_IDENTITIES = ("cell-a", "cell-b")
+"""Cells that join a ``tls`` fleet under their own identity (user ``actor-CELL``): the router
+lets each use only its own cell's keys and episode ids."""
+
 
 def make_transport(name: str, lan: NetnsLan, secrets_dir: Path) -> Transport:
     router_ip = lan["router"].ip
     if name == "tls":
+        cells = [a for cell in CELL_IDENTITIES for a in ("--cell", cell)]
         res = subprocess.run([sys.executable, str(REPO / "broker_cfg" / "make_fleet_secrets.py"),
-                              "--out", str(secrets_dir), "--host", router_ip],
+                              "--out", str(secrets_dir), "--host", router_ip, *cells],
                              capture_output=True, text=True)  # fmt: skip
         if res.returncode != 0:
             raise RuntimeError(res.stderr)
@@ -126,7 +137,7 @@ class Fleet:
     def start_collector(self, host: str, cell: str, episodes: int, seed: int,
                         kind: str = "actor") -> subprocess.Popen:  # fmt: skip
         argv = COLLECTORS[kind](cell, episodes, seed, self.work / f"spool-{cell}",
-                                self.transport.client_flags("actor"))  # fmt: skip
+                                self.transport.cell_flags(cell))  # fmt: skip
         return self.start(cell, self.lan[host], argv)
 
     def episodes_reported(self, cell: str) -> list[str]:

@@ -26,7 +26,7 @@ across the cut, and short episodes keep several of them in flight during it for 
 
 def _start_actor(fleet: Fleet, host: str, cell: str, episodes: int, seed: int) -> None:
     """``fleet.start_collector(host, cell, ...)`` with episodes of ``HORIZON`` steps."""
-    flags = [*fleet.transport.client_flags("actor"), "--set", f"actor.horizon={HORIZON}"]
+    flags = [*fleet.transport.cell_flags(cell), "--set", f"actor.horizon={HORIZON}"]
     argv = actor_collector(cell, episodes, seed, fleet.work / f"spool-{cell}", flags)
     fleet.start(cell, fleet.lan[host], argv)
 
