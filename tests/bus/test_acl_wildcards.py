@@ -27,6 +27,7 @@ from tests.bus.acl_fleet import (
     ROLES,
     SERVE,
     ATTACKER_CELL,
+    CELLS,
     VICTIM_CELL,
     K,
     Recorder,
@@ -450,10 +451,13 @@ def test_zz_record_wildcard_attacks(record) -> None:  # noqa: ANN001
     kinds = ", ".join(f"{n} {kind}" for kind, n in sorted(TALLY.items()))
     record("security", "wildcard keys under each role's credentials (ACL)",
            f"router on the shipped broker_cfg/lan-secure-router.json5 (TLS, usrpwd, access "
-           f"control) with one session per role ({', '.join(ROLES)}); every privileged key in "
-           f"its exact, *, ** and prefix-wildcard forms, per role: {kinds}",
+           f"control) with one session per role ({', '.join(ROLES)}) and per cell identity "
+           f"(make_fleet_secrets.py --cell: {', '.join('actor-' + c for c in CELLS)}); every "
+           f"privileged key in its exact, *, ** and prefix-wildcard forms, per role: {kinds}",
            "every attack refused: no attacker's put or query reached the router's witness, no "
            "rogue queryable (autoil/** included) got another's query, subscriptions were handed "
-           "only what the role may read; the store alone answered the victim's ingest query and "
-           "the legitimate plan, announcement and upload went through",
+           "only what the role may read, a cell's identity reached none of the other cell's "
+           "keys, episode ids (look-alikes included) or heartbeat; the store alone answered the "
+           "victim's ingest query and the legitimate plan, announcement, upload and each cell's "
+           "own traffic went through",
            inputs=sum(TALLY.values()))  # fmt: skip
