@@ -15,6 +15,8 @@ A request may also name ``params["seed"]`` (the training seed), ``params["announ
 ``params["novelty_ensemble"]`` (versions whose disagreement weights the autonomous windows:
 ``[novelty]``, learner.novelty). With ``learner.auto_train_every = N``, it also trains by
 itself whenever N new filtered episodes are in. Training blocks the main loop for minutes, so its heartbeat allows long stalls.
+Under ``torchrun --nproc-per-node W -m autoil.cli learner ...`` rank 0 is this service and every
+rank trains, data-parallel (learner.service_ranks).
 """
 
 from __future__ import annotations
@@ -41,9 +43,12 @@ from bus.signing import Signer, require_signing
 from episodes.format import write_bytes_atomic
 from episodes.store_client import fetch_episode_bytes, get_checkpoint, list_episodes
 from learner.dataset import WindowDataset, load_episodes
+from learner.distributed import Dist
 from learner.novelty import NoveltyConfig
+from learner.requests import request_experiment
 from learner.selection import select_rows
-from learner.train import ExperimentConfig, load_experiment, train, with_steps
+from learner.service_ranks import Group, follow, join
+from learner.train import ExperimentConfig, load_experiment
 from learner.variants import experiment_tables
 from bus.keys import check_id
 from policies.checkpoint import meta_of_bytes, sidecar_json
@@ -86,10 +91,11 @@ class Learner:
     """The service's state: the experiment, the bus, the newest announcement."""
 
     def __init__(self, bus: Bus, cfg: LearnerConfig, experiment: ExperimentConfig,
-                 novelty: NoveltyConfig | None = None):  # fmt: skip
-        """``novelty``: the ``[novelty]`` table, for requests naming an ensemble."""
+                 novelty: NoveltyConfig | None = None, group: Group | None = None):  # fmt: skip
+        """``novelty``: the ``[novelty]`` table, for requests naming an ensemble; ``group``:
+        torchrun's ranks that train with this one (learner.service_ranks)."""
         self.bus, self.cfg, self.experiment = bus, cfg, experiment
-        self.novelty = novelty
+        self.novelty, self.group = novelty, group or Group(Dist())
         self.policy = experiment.policy.name
         self.work = Path(cfg.work_dir)
         self.cache = self.work / "cache"
@@ -224,7 +230,7 @@ class Learner:
                  "pre-training on the autonomous episodes)", req.request_id, self.policy,
                  len(episodes), len(dataset), total, exp.train.mode, pre)  # fmt: skip
         weight, novelty = self._novelty(req, dataset, [e.meta.episode_id for e in episodes], out)
-        result = train(exp, dataset, out, sample_weight=weight, progress=False, log=progress)
+        result = self.group.train(exp, dataset, out, weight, progress)  # every torchrun rank
         ck = result.checkpoint
         path = out / "checkpoints" / f"{ck.version}.safetensors"
         ann = CheckpointAnnouncement(
@@ -283,6 +289,7 @@ class Learner:
             try:
                 req = self.requests.get(timeout=0.5)
             except queue.Empty:
+                self.group.idle()
                 due = (self.cfg.auto_train_every
                        and time.monotonic() - last_check >= self.cfg.auto_train_check_s)  # fmt: skip
                 if not due:
@@ -308,53 +315,6 @@ class Learner:
         return TrainRequest(request_id=f"auto-{time.time_ns():x}", policy=self.policy, round=rnd)
 
 
-REQUEST_MODES = ("scratch", "finetune", "pretrain_finetune")
-
-
-def request_experiment(exp: ExperimentConfig, req: TrainRequest,
-                       parent: Path | None) -> ExperimentConfig:  # fmt: skip
-    """The experiment ``req`` asks for; ValueError for what it cannot honour.
-
-    ``req.mode``, ``req.steps`` and ``params["seed"]`` override ``[train]``: ``finetune`` from
-    ``parent`` (required); ``pretrain_finetune`` with ``params["pretrain_steps"]`` (required, >= 1) pre-training steps on
-    the autonomous episodes before ``steps`` on the mixture. ``params["sources"]``
-    (comma-separated) trains on those sources only; with one source the mixture is that source
-    (e.g. round 0 of the recipe: pi_0 on D_H alone, whatever weights ``[data]`` gives the mix).
-    """
-    if req.mode not in REQUEST_MODES:
-        raise ValueError(f"unknown training mode {req.mode!r} (known: {', '.join(REQUEST_MODES)})")
-    tc = replace(with_steps(exp, req.steps).train, mode=req.mode)
-    if "seed" in req.params:  # e.g. the members of a novelty ensemble: same data, other seeds
-        try:
-            tc = replace(tc, seed=int(req.params["seed"]))
-        except ValueError as exc:
-            raise ValueError(f"params.seed must be an integer: {exc}") from exc
-    if req.mode == "finetune":
-        if parent is None:
-            raise ValueError("finetune needs a parent: params.init_version or an earlier round")
-        tc = replace(tc, init_checkpoint=str(parent))
-    if req.mode == "pretrain_finetune":
-        try:
-            pre = int(req.params.get("pretrain_steps", "0"))
-        except ValueError as exc:
-            raise ValueError(f"params.pretrain_steps must be an integer: {exc}") from exc
-        if pre < 1:
-            raise ValueError("pretrain_finetune needs params.pretrain_steps >= 1 (the steps of the "
-                             "pre-training phase on the autonomous episodes)")  # fmt: skip
-        tc = replace(tc, pretrain_steps=pre)
-    data = exp.data
-    if req.params.get("sources"):
-        sources = tuple(s for s in req.params["sources"].split(",") if s)
-        unknown = [s for s in sources if s not in data.sources]
-        if unknown:
-            raise ValueError(f"params.sources: {unknown[0]!r} is not in data.sources "
-                             f"{list(data.sources)}")  # fmt: skip
-        data = replace(data, sources=sources)
-        if len(sources) == 1:
-            data = replace(data, mixture="aggregate", weights={})
-    return replace(exp, train=tc, data=data)
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autoil learner", description=__doc__.split("\n\n")[0])
     p.add_argument("--work-dir", help="episode cache and training runs")
@@ -377,11 +337,16 @@ def main(argv: list[str] | None = None) -> int:
         cfg = cfglib.load(LearnerConfig, data, "learner")
         cfg = replace(cfg, **{k: v for k in ("work_dir", "node_id") if (v := getattr(args, k))})
         experiment = load_experiment(experiment_tables(data, args.variant))
+        dist = join(experiment)  # under torchrun: rank 0 serves, the others follow it
+        if not dist.main:
+            return follow(dist, Path(cfg.work_dir) / f"rank-{dist.rank}")
         with Bus(resolved.bus, "learner", cfg.node_id) as bus:
             novelty = cfglib.load(NoveltyConfig, data, "novelty") if "novelty" in data else None
-            learner = Learner(bus, cfg, experiment, novelty)
-            print(f"autoil learner {cfg.node_id} serving policy {learner.policy!r}", flush=True)
+            learner = Learner(bus, cfg, experiment, novelty, Group(dist))
+            print(f"autoil learner {cfg.node_id} serving policy {learner.policy!r}"
+                  + (f" on {dist.world} torchrun ranks" if dist.active else ""), flush=True)
             learner.serve(stop)
+            learner.group.close()
             learner.hb.stop()
             learner.telemetry.close()
     except (BusError, ConfigError, MessageError, OSError) as exc:

@@ -42,3 +42,4 @@ spec:
             items:
               - { key: client-actor.json5, path: client-actor.json5 }
               - { key: ca.pem, path: ca.pem }
+              - { key: checkpoint-signing.pub, path: checkpoint-signing.pub }

@@ -1,4 +1,7 @@
-# The learner: trains on request on one GPU, uploads and announces checkpoints.
+# The learner: trains on request, uploads and announces checkpoints. It runs under torchrun,
+# one training process per GPU of the pod (data-parallel, one global batch: rank 0 is the
+# service on the bus, the others train with it; learner/service_ranks.py). One GPU here;
+# deploy/k8s-multigpu/ is the same learner on 4 (--nproc-per-node and nvidia.com/gpu together).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -16,6 +19,7 @@ spec:
       containers:
         - name: learner
           image: autoil-cuda
+          command: ["torchrun", "--standalone", "--nproc-per-node", "1", "-m", "autoil.cli"]
           args: ["learner", "--config", "/app/configs/lift.toml", "--work-dir", "/data/learner",
                  "--config", "/etc/autoil/zenoh/client-learner.json5",
                  "--set", "learner.signing_key=\"/etc/autoil/zenoh/checkpoint-signing.key\""]
@@ -35,6 +39,7 @@ spec:
             items:
               - { key: client-learner.json5, path: client-learner.json5 }
               - { key: ca.pem, path: ca.pem }
+              - { key: checkpoint-signing.key, path: checkpoint-signing.key }
 ---
 apiVersion: v1
 kind: PersistentVolumeClaim

@@ -161,6 +161,38 @@ def test_kustomization_lists_every_manifest() -> None:
         assert kinds == sorted(d["kind"] for d in _k8s_docs())
 
 
+def _torchrun_gpus(container: dict) -> int:
+    """``--nproc-per-node`` of a container whose command is ``torchrun ... -m autoil.cli``."""
+    cmd = container["command"]
+    assert cmd[:3] == ["torchrun", "--standalone", "--nproc-per-node"], cmd
+    assert cmd[4:] == ["-m", "autoil.cli"], cmd  # then the args: an autoil command line
+    return int(cmd[3])
+
+
+def test_multigpu_overlay_runs_one_learner_process_per_gpu() -> None:
+    """deploy/k8s-multigpu patches the learner to 4 torchrun processes and 4 GPUs, together."""
+    kust = yaml.safe_load((DEPLOY / "k8s-multigpu" / "kustomization.yaml").read_text())
+    assert kust["resources"] == ["../k8s"]
+    (patch,) = kust["patches"]
+    assert patch["target"] == {"kind": "Deployment", "name": "learner"}
+    (learner,) = [d for d in _k8s_docs() if d["kind"] == "Deployment" and d["metadata"]["name"] == "learner"]
+    for op in yaml.safe_load(patch["patch"]):  # JSON-patch "replace" on the base manifest
+        assert op["op"] == "replace"
+        *parents, last = [p.replace("~1", "/") for p in op["path"].strip("/").split("/")]
+        node = learner
+        for p in parents:
+            node = node[int(p)] if isinstance(node, list) else node[p]
+        key = int(last) if isinstance(node, list) else last
+        assert key in node if isinstance(node, dict) else key < len(node), op["path"]
+        node[key] = op["value"]
+    (c,) = learner["spec"]["template"]["spec"]["containers"]
+    assert _torchrun_gpus(c) == c["resources"]["limits"]["nvidia.com/gpu"] == 4
+    if shutil.which("kubectl"):
+        res = subprocess.run(["kubectl", "kustomize", str(DEPLOY / "k8s-multigpu")],
+                             capture_output=True, text=True)  # fmt: skip
+        assert res.returncode == 0, res.stderr
+
+
 def test_k8s_workloads(secrets_dir: Path) -> None:
     docs = _k8s_docs()
     workloads = {d["metadata"]["name"]: d for d in docs if d["kind"] in ("Deployment", "StatefulSet")}
@@ -182,6 +214,12 @@ def test_k8s_workloads(secrets_dir: Path) -> None:
         for path in args.config:
             if path.startswith(str(secrets_dir)):
                 assert Path(path).name in secret_items, f"k8s {name}: {path} not mounted"
+        for setting in args.set:  # key files named by --set are mounted too
+            value = setting.partition("=")[2].strip('"')
+            if value.startswith(ZENOH_DIR):
+                assert Path(value).name in secret_items, f"k8s {name}: {value} not mounted"
+        if "command" in c:  # the learner: torchrun, one process per GPU of the pod
+            assert _torchrun_gpus(c) == c["resources"]["limits"]["nvidia.com/gpu"], name
         assert "ca.pem" in secret_items
     assert workloads["store"]["kind"] == "StatefulSet"
     claim = workloads["store"]["spec"]["volumeClaimTemplates"][0]["metadata"]["name"]

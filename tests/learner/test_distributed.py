@@ -5,18 +5,24 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 
 import numpy as np
 import pytest
-from safetensors.numpy import load_file
+from safetensors.numpy import load, load_file
 
 from autoil import cli
+from bus.config import BusConfig
 from bus.errors import ConfigError
+from bus.session import Bus
+from episodes import store_client as sc
 from episodes.format import write_episode
 from learner.distributed import Dist
-from tests.conftest import REPO
+from tests.conftest import REPO, Procs, free_port
+from tests.learner.test_service import TINY, send_demos
+from tests.learner.test_service import train as service_train
 from tests.learner.test_novelty import POLICY, _episode
 
 CONFIG = f"""
@@ -74,3 +80,40 @@ def test_the_global_batch_must_divide_by_the_processes():
     assert Dist().rows(7) == (0, 7) and not Dist().active and Dist(0, 2).main
     with pytest.raises(ConfigError, match="does not divide by the 2 processes"):
         Dist(1, 2).rows(15)
+
+
+SERVICE = TINY.replace('node_id = "learner-t"', 'node_id = "learner-ddp"').replace(
+    "steps = 4\n", "steps = 6\nnum_threads = 1\nlr = 3e-3\ncheckpoint_every = 0\n")
+
+
+def test_the_learner_service_under_torchrun_trains_what_one_process_does(procs: Procs, tmp_path):
+    """``torchrun --nproc-per-node 2 -m autoil.cli learner``: rank 0 serves the bus, both ranks
+    train one request data-parallel; a one-process learner given the same request afterwards
+    stores the same weights (to float rounding). SIGTERM ends both ranks."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cfg = tmp_path / "service.toml"
+    cfg.write_text(SERVICE)
+    procs.start("-m", "autoil.cli", "store", "--root", str(tmp_path / "store"), "--listen", ep,
+                wait_for="serving")  # fmt: skip
+    learner = ["-m", "autoil.cli", "learner", "--config", str(cfg), "--connect", ep]
+    with Bus(BusConfig(connect=(ep,)), "test", "t-ddp") as bus:
+        send_demos(bus, "demo", n=3)
+        ranks = procs.start("-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                            *learner, "--work-dir", str(tmp_path / "two"),
+                            wait_for="serving policy 'tiny-lift' on 2 torchrun ranks",
+                            timeout_s=60)  # fmt: skip
+        two = service_train(bus, "r-two", 0)
+        assert two.ok, two.reason
+        ranks.send_signal(signal.SIGTERM)
+        ranks.wait(60)  # rank 0 stops the group; rank 1 leaves its wait and exits
+        one_proc = procs.start(*learner, "--work-dir", str(tmp_path / "one"), wait_for="serving")
+        one = service_train(bus, "r-one", 0)
+        assert one.ok, one.reason
+        one_proc.send_signal(signal.SIGTERM)
+        blobs = {r.version: sc.get_checkpoint(bus, f"tiny-lift.{r.version}") for r in (one, two)}
+    assert two.metrics["losses/train"] == pytest.approx(one.metrics["losses/train"], rel=LOSS_RTOL)
+    a, b = (load(blobs[r.version]) for r in (one, two))
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=1e-6, err_msg=k)
+    assert not (tmp_path / "two" / "rank-1" / "run").exists()  # rank 1 wrote nothing of its own

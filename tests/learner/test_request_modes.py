@@ -8,7 +8,7 @@ import pytest
 
 from bus.messages import TrainRequest
 from learner.dataset import DataConfig
-from learner.service import request_experiment
+from learner.requests import request_experiment
 from learner.train import ExperimentConfig, TrainConfig, train
 from tests.learner.test_train_modes import POLICY, dataset
 
