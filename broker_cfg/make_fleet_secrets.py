@@ -43,6 +43,7 @@ import re
 import secrets
 import subprocess
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -147,7 +148,7 @@ policies it follows, and the heartbeat of an import it runs."""
 RULE_RE = re.compile(r"^      \{\n(?:^(?!      \}).*\n)*?^      \},\n", re.M)
 
 
-def check_cells(cells: list[str]) -> None:
+def check_cells(cells: Sequence[str]) -> None:
     """Cell ids for per-cell identities: ids, and none a prefix of another's episode ids
     (``cell-1`` sends ids ``cell-1-...``, so a cell ``cell-1-x`` could not be told apart)."""
     for cell in cells:
@@ -160,7 +161,7 @@ def check_cells(cells: list[str]) -> None:
                                  f"would include {b}'s; rename one")  # fmt: skip
 
 
-def cell_identities(router: str, cells: list[str]) -> str:
+def cell_identities(router: str, cells: Sequence[str]) -> str:
     """The router config with, per cell, a user ``actor-CELL`` whose rules are the actor
     role's with every cell-scoped key expression narrowed to that cell: its own reset plans and
     results, status, telemetry, robot channels, heartbeat, and episode ids ``CELL-...``."""
@@ -202,13 +203,13 @@ def cell_identities(router: str, cells: list[str]) -> str:
 
 def write_configs(out: Path, config_dir: str, connect_host: str, port: int,
                   table: dict[str, str], fleet: str | None = None,
-                  cells: list[str] = ()) -> None:  # type: ignore[assignment]  # fmt: skip
+                  cells: Sequence[str] = ()) -> None:  # fmt: skip
     """router.json5 and client-ROLE.json5 (and client-actor-CELL.json5) from the templates next
     to this script."""
     router = (HERE / "lan-secure-router.json5").read_text()
     router = router.replace(TEMPLATE_DIR, config_dir).replace("tls/0.0.0.0:7447",
                                                               f"tls/0.0.0.0:{port}")  # fmt: skip
-    router = bind_fleet(cell_identities(router, list(cells)), fleet)
+    router = bind_fleet(cell_identities(router, cells), fleet)
     _private(out / "router.json5", router)
     client = (HERE / "lan-secure-client.json5").read_text().replace(TEMPLATE_DIR, config_dir)
     client = client.replace('"tls/ROUTER_HOST:7447"', f'"tls/{connect_host}:{port}"')

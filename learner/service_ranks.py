@@ -13,7 +13,8 @@ global batch, averaged gradients, rank 0's state; the trajectory of one process)
 run :func:`follow` and never touch the bus.
 
 Between trainings rank 0 broadcasts a keep-alive every ``KEEPALIVE_S`` (the process group's
-collectives time out after 30 minutes, and a learner may idle for longer), and at shutdown a
+collectives time out, after 30 minutes by default, and a learner may idle longer between
+rounds), and at shutdown a
 stop, on which the followers exit 0. A check that fails in ``train`` (a batch that does not
 divide by W, another algorithm than Diffusion Policy) fails on every rank alike, and every rank
 goes on to the next request; a rank that dies takes the group with it (torchrun ends the rest).

@@ -8,7 +8,8 @@ atomically to ``checkpoints/<policy>/<version>.{json,safetensors}``, indexed, ``
 Checkpoints are immutable: a second upload with the same sha256 is ``Ok("exists")``, with another
 one ``conflict``. With the learner's public key (``store.checkpoint_public_key``) an upload is
 taken only if its sidecar carries an announcement that key signed for this fleet naming exactly
-this blob (``unauthorized`` otherwise). Refusals raise :class:`StoreError` (the bus answers an ``ErrorReply``).
+this blob (``unauthorized`` otherwise). Refusals raise :class:`StoreError` (the bus answers an
+``ErrorReply``).
 """
 
 from __future__ import annotations

@@ -134,8 +134,9 @@ class Conductor:
             signed = (keys / f"{KEY_NAME}.key").exists()
             self.public_key = keys / f"{KEY_NAME}.pub" if signed else None
             sign = ["--set", f'learner.signing_key="{keys / (KEY_NAME + ".key")}"'] if signed else []
+            # the store keeps only the checkpoints the run's learner signed
             signed_only = (["--set", f'store.checkpoint_public_key="{self.public_key}"']
-                           if signed else [])  # the store keeps only what the learner signed  # fmt: skip
+                           if signed else [])  # fmt: skip
             self.procs.start("store", "store", "--root", str(self.out / "store"), "--listen",
                              self.endpoint, *cfg, *self.bus_args, *signed_only,
                              wait_for="serving")  # fmt: skip
