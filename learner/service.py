@@ -242,14 +242,15 @@ class Learner:
         sidecar = json.dumps({**json.loads(sidecar_json(ck)), "announcement": codec.encode(ann).hex()})
         put_blob(self.bus, self.bus.keys.store_checkpoints("put"), f"{ck.policy}.{ck.version}",
                  path.read_bytes(), sidecar)  # fmt: skip
-        if req.params.get("announce", "true") != "false":  # an ensemble member is only stored
+        announce = req.params.get("announce", "true") != "false"  # an ensemble member: stored
+        if announce:
             write_bytes_atomic(self._latest_file(), codec.encode(ann))
             self.latest, self.latest_path = ann, path
             self.bus.put(self.bus.keys.checkpoint(ck.policy), self.latest)
             self.telemetry.state(f"announced {ck.version}", checkpoint_step=float(ck.step),
                                  round=float(req.round))  # fmt: skip
-        log.info("stored %s/%s (%d episodes, %.0f s)", ck.policy, ck.version, len(episodes),
-                 result.wall_s)  # fmt: skip
+        log.info("%s %s/%s (%d episodes, %.0f s)", "stored and announced" if announce else
+                 "stored (not announced)", ck.policy, ck.version, len(episodes), result.wall_s)  # fmt: skip
         metrics = dict(result.metrics, **novelty, **{"data/episodes": float(len(episodes)),
                                           "data/human_episodes": float(counts["human"]),
                                           "data/autonomous_episodes": float(counts["autonomous"]),

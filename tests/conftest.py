@@ -46,6 +46,36 @@ def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, poll_s: floa
         time.sleep(poll_s)
 
 
+def readline_by(proc: subprocess.Popen, deadline: float) -> str:
+    """The next line ``proc`` prints, or "" at EOF or once the monotonic ``deadline`` passes:
+    a process still silent at the deadline is killed, which ends the read (a ``select`` on the
+    pipe cannot do it: the text wrapper may already hold the next lines in its buffer)."""
+    left = deadline - time.monotonic()
+    if left <= 0:
+        return ""
+    timer = threading.Timer(left, proc.kill)
+    timer.start()
+    try:
+        line = proc.stdout.readline()
+    finally:
+        timer.cancel()
+        timer.join()
+    return line if time.monotonic() < deadline else ""
+
+
+def read_until(proc: subprocess.Popen, text: str, timeout_s: float,
+               seen: list[str] | None = None) -> bool:  # fmt: skip
+    """Read ``proc``'s lines (into ``seen``) until one holds ``text``: True, or False at EOF or
+    after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while line := readline_by(proc, deadline):
+        if seen is not None:
+            seen.append(line)
+        if text in line:
+            return True
+    return False
+
+
 @pytest.fixture
 def port() -> int:
     return free_port()
@@ -65,15 +95,9 @@ class Procs:
         )  # fmt: skip
         self.procs.append(proc)
         if wait_for is not None:
-            deadline = time.monotonic() + timeout_s
-            seen = []
-            while time.monotonic() < deadline:
-                line = proc.stdout.readline()
-                if not line and proc.poll() is not None:
-                    break
-                seen.append(line)
-                if wait_for in line:
-                    return proc
+            seen: list[str] = []
+            if read_until(proc, wait_for, timeout_s, seen):
+                return proc
             raise AssertionError(f"{args} never printed {wait_for!r}: {''.join(seen)[-2000:]}")
         return proc
 

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from tests.conftest import REPO
+from tests.conftest import REPO, readline_by
 
 STUCK = """
 import threading, time
@@ -34,7 +34,7 @@ def _run(grace: str, stuck: str) -> tuple[int, str, float]:
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO,
                             text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
     try:
-        assert proc.stdout.readline().strip() == "ready"
+        assert readline_by(proc, time.monotonic() + 60).strip() == "ready"
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=30)
@@ -59,9 +59,9 @@ def test_without_a_grace_a_signal_only_sets_the_event() -> None:
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO,
                             text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
     try:
-        assert proc.stdout.readline().strip() == "ready"
+        assert readline_by(proc, time.monotonic() + 60).strip() == "ready"
         proc.send_signal(signal.SIGTERM)
-        assert proc.stdout.readline().strip() == "stopping"
+        assert readline_by(proc, time.monotonic() + 10).strip() == "stopping"
         try:
             proc.wait(timeout=2.0)
             raise AssertionError("ended without a watchdog")

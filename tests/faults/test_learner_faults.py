@@ -17,7 +17,7 @@ from bus.messages import TrainRequest, TrainResult
 from bus.session import Bus
 from bus.signing import Verifier, generate_keypair
 from tests.actors.test_checkpoint_follower import FakePolicy, wait
-from tests.conftest import Procs, free_port
+from tests.conftest import Procs, free_port, readline_by
 from tests.learner.test_service import TINY, autoil
 
 OBS = {"robot0_eef_pos": ((3,), "float32"), "robot0_eef_quat": ((4,), "float32"),
@@ -64,13 +64,12 @@ def test_learner_killed_mid_training(procs: Procs, tmp_path: Path, record) -> No
         v1 = r1.result.version
         assert wait(lambda: follower.latest() is not None, 30) and follower.latest()[0] == v1
         ask(bus, "req-2", 1, 200)
-        seen, deadline = "", time.monotonic() + 240
-        while time.monotonic() < deadline:  # kill it once a training snapshot exists
-            line = learner.stdout.readline()
-            seen += line
+        deadline, m = time.monotonic() + 240, None
+        while line := readline_by(learner, deadline):  # kill it once a training snapshot exists
             m = re.search(r"req-2: step (\d+)/", line)
             if m and int(m.group(1)) >= 60:
                 break
+        assert m and int(m.group(1)) >= 60, "the learner never reached step 60 of req-2"
         learner.kill()
         learner.wait(10)
         killed_at = int(m.group(1))
@@ -87,10 +86,11 @@ def test_learner_killed_mid_training(procs: Procs, tmp_path: Path, record) -> No
         assert wait(lambda: follower.latest()[0] == r2.result.version, 60)
         follower.stop()
         late.stop()
-    steps_after = []
-    while "announced" not in (line := learner.stdout.readline()) and line:
+    steps_after, deadline = [], time.monotonic() + 60  # its log up to the announcement
+    while "stored and announced" not in (line := readline_by(learner, deadline)) and line:
         if m := re.search(r"req-2: step (\d+)/", line):
             steps_after.append(int(m.group(1)))
+    assert "stored and announced" in line, "the restarted learner never logged its announcement"
     resumed_from = min(steps_after) - 10  # log_every = 10
     assert 40 <= resumed_from <= killed_at, (killed_at, steps_after[:3])
     record("learner", "learner SIGKILLed mid-training",

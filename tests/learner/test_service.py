@@ -23,7 +23,7 @@ from bus.messages import TrainRequest, TrainResult
 from bus.session import Bus
 from episodes import store_client as sc
 from episodes.synthetic import synthetic_episode
-from tests.conftest import REPO, Procs, free_port, wait_for
+from tests.conftest import REPO, Procs, free_port, read_until, wait_for
 
 TINY = """
 [policy]
@@ -86,23 +86,13 @@ def test_train_announce_and_hot_swap(procs: Procs, tmp_path: Path) -> None:
                  poll_s=0.2)  # fmt: skip
         r1 = train(bus, "req-1", 0)
         assert r1.ok and r1.version.startswith("tiny-lift-"), r1
-        lines = []
-
-        def read_until(text: str, timeout_s: float) -> bool:
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline:
-                line = actor.stdout.readline()
-                lines.append(line)
-                if text in line:
-                    return True
-            return False
-
-        assert read_until(f"-> {r1.version}", 120), "".join(lines)
-        assert read_until("episode 1 ", 120), "".join(lines)
+        lines: list[str] = []
+        assert read_until(actor, f"-> {r1.version}", 120, lines), "".join(lines)
+        assert read_until(actor, "episode 1 ", 120, lines), "".join(lines)
         r2 = train(bus, "req-2", 1, mode="finetune")
         assert r2.ok and r2.version != r1.version
-        assert read_until(f"{r1.version} -> {r2.version}", 180), "".join(lines)
-        assert read_until("success=", 180), "".join(lines)  # an episode with v2 finished
+        assert read_until(actor, f"{r1.version} -> {r2.version}", 180, lines), "".join(lines)
+        assert read_until(actor, "success=", 180, lines), "".join(lines)  # v2's episode ended
     actor.terminate()
     actor.wait(60)
     rows = [json.loads(x) for x in autoil("episodes", "list", "--root", str(root), "--json").stdout.splitlines()]

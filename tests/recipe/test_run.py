@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import REPO
+from tests.conftest import REPO, read_until
 
 TINY = REPO / "tests" / "recipe" / "tiny_recipe.toml"
 GRID = REPO / "tests" / "recipe" / "tiny_grid.toml"
@@ -27,14 +27,9 @@ def _run(*args: str, command: str = "run") -> subprocess.Popen:
 
 
 def _wait_for(proc: subprocess.Popen, text: str, timeout_s: float) -> str:
-    seen, deadline = [], time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line and proc.poll() is not None:
-            break
-        seen.append(line)
-        if text in line:
-            return "".join(seen)
+    seen: list[str] = []
+    if read_until(proc, text, timeout_s, seen):
+        return "".join(seen)
     proc.kill()
     raise AssertionError(f"never printed {text!r}:\n{''.join(seen)[-4000:]}")
 
