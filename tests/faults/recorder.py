@@ -69,8 +69,16 @@ def record(request: pytest.FixtureRequest, fault_session: None) -> Callable[...,
 
 
 def record_failure(report: pytest.TestReport) -> None:
-    """A failed test of one of the ``SUITES`` becomes a FAILED row."""
-    if report.failed and report.nodeid.replace("\\", "/").startswith(SUITES):
+    """A failed test of one of the ``SUITES`` becomes a FAILED row, a skipped one a SKIPPED row
+    that says why (a case that did not run is not a case that passed)."""
+    if not report.nodeid.replace("\\", "/").startswith(SUITES):
+        return
+    if report.failed:
         _append({"test": report.nodeid, "category": "FAILED", "fault": report.nodeid,
                  "how": report.when, "outcome": str(report.longrepr)[-300:], "passed": False,
                  "long": LONG})  # fmt: skip
+    elif report.skipped and "test_zz_record" not in report.nodeid:  # the tallies: not cases
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        _append({"test": report.nodeid, "category": "SKIPPED", "fault": report.nodeid,
+                 "how": "not run", "outcome": reason.removeprefix("Skipped: ")[:300],
+                 "passed": None, "long": LONG})  # fmt: skip

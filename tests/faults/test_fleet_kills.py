@@ -26,6 +26,8 @@ from tests.faults.conftest import LONG
 from tests.faults.fleet import log_text, spawn, wait_log, wait_until
 
 EPISODE_RE = re.compile(r"(cell-\d): episode \d+ (\S+) success=")
+ACKED_RE = re.compile(r"episode (\S+) committed by the store")
+"""The delivery log line of an episode the store acknowledged as committed (actors.delivery)."""
 
 
 def status(ep: str) -> dict[str, dict]:
@@ -130,6 +132,10 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
         assert not list(root.rglob("*.partial"))
         for name in ("store", "success", "reset", "router"):
             assert procs[name].poll() is None, f"{name} is down:\n{log_text(logs / f'{name}.log')[-2000:]}"
+        # acked: what the actors' logs say the store committed; present: found once in the store
+        acked = {eid for cell in ("cell-0", "cell-1")
+                 for eid in ACKED_RE.findall(log_text(logs / f"{cell}.log"))}  # fmt: skip
+        present = sum(counts.get(eid) == 1 for eid in acked)
     finally:
         for p in procs.values():
             if p.poll() is None:
@@ -144,7 +150,8 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
            f"SIGKILL at random points (seed {seed}) of {', '.join(killed)}, each restarted with the "
            "same arguments (cell-0 asked for fewer episodes the second time); before that, "
            "cell-1 SIGSTOPped mid-collection",
-           f"every service came back by itself; the hung actor was reported hung by autoil status "
-           f"after {hung_after_s:.1f} s and resumed on SIGCONT; both actors ended 'all delivered'; "
-           f"all {len(reported)} reported episodes stored once, readable (episodes verify) and tagged",
-           acked=len(reported), present=len(reported), lost=0)
+           f"every killed service, restarted by the test, served again and the fleet went on; the "
+           f"hung actor was reported hung by autoil status after {hung_after_s:.1f} s and resumed "
+           f"on SIGCONT; both actors ended 'all delivered'; all {len(reported)} reported episodes "
+           "stored once, readable (episodes verify) and tagged",
+           acked=len(acked), present=present, lost=len(acked) - present)

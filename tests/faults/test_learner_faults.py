@@ -16,6 +16,7 @@ from bus.config import BusConfig
 from bus.messages import TrainRequest, TrainResult
 from bus.session import Bus
 from bus.signing import Verifier, generate_keypair
+from episodes import store_client as sc
 from tests.actors.test_checkpoint_follower import FakePolicy, wait
 from tests.conftest import Procs, free_port, readline_by
 from tests.learner.test_service import TINY, autoil
@@ -86,6 +87,10 @@ def test_learner_killed_mid_training(procs: Procs, tmp_path: Path, record) -> No
         assert wait(lambda: follower.latest()[0] == r2.result.version, 60)
         follower.stop()
         late.stop()
+        announced = [v1, r2.result.version]  # what the store lists of them, for the record
+        listed = {c["version"] for c in sc.list_checkpoints(bus)}
+        in_store = [v for v in announced if v in listed]
+        assert in_store == announced, (announced, sorted(listed))
     steps_after, deadline = [], time.monotonic() + 60  # its log up to the announcement
     while "stored and announced" not in (line := readline_by(learner, deadline)) and line:
         if m := re.search(r"req-2: step (\d+)/", line):
@@ -98,5 +103,5 @@ def test_learner_killed_mid_training(procs: Procs, tmp_path: Path, record) -> No
            f"snapshots every 40) killed at step {killed_at}; learner restarted, request re-sent",
            "the actor kept v1 throughout; the restarted learner served v1 again to a late joiner, "
            f"resumed round 1 from its snapshot at step {resumed_from} and announced v2 (signed), "
-           "which the actor swapped in",
-           acked=2, present=2, lost=0)
+           f"which the actor swapped in; {len(in_store)} of the {len(announced)} announced "
+           "checkpoints listed by the store (no episodes at stake: acked/present count episodes)")

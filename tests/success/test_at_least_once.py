@@ -61,6 +61,12 @@ def untagged(client: Bus) -> list[str]:
     return [r.episode_id for r in list_episodes(client, EpisodeQuery(label="untagged"))]
 
 
+def listed(client: Bus, ids: list[str]) -> int:
+    """How many of ``ids`` the store lists (the record's *present*: counted, not assumed)."""
+    have = {r.episode_id for r in list_episodes(client, EpisodeQuery())}
+    return sum(i in have for i in ids)
+
+
 def test_catch_up_no_store_answered_is_tried_again(tmp_path: Path, record) -> None:  # noqa: ANN001
     port, fleet, root = free_port(), "alo-1", tmp_path / "store"
     with store_at(root, port, fleet) as client:  # committed while no success service runs
@@ -71,13 +77,14 @@ def test_catch_up_no_store_answered_is_tried_again(tmp_path: Path, record) -> No
         wait_for(lambda: service.catchup_failures >= 1, 30, "a failed catch-up")
         with store_at(root, port, fleet) as client:  # ...and is tried again once a store is back
             wait_for(lambda: not untagged(client), 60, "both episodes tagged", poll_s=0.2)
+            present = listed(client, ["early-0", "early-1"])
         assert service.tagged == 2
     record("tagging", "success service started while the store was down",
            "2 episodes committed while no success service ran (their announcements heard by "
            "nobody); the service started with the store down, so its catch-up got no answer; "
            "then the store restarted on the same root",
            f"catch-up failed {service.catchup_failures} time(s), was retried until the store "
-           "answered, and tagged both episodes", acked=2, present=2, lost=0)  # fmt: skip
+           "answered, and tagged both episodes", acked=2, present=present, lost=2 - present)  # fmt: skip
 
 
 def test_a_tag_the_store_lost_is_sent_again(tmp_path: Path, record) -> None:  # noqa: ANN001
@@ -95,13 +102,14 @@ def test_a_tag_the_store_lost_is_sent_again(tmp_path: Path, record) -> None:  # 
         # reconciliation sends the tag this process made, without detecting again
         with store_at(b, port, fleet) as client:
             wait_for(lambda: not untagged(client), 30, "the tag sent again", poll_s=0.2)
+            present = listed(client, ["ep-0"])
         assert service.tagged == 1 and service.republished >= 1
     record("tagging", "a tag the store never got",
            "an episode tagged on one store; then a store that never received the tag (a copy "
            "of the root from before it) served in its place",
            f"the periodic reconciliation found the episode untagged and sent the tag again "
            f"({service.republished} time(s)) from memory, without running the detector twice",
-           acked=1, present=1, lost=0)  # fmt: skip
+           acked=1, present=present, lost=1 - present)  # fmt: skip
 
 
 def test_lost_commit_announcements_every_episode_is_tagged_and_trained_on(
@@ -143,7 +151,7 @@ def test_lost_commit_announcements_every_episode_is_tagged_and_trained_on(
                    "the first training left the 3 untagged rollouts out and said so "
                    "(data/untagged_skipped = 3, listed in data.json); the service's start-up "
                    "catch-up tagged all 3; the second training used all 3",
-                   acked=3, present=3, lost=0)  # fmt: skip
+                   acked=3, present=(n := listed(client, auto)), lost=3 - n)  # fmt: skip
         finally:
             learner.hb.stop()
             learner.telemetry.close()
