@@ -126,16 +126,15 @@ def markdown_lines(rep: dict[str, Any]) -> list[str]:
                 f"{n.get('novelty/ess', 0):.1f} ({n.get('novelty/ess_fraction', 0):.2f}) | "
                 f"{_rate(evals.get(n['round']))} |")
         lines.append("")
-        from learner.novelty import COLLAPSED_ESS_FRACTION  # (torch: only for novelty runs)
+        from learner.novelty import COLLAPSED_ESS_FRACTION, collapse_advice  # (torch: novelty runs)
 
         for n in rep["novelty"]:
             if n.get("novelty/ess_fraction", 1.0) < COLLAPSED_ESS_FRACTION:
                 lines += [f"**Round {n['round']}'s weights collapsed**: an effective sample size "
                           f"of {n.get('novelty/ess', 0):.1f} of {n.get('novelty/windows', 0):.0f} "
-                          f"windows — beta {n['beta']:g} is far below the novelty's spread"
-                          + (f" (sd {n['novelty/sd']:.3g})" if "novelty/sd" in n else "")
-                          + ", so a few windows stand for all the autonomous data. Raise "
-                          "`[novelty] beta` to about that spread.", ""]  # fmt: skip
+                          f"windows, so a few windows stand for all the autonomous data: "
+                          f"{collapse_advice({'novelty/beta': n['beta'], **n})} (`[novelty] "
+                          "beta`).", ""]  # fmt: skip
         if any(n.get("figure") for n in rep["novelty"]):
             lines += [f"![novelty round {n['round']}]({n['figure']})" for n in rep["novelty"]
                       if n.get("figure")] + [""]  # fmt: skip

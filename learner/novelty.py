@@ -42,8 +42,21 @@ from learner.dataset import WindowDataset
 KINDS = ("action", "embedding")
 COLLAPSED_ESS_FRACTION = 0.05
 """Weights whose effective sample size is below this fraction of the autonomous windows are
-said to have collapsed (a beta far below the novelty's spread): warned in the learner's log and
-flagged in the run's report."""
+said to have collapsed (a beta small against how far the top scores lie above the mean): warned
+in the learner's log and flagged in the run's report."""
+
+
+def collapse_advice(metrics: dict[str, float]) -> str:
+    """Why collapsed weights collapsed, from a training's ``novelty/*`` metrics, and what beta
+    would not: the most novel window weighs ``exp((max - mean) / beta)`` times a window of mean
+    novelty, so a heavy tail (max far above mean + sd) needs beta near ``max - mean``, not the
+    sd (measured: embedding scores mean 75, sd 204, max 2624 collapsed at beta 200 too)."""
+    mean, top, beta = (metrics.get(f"novelty/{k}", 0.0) for k in ("mean", "max", "beta"))
+    over = (top - mean) / beta if beta > 0 else float("inf")
+    ratio = f"{np.exp(over):.3g}" if over < 50 else f"e^{over:.0f}"
+    return (f"the most novel window lies {top - mean:.4g} above the mean novelty ({mean:.4g}; "
+            f"sd {metrics.get('novelty/sd', 0.0):.3g}), so with beta {beta:g} it weighs {ratio} "
+            f"times an average one; a beta near {top - mean:.3g} keeps it within e times")
 log = logging.getLogger("autoil.learner.novelty")
 
 
@@ -188,7 +201,5 @@ def weight_by_ensemble(dataset: WindowDataset, episode_ids: Sequence[str], check
     metrics = save_scores(path, dataset, episode_ids, scores, weights, cfg)
     if metrics["novelty/ess_fraction"] < COLLAPSED_ESS_FRACTION:
         log.warning("novelty weights collapsed: effective sample size %.1f of %d autonomous "
-                    "windows (novelty sd %.3g against beta %g); raise [novelty] beta to about "
-                    "the novelty's spread", metrics["novelty/ess"], len(auto),
-                    float(np.std(scores)), cfg.beta)  # fmt: skip
+                    "windows: %s", metrics["novelty/ess"], len(auto), collapse_advice(metrics))
     return (lambda ids: weights[ids]), metrics

@@ -377,7 +377,10 @@ def test_report_pairs_each_variant_and_shows_each_strategy():
     assert "| `v1` | 1 | **0.75** [0.10, 0.90] 3/4 | **0.50** [0.10, 0.90] 2/4 |" in md
     assert "| 1 | targeted_human | 2 | 1 | 2 | 2 | 1 | 12 |" in md  # one of 2 from a failed start
     assert "| 1 | 2 (42, 43) | action | 1 | 10 |" in md and "collapsed" not in md
-    rep["novelty"][0].update({"novelty/ess": 1.0, "novelty/ess_fraction": 0.1 / 10})
-    assert "Round 1's weights collapsed" in "\n".join(rs.markdown_lines(rep))
+    rep["novelty"][0].update({"novelty/ess": 1.0, "novelty/ess_fraction": 0.1 / 10, "beta": 200.0,
+                              "novelty/mean": 74.76, "novelty/max": 2624.0, "novelty/sd": 204.0})
+    md = "\n".join(rs.markdown_lines(rep))  # the measured embedding scores: a heavy tail
+    assert "Round 1's weights collapsed" in md and "with beta 200 it weighs 3.43e+05 times" in md
+    assert "a beta near 2.55e+03 keeps it within e times" in md, md
     assert rs.effort_lines(rep) == ["| failure-guided human demonstrations | 2 (12 operator s) |"]
     assert rs.guided_human_s(rep) == {1: 12.0}
