@@ -23,6 +23,7 @@ goes on to the next request; a rank that dies takes the group with it (torchrun 
 from __future__ import annotations
 
 import logging
+import signal
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -74,7 +75,11 @@ def join(exp: ExperimentConfig) -> Dist:
 
 def follow(dist: Dist, scratch: Path) -> int:
     """A rank > 0: train what rank 0 broadcasts until it says stop. Nothing is written but a
-    fine-tuning parent's bytes into ``scratch``; rank 0 keeps the files."""
+    fine-tuning parent's bytes into ``scratch``; rank 0 keeps the files. SIGTERM/SIGINT end a
+    follower at once (it holds nothing to save, and a wait inside a collective would not see a
+    flag): torchrun's shutdown reaches it even when rank 0 is gone."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
     trained = 0
     while True:
         job = dist.broadcast_object(None)

@@ -20,7 +20,7 @@ from bus.session import Bus
 from episodes import store_client as sc
 from episodes.format import write_episode
 from learner.distributed import Dist
-from tests.conftest import REPO, Procs, free_port
+from tests.conftest import REPO, Procs, free_port, wait_for
 from tests.learner.test_service import TINY, send_demos
 from tests.learner.test_service import train as service_train
 from tests.learner.test_novelty import POLICY, _episode
@@ -102,11 +102,15 @@ def test_the_learner_service_under_torchrun_trains_what_one_process_does(procs: 
                             *learner, "--work-dir", str(tmp_path / "two"),
                             wait_for="serving policy 'tiny-lift' on 2 torchrun ranks",
                             timeout_s=60)  # fmt: skip
+        node = ("learner", "learner-ddp")  # one learner on the bus (rank 0), reachable from here
+        wait_for(lambda: node in bus.alive(), 30, "the torchrun learner on the bus", poll_s=0.2)
         two = service_train(bus, "r-two", 0)
         assert two.ok, two.reason
         ranks.send_signal(signal.SIGTERM)
         ranks.wait(60)  # rank 0 stops the group; rank 1 leaves its wait and exits
+        wait_for(lambda: node not in bus.alive(), 30, "the torchrun learner gone", poll_s=0.2)
         one_proc = procs.start(*learner, "--work-dir", str(tmp_path / "one"), wait_for="serving")
+        wait_for(lambda: node in bus.alive(), 30, "the one-process learner on the bus", poll_s=0.2)
         one = service_train(bus, "r-one", 0)
         assert one.ok, one.reason
         one_proc.send_signal(signal.SIGTERM)
