@@ -10,7 +10,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from bus.config import BusConfig, free_port
-from bus.messages import EpisodeQuery, Tag
+from bus.messages import EpisodeQuery
 from bus.session import Bus
 from episodes.store_client import list_episodes, send_episode
 from episodes.synthetic import synthetic_episode
@@ -92,11 +92,10 @@ def test_a_tag_the_store_lost_is_sent_again(tmp_path: Path, record) -> None:  # 
     with store_at(a, port, fleet) as client:
         assert send_episode(client, synthetic_episode("ep-0", 5, seed=1)).status == "committed"
     shutil.copytree(a, b)  # the store as it is before the tag: committed, untagged
-    seen: list[Tag] = []
     with success_service(port, fleet, reconcile_every_s=0.3) as service:
-        with store_at(a, port, fleet) as client:
-            client.subscribe(client.keys.tags_all(), Tag, lambda _k, t: seen.append(t))
-            wait_for(lambda: not untagged(client) and seen, 30, "the tag", poll_s=0.2)
+        with store_at(a, port, fleet) as client:  # the store's listing shows the tag: it got it
+            # (not a subscriber of our own: the tag may go out before it is declared; run 68)
+            wait_for(lambda: not untagged(client), 60, "the tag", poll_s=0.2)
         assert service.tagged == 1 and service.republished == 0
         # a store that never got the tag (as if it had been put while no store was up): the
         # reconciliation sends the tag this process made, without detecting again
