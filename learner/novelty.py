@@ -202,4 +202,15 @@ def weight_by_ensemble(dataset: WindowDataset, episode_ids: Sequence[str], check
     if metrics["novelty/ess_fraction"] < COLLAPSED_ESS_FRACTION:
         log.warning("novelty weights collapsed: effective sample size %.1f of %d autonomous "
                     "windows: %s", metrics["novelty/ess"], len(auto), collapse_advice(metrics))
-    return (lambda ids: weights[ids]), metrics
+    return WindowWeights(weights), metrics
+
+
+@dataclass(frozen=True)
+class WindowWeights:
+    """``sample_weight`` of the mixture sampler: each window's weight, by window id. A class,
+    not a closure, so it pickles (the learner under torchrun broadcasts it to every rank)."""
+
+    weights: np.ndarray
+
+    def __call__(self, ids: np.ndarray) -> np.ndarray:
+        return self.weights[ids]

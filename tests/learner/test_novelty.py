@@ -5,6 +5,7 @@ trains with them."""
 from __future__ import annotations
 
 import json
+import pickle
 import tomllib
 from dataclasses import replace
 from pathlib import Path
@@ -19,6 +20,7 @@ from episodes.synthetic import synthetic_episode
 from learner.dataset import WindowDataset
 from learner.novelty import (
     NoveltyConfig,
+    WindowWeights,
     effective_sample_size,
     novelty_weights,
     score_windows,
@@ -124,8 +126,10 @@ def test_weights_follow_exp_novelty_within_the_autonomous_source():
     assert effective_sample_size(flat[auto]) == pytest.approx(len(auto), rel=1e-5)
     assert effective_sample_size(w[auto]) < 0.9 * len(auto)
     # with the study's 50-50 mixture the autonomous half is drawn by weight, the human half not
+    # what the learner hands the sampler: picklable, since torchrun's ranks get it in a broadcast
+    weight = pickle.loads(pickle.dumps(WindowWeights(w)))
     s = MixtureSampler(ds.window_source, weights={"human": 0.5, "autonomous": 0.5},
-                       sample_weight=lambda ids: w[ids], seed=0)  # fmt: skip
+                       sample_weight=weight, seed=0)  # fmt: skip
     drawn = s.sample(20000)
     assert abs(np.mean(ds.window_source[drawn] == "human") - 0.5) < 0.02
     top = auto[-len(auto) // 4:]
