@@ -95,7 +95,7 @@ test-multihost: $(STAMP)
 
 # Long fault-injection / fuzzing runs, the ACL wildcard attacks and at-least-once tagging; the
 # suites render RELIABILITY.md from what they ran (tests/faults/recorder.py: SUITES).
-FAULT_SUITES := tests/faults tests/bus/test_acl_wildcards.py tests/success/test_at_least_once.py
+FAULT_SUITES := tests/faults tests/bus/test_acl_wildcards.py tests/bus/test_acl_cells.py tests/success/test_at_least_once.py
 test-faults: $(STAMP)
 	AUTOIL_LONG_FAULTS=1 AUTOIL_WRITE_RELIABILITY=1 $(BIN)/python -m pytest -q $(FAULT_SUITES)
 

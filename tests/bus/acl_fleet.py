@@ -17,7 +17,7 @@ import shutil
 import subprocess
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -212,3 +212,37 @@ def make_secrets(out: Path) -> int:
                          capture_output=True, text=True)  # fmt: skip
     assert res.returncode == 0, res.stderr
     return port
+
+
+# --- fixtures and helpers of the ACL test modules (each module: its own router) -------------
+
+TIMEOUT_S = 10.0
+ALL = zenoh.QueryTarget.ALL
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SecureFleet]:
+    out = tmp_path_factory.mktemp("acl-secrets")
+    make_secrets(out)
+    f = SecureFleet(out)
+    try:
+        yield f
+    finally:
+        f.close()
+
+
+@pytest.fixture(autouse=True)
+def undeclare_after(request: pytest.FixtureRequest) -> Iterator[None]:
+    """What a test declared on the shared fleet goes with the test (conftest counts threads)."""
+    yield
+    if "fleet" in request.fixturenames:
+        request.getfixturevalue("fleet").undeclare_all()
+
+
+def drain(replies: zenoh.Handler) -> list[bytes]:
+    """Every ok reply of a finished query (blocks until the query's final message)."""
+    return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+
+
+def witness_saw(fleet: SecureFleet, tag: str, payload: bytes) -> bool:
+    return fleet.witness.has(lambda x: x[0] == tag and x[2] == payload)

@@ -13,64 +13,36 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
 
-from tests.bus.acl_fleet import (
+from tests.bus.acl_fleet import (  # noqa: F401 - fleet, undeclare_after: this module's fixtures
+    ALL,
     FLEET,
     PUT,
     QUERY,
     RECEIVE,
     ROLES,
     SERVE,
-    ATTACKER_CELL,
-    CELLS,
+    TIMEOUT_S,
     VICTIM_CELL,
     K,
     Recorder,
     SecureFleet,
     attack_forms,
+    drain,
+    fleet,
     forms,
-    make_secrets,
+    undeclare_after,
     wait_for,
+    witness_saw,
 )
 from tests.conftest import REPO
 
-TIMEOUT_S = 10.0
-ALL = zenoh.QueryTarget.ALL
 TALLY: dict[str, int] = {}
 """Attacks refused so far in this session, by kind (the RELIABILITY.md row at the end)."""
-
-
-@pytest.fixture(scope="module")
-def fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SecureFleet]:
-    out = tmp_path_factory.mktemp("acl-secrets")
-    make_secrets(out)
-    f = SecureFleet(out)
-    try:
-        yield f
-    finally:
-        f.close()
-
-
-@pytest.fixture(autouse=True)
-def _undeclare(request: pytest.FixtureRequest) -> Iterator[None]:
-    """What a test declared on the shared fleet goes with the test (conftest counts threads)."""
-    yield
-    if "fleet" in request.fixturenames:
-        request.getfixturevalue("fleet").undeclare_all()
-
-
-def _drain(replies: zenoh.Handler) -> list[bytes]:
-    """Every ok reply of a finished query (blocks until the query's final message)."""
-    return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
-
-
-def _witness_saw(fleet: SecureFleet, tag: str, payload: bytes) -> bool:
-    return fleet.witness.has(lambda x: x[0] == tag and x[2] == payload)
 
 
 # --- the attacks of the issue, against real victims -------------------------------------------
@@ -89,11 +61,11 @@ def test_rogue_queryable_on_autoil_never_gets_an_ingest_query(fleet: SecureFleet
     fleet.serve(attacker, attacker_ctl, rogue.query("ctl", b"ctl"))
     # declarations of one session are applied in order: once the later one answers, the rogue
     # ones have been dealt with by the router
-    wait_for(lambda: b"ctl" in _drain(fleet.router.session.get(attacker_ctl, timeout=1)),
+    wait_for(lambda: b"ctl" in drain(fleet.router.session.get(attacker_ctl, timeout=1)),
              TIMEOUT_S, "the attacker's own heartbeat queryable")  # fmt: skip
     for target in (zenoh.QueryTarget.DEFAULT, ALL):
         key = K.ingest("ep-victim", 0)
-        got = _drain(fleet.victim.session.get(key, payload=b"chunk", target=target, timeout=5))
+        got = drain(fleet.victim.session.get(key, payload=b"chunk", target=target, timeout=5))
         # the query is final: every queryable it was routed to has had it (and let it go)
         # (the attacker's session hands its own heartbeat query to every local match: ignored)
         assert [x for x in rogue.snapshot() if "/store/" in x[1]] == [], target
@@ -109,21 +81,21 @@ def test_wildcard_queries_never_reach_the_checkpoint_upload(fleet: SecureFleet) 
     upload = Recorder()
     fleet.serve(store, K.store_checkpoints("put"), upload.query("up", b"stored"))
     fleet.serve(store, K.store_checkpoints("list"), upload.query("list", b"listing"))
-    wait_for(lambda: _drain(fleet.router.session.get(K.store_checkpoints("list"), timeout=1))
+    wait_for(lambda: drain(fleet.router.session.get(K.store_checkpoints("list"), timeout=1))
              == [b"listing"], TIMEOUT_S, "the store's listing queryable")  # fmt: skip
     for f in forms(K.store_checkpoints("put")):
         attacker.session.get(f, payload=b"attack-upload", target=ALL, timeout=1)
     # the actor's own checkpoint listing, sent after the attacks on the same session: once the
     # store has answered it, the store has had whatever of the attacks the router let through
-    assert _drain(attacker.session.get(K.store_checkpoints("list"), payload=b"ctl-list",
+    assert drain(attacker.session.get(K.store_checkpoints("list"), payload=b"ctl-list",
                                        target=ALL, timeout=5)) == [b"listing"]  # fmt: skip
-    assert _witness_saw(fleet, "query", b"ctl-list")
+    assert witness_saw(fleet, "query", b"ctl-list")
     assert {p for t, _, p in upload.snapshot() if t == "up"} == set()
-    wait_for(lambda: _drain(learner.session.get(K.store_checkpoints("put"), payload=b"legit",
+    wait_for(lambda: drain(learner.session.get(K.store_checkpoints("put"), payload=b"legit",
                                                 timeout=2)) == [b"stored"],
              TIMEOUT_S, "the learner's upload")  # fmt: skip
     assert {p for t, _, p in upload.snapshot() if t == "up"} == {b"legit"}
-    assert not _witness_saw(fleet, "query", b"attack-upload")
+    assert not witness_saw(fleet, "query", b"attack-upload")
     TALLY["checkpoint-upload queries"] = len(forms(K.store_checkpoints("put")))
 
 
@@ -140,8 +112,8 @@ def test_wildcard_puts_never_reach_other_cells(fleet: SecureFleet) -> None:
     for f in attacks:
         attacker.session.put(f, b"attack-put")
     attacker.session.put(ctl, b"ctl-put")
-    wait_for(lambda: _witness_saw(fleet, "put", b"ctl-put"), TIMEOUT_S, "the actor's heartbeat")
-    assert not _witness_saw(fleet, "put", b"attack-put")
+    wait_for(lambda: witness_saw(fleet, "put", b"ctl-put"), TIMEOUT_S, "the actor's heartbeat")
+    assert not witness_saw(fleet, "put", b"attack-put")
 
     def legit() -> bool:
         fleet.buses["reset"].session.put(K.reset_plan(VICTIM_CELL), b"plan")
@@ -151,101 +123,6 @@ def test_wildcard_puts_never_reach_other_cells(fleet: SecureFleet) -> None:
     wait_for(legit, TIMEOUT_S, "the plan and the announcement at the victim", poll_s=0.1)
     assert b"attack-put" not in {p for _, _, p in got.snapshot()}
     TALLY["puts on another cell"] = len(attacks)
-
-
-# --- a cell's own identity: only its own cell's keys ----------------------------------------
-
-CELL_PUTS = [K.reset_result(VICTIM_CELL), K.cell_status(VICTIM_CELL),
-             K.telemetry(VICTIM_CELL, "steps"), K.robot_obs(VICTIM_CELL),
-             K.robot_actions(VICTIM_CELL), K.robot_estop(VICTIM_CELL),
-             K.heartbeat("actor", VICTIM_CELL), K.heartbeat("robot-driver", VICTIM_CELL)]  # fmt: skip
-"""What the victim cell publishes: the attacking cell's identity may publish none of it."""
-CELL_READS = [K.reset_plan(VICTIM_CELL), K.robot_obs(VICTIM_CELL), K.robot_actions(VICTIM_CELL),
-              K.robot_estop(VICTIM_CELL)]  # fmt: skip
-"""What the victim cell subscribes to: none of it may be handed to the attacking cell."""
-
-
-def _own(key: str) -> str:
-    """The attacking cell's own key of the same kind."""
-    return key.replace(f"/{VICTIM_CELL}", f"/{ATTACKER_CELL}")
-
-
-def test_a_cell_identity_publishes_only_as_its_own_cell(fleet: SecureFleet) -> None:
-    """Cell-0's own credential (``--cell cell-0``) puts on every form of cell-1's keys: none
-    reaches the router; the same puts on its own cell's keys all do."""
-    attacker = fleet.cells[ATTACKER_CELL]
-    attacks = sorted({f for key in CELL_PUTS for f in forms(key)})
-    for f in attacks:
-        attacker.session.put(f, b"cell-attack-put")
-
-    def own_arrived() -> bool:
-        for key in CELL_PUTS:
-            attacker.session.put(_own(key), f"own|{_own(key)}".encode())
-        return all(_witness_saw(fleet, "put", f"own|{_own(k)}".encode()) for k in CELL_PUTS)
-
-    wait_for(own_arrived, TIMEOUT_S, "cell-0's puts on its own keys", poll_s=0.1)
-    assert not _witness_saw(fleet, "put", b"cell-attack-put")
-    TALLY["a cell's puts on another cell"] = len(attacks)
-
-
-def test_a_cell_identity_reads_only_its_own_cell(fleet: SecureFleet) -> None:
-    """Cell-0's credential subscribes to every form of cell-1's plan and robot channels; the
-    router publishes on them round after round until cell-0 has its own plan: nothing of
-    cell-1's was handed to it, and cell-1's own identity gets its plan."""
-    attacker, victim = fleet.cells[ATTACKER_CELL], fleet.cells[VICTIM_CELL]
-    got, victim_got = Recorder(), Recorder()
-    every_form = sorted({f for key in CELL_READS for f in forms(key)})
-    for f in every_form:
-        fleet.subscribe(attacker, f, got.sample(f))
-    fleet.subscribe(attacker, _own(K.reset_plan(VICTIM_CELL)), got.sample("ctl"))
-    fleet.subscribe(victim, K.reset_plan(VICTIM_CELL), victim_got.sample("plan"))
-
-    def arrived() -> bool:
-        for key in CELL_READS:
-            fleet.router.session.put(key, b"cell-1-secret")
-        fleet.buses["reset"].session.put(_own(K.reset_plan(VICTIM_CELL)), b"ctl")
-        return got.has(lambda x: x[0] == "ctl") and victim_got.has(lambda x: x[2] == b"cell-1-secret")
-
-    wait_for(arrived, TIMEOUT_S, "cell-0's own plan and cell-1's plan at cell-1", poll_s=0.1)
-    assert not got.has(lambda x: x[2] == b"cell-1-secret")
-    TALLY["a cell's subscriptions to another cell"] = len(every_form)
-
-
-def test_a_cell_identity_sends_only_its_own_episode_ids(fleet: SecureFleet) -> None:
-    """Cell-0's credential sends ingest queries for episode ids of cell-1 (and ids that only
-    look alike: ``cell-01-...``, ``cell-0...`` without the dash), in every form: none reaches the
-    router; its own ``cell-0-...`` ids do."""
-    attacker = fleet.cells[ATTACKER_CELL]
-    foreign = [f"{VICTIM_CELL}-18c0ffee-0123456789ab", f"{ATTACKER_CELL}1-18c0ffee-0123456789ab",
-               f"{ATTACKER_CELL}x-18c0ffee-0123456789ab"]  # fmt: skip
-    attacks = sorted({f for eid in foreign for f in forms(K.ingest(eid, 0))})
-    for f in attacks:
-        attacker.session.get(f, payload=b"cell-attack-ingest", target=ALL, timeout=1)
-    own = K.ingest(f"{ATTACKER_CELL}-18c0ffee-0123456789ab", 0)
-    _drain(attacker.session.get(own, payload=b"own-ingest", target=ALL, timeout=5))
-    assert _witness_saw(fleet, "query", b"own-ingest")
-    assert not _witness_saw(fleet, "query", b"cell-attack-ingest")
-    TALLY["a cell's ingest queries for another cell's ids"] = len(attacks)
-
-
-def test_a_cell_identity_cannot_answer_for_another_cell(fleet: SecureFleet) -> None:
-    """Cell-0's credential declares queryables on every form of cell-1's heartbeat (what
-    ``autoil status`` asks a cell): no query for cell-1 reaches them; its own heartbeat answers."""
-    attacker = fleet.cells[ATTACKER_CELL]
-    rogue = Recorder()
-    target = K.heartbeat("actor", VICTIM_CELL)
-    attacks = sorted(set(forms(target)))
-    for f in attacks:
-        fleet.serve(attacker, f, rogue.query(f, b"forged-heartbeat"), complete=True)
-    ctl = _own(target)
-    fleet.serve(attacker, ctl, lambda q: q.reply(ctl, b"ctl"))
-    wait_for(lambda: b"ctl" in _drain(fleet.router.session.get(ctl, timeout=1)), TIMEOUT_S,
-             "cell-0's own heartbeat queryable")  # fmt: skip
-    for how in (zenoh.QueryTarget.DEFAULT, ALL):
-        assert b"forged-heartbeat" not in _drain(fleet.buses["operator"].session.get(
-            target, payload=b"probe", target=how, timeout=2))  # fmt: skip
-    assert [k for _, k, _ in rogue.snapshot() if k == target] == []
-    TALLY["a cell's queryables for another cell"] = len(attacks)
 
 
 # --- every role x privileged key x wildcard form ----------------------------------------------
@@ -259,7 +136,7 @@ def test_puts_refused(fleet: SecureFleet, role: str) -> None:
     for _key, f in attacks:
         bus.session.put(f, f"attack-put|{role}|{f}".encode())
     bus.session.put(K.heartbeat(role, "put-ctl"), f"ctl-put|{role}".encode())
-    wait_for(lambda: _witness_saw(fleet, "put", f"ctl-put|{role}".encode()), TIMEOUT_S,
+    wait_for(lambda: witness_saw(fleet, "put", f"ctl-put|{role}".encode()), TIMEOUT_S,
              f"{role}'s own heartbeat at the router")  # fmt: skip
     leaked = [p for t, _, p in fleet.witness.snapshot()
               if t == "put" and p.startswith(f"attack-put|{role}|".encode())]  # fmt: skip
@@ -275,8 +152,8 @@ def test_queries_refused(fleet: SecureFleet, role: str) -> None:
     for _key, f in attacks:
         bus.session.get(f, payload=f"attack-q|{role}|{f}".encode(), target=ALL, timeout=1)
     ctl = f"ctl-q|{role}".encode()
-    _drain(bus.session.get(K.heartbeat(role, "q-ctl"), payload=ctl, target=ALL, timeout=5))
-    assert _witness_saw(fleet, "query", ctl)
+    drain(bus.session.get(K.heartbeat(role, "q-ctl"), payload=ctl, target=ALL, timeout=5))
+    assert witness_saw(fleet, "query", ctl)
     leaked = [p for t, _, p in fleet.witness.snapshot()
               if t == "query" and p.startswith(f"attack-q|{role}|".encode())]  # fmt: skip
     assert leaked == []
@@ -295,12 +172,12 @@ def test_queryables_refused(fleet: SecureFleet, role: str) -> None:
         fleet.serve(bus, f, rogue.query(f), complete=True)
     ctl = K.heartbeat(role, "serve-ctl")
     fleet.serve(bus, ctl, lambda q: q.reply(ctl, b"ctl"))
-    wait_for(lambda: b"ctl" in _drain(fleet.router.session.get(ctl, timeout=1)), TIMEOUT_S,
+    wait_for(lambda: b"ctl" in drain(fleet.router.session.get(ctl, timeout=1)), TIMEOUT_S,
              f"{role}'s own heartbeat queryable")  # fmt: skip
     for key, owners in SERVE.items():
         if role not in owners:
             for target in (zenoh.QueryTarget.DEFAULT, ALL):
-                _drain(fleet.router.session.get(key, payload=b"probe", target=target, timeout=2))
+                drain(fleet.router.session.get(key, payload=b"probe", target=target, timeout=2))
     reached = sorted({k for _, k, _ in rogue.snapshot() if k in SERVE and role not in SERVE[k]})
     assert reached == []
     TALLY["queryables"] = TALLY.get("queryables", 0) + len(attacks)
@@ -382,7 +259,7 @@ def test_every_role_still_does_its_job(fleet: SecureFleet) -> None:
                               ("learner", K.store_episodes("list"), b"episodes"),
                               ("operator", K.train_request(), b"trained"),
                               ("operator", K.operator_queue(), b"queue")]:  # fmt: skip
-        assert _drain(b[role].session.get(key, payload=b"q", timeout=5)) == [answer], (role, key)
+        assert drain(b[role].session.get(key, payload=b"q", timeout=5)) == [answer], (role, key)
     wait_for(lambda: {(r, r) for r in ROLES} <= set(b["operator"].alive()), TIMEOUT_S,
              "every role's liveliness token")  # fmt: skip
 
@@ -432,18 +309,6 @@ def test_fleet_binding(tmp_path: Path) -> None:
     zenoh.Config.from_file(str(tmp_path / "router.json5"))
 
 
-def test_cell_ids_that_cannot_be_told_apart_are_refused(tmp_path: Path) -> None:
-    """``--cell cell-1 --cell cell-1-b``: cell-1's episode ids (``cell-1-...``) would include
-    cell-b's, so the router could not keep them apart; refused before a file is written."""
-    base = [sys.executable, str(REPO / "broker_cfg" / "make_fleet_secrets.py"), "--out",
-            str(tmp_path / "s"), "--host", "127.0.0.1"]  # fmt: skip
-    for cells, said in ((["cell-1", "cell-1-b"], "rename one"), (["cell/*"], "--cell")):
-        bad = subprocess.run([*base, *[a for c in cells for a in ("--cell", c)]],
-                             capture_output=True, text=True)  # fmt: skip
-        assert bad.returncode == 2 and said in bad.stderr, bad.stderr
-    assert not (tmp_path / "s").exists()
-
-
 def test_zz_record_wildcard_attacks(record) -> None:  # noqa: ANN001
     """Runs last in this module (file order): one RELIABILITY.md row for the attacks above."""
     if not TALLY:
@@ -451,13 +316,10 @@ def test_zz_record_wildcard_attacks(record) -> None:  # noqa: ANN001
     kinds = ", ".join(f"{n} {kind}" for kind, n in sorted(TALLY.items()))
     record("security", "wildcard keys under each role's credentials (ACL)",
            f"router on the shipped broker_cfg/lan-secure-router.json5 (TLS, usrpwd, access "
-           f"control) with one session per role ({', '.join(ROLES)}) and per cell identity "
-           f"(make_fleet_secrets.py --cell: {', '.join('actor-' + c for c in CELLS)}); every "
-           f"privileged key in its exact, *, ** and prefix-wildcard forms, per role: {kinds}",
+           f"control) with one session per role ({', '.join(ROLES)}); every privileged key in "
+           f"its exact, *, ** and prefix-wildcard forms, per role: {kinds}",
            "every attack refused: no attacker's put or query reached the router's witness, no "
            "rogue queryable (autoil/** included) got another's query, subscriptions were handed "
-           "only what the role may read, a cell's identity reached none of the other cell's "
-           "keys, episode ids (look-alikes included) or heartbeat; the store alone answered the "
-           "victim's ingest query and the legitimate plan, announcement, upload and each cell's "
-           "own traffic went through",
+           "only what the role may read; the store alone answered the victim's ingest query and "
+           "the legitimate plan, announcement and upload went through",
            inputs=sum(TALLY.values()))  # fmt: skip

@@ -29,7 +29,8 @@ WORKER = os.environ.get("PYTEST_XDIST_WORKER")
 """Set when ``make test`` runs the suite on several pytest-xdist workers: each keeps its own
 records (and partial report), so no worker truncates or renders another's."""
 RECORDS = RESULTS / (f"results-{WORKER}.jsonl" if WORKER else "results.jsonl")
-SUITES = ("tests/faults/", "tests/bus/test_acl_wildcards.py", "tests/success/test_at_least_once.py")
+SUITES = ("tests/faults/", "tests/bus/test_acl_wildcards.py", "tests/bus/test_acl_cells.py",
+          "tests/success/test_at_least_once.py")
 """What ``make test-faults`` runs and RELIABILITY.md reports."""
 
 
