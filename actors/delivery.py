@@ -14,8 +14,9 @@ deliverer's daemon thread sends every sealed episode, oldest first, as ``Episode
   failure: back off (exponential with jitter) and retry the same chunk, forever.
 
 Up to ``max_in_flight`` non-final chunks of an episode are in flight at once (pipelined
-queries; the final chunk goes once all of them are answered). Spooled bytes are checked by
-decoding them and then sent as they are (no re-encoding).
+queries; the final chunk goes once all of them are answered), and the next episode's chunks
+go out while the store commits the previous one (its final chunk's ack is settled after them).
+Spooled bytes are checked by decoding them and then sent as they are (no re-encoding).
 
 Delivery is at-least-once; the store's ingest is idempotent on (episode_id, seq).
 """
@@ -26,19 +27,32 @@ import logging
 import random
 import threading
 from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from actors.spool import Spool
 from bus import codec
 from bus.errors import MessageError
 from bus.messages import EpisodeChunk, IngestAck
-from bus.session import Bus
+from bus.session import Bus, PendingReply
 
 log = logging.getLogger("autoil.actors.delivery")
 
 
 class _EpisodeDone(Exception):
     """Internal: the current episode's spool entry ended (committed or rejected)."""
+
+
+@dataclass
+class _Final:
+    """An episode whose final chunk was sent: its ack is settled after the next episode's
+    chunks went out (the store commits one while the next one travels)."""
+
+    episode_id: str
+    final_seq: int
+    seqs: list[int]
+    pending: PendingReply | None
 
 
 class Deliverer:
@@ -134,40 +148,75 @@ class Deliverer:
                 self._wake.wait(self.idle_poll_s)
                 self._wake.clear()
                 continue
-            for episode_id in pending:
+            last: _Final | None = None  # an episode whose final chunk awaits its ack
+            for episode_id in [*pending, None]:
                 if self._stop.is_set():
                     break
-                try:
-                    self._deliver(episode_id)
-                    errors = 0
-                except _EpisodeDone:
-                    errors = 0
-                except Exception as exc:  # a disk error etc. must not kill the thread
-                    log.exception("delivering episode %s failed", episode_id)
-                    self._failed(f"{type(exc).__name__}: {exc}", attempt=errors)
-                    errors += 1
-                self._notify_idle()
+                begun, errors = self._guarded(self._begin, episode_id, errors) \
+                    if episode_id is not None else (None, errors)  # fmt: skip
+                if last is not None:  # the next episode's chunks went out while it committed
+                    _, errors = self._guarded(self._finish, last, errors)
+                    self._notify_idle()
+                last = begun
         self._notify_idle()
+
+    def _guarded(self, step: Callable[[Any], Any], arg: Any, errors: int) -> tuple[Any, int]:
+        """``step(arg)``, its result and the count of consecutive unexpected failures."""
+        try:
+            return step(arg), 0
+        except _EpisodeDone:
+            return None, 0
+        except Exception as exc:  # a disk error etc. must not kill the thread
+            log.exception("delivering episode %s failed", getattr(arg, "episode_id", arg))
+            self._failed(f"{type(exc).__name__}: {exc}", attempt=errors)
+            return None, errors + 1
 
     def _notify_idle(self) -> None:
         with self._idle:
             self._idle.notify_all()
 
-    def _deliver(self, episode_id: str) -> None:
-        """Send one sealed episode until its spool entry ends (raises _EpisodeDone) or stop."""
+    def _begin(self, episode_id: str) -> _Final:
+        """Send a sealed episode's non-final chunks (pipelined), then its final chunk without
+        waiting for the ack (see :meth:`_finish`). Raises _EpisodeDone if the entry ended."""
         seqs, final_seq = self.spool.seqs(episode_id)
         assert final_seq is not None, "pending episodes are sealed"
         self._send_pipelined(episode_id, [seq for seq in seqs if seq != final_seq])
-        rounds = 0
+        key = self.bus.keys.ingest(episode_id, final_seq)
+        payload = self._payload(episode_id, final_seq)
+        try:
+            pending = self.bus.query_bytes_async(key, payload, IngestAck, self.timeout_s)
+        except Exception as exc:  # a Zenoh error at send: _finish sends it again
+            log.debug("sending %s failed: %s", key, exc)
+            pending = None
+        return _Final(episode_id, final_seq, seqs, pending)
+
+    def _finish(self, f: _Final) -> None:
+        """Settle an episode's final chunk until its spool entry ends (raises _EpisodeDone)
+        or stop: its first ack, then resent as the store asks."""
+        ack = None
+        if f.pending is not None:
+            try:
+                ack = f.pending.result()
+                if ack.episode_id != f.episode_id or ack.seq != f.final_seq:
+                    raise MessageError(
+                        f"ack for {ack.episode_id}/{ack.seq} answers {f.pending.key}"
+                    )
+            except Exception as exc:  # BusTimeout, RemoteError, MessageError, Zenoh errors
+                self._failed(f"{f.pending.key}: {type(exc).__name__}: {exc}", 0)
+                ack = None
+            else:
+                self._answered(0)
+                self._outcome(f.episode_id, f.final_seq, ack, final=True)
+        rounds = 1 if ack is not None else 0
         while not self._stop.is_set():
-            ack = self._send(episode_id, final_seq, final=True)
+            if ack is not None and ack.status == "incomplete":
+                self._resend_missing(f.episode_id, ack.missing, f.seqs)
+            ack = self._send(f.episode_id, f.final_seq, final=True)
             if ack is None:
                 return
             rounds += 1
             if rounds > 1:  # the store keeps answering incomplete or stored: do not spin
-                self._failed(f"episode {episode_id}: final chunk answered {ack.status!r}", rounds)
-            if ack.status == "incomplete":
-                self._resend_missing(episode_id, ack.missing, seqs)
+                self._failed(f"episode {f.episode_id}: final chunk answered {ack.status!r}", rounds)
 
     def _resend_missing(self, episode_id: str, missing: tuple[int, ...], seqs: list[int]) -> None:
         with self._lock:

@@ -39,7 +39,8 @@ class StoreConfig:
     """Most checkpoint uploads in progress at once."""
     ingest_workers: int = 2
     """Threads that handle ingest chunks, fed by a queue from Zenoh's receive thread (so the next
-    chunk is read while one is encoded and written); 0: on Zenoh's thread itself."""
+    chunk is read while one is encoded and written), and as many that MCAP-encode stored chunks
+    after their reply; 0: all of it on Zenoh's thread itself, encoding before the reply."""
     checkpoint_public_key: str = ""
     """The learner's Ed25519 public key (PEM, ``checkpoint-signing.pub``). With it,
     ``checkpoints/put`` stores only uploads whose sidecar carries an announcement this key signed

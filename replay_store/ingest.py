@@ -15,7 +15,10 @@ Contract (per chunk, keyed by ``(episode_id, seq)``; see ``bus.messages.IngestAc
   fsynced in its parent, up to the root), write the file (``.partial``, fsync, rename, fsync
   the directory), index it, reply ``committed`` (to whichever chunk completed it), then announce it;
   chunks are MCAP-encoded as soon as they are next in seq order (``EpisodeWriter``), so the
-  commit only finishes the file; the bytes equal ``episode_bytes`` of the whole episode;
+  commit only finishes the file; the bytes equal ``episode_bytes`` of the whole episode. With
+  ``encoders`` > 0 that encoding runs on encoder threads after the chunk's ``stored`` reply (a
+  ``stored`` chunk is held in memory either way), so the next chunk travels and is decoded while
+  the previous one is compressed; the commit waits for them, then encodes whatever is left;
 - final chunk in but seqs missing -> ``incomplete`` with ``missing``;
 - with ``store.cell_bound_ids`` on, an episode whose id does not begin with its ``meta.cell`` and
   "-" -> ``rejected`` (counted as ``cell_id``): per-cell router identities let a cell send chunks
@@ -24,7 +27,8 @@ Contract (per chunk, keyed by ``(episode_id, seq)``; see ``bus.messages.IngestAc
   an ``ErrorReply(code="busy")``: transient, retry later. A disk error -> ``StoreError("io")``.
 
 Pending chunks live in memory only: the actor keeps its spool until ``committed``, so a store crash
-loses nothing acknowledged. Thread-safe: one lock for the table, one per episode for its chunks.
+loses nothing acknowledged. Thread-safe: one lock for the table, one per episode for its chunks
+and one per episode for its writer (taken in that order, or the writer's alone).
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -60,6 +65,8 @@ class _Pending:
     writer: EpisodeWriter | None = None
     encoded: int = 0
     """Seqs 0..encoded-1 are in ``writer``."""
+    enc_lock: threading.Lock = field(default_factory=threading.Lock)
+    """Held while ``writer``, ``encoded`` or ``error`` change (encoder threads take only it)."""
     error: str = ""
     """Why the blocks do not assemble (reported when the final chunk completes the episode)."""
     data: bytes | None = None
@@ -114,9 +121,14 @@ class Ingestor:
         count_error: Callable[[str, str, str], None],
         dirs: DurableDirs | None = None,
         cell_bound: bool = False,
+        encoders: int = 0,
     ):
-        """``cell_bound``: commit an episode only if its id begins with its cell id and "-"."""
+        """``cell_bound``: commit an episode only if its id begins with its cell id and "-";
+        ``encoders``: threads that MCAP-encode stored chunks after their reply (0: the handling
+        thread encodes before replying). :meth:`close` stops them."""
         self.cfg = cfg
+        self._encoders = (ThreadPoolExecutor(encoders, thread_name_prefix="autoil-encode")
+                          if encoders > 0 else None)  # fmt: skip
         self.cell_bound = cell_bound
         self.keys = keys
         self.layout = Layout(Path(cfg.root))
@@ -129,6 +141,12 @@ class Ingestor:
         self._lock = threading.Lock()
         self._pending: dict[str, _Pending] = {}
         self._pending_bytes = 0
+
+    def close(self) -> None:
+        """Stop the encoder threads (queued encodes are dropped: their episodes were not
+        committed, and their actors send them again)."""
+        if self._encoders is not None:
+            self._encoders.shutdown(wait=True, cancel_futures=True)
 
     # --- table -------------------------------------------------------------------------------
     def stats(self) -> dict[str, int]:
@@ -241,20 +259,31 @@ class Ingestor:
         if chunk.final:
             p.final_seq = seq
         self._account(p, nbytes)
-        self._encode_ready(p)
+        if self._encoders is None or chunk.final:  # the final chunk's commit encodes the rest
+            self._encode_ready(p)
+        else:
+            self._encoders.submit(self._encode_ready, p)
         return "stored"
 
     def _encode_ready(self, p: _Pending) -> None:
-        """MCAP-encode the chunks that are next in seq order (holds ``p.lock``)."""
-        while not p.error and p.encoded in p.chunks:
-            try:
-                if p.writer is None:
-                    p.writer = EpisodeWriter(self.cfg.compression)
-                p.writer.add_block(p.chunks[p.encoded].steps)
-            except MessageError as exc:
-                p.error, p.writer = str(exc), None
-                return
-            p.encoded += 1
+        """MCAP-encode the chunks that are next in seq order, under ``p.enc_lock`` (chunks are
+        added under ``p.lock`` and never removed before the commit, so reading them needs only
+        the GIL). An encoder thread may run this for an episode already committed or dropped:
+        then nothing is left to encode."""
+        with p.enc_lock:
+            while not p.error and not p.done and (chunk := p.chunks.get(p.encoded)) is not None:
+                try:
+                    if p.writer is None:
+                        p.writer = EpisodeWriter(self.cfg.compression)
+                    p.writer.add_block(chunk.steps)
+                except MessageError as exc:
+                    p.error, p.writer = str(exc), None
+                    return
+                except Exception as exc:  # on an encoder thread nothing else would see it
+                    log.exception("encoding a chunk failed")
+                    p.error, p.writer = f"{type(exc).__name__}: {exc}", None
+                    return
+                p.encoded += 1
 
     def _commit(self, key: str, eid: str, seq: int, p: _Pending) -> IngestAck:
         """All chunks are in: write, fsync, rename, index, then ``committed``. Holds ``p.lock``."""
@@ -267,6 +296,7 @@ class Ingestor:
                 "cell may send only ids that begin with its own cell id)"))  # fmt: skip
         try:
             if p.data is None:
+                self._encode_ready(p)  # waits for an encoder thread still at work on it
                 if p.error or p.writer is None or p.encoded != p.final_seq + 1:
                     raise ValidationError(p.error or "the blocks were not all encoded")
                 p.data, p.writer = p.writer.finish(final.meta, final.initial_state), None

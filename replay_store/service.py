@@ -84,7 +84,8 @@ class StoreService:
         self._announcements: queue.SimpleQueue[EpisodeCommitted] = queue.SimpleQueue()
         bound = bus.authenticated if cfg.cell_bound_ids == "auto" else cfg.cell_bound_ids
         self.ingestor = Ingestor(cfg, bus.keys, self.index, self._announcements.put,
-                                 bus.count_error, self.dirs, cell_bound=bound)  # fmt: skip
+                                 bus.count_error, self.dirs, cell_bound=bound,
+                                 encoders=cfg.ingest_workers)  # fmt: skip
         self.blobs = Blobs(cfg, self.index, self.dirs, verifier, bus.cfg.fleet)
         self.tags_recorded = 0
         self.telemetry = StoreTelemetry(TelemetryPublisher(bus, cfg.node_id), self.layout.root)
@@ -148,8 +149,9 @@ class StoreService:
             self.telemetry.close()
 
     def close(self) -> None:
-        """Close the index, then release the root's lock."""
+        """Stop the encoder threads, close the index, then release the root's lock."""
         try:
+            self.ingestor.close()
             self.index.close()
         finally:
             self.lock.release()

@@ -45,18 +45,26 @@ class FakeStore:
     """The store's ingest contract on a real Bus; faults are set per test."""
 
     def __init__(self, bus: Bus, *, drop_first: int = 0, lose: tuple[tuple[str, int], ...] = (),
-                 lose_commit_ack: tuple[str, ...] = (), reject: tuple[str, ...] = ()):  # fmt: skip
+                 lose_commit_ack: tuple[str, ...] = (), reject: tuple[str, ...] = (),
+                 hold_final: tuple[str, str] | None = None):  # fmt: skip
         """``drop_first``: queries left unanswered; ``lose``: (episode, seq) acked once but not
-        kept; ``lose_commit_ack``: episodes whose first commit ack is not sent."""
+        kept; ``lose_commit_ack``: episodes whose first commit ack is not sent; ``hold_final``
+        (a, b): episode a's final chunk is answered only once a chunk of episode b arrived (or
+        after 5 s; ``held_until_b`` says which)."""
         self.drop_left, self.lose, self.reject = drop_first, set(lose), set(reject)
         self.lose_commit_ack = set(lose_commit_ack)
         self.chunks: dict[str, dict[int, bytes]] = collections.defaultdict(dict)
         self.commits: collections.Counter[str] = collections.Counter()
         self.queries = 0
         self._lock = threading.Lock()
-        bus.queryable(bus.keys.ingest_all(), EpisodeChunk, self._on_chunk)
+        self.hold_final, self._b_arrived, self.held_until_b = hold_final, threading.Event(), None
+        bus.queryable(bus.keys.ingest_all(), EpisodeChunk, self._on_chunk, workers=2)
 
     def _on_chunk(self, key: str, c: EpisodeChunk) -> IngestAck | None:
+        if self.hold_final and c.episode_id == self.hold_final[1]:
+            self._b_arrived.set()
+        if self.hold_final and c.final and c.episode_id == self.hold_final[0]:
+            self.held_until_b = self._b_arrived.wait(5.0)
         with self._lock:
             self.queries += 1
             if self.drop_left > 0:
@@ -122,6 +130,21 @@ def test_delivers_through_drops_lost_chunks_and_lost_acks(tmp_path: Path, net) -
     assert stats["retries"] >= 4 and stats["incomplete_acks"] == 1
     assert stats["rejected_episodes"] == 0 and stats["backlog_bytes"] == 0
     assert list((tmp_path / "episodes").iterdir()) == []
+
+
+def test_the_next_episode_travels_while_the_store_commits_one(tmp_path: Path, net) -> None:
+    """The final chunk's ack is settled after the next episode's chunks went out."""
+    actor_bus, store_bus = net
+    store = FakeStore(store_bus(), hold_final=("ep-a", "ep-b"))
+    with Spool(tmp_path) as spool:
+        for name in ("ep-a", "ep-b"):
+            spool.append_episode(episode(name))
+        deliverer = Deliverer(actor_bus, spool, rng=random.Random(0), **dict(FAST, timeout_s=10))
+        deliverer.start()
+        assert deliverer.wait_idle(20.0)
+        assert deliverer.stop() is True
+    assert store.held_until_b is True  # ep-b arrived while ep-a's final was unanswered
+    assert store.commits == {"ep-a": 1, "ep-b": 1}
 
 
 def test_rejected_episodes_are_kept_and_counted(tmp_path: Path, net) -> None:

@@ -136,6 +136,10 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
         acked = {eid for cell in ("cell-0", "cell-1")
                  for eid in ACKED_RE.findall(log_text(logs / f"{cell}.log"))}  # fmt: skip
         present = sum(counts.get(eid) == 1 for eid in acked)
+    except BaseException:  # the failure report shows each process's last lines (the tmp dir goes)
+        for f in sorted(logs.glob("*.log")):
+            print(f"==== {f.name} (seed {seed}; killed {killed}):\n{log_text(f)[-2500:]}")
+        raise
     finally:
         for p in procs.values():
             if p.poll() is None:
