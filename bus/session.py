@@ -339,14 +339,43 @@ class Bus:
     ) -> M:
         """One query, the first valid reply decoded as ``expected``. Raises BusTimeout when
         nobody answers in time, RemoteError on an ``ErrorReply``, a MessageError when the reply
-        does not decode."""
-        for key_out, payload in self.query_all(key, msg, timeout_s):
-            reply = codec.decode(payload, (expected, ErrorReply))
-            if isinstance(reply, ErrorReply):
-                raise RemoteError(reply)
-            return reply  # type: ignore[return-value]
+        does not decode.
+
+        Zenoh ends a query at once when no queryable matches its key, e.g. a service that has
+        just started and whose declaration has not reached this session yet (its liveliness
+        token may have: it is declared first). Then the query waits, up to its timeout, for a
+        queryable to match and is sent once more; a queryable that matched and sent no valid
+        reply is not asked twice."""
         timeout = self.cfg.query_timeout_s if timeout_s is None else timeout_s
-        raise BusTimeout(f"no reply on {key} within {timeout:.1f} s")
+        deadline = time.monotonic() + timeout
+        for attempt in range(2):
+            left = max(0.01, deadline - time.monotonic())
+            for key_out, payload in self.query_all(key, msg, left):
+                reply = codec.decode(payload, (expected, ErrorReply))
+                if isinstance(reply, ErrorReply):
+                    raise RemoteError(reply)
+                return reply  # type: ignore[return-value]
+            if attempt or not self._await_queryable(key, deadline):
+                break
+        waited = timeout - max(0.0, deadline - time.monotonic())
+        raise BusTimeout(f"no reply on {key} within {timeout:.1f} s"
+                         + ("" if waited >= timeout - 0.05 else
+                            f" (the query ended after {waited:.1f} s: nothing answered it)"))
+
+    def _await_queryable(self, key: str, deadline: float) -> bool:
+        """After a query without a reply: True when no queryable matched ``key`` then and one
+        matches before ``deadline`` (the query is worth sending again)."""
+        querier = self.session.declare_querier(key)
+        try:
+            if querier.matching_status.matching:
+                return False  # it was asked (or has just appeared: the caller's retry asks)
+            while time.monotonic() < deadline and not self.session.is_closed():
+                time.sleep(0.02)  # a poll of local routing state, no traffic
+                if querier.matching_status.matching:
+                    return True
+            return False
+        finally:
+            querier.undeclare()
 
     def query_bytes_async(
         self, key: str, payload: bytes, expected: type[M], timeout_s: float | None = None
