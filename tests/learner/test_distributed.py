@@ -86,7 +86,9 @@ SERVICE = TINY.replace('node_id = "learner-t"', 'node_id = "learner-ddp"').repla
     "steps = 4\n", "steps = 6\nnum_threads = 1\nlr = 3e-3\ncheckpoint_every = 0\n")
 
 
-@pytest.mark.long  # flaky in make test: 2 of 9 fresh-clone runs saw a request unanswered in 30 s
+# long since 2 of 9 fresh-clone runs saw a request "unanswered in 30 s": it had ended at once, the
+# learner's queryable not yet known to the client (Bus.query now waits for it; test_query_wait.py)
+@pytest.mark.long
 def test_the_learner_service_under_torchrun_trains_what_one_process_does(procs: Procs, tmp_path):
     """``torchrun --nproc-per-node 2 -m autoil.cli learner``: rank 0 serves the bus, both ranks
     train one request data-parallel; a one-process learner given the same request afterwards
