@@ -15,12 +15,11 @@ from __future__ import annotations
 import collections
 import json
 import logging
-import queue
 import threading
 import time
 import weakref
 from collections.abc import Callable, Iterator
-from typing import Any, Generic, TypeVar
+from typing import Any, TypeVar
 
 import zenoh
 
@@ -29,37 +28,10 @@ from bus.config import BusConfig
 from bus.errors import BusError, BusTimeout, ConfigError, KeyMismatch, MessageError, SchemaError
 from bus.keys import Keys, check_id
 from bus.messages import ErrorReply
+from bus.queries import PendingReply, RemoteError, _QueryWorkers  # noqa: F401 - re-exported
 
 log = logging.getLogger("autoil.bus")
 M = TypeVar("M")
-
-
-class RemoteError(BusError):
-    """The other side answered a query with an ``ErrorReply``."""
-
-    def __init__(self, reply: ErrorReply):
-        super().__init__(f"{reply.code}: {reply.message}")
-        self.code = reply.code
-        self.reply = reply
-
-
-class PendingReply(Generic[M]):
-    """A query in flight (see :meth:`Bus.query_bytes_async`); ``result()`` once."""
-
-    def __init__(self, key: str, replies: Any, expected: type[M], timeout_s: float,
-                 accept: Callable[[Any], bool] = lambda _reply: True):  # fmt: skip
-        self.key, self._replies, self._expected, self._timeout_s = key, replies, expected, timeout_s
-        self._accept = accept
-
-    def result(self) -> M:
-        """Block for the first valid reply, decoded as ``expected`` (raises as ``Bus.query``)."""
-        for reply in self._replies:
-            if reply.ok is not None and self._accept(reply):
-                msg = codec.decode(reply.ok.payload.to_bytes(), (self._expected, ErrorReply))
-                if isinstance(msg, ErrorReply):
-                    raise RemoteError(msg)
-                return msg  # type: ignore[return-value]
-        raise BusTimeout(f"no reply on {self.key} within {self._timeout_s:.1f} s")
 
 
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
@@ -77,34 +49,6 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     zc.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     zc.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
     return zc
-
-
-class _QueryWorkers:
-    """Threads answering queued queries (``Bus.queryable(workers=N)``); ``undeclare`` stops
-    them after the queries already queued."""
-
-    def __init__(self, answer: Callable[[Any], None], n: int, name: str, depth: int = 64):
-        self._answer, self._queue = answer, queue.Queue(maxsize=depth)
-        self._threads = [threading.Thread(target=self._run, name=f"{name} #{i}", daemon=True)
-                         for i in range(n)]  # fmt: skip
-        for t in self._threads:
-            t.start()
-
-    def put(self, query: Any) -> None:
-        self._queue.put(query)  # blocks Zenoh's thread while every worker is busy: backpressure
-
-    def _run(self) -> None:
-        while (query := self._queue.get()) is not None:
-            try:
-                self._answer(query)
-            finally:
-                del query  # dropping the query sends its final reply marker
-
-    def undeclare(self) -> None:
-        for _ in self._threads:
-            self._queue.put(None)
-        for t in self._threads:
-            t.join(timeout=5)
 
 
 def authenticates(cfg: BusConfig, zc: zenoh.Config | None = None) -> bool:
@@ -355,16 +299,17 @@ class Bus:
                 if isinstance(reply, ErrorReply):
                     raise RemoteError(reply)
                 return reply  # type: ignore[return-value]
-            if attempt or not self._await_queryable(key, deadline):
+            if attempt or not self.await_queryable(key, deadline):
                 break
         waited = timeout - max(0.0, deadline - time.monotonic())
         raise BusTimeout(f"no reply on {key} within {timeout:.1f} s"
                          + ("" if waited >= timeout - 0.05 else
                             f" (the query ended after {waited:.1f} s: nothing answered it)"))
 
-    def _await_queryable(self, key: str, deadline: float) -> bool:
+    def await_queryable(self, key: str, deadline: float) -> bool:
         """After a query without a reply: True when no queryable matched ``key`` then and one
-        matches before ``deadline`` (the query is worth sending again)."""
+        matches before ``deadline`` (``time.monotonic()``; the query is worth sending again).
+        For callers of :meth:`query_all` that expect an answer (see :meth:`query`)."""
         querier = self.session.declare_querier(key)
         try:
             if querier.matching_status.matching:

@@ -71,3 +71,26 @@ def test_nothing_declared_times_out_after_the_timeout(pair) -> None:
     with pytest.raises(BusTimeout, match="within 1.0 s"):
         client.query(KEY, None, Ok, timeout_s=1.0)
     assert time.monotonic() - t0 >= 0.95
+
+
+def test_the_conductor_asks_a_learner_that_is_not_declared_yet(pair) -> None:
+    """``autoil run`` asks the learners (query_all, every learner) right after their liveliness
+    token showed up: the same race, the same wait."""
+    from types import SimpleNamespace
+
+    from autoil.recipe.stages import _ask_learners
+    from bus.messages import TrainRequest, TrainResult
+
+    client, server = pair
+    req = TrainRequest(request_id="r-1", policy="dp", round=0)
+
+    def declare() -> None:
+        server.queryable(server.keys.train_request(), TrainRequest,
+                         lambda _k, r: TrainResult(request_id=r.request_id, ok=True))  # fmt: skip
+
+    later = threading.Timer(0.5, declare)
+    later.start()
+    try:
+        assert _ask_learners(SimpleNamespace(bus=client), req).ok
+    finally:
+        later.cancel()
