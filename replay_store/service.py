@@ -56,6 +56,13 @@ from telemetry.services import StoreTelemetry
 
 log = logging.getLogger("autoil.store")
 
+SHUTDOWN_GRACE_S = 30.0
+"""After SIGTERM/SIGINT the store ends within this long, also when its shutdown is stuck
+(``bus.flags.stop_on_signals``: every thread's stack goes to its log). Ending it loses nothing:
+an episode is durable before it is acknowledged, and actors resend what was not (the kill
+tests SIGKILL it mid-ingest). Seen once: a grid cell's store still up 70 s after its conductor
+died (test_run.py's grid test, run 82), with nothing in its log to say where."""
+
 
 class StoreService:
     """The store's bus endpoints over one root: ``start()``, then ``run(stop)`` (main thread)."""
@@ -185,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
             service = StoreService(cfg, bus, lock)
             resolved = {"store": cfglib.to_plain(cfg), "bus": cfglib.to_plain(bus_cfg)}
             (Path(cfg.root) / "store_config.json").write_text(json.dumps(resolved, indent=1))
-            stop = stop_on_signals()
+            stop = stop_on_signals(shutdown_grace_s=SHUTDOWN_GRACE_S)
             try:
                 service.start()
                 print(f"autoil store {cfg.node_id} serving {cfg.root}", flush=True)

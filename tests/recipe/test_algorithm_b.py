@@ -94,6 +94,9 @@ class _Bus:
         for r in self.replies:
             yield key, codec.encode(r)
 
+    def await_queryable(self, key, deadline):  # noqa: ANN001, ANN201
+        return False  # no learner appeared since: the request is not sent again
+
 
 def test_the_learner_of_the_policy_answers() -> None:
     req = TrainRequest(request_id="r1", policy="act-tiny", round=1)
