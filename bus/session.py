@@ -28,7 +28,8 @@ from bus.config import BusConfig
 from bus.errors import BusError, BusTimeout, ConfigError, KeyMismatch, MessageError, SchemaError
 from bus.keys import Keys, check_id
 from bus.messages import ErrorReply
-from bus.queries import PendingReply, RemoteError, _QueryWorkers  # noqa: F401 - re-exported
+from bus.queries import PendingReply, RemoteError, _QueryWorkers  # noqa: F401 - the first two
+# are also imported from here (actors.delivery, callers of Bus.query)
 
 log = logging.getLogger("autoil.bus")
 M = TypeVar("M")
@@ -265,51 +266,57 @@ class Bus:
             return {}
         return {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
 
-    def query_all(self, key: str, msg: Any | None = None, timeout_s: float | None = None,
-                  every: bool = False) -> Iterator[tuple[str, bytes]]:  # fmt: skip
+    def query_all(
+        self, key: str, msg: Any | None = None, timeout_s: float | None = None,
+        every: bool = False, await_server: bool = False,
+    ) -> Iterator[tuple[str, bytes]]:  # fmt: skip
         """Raw ``(key, payload)`` of every reply to a query (for fan-in queries such as status);
         with ``verify_repliers``, only replies from the role that serves ``key``. ``every``: ask
-        every matching queryable, whatever Zenoh's default target would pick."""
+        every matching queryable, whatever Zenoh's default target would pick.
+
+        Zenoh ends a query at once when no queryable matches its key, e.g. a service that has
+        just started and whose declaration has not reached this session yet (its liveliness
+        token may have: it is declared first). With ``await_server`` (for requests that expect
+        an answer) a query that got no valid reply waits, up to its timeout, for a queryable to
+        match and is sent once more; a queryable that matched and sent no valid reply is not
+        asked twice."""
         payload = codec.encode(msg) if msg is not None else None
         timeout = self.cfg.query_timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout
         accept = self._accept(key)
-        for reply in self.session.get(key, payload=payload, timeout=timeout,
-                                      **self._routing(key, every)):  # fmt: skip
-            if reply.ok is not None and accept(reply):
-                yield str(reply.ok.key_expr), reply.ok.payload.to_bytes()
+        for attempt in range(2):
+            answered = False
+            for reply in self.session.get(key, payload=payload,
+                                          timeout=max(0.01, deadline - time.monotonic()),
+                                          **self._routing(key, every)):  # fmt: skip
+                if reply.ok is not None and accept(reply):
+                    answered = True
+                    yield str(reply.ok.key_expr), reply.ok.payload.to_bytes()
+            if answered or attempt or not await_server or not self._await_queryable(key, deadline):
+                return
 
     def query(
         self, key: str, msg: Any | None, expected: type[M], timeout_s: float | None = None
     ) -> M:
         """One query, the first valid reply decoded as ``expected``. Raises BusTimeout when
         nobody answers in time, RemoteError on an ``ErrorReply``, a MessageError when the reply
-        does not decode.
-
-        Zenoh ends a query at once when no queryable matches its key, e.g. a service that has
-        just started and whose declaration has not reached this session yet (its liveliness
-        token may have: it is declared first). Then the query waits, up to its timeout, for a
-        queryable to match and is sent once more; a queryable that matched and sent no valid
-        reply is not asked twice."""
+        does not decode. A service not declared yet is waited for (``query_all``'s
+        ``await_server``)."""
         timeout = self.cfg.query_timeout_s if timeout_s is None else timeout_s
-        deadline = time.monotonic() + timeout
-        for attempt in range(2):
-            left = max(0.01, deadline - time.monotonic())
-            for key_out, payload in self.query_all(key, msg, left):
-                reply = codec.decode(payload, (expected, ErrorReply))
-                if isinstance(reply, ErrorReply):
-                    raise RemoteError(reply)
-                return reply  # type: ignore[return-value]
-            if attempt or not self.await_queryable(key, deadline):
-                break
-        waited = timeout - max(0.0, deadline - time.monotonic())
+        t0 = time.monotonic()
+        for _key, payload in self.query_all(key, msg, timeout, await_server=True):
+            reply = codec.decode(payload, (expected, ErrorReply))
+            if isinstance(reply, ErrorReply):
+                raise RemoteError(reply)
+            return reply  # type: ignore[return-value]
+        waited = time.monotonic() - t0
         raise BusTimeout(f"no reply on {key} within {timeout:.1f} s"
                          + ("" if waited >= timeout - 0.05 else
                             f" (the query ended after {waited:.1f} s: nothing answered it)"))
 
-    def await_queryable(self, key: str, deadline: float) -> bool:
+    def _await_queryable(self, key: str, deadline: float) -> bool:
         """After a query without a reply: True when no queryable matched ``key`` then and one
-        matches before ``deadline`` (``time.monotonic()``; the query is worth sending again).
-        For callers of :meth:`query_all` that expect an answer (see :meth:`query`)."""
+        matches before ``deadline`` (``time.monotonic()``; the query is worth sending again)."""
         querier = self.session.declare_querier(key)
         try:
             if querier.matching_status.matching:

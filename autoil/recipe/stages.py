@@ -326,16 +326,13 @@ def _ask_learners(c: Conductor, req: Any) -> Any:
     from bus.errors import BusTimeout
     from bus.messages import ErrorReply, TrainResult
 
-    replies, key, deadline = [], c.bus.keys.train_request(), time.monotonic() + 30
-    for attempt in range(2):  # once more if the learner's queryable was not known yet
-        left = max(0.01, deadline - time.monotonic())
-        for _key, payload in c.bus.query_all(key, req, timeout_s=left, every=True):
-            reply = codec.decode(payload, (TrainResult, ErrorReply))
-            if isinstance(reply, TrainResult) and reply.ok:
-                return reply
-            replies.append(reply)
-        if replies or attempt or not c.bus.await_queryable(key, deadline):
-            break
+    replies = []
+    for _key, payload in c.bus.query_all(c.bus.keys.train_request(), req, timeout_s=30,
+                                         every=True, await_server=True):  # fmt: skip
+        reply = codec.decode(payload, (TrainResult, ErrorReply))
+        if isinstance(reply, TrainResult) and reply.ok:
+            return reply
+        replies.append(reply)
     if not replies:
         raise BusTimeout(f"no learner answered on {c.bus.keys.train_request()} within 30 s")
     first = replies[0]

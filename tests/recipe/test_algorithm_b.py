@@ -89,13 +89,11 @@ class _Bus:
     def __init__(self, replies: list[TrainResult]):
         self.replies, self.keys = replies, SimpleNamespace(train_request=lambda: "learner/train")
 
-    def query_all(self, key, msg, timeout_s=None, every=False):  # noqa: ANN001, ANN201
+    def query_all(self, key, msg, timeout_s=None, every=False,  # noqa: ANN001, ANN201
+                  await_server=False):  # noqa: ANN001
         assert key == "learner/train" and isinstance(msg, TrainRequest) and every
         for r in self.replies:
             yield key, codec.encode(r)
-
-    def await_queryable(self, key, deadline):  # noqa: ANN001, ANN201
-        return False  # no learner appeared since: the request is not sent again
 
 
 def test_the_learner_of_the_policy_answers() -> None:
