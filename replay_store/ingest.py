@@ -271,7 +271,7 @@ class Ingestor:
         the GIL). An encoder thread may run this for an episode already committed or dropped:
         then nothing is left to encode."""
         with p.enc_lock:
-            while not p.error and not p.done and (chunk := p.chunks.get(p.encoded)) is not None:
+            while not p.error and (chunk := p.chunks.get(p.encoded)) is not None:
                 try:
                     if p.writer is None:
                         p.writer = EpisodeWriter(self.cfg.compression)

@@ -56,11 +56,13 @@ def fault_session() -> Iterator[None]:
 
 @pytest.fixture
 def record(request: pytest.FixtureRequest, fault_session: None) -> Callable[..., None]:
-    """``record(category, fault, how, outcome, acked=, present=, lost=, inputs=)``."""
+    """``record(category, fault, how, outcome, acked=, present=, inputs=)``; *lost* is
+    ``acked - present`` (both counted by the test)."""
     t0 = time.monotonic()
 
     def rec(category: str, fault: str, how: str, outcome: str, *, acked: int | None = None,
-            present: int | None = None, lost: int | None = None, inputs: int | None = None) -> None:  # fmt: skip
+            present: int | None = None, inputs: int | None = None) -> None:  # fmt: skip
+        lost = None if acked is None or present is None else acked - present
         _append({"test": request.node.nodeid, "category": category, "fault": fault, "how": how,
                  "outcome": outcome, "acked": acked, "present": present, "lost": lost,
                  "inputs": inputs, "passed": True, "wall_s": round(time.monotonic() - t0, 1),

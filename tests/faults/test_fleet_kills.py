@@ -158,4 +158,4 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
            f"hung actor was reported hung by autoil status after {hung_after_s:.1f} s and resumed "
            f"on SIGCONT; both actors ended 'all delivered'; all {len(reported)} reported episodes "
            "stored once, readable (episodes verify) and tagged",
-           acked=len(acked), present=present, lost=len(acked) - present)
+           acked=len(acked), present=present)

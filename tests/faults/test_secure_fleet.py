@@ -144,5 +144,4 @@ def test_acl_tls_and_signatures_on_a_running_fleet(secure: Path, tmp_path: Path,
            "store refused the learner's 4 forged uploads (unauthorized) and the misnamed episode "
            "(rejected: cell id); the actor's episode and the learner's signed checkpoint went "
            "through", acked=1, present=sum(r.episode_id == "cell-0-sec-1" for r in rows),
-           lost=1 - sum(r.episode_id == "cell-0-sec-1" for r in rows),
            inputs=len(refused) + 3 + len(forged))  # fmt: skip

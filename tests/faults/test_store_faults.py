@@ -100,7 +100,7 @@ def test_store_disk_full_then_freed(tmpfs: Path, tmp_path: Path, record) -> None
            f"{n_during} episodes arrived; then the filler file deleted",
            f"{stuck} episode(s) not acknowledged while full (store alive, 'No space left on device' "
            "logged, actor kept them spooled); all delivered once space was back",
-           acked=len(acked), present=present, lost=len(acked) - present)
+           acked=len(acked), present=present)
 
 
 def test_slow_store_backpressure_reaches_the_actor(tmp_path: Path, record) -> None:
@@ -137,7 +137,7 @@ def test_slow_store_backpressure_reaches_the_actor(tmp_path: Path, record) -> No
            f"0.5 s) while an actor produced {n} image episodes into a 5-episode spool",
            f"backpressure reached the actor: spool full {full_events} time(s), backlog up to "
            f"{backlog} episode(s), the producer waited; nothing dropped", acked=len(acked),
-           present=present, lost=len(acked) - present)
+           present=present)
 
 
 def test_bus_partition_router_killed_and_restarted(tmp_path: Path, record) -> None:
@@ -181,7 +181,7 @@ def test_bus_partition_router_killed_and_restarted(tmp_path: Path, record) -> No
            f"actor) SIGKILLed for {cut_s:.0f} s mid-delivery of {n} episodes, then a new one started "
            "on the same port", f"{during} episode(s) acknowledged during the cut; both sides "
            "reconnected by themselves; the actor resent the rest from its spool", acked=len(acked),
-           present=present, lost=len(acked) - present)
+           present=present)
 
 
 @settings(max_examples=60 if LONG else 12, deadline=None,
@@ -252,5 +252,5 @@ def record_once(record):  # noqa: ANN001, ANN201
            "step chunks, each chunk sent 1-3 times in a random interleaving; after the commit 4 "
            "chunks replayed and a forged chunk with a committed id sent",
            "every episode committed once; replays re-acked ('committed' on the final chunk, "
-           "'duplicate' before it), the forgery refused ('rejected', conflict), files unchanged", acked=len(across.ids), present=present, lost=len(across.ids) - present,
+           "'duplicate' before it), the forgery refused ('rejected', conflict), files unchanged", acked=len(across.ids), present=present,
            inputs=across.sent)

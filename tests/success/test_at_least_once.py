@@ -84,7 +84,7 @@ def test_catch_up_no_store_answered_is_tried_again(tmp_path: Path, record) -> No
            "nobody); the service started with the store down, so its catch-up got no answer; "
            "then the store restarted on the same root",
            f"catch-up failed {service.catchup_failures} time(s), was retried until the store "
-           "answered, and tagged both episodes", acked=2, present=present, lost=2 - present)  # fmt: skip
+           "answered, and tagged both episodes", acked=2, present=present)  # fmt: skip
 
 
 def test_a_tag_the_store_lost_is_sent_again(tmp_path: Path, record) -> None:  # noqa: ANN001
@@ -108,7 +108,7 @@ def test_a_tag_the_store_lost_is_sent_again(tmp_path: Path, record) -> None:  # 
            "of the root from before it) served in its place",
            f"the periodic reconciliation found the episode untagged and sent the tag again "
            f"({service.republished} time(s)) from memory, without running the detector twice",
-           acked=1, present=present, lost=1 - present)  # fmt: skip
+           acked=1, present=present)  # fmt: skip
 
 
 def test_lost_commit_announcements_every_episode_is_tagged_and_trained_on(
@@ -150,7 +150,7 @@ def test_lost_commit_announcements_every_episode_is_tagged_and_trained_on(
                    "the first training left the 3 untagged rollouts out and said so "
                    "(data/untagged_skipped = 3, listed in data.json); the service's start-up "
                    "catch-up tagged all 3; the second training used all 3",
-                   acked=3, present=(n := listed(client, auto)), lost=3 - n)  # fmt: skip
+                   acked=3, present=listed(client, auto))  # fmt: skip
         finally:
             learner.hb.stop()
             learner.telemetry.close()
