@@ -94,6 +94,9 @@ class ActorConfig:
     cameras: tuple[str, ...] = ()
     image_hw: tuple[int, int] = (84, 84)
     cheap_render: bool = True
+    action_space: str = "delta"
+    """``delta`` or ``absolute`` pose targets (``actors.sim.action_space``); a learned policy
+    must have been trained on episodes of the same space."""
     n_action_steps: int = 8
     """Ta: actions executed per prediction of an action-chunking policy."""
     success_rule: str = "final"
@@ -194,7 +197,7 @@ def _config(args: argparse.Namespace, data: dict) -> ActorConfig:
 def _make_policy(cfg: ActorConfig, cell: RobosuiteCell) -> object:
     if cfg.policy == "scripted":
         demo = DemoConfig(quality=cfg.quality, seed=cfg.seed, control_hz=cell.control_hz)
-        return ScriptedPolicy(cfg.task, demo, cell.privileged)
+        return ScriptedPolicy(cfg.task, demo, cell.privileged, cell.from_delta)
     from actors.teleop import TeleopPolicy, open_device
 
     return TeleopPolicy(open_device(cfg.policy, cell.env), cell.env)
@@ -215,6 +218,7 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
         cell = RobosuiteCell(SimCellConfig(
             task=cfg.task, cameras=cfg.cameras, camera_hw=cfg.image_hw,
             cheap_render=cfg.cheap_render, seed=cfg.seed, horizon=cfg.horizon or None,
+            action_space=cfg.action_space,
             object_mass_scale=variant.get("object_mass_scale", 1.0)))  # fmt: skip
     collector = None
     try:
@@ -226,7 +230,8 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
                 cfg.checkpoint_public_key) else None  # fmt: skip
             follower = CheckpointFollower(bus, cfg.checkpoint_policy, cell.obs_spec, cell.action_dim,
                                           pinned=cfg.checkpoint_version or None,
-                                          verifier=verifier)  # fmt: skip
+                                          verifier=verifier,
+                                          action_space=cell.action_space)  # fmt: skip
             follower.start()
             policy = None
         else:

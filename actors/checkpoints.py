@@ -44,7 +44,7 @@ MAX_SEEN_VERSIONS = 4096
 """Versions remembered for de-duplication (oldest forgotten first): a bounded set."""
 
 Loader = Callable[[bytes, str], Any]
-"""(blob, sha256) -> a Policy with ``version`` and ``check_cell(obs_spec, action_dim)``."""
+"""(blob, sha256) -> a Policy with ``version`` and ``check_cell(obs_spec, action_dim, space)``."""
 
 
 def diffusion_loader(blob: bytes, sha256: str) -> Any:
@@ -59,9 +59,10 @@ class CheckpointFollower:
     def __init__(self, bus: Bus, policy: str, obs_spec: Mapping[str, tuple[tuple[int, ...], str]],
                  action_dim: int, *, loader: Loader = diffusion_loader,
                  fetch_timeout_s: float = 30.0, pinned: str | None = None,
-                 verifier: Verifier | None = None):  # fmt: skip
+                 verifier: Verifier | None = None, action_space: str = "delta"):  # fmt: skip
         self.bus, self.policy_name, self.pinned = bus, policy, pinned
         self.obs_spec, self.action_dim = dict(obs_spec), int(action_dim)
+        self.action_space = action_space
         self.loader, self.fetch_timeout_s = loader, fetch_timeout_s
         self.verifier = verifier
         self.stats = {"announcements": 0, "loaded": 0, "refused": 0, "errors": 0,
@@ -103,7 +104,7 @@ class CheckpointFollower:
                 blob = fetch_blob(self.bus, self.bus.keys.store_checkpoints("get"), name,
                                   timeout_s=self.fetch_timeout_s, expected_sha256=expected)  # fmt: skip
                 policy = self.loader(blob, hashlib.sha256(blob).hexdigest())
-                policy.check_cell(self.obs_spec, self.action_dim)
+                policy.check_cell(self.obs_spec, self.action_dim, self.action_space)
             except SignatureError as exc:  # unsigned or forged: waiting will not fix it
                 self.stats["refused"] += 1
                 self.stats["bad_signature"] += 1
@@ -202,7 +203,7 @@ class CheckpointFollower:
                 self._refuse(ann, f"{type(exc).__name__}: {exc}")
 
     def _load(self, ann: CheckpointAnnouncement) -> None:
-        spec_problem = _spec_problem(ann, self.obs_spec, self.action_dim)
+        spec_problem = _spec_problem(ann, self.obs_spec, self.action_dim, self.action_space)
         if spec_problem:
             self._refuse(ann, spec_problem)
             return
@@ -210,7 +211,7 @@ class CheckpointFollower:
                           f"{ann.policy}.{ann.version}", timeout_s=self.fetch_timeout_s,
                           expected_sha256=ann.sha256)  # fmt: skip
         policy = self.loader(blob, ann.sha256)
-        policy.check_cell(self.obs_spec, self.action_dim)
+        policy.check_cell(self.obs_spec, self.action_dim, self.action_space)
         with self._lock:  # announcements may arrive out of order: keep the newest
             if self._ready is None or ann.t_unix_ns >= self._ready_t:
                 self._ready, self._ready_t = (ann.version, policy), ann.t_unix_ns
@@ -219,8 +220,10 @@ class CheckpointFollower:
 
 
 def _spec_problem(ann: CheckpointAnnouncement, obs_spec: Mapping[str, tuple[tuple[int, ...], str]],
-                  action_dim: int) -> str:  # fmt: skip
+                  action_dim: int, action_space: str = "delta") -> str:  # fmt: skip
     """Why the announced spec does not fit the cell ("" when it does)."""
+    if ann.spec.action_space != action_space:
+        return f"announced {ann.spec.action_space} actions, the cell takes {action_space} ones"
     if ann.spec.action_dim != action_dim:
         return f"announced Da={ann.spec.action_dim}, the cell takes {action_dim}"
     for key, want in ann.spec.obs.items():

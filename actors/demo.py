@@ -35,6 +35,7 @@ from actors.demonstrators import DemoConfig
 from actors.policies import ScriptedPolicy
 from actors.recorder import ChunkPipe, EpisodeRecorder
 from actors.runner import EpisodeLimits
+from actors.sim.action_space import ACTION_SPACES
 from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
 from actors.sinks import (
     DirectorySink, StoreDelivery, claim_slot, conflict_message, default_spool_dir,
@@ -61,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, nargs=2, default=(84, 84), metavar=("H", "W"))
     p.add_argument("--no-cheap-render", action="store_true", help="robosuite's default rendering")
     p.add_argument("--max-steps", type=int, help="horizon (default: the task's)")
+    p.add_argument("--action-space", choices=ACTION_SPACES, default="delta",
+                   help="delta actions, or absolute pose targets (OSC_POSE with absolute input; "
+                   "actors.sim.action_space)")  # fmt: skip
     p.add_argument("--cell", help="cell id recorded in the episodes (default: with the store, "
                    "the first free slot demo-<host>-<k>; with --out, demo-<host>)")  # fmt: skip
     p.add_argument("--round", type=int, default=0)
@@ -85,7 +89,8 @@ def _progress(i: int, n: int, s: EpisodeSummary) -> None:
 def make_policy(args: argparse.Namespace, cell: RobosuiteCell) -> object:
     if args.device == "scripted":
         return ScriptedPolicy(args.env, DemoConfig(quality=args.quality, seed=args.seed,
-                                                   control_hz=cell.control_hz), cell.privileged)  # fmt: skip
+                                                   control_hz=cell.control_hz), cell.privileged,
+                              cell.from_delta)  # fmt: skip
     from actors.teleop import TeleopPolicy, open_device
 
     return TeleopPolicy(open_device(args.device, cell.env), cell.env)
@@ -94,7 +99,8 @@ def make_policy(args: argparse.Namespace, cell: RobosuiteCell) -> object:
 def collect(args: argparse.Namespace, pipe: ChunkPipe, cfg_hash: str) -> list[EpisodeSummary]:
     cell_cfg = SimCellConfig(task=args.env, cameras=tuple(args.cameras),
                              camera_hw=tuple(args.image_size), cheap_render=not args.no_cheap_render,
-                             seed=args.seed, horizon=args.max_steps)  # fmt: skip
+                             seed=args.seed, horizon=args.max_steps,
+                             action_space=args.action_space)  # fmt: skip
     cell = RobosuiteCell(cell_cfg)
     try:
         policy = make_policy(args, cell)

@@ -22,9 +22,13 @@ class ScriptedPolicy:
 
     version = "scripted"
 
-    def __init__(self, task: str, config: DemoConfig, privileged: Callable[[], dict]):
+    def __init__(self, task: str, config: DemoConfig, privileged: Callable[[], dict],
+                 to_cell: Callable[[np.ndarray], np.ndarray] | None = None):  # fmt: skip
+        """``to_cell``: the cell's conversion of the demonstrator's delta action (the cell's
+        ``from_delta``, for a cell of another action space); None: execute it as it is."""
         self.demonstrator = make_demonstrator(task, config)
         self._privileged = privileged
+        self._to_cell = to_cell
         self._rng = np.random.default_rng(config.seed)
 
     def reseed(self, seed: int) -> None:
@@ -35,8 +39,11 @@ class ScriptedPolicy:
         self.demonstrator.reset(self._rng)
 
     def predict_action(self, obs_history: list[Observation]) -> np.ndarray:
-        action = self.demonstrator.act(self._privileged(), obs_history[-1])
-        return np.asarray(action, dtype=np.float64)[None]
+        action = np.asarray(self.demonstrator.act(self._privileged(), obs_history[-1]),
+                            dtype=np.float64)  # fmt: skip
+        if self._to_cell is not None:  # converted now: from the state it will be executed in
+            action = self._to_cell(action)
+        return action[None]
 
     @property
     def done(self) -> bool:

@@ -219,7 +219,7 @@ class ResetExecutor:
                                       f"(phase {skill.phase})")  # fmt: skip
             if time.monotonic() > deadline:
                 raise PrimitiveFailed(f"pick-and-place ran past the plan timeout ({steps} steps)")
-            env.step(skill.act(self.cell.privileged(), {}))
+            env.step(self.cell.from_delta(skill.act(self.cell.privileged(), {})))
             steps += 1
         placed = self.cell.privileged()[f"{name}_pos"]
         error = float(np.linalg.norm(placed[:2] - goal[:2]))
@@ -236,7 +236,7 @@ class ResetExecutor:
         for action in actions:
             if time.monotonic() > deadline:
                 raise PrimitiveFailed("motion ran past the plan timeout")
-            self.cell.env.step(action)
+            self.cell.env.step(self.cell.from_delta(action))  # skills and trajectories: deltas
 
     # -- verification -------------------------------------------------------------------------
     def verify(self, plan: m.ResetPlan, state: m.InitialState,

@@ -82,10 +82,10 @@ def rollouts(checkpoint: str, task: str, seeds: list[int], horizon: int, success
     cams = runtime.policy.config.cameras
     hw = runtime.spec.obs[f"{cams[0]}_image"].shape[:2] if cams else (84, 84)
     cell = RobosuiteCell(SimCellConfig(task=task, cameras=cams, camera_hw=hw, seed=seeds[0],
-                                       horizon=horizon))  # fmt: skip
+                                       horizon=horizon, action_space=runtime.spec.action_space))  # fmt: skip
     pipe = ChunkPipe(NullSink())
     try:
-        runtime.check_cell(cell.obs_spec, cell.action_dim)
+        runtime.check_cell(cell.obs_spec, cell.action_dim, cell.action_space)
         recorder = EpisodeRecorder(pipe)
         limits = EpisodeLimits(max_steps=horizon, n_action_steps=runtime.spec.n_action_steps,
                                n_obs_steps=runtime.spec.n_obs_steps,

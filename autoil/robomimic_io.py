@@ -85,7 +85,7 @@ def controller_configs(config: SimCellConfig) -> dict[str, Any]:
 
     Taken from the cell's own (private) builder so the file describes exactly that controller.
     """
-    return _cell_controller_config(config.robot, config.controller)
+    return _cell_controller_config(config.robot, config.controller, config.action_space)
 
 
 def env_args(config: SimCellConfig) -> dict[str, Any]:
@@ -108,18 +108,32 @@ def env_args(config: SimCellConfig) -> dict[str, Any]:
     }  # fmt: skip
 
 
-def _arm_controller(configs: Any) -> str | None:
-    """The arm controller type in robosuite >= 1.5 composite configs or older part configs."""
+def _arm_part(configs: Any) -> dict[str, Any] | None:
+    """The arm part of robosuite >= 1.5 composite configs, or an older part config itself."""
     if not isinstance(configs, dict):
         return None
     parts = configs.get("body_parts")
     if isinstance(parts, dict):
         for where in (parts.get("right"), (parts.get("arms") or {}).get("right")):
             if isinstance(where, dict) and isinstance(where.get("type"), str):
-                return where["type"]
+                return where
         return None
-    kind = configs.get("type")
-    return kind if isinstance(kind, str) else None
+    return configs if isinstance(configs.get("type"), str) else None
+
+
+def _arm_controller(configs: Any) -> str | None:
+    """The arm controller type in robosuite >= 1.5 composite configs or older part configs."""
+    part = _arm_part(configs)
+    return None if part is None else part["type"]
+
+
+def _arm_action_space(configs: Any) -> str:
+    """``absolute`` where the arm takes absolute targets (robosuite 1.5 ``input_type``, older
+    robomimic files' ``control_delta = false``), else ``delta``."""
+    part = _arm_part(configs) or {}
+    if part.get("input_type") == "absolute" or part.get("control_delta") is False:
+        return "absolute"
+    return "delta"
 
 
 def _first(value: Any, default: Any) -> Any:
@@ -148,6 +162,7 @@ def cell_config_from_env_args(meta: dict[str, Any], task: str | None = None) -> 
         return SimCellConfig(
             task=name, robot=str(_first(kwargs.get("robots"), "Panda")),
             controller=_arm_controller(kwargs.get("controller_configs")) or "OSC_POSE",
+            action_space=_arm_action_space(kwargs.get("controller_configs")),
             control_hz=float(kwargs.get("control_freq", 20.0)),
             horizon=None if kwargs.get("horizon") is None else int(kwargs["horizon"]),
             cameras=tuple(str(c) for c in cameras),

@@ -22,6 +22,7 @@ import numpy as np
 
 from bus.messages import PolicySpec, TensorSpec
 from episodes.format import Episode, read_episode
+from episodes.meta_record import episode_action_space
 from learner.transitions import chunk_transitions, success_steps
 
 
@@ -110,6 +111,13 @@ class WindowDataset:
             missing = [k for k in self.obs_keys if k not in ep.steps.obs]
             if missing:
                 raise KeyError(f"episode {ep.meta.episode_id} has no observation {missing[0]!r}")
+        spaces = {ep.meta.episode_id: episode_action_space(ep.meta.extra) for ep in episodes}
+        if len(set(spaces.values())) > 1:
+            by = {v: k for k, v in spaces.items()}
+            raise ValueError(f"episodes of two action spaces in one training set: "
+                             f"{by['delta']} (delta) and {by['absolute']} (absolute)")  # fmt: skip
+        self.action_space = next(iter(spaces.values()))
+        """The action space of every episode (actors.sim.action_space)."""
         self.obs = {k: np.concatenate([ep.steps.obs[k] for ep in episodes]) for k in self.obs_keys}
         self.actions = np.concatenate([ep.steps.actions for ep in episodes]).astype(np.float32)
         lengths = np.array([ep.steps.n_steps for ep in episodes], dtype=np.int64)
@@ -175,4 +183,5 @@ class WindowDataset:
             raise KeyError(f"image key {missing[0]!r} is not among the dataset's keys")
         return PolicySpec(obs=obs, action_dim=int(self.actions.shape[1]),
                           n_obs_steps=self.n_obs_steps, horizon=self.horizon,
-                          n_action_steps=self.n_action_steps, algorithm=algorithm)  # fmt: skip
+                          n_action_steps=self.n_action_steps, algorithm=algorithm,
+                          action_space=self.action_space)  # fmt: skip

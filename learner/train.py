@@ -209,17 +209,24 @@ def build_policy(cfg: ExperimentConfig, dataset: WindowDataset) -> tuple[Any, tu
     if cfg.train.mode != "finetune":
         policy = classes(algorithm_of(cfg.policy))[1](cfg.policy, spec)
         stats = dataset.stats_data()
+        if getattr(policy, "action_repr", None) is not None:  # what the normaliser sees
+            stats["action"] = policy.action_repr.encode_np(stats["action"])
         policy.normalizer.fit({k: stats[k] for k in policy.normalized_keys}, cfg.policy.normalization)
         return policy, ()
     if not cfg.train.init_checkpoint:
         raise ConfigError("train.mode = finetune needs train.init_checkpoint")
     parent, meta = load_checkpoint(Path(cfg.train.init_checkpoint))
-    check_spec(meta.spec, {k: (v.shape, v.dtype) for k, v in spec.obs.items()}, spec.action_dim)
+    check_spec(meta.spec, {k: (v.shape, v.dtype) for k, v in spec.obs.items()}, spec.action_dim,
+               spec.action_space)  # fmt: skip
     if parent.config.input_keys != cfg.policy.input_keys:
         raise ConfigError("finetune: [policy] keys differ from the parent checkpoint's")
     if parent.ALGORITHM != algorithm_of(cfg.policy):
         raise ConfigError(f"finetune: the parent checkpoint is {parent.ALGORITHM!r}, [policy] "
                           f"is {algorithm_of(cfg.policy)!r}")  # fmt: skip
+    mine = getattr(cfg.policy, "action_rotation", "axis_angle")
+    if getattr(parent.config, "action_rotation", "axis_angle") != mine:
+        raise ConfigError(f"finetune: the parent checkpoint models rotations as "
+                          f"{parent.config.action_rotation!r}, [policy] as {mine!r}")  # fmt: skip
     return parent.train(), (meta.version,)
 
 

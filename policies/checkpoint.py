@@ -9,7 +9,7 @@ sidecar repeats that metadata and adds ``version``, ``sha256`` (of the .safetens
 
 Loading verifies the sha256, rebuilds the policy from ``config`` and ``spec``, installs the
 statistics (missing ones are an error) and loads the weights strictly. ``check_spec`` compares a
-checkpoint's spec with a cell's observation spec and action dim. No pickle anywhere.
+checkpoint's spec with a cell's observation spec, action dim and action space. No pickle anywhere.
 
 Every parser here raises only :class:`CheckpointError` on any bytes. A safetensors file that is
 not a policy checkpoint is a :class:`NotACheckpoint` that says what it is: the learner's resumable
@@ -79,6 +79,7 @@ def spec_to_json(spec: PolicySpec) -> dict[str, Any]:
         "obs": {k: {"shape": list(v.shape), "dtype": v.dtype} for k, v in spec.obs.items()},
         "action_dim": spec.action_dim, "n_obs_steps": spec.n_obs_steps, "horizon": spec.horizon,
         "n_action_steps": spec.n_action_steps, "algorithm": spec.algorithm,
+        "action_space": spec.action_space,
     }  # fmt: skip
 
 
@@ -86,8 +87,9 @@ def spec_from_json(data: Mapping[str, Any]) -> PolicySpec:
     try:
         obs = {k: TensorSpec(tuple(int(n) for n in v["shape"]), str(v["dtype"]))
                for k, v in data["obs"].items()}  # fmt: skip
-        return PolicySpec(obs=obs, **{k: data[k] for k in (
-            "action_dim", "n_obs_steps", "horizon", "n_action_steps", "algorithm")})  # fmt: skip
+        return PolicySpec(obs=obs, action_space=str(data.get("action_space", "delta")), **{
+            k: data[k] for k in ("action_dim", "n_obs_steps", "horizon", "n_action_steps",
+                                 "algorithm")})  # older checkpoints: delta actions  # fmt: skip
     except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as exc:
         raise CheckpointError(f"bad spec in checkpoint: {type(exc).__name__}: {exc}") from exc
 
@@ -238,9 +240,13 @@ def _instead(weights: Path, kind: str) -> str:
 
 
 def check_spec(spec: PolicySpec, obs_spec: Mapping[str, tuple[tuple[int, ...], str]],
-               action_dim: int) -> None:  # fmt: skip
+               action_dim: int, action_space: str = "delta") -> None:  # fmt: skip
     """Raise SpecMismatch unless every key the policy reads is in ``obs_spec`` (key -> (shape,
-    dtype name), as ``Cell.obs_spec`` gives it) with the same shape and dtype, and Da agrees."""
+    dtype name), as ``Cell.obs_spec`` gives it) with the same shape and dtype, and Da and the
+    action space (``delta`` / ``absolute``, actors.sim.action_space) agree."""
+    if spec.action_space != action_space:
+        raise SpecMismatch("action", f"policy outputs {spec.action_space} actions, the cell "
+                                     f"takes {action_space} ones")  # fmt: skip
     for key, want in spec.obs.items():
         if key not in obs_spec:
             raise SpecMismatch(key, f"the cell has no such observation (it has {sorted(obs_spec)})")

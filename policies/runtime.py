@@ -49,11 +49,10 @@ class DiffusionRuntime:
         policy, meta = load_bytes(blob, expected_sha256, device)  # type: ignore[arg-type]
         return cls(policy, meta, **kwargs)  # type: ignore[arg-type]
 
-    def check_cell(
-        self, obs_spec: Mapping[str, tuple[tuple[int, ...], str]], action_dim: int
-    ) -> None:
+    def check_cell(self, obs_spec: Mapping[str, tuple[tuple[int, ...], str]], action_dim: int,
+                   action_space: str = "delta") -> None:  # fmt: skip
         """Raise SpecMismatch unless this policy fits the cell."""
-        check_spec(self.spec, obs_spec, action_dim)
+        check_spec(self.spec, obs_spec, action_dim, action_space)
 
     def reset(self, seed: int | None = None) -> None:
         """Forget the episode (the runtime keeps no history; a policy that does, such as ACT's

@@ -155,14 +155,21 @@ def home_arm(env: Any) -> None:
 
 
 def load_trajectory(path: str | Path, action_dim: int) -> np.ndarray:
-    """(T, action_dim) float64 actions from an ``.npy`` array or an episode ``.mcap``."""
+    """(T, action_dim) float64 delta actions from an ``.npy`` array or an episode ``.mcap`` (an
+    episode recorded in the absolute action space is an error: a trajectory is played as
+    deltas, converted by the cell, from wherever the arm is)."""
     p = Path(path)
     if p.suffix == ".npy":
         actions = np.load(p, allow_pickle=False)
     elif p.suffix == ".mcap":
         from episodes.format import read_episode
+        from episodes.meta_record import episode_action_space
 
-        actions = read_episode(p).steps.actions
+        episode = read_episode(p)
+        if episode_action_space(episode.meta.extra) != "delta":
+            raise ValueError(f"trajectory {p}: recorded in the absolute action space; a reset "
+                             "trajectory must hold delta actions")  # fmt: skip
+        actions = episode.steps.actions
     else:
         raise ValueError(f"trajectory {p}: expected a .npy action array or an episode .mcap")
     actions = np.asarray(actions, dtype=np.float64)

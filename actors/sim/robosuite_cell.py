@@ -10,8 +10,10 @@ Observation keys (``get_obs``) follow robosuite's names:
 * ``<camera>_image``: (H,W,3) uint8, upright (robosuite renders bottom row first; we flip).
 
 All low-dim observations are float32; ``sim_state`` and ``privileged`` are float64. Actions are
-robosuite's (Da,) in [-1, 1]; for Panda + OSC_POSE, Da = 7: delta position (x 0.05 m per step),
-delta axis-angle (x 0.5 rad per step), gripper (-1 open, +1 close), in the robot base frame.
+robosuite's (Da,); for Panda + OSC_POSE, Da = 7, in the robot base frame: with the default
+``delta`` action space delta position (x 0.05 m per step), delta axis-angle (x 0.5 rad per
+step), gripper (-1 open, +1 close), all in [-1, 1]; with ``absolute`` the target position (m)
+and axis-angle orientation (rad), then the gripper (``actors.sim.action_space``).
 """
 
 from __future__ import annotations
@@ -23,7 +25,9 @@ from typing import Any
 import numpy as np
 
 from actors.sim import initial_state as _initial_state
+from actors.sim.action_space import check_action_space, configure, delta_to_absolute
 from actors.sim.initial_state import InitialState
+from actors.sim.privileged import privileged
 from actors.sim.quiet import import_robosuite
 from actors.sim.render import (
     apply_cheap_render,
@@ -67,7 +71,9 @@ class SimCellConfig:
     robot: str = "Panda"
     """robosuite robot name."""
     controller: str = "OSC_POSE"
-    """Arm part controller; OSC_POSE takes delta actions."""
+    """Arm part controller (OSC_POSE: pose targets)."""
+    action_space: str = "delta"
+    """``delta`` or ``absolute`` pose targets (OSC_POSE only): ``actors.sim.action_space``."""
     control_hz: float = 20.0
     """Policy steps per second (one env.step each)."""
     horizon: int | None = None
@@ -92,6 +98,7 @@ class SimCellConfig:
     this after each reset, before the objects settle; 1: the task's own object."""
 
     def __post_init__(self) -> None:
+        check_action_space(self.action_space)
         if not (np.isfinite(self.object_mass_scale) and self.object_mass_scale > 0):
             raise ValueError(f"object_mass_scale must be a positive number, got "
                              f"{self.object_mass_scale}")  # fmt: skip
@@ -102,16 +109,20 @@ class SimCellConfig:
         return default_horizon(self.task) if self.horizon is None else int(self.horizon)
 
 
-def _controller_config(robot: str, controller: str) -> dict[str, Any]:
+def _controller_config(robot: str, controller: str, action_space: str = "delta") -> dict[str, Any]:
     import_robosuite()
     from robosuite.controllers import load_composite_controller_config, load_part_controller_config
 
     config = load_composite_controller_config(controller="BASIC", robot=robot)
-    for name, part in config["body_parts"].get("arms", {}).items():
+    parts = config["body_parts"]  # robosuite 1.5 names the arm parts "right" and "left"
+    arms = parts.get("arms") or {k: parts[k] for k in ("right", "left") if k in parts}
+    owner = parts["arms"] if "arms" in parts else parts
+    for name, part in arms.items():
         if part["type"] != controller:
             new = load_part_controller_config(default_controller=controller)
             new["gripper"] = part.get("gripper", {"type": "GRIP"})
-            config["body_parts"]["arms"][name] = new
+            owner[name] = new
+        configure(owner[name], action_space, controller)
     return config
 
 
@@ -123,7 +134,7 @@ def make_env(config: SimCellConfig) -> Any:
     env = robosuite.make(
         config.task,
         robots=config.robot,
-        controller_configs=_controller_config(config.robot, config.controller),
+        controller_configs=_controller_config(config.robot, config.controller, config.action_space),
         has_renderer=False,
         has_offscreen_renderer=with_cameras,
         use_camera_obs=with_cameras,
@@ -169,6 +180,19 @@ class RobosuiteCell:
     def horizon(self) -> int:
         """Max steps per episode."""
         return self.config.resolved_horizon
+
+    @property
+    def action_space(self) -> str:
+        """``delta`` or ``absolute`` (``actors.sim.action_space``)."""
+        return self.config.action_space
+
+    def from_delta(self, action: np.ndarray) -> np.ndarray:
+        """This cell's action for the delta ``action`` (7,) from the current state: itself in a
+        delta cell, the equivalent target in an absolute one. Scripted motion (demonstrators,
+        reset skills) thinks in deltas and goes through here."""
+        if self.config.action_space == "delta":
+            return np.asarray(action, dtype=np.float64)
+        return delta_to_absolute(self.env, action)
 
     @property
     def action_dim(self) -> int:
@@ -322,7 +346,7 @@ class RobosuiteCell:
         ``<name>_<site>_pos`` per named site; task fixtures (``peg1_pos``/``peg1_size`` and the
         same for peg2 in nut assembly, ``target_pos`` for PickPlace bins).
         """
-        return _privileged(self.env)
+        return privileged(self.env)
 
     def close(self) -> None:
         """Release the env and its render context."""
@@ -345,54 +369,3 @@ class RobosuiteCell:
             else:
                 out[key] = np.asarray(value, dtype=np.float32).reshape(-1)
         return out
-
-
-def _quat_xyzw(wxyz: np.ndarray) -> np.ndarray:
-    return np.array([wxyz[1], wxyz[2], wxyz[3], wxyz[0]], dtype=np.float64)
-
-
-def _privileged(env: Any) -> dict[str, np.ndarray]:
-    sim, robot = env.sim, env.robots[0]
-    model, data = sim.model, sim.data
-    eef_site = robot.eef_site_id["right"]
-    out = {
-        "eef_pos": np.array(data.site_xpos[eef_site], dtype=np.float64),
-        "eef_quat": _quat_xyzw(_site_quat(model, data, eef_site)),
-        "gripper_qpos": np.array(data.qpos[robot._ref_gripper_joint_pos_indexes["right"]]),
-    }
-    for obj in env.model.mujoco_objects:
-        if obj.name.startswith("Visual"):
-            continue
-        bid = model.body_name2id(obj.root_body)
-        out[f"{obj.name}_pos"] = np.array(data.body_xpos[bid])
-        out[f"{obj.name}_quat"] = _quat_xyzw(data.body_xquat[bid])
-        geoms = np.flatnonzero(model.geom_bodyid == bid)
-        if len(geoms):
-            out[f"{obj.name}_size"] = np.array(model.geom_size[geoms[0]])
-        for sid in range(model.nsite):
-            name = model.site_id2name(sid)
-            if (
-                name
-                and name.startswith(f"{obj.name}_")
-                and name.endswith("_site")
-                and "default" not in name
-            ):
-                out[f"{name[:-5]}_pos"] = np.array(data.site_xpos[sid])
-    for peg in ("peg1", "peg2"):
-        if hasattr(env, f"{peg}_body_id"):
-            bid = getattr(env, f"{peg}_body_id")
-            out[f"{peg}_pos"] = np.array(data.body_xpos[bid])
-            out[f"{peg}_size"] = np.array(
-                model.geom_size[np.flatnonzero(model.geom_bodyid == bid)[0]]
-            )
-    if hasattr(env, "target_bin_placements") and getattr(env, "object_id", None) is not None:
-        out["target_pos"] = np.array(env.target_bin_placements[env.object_id], dtype=np.float64)
-    return out
-
-
-def _site_quat(model: Any, data: Any, site_id: int) -> np.ndarray:
-    import mujoco
-
-    quat = np.empty(4)
-    mujoco.mju_mat2Quat(quat, np.asarray(data.site_xmat[site_id], dtype=np.float64))
-    return quat

@@ -28,7 +28,14 @@ from bus.messages.fleet import (
     Tag,
     Telemetry,
 )
-from bus.messages.policy import CheckpointAnnouncement, PolicySpec, TensorSpec, TrainRequest, TrainResult
+from bus.messages.policy import (
+    ACTION_SPACES,
+    CheckpointAnnouncement,
+    PolicySpec,
+    TensorSpec,
+    TrainRequest,
+    TrainResult,
+)
 from bus.messages.robot import RobotActions, RobotEStop, RobotObs
 from bus.messages.store import (
     BlobChunk,

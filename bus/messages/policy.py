@@ -26,6 +26,10 @@ class TensorSpec:
             raise ValidationError(f"bad shape {self.shape}")
 
 
+ACTION_SPACES = ("delta", "absolute")
+"""A cell's action spaces (actors.sim.action_space): delta actions or absolute pose targets."""
+
+
 @dataclass(frozen=True)
 class PolicySpec:
     """What a policy consumes and produces; checked against the cell before loading.
@@ -34,15 +38,19 @@ class PolicySpec:
     """
 
     TYPE: ClassVar[str] = "PolicySpec"
-    SCHEMA: ClassVar[int] = 1
+    SCHEMA: ClassVar[int] = 2  # 2: action_space
     obs: Mapping[str, TensorSpec]
     action_dim: int
     n_obs_steps: int = 2
     horizon: int = 16
     n_action_steps: int = 8
     algorithm: str = "diffusion"
+    action_space: str = "delta"
+    """The action space of the episodes it was trained on, which a cell must share."""
 
     def __post_init__(self) -> None:
+        if self.action_space not in ACTION_SPACES:
+            raise ValidationError(f"action_space must be one of {ACTION_SPACES}")
         for key in self.obs:
             check_id(key, "observation key")
         for name in ("action_dim", "n_obs_steps", "horizon", "n_action_steps"):
@@ -58,7 +66,7 @@ class CheckpointAnnouncement:
     """Published on ``Keys.checkpoint(policy)``: a new checkpoint blob is in the store."""
 
     TYPE: ClassVar[str] = "CheckpointAnnouncement"
-    SCHEMA: ClassVar[int] = 1
+    SCHEMA: ClassVar[int] = 2  # 2: its spec's action_space
     policy: str
     version: str
     sha256: str

@@ -23,6 +23,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from bus.messages import PolicySpec
+from policies.action_repr import ActionRepr
 from policies.algorithms import ObservedKeys
 from policies.diffusion.normalizer import LinearNormalizer
 from policies.diffusion.obs_encoder import ObsEncoder
@@ -83,6 +84,9 @@ class DiffusionConfig(ObservedKeys):
     """Per key (an obs key or ``action``): limits (the default: per-dimension min-max to
     [-1, 1]), max_abs (one scale shared by all such keys: the reference's low-dim obs rule) or
     identity (quaternions; delta actions already in [-1, 1]). See normalizer.py."""
+    action_rotation: Literal["axis_angle", "rotation_6d"] = "axis_angle"
+    """How action dims 3:6 (the rotation) are modelled: as the cell's axis-angle, or as 6-D
+    (the reference's choice for absolute pose targets; policies.action_repr)."""
 
     def __post_init__(self) -> None:
         if self.horizon % 2 ** (len(self.down_dims) - 1):
@@ -109,8 +113,9 @@ class DiffusionPolicy(nn.Module):
             {k: spec.obs[k].shape for k in config.obs_keys}, config.image_keys, config.crop_hw,
             config.num_keypoints, config.image_feature_dim,
         )  # fmt: skip
+        self.action_repr = ActionRepr(config.action_rotation, spec.action_dim)
         self.model = ConditionalUnet1D(
-            spec.action_dim, self.obs_encoder.output_dim * config.n_obs_steps,
+            self.action_repr.dim, self.obs_encoder.output_dim * config.n_obs_steps,
             config.diffusion_step_embed_dim, config.down_dims, config.kernel_size,
             config.n_groups, config.cond_predict_scale,
         )  # fmt: skip
@@ -148,7 +153,8 @@ class DiffusionPolicy(nn.Module):
         (Random crops of image keys are drawn per process: the same distribution, not the
         same draws.)"""
         cond = self._global_cond(batch["obs"], generator)  # type: ignore[arg-type]
-        action = self.normalizer.normalize("action", batch["action"].float())  # type: ignore[union-attr]
+        action = self.normalizer.normalize(
+            "action", self.action_repr.encode(batch["action"].float()))  # type: ignore[union-attr]
         dev = action.device
         lo, hi, n = rows if rows is not None else (0, action.shape[0], action.shape[0])
         if hi - lo != action.shape[0]:
@@ -168,12 +174,12 @@ class DiffusionPolicy(nn.Module):
         n = num_inference_steps or cfg.num_inference_steps
         cond = self._global_cond(obs, generator)
         b, dev = cond.shape[0], cond.device
-        x = torch.randn((b, cfg.horizon, self.spec.action_dim), generator=generator).to(dev)
+        x = torch.randn((b, cfg.horizon, self.action_repr.dim), generator=generator).to(dev)
         for t in self.scheduler.timesteps(n):
             tt = torch.full((b,), t, dtype=torch.long, device=dev)
             eps = self.model(x, tt, cond).to(x.dtype)
             x = self.scheduler.step(eps, t, x, n, method, generator)
-        actions = self.normalizer.unnormalize("action", x)
+        actions = self.action_repr.decode(self.normalizer.unnormalize("action", x))
         start = cfg.n_obs_steps - 1
         return actions[:, start : start + cfg.n_action_steps]
 

@@ -109,7 +109,7 @@ class IDQLPolicy(DiffusionPolicy):
     def __init__(self, config: IDQLConfig, spec: PolicySpec):
         super().__init__(config, spec)
         obs_dim = config.n_obs_steps * sum(math.prod(spec.obs[k].shape) for k in config.obs_keys)
-        self.critic = IQLCritic(obs_dim, config.n_action_steps * spec.action_dim,
+        self.critic = IQLCritic(obs_dim, config.n_action_steps * self.action_repr.dim,
                                 config.critic_hidden)  # fmt: skip
         self.last_terms: dict[str, torch.Tensor] = {}
         """The loss terms of the last ``compute_loss`` (actor, v, q), detached."""
@@ -126,11 +126,12 @@ class IDQLPolicy(DiffusionPolicy):
         return torch.cat(parts, dim=1)
 
     def critic_action(self, chunk: torch.Tensor) -> torch.Tensor:
-        """(B,Ta,Da) unnormalised executed chunk -> (B, Ta*Da) normalised, flattened."""
+        """(B,Ta,Da) unnormalised executed chunk of cell actions -> (B, Ta*Da') normalised,
+        flattened, in the actor's action representation (Da' dims: policies.action_repr)."""
         ta = self.config.n_action_steps
         if chunk.shape[1] != ta:
             raise ValueError(f"chunk has {chunk.shape[1]} actions, the critic scores Ta={ta}")
-        return self.normalizer.normalize("action", chunk.float()).flatten(1)
+        return self.normalizer.normalize("action", self.action_repr.encode(chunk.float())).flatten(1)
 
     def executed(self, action: torch.Tensor) -> torch.Tensor:
         """(B,T,Da) window actions -> (B,Ta,Da): the ones predict_action would execute."""

@@ -25,7 +25,7 @@ class FakePolicy:
         self.blob = blob
         self.spec = PolicySpec(obs={}, action_dim=7)
 
-    def check_cell(self, obs_spec, action_dim) -> None:
+    def check_cell(self, obs_spec, action_dim, action_space="delta") -> None:
         assert action_dim == 7
 
 

@@ -15,7 +15,13 @@ import pytest
 
 from actors import demo
 from autoil.episodes_cmd import main as episodes_main
-from autoil.robomimic_io import RobomimicFileError, cell_config_from_env_args, sorted_demo_names
+from actors.sim.robosuite_cell import SimCellConfig
+from autoil.robomimic_io import (
+    RobomimicFileError,
+    cell_config_from_env_args,
+    env_args,
+    sorted_demo_names,
+)
 from bus.messages import Tag
 from episodes.format import Episode, read_episode, write_episode
 from episodes.store_client import fetch_episode, list_episodes
@@ -248,8 +254,15 @@ def test_env_args_of_older_robomimic_files() -> None:
     got = (cfg.task, cfg.robot, cfg.controller, cfg.control_hz)
     assert got == ("PickPlaceCan", "Panda", "OSC_POSE", 20.0)
     assert cfg.cameras == ("agentview", "robot0_eye_in_hand") and cfg.camera_hw == (84, 84)
+    assert cfg.action_space == "delta"
     meta["env_kwargs"]["use_camera_obs"] = False
     assert cell_config_from_env_args(meta, task="Lift").cameras == ()
+    # absolute targets: robomimic's abs datasets (control_delta false), robosuite 1.5 input_type
+    meta["env_kwargs"]["controller_configs"]["control_delta"] = False
+    assert cell_config_from_env_args(meta).action_space == "absolute"
+    new = env_args(SimCellConfig(task="Lift", action_space="absolute"))
+    assert new["env_kwargs"]["controller_configs"]["body_parts"]["right"]["input_type"] == "absolute"
+    assert cell_config_from_env_args(new).action_space == "absolute"
     assert sorted_demo_names(["demo_10", "demo_2", "demo_1"]) == ["demo_1", "demo_2", "demo_10"]
     with pytest.raises(RobomimicFileError):
         sorted_demo_names(["demo_1", "mask"])

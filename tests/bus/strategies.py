@@ -128,6 +128,7 @@ def messages_of(cls: type) -> st.SearchStrategy:
         f.name: (
             st.just(64 * "a")
             if f.name == "sha256"
+            else st.sampled_from(m.ACTION_SPACES) if f.name == "action_space"
             else st.just(False) if (cls is m.EpisodeChunk and f.name == "final") else _for_type(hints[f.name])
         )
         for f in dataclasses.fields(cls)

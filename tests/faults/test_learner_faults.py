@@ -26,7 +26,7 @@ OBS = {"robot0_eef_pos": ((3,), "float32"), "robot0_eef_quat": ((4,), "float32")
 
 
 class AnyCell(FakePolicy):
-    def check_cell(self, obs_spec, action_dim) -> None:  # noqa: ANN001
+    def check_cell(self, obs_spec, action_dim, action_space="delta") -> None:  # noqa: ANN001
         pass
 
 

@@ -62,6 +62,7 @@ CASES = [
     ("policy", "sampler", "ddpm", "actions"),
     ("policy", "num_inference_steps", 4, "actions"),
     ("policy", "normalization", {"robot0_eef_pos": "max_abs", "action": "identity"}, "weights"),
+    ("policy", "action_rotation", "rotation_6d", "shapes"),
     ("data", "sources", ("human",), "weights"),
     ("data", "autonomous_filter", "all", "weights"),
     ("data", "mixture", "weighted", "weights"),
