@@ -198,6 +198,19 @@ def test_grid_shares_round_0_and_resumes_a_cell_killed_in_round_1(tmp_path: Path
     for p in (r0, r1):
         assert set(p["data"]["human_ids"] + p["data"]["autonomous_ids"]) <= stored
         assert set(p["evaluation"]["episode_ids"]) <= stored
+    # absolute pose targets throughout ([actor] action_space): every stored episode, and both
+    # policies' checkpoints (6-D rotations inside, cell actions out)
+    from episodes.format import read_meta
+    from episodes.meta_record import episode_action_space
+
+    files = list((run / "store").rglob("*.mcap"))
+    assert len(files) >= len(stored) and {episode_action_space(read_meta(f).extra)
+                                           for f in files} == {"absolute"}  # fmt: skip
+    sidecars = [json.loads(f.read_text()) for f in run.rglob("checkpoints/*.json")]
+    assert {c["algorithm"] for c in sidecars} >= {"diffusion", "idql"}
+    spaces = {(c["spec"]["action_space"], c["config"]["policy"]["action_rotation"])
+              for c in sidecars}  # fmt: skip
+    assert spaces == {("absolute", "rotation_6d")}
 
     # the grid's tables, from the two reports; rebuilt alike by `autoil experiment report`
     res = json.loads((out / "results.json").read_text())
