@@ -74,4 +74,4 @@ def test_the_study_grids_are_shipped() -> None:
     assert {p.stem for p in GRIDS} == {
         "lift_pilot", "lift_plateau", "lift_scales", "lift_strategies", "lift_rounds",
         "lift_offline_rl", "lift_policies", "lift_seeds", "square_image_scales", "lift_guided",
-        "lift_novelty", "lift_novelty_embedding", "lift_ood"}  # fmt: skip
+        "lift_novelty", "lift_novelty_embedding", "lift_ood", "lift_scales_seeds"}  # fmt: skip
