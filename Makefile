@@ -9,7 +9,7 @@ export PYOPENGL_PLATFORM ?= egl
 .PHONY: setup run test test-long test-multihost test-faults bench clean help lerobot-venv
 
 help:
-	@echo "make run    - set up .venv, then run the recipe on configs/lift_smoke.toml (~45 min)"
+	@echo "make run    - set up .venv, then run the recipe on configs/lift_smoke.toml (~20 min)"
 	@echo "make test   - set up .venv, then run the test suite (TEST_WORKERS=3 parallel workers)"
 	@echo "make test-long - the long variants that make test leaves out (marker: long)"
 	@echo "make test-multihost - the multi-host tests on network namespaces, long variant (root)"
