@@ -25,8 +25,12 @@ SUITE: tuple[tuple[str, list[str], list[str]], ...] = (
      ["--task", "NutAssemblySquare", "--episodes", "3"]),
     ("actor_overhead.py", ["--episodes", "3", "--repeats", "3"], ["--episodes", "1", "--repeats", "1"]),
     ("store_ingest.py", [], ["--episodes", "4"]),
-    ("train_step.py", [], ["--iters", "2"]),
-    ("inference.py", [], ["--repeat", "3"]),
+    ("train_step.py", ["--config", "configs/lift_smoke.toml", "--threads", "1"],
+     ["--config", "configs/lift_smoke.toml", "--iters", "2"]),
+    ("train_step.py", ["--threads", "1"], ["--iters", "2"]),
+    ("inference.py", ["--config", "configs/lift_smoke.toml", "--threads", "1"],
+     ["--config", "configs/lift_smoke.toml", "--repeat", "3"]),
+    ("inference.py", ["--threads", "1"], ["--repeat", "3"]),
     ("data_loading.py", [], ["--batches", "20", "--steps", "2"]),
     ("checkpoint_propagation.py", [], ["--actors", "1"]),
     ("success_detectors.py", [], []),
@@ -36,6 +40,23 @@ SUITE: tuple[tuple[str, list[str], list[str]], ...] = (
 )  # fmt: skip
 
 
+REFERENCE = REPO / "runs" / "reference"
+"""bench/reference.sh puts the reference Diffusion Policy here (diffusion_policy/, deps/)."""
+SIDE_BY_SIDE = ("train_step.py", "inference.py")
+"""Timed against the reference in the same process when it is present."""
+
+
+def reference_args() -> list[str]:
+    """``--reference ...`` for the side-by-side scripts, or [] (said loudly) without it."""
+    ref, deps = REFERENCE / "diffusion_policy", REFERENCE / "deps"
+    if (ref / "diffusion_policy").is_dir() and (deps / "diffusers").is_dir():
+        return ["--reference", str(ref), "--reference-path", str(deps)]
+    print(f"== NOTE: no reference Diffusion Policy under {REFERENCE}: train_step.py and "
+          "inference.py time autoil alone; `bash bench/reference.sh` fetches it for the "
+          "side-by-side ratios", flush=True)  # fmt: skip
+    return []
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true")
@@ -43,6 +64,7 @@ def main() -> int:
     args = p.parse_args()
     env = dict(os.environ, PYTHONPATH=str(REPO), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     failed = 0
+    ref = reference_args()
     for script, full, quick in SUITE:
         if args.only and args.only not in script:
             continue
@@ -50,7 +72,7 @@ def main() -> int:
         if not path.exists():
             print(f"== {script}: not present yet, skipped", flush=True)
             continue
-        argv = quick if args.quick else full
+        argv = (quick if args.quick else full) + (ref if script in SIDE_BY_SIDE else [])
         print(f"== {script} {' '.join(argv)}", flush=True)
         t0 = time.monotonic()
         rc = subprocess.call([sys.executable, str(path), *argv], cwd=REPO, env=env)

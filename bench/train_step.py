@@ -70,7 +70,8 @@ def main(argv: list[str] | None = None) -> int:
                              cfg.n_groups, cfg.cond_predict_scale).to(dev)  # fmt: skip
     nets = {"ours": step_fn(ours, False)}
     if args.reference:
-        sys.path[:0] = [*args.reference_path, args.reference]
+        sys.path.insert(0, args.reference)  # its packages after ours: our numpy, torch, PIL win
+        sys.path.extend(args.reference_path)
         ref = build_reference(ours, cfg, da, gc).to(dev)
         nets["reference"] = step_fn(ref, True)
     x = torch.randn(args.batch, cfg.horizon, da, device=dev)
