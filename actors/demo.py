@@ -35,7 +35,6 @@ from actors.demonstrators import DemoConfig
 from actors.policies import ScriptedPolicy
 from actors.recorder import ChunkPipe, EpisodeRecorder
 from actors.runner import EpisodeLimits
-from actors.sim.action_space import ACTION_SPACES
 from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
 from actors.sinks import (
     DirectorySink, StoreDelivery, claim_slot, conflict_message, default_spool_dir,
@@ -45,6 +44,7 @@ from bus.config import config_hash
 from bus.errors import BusError, ConfigError
 from bus.flags import add_bus_flags, resolve, setup_logging
 from bus.keys import check_id
+from bus.messages.policy import ACTION_SPACES
 
 
 def build_parser() -> argparse.ArgumentParser:

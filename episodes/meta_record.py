@@ -132,10 +132,8 @@ def episode_action_space(extra: Any) -> str:
     """The action space (``delta`` / ``absolute``, actors.sim.action_space) an episode's
     ``meta.extra`` records in its cell config; absent, as in episodes of other sources or older
     ones: ``delta``. ValueError for an unknown one."""
-    from bus.messages.policy import ACTION_SPACES
+    from bus.messages.policy import check_action_space
 
     text = (extra or {}).get("cell_config")
-    space = str(json.loads(text).get("action_space", "delta")) if text else "delta"
-    if space not in ACTION_SPACES:
-        raise ValueError(f"episode action space must be one of {ACTION_SPACES}, got {space!r}")
-    return space
+    space = json.loads(text).get("action_space", "delta") if text else "delta"
+    return check_action_space(str(space))

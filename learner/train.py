@@ -224,9 +224,10 @@ def build_policy(cfg: ExperimentConfig, dataset: WindowDataset) -> tuple[Any, tu
         raise ConfigError(f"finetune: the parent checkpoint is {parent.ALGORITHM!r}, [policy] "
                           f"is {algorithm_of(cfg.policy)!r}")  # fmt: skip
     mine = getattr(cfg.policy, "action_rotation", "axis_angle")
-    if getattr(parent.config, "action_rotation", "axis_angle") != mine:
-        raise ConfigError(f"finetune: the parent checkpoint models rotations as "
-                          f"{parent.config.action_rotation!r}, [policy] as {mine!r}")  # fmt: skip
+    theirs = getattr(parent.config, "action_rotation", "axis_angle")
+    if theirs != mine:
+        raise ConfigError(f"finetune: the parent checkpoint models rotations as {theirs!r}, "
+                          f"[policy] as {mine!r}")  # fmt: skip
     return parent.train(), (meta.version,)
 
 

@@ -16,13 +16,10 @@ axis-angle has angle in [0, pi].
 
 from __future__ import annotations
 
-from typing import Literal
-
 import numpy as np
 import torch
 
 ACTION_ROTATIONS = ("axis_angle", "rotation_6d")
-RotationRepr = Literal["axis_angle", "rotation_6d"]
 
 
 def rotvec_to_matrix(v: torch.Tensor) -> torch.Tensor:

@@ -26,14 +26,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from bus.messages.policy import ACTION_SPACES
-
-
-def check_action_space(space: str) -> str:
-    """``space`` if it is one of ACTION_SPACES; ValueError naming them otherwise."""
-    if space not in ACTION_SPACES:
-        raise ValueError(f"action space must be one of {ACTION_SPACES}, got {space!r}")
-    return space
+from bus.messages.policy import check_action_space
 
 
 def configure(arm_part: dict[str, Any], space: str, controller: str) -> None:

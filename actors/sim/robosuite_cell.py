@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from actors.sim import initial_state as _initial_state
-from actors.sim.action_space import check_action_space, configure, delta_to_absolute
+from actors.sim.action_space import configure, delta_to_absolute
 from actors.sim.initial_state import InitialState
 from actors.sim.privileged import privileged
 from actors.sim.quiet import import_robosuite
@@ -36,6 +36,7 @@ from actors.sim.render import (
     release_render_context,
     upright,
 )
+from bus.messages.policy import check_action_space
 
 _HORIZONS = {"Lift": 200, "NutAssemblySquare": 400, "PickPlaceCan": 400, "Stack": 300}
 
@@ -115,14 +116,14 @@ def _controller_config(robot: str, controller: str, action_space: str = "delta")
 
     config = load_composite_controller_config(controller="BASIC", robot=robot)
     parts = config["body_parts"]  # robosuite 1.5 names the arm parts "right" and "left"
-    arms = parts.get("arms") or {k: parts[k] for k in ("right", "left") if k in parts}
-    owner = parts["arms"] if "arms" in parts else parts
-    for name, part in arms.items():
-        if part["type"] != controller:
+    for name in ("right", "left"):
+        if name not in parts:
+            continue
+        if parts[name]["type"] != controller:
             new = load_part_controller_config(default_controller=controller)
-            new["gripper"] = part.get("gripper", {"type": "GRIP"})
-            owner[name] = new
-        configure(owner[name], action_space, controller)
+            new["gripper"] = parts[name].get("gripper", {"type": "GRIP"})
+            parts[name] = new
+        configure(parts[name], action_space, controller)
     return config
 
 

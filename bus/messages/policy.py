@@ -30,6 +30,13 @@ ACTION_SPACES = ("delta", "absolute")
 """A cell's action spaces (actors.sim.action_space): delta actions or absolute pose targets."""
 
 
+def check_action_space(space: str) -> str:
+    """``space`` if it is one of ACTION_SPACES; ValidationError (a ValueError) otherwise."""
+    if space not in ACTION_SPACES:
+        raise ValidationError(f"action space must be one of {ACTION_SPACES}, got {space!r}")
+    return space
+
+
 @dataclass(frozen=True)
 class PolicySpec:
     """What a policy consumes and produces; checked against the cell before loading.
@@ -49,8 +56,7 @@ class PolicySpec:
     """The action space of the episodes it was trained on, which a cell must share."""
 
     def __post_init__(self) -> None:
-        if self.action_space not in ACTION_SPACES:
-            raise ValidationError(f"action_space must be one of {ACTION_SPACES}")
+        check_action_space(self.action_space)
         for key in self.obs:
             check_id(key, "observation key")
         for name in ("action_dim", "n_obs_steps", "horizon", "n_action_steps"):
