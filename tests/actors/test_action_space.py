@@ -49,8 +49,8 @@ def test_a_scripted_demo_moves_an_absolute_cell_as_a_delta_one():
     # the same motion (float rounding only; reading the pose one substep stale gave 1.1 here)
     assert np.abs(delta_states - abs_states).max() < 1e-6
     assert delta_ok and abs_ok
-    # ... from other actions: absolute targets in the base frame, not deltas in [-1, 1]
-    assert np.abs(delta_actions).max() <= 1.0
+    # ... from other actions: absolute targets in the base frame, not the deltas passed through
+    assert np.abs(abs_actions[:, :6] - delta_actions[:, :6]).min(axis=0).max() > 0.1
     assert np.abs(abs_actions[:, 3:6]).max() > 1.5  # a top-down grasp: rotation angle near pi
     assert np.abs(abs_actions[:, 6] - delta_actions[:, 6]).max() == 0.0  # the gripper as it was
 
@@ -171,7 +171,10 @@ def test_a_6d_diffusion_policy_trains_samples_cell_actions_and_round_trips(tmp_p
     assert policy.model.final_conv[-1].out_channels == 10  # the U-Net models 6-D rotations
     # the normaliser was fitted on encoded actions: 6-D entries of rotation matrices
     stats = policy.normalizer.stats("action")
-    assert stats["min"].shape == (10,) and float(stats["max"][3:9].abs().max()) <= 1.0 + 1e-6
+    encoded = policy.action_repr.encode_np(dataset.actions)
+    assert stats["min"].shape == (10,)
+    assert np.allclose(stats["min"].numpy(), encoded.min(0))
+    assert np.allclose(stats["max"].numpy(), encoded.max(0))
     if algorithm == "idql":  # the critic scores chunks in the actor's representation
         assert policy.critic_action(torch.zeros(2, 4, 7)).shape == (2, 4 * 10)
     result = train(cfg, dataset, tmp_path, progress=False)
