@@ -94,10 +94,10 @@ test-multihost: $(STAMP)
 	AUTOIL_MULTIHOST_LONG=1 $(BIN)/python -m pytest -q -m multihost tests/multihost
 
 # Long fault-injection / fuzzing runs, the ACL wildcard attacks and at-least-once tagging; the
-# suites render RELIABILITY.md from what they ran (tests/faults/recorder.py: SUITES).
-FAULT_SUITES := tests/faults tests/bus/test_acl_wildcards.py tests/bus/test_acl_cells.py tests/success/test_at_least_once.py
+# suites render RELIABILITY.md from what they ran. The list is tests/faults/recorder.py's SUITES.
 test-faults: $(STAMP)
-	AUTOIL_LONG_FAULTS=1 AUTOIL_WRITE_RELIABILITY=1 $(BIN)/python -m pytest -q $(FAULT_SUITES)
+	AUTOIL_LONG_FAULTS=1 AUTOIL_WRITE_RELIABILITY=1 $(BIN)/python -m pytest -q \
+	  $$($(BIN)/python -c 'from tests.faults.recorder import SUITES; print(*SUITES)')
 
 bench: $(STAMP)
 	$(BIN)/python bench/run_all.py
