@@ -37,6 +37,7 @@ SUITE: tuple[tuple[str, list[str], list[str]], ...] = (
     ("reset_turnaround.py", [], ["--episodes", "10"]),
     ("telemetry_overhead.py", ["--episodes", "3", "--repeats", "4"], ["--episodes", "1", "--repeats", "1"]),
     ("scaling.py", [], ["--actors", "1", "--followers", "1", "--clients", "1", "--episodes", "2"]),
+    ("gpu_estimate.py", [], ["--sim-steps", "16"]),
 )  # fmt: skip
 
 

@@ -74,4 +74,29 @@ def test_the_study_grids_are_shipped() -> None:
     assert {p.stem for p in GRIDS} == {
         "lift_pilot", "lift_plateau", "lift_scales", "lift_strategies", "lift_rounds",
         "lift_offline_rl", "lift_policies", "lift_seeds", "square_image_scales", "lift_guided",
-        "lift_novelty", "lift_novelty_embedding", "lift_ood", "lift_scales_seeds"}  # fmt: skip
+        "lift_novelty", "lift_novelty_embedding", "lift_ood", "lift_scales_seeds",
+        "lift_rounds_seeds"}  # fmt: skip
+
+
+def test_the_gpu_grid_trains_the_studys_diffusion_policy() -> None:
+    """square_image_scales.toml: the study's scales, evaluation and Diffusion Policy
+    (../shared/STUDY.md, "Defaults"), not the reference paper's larger image U-Net."""
+    from autoil.experiment.grid import load_grid
+    from learner.train import load_experiment
+    from learner.variants import experiment_tables
+
+    grid = load_grid(STUDY / "square_image_scales.toml")
+    assert {(c.data["recipe"]["n_human"], c.data["recipe"]["n_autonomous_kept"])
+            for c in grid.cells} == {(10, 100), (10, 500), (50, 100), (50, 500)}  # fmt: skip
+    for cell in grid.cells:
+        exp = load_experiment(experiment_tables(cell.data))
+        p, t = exp.policy, exp.train
+        assert cell.data["recipe"]["task"] == "NutAssemblySquare"
+        assert cell.data["recipe"]["eval_trials"] == 200
+        assert (tuple(p.down_dims), p.diffusion_step_embed_dim, p.image_feature_dim) == (
+            (256, 512, 1024), 256, 256)
+        assert (p.horizon, p.n_obs_steps, p.n_action_steps, p.kernel_size, p.n_groups) == (
+            16, 2, 8, 5, 8)
+        assert (p.num_train_timesteps, p.sampler, p.num_inference_steps) == (100, "ddim", 10)
+        assert (t.steps, t.batch_size, t.lr, t.weight_decay, t.lr_warmup_steps) == (
+            500_000, 64, 1e-4, 1e-6, 1000)
