@@ -138,6 +138,15 @@ def hms(s: float) -> str:
     return f"{s / 3600:.1f} h" if s >= 3600 else f"{s / 60:.0f} min"
 
 
+def span(low: float, high: float) -> str:
+    """"1.2 h", "1.1-1.2 h" or "50 min-1.2 h": the physics-only and llvmpipe-rendered bounds of a time."""
+    a, b = hms(low), hms(high)
+    if a == b:
+        return a
+    same_unit = a.split()[1] == b.split()[1]
+    return f"{a.split()[0]}-{b}" if same_unit else f"{a}-{b}"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--grid", type=Path, default=Path("configs/study/square_image_scales.toml"))
@@ -222,12 +231,14 @@ def main(argv: list[str] | None = None) -> int:
               + f" at {' / '.join(f'{t:.0f}' for t in args.gpu_tflops)} TFLOP/s; "
               f"{g['eval_episodes']} eval + {collect} collection episodes on {k} actors "
               f"({ep_s['physics']:.0f}-{ep_s['llvmpipe']:.0f} s each) -> "
-              f"{hms(g['sim_s']['physics'])}-{hms(g['sim_s']['llvmpipe'])}", flush=True)  # fmt: skip
+              f"{span(g['sim_s']['physics'], g['sim_s']['llvmpipe'])}; the cell: "
+              + " / ".join(span(v + g["sim_s"]["physics"], v + g["sim_s"]["llvmpipe"])
+                           for v in g["train_s"].values()), flush=True)  # fmt: skip
     for t in args.gpu_tflops:
         low, high = (sum(r["runs"]["grid"]["train_s"][t] + r["runs"]["grid"]["sim_s"][n]
                          for r in rows) for n in ("physics", "llvmpipe"))  # fmt: skip
         print(f"  the grid's cells one after another on one GPU node, at {t:.0f} TFLOP/s: "
-              f"{hms(low)}-{hms(high)}")
+              f"{span(low, high)}")
     out = {"grid": str(args.grid), "cell": cell.id, "parameters": n_params, "batch": batch,
            "threads": args.threads, "torch": torch.__version__, "horizon": horizon,
            "actors": k, "assumed_gpu_tflops": args.gpu_tflops, "assumed_chunk_s": args.chunk_s,
