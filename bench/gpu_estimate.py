@@ -55,7 +55,8 @@ from learner.train import load_experiment  # noqa: E402
 from learner.variants import experiment_tables  # noqa: E402
 from policies.diffusion import DiffusionConfig, DiffusionPolicy  # noqa: E402
 
-LOWDIM = {"object": 14, "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+LOWDIM = {"object": 14,  # Square's object state (Lift's is 10)
+          "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
 STUDY_SQUARE = {10: 0.155, 50: 0.445}
 """The study's behaviour-cloning success on Square at low / med H (../shared/STUDY.md)."""
 H100_BF16_DENSE_TFLOPS = 989.0
@@ -164,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     grid = load_grid(args.grid)
+    if not 0 <= args.cell < len(grid.cells):
+        p.error(f"--cell {args.cell}: the grid has cells 0..{len(grid.cells) - 1}")
     cell = grid.cells[args.cell]
     policy, batch = build(cell.data)
     n_params = sum(x.numel() for x in policy.parameters())
