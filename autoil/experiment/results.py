@@ -256,7 +256,8 @@ def variant_lines(res: dict[str, Any]) -> list[str]:
 
 
 def plot(res: dict[str, Any], path: Path) -> Path | None:
-    """Bar chart of each finished cell's final success rate with its 95 % interval."""
+    """Bar chart of each finished cell's final success rate with its 95 % interval, beside its
+    round 0 (pi_0, on the same trials) where the cell ran rounds after it."""
     done = [r for r in res["cells"] if r["done"] and r.get("final")]
     if not done:
         return None
@@ -265,17 +266,28 @@ def plot(res: dict[str, Any], path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rates = [r["final"]["success_rate"] for r in done]
-    lo = [r - r0["final"]["ci95"][0] for r, r0 in zip(rates, done)]
-    hi = [r0["final"]["ci95"][1] - r for r, r0 in zip(rates, done)]
     labels = [f"{r['id']}\n" + "\n".join(f"{k.rsplit('.', 1)[-1]}={v}" for k, v in r["axes"].items())
               for r in done]  # fmt: skip
-    fig, ax = plt.subplots(figsize=(max(4.0, 1.1 * len(done) + 1), 3.6))
-    ax.bar(range(len(done)), rates, yerr=[lo, hi], capsize=4, color="#4c72b0")
+    widest = max(len(line) for label in labels for line in label.split("\n"))
+    per_bar = max(1.1, 0.07 * widest + 0.2)  # inches: a 7-pt label line of ``widest`` characters
+    fig, ax = plt.subplots(figsize=(max(4.0, per_bar * len(done) + 1), 3.6))
+    series = [("final", "final policy", "#4c72b0")]
+    if any(r.get("final_round") and r.get("round0") for r in done):
+        series.insert(0, ("round0", "round 0 (pi_0)", "#a6a6a6"))
+    width = 0.8 / len(series)
+    for j, (key, name, color) in enumerate(series):
+        xs = [i + (j - (len(series) - 1) / 2) * width for i, r in enumerate(done) if r.get(key)]
+        rs = [r[key] for r in done if r.get(key)]
+        rates = [x["success_rate"] for x in rs]
+        err = [[v - x["ci95"][0] for v, x in zip(rates, rs)],
+               [x["ci95"][1] - v for v, x in zip(rates, rs)]]  # fmt: skip
+        ax.bar(xs, rates, width, yerr=err, capsize=3, color=color, label=name)
     ax.set_xticks(range(len(done)), labels, fontsize=7)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (95% CI)")
-    ax.set_title(f"{res['name']}: final policy per cell")
+    ax.set_title(f"{res['name']}: success per cell")
+    if len(series) > 1:
+        ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
