@@ -269,7 +269,7 @@ def plot(res: dict[str, Any], path: Path) -> Path | None:
     labels = [f"{r['id']}\n" + "\n".join(f"{k.rsplit('.', 1)[-1]}={v}" for k, v in r["axes"].items())
               for r in done]  # fmt: skip
     widest = max(len(line) for label in labels for line in label.split("\n"))
-    per_bar = max(1.1, 0.07 * widest + 0.2)  # inches: a 7-pt label line of ``widest`` characters
+    per_bar = max(1.1, 0.055 * widest + 0.2)  # inches: a 7-pt label line of ``widest`` characters
     fig, ax = plt.subplots(figsize=(max(4.0, per_bar * len(done) + 1), 3.6))
     series = [("final", "final policy", "#4c72b0")]
     if any(r.get("final_round") and r.get("round0") for r in done):
