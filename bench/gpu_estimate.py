@@ -140,7 +140,8 @@ def hms(s: float) -> str:
 
 
 def span(low: float, high: float) -> str:
-    """"1.2 h", "1.1-1.2 h" or "50 min-1.2 h": the physics-only and llvmpipe-rendered bounds of a time."""
+    """"1.2 h", "1.1-1.2 h" or "50 min-1.2 h": a time's physics-only and llvmpipe-rendered
+    bounds."""
     a, b = hms(low), hms(high)
     if a == b:
         return a
@@ -217,15 +218,17 @@ def main(argv: list[str] | None = None) -> int:
         ep_s = {name: horizon * s + chunks_per_ep * args.chunk_s for name, s in
                 (("llvmpipe", sim_s), ("physics", sim_phys))}  # fmt: skip
         row = {"cell": c.id, "label": c.label(), "attempts_per_round": attempts,
-               "forks_after": fork.stage if fork else None, "episode_s": ep_s, "runs": {}}  # fmt: skip
+               "forks_after": fork.stage if fork else None, "episode_s": ep_s,
+               "runs": {}}  # fmt: skip
         for where in ("alone", "grid"):
             episodes = eval_eps[where] + collect
             gpu_bound = episodes * chunks_per_ep * args.chunk_s  # chunks served one at a time
             sim = {n: max(episodes * e / k, gpu_bound) for n, e in ep_s.items()}
             train = {t: trainings[where] * steps * m["train_flops"] / (t * 1e12)
                      for t in args.gpu_tflops}  # fmt: skip
-            row["runs"][where] = {"trainings": trainings[where], "eval_episodes": eval_eps[where],
-                                  "collect_episodes": collect, "sim_s": sim, "train_s": train}  # fmt: skip
+            row["runs"][where] = {"trainings": trainings[where],
+                                  "eval_episodes": eval_eps[where], "collect_episodes": collect,
+                                  "sim_s": sim, "train_s": train}  # fmt: skip
         rows.append(row)
         g = row["runs"]["grid"]
         print(f"  {c.id} ({c.label()}){' forks after ' + fork.stage if fork else ''}: "

@@ -75,7 +75,8 @@ def test_the_study_grids_are_shipped() -> None:
         "lift_pilot", "lift_plateau", "lift_scales", "lift_strategies", "lift_rounds",
         "lift_offline_rl", "lift_policies", "lift_seeds", "square_image_scales", "lift_guided",
         "lift_novelty", "lift_novelty_embedding", "lift_ood", "lift_scales_seeds",
-        "lift_rounds_seeds", "lift_scales_nh5", "lift_strategies_seeds", "lift_offline_rl_seeds"}  # fmt: skip
+        "lift_rounds_seeds", "lift_scales_nh5", "lift_strategies_seeds",
+        "lift_offline_rl_seeds"}  # fmt: skip
 
 
 def test_the_gpu_grid_trains_the_studys_diffusion_policy() -> None:
