@@ -50,38 +50,25 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from autoil.experiment.grid import load_grid, plan  # noqa: E402
 from autoil.recipe.config import RecipeConfig  # noqa: E402
 from bus import config as cfglib  # noqa: E402
-from bus.messages import PolicySpec, TensorSpec  # noqa: E402
 from learner.train import load_experiment  # noqa: E402
 from learner.variants import experiment_tables  # noqa: E402
 from policies.diffusion import DiffusionConfig, DiffusionPolicy  # noqa: E402
 
-LOWDIM = {"object": 14,  # Square's object state (Lift's is 10)
-          "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+from inference import build_policy, fake_obs  # noqa: E402  (bench/inference.py)
+
 STUDY_SQUARE = {10: 0.155, 50: 0.445}
 """The study's behaviour-cloning success on Square at low / med H (../shared/STUDY.md)."""
 H100_BF16_DENSE_TFLOPS = 989.0
 
 
 def build(data: dict) -> tuple[DiffusionPolicy, int]:
+    """The cell's policy (untrained: its work, not its weights, is measured) and batch size."""
     exp = load_experiment(experiment_tables(data))
-    cfg = exp.policy
-    if not isinstance(cfg, DiffusionConfig):
-        raise SystemExit(f"bench/gpu_estimate.py: Diffusion Policy cells only (this one: {cfg})")
+    if not isinstance(exp.policy, DiffusionConfig):
+        raise SystemExit(f"bench/gpu_estimate.py: Diffusion Policy cells only (this one: "
+                         f"{exp.policy})")  # fmt: skip
     hw = tuple(data.get("actor", {}).get("image_hw", (84, 84)))
-    obs = {k: TensorSpec((LOWDIM.get(k, 3),), "float32") for k in cfg.obs_keys}
-    obs |= {k: TensorSpec((*hw, 3), "uint8") for k in cfg.image_keys}
-    spec = PolicySpec(obs=obs, action_dim=7, n_obs_steps=cfg.n_obs_steps, horizon=cfg.horizon,
-                      n_action_steps=cfg.n_action_steps)  # fmt: skip
-    policy = DiffusionPolicy(cfg, spec)
-    rng = np.random.default_rng(0)
-    policy.normalizer.fit({k: rng.normal(size=(100, *obs[k].shape)) for k in cfg.obs_keys}
-                          | {"action": rng.uniform(-1, 1, (100, 7))})  # fmt: skip
-    return policy, exp.train.batch_size
-
-
-def fake_obs(policy: DiffusionPolicy, b: int, t: int) -> dict[str, torch.Tensor]:
-    return {k: (torch.randint(0, 256, (b, t, *s.shape), dtype=torch.uint8) if s.dtype == "uint8"
-                else torch.randn(b, t, *s.shape)) for k, s in policy.spec.obs.items()}  # fmt: skip
+    return build_policy(exp.policy, hw), exp.train.batch_size
 
 
 def measure_policy(policy: DiffusionPolicy, batch: int) -> dict[str, float]:
@@ -209,40 +196,33 @@ def main(argv: list[str] | None = None) -> int:
         fork = forks.get(c.index)
         stages = list(c.keys)
         shared = set(stages[: stages.index(fork.stage) + 1]) if fork else set()
-        trainings = {"alone": r.rounds + 1, "grid": r.rounds + 1 - ("train-0" in shared)}
-        eval_eps = {"alone": r.eval_trials * (r.rounds + 1),
-                    "grid": r.eval_trials * (r.rounds + 1 - ("eval-0" in shared))}  # fmt: skip
+        trainings = r.rounds + 1 - ("train-0" in shared)
+        eval_eps = r.eval_trials * (r.rounds + 1 - ("eval-0" in shared))
         collect = attempts * r.rounds
+        episodes = eval_eps + collect
         # one episode on one actor: the horizon's steps + its chunks, with llvmpipe's cameras
         # (upper bound) and with physics alone (a GPU node's rendering: lower bound)
         ep_s = {name: horizon * s + chunks_per_ep * args.chunk_s for name, s in
                 (("llvmpipe", sim_s), ("physics", sim_phys))}  # fmt: skip
-        row = {"cell": c.id, "label": c.label(), "attempts_per_round": attempts,
-               "forks_after": fork.stage if fork else None, "episode_s": ep_s,
-               "runs": {}}  # fmt: skip
-        for where in ("alone", "grid"):
-            episodes = eval_eps[where] + collect
-            gpu_bound = episodes * chunks_per_ep * args.chunk_s  # chunks served one at a time
-            sim = {n: max(episodes * e / k, gpu_bound) for n, e in ep_s.items()}
-            train = {t: trainings[where] * steps * m["train_flops"] / (t * 1e12)
-                     for t in args.gpu_tflops}  # fmt: skip
-            row["runs"][where] = {"trainings": trainings[where],
-                                  "eval_episodes": eval_eps[where], "collect_episodes": collect,
-                                  "sim_s": sim, "train_s": train}  # fmt: skip
-        rows.append(row)
-        g = row["runs"]["grid"]
+        gpu_bound = episodes * chunks_per_ep * args.chunk_s  # chunks served one at a time
+        sim = {n: max(episodes * e / k, gpu_bound) for n, e in ep_s.items()}
+        train = {t: trainings * steps * m["train_flops"] / (t * 1e12) for t in args.gpu_tflops}
+        rows.append({"cell": c.id, "label": c.label(), "attempts_per_round": attempts,
+                     "forks_after": fork.stage if fork else None, "trainings": trainings,
+                     "eval_episodes": eval_eps, "collect_episodes": collect, "episode_s": ep_s,
+                     "sim_s": sim, "train_s": train})  # fmt: skip
         print(f"  {c.id} ({c.label()}){' forks after ' + fork.stage if fork else ''}: "
-              f"{g['trainings']} x {steps:,} steps -> "
-              + " / ".join(f"{hms(v)}" for v in g["train_s"].values())
+              f"{trainings} x {steps:,} steps -> "
+              + " / ".join(hms(v) for v in train.values())
               + f" at {' / '.join(f'{t:.0f}' for t in args.gpu_tflops)} TFLOP/s; "
-              f"{g['eval_episodes']} eval + {collect} collection episodes on {k} actors "
+              f"{eval_eps} eval + {collect} collection episodes on {k} actors "
               f"({ep_s['physics']:.0f}-{ep_s['llvmpipe']:.0f} s each) -> "
-              f"{span(g['sim_s']['physics'], g['sim_s']['llvmpipe'])}; the cell: "
-              + " / ".join(span(v + g["sim_s"]["physics"], v + g["sim_s"]["llvmpipe"])
-                           for v in g["train_s"].values()), flush=True)  # fmt: skip
+              f"{span(sim['physics'], sim['llvmpipe'])}; the cell: "
+              + " / ".join(span(v + sim["physics"], v + sim["llvmpipe"])
+                           for v in train.values()), flush=True)  # fmt: skip
     for t in args.gpu_tflops:
-        low, high = (sum(r["runs"]["grid"]["train_s"][t] + r["runs"]["grid"]["sim_s"][n]
-                         for r in rows) for n in ("physics", "llvmpipe"))  # fmt: skip
+        low, high = (sum(r["train_s"][t] + r["sim_s"][n] for r in rows)
+                     for n in ("physics", "llvmpipe"))  # fmt: skip
         print(f"  the grid's cells one after another on one GPU node, at {t:.0f} TFLOP/s: "
               f"{span(low, high)}")
     out = {"grid": str(args.grid), "cell": cell.id, "parameters": n_params, "batch": batch,

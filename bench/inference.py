@@ -27,21 +27,32 @@ import torch
 from bus.config import read_toml
 from bus.messages import PolicySpec, TensorSpec
 from learner.train import load_experiment
-from policies.diffusion import DiffusionPolicy
+from policies.diffusion import DiffusionConfig, DiffusionPolicy
 
 LOWDIM = {"object": 10, "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
 
 
-def make_policy(config_path: str, device: torch.device) -> DiffusionPolicy:
-    cfg = load_experiment(read_toml(config_path)).policy
+def build_policy(cfg: DiffusionConfig, image_hw: tuple[int, int] = (84, 84)) -> DiffusionPolicy:
+    """An untrained policy of ``cfg`` for 7-D actions, low-dim keys of LOWDIM's sizes and
+    ``image_hw`` cameras, its normaliser fitted on random data."""
     obs = {k: TensorSpec((LOWDIM.get(k, 3),), "float32") for k in cfg.obs_keys}
-    obs |= {k: TensorSpec((84, 84, 3), "uint8") for k in cfg.image_keys}
+    obs |= {k: TensorSpec((*image_hw, 3), "uint8") for k in cfg.image_keys}
     policy = DiffusionPolicy(cfg, PolicySpec(obs=obs, action_dim=7, n_obs_steps=cfg.n_obs_steps,
                                              horizon=cfg.horizon, n_action_steps=cfg.n_action_steps))  # fmt: skip
     rng = np.random.default_rng(0)
     policy.normalizer.fit({k: rng.normal(size=(100, *obs[k].shape)) for k in cfg.obs_keys}
                           | {"action": rng.uniform(-1, 1, (100, 7))})  # fmt: skip
-    return policy.to(device).eval()
+    return policy
+
+
+def fake_obs(policy: DiffusionPolicy, b: int, t: int) -> dict[str, torch.Tensor]:
+    """Random observations (B, T, ...) of the policy's spec: uint8 images, normal low-dim."""
+    return {k: (torch.randint(0, 256, (b, t, *s.shape), dtype=torch.uint8) if s.dtype == "uint8"
+                else torch.randn(b, t, *s.shape)) for k, s in policy.spec.obs.items()}  # fmt: skip
+
+
+def make_policy(config_path: str, device: torch.device) -> DiffusionPolicy:
+    return build_policy(load_experiment(read_toml(config_path)).policy).to(device).eval()
 
 
 def make_reference(policy: DiffusionPolicy, sampler: str, steps: int) -> object:
@@ -91,8 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     dev = torch.device(args.device)
     policy = make_policy(args.config, dev)
     gen = torch.Generator().manual_seed(0)
-    obs = {k: (torch.randint(0, 256, (1, 2, *s.shape), dtype=torch.uint8) if s.dtype == "uint8"
-               else torch.randn(1, 2, *s.shape)).to(dev) for k, s in policy.spec.obs.items()}  # fmt: skip
+    obs = {k: v.to(dev) for k, v in fake_obs(policy, 1, 2).items()}
     print(f"inference, {args.config}: down_dims {list(policy.config.down_dims)}, "
           f"{sum(x.numel() for x in policy.model.parameters()):,} U-Net parameters, B=1, "
           f"{args.device}, {args.threads} threads, torch {torch.__version__}, "
