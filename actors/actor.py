@@ -331,6 +331,8 @@ def _swap(collector: Collector, follower: CheckpointFollower, hb: Heartbeat,
     Returns False when stopped while waiting."""
     waited = 0.0
     while (latest := follower.latest()) is None:
+        if follower.refused:  # the pinned version: waiting cannot fix it
+            raise ConfigError(f"{cfg.cell} cannot run the pinned checkpoint {follower.refused}")
         hb.tick("waiting_for_checkpoint")
         if waited % 10 == 0:
             print(f"{cfg.cell}: waiting for a checkpoint of {cfg.checkpoint_policy!r}"

@@ -69,6 +69,9 @@ class CheckpointFollower:
                       "bad_signature": 0, "replayed": 0}  # fmt: skip
         self._newest_t = 0  # the newest announcement time offered: older ones are replays
         self.last_error = ""
+        self.refused = ""
+        """Why the pinned version can never be served (unfit for this cell, unloadable, unsigned);
+        empty while it may still arrive. The actor stops on it rather than wait forever."""
         self._ready: tuple[str, Any] | None = None
         self._ready_t = 0
         self._seen: collections.OrderedDict[str, None] = collections.OrderedDict()
@@ -108,7 +111,7 @@ class CheckpointFollower:
             except SignatureError as exc:  # unsigned or forged: waiting will not fix it
                 self.stats["refused"] += 1
                 self.stats["bad_signature"] += 1
-                self.last_error = f"{name}: {exc}"
+                self.last_error = self.refused = f"{name}: {exc}"
                 log.error("pinned checkpoint %s refused: %s", name, exc)
                 return
             except (BusError, MessageError) as exc:  # not stored (yet), or the store is away
@@ -117,7 +120,7 @@ class CheckpointFollower:
                 continue
             except Exception as exc:  # unloadable or unfit: waiting will not fix it
                 self.stats["errors"] += 1
-                self.last_error = f"{name}: {type(exc).__name__}: {exc}"
+                self.last_error = self.refused = f"{name}: {type(exc).__name__}: {exc}"
                 log.error("pinned checkpoint %s refused: %s", name, self.last_error)
                 return
             with self._lock:

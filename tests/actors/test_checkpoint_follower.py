@@ -78,3 +78,40 @@ def test_follow_fetch_verify_and_refuse(procs: Procs, tmp_path: Path) -> None:
         assert wait(lambda: late.latest() is not None) and late.latest()[0] == "v1"
         follower.stop()
         late.stop()
+
+
+class MisfitPolicy(FakePolicy):
+    """A checkpoint that outputs delta actions, for a cell that takes absolute ones."""
+
+    def check_cell(self, obs_spec, action_dim, action_space="delta") -> None:
+        raise ValueError(f"policy outputs delta actions, the cell takes {action_space} ones")
+
+
+def test_a_pinned_checkpoint_the_cell_cannot_run_stops_the_actor(procs: Procs,
+                                                                 tmp_path: Path) -> None:  # fmt: skip
+    """The recipe pins each stage's version: one the cell refuses can never arrive, so the actor
+    stops naming the reason (it waited forever before: a stage that hung, not an error)."""
+    import threading
+    from types import SimpleNamespace
+
+    import pytest
+
+    from actors.actor import _swap
+    from bus.errors import ConfigError
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    procs.start("-m", "autoil.cli", "store", "--root", str(tmp_path), "--listen", ep,
+                wait_for="serving")  # fmt: skip
+    with Bus(BusConfig(connect=(ep,)), "learner", "l0") as learner, \
+            Bus(BusConfig(connect=(ep,)), "actor", "a0") as actor:  # fmt: skip
+        put_blob(learner, learner.keys.store_checkpoints("put"), "dp.v1", blob(1), "{}")
+        follower = CheckpointFollower(actor, "dp", OBS_SPEC, 7, loader=MisfitPolicy,
+                                      pinned="v1", action_space="absolute")  # fmt: skip
+        follower.start()
+        assert wait(lambda: bool(follower.refused)), follower.last_error
+        assert "the cell takes absolute ones" in follower.refused and follower.latest() is None
+        hb = SimpleNamespace(tick=lambda *a, **k: None)
+        cfg = SimpleNamespace(cell="cell-0", checkpoint_policy="dp")
+        with pytest.raises(ConfigError, match="cell-0 cannot run the pinned checkpoint dp.v1"):
+            _swap(SimpleNamespace(), follower, hb, threading.Event(), cfg)
+        follower.stop()

@@ -106,6 +106,7 @@ def test_pinned_versions_are_verified_from_the_store(store_factory, tmp_path: Pa
         f.start()
         assert wait(lambda: f.latest() is not None or f.stats["bad_signature"] > 0)  # noqa: B023
         outcome[version] = "loaded" if f.latest() else "refused"
+        assert bool(f.refused) == (outcome[version] == "refused")  # the actor stops on it
         f.stop()
     assert outcome == {"v1": "loaded", "v2": "refused", "v3": "refused"}, outcome
     record("security", "pinned checkpoint without a valid signature",
