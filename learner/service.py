@@ -113,6 +113,7 @@ class Learner:
         self.untagged_skipped: list[str] = []
         """Autonomous episodes the newest selection left out because no tag had reached them."""
         self.hb = Heartbeat(bus, state="idle", stall_after_s=cfg.stall_after_s)
+        self.hb.tick(policy=self.policy)  # the conductor checks at start that each policy has one
         self.telemetry = LearnerTelemetry(TelemetryPublisher(bus, cfg.node_id))
         bus.queryable(bus.keys.train_request(), TrainRequest, self._on_request)
         bus.queryable(bus.keys.checkpoint(self.policy), None, lambda _k, _r: self.latest)

@@ -59,6 +59,8 @@ class Conductor:
         """Steps of every evaluation trial (recorded in the evaluation records)."""
         self.human_file = str(Path(self.recipe.human_file).resolve()) if (
             self.recipe.human_file) else ""  # fmt: skip
+        if self.recipe.human == "robomimic":
+            self._check_human_file()
         self.connect, self.telemetry, self.bus_args = connect, telemetry, bus_args
         self.secrets = Path(secrets) if secrets is not None else None
         if self.secrets is not None:
@@ -111,6 +113,30 @@ class Conductor:
             self.public_key = (self.secrets / "checkpoint-signing.pub").resolve()
         self.train_progress: dict[str, float] = {}
         """The newest ``train`` telemetry of the learner (step, loss, samples/s)."""
+
+    def _check_human_file(self) -> None:
+        """The robomimic file's demos act in the action space of the recipe's cells: a policy
+        trained on delta actions cannot drive a cell that takes absolute targets (or back)."""
+        import h5py
+
+        from actors.actor import ActorConfig
+        from autoil.robomimic_import import file_cell_config
+        from autoil.robomimic_io import RobomimicFileError
+
+        cells = cfglib.load(ActorConfig, self.data, "actor").action_space
+        try:
+            with h5py.File(self.human_file, "r") as f:
+                if not isinstance(f.get("data"), h5py.Group):
+                    raise RobomimicFileError("no 'data' group (not a robomimic dataset)")
+                demos = file_cell_config(f["data"], self.recipe.task).action_space
+        except (OSError, RobomimicFileError) as exc:
+            raise ConfigError(f"recipe.human_file {self.human_file}: {exc}") from exc
+        if demos != cells:
+            raise ConfigError(f"recipe.human_file {self.human_file}: its demos act in {demos} "
+                              f"actions, the recipe's cells take {cells} ones ([actor] "
+                              "action_space): a policy trained on them could not drive the "
+                              "cells. Set [actor] action_space = "
+                              f'"{demos}", or record the demos in {cells} actions')  # fmt: skip
 
     # -- services -------------------------------------------------------------------------------
     def bus_flags(self, role: str = "operator", cell: str = "") -> list[str]:
@@ -176,6 +202,7 @@ class Conductor:
         self.bus.subscribe(self.bus.keys.operator_requests_all(), OperatorRequest,
                            lambda _k, req: self._operator_needed(req))  # fmt: skip
         self._wait_for_roles(("store", "learner", "success"))
+        self.wait_for_learners()
 
     def _operator_needed(self, req: Any) -> None:
         """Print the request; in simulation, resolve it after ``sim_operator_s``."""
@@ -212,6 +239,40 @@ class Conductor:
                                   f"{timeout_s:.0f} s: start them (see deploy/README.md) or run "
                                   "without --connect")  # fmt: skip
             time.sleep(0.3)
+
+    def learners_needed(self) -> dict[str, str]:
+        """{policy: what it is} of every policy this recipe trains (A for pi_0; B, with
+        ``[policy_b]``, for rounds >= 1): each needs a learner serving it."""
+        out = {self.experiment.policy.name: "algorithm A, [policy]"}
+        if self.experiment_b is not None and self.recipe.rounds:
+            out.setdefault(self.experiment_b.policy.name, "algorithm B, [policy_b]")
+        return out
+
+    def wait_for_learners(self, timeout_s: float = 60.0) -> None:
+        """Before any stage: a learner on the bus serves each policy of :meth:`learners_needed`
+        (its heartbeat's ``policy``), so a missing one is named now, not at train-1 after
+        minutes of collection."""
+        from bus.liveness import survey
+
+        need = self.learners_needed()
+        deadline = time.monotonic() + timeout_s
+        while True:
+            served = {m.info.get("policy") for m in survey(self.bus) if m.role == "learner"}
+            missing = [p for p in need if p not in served]
+            if not missing:
+                return
+            self.procs.check(self.services)
+            if time.monotonic() > deadline:
+                have = ", ".join(sorted(p for p in served if p)) or "none"
+                start = "; ".join(
+                    f"'{p}' ({need[p]}): autoil learner --config {self.config_path}"
+                    + (" --variant b --id learner-b" if need[p].startswith("algorithm B") else "")
+                    for p in missing)  # fmt: skip
+                raise RecipeError(f"no learner on the bus at {self.endpoint} trains "
+                                  f"{', '.join(repr(p) for p in missing)} (learners serve: "
+                                  f"{have}); this recipe needs one per policy. Start {start} "
+                                  "(see deploy/README.md)")  # fmt: skip
+            time.sleep(0.5)
 
     def close(self) -> None:
         self.procs.stop_all()

@@ -289,3 +289,23 @@ def test_import_falls_back_to_states_when_replay_deviates(
     for key, arr in orig.steps.obs.items():
         assert new.steps.obs[key].shape == arr.shape and new.steps.obs[key].dtype == arr.dtype
         np.testing.assert_array_equal(new.steps.obs[key][0], arr[0], err_msg=key)
+
+
+def test_a_recipe_refuses_demos_in_another_action_space(exported: Path, tmp_path: Path) -> None:
+    """recipe.human = "robomimic" with delta demos for cells that take absolute targets: refused
+    before anything starts (the run used to train on them, then hang in eval-0)."""
+    from autoil.recipe.conductor import Conductor
+    from bus.errors import ConfigError
+    from tests.recipe.test_run import TINY
+
+    text = TINY.read_text()
+    assert 'action_space = "absolute"' in text  # the tiny recipe's cells take absolute targets
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(text.replace('name = "tiny"', f'name = "tiny"\nhuman = "robomimic"\n'
+                                f'human_file = "{exported}"', 1))  # fmt: skip
+    with pytest.raises(ConfigError, match="its demos act in delta actions, the recipe's cells "
+                                          "take absolute ones"):  # fmt: skip
+        Conductor(cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists()  # nothing written
+    cfg.write_text(cfg.read_text().replace('action_space = "absolute"', 'action_space = "delta"'))
+    Conductor(cfg, tmp_path / "run2")  # the same file for delta cells: accepted

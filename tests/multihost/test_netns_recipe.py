@@ -25,9 +25,13 @@ def test_tiny_recipe_across_hosts(fleet_factory, transport: str) -> None:
     # a secure fleet requires signed checkpoints: the key make_fleet_secrets.py made
     sign = (["--set", f'learner.signing_key="{fleet.work / "secrets" / "checkpoint-signing.key"}"']
             if transport == "tls" else [])  # fmt: skip
-    fleet.start("learner", fleet.lan["store"],
-                autoil("learner", "--config", str(TINY), "--work-dir", str(fleet.work / "learner"),
-                       *t.client_flags("learner"), *sign), "serving")  # fmt: skip
+    # one learner per policy the recipe trains: A (pi_0, [policy]) and B ([policy_b], rounds
+    # >= 1); the conductor checks both are there before its first stage
+    for name, variant in (("learner", []), ("learner-b", ["--variant", "b", "--id", "learner-b"])):
+        fleet.start(name, fleet.lan["store"],
+                    autoil("learner", "--config", str(TINY), *variant, "--work-dir",
+                           str(fleet.work / name), *t.client_flags("learner"), *sign),
+                    "serving")  # fmt: skip
     if transport == "tls":  # one identity per role: cells actor, reset service reset, us operator
         bus = ["--fleet-secrets", str(fleet.work / "secrets")]
         router = f"tls/{fleet.lan['router'].ip}:7447"

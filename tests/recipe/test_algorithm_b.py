@@ -106,3 +106,29 @@ def test_the_learner_of_the_policy_answers() -> None:
     assert not got.ok and "dp-tiny" in got.reason
     with pytest.raises(TimeoutError, match="no learner answered"):
         stages._ask_learners(SimpleNamespace(bus=_Bus([])), req)
+
+
+def test_a_missing_learner_of_algorithm_b_is_named_at_start(procs, tmp_path: Path) -> None:  # noqa: ANN001
+    """A fleet with a learner for algorithm A only: the conductor names the missing policy and
+    how to start its learner before any stage, not at train-1 after minutes of collection."""
+    from autoil.recipe.config import RecipeError
+    from bus.config import BusConfig
+    from bus.session import Bus
+    from tests.conftest import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    procs.start("-m", "autoil.cli", "store", "--root", str(tmp_path / "store"), "--listen", ep,
+                wait_for="serving")  # fmt: skip
+    procs.start("-m", "autoil.cli", "learner", "--config", str(TINY), "--work-dir",
+                str(tmp_path / "learner"), "--connect", ep, wait_for="serving",
+                timeout_s=120)  # fmt: skip
+    c = Conductor(TINY, tmp_path / "run", connect=(ep,))
+    assert c.learners_needed() == {"dp-tiny": "algorithm A, [policy]",
+                                   "idql-tiny": "algorithm B, [policy_b]"}  # fmt: skip
+    c.bus = Bus(BusConfig(connect=(ep,)), "recipe", "recipe-test")
+    try:
+        with pytest.raises(RecipeError, match=r"no learner .* trains 'idql-tiny' \(learners "
+                                              r"serve: dp-tiny\).*--variant b --id learner-b"):
+            c.wait_for_learners(timeout_s=3)
+    finally:
+        c.close()

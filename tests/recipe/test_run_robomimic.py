@@ -24,8 +24,10 @@ def test_human_demos_from_a_robomimic_file(tmp_path: Path) -> None:
     from episodes.format import read_episode, write_episode
     from replay_store.config import Layout
 
+    # in the tiny recipe's action space (absolute targets): a file of delta demos is refused
+    # up front (tests/autoil/test_robomimic.py)
     assert demo.main(["--env", "Lift", "--episodes", "3", "--out", str(tmp_path / "demos"),
-                      "--max-steps", "60"]) == 0  # fmt: skip
+                      "--max-steps", "60", "--action-space", "absolute"]) == 0  # fmt: skip
     layout = Layout(tmp_path / "root")  # an offline store root of those demos
     for path in (tmp_path / "demos").glob("*.mcap"):
         ep = read_episode(path)
