@@ -49,9 +49,9 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
     toml.write_text("[actor]\nquality = 0.9\n[reset]\ntimeout_s = 60.0\n")  # wall clock: loaded 2 cores
     client = ("--mode", "client", "--connect", ep, "--set", "bus.heartbeat_interval_s=0.5")
     n_eps = 10 if LONG else 2  # cell-1: stopped after its first, collects its second meanwhile
-    # cell-0's first run asks for more than it can collect before its kill point (it is killed
-    # whatever it asked for, so the surplus costs nothing); after the restart, n_after
-    first_eps, n_after = (40, 10) if LONG else (20, 1)
+    # cell-0's first run collects until it is killed (--episodes 0: it cannot finish before its
+    # kill point, whatever the machine's speed); after the restart, n_after
+    first_eps, n_after = 0, (10 if LONG else 1)
     args = {
         "router": ("router", "--listen", ep),
         "store": ("store", "--root", str(root), *client),
@@ -102,6 +102,9 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
             time.sleep(rng.uniform(0.5, 6.0 if LONG else 3.0))  # while the fleet collects
             if procs[name].poll() is not None:
                 continue  # an actor that already finished
+            if name == "cell-0":  # the state its kill needs: collecting, past one more episode
+                wait_log(logs / "cell-0.log", "cell-0: episode ", 240,
+                         after=len(log_text(logs / "cell-0.log")))  # fmt: skip
             procs[name].kill()
             procs[name].wait(10)
             killed.append(name)
