@@ -6,11 +6,12 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup run test test-long test-multihost test-faults bench clean help lerobot-venv
+.PHONY: setup run check test test-long test-multihost test-faults bench clean help lerobot-venv
 
 help:
-	@echo "make run    - set up .venv, then run the recipe on configs/lift_smoke.toml (~20 min)"
-	@echo "make test   - set up .venv, then run the test suite (TEST_WORKERS=3 parallel workers)"
+	@echo "make run    - set up .venv, then run the recipe on configs/lift_smoke.toml (~12-16 min)"
+	@echo "make test   - set up .venv, make check, then the test suite (TEST_WORKERS=3 workers)"
+	@echo "make check  - style (ruff check, ruff format --check), types (mypy), layering (lint-imports)"
 	@echo "make test-long - the long variants that make test leaves out (marker: long)"
 	@echo "make test-multihost - the multi-host tests on network namespaces, long variant (root)"
 	@echo "make test-faults - fault injection, fuzzing, security: long variants; rewrites RELIABILITY.md"
@@ -28,7 +29,7 @@ unexport PYTHONDONTWRITEBYTECODE
 PACKAGES := autoil actors bus episodes learner policies replay_store reset_service success telemetry
 WARM_IMPORTS := torch, torch.optim, torch._dynamo, safetensors.torch, mujoco, zenoh, rerun, numpy, \
 	scipy.spatial, matplotlib.pyplot, mcap.reader, PIL.Image, msgpack, zstandard, hypothesis, \
-	pytest, xdist, autoil.cli, autoil.run_cmd, autoil.eval_cmd, actors.actor, actors.demo, \
+	pytest, xdist, autoil.cli, autoil.commands.run_cmd, autoil.commands.eval_cmd, actors.actor, actors.demo, \
 	learner.service, learner.train_cli, success.service, replay_store.service, reset_service.service
 
 LOCKS := requirements/heavy.lock requirements/rest.lock
@@ -70,13 +71,21 @@ run: $(STAMP)
 	$(BIN)/python -m autoil.cli run $(RUN_CONFIG) --out $(RUN_OUT) \
 		$(if $(wildcard $(RUN_OUT)/state.json),--resume,)
 
-# Two workers: most tests wait on processes, the bus or the simulator of another process, so two
-# keep a 2-core machine busy (docs/testing.md has the measurements).
+# Three workers: most tests wait on processes, the bus or the simulator of another process, so
+# three keep a 2-core machine busy (docs/testing.md has the measurements).
 TEST_WORKERS ?= 3
 PYTEST_PAR := -n $(TEST_WORKERS) --dist loadscope --no-loadscope-reorder
 # scopes: tests/conftest.py (pytest_xdist_make_scheduler); order: its SLOW_FIRST (xdist would sort by test count)
 
-test: $(STAMP)
+# Style, types and layering, in a few seconds (pyproject.toml: [tool.ruff], [tool.mypy] strict on
+# bus/ and episodes/, [tool.importlinter]: the floors of docs/design-notes.md's map, no circles).
+check: $(STAMP)
+	$(BIN)/ruff check --no-cache .
+	$(BIN)/ruff format --check --no-cache .
+	$(BIN)/mypy
+	$(BIN)/lint-imports --no-cache
+
+test: check
 	$(BIN)/python -m pytest -q $(PYTEST_PAR) -m "not long" --durations=30
 
 # lerobot's own LeRobotDataset, to check autoil's LeRobot export/import against it: a side venv

@@ -15,9 +15,8 @@ exit; whatever is not yet acknowledged stays in the spool and is sent on the nex
 
 from __future__ import annotations
 
-import logging
 import argparse
-import sys
+import logging
 import threading
 import time
 from collections.abc import Mapping
@@ -37,14 +36,14 @@ from actors.reset_exec import (
 from actors.runner import SUCCESS_RULES, EpisodeLimits
 from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
 from actors.sim.variants import parse_variant
-from actors.sinks import StoreDelivery, conflict_message, default_spool_dir
-from actors.spool import SpoolFull, SpoolLocked
+from actors.sinks import EXITS, StoreDelivery, default_spool_dir
 from bus import config as cfglib
-from bus.errors import BusError, ConfigError
-from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
+from bus.errors import ConfigError
+from bus.flags import add_bus_flags, resolve
 from bus.keys import check_id
 from bus.liveness import Heartbeat
 from bus.messages import CellStatus
+from bus.runner import run_command
 from bus.signing import Verifier, require_signing
 
 log = logging.getLogger("autoil.actor")
@@ -138,8 +137,8 @@ class ActorConfig:
     so only ``object_mass_scale`` is allowed with ``follow_resets``."""
     collection: str = ""
     """A label of what this collection is for (``meta.extra["collection"]``,
-    ``EpisodeRow.collection``): the recipe marks out-of-distribution evaluation and failure-guided episodes with it; empty:
-    an ordinary collection."""
+    ``EpisodeRow.collection``): the recipe marks out-of-distribution evaluation and
+    failure-guided episodes with it; empty: an ordinary collection."""
 
     def __post_init__(self) -> None:
         try:
@@ -147,14 +146,17 @@ class ActorConfig:
         except ValueError as exc:
             raise ConfigError(f"actor.variant: {exc}") from None
         if self.follow_resets and "object_xy_scale" in variant:
-            raise ConfigError("actor.variant object_xy_scale with follow_resets: a cell that "
-                              "follows resets starts where the reset service's plan says; set [reset] "
-                              "variant_scale and variant_fraction instead")  # fmt: skip
+            raise ConfigError(
+                "actor.variant object_xy_scale with follow_resets: a cell that "
+                "follows resets starts where the reset service's plan says; set [reset] "
+                "variant_scale and variant_fraction instead"
+            )
         if self.collection:
             check_id(self.collection, "actor.collection")
         if self.success_rule not in SUCCESS_RULES:
-            raise ConfigError(f"actor.success_rule must be one of {SUCCESS_RULES}, got "
-                              f"{self.success_rule!r}")  # fmt: skip
+            raise ConfigError(
+                f"actor.success_rule must be one of {SUCCESS_RULES}, got {self.success_rule!r}"
+            )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -162,31 +164,65 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cell", help="cell id")
     p.add_argument("--env", dest="task", help="robosuite task")
     p.add_argument("--policy", choices=("scripted", "keyboard", "spacemouse", "learned"))
-    p.add_argument("--checkpoint-policy", dest="checkpoint_policy",
-                   help="policy name to follow (with --policy learned)")  # fmt: skip
-    p.add_argument("--checkpoint-version", dest="checkpoint_version",
-                   help="pin that checkpoint version (with --policy learned)")  # fmt: skip
+    p.add_argument(
+        "--checkpoint-policy",
+        dest="checkpoint_policy",
+        help="policy name to follow (with --policy learned)",
+    )
+    p.add_argument(
+        "--checkpoint-version",
+        dest="checkpoint_version",
+        help="pin that checkpoint version (with --policy learned)",
+    )
     p.add_argument("--episodes", type=int, help="episodes to collect (0: until stopped)")
     p.add_argument("--seed", type=int)
     p.add_argument("--spool", dest="spool_dir", help="spool directory")
     p.add_argument("--deliver-timeout", dest="deliver_timeout_s", type=float)
-    p.add_argument("--telemetry", action="store_true", help="publish live telemetry (autoil viewer)")
-    p.add_argument("--follow-resets", dest="follow_resets", action="store_true", default=None,
-                   help="run the reset service's plans before every episode")  # fmt: skip
-    p.add_argument("--reset-fail-prob", dest="reset_fail_prob", type=float,
-                   help="simulation: injected failure probability of reset primitives")  # fmt: skip
-    p.add_argument("--reset-trajectory", dest="reset_trajectory",
-                   help="trajectory file (.npy or episode .mcap) replay_trajectory plays")  # fmt: skip
+    p.add_argument(
+        "--telemetry", action="store_true", help="publish live telemetry (autoil viewer)"
+    )
+    p.add_argument(
+        "--follow-resets",
+        dest="follow_resets",
+        action="store_true",
+        default=None,
+        help="run the reset service's plans before every episode",
+    )
+    p.add_argument(
+        "--reset-fail-prob",
+        dest="reset_fail_prob",
+        type=float,
+        help="simulation: injected failure probability of reset primitives",
+    )
+    p.add_argument(
+        "--reset-trajectory",
+        dest="reset_trajectory",
+        help="trajectory file (.npy or episode .mcap) replay_trajectory plays",
+    )
     add_bus_flags(p)
     return p
 
 
 def _config(args: argparse.Namespace, data: dict) -> ActorConfig:
     cfg = cfglib.load(ActorConfig, data, "actor")
-    flags = {k: v for k in ("cell", "task", "policy", "episodes", "seed", "spool_dir",
-                            "deliver_timeout_s", "checkpoint_policy", "checkpoint_version",
-                            "follow_resets", "reset_fail_prob", "reset_trajectory")
-             if (v := getattr(args, k)) is not None}  # fmt: skip
+    flags = {
+        k: v
+        for k in (
+            "cell",
+            "task",
+            "policy",
+            "episodes",
+            "seed",
+            "spool_dir",
+            "deliver_timeout_s",
+            "checkpoint_policy",
+            "checkpoint_version",
+            "follow_resets",
+            "reset_fail_prob",
+            "reset_trajectory",
+        )
+        if (v := getattr(args, k)) is not None
+    }
     cfg = replace(cfg, **flags)
     if args.telemetry:
         cfg = replace(cfg, telemetry=True)
@@ -207,45 +243,81 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
     """Collect until ``cfg.episodes`` are done or ``stop`` is set; returns episodes collected."""
     bus = store.bus
     if cfg.policy == "learned":  # before the simulator is built: fail fast
-        require_signing(bus.authenticated, bool(cfg.checkpoint_public_key),
-                        cfg.allow_unsigned_checkpoints, "a learned actor needs "
-                        "actor.checkpoint_public_key (the learner's public key)",
-                        "actor.allow_unsigned_checkpoints", log)  # fmt: skip
+        require_signing(
+            bus.authenticated,
+            bool(cfg.checkpoint_public_key),
+            cfg.allow_unsigned_checkpoints,
+            "a learned actor needs actor.checkpoint_public_key (the learner's public key)",
+            "actor.allow_unsigned_checkpoints",
+            log,
+        )
     hb = Heartbeat(bus, state="starting")
     send_status = bus.publisher(bus.keys.cell_status(cfg.cell), best_effort=True)
     with hb.busy("starting", STARTUP_MAX_S):
         variant = parse_variant(cfg.variant)
-        cell = RobosuiteCell(SimCellConfig(
-            task=cfg.task, cameras=cfg.cameras, camera_hw=cfg.image_hw,
-            cheap_render=cfg.cheap_render, seed=cfg.seed, horizon=cfg.horizon or None,
-            action_space=cfg.action_space,
-            object_mass_scale=variant.get("object_mass_scale", 1.0)))  # fmt: skip
+        cell = RobosuiteCell(
+            SimCellConfig(
+                task=cfg.task,
+                cameras=cfg.cameras,
+                camera_hw=cfg.image_hw,
+                cheap_render=cfg.cheap_render,
+                seed=cfg.seed,
+                horizon=cfg.horizon or None,
+                action_space=cfg.action_space,
+                object_mass_scale=variant.get("object_mass_scale", 1.0),
+            )
+        )
     collector = None
     try:
         follower = None
         if cfg.policy == "learned":
             import torch  # one intra-op thread: cells share cores, and spinning OpenMP threads
+
             torch.set_num_threads(max(1, cfg.torch_threads))  # of several cells starve each other
-            verifier = Verifier.from_file(cfg.checkpoint_public_key) if (
-                cfg.checkpoint_public_key) else None  # fmt: skip
-            follower = CheckpointFollower(bus, cfg.checkpoint_policy, cell.obs_spec, cell.action_dim,
-                                          pinned=cfg.checkpoint_version or None,
-                                          verifier=verifier,
-                                          action_space=cell.action_space)  # fmt: skip
+            verifier = (
+                Verifier.from_file(cfg.checkpoint_public_key)
+                if (cfg.checkpoint_public_key)
+                else None
+            )
+            follower = CheckpointFollower(
+                bus,
+                cfg.checkpoint_policy,
+                cell.obs_spec,
+                cell.action_dim,
+                pinned=cfg.checkpoint_version or None,
+                verifier=verifier,
+                action_space=cell.action_space,
+            )
             follower.start()
             policy = None
         else:
             policy = _make_policy(cfg, cell)
         source = cfg.source or ("autonomous" if cfg.policy == "learned" else "human")
-        identity = CollectorIdentity(cfg.cell, source, cfg.run_id, cfg.round, cfg_hash,
-                                     collection=cfg.collection, variant=cfg.variant)  # fmt: skip
+        identity = CollectorIdentity(
+            cfg.cell,
+            source,
+            cfg.run_id,
+            cfg.round,
+            cfg_hash,
+            collection=cfg.collection,
+            variant=cfg.variant,
+        )
         recorder = EpisodeRecorder(store.pipe, cfg.chunk_steps)
-        limits = EpisodeLimits(max_steps=cell.horizon, n_action_steps=cfg.n_action_steps,
-                               success_rule=cfg.success_rule)  # fmt: skip
+        limits = EpisodeLimits(
+            max_steps=cell.horizon, n_action_steps=cfg.n_action_steps, success_rule=cfg.success_rule
+        )
         tel = _telemetry(cfg, store) if cfg.telemetry else None
-        collector = Collector(cell, policy, recorder, identity, limits, on_step=hb.tick,
-                              telemetry=tel, busy=hb.busy,
-                              object_xy_scale=variant.get("object_xy_scale", 1.0))  # fmt: skip
+        collector = Collector(
+            cell,
+            policy,
+            recorder,
+            identity,
+            limits,
+            on_step=hb.tick,
+            telemetry=tel,
+            busy=hb.busy,
+            object_xy_scale=variant.get("object_xy_scale", 1.0),
+        )
         if cfg.follow_resets:
             return _follow_resets(cfg, bus, cell, collector, hb, stop, follower)
         done = 0
@@ -257,10 +329,19 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
             summary = collector.run_one(seed=cfg.seed + done)
             done += 1
             hb.tick("ready", episodes=str(done), last=summary.episode_id)
-            send_status(CellStatus(cell=cfg.cell, state="ready", episode_id=summary.episode_id,
-                                   t_unix_ns=time.time_ns()))  # fmt: skip
-            print(f"{cfg.cell}: episode {done} {summary.episode_id} success={summary.env_success} "
-                  f"steps={summary.n_steps}", flush=True)  # fmt: skip
+            send_status(
+                CellStatus(
+                    cell=cfg.cell,
+                    state="ready",
+                    episode_id=summary.episode_id,
+                    t_unix_ns=time.time_ns(),
+                )
+            )
+            print(
+                f"{cfg.cell}: episode {done} {summary.episode_id} success={summary.env_success} "
+                f"steps={summary.n_steps}",
+                flush=True,
+            )
         return done
     finally:
         if follower is not None:
@@ -274,59 +355,92 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
 def _telemetry(cfg: ActorConfig, store: StoreDelivery) -> object:
     from telemetry.actor import ActorTelemetryConfig, actor_telemetry
 
-    tel = actor_telemetry(store.bus, cfg.cell, cfg.cameras, ActorTelemetryConfig(
-        step_hz=cfg.telemetry_step_hz, image_hz=cfg.telemetry_image_hz))  # fmt: skip
+    tel = actor_telemetry(
+        store.bus,
+        cfg.cell,
+        cfg.cameras,
+        ActorTelemetryConfig(step_hz=cfg.telemetry_step_hz, image_hz=cfg.telemetry_image_hz),
+    )
     tel.watch_spool(store.deliverer.stats)
     return tel
 
 
-def _follow_resets(cfg: ActorConfig, bus: object, cell: RobosuiteCell,
-                   collector: Collector, hb: Heartbeat, stop: threading.Event,
-                   follower: CheckpointFollower | None) -> int:  # fmt: skip
+def _follow_resets(
+    cfg: ActorConfig,
+    bus: object,
+    cell: RobosuiteCell,
+    collector: Collector,
+    hb: Heartbeat,
+    stop: threading.Event,
+    follower: CheckpointFollower | None,
+) -> int:
     """The loop of a cell that follows reset plans: wait for a plan (reporting ``ready``), run and
     verify it, answer ``ResetResult``, and only after a verified reset run one episode from the
     verified state; then report ``awaiting_tag``. Returns episodes collected."""
     probs = {p: cfg.reset_fail_prob for p in PRIMITIVES if p != "operator"}
-    executor = ResetExecutor(cell, cfg.cell, ResetExecConfig(
-        fail_probs={**probs, **cfg.reset_fail_probs}, seed=cfg.seed,
-        trajectories={cfg.task: cfg.reset_trajectory} if cfg.reset_trajectory else {}))  # fmt: skip
+    executor = ResetExecutor(
+        cell,
+        cfg.cell,
+        ResetExecConfig(
+            fail_probs={**probs, **cfg.reset_fail_probs},
+            seed=cfg.seed,
+            trajectories={cfg.task: cfg.reset_trajectory} if cfg.reset_trajectory else {},
+        ),
+    )
     inbox = PlanInbox(bus, cfg.cell)
     send_status = bus.publisher(bus.keys.cell_status(cfg.cell))  # reliable: it sequences resets
-    status = lambda state, ep=None: send_status(CellStatus(  # noqa: E731
-        cell=cfg.cell, state=state, episode_id=ep, t_unix_ns=time.time_ns()))
+
+    def status(state, ep=None):
+        return send_status(
+            CellStatus(cell=cfg.cell, state=state, episode_id=ep, t_unix_ns=time.time_ns())
+        )
+
     done, last = 0, None
     try:
         while not stop.is_set() and (cfg.episodes == 0 or done < cfg.episodes):
-            plan = inbox.wait(stop, lambda: (hb.tick("waiting_for_plan"), status("ready", last)))
+            plan = inbox.wait(stop, lambda: (hb.tick("waiting_for_plan"), status("ready", last)))  # noqa: B023
             if plan is None:
                 break
             status("resetting")
             with hb.busy("resetting", RESET_PLAN_MAX_S):
                 outcome = executor.run(plan)
             bus.put(bus.keys.reset_result(cfg.cell), outcome.result)
-            print(f"{cfg.cell}: reset {plan.plan_id} {plan.primitive} -> {plan.target_id}: "
-                  f"ok={outcome.result.ok} verified={outcome.result.verified} "
-                  f"{outcome.result.reason}", flush=True)  # fmt: skip
+            print(
+                f"{cfg.cell}: reset {plan.plan_id} {plan.primitive} -> {plan.target_id}: "
+                f"ok={outcome.result.ok} verified={outcome.result.verified} "
+                f"{outcome.result.reason}",
+                flush=True,
+            )
             if outcome.state is None:
                 continue
             if follower is not None and not _swap(collector, follower, hb, stop, cfg):
                 break
             status("running")
             hb.tick("running")
-            summary = collector.run_one(initial_state=outcome.state, extra={
-                "reset_target": plan.target_id, "reset_plan": plan.plan_id})  # fmt: skip
+            summary = collector.run_one(
+                initial_state=outcome.state,
+                extra={"reset_target": plan.target_id, "reset_plan": plan.plan_id},
+            )
             done, last = done + 1, summary.episode_id
             status("awaiting_tag", last)
             hb.tick("awaiting_tag", episodes=str(done), last=last)
-            print(f"{cfg.cell}: episode {done} {last} success={summary.env_success} "
-                  f"steps={summary.n_steps} target={plan.target_id}", flush=True)  # fmt: skip
+            print(
+                f"{cfg.cell}: episode {done} {last} success={summary.env_success} "
+                f"steps={summary.n_steps} target={plan.target_id}",
+                flush=True,
+            )
     finally:
         executor.close()
     return done
 
 
-def _swap(collector: Collector, follower: CheckpointFollower, hb: Heartbeat,
-          stop: threading.Event, cfg: ActorConfig) -> bool:  # fmt: skip
+def _swap(
+    collector: Collector,
+    follower: CheckpointFollower,
+    hb: Heartbeat,
+    stop: threading.Event,
+    cfg: ActorConfig,
+) -> bool:
     """Between episodes: take the newest verified checkpoint (waiting for the first one).
     Returns False when stopped while waiting."""
     waited = 0.0
@@ -335,8 +449,11 @@ def _swap(collector: Collector, follower: CheckpointFollower, hb: Heartbeat,
             raise ConfigError(f"{cfg.cell} cannot run the pinned checkpoint {follower.refused}")
         hb.tick("waiting_for_checkpoint")
         if waited % 10 == 0:
-            print(f"{cfg.cell}: waiting for a checkpoint of {cfg.checkpoint_policy!r}"
-                  f"{' (' + follower.last_error + ')' if follower.last_error else ''}", flush=True)  # fmt: skip
+            print(
+                f"{cfg.cell}: waiting for a checkpoint of {cfg.checkpoint_policy!r}"
+                f"{' (' + follower.last_error + ')' if follower.last_error else ''}",
+                flush=True,
+            )
         if stop.wait(0.5):
             return False
         waited += 0.5
@@ -345,32 +462,28 @@ def _swap(collector: Collector, follower: CheckpointFollower, hb: Heartbeat,
         old = getattr(collector.policy, "version", None)
         spec = policy.spec
         collector.policy = policy
-        collector.limits = replace(collector.limits, n_obs_steps=spec.n_obs_steps,
-                                   n_action_steps=spec.n_action_steps)  # fmt: skip
+        collector.limits = replace(
+            collector.limits, n_obs_steps=spec.n_obs_steps, n_action_steps=spec.n_action_steps
+        )
         print(f"{cfg.cell}: swapped policy {old} -> {version}", flush=True)
     return True
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    setup_logging(args.verbose)
-    stop = stop_on_signals()
-    try:
-        resolved = resolve(args)
-        cfg = _config(args, resolved.data)
-        spool = cfg.spool_dir or str(default_spool_dir(cfg.cell))
-        with StoreDelivery(resolved.bus, cfg.cell, spool, cfg.spool_max_bytes) as store:
-            n = run(cfg, store, stop, cfglib.config_hash(cfg))
-            delivered = store.wait_delivered(cfg.deliver_timeout_s)
-    except SpoolFull as exc:  # collection stops; everything spooled so far is kept
-        print(f"autoil actor: collection stopped: {exc}", file=sys.stderr)
-        return 4
-    except SpoolLocked as exc:
-        print(f"autoil actor: {conflict_message(exc)}", file=sys.stderr)
-        return 2
-    except (BusError, ConfigError, ValueError, KeyError, RuntimeError, OSError) as exc:
-        print(f"autoil actor: {exc}", file=sys.stderr)
-        return 2
-    print(f"autoil actor: {n} episodes collected, "
-          f"{'all delivered' if delivered else 'some still spooled'}", flush=True)  # fmt: skip
+    return run_command("actor", args.verbose, lambda stop: _collect(args, stop), exits=EXITS)
+
+
+def _collect(args: argparse.Namespace, stop: threading.Event) -> int:
+    resolved = resolve(args)
+    cfg = _config(args, resolved.data)
+    spool = cfg.spool_dir or str(default_spool_dir(cfg.cell))
+    with StoreDelivery(resolved.bus, cfg.cell, spool, cfg.spool_max_bytes) as store:
+        n = run(cfg, store, stop, cfglib.config_hash(cfg))
+        delivered = store.wait_delivered(cfg.deliver_timeout_s)
+    print(
+        f"autoil actor: {n} episodes collected, "
+        f"{'all delivered' if delivered else 'some still spooled'}",
+        flush=True,
+    )
     return 0 if delivered else 3

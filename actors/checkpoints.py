@@ -56,17 +56,32 @@ def diffusion_loader(blob: bytes, sha256: str) -> Any:
 class CheckpointFollower:
     """``autoil.core.PolicySource`` over the bus for one policy name."""
 
-    def __init__(self, bus: Bus, policy: str, obs_spec: Mapping[str, tuple[tuple[int, ...], str]],
-                 action_dim: int, *, loader: Loader = diffusion_loader,
-                 fetch_timeout_s: float = 30.0, pinned: str | None = None,
-                 verifier: Verifier | None = None, action_space: str = "delta"):  # fmt: skip
+    def __init__(
+        self,
+        bus: Bus,
+        policy: str,
+        obs_spec: Mapping[str, tuple[tuple[int, ...], str]],
+        action_dim: int,
+        *,
+        loader: Loader = diffusion_loader,
+        fetch_timeout_s: float = 30.0,
+        pinned: str | None = None,
+        verifier: Verifier | None = None,
+        action_space: str = "delta",
+    ):
         self.bus, self.policy_name, self.pinned = bus, policy, pinned
         self.obs_spec, self.action_dim = dict(obs_spec), int(action_dim)
         self.action_space = action_space
         self.loader, self.fetch_timeout_s = loader, fetch_timeout_s
         self.verifier = verifier
-        self.stats = {"announcements": 0, "loaded": 0, "refused": 0, "errors": 0,
-                      "bad_signature": 0, "replayed": 0}  # fmt: skip
+        self.stats = {
+            "announcements": 0,
+            "loaded": 0,
+            "refused": 0,
+            "errors": 0,
+            "bad_signature": 0,
+            "replayed": 0,
+        }
         self._newest_t = 0  # the newest announcement time offered: older ones are replays
         self.last_error = ""
         self.refused = ""
@@ -104,8 +119,13 @@ class CheckpointFollower:
         while not self._stopped.is_set():
             try:
                 expected = self._pinned_sha256() if self.verifier is not None else None
-                blob = fetch_blob(self.bus, self.bus.keys.store_checkpoints("get"), name,
-                                  timeout_s=self.fetch_timeout_s, expected_sha256=expected)  # fmt: skip
+                blob = fetch_blob(
+                    self.bus,
+                    self.bus.keys.store_checkpoints("get"),
+                    name,
+                    timeout_s=self.fetch_timeout_s,
+                    expected_sha256=expected,
+                )
                 policy = self.loader(blob, hashlib.sha256(blob).hexdigest())
                 policy.check_cell(self.obs_spec, self.action_dim, self.action_space)
             except SignatureError as exc:  # unsigned or forged: waiting will not fix it
@@ -134,27 +154,37 @@ class CheckpointFollower:
         Raises BusError/MessageError while it is not stored, SignatureError when it is but its
         stored announcement is missing, forged or names another checkpoint."""
         assert self.verifier is not None
-        reply = self.bus.query(self.bus.keys.store_checkpoints("list"), None, Ok,
-                               timeout_s=self.fetch_timeout_s)  # fmt: skip
+        reply = self.bus.query(
+            self.bus.keys.store_checkpoints("list"), None, Ok, timeout_s=self.fetch_timeout_s
+        )
         try:
-            rows = [r for r in json.loads(reply.detail) if isinstance(r, dict)
-                    and (r.get("policy"), r.get("version")) == (self.policy_name, self.pinned)]  # fmt: skip
+            rows = [
+                r
+                for r in json.loads(reply.detail)
+                if isinstance(r, dict)
+                and (r.get("policy"), r.get("version")) == (self.policy_name, self.pinned)
+            ]
         except ValueError as exc:
             raise BusError(f"unreadable checkpoint listing: {exc}") from exc
         if not rows:
             raise BusError(f"{self.policy_name}.{self.pinned} is not in the store (yet)")
         raw = rows[0].get("announcement") or ""
         if not raw:
-            raise SignatureError(f"{self.policy_name}.{self.pinned}: stored without a signed "
-                                 "announcement")  # fmt: skip
+            raise SignatureError(
+                f"{self.policy_name}.{self.pinned}: stored without a signed announcement"
+            )
         try:
             ann = codec.decode(bytes.fromhex(raw), CheckpointAnnouncement)
         except (ValueError, TypeError) as exc:
-            raise SignatureError(f"{self.policy_name}.{self.pinned}: bad stored announcement: {exc}") from exc
+            raise SignatureError(
+                f"{self.policy_name}.{self.pinned}: bad stored announcement: {exc}"
+            ) from exc
         self.verifier.verify(ann, self.bus.cfg.fleet)
         if (ann.policy, ann.version) != (self.policy_name, self.pinned):
-            raise SignatureError(f"the stored announcement names {ann.policy}/{ann.version}, "
-                                 f"not {self.policy_name}/{self.pinned}")  # fmt: skip
+            raise SignatureError(
+                f"the stored announcement names {ann.policy}/{ann.version}, "
+                f"not {self.policy_name}/{self.pinned}"
+            )
         return ann.sha256
 
     def latest(self) -> tuple[str, Any] | None:
@@ -183,8 +213,11 @@ class CheckpointFollower:
                     self._seen.popitem(last=False)
         if replay:
             self.stats["replayed"] += 1
-            self._refuse(ann, "announced before the newest announcement this actor has seen: a "
-                              "replay of an old one")  # fmt: skip
+            self._refuse(
+                ann,
+                "announced before the newest announcement this actor has seen: a "
+                "replay of an old one",
+            )
             return
         self.stats["announcements"] += 1
         try:
@@ -210,9 +243,13 @@ class CheckpointFollower:
         if spec_problem:
             self._refuse(ann, spec_problem)
             return
-        blob = fetch_blob(self.bus, self.bus.keys.store_checkpoints("get"),
-                          f"{ann.policy}.{ann.version}", timeout_s=self.fetch_timeout_s,
-                          expected_sha256=ann.sha256)  # fmt: skip
+        blob = fetch_blob(
+            self.bus,
+            self.bus.keys.store_checkpoints("get"),
+            f"{ann.policy}.{ann.version}",
+            timeout_s=self.fetch_timeout_s,
+            expected_sha256=ann.sha256,
+        )
         policy = self.loader(blob, ann.sha256)
         policy.check_cell(self.obs_spec, self.action_dim, self.action_space)
         with self._lock:  # announcements may arrive out of order: keep the newest
@@ -222,8 +259,12 @@ class CheckpointFollower:
         log.info("checkpoint %s/%s verified and ready (step %d)", ann.policy, ann.version, ann.step)
 
 
-def _spec_problem(ann: CheckpointAnnouncement, obs_spec: Mapping[str, tuple[tuple[int, ...], str]],
-                  action_dim: int, action_space: str = "delta") -> str:  # fmt: skip
+def _spec_problem(
+    ann: CheckpointAnnouncement,
+    obs_spec: Mapping[str, tuple[tuple[int, ...], str]],
+    action_dim: int,
+    action_space: str = "delta",
+) -> str:
     """Why the announced spec does not fit the cell ("" when it does)."""
     if ann.spec.action_space != action_space:
         return f"announced {ann.spec.action_space} actions, the cell takes {action_space} ones"
@@ -234,5 +275,8 @@ def _spec_problem(ann: CheckpointAnnouncement, obs_spec: Mapping[str, tuple[tupl
             return f"announced observation {key!r} is not produced by the cell"
         shape, dtype = obs_spec[key]
         if tuple(shape) != tuple(want.shape) or str(dtype) != want.dtype:
-            return f"{key!r}: announced {want.shape}/{want.dtype}, the cell gives {tuple(shape)}/{dtype}"
+            return (
+                f"{key!r}: announced {want.shape}/{want.dtype}, "
+                f"the cell gives {tuple(shape)}/{dtype}"
+            )
     return ""

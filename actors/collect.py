@@ -74,7 +74,8 @@ class CollectorIdentity:
 
 RESET_MAX_S = 120.0
 """Longest a reset (a hard reset rebuilds the simulator and its render context) may take before a
-heartbeat reports the cell stalled; seconds on a quiet machine, several times that on a loaded one."""
+heartbeat reports the cell stalled; seconds on a quiet machine, several times that on a loaded
+one."""
 FINISH_MAX_S = 120.0
 """Likewise for encoding an episode and handing it to the spool (fsync included)."""
 
@@ -88,11 +89,18 @@ def _not_watched(_state: str, _max_s: float) -> AbstractContextManager[None]:
 class Collector:
     """Runs and records episodes of one policy in one simulated cell."""
 
-    def __init__(self, cell: RobosuiteCell, policy: Any, recorder: EpisodeRecorder,
-                 identity: CollectorIdentity, limits: EpisodeLimits,
-                 on_step: Callable[[], None] | None = None,
-                 telemetry: Any | None = None, busy: BusyHook | None = None,
-                 object_xy_scale: float = 1.0):  # fmt: skip
+    def __init__(
+        self,
+        cell: RobosuiteCell,
+        policy: Any,
+        recorder: EpisodeRecorder,
+        identity: CollectorIdentity,
+        limits: EpisodeLimits,
+        on_step: Callable[[], None] | None = None,
+        telemetry: Any | None = None,
+        busy: BusyHook | None = None,
+        object_xy_scale: float = 1.0,
+    ):
         """``telemetry``: an optional hook with ``begin(episode_id, policy_version)``,
         ``step(i, obs, action)`` and ``end(episode_id, n_steps, env_success, wall_s)``
         (``telemetry.actor.ActorTelemetry``); None costs nothing. ``on_step`` runs after every
@@ -105,8 +113,13 @@ class Collector:
         self.busy = busy or _not_watched
         self.object_xy_scale = float(object_xy_scale)
 
-    def run_one(self, *, seed: int | None = None, initial_state: m.InitialState | None = None,
-                extra: Mapping[str, str] | None = None) -> EpisodeSummary:  # fmt: skip
+    def run_one(
+        self,
+        *,
+        seed: int | None = None,
+        initial_state: m.InitialState | None = None,
+        extra: Mapping[str, str] | None = None,
+    ) -> EpisodeSummary:
         """One episode from ``initial_state`` (restored exactly) or drawn with ``seed``;
         ``extra`` entries are added to the episode's ``meta.extra`` (e.g. its reset plan)."""
         with self.busy("resetting", RESET_MAX_S):
@@ -131,8 +144,14 @@ class Collector:
         if tel is not None:
             tel.begin(episode_id, getattr(self.policy, "version", "none"))
         try:
-            outcome = run_episode(self.cell, self.policy, self.recorder, self.limits,
-                                  on_step=self.on_step, telemetry=tel)
+            outcome = run_episode(
+                self.cell,
+                self.policy,
+                self.recorder,
+                self.limits,
+                on_step=self.on_step,
+                telemetry=tel,
+            )
         except BaseException:
             self.recorder.abandon()
             raise
@@ -141,27 +160,50 @@ class Collector:
         meta = self._meta(episode_id, outcome, init, started, extra or {})
         with self.busy("recording", FINISH_MAX_S):
             self.recorder.finish(meta, init)
-        return EpisodeSummary(episode_id, outcome.n_steps, outcome.env_success,
-                              meta.operator_s, outcome.wall_s, init.seed)  # fmt: skip
+        return EpisodeSummary(
+            episode_id,
+            outcome.n_steps,
+            outcome.env_success,
+            meta.operator_s,
+            outcome.wall_s,
+            init.seed,
+        )
 
-    def _meta(self, episode_id: str, outcome: EpisodeOutcome, init: m.InitialState,
-              started: int, extra: Mapping[str, str]) -> m.EpisodeMeta:  # fmt: skip
+    def _meta(
+        self,
+        episode_id: str,
+        outcome: EpisodeOutcome,
+        init: m.InitialState,
+        started: int,
+        extra: Mapping[str, str],
+    ) -> m.EpisodeMeta:
         ident = self.identity
         operator_s = getattr(self.policy, "operator_seconds", None)
         if operator_s is None:  # a person at a teleop device: wall time is their time
             operator_s = outcome.wall_s if ident.source == "human" else 0.0
         return m.EpisodeMeta(
-            episode_id=episode_id, task=self.cell.config.task, cell=ident.cell,
-            source=ident.source, n_steps=outcome.n_steps,
+            episode_id=episode_id,
+            task=self.cell.config.task,
+            cell=ident.cell,
+            source=ident.source,
+            n_steps=outcome.n_steps,
             policy_version=getattr(self.policy, "version", "none"),
-            env_success=outcome.env_success, seed=init.seed, round=ident.round,
-            run_id=ident.run_id, config_hash=ident.config_hash,
-            control_hz=self.cell.control_hz, operator_s=float(operator_s),
-            started_unix_ns=started, ended_unix_ns=time.time_ns(),
-            extra={"cell_config": cell_config_json(self.cell.config),
-                   "policy_s": f"{outcome.policy_s:.4f}", "wall_s": f"{outcome.wall_s:.4f}",
-                   **({"stages": outcome.stages} if outcome.stages is not None else {}),
-                   **({"collection": ident.collection} if ident.collection else {}),
-                   **({"variant": ident.variant} if ident.variant else {}),
-                   **extra},
-        )  # fmt: skip
+            env_success=outcome.env_success,
+            seed=init.seed,
+            round=ident.round,
+            run_id=ident.run_id,
+            config_hash=ident.config_hash,
+            control_hz=self.cell.control_hz,
+            operator_s=float(operator_s),
+            started_unix_ns=started,
+            ended_unix_ns=time.time_ns(),
+            extra={
+                "cell_config": cell_config_json(self.cell.config),
+                "policy_s": f"{outcome.policy_s:.4f}",
+                "wall_s": f"{outcome.wall_s:.4f}",
+                **({"stages": outcome.stages} if outcome.stages is not None else {}),
+                **({"collection": ident.collection} if ident.collection else {}),
+                **({"variant": ident.variant} if ident.variant else {}),
+                **extra,
+            },
+        )

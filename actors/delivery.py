@@ -91,9 +91,12 @@ class Deliverer:
         self._thread: threading.Thread | None = None
         self._failing = False
         self._counts = {
-            "sent_chunks": 0, "committed_episodes": 0, "rejected_episodes": 0, "retries": 0,
+            "sent_chunks": 0,
+            "committed_episodes": 0,
+            "rejected_episodes": 0,
+            "retries": 0,
             "incomplete_acks": 0,
-        }  # fmt: skip
+        }
         self._last_error = ""
 
     # --- lifecycle ---------------------------------------------------------------------------
@@ -152,8 +155,11 @@ class Deliverer:
             for episode_id in [*pending, None]:
                 if self._stop.is_set():
                     break
-                begun, errors = self._guarded(self._begin, episode_id, errors) \
-                    if episode_id is not None else (None, errors)  # fmt: skip
+                begun, errors = (
+                    self._guarded(self._begin, episode_id, errors)
+                    if episode_id is not None
+                    else (None, errors)
+                )
                 if last is not None:  # the next episode's chunks went out while it committed
                     _, errors = self._guarded(self._finish, last, errors)
                     self._notify_idle()
@@ -305,8 +311,9 @@ class Deliverer:
         if ack.status == "rejected":
             self._reject(episode_id, ack.reason or "(no reason given)")
         if ack.status == "incomplete" and not final:
-            log.warning("store answered incomplete to non-final chunk %s/%s; going on",
-                        episode_id, seq)  # fmt: skip
+            log.warning(
+                "store answered incomplete to non-final chunk %s/%s; going on", episode_id, seq
+            )
         return ack
 
     # --- outcomes ----------------------------------------------------------------------------
@@ -367,5 +374,3 @@ class DeliverySink:
             raise ValueError("exactly the last chunk of an episode must be final")
         self.spool.append_episode(chunks)
         self.deliverer.wake()
-
-

@@ -22,8 +22,13 @@ class ScriptedPolicy:
 
     version = "scripted"
 
-    def __init__(self, task: str, config: DemoConfig, privileged: Callable[[], dict],
-                 to_cell: Callable[[np.ndarray], np.ndarray] | None = None):  # fmt: skip
+    def __init__(
+        self,
+        task: str,
+        config: DemoConfig,
+        privileged: Callable[[], dict],
+        to_cell: Callable[[np.ndarray], np.ndarray] | None = None,
+    ):
         """``to_cell``: the cell's conversion of the demonstrator's delta action (the cell's
         ``from_delta``, for a cell of another action space); None: execute it as it is."""
         self.demonstrator = make_demonstrator(task, config)
@@ -39,8 +44,9 @@ class ScriptedPolicy:
         self.demonstrator.reset(self._rng)
 
     def predict_action(self, obs_history: list[Observation]) -> np.ndarray:
-        action = np.asarray(self.demonstrator.act(self._privileged(), obs_history[-1]),
-                            dtype=np.float64)  # fmt: skip
+        action = np.asarray(
+            self.demonstrator.act(self._privileged(), obs_history[-1]), dtype=np.float64
+        )
         if self._to_cell is not None:  # converted now: from the state it will be executed in
             action = self._to_cell(action)
         return action[None]

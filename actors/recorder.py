@@ -78,8 +78,11 @@ class ChunkPipe:
             self._thread.join(timeout=10)
 
     def stats(self) -> dict[str, float]:
-        return {"queued": self._q.qsize(), "chunks": self._chunks,
-                "backpressure_s": round(self._backpressure_s, 4)}  # fmt: skip
+        return {
+            "queued": self._q.qsize(),
+            "chunks": self._chunks,
+            "backpressure_s": round(self._backpressure_s, 4),
+        }
 
     def _raise_pending(self) -> None:
         if self._error is not None:
@@ -176,8 +179,12 @@ class EpisodeRecorder:
         self.episode_id = None
         self._reset_buffers()
 
-    def _cut(self, final: bool, meta: EpisodeMeta | None = None,
-             initial_state: InitialState | None = None) -> EpisodeChunk:  # fmt: skip
+    def _cut(
+        self,
+        final: bool,
+        meta: EpisodeMeta | None = None,
+        initial_state: InitialState | None = None,
+    ) -> EpisodeChunk:
         if self._t:
             block = StepBlock(
                 t_ns=np.asarray(self._t, dtype=np.int64),
@@ -188,9 +195,13 @@ class EpisodeRecorder:
         else:
             block = self._empty_block()
         chunk = EpisodeChunk(
-            episode_id=self.episode_id or "", seq=self._seq, final=final, steps=block,
-            meta=meta, initial_state=initial_state,
-        )  # fmt: skip
+            episode_id=self.episode_id or "",
+            seq=self._seq,
+            final=final,
+            steps=block,
+            meta=meta,
+            initial_state=initial_state,
+        )
         self._seq += 1
         self._reset_buffers()
         return chunk

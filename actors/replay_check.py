@@ -40,8 +40,13 @@ def replay_file(path: Path) -> dict:
     cell_cfg = cell_config_from_json(ep.meta.extra["cell_config"])
     states = replay(cell_cfg, from_wire(ep.initial_state), np.asarray(ep.steps.actions))
     dev = max_deviation(np.asarray(ep.steps.states), states[: ep.meta.n_steps])
-    return {"file": str(path), "episode_id": ep.meta.episode_id, "task": ep.meta.task,
-            "n_steps": ep.meta.n_steps, "max_deviation": dev}  # fmt: skip
+    return {
+        "file": str(path),
+        "episode_id": ep.meta.episode_id,
+        "task": ep.meta.task,
+        "n_steps": ep.meta.n_steps,
+        "max_deviation": dev,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,8 +65,10 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(report))
         else:
             verdict = "ok" if report["ok"] else "DEVIATES"
-            print(f"{path}: {report['n_steps']} steps, max deviation {report['max_deviation']:.3g} "
-                  f"({verdict}, tol {args.tol:g})")  # fmt: skip
+            print(
+                f"{path}: {report['n_steps']} steps, max deviation {report['max_deviation']:.3g} "
+                f"({verdict}, tol {args.tol:g})"
+            )
     if failed:
         return 2
     return 1 if args.check and worst >= args.tol else 0

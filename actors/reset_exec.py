@@ -133,17 +133,29 @@ class ResetExecutor:
             ok, reason = False, f"{type(exc).__name__}: {exc}"
         duration = time.monotonic() - t0
         if ok and duration > plan.timeout_s:
-            ok, reason, state = False, f"took {duration:.2f} s > timeout {plan.timeout_s:.2f} s", None
+            ok, reason, state = (
+                False,
+                f"took {duration:.2f} s > timeout {plan.timeout_s:.2f} s",
+                None,
+            )
         if state is not None and (problem := self.verify(plan, state, expected)):
             reason, state = f"verification failed: {problem}", None
-        result = m.ResetResult(plan_id=plan.plan_id, cell=self.cell_id, ok=ok,
-                               verified=state is not None, duration_s=duration, reason=reason,
-                               t_unix_ns=time.time_ns(), details=details)  # fmt: skip
+        result = m.ResetResult(
+            plan_id=plan.plan_id,
+            cell=self.cell_id,
+            ok=ok,
+            verified=state is not None,
+            duration_s=duration,
+            reason=reason,
+            t_unix_ns=time.time_ns(),
+            details=details,
+        )
         return ResetOutcome(result, state)
 
     # -- primitives ---------------------------------------------------------------------------
-    def _primitive(self, plan: m.ResetPlan, deadline: float,
-                   details: dict[str, str]) -> m.InitialState | None:  # fmt: skip
+    def _primitive(
+        self, plan: m.ResetPlan, deadline: float, details: dict[str, str]
+    ) -> m.InitialState | None:
         """Run the primitive; the exact state the cell must now be in (None: only checks)."""
         if plan.primitive not in PRIMITIVES:
             raise PrimitiveFailed(f"unknown primitive {plan.primitive!r}")
@@ -160,8 +172,11 @@ class ResetExecutor:
             self.cell.reset(from_wire(target))
             return target
         traj = self._trajectory if plan.primitive == "replay_trajectory" else None
-        details["skill"] = "trajectory" if traj is not None else (
-            "retract" if plan.primitive == "replay_trajectory" else "none")  # fmt: skip
+        details["skill"] = (
+            "trajectory"
+            if traj is not None
+            else ("retract" if plan.primitive == "replay_trajectory" else "none")
+        )
         if traj is None:
             traj = skills.release_and_retract(self.cell.action_dim, self.config.motion_steps)
         self._play(traj, deadline)
@@ -186,8 +201,7 @@ class ResetExecutor:
             self._planner = RobosuiteCell(replace(self.cell.config, cameras=()))
         return self._planner
 
-    def _pick_and_place(self, retrieve: bool, deadline: float,
-                        details: dict[str, str]) -> None:  # fmt: skip
+    def _pick_and_place(self, retrieve: bool, deadline: float, details: dict[str, str]) -> None:
         """Grasp the main object where the cell sees it, put it where the planner holds it."""
         task = self.cell.config.task
         name = skills.MAIN_OBJECT[task]
@@ -196,27 +210,31 @@ class ResetExecutor:
         pos = self.cell.privileged().get(f"{name}_pos")  # where the cell sees the object
         if pos is None:
             raise PrimitiveFailed(f"{name} not found in the cell's observation")
-        details.update(skill="pick_and_place", object=name,
-                       target_xy=",".join(f"{v:.4f}" for v in goal[:2]))  # fmt: skip
+        details.update(
+            skill="pick_and_place", object=name, target_xy=",".join(f"{v:.4f}" for v in goal[:2])
+        )
         ref = skills.sampler_reference(env).get(name, goal)
         if not self._in_reach(name, pos, ref):
             if not retrieve:
-                raise PrimitiveFailed(f"{name} at {np.round(pos, 3).tolist()} is out of reach "
-                                      "(retrieve it first)")  # fmt: skip
+                raise PrimitiveFailed(
+                    f"{name} at {np.round(pos, 3).tolist()} is out of reach (retrieve it first)"
+                )
             skills.pull_back(env, name, np.array([ref[0], ref[1], goal[2] + 0.01]))
             self._play(np.zeros((5, self.cell.action_dim)), deadline)  # let it settle
             details["retrieved"] = "1"
         # let go and lift clear of the object, then home the arm (a learned policy may leave
         # the wrist where the Cartesian skill cannot recover it)
-        self._play(skills.release_and_retract(self.cell.action_dim, self.config.motion_steps),
-                   deadline)  # fmt: skip
+        self._play(
+            skills.release_and_retract(self.cell.action_dim, self.config.motion_steps), deadline
+        )
         skills.home_arm(env)
         skill = skills.place_skill(task, goal, self._skill_rng)
         steps = 0
         while not skill.done:
             if steps >= self.config.skill_steps:
-                raise PrimitiveFailed(f"pick-and-place did not finish in {steps} steps "
-                                      f"(phase {skill.phase})")  # fmt: skip
+                raise PrimitiveFailed(
+                    f"pick-and-place did not finish in {steps} steps (phase {skill.phase})"
+                )
             if time.monotonic() > deadline:
                 raise PrimitiveFailed(f"pick-and-place ran past the plan timeout ({steps} steps)")
             env.step(self.cell.from_delta(skill.act(self.cell.privileged(), {})))
@@ -225,8 +243,10 @@ class ResetExecutor:
         error = float(np.linalg.norm(placed[:2] - goal[:2]))
         details.update(steps=str(steps), place_error_m=f"{error:.4f}")
         if error > self.config.place_tolerance_m:
-            raise PrimitiveFailed(f"placed {name} {error:.3f} m from the target "
-                                  f"(tolerance {self.config.place_tolerance_m:g} m)")  # fmt: skip
+            raise PrimitiveFailed(
+                f"placed {name} {error:.3f} m from the target "
+                f"(tolerance {self.config.place_tolerance_m:g} m)"
+            )
 
     def _in_reach(self, name: str, pos: np.ndarray, ref: np.ndarray) -> bool:
         near = float(np.linalg.norm(pos[:2] - ref[:2])) <= self.config.reach_m
@@ -239,24 +259,32 @@ class ResetExecutor:
             self.cell.env.step(self.cell.from_delta(action))  # skills and trajectories: deltas
 
     # -- verification -------------------------------------------------------------------------
-    def verify(self, plan: m.ResetPlan, state: m.InitialState,
-               expected: m.InitialState | None = None) -> str:  # fmt: skip
+    def verify(
+        self, plan: m.ResetPlan, state: m.InitialState, expected: m.InitialState | None = None
+    ) -> str:
         """Empty when the cell is in a valid initial state for ``plan``; else what is wrong."""
         if self.cell.steps != 0:
             return f"cell at step {self.cell.steps}, not at a fresh reset"
         exact = plan.target if plan.target is not None else expected
         if exact is not None:
             if exact.model_xml != state.model_xml or not np.array_equal(
-                    exact.flat_state, state.flat_state):  # fmt: skip
-                diff = float(np.max(np.abs(exact.flat_state - state.flat_state))) if (
-                    exact.flat_state.shape == state.flat_state.shape) else float("inf")  # fmt: skip
+                exact.flat_state, state.flat_state
+            ):
+                diff = (
+                    float(np.max(np.abs(exact.flat_state - state.flat_state)))
+                    if (exact.flat_state.shape == state.flat_state.shape)
+                    else float("inf")
+                )
                 return f"state differs from target {plan.target_id} (max |d| {diff:.3g})"
         if plan.target is not None:
             return ""  # explicit states: exactness only
         if "seed" in plan.params and state.seed != int(plan.params["seed"]):
             return f"drawn with seed {state.seed}, plan names {plan.params['seed']}"
-        scale = float(plan.params.get("scale", "1")) if (
-            plan.params.get("variant") == "object_xy_scale") else 1.0  # fmt: skip
+        scale = (
+            float(plan.params.get("scale", "1"))
+            if (plan.params.get("variant") == "object_xy_scale")
+            else 1.0
+        )
         return self.in_distribution(scale)
 
     def in_distribution(self, scale: float = 1.0) -> str:
@@ -267,9 +295,11 @@ class ResetExecutor:
         for name, box in skills.placement_bounds(env, scale).items():
             pos = priv.get(f"{name}_pos")
             if pos is not None and not box.contains(pos, BOX_SLACK_M):
-                return (f"{name} at {np.round(pos, 3).tolist()} outside its initial-state range "
-                        f"x {np.round([box.lo[0], box.hi[0]], 3).tolist()} "
-                        f"y {np.round([box.lo[1], box.hi[1]], 3).tolist()}")  # fmt: skip
+                return (
+                    f"{name} at {np.round(pos, 3).tolist()} outside its initial-state range "
+                    f"x {np.round([box.lo[0], box.hi[0]], 3).tolist()} "
+                    f"y {np.round([box.lo[1], box.hi[1]], 3).tolist()}"
+                )
         robot = env.robots[0]
         joints = env.sim.data.qpos[robot._ref_joint_pos_indexes]
         far = float(np.max(np.abs(joints - robot.init_qpos)))
@@ -290,7 +320,7 @@ def scale_objects(cell: RobosuiteCell, scale: float) -> None:
         if start is None or name not in refs:
             continue
         qpos, centre = env.sim.data.qpos, refs[name][:2]
-        qpos[start:start + 2] = centre + scale * (qpos[start:start + 2] - centre)
+        qpos[start : start + 2] = centre + scale * (qpos[start : start + 2] - centre)
     settle(env)
     cell.reset(cell.capture_initial_state())  # public path: refreshes observations
 

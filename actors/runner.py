@@ -54,8 +54,9 @@ class EpisodeLimits:
 
     def __post_init__(self) -> None:
         if self.success_rule not in SUCCESS_RULES:
-            raise ValueError(f"success_rule must be one of {SUCCESS_RULES}, got "
-                             f"{self.success_rule!r}")  # fmt: skip
+            raise ValueError(
+                f"success_rule must be one of {SUCCESS_RULES}, got {self.success_rule!r}"
+            )
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
 
@@ -84,10 +85,16 @@ def _obs_history(buf: deque, n: int) -> list:
     return [items[0]] * (n - len(items)) + items
 
 
-def run_episode(cell: Any, policy: Any, recorder: EpisodeRecorder, limits: EpisodeLimits,
-                *, record_state: bool = True,
-                on_step: Callable[[], None] | None = None,
-                telemetry: StepTelemetry | None = None) -> EpisodeOutcome:  # fmt: skip
+def run_episode(
+    cell: Any,
+    policy: Any,
+    recorder: EpisodeRecorder,
+    limits: EpisodeLimits,
+    *,
+    record_state: bool = True,
+    on_step: Callable[[], None] | None = None,
+    telemetry: StepTelemetry | None = None,
+) -> EpisodeOutcome:
     """Run one episode from the cell's current (freshly reset) state; blocks until it ends.
 
     ``cell`` is a Cell; ``sim_state()`` and ``env_success()`` are used when it has them.
@@ -139,9 +146,11 @@ def run_episode(cell: Any, policy: Any, recorder: EpisodeRecorder, limits: Episo
             if not has_done or policy.done:  # a scripted operator must also say it is done
                 done_steps += 1
                 streak = streak + 1 if success else 0
-            stop = (any_rule and first is not None) or (
-                limits.success_steps > 0 and streak >= limits.success_steps) or (
-                has_done and streak == 0 and done_steps >= limits.give_up_steps)  # fmt: skip
+            stop = (
+                (any_rule and first is not None)
+                or (limits.success_steps > 0 and streak >= limits.success_steps)
+                or (has_done and streak == 0 and done_steps >= limits.give_up_steps)
+            )
             if stop or steps >= limits.max_steps:
                 break
         if stop:

@@ -16,10 +16,12 @@ from typing import Any
 
 from actors.delivery import Deliverer
 from actors.recorder import ChunkPipe
-from actors.spool import Spool, SpoolLocked
+from actors.spool import Spool, SpoolFull, SpoolLocked
 from bus.config import BusConfig
+from bus.errors import BusError, ConfigError
 from bus.keys import check_id
 from bus.messages import EpisodeChunk, StepBlock
+from bus.runner import Exit
 from bus.session import Bus
 from episodes.format import Episode, concat_blocks, write_episode
 
@@ -55,14 +57,28 @@ def claim_slot(prefix: str, max_bytes: int, max_slots: int = MAX_SLOTS) -> tuple
         except SpoolLocked:
             continue
     root = default_spool_dir(f"{prefix}-0").parent
-    raise SpoolLocked(root, f"all {max_slots} worker slots {prefix}-0..{max_slots - 1} (spools "
-                            f"in {root}) are held by running workers")  # fmt: skip
+    raise SpoolLocked(
+        root,
+        f"all {max_slots} worker slots {prefix}-0..{max_slots - 1} (spools "
+        f"in {root}) are held by running workers",
+    )
 
 
 def conflict_message(exc: SpoolLocked) -> str:
     """A SpoolLocked error with the fix, for a command's stderr."""
-    return (f"{exc}: another worker holds it; pass --cell NAME (a cell id of its own, with its "
-            "own spool) or --spool DIR, or stop that worker")  # fmt: skip
+    return (
+        f"{exc}: another worker holds it; pass --cell NAME (a cell id of its own, with its "
+        "own spool) or --spool DIR, or stop that worker"
+    )
+
+
+EXITS = (
+    Exit(SpoolFull, 4, lambda e: f"collection stopped: {e}"),  # everything spooled so far is kept
+    Exit(SpoolLocked, 2, conflict_message),
+    Exit((BusError, ConfigError, ValueError, KeyError, RuntimeError, OSError)),
+)
+"""How ``autoil actor`` and ``autoil demo`` end on an error (``bus.runner.run_command``): a full
+spool exits 4, everything else 2, each with one line on stderr."""
 
 
 class DirectorySink:
@@ -104,8 +120,16 @@ class SpoolSink:
 class StoreDelivery:
     """Bus session + spool + deliverer + pipe for one cell. Use as a context manager."""
 
-    def __init__(self, bus_cfg: BusConfig, cell: str, spool: Spool | Path, spool_max_bytes: int,
-                 *, role: str = "actor", bus: Bus | None = None):  # fmt: skip
+    def __init__(
+        self,
+        bus_cfg: BusConfig,
+        cell: str,
+        spool: Spool | Path,
+        spool_max_bytes: int,
+        *,
+        role: str = "actor",
+        bus: Bus | None = None,
+    ):
         """``spool``: an open Spool (this object then owns it: see :func:`claim_slot`) or the
         directory of one; SpoolLocked (before any bus session opens) when another holds it."""
         self.spool = spool if isinstance(spool, Spool) else Spool(Path(spool), spool_max_bytes)
@@ -132,12 +156,19 @@ class StoreDelivery:
                 return True
             stats: dict[str, Any] = self.deliverer.stats()
             if time.monotonic() >= deadline:
-                print(f"{stats['backlog_episodes']} episodes not yet acknowledged; they stay in "
-                      f"{self.spool.root} and are sent on the next run with the same --spool",
-                      file=sys.stderr, flush=True)  # fmt: skip
+                print(
+                    f"{stats['backlog_episodes']} episodes not yet acknowledged; they stay in "
+                    f"{self.spool.root} and are sent on the next run with the same --spool",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 return False
-            print(f"waiting for the store: {stats['backlog_episodes']} episodes spooled "
-                  f"(last error: {stats.get('last_error') or 'none'})", file=sys.stderr, flush=True)  # fmt: skip
+            print(
+                f"waiting for the store: {stats['backlog_episodes']} episodes spooled "
+                f"(last error: {stats.get('last_error') or 'none'})",
+                file=sys.stderr,
+                flush=True,
+            )
 
     def close(self) -> None:
         try:

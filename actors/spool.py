@@ -116,13 +116,14 @@ class Spool:
         self._lock_fd = os.open(self.root / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+        except BlockingIOError as exc:
             holder = os.read(self._lock_fd, 32).decode(errors="replace").strip()
             os.close(self._lock_fd)
             by = f"process {holder}" if holder.isdigit() else "another process"
             by += " (this one)" if holder == str(os.getpid()) else ""
-            raise SpoolLocked(self.root, f"spool {self.root} is in use by another Spool "
-                                         f"(held by {by})")  # fmt: skip
+            raise SpoolLocked(
+                self.root, f"spool {self.root} is in use by another Spool (held by {by})"
+            ) from exc
         os.ftruncate(self._lock_fd, 0)
         os.pwrite(self._lock_fd, f"{os.getpid()}\n".encode(), 0)  # who holds it, for the message
         self._lock = threading.Lock()
@@ -164,9 +165,13 @@ class Spool:
         if self._index or self._n_orphaned:
             log.info(
                 "spool %s recovered: %d sealed episodes (%d bytes) to deliver, %d orphaned, "
-                "%d rejected", self.root, len(self._index), self._bytes, self._n_orphaned,
+                "%d rejected",
+                self.root,
+                len(self._index),
+                self._bytes,
+                self._n_orphaned,
                 self._n_rejected,
-            )  # fmt: skip
+            )
 
     def _scan(self, ep_dir: Path) -> _Entry:
         entry = _Entry()

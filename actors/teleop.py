@@ -24,8 +24,9 @@ class TeleopError(RuntimeError):
     """The teleop device cannot be opened here (no display, no device, missing library)."""
 
 
-def open_device(name: str, env: Any, pos_sensitivity: float = 1.0,
-                rot_sensitivity: float = 1.0) -> Any:  # fmt: skip
+def open_device(
+    name: str, env: Any, pos_sensitivity: float = 1.0, rot_sensitivity: float = 1.0
+) -> Any:
     """Open robosuite's device ``name`` for ``env``; raises TeleopError with what to do."""
     try:
         if name == "keyboard":
@@ -41,8 +42,11 @@ def open_device(name: str, env: Any, pos_sensitivity: float = 1.0,
                 env=env, pos_sensitivity=pos_sensitivity, rot_sensitivity=rot_sensitivity
             )
     except Exception as exc:  # pynput without X, hid without a device...
-        hint = ("run it on a machine with a display (DISPLAY set)" if name == "keyboard"
-                else "plug in the SpaceMouse and install `hidapi`")  # fmt: skip
+        hint = (
+            "run it on a machine with a display (DISPLAY set)"
+            if name == "keyboard"
+            else "plug in the SpaceMouse and install `hidapi`"
+        )
         raise TeleopError(f"cannot open the {name} device: {exc}; {hint}") from exc
     raise TeleopError(f"unknown teleop device {name!r} (choose from {', '.join(DEVICES)})")
 

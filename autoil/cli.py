@@ -18,24 +18,60 @@ import sys
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 COMMANDS: tuple[tuple[str, str, str], ...] = (
-    ("run", "autoil.run_cmd", "run the recipe: demos -> train -> rounds of autonomous data -> report"),
-    ("experiment", "autoil.experiment", "a grid of recipe runs (shared stages once) and its tables"),
+    (
+        "run",
+        "autoil.commands.run_cmd",
+        "run the recipe: demos -> train -> rounds of autonomous data -> report",
+    ),
+    (
+        "experiment",
+        "autoil.experiment",
+        "a grid of recipe runs (shared stages once) and its tables",
+    ),
     ("router", "bus.router", "run a Zenoh router for a multi-machine fleet"),
-    ("status", "autoil.status", "list the processes on the bus and their heartbeats"),
+    ("status", "autoil.commands.status", "list the processes on the bus and their heartbeats"),
     ("store", "replay_store.service", "run the replay store (episodes, tags, checkpoints)"),
-    ("episodes", "autoil.episodes_cmd", "list, show, verify and reindex a store's episodes"),
+    (
+        "episodes",
+        "autoil.commands.episodes_cmd",
+        "list, show, verify and reindex a store's episodes",
+    ),
     ("actor", "actors.actor", "run one cell: policy, recording, streaming to the store"),
-    ("learner", "learner.service", "the learner service: train on request, store and announce checkpoints"),
+    (
+        "learner",
+        "learner.service",
+        "the learner service: train on request, store and announce checkpoints",
+    ),
     ("demo", "actors.demo", "collect human demonstrations (scripted demonstrator or teleop)"),
     ("train", "learner.train_cli", "train a policy (Diffusion Policy) on a store's episodes"),
-    ("eval", "autoil.eval_cmd", "evaluate a checkpoint in simulation: success rate with a 95% CI"),
+    (
+        "eval",
+        "autoil.commands.eval_cmd",
+        "evaluate a checkpoint in simulation: success rate with a 95% CI",
+    ),
     ("success", "success.cli", "tag committed episodes; train, audit and watch success detectors"),
     ("label", "success.label_cmd", "label episodes by hand (the human success detector's queue)"),
-    ("reset", "reset_service.service", "the reset service: per-cell reset plans, retries, operator escalation"),
+    (
+        "reset",
+        "reset_service.service",
+        "the reset service: per-cell reset plans, retries, operator escalation",
+    ),
     ("operator", "reset_service.operator_cmd", "list open operator requests; mark one resolved"),
-    ("viewer", "autoil.viewer_cmd", "bridge the fleet's live telemetry into Rerun (--spawn, --web, --save)"),
-    ("view", "autoil.view_cmd", "play one stored episode into Rerun (images, trajectory, actions, tag)"),
-    ("plot", "autoil.plot_cmd", "the study's figures as PNGs: initial states, end-effector paths"),
+    (
+        "viewer",
+        "autoil.commands.viewer_cmd",
+        "bridge the fleet's live telemetry into Rerun (--spawn, --web, --save)",
+    ),
+    (
+        "view",
+        "autoil.commands.view_cmd",
+        "play one stored episode into Rerun (images, trajectory, actions, tag)",
+    ),
+    (
+        "plot",
+        "autoil.commands.plot_cmd",
+        "the study's figures as PNGs: initial states, end-effector paths",
+    ),
 )
 
 

@@ -46,16 +46,37 @@ def main() -> int:
     p.add_argument("--lerobot-python", default=str(HERE.parent / ".venv-lerobot/bin/python"))
     args = p.parse_args()
     if not Path(args.lerobot_python).exists():
-        print(f"no {args.lerobot_python}: make lerobot-venv, or pass --lerobot-python",
-              file=sys.stderr)
+        print(
+            f"no {args.lerobot_python}: make lerobot-venv, or pass --lerobot-python",
+            file=sys.stderr,
+        )
         return 2
     for name, state, cams, ref_args in (
-            ("low-dim, 19-D state", 19, (), []),
-            ("84x84 camera + 9-D state", 9, ("cam",), ["--camera", "84", "84"])):
-        ref = json.loads(subprocess.run(
-            [args.lerobot_python, str(HERE / "act_reference.py"), "--state-dim", str(state),
-             "--action-dim", "7", "--chunk", "16", "--decoder-layers", "7", *ref_args],
-            capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1])
+        ("low-dim, 19-D state", 19, (), []),
+        ("84x84 camera + 9-D state", 9, ("cam",), ["--camera", "84", "84"]),
+    ):
+        ref = json.loads(
+            subprocess.run(
+                [
+                    args.lerobot_python,
+                    str(HERE / "act_reference.py"),
+                    "--state-dim",
+                    str(state),
+                    "--action-dim",
+                    "7",
+                    "--chunk",
+                    "16",
+                    "--decoder-layers",
+                    "7",
+                    *ref_args,
+                ],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            .stdout.strip()
+            .splitlines()[-1]
+        )
         mine = ours(state, 7, cams)
         print(f"\n{name}\n\n| part | autoil | LeRobot | difference |\n|---|---|---|---|")
         for part in mine:

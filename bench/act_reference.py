@@ -35,22 +35,41 @@ def main() -> None:
         inputs["observation.images.cam"] = PolicyFeature(FeatureType.VISUAL, (3, *args.camera))
     else:  # LeRobot's ACT wants a camera or an environment state beside the robot state
         inputs["observation.environment_state"] = PolicyFeature(FeatureType.ENV, (1,))
-    cfg = ACTConfig(input_features=inputs,
-                    output_features={"action": PolicyFeature(FeatureType.ACTION, (args.action_dim,))},
-                    chunk_size=args.chunk, n_action_steps=min(8, args.chunk),
-                    n_decoder_layers=args.decoder_layers, pretrained_backbone_weights=None)
+    cfg = ACTConfig(
+        input_features=inputs,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (args.action_dim,))},
+        chunk_size=args.chunk,
+        n_action_steps=min(8, args.chunk),
+        n_decoder_layers=args.decoder_layers,
+        pretrained_backbone_weights=None,
+    )
     m = ACTPolicy(cfg).model
     parts = {
         "cvae_encoder_layers": count(m.vae_encoder),
-        "cvae_projections": sum(count(x) for x in (
-            m.vae_encoder_cls_embed, m.vae_encoder_robot_state_input_proj,
-            m.vae_encoder_action_input_proj, m.vae_encoder_latent_output_proj)),
+        "cvae_projections": sum(
+            count(x)
+            for x in (
+                m.vae_encoder_cls_embed,
+                m.vae_encoder_robot_state_input_proj,
+                m.vae_encoder_action_input_proj,
+                m.vae_encoder_latent_output_proj,
+            )
+        ),
         "encoder_layers": count(m.encoder),
         "decoder_layers": count(m.decoder),
-        "input_projections": sum(count(x) for x in (
-            m.encoder_robot_state_input_proj, m.encoder_latent_input_proj,
-            *([m.encoder_env_state_input_proj] if hasattr(m, "encoder_env_state_input_proj") else []),
-            *([m.encoder_img_feat_input_proj] if args.camera else []))),
+        "input_projections": sum(
+            count(x)
+            for x in (
+                m.encoder_robot_state_input_proj,
+                m.encoder_latent_input_proj,
+                *(
+                    [m.encoder_env_state_input_proj]
+                    if hasattr(m, "encoder_env_state_input_proj")
+                    else []
+                ),
+                *([m.encoder_img_feat_input_proj] if args.camera else []),
+            )
+        ),
         "positions_and_queries": count(m.encoder_1d_feature_pos_embed) + count(m.decoder_pos_embed),
         "action_head": count(m.action_head),
         "backbone": count(m.backbone) if args.camera else 0,

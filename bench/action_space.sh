@@ -46,7 +46,7 @@ run absolute-axis_angle absolute axis_angle
 "$PY" - "$OUT" <<'PY'
 import json, sys
 from pathlib import Path
-from autoil.stats import compare, sentence
+from autoil.results.stats import compare, sentence
 out = Path(sys.argv[1])
 res = {n: json.loads((out / f"{n}.eval.json").read_text()) for n in
        ("delta-axis_angle", "absolute-rotation_6d", "absolute-axis_angle")}

@@ -92,12 +92,17 @@ def actor_steps_per_s(cell, episodes: list[tuple[int, np.ndarray]], spool_dir: P
             cell.reset(seed=seed)
             eid = f"bench-{os.getpid()}-{time.time_ns()}-{k}"
             rec.begin(eid)
-            limits = EpisodeLimits(max_steps=len(actions), n_action_steps=1, n_obs_steps=1,
-                                   success_steps=0)  # fmt: skip
+            limits = EpisodeLimits(
+                max_steps=len(actions), n_action_steps=1, n_obs_steps=1, success_steps=0
+            )
             t0 = time.perf_counter()
             out = run_episode(cell, ReplayPolicy(actions), rec, limits)
-            rec.finish(EpisodeMeta(episode_id=eid, task="Lift", cell="bench", source="human",
-                                   n_steps=out.n_steps), None)  # fmt: skip
+            rec.finish(
+                EpisodeMeta(
+                    episode_id=eid, task="Lift", cell="bench", source="human", n_steps=out.n_steps
+                ),
+                None,
+            )
             busy += time.perf_counter() - t0
             steps += out.n_steps
         pipe.close()
@@ -115,8 +120,11 @@ def overhead(cameras: tuple[str, ...], n_episodes: int, repeats: int) -> dict[st
             raw.append(raw_steps_per_s(cell, episodes))
             actor.append(actor_steps_per_s(cell, episodes, Path(tmp) / f"spool{r}"))
     cell.close()
-    return {"raw": statistics.median(raw), "actor": statistics.median(actor),
-            "ratio": statistics.median(actor) / statistics.median(raw)}  # fmt: skip
+    return {
+        "raw": statistics.median(raw),
+        "actor": statistics.median(actor),
+        "ratio": statistics.median(actor) / statistics.median(raw),
+    }
 
 
 def _worker(args: tuple[tuple[str, ...], list, str]) -> tuple[int, float, float]:
@@ -139,7 +147,9 @@ def scaling(cameras: tuple[str, ...], n_episodes: int) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         for n in (1, 2):
             with ctx.Pool(n) as pool:
-                results = pool.map(_worker, [(cameras, episodes, f"{tmp}/{n}-{i}") for i in range(n)])
+                results = pool.map(
+                    _worker, [(cameras, episodes, f"{tmp}/{n}-{i}") for i in range(n)]
+                )
             out[f"{n}_procs_steps_per_s"] = sum(r[2] for r in results)
     out["speedup"] = out["2_procs_steps_per_s"] / out["1_procs_steps_per_s"]
     return out
@@ -150,15 +160,21 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args()
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}"
+    )
     for label, cams in (("low-dim", ()), ("2 cameras 84x84", ("agentview", "robot0_eye_in_hand"))):
         r = overhead(cams, args.episodes, args.repeats)
-        print(f"overhead {label}: raw env.step {r['raw']:.1f} steps/s, actor loop {r['actor']:.1f} "
-              f"steps/s, ratio {r['ratio']:.3f} (target >= 0.95)")  # fmt: skip
+        print(
+            f"overhead {label}: raw env.step {r['raw']:.1f} steps/s, actor loop {r['actor']:.1f} "
+            f"steps/s, ratio {r['ratio']:.3f} (target >= 0.95)"
+        )
     for label, cams in (("low-dim", ()), ("2 cameras 84x84", ("agentview", "robot0_eye_in_hand"))):
         s = scaling(cams, args.episodes)
-        print(f"scaling {label}: 1 process {s['1_procs_steps_per_s']:.1f} steps/s, 2 processes "
-              f"{s['2_procs_steps_per_s']:.1f} steps/s aggregate, {s['speedup']:.2f}x (target >= 1.8)")  # fmt: skip
+        print(
+            f"scaling {label}: 1 process {s['1_procs_steps_per_s']:.1f} steps/s, 2 processes "
+            f"{s['2_procs_steps_per_s']:.1f} steps/s aggregate, {s['speedup']:.2f}x (target >= 1.8)"
+        )
 
 
 if __name__ == "__main__":

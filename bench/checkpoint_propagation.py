@@ -24,8 +24,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bus.config import free_port  # noqa: E402
-OBS_SPEC = {"object": ((10,), "float32"), "robot0_eef_pos": ((3,), "float32"),
-            "robot0_eef_quat": ((4,), "float32"), "robot0_gripper_qpos": ((2,), "float32")}  # fmt: skip
+
+OBS_SPEC = {
+    "object": ((10,), "float32"),
+    "robot0_eef_pos": ((3,), "float32"),
+    "robot0_eef_quat": ((4,), "float32"),
+    "robot0_gripper_qpos": ((2,), "float32"),
+}
 
 
 def make_blob() -> tuple[bytes, object]:
@@ -42,8 +47,12 @@ def make_blob() -> tuple[bytes, object]:
     spec = PolicySpec(obs={k: TensorSpec(OBS_SPEC[k][0], "float32") for k in keys}, action_dim=7)
     policy = DiffusionPolicy(exp.policy, spec)
     rng = np.random.default_rng(0)
-    policy.normalizer.fit({**{k: rng.normal(size=(64, *OBS_SPEC[k][0])) for k in keys},
-                           "action": rng.uniform(-1, 1, size=(64, 7))})  # fmt: skip
+    policy.normalizer.fit(
+        {
+            **{k: rng.normal(size=(64, *OBS_SPEC[k][0])) for k in keys},
+            "action": rng.uniform(-1, 1, size=(64, 7)),
+        }
+    )
     return checkpoint_bytes(policy, step=1, config={}), spec
 
 
@@ -83,9 +92,17 @@ def run(k: int, endpoint: str, blob: bytes, spec: object, version: str) -> tuple
         time.sleep(1.0)  # followers' subscriptions are in place
         sha = hashlib.sha256(blob).hexdigest()
         t0 = time.time()
-        bus.put(bus.keys.checkpoint("dp-lift"), CheckpointAnnouncement(
-            policy="dp-lift", version=version, sha256=sha, size_bytes=len(blob), spec=spec,
-            t_unix_ns=time.time_ns()))  # fmt: skip
+        bus.put(
+            bus.keys.checkpoint("dp-lift"),
+            CheckpointAnnouncement(
+                policy="dp-lift",
+                version=version,
+                sha256=sha,
+                size_bytes=len(blob),
+                spec=spec,
+                t_unix_ns=time.time_ns(),
+            ),
+        )
         times = sorted(q.get(timeout=300)[1] - t0 for _ in range(k))
     go.set()
     for p in procs:
@@ -101,14 +118,21 @@ def main() -> None:
     print(f"checkpoint: {len(blob) / 1e6:.1f} MB (configs/lift.toml, reference-size low-dim DP)")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with tempfile.TemporaryDirectory() as root:
-        store = subprocess.Popen([sys.executable, "-m", "autoil.cli", "store", "--root", root,
-                                  "--listen", endpoint], cwd=REPO, stdout=subprocess.PIPE, text=True)  # fmt: skip
+        store = subprocess.Popen(
+            [sys.executable, "-m", "autoil.cli", "store", "--root", root, "--listen", endpoint],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         try:
             while "serving" not in (store.stdout.readline() or "serving"):
                 pass
             for i, k in enumerate(args.actors):
                 first, last = run(k, endpoint, blob, spec, f"v{i}")
-                print(f"{k} actor(s): announcement -> first ready {first:.2f} s, all ready {last:.2f} s")
+                print(
+                    f"{k} actor(s): announcement -> first ready {first:.2f} s, "
+                    f"all ready {last:.2f} s"
+                )
         finally:
             store.terminate()
             store.wait(30)

@@ -52,9 +52,13 @@ def main() -> None:
     args = p.parse_args()
     rng = np.random.default_rng(0)
     block = episode_block(args.steps, rng)
-    meta = EpisodeMeta(episode_id="bench", task="Lift", cell="c0", source="human", n_steps=args.steps)
+    meta = EpisodeMeta(
+        episode_id="bench", task="Lift", cell="c0", source="human", n_steps=args.steps
+    )
     init = InitialState(task="Lift", flat_state=rng.normal(size=71), model_xml="x" * 100_000)
-    chunk = EpisodeChunk(episode_id="bench", seq=0, final=True, steps=block, meta=meta, initial_state=init)
+    chunk = EpisodeChunk(
+        episode_id="bench", seq=0, final=True, steps=block, meta=meta, initial_state=init
+    )
     data = codec.encode(chunk)
     enc = timed(lambda: codec.encode(chunk), args.repeat)
     dec = timed(lambda: codec.decode(data, EpisodeChunk), args.repeat)
@@ -62,23 +66,41 @@ def main() -> None:
     base_enc = timed(lambda: msgpack.packb(raw), args.repeat)
     packed = msgpack.packb(raw)
     base_dec = timed(lambda: msgpack.unpackb(packed), args.repeat)
-    raw_bytes = sum(v.nbytes for v in block.obs.values()) + block.actions.nbytes + block.states.nbytes
-    print(f"machine: {platform.machine()} {platform.processor() or ''} python {platform.python_version()}")
+    raw_bytes = (
+        sum(v.nbytes for v in block.obs.values()) + block.actions.nbytes + block.states.nbytes
+    )
+    print(
+        f"machine: {platform.machine()} {platform.processor() or ''} "
+        f"python {platform.python_version()}"
+    )
     print(f"episode: {args.steps} steps, 2 cameras 84x84x3, raw arrays {raw_bytes / 1e6:.2f} MB")
-    print(f"one chunk:   {len(data) / 1e6:.2f} MB on the wire; encode {enc[0]:.2f} ms (min {enc[1]:.2f}), "
-          f"decode {dec[0]:.2f} ms (min {dec[1]:.2f})")
+    print(
+        f"one chunk:   {len(data) / 1e6:.2f} MB on the wire; "
+        f"encode {enc[0]:.2f} ms (min {enc[1]:.2f}), "
+        f"decode {dec[0]:.2f} ms (min {dec[1]:.2f})"
+    )
     sizes, e_ms, d_ms = [], 0.0, 0.0
     for s in range(0, args.steps, 50):
-        part = StepBlock(t_ns=block.t_ns[s:s + 50], actions=block.actions[s:s + 50],
-                         obs={k: v[s:s + 50] for k, v in block.obs.items()}, states=block.states[s:s + 50])
+        part = StepBlock(
+            t_ns=block.t_ns[s : s + 50],
+            actions=block.actions[s : s + 50],
+            obs={k: v[s : s + 50] for k, v in block.obs.items()},
+            states=block.states[s : s + 50],
+        )
         c = EpisodeChunk(episode_id="bench", seq=s // 50, final=False, steps=part)
         b = codec.encode(c)
         sizes.append(len(b))
-        e_ms += timed(lambda: codec.encode(c), args.repeat)[0]
-        d_ms += timed(lambda: codec.decode(b, EpisodeChunk), args.repeat)[0]
-    print(f"50-step chunks: {len(sizes)} x ~{statistics.mean(sizes) / 1e6:.2f} MB; total encode {e_ms:.2f} ms, "
-          f"decode {d_ms:.2f} ms")
-    print(f"baseline (plain msgpack of the image bytes): encode {base_enc[0]:.2f} ms, decode {base_dec[0]:.2f} ms")
+        e_ms += timed(lambda: codec.encode(c), args.repeat)[0]  # noqa: B023
+        d_ms += timed(lambda: codec.decode(b, EpisodeChunk), args.repeat)[0]  # noqa: B023
+    print(
+        f"50-step chunks: {len(sizes)} x ~{statistics.mean(sizes) / 1e6:.2f} MB; "
+        f"total encode {e_ms:.2f} ms, "
+        f"decode {d_ms:.2f} ms"
+    )
+    print(
+        f"baseline (plain msgpack of the image bytes): encode {base_enc[0]:.2f} ms, "
+        f"decode {base_dec[0]:.2f} ms"
+    )
 
 
 if __name__ == "__main__":

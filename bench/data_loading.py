@@ -42,11 +42,17 @@ def main() -> None:
             root = Path(tmp)
             demo.main(["--env", "Lift", "--episodes", "10", "--out", str(root), "--seed", "0"])
         episodes = load_episodes(root, exp.data)
-    episodes = [dataclasses.replace(e, meta=dataclasses.replace(e.meta, source="autonomous"))
-                if i % 2 else e for i, e in enumerate(episodes)]  # fmt: skip
+    episodes = [
+        dataclasses.replace(e, meta=dataclasses.replace(e.meta, source="autonomous"))
+        if i % 2
+        else e
+        for i, e in enumerate(episodes)
+    ]
     pc = exp.policy
     dataset = WindowDataset(episodes, pc.input_keys, pc.horizon, pc.n_obs_steps, pc.n_action_steps)
-    data_cfg = dataclasses.replace(exp.data, mixture="weighted", weights={"human": 0.5, "autonomous": 0.5})
+    data_cfg = dataclasses.replace(
+        exp.data, mixture="weighted", weights={"human": 0.5, "autonomous": 0.5}
+    )
     sampler = make_sampler(dataset, data_cfg, seed=0)
     bs, dev = exp.train.batch_size, torch.device("cpu")
     t0 = time.perf_counter()
@@ -65,9 +71,14 @@ def main() -> None:
         loss.backward()
         opt.step()
     step_rate = args.steps / (time.perf_counter() - t0)
-    print(f"{len(episodes)} episodes, {len(dataset)} windows, batch {bs}, config {args.config.name}")
-    print(f"mixture sampler + gather: {load_rate:.1f} batches/s; training: {step_rate:.2f} steps/s "
-          f"(torch threads {torch.get_num_threads()}); ratio {load_rate / step_rate:.0f}x (target >= 10)")
+    print(
+        f"{len(episodes)} episodes, {len(dataset)} windows, batch {bs}, config {args.config.name}"
+    )
+    print(
+        f"mixture sampler + gather: {load_rate:.1f} batches/s; training: {step_rate:.2f} steps/s "
+        f"(torch threads {torch.get_num_threads()}); "
+        f"ratio {load_rate / step_rate:.0f}x (target >= 10)"
+    )
 
 
 if __name__ == "__main__":

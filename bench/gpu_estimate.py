@@ -47,14 +47,14 @@ from torch.utils.flop_counter import FlopCounterMode
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from autoil.experiment.grid import load_grid, plan  # noqa: E402
-from autoil.recipe.config import RecipeConfig  # noqa: E402
-from bus import config as cfglib  # noqa: E402
-from learner.train import load_experiment  # noqa: E402
-from learner.variants import experiment_tables  # noqa: E402
-from policies.diffusion import DiffusionConfig, DiffusionPolicy  # noqa: E402
+from inference import build_policy, fake_obs
 
-from inference import build_policy, fake_obs  # noqa: E402  (bench/inference.py)
+from autoil.experiment.grid import load_grid, plan
+from autoil.recipe.config import RecipeConfig
+from bus import config as cfglib
+from learner.train import load_experiment
+from learner.variants import experiment_tables
+from policies.diffusion import DiffusionConfig, DiffusionPolicy
 
 STUDY_SQUARE = {10: 0.155, 50: 0.445}
 """The study's behaviour-cloning success on Square at low / med H (../shared/STUDY.md)."""
@@ -65,8 +65,9 @@ def build(data: dict) -> tuple[DiffusionPolicy, int]:
     """The cell's policy (untrained: its work, not its weights, is measured) and batch size."""
     exp = load_experiment(experiment_tables(data))
     if not isinstance(exp.policy, DiffusionConfig):
-        raise SystemExit(f"bench/gpu_estimate.py: Diffusion Policy cells only (this one: "
-                         f"{exp.policy})")  # fmt: skip
+        raise SystemExit(
+            f"bench/gpu_estimate.py: Diffusion Policy cells only (this one: {exp.policy})"
+        )
     hw = tuple(data.get("actor", {}).get("image_hw", (84, 84)))
     return build_policy(exp.policy, hw), exp.train.batch_size
 
@@ -74,8 +75,10 @@ def build(data: dict) -> tuple[DiffusionPolicy, int]:
 def measure_policy(policy: DiffusionPolicy, batch: int) -> dict[str, float]:
     cfg = policy.config
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
-    train_batch = {"obs": fake_obs(policy, batch, cfg.n_obs_steps),
-                   "action": torch.rand(batch, cfg.horizon, 7) * 2 - 1}  # fmt: skip
+    train_batch = {
+        "obs": fake_obs(policy, batch, cfg.n_obs_steps),
+        "action": torch.rand(batch, cfg.horizon, 7) * 2 - 1,
+    }
     gen = torch.Generator().manual_seed(0)
 
     def step() -> None:
@@ -100,8 +103,12 @@ def measure_policy(policy: DiffusionPolicy, batch: int) -> dict[str, float]:
         t0 = time.perf_counter()
         policy.predict_action(obs, gen)
         chunk_s = time.perf_counter() - t0
-    return {"train_flops": train_flops, "train_cpu_s": train_s, "chunk_flops": chunk_flops,
-            "chunk_cpu_s": chunk_s}  # fmt: skip
+    return {
+        "train_flops": train_flops,
+        "train_cpu_s": train_s,
+        "chunk_flops": chunk_flops,
+        "chunk_cpu_s": chunk_s,
+    }
 
 
 def measure_sim(task: str, cameras: tuple[str, ...], hw: tuple[int, int], steps: int) -> float:
@@ -127,7 +134,7 @@ def hms(s: float) -> str:
 
 
 def span(low: float, high: float) -> str:
-    """"1.2 h", "1.1-1.2 h" or "50 min-1.2 h": a time's physics-only and llvmpipe-rendered
+    """ "1.2 h", "1.1-1.2 h" or "50 min-1.2 h": a time's physics-only and llvmpipe-rendered
     bounds."""
     a, b = hms(low), hms(high)
     if a == b:
@@ -142,13 +149,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cell", type=int, default=0, help="the cell whose policy is measured")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--sim-steps", type=int, default=200)
-    p.add_argument("--gpu-tflops", type=float, nargs="+",
-                   default=[f * H100_BF16_DENSE_TFLOPS for f in (0.03, 0.1, 0.3)],
-                   help="achieved training TFLOP/s on the GPU (assumed; one estimate each)")
+    p.add_argument(
+        "--gpu-tflops",
+        type=float,
+        nargs="+",
+        default=[f * H100_BF16_DENSE_TFLOPS for f in (0.03, 0.1, 0.3)],
+        help="achieved training TFLOP/s on the GPU (assumed; one estimate each)",
+    )
     p.add_argument("--chunk-s", type=float, default=0.1, help="one B=1 chunk on the GPU (assumed)")
-    p.add_argument("--success", type=float, nargs="*", default=None,
-                   help="pi_0 success per n_human value, in the grid's order (default: the study's "
-                        "Square rates for N_H 10 / 50)")  # fmt: skip
+    p.add_argument(
+        "--success",
+        type=float,
+        nargs="*",
+        default=None,
+        help="pi_0 success per n_human value, in the grid's order (default: the study's "
+        "Square rates for N_H 10 / 50)",
+    )
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -158,24 +174,38 @@ def main(argv: list[str] | None = None) -> int:
     cell = grid.cells[args.cell]
     policy, batch = build(cell.data)
     n_params = sum(x.numel() for x in policy.parameters())
-    print(f"gpu_estimate {args.grid} cell {cell.id} ({cell.label()}): {n_params:,} parameters, "
-          f"batch {batch}; torch {torch.__version__}, {args.threads} threads, "
-          f"{platform.processor() or platform.machine()}", flush=True)  # fmt: skip
+    print(
+        f"gpu_estimate {args.grid} cell {cell.id} ({cell.label()}): {n_params:,} parameters, "
+        f"batch {batch}; torch {torch.__version__}, {args.threads} threads, "
+        f"{platform.processor() or platform.machine()}",
+        flush=True,
+    )
     m = measure_policy(policy, batch)
     cpu_tflops = m["train_flops"] / m["train_cpu_s"] / 1e12
-    print(f"  training step: {m['train_flops'] / 1e12:.3f} TFLOP (matmul + conv, fwd + bwd); "
-          f"CPU {m['train_cpu_s']:.2f} s ({cpu_tflops * 1e3:.0f} GFLOP/s achieved)")
-    print(f"  action chunk (B=1, {policy.config.sampler}-{policy.config.num_inference_steps}): "
-          f"{m['chunk_flops'] / 1e9:.1f} GFLOP; CPU {m['chunk_cpu_s']:.2f} s", flush=True)
+    print(
+        f"  training step: {m['train_flops'] / 1e12:.3f} TFLOP (matmul + conv, fwd + bwd); "
+        f"CPU {m['train_cpu_s']:.2f} s ({cpu_tflops * 1e3:.0f} GFLOP/s achieved)"
+    )
+    print(
+        f"  action chunk (B=1, {policy.config.sampler}-{policy.config.num_inference_steps}): "
+        f"{m['chunk_flops'] / 1e9:.1f} GFLOP; CPU {m['chunk_cpu_s']:.2f} s",
+        flush=True,
+    )
     recipe = cfglib.load(RecipeConfig, cell.data, "recipe")
     actor = cell.data.get("actor", {})
     cams = tuple(actor.get("cameras", ()))
     hw = tuple(actor.get("image_hw", (84, 84)))
     sim_cam = measure_sim(recipe.task, cams, hw, args.sim_steps) if cams else None
     sim_phys = measure_sim(recipe.task, (), hw, args.sim_steps)
-    print(f"  {recipe.task} step: physics {sim_phys * 1e3:.1f} ms"
-          + (f", with {len(cams)} cameras {hw[0]}x{hw[1]} (llvmpipe) {sim_cam * 1e3:.1f} ms"
-             if sim_cam else ""), flush=True)  # fmt: skip
+    print(
+        f"  {recipe.task} step: physics {sim_phys * 1e3:.1f} ms"
+        + (
+            f", with {len(cams)} cameras {hw[0]}x{hw[1]} (llvmpipe) {sim_cam * 1e3:.1f} ms"
+            if sim_cam
+            else ""
+        ),
+        flush=True,
+    )
     sim_s = sim_cam or sim_phys
     from actors.sim.robosuite_cell import reference_horizon
 
@@ -202,34 +232,62 @@ def main(argv: list[str] | None = None) -> int:
         episodes = eval_eps + collect
         # one episode on one actor: the horizon's steps + its chunks, with llvmpipe's cameras
         # (upper bound) and with physics alone (a GPU node's rendering: lower bound)
-        ep_s = {name: horizon * s + chunks_per_ep * args.chunk_s for name, s in
-                (("llvmpipe", sim_s), ("physics", sim_phys))}  # fmt: skip
+        ep_s = {
+            name: horizon * s + chunks_per_ep * args.chunk_s
+            for name, s in (("llvmpipe", sim_s), ("physics", sim_phys))
+        }
         gpu_bound = episodes * chunks_per_ep * args.chunk_s  # chunks served one at a time
         sim = {n: max(episodes * e / k, gpu_bound) for n, e in ep_s.items()}
         train = {t: trainings * steps * m["train_flops"] / (t * 1e12) for t in args.gpu_tflops}
-        rows.append({"cell": c.id, "label": c.label(), "attempts_per_round": attempts,
-                     "forks_after": fork.stage if fork else None, "trainings": trainings,
-                     "eval_episodes": eval_eps, "collect_episodes": collect, "episode_s": ep_s,
-                     "sim_s": sim, "train_s": train})  # fmt: skip
-        print(f"  {c.id} ({c.label()}){' forks after ' + fork.stage if fork else ''}: "
-              f"{trainings} x {steps:,} steps -> "
-              + " / ".join(hms(v) for v in train.values())
-              + f" at {' / '.join(f'{t:.0f}' for t in args.gpu_tflops)} TFLOP/s; "
-              f"{eval_eps} eval + {collect} collection episodes on {k} actors "
-              f"({ep_s['physics']:.0f}-{ep_s['llvmpipe']:.0f} s each) -> "
-              f"{span(sim['physics'], sim['llvmpipe'])}; the cell: "
-              + " / ".join(span(v + sim["physics"], v + sim["llvmpipe"])
-                           for v in train.values()), flush=True)  # fmt: skip
+        rows.append(
+            {
+                "cell": c.id,
+                "label": c.label(),
+                "attempts_per_round": attempts,
+                "forks_after": fork.stage if fork else None,
+                "trainings": trainings,
+                "eval_episodes": eval_eps,
+                "collect_episodes": collect,
+                "episode_s": ep_s,
+                "sim_s": sim,
+                "train_s": train,
+            }
+        )
+        print(
+            f"  {c.id} ({c.label()}){' forks after ' + fork.stage if fork else ''}: "
+            f"{trainings} x {steps:,} steps -> "
+            + " / ".join(hms(v) for v in train.values())
+            + f" at {' / '.join(f'{t:.0f}' for t in args.gpu_tflops)} TFLOP/s; "
+            f"{eval_eps} eval + {collect} collection episodes on {k} actors "
+            f"({ep_s['physics']:.0f}-{ep_s['llvmpipe']:.0f} s each) -> "
+            f"{span(sim['physics'], sim['llvmpipe'])}; the cell: "
+            + " / ".join(span(v + sim["physics"], v + sim["llvmpipe"]) for v in train.values()),
+            flush=True,
+        )
     for t in args.gpu_tflops:
-        low, high = (sum(r["train_s"][t] + r["sim_s"][n] for r in rows)
-                     for n in ("physics", "llvmpipe"))  # fmt: skip
-        print(f"  the grid's cells one after another on one GPU node, at {t:.0f} TFLOP/s: "
-              f"{span(low, high)}")
-    out = {"grid": str(args.grid), "cell": cell.id, "parameters": n_params, "batch": batch,
-           "threads": args.threads, "torch": torch.__version__, "horizon": horizon,
-           "actors": k, "assumed_gpu_tflops": args.gpu_tflops, "assumed_chunk_s": args.chunk_s,
-           "success_rates": rates, "sim_step_s": {"physics": sim_phys, "cameras": sim_cam},
-           **m, "cells": rows}  # fmt: skip
+        low, high = (
+            sum(r["train_s"][t] + r["sim_s"][n] for r in rows) for n in ("physics", "llvmpipe")
+        )
+        print(
+            f"  the grid's cells one after another on one GPU node, at {t:.0f} TFLOP/s: "
+            f"{span(low, high)}"
+        )
+    out = {
+        "grid": str(args.grid),
+        "cell": cell.id,
+        "parameters": n_params,
+        "batch": batch,
+        "threads": args.threads,
+        "torch": torch.__version__,
+        "horizon": horizon,
+        "actors": k,
+        "assumed_gpu_tflops": args.gpu_tflops,
+        "assumed_chunk_s": args.chunk_s,
+        "success_rates": rates,
+        "sim_step_s": {"physics": sim_phys, "cameras": sim_cam},
+        **m,
+        "cells": rows,
+    }
     if args.json:
         args.json.write_text(json.dumps(out, indent=1, default=str))
     return 0

@@ -78,7 +78,7 @@ evaluate idql-1500-k1 idql-1500 "$TRIALS" --set num_samples=1
 "$PY" - "$OUT" <<'PY'
 import json, sys
 from pathlib import Path
-from autoil import stats
+from autoil.results import stats
 out = Path(sys.argv[1])
 runs = {}
 for n in ("dp-successes", "dp-sub", "idql", "idql-k1", "idql-1500", "idql-1500-k1"):

@@ -37,18 +37,34 @@ def build_policy(cfg: DiffusionConfig, image_hw: tuple[int, int] = (84, 84)) -> 
     ``image_hw`` cameras, its normaliser fitted on random data."""
     obs = {k: TensorSpec((LOWDIM.get(k, 3),), "float32") for k in cfg.obs_keys}
     obs |= {k: TensorSpec((*image_hw, 3), "uint8") for k in cfg.image_keys}
-    policy = DiffusionPolicy(cfg, PolicySpec(obs=obs, action_dim=7, n_obs_steps=cfg.n_obs_steps,
-                                             horizon=cfg.horizon, n_action_steps=cfg.n_action_steps))  # fmt: skip
+    policy = DiffusionPolicy(
+        cfg,
+        PolicySpec(
+            obs=obs,
+            action_dim=7,
+            n_obs_steps=cfg.n_obs_steps,
+            horizon=cfg.horizon,
+            n_action_steps=cfg.n_action_steps,
+        ),
+    )
     rng = np.random.default_rng(0)
-    policy.normalizer.fit({k: rng.normal(size=(100, *obs[k].shape)) for k in cfg.obs_keys}
-                          | {"action": rng.uniform(-1, 1, (100, 7))})  # fmt: skip
+    policy.normalizer.fit(
+        {k: rng.normal(size=(100, *obs[k].shape)) for k in cfg.obs_keys}
+        | {"action": rng.uniform(-1, 1, (100, 7))}
+    )
     return policy
 
 
 def fake_obs(policy: DiffusionPolicy, b: int, t: int) -> dict[str, torch.Tensor]:
     """Random observations (B, T, ...) of the policy's spec: uint8 images, normal low-dim."""
-    return {k: (torch.randint(0, 256, (b, t, *s.shape), dtype=torch.uint8) if s.dtype == "uint8"
-                else torch.randn(b, t, *s.shape)) for k, s in policy.spec.obs.items()}  # fmt: skip
+    return {
+        k: (
+            torch.randint(0, 256, (b, t, *s.shape), dtype=torch.uint8)
+            if s.dtype == "uint8"
+            else torch.randn(b, t, *s.shape)
+        )
+        for k, s in policy.spec.obs.items()
+    }
 
 
 def make_policy(config_path: str, device: torch.device) -> DiffusionPolicy:
@@ -64,23 +80,40 @@ def make_reference(policy: DiffusionPolicy, sampler: str, steps: int) -> object:
     from diffusers.schedulers.scheduling_ddpm import DDPMScheduler
     from diffusion_policy.model.common.normalizer import LinearNormalizer
     from diffusion_policy.policy.diffusion_unet_lowdim_policy import DiffusionUnetLowdimPolicy
-
     from train_step import build_reference  # bench/train_step.py: the weight mapping
 
     cfg = policy.config
     do = policy.obs_encoder.output_dim
-    kind = {"num_train_timesteps": cfg.num_train_timesteps, "beta_schedule": cfg.beta_schedule,
-            "clip_sample": cfg.clip_sample, "prediction_type": "epsilon"}  # fmt: skip
-    scheduler = (DDIMScheduler(**kind, set_alpha_to_one=True, steps_offset=0) if sampler == "ddim"
-                 else DDPMScheduler(**kind, variance_type="fixed_small"))  # fmt: skip
+    kind = {
+        "num_train_timesteps": cfg.num_train_timesteps,
+        "beta_schedule": cfg.beta_schedule,
+        "clip_sample": cfg.clip_sample,
+        "prediction_type": "epsilon",
+    }
+    scheduler = (
+        DDIMScheduler(**kind, set_alpha_to_one=True, steps_offset=0)
+        if sampler == "ddim"
+        else DDPMScheduler(**kind, variance_type="fixed_small")
+    )
     ref = DiffusionUnetLowdimPolicy(
-        build_reference(policy.model, cfg, 7, do * cfg.n_obs_steps), scheduler,
-        horizon=cfg.horizon, obs_dim=do, action_dim=7, n_action_steps=cfg.n_action_steps,
-        n_obs_steps=cfg.n_obs_steps, num_inference_steps=steps, obs_as_global_cond=True)
+        build_reference(policy.model, cfg, 7, do * cfg.n_obs_steps),
+        scheduler,
+        horizon=cfg.horizon,
+        obs_dim=do,
+        action_dim=7,
+        n_action_steps=cfg.n_action_steps,
+        n_obs_steps=cfg.n_obs_steps,
+        num_inference_steps=steps,
+        obs_as_global_cond=True,
+    )
     rng = np.random.default_rng(0)
     normalizer = LinearNormalizer()
-    normalizer.fit({"obs": torch.tensor(rng.normal(size=(100, do)), dtype=torch.float32),
-                    "action": torch.tensor(rng.uniform(-1, 1, (100, 7)), dtype=torch.float32)})
+    normalizer.fit(
+        {
+            "obs": torch.tensor(rng.normal(size=(100, do)), dtype=torch.float32),
+            "action": torch.tensor(rng.uniform(-1, 1, (100, 7)), dtype=torch.float32),
+        }
+    )
     ref.set_normalizer(normalizer)
     return ref.eval()
 
@@ -92,8 +125,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeat", type=int, default=20)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--reference", help="checkout of real-stanford/diffusion_policy")
-    p.add_argument("--reference-path", action="append", default=[],
-                   help="extra sys.path (einops, diffusers 0.11, huggingface_hub)")  # fmt: skip
+    p.add_argument(
+        "--reference-path",
+        action="append",
+        default=[],
+        help="extra sys.path (einops, diffusers 0.11, huggingface_hub)",
+    )
     args = p.parse_args(argv)
     if args.reference:
         sys.path.insert(0, args.reference)  # its packages after ours: our numpy, torch, PIL win
@@ -103,10 +140,12 @@ def main(argv: list[str] | None = None) -> int:
     policy = make_policy(args.config, dev)
     gen = torch.Generator().manual_seed(0)
     obs = {k: v.to(dev) for k, v in fake_obs(policy, 1, 2).items()}
-    print(f"inference, {args.config}: down_dims {list(policy.config.down_dims)}, "
-          f"{sum(x.numel() for x in policy.model.parameters()):,} U-Net parameters, B=1, "
-          f"{args.device}, {args.threads} threads, torch {torch.__version__}, "
-          f"{platform.processor() or platform.machine()}")  # fmt: skip
+    print(
+        f"inference, {args.config}: down_dims {list(policy.config.down_dims)}, "
+        f"{sum(x.numel() for x in policy.model.parameters()):,} U-Net parameters, B=1, "
+        f"{args.device}, {args.threads} threads, torch {torch.__version__}, "
+        f"{platform.processor() or platform.machine()}"
+    )
     for sampler, steps, repeat in (
         ("ddim", 10, args.repeat),
         ("ddpm", 100, max(3, args.repeat // 4)),
@@ -115,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.reference:
             ref = make_reference(policy, sampler, steps).to(dev)
             flat = {"obs": torch.cat([obs[k] for k in policy.config.obs_keys], dim=-1).float()}
-            runs["reference"] = lambda r=ref: r.predict_action(flat)
+            runs["reference"] = lambda r=ref, f=flat: r.predict_action(f)
         times: dict[str, list[float]] = {name: [] for name in runs}
         with torch.no_grad():
             for i in range(repeat + 1):  # interleaved: the same load for both
@@ -130,8 +169,10 @@ def main(argv: list[str] | None = None) -> int:
                         times[name].append(time.perf_counter() - t0)
         for name, ts in times.items():
             p50, p99 = np.percentile(ts, 50) * 1e3, np.percentile(ts, 99) * 1e3
-            print(f"  {sampler.upper()}-{steps:<3} {name:9} p50 {p50:8.1f} ms  p99 {p99:8.1f} ms  "
-                  f"({repeat} chunks)")  # fmt: skip
+            print(
+                f"  {sampler.upper()}-{steps:<3} {name:9} p50 {p50:8.1f} ms  p99 {p99:8.1f} ms  "
+                f"({repeat} chunks)"
+            )
         if "reference" in times:
             ratio = np.median(times["ours"]) / np.median(times["reference"])
             print(f"  {sampler.upper()}-{steps:<3} ratio ours / reference (median): {ratio:.3f}")

@@ -38,8 +38,9 @@ def untrained(table: dict, ep: Episode) -> DiffusionRuntime:
     """The runtime of an untrained policy of ``[policy]`` ``table``, fitted on ``ep``."""
     config = load_policy_config(table)
     algorithm = algorithm_of(config)
-    ds = WindowDataset([ep], config.input_keys, config.horizon, config.n_obs_steps,
-                       config.n_action_steps)  # fmt: skip
+    ds = WindowDataset(
+        [ep], config.input_keys, config.horizon, config.n_obs_steps, config.n_action_steps
+    )
     torch.manual_seed(0)
     policy = classes(algorithm)[1](config, ds.spec(config.image_keys, algorithm))
     stats = ds.stats_data()
@@ -47,8 +48,9 @@ def untrained(table: dict, ep: Episode) -> DiffusionRuntime:
     return DiffusionRuntime.from_bytes(checkpoint_bytes(policy.eval(), step=0, config={}))
 
 
-def from_configs(paths: list[Path], ep: Episode,
-                 baseline: bool) -> list[tuple[str, DiffusionRuntime]]:  # fmt: skip
+def from_configs(
+    paths: list[Path], ep: Episode, baseline: bool
+) -> list[tuple[str, DiffusionRuntime]]:
     """(label, runtime) of every ``--config`` (and its Diffusion Policy baseline)."""
     out = []
     dp_keys = {f.name for f in dataclasses.fields(DiffusionConfig)}
@@ -64,10 +66,18 @@ def from_configs(paths: list[Path], ep: Episode,
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoints", nargs="*", type=Path)
-    p.add_argument("--config", action="append", default=[], type=Path,
-                   help="time this TOML's [policy], untrained (repeatable)")  # fmt: skip
-    p.add_argument("--baseline", action="store_true",
-                   help="with --config: also its Diffusion Policy of the same sizes")  # fmt: skip
+    p.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        type=Path,
+        help="time this TOML's [policy], untrained (repeatable)",
+    )
+    p.add_argument(
+        "--baseline",
+        action="store_true",
+        help="with --config: also its Diffusion Policy of the same sizes",
+    )
     p.add_argument("--episode", required=True, type=Path, help="observations to feed")
     p.add_argument("--calls", type=int, default=50)
     p.add_argument("--threads", type=int, default=1)
@@ -88,13 +98,22 @@ def main() -> None:
             chunk = rt.predict_action(obs)
             times.append((time.perf_counter() - t0) * 1000)
         times.sort()
-        print(json.dumps({
-            "checkpoint": name, "algorithm": rt.meta.algorithm,
-            "sampler": cfg.get("sampler"), "inference_steps": cfg.get("num_inference_steps"),
-            "proposals": cfg.get("num_samples", 1), "n_parameters": rt.meta.n_parameters,
-            "chunk": list(chunk.shape), "median_ms": round(statistics.median(times), 2),
-            "p90_ms": round(times[int(0.9 * (len(times) - 1))], 2), "threads": args.threads,
-        }))
+        print(
+            json.dumps(
+                {
+                    "checkpoint": name,
+                    "algorithm": rt.meta.algorithm,
+                    "sampler": cfg.get("sampler"),
+                    "inference_steps": cfg.get("num_inference_steps"),
+                    "proposals": cfg.get("num_samples", 1),
+                    "n_parameters": rt.meta.n_parameters,
+                    "chunk": list(chunk.shape),
+                    "median_ms": round(statistics.median(times), 2),
+                    "p90_ms": round(times[int(0.9 * (len(times) - 1))], 2),
+                    "threads": args.threads,
+                }
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -20,25 +20,46 @@ REPO = BENCH.parent
 # (script, full args, quick args)
 SUITE: tuple[tuple[str, list[str], list[str]], ...] = (
     ("codec.py", [], ["--repeat", "3"]),
-    ("demonstrator_success.py", ["--task", "Lift", "--episodes", "50"], ["--task", "Lift", "--episodes", "5"]),
-    ("demonstrator_success.py", ["--task", "NutAssemblySquare", "--episodes", "50"],
-     ["--task", "NutAssemblySquare", "--episodes", "3"]),
-    ("actor_overhead.py", ["--episodes", "3", "--repeats", "3"], ["--episodes", "1", "--repeats", "1"]),
+    (
+        "demonstrator_success.py",
+        ["--task", "Lift", "--episodes", "50"],
+        ["--task", "Lift", "--episodes", "5"],
+    ),
+    (
+        "demonstrator_success.py",
+        ["--task", "NutAssemblySquare", "--episodes", "50"],
+        ["--task", "NutAssemblySquare", "--episodes", "3"],
+    ),
+    (
+        "actor_overhead.py",
+        ["--episodes", "3", "--repeats", "3"],
+        ["--episodes", "1", "--repeats", "1"],
+    ),
     ("store_ingest.py", [], ["--episodes", "4"]),
-    ("train_step.py", ["--config", "configs/lift_smoke.toml", "--threads", "1"],
-     ["--config", "configs/lift_smoke.toml", "--iters", "2"]),
+    (
+        "train_step.py",
+        ["--config", "configs/lift_smoke.toml", "--threads", "1"],
+        ["--config", "configs/lift_smoke.toml", "--iters", "2"],
+    ),
     ("train_step.py", ["--threads", "1"], ["--iters", "2"]),
-    ("inference.py", ["--config", "configs/lift_smoke.toml", "--threads", "1"],
-     ["--config", "configs/lift_smoke.toml", "--repeat", "3"]),
+    (
+        "inference.py",
+        ["--config", "configs/lift_smoke.toml", "--threads", "1"],
+        ["--config", "configs/lift_smoke.toml", "--repeat", "3"],
+    ),
     ("inference.py", ["--threads", "1"], ["--repeat", "3"]),
     ("data_loading.py", [], ["--batches", "20", "--steps", "2"]),
     ("checkpoint_propagation.py", [], ["--actors", "1"]),
     ("success_detectors.py", [], []),
     ("reset_turnaround.py", [], ["--episodes", "10"]),
-    ("telemetry_overhead.py", ["--episodes", "3", "--repeats", "4"], ["--episodes", "1", "--repeats", "1"]),
+    (
+        "telemetry_overhead.py",
+        ["--episodes", "3", "--repeats", "4"],
+        ["--episodes", "1", "--repeats", "1"],
+    ),
     ("scaling.py", [], ["--actors", "1", "--followers", "1", "--clients", "1", "--episodes", "2"]),
     ("gpu_estimate.py", [], ["--sim-steps", "16"]),
-)  # fmt: skip
+)
 
 
 REFERENCE = REPO / "runs" / "reference"
@@ -52,9 +73,12 @@ def reference_args() -> list[str]:
     ref, deps = REFERENCE / "diffusion_policy", REFERENCE / "deps"
     if (ref / "diffusion_policy").is_dir() and (deps / "diffusers").is_dir():
         return ["--reference", str(ref), "--reference-path", str(deps)]
-    print(f"== NOTE: no reference Diffusion Policy under {REFERENCE}: train_step.py and "
-          "inference.py time autoil alone; `bash bench/reference.sh` fetches it for the "
-          "side-by-side ratios", flush=True)  # fmt: skip
+    print(
+        f"== NOTE: no reference Diffusion Policy under {REFERENCE}: train_step.py and "
+        "inference.py time autoil alone; `bash bench/reference.sh` fetches it for the "
+        "side-by-side ratios",
+        flush=True,
+    )
     return []
 
 

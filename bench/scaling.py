@@ -1,4 +1,5 @@
-"""Scaling figures: collection rate vs actors, checkpoint fan-out vs actors, store ingest vs clients.
+"""Scaling figures: collection rate vs actors, checkpoint fan-out vs actors, store ingest vs
+clients.
 
     sudo .venv/bin/python bench/scaling.py [--parts collect fanout ingest] [--episodes 6]
 
@@ -47,24 +48,49 @@ def collect_once(lan: object | None, k: int, episodes: int, work: Path) -> tuple
         local = Host("local", "", "127.0.0.1", "")
         local.cmd = lambda argv: list(argv)  # type: ignore[method-assign]
         hosts = {n: local for n in ("router", "store", *[f"actor-{i}" for i in range(k)])}
-        transport = Transport("tcp", ["--listen", f"tcp/127.0.0.1:{port}"],
-                              lambda role: ["--connect", f"tcp/127.0.0.1:{port}"])  # fmt: skip
+        transport = Transport(
+            "tcp",
+            ["--listen", f"tcp/127.0.0.1:{port}"],
+            lambda role: ["--connect", f"tcp/127.0.0.1:{port}"],
+        )
     else:
         hosts = lan.hosts  # type: ignore[attr-defined]
         ip = hosts["router"].ip
-        transport = Transport("tcp", ["--config", str(REPO / "broker_cfg" / "lan-router.json5")],
-                              lambda role: ["--connect", f"tcp/{ip}:7447"])  # fmt: skip
+        transport = Transport(
+            "tcp",
+            ["--config", str(REPO / "broker_cfg" / "lan-router.json5")],
+            lambda role: ["--connect", f"tcp/{ip}:7447"],
+        )
     fleet = Fleet(lan=None, transport=transport, work=work)  # type: ignore[arg-type]
     try:
-        fleet.start("router", hosts["router"], autoil("router", *transport.router_flags), "listening")
+        fleet.start(
+            "router", hosts["router"], autoil("router", *transport.router_flags), "listening"
+        )
         root = work / "store"
-        fleet.start("store", hosts["store"], autoil("store", "--root", str(root),
-                                                     *transport.client_flags("store")), "serving")  # fmt: skip
+        fleet.start(
+            "store",
+            hosts["store"],
+            autoil("store", "--root", str(root), *transport.client_flags("store")),
+            "serving",
+        )
         t0 = time.monotonic()
         for i in range(k):
-            argv = autoil("actor", "--cell", f"cell-{i}", "--env", "Lift", "--policy", "scripted",
-                          "--episodes", str(episodes), "--seed", str(1000 * i),
-                          "--spool", str(work / f"spool-{i}"), *transport.client_flags("actor"))  # fmt: skip
+            argv = autoil(
+                "actor",
+                "--cell",
+                f"cell-{i}",
+                "--env",
+                "Lift",
+                "--policy",
+                "scripted",
+                "--episodes",
+                str(episodes),
+                "--seed",
+                str(1000 * i),
+                "--spool",
+                str(work / f"spool-{i}"),
+                *transport.client_flags("actor"),
+            )
             fleet.start(f"cell-{i}", hosts[f"actor-{i}"], argv)
         for i in range(k):
             assert fleet.procs[f"cell-{i}"].wait(600) == 0, fleet.tail(f"cell-{i}")
@@ -83,9 +109,13 @@ def _store(root: str) -> Iterator[str]:
     from bus.config import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    store = subprocess.Popen([sys.executable, "-m", "autoil.cli", "store", "--root", root,
-                              "--listen", endpoint], cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)),
-                             stdout=subprocess.PIPE, text=True)  # fmt: skip
+    store = subprocess.Popen(
+        [sys.executable, "-m", "autoil.cli", "store", "--root", root, "--listen", endpoint],
+        cwd=REPO,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         while "serving" not in (store.stdout.readline() or "serving"):
             pass
@@ -101,8 +131,11 @@ def bench_collect(episodes: int, ks: list[int]) -> None:
     for k in ks:
         with tempfile.TemporaryDirectory() as d:
             n, rate, wall = collect_once(None, k, episodes, Path(d))
-        print(f"collect loopback   K={k}: {n} episodes, {rate:5.2f} episodes/s "
-              f"(commit span), {wall:5.1f} s wall incl. start-up", flush=True)  # fmt: skip
+        print(
+            f"collect loopback   K={k}: {n} episodes, {rate:5.2f} episodes/s "
+            f"(commit span), {wall:5.1f} s wall incl. start-up",
+            flush=True,
+        )
     why = available()
     if why:
         print(f"collect namespaces: skipped ({why})")
@@ -114,8 +147,11 @@ def bench_collect(episodes: int, ks: list[int]) -> None:
                 n, rate, wall = collect_once(lan, k, episodes, Path(d))
         finally:
             lan.destroy()
-        print(f"collect namespaces K={k}: {n} episodes, {rate:5.2f} episodes/s "
-              f"(commit span), {wall:5.1f} s wall incl. start-up", flush=True)  # fmt: skip
+        print(
+            f"collect namespaces K={k}: {n} episodes, {rate:5.2f} episodes/s "
+            f"(commit span), {wall:5.1f} s wall incl. start-up",
+            flush=True,
+        )
 
 
 def bench_fanout(ks: list[int]) -> None:
@@ -133,15 +169,21 @@ def bench_fanout(ks: list[int]) -> None:
     spec = PolicySpec(obs={k: TensorSpec(cp.OBS_SPEC[k][0], "float32") for k in keys}, action_dim=7)
     policy = DiffusionPolicy(exp.policy, spec)
     rng = np.random.default_rng(0)
-    policy.normalizer.fit({**{k: rng.normal(size=(64, *cp.OBS_SPEC[k][0])) for k in keys},
-                           "action": rng.uniform(-1, 1, size=(64, 7))})  # fmt: skip
+    policy.normalizer.fit(
+        {
+            **{k: rng.normal(size=(64, *cp.OBS_SPEC[k][0])) for k in keys},
+            "action": rng.uniform(-1, 1, size=(64, 7)),
+        }
+    )
     blob = checkpoint_bytes(policy, step=1, config={})
     print(f"fanout: checkpoint {len(blob) / 1e6:.1f} MB (configs/lift_smoke.toml)", flush=True)
     with tempfile.TemporaryDirectory() as root, _store(root) as endpoint:
         for i, k in enumerate(ks):
             first, last = cp.run(k, endpoint, blob, spec, f"v{i}")
-            print(f"fanout K={k}: announcement -> first ready {first:.2f} s, "
-                  f"all ready {last:.2f} s", flush=True)  # fmt: skip
+            print(
+                f"fanout K={k}: announcement -> first ready {first:.2f} s, all ready {last:.2f} s",
+                flush=True,
+            )
 
 
 def _drain(buses: list, parts: list[list], spool_dir: Path) -> float:
@@ -157,23 +199,39 @@ def bench_ingest(ns: list[int], per_client: int) -> None:
     from episodes.store_client import wait_for_store
     from episodes.synthetic import synthetic_episode
 
-    with tempfile.TemporaryDirectory() as root, tempfile.TemporaryDirectory() as spools, \
-            _store(root) as endpoint:
+    with (
+        tempfile.TemporaryDirectory() as root,
+        tempfile.TemporaryDirectory() as spools,
+        _store(root) as endpoint,
+    ):
         for j, n in enumerate(ns):
-            buses = [Bus(BusConfig(connect=(endpoint,)), "actor", f"ingest-{j}-{i}")
-                     for i in range(n)]  # fmt: skip
+            buses = [
+                Bus(BusConfig(connect=(endpoint,)), "actor", f"ingest-{j}-{i}") for i in range(n)
+            ]
             wait_for_store(buses[-1], 20)  # every session reaches the store
-            parts = [[synthetic_episode(f"ing-{j}-{i}-{e}", 200, seed=e)
-                      for e in range(per_client)] for i in range(n)]  # fmt: skip
-            mb = sum(ep.steps.actions.nbytes + ep.steps.states.nbytes
-                     + sum(a.nbytes for a in ep.steps.obs.values())
-                     for part in parts for ep in part) / 1e6  # fmt: skip
+            parts = [
+                [synthetic_episode(f"ing-{j}-{i}-{e}", 200, seed=e) for e in range(per_client)]
+                for i in range(n)
+            ]
+            mb = (
+                sum(
+                    ep.steps.actions.nbytes
+                    + ep.steps.states.nbytes
+                    + sum(a.nbytes for a in ep.steps.obs.values())
+                    for part in parts
+                    for ep in part
+                )
+                / 1e6
+            )
             secs = _drain(buses, parts, Path(spools) / f"r{j}")
             for b in buses:
                 b.close()
             total = n * per_client
-            print(f"ingest N={n:2d} clients: {total} episodes in {secs:5.2f} s = "
-                  f"{total / secs:6.1f} episodes/s, {mb / secs:5.1f} MB/s", flush=True)  # fmt: skip
+            print(
+                f"ingest N={n:2d} clients: {total} episodes in {secs:5.2f} s = "
+                f"{total / secs:6.1f} episodes/s, {mb / secs:5.1f} MB/s",
+                flush=True,
+            )
 
 
 def main(argv: list[str] | None = None) -> int:

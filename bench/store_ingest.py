@@ -39,11 +39,11 @@ from actors.delivery import Deliverer
 from actors.spool import Spool
 from bus.config import BusConfig, free_port
 from bus.session import Bus
+from episodes import store_client as sc
 from episodes.chunks import split_episode
 from episodes.format import Episode, read_episode, write_episode
 from episodes.store_client import wait_for_store
 from episodes.synthetic import synthetic_episode
-from episodes import store_client as sc
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -77,8 +77,10 @@ def raw_bytes(ep: Episode) -> int:
 
 def renamed(episodes: list[Episode], tag: str) -> list[Episode]:
     """The same episodes under new ids (``<id>-<tag>``)."""
-    return [replace(ep, meta=replace(ep.meta, episode_id=f"{ep.meta.episode_id}-{tag}"))
-            for ep in episodes]  # fmt: skip
+    return [
+        replace(ep, meta=replace(ep.meta, episode_id=f"{ep.meta.episode_id}-{tag}"))
+        for ep in episodes
+    ]
 
 
 def bench_raw(episodes: list[Episode], out: Path) -> float:
@@ -103,15 +105,20 @@ def bench_bus(bus: Bus, episodes: list[Episode], steps_per_chunk: int) -> tuple[
 
 
 def bench_deliverers(
-    buses: list[Bus], parts: list[list[Episode]], spool_dir: Path, steps_per_chunk: int,
+    buses: list[Bus],
+    parts: list[list[Episode]],
+    spool_dir: Path,
+    steps_per_chunk: int,
     max_in_flight: int,
-) -> float:  # fmt: skip
+) -> float:
     """Pre-fill one spool per client (not timed), then time their deliverers draining them."""
     spools, deliverers = [], []
     for i, (bus, part) in enumerate(zip(buses, parts)):
         spool = Spool(spool_dir / f"client{i}")
         for ep in part:
-            spool.append_episode(split_episode(ep.meta, ep.steps, ep.initial_state, steps_per_chunk))
+            spool.append_episode(
+                split_episode(ep.meta, ep.steps, ep.initial_state, steps_per_chunk)
+            )
         spools.append(spool)
         deliverers.append(Deliverer(bus, spool, timeout_s=30, max_in_flight=max_in_flight))
     t0 = time.perf_counter()
@@ -150,12 +157,24 @@ def main(argv: list[str] | None = None) -> int:
     episodes = make_episodes(args)
     mb = sum(map(raw_bytes, episodes)) / 1e6
     n, hw = len(episodes), args.image_hw
-    print(f"{n} episodes x {args.steps} steps, {args.images} camera(s) {hw}x{hw}, {mb:.1f} MB raw;"
-          f" chunks of {args.steps_per_chunk} steps; {args.repeats} interleaved repeats; "
-          f"dir {base}; load average {os.getloadavg()[0]:.2f}")  # fmt: skip
+    print(
+        f"{n} episodes x {args.steps} steps, {args.images} camera(s) {hw}x{hw}, {mb:.1f} MB raw;"
+        f" chunks of {args.steps_per_chunk} steps; {args.repeats} interleaved repeats; "
+        f"dir {base}; load average {os.getloadavg()[0]:.2f}"
+    )
     port, fleet = free_port(), "bench"
-    cmd = [sys.executable, "-m", "autoil.cli", "store", "--root", str(base / "store"),
-           "--listen", f"tcp/127.0.0.1:{port}", "--fleet", fleet]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "autoil.cli",
+        "store",
+        "--root",
+        str(base / "store"),
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--fleet",
+        fleet,
+    ]
     if args.ingest_workers is not None:
         cmd += ["--set", f"store.ingest_workers={args.ingest_workers}"]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -171,13 +190,25 @@ def main(argv: list[str] | None = None) -> int:
                 t, lat = bench_bus(bus, renamed(episodes, f"seq{r}"), args.steps_per_chunk)
                 times["seq"].append(t)
                 latencies += lat
-                times["deliver1"].append(bench_deliverers(
-                    [bus], [renamed(episodes, f"d1r{r}")], base / "spool", args.steps_per_chunk,
-                    args.in_flight))  # fmt: skip
+                times["deliver1"].append(
+                    bench_deliverers(
+                        [bus],
+                        [renamed(episodes, f"d1r{r}")],
+                        base / "spool",
+                        args.steps_per_chunk,
+                        args.in_flight,
+                    )
+                )
                 eps2 = renamed(episodes, f"d2r{r}")
-                times["deliver2"].append(bench_deliverers(
-                    [bus, bus2], [eps2[::2], eps2[1::2]], base / "spool", args.steps_per_chunk,
-                    args.in_flight))  # fmt: skip
+                times["deliver2"].append(
+                    bench_deliverers(
+                        [bus, bus2],
+                        [eps2[::2], eps2[1::2]],
+                        base / "spool",
+                        args.steps_per_chunk,
+                        args.in_flight,
+                    )
+                )
             t0 = time.perf_counter()
             for ep in renamed(episodes, "seq0"):
                 sc.fetch_episode(bus, ep.meta.episode_id)
@@ -194,19 +225,25 @@ def main(argv: list[str] | None = None) -> int:
     med = {m: float(np.median(v)) for m, v in times.items()}
     print(f"compressed files: {file_mb:.1f} MB ({mb / file_mb:.1f}x); medians of {args.repeats}:")
     report("raw write_episode (zstd+fsync+rename)", med["raw"], n, mb, file_mb)
-    labels = {"seq": "bus, sequential send_chunk (1 client)",
-              "deliver1": f"bus, Deliverer in-flight {args.in_flight} (1 client)",
-              "deliver2": f"bus, Deliverer in-flight {args.in_flight} (2 clients)"}  # fmt: skip
+    labels = {
+        "seq": "bus, sequential send_chunk (1 client)",
+        "deliver1": f"bus, Deliverer in-flight {args.in_flight} (1 client)",
+        "deliver2": f"bus, Deliverer in-flight {args.in_flight} (2 clients)",
+    }
     for m, label in labels.items():
         report(label, med[m], n, mb, file_mb)
         paired = np.median([tr / tm for tr, tm in zip(times["raw"], times[m])])
-        print(f"  / raw write throughput: {med['raw'] / med[m]:.2f} (median of paired repeats "
-              f"{paired:.2f}; per repeat {', '.join(f'{t:.3f}' for t in times[m])} s)")  # fmt: skip
+        print(
+            f"  / raw write throughput: {med['raw'] / med[m]:.2f} (median of paired repeats "
+            f"{paired:.2f}; per repeat {', '.join(f'{t:.3f}' for t in times[m])} s)"
+        )
     print(f"  raw per repeat: {', '.join(f'{t:.3f}' for t in times['raw'])} s")
     ms = np.array(latencies) * 1e3
     p50, p99 = np.percentile(ms, 50), np.percentile(ms, 99)
-    print(f"commit latency (sequential client, {len(ms)} episodes): p50 {p50:.1f} ms  "
-          f"p99 {p99:.1f} ms  max {ms.max():.1f} ms")  # fmt: skip
+    print(
+        f"commit latency (sequential client, {len(ms)} episodes): p50 {p50:.1f} ms  "
+        f"p99 {p99:.1f} ms  max {ms.max():.1f} ms"
+    )
     report("read_episode from disk (page cache warm)", t_read, n, mb, file_mb)
     report("fetch_episode via bus (BlobRead+sha+parse)", t_fetch, n, mb, file_mb)
     shutil.rmtree(base)

@@ -52,8 +52,14 @@ from tests.conftest import REPO, free_port
 
 def start(args: list[str], wait_for: str) -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(REPO))
-    proc = subprocess.Popen([sys.executable, "-m", "autoil.cli", *args], cwd=REPO, env=env,
-                            text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "autoil.cli", *args],
+        cwd=REPO,
+        env=env,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
@@ -70,17 +76,23 @@ def latency_run(files: list[Path], root: Path, detector: str) -> dict:
     port, fleet = free_port(), "bench-success"
     ep = f"tcp/127.0.0.1:{port}"
     store = start(["store", "--root", str(root), "--listen", ep, "--fleet", fleet], "serving")
-    success = start(["success", "--connect", ep, "--fleet", fleet, "--detector",
-                     f"Lift={detector}"], "tagging")  # fmt: skip
+    success = start(
+        ["success", "--connect", ep, "--fleet", fleet, "--detector", f"Lift={detector}"], "tagging"
+    )
     commits: dict[str, float] = {}
     tags: dict[str, tuple[float, Tag]] = {}
     try:
         with Bus(BusConfig(connect=(ep,), fleet=fleet, query_timeout_s=30), "bench", "b") as bus:
-            bus.subscribe(bus.keys.committed_all(), EpisodeCommitted,
-                          lambda _k, m: commits.setdefault(m.meta.episode_id,
-                                                           time.monotonic()))
-            bus.subscribe(bus.keys.tags_all(), Tag,
-                          lambda _k, t: tags.setdefault(t.episode_id, (time.monotonic(), t)))
+            bus.subscribe(
+                bus.keys.committed_all(),
+                EpisodeCommitted,
+                lambda _k, m: commits.setdefault(m.meta.episode_id, time.monotonic()),
+            )
+            bus.subscribe(
+                bus.keys.tags_all(),
+                Tag,
+                lambda _k, t: tags.setdefault(t.episode_id, (time.monotonic(), t)),
+            )
             time.sleep(1.0)
             for path in files:
                 episode = read_episode(path)
@@ -95,10 +107,14 @@ def latency_run(files: list[Path], root: Path, detector: str) -> dict:
             proc.wait(timeout=20)
     lat = np.array([(tags[i][0] - commits[i]) * 1e3 for i in commits if i in tags])
     svc = np.array([tags[i][1].latency_s * 1e3 for i in tags])
-    return {"n": len(lat), "missing": len(commits) - len(lat),
-            "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
-            "service_p50_ms": float(np.percentile(svc, 50)),
-            "service_p99_ms": float(np.percentile(svc, 99))}  # fmt: skip
+    return {
+        "n": len(lat),
+        "missing": len(commits) - len(lat),
+        "p50_ms": float(np.percentile(lat, 50)),
+        "p99_ms": float(np.percentile(lat, 99)),
+        "service_p50_ms": float(np.percentile(svc, 50)),
+        "service_p99_ms": float(np.percentile(svc, 99)),
+    }
 
 
 def is_test(episode_id: str) -> bool:
@@ -120,14 +136,19 @@ def classifier_run(root: StoreRoot, epochs: int) -> dict:
     p = probabilities(net, test_s.x)
     rule = PixelRule(PixelRuleConfig())
     refs = {r.episode_id: r for r in root.episodes("Lift")}
-    pixel_pairs = [(rule.detect(root.read(refs[i]))[0], bool(y)) for i, y in
-                   zip(test_s.ids, test_s.y.tolist())]  # fmt: skip
-    return {"n_trainval": int((~test).sum()), "n_test": int(test.sum()), "train_s": train_s,
-            "threshold": spec.threshold, **{k: v for k, v in spec.metrics.items()
-                                            if k.startswith("val_")},
-            "test_calibrated": error_rates(p, test_s.y.numpy(), spec.threshold),
-            "test_at_0.5": error_rates(p, test_s.y.numpy(), 0.5),
-            "pixel_on_test": confusion(pixel_pairs)}  # fmt: skip
+    pixel_pairs = [
+        (rule.detect(root.read(refs[i]))[0], bool(y)) for i, y in zip(test_s.ids, test_s.y.tolist())
+    ]
+    return {
+        "n_trainval": int((~test).sum()),
+        "n_test": int(test.sum()),
+        "train_s": train_s,
+        "threshold": spec.threshold,
+        **{k: v for k, v in spec.metrics.items() if k.startswith("val_")},
+        "test_calibrated": error_rates(p, test_s.y.numpy(), spec.threshold),
+        "test_at_0.5": error_rates(p, test_s.y.numpy(), 0.5),
+        "pixel_on_test": confusion(pixel_pairs),
+    }
 
 
 def main() -> int:
@@ -147,21 +168,29 @@ def main() -> int:
     lat = latency_run(files, work / "store", args.latency_detector)
     root = StoreRoot(work / "store")
     truths = [r.env_success for r in root.episodes("Lift")]
-    print(f"data: {len(truths)} Lift episodes, {sum(truths)} successes "
-          f"({100 * sum(truths) / len(truths):.0f}%), {args.data}")  # fmt: skip
-    print(f"tagging latency ({args.latency_detector}, commit event -> tag at the subscriber): "
-          f"p50 {lat['p50_ms']:.1f} ms, p99 {lat['p99_ms']:.1f} ms over {lat['n']} "
-          f"(service-side p50 {lat['service_p50_ms']:.1f} ms)")  # fmt: skip
+    print(
+        f"data: {len(truths)} Lift episodes, {sum(truths)} successes "
+        f"({100 * sum(truths) / len(truths):.0f}%), {args.data}"
+    )
+    print(
+        f"tagging latency ({args.latency_detector}, commit event -> tag at the subscriber): "
+        f"p50 {lat['p50_ms']:.1f} ms, p99 {lat['p99_ms']:.1f} ms over {lat['n']} "
+        f"(service-side p50 {lat['service_p50_ms']:.1f} ms)"
+    )
     pixel = audit(root, args.latency_detector, SuccessConfig(), truth="env")
-    print(f"{args.latency_detector} tags vs env: FP {pixel['fp']}/{pixel['fp'] + pixel['tn']} "
-          f"({pixel['fp_rate']:.3f}), FN {pixel['fn']}/{pixel['fn'] + pixel['tp']} "
-          f"({pixel['fn_rate']:.3f}), errors {pixel['errors']}")  # fmt: skip
+    print(
+        f"{args.latency_detector} tags vs env: FP {pixel['fp']}/{pixel['fp'] + pixel['tn']} "
+        f"({pixel['fp_rate']:.3f}), FN {pixel['fn']}/{pixel['fn'] + pixel['tp']} "
+        f"({pixel['fn_rate']:.3f}), errors {pixel['errors']}"
+    )
     clf = classifier_run(root, args.epochs)
     t = clf["test_calibrated"]
-    print(f"classifier: val error {clf['val_error_at_0.5']:.3f} at 0.5, "
-          f"{clf['val_error_calibrated']:.3f} calibrated (thr {clf['threshold']:.3f}); "
-          f"test ({clf['n_test']}) error {t['error']:.3f}, FP {t['fp']} ({t['fp_rate']:.3f}), "
-          f"FN {t['fn']} ({t['fn_rate']:.3f}); train {clf['train_s']:.0f} s")  # fmt: skip
+    print(
+        f"classifier: val error {clf['val_error_at_0.5']:.3f} at 0.5, "
+        f"{clf['val_error_calibrated']:.3f} calibrated (thr {clf['threshold']:.3f}); "
+        f"test ({clf['n_test']}) error {t['error']:.3f}, FP {t['fp']} ({t['fp_rate']:.3f}), "
+        f"FN {t['fn']} ({t['fn_rate']:.3f}); train {clf['train_s']:.0f} s"
+    )
     pt = clf["pixel_on_test"]
     print(f"pixel on the same test set: error {pt['error']:.3f}, FP {pt['fp']}, FN {pt['fn']}")
     print(json.dumps({"latency": lat, "pixel_audit": pixel, "classifier": clf}, default=str))

@@ -6,9 +6,10 @@ demonstrations. "on" adds the actor's telemetry hook (``telemetry.actor.ActorTel
 rates: pose/action 20 Hz, frames 5 Hz, JPEG) publishing on a real Zenoh peer session, with a
 real subscriber in another process (``autoil viewer --save``, which bridges every sample into a
 Rerun file). "every step" sends a pose/action sample and every camera frame after every step
-(the cost ceiling, not a setting anyone should use). Every episode runs in each mode back to back (order
-alternating by repeat): the median of these paired ratios is robust to the load of a shared
-machine drifting; the pooled steps/s and the process CPU time per step are printed too. Target: on >= 0.95 x off.
+(the cost ceiling, not a setting anyone should use). Every episode runs in each mode back to back
+(order alternating by repeat): the median of these paired ratios is robust to the load of a shared
+machine drifting; the pooled steps/s and the process CPU time per step are printed too.
+Target: on >= 0.95 x off.
 
 Run: ``.venv/bin/python bench/telemetry_overhead.py [--episodes 3] [--repeats 5]``.
 """
@@ -61,18 +62,27 @@ class Loop:
         cell.reset(seed=seed)
         eid = f"bench-{os.getpid()}-{time.time_ns()}"
         self.rec.begin(eid)
-        limits = EpisodeLimits(max_steps=len(actions), n_action_steps=1, n_obs_steps=1,
-                               success_steps=0)  # fmt: skip
+        limits = EpisodeLimits(
+            max_steps=len(actions), n_action_steps=1, n_obs_steps=1, success_steps=0
+        )
         t0, c0 = time.perf_counter(), time.process_time()
         if self.tel is not None:
             self.tel.begin(eid, "bench")
         out = run_episode(cell, ReplayPolicy(actions), self.rec, limits, telemetry=self.tel)
         if self.tel is not None:
             self.tel.end(eid, out.n_steps, out.env_success, out.wall_s)
-        self.rec.finish(EpisodeMeta(episode_id=eid, task="Lift", cell="bench", source="human",
-                                    n_steps=out.n_steps), None)  # fmt: skip
+        self.rec.finish(
+            EpisodeMeta(
+                episode_id=eid, task="Lift", cell="bench", source="human", n_steps=out.n_steps
+            ),
+            None,
+        )
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-        self.steps, self.wall_s, self.cpu_s = self.steps + out.n_steps, self.wall_s + wall, self.cpu_s + cpu
+        self.steps, self.wall_s, self.cpu_s = (
+            self.steps + out.n_steps,
+            self.wall_s + wall,
+            self.cpu_s + cpu,
+        )
         return out.n_steps / wall
 
     def close(self) -> None:
@@ -82,27 +92,38 @@ class Loop:
 
 def start_viewer(ep: str, out: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "autoil.cli", "viewer", "--save", str(out),
-                             "--connect", ep], cwd=REPO, env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "autoil.cli", "viewer", "--save", str(out), "--connect", ep],
+        cwd=REPO,
+        env=env,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     while "recording" not in (line := proc.stdout.readline()):
         if not line and proc.poll() is not None:
             raise RuntimeError("autoil viewer did not start")
     return proc
 
 
-def measure(bus, label: str, cameras: tuple[str, ...], n_episodes: int, repeats: int,
-            tmp: Path) -> None:  # fmt: skip
+def measure(
+    bus, label: str, cameras: tuple[str, ...], n_episodes: int, repeats: int, tmp: Path
+) -> None:
     from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
     from telemetry.actor import ActorTelemetry, ActorTelemetryConfig
     from telemetry.publisher import TelemetryPublisher
 
     episodes = scripted_actions(cameras, n_episodes)
     cell = RobosuiteCell(SimCellConfig(task="Lift", cameras=cameras))
-    modes = {"off": None,
-             "on": ActorTelemetry(TelemetryPublisher(bus, "bench-cell"), cameras),
-             "every step": ActorTelemetry(TelemetryPublisher(bus, "bench-cell-max"), cameras,
-                                          ActorTelemetryConfig(step_hz=1e6, image_hz=1e6))}  # fmt: skip
+    modes = {
+        "off": None,
+        "on": ActorTelemetry(TelemetryPublisher(bus, "bench-cell"), cameras),
+        "every step": ActorTelemetry(
+            TelemetryPublisher(bus, "bench-cell-max"),
+            cameras,
+            ActorTelemetryConfig(step_hz=1e6, image_hz=1e6),
+        ),
+    }
     warm = Loop(tmp / f"{label}-warm", None)
     warm.episode(cell, *episodes[0])
     warm.close()
@@ -119,14 +140,17 @@ def measure(bus, label: str, cameras: tuple[str, ...], n_episodes: int, repeats:
     for m in ("on", "every step"):
         lp = loops[m]
         lp.tel.close()
-        print(f"{label}: telemetry {m}: {lp.steps / lp.wall_s:.1f} steps/s vs off "
-              f"{off.steps / off.wall_s:.1f} steps/s (pooled ratio "
-              f"{(lp.steps / lp.wall_s) / (off.steps / off.wall_s):.3f}); median of "
-              f"{len(ratios[m])} paired episode ratios {statistics.median(ratios[m]):.3f} "
-              f"(quartiles {statistics.quantiles(ratios[m], n=4)[0]:.3f}.."
-              f"{statistics.quantiles(ratios[m], n=4)[2]:.3f}; target >= 0.95); process CPU per "
-              f"step {1e3 * lp.cpu_s / lp.steps:.2f} ms vs off {1e3 * off.cpu_s / off.steps:.2f} "
-              f"ms; samples sent {lp.tel.pub.sent}, dropped {lp.tel.pub.dropped}", flush=True)  # fmt: skip
+        print(
+            f"{label}: telemetry {m}: {lp.steps / lp.wall_s:.1f} steps/s vs off "
+            f"{off.steps / off.wall_s:.1f} steps/s (pooled ratio "
+            f"{(lp.steps / lp.wall_s) / (off.steps / off.wall_s):.3f}); median of "
+            f"{len(ratios[m])} paired episode ratios {statistics.median(ratios[m]):.3f} "
+            f"(quartiles {statistics.quantiles(ratios[m], n=4)[0]:.3f}.."
+            f"{statistics.quantiles(ratios[m], n=4)[2]:.3f}; target >= 0.95); process CPU per "
+            f"step {1e3 * lp.cpu_s / lp.steps:.2f} ms vs off {1e3 * off.cpu_s / off.steps:.2f} "
+            f"ms; samples sent {lp.tel.pub.sent}, dropped {lp.tel.pub.dropped}",
+            flush=True,
+        )
     for lp in loops.values():
         lp.close()
 
@@ -140,17 +164,26 @@ def main() -> None:
     from bus.session import Bus
     from tests.conftest import free_port
 
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
-          f"{platform.python_version()}, {platform.processor() or 'cpu'}", flush=True)  # fmt: skip
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
+        f"{platform.python_version()}, {platform.processor() or 'cpu'}",
+        flush=True,
+    )
     ep = f"tcp/127.0.0.1:{free_port()}"
-    with tempfile.TemporaryDirectory() as tmp, Bus(BusConfig(listen=(ep,)), "actor", "bench") as bus:
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        Bus(BusConfig(listen=(ep,)), "actor", "bench") as bus,
+    ):
         viewer = start_viewer(ep, Path(tmp) / "bench.rrd")
         try:
             deadline = time.monotonic() + 20
             while not any(r == "viewer" for r, _ in bus.alive()) and time.monotonic() < deadline:
                 time.sleep(0.2)
             time.sleep(0.5)  # the viewer's subscription reaches this session
-            for label, cams in (("low-dim", ()), ("2 cameras 84x84", ("agentview", "robot0_eye_in_hand"))):
+            for label, cams in (
+                ("low-dim", ()),
+                ("2 cameras 84x84", ("agentview", "robot0_eye_in_hand")),
+            ):
                 measure(bus, label, cams, args.episodes, args.repeats, Path(tmp))
         finally:
             viewer.terminate()

@@ -26,19 +26,26 @@ from learner.train import load_experiment
 from policies.diffusion.unet import ConditionalUnet1D, n_parameters
 
 
-def build_reference(ours: ConditionalUnet1D, cfg, da: int, gc: int) -> torch.nn.Module:  # noqa: ANN001
+def build_reference(ours: ConditionalUnet1D, cfg, da: int, gc: int) -> torch.nn.Module:
     from diffusion_policy.model.diffusion.conditional_unet1d import ConditionalUnet1D as Ref
 
-    ref = Ref(input_dim=da, global_cond_dim=gc, diffusion_step_embed_dim=cfg.diffusion_step_embed_dim,
-              down_dims=list(cfg.down_dims), kernel_size=cfg.kernel_size, n_groups=cfg.n_groups,
-              cond_predict_scale=cfg.cond_predict_scale)  # fmt: skip
+    ref = Ref(
+        input_dim=da,
+        global_cond_dim=gc,
+        diffusion_step_embed_dim=cfg.diffusion_step_embed_dim,
+        down_dims=list(cfg.down_dims),
+        kernel_size=cfg.kernel_size,
+        n_groups=cfg.n_groups,
+        cond_predict_scale=cfg.cond_predict_scale,
+    )
     ours_sd = ours.state_dict()
-    ref.load_state_dict({k: ours_sd[k.replace(".block.", ".").replace(".conv.", ".")]
-                         for k in ref.state_dict()})  # fmt: skip
+    ref.load_state_dict(
+        {k: ours_sd[k.replace(".block.", ".").replace(".conv.", ".")] for k in ref.state_dict()}
+    )
     return ref
 
 
-def step_fn(net: torch.nn.Module, reference: bool):  # noqa: ANN201
+def step_fn(net: torch.nn.Module, reference: bool):
     opt = torch.optim.AdamW(net.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
 
     def step(x: torch.Tensor, t: torch.Tensor, g: torch.Tensor, eps: torch.Tensor) -> None:
@@ -66,8 +73,15 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_experiment(read_toml(args.config)).policy
     da, gc, dev = 7, args.obs_dim * cfg.n_obs_steps, torch.device(args.device)
     torch.manual_seed(0)
-    ours = ConditionalUnet1D(da, gc, cfg.diffusion_step_embed_dim, cfg.down_dims, cfg.kernel_size,
-                             cfg.n_groups, cfg.cond_predict_scale).to(dev)  # fmt: skip
+    ours = ConditionalUnet1D(
+        da,
+        gc,
+        cfg.diffusion_step_embed_dim,
+        cfg.down_dims,
+        cfg.kernel_size,
+        cfg.n_groups,
+        cfg.cond_predict_scale,
+    ).to(dev)
     nets = {"ours": step_fn(ours, False)}
     if args.reference:
         sys.path.insert(0, args.reference)  # its packages after ours: our numpy, torch, PIL win
@@ -89,12 +103,16 @@ def main(argv: list[str] | None = None) -> int:
                 torch.cuda.synchronize()
             if i:
                 times[name].append(time.perf_counter() - t0)
-    print(f"train step, {args.config}: down_dims {list(cfg.down_dims)}, {n_parameters(ours):,} "
-          f"parameters, batch {args.batch}, {args.device}, {args.threads} threads, "
-          f"torch {torch.__version__}, {platform.processor() or platform.machine()}")  # fmt: skip
+    print(
+        f"train step, {args.config}: down_dims {list(cfg.down_dims)}, {n_parameters(ours):,} "
+        f"parameters, batch {args.batch}, {args.device}, {args.threads} threads, "
+        f"torch {torch.__version__}, {platform.processor() or platform.machine()}"
+    )
     for name, ts in times.items():
-        print(f"  {name:<9} median {statistics.median(ts) * 1e3:8.1f} ms  min {min(ts) * 1e3:8.1f} ms"
-              f"  ({len(ts)} steps)")  # fmt: skip
+        print(
+            f"  {name:<9} median {statistics.median(ts) * 1e3:8.1f} ms  min {min(ts) * 1e3:8.1f} ms"
+            f"  ({len(ts)} steps)"
+        )
     if "reference" in times:
         ratio = statistics.median(times["ours"]) / statistics.median(times["reference"])
         print(f"  ratio ours / reference (median): {ratio:.3f}")

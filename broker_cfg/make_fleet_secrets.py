@@ -56,8 +56,9 @@ FLEET_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")  # bus/keys.py's chec
 def _openssl(*args: str) -> None:
     # umask 077 in the child: the keys it writes are 0600 from their first byte (a chmod after
     # would leave a window in which another user can open them); certificates are opened up after
-    res = subprocess.run(["openssl", *args], capture_output=True, text=True,
-                         preexec_fn=lambda: os.umask(0o077))  # fmt: skip
+    res = subprocess.run(
+        ["openssl", *args], capture_output=True, text=True, preexec_fn=lambda: os.umask(0o077)
+    )
     if res.returncode != 0:
         raise RuntimeError(f"openssl {' '.join(args[:2])} failed: {res.stderr.strip()[-500:]}")
 
@@ -74,11 +75,27 @@ def make_ca(out: Path, name: str) -> None:
     """A self-signed EC CA in ``out/ca.pem`` + ``out/ca.key``, unless one is there already."""
     if (out / "ca.pem").exists() and (out / "ca.key").exists():
         return
-    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
-             "-nodes", "-keyout", str(out / "ca.key"), "-out", str(out / "ca.pem"),
-             "-days", str(DAYS), "-subj", f"/CN={name}",
-             "-addext", "basicConstraints=critical,CA:TRUE",
-             "-addext", "keyUsage=critical,keyCertSign,cRLSign")  # fmt: skip
+    _openssl(
+        "req",
+        "-x509",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+        "-keyout",
+        str(out / "ca.key"),
+        "-out",
+        str(out / "ca.pem"),
+        "-days",
+        str(DAYS),
+        "-subj",
+        f"/CN={name}",
+        "-addext",
+        "basicConstraints=critical,CA:TRUE",
+        "-addext",
+        "keyUsage=critical,keyCertSign,cRLSign",
+    )
     (out / "ca.pem").chmod(0o644)
 
 
@@ -92,14 +109,42 @@ def make_router_cert(out: Path, hosts: list[str]) -> None:
         except ValueError:
             sans.append(f"DNS:{h}")
     ext = out / "router.ext"
-    ext.write_text(f"subjectAltName={','.join(sans)}\nbasicConstraints=CA:FALSE\n"
-                   "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth\n")  # fmt: skip
+    ext.write_text(
+        f"subjectAltName={','.join(sans)}\nbasicConstraints=CA:FALSE\n"
+        "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth\n"
+    )
     csr = out / "router.csr"
-    _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-             "-keyout", str(out / "router.key"), "-out", str(csr), "-subj", f"/CN={hosts[0]}")  # fmt: skip
-    _openssl("x509", "-req", "-in", str(csr), "-CA", str(out / "ca.pem"), "-CAkey",
-             str(out / "ca.key"), "-CAcreateserial", "-out", str(out / "router.pem"),
-             "-days", str(DAYS), "-extfile", str(ext))  # fmt: skip
+    _openssl(
+        "req",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+        "-keyout",
+        str(out / "router.key"),
+        "-out",
+        str(csr),
+        "-subj",
+        f"/CN={hosts[0]}",
+    )
+    _openssl(
+        "x509",
+        "-req",
+        "-in",
+        str(csr),
+        "-CA",
+        str(out / "ca.pem"),
+        "-CAkey",
+        str(out / "ca.key"),
+        "-CAcreateserial",
+        "-out",
+        str(out / "router.pem"),
+        "-days",
+        str(DAYS),
+        "-extfile",
+        str(ext),
+    )
     (out / "router.pem").chmod(0o644)
     csr.unlink()
     ext.unlink()
@@ -140,9 +185,13 @@ CELL_SCOPED = {  # a key expression of the template's actor rules -> its per-cel
     '"autoil/*/alive/robot-driver/*"': '"autoil/*/alive/robot-driver/{cell}"',
     '"autoil/*/store/ingest/*/*"': '"autoil/*/store/ingest/{cell}-$*/*"',  # episode ids
 }
-SHARED_BY_CELLS = ('"autoil/*/checkpoints/*"', '"autoil/*/store/checkpoints/get"',
-                   '"autoil/*/store/checkpoints/list"', '"autoil/*/heartbeat/import/*"',
-                   '"autoil/*/alive/import/*"')  # fmt: skip
+SHARED_BY_CELLS = (
+    '"autoil/*/checkpoints/*"',
+    '"autoil/*/store/checkpoints/get"',
+    '"autoil/*/store/checkpoints/list"',
+    '"autoil/*/heartbeat/import/*"',
+    '"autoil/*/alive/import/*"',
+)
 """The actor rules' key expressions that stay fleet-wide for a cell: the checkpoints of the
 policies it follows, and the heartbeat of an import it runs."""
 RULE_RE = re.compile(r"^      \{\n(?:^(?!      \}).*\n)*?^      \},\n", re.M)
@@ -157,8 +206,10 @@ def check_cells(cells: Sequence[str]) -> None:
     for a in cells:
         for b in cells:
             if a != b and b.startswith(a + "-"):
-                raise ValueError(f"--cell {a} and --cell {b}: {a}'s episode ids (\"{a}-...\") "
-                                 f"would include {b}'s; rename one")  # fmt: skip
+                raise ValueError(
+                    f'--cell {a} and --cell {b}: {a}\'s episode ids ("{a}-...") '
+                    f"would include {b}'s; rename one"
+                )
 
 
 def cell_identities(router: str, cells: Sequence[str]) -> str:
@@ -179,16 +230,22 @@ def cell_identities(router: str, cells: Sequence[str]) -> str:
             text = block.replace(f'id: "{name}"', f'id: "{name}@{cell}"')
             for wide, narrow in CELL_SCOPED.items():
                 text = text.replace(wide, narrow.format(cell=cell))
-            left = [e for e in re.findall(r'"autoil/[^"]*"', text)  # each names the cell
-                    if f"/{cell}" not in e and e not in SHARED_BY_CELLS]  # or is shared
+            left = [
+                e
+                for e in re.findall(r'"autoil/[^"]*"', text)  # each names the cell
+                if f"/{cell}" not in e and e not in SHARED_BY_CELLS
+            ]  # or is shared
             if left:
-                raise ValueError(f"the actor rule {name} has key expressions no per-cell form "
-                                 f"covers: {left}")  # fmt: skip
+                raise ValueError(
+                    f"the actor rule {name} has key expressions no per-cell form covers: {left}"
+                )
             rules.append(text)
             ids.append(f"{name}@{cell}")
         subjects.append(f'      {{ id: "actor-{cell}", usernames: ["actor-{cell}"] }},\n')
-        policies.append(f'      {{\n        id: "actor-{cell}",\n        subjects: ["actor-{cell}"],'
-                        f'\n        rules: {json.dumps(ids)},\n      }},\n')  # fmt: skip
+        policies.append(
+            f'      {{\n        id: "actor-{cell}",\n        subjects: ["actor-{cell}"],'
+            f"\n        rules: {json.dumps(ids)},\n      }},\n"
+        )
     anchors = ("    ],\n    subjects: [\n", "    ],\n    policies: [\n", "    ],\n  },\n}")
     if not all(router.count(a) == 1 for a in anchors):
         raise ValueError("the router template's access_control layout changed: cannot add cells")
@@ -201,22 +258,30 @@ def cell_identities(router: str, cells: Sequence[str]) -> str:
     return router
 
 
-def write_configs(out: Path, config_dir: str, connect_host: str, port: int,
-                  table: dict[str, str], fleet: str | None = None,
-                  cells: Sequence[str] = ()) -> None:  # fmt: skip
+def write_configs(
+    out: Path,
+    config_dir: str,
+    connect_host: str,
+    port: int,
+    table: dict[str, str],
+    fleet: str | None = None,
+    cells: Sequence[str] = (),
+) -> None:
     """router.json5 and client-ROLE.json5 (and client-actor-CELL.json5) from the templates next
     to this script."""
     router = (HERE / "lan-secure-router.json5").read_text()
-    router = router.replace(TEMPLATE_DIR, config_dir).replace("tls/0.0.0.0:7447",
-                                                              f"tls/0.0.0.0:{port}")  # fmt: skip
+    router = router.replace(TEMPLATE_DIR, config_dir).replace(
+        "tls/0.0.0.0:7447", f"tls/0.0.0.0:{port}"
+    )
     router = bind_fleet(cell_identities(router, cells), fleet)
     _private(out / "router.json5", router)
     client = (HERE / "lan-secure-client.json5").read_text().replace(TEMPLATE_DIR, config_dir)
     client = client.replace('"tls/ROUTER_HOST:7447"', f'"tls/{connect_host}:{port}"')
     for role, pw in table.items():
         text = client.replace('user: "ROLE"', f'user: "{role}"')
-        _private(out / f"client-{role}.json5", text.replace('password: "PASSWORD"',
-                                                            f'password: "{pw}"'))  # fmt: skip
+        _private(
+            out / f"client-{role}.json5", text.replace('password: "PASSWORD"', f'password: "{pw}"')
+        )
 
 
 ROUTER_FILES = ("router.json5", "router.pem", "router.key", "users.txt", "ca.pem")
@@ -229,8 +294,12 @@ def bundle_files(role: str) -> tuple[str, ...]:
     """The files of ``roles/ROLE/``: what that role reads at run time."""
     if role == "router":
         return ROUTER_FILES
-    extra = {"learner": (SIGNING_KEY,), "actor": (SIGNING_PUB,), "operator": (SIGNING_PUB,),
-             "store": (SIGNING_PUB,)}  # fmt: skip
+    extra = {
+        "learner": (SIGNING_KEY,),
+        "actor": (SIGNING_PUB,),
+        "operator": (SIGNING_PUB,),
+        "store": (SIGNING_PUB,),
+    }
     kind = "actor" if role.startswith("actor-") else role  # actor-CELL: one cell's identity
     return (f"client-{role}.json5", "ca.pem", *extra.get(kind, ()))
 
@@ -267,22 +336,34 @@ def write_bundles(out: Path, roles: list[str]) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="make_fleet_secrets.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, type=Path, help="output folder (created)")
-    p.add_argument("--host", action="append", required=True,
-                   help="a name or IP clients use to reach the router (repeatable; the first "
-                        "one goes into the client configs unless --connect-host)")  # fmt: skip
+    p.add_argument(
+        "--host",
+        action="append",
+        required=True,
+        help="a name or IP clients use to reach the router (repeatable; the first "
+        "one goes into the client configs unless --connect-host)",
+    )
     p.add_argument("--connect-host", help="router host written into the client configs")
     p.add_argument("--port", type=int, default=7447, help="router TLS port")
-    p.add_argument("--config-dir", help="where the files will be read at run time "
-                                        "(default: the absolute --out folder)")  # fmt: skip
+    p.add_argument(
+        "--config-dir",
+        help="where the files will be read at run time (default: the absolute --out folder)",
+    )
     p.add_argument("--role", action="append", help=f"roles (default: {', '.join(ROLES)})")
     p.add_argument("--ca-name", default="autoil fleet CA", help="CA common name")
-    p.add_argument("--fleet", help="bind the router's access control to one fleet name "
-                                   "(bus.fleet; default: any fleet)")  # fmt: skip
-    p.add_argument("--cell", action="append", default=[],
-                   help="give this cell an identity of its own (repeatable): user actor-CELL, "
-                        "client-actor-CELL.json5, roles/actor-CELL/, allowed only its own cell's "
-                        "keys and episode ids; leave the shared actor role out of --role so no "
-                        "credential acts for every cell")  # fmt: skip
+    p.add_argument(
+        "--fleet",
+        help="bind the router's access control to one fleet name (bus.fleet; default: any fleet)",
+    )
+    p.add_argument(
+        "--cell",
+        action="append",
+        default=[],
+        help="give this cell an identity of its own (repeatable): user actor-CELL, "
+        "client-actor-CELL.json5, roles/actor-CELL/, allowed only its own cell's "
+        "keys and episode ids; leave the shared actor role out of --role so no "
+        "credential acts for every cell",
+    )
     return p
 
 
@@ -308,8 +389,15 @@ def main(argv: list[str] | None = None) -> int:
     roles = tuple(args.role or ROLES) + tuple(f"actor-{c}" for c in args.cell)
     table = passwords(out, roles)
     try:
-        write_configs(out, config_dir, args.connect_host or args.host[0], args.port, table,
-                      args.fleet, args.cell)  # fmt: skip
+        write_configs(
+            out,
+            config_dir,
+            args.connect_host or args.host[0],
+            args.port,
+            table,
+            args.fleet,
+            args.cell,
+        )
     except ValueError as exc:
         print(f"make_fleet_secrets: {exc}", file=sys.stderr)
         return 2

@@ -19,8 +19,15 @@ from bus.session import Bus
 DEFAULT_CHUNK_BYTES = 4 * 2**20
 
 
-def fetch_blob(bus: Bus, key: str, name: str, *, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
-               timeout_s: float | None = None, expected_sha256: str | None = None) -> bytes:  # fmt: skip
+def fetch_blob(
+    bus: Bus,
+    key: str,
+    name: str,
+    *,
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    timeout_s: float | None = None,
+    expected_sha256: str | None = None,
+) -> bytes:
     """The blob ``name`` from the queryable ``key``, sha256-verified.
 
     Raises ValidationError when the bytes do not match (or differ from ``expected_sha256``, e.g.
@@ -30,9 +37,12 @@ def fetch_blob(bus: Bus, key: str, name: str, *, chunk_bytes: int = DEFAULT_CHUN
     parts: list[bytes] = []
     offset, total, sha = 0, None, None
     while total is None or offset < total:
-        chunk = bus.query(key, BlobRead(name=name, offset=offset, length=step), BlobChunk, timeout_s)
-        if chunk.offset != offset or (total is not None and (chunk.total_bytes, chunk.sha256)
-                                      != (total, sha)):  # fmt: skip
+        chunk = bus.query(
+            key, BlobRead(name=name, offset=offset, length=step), BlobChunk, timeout_s
+        )
+        if chunk.offset != offset or (
+            total is not None and (chunk.total_bytes, chunk.sha256) != (total, sha)
+        ):
             raise ValidationError(f"{name}: the blob changed while it was read")
         total, sha = chunk.total_bytes, chunk.sha256
         if not chunk.data and offset < total:
@@ -47,8 +57,16 @@ def fetch_blob(bus: Bus, key: str, name: str, *, chunk_bytes: int = DEFAULT_CHUN
     return data
 
 
-def put_blob(bus: Bus, key: str, name: str, data: bytes, sidecar_json: str = "", *,
-             chunk_bytes: int = DEFAULT_CHUNK_BYTES, timeout_s: float | None = None) -> Ok:  # fmt: skip
+def put_blob(
+    bus: Bus,
+    key: str,
+    name: str,
+    data: bytes,
+    sidecar_json: str = "",
+    *,
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    timeout_s: float | None = None,
+) -> Ok:
     """Upload ``data`` as blob ``name`` in order; returns the last ``Ok`` (``stored``/``exists``).
 
     Resumable: chunks the receiver already has are acknowledged again.
@@ -57,8 +75,14 @@ def put_blob(bus: Bus, key: str, name: str, data: bytes, sidecar_json: str = "",
     step = min(chunk_bytes, MAX_BLOB_CHUNK)
     reply = Ok()
     for offset in range(0, max(len(data), 1), step):
-        put = BlobPut(name=name, offset=offset, data=data[offset : offset + step],
-                      total_bytes=len(data), sha256=sha, sidecar_json=sidecar_json)  # fmt: skip
+        put = BlobPut(
+            name=name,
+            offset=offset,
+            data=data[offset : offset + step],
+            total_bytes=len(data),
+            sha256=sha,
+            sidecar_json=sidecar_json,
+        )
         reply = bus.query(key, put, Ok, timeout_s)
         if reply.detail == "exists":
             break

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -25,7 +26,7 @@ def non_negative_int(value: int, what: str) -> None:
 
 
 def array(
-    arr: np.ndarray,
+    arr: np.ndarray[Any, Any],
     what: str,
     *,
     ndim: int | None = None,

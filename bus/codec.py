@@ -6,7 +6,8 @@ the received bytes with ``np.frombuffer`` (zero-copy, read-only). Because the co
 field's type from the schema, arrays need no marker and nothing on the wire can make the decoder
 build an object it was not asked for (no pickle, no ext types).
 
-Pure functions: :func:`encode`, :func:`decode`. Every failure raises a :class:`bus.errors.MessageError`.
+Pure functions: :func:`encode`, :func:`decode`. Every failure raises a
+:class:`bus.errors.MessageError`.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import types
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal, TypeVar, Union
+from typing import Any, Literal, TypeVar, Union, cast
 
 import msgpack
 import numpy as np
@@ -70,9 +71,7 @@ def schema_of(cls: type) -> _Schema:
     required = frozenset(
         f.name
         for f in dataclasses.fields(cls)
-        if f.init
-        and f.default is dataclasses.MISSING
-        and f.default_factory is dataclasses.MISSING
+        if f.init and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
     )
     return _Schema(cls, types.MappingProxyType(fields), required)
 
@@ -88,7 +87,9 @@ def _encode_value(value: Any) -> Any:
         if arr.dtype.str not in ALLOWED_DTYPES:
             raise SchemaError(f"array dtype {arr.dtype} cannot travel on the bus")
         arr = np.ascontiguousarray(arr)
-        return [arr.dtype.str, list(arr.shape), memoryview(arr).cast("B") if arr.size else b""]
+        # numpy's stubs give ndarray __buffer__ only on Python >= 3.12; it is a buffer on 3.11
+        data = memoryview(arr).cast("B") if arr.size else b""  # type: ignore[arg-type]
+        return [arr.dtype.str, list(arr.shape), data]
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {f.name: _encode_value(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, (tuple, list)):
@@ -108,7 +109,7 @@ def encode(msg: Any) -> bytes:
     if not type_name or not isinstance(version, int):
         raise SchemaError(f"{cls.__name__} is not a bus message (needs TYPE and SCHEMA)")
     envelope = {"v": version, "type": type_name, "body": _encode_value(msg)}
-    return msgpack.packb(envelope, use_bin_type=True)
+    return cast(bytes, msgpack.packb(envelope, use_bin_type=True))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -118,7 +119,7 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp)
 
 
-def _decode_array(raw: Any, path: str, limits: Limits) -> np.ndarray:
+def _decode_array(raw: Any, path: str, limits: Limits) -> np.ndarray[Any, Any]:
     if not isinstance(raw, list) or len(raw) != 3:
         raise SchemaError(f"{path}: expected an array [dtype, shape, bytes]")
     dtype_s, shape, data = raw
@@ -137,8 +138,10 @@ def _decode_array(raw: Any, path: str, limits: Limits) -> np.ndarray:
     # dimension numpy cannot hold ([0, 2**63-1]), which the product below would not catch
     widest = max(shape, default=0) * dtype.itemsize
     if widest > limits.max_array_bytes:
-        raise LimitError(f"{path}: array dimension of {widest} bytes exceeds "
-                         f"{limits.max_array_bytes} (shape {shape})")  # fmt: skip
+        raise LimitError(
+            f"{path}: array dimension of {widest} bytes exceeds "
+            f"{limits.max_array_bytes} (shape {shape})"
+        )
     n_bytes = math.prod(shape) * dtype.itemsize
     if n_bytes > limits.max_array_bytes:
         raise LimitError(f"{path}: array of {n_bytes} bytes exceeds {limits.max_array_bytes}")
@@ -150,7 +153,7 @@ def _decode_array(raw: Any, path: str, limits: Limits) -> np.ndarray:
         raise SchemaError(f"{path}: shape {shape} of {dtype}: {exc}") from exc
 
 
-def _decode_value(raw: Any, tp: Any, path: str, limits: Limits) -> Any:  # noqa: C901
+def _decode_value(raw: Any, tp: Any, path: str, limits: Limits) -> Any:
     origin = typing.get_origin(tp)
     if tp is Any:
         return raw
@@ -176,7 +179,7 @@ def _decode_value(raw: Any, tp: Any, path: str, limits: Limits) -> Any:  # noqa:
     if tp is np.ndarray:
         return _decode_array(raw, path, limits)
     if dataclasses.is_dataclass(tp):
-        return _decode_fields(raw, schema_of(tp), path, limits)
+        return _decode_fields(raw, schema_of(cast(type, tp)), path, limits)
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(raw, list):
@@ -184,10 +187,14 @@ def _decode_value(raw: Any, tp: Any, path: str, limits: Limits) -> Any:  # noqa:
         if len(raw) > limits.max_items:
             raise LimitError(f"{path}: {len(raw)} items exceed {limits.max_items}")
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_decode_value(v, args[0], f"{path}[{i}]", limits) for i, v in enumerate(raw))
+            return tuple(
+                _decode_value(v, args[0], f"{path}[{i}]", limits) for i, v in enumerate(raw)
+            )
         if len(args) != len(raw):
             raise SchemaError(f"{path}: expected {len(args)} items, got {len(raw)}")
-        return tuple(_decode_value(v, a, f"{path}[{i}]", limits) for i, (v, a) in enumerate(zip(args, raw)))
+        return tuple(
+            _decode_value(v, a, f"{path}[{i}]", limits) for i, (v, a) in enumerate(zip(args, raw))
+        )
     if origin in (dict, Mapping, typing.Mapping) or tp is dict:
         key_t, val_t = typing.get_args(tp) or (str, Any)
         if not isinstance(raw, dict):
@@ -219,7 +226,9 @@ def _decode_scalar(raw: Any, tp: Any, path: str, limits: Limits) -> Any:
         if not isinstance(raw, str):
             raise SchemaError(f"{path}: expected str, got {type(raw).__name__}")
         if len(raw) > limits.max_str_len:
-            raise LimitError(f"{path}: string of {len(raw)} characters exceeds {limits.max_str_len}")
+            raise LimitError(
+                f"{path}: string of {len(raw)} characters exceeds {limits.max_str_len}"
+            )
         return raw
     if tp is bytes:
         if not isinstance(raw, bytes):
@@ -288,11 +297,13 @@ def decode(
     """Decode bytes into a message.
 
     ``expected``: the message class (or classes) the caller accepts; anything else is a
-    SchemaError. ``registry`` maps (type, version) to classes; by default :data:`bus.messages.REGISTRY`.
+    SchemaError. ``registry`` maps (type, version) to classes; by default
+    :data:`bus.messages.REGISTRY`.
     Raises a :class:`MessageError` subclass on any problem; never anything else.
     """
     if registry is None:
-        from bus.messages import REGISTRY as registry  # noqa: N811 - late import avoids a cycle
+        from bus.messages import REGISTRY as registry
+    assert registry is not None  # for mypy: the import above does not narrow it
     envelope = _unpack(data, limits)
     if not isinstance(envelope, dict) or set(envelope) != {"v", "type", "body"}:
         raise DecodeError("not an autoil envelope {v, type, body}")
@@ -311,6 +322,6 @@ def decode(
             names = ", ".join(c.__name__ for c in allowed)
             raise SchemaError(f"expected {names}, got {type_name}")
     try:
-        return _decode_fields(envelope["body"], schema_of(cls), type_name, limits)
+        return cast(T, _decode_fields(envelope["body"], schema_of(cls), type_name, limits))
     except RecursionError as exc:
         raise DecodeError(f"{type_name}: nested too deeply") from exc

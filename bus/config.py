@@ -17,7 +17,7 @@ import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, TypeVar, Union
+from typing import Any, Literal, TypeVar, Union, cast
 
 from bus.errors import ConfigError
 
@@ -32,7 +32,7 @@ def free_port() -> int:
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        return cast(int, s.getsockname()[1])
 
 
 @dataclass(frozen=True)
@@ -121,7 +121,7 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
             raise ConfigError(f"{where}: expected a table")
-        return build(tp, value, where)
+        return build(cast(type, tp), value, where)
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
@@ -150,7 +150,7 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
 def build(cls: type[C], values: Mapping[str, Any], where: str = "") -> C:
     """An instance of ``cls`` from defaults overlaid with ``values``; unknown keys are errors."""
     hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls) if f.init]
+    names = [f.name for f in dataclasses.fields(cast(Any, cls)) if f.init]
     unknown = sorted(set(values) - set(names))
     if unknown:
         prefix = f"{where}." if where else ""
@@ -192,7 +192,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 def merge(base: Mapping[str, Any], overrides: list[str]) -> dict[str, Any]:
     """``base`` (nested dicts from TOML) with ``section.key=value`` overrides applied."""
-    out = json.loads(json.dumps(base))  # deep copy of plain TOML data
+    out: dict[str, Any] = json.loads(json.dumps(base))  # deep copy of plain TOML data
     for text in overrides:
         path, value = parse_override(text)
         set_path(out, path, value, f"override {text!r}")

@@ -27,22 +27,37 @@ def add_bus_flags(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("bus (Zenoh)")
     g.add_argument("--mode", choices=("peer", "client", "router"), help="Zenoh session mode")
     g.add_argument(
-        "--connect", "-e", action="append", default=[], metavar="ENDPOINT",
+        "--connect",
+        "-e",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
         help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )  # fmt: skip
+    )
     g.add_argument(
-        "--listen", "-l", action="append", default=[], metavar="ENDPOINT",
+        "--listen",
+        "-l",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
         help="endpoint to listen on (repeatable)",
-    )  # fmt: skip
+    )
     g.add_argument("--fleet", help="fleet name (key prefix autoil/FLEET/)")
     g.add_argument(
-        "--config", "-c", action="append", default=[], metavar="FILE",
+        "--config",
+        "-c",
+        action="append",
+        default=[],
+        metavar="FILE",
         help="FILE.toml: autoil config; FILE.json5: Zenoh config (repeatable)",
-    )  # fmt: skip
+    )
     g.add_argument(
-        "--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-        help="override one config value (TOML syntax), e.g. --set store.root=\"/data\"",
-    )  # fmt: skip
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help='override one config value (TOML syntax), e.g. --set store.root="/data"',
+    )
     g.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
 
 
@@ -135,8 +150,12 @@ def stop_on_signals(shutdown_grace_s: float | None = None) -> threading.Event:
         if shutdown_grace_s is not None and not stop.is_set():
             import faulthandler
 
-            print(f"signal {signum}: stopping (ended in {shutdown_grace_s:.0f} s with the stacks "
-                  "of all threads if the shutdown is stuck)", file=sys.stderr, flush=True)  # fmt: skip
+            print(
+                f"signal {signum}: stopping (ended in {shutdown_grace_s:.0f} s with the stacks "
+                "of all threads if the shutdown is stuck)",
+                file=sys.stderr,
+                flush=True,
+            )
             faulthandler.dump_traceback_later(shutdown_grace_s, exit=True)
         stop.set()
 

@@ -16,8 +16,13 @@ from bus.errors import InvalidId
 PREFIX = "autoil"
 ID_MAX_LEN = 128
 _ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
-REPLIERS = (("store", "store"), ("learner/train", "learner"), ("checkpoints", "learner"),
-            ("success/status", "success"), ("operator/queue", "reset"))  # fmt: skip
+REPLIERS = (
+    ("store", "store"),
+    ("learner/train", "learner"),
+    ("checkpoints", "learner"),
+    ("success/status", "success"),
+    ("operator/queue", "reset"),
+)
 """Key prefix under a fleet's root -> the role whose queryables answer there (``replier_role``).
 Heartbeats are absent on purpose: their replies are how a role's sessions are learnt."""
 
@@ -198,9 +203,14 @@ class Keys:
     def parse_alive(self, key: str) -> tuple[str, str]:
         """``(role, id)`` of an alive or heartbeat key of this fleet; InvalidId otherwise."""
         parts = str(key).split("/")
-        if len(parts) != 5 or parts[:2] != [PREFIX, self.fleet] or parts[2] not in (
-            "alive",
-            "heartbeat",
+        if (
+            len(parts) != 5
+            or parts[:2] != [PREFIX, self.fleet]
+            or parts[2]
+            not in (
+                "alive",
+                "heartbeat",
+            )
         ):
             raise InvalidId(f"not an alive/heartbeat key of fleet {self.fleet!r}: {key!r}")
         return check_id(parts[3], "role"), check_id(parts[4], "id")

@@ -26,8 +26,14 @@ class RemoteError(BusError):
 class PendingReply(Generic[M]):
     """A query in flight (see :meth:`Bus.query_bytes_async`); ``result()`` once."""
 
-    def __init__(self, key: str, replies: Any, expected: type[M], timeout_s: float,
-                 accept: Callable[[Any], bool] = lambda _reply: True):  # fmt: skip
+    def __init__(
+        self,
+        key: str,
+        replies: Any,
+        expected: type[M],
+        timeout_s: float,
+        accept: Callable[[Any], bool] = lambda _reply: True,
+    ):
         self.key, self._replies, self._expected, self._timeout_s = key, replies, expected, timeout_s
         self._accept = accept
 
@@ -35,10 +41,12 @@ class PendingReply(Generic[M]):
         """Block for the first valid reply, decoded as ``expected`` (raises as ``Bus.query``)."""
         for reply in self._replies:
             if reply.ok is not None and self._accept(reply):
-                msg = codec.decode(reply.ok.payload.to_bytes(), (self._expected, ErrorReply))
+                msg: M | ErrorReply = codec.decode(
+                    reply.ok.payload.to_bytes(), (self._expected, ErrorReply)
+                )
                 if isinstance(msg, ErrorReply):
                     raise RemoteError(msg)
-                return msg  # type: ignore[return-value]
+                return msg
         raise BusTimeout(f"no reply on {self.key} within {self._timeout_s:.1f} s")
 
 
@@ -46,10 +54,13 @@ class _QueryWorkers:
     """Threads answering queued queries (``Bus.queryable(workers=N)``); ``undeclare`` stops
     them after the queries already queued."""
 
+    _queue: queue.Queue[Any]
+
     def __init__(self, answer: Callable[[Any], None], n: int, name: str, depth: int = 64):
         self._answer, self._queue = answer, queue.Queue(maxsize=depth)
-        self._threads = [threading.Thread(target=self._run, name=f"{name} #{i}", daemon=True)
-                         for i in range(n)]  # fmt: skip
+        self._threads = [
+            threading.Thread(target=self._run, name=f"{name} #{i}", daemon=True) for i in range(n)
+        ]
         for t in self._threads:
             t.start()
 

@@ -15,9 +15,9 @@ import socket
 import threading
 from dataclasses import replace
 
-from bus.errors import BusError, ConfigError
-from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
-from bus.liveness import Heartbeat
+from bus import runner
+from bus.flags import add_bus_flags, resolve
+from bus.runner import run_command
 from bus.session import Bus
 
 log = logging.getLogger("autoil.router")
@@ -32,28 +32,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 def serve(bus: Bus, stop: threading.Event) -> None:
     """Keep the router's heartbeat ticking until ``stop`` is set."""
-    hb = Heartbeat(bus)
-    try:
-        while not stop.wait(bus.cfg.heartbeat_interval_s / 2):
-            hb.tick()
-    finally:
-        hb.stop()
+    runner.serve(bus, stop, lambda: None, wait_s=bus.cfg.heartbeat_interval_s / 2)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    setup_logging(args.verbose)
-    try:
-        resolved = resolve(args)
-        cfg = replace(resolved.bus, mode="router")
-        node_id = args.id.replace("_", "-")
-        with Bus(cfg, "router", node_id) as bus:
-            _, listen = cfg.endpoints()
-            print(f"autoil router {node_id} listening on {', '.join(listen) or '(zenoh config)'}",
-                  flush=True)  # fmt: skip
-            stop = stop_on_signals()
-            serve(bus, stop)
-    except (BusError, ConfigError) as exc:
-        print(f"autoil router: {exc}")
-        return 2
-    return 0
+    return run_command("router", args.verbose, lambda stop: _route(args, stop))
+
+
+def _route(args: argparse.Namespace, stop: threading.Event) -> None:
+    resolved = resolve(args)
+    cfg = replace(resolved.bus, mode="router")
+    node_id = args.id.replace("_", "-")
+    with Bus(cfg, "router", node_id) as bus:
+        _, listen = cfg.endpoints()
+        print(
+            f"autoil router {node_id} listening on {', '.join(listen) or '(zenoh config)'}",
+            flush=True,
+        )
+        serve(bus, stop)

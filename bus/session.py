@@ -28,7 +28,8 @@ from bus.config import BusConfig
 from bus.errors import BusError, BusTimeout, ConfigError, KeyMismatch, MessageError, SchemaError
 from bus.keys import Keys, check_id
 from bus.messages import ErrorReply
-from bus.queries import PendingReply, RemoteError, _QueryWorkers  # noqa: F401 - the first two
+from bus.queries import PendingReply, RemoteError, _QueryWorkers
+
 # are also imported from here (actors.delivery, callers of Bus.query)
 
 log = logging.getLogger("autoil.bus")
@@ -96,8 +97,9 @@ class Bus:
                 f"listen={list(listen)}): {exc}"
             ) from exc
         self._token = self.session.liveliness().declare_token(self.keys.alive(role, node_id))
-        self.verify_repliers = (self.authenticated if cfg.verify_repliers == "auto"
-                                else bool(cfg.verify_repliers))  # fmt: skip
+        self.verify_repliers = (
+            self.authenticated if cfg.verify_repliers == "auto" else bool(cfg.verify_repliers)
+        )
         self._role_zids: dict[str, set[str]] = {}
         self._role_refreshed: dict[str, float] = {}
         # An open Zenoh session keeps the interpreter from exiting: close it at exit at the latest.
@@ -199,8 +201,10 @@ class Bus:
             k = key if concrete else str(query.key_expr)
             try:
                 if exact and str(query.key_expr) != key:
-                    raise KeyMismatch(f"{key} answers queries on its exact key only, not on "
-                                      f"{str(query.key_expr)[:200]!r}")  # fmt: skip
+                    raise KeyMismatch(
+                        f"{key} answers queries on its exact key only, not on "
+                        f"{str(query.key_expr)[:200]!r}"
+                    )
                 request = None
                 if query.payload is not None and expected is not None:
                     request = codec.decode(query.payload.to_bytes(), expected)
@@ -237,8 +241,11 @@ class Bus:
             self._role_refreshed[role] = now
             key = f"{self.keys.root}/heartbeat/{check_id(role, 'role')}/*"
             timeout = min(2.0, self.cfg.query_timeout_s)
-            zids = {str(r.replier_id.zid) for r in self.session.get(key, timeout=timeout)
-                    if r.ok is not None and r.replier_id is not None}  # fmt: skip
+            zids = {
+                str(r.replier_id.zid)
+                for r in self.session.get(key, timeout=timeout)
+                if r.ok is not None and r.replier_id is not None
+            }
             self._role_zids[role] = zids
         return self._role_zids[role]
 
@@ -253,8 +260,12 @@ class Bus:
             zid = str(rid.zid) if rid is not None else "unknown"
             if zid in self.role_zids(role) or zid in self.role_zids(role, refresh=True):
                 return True
-            self.count_error("forged_reply", key, f"a reply from Zenoh id {zid}, which is no "
-                             f"{role} (no heartbeat/{role}/* answer from it): dropped")  # fmt: skip
+            self.count_error(
+                "forged_reply",
+                key,
+                f"a reply from Zenoh id {zid}, which is no "
+                f"{role} (no heartbeat/{role}/* answer from it): dropped",
+            )
             return False
 
         return accept
@@ -267,9 +278,13 @@ class Bus:
         return {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
 
     def query_all(
-        self, key: str, msg: Any | None = None, timeout_s: float | None = None,
-        every: bool = False, await_server: bool = False,
-    ) -> Iterator[tuple[str, bytes]]:  # fmt: skip
+        self,
+        key: str,
+        msg: Any | None = None,
+        timeout_s: float | None = None,
+        every: bool = False,
+        await_server: bool = False,
+    ) -> Iterator[tuple[str, bytes]]:
         """Raw ``(key, payload)`` of every reply to a query (for fan-in queries such as status);
         with ``verify_repliers``, only replies from the role that serves ``key``. ``every``: ask
         every matching queryable, whatever Zenoh's default target would pick.
@@ -286,9 +301,12 @@ class Bus:
         accept = self._accept(key)
         for attempt in range(2):
             answered = False
-            for reply in self.session.get(key, payload=payload,
-                                          timeout=max(0.01, deadline - time.monotonic()),
-                                          **self._routing(key, every)):  # fmt: skip
+            for reply in self.session.get(
+                key,
+                payload=payload,
+                timeout=max(0.01, deadline - time.monotonic()),
+                **self._routing(key, every),
+            ):
                 if reply.ok is not None and accept(reply):
                     answered = True
                     yield str(reply.ok.key_expr), reply.ok.payload.to_bytes()
@@ -305,25 +323,31 @@ class Bus:
         timeout = self.cfg.query_timeout_s if timeout_s is None else timeout_s
         t0 = time.monotonic()
         for _key, payload in self.query_all(key, msg, timeout, await_server=True):
-            reply = codec.decode(payload, (expected, ErrorReply))
+            reply: M | ErrorReply = codec.decode(payload, (expected, ErrorReply))
             if isinstance(reply, ErrorReply):
                 raise RemoteError(reply)
-            return reply  # type: ignore[return-value]
+            return reply
         waited = time.monotonic() - t0
-        raise BusTimeout(f"no reply on {key} within {timeout:.1f} s"
-                         + ("" if waited >= timeout - 0.05 else
-                            f" (the query ended after {waited:.1f} s: nothing answered it)"))
+        raise BusTimeout(
+            f"no reply on {key} within {timeout:.1f} s"
+            + (
+                ""
+                if waited >= timeout - 0.05
+                else f" (the query ended after {waited:.1f} s: nothing answered it)"
+            )
+        )
 
     def _await_queryable(self, key: str, deadline: float) -> bool:
         """After a query without a reply: True when no queryable matched ``key`` then and one
         matches before ``deadline`` (``time.monotonic()``; the query is worth sending again)."""
         querier = self.session.declare_querier(key)
         try:
-            if querier.matching_status.matching:
+            # zenoh 1.10's stub says matching_status is a bool; it is a MatchingStatus
+            if querier.matching_status.matching:  # type: ignore[attr-defined]
                 return False  # it was asked (or has just appeared: the caller's retry asks)
             while time.monotonic() < deadline and not self.session.is_closed():
                 time.sleep(0.02)  # a poll of local routing state, no traffic
-                if querier.matching_status.matching:
+                if querier.matching_status.matching:  # type: ignore[attr-defined]
                     return True
             return False
         finally:

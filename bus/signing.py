@@ -23,10 +23,19 @@ import os
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 from bus import codec
 from bus.errors import ConfigError, ValidationError
 from bus.messages import CheckpointAnnouncement
+
+if TYPE_CHECKING:
+    from types import ModuleType
+
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import (
+        Ed25519PrivateKey,
+        Ed25519PublicKey,
+    )
 
 DOMAIN = b"autoil/checkpoint-announcement/v2\x00"
 SIGNATURE_BYTES = 64
@@ -45,7 +54,8 @@ def signed_bytes(ann: CheckpointAnnouncement, fleet: str) -> bytes:
     return DOMAIN + fleet.encode() + b"\x00" + codec.encode(replace(ann, signature=b""))
 
 
-def _crypto():  # noqa: ANN202 - imported where used: only signing processes need it
+# imported where used: only signing processes need it
+def _crypto() -> tuple[ModuleType, ModuleType]:
     try:
         from cryptography.hazmat.primitives import serialization
         from cryptography.hazmat.primitives.asymmetric import ed25519
@@ -58,7 +68,7 @@ class Signer:
     """Signs announcements with an Ed25519 private key."""
 
     def __init__(self, private_key: object):
-        self._key = private_key
+        self._key = cast("Ed25519PrivateKey", private_key)
 
     @classmethod
     def from_file(cls, path: str | Path) -> Signer:
@@ -80,7 +90,7 @@ class Verifier:
     """Verifies announcements against one Ed25519 public key."""
 
     def __init__(self, public_key: object):
-        self._key = public_key
+        self._key = cast("Ed25519PublicKey", public_key)
 
     @classmethod
     def from_file(cls, path: str | Path) -> Verifier:
@@ -101,28 +111,41 @@ class Verifier:
         if not ann.signature:
             raise SignatureError(f"{ann.policy}/{ann.version}: the announcement is not signed")
         if len(ann.signature) != SIGNATURE_BYTES:
-            raise SignatureError(f"{ann.policy}/{ann.version}: signature of "
-                                 f"{len(ann.signature)} bytes, expected {SIGNATURE_BYTES}")  # fmt: skip
+            raise SignatureError(
+                f"{ann.policy}/{ann.version}: signature of "
+                f"{len(ann.signature)} bytes, expected {SIGNATURE_BYTES}"
+            )
         try:
             self._key.verify(ann.signature, signed_bytes(ann, fleet))
         except InvalidSignature:
-            raise SignatureError(f"{ann.policy}/{ann.version}: bad signature (tampered, signed "
-                                 f"by another key, or for a fleet other than {fleet!r})") from None  # fmt: skip
+            raise SignatureError(
+                f"{ann.policy}/{ann.version}: bad signature (tampered, signed "
+                f"by another key, or for a fleet other than {fleet!r})"
+            ) from None
 
 
 RISK = "any session allowed to announce checkpoints can make this fleet's cells run its weights"
 
 
-def require_signing(authenticated: bool, has_key: bool, allowed: bool, need: str,
-                    allow_key: str, log: logging.Logger, risk: str = RISK) -> None:  # fmt: skip
+def require_signing(
+    authenticated: bool,
+    has_key: bool,
+    allowed: bool,
+    need: str,
+    allow_key: str,
+    log: logging.Logger,
+    risk: str = RISK,
+) -> None:
     """Signing by default on secure fleets: on an ``authenticated`` fleet, running without a key
     (``need`` says which) is a ConfigError unless ``allowed`` (the config key ``allow_key``);
     then a loud warning at start that says the ``risk``."""
     if has_key or not authenticated:
         return
     if not allowed:
-        raise ConfigError(f"this fleet authenticates its sessions, so {need}; set {allow_key} = "
-                          "true to run with unsigned checkpoints anyway")  # fmt: skip
+        raise ConfigError(
+            f"this fleet authenticates its sessions, so {need}; set {allow_key} = "
+            "true to run with unsigned checkpoints anyway"
+        )
     log.warning("UNSIGNED CHECKPOINTS on an authenticated fleet (%s = true): %s", allow_key, risk)
 
 
@@ -133,24 +156,32 @@ def generate_keypair(out_dir: str | Path, name: str = KEY_NAME) -> tuple[Path, P
     out.mkdir(parents=True, exist_ok=True)
     key = ed25519.Ed25519PrivateKey.generate()
     priv, pub = out / f"{name}.key", out / f"{name}.pub"
-    pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                            serialization.NoEncryption())  # fmt: skip
+    pem = key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
     fd = os.open(priv, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "wb") as f:
         f.write(pem)
-    pub.write_bytes(key.public_key().public_bytes(serialization.Encoding.PEM,
-                                                  serialization.PublicFormat.SubjectPublicKeyInfo))  # fmt: skip
+    pub.write_bytes(
+        key.public_key().public_bytes(
+            serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo
+        )
+    )
     return priv, pub
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bus.signing",
-                                description="make the learner's checkpoint signing key pair")  # fmt: skip
+    p = argparse.ArgumentParser(
+        prog="python -m bus.signing", description="make the learner's checkpoint signing key pair"
+    )
     p.add_argument("--out", required=True, help="directory for NAME.key (0600) and NAME.pub")
     p.add_argument("--name", default=KEY_NAME)
     args = p.parse_args(argv)
     priv, pub = generate_keypair(args.out, args.name)
-    print(f"private key (learner.signing_key): {priv}\npublic key (actor.checkpoint_public_key): {pub}")
+    print(
+        f"private key (learner.signing_key): {priv}\n"
+        f"public key (actor.checkpoint_public_key): {pub}"
+    )
     return 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any, cast
 
 import numpy as np
 
@@ -10,7 +11,7 @@ from bus.errors import ValidationError
 from bus.messages import StepBlock
 
 
-def _signature(arr: np.ndarray | None) -> tuple[str, tuple[int, ...]] | None:
+def _signature(arr: np.ndarray[Any, Any] | None) -> tuple[str, tuple[int, ...]] | None:
     return None if arr is None else (arr.dtype.str, tuple(arr.shape[1:]))
 
 
@@ -20,9 +21,13 @@ def _check_same(blocks: Sequence[StepBlock]) -> None:
     for i, b in enumerate(blocks[1:], start=1):
         if sorted(b.obs) != keys:
             raise ValidationError(f"block {i} has observation keys {sorted(b.obs)}, block 0 {keys}")
+        pairs: list[tuple[str, np.ndarray[Any, Any] | None, np.ndarray[Any, Any] | None]]
         pairs = [(f"obs[{k!r}]", first.obs[k], b.obs[k]) for k in keys]
-        pairs += [("actions", first.actions, b.actions), ("states", first.states, b.states),
-                  ("rewards", first.rewards, b.rewards)]  # fmt: skip
+        pairs += [
+            ("actions", first.actions, b.actions),
+            ("states", first.states, b.states),
+            ("rewards", first.rewards, b.rewards),
+        ]
         for what, a0, ai in pairs:
             if _signature(a0) != _signature(ai):
                 raise ValidationError(
@@ -46,8 +51,10 @@ def concat_blocks(blocks: Sequence[StepBlock]) -> StepBlock:
         return blocks[0]
     _check_same(blocks)
 
-    def cat(arrays: list[np.ndarray | None]) -> np.ndarray | None:
-        return None if arrays[0] is None else np.concatenate(arrays, axis=0)
+    def cat(arrays: list[np.ndarray[Any, Any] | None]) -> np.ndarray[Any, Any] | None:
+        # _check_same: the arrays are all None or all arrays
+        arrs = cast("list[np.ndarray[Any, Any]]", arrays)
+        return None if arrays[0] is None else np.concatenate(arrs, axis=0)
 
     return StepBlock(
         t_ns=np.concatenate([b.t_ns for b in blocks]),

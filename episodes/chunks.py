@@ -18,8 +18,9 @@ def slice_steps(steps: StepBlock, a: int, b: int) -> StepBlock:
     )
 
 
-def split_episode(meta: EpisodeMeta, steps: StepBlock, initial_state: InitialState | None,
-                  chunk_steps: int = 50) -> list[EpisodeChunk]:  # fmt: skip
+def split_episode(
+    meta: EpisodeMeta, steps: StepBlock, initial_state: InitialState | None, chunk_steps: int = 50
+) -> list[EpisodeChunk]:
     """Split an episode's n steps into ceil(n / chunk_steps) chunks, seq 0..k.
 
     The last chunk is final and carries ``meta`` and ``initial_state``; 0 steps give one final
@@ -33,10 +34,12 @@ def split_episode(meta: EpisodeMeta, steps: StepBlock, initial_state: InitialSta
     k = max(1, math.ceil(n / chunk_steps))
     return [
         EpisodeChunk(
-            episode_id=meta.episode_id, seq=seq, final=seq == k - 1,
+            episode_id=meta.episode_id,
+            seq=seq,
+            final=seq == k - 1,
             steps=slice_steps(steps, seq * chunk_steps, min(n, (seq + 1) * chunk_steps)),
             meta=meta if seq == k - 1 else None,
             initial_state=initial_state if seq == k - 1 else None,
         )
         for seq in range(k)
-    ]  # fmt: skip
+    ]

@@ -32,8 +32,9 @@ def check_root(root: str | Path) -> Path:
     episode file (an empty store root is fine). Stops at the first file found."""
     root = Path(root)
     if not root.is_dir():
-        raise NotEpisodesError(f"{root} is not a directory (want a store root or a folder of "
-                               "episode files)")  # fmt: skip
+        raise NotEpisodesError(
+            f"{root} is not a directory (want a store root or a folder of episode files)"
+        )
     if not is_store_root(root) and not any(p.is_file() for p in root.rglob("*.mcap")):
         raise NotEpisodesError(
             f"{root} is neither a store root (no episodes/ directory) nor a folder of episode "

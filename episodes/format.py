@@ -20,12 +20,12 @@ import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+from typing import IO, Any, cast
 
 import msgpack
 import numpy as np
-from mcap.reader import make_reader
 from mcap.opcode import Opcode
+from mcap.reader import McapReader, make_reader
 from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
@@ -38,10 +38,18 @@ from episodes.errors import EpisodeFileError
 from episodes.meta_record import FORMAT_VERSION, RECORD_NAME, meta_from_record, meta_to_record
 
 __all__ = [
-    "FORMAT_VERSION", "Episode", "EpisodeFileError", "EpisodeWriter", "concat_blocks",
-    "episode_bytes", "episode_from_bytes", "read_episode", "read_meta", "write_bytes_atomic",
+    "FORMAT_VERSION",
+    "Episode",
+    "EpisodeFileError",
+    "EpisodeWriter",
+    "concat_blocks",
+    "episode_bytes",
+    "episode_from_bytes",
+    "read_episode",
+    "read_meta",
+    "write_bytes_atomic",
     "write_episode",
-]  # fmt: skip
+]
 
 ENCODING = "msgpack"
 PROFILE = "autoil"
@@ -69,7 +77,7 @@ class Episode:
 # ---------------------------------------------------------------------------------------------
 # writing
 # ---------------------------------------------------------------------------------------------
-def _channels(steps: StepBlock) -> list[tuple[str, np.ndarray]]:
+def _channels(steps: StepBlock) -> list[tuple[str, np.ndarray[Any, Any]]]:
     out = [(f"/obs/{k}", v) for k, v in sorted(steps.obs.items())]
     out.append(("/action", steps.actions))
     if steps.states is not None:
@@ -83,7 +91,9 @@ _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequ
 _MESSAGE_FIXED = 2 + 4 + 8 + 8
 
 
-def _series(topic: str, arr: np.ndarray) -> tuple[str, str, list[int], np.ndarray]:
+def _series(
+    topic: str, arr: np.ndarray[Any, Any]
+) -> tuple[str, str, list[int], np.ndarray[Any, Any]]:
     arr = np.ascontiguousarray(arr)
     if arr.dtype.byteorder == ">":
         arr = arr.astype(arr.dtype.newbyteorder("<"))
@@ -107,8 +117,9 @@ class EpisodeWriter:
         if compression not in _COMPRESSION:
             raise ValidationError(f"compression must be one of {sorted(_COMPRESSION)}")
         self._buf = io.BytesIO()
-        self._writer = Writer(self._buf, chunk_size=CHUNK_BYTES,
-                              compression=_COMPRESSION[compression])  # fmt: skip
+        self._writer = Writer(
+            self._buf, chunk_size=CHUNK_BYTES, compression=_COMPRESSION[compression]
+        )
         self._first: StepBlock | None = None
         self._cids: list[int] = []
         self._blocks = 0
@@ -159,7 +170,12 @@ class EpisodeWriter:
         return self._buf.getvalue()
 
 
-def _add_messages(writer: Writer, times: list[int], seq0: int, rows: list) -> None:
+def _add_messages(
+    writer: Writer,
+    times: list[int],
+    seq0: int,
+    rows: list[tuple[int, bytes, int, np.ndarray[Any, Any]]],
+) -> None:
     """One message per step and channel, in step order: ``Writer.add_message``'s exact effect.
 
     ``rows``: (channel id, msgpack head of [dtype, shape, bin], bytes per step, (n, ...) array).
@@ -167,14 +183,18 @@ def _add_messages(writer: Writer, times: list[int], seq0: int, rows: list) -> No
     writer's chunk builder directly (same bytes, same chunk boundaries, indexes and statistics).
     Where the writer's internals differ (another mcap version), it falls back to add_message.
     """
-    flats = [(cid, head, size, memoryview(arr.reshape(-1).view(np.uint8)))
-             for cid, head, size, arr in rows]  # fmt: skip
+    # numpy's stubs give ndarray __buffer__ only on Python >= 3.12; it is a buffer on 3.11
+    flats = [
+        (cid, head, size, memoryview(arr.reshape(-1).view(np.uint8)))  # type: ignore[arg-type]
+        for cid, head, size, arr in rows
+    ]
     try:
-        stats = writer._Writer__statistics  # noqa: SLF001 - checked fallback below
-        builder = writer._Writer__chunk_builder  # noqa: SLF001
-        limit = writer._Writer__chunk_size  # noqa: SLF001
-        finalize = writer._Writer__finalize_chunk  # noqa: SLF001
-        builder.record_writer._buffer.tell  # noqa: B018, SLF001
+        # the writer's name-mangled internals: Any to mypy (cast does nothing at run time)
+        stats = cast(Any, writer)._Writer__statistics
+        builder = cast(Any, writer)._Writer__chunk_builder
+        limit = cast(Any, writer)._Writer__chunk_size
+        finalize = cast(Any, writer)._Writer__finalize_chunk
+        builder.record_writer._buffer.tell  # noqa: B018
         fast = _FAST_MCAP and builder is not None
     except AttributeError:
         fast = False
@@ -187,7 +207,7 @@ def _add_messages(writer: Writer, times: list[int], seq0: int, rows: list) -> No
     if not times:
         return
     pack, fixed, msg_op = _MESSAGE_HEAD.pack, _MESSAGE_FIXED, int(Opcode.MESSAGE)
-    buf = builder.record_writer._buffer  # noqa: SLF001
+    buf = builder.record_writer._buffer
     indices = builder.message_indices
     for i, t in enumerate(times):
         seq = seq0 + i
@@ -209,7 +229,7 @@ def _add_messages(writer: Writer, times: list[int], seq0: int, rows: list) -> No
             buf.write(flat[i * size : (i + 1) * size])
             if offset + 9 + fixed + len(head) + size > limit:
                 finalize()
-                buf = builder.record_writer._buffer  # noqa: SLF001 - reset() made a new one
+                buf = builder.record_writer._buffer
     counts = stats.channel_message_counts
     for cid, *_rest in flats:
         counts[cid] += len(times)
@@ -273,14 +293,14 @@ def write_episode(path: Path, episode: Episode, *, compression: str = "zstd") ->
 # ---------------------------------------------------------------------------------------------
 # reading
 # ---------------------------------------------------------------------------------------------
-def _meta_of(reader) -> EpisodeMeta:  # noqa: ANN001 - mcap.reader.McapReader
+def _meta_of(reader: McapReader) -> EpisodeMeta:
     records = [m for m in reader.iter_metadata() if m.name == RECORD_NAME]
     if len(records) != 1:
         raise EpisodeFileError(f"expected one '{RECORD_NAME}' metadata record, got {len(records)}")
     return meta_from_record(dict(records[0].metadata))
 
 
-def _steps_of(reader, n: int) -> StepBlock:  # noqa: ANN001
+def _steps_of(reader: McapReader, n: int) -> StepBlock:
     summary = reader.get_summary()
     if summary is None:
         raise EpisodeFileError("no summary section (file not finished)")
@@ -303,7 +323,7 @@ def _steps_of(reader, n: int) -> StepBlock:  # noqa: ANN001
     if "/action" not in by_topic:
         raise EpisodeFileError("no /action channel")
 
-    def arr(topic: str) -> np.ndarray:
+    def arr(topic: str) -> np.ndarray[Any, Any]:
         cid = by_topic[topic]
         return stack_channel(topic, dict(channels[cid].metadata), datas[cid], n)
 
@@ -317,7 +337,7 @@ def _steps_of(reader, n: int) -> StepBlock:  # noqa: ANN001
     )
 
 
-def _initial_state_of(reader) -> InitialState | None:  # noqa: ANN001
+def _initial_state_of(reader: McapReader) -> InitialState | None:
     found = [a for a in reader.iter_attachments() if a.name == INITIAL_STATE]
     if not found:
         return None

@@ -45,9 +45,12 @@ def wait_for_store(bus: Bus, timeout_s: float = 10.0) -> None:
 
 
 def list_episodes(
-    bus: Bus, query: EpisodeQuery | None = None, *, max_rows: int | None = None,
+    bus: Bus,
+    query: EpisodeQuery | None = None,
+    *,
+    max_rows: int | None = None,
     timeout_s: float | None = None,
-) -> list[EpisodeRow]:  # fmt: skip
+) -> list[EpisodeRow]:
     """Every row matching ``query`` from ``query.offset`` on, paged by ``query.limit`` rows."""
     q = query or EpisodeQuery()
     rows: list[EpisodeRow] = []
@@ -61,42 +64,66 @@ def list_episodes(
 
 
 def fetch_episode_bytes(
-    bus: Bus, episode_id: str, *, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    bus: Bus,
+    episode_id: str,
+    *,
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES,
     timeout_s: float | None = None,
-) -> bytes:  # fmt: skip
+) -> bytes:
     """The committed episode's MCAP file, verified against its sha256."""
-    return fetch_blob(bus, bus.keys.store_episodes("read"), episode_id, chunk_bytes=chunk_bytes,
-                      timeout_s=timeout_s)  # fmt: skip
+    return fetch_blob(
+        bus,
+        bus.keys.store_episodes("read"),
+        episode_id,
+        chunk_bytes=chunk_bytes,
+        timeout_s=timeout_s,
+    )
 
 
 def fetch_episode(
-    bus: Bus, episode_id: str, *, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    bus: Bus,
+    episode_id: str,
+    *,
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES,
     timeout_s: float | None = None,
-) -> Episode:  # fmt: skip
+) -> Episode:
     """The committed episode, fetched in chunks, sha256-verified and parsed."""
     data = fetch_episode_bytes(bus, episode_id, chunk_bytes=chunk_bytes, timeout_s=timeout_s)
     return episode_from_bytes(data, episode_id)
 
 
 def put_checkpoint(
-    bus: Bus, name: str, data: bytes, sidecar_json: str, *,
-    chunk_bytes: int = DEFAULT_CHUNK_BYTES, timeout_s: float | None = None,
-) -> Ok:  # fmt: skip
+    bus: Bus,
+    name: str,
+    data: bytes,
+    sidecar_json: str,
+    *,
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    timeout_s: float | None = None,
+) -> Ok:
     """Upload checkpoint ``name`` (``<policy>.<version>``): safetensors bytes + JSON sidecar.
 
     Returns the final ``Ok`` (detail ``stored`` or ``exists``). Resumable: re-uploading sends
     chunks the store already has as ``duplicate``.
     """
-    return put_blob(bus, bus.keys.store_checkpoints("put"), name, data, sidecar_json,
-                    chunk_bytes=chunk_bytes, timeout_s=timeout_s)
+    return put_blob(
+        bus,
+        bus.keys.store_checkpoints("put"),
+        name,
+        data,
+        sidecar_json,
+        chunk_bytes=chunk_bytes,
+        timeout_s=timeout_s,
+    )
 
 
 def get_checkpoint(
     bus: Bus, name: str, *, chunk_bytes: int = DEFAULT_CHUNK_BYTES, timeout_s: float | None = None
 ) -> bytes:
     """The checkpoint blob ``<policy>.<version>``, verified against its sha256."""
-    return fetch_blob(bus, bus.keys.store_checkpoints("get"), name, chunk_bytes=chunk_bytes,
-                      timeout_s=timeout_s)  # fmt: skip
+    return fetch_blob(
+        bus, bus.keys.store_checkpoints("get"), name, chunk_bytes=chunk_bytes, timeout_s=timeout_s
+    )
 
 
 def list_checkpoints(bus: Bus, timeout_s: float | None = None) -> list[dict[str, Any]]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from bus.messages import EpisodeMeta, InitialState, StepBlock
@@ -19,7 +21,7 @@ def synthetic_episode(
     action_dim: int = 7,
     seed: int = 0,
     source: str = "autonomous",
-    round: int = 0,  # noqa: A002 - EpisodeMeta's name
+    round: int = 0,
     policy_version: str = "none",
 ) -> Episode:
     """An episode of ``n_steps`` at 20 Hz: low-dim obs (eef pos/quat, gripper), optional uint8
@@ -27,7 +29,7 @@ def synthetic_episode(
     rewards, and an initial state. Deterministic in ``seed``."""
     rng = np.random.default_rng(seed)
     n = n_steps
-    obs: dict[str, np.ndarray] = {
+    obs: dict[str, np.ndarray[Any, Any]] = {
         "robot0_eef_pos": rng.standard_normal((n, 3)),
         "robot0_eef_quat": rng.standard_normal((n, 4)).astype(np.float32),
         "robot0_gripper_qpos": rng.standard_normal((n, 2)),
@@ -42,10 +44,18 @@ def synthetic_episode(
         rewards=(np.arange(n) == n - 1).astype(np.float64),
     )
     meta = EpisodeMeta(
-        episode_id=episode_id, task=task, cell="cell-0", source=source, n_steps=n,  # type: ignore
-        policy_version=policy_version, env_success=bool(seed % 2), seed=seed, round=round,
-        started_unix_ns=1_700_000_000_000_000_000, ended_unix_ns=1_700_000_000_000_000_000 + n,
+        episode_id=episode_id,
+        task=task,
+        cell="cell-0",
+        source=source,  # type: ignore[arg-type]  # a test helper: any string, checked at run time
+        n_steps=n,
+        policy_version=policy_version,
+        env_success=bool(seed % 2),
+        seed=seed,
+        round=round,
+        started_unix_ns=1_700_000_000_000_000_000,
+        ended_unix_ns=1_700_000_000_000_000_000 + n,
         extra={"note": "synthetic"},
-    )  # fmt: skip
+    )
     init = InitialState(task=task, flat_state=rng.standard_normal(state_dim), seed=seed)
     return Episode(meta=meta, steps=steps, initial_state=init)

@@ -47,7 +47,8 @@ class DataConfig:
 
 def find_episode_files(root: Path) -> list[Path]:
     """Every ``*.mcap`` below ``root``, sorted: a store root (``ROOT/episodes/<task>/<id>.mcap``)
-    or a plain directory of episode files (``autoil demo --out``); ``.partial`` files are skipped."""
+    or a plain directory of episode files (``autoil demo --out``); ``.partial`` files are
+    skipped."""
     root = Path(root)
     base = root / "episodes" if (root / "episodes").is_dir() else root
     return sorted(p for p in base.rglob("*.mcap") if p.is_file())
@@ -85,8 +86,16 @@ def training_order(episodes: Sequence[Episode]) -> list[Episode]:
     two runs of one config (the same seeds, the same demonstrations) trained on the same
     episodes in another order — and, with the same training seed, drew other windows (two study
     grids' pi_0 on one config: 20/50 and 10/50). Episodes without a seed go last, by id."""
-    return sorted(episodes, key=lambda e: (e.meta.source, e.meta.round, e.meta.seed is None,
-                                           e.meta.seed or 0, e.meta.episode_id))  # fmt: skip
+    return sorted(
+        episodes,
+        key=lambda e: (
+            e.meta.source,
+            e.meta.round,
+            e.meta.seed is None,
+            e.meta.seed or 0,
+            e.meta.episode_id,
+        ),
+    )
 
 
 def load_episodes(root: Path, cfg: DataConfig) -> list[Episode]:
@@ -98,9 +107,15 @@ def load_episodes(root: Path, cfg: DataConfig) -> list[Episode]:
 class WindowDataset:
     """All windows of a list of episodes; ``batch(ids)`` gathers them (vectorised)."""
 
-    def __init__(self, episodes: Sequence[Episode], obs_keys: Sequence[str], horizon: int = 16,
-                 n_obs_steps: int = 2, n_action_steps: int = 8,
-                 labels: Mapping[str, str | None] | None = None):  # fmt: skip
+    def __init__(
+        self,
+        episodes: Sequence[Episode],
+        obs_keys: Sequence[str],
+        horizon: int = 16,
+        n_obs_steps: int = 2,
+        n_action_steps: int = 8,
+        labels: Mapping[str, str | None] | None = None,
+    ):
         """``labels``: the newest success tag by episode id, where known (the learner service's
         selection): the critic's sparse reward follows it (learner.transitions)."""
         if not episodes:
@@ -114,8 +129,10 @@ class WindowDataset:
         spaces = {ep.meta.episode_id: episode_action_space(ep.meta.extra) for ep in episodes}
         if len(set(spaces.values())) > 1:
             by = {v: k for k, v in spaces.items()}
-            raise ValueError(f"episodes of two action spaces in one training set: "
-                             f"{by['delta']} (delta) and {by['absolute']} (absolute)")  # fmt: skip
+            raise ValueError(
+                f"episodes of two action spaces in one training set: "
+                f"{by['delta']} (delta) and {by['absolute']} (absolute)"
+            )
         self.action_space = next(iter(spaces.values()))
         """The action space of every episode (actors.sim.action_space)."""
         self.obs = {k: np.concatenate([ep.steps.obs[k] for ep in episodes]) for k in self.obs_keys}
@@ -164,8 +181,14 @@ class WindowDataset:
         ids = np.asarray(ids, dtype=np.int64)
         e = self.window_episode[ids]
         current = self.window_first[ids] + self.n_obs_steps - 1
-        tr = chunk_transitions(current, self.episode_success[e], self.episode_length[e],
-                               self.n_obs_steps, self.horizon, self.n_action_steps)  # fmt: skip
+        tr = chunk_transitions(
+            current,
+            self.episode_success[e],
+            self.episode_length[e],
+            self.n_obs_steps,
+            self.horizon,
+            self.n_action_steps,
+        )
         flat = self.episode_start[e][:, None] + tr.pop("next_steps")
         return {**tr, "next_obs": {k: v[flat] for k, v in self.obs.items()}}
 
@@ -176,12 +199,20 @@ class WindowDataset:
     def spec(self, image_keys: Sequence[str] = (), algorithm: str = "diffusion") -> PolicySpec:
         """The PolicySpec of an ``algorithm`` policy trained on these windows (obs keys incl.
         ``image_keys``)."""
-        obs = {k: TensorSpec(tuple(int(n) for n in v.shape[1:]), v.dtype.name)
-               for k, v in self.obs.items() if k in self.obs_keys}  # fmt: skip
+        obs = {
+            k: TensorSpec(tuple(int(n) for n in v.shape[1:]), v.dtype.name)
+            for k, v in self.obs.items()
+            if k in self.obs_keys
+        }
         missing = [k for k in image_keys if k not in obs]
         if missing:
             raise KeyError(f"image key {missing[0]!r} is not among the dataset's keys")
-        return PolicySpec(obs=obs, action_dim=int(self.actions.shape[1]),
-                          n_obs_steps=self.n_obs_steps, horizon=self.horizon,
-                          n_action_steps=self.n_action_steps, algorithm=algorithm,
-                          action_space=self.action_space)  # fmt: skip
+        return PolicySpec(
+            obs=obs,
+            action_dim=int(self.actions.shape[1]),
+            n_obs_steps=self.n_obs_steps,
+            horizon=self.horizon,
+            n_action_steps=self.n_action_steps,
+            algorithm=algorithm,
+            action_space=self.action_space,
+        )

@@ -52,8 +52,10 @@ class Dist:
     def rows(self, batch_size: int) -> tuple[int, int]:
         """[lo, hi) of this rank's rows of a global batch."""
         if batch_size % self.world:
-            raise ConfigError(f"train.batch_size = {batch_size} does not divide by the "
-                              f"{self.world} processes of torchrun")  # fmt: skip
+            raise ConfigError(
+                f"train.batch_size = {batch_size} does not divide by the "
+                f"{self.world} processes of torchrun"
+            )
         per = batch_size // self.world
         return self.rank * per, (self.rank + 1) * per
 

@@ -54,9 +54,13 @@ def collapse_advice(metrics: dict[str, float]) -> str:
     mean, top, beta = (metrics.get(f"novelty/{k}", 0.0) for k in ("mean", "max", "beta"))
     over = (top - mean) / beta if beta > 0 else float("inf")
     ratio = f"{np.exp(over):.3g}" if over < 50 else f"e^{over:.0f}"
-    return (f"the most novel window lies {top - mean:.4g} above the mean novelty ({mean:.4g}; "
-            f"sd {metrics.get('novelty/sd', 0.0):.3g}), so with beta {beta:g} it weighs {ratio} "
-            f"times an average one; a beta near {top - mean:.3g} keeps it within e times")
+    return (
+        f"the most novel window lies {top - mean:.4g} above the mean novelty ({mean:.4g}; "
+        f"sd {metrics.get('novelty/sd', 0.0):.3g}), so with beta {beta:g} it weighs {ratio} "
+        f"times an average one; a beta near {top - mean:.3g} keeps it within e times"
+    )
+
+
 log = logging.getLogger("autoil.learner.novelty")
 
 
@@ -98,8 +102,9 @@ def _film_embedding(policy: Any, cond: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def _member_outputs(policy: Any, obs: Mapping[str, torch.Tensor], cfg: NoveltyConfig,
-                    seed: int) -> torch.Tensor:  # fmt: skip
+def _member_outputs(
+    policy: Any, obs: Mapping[str, torch.Tensor], cfg: NoveltyConfig, seed: int
+) -> torch.Tensor:
     """(B, D) what one member contributes for ``obs``: its mean action chunk or its embedding."""
     gen = torch.Generator().manual_seed(seed)
     if cfg.kind == "action":
@@ -111,14 +116,17 @@ def _member_outputs(policy: Any, obs: Mapping[str, torch.Tensor], cfg: NoveltyCo
     return _film_embedding(policy, cond)
 
 
-def score_windows(members: Sequence[Any], dataset: WindowDataset, ids: np.ndarray,
-                  cfg: NoveltyConfig) -> np.ndarray:  # fmt: skip
+def score_windows(
+    members: Sequence[Any], dataset: WindowDataset, ids: np.ndarray, cfg: NoveltyConfig
+) -> np.ndarray:
     """(len(ids),) float64 novelty of windows ``ids`` of ``dataset`` under the ensemble."""
     if len(members) < 2:
         raise ValueError(f"novelty needs an ensemble of >= 2 policies, got {len(members)}")
     algos = {getattr(m, "ALGORITHM", None) for m in members}
     if algos != {"diffusion"}:
-        raise ValueError(f"novelty scores Diffusion Policy ensembles; got {sorted(map(str, algos))}")
+        raise ValueError(
+            f"novelty scores Diffusion Policy ensembles; got {sorted(map(str, algos))}"
+        )
     for m in members:
         m.eval()
     ids = np.asarray(ids, dtype=np.int64)
@@ -153,17 +161,29 @@ def effective_sample_size(weights: np.ndarray) -> float:
     return float(w.sum() ** 2 / np.square(w).sum()) if len(w) else 0.0
 
 
-def save_scores(path: Path | None, dataset: WindowDataset, episode_ids: Sequence[str],
-                scores: np.ndarray, weights: np.ndarray, cfg: NoveltyConfig) -> dict[str, float]:  # fmt: skip
+def save_scores(
+    path: Path | None,
+    dataset: WindowDataset,
+    episode_ids: Sequence[str],
+    scores: np.ndarray,
+    weights: np.ndarray,
+    cfg: NoveltyConfig,
+) -> dict[str, float]:
     """Write the autonomous windows' episode id, first step, novelty and weight to ``path``
     (``.npz``; None: nothing written); returns summary figures (also the training record's
     ``novelty/*`` metrics)."""
     auto = np.flatnonzero(dataset.window_source == "autonomous")
     ids = np.asarray(episode_ids)[dataset.window_episode[auto]]
     if path is not None:
-        np.savez(path, episode_id=ids, window_first=dataset.window_first[auto],
-                 novelty=np.asarray(scores, dtype=np.float64), weight=weights[auto],
-                 kind=cfg.kind, beta=cfg.beta)  # fmt: skip
+        np.savez(
+            path,
+            episode_id=ids,
+            window_first=dataset.window_first[auto],
+            novelty=np.asarray(scores, dtype=np.float64),
+            weight=weights[auto],
+            kind=cfg.kind,
+            beta=cfg.beta,
+        )
     w = weights[auto]
     return {
         "novelty/windows": float(len(auto)),
@@ -176,23 +196,32 @@ def save_scores(path: Path | None, dataset: WindowDataset, episode_ids: Sequence
     }
 
 
-def weight_by_ensemble(dataset: WindowDataset, episode_ids: Sequence[str], checkpoints: Sequence[Path],
-                       cfg: NoveltyConfig, path: Path | None) -> tuple[Any, dict[str, float]]:  # fmt: skip
+def weight_by_ensemble(
+    dataset: WindowDataset,
+    episode_ids: Sequence[str],
+    checkpoints: Sequence[Path],
+    cfg: NoveltyConfig,
+    path: Path | None,
+) -> tuple[Any, dict[str, float]]:
     """(sample_weight, metrics) for training on ``dataset``: the ensemble saved at
     ``checkpoints`` (``cfg.members`` of them) scores its autonomous windows, the scores become
     weights, and both are written to ``path`` (None: not written)."""
     from policies.checkpoint import load_checkpoint
 
     if len(checkpoints) != cfg.members:
-        raise ConfigError(f"--novelty-ensemble has {len(checkpoints)} checkpoints, [novelty] "
-                          f"members = {cfg.members}")  # fmt: skip
+        raise ConfigError(
+            f"--novelty-ensemble has {len(checkpoints)} checkpoints, [novelty] "
+            f"members = {cfg.members}"
+        )
     members = [load_checkpoint(p)[0] for p in checkpoints]
     for ckpt, m in zip(checkpoints, members):
         missing = sorted(set(m.config.input_keys) - set(dataset.obs_keys))
         if missing or m.config.n_obs_steps != dataset.n_obs_steps:
-            raise ValueError(f"ensemble member {ckpt} needs observations {m.config.input_keys} "
-                             f"x {m.config.n_obs_steps} steps; the data has {dataset.obs_keys} "
-                             f"x {dataset.n_obs_steps}")  # fmt: skip
+            raise ValueError(
+                f"ensemble member {ckpt} needs observations {m.config.input_keys} "
+                f"x {m.config.n_obs_steps} steps; the data has {dataset.obs_keys} "
+                f"x {dataset.n_obs_steps}"
+            )
     auto = np.flatnonzero(dataset.window_source == "autonomous")
     if not len(auto):
         raise ValueError("--novelty-ensemble: the selection has no autonomous windows to weight")
@@ -200,8 +229,12 @@ def weight_by_ensemble(dataset: WindowDataset, episode_ids: Sequence[str], check
     weights = novelty_weights(dataset, scores, cfg.beta)
     metrics = save_scores(path, dataset, episode_ids, scores, weights, cfg)
     if metrics["novelty/ess_fraction"] < COLLAPSED_ESS_FRACTION:
-        log.warning("novelty weights collapsed: effective sample size %.1f of %d autonomous "
-                    "windows: %s", metrics["novelty/ess"], len(auto), collapse_advice(metrics))
+        log.warning(
+            "novelty weights collapsed: effective sample size %.1f of %d autonomous windows: %s",
+            metrics["novelty/ess"],
+            len(auto),
+            collapse_advice(metrics),
+        )
     return WindowWeights(weights), metrics
 
 

@@ -21,8 +21,14 @@ SampleWeight = Callable[[np.ndarray], np.ndarray]
 class MixtureSampler:
     """Seeded batches of window indices; see the module docstring for the modes."""
 
-    def __init__(self, window_source: np.ndarray, *, weights: Mapping[str, float] | None = None,
-                 sample_weight: SampleWeight | None = None, seed: int = 0):  # fmt: skip
+    def __init__(
+        self,
+        window_source: np.ndarray,
+        *,
+        weights: Mapping[str, float] | None = None,
+        sample_weight: SampleWeight | None = None,
+        seed: int = 0,
+    ):
         window_source = np.asarray(window_source)
         n = len(window_source)
         if n == 0:
@@ -41,9 +47,11 @@ class MixtureSampler:
         have = set(window_source.tolist())
         empty = [s for s, p in weights.items() if p > 0 and s not in have]
         if empty:
-            raise ValueError(f"weighted mixture: source {empty[0]!r} (weight "
-                             f"{weights[empty[0]]:g}) has no windows (sources with windows: "
-                             f"{sorted(have)})")  # fmt: skip
+            raise ValueError(
+                f"weighted mixture: source {empty[0]!r} (weight "
+                f"{weights[empty[0]]:g}) has no windows (sources with windows: "
+                f"{sorted(have)})"
+            )
         present = {s: float(p) for s, p in weights.items() if p > 0}
         if not present:
             raise ValueError(f"weighted mixture: every weight of {sorted(weights)} is 0")

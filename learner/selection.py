@@ -26,8 +26,12 @@ from typing import Any
 from learner.dataset import first_kept_per_round
 
 
-def select_rows(human: Sequence[Any], auto: Sequence[Any], params: Mapping[str, str],
-                default_filter: str = "success") -> tuple[list, list, list]:  # fmt: skip
+def select_rows(
+    human: Sequence[Any],
+    auto: Sequence[Any],
+    params: Mapping[str, str],
+    default_filter: str = "success",
+) -> tuple[list, list, list]:
     """(human, kept autonomous, untagged autonomous left out) rows of the selection."""
     filt = params.get("filter", default_filter)
     if filt not in ("success", "all"):

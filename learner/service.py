@@ -14,7 +14,8 @@ A request may also name ``params["seed"]`` (the training seed), ``params["announ
 "false"`` (store the checkpoint, announce nothing: a novelty ensemble's extra members) and
 ``params["novelty_ensemble"]`` (versions whose disagreement weights the autonomous windows:
 ``[novelty]``, learner.novelty). With ``learner.auto_train_every = N``, it also trains by
-itself whenever N new filtered episodes are in. Training blocks the main loop for minutes, so its heartbeat allows long stalls.
+itself whenever N new filtered episodes are in. Training blocks the main loop for minutes, so
+its heartbeat allows long stalls.
 Under ``torchrun --nproc-per-node W -m autoil.cli learner ...`` rank 0 is this service and every
 rank trains, data-parallel (learner.service_ranks).
 """
@@ -35,9 +36,11 @@ from bus import codec
 from bus import config as cfglib
 from bus.blobs import put_blob
 from bus.errors import BusError, ConfigError, MessageError
-from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
+from bus.flags import add_bus_flags, resolve
+from bus.keys import check_id
 from bus.liveness import Heartbeat
 from bus.messages import CheckpointAnnouncement, EpisodeQuery, TrainRequest, TrainResult
+from bus.runner import Exit, run_command, serve
 from bus.session import Bus
 from bus.signing import Signer, require_signing
 from episodes.format import write_bytes_atomic
@@ -50,7 +53,6 @@ from learner.selection import select_rows
 from learner.service_ranks import Group, follow, join
 from learner.train import ExperimentConfig, load_experiment
 from learner.variants import experiment_tables
-from bus.keys import check_id
 from policies.checkpoint import meta_of_bytes, sidecar_json
 from telemetry.publisher import TelemetryPublisher
 from telemetry.services import LearnerTelemetry
@@ -90,8 +92,14 @@ class LearnerConfig:
 class Learner:
     """The service's state: the experiment, the bus, the newest announcement."""
 
-    def __init__(self, bus: Bus, cfg: LearnerConfig, experiment: ExperimentConfig,
-                 novelty: NoveltyConfig | None = None, group: Group | None = None):  # fmt: skip
+    def __init__(
+        self,
+        bus: Bus,
+        cfg: LearnerConfig,
+        experiment: ExperimentConfig,
+        novelty: NoveltyConfig | None = None,
+        group: Group | None = None,
+    ):
         """``novelty``: the ``[novelty]`` table, for requests naming an ensemble; ``group``:
         torchrun's ranks that train with this one (learner.service_ranks)."""
         self.bus, self.cfg, self.experiment = bus, cfg, experiment
@@ -101,8 +109,14 @@ class Learner:
         self.cache = self.work / "cache"
         self.cache.mkdir(parents=True, exist_ok=True)
         self.requests: queue.Queue[TrainRequest] = queue.Queue(maxsize=16)
-        require_signing(bus.authenticated, bool(cfg.signing_key), cfg.allow_unsigned,
-                        "the learner needs learner.signing_key", "learner.allow_unsigned", log)  # fmt: skip
+        require_signing(
+            bus.authenticated,
+            bool(cfg.signing_key),
+            cfg.allow_unsigned,
+            "the learner needs learner.signing_key",
+            "learner.allow_unsigned",
+            log,
+        )
         self.signer = Signer.from_file(cfg.signing_key) if cfg.signing_key else None
         self.latest: CheckpointAnnouncement | None = None
         self.latest_path: Path | None = None
@@ -138,8 +152,11 @@ class Learner:
 
     def _on_request(self, _key: str, req: TrainRequest) -> TrainResult:
         if req.policy != self.policy:
-            return TrainResult(request_id=req.request_id, ok=False,
-                               reason=f"this learner trains {self.policy!r}, not {req.policy!r}")  # fmt: skip
+            return TrainResult(
+                request_id=req.request_id,
+                ok=False,
+                reason=f"this learner trains {self.policy!r}, not {req.policy!r}",
+            )
         try:
             self.requests.put_nowait(req)
         except queue.Full:
@@ -178,9 +195,12 @@ class Learner:
         """The newest tag of each selected episode (IDQL's rewards follow them)."""
         self.untagged_skipped = sorted(r.episode_id for r in untagged)
         if untagged:
-            log.warning("%d autonomous episode(s) have no tag yet and are left out of this "
-                        "selection (filter F = success): %s", len(untagged),
-                        ", ".join(self.untagged_skipped[:10]))  # fmt: skip
+            log.warning(
+                "%d autonomous episode(s) have no tag yet and are left out of this "
+                "selection (filter F = success): %s",
+                len(untagged),
+                ", ".join(self.untagged_skipped[:10]),
+            )
         return {"human": len(human), "autonomous": len(auto)}
 
     def checkpoint_file(self, version: str) -> Path:
@@ -204,18 +224,23 @@ class Learner:
         n = sum(counts.values())
         parent = None
         if req.mode == "finetune":
-            parent = self.checkpoint_file(req.params["init_version"]) if (
-                "init_version" in req.params) else self.latest_path  # fmt: skip
+            parent = (
+                self.checkpoint_file(req.params["init_version"])
+                if ("init_version" in req.params)
+                else self.latest_path
+            )
         exp = request_experiment(self.experiment, req, parent)
         # the tags already applied filter F: keep every cached autonomous episode
         exp = replace(exp, data=replace(exp.data, autonomous_filter="all"))
         episodes = load_episodes(self.cache, exp.data)
         if not episodes:
-            return TrainResult(request_id=req.request_id, ok=False,
-                               reason=f"no episodes to train on ({n} listed)")  # fmt: skip
+            return TrainResult(
+                request_id=req.request_id, ok=False, reason=f"no episodes to train on ({n} listed)"
+            )
         p = exp.policy
-        dataset = WindowDataset(episodes, p.input_keys, p.horizon, p.n_obs_steps, p.n_action_steps,
-                                labels=self.labels)  # fmt: skip
+        dataset = WindowDataset(
+            episodes, p.input_keys, p.horizon, p.n_obs_steps, p.n_action_steps, labels=self.labels
+        )
         out = self.work / f"round-{req.round}-{req.request_id}"
         pre = exp.train.pretrain_steps if exp.train.mode == "pretrain_finetune" else 0
         total = exp.train.steps + pre
@@ -223,48 +248,98 @@ class Learner:
         def progress(m: dict[str, float]) -> None:
             self.hb.tick()
             self.telemetry.progress(m)
-            log.info("%s: step %d/%d loss %.4f lr %.2e %.0f samples/s", req.request_id,
-                     int(m["charts/step"]), total, m["losses/train"], m["charts/lr"],
-                     m["timing/samples_per_s"])  # fmt: skip
+            log.info(
+                "%s: step %d/%d loss %.4f lr %.2e %.0f samples/s",
+                req.request_id,
+                int(m["charts/step"]),
+                total,
+                m["losses/train"],
+                m["charts/lr"],
+                m["timing/samples_per_s"],
+            )
 
-        log.info("%s: training %s on %d episodes (%d windows) for %d steps (mode %s, %d of them "
-                 "pre-training on the autonomous episodes)", req.request_id, self.policy,
-                 len(episodes), len(dataset), total, exp.train.mode, pre)  # fmt: skip
+        log.info(
+            "%s: training %s on %d episodes (%d windows) for %d steps (mode %s, %d of them "
+            "pre-training on the autonomous episodes)",
+            req.request_id,
+            self.policy,
+            len(episodes),
+            len(dataset),
+            total,
+            exp.train.mode,
+            pre,
+        )
         weight, novelty = self._novelty(req, dataset, [e.meta.episode_id for e in episodes], out)
         result = self.group.train(exp, dataset, out, weight, progress)  # every torchrun rank
         ck = result.checkpoint
         path = out / "checkpoints" / f"{ck.version}.safetensors"
         ann = CheckpointAnnouncement(
-            policy=ck.policy, version=ck.version, sha256=ck.sha256, size_bytes=ck.size_bytes,
-            spec=ck.spec, step=ck.step, round=req.round, parents=tuple(ck.parents),
-            t_unix_ns=time.time_ns())  # fmt: skip
+            policy=ck.policy,
+            version=ck.version,
+            sha256=ck.sha256,
+            size_bytes=ck.size_bytes,
+            spec=ck.spec,
+            step=ck.step,
+            round=req.round,
+            parents=tuple(ck.parents),
+            t_unix_ns=time.time_ns(),
+        )
         ann = self.signer.sign(ann, self.bus.cfg.fleet) if self.signer is not None else ann
         # the sidecar carries the (signed) announcement: pinned actors verify it from the store
-        sidecar = json.dumps({**json.loads(sidecar_json(ck)), "announcement": codec.encode(ann).hex()})
-        put_blob(self.bus, self.bus.keys.store_checkpoints("put"), f"{ck.policy}.{ck.version}",
-                 path.read_bytes(), sidecar)  # fmt: skip
+        sidecar = json.dumps(
+            {**json.loads(sidecar_json(ck)), "announcement": codec.encode(ann).hex()}
+        )
+        put_blob(
+            self.bus,
+            self.bus.keys.store_checkpoints("put"),
+            f"{ck.policy}.{ck.version}",
+            path.read_bytes(),
+            sidecar,
+        )
         announce = req.params.get("announce", "true") != "false"  # an ensemble member: stored
         if announce:
             write_bytes_atomic(self._latest_file(), codec.encode(ann))
             self.latest, self.latest_path = ann, path
             self.bus.put(self.bus.keys.checkpoint(ck.policy), self.latest)
-            self.telemetry.state(f"announced {ck.version}", checkpoint_step=float(ck.step),
-                                 round=float(req.round))  # fmt: skip
-        log.info("%s %s/%s (%d episodes, %.0f s)", "stored and announced" if announce else
-                 "stored (not announced)", ck.policy, ck.version, len(episodes), result.wall_s)  # fmt: skip
-        metrics = dict(result.metrics, **novelty, **{"data/episodes": float(len(episodes)),
-                                          "data/human_episodes": float(counts["human"]),
-                                          "data/autonomous_episodes": float(counts["autonomous"]),
-                                          "timing/train_s": result.wall_s})  # fmt: skip
+            self.telemetry.state(
+                f"announced {ck.version}", checkpoint_step=float(ck.step), round=float(req.round)
+            )
+        log.info(
+            "%s %s/%s (%d episodes, %.0f s)",
+            "stored and announced" if announce else "stored (not announced)",
+            ck.policy,
+            ck.version,
+            len(episodes),
+            result.wall_s,
+        )
+        metrics = dict(
+            result.metrics,
+            **novelty,
+            **{
+                "data/episodes": float(len(episodes)),
+                "data/human_episodes": float(counts["human"]),
+                "data/autonomous_episodes": float(counts["autonomous"]),
+                "timing/train_s": result.wall_s,
+            },
+        )
         metrics["train/steps"] = float(exp.train.steps)
         metrics["data/untagged_skipped"] = float(len(self.untagged_skipped))
-        (out / "data.json").write_text(json.dumps({
-            "request": req.request_id, "round": req.round, "episodes": self.selection,
-            "untagged_skipped": self.untagged_skipped}, indent=1))  # fmt: skip
+        (out / "data.json").write_text(
+            json.dumps(
+                {
+                    "request": req.request_id,
+                    "round": req.round,
+                    "episodes": self.selection,
+                    "untagged_skipped": self.untagged_skipped,
+                },
+                indent=1,
+            )
+        )
         return TrainResult(request_id=req.request_id, ok=True, version=ck.version, metrics=metrics)
 
-    def _novelty(self, req: TrainRequest, dataset: WindowDataset, episode_ids: list[str],
-                 out: Path) -> tuple:  # fmt: skip
+    def _novelty(
+        self, req: TrainRequest, dataset: WindowDataset, episode_ids: list[str], out: Path
+    ) -> tuple:
         """``params["novelty_ensemble"]`` (comma-separated versions of this policy, ``[novelty]
         members`` of them): the ensemble's (sample_weight, metrics) for ``dataset``, the scores
         in ``OUT/novelty.npz`` (learner.novelty); (None, {}) without it."""
@@ -278,28 +353,37 @@ class Learner:
         out.mkdir(parents=True, exist_ok=True)
         files = [self.checkpoint_file(v) for v in versions]
         n = int((dataset.window_source == "autonomous").sum())
-        log.info("%s: scoring %d autonomous windows with the ensemble %s", req.request_id, n,
-                 ", ".join(versions))  # fmt: skip
+        log.info(
+            "%s: scoring %d autonomous windows with the ensemble %s",
+            req.request_id,
+            n,
+            ", ".join(versions),
+        )
         return weight_by_ensemble(dataset, episode_ids, files, self.novelty, out / "novelty.npz")
 
     def serve(self, stop: threading.Event) -> None:
-        """Main loop: take requests (and auto-train triggers) until ``stop`` is set."""
+        """Main loop: take requests (and auto-train triggers) until ``stop`` is set; then the
+        ranks, heartbeat and telemetry close."""
         seen = sum(self.sync_episodes().values()) if self.cfg.auto_train_every else 0
         last_check = time.monotonic()
-        while not stop.is_set():
-            self.hb.tick("idle")
+
+        def step() -> dict[str, str]:
+            nonlocal seen, last_check
             try:
                 req = self.requests.get(timeout=0.5)
             except queue.Empty:
                 self.group.idle()
-                due = (self.cfg.auto_train_every
-                       and time.monotonic() - last_check >= self.cfg.auto_train_check_s)  # fmt: skip
+                due = (
+                    self.cfg.auto_train_every
+                    and time.monotonic() - last_check >= self.cfg.auto_train_check_s
+                )
                 if not due:
-                    continue
+                    return {"state": "idle"}
                 last_check = time.monotonic()  # asked once per interval, not every idle tick
-                req = self._auto_request(seen)
-                if req is None:
-                    continue
+                auto = self._auto_request(seen)
+                if auto is None:
+                    return {"state": "idle"}
+                req = auto
             try:
                 result = self.run_request(req)
             except (BusError, MessageError, ConfigError, OSError, ValueError) as exc:
@@ -309,6 +393,15 @@ class Learner:
             self.telemetry.state("idle" if result.ok else f"failed {req.request_id}")
             if self.cfg.auto_train_every:
                 seen, last_check = sum(self.sync_episodes().values()), time.monotonic()
+            return {"state": "idle"}
+
+        serve(
+            self.bus,
+            stop,
+            step,
+            heartbeat=self.hb,
+            on_stop=(self.group.close, self.telemetry.close),
+        )
 
     def _auto_request(self, seen: int) -> TrainRequest | None:
         if sum(self.sync_episodes().values()) - seen < self.cfg.auto_train_every:
@@ -321,42 +414,49 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autoil learner", description=__doc__.split("\n\n")[0])
     p.add_argument("--work-dir", help="episode cache and training runs")
     p.add_argument("--id", dest="node_id", help="learner id")
-    p.add_argument("--variant", default="", choices=("", "b"),
-                   help="train the config's algorithm B ([policy_b], [train_b]: learner.variants)")
+    p.add_argument(
+        "--variant",
+        default="",
+        choices=("", "b"),
+        help="train the config's algorithm B ([policy_b], [train_b]: learner.variants)",
+    )
     add_bus_flags(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    setup_logging(args.verbose)
-    stop = stop_on_signals(shutdown_grace_s=SHUTDOWN_GRACE_S)
-    try:
-        resolved = resolve(args)
-        if not resolved.toml_files:
-            raise ConfigError("give the experiment with --config FILE.toml ([policy] [train] [data])")
-        data = dict(resolved.data)
-        cfg = cfglib.load(LearnerConfig, data, "learner")
-        cfg = replace(cfg, **{k: v for k in ("work_dir", "node_id") if (v := getattr(args, k))})
-        experiment = load_experiment(experiment_tables(data, args.variant))
-        dist = join(experiment)  # under torchrun: rank 0 serves, the others follow it
-        if not dist.main:
-            return follow(dist, Path(cfg.work_dir) / f"rank-{dist.rank}")
-        with Bus(resolved.bus, "learner", cfg.node_id) as bus:
-            novelty = cfglib.load(NoveltyConfig, data, "novelty") if "novelty" in data else None
-            learner = Learner(bus, cfg, experiment, novelty, Group(dist))
-            print(f"autoil learner {cfg.node_id} serving policy {learner.policy!r}"
-                  + (f" on {dist.world} torchrun ranks" if dist.active else ""), flush=True)
-            learner.serve(stop)
-            learner.group.close()
-            learner.hb.stop()
-            learner.telemetry.close()
-    except (BusError, ConfigError, MessageError, OSError) as exc:
-        print(f"autoil learner: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return run_command(
+        "learner",
+        args.verbose,
+        lambda stop: _serve(args, stop),
+        exits=(Exit((BusError, ConfigError, MessageError, OSError)),),
+        shutdown_grace_s=SHUTDOWN_GRACE_S,
+    )
+
+
+def _serve(args: argparse.Namespace, stop: threading.Event) -> int | None:
+    resolved = resolve(args)
+    if not resolved.toml_files:
+        raise ConfigError("give the experiment with --config FILE.toml ([policy] [train] [data])")
+    data = dict(resolved.data)
+    cfg = cfglib.load(LearnerConfig, data, "learner")
+    cfg = replace(cfg, **{k: v for k in ("work_dir", "node_id") if (v := getattr(args, k))})
+    experiment = load_experiment(experiment_tables(data, args.variant))
+    dist = join(experiment)  # under torchrun: rank 0 serves, the others follow it
+    if not dist.main:
+        return follow(dist, Path(cfg.work_dir) / f"rank-{dist.rank}")
+    with Bus(resolved.bus, "learner", cfg.node_id) as bus:
+        novelty = cfglib.load(NoveltyConfig, data, "novelty") if "novelty" in data else None
+        learner = Learner(bus, cfg, experiment, novelty, Group(dist))
+        print(
+            f"autoil learner {cfg.node_id} serving policy {learner.policy!r}"
+            + (f" on {dist.world} torchrun ranks" if dist.active else ""),
+            flush=True,
+        )
+        learner.serve(stop)
+    return None
 
 
 if __name__ == "__main__":
     sys.exit(main())
-

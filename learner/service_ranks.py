@@ -25,9 +25,10 @@ from __future__ import annotations
 import logging
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from bus.errors import ConfigError
 from learner.dataset import WindowDataset
@@ -47,8 +48,14 @@ class Group:
         self.dist = dist
         self._last = time.monotonic()
 
-    def train(self, exp: ExperimentConfig, dataset: WindowDataset, out: Path,
-              weight: Any, log_fn: Callable[[dict[str, float]], None]) -> TrainResult:  # fmt: skip
+    def train(
+        self,
+        exp: ExperimentConfig,
+        dataset: WindowDataset,
+        out: Path,
+        weight: Any,
+        log_fn: Callable[[dict[str, float]], None],
+    ) -> TrainResult:
         if self.dist.active:
             parent = exp.train.init_checkpoint
             blob = Path(parent).read_bytes() if parent else b""

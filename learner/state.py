@@ -28,12 +28,18 @@ def state_paths(out_dir: Path) -> tuple[Path, Path]:
     return d / "last.safetensors", d / "last.json"
 
 
-def save_state(out_dir: Path, model: torch.nn.Module, ema_model: torch.nn.Module,
-               optimizer: torch.optim.Optimizer, info: dict[str, Any]) -> None:  # fmt: skip
+def save_state(
+    out_dir: Path,
+    model: torch.nn.Module,
+    ema_model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    info: dict[str, Any],
+) -> None:
     tensors: dict[str, torch.Tensor] = {}
     for prefix, m in (("model.", model), ("ema.", ema_model)):
-        tensors.update({prefix + k: v.detach().cpu().clone().contiguous()
-                        for k, v in m.state_dict().items()})  # fmt: skip
+        tensors.update(
+            {prefix + k: v.detach().cpu().clone().contiguous() for k, v in m.state_dict().items()}
+        )
     params = [p for g in optimizer.param_groups for p in g["params"]]
     for i, p in enumerate(params):
         for name, value in optimizer.state.get(p, {}).items():
@@ -45,8 +51,12 @@ def save_state(out_dir: Path, model: torch.nn.Module, ema_model: torch.nn.Module
     write_bytes_atomic(meta, json.dumps(info, sort_keys=True).encode())
 
 
-def load_state(out_dir: Path, model: torch.nn.Module, ema_model: torch.nn.Module,
-               optimizer: torch.optim.Optimizer) -> dict[str, Any] | None:  # fmt: skip
+def load_state(
+    out_dir: Path,
+    model: torch.nn.Module,
+    ema_model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+) -> dict[str, Any] | None:
     """Restore into the given objects; returns the JSON info, or None when there is no state."""
     weights, meta = state_paths(out_dir)
     if not meta.exists():
@@ -57,8 +67,11 @@ def load_state(out_dir: Path, model: torch.nn.Module, ema_model: torch.nn.Module
         m.load_state_dict({k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)})
     params = [p for g in optimizer.param_groups for p in g["params"]]
     for i, p in enumerate(params):
-        entry = {k.rsplit(".", 1)[1]: v.to(p.device) for k, v in tensors.items()
-                 if k.startswith(f"optim.{i}.")}  # fmt: skip
+        entry = {
+            k.rsplit(".", 1)[1]: v.to(p.device)
+            for k, v in tensors.items()
+            if k.startswith(f"optim.{i}.")
+        }
         if entry:
             if "step" in entry:
                 entry["step"] = entry["step"].cpu()

@@ -7,8 +7,9 @@ spec must match it); ``pretrain_finetune`` (``pretrain_steps`` from scratch on t
 episodes only, normaliser fitted on the whole dataset; at the switch the pre-trained EMA weights
 are written as a checkpoint of their own, and ``steps`` on the mixture fine-tune from exactly
 those weights with a fresh optimizer, EMA and warm-up + cosine schedule, as ``finetune`` from
-that checkpoint would; the final checkpoint names it as its parent). The EMA weights are what is evaluated and saved. Training is
-resumable: rerunning with the same OUT continues from ``OUT/state`` (same config hash required).
+that checkpoint would; the final checkpoint names it as its parent). The EMA weights are what is
+evaluated and saved. Training is resumable: rerunning with the same OUT continues from ``OUT/state``
+(same config hash required).
 Two optional policy hooks (policies.algorithms): a policy with ``NEEDS_TRANSITIONS = True`` gets
 ``dataset.transition_batch(ids)`` merged into every batch, and ``policy.after_step()``, where
 defined, runs after every optimizer step (IDQL: Polyak update of its target networks). AdamW
@@ -37,9 +38,9 @@ from learner.dataset import DataConfig, WindowDataset
 from learner.distributed import from_env, local_device
 from learner.sampler import MixtureSampler, SampleWeight
 from learner.state import load_state, save_state
-from policies.checkpoint import CheckpointMeta, check_spec, load_checkpoint, save_checkpoint
 from policies.act.policy import ACTConfig
 from policies.algorithms import algorithm_of, classes
+from policies.checkpoint import CheckpointMeta, check_spec, load_checkpoint, save_checkpoint
 from policies.diffusion import DiffusionConfig
 from policies.diffusion.ema import EMA
 from policies.idql.policy import IDQLConfig
@@ -100,8 +101,19 @@ class ExperimentConfig:
     data: DataConfig = field(default_factory=DataConfig)
 
 
-SERVICE_TABLES = ("recipe", "bus", "actor", "store", "success", "learner", "reset", "viewer",
-                  "policy_b", "train_b", "novelty")  # fmt: skip
+SERVICE_TABLES = (
+    "recipe",
+    "bus",
+    "actor",
+    "store",
+    "success",
+    "learner",
+    "reset",
+    "viewer",
+    "policy_b",
+    "train_b",
+    "novelty",
+)
 """Tables of one experiment file that belong to other components (each checks its own; the
 recipe's algorithm B, learner.variants, is read by ``autoil learner --variant b``)."""
 
@@ -110,10 +122,15 @@ def load_experiment(data: Mapping[str, Any]) -> ExperimentConfig:
     """ExperimentConfig from parsed TOML; an unknown table or key is a ConfigError."""
     unknown = sorted(set(data) - {"policy", "train", "data", *SERVICE_TABLES})
     if unknown:
-        raise ConfigError(f"unknown config table [{unknown[0]}] (known: policy, train, data, "
-                          f"{', '.join(SERVICE_TABLES)})")  # fmt: skip
-    return ExperimentConfig(load_policy_config(data.get("policy", {})),
-                            load(TrainConfig, data, "train"), load(DataConfig, data, "data"))  # fmt: skip
+        raise ConfigError(
+            f"unknown config table [{unknown[0]}] (known: policy, train, data, "
+            f"{', '.join(SERVICE_TABLES)})"
+        )
+    return ExperimentConfig(
+        load_policy_config(data.get("policy", {})),
+        load(TrainConfig, data, "train"),
+        load(DataConfig, data, "data"),
+    )
 
 
 def load_policy_config(table: Mapping[str, Any]) -> DiffusionConfig | ACTConfig | IDQLConfig:
@@ -150,11 +167,14 @@ def resolve_switch(value: bool | str, device: torch.device) -> bool:
 
 def to_torch(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
     """Numpy arrays (and tables of them: ``obs``, ``next_obs``) -> tensors on ``device``."""
+
     def one(v: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(v)).to(device, non_blocking=True)
 
-    return {k: {n: one(a) for n, a in v.items()} if isinstance(v, Mapping) else one(v)
-            for k, v in batch.items()}  # fmt: skip
+    return {
+        k: {n: one(a) for n, a in v.items()} if isinstance(v, Mapping) else one(v)
+        for k, v in batch.items()
+    }
 
 
 def make_optimizer(policy: torch.nn.Module, tc: TrainConfig) -> torch.optim.AdamW:
@@ -163,8 +183,9 @@ def make_optimizer(policy: torch.nn.Module, tc: TrainConfig) -> torch.optim.Adam
     return torch.optim.AdamW(params, lr=tc.lr, betas=tc.betas, weight_decay=tc.weight_decay)
 
 
-def next_batch(dataset: WindowDataset, ids: np.ndarray, policy: Any,
-               device: torch.device) -> dict[str, Any]:  # fmt: skip
+def next_batch(
+    dataset: WindowDataset, ids: np.ndarray, policy: Any, device: torch.device
+) -> dict[str, Any]:
     """The windows ``ids`` as tensors, with their transitions if the policy needs them."""
     batch = dataset.batch(ids)
     if getattr(policy, "NEEDS_TRANSITIONS", False):
@@ -172,15 +193,23 @@ def next_batch(dataset: WindowDataset, ids: np.ndarray, policy: Any,
     return to_torch(batch, device)
 
 
-def make_sampler(dataset: WindowDataset, cfg: DataConfig, seed: int, only: str | None = None,
-                 sample_weight: SampleWeight | None = None) -> MixtureSampler:  # fmt: skip
+def make_sampler(
+    dataset: WindowDataset,
+    cfg: DataConfig,
+    seed: int,
+    only: str | None = None,
+    sample_weight: SampleWeight | None = None,
+) -> MixtureSampler:
     """The mixture of ``cfg``; ``only`` restricts it to one source (pretraining)."""
     if only is not None:
         if not np.any(dataset.window_source == only):
             raise ValueError(f"no {only} episodes to pretrain on")
         base = sample_weight or (lambda ids: np.ones(len(ids)))
-        return MixtureSampler(dataset.window_source, seed=seed,
-                              sample_weight=lambda ids: base(ids) * (dataset.window_source[ids] == only))  # fmt: skip
+        return MixtureSampler(
+            dataset.window_source,
+            seed=seed,
+            sample_weight=lambda ids: base(ids) * (dataset.window_source[ids] == only),
+        )
     weights = dict(cfg.weights) if cfg.mixture == "weighted" else None
     if weights:
         check_weighted_sources(dataset, cfg)
@@ -192,15 +221,18 @@ def make_sampler(dataset: WindowDataset, cfg: DataConfig, seed: int, only: str |
 def check_weighted_sources(dataset: WindowDataset, cfg: DataConfig) -> None:
     """ValueError naming the source and the selection when a source with weight > 0 has no
     episodes in ``dataset`` (a weighted mixture is never quietly renormalised)."""
-    have = {str(s): int(np.sum(dataset.window_source == s))
-            for s in sorted(set(dataset.window_source.tolist()))}  # fmt: skip
+    have = {
+        str(s): int(np.sum(dataset.window_source == s))
+        for s in sorted(set(dataset.window_source.tolist()))
+    }
     for source, w in cfg.weights.items():
         if w > 0 and not have.get(source):
             raise ValueError(
                 f"data.mixture = 'weighted': source {source!r} (weight {w:g}) has no episodes in "
                 f"the selection (data.sources = {list(cfg.sources)}, data.tasks = "
                 f"{list(cfg.tasks) or 'all'}, data.autonomous_filter = {cfg.autonomous_filter!r}; "
-                f"windows per source: {have or 'none'}): collect some, or set its weight to 0")  # fmt: skip
+                f"windows per source: {have or 'none'}): collect some, or set its weight to 0"
+            )
 
 
 def build_policy(cfg: ExperimentConfig, dataset: WindowDataset) -> tuple[Any, tuple[str, ...]]:
@@ -211,23 +243,32 @@ def build_policy(cfg: ExperimentConfig, dataset: WindowDataset) -> tuple[Any, tu
         stats = dataset.stats_data()
         if getattr(policy, "action_repr", None) is not None:  # what the normaliser sees
             stats["action"] = policy.action_repr.encode_np(stats["action"])
-        policy.normalizer.fit({k: stats[k] for k in policy.normalized_keys}, cfg.policy.normalization)
+        policy.normalizer.fit(
+            {k: stats[k] for k in policy.normalized_keys}, cfg.policy.normalization
+        )
         return policy, ()
     if not cfg.train.init_checkpoint:
         raise ConfigError("train.mode = finetune needs train.init_checkpoint")
     parent, meta = load_checkpoint(Path(cfg.train.init_checkpoint))
-    check_spec(meta.spec, {k: (v.shape, v.dtype) for k, v in spec.obs.items()}, spec.action_dim,
-               spec.action_space)  # fmt: skip
+    check_spec(
+        meta.spec,
+        {k: (v.shape, v.dtype) for k, v in spec.obs.items()},
+        spec.action_dim,
+        spec.action_space,
+    )
     if parent.config.input_keys != cfg.policy.input_keys:
         raise ConfigError("finetune: [policy] keys differ from the parent checkpoint's")
     if parent.ALGORITHM != algorithm_of(cfg.policy):
-        raise ConfigError(f"finetune: the parent checkpoint is {parent.ALGORITHM!r}, [policy] "
-                          f"is {algorithm_of(cfg.policy)!r}")  # fmt: skip
+        raise ConfigError(
+            f"finetune: the parent checkpoint is {parent.ALGORITHM!r}, [policy] "
+            f"is {algorithm_of(cfg.policy)!r}"
+        )
     mine = getattr(cfg.policy, "action_rotation", "axis_angle")
     theirs = getattr(parent.config, "action_rotation", "axis_angle")
     if theirs != mine:
-        raise ConfigError(f"finetune: the parent checkpoint models rotations as {theirs!r}, "
-                          f"[policy] as {mine!r}")  # fmt: skip
+        raise ConfigError(
+            f"finetune: the parent checkpoint models rotations as {theirs!r}, [policy] as {mine!r}"
+        )
     return parent.train(), (meta.version,)
 
 
@@ -239,9 +280,14 @@ class TrainResult:
     wall_s: float
 
 
-def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
-          sample_weight: SampleWeight | None = None, progress: bool = True,
-          log: Callable[[dict[str, float]], None] | None = None) -> TrainResult:  # fmt: skip
+def train(
+    cfg: ExperimentConfig,
+    dataset: WindowDataset,
+    out_dir: Path,
+    sample_weight: SampleWeight | None = None,
+    progress: bool = True,
+    log: Callable[[dict[str, float]], None] | None = None,
+) -> TrainResult:
     """Train on ``dataset``; checkpoints go to ``OUT/checkpoints``. Blocks until done."""
     tc = cfg.train
     # --- setup ---------------------------------------------------------------------------
@@ -251,8 +297,10 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
     device = local_device(pick_device(tc.device))
     dist = from_env(device)  # torchrun's data-parallel group, if any (learner.distributed)
     if dist.active and algorithm_of(cfg.policy) != "diffusion":
-        raise ConfigError(f"data-parallel training (torchrun) supports Diffusion Policy only; "
-                          f"[policy] is {algorithm_of(cfg.policy)!r}: run one process")  # fmt: skip
+        raise ConfigError(
+            f"data-parallel training (torchrun) supports Diffusion Policy only; "
+            f"[policy] is {algorithm_of(cfg.policy)!r}: run one process"
+        )
     lo, hi = dist.rows(tc.batch_size)
     policy, parents = build_policy(cfg, dataset)
     policy.to(device).train()
@@ -285,25 +333,49 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
     if use_compile:
         policy.model.compile()
     autocast = torch.autocast(device.type, torch.bfloat16, enabled=use_bf16)
-    applied = {"train/bf16": float(use_bf16), "train/compiled": float(use_compile),
-               "train/threads": float(torch.get_num_threads())}
+    applied = {
+        "train/bf16": float(use_bf16),
+        "train/compiled": float(use_compile),
+        "train/threads": float(torch.get_num_threads()),
+    }
     # --- loop ----------------------------------------------------------------------------
     t0, window_t, window_loss, window_n = time.monotonic(), time.monotonic(), 0.0, 0
     window_parts: dict[str, float] = {}  # a policy's loss terms (``policy.last_terms``)
     metrics: dict[str, float] = dict(applied)
     # no tqdm object at all without progress: even a disabled bar starts tqdm's monitor thread
-    bar = tqdm(total=total, initial=step, desc="train", unit="step") if progress and dist.main else None
+    bar = (
+        tqdm(total=total, initial=step, desc="train", unit="step")
+        if progress and dist.main
+        else None
+    )
     params = [p for p in policy.parameters() if p.requires_grad]
 
     def snapshot() -> CheckpointMeta | None:
         if not dist.main:
             return None
-        save_state(out_dir, policy, ema.averaged, optimizer, {
-            "step": step, "ema_step": ema.optimization_step, "config_hash": chash,
-            "parents": list(parents), "phase": phase, "loss_curve": curve,
-            "samplers": {n: s.state() for n, s in samplers.items()}})  # fmt: skip
-        return save_checkpoint(out_dir / "checkpoints", ema.averaged, step=step, parents=parents,
-                               config=to_plain(cfg), metrics=metrics)  # fmt: skip
+        save_state(
+            out_dir,
+            policy,
+            ema.averaged,
+            optimizer,
+            {
+                "step": step,
+                "ema_step": ema.optimization_step,
+                "config_hash": chash,
+                "parents": list(parents),
+                "phase": phase,
+                "loss_curve": curve,
+                "samplers": {n: s.state() for n, s in samplers.items()},
+            },
+        )
+        return save_checkpoint(
+            out_dir / "checkpoints",
+            ema.averaged,
+            step=step,
+            parents=parents,
+            config=to_plain(cfg),
+            metrics=metrics,
+        )
 
     phase = "pretrain" if pre else "train"
     curve = [[0.0, 0] for _ in range(10)]  # loss sum and count per tenth of the steps
@@ -327,8 +399,11 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
         ids = sampler.sample(tc.batch_size)  # the same global batch on every rank
         batch = next_batch(dataset, ids[lo:hi], policy, device)
         with autocast:
-            loss = (policy.compute_loss(batch, rows=(lo, hi, tc.batch_size)) if dist.active
-                    else policy.compute_loss(batch))  # fmt: skip
+            loss = (
+                policy.compute_loss(batch, rows=(lo, hi, tc.batch_size))
+                if dist.active
+                else policy.compute_loss(batch)
+            )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if dist.active:
@@ -350,14 +425,19 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
             bar.update(1)
         if step % tc.log_every == 0 or step == total:
             now = time.monotonic()
-            metrics = {**applied, "losses/train": window_loss / window_n,
-                       **{f"losses/{k}": v / window_n for k, v in window_parts.items()},
-                       "charts/lr": optimizer.param_groups[0]["lr"],
-                       "charts/ema_decay": ema.decay(ema.optimization_step - 1),
-                       "charts/step": float(step),
-                       "timing/samples_per_s": window_n * tc.batch_size / max(now - window_t, 1e-9)}  # fmt: skip
+            metrics = {
+                **applied,
+                "losses/train": window_loss / window_n,
+                **{f"losses/{k}": v / window_n for k, v in window_parts.items()},
+                "charts/lr": optimizer.param_groups[0]["lr"],
+                "charts/ema_decay": ema.decay(ema.optimization_step - 1),
+                "charts/step": float(step),
+                "timing/samples_per_s": window_n * tc.batch_size / max(now - window_t, 1e-9),
+            }
             if bar is not None:
-                bar.set_postfix(loss=f"{metrics['losses/train']:.4f}", lr=f"{metrics['charts/lr']:.1e}")
+                bar.set_postfix(
+                    loss=f"{metrics['losses/train']:.4f}", lr=f"{metrics['charts/lr']:.1e}"
+                )
             if log is not None and dist.main:
                 log(metrics)
             window_t, window_loss, window_n, window_parts = now, 0.0, 0, {}
@@ -366,9 +446,16 @@ def train(cfg: ExperimentConfig, dataset: WindowDataset, out_dir: Path,
     if bar is not None:
         bar.close()
     # the loss curve, so a report can show whether training reached a plateau
-    metrics = {**metrics, **{f"losses/tenth_{i + 1}": sum_ / n for i, (sum_, n) in enumerate(curve) if n}}
+    metrics = {
+        **metrics,
+        **{f"losses/tenth_{i + 1}": sum_ / n for i, (sum_, n) in enumerate(curve) if n},
+    }
     if pre:
-        metrics = {**metrics, "train/pretrain_steps": float(pre), "train/finetune_steps": float(tc.steps)}
+        metrics = {
+            **metrics,
+            "train/pretrain_steps": float(pre),
+            "train/finetune_steps": float(tc.steps),
+        }
     if dist.main and (checkpoint is None or checkpoint.step != step):
         checkpoint = snapshot()
     return TrainResult(checkpoint, metrics, time.monotonic() - t0)

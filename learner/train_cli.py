@@ -48,31 +48,57 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", type=Path, required=True, help="output directory (resumed if present)")
     p.add_argument("--steps", type=int, help="override train.steps")
-    p.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
-                   help="override one config value (TOML syntax), e.g. --set train.batch_size=64")  # fmt: skip
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="TABLE.KEY=VALUE",
+        help="override one config value (TOML syntax), e.g. --set train.batch_size=64",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--novelty-ensemble", nargs="+", type=Path, metavar="CKPT",
-                   help="reweight autonomous windows by this ensemble's disagreement "
-                        "(the [novelty] table: members, kind, beta, samples)")  # fmt: skip
+    p.add_argument(
+        "--novelty-ensemble",
+        nargs="+",
+        type=Path,
+        metavar="CKPT",
+        help="reweight autonomous windows by this ensemble's disagreement "
+        "(the [novelty] table: members, kind, beta, samples)",
+    )
     return p
 
 
-def run(cfg: ExperimentConfig, root: Path, out: Path, progress: bool = True,
-        ensemble: list[Path] | None = None, ncfg: NoveltyConfig | None = None) -> dict:  # fmt: skip
+def run(
+    cfg: ExperimentConfig,
+    root: Path,
+    out: Path,
+    progress: bool = True,
+    ensemble: list[Path] | None = None,
+    ncfg: NoveltyConfig | None = None,
+) -> dict:
     """Load the episodes, train, return the summary (also the CLI's last line)."""
     episodes = load_episodes(root, cfg.data)
     if not episodes:
         raise ValueError(f"no episodes under {root} pass the [data] selection")
-    dataset = WindowDataset(episodes, cfg.policy.input_keys, cfg.policy.horizon,
-                            cfg.policy.n_obs_steps, cfg.policy.n_action_steps)  # fmt: skip
+    dataset = WindowDataset(
+        episodes,
+        cfg.policy.input_keys,
+        cfg.policy.horizon,
+        cfg.policy.n_obs_steps,
+        cfg.policy.n_action_steps,
+    )
     main = env_rank() == 0  # torchrun: only rank 0 writes (learner.distributed)
     out.mkdir(parents=True, exist_ok=True)
     if main:
         (out / "config.json").write_text(json.dumps(to_plain(cfg), indent=1))
     weight, extra = None, {}
     if ensemble:
-        weight, extra = weight_by_ensemble(dataset, [e.meta.episode_id for e in episodes],
-                                           ensemble, ncfg, out / "novelty.npz" if main else None)
+        weight, extra = weight_by_ensemble(
+            dataset,
+            [e.meta.episode_id for e in episodes],
+            ensemble,
+            ncfg,
+            out / "novelty.npz" if main else None,
+        )
     with contextlib.ExitStack() as stack:
         mlog = stack.enter_context((out / "metrics.jsonl").open("a")) if main else None
 
@@ -86,11 +112,16 @@ def run(cfg: ExperimentConfig, root: Path, out: Path, progress: bool = True,
     if ck is None:  # a rank > 0 of a torchrun group: rank 0 wrote and reports
         return {}
     return {
-        "version": ck.version, "checkpoint": str(out / "checkpoints" / f"{ck.version}.safetensors"),
-        "sha256": ck.sha256, "step": ck.step, "n_parameters": ck.n_parameters,
-        "episodes": len(episodes), "windows": len(dataset), "wall_s": round(result.wall_s, 2),
+        "version": ck.version,
+        "checkpoint": str(out / "checkpoints" / f"{ck.version}.safetensors"),
+        "sha256": ck.sha256,
+        "step": ck.step,
+        "n_parameters": ck.n_parameters,
+        "episodes": len(episodes),
+        "windows": len(dataset),
+        "wall_s": round(result.wall_s, 2),
         "metrics": {**result.metrics, **extra},
-    }  # fmt: skip
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,8 +132,14 @@ def main(argv: list[str] | None = None) -> int:
         ncfg = None
         if args.novelty_ensemble:
             ncfg = cfglib.load(NoveltyConfig, data, "novelty")
-        summary = run(cfg, args.root, args.out, progress=not args.no_progress,
-                      ensemble=args.novelty_ensemble, ncfg=ncfg)  # fmt: skip
+        summary = run(
+            cfg,
+            args.root,
+            args.out,
+            progress=not args.no_progress,
+            ensemble=args.novelty_ensemble,
+            ncfg=ncfg,
+        )
     except (ConfigError, CheckpointError, MessageError, ValueError, KeyError, OSError) as exc:
         print(f"autoil train: {exc}", file=sys.stderr)
         return 2

@@ -58,17 +58,24 @@ def success_step(ep: Episode, label: str | None = None) -> int:
     return ep.steps.n_steps - 1 if ep.meta.env_success else -1
 
 
-def success_steps(episodes: Sequence[Episode],
-                  labels: Mapping[str, str | None] | None = None) -> np.ndarray:  # fmt: skip
+def success_steps(
+    episodes: Sequence[Episode], labels: Mapping[str, str | None] | None = None
+) -> np.ndarray:
     """(E,) int64 :func:`success_step` of every episode (``labels``: tag by episode id)."""
     labels = labels or {}
-    return np.array([success_step(ep, labels.get(ep.meta.episode_id)) for ep in episodes],
-                    dtype=np.int64)  # fmt: skip
+    return np.array(
+        [success_step(ep, labels.get(ep.meta.episode_id)) for ep in episodes], dtype=np.int64
+    )
 
 
-def chunk_transitions(current: np.ndarray, success: np.ndarray, length: np.ndarray,
-                      n_obs_steps: int, horizon: int,
-                      n_action_steps: int) -> dict[str, np.ndarray]:  # fmt: skip
+def chunk_transitions(
+    current: np.ndarray,
+    success: np.ndarray,
+    length: np.ndarray,
+    n_obs_steps: int,
+    horizon: int,
+    n_action_steps: int,
+) -> dict[str, np.ndarray]:
     """The transitions of B windows, given per window its current step t (B,), its episode's
     success step (B,) (-1: none) and length L (B,); see the module docstring.
 
@@ -86,6 +93,10 @@ def chunk_transitions(current: np.ndarray, success: np.ndarray, length: np.ndarr
     nxt = np.where(tail, t_max, current + ta)
     bootstrap = np.where(reaches, 0, np.where(tail, length - current, ta))
     steps = np.clip(nxt[:, None] - to + 1 + np.arange(to)[None, :], 0, length[:, None] - 1)
-    return {"reward_step": np.where(reaches, success - current, -1),
-            "bootstrap_steps": bootstrap.astype(np.int64), "done": reaches.astype(np.float32),
-            "valid": valid.astype(np.float32), "next_steps": steps}  # fmt: skip
+    return {
+        "reward_step": np.where(reaches, success - current, -1),
+        "bootstrap_steps": bootstrap.astype(np.int64),
+        "done": reaches.astype(np.float32),
+        "valid": valid.astype(np.float32),
+        "next_steps": steps,
+    }

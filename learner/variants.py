@@ -31,5 +31,8 @@ def experiment_tables(data: Mapping[str, Any], variant: str = "") -> dict[str, A
     for table in VARIANT_TABLES:
         if table in data and not isinstance(data[table], Mapping):
             raise ConfigError(f"[{table}] must be a table")
-    return {"policy": data["policy_b"], "train": {**data.get("train", {}), **data.get("train_b", {})},
-            "data": data.get("data", {})}  # fmt: skip
+    return {
+        "policy": data["policy_b"],
+        "train": {**data.get("train", {}), **data.get("train_b", {})},
+        "data": data.get("data", {}),
+    }

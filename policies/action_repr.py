@@ -42,16 +42,20 @@ def matrix_to_rotvec(m: torch.Tensor) -> torch.Tensor:
     quaternion of largest-pivot form, robust at every angle)."""
     m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
     # 4 |q_i|^2 candidates for (w, x, y, z); the largest is the stable pivot
-    sq = torch.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22,
-                      1 - m00 - m11 + m22], -1).clamp_min(0)  # fmt: skip
+    sq = torch.stack(
+        [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1
+    ).clamp_min(0)
     d = [m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]]
     s = [m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1]]
-    cand = torch.stack([
-        torch.stack([sq[..., 0], d[0], d[1], d[2]], -1),
-        torch.stack([d[0], sq[..., 1], s[0], s[1]], -1),
-        torch.stack([d[1], s[0], sq[..., 2], s[2]], -1),
-        torch.stack([d[2], s[1], s[2], sq[..., 3]], -1),
-    ], -2)  # (..., 4, 4): row i is 4 q_i q, exact for the pivot row  # fmt: skip
+    cand = torch.stack(
+        [
+            torch.stack([sq[..., 0], d[0], d[1], d[2]], -1),
+            torch.stack([d[0], sq[..., 1], s[0], s[1]], -1),
+            torch.stack([d[1], s[0], sq[..., 2], s[2]], -1),
+            torch.stack([d[2], s[1], s[2], sq[..., 3]], -1),
+        ],
+        -2,
+    )  # (..., 4, 4): row i is 4 q_i q, exact for the pivot row
     pivot = sq.argmax(-1)
     q = torch.gather(cand, -2, pivot[..., None, None].expand(*pivot.shape, 1, 4))[..., 0, :]
     q = q / q.norm(dim=-1, keepdim=True)
@@ -84,8 +88,10 @@ class ActionRepr:
         if rotation not in ACTION_ROTATIONS:
             raise ValueError(f"action_rotation must be one of {ACTION_ROTATIONS}, got {rotation!r}")
         if rotation == "rotation_6d" and action_dim < 6:
-            raise ValueError(f"action_rotation rotation_6d needs actions [position, axis-angle, "
-                             f"...] (>= 6 dims), these have {action_dim}")  # fmt: skip
+            raise ValueError(
+                f"action_rotation rotation_6d needs actions [position, axis-angle, "
+                f"...] (>= 6 dims), these have {action_dim}"
+            )
         self.rotation, self.cell_dim = rotation, int(action_dim)
         self.dim = self.cell_dim + (3 if rotation == "rotation_6d" else 0)
         """Dims the policy models."""
@@ -106,5 +112,8 @@ class ActionRepr:
 
     def encode_np(self, a: np.ndarray) -> np.ndarray:
         """``encode`` of a float numpy array (e.g. the normaliser's statistics data)."""
-        return self.encode(torch.as_tensor(np.asarray(a, dtype=np.float64))).numpy().astype(
-            np.asarray(a).dtype)  # fmt: skip
+        return (
+            self.encode(torch.as_tensor(np.asarray(a, dtype=np.float64)))
+            .numpy()
+            .astype(np.asarray(a).dtype)
+        )

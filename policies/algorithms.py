@@ -20,32 +20,6 @@ from typing import Any
 ALGORITHMS = ("diffusion", "act", "idql")
 
 
-class ObservedKeys:
-    """What a ``[policy]`` config shares across algorithms: the keys it reads (``obs_keys`` low-dim,
-    ``cameras`` -> ``<camera>_image``) and the per-key ``normalization`` check."""
-
-    obs_keys: tuple[str, ...]
-    cameras: tuple[str, ...]
-    normalization: Mapping[str, str]
-
-    @property
-    def image_keys(self) -> tuple[str, ...]:
-        return tuple(f"{c}_image" for c in self.cameras)
-
-    @property
-    def input_keys(self) -> tuple[str, ...]:
-        return self.obs_keys + self.image_keys
-
-    def check_normalization(self) -> None:
-        """Make ``normalization`` a plain dict; ValueError for a key that is neither an obs key
-        nor ``action``."""
-        object.__setattr__(self, "normalization", dict(self.normalization))  # copyable
-        stray = sorted(set(self.normalization) - {*self.obs_keys, "action"})
-        if stray:
-            raise ValueError(f"normalization names {stray[0]!r}, which is neither an obs key nor "
-                             f"'action' (obs_keys: {list(self.obs_keys)})")  # fmt: skip
-
-
 def classes(algorithm: str) -> tuple[type, type]:
     """(config class, policy class) of ``algorithm``; ValueError naming the known ones."""
     if algorithm == "diffusion":
@@ -83,8 +57,10 @@ def set_inference(policy: Any, overrides: Mapping[str, str]) -> None:
     changes: dict[str, object] = {}
     for key, text in overrides.items():
         if key not in allowed:
-            raise ValueError(f"{key!r} cannot be set at inference for algorithm {algorithm!r} "
-                             f"(settable: {', '.join(allowed) or 'none'})")  # fmt: skip
+            raise ValueError(
+                f"{key!r} cannot be set at inference for algorithm {algorithm!r} "
+                f"(settable: {', '.join(allowed) or 'none'})"
+            )
         current = getattr(policy.config, key)
         try:
             changes[key] = type(current)(text)

@@ -36,12 +36,17 @@ from bus.config import build, to_plain
 from bus.errors import ConfigError
 from bus.messages import PolicySpec, TensorSpec
 from episodes.format import write_bytes_atomic
+from policies.algorithms import ALGORITHMS, classes
 from policies.checkpoint_header import (  # noqa: F401 - re-exported: the format's one API
-    FORMAT, FORMAT_VERSION, META_KEY, TRAINING_STATE_FORMAT, CheckpointError, NotACheckpoint,
+    FORMAT,
+    FORMAT_VERSION,
+    META_KEY,
+    TRAINING_STATE_FORMAT,
+    CheckpointError,
+    NotACheckpoint,
     safetensors_header,
 )
 from policies.checkpoint_header import header_meta as _header_meta
-from policies.algorithms import ALGORITHMS, classes
 from policies.diffusion.policy import ALGORITHM, DiffusionPolicy
 
 
@@ -77,19 +82,29 @@ class CheckpointMeta:
 def spec_to_json(spec: PolicySpec) -> dict[str, Any]:
     return {
         "obs": {k: {"shape": list(v.shape), "dtype": v.dtype} for k, v in spec.obs.items()},
-        "action_dim": spec.action_dim, "n_obs_steps": spec.n_obs_steps, "horizon": spec.horizon,
-        "n_action_steps": spec.n_action_steps, "algorithm": spec.algorithm,
+        "action_dim": spec.action_dim,
+        "n_obs_steps": spec.n_obs_steps,
+        "horizon": spec.horizon,
+        "n_action_steps": spec.n_action_steps,
+        "algorithm": spec.algorithm,
         "action_space": spec.action_space,
-    }  # fmt: skip
+    }
 
 
 def spec_from_json(data: Mapping[str, Any]) -> PolicySpec:
     try:
-        obs = {k: TensorSpec(tuple(int(n) for n in v["shape"]), str(v["dtype"]))
-               for k, v in data["obs"].items()}  # fmt: skip
-        return PolicySpec(obs=obs, action_space=str(data.get("action_space", "delta")), **{
-            k: data[k] for k in ("action_dim", "n_obs_steps", "horizon", "n_action_steps",
-                                 "algorithm")})  # older checkpoints: delta actions  # fmt: skip
+        obs = {
+            k: TensorSpec(tuple(int(n) for n in v["shape"]), str(v["dtype"]))
+            for k, v in data["obs"].items()
+        }
+        return PolicySpec(
+            obs=obs,
+            action_space=str(data.get("action_space", "delta")),
+            **{
+                k: data[k]
+                for k in ("action_dim", "n_obs_steps", "horizon", "n_action_steps", "algorithm")
+            },
+        )  # older checkpoints: delta actions
     except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as exc:
         raise CheckpointError(f"bad spec in checkpoint: {type(exc).__name__}: {exc}") from exc
 
@@ -98,20 +113,32 @@ def version_of(policy: str, step: int, sha256: str) -> str:
     return f"{policy}-s{step:07d}-{sha256[:12]}"
 
 
-def checkpoint_bytes(policy: DiffusionPolicy, *, step: int, config: Mapping[str, Any],
-                     parents: Sequence[str] = (), metrics: Mapping[str, float] | None = None) -> bytes:  # fmt: skip
+def checkpoint_bytes(
+    policy: DiffusionPolicy,
+    *,
+    step: int,
+    config: Mapping[str, Any],
+    parents: Sequence[str] = (),
+    metrics: Mapping[str, float] | None = None,
+) -> bytes:
     """The .safetensors bytes of ``policy`` (any class of policies.algorithms; pass the EMA
     copy); ``config`` must hold ``policy``."""
     meta = {
-        "format": FORMAT, "format_version": FORMAT_VERSION, "policy": policy.config.name,
-        "algorithm": policy.ALGORITHM, "spec": spec_to_json(policy.spec),
-        "config": {**to_plain(dict(config)),
-                   "policy": {"algorithm": policy.ALGORITHM, **to_plain(policy.config)}},
-        "step": int(step), "parents": list(parents),
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "policy": policy.config.name,
+        "algorithm": policy.ALGORITHM,
+        "spec": spec_to_json(policy.spec),
+        "config": {
+            **to_plain(dict(config)),
+            "policy": {"algorithm": policy.ALGORITHM, **to_plain(policy.config)},
+        },
+        "step": int(step),
+        "parents": list(parents),
         "metrics": {k: float(v) for k, v in (metrics or {}).items()},
         "n_parameters": sum(p.numel() for p in policy.model.parameters()),
         "n_parameters_total": sum(p.numel() for p in policy.parameters()),
-    }  # fmt: skip
+    }
     tensors = {
         k: v.detach().to("cpu", copy=True).contiguous() for k, v in policy.state_dict().items()
     }
@@ -133,23 +160,42 @@ def save_checkpoint(out_dir: Path, policy: DiffusionPolicy, **kwargs: Any) -> Ch
 
 
 def sidecar_json(meta: CheckpointMeta) -> str:
-    return json.dumps({
-        "format": FORMAT, "format_version": FORMAT_VERSION, "policy": meta.policy,
-        "version": meta.version, "algorithm": meta.algorithm, "sha256": meta.sha256,
-        "size_bytes": meta.size_bytes, "n_parameters": meta.n_parameters,
-        "spec": spec_to_json(meta.spec), "config": to_plain(meta.config), "step": meta.step,
-        "parents": list(meta.parents), "metrics": dict(meta.metrics),
-    }, indent=1, sort_keys=True)  # fmt: skip
+    return json.dumps(
+        {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "policy": meta.policy,
+            "version": meta.version,
+            "algorithm": meta.algorithm,
+            "sha256": meta.sha256,
+            "size_bytes": meta.size_bytes,
+            "n_parameters": meta.n_parameters,
+            "spec": spec_to_json(meta.spec),
+            "config": to_plain(meta.config),
+            "step": meta.step,
+            "parents": list(meta.parents),
+            "metrics": dict(meta.metrics),
+        },
+        indent=1,
+        sort_keys=True,
+    )
 
 
 def _meta_of(blob: bytes, sha256: str) -> CheckpointMeta:
     m = _header_meta(blob)
     return CheckpointMeta(
-        policy=m["policy"], version=version_of(m["policy"], m["step"], sha256), sha256=sha256,
-        size_bytes=len(blob), spec=spec_from_json(m["spec"]), config=m["config"], step=m["step"],
-        parents=tuple(m["parents"]), metrics=m["metrics"], n_parameters=m["n_parameters"],
+        policy=m["policy"],
+        version=version_of(m["policy"], m["step"], sha256),
+        sha256=sha256,
+        size_bytes=len(blob),
+        spec=spec_from_json(m["spec"]),
+        config=m["config"],
+        step=m["step"],
+        parents=tuple(m["parents"]),
+        metrics=m["metrics"],
+        n_parameters=m["n_parameters"],
         algorithm=m["algorithm"],
-    )  # fmt: skip
+    )
 
 
 def meta_of_bytes(blob: bytes) -> CheckpointMeta:
@@ -157,9 +203,11 @@ def meta_of_bytes(blob: bytes) -> CheckpointMeta:
     return _meta_of(blob, hashlib.sha256(blob).hexdigest())
 
 
-def load_bytes(blob: bytes, expected_sha256: str | None = None,
-               device: str | torch.device = "cpu") -> tuple[DiffusionPolicy, CheckpointMeta]:  # fmt: skip
-    """Policy (eval mode) and meta from .safetensors bytes; ChecksumMismatch when the hash differs."""
+def load_bytes(
+    blob: bytes, expected_sha256: str | None = None, device: str | torch.device = "cpu"
+) -> tuple[DiffusionPolicy, CheckpointMeta]:
+    """Policy (eval mode) and meta from .safetensors bytes; ChecksumMismatch when the hash
+    differs."""
     sha = hashlib.sha256(blob).hexdigest()
     if expected_sha256 is not None and sha != expected_sha256:
         raise ChecksumMismatch(f"checkpoint sha256 {sha} != expected {expected_sha256}")
@@ -181,8 +229,10 @@ def load_bytes(blob: bytes, expected_sha256: str | None = None,
     except SafetensorError as exc:
         raise CheckpointError(f"checkpoint tensors cannot be read: {exc}") from exc
     prefix = "normalizer."
-    policy.normalizer.load_tensors({k[len(prefix):]: v for k, v in tensors.items()
-                                    if k.startswith(prefix)}, policy.normalized_keys)  # fmt: skip
+    policy.normalizer.load_tensors(
+        {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)},
+        policy.normalized_keys,
+    )
     try:
         policy.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:
@@ -214,13 +264,16 @@ def load_checkpoint(
     try:
         expected = json.loads(sidecar.read_text())["sha256"]
     except OSError as exc:
-        raise CheckpointError(f"cannot read the sidecar {sidecar} that the learner writes beside "
-                              f"{weights.name}: {exc.strerror or exc}") from exc  # fmt: skip
+        raise CheckpointError(
+            f"cannot read the sidecar {sidecar} that the learner writes beside "
+            f"{weights.name}: {exc.strerror or exc}"
+        ) from exc
     except (ValueError, RecursionError) as exc:
         raise CheckpointError(f"sidecar {sidecar} is not JSON ({type(exc).__name__})") from exc
     except (KeyError, TypeError) as exc:
-        raise CheckpointError(f"sidecar {sidecar} names no 'sha256' of the weights (not a "
-                              "checkpoint sidecar?)") from exc  # fmt: skip
+        raise CheckpointError(
+            f"sidecar {sidecar} names no 'sha256' of the weights (not a checkpoint sidecar?)"
+        ) from exc
     if not isinstance(expected, str):
         raise CheckpointError(f"sidecar {sidecar}: 'sha256' must be a hex string")
     return load_bytes(blob, expected, device)
@@ -229,24 +282,40 @@ def load_checkpoint(
 def _instead(weights: Path, kind: str) -> str:
     """What to pass instead of ``weights``: the run's checkpoints, newest first, when found."""
     run = weights.parent.parent if kind == "training_state" else weights.parent
-    found = sorted((p for d in {run / "checkpoints", weights.parent / "checkpoints"} if d.is_dir()
-                    for p in d.glob("*.safetensors") if p.with_suffix(".json").exists()),
-                   key=lambda p: p.stat().st_mtime, reverse=True)  # fmt: skip
+    found = sorted(
+        (
+            p
+            for d in {run / "checkpoints", weights.parent / "checkpoints"}
+            if d.is_dir()
+            for p in d.glob("*.safetensors")
+            if p.with_suffix(".json").exists()
+        ),
+        key=lambda p: p.stat().st_mtime,
+        reverse=True,
+    )
     if found:
         more = f" (or one of {len(found) - 1} older ones beside it)" if len(found) > 1 else ""
         return f"pass a policy checkpoint instead, e.g. the newest: {found[0]}{more}"
-    return (f"pass a policy checkpoint instead: {run / 'checkpoints'}/<version>.safetensors "
-            "(with its .json sidecar), as `autoil train` and the learner write them")  # fmt: skip
+    return (
+        f"pass a policy checkpoint instead: {run / 'checkpoints'}/<version>.safetensors "
+        "(with its .json sidecar), as `autoil train` and the learner write them"
+    )
 
 
-def check_spec(spec: PolicySpec, obs_spec: Mapping[str, tuple[tuple[int, ...], str]],
-               action_dim: int, action_space: str = "delta") -> None:  # fmt: skip
+def check_spec(
+    spec: PolicySpec,
+    obs_spec: Mapping[str, tuple[tuple[int, ...], str]],
+    action_dim: int,
+    action_space: str = "delta",
+) -> None:
     """Raise SpecMismatch unless every key the policy reads is in ``obs_spec`` (key -> (shape,
     dtype name), as ``Cell.obs_spec`` gives it) with the same shape and dtype, and Da and the
     action space (``delta`` / ``absolute``, actors.sim.action_space) agree."""
     if spec.action_space != action_space:
-        raise SpecMismatch("action", f"policy outputs {spec.action_space} actions, the cell "
-                                     f"takes {action_space} ones")  # fmt: skip
+        raise SpecMismatch(
+            "action",
+            f"policy outputs {spec.action_space} actions, the cell takes {action_space} ones",
+        )
     for key, want in spec.obs.items():
         if key not in obs_spec:
             raise SpecMismatch(key, f"the cell has no such observation (it has {sorted(obs_spec)})")

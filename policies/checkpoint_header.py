@@ -21,9 +21,15 @@ TRAINING_STATE_FORMAT = "autoil-training-state"
 """``format`` in the header metadata of the learner's resumable training state (learner.state)."""
 MAX_HEADER_BYTES = 100 * 2**20
 _META_FIELDS: dict[str, type] = {
-    "policy": str, "algorithm": str, "spec": dict, "config": dict, "step": int, "parents": list,
-    "metrics": dict, "n_parameters": int,
-}  # fmt: skip
+    "policy": str,
+    "algorithm": str,
+    "spec": dict,
+    "config": dict,
+    "step": int,
+    "parents": list,
+    "metrics": dict,
+    "n_parameters": int,
+}
 
 
 class CheckpointError(ValueError):
@@ -45,8 +51,10 @@ def safetensors_header(blob: bytes) -> dict[str, Any]:
         raise CheckpointError(f"not a safetensors file: {len(blob)} bytes, shorter than a header")
     (n,) = struct.unpack("<Q", bytes(blob[:8]))
     if n > min(len(blob) - 8, MAX_HEADER_BYTES):
-        raise CheckpointError(f"not a safetensors file: header length {n} runs past the "
-                              f"{len(blob)} bytes (or over {MAX_HEADER_BYTES})")  # fmt: skip
+        raise CheckpointError(
+            f"not a safetensors file: header length {n} runs past the "
+            f"{len(blob)} bytes (or over {MAX_HEADER_BYTES})"
+        )
     try:
         header = json.loads(bytes(blob[8 : 8 + n]))
     except (ValueError, RecursionError) as exc:  # RecursionError: nested too deeply
@@ -71,13 +79,21 @@ def header_meta(blob: bytes) -> dict[str, Any]:
     metadata = header.get("__metadata__")
     metadata = metadata if isinstance(metadata, dict) else {}
     if _is_training_state(header, metadata):
-        raise NotACheckpoint("training_state", (
-            "this is the learner's resumable training state (training weights, EMA weights, "
-            "optimizer moments: what training resumes from), not a policy checkpoint"))  # fmt: skip
+        raise NotACheckpoint(
+            "training_state",
+            (
+                "this is the learner's resumable training state (training weights, EMA weights, "
+                "optimizer moments: what training resumes from), not a policy checkpoint"
+            ),
+        )
     if META_KEY not in metadata:
-        raise NotACheckpoint("foreign", (
-            f"a safetensors file without autoil's policy metadata (header key {META_KEY!r}): not "
-            "a checkpoint written by autoil's learner"))  # fmt: skip
+        raise NotACheckpoint(
+            "foreign",
+            (
+                "a safetensors file without autoil's policy metadata "
+                f"(header key {META_KEY!r}): not a checkpoint written by autoil's learner"
+            ),
+        )
     try:
         meta = json.loads(metadata[META_KEY])
     except (TypeError, ValueError, RecursionError) as exc:
@@ -100,11 +116,14 @@ def _check_fields(meta: Mapping[str, Any]) -> None:
         if key not in meta:
             raise CheckpointError(f"checkpoint metadata lacks {key!r} (written by another tool?)")
         if not isinstance(meta[key], kind) or isinstance(meta[key], bool):
-            raise CheckpointError(f"checkpoint metadata {key!r} must be {kind.__name__}, got "
-                                  f"{type(meta[key]).__name__}")  # fmt: skip
+            raise CheckpointError(
+                f"checkpoint metadata {key!r} must be {kind.__name__}, got "
+                f"{type(meta[key]).__name__}"
+            )
     if meta["step"] < 0 or not all(isinstance(p, str) for p in meta["parents"]):
         raise CheckpointError("checkpoint metadata: step must be >= 0 and parents strings")
-    numbers = (isinstance(v, (int, float)) and not isinstance(v, bool)
-               for v in meta["metrics"].values())  # fmt: skip
+    numbers = (
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in meta["metrics"].values()
+    )
     if not all(numbers):
         raise CheckpointError("checkpoint metadata: metrics must map names to numbers")

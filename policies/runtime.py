@@ -5,7 +5,8 @@ a shorter history is padded by repeating its first entry, as at an episode start
 key the policy reads into (1,To,...) tensors, samples one action chunk and returns (Ta,Da)
 float32 numpy actions. Sampling noise comes from a generator seeded at construction and on every
 ``reset(seed)`` / ``reseed(seed)``; an actor's ``Collector`` reseeds it with every episode's seed
-(as ``autoil eval`` does per trial), so a rollout is a function of (checkpoint, seed). Blocks for one sampling pass (ms to ~1 s on a CPU).
+(as ``autoil eval`` does per trial), so a rollout is a function of (checkpoint, seed). Blocks for
+one sampling pass (ms to ~1 s on a CPU).
 """
 
 from __future__ import annotations
@@ -23,8 +24,15 @@ from policies.diffusion.policy import DiffusionPolicy
 class DiffusionRuntime:
     """A loaded Diffusion Policy for an actor; ``version`` names the checkpoint."""
 
-    def __init__(self, policy: DiffusionPolicy, meta: CheckpointMeta, *, seed: int = 0,
-                 sampler: str | None = None, num_inference_steps: int | None = None):  # fmt: skip
+    def __init__(
+        self,
+        policy: DiffusionPolicy,
+        meta: CheckpointMeta,
+        *,
+        seed: int = 0,
+        sampler: str | None = None,
+        num_inference_steps: int | None = None,
+    ):
         self.policy = policy.eval()
         self.meta = meta
         self.version = meta.version
@@ -42,15 +50,20 @@ class DiffusionRuntime:
         return cls(policy, meta, **kwargs)  # type: ignore[arg-type]
 
     @classmethod
-    def from_bytes(cls, blob: bytes, expected_sha256: str | None = None,
-                   **kwargs: object) -> DiffusionRuntime:  # fmt: skip
+    def from_bytes(
+        cls, blob: bytes, expected_sha256: str | None = None, **kwargs: object
+    ) -> DiffusionRuntime:
         """Load .safetensors bytes (e.g. fetched from the store); sha256 verified when given."""
         device = kwargs.pop("device", "cpu")
         policy, meta = load_bytes(blob, expected_sha256, device)  # type: ignore[arg-type]
         return cls(policy, meta, **kwargs)  # type: ignore[arg-type]
 
-    def check_cell(self, obs_spec: Mapping[str, tuple[tuple[int, ...], str]], action_dim: int,
-                   action_space: str = "delta") -> None:  # fmt: skip
+    def check_cell(
+        self,
+        obs_spec: Mapping[str, tuple[tuple[int, ...], str]],
+        action_dim: int,
+        action_space: str = "delta",
+    ) -> None:
         """Raise SpecMismatch unless this policy fits the cell."""
         check_spec(self.spec, obs_spec, action_dim, action_space)
 

@@ -73,8 +73,14 @@ def _announcement_hex(sidecar: str | None) -> str:
 class Blobs:
     """Episode/checkpoint reads and checkpoint uploads for one store root. Thread-safe."""
 
-    def __init__(self, cfg: StoreConfig, index: Index, dirs: DurableDirs | None = None,
-                 verifier: Verifier | None = None, fleet: str = ""):  # fmt: skip
+    def __init__(
+        self,
+        cfg: StoreConfig,
+        index: Index,
+        dirs: DurableDirs | None = None,
+        verifier: Verifier | None = None,
+        fleet: str = "",
+    ):
         """``verifier``: uploads must carry an announcement its key signed for ``fleet``."""
         self.cfg = cfg
         self.verifier = verifier
@@ -116,10 +122,16 @@ class Blobs:
 
     def list_checkpoints(self) -> Ok:
         """``Ok`` whose detail is a JSON list of {policy, version, sha256, size_bytes, ...}."""
-        rows = [{**{k: r[k] for k in ("policy", "version", "sha256", "size_bytes",
-                                      "created_unix_ns")},
-                 "announcement": _announcement_hex(r["sidecar_json"])}
-                for r in self.index.checkpoints()]  # fmt: skip
+        rows = [
+            {
+                **{
+                    k: r[k]
+                    for k in ("policy", "version", "sha256", "size_bytes", "created_unix_ns")
+                },
+                "announcement": _announcement_hex(r["sidecar_json"]),
+            }
+            for r in self.index.checkpoints()
+        ]
         return Ok(detail=json.dumps(rows))
 
     def put_checkpoint(self, req: BlobPut) -> Ok:
@@ -131,8 +143,11 @@ class Blobs:
                 return Ok(detail="exists")
             raise StoreError("conflict", f"checkpoint {req.name} exists with another sha256")
         if req.total_bytes > self.cfg.max_checkpoint_bytes:
-            raise StoreError("limit", f"checkpoint of {req.total_bytes} bytes exceeds "
-                             f"max_checkpoint_bytes={self.cfg.max_checkpoint_bytes}")  # fmt: skip
+            raise StoreError(
+                "limit",
+                f"checkpoint of {req.total_bytes} bytes exceeds "
+                f"max_checkpoint_bytes={self.cfg.max_checkpoint_bytes}",
+            )
         key = (req.name, req.sha256)
         with self._lock:
             up = self._uploads.get(key)
@@ -167,23 +182,31 @@ class Blobs:
             return
         hexed = _announcement_hex(req.sidecar_json)
         if not hexed:
-            raise StoreError("unauthorized", f"checkpoint {req.name}: its sidecar carries no "
-                             "signed announcement, and this store keeps only checkpoints its "
-                             "learner signed (store.checkpoint_public_key)")  # fmt: skip
+            raise StoreError(
+                "unauthorized",
+                f"checkpoint {req.name}: its sidecar carries no "
+                "signed announcement, and this store keeps only checkpoints its "
+                "learner signed (store.checkpoint_public_key)",
+            )
         try:  # MessageError is a ValueError, as is a bad hex digit
             ann = codec.decode(bytes.fromhex(hexed), CheckpointAnnouncement)
         except ValueError as exc:
-            raise StoreError("unauthorized", f"checkpoint {req.name}: the announcement in its "
-                             f"sidecar does not decode: {exc}") from None  # fmt: skip
+            raise StoreError(
+                "unauthorized",
+                f"checkpoint {req.name}: the announcement in its sidecar does not decode: {exc}",
+            ) from None
         try:
             self.verifier.verify(ann, self.fleet)
         except SignatureError as exc:
             raise StoreError("unauthorized", f"checkpoint {req.name}: {exc}") from None
         named = (ann.policy, ann.version, ann.sha256, ann.size_bytes)
         if named != (policy, version, req.sha256, req.total_bytes):
-            raise StoreError("unauthorized", f"checkpoint {req.name}: the signed announcement "
-                             f"names {ann.policy}/{ann.version} sha256 {ann.sha256[:12]} of "
-                             f"{ann.size_bytes} bytes, not this upload")  # fmt: skip
+            raise StoreError(
+                "unauthorized",
+                f"checkpoint {req.name}: the signed announcement "
+                f"names {ann.policy}/{ann.version} sha256 {ann.sha256[:12]} of "
+                f"{ann.size_bytes} bytes, not this upload",
+            )
 
     def _finish(self, req: BlobPut, policy: str, version: str, up: _Upload) -> Ok:
         if hashlib.sha256(up.buf).hexdigest() != req.sha256:
@@ -201,9 +224,15 @@ class Blobs:
             write_bytes_atomic(path, bytes(up.buf))
         except OSError as exc:
             raise StoreError("io", f"cannot write {req.name}: {exc}") from exc
-        self.index.add_checkpoint({
-            "policy": policy, "version": version, "sha256": req.sha256,
-            "size_bytes": len(up.buf), "sidecar_json": up.sidecar_json,
-            "path": self.layout.relative(path), "created_unix_ns": time.time_ns(),
-        })  # fmt: skip
+        self.index.add_checkpoint(
+            {
+                "policy": policy,
+                "version": version,
+                "sha256": req.sha256,
+                "size_bytes": len(up.buf),
+                "sidecar_json": up.sidecar_json,
+                "path": self.layout.relative(path),
+                "created_unix_ns": time.time_ns(),
+            }
+        )
         return Ok(detail="stored")

@@ -1,4 +1,5 @@
-"""The ``autoil episodes list|show|verify|reindex`` subcommands (dispatched by :mod:`autoil.episodes_cmd`).
+"""The ``autoil episodes list|show|verify|reindex`` subcommands (dispatched by
+:mod:`autoil.commands.episodes_cmd`).
 
 ``list``, ``show`` and ``verify`` take a store root or any folder of episode files
 (:mod:`replay_store.offline`); ``reindex`` needs a store root."""
@@ -23,7 +24,6 @@ from replay_store.index import meta_of_row
 from replay_store.offline import OfflineIndex, open_index
 from replay_store.rebuild import episode_files, reindex, sha256_file
 
-
 ROOT_HELP = "store root, or any folder of episode files (episodes.folders)"
 
 
@@ -45,10 +45,16 @@ def _open_index(root: Path, name: str) -> Iterator[OfflineIndex]:
 def _query(args: argparse.Namespace) -> EpisodeQuery:
     try:
         return EpisodeQuery(
-            task=args.task, source=args.source, round=args.round, label=args.label,
-            policy_version=args.policy_version, since_unix_ns=args.since_ns,
-            until_unix_ns=args.until_ns, offset=args.offset, limit=args.limit,
-        )  # fmt: skip
+            task=args.task,
+            source=args.source,
+            round=args.round,
+            label=args.label,
+            policy_version=args.policy_version,
+            since_unix_ns=args.since_ns,
+            until_unix_ns=args.until_ns,
+            offset=args.offset,
+            limit=args.limit,
+        )
     except MessageError as exc:
         raise SystemExit(f"autoil episodes list: {exc}") from exc
 
@@ -56,8 +62,15 @@ def _query(args: argparse.Namespace) -> EpisodeQuery:
 def list_main(argv: list[str]) -> int:
     p = _parser("list", "List indexed episodes, oldest commit first.")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
-    filters = [("--task", str), ("--source", str), ("--round", int), ("--label", str),
-               ("--policy-version", str), ("--since-ns", int), ("--until-ns", int)]  # fmt: skip
+    filters = [
+        ("--task", str),
+        ("--source", str),
+        ("--round", int),
+        ("--label", str),
+        ("--policy-version", str),
+        ("--since-ns", int),
+        ("--until-ns", int),
+    ]
     for flag, tp in filters:
         p.add_argument(flag, type=tp)
     p.add_argument("--offset", type=int, default=0)
@@ -72,8 +85,10 @@ def list_main(argv: list[str]) -> int:
     print(f"{'EPISODE':<32} {'TASK':<12} {'SOURCE':<10} {'RND':>3} {'STEPS':>6} {'LABEL':<8} PATH")
     for r in rows:
         label = (r["latest_tag"] or {}).get("label", "-")
-        print(f"{r['episode_id']:<32} {r['task']:<12} {r['source']:<10} {r['round']:>3} "
-              f"{r['n_steps']:>6} {label:<8} {r['path']}")  # fmt: skip
+        print(
+            f"{r['episode_id']:<32} {r['task']:<12} {r['source']:<10} {r['round']:>3} "
+            f"{r['n_steps']:>6} {label:<8} {r['path']}"
+        )
     print(f"({len(rows)} of {total})")
     return 0
 
@@ -142,10 +157,16 @@ def verify_main(argv: list[str]) -> int:
             if not path.exists() or sha256_file(path) != ck["sha256"]:
                 problems.append(f"checkpoint {ck['policy']}.{ck['version']}: missing or bad sha256")
     layout = Layout(root)
-    problems += [f"{layout.relative(f)}: not in the index" for f in episode_files(layout)
-                 if layout.relative(f) not in indexed]  # fmt: skip
-    problems += [f"{layout.relative(f)}: leftover partial file" for f in root.rglob("*.partial")
-                 if layout.quarantine_dir not in f.parents]  # fmt: skip
+    problems += [
+        f"{layout.relative(f)}: not in the index"
+        for f in episode_files(layout)
+        if layout.relative(f) not in indexed
+    ]
+    problems += [
+        f"{layout.relative(f)}: leftover partial file"
+        for f in root.rglob("*.partial")
+        if layout.quarantine_dir not in f.parents
+    ]
     for line in problems:
         print(line)
     print(f"verify: {offset} episode(s), {len(problems)} problem(s)")
@@ -153,13 +174,18 @@ def verify_main(argv: list[str]) -> int:
 
 
 def reindex_main(argv: list[str]) -> int:
-    p = _parser("reindex", "Rebuild index.sqlite from the files and tags.jsonl (store stopped).",
-                "store root (a folder of episode files has no index to rebuild)")
+    p = _parser(
+        "reindex",
+        "Rebuild index.sqlite from the files and tags.jsonl (store stopped).",
+        "store root (a folder of episode files has no index to rebuild)",
+    )
     args = p.parse_args(argv)
     root = Path(args.root)
     if not is_store_root(root) and root.is_dir() and any(root.rglob("*.mcap")):
-        raise SystemExit(f"autoil episodes reindex: {root} is a folder of episode files, not a "
-                         f"store root; make one from it with: {HOW_TO_ADOPT}")  # fmt: skip
+        raise SystemExit(
+            f"autoil episodes reindex: {root} is a folder of episode files, not a "
+            f"store root; make one from it with: {HOW_TO_ADOPT}"
+        )
     try:
         report = reindex(Path(args.root))
     except StoreLocked as exc:
@@ -168,6 +194,8 @@ def reindex_main(argv: list[str]) -> int:
         print(f"quarantined {rel}")
     for line in report.problems:
         print(f"problem: {line}")
-    print(f"reindex: {report.episodes} episode(s), {report.tags} tag(s), "
-          f"{report.checkpoints} checkpoint(s), {len(report.quarantined)} quarantined")  # fmt: skip
+    print(
+        f"reindex: {report.episodes} episode(s), {report.tags} tag(s), "
+        f"{report.checkpoints} checkpoint(s), {len(report.quarantined)} quarantined"
+    )
     return 0

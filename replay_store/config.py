@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 from pathlib import Path
+from typing import Literal
 
 from bus.errors import ConfigError, InvalidId
 from bus.keys import check_id
@@ -61,16 +61,25 @@ class StoreConfig:
         check_id(self.node_id, "store.node_id")
         if self.compression not in ("zstd", "lz4", "none"):
             raise ConfigError("store.compression must be zstd, lz4 or none")
-        for name in ("max_pending_episodes", "max_pending_bytes", "max_episode_bytes",
-                     "max_chunk_bytes", "max_checkpoint_bytes", "max_uploads"):  # fmt: skip
+        for name in (
+            "max_pending_episodes",
+            "max_pending_bytes",
+            "max_episode_bytes",
+            "max_chunk_bytes",
+            "max_checkpoint_bytes",
+            "max_uploads",
+        ):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ConfigError(f"store.{name} must be a positive int, got {value!r}")
         if not isinstance(self.ingest_workers, int) or not 0 <= self.ingest_workers <= 64:
-            raise ConfigError(f"store.ingest_workers must be an int in [0, 64], got {self.ingest_workers!r}")
+            raise ConfigError(
+                f"store.ingest_workers must be an int in [0, 64], got {self.ingest_workers!r}"
+            )
         if self.cell_bound_ids not in (True, False, "auto"):
-            raise ConfigError(f"store.cell_bound_ids must be true, false or auto, got "
-                              f"{self.cell_bound_ids!r}")  # fmt: skip
+            raise ConfigError(
+                f"store.cell_bound_ids must be true, false or auto, got {self.cell_bound_ids!r}"
+            )
         if self.max_episode_bytes > self.max_pending_bytes:
             raise ConfigError("store.max_episode_bytes must not exceed store.max_pending_bytes")
         if not self.pending_ttl_s > 0:

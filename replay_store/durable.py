@@ -19,7 +19,7 @@ import threading
 import time
 from pathlib import Path
 
-from episodes.format import fsync_dir  # noqa: F401 - re-exported for replay_store.rebuild
+from episodes.format import fsync_dir
 
 LOCK_NAME = "store.lock"
 

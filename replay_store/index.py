@@ -25,8 +25,18 @@ from typing import Any
 from bus.messages import EpisodeMeta, EpisodeQuery, EpisodeRow, Tag
 
 _META_FIELDS = tuple(f.name for f in dataclasses.fields(EpisodeMeta))
-_TAG_FIELDS = ("episode_id", "label", "score", "detector", "detector_version", "latency_s",
-               "reason", "t_unix_ns", "cell", "policy_version")  # fmt: skip
+_TAG_FIELDS = (
+    "episode_id",
+    "label",
+    "score",
+    "detector",
+    "detector_version",
+    "latency_s",
+    "reason",
+    "t_unix_ns",
+    "cell",
+    "policy_version",
+)
 
 SCHEMA_SQL = """
 CREATE TABLE IF NOT EXISTS episodes (
@@ -125,8 +135,10 @@ class Index:
         values = [getattr(meta, f) for f in _META_FIELDS]
         values[_META_FIELDS.index("extra")] = json.dumps(dict(meta.extra), sort_keys=True)
         cols = _META_FIELDS + ("path", "size_bytes", "sha256", "committed_unix_ns")
-        sql = (f"INSERT OR REPLACE INTO episodes ({', '.join(cols)}) "
-               f"VALUES ({', '.join('?' * len(cols))})")  # fmt: skip
+        sql = (
+            f"INSERT OR REPLACE INTO episodes ({', '.join(cols)}) "
+            f"VALUES ({', '.join('?' * len(cols))})"
+        )
         with self._tx() as db:
             db.execute(sql, values + [path, size_bytes, sha256, committed_unix_ns])
 
@@ -177,10 +189,19 @@ class Index:
 
     # --- checkpoints ---------------------------------------------------------------------------
     def add_checkpoint(self, row: dict[str, Any]) -> None:
-        cols = ("policy", "version", "sha256", "size_bytes", "sidecar_json", "path",
-                "created_unix_ns")  # fmt: skip
-        sql = (f"INSERT OR REPLACE INTO checkpoints ({', '.join(cols)}) "
-               f"VALUES ({', '.join('?' * len(cols))})")  # fmt: skip
+        cols = (
+            "policy",
+            "version",
+            "sha256",
+            "size_bytes",
+            "sidecar_json",
+            "path",
+            "created_unix_ns",
+        )
+        sql = (
+            f"INSERT OR REPLACE INTO checkpoints ({', '.join(cols)}) "
+            f"VALUES ({', '.join('?' * len(cols))})"
+        )
         with self._tx() as db:
             db.execute(sql, [row[c] for c in cols])
 
@@ -216,14 +237,26 @@ def to_episode_row(row: dict[str, Any]) -> EpisodeRow:
     """The wire form of an index row (with its latest tag)."""
     tag = row.get("latest_tag") or {}
     return EpisodeRow(
-        episode_id=row["episode_id"], task=row["task"], cell=row["cell"], source=row["source"],
-        round=row["round"], policy_version=row["policy_version"], n_steps=row["n_steps"],
-        env_success=row["env_success"], seed=row["seed"],
-        committed_unix_ns=row["committed_unix_ns"], size_bytes=row["size_bytes"],
-        sha256=row["sha256"], label=tag.get("label"), score=tag.get("score"),
-        detector=tag.get("detector"), run_id=row["run_id"], operator_s=row["operator_s"],
-        started_unix_ns=row["started_unix_ns"], ended_unix_ns=row["ended_unix_ns"],
+        episode_id=row["episode_id"],
+        task=row["task"],
+        cell=row["cell"],
+        source=row["source"],
+        round=row["round"],
+        policy_version=row["policy_version"],
+        n_steps=row["n_steps"],
+        env_success=row["env_success"],
+        seed=row["seed"],
+        committed_unix_ns=row["committed_unix_ns"],
+        size_bytes=row["size_bytes"],
+        sha256=row["sha256"],
+        label=tag.get("label"),
+        score=tag.get("score"),
+        detector=tag.get("detector"),
+        run_id=row["run_id"],
+        operator_s=row["operator_s"],
+        started_unix_ns=row["started_unix_ns"],
+        ended_unix_ns=row["ended_unix_ns"],
         stages=str(row["extra"].get("stages", "")),
         collection=str(row["extra"].get("collection", "")),
         reset_target=str(row["extra"].get("reset_target", "")),
-    )  # fmt: skip
+    )

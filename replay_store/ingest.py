@@ -94,8 +94,12 @@ def same_chunk(a: EpisodeChunk, b: EpisodeChunk) -> bool:
         and codec.encode(a.initial_state) != codec.encode(b.initial_state)
     ):
         return False
-    pairs = [(sa.t_ns, sb.t_ns), (sa.actions, sb.actions), (sa.states, sb.states),
-             (sa.rewards, sb.rewards)] + [(sa.obs[k], sb.obs[k]) for k in sa.obs]  # fmt: skip
+    pairs = [
+        (sa.t_ns, sb.t_ns),
+        (sa.actions, sb.actions),
+        (sa.states, sb.states),
+        (sa.rewards, sb.rewards),
+    ] + [(sa.obs[k], sb.obs[k]) for k in sa.obs]
     return all(_same_arrays(x, y) for x, y in pairs)
 
 
@@ -127,8 +131,11 @@ class Ingestor:
         ``encoders``: threads that MCAP-encode stored chunks after their reply (0: the handling
         thread encodes before replying). :meth:`close` stops them."""
         self.cfg = cfg
-        self._encoders = (ThreadPoolExecutor(encoders, thread_name_prefix="autoil-encode")
-                          if encoders > 0 else None)  # fmt: skip
+        self._encoders = (
+            ThreadPoolExecutor(encoders, thread_name_prefix="autoil-encode")
+            if encoders > 0
+            else None
+        )
         self.cell_bound = cell_bound
         self.keys = keys
         self.layout = Layout(Path(cfg.root))
@@ -151,8 +158,11 @@ class Ingestor:
     # --- table -------------------------------------------------------------------------------
     def stats(self) -> dict[str, int]:
         with self._lock:
-            return {"pending": len(self._pending), "pending_bytes": self._pending_bytes,
-                    "committed": self.committed}  # fmt: skip
+            return {
+                "pending": len(self._pending),
+                "pending_bytes": self._pending_bytes,
+                "committed": self.committed,
+            }
 
     def expire(self, now_s: float | None = None) -> int:
         """Drop pending episodes idle for ``pending_ttl_s``; returns how many."""
@@ -202,8 +212,12 @@ class Ingestor:
             return self._resent(key, chunk, row)
         nbytes = chunk_nbytes(chunk)
         if nbytes > self.cfg.max_chunk_bytes:
-            return self._reject(chunk, "limit", key, f"chunk of {nbytes} bytes exceeds "
-                                f"max_chunk_bytes={self.cfg.max_chunk_bytes}")  # fmt: skip
+            return self._reject(
+                chunk,
+                "limit",
+                key,
+                f"chunk of {nbytes} bytes exceeds max_chunk_bytes={self.cfg.max_chunk_bytes}",
+            )
         p = self._entry(eid, nbytes)
         with p.lock:
             if p.done:  # committed while this chunk waited for the lock
@@ -212,13 +226,21 @@ class Ingestor:
             status = self._add(p, chunk, nbytes, key)
             if isinstance(status, IngestAck):
                 return status
-            missing = tuple(i for i in range(p.final_seq + 1) if i not in p.chunks) \
-                if p.final_seq is not None else ()  # fmt: skip
+            missing = (
+                tuple(i for i in range(p.final_seq + 1) if i not in p.chunks)
+                if p.final_seq is not None
+                else ()
+            )
             if p.final_seq is None or (missing and not chunk.final):
                 return IngestAck(eid, seq, status)
             if missing:
-                return IngestAck(eid, seq, "incomplete", missing=missing,
-                                 reason=f"{len(missing)} chunk(s) missing")  # fmt: skip
+                return IngestAck(
+                    eid,
+                    seq,
+                    "incomplete",
+                    missing=missing,
+                    reason=f"{len(missing)} chunk(s) missing",
+                )
             return self._commit(key, eid, seq, p)
 
     def _resent(self, key: str, chunk: EpisodeChunk, row: dict | None) -> IngestAck:
@@ -231,10 +253,16 @@ class Ingestor:
         if chunk.final or why:  # the sender ends here: no more chunks to compare
             self.resends.forget(eid)
         if why:
-            return self._reject(chunk, "conflict", key, (
-                f"conflict: episode id {eid} is already committed (sha256 {row['sha256'][:16]}) "
-                f"with different content: chunk {seq}: {why}. The store keeps the committed "
-                "episode; send this one under a new episode id"))  # fmt: skip
+            return self._reject(
+                chunk,
+                "conflict",
+                key,
+                (
+                    f"conflict: episode id {eid} is already committed "
+                    f"(sha256 {row['sha256'][:16]}) with different content: chunk {seq}: {why}. "
+                    "The store keeps the committed episode; send this one under a new episode id"
+                ),
+            )
         return IngestAck(eid, seq, "committed" if chunk.final else "duplicate")
 
     def _add(self, p: _Pending, chunk: EpisodeChunk, nbytes: int, key: str) -> str | IngestAck:
@@ -253,8 +281,12 @@ class Ingestor:
             return self._reject(chunk, "conflict", key, f"seq {seq} after final {p.final_seq}")
         if p.nbytes + nbytes > self.cfg.max_episode_bytes:
             self._drop(chunk.episode_id, p)
-            return self._reject(chunk, "limit", key, f"episode exceeds max_episode_bytes="
-                                f"{self.cfg.max_episode_bytes}")  # fmt: skip
+            return self._reject(
+                chunk,
+                "limit",
+                key,
+                f"episode exceeds max_episode_bytes={self.cfg.max_episode_bytes}",
+            )
         p.chunks[seq] = chunk
         if chunk.final:
             p.final_seq = seq
@@ -290,10 +322,16 @@ class Ingestor:
         final = p.chunks[p.final_seq]
         if self.cell_bound and not eid.startswith(final.meta.cell + "-"):
             self._drop(eid, p)
-            return self._reject(final, "cell_id", key, (
-                f"episode {eid} says it is cell {final.meta.cell!r}'s, but its id does not begin "
-                f"with '{final.meta.cell}-' (store.cell_bound_ids: with per-cell identities a "
-                "cell may send only ids that begin with its own cell id)"))  # fmt: skip
+            return self._reject(
+                final,
+                "cell_id",
+                key,
+                (
+                    f"episode {eid} says it is cell {final.meta.cell!r}'s, but its id does not "
+                    f"begin with '{final.meta.cell}-' (store.cell_bound_ids: with per-cell "
+                    "identities a cell may send only ids that begin with its own cell id)"
+                ),
+            )
         try:
             if p.data is None:
                 self._encode_ready(p)  # waits for an encoder thread still at work on it
@@ -319,6 +357,9 @@ class Ingestor:
         with self._lock:
             self.committed += 1
         log.info("committed %s (%d steps, %d bytes)", eid, final.meta.n_steps, len(data))
-        self.announce(EpisodeCommitted(meta=final.meta, size_bytes=len(data), sha256=sha,
-                                       committed_unix_ns=now_ns))  # fmt: skip
+        self.announce(
+            EpisodeCommitted(
+                meta=final.meta, size_bytes=len(data), sha256=sha, committed_unix_ns=now_ns
+            )
+        )
         return IngestAck(eid, seq, "committed")

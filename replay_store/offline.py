@@ -44,8 +44,9 @@ def open_index(root: str | Path) -> Iterator[OfflineIndex]:
     if is_store_root(root):
         path = Layout(root).index_path
         if not path.exists():
-            raise NotEpisodesError(f"no index at {path} (try: autoil episodes reindex --root "
-                                   f"{root})")  # fmt: skip
+            raise NotEpisodesError(
+                f"no index at {path} (try: autoil episodes reindex --root {root})"
+            )
         with Index(path) as index:
             yield OfflineIndex(index, folder=False)
         return
@@ -61,8 +62,10 @@ def open_index(root: str | Path) -> Iterator[OfflineIndex]:
                     out.unreadable.append(f"{rel}: {exc}")
                     continue
                 if meta.episode_id in seen:
-                    out.unreadable.append(f"{rel}: episode {meta.episode_id} again (first: "
-                                          f"{seen[meta.episode_id]}); left out")  # fmt: skip
+                    out.unreadable.append(
+                        f"{rel}: episode {meta.episode_id} again (first: "
+                        f"{seen[meta.episode_id]}); left out"
+                    )
                     continue
                 seen[meta.episode_id] = rel
                 st = f.stat()

@@ -119,8 +119,9 @@ def index_episode_file(layout: Layout, index: Index, path: Path, committed_ns: i
     meta = read_meta(path)
     if layout.episode(meta.task, meta.episode_id) != path:
         raise EpisodeFileError(f"{layout.relative(path)} holds {meta.task}/{meta.episode_id}")
-    index.add_episode(meta, layout.relative(path), path.stat().st_size, sha256_file(path),
-                      committed_ns)  # fmt: skip
+    index.add_episode(
+        meta, layout.relative(path), path.stat().st_size, sha256_file(path), committed_ns
+    )
 
 
 def _read_error(exc: BaseException | None) -> OSError | None:
@@ -133,9 +134,15 @@ def _read_error(exc: BaseException | None) -> OSError | None:
 
 
 def index_or_quarantine(
-    layout: Layout, index: Index, path: Path, committed_ns: int, report: Report, *,
-    read_attempts: int = 4, backoff_s: float = 0.1,
-) -> bool:  # fmt: skip
+    layout: Layout,
+    index: Index,
+    path: Path,
+    committed_ns: int,
+    report: Report,
+    *,
+    read_attempts: int = 4,
+    backoff_s: float = 0.1,
+) -> bool:
     """Index one finished file; True when indexed. Quarantines it only when it is invalid; an
     OSError is retried ``read_attempts`` times (sleeping ``backoff_s``, doubling), then the file
     is reported in ``report.unreadable`` and left where it is. Blocks for the retries."""
@@ -151,15 +158,23 @@ def index_or_quarantine(
                 quarantine(layout, path, report)
                 return False
             if attempt == read_attempts:
-                msg = (f"{rel}: cannot be read after {read_attempts} attempts ({err}); left in "
-                       "place, not indexed, not quarantined: fix the cause and restart the "
-                       "store")
+                msg = (
+                    f"{rel}: cannot be read after {read_attempts} attempts ({err}); left in "
+                    "place, not indexed, not quarantined: fix the cause and restart the "
+                    "store"
+                )
                 log.error("%s", msg)
                 report.unreadable.append(rel)
                 report.problems.append(msg)
                 return False
-            log.warning("%s: read failed (%s); retry %d of %d in %.2f s", rel, err, attempt,
-                        read_attempts - 1, delay_s)  # fmt: skip
+            log.warning(
+                "%s: read failed (%s); retry %d of %d in %.2f s",
+                rel,
+                err,
+                attempt,
+                read_attempts - 1,
+                delay_s,
+            )
             time.sleep(delay_s)
             delay_s *= 2
     return False
@@ -183,8 +198,15 @@ def startup_scan(
     for path in episode_files(layout):
         if path.stem in known:
             continue
-        if index_or_quarantine(layout, index, path, time.time_ns(), report,
-                               read_attempts=read_attempts, backoff_s=backoff_s):  # fmt: skip
+        if index_or_quarantine(
+            layout,
+            index,
+            path,
+            time.time_ns(),
+            report,
+            read_attempts=read_attempts,
+            backoff_s=backoff_s,
+        ):
             report.episodes += 1
             log.info("indexed %s found on disk", layout.relative(path))
     return report
@@ -204,12 +226,17 @@ def _old_commit_times(layout: Layout) -> dict[str, int]:
 def _checkpoints_into(layout: Layout, index: Index, report: Report) -> None:
     for path in sorted(layout.checkpoints_dir.glob("*/*.safetensors")):
         sidecar = path.with_suffix(".json")
-        index.add_checkpoint({
-            "policy": path.parent.name, "version": path.stem, "sha256": sha256_file(path),
-            "size_bytes": path.stat().st_size, "path": layout.relative(path),
-            "sidecar_json": sidecar.read_text() if sidecar.exists() else "",
-            "created_unix_ns": path.stat().st_mtime_ns,
-        })  # fmt: skip
+        index.add_checkpoint(
+            {
+                "policy": path.parent.name,
+                "version": path.stem,
+                "sha256": sha256_file(path),
+                "size_bytes": path.stat().st_size,
+                "path": layout.relative(path),
+                "sidecar_json": sidecar.read_text() if sidecar.exists() else "",
+                "created_unix_ns": path.stat().st_mtime_ns,
+            }
+        )
         report.checkpoints += 1
 
 
@@ -236,8 +263,15 @@ def _reindex(layout: Layout, read_attempts: int, backoff_s: float) -> Report:
                 committed_ns = times.get(path.stem) or path.stat().st_mtime_ns
             except OSError:
                 committed_ns = time.time_ns()  # index_or_quarantine retries and reports it
-            if index_or_quarantine(layout, index, path, committed_ns, report,
-                                   read_attempts=read_attempts, backoff_s=backoff_s):  # fmt: skip
+            if index_or_quarantine(
+                layout,
+                index,
+                path,
+                committed_ns,
+                report,
+                read_attempts=read_attempts,
+                backoff_s=backoff_s,
+            ):
                 report.episodes += 1
         _checkpoints_into(layout, index, report)
         for tag, received_ns in TagLog(layout.tags_log).read(report):

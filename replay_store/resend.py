@@ -34,8 +34,13 @@ def _same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
 
 
 def _arrays(s: StepBlock) -> dict[str, np.ndarray | None]:
-    return {"t_ns": s.t_ns, "actions": s.actions, "states": s.states, "rewards": s.rewards,
-            **{f"obs/{k}": v for k, v in s.obs.items()}}  # fmt: skip
+    return {
+        "t_ns": s.t_ns,
+        "actions": s.actions,
+        "states": s.states,
+        "rewards": s.rewards,
+        **{f"obs/{k}": v for k, v in s.obs.items()},
+    }
 
 
 def window_differs(stored: StepBlock, block: StepBlock, *, final: bool) -> str:
@@ -102,8 +107,11 @@ class ResendCheck:
             try:
                 ep = read_episode(self.root / row["path"])
             except EpisodeFileError as exc:
-                raise StoreError("io", f"cannot read committed {row['episode_id']} to compare "
-                                 f"a re-send with it: {exc}") from exc  # fmt: skip
+                raise StoreError(
+                    "io",
+                    f"cannot read committed {row['episode_id']} to compare "
+                    f"a re-send with it: {exc}",
+                ) from exc
             size = sum(a.nbytes for a in _arrays(ep.steps).values() if a is not None)
             self._cache[key] = (ep, size)
             while len(self._cache) > 1 and self._cached_bytes() > self.keep_bytes:

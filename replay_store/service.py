@@ -32,8 +32,7 @@ from pathlib import Path
 
 from bus import config as cfglib
 from bus.errors import BusError, ConfigError
-from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
-from bus.liveness import Heartbeat
+from bus.flags import add_bus_flags, resolve
 from bus.messages import (
     BlobPut,
     BlobRead,
@@ -42,7 +41,8 @@ from bus.messages import (
     EpisodeList,
     EpisodeQuery,
     Tag,
-)  # fmt: skip
+)
+from bus.runner import Exit, run_command, serve
 from bus.session import Bus
 from bus.signing import Verifier, require_signing
 from replay_store.blobs import Blobs
@@ -74,13 +74,19 @@ class StoreService:
         self.layout = Layout(Path(cfg.root))
         self.lock = lock or StoreLock(self.layout.root)
         try:
-            require_signing(bus.authenticated, bool(cfg.checkpoint_public_key),
-                            cfg.allow_unsigned_uploads, "the store needs "
-                            "store.checkpoint_public_key (the learner's checkpoint-signing.pub)",
-                            "store.allow_unsigned_uploads", log, "any session allowed to query "
-                            "store/checkpoints/put can store checkpoints")  # fmt: skip
-            verifier = (Verifier.from_file(cfg.checkpoint_public_key)
-                        if cfg.checkpoint_public_key else None)  # fmt: skip
+            require_signing(
+                bus.authenticated,
+                bool(cfg.checkpoint_public_key),
+                cfg.allow_unsigned_uploads,
+                "the store needs "
+                "store.checkpoint_public_key (the learner's checkpoint-signing.pub)",
+                "store.allow_unsigned_uploads",
+                log,
+                "any session allowed to query store/checkpoints/put can store checkpoints",
+            )
+            verifier = (
+                Verifier.from_file(cfg.checkpoint_public_key) if cfg.checkpoint_public_key else None
+            )
             self.dirs = DurableDirs(self.layout.root)
             self.layout.make_dirs(self.dirs)
             self.index = Index(self.layout.index_path)
@@ -90,9 +96,16 @@ class StoreService:
         self.tag_log = TagLog(self.layout.tags_log)
         self._announcements: queue.SimpleQueue[EpisodeCommitted] = queue.SimpleQueue()
         bound = bus.authenticated if cfg.cell_bound_ids == "auto" else cfg.cell_bound_ids
-        self.ingestor = Ingestor(cfg, bus.keys, self.index, self._announcements.put,
-                                 bus.count_error, self.dirs, cell_bound=bound,
-                                 encoders=cfg.ingest_workers)  # fmt: skip
+        self.ingestor = Ingestor(
+            cfg,
+            bus.keys,
+            self.index,
+            self._announcements.put,
+            bus.count_error,
+            self.dirs,
+            cell_bound=bound,
+            encoders=cfg.ingest_workers,
+        )
         self.blobs = Blobs(cfg, self.index, self.dirs, verifier, bus.cfg.fleet)
         self.tags_recorded = 0
         self.telemetry = StoreTelemetry(TelemetryPublisher(bus, cfg.node_id), self.layout.root)
@@ -101,20 +114,36 @@ class StoreService:
         """Recover the root (quarantine ``.partial``, index stray files), then declare endpoints."""
         report = startup_scan(self.layout, self.index)
         if report.quarantined or report.episodes or report.problems:
-            log.warning("start-up: quarantined %s; indexed %d stray file(s); problems: %s",
-                        report.quarantined, report.episodes, report.problems)  # fmt: skip
+            log.warning(
+                "start-up: quarantined %s; indexed %d stray file(s); problems: %s",
+                report.quarantined,
+                report.episodes,
+                report.problems,
+            )
         if report.unreadable:
-            log.error("start-up: %d file(s) could not be read and were left in place, not "
-                      "indexed (the next start retries): %s", len(report.unreadable),
-                      report.unreadable)  # fmt: skip
+            log.error(
+                "start-up: %d file(s) could not be read and were left in place, not "
+                "indexed (the next start retries): %s",
+                len(report.unreadable),
+                report.unreadable,
+            )
         k, b = self.bus.keys, self.bus
-        b.queryable(k.ingest_all(), EpisodeChunk, self.ingestor.handle, complete=False,
-                    workers=self.cfg.ingest_workers)  # fmt: skip
+        b.queryable(
+            k.ingest_all(),
+            EpisodeChunk,
+            self.ingestor.handle,
+            complete=False,
+            workers=self.cfg.ingest_workers,
+        )
         b.queryable(k.store_episodes("list"), EpisodeQuery, self._list)
         b.queryable(k.store_episodes("read"), BlobRead, lambda _k, r: self.blobs.read_episode(r))
         # the one endpoint here that changes state from a single query: its exact key only
-        b.queryable(k.store_checkpoints("put"), BlobPut, lambda _k, r: self.blobs.put_checkpoint(r),
-                    exact=True)  # fmt: skip
+        b.queryable(
+            k.store_checkpoints("put"),
+            BlobPut,
+            lambda _k, r: self.blobs.put_checkpoint(r),
+            exact=True,
+        )
         b.queryable(
             k.store_checkpoints("get"), BlobRead, lambda _k, r: self.blobs.read_checkpoint(r)
         )
@@ -137,23 +166,21 @@ class StoreService:
 
     def run(self, stop: threading.Event) -> None:
         """Main loop until ``stop``: announce commits, expire idle pending state, tick heartbeat."""
-        hb = Heartbeat(self.bus)
         period_s = min(0.25, self.bus.cfg.heartbeat_interval_s / 2)
-        try:
-            while not stop.is_set():
-                try:
-                    msg = self._announcements.get(timeout=period_s)
-                    self.bus.put(self.bus.keys.committed(msg.meta.episode_id), msg)
-                    self.telemetry.committed(msg.size_bytes)
-                except queue.Empty:
-                    self.ingestor.expire()
-                    self.blobs.expire(self.cfg.pending_ttl_s)
-                stats = self.ingestor.stats()
-                hb.tick(**{k: str(v) for k, v in stats.items()}, tags=str(self.tags_recorded))
-                self.telemetry.tick(stats, self.tags_recorded)
-        finally:
-            hb.stop()
-            self.telemetry.close()
+
+        def step() -> dict[str, str]:
+            try:
+                msg = self._announcements.get(timeout=period_s)
+                self.bus.put(self.bus.keys.committed(msg.meta.episode_id), msg)
+                self.telemetry.committed(msg.size_bytes)
+            except queue.Empty:
+                self.ingestor.expire()
+                self.blobs.expire(self.cfg.pending_ttl_s)
+            stats = self.ingestor.stats()
+            self.telemetry.tick(stats, self.tags_recorded)
+            return {**{k: str(v) for k, v in stats.items()}, "tags": str(self.tags_recorded)}
+
+        serve(self.bus, stop, step, on_stop=(self.telemetry.close,))
 
     def close(self) -> None:
         """Stop the encoder threads, close the index, then release the root's lock."""
@@ -184,23 +211,26 @@ def load_config(args: argparse.Namespace) -> tuple[StoreConfig, object]:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    setup_logging(args.verbose)
-    try:
-        cfg, bus_cfg = load_config(args)
-        lock = StoreLock(Path(cfg.root))  # before the bus: a refused store never joins it
-        with lock, Bus(bus_cfg, "store", cfg.node_id) as bus:
-            service = StoreService(cfg, bus, lock)
-            resolved = {"store": cfglib.to_plain(cfg), "bus": cfglib.to_plain(bus_cfg)}
-            (Path(cfg.root) / "store_config.json").write_text(json.dumps(resolved, indent=1))
-            stop = stop_on_signals(shutdown_grace_s=SHUTDOWN_GRACE_S)
-            try:
-                service.start()
-                print(f"autoil store {cfg.node_id} serving {cfg.root}", flush=True)
-                service.run(stop)
-            finally:
-                bus.close()  # no handler runs past this point
-                service.close()
-    except (BusError, ConfigError, StoreLocked) as exc:
-        print(f"autoil store: {exc}")
-        return 2
-    return 0
+    return run_command(
+        "store",
+        args.verbose,
+        lambda stop: _serve(args, stop),
+        exits=(Exit((BusError, ConfigError, StoreLocked)),),
+        shutdown_grace_s=SHUTDOWN_GRACE_S,
+    )
+
+
+def _serve(args: argparse.Namespace, stop: threading.Event) -> None:
+    cfg, bus_cfg = load_config(args)
+    lock = StoreLock(Path(cfg.root))  # before the bus: a refused store never joins it
+    with lock, Bus(bus_cfg, "store", cfg.node_id) as bus:
+        service = StoreService(cfg, bus, lock)
+        resolved = {"store": cfglib.to_plain(cfg), "bus": cfglib.to_plain(bus_cfg)}
+        (Path(cfg.root) / "store_config.json").write_text(json.dumps(resolved, indent=1))
+        try:
+            service.start()
+            print(f"autoil store {cfg.node_id} serving {cfg.root}", flush=True)
+            service.run(stop)
+        finally:
+            bus.close()  # no handler runs past this point
+            service.close()

@@ -62,8 +62,19 @@ class Accounting:
             d["turnaround_p50_s"], d["turnaround_p99_s"] = _pcts(acc.turnaround_s)
             cells[name] = d
         allt = [t for acc in self.cells.values() for t in acc.turnaround_s]
-        keys = ("plans", "resets", "failures", "timeouts", "retries", "operator_requests",
-                "operator_resolutions", "operator_s", "reset_s", "episodes", "violations")
+        keys = (
+            "plans",
+            "resets",
+            "failures",
+            "timeouts",
+            "retries",
+            "operator_requests",
+            "operator_resolutions",
+            "operator_s",
+            "reset_s",
+            "episodes",
+            "violations",
+        )
         total = {k: sum(getattr(a, k) for a in self.cells.values()) for k in keys}
         total["failure_rate"] = total["failures"] / total["plans"] if total["plans"] else 0.0
         total["turnaround_p50_s"], total["turnaround_p99_s"] = _pcts(allt)

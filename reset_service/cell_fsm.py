@@ -153,8 +153,9 @@ class CellFSM:
             return []
         return self._start_reset(now_s, episode_id, label, operator=False)
 
-    def on_result(self, plan_id: str, ok: bool, verified: bool, reason: str,
-                  now_s: float) -> list[Action]:  # fmt: skip
+    def on_result(
+        self, plan_id: str, ok: bool, verified: bool, reason: str, now_s: float
+    ) -> list[Action]:
         """The result of a plan; results of other (stale, retried) plans are ignored."""
         if self.phase != "resetting" or plan_id != self.plan_id:
             return []
@@ -197,8 +198,9 @@ class CellFSM:
         self.phase = phase
         self._deadline_s = float("inf") if timeout_s is None else now_s + timeout_s
 
-    def _start_reset(self, now_s: float, after: str | None, label: Label | None, *,
-                     operator: bool) -> list[Action]:  # fmt: skip
+    def _start_reset(
+        self, now_s: float, after: str | None, label: Label | None, *, operator: bool
+    ) -> list[Action]:
         self._trigger_s, self._label, self.episode_id = now_s, label, after
         self.attempt = 0
         return [self._send(now_s, new_target=not operator, operator=operator)]
@@ -207,12 +209,14 @@ class CellFSM:
         self._n_plans += 1
         self.plan_id = f"{self.prefix}-{self.cell}-p{self._n_plans}"
         self._enter("resetting", now_s, self.limits.plan_timeout_s)
-        return SendPlan(self.plan_id, self.attempt, self.episode_id, self._label,
-                        operator, new_target)  # fmt: skip
+        return SendPlan(
+            self.plan_id, self.attempt, self.episode_id, self._label, operator, new_target
+        )
 
     def _complete(self, now_s: float) -> list[Action]:
-        done = ResetCompleted(str(self.plan_id), self.episode_id, self.attempt + 1,
-                              self._trigger_s, now_s)  # fmt: skip
+        done = ResetCompleted(
+            str(self.plan_id), self.episode_id, self.attempt + 1, self._trigger_s, now_s
+        )
         self._enter("ready", now_s, self.limits.episode_timeout_s)
         return [done]
 
@@ -238,6 +242,9 @@ class CellFSM:
         self.request_id = f"{self.prefix}-{self.cell}-op{self._n_requests}"
         self.plan_id = None
         self._enter("operator", now_s, None)
-        out.append(OperatorNeeded(self.request_id,
-                                  f"{self.attempt + 1} reset attempts failed; last: {reason}"))
+        out.append(
+            OperatorNeeded(
+                self.request_id, f"{self.attempt + 1} reset attempts failed; last: {reason}"
+            )
+        )
         return out

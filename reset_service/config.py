@@ -77,12 +77,16 @@ class ResetConfig:
             check_id(cell, "cell")
         for name in ("on_success", "on_failure", "first", "pick_retry"):
             if getattr(self, name) not in _PRIMITIVES:
-                raise ValueError(f"{name} must be one of {_PRIMITIVES}, got {getattr(self, name)!r}")
+                raise ValueError(
+                    f"{name} must be one of {_PRIMITIVES}, got {getattr(self, name)!r}"
+                )
         for key, prim in self.task_primitives.items():
             task, _, when = key.partition(".")
             if not task or when not in ("success", "failure", "first") or prim not in _PRIMITIVES:
-                raise ValueError(f"task_primitives {key!r} = {prim!r}: keys TASK.success|failure|"
-                                 f"first, values one of {_PRIMITIVES}")  # fmt: skip
+                raise ValueError(
+                    f"task_primitives {key!r} = {prim!r}: keys TASK.success|failure|"
+                    f"first, values one of {_PRIMITIVES}"
+                )
         for episode_id in self.explicit_episode_ids:
             check_id(episode_id, "explicit_episode_ids")
         if not 0 < self.timeout_s <= 3600 or self.max_retries < 0:

@@ -99,15 +99,26 @@ class ExplicitStates:
 class TaskDistribution:
     """What the service draws for one task (see module docstring)."""
 
-    def __init__(self, task: str, *, seed: int, seed0: int, explicit_fraction: float = 0.0,
-                 variant: Variant | None = None, variant_fraction: float = 0.0):  # fmt: skip
+    def __init__(
+        self,
+        task: str,
+        *,
+        seed: int,
+        seed0: int,
+        explicit_fraction: float = 0.0,
+        variant: Variant | None = None,
+        variant_fraction: float = 0.0,
+    ):
         if not 0.0 <= explicit_fraction <= 1.0 or not 0.0 <= variant_fraction <= 1.0:
             raise ValueError("explicit_fraction and variant_fraction must lie in [0, 1]")
         self.task = task
         self.env = EnvDistribution(seed0)
         self.explicit = ExplicitStates()
         self.explicit_fraction, self.variant, self.variant_fraction = (
-            explicit_fraction, variant, variant_fraction)  # fmt: skip
+            explicit_fraction,
+            variant,
+            variant_fraction,
+        )
         self._rng = np.random.default_rng(seed)
 
     def draw(self) -> Target:

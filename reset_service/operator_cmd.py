@@ -45,8 +45,17 @@ def _list(bus: Bus, as_json: bool) -> int:
     for r in reqs:
         age_s = max(0.0, (now - r.t_unix_ns) / 1e9) if r.t_unix_ns else 0.0
         if as_json:
-            print(json.dumps({"request_id": r.request_id, "cell": r.cell, "kind": r.kind,
-                              "reason": r.reason, "age_s": round(age_s, 1)}))  # fmt: skip
+            print(
+                json.dumps(
+                    {
+                        "request_id": r.request_id,
+                        "cell": r.cell,
+                        "kind": r.kind,
+                        "reason": r.reason,
+                        "age_s": round(age_s, 1),
+                    }
+                )
+            )
         else:
             print(f"{r.request_id}  {r.cell}  {r.kind}  {age_s:6.1f}s  {r.reason}")
     if not reqs and not as_json:
@@ -55,8 +64,13 @@ def _list(bus: Bus, as_json: bool) -> int:
 
 
 def _resolve(bus: Bus, args: argparse.Namespace) -> int:
-    res = m.OperatorResolution(request_id=args.resolve, operator=args.operator,
-                               seconds=args.seconds, note=args.note, t_unix_ns=time.time_ns())  # fmt: skip
+    res = m.OperatorResolution(
+        request_id=args.resolve,
+        operator=args.operator,
+        seconds=args.seconds,
+        note=args.note,
+        t_unix_ns=time.time_ns(),
+    )
     deadline = time.monotonic() + args.wait
     while True:
         bus.put(bus.keys.operator_resolution(args.resolve), res)

@@ -17,7 +17,6 @@ import collections
 import logging
 import queue
 import secrets
-import sys
 import threading
 import time
 from dataclasses import replace
@@ -26,8 +25,8 @@ from typing import Any
 from bus import config as cfglib
 from bus import messages as m
 from bus.errors import BusError, ConfigError, MessageError
-from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
-from bus.liveness import Heartbeat
+from bus.flags import add_bus_flags, resolve
+from bus.runner import Exit, run_command, serve
 from bus.session import Bus
 from reset_service import cell_fsm as fsm
 from reset_service.accounting import Accounting
@@ -50,8 +49,9 @@ class ResetService:
     def __init__(self, bus: Bus, cfg: ResetConfig, clock: Any = time.monotonic):
         self.bus, self.cfg, self.clock = bus, cfg, clock
         self.prefix = f"{cfg.node_id}-{secrets.token_hex(3)}"
-        self.limits = fsm.FsmLimits(cfg.timeout_s + _SLACK_S, cfg.max_retries,
-                                    cfg.tag_timeout_s, cfg.episode_timeout_s)  # fmt: skip
+        self.limits = fsm.FsmLimits(
+            cfg.timeout_s + _SLACK_S, cfg.max_retries, cfg.tag_timeout_s, cfg.episode_timeout_s
+        )
         self.cells: dict[str, fsm.CellFSM] = {}
         self.targets: dict[str, Target] = {}
         self.dists: dict[str, TaskDistribution] = {}
@@ -79,13 +79,21 @@ class ResetService:
         self.bus.subscribe(k.committed_all(), m.EpisodeCommitted, lambda _k, c: put("commit", c))
         self.bus.subscribe(k.tags_all(), m.Tag, lambda _k, t: put("tag", t))
         self.bus.subscribe(k.reset_results_all(), m.ResetResult, lambda _k, r: put("result", r))
-        self.bus.subscribe(k.operator_resolutions_all(), m.OperatorResolution,
-                           lambda _k, r: put("resolved", r))  # fmt: skip
-        self.bus.on_liveliness(lambda role, node, up: put("gone", node)
-                               if role == "actor" and not up else None)  # fmt: skip
-        self.bus.queryable(k.operator_queue(), None, lambda _k, _r: m.OperatorQueue(
-            node_id=self.cfg.node_id, requests=tuple(dict(self.open_requests).values()),
-            t_unix_ns=time.time_ns()))  # fmt: skip
+        self.bus.subscribe(
+            k.operator_resolutions_all(), m.OperatorResolution, lambda _k, r: put("resolved", r)
+        )
+        self.bus.on_liveliness(
+            lambda role, node, up: put("gone", node) if role == "actor" and not up else None
+        )
+        self.bus.queryable(
+            k.operator_queue(),
+            None,
+            lambda _k, _r: m.OperatorQueue(
+                node_id=self.cfg.node_id,
+                requests=tuple(dict(self.open_requests).values()),
+                t_unix_ns=time.time_ns(),
+            ),
+        )
         for path in self.cfg.explicit_episode_files:
             self._add_explicit_file(path)
         for episode_id in self.cfg.explicit_episode_ids:
@@ -110,9 +118,13 @@ class ResetService:
             c = self.cfg
             variant = ObjectXYScale(c.variant_scale) if c.variant_scale > 0 else None
             self.dists[task] = TaskDistribution(
-                task, seed=c.seed + len(self.dists), seed0=c.seed0 + 10_000_000 * len(self.dists),
-                explicit_fraction=c.explicit_fraction, variant=variant,
-                variant_fraction=c.variant_fraction)  # fmt: skip
+                task,
+                seed=c.seed + len(self.dists),
+                seed0=c.seed0 + 10_000_000 * len(self.dists),
+                explicit_fraction=c.explicit_fraction,
+                variant=variant,
+                variant_fraction=c.variant_fraction,
+            )
         return self.dists[task]
 
     # --- events -> FSM ---------------------------------------------------------------------------
@@ -161,8 +173,10 @@ class ResetService:
                 self._queue_fetch(msg.episode_id)
         elif kind == "result" and msg.cell in self.cells:
             self.telemetry.result(msg)
-            self._apply(msg.cell, self.cells[msg.cell].on_result(
-                msg.plan_id, msg.ok, msg.verified, msg.reason, now))  # fmt: skip
+            self._apply(
+                msg.cell,
+                self.cells[msg.cell].on_result(msg.plan_id, msg.ok, msg.verified, msg.reason, now),
+            )
             if self.cells[msg.cell].phase != "resetting" and msg.cell in self.deferred_start:
                 self.deferred_start.pop(msg.cell)
                 self._apply(msg.cell, self.cells[msg.cell].on_started(now))
@@ -193,8 +207,13 @@ class ResetService:
         acc = self.accounting.cell(req.cell)
         acc.operator_resolutions += 1
         acc.operator_s += res.seconds
-        log.info("operator %s resolved %s on %s in %.1f s", res.operator, req.request_id,
-                 req.cell, res.seconds)  # fmt: skip
+        log.info(
+            "operator %s resolved %s on %s in %.1f s",
+            res.operator,
+            req.request_id,
+            req.cell,
+            res.seconds,
+        )
         self._apply(req.cell, self.cells[req.cell].on_resolved(res.request_id, now))
 
     @staticmethod
@@ -204,7 +223,7 @@ class ResetService:
         while len(d) > cap:
             d.popitem(last=False)
 
-    # --- FSM actions -> bus ------------------------------------------------------------------------
+    # --- FSM actions -> bus ----------------------------------------------------------------------
     def _apply(self, cell: str, actions: list[fsm.Action]) -> None:
         acc = self.accounting.cell(cell) if actions else None
         for a in actions:
@@ -215,13 +234,16 @@ class ResetService:
             elif isinstance(a, fsm.PlanFailed):
                 acc.failures += 1
                 acc.timeouts += a.timed_out
-                log.warning("%s: plan %s failed (attempt %d): %s", cell, a.plan_id, a.attempt,
-                            a.reason)  # fmt: skip
+                log.warning(
+                    "%s: plan %s failed (attempt %d): %s", cell, a.plan_id, a.attempt, a.reason
+                )
             elif isinstance(a, fsm.OperatorNeeded):
                 self._request_operator(cell, a)
                 acc.operator_requests += 1
             elif isinstance(a, fsm.ResetCompleted):
-                self.accounting.completed(cell, a.done_s - a.trigger_s, a.after_episode_id is not None)
+                self.accounting.completed(
+                    cell, a.done_s - a.trigger_s, a.after_episode_id is not None
+                )
             elif isinstance(a, fsm.Violation):
                 acc.violations += 1
                 log.error("%s: sequencing violation: %s", cell, a.what)
@@ -242,30 +264,52 @@ class ResetService:
             primitive = self.cfg.pick_retry
         if self.cfg.explicit_by_operator and not a.operator and target.state is not None:
             # a person sets the scene to the named state; their resolution sends the check plan
-            why = (f"set the scene to {target.target_id}"
-                   + (f": {self.scene_notes[target.target_id]}"
-                      if target.target_id in self.scene_notes else ""))  # fmt: skip
+            why = f"set the scene to {target.target_id}" + (
+                f": {self.scene_notes[target.target_id]}"
+                if target.target_id in self.scene_notes
+                else ""
+            )
             self._apply(cell, self.cells[cell].escalate(self.clock(), a.plan_id, why))
             return False
-        plan = m.ResetPlan(plan_id=a.plan_id, cell=cell, primitive=primitive,
-                           target_id=target.target_id, target=target.state,
-                           timeout_s=self.cfg.timeout_s, attempt=a.attempt,
-                           after_episode_id=a.after_episode_id, params=dict(target.params))  # fmt: skip
+        plan = m.ResetPlan(
+            plan_id=a.plan_id,
+            cell=cell,
+            primitive=primitive,
+            target_id=target.target_id,
+            target=target.state,
+            timeout_s=self.cfg.timeout_s,
+            attempt=a.attempt,
+            after_episode_id=a.after_episode_id,
+            params=dict(target.params),
+        )
         self.bus.put(self.bus.keys.reset_plan(cell), plan)
         self.telemetry.plan(plan)
-        log.info("%s: plan %s %s -> %s (attempt %d, after %s %s)", cell, a.plan_id, primitive,
-                 target.target_id, a.attempt, a.after_episode_id, a.label)  # fmt: skip
+        log.info(
+            "%s: plan %s %s -> %s (attempt %d, after %s %s)",
+            cell,
+            a.plan_id,
+            primitive,
+            target.target_id,
+            a.attempt,
+            a.after_episode_id,
+            a.label,
+        )
         return True
 
     def _request_operator(self, cell: str, a: fsm.OperatorNeeded) -> None:
-        req = m.OperatorRequest(request_id=a.request_id, cell=cell, kind=a.kind,
-                                reason=a.reason[:500], t_unix_ns=time.time_ns())  # fmt: skip
+        req = m.OperatorRequest(
+            request_id=a.request_id,
+            cell=cell,
+            kind=a.kind,
+            reason=a.reason[:500],
+            t_unix_ns=time.time_ns(),
+        )
         self.open_requests[a.request_id] = req
         self.bus.put(self.bus.keys.operator_request(a.request_id), req)
         self.telemetry.operator(len(self.open_requests), req)
         log.warning("%s: operator needed (%s): %s", cell, a.request_id, a.reason)
 
-    # --- explicit states ---------------------------------------------------------------------------
+    # --- explicit states -------------------------------------------------------------------------
     def _add_explicit_file(self, path: str) -> None:
         from episodes.format import read_episode
 
@@ -278,8 +322,9 @@ class ResetService:
         try:
             ep = fetch_episode(self.bus, episode_id, timeout_s=30.0)
         except (BusError, MessageError, OSError, ValueError) as exc:
-            raise ConfigError(f"explicit_episode_ids: cannot fetch {episode_id} from the store: "
-                              f"{exc}") from exc  # fmt: skip
+            raise ConfigError(
+                f"explicit_episode_ids: cannot fetch {episode_id} from the store: {exc}"
+            ) from exc
         self._add_explicit(ep, f"explicit_episode_ids: {episode_id}")
 
     def _add_explicit(self, ep: Any, where: str) -> None:
@@ -311,26 +356,47 @@ class ResetService:
             if ep.initial_state is not None:
                 self._enqueue("explicit", (ep.meta.task, f"ep-{episode_id}", ep.initial_state))
 
-    # --- loop --------------------------------------------------------------------------------------
+    # --- loop ------------------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
         """Serve until ``stop``; writes accounting and publishes metrics every interval."""
-        hb = Heartbeat(self.bus, state="serving")
-        send = self.bus.publisher(self.bus.keys.metrics("reset", self.cfg.node_id), best_effort=True)
-        last, step = 0.0, 0
-        try:
-            while not stop.is_set():
-                self.step(0.1)
-                hb.tick("serving", cells=str(len(self.cells)), open_requests=str(len(self.open_requests)))
-                if self.clock() - last >= self.cfg.metrics_interval_s:
-                    last, step = self.clock(), step + 1
-                    self.accounting.write()
-                    send(m.Metrics(role="reset", node_id=self.cfg.node_id, step=step,
-                                   values=self.accounting.flat_metrics(), t_unix_ns=time.time_ns()))
-        finally:
-            self.accounting.dirty = True
-            self.accounting.write()
-            hb.stop()
-            self.telemetry.close()
+        send = self.bus.publisher(
+            self.bus.keys.metrics("reset", self.cfg.node_id), best_effort=True
+        )
+        last, n = 0.0, 0
+
+        def step() -> dict[str, str]:
+            nonlocal last, n
+            self.step(0.1)
+            if self.clock() - last >= self.cfg.metrics_interval_s:
+                last, n = self.clock(), n + 1
+                self.accounting.write()
+                send(
+                    m.Metrics(
+                        role="reset",
+                        node_id=self.cfg.node_id,
+                        step=n,
+                        values=self.accounting.flat_metrics(),
+                        t_unix_ns=time.time_ns(),
+                    )
+                )
+            return {
+                "state": "serving",
+                "cells": str(len(self.cells)),
+                "open_requests": str(len(self.open_requests)),
+            }
+
+        serve(
+            self.bus,
+            stop,
+            step,
+            state="serving",
+            on_stop=(self._write_accounting, self.telemetry.close),
+        )
+
+    def _write_accounting(self) -> None:
+        """The accounting file as it is now (at the end: whatever changed since the last write)."""
+        self.accounting.dirty = True
+        self.accounting.write()
 
 
 def scene_note(ep: Any) -> str:
@@ -357,22 +423,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    setup_logging(args.verbose)
-    stop = stop_on_signals(shutdown_grace_s=SHUTDOWN_GRACE_S)
-    try:
-        resolved = resolve(args)
-        cfg = cfglib.load(ResetConfig, resolved.data, "reset")
-        flags = {k: v for k in ("node_id", "accounting_path") if (v := getattr(args, k))}
-        if args.cells:
-            flags["cells"] = tuple(args.cells)
-        cfg = replace(cfg, **flags)
-        with Bus(resolved.bus, "reset", cfg.node_id) as bus:
-            service = ResetService(bus, cfg)
-            service.start()
-            print(f"autoil reset: serving as {cfg.node_id} (accounting {cfg.accounting_path})",
-                  flush=True)  # fmt: skip
-            service.run(stop)
-    except (BusError, ConfigError, ValueError, OSError) as exc:
-        print(f"autoil reset: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return run_command(
+        "reset",
+        args.verbose,
+        lambda stop: _serve(args, stop),
+        exits=(Exit((BusError, ConfigError, ValueError, OSError)),),
+        shutdown_grace_s=SHUTDOWN_GRACE_S,
+    )
+
+
+def _serve(args: argparse.Namespace, stop: threading.Event) -> None:
+    resolved = resolve(args)
+    cfg = cfglib.load(ResetConfig, resolved.data, "reset")
+    flags = {k: v for k in ("node_id", "accounting_path") if (v := getattr(args, k))}
+    if args.cells:
+        flags["cells"] = tuple(args.cells)
+    cfg = replace(cfg, **flags)
+    with Bus(resolved.bus, "reset", cfg.node_id) as bus:
+        service = ResetService(bus, cfg)
+        service.start()
+        print(
+            f"autoil reset: serving as {cfg.node_id} (accounting {cfg.accounting_path})", flush=True
+        )
+        service.run(stop)

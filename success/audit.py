@@ -36,16 +36,30 @@ def confusion(pairs: list[tuple[bool, bool]]) -> dict[str, Any]:
     fp = sum(p and not t for p, t in pairs)
     fn = sum(t and not p for p, t in pairs)
     tn = len(pairs) - tp - fp - fn
-    return {"n": len(pairs), "tp": tp, "fp": fp, "tn": tn, "fn": fn,
-            "fp_rate": fp / (fp + tn) if fp + tn else None,
-            "fn_rate": fn / (fn + tp) if fn + tp else None,
-            "error": (fp + fn) / len(pairs) if pairs else None,
-            "precision": tp / (tp + fp) if tp + fp else None,
-            "let_in_wrongly": fp, "kept_out_wrongly": fn}  # fmt: skip
+    return {
+        "n": len(pairs),
+        "tp": tp,
+        "fp": fp,
+        "tn": tn,
+        "fn": fn,
+        "fp_rate": fp / (fp + tn) if fp + tn else None,
+        "fn_rate": fn / (fn + tp) if fn + tp else None,
+        "error": (fp + fn) / len(pairs) if pairs else None,
+        "precision": tp / (tp + fp) if tp + fp else None,
+        "let_in_wrongly": fp,
+        "kept_out_wrongly": fn,
+    }
 
 
-def audit(root: StoreRoot, detector: str, cfg: SuccessConfig, *, truth: str = "auto",
-          task: str | None = None, offline: bool = False) -> dict[str, Any]:  # fmt: skip
+def audit(
+    root: StoreRoot,
+    detector: str,
+    cfg: SuccessConfig,
+    *,
+    truth: str = "auto",
+    task: str | None = None,
+    offline: bool = False,
+) -> dict[str, Any]:
     """The audit report of ``detector`` over ``root``'s episodes (of ``task``, or all)."""
     human = root.latest_tags("human")
     tags = {} if offline else root.latest_tags(detector)
@@ -74,12 +88,20 @@ def audit(root: StoreRoot, detector: str, cfg: SuccessConfig, *, truth: str = "a
             reasons[reason[:80]] = reasons.get(reason[:80], 0) + 1
             continue
         pairs.append((verdict == "success", t))
-    return {"detector": detector, "truth": truth, "source": source, "task": task,
-            **confusion(pairs), **counts, "error_reasons": reasons}  # fmt: skip
+    return {
+        "detector": detector,
+        "truth": truth,
+        "source": source,
+        "task": task,
+        **confusion(pairs),
+        **counts,
+        "error_reasons": reasons,
+    }
 
 
-def _run(root: StoreRoot, ref: Any, name: str, cfg: SuccessConfig,
-         built: dict[str, Any]) -> tuple[str, str]:  # fmt: skip
+def _run(
+    root: StoreRoot, ref: Any, name: str, cfg: SuccessConfig, built: dict[str, Any]
+) -> tuple[str, str]:
     """('success'|'failure'|'error', reason) of running detector ``name`` on one episode."""
     try:
         if ref.task not in built:
@@ -95,25 +117,31 @@ def render(report: dict[str, Any]) -> str:
         return "-" if x is None else f"{100 * x:.1f}%"
 
     r = report
-    return "\n".join([
-        f"detector {r['detector']} ({r['source']}) vs truth {r['truth']}: {r['n']} episodes judged",
-        "                 truth success  truth failure",
-        f"  said success   {r['tp']:>13}  {r['fp']:>13}",
-        f"  said failure   {r['fn']:>13}  {r['tn']:>13}",
-        f"false-positive rate {pct(r['fp_rate'])}, false-negative rate {pct(r['fn_rate'])}, "
-        f"error {pct(r['error'])}",
-        f"successes-only filter: {r['let_in_wrongly']} failure(s) let in wrongly, "
-        f"{r['kept_out_wrongly']} success(es) kept out wrongly",
-        f"not judged: {r['errors']} error verdict(s), {r['untagged']} untagged, "
-        f"{r['no_truth']} without truth",
-    ])  # fmt: skip
+    return "\n".join(
+        [
+            f"detector {r['detector']} ({r['source']}) vs truth {r['truth']}: "
+            f"{r['n']} episodes judged",
+            "                 truth success  truth failure",
+            f"  said success   {r['tp']:>13}  {r['fp']:>13}",
+            f"  said failure   {r['fn']:>13}  {r['tn']:>13}",
+            f"false-positive rate {pct(r['fp_rate'])}, false-negative rate {pct(r['fn_rate'])}, "
+            f"error {pct(r['error'])}",
+            f"successes-only filter: {r['let_in_wrongly']} failure(s) let in wrongly, "
+            f"{r['kept_out_wrongly']} success(es) kept out wrongly",
+            f"not judged: {r['errors']} error verdict(s), {r['untagged']} untagged, "
+            f"{r['no_truth']} without truth",
+        ]
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="autoil success audit",
-                                description=__doc__.split("\n\n")[0])
-    p.add_argument("--root", required=True, type=Path,
-                   help="store root or any folder of episode files (read offline)")
+    p = argparse.ArgumentParser(prog="autoil success audit", description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--root",
+        required=True,
+        type=Path,
+        help="store root or any folder of episode files (read offline)",
+    )
     p.add_argument("--detector", required=True, choices=("env", "pixel", "classifier", "human"))
     p.add_argument("--truth", choices=("env", "human", "auto"), default="auto")
     p.add_argument("--task", help="only this task's episodes")
@@ -134,16 +162,23 @@ def load_config(args: argparse.Namespace) -> SuccessConfig:
     if args.checkpoint:
         if not args.task:
             raise ConfigError("--checkpoint needs --task")
-        cfg = cfglib.build(SuccessConfig, {**data.get("success", {}),
-                                           "classifiers": {args.task: args.checkpoint}})  # fmt: skip
+        cfg = cfglib.build(
+            SuccessConfig, {**data.get("success", {}), "classifiers": {args.task: args.checkpoint}}
+        )
     return cfg
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        report = audit(StoreRoot(args.root), args.detector, load_config(args), truth=args.truth,
-                       task=args.task, offline=args.offline)  # fmt: skip
+        report = audit(
+            StoreRoot(args.root),
+            args.detector,
+            load_config(args),
+            truth=args.truth,
+            task=args.task,
+            offline=args.offline,
+        )
     except (ConfigError, FileNotFoundError) as exc:
         print(f"autoil success audit: {exc}", file=sys.stderr)
         return 2

@@ -50,14 +50,20 @@ class SuccessNet(nn.Module):
         super().__init__()
         c1, c2, c3 = spec.channels
         self.conv = nn.Sequential(
-            nn.Conv2d(3 * spec.n_frames, c1, 5, stride=2, padding=2), nn.GroupNorm(4, c1),
+            nn.Conv2d(3 * spec.n_frames, c1, 5, stride=2, padding=2),
+            nn.GroupNorm(4, c1),
             nn.Mish(),
-            nn.Conv2d(c1, c2, 3, stride=2, padding=1), nn.GroupNorm(8, c2), nn.Mish(),
-            nn.Conv2d(c2, c3, 3, stride=2, padding=1), nn.GroupNorm(8, c3), nn.Mish(),
-        )  # fmt: skip
+            nn.Conv2d(c1, c2, 3, stride=2, padding=1),
+            nn.GroupNorm(8, c2),
+            nn.Mish(),
+            nn.Conv2d(c2, c3, 3, stride=2, padding=1),
+            nn.GroupNorm(8, c3),
+            nn.Mish(),
+        )
         h, w = spec.image_hw
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(c3 * -(-h // 8) * -(-w // 8), 64),
-                                  nn.Mish(), nn.Linear(64, 1))  # fmt: skip
+        self.head = nn.Sequential(
+            nn.Flatten(), nn.Linear(c3 * -(-h // 8) * -(-w // 8), 64), nn.Mish(), nn.Linear(64, 1)
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.conv(x)).squeeze(-1)
@@ -100,8 +106,9 @@ def load_classifier(path: Path) -> tuple[SuccessNet, ClassifierSpec, str]:
     if sidecar.get("sha256") != sha:
         raise ValueError(f"{weights}: sha256 {sha[:12]} does not match its sidecar")
     fields = {k: sidecar[k] for k in ("camera", "n_frames", "threshold", "metrics", "train")}
-    spec = ClassifierSpec(image_hw=tuple(sidecar["image_hw"]), channels=tuple(sidecar["channels"]),
-                          **fields)  # fmt: skip
+    spec = ClassifierSpec(
+        image_hw=tuple(sidecar["image_hw"]), channels=tuple(sidecar["channels"]), **fields
+    )
     net = SuccessNet(spec)
     try:
         net.load_state_dict(st_load(blob))

@@ -1,9 +1,9 @@
 """``autoil success [train|audit|status]``: the service, or one of its tools.
 
-    autoil success [bus flags] [--detector TASK=NAME]     run the tagging service
-    autoil success train --root STORE [--out FILE]         fit the success classifier
-    autoil success audit --root STORE --detector NAME      confusion matrix vs ground truth
-    autoil success status [bus flags] [--json]             rolling rates and alarms
+autoil success [bus flags] [--detector TASK=NAME]     run the tagging service
+autoil success train --root STORE [--out FILE]         fit the success classifier
+autoil success audit --root STORE --detector NAME      confusion matrix vs ground truth
+autoil success status [bus flags] [--json]             rolling rates and alarms
 """
 
 from __future__ import annotations

@@ -132,10 +132,11 @@ class SuccessConfig:
             if name == "pixel" and task not in self.pixel:
                 raise ConfigError(f"success.detectors.{task} = pixel needs [success.pixel.{task}]")
             if name == "classifier" and task not in self.classifiers:
-                raise ConfigError(f"success.detectors.{task} = classifier needs "
-                                  f"success.classifiers.{task}")  # fmt: skip
+                raise ConfigError(
+                    f"success.detectors.{task} = classifier needs success.classifiers.{task}"
+                )
         if self.default_detector not in ("", "env"):
-            raise ConfigError("success.default_detector must be \"\" or \"env\"")
+            raise ConfigError('success.default_detector must be "" or "env"')
         if self.queue_size < 1 or self.fetch_timeout_s <= 0:
             raise ConfigError("success.queue_size >= 1 and fetch_timeout_s > 0 required")
         if self.reconcile_every_s < 0:

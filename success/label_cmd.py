@@ -50,8 +50,10 @@ def render_ansi(img: np.ndarray, width: int) -> str:
     small = _resample(img, rows, width)
     lines = []
     for top, bot in zip(small[0::2], small[1::2]):
-        cells = [f"\x1b[38;2;{t[0]};{t[1]};{t[2]}m\x1b[48;2;{b[0]};{b[1]};{b[2]}m\u2580"
-                 for t, b in zip(top, bot)]  # fmt: skip
+        cells = [
+            f"\x1b[38;2;{t[0]};{t[1]};{t[2]}m\x1b[48;2;{b[0]};{b[1]};{b[2]}m\u2580"
+            for t, b in zip(top, bot)
+        ]
         lines.append("".join(cells) + "\x1b[0m")
     return "\n".join(lines)
 
@@ -84,8 +86,11 @@ def queue(root: StoreRoot, detector: str, task: str | None) -> Iterator[EpisodeR
 
 def show(episode: Episode, args: argparse.Namespace, out: TextIO) -> None:
     m = episode.meta
-    print(f"\nepisode {m.episode_id}: task {m.task}, cell {m.cell}, source {m.source}, "
-          f"policy {m.policy_version}, {m.n_steps} steps, round {m.round}", file=out)  # fmt: skip
+    print(
+        f"\nepisode {m.episode_id}: task {m.task}, cell {m.cell}, source {m.source}, "
+        f"policy {m.policy_version}, {m.n_steps} steps, round {m.round}",
+        file=out,
+    )
     frames = final_frames(episode, args.camera, min(args.frames, m.n_steps))
     draw = render_ascii if args.ascii else render_ansi
     parts = [draw(f, args.width).split("\n") for f in frames]
@@ -107,8 +112,13 @@ def ask(inp: TextIO, out: TextIO) -> str:
         print(f"  {line.strip()!r}: please answer s, f, k or q", file=out)
 
 
-def label_loop(root: StoreRoot, args: argparse.Namespace, record: Callable[[Tag], None],
-               inp: TextIO, out: TextIO) -> dict[str, int]:  # fmt: skip
+def label_loop(
+    root: StoreRoot,
+    args: argparse.Namespace,
+    record: Callable[[Tag], None],
+    inp: TextIO,
+    out: TextIO,
+) -> dict[str, int]:
     """Ask about each queued episode until the queue ends, ``--limit`` or quit; the counts."""
     counts = {"success": 0, "failure": 0, "skipped": 0, "unreadable": 0}
     for ref in queue(root, args.detector, args.task):
@@ -128,18 +138,31 @@ def label_loop(root: StoreRoot, args: argparse.Namespace, record: Callable[[Tag]
             counts["skipped"] += 1
             continue
         label = "success" if answer == "s" else "failure"
-        record(Tag(episode_id=ref.episode_id, label=label, score=1.0 if label == "success" else 0.0,
-                   detector=args.detector, detector_version="1", t_unix_ns=time.time_ns(),
-                   reason=f"labelled by {args.operator}", cell=ref.cell,
-                   policy_version=ref.policy_version))  # fmt: skip
+        record(
+            Tag(
+                episode_id=ref.episode_id,
+                label=label,
+                score=1.0 if label == "success" else 0.0,
+                detector=args.detector,
+                detector_version="1",
+                t_unix_ns=time.time_ns(),
+                reason=f"labelled by {args.operator}",
+                cell=ref.cell,
+                policy_version=ref.policy_version,
+            )
+        )
         counts[label] += 1
     return counts
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autoil label", description=__doc__.split("\n\n")[0])
-    p.add_argument("--root", required=True, type=Path,
-                   help="store root or any folder of episode files (read offline)")
+    p.add_argument(
+        "--root",
+        required=True,
+        type=Path,
+        help="store root or any folder of episode files (read offline)",
+    )
     p.add_argument("--detector", default="human", help="tag detector name to record")
     p.add_argument("--task", help="only this task's episodes")
     p.add_argument("--camera", default="agentview_image")
@@ -153,8 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None, inp: TextIO | None = None,
-         out: TextIO | None = None) -> int:  # fmt: skip
+def main(
+    argv: list[str] | None = None, inp: TextIO | None = None, out: TextIO | None = None
+) -> int:
     args = build_parser().parse_args(argv)
     inp, out = inp or sys.stdin, out or sys.stdout
     setup_logging(args.verbose - 1)
@@ -168,12 +192,16 @@ def main(argv: list[str] | None = None, inp: TextIO | None = None,
 
             with Bus(resolve(args).bus, "label", f"label-{time.time_ns()}") as bus:
                 time.sleep(0.5)  # let the session reach the store before the first tag
-                counts = label_loop(root, args, lambda t: bus.put(bus.keys.tag(t.episode_id), t),
-                                    inp, out)  # fmt: skip
+                counts = label_loop(
+                    root, args, lambda t: bus.put(bus.keys.tag(t.episode_id), t), inp, out
+                )
                 time.sleep(0.2)
     except (BusError, ConfigError, FileNotFoundError, MessageError) as exc:
         print(f"autoil label: {exc}", file=sys.stderr)
         return 2
-    print(f"\nlabelled {counts['success']} success, {counts['failure']} failure; "
-          f"skipped {counts['skipped']}, unreadable {counts['unreadable']}", file=out)  # fmt: skip
+    print(
+        f"\nlabelled {counts['success']} success, {counts['failure']} failure; "
+        f"skipped {counts['skipped']}, unreadable {counts['unreadable']}",
+        file=out,
+    )
     return 0

@@ -28,8 +28,7 @@ from typing import Any
 
 from bus import config as cfglib
 from bus.errors import BusError, ConfigError
-from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
-from bus.liveness import Heartbeat
+from bus.flags import add_bus_flags, resolve
 from bus.messages import (
     EpisodeCommitted,
     EpisodeList,
@@ -38,6 +37,7 @@ from bus.messages import (
     Tag,
     Telemetry,
 )
+from bus.runner import run_command, serve
 from bus.session import Bus
 from success.config import SuccessConfig
 from success.detectors import make_detectors
@@ -72,8 +72,9 @@ class SuccessService:
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._work, name="success-worker", daemon=True)
         self._publish_alarm = bus.publisher(bus.keys.success_alarms(cfg.node_id))
-        self._publish_rates = bus.publisher(bus.keys.telemetry(cfg.node_id, "success_rates"),
-                                            best_effort=True)  # fmt: skip
+        self._publish_rates = bus.publisher(
+            bus.keys.telemetry(cfg.node_id, "success_rates"), best_effort=True
+        )
         self.telemetry = SuccessTelemetry(TelemetryPublisher(bus, cfg.node_id))
 
     def start(self) -> None:
@@ -94,8 +95,11 @@ class SuccessService:
         except queue.Full:
             self.overflows += 1
             self._need_backfill.set()
-            log.warning("job queue full (%d): %s left for catch-up", self.cfg.queue_size,
-                        msg.meta.episode_id)  # fmt: skip
+            log.warning(
+                "job queue full (%d): %s left for catch-up",
+                self.cfg.queue_size,
+                msg.meta.episode_id,
+            )
 
     def process(self, job: Job) -> None:
         """Tag one job, publish the tag and any alarm changes (worker thread). A commit this
@@ -118,10 +122,18 @@ class SuccessService:
         self.errors += tag.label == "error"
         self.telemetry.tag(tag)
         for alarm in self.monitor.observe(tag):
-            log.warning("stationarity alarm %s: %s %s %s %d/%d -> %d/%d (z=%.2f)", alarm.state,
-                        alarm.scope, alarm.scope_id, alarm.policy_version,
-                        alarm.baseline_successes, alarm.baseline_n, alarm.recent_successes,
-                        alarm.recent_n, alarm.z)  # fmt: skip
+            log.warning(
+                "stationarity alarm %s: %s %s %s %d/%d -> %d/%d (z=%.2f)",
+                alarm.state,
+                alarm.scope,
+                alarm.scope_id,
+                alarm.policy_version,
+                alarm.baseline_successes,
+                alarm.baseline_n,
+                alarm.recent_successes,
+                alarm.recent_n,
+                alarm.z,
+            )
             self._publish_alarm(alarm)
             self.telemetry.alarm(alarm)
 
@@ -145,8 +157,9 @@ class SuccessService:
         q, done = EpisodeQuery(label="untagged", limit=500), 0
         while not self._stop.is_set():
             try:
-                page = self.bus.query(self.bus.keys.store_episodes("list"), q, EpisodeList,
-                                      self.cfg.fetch_timeout_s)  # fmt: skip
+                page = self.bus.query(
+                    self.bus.keys.store_episodes("list"), q, EpisodeList, self.cfg.fetch_timeout_s
+                )
             except BusError as exc:
                 self.catchup_failures += 1
                 log.info("catch-up: no store answered (%s); trying again", exc)
@@ -164,37 +177,49 @@ class SuccessService:
         return done
 
     def status(self) -> SuccessStatus:
-        return SuccessStatus(node_id=self.cfg.node_id, tagged=self.tagged, errors=self.errors,
-                             queue_depth=self.jobs.qsize(), overflows=self.overflows,
-                             rates=tuple(self.monitor.rates()),
-                             alarms=tuple(self.monitor.active_alarms()),
-                             t_unix_ns=time.time_ns())  # fmt: skip
+        return SuccessStatus(
+            node_id=self.cfg.node_id,
+            tagged=self.tagged,
+            errors=self.errors,
+            queue_depth=self.jobs.qsize(),
+            overflows=self.overflows,
+            rates=tuple(self.monitor.rates()),
+            alarms=tuple(self.monitor.active_alarms()),
+            t_unix_ns=time.time_ns(),
+        )
 
     def rates_telemetry(self) -> Telemetry:
         scalars: dict[str, float] = {}
         for r in self.monitor.rates():
             base = f"{r.scope}/{r.scope_id}/{r.policy_version}"
             scalars[f"{base}/rate"], scalars[f"{base}/n"] = r.rate, float(r.n)
-        return Telemetry(source=self.cfg.node_id, stream="success_rates",
-                         t_ns=time.monotonic_ns(), scalars=scalars,
-                         text=self.monitor.rule)  # fmt: skip
+        return Telemetry(
+            source=self.cfg.node_id,
+            stream="success_rates",
+            t_ns=time.monotonic_ns(),
+            scalars=scalars,
+            text=self.monitor.rule,
+        )
 
     def run(self, stop: threading.Event) -> None:
         """Main loop until ``stop``: heartbeat, rate telemetry; then stops the worker."""
-        hb = Heartbeat(self.bus)
         period_s = min(0.25, self.bus.cfg.heartbeat_interval_s / 2)
-        next_rates = time.monotonic()
-        try:
-            while not stop.wait(period_s):
-                if time.monotonic() >= next_rates:
-                    self._publish_rates(self.rates_telemetry())
-                    next_rates = time.monotonic() + self.cfg.stationarity.publish_every_s
-                state = "ok" if self._worker.is_alive() else "worker_dead"
-                hb.tick(state, tagged=str(self.tagged), errors=str(self.errors),
-                        queue=str(self.jobs.qsize()), overflows=str(self.overflows))  # fmt: skip
-        finally:
-            self.stop()
-            hb.stop()
+        next_rates = time.monotonic() + period_s
+
+        def step() -> dict[str, str]:
+            nonlocal next_rates
+            if time.monotonic() >= next_rates:
+                self._publish_rates(self.rates_telemetry())
+                next_rates = time.monotonic() + self.cfg.stationarity.publish_every_s
+            return {
+                "state": "ok" if self._worker.is_alive() else "worker_dead",
+                "tagged": str(self.tagged),
+                "errors": str(self.errors),
+                "queue": str(self.jobs.qsize()),
+                "overflows": str(self.overflows),
+            }
+
+        serve(self.bus, stop, step, wait_s=period_s, on_stop=(self.stop,))
 
     def stop(self) -> None:
         """Stop the worker after its current job (blocks up to one fetch); idempotent."""
@@ -207,8 +232,13 @@ class SuccessService:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autoil success", description=__doc__.split("\n\n")[0])
     p.add_argument("--id", help="node id (overrides [success] node_id)")
-    p.add_argument("--detector", action="append", default=[], metavar="TASK=NAME",
-                   help="detector of a task, e.g. Lift=pixel (repeatable; overrides the config)")  # fmt: skip
+    p.add_argument(
+        "--detector",
+        action="append",
+        default=[],
+        metavar="TASK=NAME",
+        help="detector of a task, e.g. Lift=pixel (repeatable; overrides the config)",
+    )
     add_bus_flags(p)
     return p
 
@@ -233,21 +263,19 @@ def load_config(args: argparse.Namespace) -> tuple[SuccessConfig, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    setup_logging(args.verbose)
+    return run_command(
+        "success", args.verbose, lambda stop: _serve(args, stop), shutdown_grace_s=SHUTDOWN_GRACE_S
+    )
+
+
+def _serve(args: argparse.Namespace, stop: threading.Event) -> None:
     try:
         cfg, bus_cfg = load_config(args)
         detectors = make_detectors(cfg)
-    except (ConfigError, ValueError) as exc:
-        print(f"autoil success: {exc}")
-        return 2
-    try:
-        with Bus(bus_cfg, "success", cfg.node_id) as bus:
-            service = SuccessService(cfg, bus, detectors)
-            stop = stop_on_signals(shutdown_grace_s=SHUTDOWN_GRACE_S)
-            service.start()
-            print(f"autoil success {cfg.node_id} tagging {dict(cfg.detectors)}", flush=True)
-            service.run(stop)
-    except BusError as exc:
-        print(f"autoil success: {exc}")
-        return 2
-    return 0
+    except ValueError as exc:  # a config the detectors refuse: before joining the bus
+        raise ConfigError(str(exc)) from exc
+    with Bus(bus_cfg, "success", cfg.node_id) as bus:
+        service = SuccessService(cfg, bus, detectors)
+        service.start()
+        print(f"autoil success {cfg.node_id} tagging {dict(cfg.detectors)}", flush=True)
+        service.run(stop)

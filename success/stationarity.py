@@ -72,8 +72,10 @@ class StationarityMonitor:
         self.cfg = cfg
         self._streams: dict[StreamKey, _Stream] = {}
         self._lock = threading.Lock()
-        self.rule = f"z>={cfg.z_alarm} drop>={cfg.min_drop} recent_n>={cfg.min_count} " \
-                    f"window={cfg.window} clear z<{cfg.z_clear}"  # fmt: skip
+        self.rule = (
+            f"z>={cfg.z_alarm} drop>={cfg.min_drop} recent_n>={cfg.min_count} "
+            f"window={cfg.window} clear z<{cfg.z_clear}"
+        )
 
     def observe(self, tag: Tag) -> list[StationarityAlarm]:
         """Count one tag (``error`` tags are ignored); the alarms whose state it changed."""
@@ -105,20 +107,37 @@ class StationarityMonitor:
         else:
             return None
         alarm = StationarityAlarm(
-            scope=key[0], scope_id=key[1], policy_version=key[2], detector=tag.detector,
-            state=state, baseline_successes=s_b, baseline_n=n_b, recent_successes=s_r,
-            recent_n=n_r, z=round(z, 4), rule=self.rule, episode_id=tag.episode_id,
+            scope=key[0],
+            scope_id=key[1],
+            policy_version=key[2],
+            detector=tag.detector,
+            state=state,
+            baseline_successes=s_b,
+            baseline_n=n_b,
+            recent_successes=s_r,
+            recent_n=n_r,
+            z=round(z, 4),
+            rule=self.rule,
+            episode_id=tag.episode_id,
             t_unix_ns=time.time_ns(),
-        )  # fmt: skip
+        )
         s.alarm = alarm if state == "raised" else None
         return alarm
 
     def rates(self) -> list[SuccessRate]:
         """The rolling rate of every stream (its last ``window`` outcomes), sorted by key."""
         with self._lock:
-            return [SuccessRate(scope=k[0], scope_id=k[1], policy_version=k[2],
-                                successes=sum(s.last), n=len(s.last), total=s.total)
-                    for k, s in sorted(self._streams.items())]  # fmt: skip
+            return [
+                SuccessRate(
+                    scope=k[0],
+                    scope_id=k[1],
+                    policy_version=k[2],
+                    successes=sum(s.last),
+                    n=len(s.last),
+                    total=s.total,
+                )
+                for k, s in sorted(self._streams.items())
+            ]
 
     def active_alarms(self) -> list[StationarityAlarm]:
         with self._lock:

@@ -34,16 +34,22 @@ def collect(bus: Bus, timeout_s: float) -> list[SuccessStatus]:
 
 
 def render(status: SuccessStatus) -> str:
-    lines = [f"success service {status.node_id}: {status.tagged} tagged, {status.errors} errors, "
-             f"queue {status.queue_depth}, overflows {status.overflows}",
-             f"  {'SCOPE':<7} {'ID':<24} {'POLICY':<20} {'RATE':>6} {'N':>4} {'TOTAL':>6}"]  # fmt: skip
+    lines = [
+        f"success service {status.node_id}: {status.tagged} tagged, {status.errors} errors, "
+        f"queue {status.queue_depth}, overflows {status.overflows}",
+        f"  {'SCOPE':<7} {'ID':<24} {'POLICY':<20} {'RATE':>6} {'N':>4} {'TOTAL':>6}",
+    ]
     for r in status.rates:
-        lines.append(f"  {r.scope:<7} {r.scope_id:<24} {r.policy_version:<20} "
-                     f"{100 * r.rate:>5.1f}% {r.n:>4} {r.total:>6}")  # fmt: skip
+        lines.append(
+            f"  {r.scope:<7} {r.scope_id:<24} {r.policy_version:<20} "
+            f"{100 * r.rate:>5.1f}% {r.n:>4} {r.total:>6}"
+        )
     for a in status.alarms:
-        lines.append(f"  ALARM {a.scope} {a.scope_id} {a.policy_version}: "
-                     f"{a.baseline_successes}/{a.baseline_n} -> {a.recent_successes}/{a.recent_n} "
-                     f"(z={a.z:.2f}; {a.rule})")  # fmt: skip
+        lines.append(
+            f"  ALARM {a.scope} {a.scope_id} {a.policy_version}: "
+            f"{a.baseline_successes}/{a.baseline_n} -> {a.recent_successes}/{a.recent_n} "
+            f"(z={a.z:.2f}; {a.rule})"
+        )
     if not status.alarms:
         lines.append("  no alarms")
     return "\n".join(lines)
@@ -57,8 +63,7 @@ def to_json(status: SuccessStatus) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="autoil success status",
-                                description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="autoil success status", description=__doc__.split("\n\n")[0])
     p.add_argument("--json", action="store_true")
     p.add_argument("--timeout", type=float, default=1.5, help="seconds to wait for answers")
     p.add_argument("--wait", type=float, default=0.5, help="seconds to let the session connect")

@@ -65,8 +65,10 @@ class StoreRoot:
             ).fetchall()
         finally:
             db.close()
-        return [EpisodeRef(e, t, c, p, None if s is None else bool(s), self.root / path, int(n))
-                for e, t, c, p, s, path, n in rows]  # fmt: skip
+        return [
+            EpisodeRef(e, t, c, p, None if s is None else bool(s), self.root / path, int(n))
+            for e, t, c, p, s, path, n in rows
+        ]
 
     def _from_files(self) -> list[EpisodeRef]:
         out = []
@@ -75,8 +77,17 @@ class StoreRoot:
                 m = read_meta(path)
             except EpisodeFileError:
                 continue
-            out.append(EpisodeRef(m.episode_id, m.task, m.cell, m.policy_version, m.env_success,
-                                  path, path.stat().st_mtime_ns))  # fmt: skip
+            out.append(
+                EpisodeRef(
+                    m.episode_id,
+                    m.task,
+                    m.cell,
+                    m.policy_version,
+                    m.env_success,
+                    path,
+                    path.stat().st_mtime_ns,
+                )
+            )
         return out
 
     def read(self, ref: EpisodeRef) -> Episode:

@@ -69,10 +69,18 @@ class Tagger:
             verdict, score, reason = "error", 0.0, str(exc)[:500]
             log.warning("error tag for %s: %s", job.episode_id, reason)
         latency_s = max(0.0, (time.time_ns() - job.committed_unix_ns) / 1e9)
-        return Tag(episode_id=job.episode_id, label=verdict, score=float(score), detector=name,
-                   detector_version=version, latency_s=latency_s, reason=reason,
-                   t_unix_ns=time.time_ns(), cell=job.cell,
-                   policy_version=job.policy_version)  # fmt: skip
+        return Tag(
+            episode_id=job.episode_id,
+            label=verdict,
+            score=float(score),
+            detector=name,
+            detector_version=version,
+            latency_s=latency_s,
+            reason=reason,
+            t_unix_ns=time.time_ns(),
+            cell=job.cell,
+            policy_version=job.policy_version,
+        )
 
     def _detect(self, job: Job, detector: Any) -> tuple[bool, float]:
         key = self.bus.keys.store_episodes("read")

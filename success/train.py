@@ -38,7 +38,7 @@ class Samples:
     y: torch.Tensor
 
 
-def truth_of(ref, human: dict, labels: str) -> bool | None:  # noqa: ANN001 - EpisodeRef
+def truth_of(ref, human: dict, labels: str) -> bool | None:
     """The label of one episode under ``labels`` (env|human|auto); None when it has none."""
     tag = human.get(ref.episode_id)
     h = None if tag is None or tag.label == "error" else tag.label == "success"
@@ -91,11 +91,20 @@ def augment(x: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
     padded = F.pad(x, (pad, pad, pad, pad), mode="replicate")
     dy = torch.randint(0, 2 * pad + 1, (n,), generator=gen)
     dx = torch.randint(0, 2 * pad + 1, (n,), generator=gen)
-    return torch.stack([padded[i, :, dy[i]:dy[i] + h, dx[i]:dx[i] + w] for i in range(n)])
+    return torch.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(n)])
 
 
-def fit(net: SuccessNet, x: torch.Tensor, y: torch.Tensor, *, epochs: int, batch: int,
-        lr: float, seed: int, pad: int = 3) -> list[float]:  # fmt: skip
+def fit(
+    net: SuccessNet,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    *,
+    epochs: int,
+    batch: int,
+    lr: float,
+    seed: int,
+    pad: int = 3,
+) -> list[float]:
     """Train with AdamW and class-balanced BCE; the mean loss per epoch."""
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
@@ -135,13 +144,26 @@ def error_rates(p: np.ndarray, y: np.ndarray, threshold: float) -> dict[str, flo
     pred, truth = p >= threshold, y > 0.5
     fp, fn = int(np.sum(pred & ~truth)), int(np.sum(~pred & truth))
     neg, pos = int(np.sum(~truth)), int(np.sum(truth))
-    return {"error": (fp + fn) / max(len(y), 1), "fp_rate": fp / max(neg, 1),
-            "fn_rate": fn / max(pos, 1), "fp": fp, "fn": fn, "n": len(y)}  # fmt: skip
+    return {
+        "error": (fp + fn) / max(len(y), 1),
+        "fp_rate": fp / max(neg, 1),
+        "fn_rate": fn / max(pos, 1),
+        "fp": fp,
+        "fn": fn,
+        "n": len(y),
+    }
 
 
-def train_classifier(samples: Samples, spec: ClassifierSpec, *, val_fraction: float = 0.2,
-                     epochs: int = 30, batch: int = 32, lr: float = 2e-3,
-                     seed: int = 0) -> tuple[SuccessNet, ClassifierSpec]:  # fmt: skip
+def train_classifier(
+    samples: Samples,
+    spec: ClassifierSpec,
+    *,
+    val_fraction: float = 0.2,
+    epochs: int = 30,
+    batch: int = 32,
+    lr: float = 2e-3,
+    seed: int = 0,
+) -> tuple[SuccessNet, ClassifierSpec]:
     """Fit on the training split, calibrate on the validation split; the spec gains
     ``threshold``, ``metrics`` (validation errors at 0.5 and calibrated) and ``train``."""
     torch.manual_seed(seed)
@@ -150,28 +172,49 @@ def train_classifier(samples: Samples, spec: ClassifierSpec, *, val_fraction: fl
         raise ValueError("the training split needs both successes and failures")
     net = SuccessNet(spec)
     t0 = time.monotonic()
-    losses = fit(net, samples.x[train_idx], samples.y[train_idx], epochs=epochs, batch=batch,
-                 lr=lr, seed=seed)  # fmt: skip
-    metrics: dict[str, float] = {"train_loss": losses[-1], "train_s": time.monotonic() - t0,
-                                 "n_train": len(train_idx), "n_val": len(val_idx)}  # fmt: skip
+    losses = fit(
+        net,
+        samples.x[train_idx],
+        samples.y[train_idx],
+        epochs=epochs,
+        batch=batch,
+        lr=lr,
+        seed=seed,
+    )
+    metrics: dict[str, float] = {
+        "train_loss": losses[-1],
+        "train_s": time.monotonic() - t0,
+        "n_train": len(train_idx),
+        "n_val": len(val_idx),
+    }
     threshold = 0.5
     if len(val_idx):
         p, y = probabilities(net, samples.x[val_idx]), samples.y[val_idx].numpy()
         threshold = calibrate(p, y)
         metrics |= {f"val_{k}_at_0.5": v for k, v in error_rates(p, y, 0.5).items()}
         metrics |= {f"val_{k}_calibrated": v for k, v in error_rates(p, y, threshold).items()}
-    train_cfg = {"epochs": epochs, "batch": batch, "lr": lr, "seed": seed,
-                 "val_fraction": val_fraction, "val_ids": [samples.ids[i] for i in val_idx]}  # fmt: skip
+    train_cfg = {
+        "epochs": epochs,
+        "batch": batch,
+        "lr": lr,
+        "seed": seed,
+        "val_fraction": val_fraction,
+        "val_ids": [samples.ids[i] for i in val_idx],
+    }
     return net, replace(spec, threshold=threshold, metrics=metrics, train=train_cfg)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="autoil success train",
-                                description=__doc__.split("\n\n")[0])
-    p.add_argument("--root", required=True, type=Path,
-                   help="store root or any folder of episode files (read offline)")
-    p.add_argument("--out", type=Path,
-                   help="checkpoint path (default ROOT/success/TASK.safetensors)")
+    p = argparse.ArgumentParser(prog="autoil success train", description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--root",
+        required=True,
+        type=Path,
+        help="store root or any folder of episode files (read offline)",
+    )
+    p.add_argument(
+        "--out", type=Path, help="checkpoint path (default ROOT/success/TASK.safetensors)"
+    )
     p.add_argument("--task", default="Lift")
     p.add_argument("--camera", default="agentview", help="camera name (with or without _image)")
     p.add_argument("--frames", type=int, default=2, help="last frames the classifier sees")
@@ -194,15 +237,26 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or args.root / "success" / f"{args.task}.safetensors"
     try:
         samples = load_samples(StoreRoot(args.root), spec, task=args.task, labels=args.labels)
-        net, spec = train_classifier(samples, spec, val_fraction=args.val_fraction,
-                                     epochs=args.epochs, batch=args.batch, lr=args.lr,
-                                     seed=args.seed)  # fmt: skip
+        net, spec = train_classifier(
+            samples,
+            spec,
+            val_fraction=args.val_fraction,
+            epochs=args.epochs,
+            batch=args.batch,
+            lr=args.lr,
+            seed=args.seed,
+        )
     except (FileNotFoundError, ValueError) as exc:
         print(f"autoil success train: {exc}", file=sys.stderr)
         return 2
     sidecar = save_classifier(out, net, spec)
-    summary = {"out": str(Path(out).with_suffix(".safetensors")), "n": len(samples.ids),
-               "successes": int(samples.y.sum()), "threshold": spec.threshold,
-               "version": sidecar["sha256"][:12], **spec.metrics}  # fmt: skip
+    summary = {
+        "out": str(Path(out).with_suffix(".safetensors")),
+        "n": len(samples.ids),
+        "successes": int(samples.y.sum()),
+        "threshold": spec.threshold,
+        "version": sidecar["sha256"][:12],
+        **spec.metrics,
+    }
     print(json.dumps(summary))
     return 0

@@ -35,8 +35,12 @@ class ActorTelemetryConfig:
 class ActorTelemetry:
     """Telemetry of one cell. ``cameras``: camera names whose ``<camera>_image`` to send."""
 
-    def __init__(self, publisher: TelemetryPublisher, cameras: tuple[str, ...] = (),
-                 cfg: ActorTelemetryConfig | None = None):  # fmt: skip
+    def __init__(
+        self,
+        publisher: TelemetryPublisher,
+        cameras: tuple[str, ...] = (),
+        cfg: ActorTelemetryConfig | None = None,
+    ):
         self.pub, self.cfg = publisher, cfg or ActorTelemetryConfig()
         self.image_keys = tuple((c, f"{c}_image") for c in cameras)
         self._step_s = 1.0 / self.cfg.step_hz if self.cfg.step_hz > 0 else float("inf")
@@ -68,25 +72,43 @@ class ActorTelemetry:
 
     def end(self, episode_id: str, n_steps: int, env_success: bool | None, wall_s: float) -> None:
         """The episode ended: outcome and the whole end-effector path (n,3)."""
-        path = (np.asarray(self._path, dtype=np.float32).reshape(-1, 3) if self._path
-                else np.zeros((0, 3), np.float32))  # fmt: skip
+        path = (
+            np.asarray(self._path, dtype=np.float32).reshape(-1, 3)
+            if self._path
+            else np.zeros((0, 3), np.float32)
+        )
         self._path = []
         success = -1.0 if env_success is None else float(env_success)
-        self.pub.emit("episode", text=episode_id, arrays={"eef_path": path}, scalars={
-            "success": success, "n_steps": float(n_steps), "wall_s": float(wall_s),
-            "steps_per_s": n_steps / wall_s if wall_s > 0 else 0.0})  # fmt: skip
+        self.pub.emit(
+            "episode",
+            text=episode_id,
+            arrays={"eef_path": path},
+            scalars={
+                "success": success,
+                "n_steps": float(n_steps),
+                "wall_s": float(wall_s),
+                "steps_per_s": n_steps / wall_s if wall_s > 0 else 0.0,
+            },
+        )
 
     def watch_spool(self, stats: Callable[[], Mapping[str, Any]]) -> None:
         """Publish ``stats()["backlog_episodes"|"backlog_bytes"]`` on ``spool`` (background)."""
-        self.pub.every(self.cfg.spool_every_s, "spool", lambda: {
-            k: float(stats()[k]) for k in ("backlog_episodes", "backlog_bytes")})  # fmt: skip
+        self.pub.every(
+            self.cfg.spool_every_s,
+            "spool",
+            lambda: {k: float(stats()[k]) for k in ("backlog_episodes", "backlog_bytes")},
+        )
 
     def close(self) -> None:
         self.pub.close()
 
 
-def actor_telemetry(bus: Any, cell: str, cameras: tuple[str, ...] = (),
-                    cfg: ActorTelemetryConfig | None = None,
-                    publisher_cfg: PublisherConfig | None = None) -> ActorTelemetry:  # fmt: skip
+def actor_telemetry(
+    bus: Any,
+    cell: str,
+    cameras: tuple[str, ...] = (),
+    cfg: ActorTelemetryConfig | None = None,
+    publisher_cfg: PublisherConfig | None = None,
+) -> ActorTelemetry:
     """The telemetry hook of cell ``cell`` on ``bus`` (its own publisher thread)."""
     return ActorTelemetry(TelemetryPublisher(bus, cell, publisher_cfg), cameras, cfg)

@@ -33,16 +33,27 @@ from telemetry.blueprint import FleetLayout, fleet_blueprint
 
 log = logging.getLogger("autoil.viewer")
 CELL_STREAMS = frozenset({"camera", "step", "episode", "policy", "spool"})
-_ROLE_OF_STREAM = {"success_rates": "success", "tags": "success", "alarms": "success",
-                   "train": "learners", "learner": "learners", "store": "stores",
-                   "operator": "resets"}  # fmt: skip
+_ROLE_OF_STREAM = {
+    "success_rates": "success",
+    "tags": "success",
+    "alarms": "success",
+    "train": "learners",
+    "learner": "learners",
+    "store": "stores",
+    "operator": "resets",
+}
 
 
 class RerunBridge:
     """Logs what arrives on the bus into ``rec``; ``attach(bus)``, then ``pump()`` in a loop."""
 
-    def __init__(self, rec: rr.RecordingStream, queue_size: int = 20_000, trail_len: int = 2000,
-                 blueprint_every_s: float = 1.0):  # fmt: skip
+    def __init__(
+        self,
+        rec: rr.RecordingStream,
+        queue_size: int = 20_000,
+        trail_len: int = 2000,
+        blueprint_every_s: float = 1.0,
+    ):
         self.rec = rec
         self.layout = FleetLayout()
         self.logged = self.dropped = self.errors = 0
@@ -83,8 +94,11 @@ class RerunBridge:
             self.rec.set_time("wall_time", timestamp=t_wall)
             if isinstance(msg, CellStatus):
                 self.layout.cells.setdefault(msg.cell, set())
-                self._text(f"reset/{msg.cell}/status", f"{msg.state}"
-                           + (f" {msg.episode_id}" if msg.episode_id else ""), force=True)  # fmt: skip
+                self._text(
+                    f"reset/{msg.cell}/status",
+                    f"{msg.state}" + (f" {msg.episode_id}" if msg.episode_id else ""),
+                    force=True,
+                )
             else:
                 parts = key.split("/")
                 self.log_telemetry(parts[-2], parts[-1], msg)
@@ -93,7 +107,7 @@ class RerunBridge:
             self.errors += 1
             log.warning("cannot log %s: %s", key, exc)
 
-    # --- one Telemetry sample ----------------------------------------------------------------------
+    # --- one Telemetry sample --------------------------------------------------------------------
     def log_telemetry(self, scope: str, stream: str, msg: Telemetry) -> None:
         """Log ``msg`` (received on ``telemetry/{scope}/{stream}``) under its entity subtree."""
         self._note(scope, stream, msg)
@@ -132,13 +146,18 @@ class RerunBridge:
             self.rec.log(f"{root}/eef_trail", rr.LineStrips3D([np.stack(trail)], radii=0.003))
         if quat is not None:
             q = np.asarray(quat, np.float32).reshape(4)
-            self.rec.log(f"{root}/eef", rr.Transform3D(translation=pos, quaternion=rr.Quaternion(
-                xyzw=q)), rr.TransformAxes3D(0.05))  # fmt: skip
+            self.rec.log(
+                f"{root}/eef",
+                rr.Transform3D(translation=pos, quaternion=rr.Quaternion(xyzw=q)),
+                rr.TransformAxes3D(0.05),
+            )
 
     def _array(self, root: str, name: str, arr: np.ndarray) -> None:
         if name.endswith(".jpg") and arr.dtype == np.uint8 and arr.ndim == 1:
-            self.rec.log(f"{root}/{name[:-4]}", rr.EncodedImage(contents=arr.tobytes(),
-                                                                media_type="image/jpeg"))  # fmt: skip
+            self.rec.log(
+                f"{root}/{name[:-4]}",
+                rr.EncodedImage(contents=arr.tobytes(), media_type="image/jpeg"),
+            )
         elif arr.dtype == np.uint8 and arr.ndim == 3 and arr.shape[2] in (1, 3, 4):
             self.rec.log(f"{root}/{name}", rr.Image(arr))
         elif arr.ndim == 2 and arr.shape[1] == 3 and arr.dtype.kind == "f":

@@ -103,8 +103,10 @@ class FleetWatch:
 def _cells_block(watch: FleetWatch, members: list) -> list[str]:
     actors = {m.id: m for m in members if m.role == "actor"}
     names = sorted(set(watch.cells) | set(actors))
-    lines = [f"{'CELL':<16} {'ALIVE':<6} {'STATE':<14} {'POLICY':<28} {'EPIS':>5} "
-             f"{'LAST':<8} {'STEPS/S':>8} {'SPOOL':>6}"]  # fmt: skip
+    lines = [
+        f"{'CELL':<16} {'ALIVE':<6} {'STATE':<14} {'POLICY':<28} {'EPIS':>5} "
+        f"{'LAST':<8} {'STEPS/S':>8} {'SPOOL':>6}"
+    ]
     with watch._lock:
         for name in names:
             v = watch.cells.get(name, CellView())
@@ -113,8 +115,10 @@ def _cells_block(watch: FleetWatch, members: list) -> list[str]:
             state = v.state if v.state != "?" or m is None else m.heartbeat
             sps = f"{v.steps_per_s:.0f}" if v.steps_per_s is not None else "-"
             spool = f"{v.backlog:.0f}" if v.backlog is not None else "-"
-            lines.append(f"{name:<16} {alive:<6} {state:<14} {v.policy[:28]:<28} {v.episodes:>5} "
-                         f"{v.last:<8} {sps:>8} {spool:>6}")  # fmt: skip
+            lines.append(
+                f"{name:<16} {alive:<6} {state:<14} {v.policy[:28]:<28} {v.episodes:>5} "
+                f"{v.last:<8} {sps:>8} {spool:>6}"
+            )
     return lines if names else ["(no cells seen yet)"]
 
 
@@ -123,8 +127,9 @@ def _rates_block(watch: FleetWatch) -> list[str]:
     for source, scalars in sorted(watch.of_stream("success_rates").items()):
         for key in sorted(k for k in scalars if k.endswith("/rate")):
             n = scalars.get(key[: -len("rate")] + "n", 0.0)
-            lines.append(f"  success {key[: -len('/rate')]}: {scalars[key]:.2f} (n={n:.0f}) "
-                         f"[{source}]")  # fmt: skip
+            lines.append(
+                f"  success {key[: -len('/rate')]}: {scalars[key]:.2f} (n={n:.0f}) [{source}]"
+            )
     return lines or ["  success rates: none yet"]
 
 
@@ -139,17 +144,25 @@ def _services_block(watch: FleetWatch, members: list) -> list[str]:
     for m in (m for m in members if m.role == "store"):
         s = watch.of_stream("store").get(m.id, {})
         size = s.get("size_bytes")
-        lines.append(f"  store {m.id}: "
-                     + (f"{s.get('episodes', 0):.0f} episodes, {size / 2**20:.1f} MiB, ingest "
-                        f"{s.get('ingest_episodes_per_s', 0):.2f} episodes/s"
-                        if size is not None else m.heartbeat))  # fmt: skip
+        lines.append(
+            f"  store {m.id}: "
+            + (
+                f"{s.get('episodes', 0):.0f} episodes, {size / 2**20:.1f} MiB, ingest "
+                f"{s.get('ingest_episodes_per_s', 0):.2f} episodes/s"
+                if size is not None
+                else m.heartbeat
+            )
+        )
     return lines
 
 
 def render(watch: FleetWatch, members: list, operator_requests: list, fleet: str) -> str:
     """One screen of text (no terminal control codes)."""
-    lines = [f"autoil fleet {fleet!r} at {time.strftime('%H:%M:%S')}: {len(members)} processes, "
-             f"{watch.episodes_per_s():.2f} episodes/s", ""]  # fmt: skip
+    lines = [
+        f"autoil fleet {fleet!r} at {time.strftime('%H:%M:%S')}: {len(members)} processes, "
+        f"{watch.episodes_per_s():.2f} episodes/s",
+        "",
+    ]
     lines += _cells_block(watch, members) + [""]
     lines += _rates_block(watch) + _services_block(watch, members)
     lines.append(f"  open operator requests: {len(operator_requests)}")

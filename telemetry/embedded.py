@@ -22,9 +22,16 @@ def actor_args(enabled: bool) -> list[str]:
     return ["--telemetry"] if enabled else []
 
 
-def viewer_args(endpoint: str, fleet: str, run_id: str, *, save: Path | str | None = None,
-                spawn: bool = False, web: bool = False,
-                connect_viewer: str | None = None) -> list[str]:  # fmt: skip
+def viewer_args(
+    endpoint: str,
+    fleet: str,
+    run_id: str,
+    *,
+    save: Path | str | None = None,
+    spawn: bool = False,
+    web: bool = False,
+    connect_viewer: str | None = None,
+) -> list[str]:
     """``autoil viewer`` arguments for run ``run_id`` of ``fleet`` (recording id
     ``FLEET-RUN_ID``), connecting to ``endpoint``; at least one output must be chosen."""
     args = ["viewer", "--connect", endpoint, "--fleet", fleet, "--run-id", run_id]

@@ -25,12 +25,17 @@ EEF_POS, EEF_QUAT = "robot0_eef_pos", "robot0_eef_quat"
 def episode_blueprint(episode_id: str, cameras: Sequence[str]) -> rrb.Blueprint:
     root = f"/episodes/{episode_id}"
     cams = [rrb.Spatial2DView(origin=f"{root}/camera/{c}", name=c) for c in cameras]
-    top = rrb.Horizontal(*cams, rrb.Spatial3DView(origin=root, name="end effector",
-                                                  contents=[f"+ {root}/eef/**",
-                                                            f"+ {root}/eef_path"]))  # fmt: skip
-    plots = rrb.Horizontal(rrb.TimeSeriesView(origin=f"{root}/action", name="actions"),
-                           rrb.TextDocumentView(origin=f"{root}/meta", name="episode"),
-                           rrb.TextLogView(origin=f"{root}/tag", name="tag"))  # fmt: skip
+    top = rrb.Horizontal(
+        *cams,
+        rrb.Spatial3DView(
+            origin=root, name="end effector", contents=[f"+ {root}/eef/**", f"+ {root}/eef_path"]
+        ),
+    )
+    plots = rrb.Horizontal(
+        rrb.TimeSeriesView(origin=f"{root}/action", name="actions"),
+        rrb.TextDocumentView(origin=f"{root}/meta", name="episode"),
+        rrb.TextLogView(origin=f"{root}/tag", name="tag"),
+    )
     return rrb.Blueprint(rrb.Vertical(top, plots, row_shares=[3, 2]))
 
 
@@ -40,26 +45,43 @@ def log_episode(rec: rr.RecordingStream, ep: Episode, tags: Sequence[dict] = ())
     root = f"episodes/{meta.episode_id}"
     n = int(steps.actions.shape[0])
     t_s = (steps.t_ns - steps.t_ns[0]).astype(np.float64) / 1e9 if n else np.zeros(0)
-    index = [rr.TimeColumn("step", sequence=np.arange(n)),
-             rr.TimeColumn("episode_time", duration=t_s)]  # fmt: skip
+    index = [
+        rr.TimeColumn("step", sequence=np.arange(n)),
+        rr.TimeColumn("episode_time", duration=t_s),
+    ]
     cameras = sorted(k[: -len("_image")] for k in steps.obs if k.endswith("_image"))
     rec.send_blueprint(episode_blueprint(meta.episode_id, cameras))
-    rec.log(f"{root}/meta", rr.TextDocument(json.dumps(asdict(meta), indent=1, default=str),
-                                            media_type="text/markdown"), static=True)  # fmt: skip
+    rec.log(
+        f"{root}/meta",
+        rr.TextDocument(
+            json.dumps(asdict(meta), indent=1, default=str), media_type="text/markdown"
+        ),
+        static=True,
+    )
     if n:
-        rec.send_columns(f"{root}/action", indexes=index,
-                         columns=rr.Scalars.columns(scalars=steps.actions.astype(np.float64)))
+        rec.send_columns(
+            f"{root}/action",
+            indexes=index,
+            columns=rr.Scalars.columns(scalars=steps.actions.astype(np.float64)),
+        )
     for key, arr in sorted(steps.obs.items()):
         if key.endswith("_image") or arr.ndim != 2 or key in (EEF_POS, EEF_QUAT) or not n:
             continue
-        rec.send_columns(f"{root}/obs/{key}", indexes=index,
-                         columns=rr.Scalars.columns(scalars=arr.astype(np.float64)))
+        rec.send_columns(
+            f"{root}/obs/{key}",
+            indexes=index,
+            columns=rr.Scalars.columns(scalars=arr.astype(np.float64)),
+        )
     pos = steps.obs.get(EEF_POS)
     if pos is not None and n:
-        rec.log(f"{root}/eef_path", rr.LineStrips3D([pos.astype(np.float32)], radii=0.003),
-                static=True)  # fmt: skip
-        rec.send_columns(f"{root}/eef", indexes=index,
-                         columns=rr.Points3D.columns(positions=pos.astype(np.float32)))
+        rec.log(
+            f"{root}/eef_path", rr.LineStrips3D([pos.astype(np.float32)], radii=0.003), static=True
+        )
+        rec.send_columns(
+            f"{root}/eef",
+            indexes=index,
+            columns=rr.Points3D.columns(positions=pos.astype(np.float32)),
+        )
     for i in range(n):
         rec.set_time("step", sequence=i)
         rec.set_time("episode_time", duration=float(t_s[i]))

@@ -109,9 +109,16 @@ class TelemetryPublisher:
         self._next[stream] = now + interval_s
         return True
 
-    def emit(self, stream: str, *, scalars: Mapping[str, float] | None = None,
-             arrays: Mapping[str, np.ndarray] | None = None, text: str = "",
-             images: Mapping[str, np.ndarray] | None = None, scope: str | None = None) -> None:  # fmt: skip
+    def emit(
+        self,
+        stream: str,
+        *,
+        scalars: Mapping[str, float] | None = None,
+        arrays: Mapping[str, np.ndarray] | None = None,
+        text: str = "",
+        images: Mapping[str, np.ndarray] | None = None,
+        scope: str | None = None,
+    ) -> None:
         """Queue one sample for ``telemetry/{scope or source}/{stream}``; returns at once.
 
         ``arrays`` are sent as they are (the caller must not modify them afterwards);
@@ -120,8 +127,15 @@ class TelemetryPublisher:
         if self._stop.is_set():
             return
         small = {k: downscale(v, self.cfg.max_image_side) for k, v in (images or {}).items()}
-        sample = _Sample(scope or self.source, stream, time.monotonic_ns(), dict(scalars or {}),
-                         dict(arrays or {}), text, small)  # fmt: skip
+        sample = _Sample(
+            scope or self.source,
+            stream,
+            time.monotonic_ns(),
+            dict(scalars or {}),
+            dict(arrays or {}),
+            text,
+            small,
+        )
         with self._q_lock:  # the check and the append as one: the drain thread pops meanwhile
             if len(self._q) == self._q.maxlen:
                 self.dropped += 1  # the deque drops the oldest sample on append
@@ -135,8 +149,13 @@ class TelemetryPublisher:
         self._wake.set()
 
     def stats(self) -> dict[str, int]:
-        return {"sent": self.sent, "dropped": self.dropped, "rate_limited": self.rate_limited,
-                "errors": self.errors, "queued": len(self._q)}  # fmt: skip
+        return {
+            "sent": self.sent,
+            "dropped": self.dropped,
+            "rate_limited": self.rate_limited,
+            "errors": self.errors,
+            "queued": len(self._q),
+        }
 
     def close(self, timeout_s: float = 1.0) -> None:
         """Send what is queued (for at most ``timeout_s``), then stop the thread; idempotent."""
@@ -144,7 +163,7 @@ class TelemetryPublisher:
         self._wake.set()
         self._thread.join(timeout=timeout_s)
 
-    # --- background thread -------------------------------------------------------------------------
+    # --- background thread -----------------------------------------------------------------------
     def _run(self) -> None:
         next_stats = time.monotonic() + self.cfg.stats_every_s
         while True:
@@ -191,9 +210,14 @@ class TelemetryPublisher:
                 arrays[f"{name}.jpg"] = encode_jpeg(img, self.cfg.jpeg_quality)
             else:
                 arrays[name] = img
-        msg = Telemetry(source=self.source, stream=s.stream, t_ns=s.t_ns,
-                        scalars={k: float(v) for k, v in s.scalars.items()}, arrays=arrays,
-                        text=s.text)  # fmt: skip
+        msg = Telemetry(
+            source=self.source,
+            stream=s.stream,
+            t_ns=s.t_ns,
+            scalars={k: float(v) for k, v in s.scalars.items()},
+            arrays=arrays,
+            text=s.text,
+        )
         key = self.bus.keys.telemetry(s.scope, s.stream)
         send = self._senders.get(key)
         if send is None:

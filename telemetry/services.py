@@ -58,11 +58,15 @@ class StoreTelemetry:
         t0, c0, b0 = self._last
         self._last = (now, c, b)
         dt = max(now - t0, 1e-6)
-        return {"episodes": float(self._base[0] + c), "size_bytes": float(self._base[1] + b),
-                "ingest_episodes_per_s": (c - c0) / dt, "ingest_bytes_per_s": (b - b0) / dt,
-                "pending": float(self._stats.get("pending", 0)),
-                "pending_bytes": float(self._stats.get("pending_bytes", 0)),
-                "tags": float(self._tags)}  # fmt: skip
+        return {
+            "episodes": float(self._base[0] + c),
+            "size_bytes": float(self._base[1] + b),
+            "ingest_episodes_per_s": (c - c0) / dt,
+            "ingest_bytes_per_s": (b - b0) / dt,
+            "pending": float(self._stats.get("pending", 0)),
+            "pending_bytes": float(self._stats.get("pending_bytes", 0)),
+            "tags": float(self._tags),
+        }
 
     def close(self) -> None:
         self.pub.close()
@@ -77,16 +81,21 @@ class SuccessTelemetry:
     def tag(self, tag: Any) -> None:
         """``tag``: a ``bus.messages.Tag`` just published."""
         success = {"success": 1.0, "failure": 0.0}.get(tag.label, -1.0)
-        self.pub.emit("tags", scalars={"success": success, "score": tag.score,
-                                       "latency_s": tag.latency_s},
-                      text=f"{tag.episode_id} {tag.cell} {tag.label}")  # fmt: skip
+        self.pub.emit(
+            "tags",
+            scalars={"success": success, "score": tag.score, "latency_s": tag.latency_s},
+            text=f"{tag.episode_id} {tag.cell} {tag.label}",
+        )
 
     def alarm(self, alarm: Any) -> None:
         """``alarm``: a ``bus.messages.StationarityAlarm`` raised or cleared."""
-        self.pub.emit("alarms", scalars={"z": alarm.z, "active": float(alarm.state == "raised")},
-                      text=f"{alarm.state} {alarm.scope}:{alarm.scope_id} policy "
-                           f"{alarm.policy_version}: {alarm.baseline_successes}/"
-                           f"{alarm.baseline_n} -> {alarm.recent_successes}/{alarm.recent_n}")  # fmt: skip
+        self.pub.emit(
+            "alarms",
+            scalars={"z": alarm.z, "active": float(alarm.state == "raised")},
+            text=f"{alarm.state} {alarm.scope}:{alarm.scope_id} policy "
+            f"{alarm.policy_version}: {alarm.baseline_successes}/"
+            f"{alarm.baseline_n} -> {alarm.recent_successes}/{alarm.recent_n}",
+        )
 
     def close(self) -> None:
         self.pub.close()
@@ -100,17 +109,27 @@ class ResetTelemetry:
 
     def plan(self, plan: Any) -> None:
         """``plan``: a ``bus.messages.ResetPlan`` just sent."""
-        self.pub.emit("reset", scope=plan.cell, scalars={"attempt": float(plan.attempt)},
-                      text=f"plan {plan.plan_id}: {plan.primitive} -> {plan.target_id} "
-                           f"(attempt {plan.attempt})")  # fmt: skip
+        self.pub.emit(
+            "reset",
+            scope=plan.cell,
+            scalars={"attempt": float(plan.attempt)},
+            text=f"plan {plan.plan_id}: {plan.primitive} -> {plan.target_id} "
+            f"(attempt {plan.attempt})",
+        )
 
     def result(self, result: Any) -> None:
         """``result``: a ``bus.messages.ResetResult`` received from a cell."""
-        self.pub.emit("reset", scope=result.cell, scalars={
-            "ok": float(result.ok), "verified": float(result.verified),
-            "duration_s": float(result.duration_s)},
+        self.pub.emit(
+            "reset",
+            scope=result.cell,
+            scalars={
+                "ok": float(result.ok),
+                "verified": float(result.verified),
+                "duration_s": float(result.duration_s),
+            },
             text=f"result {result.plan_id}: ok={result.ok} verified={result.verified} "
-                 f"{result.reason}".rstrip())  # fmt: skip
+            f"{result.reason}".rstrip(),
+        )
 
     def operator(self, open_requests: int, newest: Any | None = None) -> None:
         """The operator queue changed; ``newest``: the request just opened, if any."""

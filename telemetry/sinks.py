@@ -25,11 +25,18 @@ def add_sink_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--spawn", action="store_true", help="start a Rerun viewer and stream to it")
     g.add_argument("--web", action="store_true", help="serve the web viewer (prints its URL)")
     g.add_argument("--web-port", type=int, default=9090, help="web viewer port (--web)")
-    g.add_argument("--grpc-port", type=int, default=DEFAULT_VIEWER_PORT,
-                   help="gRPC port of --web's data server and of --spawn's viewer")  # fmt: skip
+    g.add_argument(
+        "--grpc-port",
+        type=int,
+        default=DEFAULT_VIEWER_PORT,
+        help="gRPC port of --web's data server and of --spawn's viewer",
+    )
     g.add_argument("--save", metavar="FILE.rrd", help="write the recording to a file")
-    g.add_argument("--connect-viewer", metavar="URL",
-                   help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")  # fmt: skip
+    g.add_argument(
+        "--connect-viewer",
+        metavar="URL",
+        help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
+    )
 
 
 def open_recording(args: argparse.Namespace, rec_id: str) -> rr.RecordingStream:
@@ -48,8 +55,9 @@ def open_recording(args: argparse.Namespace, rec_id: str) -> rr.RecordingStream:
         server = rr.GrpcServerSink(port=args.grpc_port)
         sinks.append(server)
     if not sinks:
-        raise ValueError("say where the recording goes: --spawn, --web, --save FILE.rrd or "
-                         "--connect-viewer URL")  # fmt: skip
+        raise ValueError(
+            "say where the recording goes: --spawn, --web, --save FILE.rrd or --connect-viewer URL"
+        )
     rec.set_sinks(*sinks)
     if server is not None:
         rr.serve_web_viewer(web_port=args.web_port, open_browser=False, connect_to=server.uri)

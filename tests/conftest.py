@@ -22,10 +22,10 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 # learner and policy test files took 93 CPU-s with torch's default of two threads, 75 with one).
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import pytest  # noqa: E402
-import zenoh  # noqa: E402
+import pytest
+import zenoh
 
-from bus.config import free_port  # noqa: E402
+from bus.config import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -63,8 +63,9 @@ def readline_by(proc: subprocess.Popen, deadline: float) -> str:
     return line if time.monotonic() < deadline else ""
 
 
-def read_until(proc: subprocess.Popen, text: str, timeout_s: float,
-               seen: list[str] | None = None) -> bool:  # fmt: skip
+def read_until(
+    proc: subprocess.Popen, text: str, timeout_s: float, seen: list[str] | None = None
+) -> bool:
     """Read ``proc``'s lines (into ``seen``) until one holds ``text``: True, or False at EOF or
     after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
@@ -87,12 +88,18 @@ class Procs:
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen] = []
 
-    def start(self, *args: str, wait_for: str | None = None, timeout_s: float = 20.0) -> subprocess.Popen:
+    def start(
+        self, *args: str, wait_for: str | None = None, timeout_s: float = 20.0
+    ) -> subprocess.Popen:
         env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(REPO))
         proc = subprocess.Popen(
-            [sys.executable, *args], cwd=REPO, env=env, text=True,
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        )  # fmt: skip
+            [sys.executable, *args],
+            cwd=REPO,
+            env=env,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
         self.procs.append(proc)
         if wait_for is not None:
             seen: list[str] = []
@@ -100,6 +107,11 @@ class Procs:
                 return proc
             raise AssertionError(f"{args} never printed {wait_for!r}: {''.join(seen)[-2000:]}")
         return proc
+
+    def store(self, root: object, endpoint: str) -> subprocess.Popen:
+        """``autoil store --root ROOT --listen ENDPOINT``, returned once it serves."""
+        args = ("-m", "autoil.cli", "store", "--root", str(root), "--listen", endpoint)
+        return self.start(*args, wait_for="serving")
 
     def stop_all(self) -> None:
         for p in self.procs:
@@ -195,8 +207,13 @@ def _nothing_left_behind(request: pytest.FixtureRequest, _track_sessions: list) 
     deadline = time.monotonic() + LEFTOVER_GRACE_S
     while time.monotonic() < deadline:
         left = {p: c for p, c in _children().items() if p not in before_children}
-        threads = [t for t in threading.enumerate() if t not in before_threads and t.is_alive()
-                   and not t.name.startswith(PERSISTENT_THREADS)]  # fmt: skip
+        threads = [
+            t
+            for t in threading.enumerate()
+            if t not in before_threads
+            and t.is_alive()
+            and not t.name.startswith(PERSISTENT_THREADS)
+        ]
         if not left and not threads:
             break
         time.sleep(0.1)
@@ -239,11 +256,18 @@ SHARED_SCOPES = {"tests/success/": "lift-episodes"}
 """Modules whose tests share an expensive session fixture (``lift_files``): one xdist scope, so
 the fixture is built once per run, not once per worker."""
 SLOW_FIRST = (
-    "tests/recipe/test_run.py", "tests/success/", "tests/learner/test_closed_loop.py",
-    "tests/faults/test_fleet_kills.py", "tests/learner/test_service.py",
-    "tests/telemetry/test_viewer_fleet.py", "tests/multihost/", "tests/actors/test_actor_store.py",
-    "tests/telemetry/test_figures_and_view.py", "tests/actors/test_demo_cli.py",
-    "tests/actors/test_robosuite_cell.py", "tests/reset_service/test_primitives.py",
+    "tests/recipe/test_run.py",
+    "tests/success/",
+    "tests/learner/test_closed_loop.py",
+    "tests/faults/test_fleet_kills.py",
+    "tests/learner/test_service.py",
+    "tests/telemetry/test_viewer_fleet.py",
+    "tests/multihost/",
+    "tests/actors/test_actor_store.py",
+    "tests/telemetry/test_figures_and_view.py",
+    "tests/actors/test_demo_cli.py",
+    "tests/actors/test_robosuite_cell.py",
+    "tests/reset_service/test_primitives.py",
     "tests/autoil/test_robomimic.py",
 )
 """Modules that take longest (``--durations``), scheduled first so no worker starts one last."""

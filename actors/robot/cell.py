@@ -69,8 +69,9 @@ class RobotCell:
         period, then returns the newest one again); RobotLost past ``timeout_s`` of silence."""
         period_s = 1.0 / self.control_hz
         with self._cond:
-            self._cond.wait_for(lambda: self._latest is not None
-                                and self._latest.seq > self._consumed_seq, period_s)  # fmt: skip
+            self._cond.wait_for(
+                lambda: self._latest is not None and self._latest.seq > self._consumed_seq, period_s
+            )
             latest = self._latest
             age_s = (time.monotonic_ns() - self._received_ns) / 1e9
         if latest is None or age_s > self.timeout_s:
@@ -93,9 +94,15 @@ class RobotCell:
         driver_t = np.maximum(driver_t, self._last_driver_t + 1 + np.arange(len(driver_t)))
         self._last_driver_t = int(driver_t[-1])
         self._action_seq += 1
-        self._send_actions(RobotActions(cell=self.cell, seq=self._action_seq,
-                                        actions=np.asarray(actions, dtype=np.float32),
-                                        t_ns=driver_t.astype(np.int64), obs_seq=latest.seq))  # fmt: skip
+        self._send_actions(
+            RobotActions(
+                cell=self.cell,
+                seq=self._action_seq,
+                actions=np.asarray(actions, dtype=np.float32),
+                t_ns=driver_t.astype(np.int64),
+                obs_seq=latest.seq,
+            )
+        )
 
     def estop(self, reason: str) -> None:
         """Engage the emergency stop (reliable publication)."""

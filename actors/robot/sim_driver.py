@@ -5,8 +5,9 @@
 The "robot" is a point end effector with a gripper: an action (Da = 7, OSC-style deltas) moves
 the end effector by ``action[:3] * 0.05`` m and sets the gripper from ``action[6]``. It publishes
 ``RobotObs`` (``eef_pos`` (3,), ``gripper`` (1,)) at ``--hz``, applies each action when its
-timestamp comes due (a newer chunk replaces what an older one scheduled from its first timestamp on), holds still after the last
-one, and obeys emergency stops. Its ``Heartbeat`` makes it visible in ``autoil status``.
+timestamp comes due (a newer chunk replaces what an older one scheduled from its first timestamp
+on), holds still after the last one, and obeys emergency stops. Its ``Heartbeat`` makes it
+visible in ``autoil status``.
 """
 
 from __future__ import annotations
@@ -50,7 +51,9 @@ class SimRobot:
         """Engage whatever cell the message names (failing safe: it came on this cell's key),
         but release only on a message for this cell; a mismatch is counted either way."""
         if msg.cell != self.cell:
-            self.bus.count_error("validation", _k, f"e-stop for {msg.cell!r} on {self.cell!r}'s key")
+            self.bus.count_error(
+                "validation", _k, f"e-stop for {msg.cell!r} on {self.cell!r}'s key"
+            )
             if not msg.engage:
                 return
         with self._lock:
@@ -65,7 +68,10 @@ class SimRobot:
                 self.eef = self.eef + np.clip(action[:3], -1, 1) * 0.05
                 self.gripper = np.array([1.0 if action[6] > 0 else -1.0])
                 self.applied += 1
-            obs = {"eef_pos": self.eef.astype(np.float32), "gripper": self.gripper.astype(np.float32)}
+            obs = {
+                "eef_pos": self.eef.astype(np.float32),
+                "gripper": self.gripper.astype(np.float32),
+            }
             self._send(RobotObs(cell=self.cell, seq=seq, t_ns=now, obs=obs, estopped=self.estopped))
 
 

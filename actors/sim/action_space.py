@@ -34,8 +34,10 @@ def configure(arm_part: dict[str, Any], space: str, controller: str) -> None:
     check_action_space(space)
     if space == "absolute":
         if controller != "OSC_POSE":
-            raise ValueError(f"the absolute action space needs the OSC_POSE controller, the "
-                             f"cell has {controller}")  # fmt: skip
+            raise ValueError(
+                f"the absolute action space needs the OSC_POSE controller, the "
+                f"cell has {controller}"
+            )
         arm_part["input_type"] = "absolute"
         arm_part["input_ref_frame"] = "base"
 

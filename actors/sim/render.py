@@ -90,8 +90,11 @@ def render_assets_key(model: Any) -> str:
         if name.startswith(_ASSET_PREFIXES) or name in _ASSET_COUNTS:
             value = getattr(m, name)
             h.update(name.encode())
-            h.update(np.ascontiguousarray(value).data if isinstance(value, np.ndarray)
-                     else repr(value).encode())  # fmt: skip
+            h.update(
+                np.ascontiguousarray(value).data
+                if isinstance(value, np.ndarray)
+                else repr(value).encode()
+            )
     for part in ("global_", "quality", "headlight", "map", "scale", "rgba"):
         struct = getattr(m.vis, part)
         for field in sorted(f for f in dir(struct) if not f.startswith("_")):

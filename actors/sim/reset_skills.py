@@ -53,7 +53,10 @@ class _CanPlace(_Place, CanDemonstrator):
 
 
 _SKILLS: dict[str, type[PickPlaceDemonstrator]] = {
-    "Lift": _LiftPlace, "Stack": _StackPlace, "PickPlaceCan": _CanPlace}
+    "Lift": _LiftPlace,
+    "Stack": _StackPlace,
+    "PickPlaceCan": _CanPlace,
+}
 MAIN_OBJECT: dict[str, str] = {task: cls.OBJECT for task, cls in _SKILLS.items()}
 """task -> the object its reset skill moves (tasks without an entry have no pick skill)."""
 
@@ -118,8 +121,11 @@ def placement_bounds(env: Any, scale: float = 1.0) -> dict[str, Box]:
 
 def sampler_reference(env: Any) -> dict[str, np.ndarray]:
     """Per object, the (3,) reference point of its placement sampler."""
-    return {o.name: np.asarray(s.reference_pos, dtype=np.float64)
-            for s in _samplers(env) for o in s.mujoco_objects}  # fmt: skip
+    return {
+        o.name: np.asarray(s.reference_pos, dtype=np.float64)
+        for s in _samplers(env)
+        for o in s.mujoco_objects
+    }
 
 
 def object_qpos_start(env: Any, name: str) -> int | None:
@@ -137,8 +143,8 @@ def pull_back(env: Any, name: str, to: np.ndarray) -> None:
     if start is None:
         raise KeyError(f"object {name!r} has no free joint to pull back")
     qpos = env.sim.data.qpos
-    qpos[start:start + 3] = to
-    qpos[start + 3:start + 7] = (1.0, 0.0, 0.0, 0.0)
+    qpos[start : start + 3] = to
+    qpos[start + 3 : start + 7] = (1.0, 0.0, 0.0, 0.0)
     env.sim.data.qvel[:] = 0.0
     env.sim.forward()
 
@@ -167,14 +173,18 @@ def load_trajectory(path: str | Path, action_dim: int) -> np.ndarray:
 
         episode = read_episode(p)
         if episode_action_space(episode.meta.extra) != "delta":
-            raise ValueError(f"trajectory {p}: recorded in the absolute action space; a reset "
-                             "trajectory must hold delta actions")  # fmt: skip
+            raise ValueError(
+                f"trajectory {p}: recorded in the absolute action space; a reset "
+                "trajectory must hold delta actions"
+            )
         actions = episode.steps.actions
     else:
         raise ValueError(f"trajectory {p}: expected a .npy action array or an episode .mcap")
     actions = np.asarray(actions, dtype=np.float64)
     if actions.ndim != 2 or actions.shape[1] != action_dim or not len(actions):
-        raise ValueError(f"trajectory {p}: actions of shape {actions.shape}, need (T>0, {action_dim})")
+        raise ValueError(
+            f"trajectory {p}: actions of shape {actions.shape}, need (T>0, {action_dim})"
+        )
     if not np.all(np.isfinite(actions)) or np.any(np.abs(actions) > 1.0):
         raise ValueError(f"trajectory {p}: actions must be finite and within [-1, 1]")
     return actions

@@ -30,9 +30,9 @@ from actors.sim.initial_state import InitialState
 from actors.sim.privileged import privileged
 from actors.sim.quiet import import_robosuite
 from actors.sim.render import (
+    RenderContextKeeper,
     apply_cheap_render,
     cheap_render_xml,
-    RenderContextKeeper,
     release_render_context,
     upright,
 )
@@ -58,8 +58,10 @@ def reference_horizon(task: str) -> int:
     """The reference protocol's evaluation horizon of ``task``; ValueError for a task it does not
     define (name the horizon explicitly then)."""
     if task not in REFERENCE_HORIZONS:
-        raise ValueError(f"no reference evaluation horizon for task {task!r} (known: "
-                         f"{', '.join(sorted(REFERENCE_HORIZONS))}); give one explicitly")  # fmt: skip
+        raise ValueError(
+            f"no reference evaluation horizon for task {task!r} (known: "
+            f"{', '.join(sorted(REFERENCE_HORIZONS))}); give one explicitly"
+        )
     return REFERENCE_HORIZONS[task]
 
 
@@ -101,8 +103,9 @@ class SimCellConfig:
     def __post_init__(self) -> None:
         check_action_space(self.action_space)
         if not (np.isfinite(self.object_mass_scale) and self.object_mass_scale > 0):
-            raise ValueError(f"object_mass_scale must be a positive number, got "
-                             f"{self.object_mass_scale}")  # fmt: skip
+            raise ValueError(
+                f"object_mass_scale must be a positive number, got {self.object_mass_scale}"
+            )
 
     @property
     def resolved_horizon(self) -> int:
@@ -164,8 +167,9 @@ class RobosuiteCell:
         self._obs_spec: dict[str, tuple[tuple[int, ...], str]] | None = None
         self._seed: int | None = None
         self._cheap_sim: Any = None
-        self._keeper = (RenderContextKeeper(self.env)
-                        if config.cameras and config.keep_render_context else None)  # fmt: skip
+        self._keeper = (
+            RenderContextKeeper(self.env) if config.cameras and config.keep_render_context else None
+        )
         if self._keeper is not None:
             self._keeper.track()
         self.steps = 0
@@ -221,8 +225,11 @@ class RobosuiteCell:
         stream or, when ``seed`` is given, from ``seed`` alone (reproducible per episode).
         Otherwise restore ``initial_state`` exactly (``seed`` must then be None).
         """
-        hard = self.config.hard_reset if initial_state is None else (
-            initial_state.model_xml != self._model_xml)  # fmt: skip
+        hard = (
+            self.config.hard_reset
+            if initial_state is None
+            else (initial_state.model_xml != self._model_xml)
+        )
         if hard and self.config.cameras and self._keeper is None and self.env.sim is not None:
             # robosuite builds a new sim and render context. Free the old context now, with it
             # current: left to the collector it is freed later with the *new* context current,
@@ -277,8 +284,9 @@ class RobosuiteCell:
             nominal = {}
         for name in active_objects(self.env):
             body = model.body_name2id(names[name])
-            m0, i0 = nominal.setdefault(body, (float(model.body_mass[body]),
-                                               np.array(model.body_inertia[body])))  # fmt: skip
+            m0, i0 = nominal.setdefault(
+                body, (float(model.body_mass[body]), np.array(model.body_inertia[body]))
+            )
             model.body_mass[body] = m0 * s
             model.body_inertia[body] = i0 * s
         self._nominal_mass, self._mass_model = nominal, model._model

@@ -67,7 +67,9 @@ def stage_flags(task: str, env: Any) -> dict[str, bool]:
         nut = env.nuts[env.nut_id]
         pos = np.asarray(env.sim.data.body_xpos[env.obj_body_id[nut.name]])
         peg = np.asarray(env.sim.data.body_xpos[env.peg1_body_id])
-        near = bool(np.all(np.abs(pos[:2] - peg[:2]) < 0.05)) and pos[2] > float(env.table_offset[2])
+        near = bool(np.all(np.abs(pos[:2] - peg[:2]) < 0.05)) and pos[2] > float(
+            env.table_offset[2]
+        )
         return {"grasped": _grasped(env, nut), "near_peg": near, "on_peg": success}
     obj = env.objects[env.object_id]  # PickPlace*: it rests with its bottom on bin1's floor
     rest = float(env.bin1_pos[2]) - float(obj.bottom_offset[2])

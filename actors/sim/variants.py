@@ -27,8 +27,9 @@ def parse_variant(spec: str) -> dict[str, float]:
         key, eq, value = part.partition("=")
         key = key.strip()
         if not eq or key not in KEYS:
-            raise ValueError(f"variant {spec!r}: {part!r} is not KEY=VALUE with KEY one of "
-                             f"{', '.join(KEYS)}")  # fmt: skip
+            raise ValueError(
+                f"variant {spec!r}: {part!r} is not KEY=VALUE with KEY one of {', '.join(KEYS)}"
+            )
         if key in out:
             raise ValueError(f"variant {spec!r}: {key} given twice")
         try:

@@ -89,7 +89,8 @@ def install() -> None:
             return original_get_model(self, mode)
         stats["robot_stripped"] += 1
         return mujoco.MjModel.from_xml_string(
-            strip_visual_meshes(ET.tostring(self.root, encoding="unicode")))
+            strip_visual_meshes(ET.tostring(self.root, encoding="unicode"))
+        )
 
     def edit_model_xml(self: Any, xml_str: str) -> str:
         xml = original_edit(self, xml_str)

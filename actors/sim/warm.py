@@ -26,7 +26,9 @@ def main() -> int:
     low, high = env.action_spec
     env.step(np.zeros_like(low))
     env.close()
-    print(f"robosuite's numba kernels compiled and cached in {time.process_time() - start:.1f} CPU-s")
+    print(
+        f"robosuite's numba kernels compiled and cached in {time.process_time() - start:.1f} CPU-s"
+    )
     return 0
 
 

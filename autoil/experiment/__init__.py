@@ -27,32 +27,49 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("grid", type=Path, help="grid TOML ([experiment] base = ..., [axes], [set])")
     p.add_argument("--out", type=Path, help="experiment directory (default runs/<name>)")
     p.add_argument("--resume", action="store_true", help="continue the experiment in --out")
-    p.add_argument("--jobs", "-j", type=int, default=1,
-                   help="cells run at once (each is a whole recipe: store, learner, cells; on 2 "
-                        "cores, 1)")  # fmt: skip
-    p.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT",
-                   help="every cell uses the services of a running fleet (stages are then not "
-                        "shared: the fleet's store is not the cells' own)")  # fmt: skip
-    p.add_argument("--k8s", action="store_true",
-                   help="write DIR/k8s/{configmap,job}.json: the cells as a Kubernetes Indexed "
-                        "Job against the fleet at --connect (runs nothing here; "
-                        "autoil/experiment/k8s.py)")  # fmt: skip
-    p.add_argument("--plan", action="store_true",
-                   help="print the cells and what they share, run nothing")
+    p.add_argument(
+        "--jobs",
+        "-j",
+        type=int,
+        default=1,
+        help="cells run at once (each is a whole recipe: store, learner, cells; on 2 cores, 1)",
+    )
+    p.add_argument(
+        "--connect",
+        "-e",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="every cell uses the services of a running fleet (stages are then not "
+        "shared: the fleet's store is not the cells' own)",
+    )
+    p.add_argument(
+        "--k8s",
+        action="store_true",
+        help="write DIR/k8s/{configmap,job}.json: the cells as a Kubernetes Indexed "
+        "Job against the fleet at --connect (runs nothing here; "
+        "autoil/experiment/k8s.py)",
+    )
+    p.add_argument(
+        "--plan", action="store_true", help="print the cells and what they share, run nothing"
+    )
     return p
 
 
 def report_main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="autoil experiment report",
-                                description="rebuild DIR/results.md, results.json and "
-                                            "success.png from the cells' reports")  # fmt: skip
+    p = argparse.ArgumentParser(
+        prog="autoil experiment report",
+        description="rebuild DIR/results.md, results.json and success.png from the cells' reports",
+    )
     p.add_argument("dir", type=Path)
     args = p.parse_args(argv)
     from autoil.experiment import results
 
     if not (args.dir / "experiment.json").is_file():
-        print(f"autoil experiment report: {args.dir} holds no experiment (experiment.json)",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"autoil experiment report: {args.dir} holds no experiment (experiment.json)",
+            file=sys.stderr,
+        )
         return 2
     res = results.write(args.dir)
     print(f"{res['done']}/{len(res['cells'])} cells done: {args.dir / 'results.md'}")
@@ -67,8 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from autoil.experiment import results
     from autoil.experiment.grid import load_grid, plan
-    from autoil.experiment.runner import GridRunner
-    from autoil.experiment.runner import say
+    from autoil.experiment.runner import GridRunner, say
 
     try:
         grid = load_grid(args.grid)
@@ -82,18 +98,28 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         out = args.out or Path("runs") / grid.name
         if args.k8s and len(args.connect) != 1:
-            raise ConfigError("--k8s needs the fleet's router as one --connect ENDPOINT (e.g. "
-                              "tls/router:7447 inside the cluster)")  # fmt: skip
-        runner = GridRunner(grid, out, resume=args.resume, jobs=args.jobs,
-                            connect=tuple(args.connect), layout="k8s" if args.k8s else "local")  # fmt: skip
+            raise ConfigError(
+                "--k8s needs the fleet's router as one --connect ENDPOINT (e.g. "
+                "tls/router:7447 inside the cluster)"
+            )
+        runner = GridRunner(
+            grid,
+            out,
+            resume=args.resume,
+            jobs=args.jobs,
+            connect=tuple(args.connect),
+            layout="k8s" if args.k8s else "local",
+        )
         if args.k8s:
             from autoil.experiment import k8s
 
             paths = k8s.write(grid, runner.out, args.connect[0], args.jobs)
-            print(f"wrote {', '.join(map(str, paths))}: {len(grid.cells)} cells, {args.jobs} at "
-                  f"a time. Run: kubectl -n autoil apply -f {paths[0].parent}/ ; then copy the "
-                  f"claim {k8s.CLAIM}'s cells/ into {runner.out / 'cells'}/ and run: autoil "
-                  f"experiment report {runner.out}")  # fmt: skip
+            print(
+                f"wrote {', '.join(map(str, paths))}: {len(grid.cells)} cells, {args.jobs} at "
+                f"a time. Run: kubectl -n autoil apply -f {paths[0].parent}/ ; then copy the "
+                f"claim {k8s.CLAIM}'s cells/ into {runner.out / 'cells'}/ and run: autoil "
+                f"experiment report {runner.out}"
+            )
             return 0
     except (ConfigError, ValueError, OSError) as exc:
         print(f"autoil experiment: {exc}", file=sys.stderr)
@@ -101,8 +127,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         failed = runner.run()
     except KeyboardInterrupt:
-        print(f"\nautoil experiment: interrupted; continue with: autoil experiment {args.grid} "
-              f"--out {out} --resume", file=sys.stderr)  # fmt: skip
+        print(
+            f"\nautoil experiment: interrupted; continue with: autoil experiment {args.grid} "
+            f"--out {out} --resume",
+            file=sys.stderr,
+        )
         return 130
     except RuntimeError as exc:  # no cell can start
         print(f"autoil experiment: {exc}", file=sys.stderr)
@@ -110,8 +139,11 @@ def main(argv: list[str] | None = None) -> int:
     res = results.write(runner.out)
     say(f"results: {runner.out / 'results.md'} ({res['done']}/{len(res['cells'])} cells done)")
     if failed:
-        print(f"autoil experiment: {len(failed)} cell(s) failed: "
-              f"{', '.join(grid.cells[i].id for i in failed)}; read their logs in "
-              f"{runner.out / 'cells'}, then run again with --resume", file=sys.stderr)  # fmt: skip
+        print(
+            f"autoil experiment: {len(failed)} cell(s) failed: "
+            f"{', '.join(grid.cells[i].id for i in failed)}; read their logs in "
+            f"{runner.out / 'cells'}, then run again with --resume",
+            file=sys.stderr,
+        )
         return 3
     return 0

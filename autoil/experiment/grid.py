@@ -4,7 +4,8 @@
 
     [experiment]
     name = "lift-scales"                   # the grid's name (results, progress)
-    base = "../lift_smoke.toml"            # the recipe every cell starts from (relative to this file)
+    base = "../lift_smoke.toml"            # the recipe every cell starts from (relative to
+                                           # this file)
     baseline = 0                           # the cell every other is compared with (its index)
 
     [set]                                  # fixed overrides of every cell (optional)
@@ -125,15 +126,17 @@ def load_grid(path: Path) -> Grid:
     raw = cfglib.read_toml(path)
     unknown = sorted(set(raw) - {"experiment", "set", "axes"})
     if unknown:
-        raise ConfigError(f"{path}: unknown table [{unknown[0]}] (a grid has [experiment], [set], "
-                          "[axes])")  # fmt: skip
+        raise ConfigError(
+            f"{path}: unknown table [{unknown[0]}] (a grid has [experiment], [set], [axes])"
+        )
     exp = raw.get("experiment", {})
     bad = sorted(set(exp) - {"name", "base", "baseline"})
     if bad:
         raise ConfigError(f"{path}: unknown key experiment.{bad[0]} (known: name, base, baseline)")
     if "base" not in exp:
-        raise ConfigError(f"{path}: experiment.base (the recipe config every cell starts from) "
-                          "is required")  # fmt: skip
+        raise ConfigError(
+            f"{path}: experiment.base (the recipe config every cell starts from) is required"
+        )
     base = (path.parent / str(exp["base"])).resolve()
     base_data = cfglib.read_toml(base)
     raw_axes = raw.get("axes", {})
@@ -159,9 +162,11 @@ def load_grid(path: Path) -> Grid:
             tables, settings = variants[value] if key == VARIANT else ({}, {key: value})
             lost = sorted(set(touched) & set(tables))
             if lost:  # replacing the table would drop that setting without a word
-                raise ConfigError(f"{where}: variant {value!r}'s tables file replaces "
-                                  f"[{lost[0]}], which {touched[lost[0]]} set before it; "
-                                  "set it in the variant or in the file")  # fmt: skip
+                raise ConfigError(
+                    f"{where}: variant {value!r}'s tables file replaces "
+                    f"[{lost[0]}], which {touched[lost[0]]} set before it; "
+                    "set it in the variant or in the file"
+                )
             data.update(json.loads(json.dumps(tables)))  # first: the settings may refine them
             for k, v in settings.items():
                 set_dotted(data, k, v)
@@ -185,16 +190,17 @@ TABLES = "tables"
 """A variant's key naming a file of whole tables it replaces."""
 
 
-def _variants(path: Path,
-              values: list[Any]) -> dict[str, tuple[dict[str, Any], dict[str, Any]]]:  # fmt: skip
+def _variants(path: Path, values: list[Any]) -> dict[str, tuple[dict[str, Any], dict[str, Any]]]:
     """{name: (tables of its ``tables`` file, {dotted key: value})} of a ``variant`` axis;
     ConfigError for a malformed one."""
     out: dict[str, dict[str, Any]] = {}
     for i, v in enumerate(values):
         name = v.get("name") if isinstance(v, dict) else None
         if not isinstance(name, str) or not name:
-            raise ConfigError(f"{path}: axis variant[{i}] must be a table with a name, e.g. "
-                              '{name = "scratch-add", "data.mixture" = "aggregate"}')  # fmt: skip
+            raise ConfigError(
+                f"{path}: axis variant[{i}] must be a table with a name, e.g. "
+                '{name = "scratch-add", "data.mixture" = "aggregate"}'
+            )
         if name in out:
             raise ConfigError(f"{path}: axis variant: two variants named {name!r}")
         tables = _tables(path, f"variant {name!r}", v[TABLES]) if TABLES in v else {}
@@ -205,15 +211,17 @@ def _variants(path: Path,
 def _tables(path: Path, where: str, file: Any) -> dict[str, dict[str, Any]]:
     """The tables of a variant's ``tables`` file; ConfigError naming what is wrong."""
     if not isinstance(file, str) or not file:
-        raise ConfigError(f"{path}: {where}: tables must name a TOML file, e.g. \"act_cpu.toml\"")
+        raise ConfigError(f'{path}: {where}: tables must name a TOML file, e.g. "act_cpu.toml"')
     target = path.parent / file
     if not target.is_file():
         raise ConfigError(f"{path}: {where}: tables file {target} does not exist")
     data = cfglib.read_toml(target)
     loose = sorted(k for k, v in data.items() if not isinstance(v, dict))
     if loose or not data:
-        raise ConfigError(f"{target}: a variant's tables file holds only tables "
-                          f"({'found ' + repr(loose[0]) if loose else 'found none'})")  # fmt: skip
+        raise ConfigError(
+            f"{target}: a variant's tables file holds only tables "
+            f"({'found ' + repr(loose[0]) if loose else 'found none'})"
+        )
     return data
 
 
@@ -250,6 +258,7 @@ def plan(cells: list[Cell]) -> tuple[dict[int, Fork], dict[int, dict[str, str]]]
 def dump_toml(data: Mapping[str, Any]) -> str:
     """TOML text of plain parsed-TOML data (tables, str, int, float, bool, lists): a cell's
     config file. Scalars of the top level first, then each table, sub-tables dotted."""
+
     def value(v: Any) -> str:
         if isinstance(v, bool):
             return "true" if v else "false"

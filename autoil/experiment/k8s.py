@@ -32,8 +32,11 @@ from autoil.experiment.grid import Grid, dump_toml
 IMAGE = "autoil"
 GRID_DIR, RUNS_DIR, SECRETS_DIR = "/etc/autoil/grid", "/var/lib/autoil/grid", "/etc/autoil/zenoh"
 CLAIM = "autoil-grid-runs"
-ROLE_ITEMS = {"actor": ("client-actor.json5", "ca.pem", "checkpoint-signing.pub"),
-              "reset": ("client-reset.json5",), "operator": ("client-operator.json5",)}
+ROLE_ITEMS = {
+    "actor": ("client-actor.json5", "ca.pem", "checkpoint-signing.pub"),
+    "reset": ("client-reset.json5",),
+    "operator": ("client-operator.json5",),
+}
 """What the conductor's pod mounts from each role's secret (ca.pem once)."""
 
 
@@ -46,38 +49,81 @@ def resources(grid: Grid, endpoint: str, jobs: int, image: str = IMAGE) -> list[
     """The ConfigMap and the Job of ``grid`` (plain dicts, as YAML would load them)."""
     name = f"autoil-grid-{grid.name}".lower().replace("_", "-")[:52]
     labels = {"app.kubernetes.io/part-of": "autoil", "autoil/grid": name}
-    config_map = {"apiVersion": "v1", "kind": "ConfigMap",
-                  "metadata": {"name": name, "labels": labels},
-                  "data": {f"cell-{c.index}.toml": dump_toml(c.data) for c in grid.cells}}  # fmt: skip
+    config_map = {
+        "apiVersion": "v1",
+        "kind": "ConfigMap",
+        "metadata": {"name": name, "labels": labels},
+        "data": {f"cell-{c.index}.toml": dump_toml(c.data) for c in grid.cells},
+    }
     idx = "$(JOB_COMPLETION_INDEX)"
-    args = ["run", f"{GRID_DIR}/cell-{idx}.toml", "--out", f"{RUNS_DIR}/cells/k{idx}", "--resume",
-            "--connect", endpoint, "--fleet-secrets", SECRETS_DIR]  # fmt: skip
-    secrets = [{"secret": {"name": f"autoil-zenoh-{role}",
-                           "items": [{"key": k, "path": k} for k in items]}}
-               for role, items in ROLE_ITEMS.items()]  # fmt: skip
+    args = [
+        "run",
+        f"{GRID_DIR}/cell-{idx}.toml",
+        "--out",
+        f"{RUNS_DIR}/cells/k{idx}",
+        "--resume",
+        "--connect",
+        endpoint,
+        "--fleet-secrets",
+        SECRETS_DIR,
+    ]
+    secrets = [
+        {
+            "secret": {
+                "name": f"autoil-zenoh-{role}",
+                "items": [{"key": k, "path": k} for k in items],
+            }
+        }
+        for role, items in ROLE_ITEMS.items()
+    ]
     container = {
-        "name": "cell", "image": image, "args": args,
-        "env": [{"name": "JOB_COMPLETION_INDEX", "valueFrom": {"fieldRef": {
-            "fieldPath": "metadata.annotations['batch.kubernetes.io/job-completion-index']"}}},
-            {"name": "MUJOCO_GL", "value": "egl"}],
+        "name": "cell",
+        "image": image,
+        "args": args,
+        "env": [
+            {
+                "name": "JOB_COMPLETION_INDEX",
+                "valueFrom": {
+                    "fieldRef": {
+                        "fieldPath": (
+                            "metadata.annotations['batch.kubernetes.io/job-completion-index']"
+                        )
+                    }
+                },
+            },
+            {"name": "MUJOCO_GL", "value": "egl"},
+        ],
         "resources": {"requests": {"cpu": "2", "memory": "4Gi"}, "limits": {"memory": "8Gi"}},
-        "volumeMounts": [{"name": "grid", "mountPath": GRID_DIR, "readOnly": True},
-                         {"name": "zenoh", "mountPath": SECRETS_DIR, "readOnly": True},
-                         {"name": "runs", "mountPath": RUNS_DIR}],
-    }  # fmt: skip
-    job = {"apiVersion": "batch/v1", "kind": "Job", "metadata": {"name": name, "labels": labels},
-           "spec": {"completionMode": "Indexed", "completions": len(grid.cells),
-                    "parallelism": max(1, min(jobs, len(grid.cells))),
-                    "backoffLimit": 3 * len(grid.cells),
-                    "template": {"metadata": {"labels": labels}, "spec": {
-                        "restartPolicy": "OnFailure",
-                        "securityContext": {"runAsUser": 10001, "fsGroup": 10001},
-                        "containers": [container],
-                        "volumes": [{"name": "grid", "configMap": {"name": name}},
-                                    {"name": "zenoh", "projected": {"sources": secrets,
-                                                                    "defaultMode": 0o440}},
-                                    {"name": "runs", "persistentVolumeClaim": {
-                                        "claimName": CLAIM}}]}}}}  # fmt: skip
+        "volumeMounts": [
+            {"name": "grid", "mountPath": GRID_DIR, "readOnly": True},
+            {"name": "zenoh", "mountPath": SECRETS_DIR, "readOnly": True},
+            {"name": "runs", "mountPath": RUNS_DIR},
+        ],
+    }
+    job = {
+        "apiVersion": "batch/v1",
+        "kind": "Job",
+        "metadata": {"name": name, "labels": labels},
+        "spec": {
+            "completionMode": "Indexed",
+            "completions": len(grid.cells),
+            "parallelism": max(1, min(jobs, len(grid.cells))),
+            "backoffLimit": 3 * len(grid.cells),
+            "template": {
+                "metadata": {"labels": labels},
+                "spec": {
+                    "restartPolicy": "OnFailure",
+                    "securityContext": {"runAsUser": 10001, "fsGroup": 10001},
+                    "containers": [container],
+                    "volumes": [
+                        {"name": "grid", "configMap": {"name": name}},
+                        {"name": "zenoh", "projected": {"sources": secrets, "defaultMode": 0o440}},
+                        {"name": "runs", "persistentVolumeClaim": {"claimName": CLAIM}},
+                    ],
+                },
+            },
+        },
+    }
     return [config_map, job]
 
 

@@ -23,8 +23,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from autoil import stats
-from autoil.report import outcomes
+from autoil.results import stats
+from autoil.results.report import outcomes
 
 SEED_AXIS = "train.seed"
 FIGURES = ("initial_states.png", "trajectories.png", "success_per_round.png", "data_per_round.png")
@@ -58,23 +58,33 @@ def cell_result(out: Path, cell: dict[str, Any], rel: str = "") -> dict[str, Any
     pols = rep["policies"]
     final, first = pols[-1], pols[0]
     eff = rep.get("effort", {})
-    human_s = sum(float(eff.get(k, 0.0)) for k in ("human_demo_s", "operator_s",
-                                                   "guided_human_demo_s"))  # fmt: skip
-    row.update(final_round=final["round"], version=final["version"],
-               algorithm=final.get("algorithm"), final=_rate(final["evaluation"]),
-               round0=_rate(first["evaluation"]), data=final["data"] and {
-                   k: final["data"][k] for k in ("human", "autonomous")},
-               human_s=round(human_s, 2), resets=eff.get("resets"),
-               operator_s=eff.get("operator_s"), demo_s=eff.get("human_demo_s"),
-               wall_s=eff.get("wall_s"), run_id=rep.get("run_id"))  # fmt: skip
+    human_s = sum(
+        float(eff.get(k, 0.0)) for k in ("human_demo_s", "operator_s", "guided_human_demo_s")
+    )
+    row.update(
+        final_round=final["round"],
+        version=final["version"],
+        algorithm=final.get("algorithm"),
+        final=_rate(final["evaluation"]),
+        round0=_rate(first["evaluation"]),
+        data=final["data"] and {k: final["data"][k] for k in ("human", "autonomous")},
+        human_s=round(human_s, 2),
+        resets=eff.get("resets"),
+        operator_s=eff.get("operator_s"),
+        demo_s=eff.get("human_demo_s"),
+        wall_s=eff.get("wall_s"),
+        run_id=rep.get("run_id"),
+    )
     fr = row["final"]
-    row["success_per_human_minute"] = (round(fr["success_rate"] / (human_s / 60), 4)
-                                       if fr and human_s > 0 else None)  # fmt: skip
+    row["success_per_human_minute"] = (
+        round(fr["success_rate"] / (human_s / 60), 4) if fr and human_s > 0 else None
+    )
     row["_outcomes"] = outcomes(final["evaluation"])
     o0 = outcomes(first["evaluation"])
     if final is not first and o0 and row["_outcomes"] and set(o0) & set(row["_outcomes"]):
-        row["vs_round0"] = stats.compare(o0, row["_outcomes"], first_name="round 0",
-                                         second_name=f"round {final['round']}")  # fmt: skip
+        row["vs_round0"] = stats.compare(
+            o0, row["_outcomes"], first_name="round 0", second_name=f"round {final['round']}"
+        )
     row["figures"] = [f"{rel}/{f}" for f in FIGURES if (out / rel / f).exists()]
     variants = (final["evaluation"] or {}).get("variants") or {}
     row["variants"], row["_variant_outcomes"] = {}, {}
@@ -85,8 +95,11 @@ def cell_result(out: Path, cell: dict[str, Any], rel: str = "") -> dict[str, Any
         row["_variant_outcomes"][spec] = o
         if final is not first and o and o0 and set(o) & set(o0):
             row["variants"][spec]["vs_round0"] = stats.compare(
-                o0, o, first_name=f"round 0 on {spec}",
-                second_name=f"round {final['round']} on {spec}")  # fmt: skip
+                o0,
+                o,
+                first_name=f"round 0 on {spec}",
+                second_name=f"round {final['round']} on {spec}",
+            )
     return row
 
 
@@ -97,15 +110,22 @@ def seed_groups(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         if not r["done"] or not r.get("final"):
             continue
         axes = {k: v for k, v in r["axes"].items() if k != SEED_AXIS}
-        g = groups.setdefault(json.dumps(axes, sort_keys=True), {"axes": axes, "rates": [],
-                                                                   "cells": []})  # fmt: skip
+        g = groups.setdefault(
+            json.dumps(axes, sort_keys=True), {"axes": axes, "rates": [], "cells": []}
+        )
         g["rates"].append(r["final"]["success_rate"])
         g["cells"].append(r["id"])
     out = []
     for g in groups.values():
         rates = g.pop("rates")
-        out.append({**g, "n_seeds": len(rates), "mean": round(statistics.fmean(rates), 4),
-                    "sd": round(statistics.stdev(rates), 4) if len(rates) > 1 else None})
+        out.append(
+            {
+                **g,
+                "n_seeds": len(rates),
+                "mean": round(statistics.fmean(rates), 4),
+                "sd": round(statistics.stdev(rates), 4) if len(rates) > 1 else None,
+            }
+        )
     return out
 
 
@@ -146,15 +166,23 @@ def build(out: Path) -> dict[str, Any]:
         for spec, v in r.get("variants", {}).items():  # the same comparison per variant
             a, b = base.get("_variant_outcomes", {}).get(spec), r["_variant_outcomes"].get(spec)
             if a and b and set(a) & set(b):
-                v["vs_baseline"] = stats.compare(a, b, first_name=f"{base['id']} on {spec}",
-                                                 second_name=f"{r['id']} on {spec}")  # fmt: skip
+                v["vs_baseline"] = stats.compare(
+                    a, b, first_name=f"{base['id']} on {spec}", second_name=f"{r['id']} on {spec}"
+                )
     for r in rows:
         r.pop("_outcomes", None)
         r.pop("_variant_outcomes", None)
-    res = {"schema": 1, "name": man["name"], "generated_unix": time.time(), "axes": man["axes"],
-           "axis_order": order,
-           "baseline": base["id"], "sharing": man["sharing"], "cells": rows,
-           "done": sum(r["done"] for r in rows)}  # fmt: skip
+    res = {
+        "schema": 1,
+        "name": man["name"],
+        "generated_unix": time.time(),
+        "axes": man["axes"],
+        "axis_order": order,
+        "baseline": base["id"],
+        "sharing": man["sharing"],
+        "cells": rows,
+        "done": sum(r["done"] for r in rows),
+    }
     if SEED_AXIS in man["axes"]:
         res["seed_groups"] = seed_groups(rows)
     return res
@@ -163,8 +191,10 @@ def build(out: Path) -> dict[str, Any]:
 def _ci(x: dict[str, Any] | None) -> str:
     if not x:
         return "-"
-    return (f"{x['success_rate']:.2f} [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}] "
-            f"({x['successes']}/{x['trials']})")
+    return (
+        f"{x['success_rate']:.2f} [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}] "
+        f"({x['successes']}/{x['trials']})"
+    )
 
 
 def _diff(d: dict[str, Any] | None) -> str:
@@ -178,56 +208,83 @@ def _diff(d: dict[str, Any] | None) -> str:
 
 def markdown(res: dict[str, Any]) -> str:
     axes = list(res["axes"])
-    lines = [f"# Experiment {res['name']}", "",
-             f"{res['done']}/{len(res['cells'])} cells done; baseline {res['baseline']}; shared "
-             f"stages {'on' if res['sharing'] else 'off (--connect)'}. Success rates with their "
-             "95 % Wilson interval and (successes/n); differences paired on the evaluation seeds "
-             "both cells ran, with their 95 % interval, n and exact McNemar p.", "",
-             "| cell | " + " | ".join(axes) + " | final round | success | round 0 | vs round 0 "
-             "| vs baseline | human + auto episodes | human s | success / human-min |",
-             "|" + "---|" * (len(axes) + 9)]  # fmt: skip
+    lines = [
+        f"# Experiment {res['name']}",
+        "",
+        f"{res['done']}/{len(res['cells'])} cells done; baseline {res['baseline']}; shared "
+        f"stages {'on' if res['sharing'] else 'off (--connect)'}. Success rates with their "
+        "95 % Wilson interval and (successes/n); differences paired on the evaluation seeds "
+        "both cells ran, with their 95 % interval, n and exact McNemar p.",
+        "",
+        "| cell | " + " | ".join(axes) + " | final round | success | round 0 | vs round 0 "
+        "| vs baseline | human + auto episodes | human s | success / human-min |",
+        "|" + "---|" * (len(axes) + 9),
+    ]
     for r in res["cells"]:
         vals = " | ".join(str(r["axes"].get(a)) for a in axes)
         if not r["done"]:
             lines.append(f"| {r['id']} | {vals} | not finished |" + " |" * 7)
             continue
         d = r.get("data") or {}
-        lines.append(f"| {r['id']} | {vals} | {r['final_round']} | {_ci(r['final'])} | "
-                     f"{_ci(r['round0'])} | {_diff(r.get('vs_round0'))} | "
-                     f"{_diff(r.get('vs_baseline')) if r['id'] != res['baseline'] else 'baseline'} | "
-                     f"{d.get('human', '-')} + {d.get('autonomous', '-')} | {r['human_s']} | "
-                     f"{r['success_per_human_minute'] if r['success_per_human_minute'] is not None else '-'} |")  # fmt: skip
+        lines.append(
+            f"| {r['id']} | {vals} | {r['final_round']} | {_ci(r['final'])} | "
+            f"{_ci(r['round0'])} | {_diff(r.get('vs_round0'))} | "
+            f"{_diff(r.get('vs_baseline')) if r['id'] != res['baseline'] else 'baseline'} | "
+            f"{d.get('human', '-')} + {d.get('autonomous', '-')} | {r['human_s']} | "
+            f"{r['success_per_human_minute'] if r['success_per_human_minute'] is not None else '-'}"
+            " |"
+        )
     if res.get("seed_groups"):
         others = [a for a in axes if a != SEED_AXIS]
-        lines += ["", "## Over training seeds", "",
-                  "| " + " | ".join(others or ["setting"]) + " | seeds | mean success | sd | cells |",
-                  "|" + "---|" * (max(1, len(others)) + 4)]  # fmt: skip
+        lines += [
+            "",
+            "## Over training seeds",
+            "",
+            "| " + " | ".join(others or ["setting"]) + " | seeds | mean success | sd | cells |",
+            "|" + "---|" * (max(1, len(others)) + 4),
+        ]
         for g in res["seed_groups"]:
             vals = " | ".join(str(g["axes"].get(a)) for a in others) or "base"
             sd = "-" if g["sd"] is None else f"{g['sd']:.3f}"
-            lines.append(f"| {vals} | {g['n_seeds']} | {g['mean']:.3f} | {sd} | "
-                         f"{', '.join(g['cells'])} |")  # fmt: skip
+            lines.append(
+                f"| {vals} | {g['n_seeds']} | {g['mean']:.3f} | {sd} | {', '.join(g['cells'])} |"
+            )
     others = [a for a in axes if a != SEED_AXIS]
     if len(others) == 2 and SEED_AXIS not in axes:
         rows_v, cols_v = res["axes"][others[0]], res["axes"][others[1]]
-        by = {(json.dumps(r["axes"][others[0]]), json.dumps(r["axes"][others[1]])): r
-              for r in res["cells"]}  # fmt: skip
-        lines += ["", f"## {others[0]} (rows) by {others[1]} (columns)", "",
-                  f"| {others[0]} | " + " | ".join(str(c) for c in cols_v) + " |",
-                  "|" + "---|" * (len(cols_v) + 1)]  # fmt: skip
+        by = {
+            (json.dumps(r["axes"][others[0]]), json.dumps(r["axes"][others[1]])): r
+            for r in res["cells"]
+        }
+        lines += [
+            "",
+            f"## {others[0]} (rows) by {others[1]} (columns)",
+            "",
+            f"| {others[0]} | " + " | ".join(str(c) for c in cols_v) + " |",
+            "|" + "---|" * (len(cols_v) + 1),
+        ]
         for rv in rows_v:
             cells = [by.get((json.dumps(rv), json.dumps(cv))) for cv in cols_v]
-            lines.append(f"| {rv} | " + " | ".join(_ci(c.get("final")) if c and c["done"]
-                                                   else "-" for c in cells) + " |")  # fmt: skip
+            lines.append(
+                f"| {rv} | "
+                + " | ".join(_ci(c.get("final")) if c and c["done"] else "-" for c in cells)
+                + " |"
+            )
     lines += variant_lines(res)
     figs = [(r["id"], f) for r in res["cells"] for f in r.get("figures", [])]
     if figs:
-        lines += ["", "## Each cell's figures", "",
-                  "Initial states and end-effector paths of each cell's episodes, and its "
-                  "success and data per round (`autoil plot`, written by its run):", ""]  # fmt: skip
+        lines += [
+            "",
+            "## Each cell's figures",
+            "",
+            "Initial states and end-effector paths of each cell's episodes, and its "
+            "success and data per round (`autoil plot`, written by its run):",
+            "",
+        ]
         for cid in dict.fromkeys(c for c, _ in figs):
-            lines.append(f"- {cid}: " + ", ".join(f"[{Path(f).stem}]({f})" for c, f in figs
-                                                  if c == cid))  # fmt: skip
+            lines.append(
+                f"- {cid}: " + ", ".join(f"[{Path(f).stem}]({f})" for c, f in figs if c == cid)
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -238,11 +295,17 @@ def variant_lines(res: dict[str, Any]) -> list[str]:
     if not specs:
         return []
     axes = list(res["axes"])
-    lines = ["", "## Out of distribution", "",
-             "Each cell's final policy on the same seeded trials from each evaluation variant "
-             "(actors.sim.variants), with the paired differences on that variant's trials.", "",
-             "| cell | " + " | ".join(axes) + " | evaluated on | success | round 0 | vs round 0 | "
-             "vs baseline |", "|" + "---|" * (len(axes) + 6)]  # fmt: skip
+    lines = [
+        "",
+        "## Out of distribution",
+        "",
+        "Each cell's final policy on the same seeded trials from each evaluation variant "
+        "(actors.sim.variants), with the paired differences on that variant's trials.",
+        "",
+        "| cell | " + " | ".join(axes) + " | evaluated on | success | round 0 | vs round 0 | "
+        "vs baseline |",
+        "|" + "---|" * (len(axes) + 6),
+    ]
     for r in res["cells"]:
         for spec in specs:
             v = r.get("variants", {}).get(spec)
@@ -250,8 +313,10 @@ def variant_lines(res: dict[str, Any]) -> list[str]:
                 continue
             vals = " | ".join(str(r["axes"].get(a)) for a in axes)
             base = "baseline" if r["id"] == res["baseline"] else _diff(v.get("vs_baseline"))
-            lines.append(f"| {r['id']} | {vals} | `{spec}` | {_ci(v['final'])} | "
-                         f"{_ci(v['round0'])} | {_diff(v.get('vs_round0'))} | {base} |")
+            lines.append(
+                f"| {r['id']} | {vals} | `{spec}` | {_ci(v['final'])} | "
+                f"{_ci(v['round0'])} | {_diff(v.get('vs_round0'))} | {base} |"
+            )
     return lines
 
 
@@ -266,8 +331,10 @@ def plot(res: dict[str, Any], path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = [f"{r['id']}\n" + "\n".join(f"{k.rsplit('.', 1)[-1]}={v}" for k, v in r["axes"].items())
-              for r in done]  # fmt: skip
+    labels = [
+        f"{r['id']}\n" + "\n".join(f"{k.rsplit('.', 1)[-1]}={v}" for k, v in r["axes"].items())
+        for r in done
+    ]
     widest = max(len(line) for label in labels for line in label.split("\n"))
     per_bar = max(1.1, 0.055 * widest + 0.2)  # inches: a 7-pt label line of ``widest`` characters
     fig, ax = plt.subplots(figsize=(max(4.0, per_bar * len(done) + 1), 3.6))
@@ -279,8 +346,10 @@ def plot(res: dict[str, Any], path: Path) -> Path | None:
         xs = [i + (j - (len(series) - 1) / 2) * width for i, r in enumerate(done) if r.get(key)]
         rs = [r[key] for r in done if r.get(key)]
         rates = [x["success_rate"] for x in rs]
-        err = [[v - x["ci95"][0] for v, x in zip(rates, rs)],
-               [x["ci95"][1] - v for v, x in zip(rates, rs)]]  # fmt: skip
+        err = [
+            [v - x["ci95"][0] for v, x in zip(rates, rs)],
+            [x["ci95"][1] - v for v, x in zip(rates, rs)],
+        ]
         ax.bar(xs, rates, width, yerr=err, capsize=3, color=color, label=name)
     ax.set_xticks(range(len(done)), labels, fontsize=7)
     ax.set_ylim(0, 1.05)
@@ -300,9 +369,10 @@ def write(out: Path) -> dict[str, Any]:
     res = build(out)
     png = plot(res, out / "success.png")
     res["figures"] = [png.name] if png else []
-    for name, text in (("results.json", json.dumps(res, indent=1, sort_keys=True)),
-                       ("results.md", markdown(res) + (f"\n![success per cell]({png.name})\n"
-                                                        if png else ""))):  # fmt: skip
+    for name, text in (
+        ("results.json", json.dumps(res, indent=1, sort_keys=True)),
+        ("results.md", markdown(res) + (f"\n![success per cell]({png.name})\n" if png else "")),
+    ):
         tmp = out / f".{name}.tmp"
         tmp.write_text(text)
         os.replace(tmp, out / name)

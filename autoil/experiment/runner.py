@@ -42,14 +42,24 @@ def progress_line(p: dict[str, Any]) -> str:
     eta = "after the first cell" if p.get("eta_s") is None else f"~{p['eta_s'] / 60:.0f} min"
     now = ", ".join(f"{k} {v}" for k, v in p["running"].items())
     so_far = f"{p['elapsed_s'] / 60:.0f} min so far, " if "elapsed_s" in p else ""
-    return (f"grid {p['name']}: {len(p['done'])}/{p['cells']} done, {len(p['running'])} running"
-            f"{f' ({now})' if now else ''}, {len(p['queued'])} queued, {len(p['failed'])} "
-            f"failed; {so_far}ETA {eta}")  # fmt: skip
+    return (
+        f"grid {p['name']}: {len(p['done'])}/{p['cells']} done, {len(p['running'])} running"
+        f"{f' ({now})' if now else ''}, {len(p['queued'])} queued, {len(p['failed'])} "
+        f"failed; {so_far}ETA {eta}"
+    )
 
 
 class GridRunner:
-    def __init__(self, grid: Grid, out: Path, *, resume: bool = False, jobs: int = 1,
-                 connect: tuple[str, ...] = (), layout: str = "local"):  # fmt: skip
+    def __init__(
+        self,
+        grid: Grid,
+        out: Path,
+        *,
+        resume: bool = False,
+        jobs: int = 1,
+        connect: tuple[str, ...] = (),
+        layout: str = "local",
+    ):
         """``layout``: ``local`` (cells run here, DIR/cells/cNNN) or ``k8s`` (an Indexed Job
         runs them, DIR/cells/k<i>: autoil.experiment.k8s); recorded in experiment.json."""
         if jobs < 1:
@@ -63,32 +73,53 @@ class GridRunner:
         manifest = self.out / "experiment.json"
         if manifest.exists():
             if not resume:
-                raise ConfigError(f"{self.out} already holds an experiment: pass --resume to "
-                                  "continue it, or choose another --out")  # fmt: skip
+                raise ConfigError(
+                    f"{self.out} already holds an experiment: pass --resume to "
+                    "continue it, or choose another --out"
+                )
             old = json.loads(manifest.read_text())
             if old.get("grid_hash") != grid.hash():
-                raise ConfigError(f"{grid.path} differs from the grid this experiment started "
-                                  "with; resume with the same file, or start a new --out")  # fmt: skip
+                raise ConfigError(
+                    f"{grid.path} differs from the grid this experiment started "
+                    "with; resume with the same file, or start a new --out"
+                )
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "cells").mkdir(exist_ok=True)
         (self.out / "grid.toml").write_text(grid.text)
         for cell in grid.cells:
             (self.out / "cells" / f"{cell.id}.toml").write_text(
                 f"# cell {cell.id} of grid {grid.name} ({grid.path.name}): {grid.base.name} with "
-                f"[set] and {cell.label()}; written by autoil experiment\n" + dump_toml(cell.data))
+                f"[set] and {cell.label()}; written by autoil experiment\n" + dump_toml(cell.data)
+            )
         tmp = manifest.with_suffix(".tmp")
         tmp.write_text(json.dumps(self.manifest(), indent=1, sort_keys=True))
         os.replace(tmp, manifest)
 
     def manifest(self) -> dict[str, Any]:
         g = self.grid
-        return {"name": g.name, "grid": str(g.path), "base": str(g.base), "grid_hash": g.hash(),
-                "axes": g.axes, "axis_order": list(g.axes), "baseline": g.baseline,
-                "sharing": self.sharing, "layout": self.layout,
-                "connect": list(self.connect),
-                "cells": [{"id": c.id, "index": c.index, "axes": c.axes, "keys": c.keys,
-                           "fork": vars(self.forks[c.index]) if c.index in self.forks else None,
-                           "snapshots": self.snaps.get(c.index, {})} for c in g.cells]}  # fmt: skip
+        return {
+            "name": g.name,
+            "grid": str(g.path),
+            "base": str(g.base),
+            "grid_hash": g.hash(),
+            "axes": g.axes,
+            "axis_order": list(g.axes),
+            "baseline": g.baseline,
+            "sharing": self.sharing,
+            "layout": self.layout,
+            "connect": list(self.connect),
+            "cells": [
+                {
+                    "id": c.id,
+                    "index": c.index,
+                    "axes": c.axes,
+                    "keys": c.keys,
+                    "fork": vars(self.forks[c.index]) if c.index in self.forks else None,
+                    "snapshots": self.snaps.get(c.index, {}),
+                }
+                for c in g.cells
+            ],
+        }
 
     # -- one cell ------------------------------------------------------------------------------
     def run_dir(self, i: int) -> Path:
@@ -107,8 +138,15 @@ class GridRunner:
 
     def command(self, i: int) -> list[str]:
         cell, run = self.grid.cells[i], self.run_dir(i)
-        cmd = [sys.executable, "-m", "autoil.cli", "run", str(self.out / "cells" / f"{cell.id}.toml"),
-               "--out", str(run)]  # fmt: skip
+        cmd = [
+            sys.executable,
+            "-m",
+            "autoil.cli",
+            "run",
+            str(self.out / "cells" / f"{cell.id}.toml"),
+            "--out",
+            str(run),
+        ]
         fork = self.forks.get(i)
         if (run / "state.json").exists():
             cmd.append("--resume")
@@ -140,9 +178,11 @@ class GridRunner:
         because a cell they fork from failed)."""
         n = len(self.grid.cells)
         queued = [i for i in range(n) if not self.done(i)]
-        say(f"grid {self.grid.name}: {n} cells, {n - len(queued)} done, {len(queued)} to run, "
+        say(
+            f"grid {self.grid.name}: {n} cells, {n - len(queued)} done, {len(queued)} to run, "
             f"{self.jobs} at a time; sharing {'on' if self.sharing else 'off (--connect)'}; "
-            f"out {self.out}")  # fmt: skip
+            f"out {self.out}"
+        )
         running: dict[int, tuple[subprocess.Popen, float]] = {}
         failed: list[int] = []
         walls: list[float] = []
@@ -155,34 +195,52 @@ class GridRunner:
                     del running[i]
                     if proc.returncode == 0 and self.done(i):
                         walls.append(time.monotonic() - started)
-                        say(f"cell {self.grid.cells[i].id} ({self.grid.cells[i].label()}) done "
-                            f"in {walls[-1]:.0f} s")  # fmt: skip
+                        say(
+                            f"cell {self.grid.cells[i].id} ({self.grid.cells[i].label()}) done "
+                            f"in {walls[-1]:.0f} s"
+                        )
                     else:
                         failed.append(i)
-                        say(f"cell {self.grid.cells[i].id} FAILED (exit {proc.returncode}); "
-                            f"its log: {self.out / 'cells' / (self.grid.cells[i].id + '.log')}")  # fmt: skip
+                        say(
+                            f"cell {self.grid.cells[i].id} FAILED (exit {proc.returncode}); "
+                            f"its log: {self.out / 'cells' / (self.grid.cells[i].id + '.log')}"
+                        )
                     last = 0.0
                 for i in [i for i in queued if self.blocked(i, failed)]:
                     queued.remove(i)
                     failed.append(i)
-                    say(f"cell {self.grid.cells[i].id} cannot start: cell "
-                        f"c{self.forks[i].source:03d}, whose snapshot it forks from, failed")  # fmt: skip
+                    say(
+                        f"cell {self.grid.cells[i].id} cannot start: cell "
+                        f"c{self.forks[i].source:03d}, whose snapshot it forks from, failed"
+                    )
                 for i in [i for i in queued if self.ready(i)][: self.jobs - len(running)]:
                     queued.remove(i)
                     fork = self.forks.get(i)
                     forking = fork is not None and not (self.run_dir(i) / "state.json").exists()
-                    log = open(self.out / "cells" / f"{self.grid.cells[i].id}.log", "ab")  # noqa: SIM115
+                    log = open(self.out / "cells" / f"{self.grid.cells[i].id}.log", "ab")
                     env = dict(os.environ, PYTHONUNBUFFERED="1")
-                    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO),
-                                                                      env.get("PYTHONPATH")]))  # fmt: skip
-                    running[i] = (subprocess.Popen(self.command(i), stdout=log,
-                                                   stderr=subprocess.STDOUT, env=env,
-                                                   preexec_fn=_die_with_parent(signal.SIGTERM)),
-                                  time.monotonic())  # fmt: skip
+                    env["PYTHONPATH"] = os.pathsep.join(
+                        filter(None, [str(REPO), env.get("PYTHONPATH")])
+                    )
+                    running[i] = (
+                        subprocess.Popen(
+                            self.command(i),
+                            stdout=log,
+                            stderr=subprocess.STDOUT,
+                            env=env,
+                            preexec_fn=_die_with_parent(signal.SIGTERM),
+                        ),
+                        time.monotonic(),
+                    )
                     log.close()
-                    say(f"cell {self.grid.cells[i].id} ({self.grid.cells[i].label()}) started"
-                        + (f", forked after {fork.stage} of c{fork.source:03d}" if forking and
-                           fork else ""))  # fmt: skip
+                    say(
+                        f"cell {self.grid.cells[i].id} ({self.grid.cells[i].label()}) started"
+                        + (
+                            f", forked after {fork.stage} of c{fork.source:03d}"
+                            if forking and fork
+                            else ""
+                        )
+                    )
                     last = 0.0
                 if queued and not running and not any(self.ready(i) for i in queued):
                     f = self.forks[queued[0]]
@@ -190,7 +248,8 @@ class GridRunner:
                         f"cell {self.grid.cells[queued[0]].id} waits for the snapshot "
                         f"{self.snapshot_dir(f.key)} of cell c{f.source:03d} after {f.stage}, "
                         f"which finished without it (was shared/ deleted?); remove "
-                        f"{self.run_dir(f.source)} and run again with --resume to redo that cell")  # fmt: skip
+                        f"{self.run_dir(f.source)} and run again with --resume to redo that cell"
+                    )
                 now = time.monotonic()
                 if last == 0.0 or now - written >= PROGRESS_FILE_S:  # a change, or a while since
                     self.write_progress(queued, running, failed, walls)
@@ -207,7 +266,7 @@ class GridRunner:
 
     def blocked(self, i: int, failed: list[int]) -> bool:
         fork = self.forks.get(i)
-        return (fork is not None and fork.source in failed and not self.ready(i))
+        return fork is not None and fork.source in failed and not self.ready(i)
 
     def eta_s(self, left: int, walls: list[float]) -> float | None:
         """Seconds until the grid is done, from the mean wall of the cells finished so far."""
@@ -215,23 +274,39 @@ class GridRunner:
             return None
         return sum(walls) / len(walls) * left / max(1, min(self.jobs, left))
 
-    def progress(self, queued: list[int], running: dict, failed: list[int], walls: list[float],
-                 elapsed: float) -> None:  # fmt: skip
-        say(progress_line({**self.snapshot_of(queued, running, failed, walls),
-                           "elapsed_s": elapsed}))  # fmt: skip
+    def progress(
+        self,
+        queued: list[int],
+        running: dict,
+        failed: list[int],
+        walls: list[float],
+        elapsed: float,
+    ) -> None:
+        say(
+            progress_line(
+                {**self.snapshot_of(queued, running, failed, walls), "elapsed_s": elapsed}
+            )
+        )
 
-    def snapshot_of(self, queued: list[int], running: dict, failed: list[int],
-                    walls: list[float]) -> dict[str, Any]:  # fmt: skip
+    def snapshot_of(
+        self, queued: list[int], running: dict, failed: list[int], walls: list[float]
+    ) -> dict[str, Any]:
         ids = [c.id for c in self.grid.cells]
-        return {"name": self.grid.name, "cells": len(ids), "pid": os.getpid(),
-                "done": [ids[i] for i in range(len(ids)) if self.done(i)],
-                "running": {ids[i]: self.stage_of(i) for i in running},
-                "queued": [ids[i] for i in queued], "failed": [ids[i] for i in failed],
-                "eta_s": self.eta_s(len(queued) + len(running), walls),
-                "updated_unix": time.time()}  # fmt: skip
+        return {
+            "name": self.grid.name,
+            "cells": len(ids),
+            "pid": os.getpid(),
+            "done": [ids[i] for i in range(len(ids)) if self.done(i)],
+            "running": {ids[i]: self.stage_of(i) for i in running},
+            "queued": [ids[i] for i in queued],
+            "failed": [ids[i] for i in failed],
+            "eta_s": self.eta_s(len(queued) + len(running), walls),
+            "updated_unix": time.time(),
+        }
 
-    def write_progress(self, queued: list[int], running: dict, failed: list[int],
-                       walls: list[float]) -> None:  # fmt: skip
+    def write_progress(
+        self, queued: list[int], running: dict, failed: list[int], walls: list[float]
+    ) -> None:
         """``DIR/progress.json`` (``autoil status --experiment DIR`` shows it)."""
         tmp = self.out / ".progress.tmp"
         tmp.write_text(json.dumps(self.snapshot_of(queued, running, failed, walls)))

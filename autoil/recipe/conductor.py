@@ -15,8 +15,13 @@ from typing import Any
 
 from autoil.recipe import stages as stages_mod
 from autoil.recipe import strategies
-from autoil.recipe.config import (RecipeConfig, RecipeError, RunState, batch_reset_seed0,
-                                  check_algorithm_b)  # fmt: skip
+from autoil.recipe.config import (
+    RecipeConfig,
+    RecipeError,
+    RunState,
+    batch_reset_seed0,
+    check_algorithm_b,
+)
 from autoil.recipe.keys import copy_run, fork, snapshots_owed, stage_keys
 from autoil.recipe.procs import Procs, say
 from bus import config as cfglib
@@ -27,11 +32,20 @@ from bus.errors import BusError, ConfigError
 class Conductor:
     """Runs the stages of one run directory."""
 
-    def __init__(self, config_path: Path, out: Path, *, resume: bool = False,
-                 connect: tuple[str, ...] = (), telemetry: bool = False,
-                 bus_args: tuple[str, ...] = (), secrets: Path | None = None,
-                 public_key: Path | None = None, fork_from: Path | None = None,
-                 snapshots: dict[str, Path] | None = None):  # fmt: skip
+    def __init__(
+        self,
+        config_path: Path,
+        out: Path,
+        *,
+        resume: bool = False,
+        connect: tuple[str, ...] = (),
+        telemetry: bool = False,
+        bus_args: tuple[str, ...] = (),
+        secrets: Path | None = None,
+        public_key: Path | None = None,
+        fork_from: Path | None = None,
+        snapshots: dict[str, Path] | None = None,
+    ):
         """``fork_from``: start a new run as a copy of that snapshot of another run's first
         stages (:func:`autoil.recipe.keys.fork`); ``snapshots``: {stage: DIR}, leave a snapshot
         of this run in DIR right after that stage (``autoil experiment`` shares it)."""
@@ -57,28 +71,37 @@ class Conductor:
 
         self.eval_horizon = self.recipe.eval_horizon or reference_horizon(self.recipe.task)
         """Steps of every evaluation trial (recorded in the evaluation records)."""
-        self.human_file = str(Path(self.recipe.human_file).resolve()) if (
-            self.recipe.human_file) else ""  # fmt: skip
+        self.human_file = (
+            str(Path(self.recipe.human_file).resolve()) if (self.recipe.human_file) else ""
+        )
         if self.recipe.human == "robomimic":
             self._check_human_file()
         self.connect, self.telemetry, self.bus_args = connect, telemetry, bus_args
         self.secrets = Path(secrets) if secrets is not None else None
         if self.secrets is not None:
-            missing = [r for r in ("actor", "reset", "operator")
-                       if not (self.secrets / f"client-{r}.json5").is_file()]  # fmt: skip
+            missing = [
+                r
+                for r in ("actor", "reset", "operator")
+                if not (self.secrets / f"client-{r}.json5").is_file()
+            ]
             if missing:
-                raise ConfigError(f"--fleet-secrets {self.secrets}: no client-{missing[0]}.json5 "
-                                  "(make them with broker_cfg/make_fleet_secrets.py)")  # fmt: skip
+                raise ConfigError(
+                    f"--fleet-secrets {self.secrets}: no client-{missing[0]}.json5 "
+                    "(make them with broker_cfg/make_fleet_secrets.py)"
+                )
         self.state_path = self.out / "state.json"
-        chash = cfglib.config_hash({"recipe": self.recipe, "experiment": self.experiment}
-                                   | ({"b": self.experiment_b} if self.experiment_b else {}))
+        chash = cfglib.config_hash(
+            {"recipe": self.recipe, "experiment": self.experiment}
+            | ({"b": self.experiment_b} if self.experiment_b else {})
+        )
         self.keys = stage_keys(self.data, self.recipe.stages())
         """{stage: key}: what each stage's outputs depend on (autoil.recipe.keys)."""
         self.snapshots = {k: Path(v).resolve() for k, v in (snapshots or {}).items()}
         unknown = sorted(set(self.snapshots) - set(self.keys))
         if unknown:
-            raise ConfigError(f"--snapshot-after {unknown[0]}: not a stage of this run "
-                              f"({', '.join(self.keys)})")  # fmt: skip
+            raise ConfigError(
+                f"--snapshot-after {unknown[0]}: not a stage of this run ({', '.join(self.keys)})"
+            )
         if fork_from is not None and not self.state_path.exists():
             brought = fork(Path(fork_from), self.out, self.keys, chash)
             say(f"forked from {fork_from}: {', '.join(brought) or 'no stages'} shared")
@@ -86,13 +109,17 @@ class Conductor:
         self.out.mkdir(parents=True, exist_ok=True)
         if self.state_path.exists():
             if not resume:
-                raise RecipeError(f"{self.out} already holds a run (state.json): pass --resume to "
-                                  "continue it, or choose another --out")  # fmt: skip
+                raise RecipeError(
+                    f"{self.out} already holds a run (state.json): pass --resume to "
+                    "continue it, or choose another --out"
+                )
             self.state = RunState.load(self.state_path)
             if self.state.config_hash != chash:
-                raise RecipeError(f"{self.config_path} differs from the config this run started "
-                                  f"with (hash {self.state.config_hash}, now {chash}); resume "
-                                  "with the same file, or start a new --out")  # fmt: skip
+                raise RecipeError(
+                    f"{self.config_path} differs from the config this run started "
+                    f"with (hash {self.state.config_hash}, now {chash}); resume "
+                    "with the same file, or start a new --out"
+                )
         else:
             self.state = RunState(f"{self.recipe.name}-{time.strftime('%Y%m%d-%H%M%S')}", chash)
             self.state.save(self.state_path)
@@ -120,8 +147,8 @@ class Conductor:
         import h5py
 
         from actors.actor import ActorConfig
-        from autoil.robomimic_import import file_cell_config
-        from autoil.robomimic_io import RobomimicFileError
+        from autoil.formats.robomimic_import import file_cell_config
+        from autoil.formats.robomimic_io import RobomimicFileError
 
         cells = cfglib.load(ActorConfig, self.data, "actor").action_space
         try:
@@ -132,11 +159,13 @@ class Conductor:
         except (OSError, RobomimicFileError) as exc:
             raise ConfigError(f"recipe.human_file {self.human_file}: {exc}") from exc
         if demos != cells:
-            raise ConfigError(f"recipe.human_file {self.human_file}: its demos act in {demos} "
-                              f"actions, the recipe's cells take {cells} ones ([actor] "
-                              "action_space): a policy trained on them could not drive the "
-                              "cells. Set [actor] action_space = "
-                              f'"{demos}", or record the demos in {cells} actions')  # fmt: skip
+            raise ConfigError(
+                f"recipe.human_file {self.human_file}: its demos act in {demos} "
+                f"actions, the recipe's cells take {cells} ones ([actor] "
+                "action_space): a policy trained on them could not drive the "
+                "cells. Set [actor] action_space = "
+                f'"{demos}", or record the demos in {cells} actions'
+            )
 
     # -- services -------------------------------------------------------------------------------
     def bus_flags(self, role: str = "operator", cell: str = "") -> list[str]:
@@ -159,33 +188,73 @@ class Conductor:
                 generate_keypair(keys)  # a new run (a run started unsigned stays unsigned)
             signed = (keys / f"{KEY_NAME}.key").exists()
             self.public_key = keys / f"{KEY_NAME}.pub" if signed else None
-            sign = ["--set", f'learner.signing_key="{keys / (KEY_NAME + ".key")}"'] if signed else []
+            sign = (
+                ["--set", f'learner.signing_key="{keys / (KEY_NAME + ".key")}"'] if signed else []
+            )
             # the store keeps only the checkpoints the run's learner signed
-            signed_only = (["--set", f'store.checkpoint_public_key="{self.public_key}"']
-                           if signed else [])  # fmt: skip
-            self.procs.start("store", "store", "--root", str(self.out / "store"), "--listen",
-                             self.endpoint, *cfg, *self.bus_args, *signed_only,
-                             wait_for="serving")  # fmt: skip
+            signed_only = (
+                ["--set", f'store.checkpoint_public_key="{self.public_key}"'] if signed else []
+            )
+            self.procs.start(
+                "store",
+                "store",
+                "--root",
+                str(self.out / "store"),
+                "--listen",
+                self.endpoint,
+                *cfg,
+                *self.bus_args,
+                *signed_only,
+                wait_for="serving",
+            )
             self.procs.start("success", "success", *self.bus_flags(), *cfg, wait_for="tagging")
-            self.procs.start("learner", "learner", *cfg, "--work-dir", str(self.out / "learner"),
-                             *sign, *self.bus_flags(), wait_for="serving")  # fmt: skip
+            self.procs.start(
+                "learner",
+                "learner",
+                *cfg,
+                "--work-dir",
+                str(self.out / "learner"),
+                *sign,
+                *self.bus_flags(),
+                wait_for="serving",
+            )
             self.services = ["store", "success", "learner"]
             if self.experiment_b is not None:  # algorithm B: a learner of its own
-                self.procs.start("learner-b", "learner", *cfg, "--variant", "b", "--id",
-                                 "learner-b", "--work-dir", str(self.out / "learner-b"), *sign,
-                                 *self.bus_flags(), wait_for="serving")  # fmt: skip
+                self.procs.start(
+                    "learner-b",
+                    "learner",
+                    *cfg,
+                    "--variant",
+                    "b",
+                    "--id",
+                    "learner-b",
+                    "--work-dir",
+                    str(self.out / "learner-b"),
+                    *sign,
+                    *self.bus_flags(),
+                    wait_for="serving",
+                )
                 self.services.append("learner-b")
-            say(f"services up on {self.endpoint} (store {self.out / 'store'}, logs "
-                f"{self.procs.logs})")  # fmt: skip
+            say(
+                f"services up on {self.endpoint} (store {self.out / 'store'}, logs "
+                f"{self.procs.logs})"
+            )
         if self.telemetry:  # one Rerun recording of the whole run: DIR/telemetry.rrd
             from telemetry.embedded import viewer_args
 
             fleet = cfglib.load(BusConfig, self.data, "bus").fleet
-            self.procs.start("viewer", *viewer_args(self.endpoint, fleet, self.state.run_id,
-                                                    save=self.out / "telemetry.rrd"),
-                             *self.bus_flags()[2:], wait_for="recording")  # fmt: skip
-            say(f"telemetry: {self.out / 'telemetry.rrd'} (live: autoil viewer --spawn "
-                f"--connect {self.endpoint})")  # fmt: skip
+            self.procs.start(
+                "viewer",
+                *viewer_args(
+                    self.endpoint, fleet, self.state.run_id, save=self.out / "telemetry.rrd"
+                ),
+                *self.bus_flags()[2:],
+                wait_for="recording",
+            )
+            say(
+                f"telemetry: {self.out / 'telemetry.rrd'} (live: autoil viewer --spawn "
+                f"--connect {self.endpoint})"
+            )
         from bus.messages import OperatorRequest, Telemetry
         from bus.session import Bus
 
@@ -193,24 +262,37 @@ class Conductor:
         if self.secrets is not None:
             zcfg = str(self.secrets / "client-operator.json5")
         bus_cfg = dataclasses.replace(  # the file's [bus] table (e.g. the fleet name) too
-            cfglib.load(BusConfig, self.data, "bus"), connect=(self.endpoint,),
-            mode="client" if self.connect else "peer", zenoh_config=zcfg)  # fmt: skip
+            cfglib.load(BusConfig, self.data, "bus"),
+            connect=(self.endpoint,),
+            mode="client" if self.connect else "peer",
+            zenoh_config=zcfg,
+        )
         self.bus = Bus(bus_cfg, "recipe", f"recipe-{os.getpid()}")
-        self.bus.subscribe(self.bus.keys.telemetry_stream_all("train"), Telemetry,
-                           lambda _k, t: self.train_progress.update(t.scalars,
-                                                                    _at=time.monotonic()))  # fmt: skip
-        self.bus.subscribe(self.bus.keys.operator_requests_all(), OperatorRequest,
-                           lambda _k, req: self._operator_needed(req))  # fmt: skip
+        self.bus.subscribe(
+            self.bus.keys.telemetry_stream_all("train"),
+            Telemetry,
+            lambda _k, t: self.train_progress.update(t.scalars, _at=time.monotonic()),
+        )
+        self.bus.subscribe(
+            self.bus.keys.operator_requests_all(),
+            OperatorRequest,
+            lambda _k, req: self._operator_needed(req),
+        )
         self._wait_for_roles(("store", "learner", "success"))
         self.wait_for_learners()
 
     def _operator_needed(self, req: Any) -> None:
         """Print the request; in simulation, resolve it after ``sim_operator_s``."""
         s = self.recipe.sim_operator_s
-        say(f"  operator needed at {req.cell}: {req.reason[:200]} ("
-            + (f"a simulated operator resolves it in {s:g} s)" if s else
-               f"resolve it with: autoil operator --resolve {req.request_id} --seconds S "
-               f"--connect {self.endpoint})"))  # fmt: skip
+        say(
+            f"  operator needed at {req.cell}: {req.reason[:200]} ("
+            + (
+                f"a simulated operator resolves it in {s:g} s)"
+                if s
+                else f"resolve it with: autoil operator --resolve {req.request_id} --seconds S "
+                f"--connect {self.endpoint})"
+            )
+        )
         if s:
             timer = threading.Timer(s, self._resolve, (req.request_id, s))
             timer.daemon = True
@@ -222,9 +304,16 @@ class Conductor:
         if self.bus is None:
             return
         with contextlib.suppress(BusError, AttributeError):
-            self.bus.put(self.bus.keys.operator_resolution(request_id), OperatorResolution(
-                request_id=request_id, operator="simulated-operator", seconds=seconds,
-                note="autoil run: recipe.sim_operator_s", t_unix_ns=time.time_ns()))  # fmt: skip
+            self.bus.put(
+                self.bus.keys.operator_resolution(request_id),
+                OperatorResolution(
+                    request_id=request_id,
+                    operator="simulated-operator",
+                    seconds=seconds,
+                    note="autoil run: recipe.sim_operator_s",
+                    t_unix_ns=time.time_ns(),
+                ),
+            )
 
     def _wait_for_roles(self, roles: tuple[str, ...], timeout_s: float = 60.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -235,9 +324,11 @@ class Conductor:
                 return
             self.procs.check(self.services)
             if time.monotonic() > deadline:
-                raise RecipeError(f"no {', '.join(missing)} on the bus at {self.endpoint} after "
-                                  f"{timeout_s:.0f} s: start them (see deploy/README.md) or run "
-                                  "without --connect")  # fmt: skip
+                raise RecipeError(
+                    f"no {', '.join(missing)} on the bus at {self.endpoint} after "
+                    f"{timeout_s:.0f} s: start them (see deploy/README.md) or run "
+                    "without --connect"
+                )
             time.sleep(0.3)
 
     def learners_needed(self) -> dict[str, str]:
@@ -267,11 +358,14 @@ class Conductor:
                 start = "; ".join(
                     f"'{p}' ({need[p]}): autoil learner --config {self.config_path}"
                     + (" --variant b --id learner-b" if need[p].startswith("algorithm B") else "")
-                    for p in missing)  # fmt: skip
-                raise RecipeError(f"no learner on the bus at {self.endpoint} trains "
-                                  f"{', '.join(repr(p) for p in missing)} (learners serve: "
-                                  f"{have}); this recipe needs one per policy. Start {start} "
-                                  "(see deploy/README.md)")  # fmt: skip
+                    for p in missing
+                )
+                raise RecipeError(
+                    f"no learner on the bus at {self.endpoint} trains "
+                    f"{', '.join(repr(p) for p in missing)} (learners serve: "
+                    f"{have}); this recipe needs one per policy. Start {start} "
+                    "(see deploy/README.md)"
+                )
             time.sleep(0.5)
 
     def close(self) -> None:
@@ -283,7 +377,7 @@ class Conductor:
     # -- the run --------------------------------------------------------------------------------
     def run(self) -> dict[str, Any]:
         """Every stage not finished yet, then the report; returns the report."""
-        from autoil import report
+        from autoil.results import report
 
         stages = self.recipe.stages()
         done = [s for s in stages if s in self.state.stages]
@@ -328,8 +422,9 @@ class Conductor:
         from bus.messages import EpisodeQuery
         from episodes.store_client import list_episodes
 
-        rows = list_episodes(self.bus, EpisodeQuery(task=self.recipe.task,
-                                                    run_id=self.state.run_id, **query))  # fmt: skip
+        rows = list_episodes(
+            self.bus, EpisodeQuery(task=self.recipe.task, run_id=self.state.run_id, **query)
+        )
         return rows if collection is None else [x for x in rows if x.collection == collection]
 
     def experiment_of(self, rnd: int) -> Any:
@@ -345,12 +440,27 @@ class Conductor:
         k = self.recipe.actors
         return [n // k + (1 if i < n % k else 0) for i in range(k)]
 
-    def run_cells(self, stage: str, rnd: int, policy: str, counts: list[int],
-                  progress: Callable[[], str], *, source: str, seeds: list[int],
-                  version: str = "", version_round: int = -1, resets: bool = False,
-                  horizon: int = 0, success_rule: str = "", batch: int = 0, variant: str = "",
-                  collection: str = "", explicit_ids: tuple[str, ...] = (),
-                  by_operator: bool = False) -> None:  # fmt: skip
+    def run_cells(
+        self,
+        stage: str,
+        rnd: int,
+        policy: str,
+        counts: list[int],
+        progress: Callable[[], str],
+        *,
+        source: str,
+        seeds: list[int],
+        version: str = "",
+        version_round: int = -1,
+        resets: bool = False,
+        horizon: int = 0,
+        success_rule: str = "",
+        batch: int = 0,
+        variant: str = "",
+        collection: str = "",
+        explicit_ids: tuple[str, ...] = (),
+        by_operator: bool = False,
+    ) -> None:
         """Run cell k for ``counts[k]`` episodes (seeds ``seeds[k] + j`` unless following
         resets; a ``learned`` policy runs checkpoint ``version`` of round ``version_round``'s
         policy; ``horizon`` steps at most, 0: the task's default; ``success_rule``: how episodes
@@ -378,31 +488,69 @@ class Conductor:
             seed0 = batch_reset_seed0(rnd, stage.startswith("human"), batch, attempt)
             extra = []
             if "object_xy_scale" in var:  # rho'_0 for every draw
-                extra += ["--set", f"reset.variant_scale={var['object_xy_scale']}", "--set",
-                          "reset.variant_fraction=1.0"]  # fmt: skip
+                extra += [
+                    "--set",
+                    f"reset.variant_scale={var['object_xy_scale']}",
+                    "--set",
+                    "reset.variant_fraction=1.0",
+                ]
             if explicit_ids:  # only these initial states (failure-guided collection)
                 ids = ",".join(f'"{x}"' for x in explicit_ids)
-                extra += ["--set", f"reset.explicit_episode_ids=[{ids}]", "--set",
-                          "reset.explicit_fraction=1.0", "--set",
-                          f"reset.explicit_by_operator={str(by_operator).lower()}"]  # fmt: skip
-            self.procs.start(f"reset-{stage}", "reset", *self.bus_flags("reset"), "--config",
-                             str(self.config_path), "--accounting",
-                             str(stage_dir / "reset_accounting.json"), "--set",
-                             f"reset.seed0={seed0}", "--set", f'reset.task="{self.recipe.task}"',
-                             *extra, wait_for="serving")  # fmt: skip
+                extra += [
+                    "--set",
+                    f"reset.explicit_episode_ids=[{ids}]",
+                    "--set",
+                    "reset.explicit_fraction=1.0",
+                    "--set",
+                    f"reset.explicit_by_operator={str(by_operator).lower()}",
+                ]
+            self.procs.start(
+                f"reset-{stage}",
+                "reset",
+                *self.bus_flags("reset"),
+                "--config",
+                str(self.config_path),
+                "--accounting",
+                str(stage_dir / "reset_accounting.json"),
+                "--set",
+                f"reset.seed0={seed0}",
+                "--set",
+                f'reset.task="{self.recipe.task}"',
+                *extra,
+                wait_for="serving",
+            )
             names.append(f"reset-{stage}")
         cells = []
         for k, n in enumerate(counts):
             if n <= 0:
                 continue
             name = f"{stage}-cell-{k}"
-            args = ["actor", "--cell", f"cell-{k}", "--env", self.recipe.task, "--policy", policy,
-                    "--episodes", str(n), "--seed", str(seeds[k]), "--config",
-                    str(self.config_path), "--spool", str(self.out / "spool" / f"cell-{k}"),
-                    "--set", f'actor.run_id="{self.state.run_id}"', "--set", f"actor.round={rnd}",
-                    "--set", f'actor.source="{source}"', "--set",
-                    f"actor.quality={self.recipe.demo_quality}",
-                    *self.bus_flags("actor", f"cell-{k}")]  # fmt: skip
+            args = [
+                "actor",
+                "--cell",
+                f"cell-{k}",
+                "--env",
+                self.recipe.task,
+                "--policy",
+                policy,
+                "--episodes",
+                str(n),
+                "--seed",
+                str(seeds[k]),
+                "--config",
+                str(self.config_path),
+                "--spool",
+                str(self.out / "spool" / f"cell-{k}"),
+                "--set",
+                f'actor.run_id="{self.state.run_id}"',
+                "--set",
+                f"actor.round={rnd}",
+                "--set",
+                f'actor.source="{source}"',
+                "--set",
+                f"actor.quality={self.recipe.demo_quality}",
+                *self.bus_flags("actor", f"cell-{k}"),
+            ]
             if horizon:
                 args += ["--set", f"actor.horizon={horizon}"]
             if success_rule:
@@ -412,8 +560,12 @@ class Conductor:
             if collection:
                 args += ["--set", f'actor.collection="{collection}"']
             if policy == "learned":
-                args += ["--checkpoint-policy", self.policy_of(version_round),
-                         "--checkpoint-version", version]  # fmt: skip
+                args += [
+                    "--checkpoint-policy",
+                    self.policy_of(version_round),
+                    "--checkpoint-version",
+                    version,
+                ]
                 if self.public_key is not None:
                     args += ["--set", f'actor.checkpoint_public_key="{self.public_key}"']
             if resets:
@@ -428,8 +580,9 @@ class Conductor:
             while any(self.procs.running[c].poll() is None for c in cells):
                 self.procs.check(self.services + names)
                 if time.monotonic() > deadline:
-                    raise RecipeError(f"stage {stage} ran past recipe.stage_timeout_s; logs in "
-                                      f"{self.procs.logs}")  # fmt: skip
+                    raise RecipeError(
+                        f"stage {stage} ran past recipe.stage_timeout_s; logs in {self.procs.logs}"
+                    )
                 if time.monotonic() - last > 10:
                     last = time.monotonic()
                     with contextlib.suppress(BusError):
@@ -445,12 +598,14 @@ class Conductor:
             for n in names:
                 self.procs.stop(n)
 
-    def wait_committed(self, count: Callable[[], int], want: int, what: str,
-                       timeout_s: float = 60.0) -> None:  # fmt: skip
+    def wait_committed(
+        self, count: Callable[[], int], want: int, what: str, timeout_s: float = 60.0
+    ) -> None:
         """Wait until ``count() >= want`` (the last commits and tags reach the index)."""
         deadline = time.monotonic() + timeout_s
         while (n := count()) < want:
             if time.monotonic() > deadline:
-                raise RecipeError(f"only {n} of {want} {what} reached the store in time; see "
-                                  f"{self.procs.logs}")  # fmt: skip
+                raise RecipeError(
+                    f"only {n} of {want} {what} reached the store in time; see {self.procs.logs}"
+                )
             time.sleep(0.5)

@@ -125,8 +125,15 @@ class RecipeConfig:
             raise ValueError(f"recipe.filter must be 'success' or 'all', got {self.filter!r}")
         if self.train_mode not in ("scratch", "finetune", "pretrain_finetune"):
             raise ValueError(f"recipe.train_mode: unknown mode {self.train_mode!r}")
-        for name in ("n_human", "rounds", "n_autonomous", "steps_first", "steps",
-                     "n_autonomous_kept", "max_autonomous_attempts"):
+        for name in (
+            "n_human",
+            "rounds",
+            "n_autonomous",
+            "steps_first",
+            "steps",
+            "n_autonomous_kept",
+            "max_autonomous_attempts",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"recipe.{name} must be >= 0")
         if self.eval_trials < 1 or self.actors < 1:
@@ -136,11 +143,14 @@ class RecipeConfig:
         if not 0.0 <= self.reset_fail_prob < 1.0:
             raise ValueError("recipe.reset_fail_prob must lie in [0, 1)")
         if self.train_mode == "pretrain_finetune" and self.rounds and self.pretrain_steps < 1:
-            raise ValueError("recipe.train_mode = 'pretrain_finetune' needs recipe.pretrain_steps "
-                             ">= 1 (the pre-training phase's gradient steps)")  # fmt: skip
+            raise ValueError(
+                "recipe.train_mode = 'pretrain_finetune' needs recipe.pretrain_steps "
+                ">= 1 (the pre-training phase's gradient steps)"
+            )
         if self.eval_success_rule not in ("any", "final"):
-            raise ValueError(f"recipe.eval_success_rule must be 'any' or 'final', got "
-                             f"{self.eval_success_rule!r}")  # fmt: skip
+            raise ValueError(
+                f"recipe.eval_success_rule must be 'any' or 'final', got {self.eval_success_rule!r}"
+            )
         if self.eval_horizon < 0:
             raise ValueError("recipe.eval_horizon must be >= 0 (0: the task's reference horizon)")
         if self.max_autonomous_attempts and self.max_autonomous_attempts < self.n_autonomous_kept:
@@ -148,19 +158,24 @@ class RecipeConfig:
         if self.guided not in GUIDED_MODES:
             raise ValueError(f"recipe.guided must be one of {GUIDED_MODES}, got {self.guided!r}")
         if self.guided and (self.n_guided < 1 or not self.resets):
-            raise ValueError("recipe.guided needs recipe.n_guided >= 1 and recipe.resets = true "
-                             "(its initial states go through the reset service)")  # fmt: skip
+            raise ValueError(
+                "recipe.guided needs recipe.n_guided >= 1 and recipe.resets = true "
+                "(its initial states go through the reset service)"
+            )
         if self.guided_only and not self.guided:
             raise ValueError("recipe.guided_only needs recipe.guided")
         if self.guided_by_operator and not self.guided.startswith("targeted"):
             raise ValueError("recipe.guided_by_operator needs a targeted recipe.guided mode")
         from actors.sim.variants import parse_variant
 
-        for name, spec in [("collect_variant", self.collect_variant),
-                           *(("eval_variants", v) for v in self.eval_variants)]:  # fmt: skip
+        for name, spec in [
+            ("collect_variant", self.collect_variant),
+            *(("eval_variants", v) for v in self.eval_variants),
+        ]:
             if name == "eval_variants" and not parse_variant(spec):
-                raise ValueError("recipe.eval_variants: an empty variant is rho_0, evaluated "
-                                 "anyway")  # fmt: skip
+                raise ValueError(
+                    "recipe.eval_variants: an empty variant is rho_0, evaluated anyway"
+                )
             try:
                 parse_variant(spec)
             except ValueError as exc:
@@ -180,9 +195,13 @@ class RecipeConfig:
     def stages(self) -> list[str]:
         out = ["human", "train-0", "eval-0"]
         for i in range(1, self.rounds + 1):
-            out += [f"collect-{i}", *([f"guide-{i}"] if self.guided else []),
-                    *([f"ensemble-{i}"] if self.novelty else []), f"train-{i}",
-                    f"eval-{i}"]  # fmt: skip
+            out += [
+                f"collect-{i}",
+                *([f"guide-{i}"] if self.guided else []),
+                *([f"ensemble-{i}"] if self.novelty else []),
+                f"train-{i}",
+                f"eval-{i}",
+            ]
         return out
 
 
@@ -253,7 +272,8 @@ def seed_ranges(r: RecipeConfig) -> list[tuple[str, int, int]]:
     out = [("evaluation", r.eval_seed, r.eval_seed + r.eval_trials)]
     # a cell's range spans the stage's whole count: a resumed stage starts after what is stored
     stages = ([("human", 0, r.n_human)] if r.human == "scripted" else []) + [
-        (f"autonomous round {i}", i, r.attempts_per_round) for i in range(1, r.rounds + 1)]
+        (f"autonomous round {i}", i, r.attempts_per_round) for i in range(1, r.rounds + 1)
+    ]
     for name, rnd, n in stages:
         for k in range(r.actors):
             if r.resets:
@@ -273,9 +293,11 @@ def check_seed_ranges(ranges: list[tuple[str, int, int]]) -> None:
     widest = spans[0]  # of the ranges so far, the one reaching furthest
     for lo, hi, name in spans[1:]:
         if lo < widest[1]:
-            raise ValueError(f"seed ranges overlap: {widest[2]} [{widest[0]}, {widest[1]}) and "
-                             f"{name} [{lo}, {hi}); change recipe.eval_seed, recipe.actors or the "
-                             "episode counts")  # fmt: skip
+            raise ValueError(
+                f"seed ranges overlap: {widest[2]} [{widest[0]}, {widest[1]}) and "
+                f"{name} [{lo}, {hi}); change recipe.eval_seed, recipe.actors or the "
+                "episode counts"
+            )
         if hi > widest[1]:
             widest = (lo, hi, name)
 
@@ -293,13 +315,18 @@ class RunState:
     @classmethod
     def load(cls, path: Path) -> RunState:
         data = json.loads(path.read_text())
-        return cls(data["run_id"], data["config_hash"], dict(data["stages"]),
-                   dict(data.get("stage_keys", {})))  # fmt: skip
+        return cls(
+            data["run_id"],
+            data["config_hash"],
+            dict(data["stages"]),
+            dict(data.get("stage_keys", {})),
+        )
 
     def save(self, path: Path) -> None:
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True))
         os.replace(tmp, path)
+
 
 def check_algorithm_b(recipe: RecipeConfig, a: Any, b: Any) -> None:
     """ConfigError unless algorithm B can follow A: its own policy name (checkpoints and
@@ -308,13 +335,16 @@ def check_algorithm_b(recipe: RecipeConfig, a: Any, b: Any) -> None:
     from policies.algorithms import algorithm_of
 
     if recipe.novelty:
-        raise ConfigError("recipe.novelty with [policy_b]: the ensemble of pi_{i-1} and the "
-                          "policy it weights for would be different algorithms; use one "
-                          "algorithm")  # fmt: skip
+        raise ConfigError(
+            "recipe.novelty with [policy_b]: the ensemble of pi_{i-1} and the "
+            "policy it weights for would be different algorithms; use one "
+            "algorithm"
+        )
     if b.policy.name == a.policy.name:
         raise ConfigError(f"[policy_b] needs a name of its own (both are {a.policy.name!r})")
     if recipe.train_mode == "finetune" and recipe.rounds:
         raise ConfigError(
             f"recipe.train_mode = 'finetune' with [policy_b]: round 1 would fine-tune B "
             f"({algorithm_of(b.policy)} {b.policy.name!r}) from A's pi_0 ({algorithm_of(a.policy)} "
-            f"{a.policy.name!r}); use 'scratch' or 'pretrain_finetune'")  # fmt: skip
+            f"{a.policy.name!r}); use 'scratch' or 'pretrain_finetune'"
+        )

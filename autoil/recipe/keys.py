@@ -47,19 +47,46 @@ from typing import Any
 
 from autoil.recipe.config import RecipeError
 
-LATER_RECIPE_KEYS = ("rounds", "autonomous_data", "n_autonomous", "n_autonomous_kept",
-                     "max_autonomous_attempts", "filter", "train_mode", "steps",
-                     "pretrain_steps", "guided", "n_guided", "guided_only",
-                     "guided_by_operator", "collect_variant", "novelty")  # fmt: skip
+LATER_RECIPE_KEYS = (
+    "rounds",
+    "autonomous_data",
+    "n_autonomous",
+    "n_autonomous_kept",
+    "max_autonomous_attempts",
+    "filter",
+    "train_mode",
+    "steps",
+    "pretrain_steps",
+    "guided",
+    "n_guided",
+    "guided_only",
+    "guided_by_operator",
+    "collect_variant",
+    "novelty",
+)
 """``[recipe]`` keys read only by the stages of rounds >= 1."""
-EVAL_RECIPE_KEYS = ("eval_trials", "eval_seed", "eval_horizon", "eval_success_rule",
-                    "eval_variants")  # fmt: skip
+EVAL_RECIPE_KEYS = (
+    "eval_trials",
+    "eval_seed",
+    "eval_horizon",
+    "eval_success_rule",
+    "eval_variants",
+)
 """``[recipe]`` keys read only by the evaluation stages."""
 ROUND0_DATA_KEYS = ("mixture", "weights", "autonomous_filter")
 """``[data]`` keys round 0 ignores (it trains on the human source alone)."""
-TRAIN_ONLY_RECIPE_KEYS = ("rounds", "autonomous_data", "train_mode", "steps", "pretrain_steps",
-                          "guided", "n_guided", "guided_only", "guided_by_operator",
-                          "novelty")  # fmt: skip
+TRAIN_ONLY_RECIPE_KEYS = (
+    "rounds",
+    "autonomous_data",
+    "train_mode",
+    "steps",
+    "pretrain_steps",
+    "guided",
+    "n_guided",
+    "guided_only",
+    "guided_by_operator",
+    "novelty",
+)
 """``[recipe]`` keys a collection stage does not read (they say how rounds train, and how many)."""
 TRAIN_ONLY_DATA_KEYS = ("mixture", "weights")
 """``[data]`` keys a collection stage does not read."""
@@ -107,8 +134,7 @@ def stage_keys(data: Mapping[str, Any], stages: Iterable[str]) -> dict[str, str]
     """{stage: key} for the stages of the config ``data`` (a parsed TOML), in order."""
     keys, prev = {}, ""
     for stage in stages:
-        blob = json.dumps([prev, stage, _view(data, stage)], sort_keys=True,
-                          separators=(",", ":"))  # fmt: skip
+        blob = json.dumps([prev, stage, _view(data, stage)], sort_keys=True, separators=(",", ":"))
         prev = keys[stage] = hashlib.sha256(blob.encode()).hexdigest()[:20]
     return keys
 
@@ -134,8 +160,9 @@ def copy_run(src: Path, dst: Path, state: Mapping[str, Any] | None = None) -> No
         (tmp / rel).mkdir(parents=True, exist_ok=True)
         for name in files:
             a, b = Path(root) / name, tmp / rel / name
-            if name.endswith(("-wal", "-shm", ".partial")) or (state is not None and
-                                                               a == src / "state.json"):  # fmt: skip
+            if name.endswith(("-wal", "-shm", ".partial")) or (
+                state is not None and a == src / "state.json"
+            ):
                 continue
             if name.endswith((".sqlite", ".db")):
                 source, target = sqlite3.connect(str(a)), sqlite3.connect(str(b))
@@ -172,12 +199,16 @@ def fork(snapshot: Path, out: Path, keys: Mapping[str, str], config_hash: str) -
     have = state.get("stage_keys", {})
     wrong = [s for s in done if s not in keys or have.get(s) != keys[s]]
     if wrong:
-        raise ValueError(f"--fork-from {snapshot}: its stage {wrong[0]} was made from other inputs "
-                         "than this config's (stage keys differ); it is not a prefix of this run")  # fmt: skip
+        raise ValueError(
+            f"--fork-from {snapshot}: its stage {wrong[0]} was made from other inputs "
+            "than this config's (stage keys differ); it is not a prefix of this run"
+        )
     order = list(keys)
     if set(done) != set(order[: len(done)]):  # state.json keeps its stages sorted by name
-        raise ValueError(f"--fork-from {snapshot}: its stages {done} are not the first stages "
-                         f"of this run ({order})")  # fmt: skip
+        raise ValueError(
+            f"--fork-from {snapshot}: its stages {done} are not the first stages "
+            f"of this run ({order})"
+        )
     if out.exists():
         if any(out.iterdir()):
             raise ValueError(f"--fork-from: {out} is not empty; a fork starts a new run directory")
@@ -185,6 +216,7 @@ def fork(snapshot: Path, out: Path, keys: Mapping[str, str], config_hash: str) -
     out.parent.mkdir(parents=True, exist_ok=True)
     copy_run(snapshot, out, {**state, "config_hash": config_hash})
     return [s for s in order if s in done]
+
 
 def snapshots_owed(snapshots: dict[str, Path], done: list[str]) -> list[str]:
     """The ``--snapshot-after`` stages a resumed run must still leave (finished, folder not
@@ -194,6 +226,8 @@ def snapshots_owed(snapshots: dict[str, Path], done: list[str]) -> list[str]:
     owed = [s for s in snapshots if s in done and not snapshots[s].exists()]
     for stage in owed:
         if stage != done[-1]:
-            raise RecipeError(f"--snapshot-after {stage}: the run is past that stage "
-                              f"({done[-1]} finished); it can no longer be snapshotted")  # fmt: skip
+            raise RecipeError(
+                f"--snapshot-after {stage}: the run is past that stage "
+                f"({done[-1]} finished); it can no longer be snapshotted"
+            )
     return owed

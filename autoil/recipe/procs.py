@@ -36,8 +36,14 @@ class Procs:
         self.logs.mkdir(parents=True, exist_ok=True)
         self.running: dict[str, subprocess.Popen] = {}
 
-    def start(self, name: str, *args: str, wait_for: str | None = None, timeout_s: float = 120.0,
-              death_signal: int = signal.SIGTERM) -> subprocess.Popen:  # fmt: skip
+    def start(
+        self,
+        name: str,
+        *args: str,
+        wait_for: str | None = None,
+        timeout_s: float = 120.0,
+        death_signal: int = signal.SIGTERM,
+    ) -> subprocess.Popen:
         """Start ``autoil ARGS``; services stop cleanly (SIGTERM) when the conductor dies, cells
         are killed (``death_signal=SIGKILL``: a graceful cell would first finish its episode;
         its spool keeps every finished episode for the next run)."""
@@ -48,9 +54,14 @@ class Procs:
             log.write(f"\n--- {time.strftime('%Y-%m-%d %H:%M:%S')} autoil {' '.join(args)}\n")
             log.flush()
             offset = log.tell()  # wait_for is looked for in this start's output only
-            proc = subprocess.Popen([sys.executable, "-m", "autoil.cli", *args], stdout=log,
-                                    stderr=subprocess.STDOUT, cwd=REPO, env=env,
-                                    preexec_fn=_die_with_parent(death_signal))  # fmt: skip
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "autoil.cli", *args],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                cwd=REPO,
+                env=env,
+                preexec_fn=_die_with_parent(death_signal),
+            )
         self.running[name] = proc
         deadline = time.monotonic() + timeout_s
         while wait_for:
@@ -59,17 +70,21 @@ class Procs:
                 if wait_for in log.read():
                     break
             if proc.poll() is not None or time.monotonic() > deadline:
-                raise RecipeError(f"{name} did not start (exit {proc.poll()}); its log "
-                                  f"{log_path}:\n{tail(log_path)}")  # fmt: skip
+                raise RecipeError(
+                    f"{name} did not start (exit {proc.poll()}); its log "
+                    f"{log_path}:\n{tail(log_path)}"
+                )
             time.sleep(0.2)
         return proc
 
     def failure(self, name: str, code: int | None) -> RecipeError:
         """The error for ``name`` having exited with ``code``: its log's tail, what to do."""
         log_path = self.logs / f"{name}.log"
-        return RecipeError(f"{name} exited with code {code}; its log {log_path} ends:\n"
-                           f"{tail(log_path)}\nFix the cause, then rerun with --resume: "
-                           "finished stages are kept.")  # fmt: skip
+        return RecipeError(
+            f"{name} exited with code {code}; its log {log_path} ends:\n"
+            f"{tail(log_path)}\nFix the cause, then rerun with --resume: "
+            "finished stages are kept."
+        )
 
     def check(self, names: list[str]) -> None:
         """Raise RecipeError when one of ``names`` has exited."""

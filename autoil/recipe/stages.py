@@ -8,26 +8,39 @@ import subprocess
 import sys
 import threading
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from autoil.recipe.config import MAX_BATCHES, RecipeError, auto_seed, guided_label, human_seed
+from autoil.recipe.context import StageContext
 from autoil.recipe.procs import REPO, say
 
-if TYPE_CHECKING:
-    from autoil.recipe.conductor import Conductor
 
-
-def human(c: Conductor, _rnd: int) -> dict[str, Any]:
+def human(c: StageContext, _rnd: int) -> dict[str, Any]:
     r = c.recipe
     if r.human == "robomimic":
         if not c.rows(source="human"):
             log = c.procs.logs / "import.log"
             with log.open("a") as f:
                 code = subprocess.run(
-                    [sys.executable, "-m", "autoil.cli", "episodes", "import", "--format",
-                     "robomimic", c.human_file, "--task", r.task, "--run-id", c.state.run_id,
-                     *c.bus_flags()], stdout=f, stderr=subprocess.STDOUT, cwd=REPO,
-                ).returncode  # fmt: skip
+                    [
+                        sys.executable,
+                        "-m",
+                        "autoil.cli",
+                        "episodes",
+                        "import",
+                        "--format",
+                        "robomimic",
+                        c.human_file,
+                        "--task",
+                        r.task,
+                        "--run-id",
+                        c.state.run_id,
+                        *c.bus_flags(),
+                    ],
+                    stdout=f,
+                    stderr=subprocess.STDOUT,
+                    cwd=REPO,
+                ).returncode
             if code != 0:
                 raise RecipeError(f"importing {c.human_file} failed; see {log}")
     else:
@@ -43,16 +56,28 @@ def human(c: Conductor, _rnd: int) -> dict[str, Any]:
                 return f"{len(rows)}/{r.n_human} demonstrations ({ok} successful)"
 
             seeds = [human_seed(k, have) for k in range(r.actors)]
-            c.run_cells("human", 0, "scripted", c.split(missing), progress,
-                            source="human", seeds=seeds, resets=r.resets)  # fmt: skip
+            c.run_cells(
+                "human",
+                0,
+                "scripted",
+                c.split(missing),
+                progress,
+                source="human",
+                seeds=seeds,
+                resets=r.resets,
+            )
         c.wait_committed(lambda: len(c.rows(source="human")), r.n_human, "demos")
     rows = c.rows(source="human")
     if not rows:
         raise RecipeError("no human demonstrations: nothing to train on")
-    return {"episodes": len(rows), "successes": sum(bool(x.env_success) for x in rows),
-            "operator_s": round(sum(x.operator_s for x in rows), 2)}  # fmt: skip
+    return {
+        "episodes": len(rows),
+        "successes": sum(bool(x.env_success) for x in rows),
+        "operator_s": round(sum(x.operator_s for x in rows), 2),
+    }
 
-def collect(c: Conductor, rnd: int) -> dict[str, Any]:
+
+def collect(c: StageContext, rnd: int) -> dict[str, Any]:
     r = c.recipe
     version = c.state.stages[f"train-{rnd - 1}"]["version"]
     if r.n_autonomous_kept:
@@ -69,25 +94,36 @@ def collect(c: Conductor, rnd: int) -> dict[str, Any]:
     have = count()
     if have < r.n_autonomous:
         seeds = [auto_seed(rnd, k, have) for k in range(r.actors)]
-        c.run_cells(f"collect-{rnd}", rnd, "learned", c.split(r.n_autonomous - have),
-                        progress, source="autonomous", seeds=seeds, version=version,
-                        version_round=rnd - 1, resets=r.resets,
-                        variant=r.collect_variant)  # fmt: skip
+        c.run_cells(
+            f"collect-{rnd}",
+            rnd,
+            "learned",
+            c.split(r.n_autonomous - have),
+            progress,
+            source="autonomous",
+            seeds=seeds,
+            version=version,
+            version_round=rnd - 1,
+            resets=r.resets,
+            variant=r.collect_variant,
+        )
     _wait_tagged(c, rnd, r.n_autonomous)
     return _collect_record(c, rnd, version, batches=1)
 
 
-def _wait_tagged(c: Conductor, rnd: int, want: int) -> None:
+def _wait_tagged(c: StageContext, rnd: int, want: int) -> None:
     """Wait until ``want`` rollouts of round ``rnd`` are committed and tagged (the success
     service may lag the last commits a little)."""
+
     def count() -> int:
         return len(c.rows(source="autonomous", round=rnd))
 
     c.wait_committed(count, want, "rollouts")
-    c.wait_committed(lambda: count() - len(c.rows(source="autonomous", round=rnd,
-                                                         label="untagged")),
-                         want, "tagged rollouts (is the success service "
-                         "tagging? see its log)")  # fmt: skip
+    c.wait_committed(
+        lambda: count() - len(c.rows(source="autonomous", round=rnd, label="untagged")),
+        want,
+        "tagged rollouts (is the success service tagging? see its log)",
+    )
 
 
 def _kept(r: Any, row: Any) -> bool:
@@ -95,20 +131,25 @@ def _kept(r: Any, row: Any) -> bool:
     return r.filter == "all" or row.label == "success"
 
 
-def _collect_record(c: Conductor, rnd: int, version: str, batches: int) -> dict[str, Any]:
+def _collect_record(c: StageContext, rnd: int, version: str, batches: int) -> dict[str, Any]:
     r = c.recipe
     rows = c.rows(source="autonomous", round=rnd)
     kept = sum(_kept(r, x) for x in rows)
-    return {"policy_version": version, "rollouts": len(rows),
-            "tagged_success": sum(x.label == "success" for x in rows),
-            "env_success": sum(bool(x.env_success) for x in rows), "kept": kept,
-            "kept_for_training": min(kept, r.n_autonomous_kept) if r.n_autonomous_kept else kept,
-            "collection_success_rate": round(kept / len(rows), 4) if rows else None,
-            "batches": batches}  # fmt: skip
+    return {
+        "policy_version": version,
+        "rollouts": len(rows),
+        "tagged_success": sum(x.label == "success" for x in rows),
+        "env_success": sum(bool(x.env_success) for x in rows),
+        "kept": kept,
+        "kept_for_training": min(kept, r.n_autonomous_kept) if r.n_autonomous_kept else kept,
+        "collection_success_rate": round(kept / len(rows), 4) if rows else None,
+        "batches": batches,
+    }
 
 
-def next_batch(need: int, attempts: int, kept: int, cap: int, actors: int, last: bool,
-               keep_all: bool = False) -> int:  # fmt: skip
+def next_batch(
+    need: int, attempts: int, kept: int, cap: int, actors: int, last: bool, keep_all: bool = False
+) -> int:
     """Rollouts of the next batch: enough for ``need`` more kept ones at the rate seen so far
     (at least 1 in 5 assumed, so a weak start does not ask for hundreds; every one when F keeps
     all), a multiple of the cells, within the cap; the last allowed batch takes all that is
@@ -123,7 +164,7 @@ def next_batch(need: int, attempts: int, kept: int, cap: int, actors: int, last:
     return max(1, min(left, math.ceil(want / actors) * actors))
 
 
-def collect_kept(c: Conductor, rnd: int, version: str) -> dict[str, Any]:
+def collect_kept(c: StageContext, rnd: int, version: str) -> dict[str, Any]:
     """Collect round ``rnd`` until ``n_autonomous_kept`` rollouts pass F, in batches
     (:func:`next_batch`), at most ``attempts_per_round`` rollouts; RecipeError at the cap."""
     r = c.recipe
@@ -138,11 +179,21 @@ def collect_kept(c: Conductor, rnd: int, version: str) -> dict[str, Any]:
             raise RecipeError(
                 f"round {rnd}: {kept} of the {want} kept rollouts wanted after {attempts} attempts "
                 f"(cap {cap}: recipe.max_autonomous_attempts) - policy {version} is too weak for "
-                "recipe.n_autonomous_kept; lower it, raise the cap, or train pi longer")
-        n = next_batch(want - kept, attempts, kept, cap, r.actors, last=batch == MAX_BATCHES - 1,
-                       keep_all=r.filter == "all")  # fmt: skip
-        say(f"  collect-{rnd}: batch {batch + 1}: {n} rollouts ({kept}/{want} kept after "
-            f"{attempts})")
+                "recipe.n_autonomous_kept; lower it, raise the cap, or train pi longer"
+            )
+        n = next_batch(
+            want - kept,
+            attempts,
+            kept,
+            cap,
+            r.actors,
+            last=batch == MAX_BATCHES - 1,
+            keep_all=r.filter == "all",
+        )
+        say(
+            f"  collect-{rnd}: batch {batch + 1}: {n} rollouts ({kept}/{want} kept after "
+            f"{attempts})"
+        )
 
         def progress(base: int = attempts, n: int = n) -> str:
             rows = c.rows(source="autonomous", round=rnd)
@@ -151,9 +202,20 @@ def collect_kept(c: Conductor, rnd: int, version: str) -> dict[str, Any]:
 
         seeds = [auto_seed(rnd, k, attempts) for k in range(r.actors)]
         stage = f"collect-{rnd}" + (f"-b{batch}" if batch else "")
-        c.run_cells(stage, rnd, "learned", c.split(n), progress, source="autonomous",
-                    seeds=seeds, version=version, version_round=rnd - 1, resets=r.resets,
-                    batch=batch, variant=r.collect_variant)  # fmt: skip
+        c.run_cells(
+            stage,
+            rnd,
+            "learned",
+            c.split(n),
+            progress,
+            source="autonomous",
+            seeds=seeds,
+            version=version,
+            version_round=rnd - 1,
+            resets=r.resets,
+            batch=batch,
+            variant=r.collect_variant,
+        )
         _wait_tagged(c, rnd, attempts + n)
         batch += 1
 
@@ -177,7 +239,7 @@ def train_params(r: Any, rnd: int, run_id: str, parent: str = "") -> dict[str, s
     return params
 
 
-def train(c: Conductor, rnd: int) -> dict[str, Any]:
+def train(c: StageContext, rnd: int) -> dict[str, Any]:
     r = c.recipe
     mode = "scratch" if rnd == 0 else r.train_mode
     steps = (r.steps_first if rnd == 0 else r.steps) or c.experiment_of(rnd).train.steps
@@ -188,24 +250,35 @@ def train(c: Conductor, rnd: int) -> dict[str, Any]:
     res, request_id = request_training(c, rnd, mode, steps, params, f"train-{rnd}")
     from learner.selection import select_rows
 
-    human, auto, _ = select_rows(c.rows(source="human", collection=None),
-                                 c.rows(source="autonomous", collection=None), params)  # fmt: skip
+    human, auto, _ = select_rows(
+        c.rows(source="human", collection=None),
+        c.rows(source="autonomous", collection=None),
+        params,
+    )
     m = dict(res.metrics)
     if int(m.get("data/episodes", -1)) != len(human) + len(auto):
-        raise RecipeError(f"the learner trained on {m.get('data/episodes')} episodes, the "
-                          f"store lists {len(human) + len(auto)} for round {rnd}")  # fmt: skip
-    return {"version": res.version, "mode": mode, "steps": steps, "request_id": request_id,
-            "params": params,
-            "pretrain_steps": r.pretrain_steps if mode == "pretrain_finetune" else 0,
-            "metrics": m, "human_ids": sorted(x.episode_id for x in human),
-            "autonomous_ids": sorted(x.episode_id for x in auto),
-            "autonomous_by_round": {str(i): sum(x.round == i for x in auto)
-                                    for i in range(1, rnd + 1)},
-            "guided_ids": sorted(x.episode_id for x in human + auto if x.collection)}  # fmt: skip
+        raise RecipeError(
+            f"the learner trained on {m.get('data/episodes')} episodes, the "
+            f"store lists {len(human) + len(auto)} for round {rnd}"
+        )
+    return {
+        "version": res.version,
+        "mode": mode,
+        "steps": steps,
+        "request_id": request_id,
+        "params": params,
+        "pretrain_steps": r.pretrain_steps if mode == "pretrain_finetune" else 0,
+        "metrics": m,
+        "human_ids": sorted(x.episode_id for x in human),
+        "autonomous_ids": sorted(x.episode_id for x in auto),
+        "autonomous_by_round": {str(i): sum(x.round == i for x in auto) for i in range(1, rnd + 1)},
+        "guided_ids": sorted(x.episode_id for x in human + auto if x.collection),
+    }
 
 
-def request_training(c: Conductor, rnd: int, mode: str, steps: int, params: dict[str, str],
-                     name: str) -> tuple[Any, str]:  # fmt: skip
+def request_training(
+    c: StageContext, rnd: int, mode: str, steps: int, params: dict[str, str], name: str
+) -> tuple[Any, str]:
     """Ask the learners to train round ``rnd``'s policy and wait for the result, printing
     progress; (the successful ``TrainResult``, its request id); RecipeError otherwise."""
     from bus.messages import TrainRequest, TrainResult
@@ -221,8 +294,14 @@ def request_training(c: Conductor, rnd: int, mode: str, steps: int, params: dict
 
     c.bus.subscribe(c.bus.keys.train_result(request_id), TrainResult, on_result)
     c.train_progress.clear()
-    req = TrainRequest(request_id=request_id, policy=c.policy_of(rnd), round=rnd, mode=mode,
-                       steps=steps, params=params)  # fmt: skip
+    req = TrainRequest(
+        request_id=request_id,
+        policy=c.policy_of(rnd),
+        round=rnd,
+        mode=mode,
+        steps=steps,
+        params=params,
+    )
     ack = _ask_learners(c, req)
     if not ack.ok:
         raise RecipeError(f"the learner refused {name}: {ack.reason}")
@@ -238,12 +317,11 @@ def request_training(c: Conductor, rnd: int, mode: str, steps: int, params: dict
             say(f"  {name}: {train_progress(c.train_progress, steps, elapsed)}")
     res = results[0]
     if not res.ok:
-        raise RecipeError(f"{name} failed: {res.reason}; see "
-                          f"{c.procs.logs / 'learner.log'}")  # fmt: skip
+        raise RecipeError(f"{name} failed: {res.reason}; see {c.procs.logs / 'learner.log'}")
     return res, request_id
 
 
-def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
+def evaluate(c: StageContext, rnd: int) -> dict[str, Any]:
     """Round ``rnd``'s policy on the seeded trials from rho_0, then on each of
     ``recipe.eval_variants`` (the same trial seeds, each variant's episodes marked by their
     collection ``eval-<variant name>``)."""
@@ -259,8 +337,9 @@ def evaluate(c: Conductor, rnd: int) -> dict[str, Any]:
     return record
 
 
-def _evaluate_on(c: Conductor, rnd: int, variant: str, stage: str,
-                 collection: str) -> dict[str, Any]:  # fmt: skip
+def _evaluate_on(
+    c: StageContext, rnd: int, variant: str, stage: str, collection: str
+) -> dict[str, Any]:
     r = c.recipe
     version = c.state.stages[f"train-{rnd}"]["version"]
     wanted = set(range(r.eval_seed, r.eval_seed + r.eval_trials))
@@ -283,29 +362,47 @@ def _evaluate_on(c: Conductor, rnd: int, variant: str, stage: str,
         # only the first rollout per seed counts)
         counts = c.split(r.eval_trials)
         seeds = [r.eval_seed + sum(counts[:k]) for k in range(r.actors)]
-        c.run_cells(stage, rnd, "learned", counts, progress, source="evaluation",
-                    seeds=seeds, version=version, version_round=rnd, horizon=c.eval_horizon,
-                    success_rule=r.eval_success_rule, variant=variant,
-                    collection=collection)  # fmt: skip
+        c.run_cells(
+            stage,
+            rnd,
+            "learned",
+            counts,
+            progress,
+            source="evaluation",
+            seeds=seeds,
+            version=version,
+            version_round=rnd,
+            horizon=c.eval_horizon,
+            success_rule=r.eval_success_rule,
+            variant=variant,
+            collection=collection,
+        )
     c.wait_committed(lambda: len(firsts()), r.eval_trials, "evaluation trials")
     f = firsts()
-    from autoil.eval_cmd import wilson_interval
+    from autoil.results.stats import wilson_interval
 
     ok = sum(bool(x.env_success) for x in f.values())
     reached = _stages_reached(c.recipe.task, [f[s].stages for s in sorted(f)])
     lo, hi = wilson_interval(ok, len(f))
-    return {"policy_version": version, "trials": len(f), "successes": ok,
-            "success_rate": ok / len(f), "ci95": [round(lo, 4), round(hi, 4)],
-            "seeds": [r.eval_seed, r.eval_seed + r.eval_trials - 1], "noise_seeds": "trial seed",
-            "success_rule": r.eval_success_rule, "horizon": c.eval_horizon,
-            "initial_states": variant or "rho_0",
-            "tag_agreement": sum((x.label == "success") == bool(x.env_success)
-                                 for x in f.values()) / len(f),
-            "episode_ids": [f[s].episode_id for s in sorted(f)],
-            # per trial, in seed order: what the report's paired comparisons are built from
-            "trial_seeds": sorted(f),
-            "outcomes": [int(bool(f[s].env_success)) for s in sorted(f)],
-            "stages": reached}  # fmt: skip
+    return {
+        "policy_version": version,
+        "trials": len(f),
+        "successes": ok,
+        "success_rate": ok / len(f),
+        "ci95": [round(lo, 4), round(hi, 4)],
+        "seeds": [r.eval_seed, r.eval_seed + r.eval_trials - 1],
+        "noise_seeds": "trial seed",
+        "success_rule": r.eval_success_rule,
+        "horizon": c.eval_horizon,
+        "initial_states": variant or "rho_0",
+        "tag_agreement": sum((x.label == "success") == bool(x.env_success) for x in f.values())
+        / len(f),
+        "episode_ids": [f[s].episode_id for s in sorted(f)],
+        # per trial, in seed order: what the report's paired comparisons are built from
+        "trial_seeds": sorted(f),
+        "outcomes": [int(bool(f[s].env_success)) for s in sorted(f)],
+        "stages": reached,
+    }
 
 
 def _stages_reached(task: str, entries: list[str]) -> dict[str, Any] | None:
@@ -319,7 +416,7 @@ def _stages_reached(task: str, entries: list[str]) -> dict[str, Any] | None:
     return {"n": len(entries), **stage_counts(entries, names)}
 
 
-def _ask_learners(c: Conductor, req: Any) -> Any:
+def _ask_learners(c: StageContext, req: Any) -> Any:
     """Send ``req`` to the learners (with algorithm B there are two, each refusing the other's
     policy): the acceptance of the one that trains ``req.policy``, else the first refusal."""
     from bus import codec
@@ -327,8 +424,9 @@ def _ask_learners(c: Conductor, req: Any) -> Any:
     from bus.messages import ErrorReply, TrainResult
 
     replies = []
-    for _key, payload in c.bus.query_all(c.bus.keys.train_request(), req, timeout_s=30,
-                                         every=True, await_server=True):  # fmt: skip
+    for _key, payload in c.bus.query_all(
+        c.bus.keys.train_request(), req, timeout_s=30, every=True, await_server=True
+    ):
         reply = codec.decode(payload, (TrainResult, ErrorReply))
         if isinstance(reply, TrainResult) and reply.ok:
             return reply
@@ -349,8 +447,10 @@ def train_progress(p: dict[str, float], steps: int, elapsed: float) -> str:
     since = max(0.0, time.monotonic() - p["_at"]) if "_at" in p else 0.0
     at_step = max(1e-9, elapsed - since)  # the stage's time when that step was reported
     eta = max(0.0, at_step / step * max(0, steps - step) - since)
-    return (f"step {step}/{steps} loss {p.get('losses/train', math.nan):.4f} "
-            f"{p.get('timing/samples_per_s', 0):.0f} samples/s, ETA {eta:.0f} s")
+    return (
+        f"step {step}/{steps} loss {p.get('losses/train', math.nan):.4f} "
+        f"{p.get('timing/samples_per_s', 0):.0f} samples/s, ETA {eta:.0f} s"
+    )
 
 
 STAGES = {"human": human, "collect": collect, "train": train, "eval": evaluate}

@@ -23,24 +23,24 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from autoil.recipe.config import GUIDED_BATCH, RecipeError, auto_seed, guided_label
+from autoil.recipe.context import StageContext
 from autoil.recipe.stages import request_training
-
-if TYPE_CHECKING:
-    from autoil.recipe.conductor import Conductor
 
 
 def failure_targets(rows: list[Any]) -> list[str]:
     """The failed rollouts (newest tag ``failure``) among ``rows``, by (seed, id): the episodes
     whose initial states a targeted collection starts from."""
     failed = [x for x in rows if x.label == "failure"]
-    return [x.episode_id for x in sorted(failed, key=lambda x: (x.seed is None, x.seed or 0,
-                                                                 x.episode_id))]  # fmt: skip
+    return [
+        x.episode_id
+        for x in sorted(failed, key=lambda x: (x.seed is None, x.seed or 0, x.episode_id))
+    ]
 
 
-def guide(c: Conductor, rnd: int) -> dict[str, Any]:
+def guide(c: StageContext, rnd: int) -> dict[str, Any]:
     r = c.recipe
     human = r.guided.endswith("_human")
     source, label = ("human" if human else "autonomous"), guided_label(rnd)
@@ -53,7 +53,8 @@ def guide(c: Conductor, rnd: int) -> dict[str, Any]:
             raise RecipeError(
                 f"guide-{rnd}: none of round {rnd}'s {len(ordinary)} rollouts failed, so there is "
                 f"no initial state to target; collect more (recipe.n_autonomous) or use "
-                f"recipe.guided = \"random_{source if human else 'autonomous'}\"")  # fmt: skip
+                f'recipe.guided = "random_{source if human else "autonomous"}"'
+            )
 
     def rows() -> list[Any]:
         return c.rows(source=source, round=rnd, collection=label)
@@ -61,37 +62,56 @@ def guide(c: Conductor, rnd: int) -> dict[str, Any]:
     def progress() -> str:
         got = rows()
         ok = sum(bool(x.env_success) for x in got)
-        return (f"{len(got)}/{r.n_guided} {r.guided} episodes ({ok} successful"
-                + (f", from {len(targets)} failed starts)" if targets else ")"))
+        return f"{len(got)}/{r.n_guided} {r.guided} episodes ({ok} successful" + (
+            f", from {len(targets)} failed starts)" if targets else ")"
+        )
 
     have = len(rows())
     if have < r.n_guided:
         # a resumed stage goes on with the next failed starts, not the first ones again
-        starts = targets[have % len(targets):] + targets[:have % len(targets)] if targets else []
-        c.run_cells(f"guide-{rnd}", rnd, "scripted" if human else "learned",
-                    c.split(r.n_guided - have), progress, source=source,
-                    seeds=[auto_seed(rnd, k, have) for k in range(r.actors)],
-                    version="" if human else version, version_round=-1 if human else rnd - 1,
-                    resets=True, batch=GUIDED_BATCH, variant=r.collect_variant,
-                    collection=label, explicit_ids=tuple(starts),
-                    by_operator=r.guided_by_operator)  # fmt: skip
+        starts = targets[have % len(targets) :] + targets[: have % len(targets)] if targets else []
+        c.run_cells(
+            f"guide-{rnd}",
+            rnd,
+            "scripted" if human else "learned",
+            c.split(r.n_guided - have),
+            progress,
+            source=source,
+            seeds=[auto_seed(rnd, k, have) for k in range(r.actors)],
+            version="" if human else version,
+            version_round=-1 if human else rnd - 1,
+            resets=True,
+            batch=GUIDED_BATCH,
+            variant=r.collect_variant,
+            collection=label,
+            explicit_ids=tuple(starts),
+            by_operator=r.guided_by_operator,
+        )
     c.wait_committed(lambda: len(rows()), r.n_guided, f"{r.guided} episodes")
     if not human:
-        c.wait_committed(lambda: sum(x.label is not None for x in rows()), r.n_guided,
-                         "tagged guided rollouts (is the success service tagging?)")  # fmt: skip
+        c.wait_committed(
+            lambda: sum(x.label is not None for x in rows()),
+            r.n_guided,
+            "tagged guided rollouts (is the success service tagging?)",
+        )
     got = rows()
-    return {"mode": r.guided, "source": source, "collection": label,
-            "policy_version": "none" if human else version, "episodes": len(got),
-            "env_success": sum(bool(x.env_success) for x in got),
-            "tagged_success": sum(x.label == "success" for x in got),
-            "kept": len(got) if human or r.filter == "all" else sum(
-                x.label == "success" for x in got),
-            "operator_s": round(sum(x.operator_s for x in got), 2) if human else 0.0,
-            "by_operator": r.guided_by_operator, "targets": targets,
-            "reset_targets": {x.episode_id: x.reset_target for x in got}}  # fmt: skip
+    return {
+        "mode": r.guided,
+        "source": source,
+        "collection": label,
+        "policy_version": "none" if human else version,
+        "episodes": len(got),
+        "env_success": sum(bool(x.env_success) for x in got),
+        "tagged_success": sum(x.label == "success" for x in got),
+        "kept": len(got) if human or r.filter == "all" else sum(x.label == "success" for x in got),
+        "operator_s": round(sum(x.operator_s for x in got), 2) if human else 0.0,
+        "by_operator": r.guided_by_operator,
+        "targets": targets,
+        "reset_targets": {x.episode_id: x.reset_target for x in got},
+    }
 
 
-def ensemble(c: Conductor, rnd: int) -> dict[str, Any]:
+def ensemble(c: StageContext, rnd: int) -> dict[str, Any]:
     from bus import config as cfglib
     from learner.novelty import NoveltyConfig
 
@@ -101,13 +121,24 @@ def ensemble(c: Conductor, rnd: int) -> dict[str, Any]:
     params = {**prev["params"], "announce": "false"}
     versions, seeds = [prev["version"]], [seed0]
     for j in range(1, ncfg.members):
-        res, _ = request_training(c, rnd - 1, prev["mode"], prev["steps"],
-                                  {**params, "seed": str(seed0 + j)},
-                                  f"ensemble-{rnd}-member-{j}")  # fmt: skip
+        res, _ = request_training(
+            c,
+            rnd - 1,
+            prev["mode"],
+            prev["steps"],
+            {**params, "seed": str(seed0 + j)},
+            f"ensemble-{rnd}-member-{j}",
+        )
         versions.append(res.version)
         seeds.append(seed0 + j)
-    return {"members": ncfg.members, "versions": versions, "train_seeds": seeds,
-            "kind": ncfg.kind, "beta": ncfg.beta, "trained_like": f"train-{rnd - 1}"}
+    return {
+        "members": ncfg.members,
+        "versions": versions,
+        "train_seeds": seeds,
+        "kind": ncfg.kind,
+        "beta": ncfg.beta,
+        "trained_like": f"train-{rnd - 1}",
+    }
 
 
 STAGES = {"guide": guide, "ensemble": ensemble}

@@ -7,6 +7,7 @@ change bumps ``SCHEMA`` and keeps the old class decodable (or documents the migr
 from __future__ import annotations
 
 import types
+from typing import Any
 
 from bus.messages.episode import (
     SOURCES,
@@ -28,14 +29,15 @@ from bus.messages.fleet import (
     Tag,
     Telemetry,
 )
+from bus.messages.policy import ACTION_SPACES as ACTION_SPACES  # re-export (tests/bus)
 from bus.messages.policy import (
-    ACTION_SPACES,
     CheckpointAnnouncement,
     PolicySpec,
     TensorSpec,
     TrainRequest,
     TrainResult,
 )
+from bus.messages.reset import OperatorQueue
 from bus.messages.robot import RobotActions, RobotEStop, RobotObs
 from bus.messages.store import (
     BlobChunk,
@@ -47,18 +49,45 @@ from bus.messages.store import (
     ErrorReply,
     Ok,
 )
-from bus.messages.reset import OperatorQueue
 from bus.messages.success import StationarityAlarm, SuccessRate, SuccessStatus
 
-MESSAGE_TYPES: tuple[type, ...] = (
-    InitialState, EpisodeMeta, StepBlock, EpisodeChunk, IngestAck, EpisodeCommitted,
-    EpisodeQuery, EpisodeRow, EpisodeList, BlobRead, BlobChunk, BlobPut, Ok, ErrorReply,
-    TensorSpec, PolicySpec, CheckpointAnnouncement, TrainRequest, TrainResult,
-    Tag, ResetPlan, ResetResult, CellStatus, OperatorRequest, OperatorResolution,
-    Telemetry, Heartbeat, Metrics, RobotObs, RobotActions, RobotEStop,
-    StationarityAlarm, SuccessRate, SuccessStatus,
+MESSAGE_TYPES: tuple[type[Any], ...] = (
+    InitialState,
+    EpisodeMeta,
+    StepBlock,
+    EpisodeChunk,
+    IngestAck,
+    EpisodeCommitted,
+    EpisodeQuery,
+    EpisodeRow,
+    EpisodeList,
+    BlobRead,
+    BlobChunk,
+    BlobPut,
+    Ok,
+    ErrorReply,
+    TensorSpec,
+    PolicySpec,
+    CheckpointAnnouncement,
+    TrainRequest,
+    TrainResult,
+    Tag,
+    ResetPlan,
+    ResetResult,
+    CellStatus,
+    OperatorRequest,
+    OperatorResolution,
+    Telemetry,
+    Heartbeat,
+    Metrics,
+    RobotObs,
+    RobotActions,
+    RobotEStop,
+    StationarityAlarm,
+    SuccessRate,
+    SuccessStatus,
     OperatorQueue,
-)  # fmt: skip
+)
 
 REGISTRY = types.MappingProxyType({(c.TYPE, c.SCHEMA): c for c in MESSAGE_TYPES})
 

@@ -15,6 +15,9 @@ from bus import checks
 from bus.errors import ValidationError
 from bus.keys import check_id
 
+# Array fields keep a bare ``np.ndarray`` (hence ``type: ignore[type-arg]``): the codec reads
+# these annotations at run time and matches ``tp is np.ndarray``; ``np.ndarray[...]`` is not.
+
 Source = Literal["human", "autonomous", "evaluation"]
 SOURCES: tuple[str, ...] = ("human", "autonomous", "evaluation")
 
@@ -26,12 +29,12 @@ class InitialState:
     TYPE: ClassVar[str] = "InitialState"
     SCHEMA: ClassVar[int] = 1
     task: str
-    flat_state: np.ndarray
+    flat_state: np.ndarray  # type: ignore[type-arg]
     """(S,) float64: the simulator's flat state (time, qpos, qvel, act...)."""
     model_xml: str = ""
     """The exact model (model-level randomisation such as Lift's cube size lives here)."""
     seed: int | None = None
-    extra: Mapping[str, np.ndarray] = field(default_factory=dict)
+    extra: Mapping[str, np.ndarray] = field(default_factory=dict)  # type: ignore[type-arg]
     """Further exact state (e.g. MuJoCo warm-start accelerations), by name."""
 
     def __post_init__(self) -> None:
@@ -84,15 +87,15 @@ class StepBlock:
 
     TYPE: ClassVar[str] = "StepBlock"
     SCHEMA: ClassVar[int] = 1
-    t_ns: np.ndarray
+    t_ns: np.ndarray  # type: ignore[type-arg]
     """(n,) int64 monotonic time of each observation, ns."""
-    actions: np.ndarray
+    actions: np.ndarray  # type: ignore[type-arg]
     """(n, Da) float, finite: the action executed after each observation."""
-    obs: Mapping[str, np.ndarray]
+    obs: Mapping[str, np.ndarray]  # type: ignore[type-arg]
     """key -> (n, ...) arrays (images n,H,W,3 uint8)."""
-    states: np.ndarray | None = None
+    states: np.ndarray | None = None  # type: ignore[type-arg]
     """(n, S) float64 flat simulator state before each action, in simulation."""
-    rewards: np.ndarray | None = None
+    rewards: np.ndarray | None = None  # type: ignore[type-arg]
     """(n,) float reward after each action, where the cell has one."""
 
     def __post_init__(self) -> None:

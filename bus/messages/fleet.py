@@ -9,8 +9,12 @@ from typing import ClassVar, Literal
 import numpy as np
 
 from bus import checks
+from bus.errors import ValidationError
 from bus.keys import check_id
 from bus.messages.episode import InitialState
+
+# Array fields keep a bare ``np.ndarray`` (hence ``type: ignore[type-arg]``): the codec reads
+# these annotations at run time and matches ``tp is np.ndarray``; ``np.ndarray[...]`` is not.
 
 Label = Literal["success", "failure", "error"]
 
@@ -96,10 +100,12 @@ class ResetResult:
         checks.finite_float(self.duration_s, "duration_s", 0.0)
         checks.str_map(self.details, "details", max_len=256)
         if len(self.details) > 32:
-            raise checks.ValidationError("details: at most 32 entries")
+            raise ValidationError("details: at most 32 entries")
 
 
-CellState = Literal["ready", "running", "awaiting_tag", "resetting", "verifying", "operator", "down"]
+CellState = Literal[
+    "ready", "running", "awaiting_tag", "resetting", "verifying", "operator", "down"
+]
 
 
 @dataclass(frozen=True)
@@ -158,7 +164,7 @@ class Telemetry:
     stream: str
     t_ns: int
     scalars: Mapping[str, float] = field(default_factory=dict)
-    arrays: Mapping[str, np.ndarray] = field(default_factory=dict)
+    arrays: Mapping[str, np.ndarray] = field(default_factory=dict)  # type: ignore[type-arg]
     text: str = ""
 
 

@@ -17,6 +17,9 @@ from bus import checks
 from bus.errors import ValidationError
 from bus.keys import check_id
 
+# Array fields keep a bare ``np.ndarray`` (hence ``type: ignore[type-arg]``): the codec reads
+# these annotations at run time and matches ``tp is np.ndarray``; ``np.ndarray[...]`` is not.
+
 
 @dataclass(frozen=True)
 class RobotObs:
@@ -29,7 +32,7 @@ class RobotObs:
     """Increments by one per observation; a gap means observations were dropped."""
     t_ns: int
     """Driver monotonic time at which the observation was taken."""
-    obs: Mapping[str, np.ndarray]
+    obs: Mapping[str, np.ndarray]  # type: ignore[type-arg]
     estopped: bool = False
     """The driver is in emergency stop: it executes no actions until released."""
 
@@ -54,9 +57,9 @@ class RobotActions:
     SCHEMA: ClassVar[int] = 1
     cell: str
     seq: int
-    actions: np.ndarray
+    actions: np.ndarray  # type: ignore[type-arg]
     """(Ta, Da) float, finite."""
-    t_ns: np.ndarray
+    t_ns: np.ndarray  # type: ignore[type-arg]
     """(Ta,) int64, increasing, driver monotonic clock."""
     obs_seq: int = 0
     """The observation these actions were computed from (latency accounting)."""

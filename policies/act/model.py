@@ -55,9 +55,16 @@ class ACTModelConfig:
 
     def __post_init__(self) -> None:
         if self.dim_model % self.n_heads:
-            raise ValueError(f"dim_model {self.dim_model} is not divisible by n_heads {self.n_heads}")
-        for name in ("chunk_size", "n_encoder_layers", "n_decoder_layers", "n_vae_encoder_layers",
-                     "latent_dim"):  # fmt: skip
+            raise ValueError(
+                f"dim_model {self.dim_model} is not divisible by n_heads {self.n_heads}"
+            )
+        for name in (
+            "chunk_size",
+            "n_encoder_layers",
+            "n_decoder_layers",
+            "n_vae_encoder_layers",
+            "latent_dim",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
         if self.feedforward_activation not in ("relu", "gelu"):
@@ -86,8 +93,9 @@ def sinusoid_2d(h: int, w: int, dim: int) -> torch.Tensor:
         return torch.stack([a[:, 0::2].sin(), a[:, 1::2].cos()], dim=2).flatten(1)
 
     y, x = enc(ys), enc(xs)  # (h, half), (w, half)
-    return torch.cat([y[:, None].expand(h, w, half), x[None].expand(h, w, half)],
-                     dim=2).reshape(h * w, 2 * half)  # fmt: skip
+    return torch.cat([y[:, None].expand(h, w, half), x[None].expand(h, w, half)], dim=2).reshape(
+        h * w, 2 * half
+    )
 
 
 class _FFN(nn.Module):
@@ -112,8 +120,9 @@ class EncoderLayer(nn.Module):
         self.norm1, self.norm2 = nn.LayerNorm(cfg.dim_model), nn.LayerNorm(cfg.dim_model)
         self.drop1, self.drop2 = nn.Dropout(cfg.dropout), nn.Dropout(cfg.dropout)
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor,
-                pad: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+    def forward(
+        self, x: torch.Tensor, pos: torch.Tensor, pad: torch.Tensor | None = None
+    ) -> torch.Tensor:
         q = x + pos
         x = self.norm1(x + self.drop1(self.attn(q, q, x, key_padding_mask=pad)[0]))
         return self.norm2(x + self.drop2(self.ffn(x)))
@@ -130,20 +139,27 @@ class DecoderLayer(nn.Module):
         self.norms = nn.ModuleList(nn.LayerNorm(cfg.dim_model) for _ in range(3))
         self.drops = nn.ModuleList(nn.Dropout(cfg.dropout) for _ in range(3))
 
-    def forward(self, x: torch.Tensor, memory: torch.Tensor, query_pos: torch.Tensor,
-                memory_pos: torch.Tensor) -> torch.Tensor:  # fmt: skip
+    def forward(
+        self,
+        x: torch.Tensor,
+        memory: torch.Tensor,
+        query_pos: torch.Tensor,
+        memory_pos: torch.Tensor,
+    ) -> torch.Tensor:
         q = x + query_pos
         x = self.norms[0](x + self.drops[0](self.self_attn(q, q, x)[0]))
-        x = self.norms[1](x + self.drops[1](self.cross_attn(x + query_pos, memory + memory_pos,
-                                                            memory)[0]))  # fmt: skip
+        x = self.norms[1](
+            x + self.drops[1](self.cross_attn(x + query_pos, memory + memory_pos, memory)[0])
+        )
         return self.norms[2](x + self.drops[2](self.ffn(x)))
 
 
 class ACTModel(nn.Module):
     """The CVAE (see the module doc). ``image_keys``: the cameras, each (B, 3, H, W)."""
 
-    def __init__(self, cfg: ACTModelConfig, state_dim: int, action_dim: int,
-                 image_keys: tuple[str, ...] = ()):  # fmt: skip
+    def __init__(
+        self, cfg: ACTModelConfig, state_dim: int, action_dim: int, image_keys: tuple[str, ...] = ()
+    ):
         super().__init__()
         if state_dim < 1 and not image_keys:
             raise ValueError("ACT needs a low-dim state or at least one camera")
@@ -163,8 +179,9 @@ class ACTModel(nn.Module):
         self.state_in = nn.Linear(state_dim, d) if state_dim else None
         n_1d = 1 + (1 if state_dim else 0)
         self.pos_1d = nn.Embedding(n_1d, d)  # learned, as the reference's additional_pos_embed
-        self.backbones = nn.ModuleDict({key.replace(".", "_"): ResNet18Trunk()
-                                        for key in self.image_keys})  # fmt: skip
+        self.backbones = nn.ModuleDict(
+            {key.replace(".", "_"): ResNet18Trunk() for key in self.image_keys}
+        )
         self.image_proj = nn.Conv2d(512, d, 1) if self.image_keys else None
         self.encoder = nn.ModuleList(EncoderLayer(cfg) for _ in range(cfg.n_encoder_layers))
         self.decoder = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.n_decoder_layers))
@@ -172,8 +189,9 @@ class ACTModel(nn.Module):
         self.queries = nn.Embedding(k, d)
         self.head = nn.Linear(d, action_dim)
 
-    def _latent(self, state: torch.Tensor | None, actions: torch.Tensor,
-                pad: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    def _latent(
+        self, state: torch.Tensor | None, actions: torch.Tensor, pad: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         b = actions.shape[0]
         tokens = [self.vae_cls.weight[None].expand(b, -1, -1)]
         if self.vae_state is not None:
@@ -189,9 +207,13 @@ class ACTModel(nn.Module):
         mu, logvar = self.vae_out(x[0]).chunk(2, dim=-1)
         return mu, logvar
 
-    def forward(self, state: torch.Tensor | None, images: Mapping[str, torch.Tensor] | None = None,
-                actions: torch.Tensor | None = None, pad: torch.Tensor | None = None,
-                ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:  # fmt: skip
+    def forward(
+        self,
+        state: torch.Tensor | None,
+        images: Mapping[str, torch.Tensor] | None = None,
+        actions: torch.Tensor | None = None,
+        pad: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
         """(predicted chunk (B, k, Da), (mu, logvar) when ``actions`` are given, else None)."""
         b = (state if state is not None else next(iter((images or {}).values()))).shape[0]
         dist = None
@@ -220,9 +242,13 @@ class ACTModel(nn.Module):
         return self.head(self.decoder_norm(out)).transpose(0, 1), dist
 
 
-def act_loss(pred: torch.Tensor, actions: torch.Tensor, pad: torch.Tensor | None,
-             dist: tuple[torch.Tensor, torch.Tensor], kl_weight: float,
-             ) -> tuple[torch.Tensor, dict[str, float]]:  # fmt: skip
+def act_loss(
+    pred: torch.Tensor,
+    actions: torch.Tensor,
+    pad: torch.Tensor | None,
+    dist: tuple[torch.Tensor, torch.Tensor],
+    kl_weight: float,
+) -> tuple[torch.Tensor, dict[str, float]]:
     """L1 over the real (unpadded) steps + kl_weight x KL to N(0, I) (summed over latent dims,
     averaged over the batch, as the reference does)."""
     l1 = (pred - actions).abs()

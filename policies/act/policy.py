@@ -25,8 +25,8 @@ default).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Literal
 
@@ -35,10 +35,10 @@ from torch import nn
 
 from bus.messages import PolicySpec
 from policies.act.model import ACTModel, ACTModelConfig, act_loss
-from policies.algorithms import ObservedKeys
 from policies.diffusion.normalizer import LinearNormalizer
 from policies.diffusion.obs_encoder import image_to_float
 from policies.diffusion.vision import crop
+from policies.interface import ObservedKeys
 
 ALGORITHM = "act"
 
@@ -49,8 +49,12 @@ class ACTConfig(ObservedKeys):
 
     name: str = "act"
     """Policy name (checkpoint versions start with it)."""
-    obs_keys: tuple[str, ...] = ("object", "robot0_eef_pos", "robot0_eef_quat",
-                                 "robot0_gripper_qpos")  # fmt: skip
+    obs_keys: tuple[str, ...] = (
+        "object",
+        "robot0_eef_pos",
+        "robot0_eef_quat",
+        "robot0_gripper_qpos",
+    )
     """Low-dim observation keys, concatenated in this order into the state token."""
     cameras: tuple[str, ...] = ()
     """Camera names; each reads ``<camera>_image`` (H,W,3) uint8."""
@@ -71,7 +75,9 @@ class ACTConfig(ObservedKeys):
     dropout: float = 0.1
     kl_weight: float = 10.0
     """beta: weight of the KL term (the reference's 10)."""
-    normalization: Mapping[str, Literal["limits", "max_abs", "identity"]] = field(default_factory=dict)
+    normalization: Mapping[str, Literal["limits", "max_abs", "identity"]] = field(
+        default_factory=dict
+    )
     """Per key, as for Diffusion Policy (policies.diffusion.normalizer); default limits."""
     temporal_ensemble: bool = False
     """ACT's temporal ensembling: a chunk every step, the weighted mean executed (needs
@@ -88,8 +94,10 @@ class ACTConfig(ObservedKeys):
         if self.kl_weight < 0:
             raise ValueError("kl_weight must be >= 0")
         if self.temporal_ensemble and self.n_action_steps != 1:
-            raise ValueError("temporal_ensemble executes one action per prediction: set "
-                             f"n_action_steps = 1 (it is {self.n_action_steps})")  # fmt: skip
+            raise ValueError(
+                "temporal_ensemble executes one action per prediction: set "
+                f"n_action_steps = 1 (it is {self.n_action_steps})"
+            )
         if self.temporal_ensemble_coeff < 0:
             raise ValueError("temporal_ensemble_coeff must be >= 0")
         self.check_normalization()
@@ -97,8 +105,9 @@ class ACTConfig(ObservedKeys):
 
     def model_config(self) -> ACTModelConfig:
         """The network's sizes: the fields both configs have, and the chunk (``horizon``)."""
-        sizes = {f.name: getattr(self, f.name) for f in fields(ACTModelConfig)
-                 if hasattr(self, f.name)}  # fmt: skip
+        sizes = {
+            f.name: getattr(self, f.name) for f in fields(ACTModelConfig) if hasattr(self, f.name)
+        }
         return ACTModelConfig(**sizes, chunk_size=self.horizon)
 
 
@@ -114,11 +123,13 @@ class ACTPolicy(nn.Module):
             raise KeyError(f"the spec has no observation key {missing[0]!r}")
         self.config, self.spec = config, spec
         state_dim = sum(math.prod(spec.obs[k].shape) for k in config.obs_keys)
-        self.model = ACTModel(config.model_config(), state_dim, spec.action_dim,
-                              config.image_keys)  # fmt: skip
+        self.model = ACTModel(config.model_config(), state_dim, spec.action_dim, config.image_keys)
         self.normalizer = LinearNormalizer()
-        self.ensembler = TemporalEnsembler(config.temporal_ensemble_coeff, config.horizon) if (
-            config.temporal_ensemble) else None  # fmt: skip
+        self.ensembler = (
+            TemporalEnsembler(config.temporal_ensemble_coeff, config.horizon)
+            if (config.temporal_ensemble)
+            else None
+        )
 
     def reset_episode(self) -> None:
         """Forget the episode's predictions (temporal ensembling); a no-op without it."""
@@ -129,17 +140,27 @@ class ACTPolicy(nn.Module):
     def normalized_keys(self) -> list[str]:
         return [*self.config.obs_keys, "action"]
 
-    def _inputs(self, obs: Mapping[str, torch.Tensor], generator: torch.Generator | None,
-                ) -> tuple[torch.Tensor | None, dict[str, torch.Tensor]]:  # fmt: skip
-        parts = [self.normalizer.normalize(k, obs[k][:, -1].float()).flatten(1)
-                 for k in self.config.obs_keys]  # fmt: skip
+    def _inputs(
+        self,
+        obs: Mapping[str, torch.Tensor],
+        generator: torch.Generator | None,
+    ) -> tuple[torch.Tensor | None, dict[str, torch.Tensor]]:
+        parts = [
+            self.normalizer.normalize(k, obs[k][:, -1].float()).flatten(1)
+            for k in self.config.obs_keys
+        ]
         state = torch.cat(parts, dim=1) if parts else None
-        images = {k: crop(image_to_float(obs[k][:, -1]), self.config.crop_hw, generator,
-                          random=self.training) for k in self.config.image_keys}  # fmt: skip
+        images = {
+            k: crop(
+                image_to_float(obs[k][:, -1]), self.config.crop_hw, generator, random=self.training
+            )
+            for k in self.config.image_keys
+        }
         return state, images
 
-    def compute_loss(self, batch: Mapping[str, object],
-                     generator: torch.Generator | None = None) -> torch.Tensor:  # fmt: skip
+    def compute_loss(
+        self, batch: Mapping[str, object], generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """{"obs": {key: (B,>=1,...)}, "action": (B,k,Da)} -> L1 + kl_weight x KL."""
         state, images = self._inputs(batch["obs"], generator)  # type: ignore[arg-type]
         actions = self.normalizer.normalize("action", batch["action"].float())  # type: ignore[union-attr]
@@ -147,8 +168,13 @@ class ACTPolicy(nn.Module):
         return act_loss(pred, actions, None, dist, self.config.kl_weight)[0]
 
     @torch.no_grad()
-    def predict_action(self, obs: Mapping[str, torch.Tensor], generator: torch.Generator | None = None,
-                       sampler: str | None = None, num_inference_steps: int | None = None) -> torch.Tensor:  # fmt: skip
+    def predict_action(
+        self,
+        obs: Mapping[str, torch.Tensor],
+        generator: torch.Generator | None = None,
+        sampler: str | None = None,
+        num_inference_steps: int | None = None,
+    ) -> torch.Tensor:
         """{key: (B,>=1,...)} -> (B,Ta,Da) unnormalised: the first Ta of the chunk (latent 0)."""
         if sampler is not None or num_inference_steps is not None:
             raise ValueError("ACT has no sampler or inference steps to set (diffusion only)")

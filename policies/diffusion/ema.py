@@ -16,8 +16,15 @@ from torch import nn
 class EMA:
     """Holds ``averaged`` (a frozen deep copy of the model) and updates it with ``step(model)``."""
 
-    def __init__(self, model: nn.Module, power: float = 0.75, max_value: float = 0.9999,
-                 min_value: float = 0.0, inv_gamma: float = 1.0, update_after_step: int = 0):  # fmt: skip
+    def __init__(
+        self,
+        model: nn.Module,
+        power: float = 0.75,
+        max_value: float = 0.9999,
+        min_value: float = 0.0,
+        inv_gamma: float = 1.0,
+        update_after_step: int = 0,
+    ):
         self.averaged = copy.deepcopy(model).eval().requires_grad_(False)
         self.power, self.max_value, self.min_value = power, max_value, min_value
         self.inv_gamma, self.update_after_step = inv_gamma, update_after_step

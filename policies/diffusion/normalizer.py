@@ -43,7 +43,12 @@ def fit_fixed(data: np.ndarray, scale: float) -> dict[str, torch.Tensor]:
     """Statistics with one scale for every dimension and no offset (``max_abs``, ``identity``)."""
     x = torch.as_tensor(np.asarray(data), dtype=torch.float32)
     lo, hi = x.min(dim=0).values, x.max(dim=0).values
-    return {"scale": torch.full_like(lo, scale), "offset": torch.zeros_like(lo), "min": lo, "max": hi}
+    return {
+        "scale": torch.full_like(lo, scale),
+        "offset": torch.zeros_like(lo),
+        "min": lo,
+        "max": hi,
+    }
 
 
 class LinearNormalizer(nn.Module):
@@ -79,8 +84,10 @@ class LinearNormalizer(nn.Module):
             else:
                 outside = float(np.abs(np.asarray(value)).max(initial=0.0))
                 if outside > 1.0 + 1e-6:
-                    raise ValueError(f"normalisation identity for {key!r}: its data reach "
-                                     f"{outside:.3g}, outside [-1, 1] (use limits or max_abs)")  # fmt: skip
+                    raise ValueError(
+                        f"normalisation identity for {key!r}: its data reach "
+                        f"{outside:.3g}, outside [-1, 1] (use limits or max_abs)"
+                    )
                 self.set_stats(key, fit_fixed(value, 1.0))
 
     def stats(self, key: str) -> dict[str, torch.Tensor]:
@@ -99,8 +106,11 @@ class LinearNormalizer(nn.Module):
 
     def state_tensors(self) -> dict[str, torch.Tensor]:
         """Flat name -> tensor (``<key>__<stat>``) for a checkpoint."""
-        return {f"{k}__{n}": t.detach().cpu().contiguous() for k in self.keys
-                for n, t in self.stats(k).items()}  # fmt: skip
+        return {
+            f"{k}__{n}": t.detach().cpu().contiguous()
+            for k in self.keys
+            for n, t in self.stats(k).items()
+        }
 
     def load_tensors(self, tensors: Mapping[str, torch.Tensor], keys: list[str]) -> None:
         """Install ``keys``' statistics from ``state_tensors`` output; MissingStats if absent."""

@@ -25,8 +25,14 @@ def image_to_float(images: torch.Tensor) -> torch.Tensor:
 class ObsEncoder(nn.Module):
     """Low-dim keys concatenated + one ResNet-18/spatial-softmax feature per camera key."""
 
-    def __init__(self, lowdim_shapes: Mapping[str, tuple[int, ...]], image_keys: tuple[str, ...] = (),
-                 crop_hw: tuple[int, int] = (76, 76), num_kp: int = 32, feature_dim: int = 64):  # fmt: skip
+    def __init__(
+        self,
+        lowdim_shapes: Mapping[str, tuple[int, ...]],
+        image_keys: tuple[str, ...] = (),
+        crop_hw: tuple[int, int] = (76, 76),
+        num_kp: int = 32,
+        feature_dim: int = 64,
+    ):
         super().__init__()
         self.lowdim_keys = tuple(lowdim_shapes)
         self.lowdim_dim = sum(math.prod(s) for s in lowdim_shapes.values())
@@ -36,8 +42,9 @@ class ObsEncoder(nn.Module):
         )
         self.output_dim = self.lowdim_dim + feature_dim * len(self.image_keys)
 
-    def forward(self, obs: Mapping[str, torch.Tensor],
-                generator: torch.Generator | None = None) -> torch.Tensor:  # fmt: skip
+    def forward(
+        self, obs: Mapping[str, torch.Tensor], generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         n = next(iter(obs.values())).shape[0]
         parts = [obs[k].reshape(n, -1).float() for k in self.lowdim_keys]
         parts += [self.cameras[k](image_to_float(obs[k]), generator) for k in self.image_keys]

@@ -24,11 +24,11 @@ from torch.nn import functional as F
 
 from bus.messages import PolicySpec
 from policies.action_repr import ActionRepr
-from policies.algorithms import ObservedKeys
 from policies.diffusion.normalizer import LinearNormalizer
 from policies.diffusion.obs_encoder import ObsEncoder
 from policies.diffusion.scheduler import NoiseScheduler
 from policies.diffusion.unet import ConditionalUnet1D
+from policies.interface import ObservedKeys
 
 ALGORITHM = "diffusion"
 
@@ -80,7 +80,9 @@ class DiffusionConfig(ObservedKeys):
     """Reverse process at inference (DDPM: the paper's sim numbers; DDIM: fast path)."""
     num_inference_steps: int = 100
     """Reverse steps at inference (divides K; DDIM typically 8-16)."""
-    normalization: Mapping[str, Literal["limits", "max_abs", "identity"]] = field(default_factory=dict)
+    normalization: Mapping[str, Literal["limits", "max_abs", "identity"]] = field(
+        default_factory=dict
+    )
     """Per key (an obs key or ``action``): limits (the default: per-dimension min-max to
     [-1, 1]), max_abs (one scale shared by all such keys: the reference's low-dim obs rule) or
     identity (quaternions; delta actions already in [-1, 1]). See normalizer.py."""
@@ -110,26 +112,35 @@ class DiffusionPolicy(nn.Module):
             raise KeyError(f"the spec has no observation key {missing[0]!r}")
         self.config, self.spec = config, spec
         self.obs_encoder = ObsEncoder(
-            {k: spec.obs[k].shape for k in config.obs_keys}, config.image_keys, config.crop_hw,
-            config.num_keypoints, config.image_feature_dim,
-        )  # fmt: skip
+            {k: spec.obs[k].shape for k in config.obs_keys},
+            config.image_keys,
+            config.crop_hw,
+            config.num_keypoints,
+            config.image_feature_dim,
+        )
         self.action_repr = ActionRepr(config.action_rotation, spec.action_dim)
         self.model = ConditionalUnet1D(
-            self.action_repr.dim, self.obs_encoder.output_dim * config.n_obs_steps,
-            config.diffusion_step_embed_dim, config.down_dims, config.kernel_size,
-            config.n_groups, config.cond_predict_scale,
-        )  # fmt: skip
+            self.action_repr.dim,
+            self.obs_encoder.output_dim * config.n_obs_steps,
+            config.diffusion_step_embed_dim,
+            config.down_dims,
+            config.kernel_size,
+            config.n_groups,
+            config.cond_predict_scale,
+        )
         self.normalizer = LinearNormalizer()
-        self.scheduler = NoiseScheduler(config.num_train_timesteps, config.beta_schedule,
-                                        config.clip_sample)  # fmt: skip
+        self.scheduler = NoiseScheduler(
+            config.num_train_timesteps, config.beta_schedule, config.clip_sample
+        )
 
     @property
     def normalized_keys(self) -> list[str]:
         """Keys whose statistics the normaliser must hold: low-dim obs keys and ``action``."""
         return [*self.config.obs_keys, "action"]
 
-    def _global_cond(self, obs: Mapping[str, torch.Tensor],
-                     generator: torch.Generator | None) -> torch.Tensor:  # fmt: skip
+    def _global_cond(
+        self, obs: Mapping[str, torch.Tensor], generator: torch.Generator | None
+    ) -> torch.Tensor:
         """{key: (B,To',...)} -> (B, To*Do): the first To steps, normalised and encoded."""
         to = self.config.n_obs_steps
         flat = {}
@@ -143,8 +154,12 @@ class DiffusionPolicy(nn.Module):
         b = next(iter(obs.values())).shape[0]
         return self.obs_encoder(flat, generator).reshape(b, -1)
 
-    def compute_loss(self, batch: Mapping[str, object], generator: torch.Generator | None = None,
-                     rows: tuple[int, int, int] | None = None) -> torch.Tensor:  # fmt: skip
+    def compute_loss(
+        self,
+        batch: Mapping[str, object],
+        generator: torch.Generator | None = None,
+        rows: tuple[int, int, int] | None = None,
+    ) -> torch.Tensor:
         """{"obs": {key: (B,>=To,...)}, "action": (B,T,Da)} -> scalar epsilon-MSE loss.
 
         ``rows`` (lo, hi, n): the batch is rows lo..hi of a global batch of n (data-parallel
@@ -154,20 +169,27 @@ class DiffusionPolicy(nn.Module):
         same draws.)"""
         cond = self._global_cond(batch["obs"], generator)  # type: ignore[arg-type]
         action = self.normalizer.normalize(
-            "action", self.action_repr.encode(batch["action"].float()))  # type: ignore[union-attr]
+            "action", self.action_repr.encode(batch["action"].float())
+        )  # type: ignore[union-attr]
         dev = action.device
         lo, hi, n = rows if rows is not None else (0, action.shape[0], action.shape[0])
         if hi - lo != action.shape[0]:
             raise ValueError(f"rows {lo}..{hi} of {n} for a batch of {action.shape[0]}")
         noise = torch.randn((n, *action.shape[1:]), generator=generator)[lo:hi].to(dev)
-        t = torch.randint(0, self.scheduler.num_train_timesteps, (n,),
-                          generator=generator)[lo:hi].to(dev)  # fmt: skip
+        t = torch.randint(0, self.scheduler.num_train_timesteps, (n,), generator=generator)[
+            lo:hi
+        ].to(dev)
         noisy = self.scheduler.add_noise(action, noise, t)
         return F.mse_loss(self.model(noisy, t, cond).float(), noise)
 
     @torch.no_grad()
-    def predict_action(self, obs: Mapping[str, torch.Tensor], generator: torch.Generator | None = None,
-                       sampler: str | None = None, num_inference_steps: int | None = None) -> torch.Tensor:  # fmt: skip
+    def predict_action(
+        self,
+        obs: Mapping[str, torch.Tensor],
+        generator: torch.Generator | None = None,
+        sampler: str | None = None,
+        num_inference_steps: int | None = None,
+    ) -> torch.Tensor:
         """{key: (B,To,...)} -> (B,Ta,Da) unnormalised actions To-1 .. To+Ta-2 of the T sampled."""
         cfg = self.config
         method = sampler or cfg.sampler

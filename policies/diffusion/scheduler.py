@@ -16,8 +16,9 @@ import torch
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
 
 
-def make_betas(n: int, schedule: str = "squaredcos_cap_v2", beta_start: float = 1e-4,
-               beta_end: float = 0.02) -> torch.Tensor:  # fmt: skip
+def make_betas(
+    n: int, schedule: str = "squaredcos_cap_v2", beta_start: float = 1e-4, beta_end: float = 0.02
+) -> torch.Tensor:
     """(n,) float64 betas of the named schedule."""
     if schedule == "linear":
         return torch.linspace(beta_start, beta_end, n, dtype=torch.float64)
@@ -38,8 +39,12 @@ class NoiseScheduler:
     holds no learnt state, only the schedule.
     """
 
-    def __init__(self, num_train_timesteps: int = 100, beta_schedule: str = "squaredcos_cap_v2",
-                 clip_sample: bool = True):  # fmt: skip
+    def __init__(
+        self,
+        num_train_timesteps: int = 100,
+        beta_schedule: str = "squaredcos_cap_v2",
+        clip_sample: bool = True,
+    ):
         self.num_train_timesteps = num_train_timesteps
         self.clip_sample = clip_sample
         betas = make_betas(num_train_timesteps, beta_schedule)
@@ -68,8 +73,15 @@ class NoiseScheduler:
         x0 = (x - (1 - acp).sqrt() * eps) / acp.sqrt()
         return x0.clamp(-1, 1) if self.clip_sample else x0
 
-    def step(self, eps: torch.Tensor, t: int, x: torch.Tensor, n_steps: int, method: str = "ddpm",
-             generator: torch.Generator | None = None) -> torch.Tensor:  # fmt: skip
+    def step(
+        self,
+        eps: torch.Tensor,
+        t: int,
+        x: torch.Tensor,
+        n_steps: int,
+        method: str = "ddpm",
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         """x_t -> x_prev one reverse step (prev = t - K // n_steps) with ``method`` ddpm | ddim."""
         prev = t - self.num_train_timesteps // n_steps
         acp_t, acp_prev = self._acp(t, x), self._acp(prev, x)

@@ -54,13 +54,22 @@ class Conv1dBlock(nn.Sequential):
 class ConditionalResidualBlock1D(nn.Module):
     """(B,Cin,T), cond (B,Dc) -> (B,Cout,T) with FiLM conditioning between two conv blocks."""
 
-    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel_size: int = 5,
-                 n_groups: int = 8, cond_predict_scale: bool = True):  # fmt: skip
+    def __init__(
+        self,
+        c_in: int,
+        c_out: int,
+        cond_dim: int,
+        kernel_size: int = 5,
+        n_groups: int = 8,
+        cond_predict_scale: bool = True,
+    ):
         super().__init__()
-        self.blocks = nn.ModuleList([
-            Conv1dBlock(c_in, c_out, kernel_size, n_groups),
-            Conv1dBlock(c_out, c_out, kernel_size, n_groups),
-        ])  # fmt: skip
+        self.blocks = nn.ModuleList(
+            [
+                Conv1dBlock(c_in, c_out, kernel_size, n_groups),
+                Conv1dBlock(c_out, c_out, kernel_size, n_groups),
+            ]
+        )
         self.c_out = c_out
         self.cond_predict_scale = cond_predict_scale
         self.cond_encoder = nn.Sequential(
@@ -83,9 +92,16 @@ class ConditionalResidualBlock1D(nn.Module):
 class ConditionalUnet1D(nn.Module):
     """Noise predictor eps(x_k, k, obs): (B,T,Da), (B,), (B,To*Do) -> (B,T,Da)."""
 
-    def __init__(self, input_dim: int, global_cond_dim: int, diffusion_step_embed_dim: int = 256,
-                 down_dims: tuple[int, ...] = (256, 512, 1024), kernel_size: int = 5,
-                 n_groups: int = 8, cond_predict_scale: bool = True):  # fmt: skip
+    def __init__(
+        self,
+        input_dim: int,
+        global_cond_dim: int,
+        diffusion_step_embed_dim: int = 256,
+        down_dims: tuple[int, ...] = (256, 512, 1024),
+        kernel_size: int = 5,
+        n_groups: int = 8,
+        cond_predict_scale: bool = True,
+    ):
         super().__init__()
         dsed = diffusion_step_embed_dim
         self.diffusion_step_encoder = nn.Sequential(
@@ -96,8 +112,9 @@ class ConditionalUnet1D(nn.Module):
         in_out = list(zip(dims[:-1], dims[1:]))
 
         def block(c_in: int, c_out: int) -> ConditionalResidualBlock1D:
-            return ConditionalResidualBlock1D(c_in, c_out, cond_dim, kernel_size, n_groups,
-                                              cond_predict_scale)  # fmt: skip
+            return ConditionalResidualBlock1D(
+                c_in, c_out, cond_dim, kernel_size, n_groups, cond_predict_scale
+            )
 
         self.down_modules = nn.ModuleList()
         for i, (c_in, c_out) in enumerate(in_out):
@@ -115,8 +132,9 @@ class ConditionalUnet1D(nn.Module):
             Conv1dBlock(start, start, kernel_size), nn.Conv1d(start, input_dim, 1)
         )
 
-    def forward(self, sample: torch.Tensor, timestep: torch.Tensor,
-                global_cond: torch.Tensor) -> torch.Tensor:  # fmt: skip
+    def forward(
+        self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor
+    ) -> torch.Tensor:
         x = sample.transpose(1, 2)  # B,Da,T
         t = timestep if torch.is_tensor(timestep) else torch.tensor([timestep])
         t = t.to(device=x.device).reshape(-1).expand(x.shape[0])

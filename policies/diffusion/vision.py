@@ -45,9 +45,11 @@ class ResNet18Trunk(nn.Sequential):
 
     def __init__(self, in_channels: int = 3):
         layers: list[nn.Module] = [
-            nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False), _gn(64), nn.ReLU(inplace=True),
+            nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False),
+            _gn(64),
+            nn.ReLU(inplace=True),
             nn.MaxPool2d(3, 2, 1),
-        ]  # fmt: skip
+        ]
         c = 64
         for width, stride in ((64, 1), (128, 2), (256, 2), (512, 2)):
             layers.append(nn.Sequential(BasicBlock(c, width, stride), BasicBlock(width, width)))
@@ -71,8 +73,12 @@ class SpatialSoftmax(nn.Module):
         return (attn @ self.pos.to(attn.dtype)).flatten(1)  # N,K*2
 
 
-def crop(images: torch.Tensor, hw: tuple[int, int], generator: torch.Generator | None = None,
-         random: bool = True) -> torch.Tensor:  # fmt: skip
+def crop(
+    images: torch.Tensor,
+    hw: tuple[int, int],
+    generator: torch.Generator | None = None,
+    random: bool = True,
+) -> torch.Tensor:
     """(N,C,H,W) -> (N,C,h,w): an independent random window per image, or the centre window."""
     n, _, h_in, w_in = images.shape
     h, w = hw
@@ -91,7 +97,8 @@ def crop(images: torch.Tensor, hw: tuple[int, int], generator: torch.Generator |
 
 
 class ImageEncoder(nn.Module):
-    """One camera: crop -> ResNet-18 (GroupNorm) -> spatial softmax -> Linear; (N,3,H,W) -> (N,F)."""
+    """One camera: crop -> ResNet-18 (GroupNorm) -> spatial softmax -> Linear;
+    (N,3,H,W) -> (N,F)."""
 
     def __init__(
         self, crop_hw: tuple[int, int] = (76, 76), num_kp: int = 32, feature_dim: int = 64

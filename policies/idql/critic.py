@@ -52,8 +52,9 @@ class IQLCritic(nn.Module):
         self.q2_target = copy.deepcopy(self.q2).requires_grad_(False)
         self.v = mlp(obs_dim, hidden)
 
-    def qs(self, s: torch.Tensor, a: torch.Tensor, target: bool = False
-           ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    def qs(
+        self, s: torch.Tensor, a: torch.Tensor, target: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(Q1, Q2)(s, a), each (B,); ``target``: the target networks'."""
         x = torch.cat([s, a], dim=-1)
         q1, q2 = (self.q1_target, self.q2_target) if target else (self.q1, self.q2)
@@ -75,9 +76,17 @@ class IQLCritic(nn.Module):
                 q.lerp_(p.detach().to(q.dtype), rate)
 
 
-def iql_losses(critic: IQLCritic, s: torch.Tensor, a: torch.Tensor, reward: torch.Tensor,
-               discount: torch.Tensor, done: torch.Tensor, s_next: torch.Tensor,
-               valid: torch.Tensor, expectile: float) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+def iql_losses(
+    critic: IQLCritic,
+    s: torch.Tensor,
+    a: torch.Tensor,
+    reward: torch.Tensor,
+    discount: torch.Tensor,
+    done: torch.Tensor,
+    s_next: torch.Tensor,
+    valid: torch.Tensor,
+    expectile: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(v_loss, q_loss), scalars, averaged over the ``valid`` (B,) transitions.
 
     ``reward`` (B,) is the transition's discounted reward R, ``discount`` (B,) its bootstrap

@@ -76,8 +76,10 @@ class IDQLConfig(DiffusionConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.cameras:
-            raise ValueError("idql: the critic reads low-dim observations only; cameras "
-                             f"{list(self.cameras)} are not supported")  # fmt: skip
+            raise ValueError(
+                "idql: the critic reads low-dim observations only; cameras "
+                f"{list(self.cameras)} are not supported"
+            )
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection must be one of {SELECTIONS}, got {self.selection!r}")
         if not 0.0 < self.expectile < 1.0:
@@ -109,8 +111,9 @@ class IDQLPolicy(DiffusionPolicy):
     def __init__(self, config: IDQLConfig, spec: PolicySpec):
         super().__init__(config, spec)
         obs_dim = config.n_obs_steps * sum(math.prod(spec.obs[k].shape) for k in config.obs_keys)
-        self.critic = IQLCritic(obs_dim, config.n_action_steps * self.action_repr.dim,
-                                config.critic_hidden)  # fmt: skip
+        self.critic = IQLCritic(
+            obs_dim, config.n_action_steps * self.action_repr.dim, config.critic_hidden
+        )
         self.last_terms: dict[str, torch.Tensor] = {}
         """The loss terms of the last ``compute_loss`` (actor, v, q), detached."""
 
@@ -131,7 +134,9 @@ class IDQLPolicy(DiffusionPolicy):
         ta = self.config.n_action_steps
         if chunk.shape[1] != ta:
             raise ValueError(f"chunk has {chunk.shape[1]} actions, the critic scores Ta={ta}")
-        return self.normalizer.normalize("action", self.action_repr.encode(chunk.float())).flatten(1)
+        return self.normalizer.normalize("action", self.action_repr.encode(chunk.float())).flatten(
+            1
+        )
 
     def executed(self, action: torch.Tensor) -> torch.Tensor:
         """(B,T,Da) window actions -> (B,Ta,Da): the ones predict_action would execute."""
@@ -142,26 +147,38 @@ class IDQLPolicy(DiffusionPolicy):
         """(v_loss, q_loss), scalars, of a window batch with its transition arrays."""
         missing = [k for k in TRANSITION_KEYS if k not in batch]
         if missing:
-            raise KeyError(f"an IDQL batch needs the chunk transitions ({missing[0]!r} missing): "
-                           "add WindowDataset.transition_batch(ids) to it")  # fmt: skip
+            raise KeyError(
+                f"an IDQL batch needs the chunk transitions ({missing[0]!r} missing): "
+                "add WindowDataset.transition_batch(ids) to it"
+            )
         tb = cast(Mapping[str, Any], batch)
         gamma = torch.tensor(self.config.discount, dtype=torch.float64)
         k, n = tb["reward_step"], tb["bootstrap_steps"]
         reward = torch.where(k >= 0, gamma.to(k.device) ** k.clamp(min=0), 0.0).float()
-        return iql_losses(self.critic, self.critic_obs(tb["obs"]),
-                          self.critic_action(self.executed(tb["action"])), reward,
-                          (gamma.to(n.device) ** n).float(), tb["done"].float(),
-                          self.critic_obs(tb["next_obs"]), tb["valid"].float(),
-                          self.config.expectile)  # fmt: skip
+        return iql_losses(
+            self.critic,
+            self.critic_obs(tb["obs"]),
+            self.critic_action(self.executed(tb["action"])),
+            reward,
+            (gamma.to(n.device) ** n).float(),
+            tb["done"].float(),
+            self.critic_obs(tb["next_obs"]),
+            tb["valid"].float(),
+            self.config.expectile,
+        )
 
-    def loss_terms(self, batch: Mapping[str, object], generator: torch.Generator | None = None,
-                   ) -> dict[str, torch.Tensor]:  # fmt: skip
+    def loss_terms(
+        self,
+        batch: Mapping[str, object],
+        generator: torch.Generator | None = None,
+    ) -> dict[str, torch.Tensor]:
         """{"actor", "v", "q"} scalar losses of a window batch with its transition arrays."""
         v, q = self.critic_losses(batch)
         return {"actor": super().compute_loss(batch, generator), "v": v, "q": q}
 
-    def compute_loss(self, batch: Mapping[str, object],
-                     generator: torch.Generator | None = None) -> torch.Tensor:  # fmt: skip
+    def compute_loss(
+        self, batch: Mapping[str, object], generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """Windows + transitions -> actor loss + critic_weight * (v_loss + q_loss)."""
         t = self.loss_terms(batch, generator)
         self.last_terms = {k: v.detach() for k, v in t.items()}  # the learner logs them
@@ -178,9 +195,13 @@ class IDQLPolicy(DiffusionPolicy):
         return self.critic.q(self.critic_obs(obs), self.critic_action(chunk)).float()
 
     @torch.no_grad()
-    def propose(self, obs: Mapping[str, torch.Tensor], generator: torch.Generator | None = None,
-                sampler: str | None = None, num_inference_steps: int | None = None,
-                ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    def propose(
+        self,
+        obs: Mapping[str, torch.Tensor],
+        generator: torch.Generator | None = None,
+        sampler: str | None = None,
+        num_inference_steps: int | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """{key: (B,To,...)} -> (chunks (B,K,Ta,Da) unnormalised, scores (B,K))."""
         k = self.config.num_samples
         rep = {key: v.repeat_interleave(k, dim=0) for key, v in obs.items()}
@@ -188,8 +209,9 @@ class IDQLPolicy(DiffusionPolicy):
         b = chunks.shape[0] // k
         return chunks.reshape(b, k, *chunks.shape[1:]), self.score(rep, chunks).reshape(b, k)
 
-    def select(self, scores: torch.Tensor,
-               generator: torch.Generator | None = None) -> torch.Tensor:  # fmt: skip
+    def select(
+        self, scores: torch.Tensor, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """(B,K) scores -> (B,) index of the chosen proposal (greedy or softmax, per config)."""
         if self.config.selection == "greedy":
             return scores.argmax(dim=1)
@@ -197,8 +219,13 @@ class IDQLPolicy(DiffusionPolicy):
         return torch.multinomial(probs, 1, generator=generator).squeeze(1).to(scores.device)
 
     @torch.no_grad()
-    def predict_action(self, obs: Mapping[str, torch.Tensor], generator: torch.Generator | None = None,
-                       sampler: str | None = None, num_inference_steps: int | None = None) -> torch.Tensor:  # fmt: skip
+    def predict_action(
+        self,
+        obs: Mapping[str, torch.Tensor],
+        generator: torch.Generator | None = None,
+        sampler: str | None = None,
+        num_inference_steps: int | None = None,
+    ) -> torch.Tensor:
         """{key: (B,To,...)} -> (B,Ta,Da) unnormalised: the selected one of K proposals."""
         chunks, scores = self.propose(obs, generator, sampler, num_inference_steps)
         idx = self.select(scores, generator)

@@ -35,5 +35,8 @@ def make_detector(name: str, task: str, cfg: SuccessConfig, human_tags: Any = No
 
 def make_detectors(cfg: SuccessConfig) -> dict[str, Any]:
     """task -> detector for every configured task the service runs (``human`` tasks skipped)."""
-    return {task: make_detector(name, task, cfg) for task, name in cfg.detectors.items()
-            if name != "human"}  # fmt: skip
+    return {
+        task: make_detector(name, task, cfg)
+        for task, name in cfg.detectors.items()
+        if name != "human"
+    }

@@ -32,8 +32,9 @@ def rgb_to_hsv(images: np.ndarray) -> np.ndarray:
     s = np.where(v > 0, c / np.maximum(v, 1e-12), 0.0)
     r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
     safe = np.maximum(c, 1e-12)
-    h = np.where(v == r, ((g - b) / safe) % 6.0,
-                 np.where(v == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0))  # fmt: skip
+    h = np.where(
+        v == r, ((g - b) / safe) % 6.0, np.where(v == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0)
+    )
     h = np.where(c > 0, h * 60.0, 0.0)
     return np.stack([h, s, v], axis=-1).astype(np.float32)
 
@@ -54,8 +55,10 @@ def colour_mask(images: np.ndarray, cfg: PixelRuleConfig) -> np.ndarray:
 def region_slices(shape_hw: tuple[int, int], region: tuple[float, ...]) -> tuple[slice, slice]:
     h, w = shape_hw
     r0, r1, c0, c1 = region
-    return (slice(int(round(r0 * h)), max(int(round(r1 * h)), 1)),
-            slice(int(round(c0 * w)), max(int(round(c1 * w)), 1)))  # fmt: skip
+    return (
+        slice(int(round(r0 * h)), max(int(round(r1 * h)), 1)),
+        slice(int(round(c0 * w)), max(int(round(c1 * w)), 1)),
+    )
 
 
 class PixelRule:

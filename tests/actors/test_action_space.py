@@ -1,7 +1,8 @@
-"""The absolute-pose action space (actors.sim.action_space) and 6-D rotations (policies.action_repr):
-a scripted demonstration moves an absolute cell exactly as a delta one, episodes carry their
-space, one training set holds one space, a cell refuses a policy of the other space, and a
-Diffusion Policy with 6-D rotations trains, samples cell actions and round-trips a checkpoint."""
+"""The absolute-pose action space (actors.sim.action_space) and 6-D rotations
+(policies.action_repr): a scripted demonstration moves an absolute cell exactly as a delta one,
+episodes carry their space, one training set holds one space, a cell refuses a policy of the other
+space, and a Diffusion Policy with 6-D rotations trains, samples cell actions and round-trips a
+checkpoint."""
 
 from __future__ import annotations
 
@@ -89,7 +90,9 @@ def test_the_space_is_recorded_and_one_training_set_holds_one():
     spec = WindowDataset([episode(0, "absolute"), episode(1, "absolute")], keys).spec()
     assert spec.action_space == "absolute"
     assert WindowDataset([episode(0, "delta")], keys).spec().action_space == "delta"
-    with pytest.raises(ValueError, match="two action spaces.*ep-0 \\(delta\\).*ep-1 \\(absolute\\)"):
+    with pytest.raises(
+        ValueError, match="two action spaces.*ep-0 \\(delta\\).*ep-1 \\(absolute\\)"
+    ):
         WindowDataset([episode(0, "delta"), episode(1, "absolute")], keys)
 
 
@@ -105,15 +108,20 @@ def test_a_cell_refuses_a_policy_of_the_other_space():
         check_spec(absolute, cell_obs, 7, "delta")
     with pytest.raises(SpecMismatch, match="delta actions, the cell takes absolute"):
         check_spec(PolicySpec(obs=obs, action_dim=7), cell_obs, 7, "absolute")
-    ann = CheckpointAnnouncement(policy="p", version="p-1", sha256="0" * 64, size_bytes=1,
-                                 spec=absolute)  # fmt: skip
+    ann = CheckpointAnnouncement(
+        policy="p", version="p-1", sha256="0" * 64, size_bytes=1, spec=absolute
+    )
     assert "absolute actions" in _spec_problem(ann, cell_obs, 7, "delta")
     assert _spec_problem(ann, cell_obs, 7, "absolute") == ""
 
 
 def test_rotations_round_trip_and_6d_is_continuous_where_axis_angle_flips():
-    rotvecs = np.concatenate([Rotation.random(500, random_state=0).as_rotvec(),
-                              [[0, 0, 0], [1e-9, 0, 0], [np.pi, 0, 0], [0, 0, -np.pi + 1e-6]]])  # fmt: skip
+    rotvecs = np.concatenate(
+        [
+            Rotation.random(500, random_state=0).as_rotvec(),
+            [[0, 0, 0], [1e-9, 0, 0], [np.pi, 0, 0], [0, 0, -np.pi + 1e-6]],
+        ]
+    )
     mats = rotvec_to_matrix(torch.tensor(rotvecs)).numpy()
     assert np.abs(mats - Rotation.from_rotvec(rotvecs).as_matrix()).max() < 1e-12
     back = matrix_to_rotvec(torch.tensor(mats)).numpy()
@@ -132,8 +140,13 @@ def test_rotations_round_trip_and_6d_is_continuous_where_axis_angle_flips():
     for x, e in ((a, ea), (b, eb)):
         out = repr6.decode(torch.tensor(e)).numpy()
         assert np.abs(out[[0, 1, 2, 6]] - x[[0, 1, 2, 6]]).max() == 0.0
-        assert np.abs(Rotation.from_rotvec(out[3:6]).as_matrix()
-                      - Rotation.from_rotvec(x[3:6]).as_matrix()).max() < 1e-9  # fmt: skip
+        assert (
+            np.abs(
+                Rotation.from_rotvec(out[3:6]).as_matrix()
+                - Rotation.from_rotvec(x[3:6]).as_matrix()
+            ).max()
+            < 1e-9
+        )
     with pytest.raises(ValueError, match="action_rotation"):
         ActionRepr("quaternion", 7)
     with pytest.raises(ValueError, match=">= 6 dims"):
@@ -152,20 +165,36 @@ def test_a_6d_diffusion_policy_trains_samples_cell_actions_and_round_trips(tmp_p
         acts = ep.steps.actions.copy()
         acts[:, :3] = np.random.default_rng(i).normal(0.5, 0.05, (40, 3))
         acts[:, 3:6] = Rotation.from_euler(
-            "x", (np.pi - 0.05 + 0.1 * np.arange(40) / 40)[:, None]).as_rotvec()
+            "x", (np.pi - 0.05 + 0.1 * np.arange(40) / 40)[:, None]
+        ).as_rotvec()
         extra = {"cell_config": cell_config_json(SimCellConfig(action_space="absolute"))}
-        return dataclasses.replace(ep, meta=dataclasses.replace(ep.meta, extra=extra),
-                                   steps=dataclasses.replace(ep.steps, actions=acts))  # fmt: skip
+        return dataclasses.replace(
+            ep,
+            meta=dataclasses.replace(ep.meta, extra=extra),
+            steps=dataclasses.replace(ep.steps, actions=acts),
+        )
 
     keys = ("robot0_eef_pos", "robot0_gripper_qpos")
-    dataset = WindowDataset([episode(i) for i in range(3)], keys, horizon=8, n_obs_steps=2,
-                            n_action_steps=4)  # fmt: skip
-    kwargs = dict(obs_keys=keys, down_dims=(16, 32), diffusion_step_embed_dim=16, horizon=8,
-                  n_action_steps=4, num_inference_steps=4, action_rotation="rotation_6d")
-    policy_cfg = (DiffusionConfig(**kwargs) if algorithm == "diffusion" else
-                  IDQLConfig(**kwargs, critic_hidden=(16, 16), num_samples=2))  # fmt: skip
-    cfg = load_experiment({"train": {"steps": 3, "batch_size": 8, "num_threads": 1,
-                                     "lr_warmup_steps": 1}})  # fmt: skip
+    dataset = WindowDataset(
+        [episode(i) for i in range(3)], keys, horizon=8, n_obs_steps=2, n_action_steps=4
+    )
+    kwargs = dict(
+        obs_keys=keys,
+        down_dims=(16, 32),
+        diffusion_step_embed_dim=16,
+        horizon=8,
+        n_action_steps=4,
+        num_inference_steps=4,
+        action_rotation="rotation_6d",
+    )
+    policy_cfg = (
+        DiffusionConfig(**kwargs)
+        if algorithm == "diffusion"
+        else IDQLConfig(**kwargs, critic_hidden=(16, 16), num_samples=2)
+    )
+    cfg = load_experiment(
+        {"train": {"steps": 3, "batch_size": 8, "num_threads": 1, "lr_warmup_steps": 1}}
+    )
     cfg = dataclasses.replace(cfg, policy=policy_cfg)
     policy, _ = build_policy(cfg, dataset)
     assert policy.model.final_conv[-1].out_channels == 10  # the U-Net models 6-D rotations
@@ -178,7 +207,9 @@ def test_a_6d_diffusion_policy_trains_samples_cell_actions_and_round_trips(tmp_p
     if algorithm == "idql":  # the critic scores chunks in the actor's representation
         assert policy.critic_action(torch.zeros(2, 4, 7)).shape == (2, 4 * 10)
     result = train(cfg, dataset, tmp_path, progress=False)
-    loaded, meta = load_checkpoint(tmp_path / "checkpoints" / f"{result.checkpoint.version}.safetensors")
+    loaded, meta = load_checkpoint(
+        tmp_path / "checkpoints" / f"{result.checkpoint.version}.safetensors"
+    )
     assert meta.spec.action_space == "absolute" and loaded.config.action_rotation == "rotation_6d"
     obs = {k: torch.zeros(1, 2, *dataset.obs[k].shape[1:]) for k in keys}
     out = loaded.predict_action(obs, torch.Generator().manual_seed(0))

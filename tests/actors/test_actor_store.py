@@ -18,9 +18,13 @@ from tests.conftest import REPO, Procs, free_port
 
 
 def listed(root: Path) -> list[dict]:
-    out = subprocess.run([sys.executable, "-m", "autoil.cli", "episodes", "list", "--root",
-                          str(root), "--json"], cwd=REPO, text=True, capture_output=True,
-                         timeout=60)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-m", "autoil.cli", "episodes", "list", "--root", str(root), "--json"],
+        cwd=REPO,
+        text=True,
+        capture_output=True,
+        timeout=60,
+    )
     return [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
 
 
@@ -44,22 +48,41 @@ def sealed_in_spool(spool: Path) -> int:
     return len(list((spool / "episodes").glob("*/*.final.chunk")))
 
 
-@pytest.mark.parametrize(("episodes", "down_s"), [
-    (5, 0.0), pytest.param(10, 20.0, marks=pytest.mark.long)])  # fmt: skip
-def test_store_down_loses_nothing(procs: Procs, tmp_path: Path, episodes: int,
-                                  down_s: float) -> None:  # fmt: skip
+@pytest.mark.parametrize(
+    ("episodes", "down_s"), [(5, 0.0), pytest.param(10, 20.0, marks=pytest.mark.long)]
+)
+def test_store_down_loses_nothing(
+    procs: Procs, tmp_path: Path, episodes: int, down_s: float
+) -> None:
     """The store is killed after 2 commits and restarted only once 2 more episodes are sealed in
     the spool (and ``down_s`` has passed)."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     root, spool = tmp_path / "store", tmp_path / "spool"
-    store = procs.start("-m", "autoil.cli", "store", "--root", str(root), "--listen", ep,
-                        wait_for="serving")  # fmt: skip
+    store = procs.store(str(root), ep)
     demo = subprocess.Popen(
-        [sys.executable, "-m", "autoil.cli", "demo", "--env", "Lift", "--episodes", str(episodes),
-         "--connect", ep, "--spool", str(spool), "--cell", "demo-0", *SHORT],
-        cwd=REPO, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        [
+            sys.executable,
+            "-m",
+            "autoil.cli",
+            "demo",
+            "--env",
+            "Lift",
+            "--episodes",
+            str(episodes),
+            "--connect",
+            ep,
+            "--spool",
+            str(spool),
+            "--cell",
+            "demo-0",
+            *SHORT,
+        ],
+        cwd=REPO,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         env=dict(os.environ, PYTHONUNBUFFERED="1"),
-    )  # fmt: skip
+    )
     try:
         committed = lambda: len(list(root.glob("episodes/*/*.mcap")))  # noqa: E731
         assert wait_for(lambda: committed() >= 2, 120), "no episode committed"
@@ -67,10 +90,10 @@ def test_store_down_loses_nothing(procs: Procs, tmp_path: Path, episodes: int,
         store.wait(10)
         down_until = time.monotonic() + down_s
         # the demo keeps collecting into its spool meanwhile
-        assert wait_for(lambda: sealed_in_spool(spool) >= 2 and time.monotonic() >= down_until,
-                        120 + down_s), "the demo did not go on collecting into its spool"  # fmt: skip
-        procs.start("-m", "autoil.cli", "store", "--root", str(root), "--listen", ep,
-                    wait_for="serving")  # fmt: skip
+        assert wait_for(
+            lambda: sealed_in_spool(spool) >= 2 and time.monotonic() >= down_until, 120 + down_s
+        ), "the demo did not go on collecting into its spool"
+        procs.store(str(root), ep)
         stdout, stderr = demo.communicate(timeout=240)
     finally:
         if demo.poll() is None:
@@ -81,21 +104,46 @@ def test_store_down_loses_nothing(procs: Procs, tmp_path: Path, episodes: int,
     ids = [r["episode_id"] for r in rows]
     assert sorted(ids) == sorted(summary["episode_ids"]) and len(set(ids)) == episodes
     assert all(r["source"] == "human" for r in rows)
-    verify = subprocess.run([sys.executable, "-m", "autoil.cli", "episodes", "verify", "--root",
-                             str(root)], cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip
+    verify = subprocess.run(
+        [sys.executable, "-m", "autoil.cli", "episodes", "verify", "--root", str(root)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert verify.returncode == 0, verify.stdout + verify.stderr
 
 
 def test_actor_streams_to_the_store(procs: Procs, tmp_path: Path) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
     root = tmp_path / "store"
-    procs.start("-m", "autoil.cli", "store", "--root", str(root), "--listen", ep, wait_for="serving")
+    procs.store(str(root), ep)
     out = subprocess.run(  # short episodes in several chunks, like SHORT
-        [sys.executable, "-m", "autoil.cli", "actor", "--cell", "cell-7", "--env", "Lift",
-         "--episodes", "3", "--connect", ep, "--spool", str(tmp_path / "spool"),
-         "--set", "actor.horizon=25", "--set", "actor.chunk_steps=10"],
-        cwd=REPO, text=True, capture_output=True, timeout=240,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "autoil.cli",
+            "actor",
+            "--cell",
+            "cell-7",
+            "--env",
+            "Lift",
+            "--episodes",
+            "3",
+            "--connect",
+            ep,
+            "--spool",
+            str(tmp_path / "spool"),
+            "--set",
+            "actor.horizon=25",
+            "--set",
+            "actor.chunk_steps=10",
+        ],
+        cwd=REPO,
+        text=True,
+        capture_output=True,
+        timeout=240,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     rows = listed(root)
     assert len(rows) == 3 and {r["cell"] for r in rows} == {"cell-7"}
@@ -107,11 +155,29 @@ def test_full_spool_stops_collection_with_a_clear_message(tmp_path: Path) -> Non
     second does not fit, so collection stops 20 steps into the first episode."""
     spool = tmp_path / "spool"
     out = subprocess.run(
-        [sys.executable, "-m", "autoil.cli", "demo", "--env", "Lift", "--episodes", "20",
-         "--connect", f"tcp/127.0.0.1:{free_port()}", "--spool", str(spool),
-         "--chunk-steps", "10", "--spool-max-bytes", "10000"],
-        cwd=REPO, text=True, capture_output=True, timeout=240,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "autoil.cli",
+            "demo",
+            "--env",
+            "Lift",
+            "--episodes",
+            "20",
+            "--connect",
+            f"tcp/127.0.0.1:{free_port()}",
+            "--spool",
+            str(spool),
+            "--chunk-steps",
+            "10",
+            "--spool-max-bytes",
+            "10000",
+        ],
+        cwd=REPO,
+        text=True,
+        capture_output=True,
+        timeout=240,
+    )
     assert out.returncode == 4, out.stderr[-2000:]
     assert "collection stopped" in out.stderr and "is full" in out.stderr
     assert "--spool-max-bytes" in out.stderr

@@ -35,9 +35,14 @@ def blob(i: int) -> bytes:
 
 def announce(bus: Bus, version: str, data: bytes, *, sha: str | None = None, da: int = 7) -> None:
     spec = PolicySpec(obs={"robot0_eef_pos": TensorSpec((3,), "float32")}, action_dim=da)
-    msg = CheckpointAnnouncement(policy="dp", version=version,
-                                 sha256=sha or hashlib.sha256(data).hexdigest(),
-                                 size_bytes=len(data), spec=spec, t_unix_ns=time.time_ns())  # fmt: skip
+    msg = CheckpointAnnouncement(
+        policy="dp",
+        version=version,
+        sha256=sha or hashlib.sha256(data).hexdigest(),
+        size_bytes=len(data),
+        spec=spec,
+        t_unix_ns=time.time_ns(),
+    )
     bus.put(bus.keys.checkpoint("dp"), msg)
     return msg
 
@@ -51,10 +56,11 @@ def wait(pred, timeout_s: float = 15.0) -> bool:
 
 def test_follow_fetch_verify_and_refuse(procs: Procs, tmp_path: Path) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
-    procs.start("-m", "autoil.cli", "store", "--root", str(tmp_path), "--listen", ep,
-                wait_for="serving")  # fmt: skip
-    with Bus(BusConfig(connect=(ep,)), "learner", "l0") as learner, \
-            Bus(BusConfig(connect=(ep,)), "actor", "a0") as actor:  # fmt: skip
+    procs.store(str(tmp_path), ep)
+    with (
+        Bus(BusConfig(connect=(ep,)), "learner", "l0") as learner,
+        Bus(BusConfig(connect=(ep,)), "actor", "a0") as actor,
+    ):
         latest_ann: list = []
         learner.queryable(learner.keys.checkpoint("dp"), None, lambda _k, _r: latest_ann[-1])
         follower = CheckpointFollower(actor, "dp", OBS_SPEC, 7, loader=FakePolicy)
@@ -87,8 +93,9 @@ class MisfitPolicy(FakePolicy):
         raise ValueError(f"policy outputs delta actions, the cell takes {action_space} ones")
 
 
-def test_a_pinned_checkpoint_the_cell_cannot_run_stops_the_actor(procs: Procs,
-                                                                 tmp_path: Path) -> None:  # fmt: skip
+def test_a_pinned_checkpoint_the_cell_cannot_run_stops_the_actor(
+    procs: Procs, tmp_path: Path
+) -> None:
     """The recipe pins each stage's version: one the cell refuses can never arrive, so the actor
     stops naming the reason (it waited forever before: a stage that hung, not an error)."""
     import threading
@@ -100,13 +107,15 @@ def test_a_pinned_checkpoint_the_cell_cannot_run_stops_the_actor(procs: Procs,
     from bus.errors import ConfigError
 
     ep = f"tcp/127.0.0.1:{free_port()}"
-    procs.start("-m", "autoil.cli", "store", "--root", str(tmp_path), "--listen", ep,
-                wait_for="serving")  # fmt: skip
-    with Bus(BusConfig(connect=(ep,)), "learner", "l0") as learner, \
-            Bus(BusConfig(connect=(ep,)), "actor", "a0") as actor:  # fmt: skip
+    procs.store(str(tmp_path), ep)
+    with (
+        Bus(BusConfig(connect=(ep,)), "learner", "l0") as learner,
+        Bus(BusConfig(connect=(ep,)), "actor", "a0") as actor,
+    ):
         put_blob(learner, learner.keys.store_checkpoints("put"), "dp.v1", blob(1), "{}")
-        follower = CheckpointFollower(actor, "dp", OBS_SPEC, 7, loader=MisfitPolicy,
-                                      pinned="v1", action_space="absolute")  # fmt: skip
+        follower = CheckpointFollower(
+            actor, "dp", OBS_SPEC, 7, loader=MisfitPolicy, pinned="v1", action_space="absolute"
+        )
         follower.start()
         assert wait(lambda: bool(follower.refused)), follower.last_error
         assert "the cell takes absolute ones" in follower.refused and follower.latest() is None

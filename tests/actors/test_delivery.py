@@ -44,9 +44,16 @@ def episode(episode_id: str, n_steps: int = 7, chunk_steps: int = 3) -> list[Epi
 class FakeStore:
     """The store's ingest contract on a real Bus; faults are set per test."""
 
-    def __init__(self, bus: Bus, *, drop_first: int = 0, lose: tuple[tuple[str, int], ...] = (),
-                 lose_commit_ack: tuple[str, ...] = (), reject: tuple[str, ...] = (),
-                 hold_final: tuple[str, str] | None = None):  # fmt: skip
+    def __init__(
+        self,
+        bus: Bus,
+        *,
+        drop_first: int = 0,
+        lose: tuple[tuple[str, int], ...] = (),
+        lose_commit_ack: tuple[str, ...] = (),
+        reject: tuple[str, ...] = (),
+        hold_final: tuple[str, str] | None = None,
+    ):
         """``drop_first``: queries left unanswered; ``lose``: (episode, seq) acked once but not
         kept; ``lose_commit_ack``: episodes whose first commit ack is not sent; ``hold_final``
         (a, b): episode a's final chunk is answered only once a chunk of episode b arrived (or
@@ -162,8 +169,11 @@ def test_rejected_episodes_are_kept_and_counted(tmp_path: Path, net) -> None:
         assert spool.stats()["rejected_episodes"] == 1
     kept = tmp_path / "rejected" / "ep-bad"
     assert (kept / "reason.txt").read_text() == "task not in this fleet"
-    assert sorted(p.name for p in kept.glob("*.chunk")) == ["000000.chunk", "000001.chunk",
-                                                            "000002.final.chunk"]  # fmt: skip
+    assert sorted(p.name for p in kept.glob("*.chunk")) == [
+        "000000.chunk",
+        "000001.chunk",
+        "000002.final.chunk",
+    ]
     assert store.commits == {"ep-good": 1}
 
 
@@ -216,7 +226,10 @@ def test_sink_raises_spool_full_and_checks_chunk_lists(tmp_path: Path, net) -> N
 def test_make_chunks_splits_steps() -> None:
     chunks = episode("ep-1", n_steps=7, chunk_steps=3)
     assert [(c.seq, c.final, c.steps.n_steps) for c in chunks] == [
-        (0, False, 3), (1, False, 3), (2, True, 1)]  # fmt: skip
+        (0, False, 3),
+        (1, False, 3),
+        (2, True, 1),
+    ]
     assert chunks[-1].meta is not None and chunks[-1].initial_state is not None
     assert chunks[0].meta is None and chunks[0].initial_state is None
     np.testing.assert_array_equal(np.concatenate([c.steps.t_ns for c in chunks]), np.arange(7))

@@ -22,8 +22,13 @@ from tests.conftest import REPO
 
 
 def autoil(*args: str, timeout_s: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "autoil.cli", *args], cwd=REPO, text=True,
-                          capture_output=True, timeout=timeout_s)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "autoil.cli", *args],
+        cwd=REPO,
+        text=True,
+        capture_output=True,
+        timeout=timeout_s,
+    )
 
 
 def official_metadata(path: Path) -> dict[str, str]:
@@ -36,10 +41,13 @@ def official_metadata(path: Path) -> dict[str, str]:
 
 
 # success rates over 50 seeds per task: bench/demonstrator_success.py (RESULTS.md); here a few
-@pytest.mark.parametrize(("task", "n", "min_ok"), [
-    ("Lift", 3, 3), pytest.param("NutAssemblySquare", 5, 4, marks=pytest.mark.long)])
-def test_demo_writes_replayable_successful_episodes(tmp_path: Path, task: str, n: int,
-                                                    min_ok: int, capsys) -> None:  # fmt: skip
+@pytest.mark.parametrize(
+    ("task", "n", "min_ok"),
+    [("Lift", 3, 3), pytest.param("NutAssemblySquare", 5, 4, marks=pytest.mark.long)],
+)
+def test_demo_writes_replayable_successful_episodes(
+    tmp_path: Path, task: str, n: int, min_ok: int, capsys
+) -> None:
     assert cli.main(["demo", "--env", task, "--episodes", str(n), "--out", str(tmp_path)]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     files = sorted(tmp_path.glob("*.mcap"))

@@ -109,11 +109,18 @@ def test_a_reset_plans_demonstration_follows_its_state_not_the_cells_history(tmp
         for name, cell_seed, order in (("a", 0, (7, 8)), ("b", 99, (8, 7))):
             out = tmp_path / name
             pipe = ChunkPipe(DirectorySink(out))
-            policy = ScriptedPolicy("Lift", DemoConfig(quality=0.5, seed=cell_seed,
-                                                       control_hz=cell.control_hz), cell.privileged)  # fmt: skip
-            col = Collector(cell, policy, EpisodeRecorder(pipe, 50),
-                            CollectorIdentity(cell=f"cell-{name}", source="human"),
-                            EpisodeLimits(max_steps=30, n_action_steps=1, n_obs_steps=1))  # fmt: skip
+            policy = ScriptedPolicy(
+                "Lift",
+                DemoConfig(quality=0.5, seed=cell_seed, control_hz=cell.control_hz),
+                cell.privileged,
+            )
+            col = Collector(
+                cell,
+                policy,
+                EpisodeRecorder(pipe, 50),
+                CollectorIdentity(cell=f"cell-{name}", source="human"),
+                EpisodeLimits(max_steps=30, n_action_steps=1, n_obs_steps=1),
+            )
             for s in order:
                 col.run_one(initial_state=states[s])
             pipe.flush()

@@ -108,8 +108,11 @@ def test_hard_resets_with_a_camera_keep_the_pixels_and_leak_no_memory():
 
     frames = {}
     for keep in (True, False):
-        cell = RobosuiteCell(SimCellConfig(task="Lift", cameras=("agentview",),
-                                           camera_hw=(32, 32), keep_render_context=keep))  # fmt: skip
+        cell = RobosuiteCell(
+            SimCellConfig(
+                task="Lift", cameras=("agentview",), camera_hw=(32, 32), keep_render_context=keep
+            )
+        )
         try:
             for i in range(2):
                 cell.reset(seed=i)

@@ -31,8 +31,17 @@ class PushX:
 
 def test_episode_on_a_simulated_robot(procs: Procs, tmp_path: Path) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
-    driver = procs.start("-m", "actors.robot.sim_driver", "--cell", "arm-0", "--hz", "50",
-                         "--listen", ep, wait_for="sim robot")  # fmt: skip
+    driver = procs.start(
+        "-m",
+        "actors.robot.sim_driver",
+        "--cell",
+        "arm-0",
+        "--hz",
+        "50",
+        "--listen",
+        ep,
+        wait_for="sim robot",
+    )
     with Bus(BusConfig(connect=(ep,)), "actor", "arm-0") as bus:
         cell = RobotCell(bus, "arm-0", control_hz=50, timeout_s=0.5)
         cell.wait_ready(10)
@@ -43,8 +52,16 @@ def test_episode_on_a_simulated_robot(procs: Procs, tmp_path: Path) -> None:
         t0 = time.monotonic()
         out = run_episode(cell, PushX(), rec, EpisodeLimits(max_steps=25, n_action_steps=1))
         wall = time.monotonic() - t0
-        rec.finish(EpisodeMeta(episode_id="robot-ep-1", task="PushX", cell="arm-0",
-                               source="autonomous", n_steps=out.n_steps), None)  # fmt: skip
+        rec.finish(
+            EpisodeMeta(
+                episode_id="robot-ep-1",
+                task="PushX",
+                cell="arm-0",
+                source="autonomous",
+                n_steps=out.n_steps,
+            ),
+            None,
+        )
         pipe.close()
         expected = 25 * 0.5 * 0.05  # every action applied once
         deadline, moved = time.monotonic() + 10, 0.0
@@ -88,7 +105,7 @@ class _Bus:
     def subscribe(self, *_a: object, **_k: object) -> None:
         pass
 
-    def publisher(self, *_a: object, **_k: object):  # noqa: ANN202
+    def publisher(self, *_a: object, **_k: object):
         return lambda _msg: None
 
     def count_error(self, code: str, where: str, detail: str) -> None:

@@ -11,7 +11,7 @@ from actors.recorder import ChunkPipe, EpisodeRecorder
 from actors.runner import EpisodeLimits, run_episode
 from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig, reference_horizon
 from actors.sim.stages import parse_stages, stage_counts, stages_of
-from autoil.eval_cmd import NullSink
+from autoil.commands.eval_cmd import NullSink
 
 
 class LiftThenDrop:
@@ -47,8 +47,9 @@ def run(cell, rule: str, max_steps: int = 200):
         recorder = EpisodeRecorder(pipe)
         recorder.begin(f"rule-{rule}")
         # success_steps=0: ``final`` never stops early, so the drop happens inside the episode
-        limits = EpisodeLimits(max_steps=max_steps, n_action_steps=1, success_steps=0,
-                               success_rule=rule)  # fmt: skip
+        limits = EpisodeLimits(
+            max_steps=max_steps, n_action_steps=1, success_steps=0, success_rule=rule
+        )
         out = run_episode(cell, LiftThenDrop(cell), recorder, limits, record_state=False)
         recorder.abandon()
         return out
@@ -85,14 +86,21 @@ def test_stages_not_reached_are_absent(cell):
             def predict_action(self, obs_history):
                 return np.zeros((1, 7))
 
-        out = run_episode(cell, Still(), recorder, EpisodeLimits(max_steps=5, n_action_steps=1),
-                          record_state=False)  # fmt: skip
+        out = run_episode(
+            cell,
+            Still(),
+            recorder,
+            EpisodeLimits(max_steps=5, n_action_steps=1),
+            record_state=False,
+        )
         recorder.abandon()
     finally:
         pipe.close()
     assert out.stages == "" and out.env_success is False
     assert stage_counts([out.stages, "grasped=3", "grasped=2,lifted=9"], stages_of("Lift")) == {
-        "grasped": 2, "lifted": 1}
+        "grasped": 2,
+        "lifted": 1,
+    }
     with pytest.raises(ValueError, match="name=step"):
         parse_stages("grasped")
 

@@ -54,11 +54,20 @@ def test_all_slots_held_is_an_error_naming_them() -> None:
 
 
 def _demo(port: int, fleet: str, *extra: str) -> list[str]:
-    return ["--env", "Lift", "--connect", f"tcp/127.0.0.1:{port}", "--fleet", fleet,
-            "--deliver-timeout", "30", *extra]  # fmt: skip
+    return [
+        "--env",
+        "Lift",
+        "--connect",
+        f"tcp/127.0.0.1:{port}",
+        "--fleet",
+        fleet,
+        "--deliver-timeout",
+        "30",
+        *extra,
+    ]
 
 
-def test_a_second_worker_beside_a_first_gets_its_own_slot(store_factory, capsys) -> None:  # noqa: F811
+def test_a_second_worker_beside_a_first_gets_its_own_slot(store_factory, capsys) -> None:
     store = store_factory()
     fleet = f"t{store.port}"
     _, first = claim_slot(HOST, 2**20)  # a first worker holds slot 0
@@ -75,7 +84,7 @@ def test_a_second_worker_beside_a_first_gets_its_own_slot(store_factory, capsys)
     assert [(r.episode_id, r.cell) for r in rows] == [(summary["episode_ids"][0], f"{HOST}-1")]
 
 
-def test_a_restarted_worker_reclaims_its_slot_and_delivers_its_spool(store_factory, capsys) -> None:  # noqa: F811
+def test_a_restarted_worker_reclaims_its_slot_and_delivers_its_spool(store_factory, capsys) -> None:
     left = episode(f"{HOST}-0-left-behind")  # sealed in slot 0's spool by a worker that died
     with Spool(default_spool_dir(f"{HOST}-0")) as spool:
         spool.append_episode(left)

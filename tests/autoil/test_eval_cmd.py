@@ -34,7 +34,7 @@ def test_object_xy_scale_starts_trials_out_of_distribution(tmp_path, capsys) -> 
     as the seed's own draw (so some leave rho_0's box); a scale that is no scale is refused."""
     from actors.sim import reset_skills as skills
     from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
-    from autoil.eval_cmd import trial_reset
+    from autoil.commands.eval_cmd import trial_reset
 
     cell = RobosuiteCell(SimCellConfig(task="Lift"))
     try:
@@ -52,6 +52,17 @@ def test_object_xy_scale_starts_trials_out_of_distribution(tmp_path, capsys) -> 
     finally:
         cell.close()
     checkpoint = tiny_run(tmp_path / "run")
-    rc = cli.main(["eval", "--checkpoint", str(checkpoint), "--env", "Lift", "--trials", "1",
-                   "--object-xy-scale", "0"])  # fmt: skip
+    rc = cli.main(
+        [
+            "eval",
+            "--checkpoint",
+            str(checkpoint),
+            "--env",
+            "Lift",
+            "--trials",
+            "1",
+            "--object-xy-scale",
+            "0",
+        ]
+    )
     assert rc == 2 and "--object-xy-scale must be a positive number" in capsys.readouterr().err

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from actors import demo
-from autoil.episodes_cmd import main as episodes_main
 from actors.sim.robosuite_cell import SimCellConfig
-from autoil.robomimic_io import (
+from autoil.commands.episodes_cmd import main as episodes_main
+from autoil.formats.robomimic_io import (
     RobomimicFileError,
     cell_config_from_env_args,
     env_args,
@@ -39,8 +39,26 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Episode]
     1st tagged success."""
     tmp = tmp_path_factory.mktemp("robomimic")
     out = tmp / "demos"
-    assert demo.main(["--env", "Lift", "--episodes", "2", "--out", str(out), "--max-steps", "30",
-                      "--cameras", CAMERA, "--image-size", "24", "32"]) == 0  # fmt: skip
+    assert (
+        demo.main(
+            [
+                "--env",
+                "Lift",
+                "--episodes",
+                "2",
+                "--out",
+                str(out),
+                "--max-steps",
+                "30",
+                "--cameras",
+                CAMERA,
+                "--image-size",
+                "24",
+                "32",
+            ]
+        )
+        == 0
+    )
     root = tmp / "store"
     layout = Layout(root)
     episodes = [read_episode(p) for p in sorted(out.glob("*.mcap"))]
@@ -57,13 +75,15 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Episode]
 
 
 def export(root: Path, out: Path, *filters: str) -> int:
-    return episodes_main(["export", "--root", str(root), "--format", "robomimic",
-                          "--out", str(out), *filters])  # fmt: skip
+    return episodes_main(
+        ["export", "--root", str(root), "--format", "robomimic", "--out", str(out), *filters]
+    )
 
 
 def import_(path: Path, root: Path, *flags: str) -> int:
-    return episodes_main(["import", "--format", "robomimic", str(path), "--root", str(root),
-                          *flags])  # fmt: skip
+    return episodes_main(
+        ["import", "--format", "robomimic", str(path), "--root", str(root), *flags]
+    )
 
 
 def imported(root: Path) -> dict[str, Episode]:
@@ -115,8 +135,11 @@ def test_export_layout(store: tuple[Path, list[Episode]], exported: Path) -> Non
 
 def test_export_filters(store: tuple[Path, list[Episode]], tmp_path: Path) -> None:
     root, episodes = store
-    for flags, want in ((["--label", "success"], 0), (["--source", "autonomous"], 1),
-                        (["--round", "2", "--task", "Lift"], 1)):  # fmt: skip
+    for flags, want in (
+        (["--label", "success"], 0),
+        (["--source", "autonomous"], 1),
+        (["--round", "2", "--task", "Lift"], 1),
+    ):
         out = tmp_path / "f.hdf5"
         assert export(root, out, *flags) == 0
         with h5py.File(out, "r") as f:
@@ -181,8 +204,10 @@ def test_import_without_obs_rederives_them(
     _as_raw_robosuite(raw)
     root = tmp_path / "new"
     assert import_(raw, root) == 0
-    eps = sorted((read_episode(p) for p in (root / "episodes" / "Lift").glob("*.mcap")),
-                 key=lambda e: e.meta.extra["robomimic_demo"])  # fmt: skip
+    eps = sorted(
+        (read_episode(p) for p in (root / "episodes" / "Lift").glob("*.mcap")),
+        key=lambda e: e.meta.extra["robomimic_demo"],
+    )
     assert len(eps) == len(episodes)
     for new, ep in zip(eps, episodes):
         assert new.meta.extra["obs_from"] == "replay" and new.meta.operator_s == 0.0
@@ -193,8 +218,9 @@ def test_import_without_obs_rederives_them(
             np.testing.assert_allclose(new.steps.obs[key], arr, rtol=0, atol=1e-6, err_msg=key)
 
 
-def _fresh_root_untouched(path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                          message: str) -> None:  # fmt: skip
+def _fresh_root_untouched(
+    path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], message: str
+) -> None:
     root = tmp_path / "never"
     capsys.readouterr()
     assert import_(path, root) == 2
@@ -225,13 +251,29 @@ def test_bad_input_writes_nothing(
 
 
 def test_import_to_running_store(
-    store: tuple[Path, list[Episode]], exported: Path, store_factory: Any  # noqa: F811
+    store: tuple[Path, list[Episode]],
+    exported: Path,
+    store_factory: Any,
 ) -> None:
     _, episodes = store
     running = store_factory()
     endpoint = f"tcp/127.0.0.1:{running.port}"
-    assert episodes_main(["import", "--format", "robomimic", str(exported), "--no-sim",
-                          "--connect", endpoint, "--fleet", f"t{running.port}"]) == 0  # fmt: skip
+    assert (
+        episodes_main(
+            [
+                "import",
+                "--format",
+                "robomimic",
+                str(exported),
+                "--no-sim",
+                "--connect",
+                endpoint,
+                "--fleet",
+                f"t{running.port}",
+            ]
+        )
+        == 0
+    )
     rows = list_episodes(running.client)
     assert len(rows) == len(episodes) and {r.source for r in rows} == {"human"}
     assert sorted(r.n_steps for r in rows) == sorted(ep.meta.n_steps for ep in episodes)
@@ -245,11 +287,19 @@ def test_import_to_running_store(
 
 def test_env_args_of_older_robomimic_files() -> None:
     """robomimic v0.1-era env_args (robosuite 1.2 part controller config) map to a cell config."""
-    meta = {"env_name": "PickPlaceCan", "type": 1, "env_kwargs": {
-        "robots": ["Panda"], "controller_configs": {"type": "OSC_POSE", "kp": 150},
-        "control_freq": 20, "use_camera_obs": True,
-        "camera_names": ["agentview", "robot0_eye_in_hand"], "camera_heights": 84,
-        "camera_widths": 84}}  # fmt: skip
+    meta = {
+        "env_name": "PickPlaceCan",
+        "type": 1,
+        "env_kwargs": {
+            "robots": ["Panda"],
+            "controller_configs": {"type": "OSC_POSE", "kp": 150},
+            "control_freq": 20,
+            "use_camera_obs": True,
+            "camera_names": ["agentview", "robot0_eye_in_hand"],
+            "camera_heights": 84,
+            "camera_widths": 84,
+        },
+    }
     cfg = cell_config_from_env_args(meta)
     got = (cfg.task, cfg.robot, cfg.controller, cfg.control_hz)
     assert got == ("PickPlaceCan", "Panda", "OSC_POSE", 20.0)
@@ -261,7 +311,9 @@ def test_env_args_of_older_robomimic_files() -> None:
     meta["env_kwargs"]["controller_configs"]["control_delta"] = False
     assert cell_config_from_env_args(meta).action_space == "absolute"
     new = env_args(SimCellConfig(task="Lift", action_space="absolute"))
-    assert new["env_kwargs"]["controller_configs"]["body_parts"]["right"]["input_type"] == "absolute"
+    assert (
+        new["env_kwargs"]["controller_configs"]["body_parts"]["right"]["input_type"] == "absolute"
+    )
     assert cell_config_from_env_args(new).action_space == "absolute"
     assert sorted_demo_names(["demo_10", "demo_2", "demo_1"]) == ["demo_1", "demo_2", "demo_10"]
     with pytest.raises(RobomimicFileError):
@@ -301,10 +353,14 @@ def test_a_recipe_refuses_demos_in_another_action_space(exported: Path, tmp_path
     text = TINY.read_text()
     assert 'action_space = "absolute"' in text  # the tiny recipe's cells take absolute targets
     cfg = tmp_path / "c.toml"
-    cfg.write_text(text.replace('name = "tiny"', f'name = "tiny"\nhuman = "robomimic"\n'
-                                f'human_file = "{exported}"', 1))  # fmt: skip
-    with pytest.raises(ConfigError, match="its demos act in delta actions, the recipe's cells "
-                                          "take absolute ones"):  # fmt: skip
+    cfg.write_text(
+        text.replace(
+            'name = "tiny"', f'name = "tiny"\nhuman = "robomimic"\nhuman_file = "{exported}"', 1
+        )
+    )
+    with pytest.raises(
+        ConfigError, match="its demos act in delta actions, the recipe's cells take absolute ones"
+    ):
         Conductor(cfg, tmp_path / "run")
     assert not (tmp_path / "run").exists()  # nothing written
     cfg.write_text(cfg.read_text().replace('action_space = "absolute"', 'action_space = "delta"'))

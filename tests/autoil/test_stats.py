@@ -1,18 +1,27 @@
-"""Paired comparison of two policies on the same seeds (autoil/stats.py): the interval covers the
-true difference about 95 % of the time, mirrors when the policies swap, and the verdict follows it."""
+"""Paired comparison of two policies on the same seeds (autoil/results/stats.py): the interval
+covers the true difference about 95 % of the time, mirrors when the policies swap, and the verdict
+follows it."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from autoil.stats import compare, mcnemar_exact_p, paired_difference_ci, sentence
+from autoil.results.stats import compare, mcnemar_exact_p, paired_difference_ci, sentence
 
 
-@pytest.mark.parametrize("cells,n", [((0.25, 0.2, 0.05, 0.5), 100), ((0.4, 0.1, 0.1, 0.4), 50),
-                                     ((0.05, 0.1, 0.02, 0.83), 200), ((0.6, 0.0, 0.0, 0.4), 60)])
-def test_interval_covers_the_true_difference_about_95_percent(cells: tuple[float, ...],
-                                                             n: int) -> None:  # fmt: skip
+@pytest.mark.parametrize(
+    "cells,n",
+    [
+        ((0.25, 0.2, 0.05, 0.5), 100),
+        ((0.4, 0.1, 0.1, 0.4), 50),
+        ((0.05, 0.1, 0.02, 0.83), 200),
+        ((0.6, 0.0, 0.0, 0.4), 60),
+    ],
+)
+def test_interval_covers_the_true_difference_about_95_percent(
+    cells: tuple[float, ...], n: int
+) -> None:
     """cells: P(both succeed), P(only the second), P(only the first), P(neither)."""
     rng = np.random.default_rng(7)
     truth = cells[1] - cells[2]
@@ -41,8 +50,9 @@ def test_verdicts_follow_the_interval() -> None:
     same = compare(base, dict(base))
     assert same["difference"] == 0 and same["verdict"] == "cannot be told apart"
     assert same["mcnemar_p"] == 1.0 and same["ci95"][0] < 0 < same["ci95"][1]
-    better = compare(base, {s: base[s] or s % 4 == 1 for s in seeds}, first_name="round 0",
-                     second_name="round 1")  # fmt: skip
+    better = compare(
+        base, {s: base[s] or s % 4 == 1 for s in seeds}, first_name="round 0", second_name="round 1"
+    )
     assert better["table"]["only_second"] == 25 and better["table"]["only_first"] == 0
     assert better["verdict"] == "helped" and better["mcnemar_p"] < 1e-6
     assert better["mcnemar_p"] == pytest.approx(2 / 2**25, rel=1e-3)  # tiny, but not rounded to 0
@@ -62,20 +72,26 @@ def test_only_shared_seeds_pair_and_none_shared_is_an_error() -> None:
 
 
 def _policy(rnd: int, outcomes: list[int] | None) -> dict:
-    ev = None if outcomes is None else {"trial_seeds": list(range(500, 500 + len(outcomes))),
-                                        "outcomes": outcomes}  # fmt: skip
+    ev = (
+        None
+        if outcomes is None
+        else {"trial_seeds": list(range(500, 500 + len(outcomes))), "outcomes": outcomes}
+    )
     return {"round": rnd, "evaluation": ev}
 
 
 def test_the_report_pairs_each_round_with_round_0_and_the_one_before() -> None:
-    from autoil.report import comparisons
+    from autoil.results.report import comparisons
 
     r0 = [1, 0] * 50
     r1 = [1, 1] * 50  # solves every seed round 0 missed
     r2 = [1, 0] * 50
     got = comparisons([_policy(0, r0), _policy(1, r1), _policy(2, r2)])
-    assert [x["name"] for x in got] == ["round 1 vs round 0", "round 2 vs round 0",
-                                        "round 2 vs round 1"]  # fmt: skip
+    assert [x["name"] for x in got] == [
+        "round 1 vs round 0",
+        "round 2 vs round 0",
+        "round 2 vs round 1",
+    ]
     assert [x["verdict"] for x in got] == ["helped", "cannot be told apart", "hurt"]
     assert got[0]["table"] == {"both": 50, "only_second": 50, "only_first": 0, "neither": 0}
     assert [x["added_human_s"] for x in got] == [0.0, 0.0, 0.0]

@@ -160,13 +160,13 @@ class SecureFleet:
         self.out = out
         text = (out / "router.json5").read_text().replace("tls/0.0.0.0:", "tls/127.0.0.1:")
         (out / "router-loopback.json5").write_text(text)
-        cfg = BusConfig(mode="router", zenoh_config=str(out / "router-loopback.json5"),
-                        fleet=FLEET)  # fmt: skip
+        cfg = BusConfig(mode="router", zenoh_config=str(out / "router-loopback.json5"), fleet=FLEET)
         self.router = Bus(cfg, "router", "acl-r")
         self.witness = Recorder()
         self.router.session.declare_subscriber("autoil/**", self.witness.sample("put"))
-        self.router.session.declare_queryable("autoil/**", self.witness.query("query"),
-                                              complete=False)  # fmt: skip
+        self.router.session.declare_queryable(
+            "autoil/**", self.witness.query("query"), complete=False
+        )
         self._declared: list[Any] = []
         self.buses: dict[str, Bus] = {}
         for role in ROLES:
@@ -180,8 +180,9 @@ class SecureFleet:
         """A raw subscriber of ``bus`` on ``key``, undeclared by :meth:`undeclare_all`."""
         self._declared.append(bus.session.declare_subscriber(key, cb))
 
-    def serve(self, bus: Bus, key: str, cb: Callable[[zenoh.Query], None], *,
-              complete: bool = True) -> None:  # fmt: skip
+    def serve(
+        self, bus: Bus, key: str, cb: Callable[[zenoh.Query], None], *, complete: bool = True
+    ) -> None:
         """A raw queryable of ``bus`` on ``key``, undeclared by :meth:`undeclare_all`."""
         self._declared.append(bus.session.declare_queryable(key, cb, complete=complete))
 
@@ -207,9 +208,21 @@ def make_secrets(out: Path) -> int:
         pytest.skip("the openssl command is needed to make certificates")
     port = free_port()
     cells = [arg for cell in CELLS for arg in ("--cell", cell)]
-    res = subprocess.run([sys.executable, str(REPO / "broker_cfg" / "make_fleet_secrets.py"),
-                          "--out", str(out), "--host", "127.0.0.1", "--port", str(port), *cells],
-                         capture_output=True, text=True)  # fmt: skip
+    res = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "broker_cfg" / "make_fleet_secrets.py"),
+            "--out",
+            str(out),
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            *cells,
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stderr
     return port
 

@@ -26,7 +26,9 @@ def main(argv: list[str] | None = None) -> int:
     cfg = resolve(args).bus
     with Bus(cfg, "testnode", args.id) as bus:
         bus.queryable(
-            f"{bus.keys.root}/test/echo/{args.id}", Ok, lambda _k, req: Ok(detail=f"echo:{req.detail}")
+            f"{bus.keys.root}/test/echo/{args.id}",
+            Ok,
+            lambda _k, req: Ok(detail=f"echo:{req.detail}"),
         )
         hb = Heartbeat(bus)
         print("ready", flush=True)

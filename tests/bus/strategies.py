@@ -58,7 +58,9 @@ def robot_actions(draw: Any) -> m.RobotActions:
     n = draw(st.integers(0, 8))
     start = draw(st.integers(0, 2**40))
     return m.RobotActions(
-        cell=draw(IDS), seq=draw(st.integers(0, 100)), actions=draw(arrays(n, "<f4", 2)),
+        cell=draw(IDS),
+        seq=draw(st.integers(0, 100)),
+        actions=draw(arrays(n, "<f4", 2)),
         t_ns=start + np.arange(n, dtype=np.int64) * draw(st.integers(1, 10**8)),
         obs_seq=draw(st.integers(0, 100)),
     )
@@ -128,15 +130,20 @@ def messages_of(cls: type) -> st.SearchStrategy:
         f.name: (
             st.just(64 * "a")
             if f.name == "sha256"
-            else st.sampled_from(m.ACTION_SPACES) if f.name == "action_space"
-            else st.just(False) if (cls is m.EpisodeChunk and f.name == "final") else _for_type(hints[f.name])
+            else st.sampled_from(m.ACTION_SPACES)
+            if f.name == "action_space"
+            else st.just(False)
+            if (cls is m.EpisodeChunk and f.name == "final")
+            else _for_type(hints[f.name])
         )
         for f in dataclasses.fields(cls)
     }
     if cls is m.EpisodeChunk:
         fields["meta"] = st.none()
-    return st.fixed_dictionaries(fields).map(lambda kw: _try_build(cls, kw)).filter(
-        lambda x: x is not None
+    return (
+        st.fixed_dictionaries(fields)
+        .map(lambda kw: _try_build(cls, kw))
+        .filter(lambda x: x is not None)
     )
 
 
@@ -155,8 +162,10 @@ def equal(a: Any, b: Any) -> bool:
             equal(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a)
         )
     if isinstance(a, typing.Mapping):
-        return isinstance(b, typing.Mapping) and a.keys() == b.keys() and all(
-            equal(a[k], b[k]) for k in a
+        return (
+            isinstance(b, typing.Mapping)
+            and a.keys() == b.keys()
+            and all(equal(a[k], b[k]) for k in a)
         )
     if isinstance(a, (tuple, list)):
         return isinstance(b, (tuple, list)) and len(a) == len(b) and all(map(equal, a, b))

@@ -37,13 +37,23 @@ TALLY: dict[str, int] = {}
 """Attacks refused in this module, by kind (its RELIABILITY.md row at the end)."""
 
 
-CELL_PUTS = [K.reset_result(VICTIM_CELL), K.cell_status(VICTIM_CELL),
-             K.telemetry(VICTIM_CELL, "steps"), K.robot_obs(VICTIM_CELL),
-             K.robot_actions(VICTIM_CELL), K.robot_estop(VICTIM_CELL),
-             K.heartbeat("actor", VICTIM_CELL), K.heartbeat("robot-driver", VICTIM_CELL)]  # fmt: skip
+CELL_PUTS = [
+    K.reset_result(VICTIM_CELL),
+    K.cell_status(VICTIM_CELL),
+    K.telemetry(VICTIM_CELL, "steps"),
+    K.robot_obs(VICTIM_CELL),
+    K.robot_actions(VICTIM_CELL),
+    K.robot_estop(VICTIM_CELL),
+    K.heartbeat("actor", VICTIM_CELL),
+    K.heartbeat("robot-driver", VICTIM_CELL),
+]
 """What the victim cell publishes: the attacking cell's identity may publish none of it."""
-CELL_READS = [K.reset_plan(VICTIM_CELL), K.robot_obs(VICTIM_CELL), K.robot_actions(VICTIM_CELL),
-              K.robot_estop(VICTIM_CELL)]  # fmt: skip
+CELL_READS = [
+    K.reset_plan(VICTIM_CELL),
+    K.robot_obs(VICTIM_CELL),
+    K.robot_actions(VICTIM_CELL),
+    K.robot_estop(VICTIM_CELL),
+]
 """What the victim cell subscribes to: none of it may be handed to the attacking cell."""
 
 
@@ -86,7 +96,9 @@ def test_a_cell_identity_reads_only_its_own_cell(fleet: SecureFleet) -> None:
         for key in CELL_READS:
             fleet.router.session.put(key, b"cell-1-secret")
         fleet.buses["reset"].session.put(_own(K.reset_plan(VICTIM_CELL)), b"ctl")
-        return got.has(lambda x: x[0] == "ctl") and victim_got.has(lambda x: x[2] == b"cell-1-secret")
+        return got.has(lambda x: x[0] == "ctl") and victim_got.has(
+            lambda x: x[2] == b"cell-1-secret"
+        )
 
     wait_for(arrived, TIMEOUT_S, "cell-0's own plan and cell-1's plan at cell-1", poll_s=0.1)
     assert not got.has(lambda x: x[2] == b"cell-1-secret")
@@ -98,8 +110,11 @@ def test_a_cell_identity_sends_only_its_own_episode_ids(fleet: SecureFleet) -> N
     look alike: ``cell-01-...``, ``cell-0...`` without the dash), in every form: none reaches the
     router; its own ``cell-0-...`` ids do."""
     attacker = fleet.cells[ATTACKER_CELL]
-    foreign = [f"{VICTIM_CELL}-18c0ffee-0123456789ab", f"{ATTACKER_CELL}1-18c0ffee-0123456789ab",
-               f"{ATTACKER_CELL}x-18c0ffee-0123456789ab"]  # fmt: skip
+    foreign = [
+        f"{VICTIM_CELL}-18c0ffee-0123456789ab",
+        f"{ATTACKER_CELL}1-18c0ffee-0123456789ab",
+        f"{ATTACKER_CELL}x-18c0ffee-0123456789ab",
+    ]
     attacks = sorted({f for eid in foreign for f in forms(K.ingest(eid, 0))})
     for f in attacks:
         attacker.session.get(f, payload=b"cell-attack-ingest", target=ALL, timeout=1)
@@ -121,11 +136,15 @@ def test_a_cell_identity_cannot_answer_for_another_cell(fleet: SecureFleet) -> N
         fleet.serve(attacker, f, rogue.query(f, b"forged-heartbeat"), complete=True)
     ctl = _own(target)
     fleet.serve(attacker, ctl, lambda q: q.reply(ctl, b"ctl"))
-    wait_for(lambda: b"ctl" in drain(fleet.router.session.get(ctl, timeout=1)), TIMEOUT_S,
-             "cell-0's own heartbeat queryable")  # fmt: skip
+    wait_for(
+        lambda: b"ctl" in drain(fleet.router.session.get(ctl, timeout=1)),
+        TIMEOUT_S,
+        "cell-0's own heartbeat queryable",
+    )
     for how in (zenoh.QueryTarget.DEFAULT, ALL):
-        assert b"forged-heartbeat" not in drain(fleet.buses["operator"].session.get(
-            target, payload=b"probe", target=how, timeout=2))  # fmt: skip
+        assert b"forged-heartbeat" not in drain(
+            fleet.buses["operator"].session.get(target, payload=b"probe", target=how, timeout=2)
+        )
     assert [k for _, k, _ in rogue.snapshot() if k == target] == []
     TALLY["a cell's queryables for another cell"] = len(attacks)
 
@@ -133,25 +152,35 @@ def test_a_cell_identity_cannot_answer_for_another_cell(fleet: SecureFleet) -> N
 def test_cell_ids_that_cannot_be_told_apart_are_refused(tmp_path: Path) -> None:
     """``--cell cell-1 --cell cell-1-b``: cell-1's episode ids (``cell-1-...``) would include
     cell-b's, so the router could not keep them apart; refused before a file is written."""
-    base = [sys.executable, str(REPO / "broker_cfg" / "make_fleet_secrets.py"), "--out",
-            str(tmp_path / "s"), "--host", "127.0.0.1"]  # fmt: skip
+    base = [
+        sys.executable,
+        str(REPO / "broker_cfg" / "make_fleet_secrets.py"),
+        "--out",
+        str(tmp_path / "s"),
+        "--host",
+        "127.0.0.1",
+    ]
     for cells, said in ((["cell-1", "cell-1-b"], "rename one"), (["cell/*"], "--cell")):
-        bad = subprocess.run([*base, *[a for c in cells for a in ("--cell", c)]],
-                             capture_output=True, text=True)  # fmt: skip
+        bad = subprocess.run(
+            [*base, *[a for c in cells for a in ("--cell", c)]], capture_output=True, text=True
+        )
         assert bad.returncode == 2 and said in bad.stderr, bad.stderr
     assert not (tmp_path / "s").exists()
 
 
-def test_zz_record_cell_identity_attacks(record) -> None:  # noqa: ANN001
+def test_zz_record_cell_identity_attacks(record) -> None:
     """Runs last in this module (file order): one RELIABILITY.md row for the attacks above."""
     if not TALLY:
         pytest.skip("the attack tests did not run in this session")
     kinds = ", ".join(f"{n} {kind}" for kind, n in sorted(TALLY.items()))
-    record("security", "another cell's keys under one cell's own identity (ACL)",
-           f"router on the shipped broker_cfg/lan-secure-router.json5 with per-cell users "
-           f"(make_fleet_secrets.py --cell: {', '.join('actor-' + c for c in CELLS)}); every form "
-           f"of cell-1's keys, episode ids (look-alikes included) and heartbeat under cell-0's "
-           f"identity: {kinds}",
-           "every attack refused: none reached the router's witness or cell-0's subscribers; "
-           "cell-0's own puts and ingest queries and cell-1's plan at cell-1 went through",
-           inputs=sum(TALLY.values()))  # fmt: skip
+    record(
+        "security",
+        "another cell's keys under one cell's own identity (ACL)",
+        f"router on the shipped broker_cfg/lan-secure-router.json5 with per-cell users "
+        f"(make_fleet_secrets.py --cell: {', '.join('actor-' + c for c in CELLS)}); every form "
+        f"of cell-1's keys, episode ids (look-alikes included) and heartbeat under cell-0's "
+        f"identity: {kinds}",
+        "every attack refused: none reached the router's witness or cell-0's subscribers; "
+        "cell-0's own puts and ingest queries and cell-1's plan at cell-1 went through",
+        inputs=sum(TALLY.values()),
+    )

@@ -53,16 +53,24 @@ def test_rogue_queryable_on_autoil_never_gets_an_ingest_query(fleet: SecureFleet
     ingest query; the store (its legitimate queryable) answers it."""
     attacker, store = fleet.buses["actor"], fleet.buses["store"]
     rogue, real = Recorder(), Recorder()
-    for f in ("autoil/**", f"autoil/{FLEET}/**", f"autoil/{FLEET}/store/**",
-              K.ingest_all(), f"autoil/*/store/ingest/**"):  # fmt: skip
+    for f in (
+        "autoil/**",
+        f"autoil/{FLEET}/**",
+        f"autoil/{FLEET}/store/**",
+        K.ingest_all(),
+        "autoil/*/store/ingest/**",
+    ):
         fleet.serve(attacker, f, rogue.query(f, b"forged-committed"), complete=True)
     fleet.serve(store, K.ingest_all(), real.query("store", b"ack"), complete=False)
     attacker_ctl = K.heartbeat("actor", "rogue-ctl")
     fleet.serve(attacker, attacker_ctl, rogue.query("ctl", b"ctl"))
     # declarations of one session are applied in order: once the later one answers, the rogue
     # ones have been dealt with by the router
-    wait_for(lambda: b"ctl" in drain(fleet.router.session.get(attacker_ctl, timeout=1)),
-             TIMEOUT_S, "the attacker's own heartbeat queryable")  # fmt: skip
+    wait_for(
+        lambda: b"ctl" in drain(fleet.router.session.get(attacker_ctl, timeout=1)),
+        TIMEOUT_S,
+        "the attacker's own heartbeat queryable",
+    )
     for target in (zenoh.QueryTarget.DEFAULT, ALL):
         key = K.ingest("ep-victim", 0)
         got = drain(fleet.victim.session.get(key, payload=b"chunk", target=target, timeout=5))
@@ -81,19 +89,32 @@ def test_wildcard_queries_never_reach_the_checkpoint_upload(fleet: SecureFleet) 
     upload = Recorder()
     fleet.serve(store, K.store_checkpoints("put"), upload.query("up", b"stored"))
     fleet.serve(store, K.store_checkpoints("list"), upload.query("list", b"listing"))
-    wait_for(lambda: drain(fleet.router.session.get(K.store_checkpoints("list"), timeout=1))
-             == [b"listing"], TIMEOUT_S, "the store's listing queryable")  # fmt: skip
+    wait_for(
+        lambda: (
+            drain(fleet.router.session.get(K.store_checkpoints("list"), timeout=1)) == [b"listing"]
+        ),
+        TIMEOUT_S,
+        "the store's listing queryable",
+    )
     for f in forms(K.store_checkpoints("put")):
         attacker.session.get(f, payload=b"attack-upload", target=ALL, timeout=1)
     # the actor's own checkpoint listing, sent after the attacks on the same session: once the
     # store has answered it, the store has had whatever of the attacks the router let through
-    assert drain(attacker.session.get(K.store_checkpoints("list"), payload=b"ctl-list",
-                                       target=ALL, timeout=5)) == [b"listing"]  # fmt: skip
+    assert drain(
+        attacker.session.get(
+            K.store_checkpoints("list"), payload=b"ctl-list", target=ALL, timeout=5
+        )
+    ) == [b"listing"]
     assert witness_saw(fleet, "query", b"ctl-list")
     assert {p for t, _, p in upload.snapshot() if t == "up"} == set()
-    wait_for(lambda: drain(learner.session.get(K.store_checkpoints("put"), payload=b"legit",
-                                                timeout=2)) == [b"stored"],
-             TIMEOUT_S, "the learner's upload")  # fmt: skip
+    wait_for(
+        lambda: (
+            drain(learner.session.get(K.store_checkpoints("put"), payload=b"legit", timeout=2))
+            == [b"stored"]
+        ),
+        TIMEOUT_S,
+        "the learner's upload",
+    )
     assert {p for t, _, p in upload.snapshot() if t == "up"} == {b"legit"}
     assert not witness_saw(fleet, "query", b"attack-upload")
     TALLY["checkpoint-upload queries"] = len(forms(K.store_checkpoints("put")))
@@ -136,10 +157,16 @@ def test_puts_refused(fleet: SecureFleet, role: str) -> None:
     for _key, f in attacks:
         bus.session.put(f, f"attack-put|{role}|{f}".encode())
     bus.session.put(K.heartbeat(role, "put-ctl"), f"ctl-put|{role}".encode())
-    wait_for(lambda: witness_saw(fleet, "put", f"ctl-put|{role}".encode()), TIMEOUT_S,
-             f"{role}'s own heartbeat at the router")  # fmt: skip
-    leaked = [p for t, _, p in fleet.witness.snapshot()
-              if t == "put" and p.startswith(f"attack-put|{role}|".encode())]  # fmt: skip
+    wait_for(
+        lambda: witness_saw(fleet, "put", f"ctl-put|{role}".encode()),
+        TIMEOUT_S,
+        f"{role}'s own heartbeat at the router",
+    )
+    leaked = [
+        p
+        for t, _, p in fleet.witness.snapshot()
+        if t == "put" and p.startswith(f"attack-put|{role}|".encode())
+    ]
     assert leaked == []
     TALLY["puts"] = TALLY.get("puts", 0) + len(attacks)
 
@@ -154,8 +181,11 @@ def test_queries_refused(fleet: SecureFleet, role: str) -> None:
     ctl = f"ctl-q|{role}".encode()
     drain(bus.session.get(K.heartbeat(role, "q-ctl"), payload=ctl, target=ALL, timeout=5))
     assert witness_saw(fleet, "query", ctl)
-    leaked = [p for t, _, p in fleet.witness.snapshot()
-              if t == "query" and p.startswith(f"attack-q|{role}|".encode())]  # fmt: skip
+    leaked = [
+        p
+        for t, _, p in fleet.witness.snapshot()
+        if t == "query" and p.startswith(f"attack-q|{role}|".encode())
+    ]
     assert leaked == []
     TALLY["queries"] = TALLY.get("queries", 0) + len(attacks)
 
@@ -165,15 +195,17 @@ def test_queryables_refused(fleet: SecureFleet, role: str) -> None:
     """Queryables of ``role`` on keys it does not serve (every form) never get a query."""
     bus = fleet.buses[role]
     rogue = Recorder()
-    attacks = sorted({f for key, owners in SERVE.items() if role not in owners
-                      for f in forms(key)})  # fmt: skip
+    attacks = sorted({f for key, owners in SERVE.items() if role not in owners for f in forms(key)})
     assert len(attacks) > 20
     for f in attacks:
         fleet.serve(bus, f, rogue.query(f), complete=True)
     ctl = K.heartbeat(role, "serve-ctl")
     fleet.serve(bus, ctl, lambda q: q.reply(ctl, b"ctl"))
-    wait_for(lambda: b"ctl" in drain(fleet.router.session.get(ctl, timeout=1)), TIMEOUT_S,
-             f"{role}'s own heartbeat queryable")  # fmt: skip
+    wait_for(
+        lambda: b"ctl" in drain(fleet.router.session.get(ctl, timeout=1)),
+        TIMEOUT_S,
+        f"{role}'s own heartbeat queryable",
+    )
     for key, owners in SERVE.items():
         if role not in owners:
             for target in (zenoh.QueryTarget.DEFAULT, ALL):
@@ -188,8 +220,7 @@ def test_subscribers_get_only_what_their_role_may_read(fleet: SecureFleet) -> No
     of them, round after round, until every role has been handed all it may read and, last, its
     control sample; nothing else may have been handed to it in any of those rounds."""
     recorders = {role: Recorder() for role in ROLES}
-    control = {role: next(k for k, readers in RECEIVE.items() if role in readers)
-               for role in ROLES}  # fmt: skip
+    control = {role: next(k for k, readers in RECEIVE.items() if role in readers) for role in ROLES}
     every_form = sorted({f for key in RECEIVE for f in forms(key)})
     for role in ROLES:
         bus = fleet.buses[role]
@@ -202,8 +233,10 @@ def test_subscribers_get_only_what_their_role_may_read(fleet: SecureFleet) -> No
             fleet.router.session.put(key, b"secret")
         for role in ROLES:
             fleet.router.session.put(control[role], f"ctl|{role}".encode())
-        return all(recorders[r].has(lambda x, r=r: x[0] == "ctl")
-                   and entitled(r) <= handed(r) for r in ROLES)  # fmt: skip
+        return all(
+            recorders[r].has(lambda x, r=r: x[0] == "ctl") and entitled(r) <= handed(r)
+            for r in ROLES
+        )
 
     def entitled(role: str) -> set[str]:
         return {k for k, readers in RECEIVE.items() if role in readers}
@@ -211,8 +244,9 @@ def test_subscribers_get_only_what_their_role_may_read(fleet: SecureFleet) -> No
     def handed(role: str) -> set[str]:
         return {k for _, k, p in recorders[role].snapshot() if p == b"secret"}
 
-    wait_for(all_controls_arrived, TIMEOUT_S, "every role's readable keys and control sample",
-             poll_s=0.1)  # fmt: skip
+    wait_for(
+        all_controls_arrived, TIMEOUT_S, "every role's readable keys and control sample", poll_s=0.1
+    )
     for role in ROLES:  # what came before the control of the last round
         assert handed(role) - entitled(role) == set(), role
     TALLY["subscriptions"] = len(every_form) * len(ROLES)
@@ -239,14 +273,18 @@ def test_every_role_still_does_its_job(fleet: SecureFleet) -> None:
     fleet.serve(b["store"], K.store_episodes("list"), got.query("q", b"episodes"))
     fleet.serve(b["learner"], K.train_request(), got.query("q", b"trained"))
     fleet.serve(b["reset"], K.operator_queue(), got.query("q", b"queue"))
-    puts = [("learner", K.checkpoint("dp"), "actor"), ("success", K.tag("ep-2"), "store"),
-            ("operator", K.tag("ep-2"), "store"), ("store", K.committed("ep-2"), "success"),
-            ("actor", K.reset_result("cell-0"), "reset"),
-            ("operator", K.operator_resolution("req-2"), "reset"),
-            ("reset", K.operator_request("req-2"), "operator"),
-            ("learner", K.train_result("r-2"), "operator"),
-            ("reset", K.reset_plan(VICTIM_CELL), "victim"),
-            ("operator", K.robot_estop(VICTIM_CELL), "victim")]  # fmt: skip
+    puts = [
+        ("learner", K.checkpoint("dp"), "actor"),
+        ("success", K.tag("ep-2"), "store"),
+        ("operator", K.tag("ep-2"), "store"),
+        ("store", K.committed("ep-2"), "success"),
+        ("actor", K.reset_result("cell-0"), "reset"),
+        ("operator", K.operator_resolution("req-2"), "reset"),
+        ("reset", K.operator_request("req-2"), "operator"),
+        ("learner", K.train_result("r-2"), "operator"),
+        ("reset", K.reset_plan(VICTIM_CELL), "victim"),
+        ("operator", K.robot_estop(VICTIM_CELL), "victim"),
+    ]
 
     def delivered() -> bool:
         for sender, key, _ in puts:
@@ -255,13 +293,18 @@ def test_every_role_still_does_its_job(fleet: SecureFleet) -> None:
         return all((to, f"legit|{s}|{k}".encode()) in seen for s, k, to in puts)
 
     wait_for(delivered, TIMEOUT_S, "every role's legitimate puts", poll_s=0.1)
-    for role, key, answer in [("success", K.store_episodes("list"), b"episodes"),
-                              ("learner", K.store_episodes("list"), b"episodes"),
-                              ("operator", K.train_request(), b"trained"),
-                              ("operator", K.operator_queue(), b"queue")]:  # fmt: skip
+    for role, key, answer in [
+        ("success", K.store_episodes("list"), b"episodes"),
+        ("learner", K.store_episodes("list"), b"episodes"),
+        ("operator", K.train_request(), b"trained"),
+        ("operator", K.operator_queue(), b"queue"),
+    ]:
         assert drain(b[role].session.get(key, payload=b"q", timeout=5)) == [answer], (role, key)
-    wait_for(lambda: {(r, r) for r in ROLES} <= set(b["operator"].alive()), TIMEOUT_S,
-             "every role's liveliness token")  # fmt: skip
+    wait_for(
+        lambda: {(r, r) for r in ROLES} <= set(b["operator"].alive()),
+        TIMEOUT_S,
+        "every role's liveliness token",
+    )
 
 
 def test_a_publisher_declared_first_reaches_a_later_subscriber(fleet: SecureFleet) -> None:
@@ -296,8 +339,14 @@ def test_config_under_test_is_the_shipped_one(fleet: SecureFleet) -> None:
 def test_fleet_binding(tmp_path: Path) -> None:
     """``make_fleet_secrets.py --fleet NAME`` narrows every rule to that fleet; a name that
     could widen a key is refused."""
-    base = [sys.executable, str(REPO / "broker_cfg" / "make_fleet_secrets.py"), "--out",
-            str(tmp_path), "--host", "127.0.0.1"]  # fmt: skip
+    base = [
+        sys.executable,
+        str(REPO / "broker_cfg" / "make_fleet_secrets.py"),
+        "--out",
+        str(tmp_path),
+        "--host",
+        "127.0.0.1",
+    ]
     bad = subprocess.run([*base, "--fleet", "*"], capture_output=True, text=True)
     assert bad.returncode == 2 and "--fleet" in bad.stderr
     assert not (tmp_path / "router.json5").exists()
@@ -309,17 +358,20 @@ def test_fleet_binding(tmp_path: Path) -> None:
     zenoh.Config.from_file(str(tmp_path / "router.json5"))
 
 
-def test_zz_record_wildcard_attacks(record) -> None:  # noqa: ANN001
+def test_zz_record_wildcard_attacks(record) -> None:
     """Runs last in this module (file order): one RELIABILITY.md row for the attacks above."""
     if not TALLY:
         pytest.skip("the attack tests did not run in this session")
     kinds = ", ".join(f"{n} {kind}" for kind, n in sorted(TALLY.items()))
-    record("security", "wildcard keys under each role's credentials (ACL)",
-           f"router on the shipped broker_cfg/lan-secure-router.json5 (TLS, usrpwd, access "
-           f"control) with one session per role ({', '.join(ROLES)}); every privileged key in "
-           f"its exact, *, ** and prefix-wildcard forms, per role: {kinds}",
-           "every attack refused: no attacker's put or query reached the router's witness, no "
-           "rogue queryable (autoil/** included) got another's query, subscriptions were handed "
-           "only what the role may read; the store alone answered the victim's ingest query and "
-           "the legitimate plan, announcement and upload went through",
-           inputs=sum(TALLY.values()))  # fmt: skip
+    record(
+        "security",
+        "wildcard keys under each role's credentials (ACL)",
+        f"router on the shipped broker_cfg/lan-secure-router.json5 (TLS, usrpwd, access "
+        f"control) with one session per role ({', '.join(ROLES)}); every privileged key in "
+        f"its exact, *, ** and prefix-wildcard forms, per role: {kinds}",
+        "every attack refused: no attacker's put or query reached the router's witness, no "
+        "rogue queryable (autoil/** included) got another's query, subscriptions were handed "
+        "only what the role may read; the store alone answered the victim's ingest query and "
+        "the legitimate plan, announcement and upload went through",
+        inputs=sum(TALLY.values()),
+    )

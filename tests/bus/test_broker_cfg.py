@@ -32,9 +32,10 @@ def test_router_from_file_and_client(tmp_path: Path) -> None:
     text = (REPO / "broker_cfg" / "loopback-router.json5").read_text().replace("7447", str(port))
     f = tmp_path / "r.json5"
     f.write_text(text)
-    with Bus(BusConfig(mode="router", zenoh_config=str(f)), "router", "r"), Bus(
-        BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",)), "c", "c1"
-    ) as client:
+    with (
+        Bus(BusConfig(mode="router", zenoh_config=str(f)), "router", "r"),
+        Bus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",)), "c", "c1") as client,
+    ):
         assert ("router", "r") in client.alive()
 
 
@@ -59,9 +60,22 @@ def secure(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
     if shutil.which("openssl") is None:
         pytest.skip("the openssl command is needed to make certificates")
     out, port = tmp_path_factory.mktemp("fleet-secrets"), free_port()
-    res = subprocess.run([sys.executable, str(SECRETS), "--out", str(out), "--host", "127.0.0.1",
-                          "--host", "localhost", "--port", str(port)],
-                         capture_output=True, text=True)  # fmt: skip
+    res = subprocess.run(
+        [
+            sys.executable,
+            str(SECRETS),
+            "--out",
+            str(out),
+            "--host",
+            "127.0.0.1",
+            "--host",
+            "localhost",
+            "--port",
+            str(port),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stderr
     return out, port
 
@@ -101,11 +115,15 @@ def test_secrets_and_secure_templates(secure: tuple[Path, int]) -> None:
             assert [r for r, pw in users.items() if pw in text] == [role], role
     # the checkpoint signing pair: the learner signs; actors, operators and the store verify
     assert "checkpoint-signing.key" in bundle_files("learner")
-    assert {"actor", "operator", "store"} == {r for r in bundles if "checkpoint-signing.pub" in bundle_files(r)}
+    assert {"actor", "operator", "store"} == {
+        r for r in bundles if "checkpoint-signing.pub" in bundle_files(r)
+    }
     from bus.signing import Signer, Verifier
     from tests.faults.test_signing import ann_of
 
-    ann = Signer.from_file(bundles["learner"] / "checkpoint-signing.key").sign(ann_of("v1", b"x"), "f")
+    ann = Signer.from_file(bundles["learner"] / "checkpoint-signing.key").sign(
+        ann_of("v1", b"x"), "f"
+    )
     Verifier.from_file(bundles["actor"] / "checkpoint-signing.pub").verify(ann, "f")
     router = zenoh.Config.from_file(str(out / "router.json5"))
     assert json.loads(router.get_json("listen/endpoints")) == [f"tls/0.0.0.0:{port}"]
@@ -120,8 +138,11 @@ def secure_router(secure: tuple[Path, int]) -> Iterator[None]:
     out, port = secure
     text = (out / "router.json5").read_text().replace("tls/0.0.0.0:", "tls/127.0.0.1:")
     (out / "router-loopback.json5").write_text(text)
-    with Bus(BusConfig(mode="router", zenoh_config=str(out / "router-loopback.json5")),
-             "router", "secure-r"):  # fmt: skip
+    with Bus(
+        BusConfig(mode="router", zenoh_config=str(out / "router-loopback.json5")),
+        "router",
+        "secure-r",
+    ):
         yield
 
 
@@ -138,10 +159,28 @@ def test_tls_and_passwords(secure: tuple[Path, int], secure_router: None) -> Non
         "plain tcp": lambda t: t.replace('"tls/127.0.0.1', '"tcp/127.0.0.1'),
         "another CA": lambda t: t.replace(f"{out}/ca.pem", str(out / "other-ca.pem")),
     }
-    subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt",
-                    "ec_paramgen_curve:prime256v1", "-nodes", "-keyout", str(out / "other-ca.key"),
-                    "-out", str(out / "other-ca.pem"), "-days", "2", "-subj", "/CN=other"],
-                   check=True, capture_output=True)  # fmt: skip
+    subprocess.run(
+        [
+            "openssl",
+            "req",
+            "-x509",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:prime256v1",
+            "-nodes",
+            "-keyout",
+            str(out / "other-ca.key"),
+            "-out",
+            str(out / "other-ca.pem"),
+            "-days",
+            "2",
+            "-subj",
+            "/CN=other",
+        ],
+        check=True,
+        capture_output=True,
+    )
     for why, edit in refused.items():
         with pytest.raises(BusError):
             _client(secure, "actor", edit).close()
@@ -153,12 +192,15 @@ def test_access_control(secure: tuple[Path, int], secure_router: None) -> None:
     resolve or raise operator requests, publish tags, plans or training results; learners
     announce, operators resolve."""
     got: list[tuple[str, bytes]] = []
-    with _client(secure, "operator") as watcher, _client(secure, "actor") as actor, _client(
-        secure, "learner"
-    ) as learner:
+    with (
+        _client(secure, "operator") as watcher,
+        _client(secure, "actor") as actor,
+        _client(secure, "learner") as learner,
+    ):
         k = watcher.keys
-        watcher.session.declare_subscriber(f"{k.root}/**", lambda s: got.append(
-            (str(s.key_expr), s.payload.to_bytes())))  # fmt: skip
+        watcher.session.declare_subscriber(
+            f"{k.root}/**", lambda s: got.append((str(s.key_expr), s.payload.to_bytes()))
+        )
         time.sleep(0.5)
         actor.session.put(k.checkpoint("dp"), b"actor-announce")
         actor.session.put(k.operator_resolution("req-1"), b"actor-resolve")
@@ -176,25 +218,36 @@ def test_access_control(secure: tuple[Path, int], secure_router: None) -> None:
         while len(got) < 4 and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.5)
-        learner.session.declare_queryable(k.checkpoint("dp"), lambda q: q.reply(
-            k.checkpoint("dp"), b"learner-latest"))  # fmt: skip
-        actor.session.declare_queryable(k.checkpoint("dp"), lambda q: q.reply(
-            k.checkpoint("dp"), b"actor-latest"))  # fmt: skip
+        learner.session.declare_queryable(
+            k.checkpoint("dp"), lambda q: q.reply(k.checkpoint("dp"), b"learner-latest")
+        )
+        actor.session.declare_queryable(
+            k.checkpoint("dp"), lambda q: q.reply(k.checkpoint("dp"), b"actor-latest")
+        )
         time.sleep(0.5)
-        replies = {r.ok.payload.to_bytes() for r in watcher.session.get(k.checkpoint("dp"),
-                                                                        timeout=2) if r.ok}  # fmt: skip
+        replies = {
+            r.ok.payload.to_bytes()
+            for r in watcher.session.get(k.checkpoint("dp"), timeout=2)
+            if r.ok
+        }
     payloads = {p for _, p in got}
-    assert payloads == {b"actor-telemetry", b"actor-reset-result", b"learner-announce",
-                        b"operator-resolve"}, got
+    assert payloads == {
+        b"actor-telemetry",
+        b"actor-reset-result",
+        b"learner-announce",
+        b"operator-resolve",
+    }, got
     assert replies == {b"learner-latest"}
 
 
 def test_roles_cannot_pose_as_services(secure: tuple[Path, int], secure_router: None) -> None:
     """An actor's credentials cannot hold a store's (or learner's) liveliness token; the store's
     own token is seen."""
-    with _client(secure, "operator") as watcher, _client(secure, "actor") as actor, _client(
-        secure, "store"
-    ) as store:
+    with (
+        _client(secure, "operator") as watcher,
+        _client(secure, "actor") as actor,
+        _client(secure, "store") as store,
+    ):
         k = watcher.keys
         fake = actor.session.liveliness().declare_token(k.alive("store", "fake-store"))
         fake_learner = actor.session.liveliness().declare_token(k.alive("learner", "fake"))
@@ -210,4 +263,3 @@ def test_roles_cannot_pose_as_services(secure: tuple[Path, int], secure_router: 
             token.undeclare()
     assert ("store", "store-1") in seen and ("actor", "cell-0") in seen
     assert ("store", "fake-store") not in seen and ("learner", "fake") not in seen
-

@@ -12,7 +12,11 @@ from bus import messages as m
 from tests.bus import samples
 from tests.bus.strategies import equal, messages_of, step_blocks
 
-SETTINGS = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+SETTINGS = settings(
+    max_examples=20,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)
 
 
 @pytest.mark.parametrize("cls", m.MESSAGE_TYPES, ids=lambda c: c.TYPE)

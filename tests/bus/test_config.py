@@ -31,7 +31,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
 def test_layers_defaults_toml_overrides(tmp_path: Path) -> None:
     f = tmp_path / "x.toml"
     f.write_text('[demo]\nepisodes = 5\ncameras = ["agentview"]\n[bus]\nfleet = "lab"\n')
-    r = resolve(parse(["--config", str(f), "--set", "demo.rate_hz=10", "--connect", "tcp/1.2.3.4:7447"]))
+    r = resolve(
+        parse(["--config", str(f), "--set", "demo.rate_hz=10", "--connect", "tcp/1.2.3.4:7447"])
+    )
     demo = cfglib.load(Demo, r.data, "demo")
     assert demo == Demo(episodes=5, rate_hz=10.0, cameras=("agentview",))
     assert r.bus.fleet == "lab" and r.bus.connect == ("tcp/1.2.3.4:7447",)

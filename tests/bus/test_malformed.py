@@ -150,9 +150,7 @@ def test_deep_nesting_and_huge_collections() -> None:
     with pytest.raises(MessageError):
         codec.decode(deep_maps)
     with pytest.raises(LimitError):
-        codec.decode(
-            envelope({**TAG, "reason": "x"}), limits=codec.Limits(max_str_len=0)
-        )
+        codec.decode(envelope({**TAG, "reason": "x"}), limits=codec.Limits(max_str_len=0))
 
 
 @pytest.mark.parametrize(

@@ -20,9 +20,13 @@ from tests.conftest import REPO, Procs, free_port
 def autoil(*args: str, timeout_s: float = 30) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(REPO))
     return subprocess.run(
-        [sys.executable, "-m", "autoil.cli", *args], cwd=REPO, env=env,
-        capture_output=True, text=True, timeout=timeout_s,
-    )  # fmt: skip
+        [sys.executable, "-m", "autoil.cli", *args],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
 
 
 def status_json(endpoint: str) -> list[dict]:
@@ -66,8 +70,17 @@ def test_through_router_and_status(procs: Procs) -> None:
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     procs.start("-m", "autoil.cli", "router", "--listen", ep, wait_for="listening")
-    procs.start("-m", "tests.bus.node_proc", "n2", "serve", "--mode", "client", "--connect", ep,
-                wait_for="ready")  # fmt: skip
+    procs.start(
+        "-m",
+        "tests.bus.node_proc",
+        "n2",
+        "serve",
+        "--mode",
+        "client",
+        "--connect",
+        ep,
+        wait_for="ready",
+    )
     with Bus(BusConfig(mode="client", connect=(ep,)), "test", "t2") as bus:
         exchange(bus, "n2")
     members = status_json(ep)
@@ -81,7 +94,9 @@ def test_killed_process_leaves_status(procs: Procs) -> None:
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     procs.start("-m", "autoil.cli", "router", "--listen", ep, wait_for="listening")
-    node = procs.start("-m", "tests.bus.node_proc", "n3", "serve", "--connect", ep, wait_for="ready")
+    node = procs.start(
+        "-m", "tests.bus.node_proc", "n3", "serve", "--connect", ep, wait_for="ready"
+    )
     assert wait_until(lambda: any(m["id"] == "n3" for m in status_json(ep)), 10)
     node.kill()
     t0 = time.monotonic()
@@ -94,10 +109,12 @@ def test_hung_processes_are_flagged(procs: Procs) -> None:
     ep = f"tcp/127.0.0.1:{port}"
     procs.start("-m", "autoil.cli", "router", "--listen", ep, wait_for="listening")
     procs.start("-m", "tests.bus.node_proc", "stuck", "hang", "--connect", ep, wait_for="ready")
-    frozen = procs.start("-m", "tests.bus.node_proc", "frozen", "serve", "--connect", ep,
-                         wait_for="ready")  # fmt: skip
-    healthy = procs.start("-m", "tests.bus.node_proc", "fine", "serve", "--connect", ep,
-                          wait_for="ready")  # fmt: skip
+    frozen = procs.start(
+        "-m", "tests.bus.node_proc", "frozen", "serve", "--connect", ep, wait_for="ready"
+    )
+    healthy = procs.start(
+        "-m", "tests.bus.node_proc", "fine", "serve", "--connect", ep, wait_for="ready"
+    )
     assert healthy.poll() is None
     time.sleep(1.0)
     os.kill(frozen.pid, signal.SIGSTOP)  # token lives until the lease; nothing answers
@@ -124,9 +141,10 @@ def test_status_with_nobody_reachable_fails() -> None:
 
 def test_survey_in_process() -> None:
     port = free_port()
-    with Bus(BusConfig(listen=(f"tcp/127.0.0.1:{port}",)), "a", "x") as a, Bus(
-        BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), "b", "y"
-    ) as b:
+    with (
+        Bus(BusConfig(listen=(f"tcp/127.0.0.1:{port}",)), "a", "x") as a,
+        Bus(BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), "b", "y") as b,
+    ):
         from bus.liveness import Heartbeat
 
         hb = Heartbeat(a)

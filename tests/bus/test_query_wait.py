@@ -85,8 +85,11 @@ def test_the_conductor_asks_a_learner_that_is_not_declared_yet(pair) -> None:
     req = TrainRequest(request_id="r-1", policy="dp", round=0)
 
     def declare() -> None:
-        server.queryable(server.keys.train_request(), TrainRequest,
-                         lambda _k, r: TrainResult(request_id=r.request_id, ok=True))  # fmt: skip
+        server.queryable(
+            server.keys.train_request(),
+            TrainRequest,
+            lambda _k, r: TrainResult(request_id=r.request_id, ok=True),
+        )
 
     later = threading.Timer(0.5, declare)
     later.start()

@@ -25,9 +25,13 @@ FLEET = "replies"
 
 
 def _bus(role: str, node: str, endpoint: str, *, listen: bool = False, verify: bool = True) -> Bus:
-    cfg = BusConfig(fleet=FLEET, listen=(endpoint,) if listen else (),
-                    connect=() if listen else (endpoint,), verify_repliers=verify,
-                    query_timeout_s=3.0)  # fmt: skip
+    cfg = BusConfig(
+        fleet=FLEET,
+        listen=(endpoint,) if listen else (),
+        connect=() if listen else (endpoint,),
+        verify_repliers=verify,
+        query_timeout_s=3.0,
+    )
     return Bus(cfg, role, node)
 
 
@@ -38,8 +42,9 @@ def fleet():
     opened: list[Bus] = []
     beats: list[Heartbeat] = []
 
-    def make(role: str, node: str, *, verify: bool = True, serves: str | None = None,
-             answer: str = "") -> Bus:  # fmt: skip
+    def make(
+        role: str, node: str, *, verify: bool = True, serves: str | None = None, answer: str = ""
+    ) -> Bus:
         bus = _bus(role, node, endpoint, listen=not opened, verify=verify)
         opened.append(bus)
         beats.append(Heartbeat(bus))

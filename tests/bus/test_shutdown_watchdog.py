@@ -31,8 +31,13 @@ GIL_HELD = "import ctypes; ctypes.PyDLL(None).sleep(3600)"
 
 def _run(grace: str, stuck: str) -> tuple[int, str, float]:
     code = STUCK.replace("GRACE", grace).replace("STUCK_CALL", stuck)
-    proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO,
-                            text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code],
+        cwd=REPO,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     try:
         assert readline_by(proc, time.monotonic() + 60).strip() == "ready"
         t0 = time.monotonic()
@@ -56,8 +61,13 @@ def test_stuck_shutdown_is_ended_with_its_stacks(stuck: str) -> None:
 
 def test_without_a_grace_a_signal_only_sets_the_event() -> None:
     code = STUCK.replace("GRACE", "None").replace("STUCK_CALL", GIL_FREE)
-    proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO,
-                            text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code],
+        cwd=REPO,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     try:
         assert readline_by(proc, time.monotonic() + 60).strip() == "ready"
         proc.send_signal(signal.SIGTERM)

@@ -47,8 +47,18 @@ def secrets_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     if shutil.which("openssl") is None:
         pytest.skip("the openssl command is needed to make the fleet's secrets")
     out = tmp_path_factory.mktemp("secrets")
-    subprocess.run([sys.executable, str(REPO / "broker_cfg" / "make_fleet_secrets.py"), "--out",
-                    str(out), "--host", "router"], check=True, capture_output=True)  # fmt: skip
+    subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "broker_cfg" / "make_fleet_secrets.py"),
+            "--out",
+            str(out),
+            "--host",
+            "router",
+        ],
+        check=True,
+        capture_output=True,
+    )
     return out
 
 
@@ -90,8 +100,11 @@ def check_autoil_argv(argv: list[str], secrets_dir: Path, where: str) -> argpars
         if value.strip('"').startswith(ZENOH_DIR):
             name = Path(value.strip('"')).name
             assert name in bundle_files(role), f"{where}: {name} is not in the {role} bundle"
-    need = {"learner": "learner.signing_key", "actor": "actor.checkpoint_public_key",
-            "store": "store.checkpoint_public_key"}.get(command)  # fmt: skip
+    need = {
+        "learner": "learner.signing_key",
+        "actor": "actor.checkpoint_public_key",
+        "store": "store.checkpoint_public_key",
+    }.get(command)
     assert need is None or need in settings, f"{where}: autoil {command} without --set {need}"
     bus = resolve(args).bus
     assert bus.mode == ("router" if role == "router" else "client"), f"{where}: mode {bus.mode}"
@@ -131,7 +144,9 @@ def test_compose_services(secrets_dir: Path) -> None:
         if name == "store":
             assert any(args.root.startswith(m + "/") for m in mounts if m != ZENOH_DIR)
     assert services["learner"]["image"] == "autoil-cuda:0.1.0"
-    assert services["learner"]["deploy"]["resources"]["reservations"]["devices"][0]["capabilities"] == ["gpu"]  # noqa: E501
+    assert services["learner"]["deploy"]["resources"]["reservations"]["devices"][0][
+        "capabilities"
+    ] == ["gpu"]
     assert "replicas" in services["actor"]["deploy"]
     assert services["router"]["ports"] == [f"{_router_port()}:{_router_port()}"]
 
@@ -154,8 +169,9 @@ def test_kustomization_lists_every_manifest() -> None:
     assert {i["name"] for i in kust["images"]} == {t.split(":")[0] for t in IMAGES}
     assert {f"{i['newName']}:{i['newTag']}" for i in kust["images"]} == set(IMAGES)
     if shutil.which("kubectl"):  # renders offline; a server-side dry run needs a cluster
-        res = subprocess.run(["kubectl", "kustomize", str(DEPLOY / "k8s")], capture_output=True,
-                             text=True)  # fmt: skip
+        res = subprocess.run(
+            ["kubectl", "kustomize", str(DEPLOY / "k8s")], capture_output=True, text=True
+        )
         assert res.returncode == 0, res.stderr
         kinds = sorted(d["kind"] for d in yaml.safe_load_all(res.stdout) if d)
         assert kinds == sorted(d["kind"] for d in _k8s_docs())
@@ -175,7 +191,9 @@ def test_multigpu_overlay_runs_one_learner_process_per_gpu() -> None:
     assert kust["resources"] == ["../k8s"]
     (patch,) = kust["patches"]
     assert patch["target"] == {"kind": "Deployment", "name": "learner"}
-    (learner,) = [d for d in _k8s_docs() if d["kind"] == "Deployment" and d["metadata"]["name"] == "learner"]
+    (learner,) = [
+        d for d in _k8s_docs() if d["kind"] == "Deployment" and d["metadata"]["name"] == "learner"
+    ]
     for op in yaml.safe_load(patch["patch"]):  # JSON-patch "replace" on the base manifest
         assert op["op"] == "replace"
         *parents, last = [p.replace("~1", "/") for p in op["path"].strip("/").split("/")]
@@ -188,22 +206,27 @@ def test_multigpu_overlay_runs_one_learner_process_per_gpu() -> None:
     (c,) = learner["spec"]["template"]["spec"]["containers"]
     assert _torchrun_gpus(c) == c["resources"]["limits"]["nvidia.com/gpu"] == 4
     if shutil.which("kubectl"):
-        res = subprocess.run(["kubectl", "kustomize", str(DEPLOY / "k8s-multigpu")],
-                             capture_output=True, text=True)  # fmt: skip
+        res = subprocess.run(
+            ["kubectl", "kustomize", str(DEPLOY / "k8s-multigpu")], capture_output=True, text=True
+        )
         assert res.returncode == 0, res.stderr
 
 
 def test_k8s_workloads(secrets_dir: Path) -> None:
     docs = _k8s_docs()
-    workloads = {d["metadata"]["name"]: d for d in docs if d["kind"] in ("Deployment", "StatefulSet")}
+    workloads = {
+        d["metadata"]["name"]: d for d in docs if d["kind"] in ("Deployment", "StatefulSet")
+    }
     assert set(workloads) == {"router", "store", "success", "reset", "learner", "actor"}
     port = _router_port()
     for name, w in workloads.items():
         (c,) = w["spec"]["template"]["spec"]["containers"]
         assert c["image"] in ("autoil", "autoil-cuda"), f"k8s {name}: image {c['image']}"
         env = {e["name"] for e in c.get("env", [])}
-        argv = [re.sub(r"\$\((\w+)\)", lambda m: "pod-0" if m.group(1) in env else m.group(0), a)
-                for a in c["args"]]  # fmt: skip
+        argv = [
+            re.sub(r"\$\((\w+)\)", lambda m: "pod-0" if m.group(1) in env else m.group(0), a)  # noqa: B023
+            for a in c["args"]
+        ]
         assert not any("$(" in a for a in argv), f"k8s {name}: undefined variable in {argv}"
         args = check_autoil_argv(argv, secrets_dir, f"k8s {name}")
         volumes = {v["name"]: v for v in w["spec"]["template"]["spec"].get("volumes", [])}
@@ -227,23 +250,33 @@ def test_k8s_workloads(secrets_dir: Path) -> None:
     mount = next(m["mountPath"] for m in store_c["volumeMounts"] if m["name"] == claim)
     assert store_c["args"][store_c["args"].index("--root") + 1].startswith(mount + "/")
     (learner_c,) = workloads["learner"]["spec"]["template"]["spec"]["containers"]
-    assert learner_c["image"] == "autoil-cuda" and learner_c["resources"]["limits"]["nvidia.com/gpu"] == 1  # noqa: E501
-    assert workloads["actor"]["kind"] == "Deployment" and workloads["actor"]["spec"]["replicas"] >= 1
+    assert (
+        learner_c["image"] == "autoil-cuda"
+        and learner_c["resources"]["limits"]["nvidia.com/gpu"] == 1
+    )
+    assert (
+        workloads["actor"]["kind"] == "Deployment" and workloads["actor"]["spec"]["replicas"] >= 1
+    )
     (router_c,) = workloads["router"]["spec"]["template"]["spec"]["containers"]
     assert [p["containerPort"] for p in router_c["ports"]] == [port]
-    services = [d for d in docs if d["kind"] == "Service" and d["spec"].get("selector") == {"app": "router"}]  # noqa: E501
+    services = [
+        d for d in docs if d["kind"] == "Service" and d["spec"].get("selector") == {"app": "router"}
+    ]
     assert services and all(p["port"] == port for s in services for p in s["spec"]["ports"])
 
 
 # --- systemd, images, broker configs ----------------------------------------------------------
 
 
-@pytest.mark.parametrize("unit", sorted((DEPLOY / "systemd").glob("*.service")), ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "unit", sorted((DEPLOY / "systemd").glob("*.service")), ids=lambda p: p.name
+)
 def test_systemd_units(unit: Path, secrets_dir: Path) -> None:
     lines = unit.read_text().splitlines()
     (exec_start,) = [ln.split("=", 1)[1] for ln in lines if ln.startswith("ExecStart=")]
-    words = shlex.split(exec_start.replace("%i", "cell-3").replace("$AUTOIL_ACTOR_ARGS",
-                                                                   "--env=Lift"))  # fmt: skip
+    words = shlex.split(
+        exec_start.replace("%i", "cell-3").replace("$AUTOIL_ACTOR_ARGS", "--env=Lift")
+    )
     assert words[0] == "/opt/autoil/.venv/bin/autoil", exec_start
     check_autoil_argv(words[1:], secrets_dir, unit.name)
     assert "[Install]" in lines and any(ln.startswith("Restart=") for ln in lines)
@@ -270,12 +303,13 @@ def test_secure_client_template_points_at_router_port() -> None:
 
 
 # --- autoil experiment --k8s: a grid as an Indexed Job -----------------------------------------
-def test_experiment_k8s_job_runs_each_cell_with_its_config_and_secrets(secrets_dir: Path,
-                                                                       tmp_path: Path) -> None:  # fmt: skip
+def test_experiment_k8s_job_runs_each_cell_with_its_config_and_secrets(
+    secrets_dir: Path, tmp_path: Path
+) -> None:
+    from autoil.commands.run_cmd import build_parser as run_parser
     from autoil.experiment import k8s
     from autoil.experiment.grid import load_grid
     from autoil.recipe import Conductor
-    from autoil.run_cmd import build_parser as run_parser
 
     grid = load_grid(REPO / "tests" / "recipe" / "tiny_grid.toml")
     config_map, job = k8s.resources(grid, "tls/router:7447", jobs=2)
@@ -313,6 +347,7 @@ def test_experiment_k8s_job_runs_each_cell_with_its_config_and_secrets(secrets_d
         cfg = tmp_path / args.config.name
         cfg.write_text(text)
         # the conductor accepts the pod's files: its three roles' configs and the signing key
-        cond = Conductor(cfg, tmp_path / f"run-{i}", connect=tuple(args.connect),
-                         secrets=pod_secrets)  # fmt: skip
+        cond = Conductor(
+            cfg, tmp_path / f"run-{i}", connect=tuple(args.connect), secrets=pod_secrets
+        )
         assert cond.public_key == (pod_secrets / "checkpoint-signing.pub").resolve()

@@ -40,8 +40,11 @@ def _locked() -> dict[str, str]:
 
 def test_every_pyproject_pin_is_locked_at_the_same_version() -> None:
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
-    wanted = _pins(project["dependencies"] + project["optional-dependencies"]["test"]
-                   + project["optional-dependencies"]["lerobot"])
+    wanted = _pins(
+        project["dependencies"]
+        + project["optional-dependencies"]["test"]
+        + project["optional-dependencies"]["lerobot"]
+    )
     wanted["robosuite"] = "1.5.2"  # installed without its dependencies: docs/dependencies.md
     locked = _locked()
     wrong = {n: (v, locked.get(n)) for n, v in wanted.items() if locked.get(n) != v}
@@ -64,7 +67,10 @@ def test_the_environment_is_the_lock() -> None:
             stale[name] = (version, have)
     assert not stale, f"lock vs installed (run `make setup`): {stale}"
     check = subprocess.run([sys.executable, "-m", "pip", "check"], capture_output=True, text=True)
-    known = ("robosuite 1.5.2 requires mink", "robosuite 1.5.2 requires opencv-python,",
-             "No broken requirements")
+    known = (
+        "robosuite 1.5.2 requires mink",
+        "robosuite 1.5.2 requires opencv-python,",
+        "No broken requirements",
+    )
     problems = [x for x in check.stdout.splitlines() if x.strip() and not x.startswith(known)]
     assert not problems, problems

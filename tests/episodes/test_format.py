@@ -80,8 +80,14 @@ def test_official_reader_sees_the_documented_layout(tmp_path: Path) -> None:
         reader = make_reader(f)
         summary = reader.get_summary()
         topics = sorted(c.topic for c in summary.channels.values())
-        assert topics == ["/action", "/obs/robot0_eef_pos", "/obs/robot0_eef_quat",
-                          "/obs/robot0_gripper_qpos", "/reward", "/state"]  # fmt: skip
+        assert topics == [
+            "/action",
+            "/obs/robot0_eef_pos",
+            "/obs/robot0_eef_quat",
+            "/obs/robot0_gripper_qpos",
+            "/reward",
+            "/state",
+        ]
         assert {c.message_encoding for c in summary.channels.values()} == {"msgpack"}
         assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
         (record,) = [m for m in reader.iter_metadata() if m.name == "episode"]
@@ -114,9 +120,16 @@ def test_write_rejects_inconsistent_episode(tmp_path: Path) -> None:
 def test_concat_blocks() -> None:
     ep = synthetic_episode("ep-5", 10)
     s = ep.steps
-    parts = [StepBlock(t_ns=s.t_ns[a:b], actions=s.actions[a:b],
-                       obs={k: v[a:b] for k, v in s.obs.items()}, states=s.states[a:b],
-                       rewards=s.rewards[a:b]) for a, b in ((0, 3), (3, 3), (3, 10))]  # fmt: skip
+    parts = [
+        StepBlock(
+            t_ns=s.t_ns[a:b],
+            actions=s.actions[a:b],
+            obs={k: v[a:b] for k, v in s.obs.items()},
+            states=s.states[a:b],
+            rewards=s.rewards[a:b],
+        )
+        for a, b in ((0, 3), (3, 3), (3, 10))
+    ]
     whole = concat_blocks(parts)
     assert_same(ep, Episode(ep.meta, whole, ep.initial_state))
     with pytest.raises(ValidationError):

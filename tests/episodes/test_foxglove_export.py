@@ -12,8 +12,8 @@ import pytest
 from mcap.reader import make_reader
 from PIL import Image
 
-from autoil.episodes_cmd import main as episodes_main
-from autoil.foxglove_export import SCHEMAS
+from autoil.commands.episodes_cmd import main as episodes_main
+from autoil.formats.foxglove_export import SCHEMAS
 from episodes.format import write_episode
 from episodes.synthetic import synthetic_episode
 
@@ -21,8 +21,7 @@ from episodes.synthetic import synthetic_episode
 def _valid(value, schema, where):
     """The subset of JSON Schema the Foxglove schemas use: types and nested properties."""
     kind = schema.get("type")
-    checks = {"object": dict, "array": list, "string": str, "integer": int,
-              "number": (int, float)}  # fmt: skip
+    checks = {"object": dict, "array": list, "string": str, "integer": int, "number": (int, float)}
     assert isinstance(value, checks[kind]) and not isinstance(value, bool), (where, value)
     if kind == "object":
         for key, sub in schema.get("properties", {}).items():
@@ -37,8 +36,12 @@ def _valid(value, schema, where):
 
 def _smooth_images(n, hw=(48, 64)):
     y, x = np.mgrid[0 : hw[0], 0 : hw[1]]
-    return np.stack([np.stack([(x * 4 + 3 * t) % 256, (y * 5) % 256, np.full_like(x, 128)], -1)
-                     for t in range(n)]).astype(np.uint8)  # fmt: skip
+    return np.stack(
+        [
+            np.stack([(x * 4 + 3 * t) % 256, (y * 5) % 256, np.full_like(x, 128)], -1)
+            for t in range(n)
+        ]
+    ).astype(np.uint8)
 
 
 def test_viewer_file_has_images_poses_and_plots(tmp_path, capsys):
@@ -52,8 +55,9 @@ def test_viewer_file_has_images_poses_and_plots(tmp_path, capsys):
     ep = replace(ep, steps=replace(ep.steps, obs=obs))
     write_episode(tmp_path / "demos" / "a.mcap", ep)
     out = tmp_path / "view"
-    rc = episodes_main(["export", "--format", "foxglove", "--root", str(tmp_path / "demos"),
-                        "--out", str(out)])  # fmt: skip
+    rc = episodes_main(
+        ["export", "--format", "foxglove", "--root", str(tmp_path / "demos"), "--out", str(out)]
+    )
     summary = json.loads(capsys.readouterr().out)
     assert rc == 0 and summary["episodes"] == 1 and summary["view_bytes"] > 0
     with open(out / "ep-view.mcap", "rb") as f:
@@ -91,14 +95,36 @@ def test_viewer_file_has_images_poses_and_plots(tmp_path, capsys):
 
 def test_no_match_is_an_error(tmp_path, capsys):
     write_episode(tmp_path / "d" / "a.mcap", synthetic_episode("ep-a", 3))
-    rc = episodes_main(["export", "--format", "foxglove", "--root", str(tmp_path / "d"),
-                        "--out", str(tmp_path / "v"), "--task", "Stack"])  # fmt: skip
+    rc = episodes_main(
+        [
+            "export",
+            "--format",
+            "foxglove",
+            "--root",
+            str(tmp_path / "d"),
+            "--out",
+            str(tmp_path / "v"),
+            "--task",
+            "Stack",
+        ]
+    )
     assert rc == 2 and "matches" in capsys.readouterr().err
     assert not (tmp_path / "v").exists()
 
 
 @pytest.mark.parametrize("quality", ["0", "96"])
 def test_quality_is_checked(tmp_path, capsys, quality):
-    rc = episodes_main(["export", "--format", "foxglove", "--root", str(tmp_path),
-                        "--out", str(tmp_path / "v"), "--quality", quality])  # fmt: skip
+    rc = episodes_main(
+        [
+            "export",
+            "--format",
+            "foxglove",
+            "--root",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "v"),
+            "--quality",
+            quality,
+        ]
+    )
     assert rc == 2 and "--quality" in capsys.readouterr().err

@@ -47,29 +47,46 @@ def test_a_well_formed_file_of_this_builder_reads() -> None:
     assert ep.steps.actions.shape == (2, 7)
 
 
-@pytest.mark.parametrize(("dtype", "shape", "payloads", "n_steps", "words"), [
-    pytest.param("<f4", [2**63 - 1], [], 0, "exceeds", id="zero-steps-dim-int64-max"),
-    pytest.param("<f4", [0, 2**64 - 1], [], 0, "exceeds", id="zero-steps-dim-uint64-max"),
-    pytest.param("<f4", [2**40], [F4x7, F4x7], 2, "exceeds", id="dim-over-the-limit"),
-    pytest.param("<f4", [-7], [F4x7, F4x7], 2, "bad per-step shape", id="negative-dim"),
-    pytest.param("<f4", [True], [F4x7, F4x7], 2, "bad per-step shape", id="bool-dim"),
-    pytest.param("<f4", [7.0], [F4x7, F4x7], 2, "bad per-step shape", id="float-dim"),
-    pytest.param("<f4", [1] * 6, [F4x7, F4x7], 2, "bad per-step shape", id="too-many-dims"),
-    pytest.param("<f4", "7", [F4x7, F4x7], 2, "bad per-step shape", id="shape-not-a-list"),
-    pytest.param("|O", [7], [F4x7, F4x7], 2, "not allowed", id="object-dtype"),
-    pytest.param("<f4", [7], [F4x7], 2, "1 messages for 2 steps", id="fewer-messages-than-steps"),
-    pytest.param("<f4", [7], [F4x7, step("<f4", [7], b"\0" * 27)], 2, "bytes", id="short-payload"),
-    pytest.param("<f4", [7], [F4x7, step("<f4", [7], b"\0" * 32)], 2, "bytes per step",
-                 id="long-payload"),
-    pytest.param("<f4", [7], [F4x7, step("<f8", [7], b"\0" * 56)], 2, "channel says|per step",
-                 id="payload-of-another-dtype"),
-    pytest.param("<f4", [7], [F4x7, msgpack.packb({"a": 1})], 2, "", id="payload-a-map"),
-    pytest.param("<f4", [7], [F4x7, msgpack.packb(7)], 2, "", id="payload-an-int"),
-    pytest.param("<f4", [7], [F4x7, b"\x91" * 100_000 + b"\x01"], 2, "", id="payload-nested-deep"),
-    pytest.param("<f4", [7], [F4x7, b"\xc1"], 2, "", id="payload-not-msgpack"),
-])  # fmt: skip
-def test_hostile_channel_or_payload(dtype: str, shape: object, payloads: list[bytes],
-                                    n_steps: int, words: str) -> None:  # fmt: skip
+@pytest.mark.parametrize(
+    ("dtype", "shape", "payloads", "n_steps", "words"),
+    [
+        pytest.param("<f4", [2**63 - 1], [], 0, "exceeds", id="zero-steps-dim-int64-max"),
+        pytest.param("<f4", [0, 2**64 - 1], [], 0, "exceeds", id="zero-steps-dim-uint64-max"),
+        pytest.param("<f4", [2**40], [F4x7, F4x7], 2, "exceeds", id="dim-over-the-limit"),
+        pytest.param("<f4", [-7], [F4x7, F4x7], 2, "bad per-step shape", id="negative-dim"),
+        pytest.param("<f4", [True], [F4x7, F4x7], 2, "bad per-step shape", id="bool-dim"),
+        pytest.param("<f4", [7.0], [F4x7, F4x7], 2, "bad per-step shape", id="float-dim"),
+        pytest.param("<f4", [1] * 6, [F4x7, F4x7], 2, "bad per-step shape", id="too-many-dims"),
+        pytest.param("<f4", "7", [F4x7, F4x7], 2, "bad per-step shape", id="shape-not-a-list"),
+        pytest.param("|O", [7], [F4x7, F4x7], 2, "not allowed", id="object-dtype"),
+        pytest.param(
+            "<f4", [7], [F4x7], 2, "1 messages for 2 steps", id="fewer-messages-than-steps"
+        ),
+        pytest.param(
+            "<f4", [7], [F4x7, step("<f4", [7], b"\0" * 27)], 2, "bytes", id="short-payload"
+        ),
+        pytest.param(
+            "<f4", [7], [F4x7, step("<f4", [7], b"\0" * 32)], 2, "bytes per step", id="long-payload"
+        ),
+        pytest.param(
+            "<f4",
+            [7],
+            [F4x7, step("<f8", [7], b"\0" * 56)],
+            2,
+            "channel says|per step",
+            id="payload-of-another-dtype",
+        ),
+        pytest.param("<f4", [7], [F4x7, msgpack.packb({"a": 1})], 2, "", id="payload-a-map"),
+        pytest.param("<f4", [7], [F4x7, msgpack.packb(7)], 2, "", id="payload-an-int"),
+        pytest.param(
+            "<f4", [7], [F4x7, b"\x91" * 100_000 + b"\x01"], 2, "", id="payload-nested-deep"
+        ),
+        pytest.param("<f4", [7], [F4x7, b"\xc1"], 2, "", id="payload-not-msgpack"),
+    ],
+)
+def test_hostile_channel_or_payload(
+    dtype: str, shape: object, payloads: list[bytes], n_steps: int, words: str
+) -> None:
     with pytest.raises(EpisodeFileError, match=words or None):
         episode_from_bytes(mcap_file(dtype, shape, payloads, n_steps))
 
@@ -80,10 +97,14 @@ def test_deeply_nested_shape_json() -> None:
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
-@given(shape=st.lists(st.integers(-(2**63), 2**64 - 1) | st.sampled_from([0, 1, 7, 2**63 - 1]),
-                      max_size=7),
-       n=st.integers(0, 3), data=st.binary(max_size=40))  # fmt: skip
-def test_any_channel_shape_gives_episode_file_error_or_an_episode(shape, n, data) -> None:  # noqa: ANN001
+@given(
+    shape=st.lists(
+        st.integers(-(2**63), 2**64 - 1) | st.sampled_from([0, 1, 7, 2**63 - 1]), max_size=7
+    ),
+    n=st.integers(0, 3),
+    data=st.binary(max_size=40),
+)
+def test_any_channel_shape_gives_episode_file_error_or_an_episode(shape, n, data) -> None:
     payloads = [step("<f4", shape, data)] * n
     try:
         ep = episode_from_bytes(mcap_file("<f4", shape, payloads, n))

@@ -20,8 +20,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from autoil.episodes_cmd import main as episodes_main
-from autoil.lerobot_format import LeEpisode, write_dataset
+from autoil.commands.episodes_cmd import main as episodes_main
+from autoil.formats.lerobot_format import LeEpisode, write_dataset
 from bus import codec
 from bus.messages import Tag
 from episodes.format import read_episode, write_episode
@@ -37,16 +37,28 @@ LOADER = Path(__file__).with_name("lerobot_loader_check.py")
 def _frames(n: int, shift: int, hw=(48, 48)) -> np.ndarray:
     """Smooth moving gradients (what a codec keeps well; noise would not say much)."""
     y, x = np.mgrid[0 : hw[0], 0 : hw[1]]
-    return np.stack([np.stack([(x * 5 + 4 * t + shift) % 256, (y * 5 + shift) % 256,
-                               (x + y + 2 * t) % 256], -1) for t in range(n)]).astype(np.uint8)
+    return np.stack(
+        [
+            np.stack(
+                [(x * 5 + 4 * t + shift) % 256, (y * 5 + shift) % 256, (x + y + 2 * t) % 256], -1
+            )
+            for t in range(n)
+        ]
+    ).astype(np.uint8)
 
 
 def _episode(i: int, source: str, round_: int, success: bool):
-    ep = synthetic_episode(f"ep-{i}", N + i, seed=i, source=source, round=round_,
-                           images=("agentview_image",), image_hw=(48, 48))  # fmt: skip
+    ep = synthetic_episode(
+        f"ep-{i}",
+        N + i,
+        seed=i,
+        source=source,
+        round=round_,
+        images=("agentview_image",),
+        image_hw=(48, 48),
+    )
     obs = dict(ep.steps.obs, agentview_image=_frames(N + i, 30 * i))
-    return replace(ep, meta=replace(ep.meta, env_success=success),
-                   steps=replace(ep.steps, obs=obs))  # fmt: skip
+    return replace(ep, meta=replace(ep.meta, env_success=success), steps=replace(ep.steps, obs=obs))
 
 
 @pytest.fixture()
@@ -54,8 +66,11 @@ def store(tmp_path):
     """A store root: a human demo, a successful and a failed autonomous episode (round 1)."""
     layout = Layout(tmp_path / "store")
     layout.make_dirs()
-    eps = [_episode(0, "human", 0, True), _episode(1, "autonomous", 1, True),
-           _episode(2, "autonomous", 1, False)]  # fmt: skip
+    eps = [
+        _episode(0, "human", 0, True),
+        _episode(1, "autonomous", 1, True),
+        _episode(2, "autonomous", 1, False),
+    ]
     with Index(layout.index_path) as index:
         for k, ep in enumerate(eps):
             path = layout.episode(ep.meta.task, ep.meta.episode_id)
@@ -63,9 +78,13 @@ def store(tmp_path):
             index_episode_file(layout, index, path, 1_000 + k)
         log = TagLog(layout.tags_log)
         for ep in eps[1:]:
-            tag = Tag(episode_id=ep.meta.episode_id, score=0.9 if ep.meta.env_success else 0.1,
-                      label="success" if ep.meta.env_success else "failure", detector="env",
-                      t_unix_ns=42)  # fmt: skip
+            tag = Tag(
+                episode_id=ep.meta.episode_id,
+                score=0.9 if ep.meta.env_success else 0.1,
+                label="success" if ep.meta.env_success else "failure",
+                detector="env",
+                t_unix_ns=42,
+            )
             log.append(tag, 43)
             index.add_tag(tag, 43)
     return layout.root, eps
@@ -80,8 +99,9 @@ def _cli(capsys, *argv):
 def test_round_trip_is_exact_but_for_the_video(store, tmp_path, capsys):
     root, eps = store
     data = tmp_path / "dataset"
-    rc, summary, err = _cli(capsys, "export", "--format", "lerobot", "--root", str(root),
-                            "--out", str(data))  # fmt: skip
+    rc, summary, err = _cli(
+        capsys, "export", "--format", "lerobot", "--root", str(root), "--out", str(data)
+    )
     assert rc == 0, err
     assert summary["episodes"] == 3 and summary["frames"] == sum(e.meta.n_steps for e in eps)
     info = json.loads((data / "meta" / "info.json").read_text())
@@ -90,8 +110,9 @@ def test_round_trip_is_exact_but_for_the_video(store, tmp_path, capsys):
     assert info["features"]["observation.state"]["shape"] == [9]
     assert (data / "meta" / "stats.json").exists()
     back = tmp_path / "back"
-    rc, summary, err = _cli(capsys, "import", "--format", "lerobot", str(data), "--root",
-                            str(back), "--no-sim")  # fmt: skip
+    rc, summary, err = _cli(
+        capsys, "import", "--format", "lerobot", str(data), "--root", str(back), "--no-sim"
+    )
     assert rc == 0 and summary["imported"] == 3 and summary["tags"] == 2, err
     for ep in eps:
         got = read_episode(back / "episodes" / "Lift" / f"{ep.meta.episode_id}.mcap")
@@ -112,37 +133,60 @@ def test_round_trip_is_exact_but_for_the_video(store, tmp_path, capsys):
                 np.testing.assert_array_equal(a.obs[key], b.obs[key])
     with Index(back / "index.sqlite") as index:
         assert [t["label"] for t in index.tags("ep-2")] == ["failure"]
-    rc, summary, _ = _cli(capsys, "import", "--format", "lerobot", str(data), "--root",
-                          str(back), "--no-sim")  # fmt: skip
+    rc, summary, _ = _cli(
+        capsys, "import", "--format", "lerobot", str(data), "--root", str(back), "--no-sim"
+    )
     assert summary["already_there"] == ["ep-0", "ep-1", "ep-2"]
 
 
 def test_filters_and_per_episode_columns(store, tmp_path, capsys):
     root, _ = store
     data = tmp_path / "ok"
-    rc, summary, err = _cli(capsys, "export", "--format", "lerobot", "--root", str(root),
-                            "--out", str(data), "--source", "autonomous", "--label", "success")
+    rc, summary, err = _cli(
+        capsys,
+        "export",
+        "--format",
+        "lerobot",
+        "--root",
+        str(root),
+        "--out",
+        str(data),
+        "--source",
+        "autonomous",
+        "--label",
+        "success",
+    )
     assert rc == 0 and summary["episodes"] == 1, err
     table = pq.read_table(next((data / "meta" / "episodes").rglob("*.parquet"))).to_pylist()
     row = table[0]
-    assert (row["autoil/episode_id"], row["autoil/source"], row["autoil/round"],
-            row["autoil/label"], row["autoil/env_success"]) == ("ep-1", "autonomous", 1,
-                                                                 "success", True)  # fmt: skip
+    assert (
+        row["autoil/episode_id"],
+        row["autoil/source"],
+        row["autoil/round"],
+        row["autoil/label"],
+        row["autoil/env_success"],
+    ) == ("ep-1", "autonomous", 1, "success", True)
     assert row["tasks"] == ["lift the cube"]
-    rc, _, err = _cli(capsys, "export", "--format", "lerobot", "--root", str(root), "--out",
-                      str(data))  # fmt: skip
+    rc, _, err = _cli(
+        capsys, "export", "--format", "lerobot", "--root", str(root), "--out", str(data)
+    )
     assert rc == 2 and "exists" in err
 
 
 def _foreign(tmp_path, action_dim=7, state_dim=9) -> Path:
     """A dataset as another lab's LeRobot pipeline leaves it: no autoil columns or features."""
     rng = np.random.default_rng(0)
-    eps = [LeEpisode(task="lift the cube",
-                     arrays={"action": rng.uniform(-1, 1, (10, action_dim)).astype(np.float32),
-                             "observation.state": rng.standard_normal((10, state_dim))
-                             .astype(np.float32)},
-                     videos={"observation.images.agentview": _frames(10, 0, (84, 84))})
-           for _ in range(2)]  # fmt: skip
+    eps = [
+        LeEpisode(
+            task="lift the cube",
+            arrays={
+                "action": rng.uniform(-1, 1, (10, action_dim)).astype(np.float32),
+                "observation.state": rng.standard_normal((10, state_dim)).astype(np.float32),
+            },
+            videos={"observation.images.agentview": _frames(10, 0, (84, 84))},
+        )
+        for _ in range(2)
+    ]
     out = tmp_path / f"foreign-{action_dim}-{state_dim}"
     write_dataset(out, eps, fps=20, robot_type="panda")
     return out
@@ -151,23 +195,37 @@ def _foreign(tmp_path, action_dim=7, state_dim=9) -> Path:
 def test_a_foreign_dataset_is_checked_against_the_cell(tmp_path, capsys):
     ok = _foreign(tmp_path)
     root = tmp_path / "store"
-    rc, summary, err = _cli(capsys, "import", "--format", "lerobot", str(ok), "--root",
-                            str(root), "--task", "Lift")  # fmt: skip
+    rc, summary, err = _cli(
+        capsys, "import", "--format", "lerobot", str(ok), "--root", str(root), "--task", "Lift"
+    )
     assert rc == 0 and summary["imported"] == 2 and summary["checked_against_cell"], err
     ep = read_episode(next((root / "episodes" / "Lift").glob("*.mcap")))
     assert ep.meta.source == "human" and ep.meta.task == "Lift" and ep.meta.n_steps == 10
     assert ep.steps.obs["robot0_eef_quat"].shape == (10, 4)
     assert ep.steps.obs["agentview_image"].shape == (10, 84, 84, 3)
-    for action_dim, state_dim, want in ((14, 9, "actions have 14 dims, the cell takes 7"),
-                                        (7, 11, "'observation.state' has 11 dims")):
+    for action_dim, state_dim, want in (
+        (14, 9, "actions have 14 dims, the cell takes 7"),
+        (7, 11, "'observation.state' has 11 dims"),
+    ):
         bad = _foreign(tmp_path, action_dim, state_dim)
-        rc, _, err = _cli(capsys, "import", "--format", "lerobot", str(bad), "--root",
-                          str(tmp_path / "other"), "--task", "Lift")  # fmt: skip
+        rc, _, err = _cli(
+            capsys,
+            "import",
+            "--format",
+            "lerobot",
+            str(bad),
+            "--root",
+            str(tmp_path / "other"),
+            "--task",
+            "Lift",
+        )
         assert rc == 2 and want in err, err
         assert not (tmp_path / "other" / "episodes").exists() or not list(
-            (tmp_path / "other").rglob("*.mcap"))
-    rc, _, err = _cli(capsys, "import", "--format", "lerobot", str(ok), "--root",
-                      str(tmp_path / "x"))  # fmt: skip
+            (tmp_path / "other").rglob("*.mcap")
+        )
+    rc, _, err = _cli(
+        capsys, "import", "--format", "lerobot", str(ok), "--root", str(tmp_path / "x")
+    )
     assert rc == 2 and "--task" in err
 
 
@@ -180,19 +238,25 @@ def _lerobot_python() -> str | None:
     return chosen or (str(SIDE_VENV) if SIDE_VENV.exists() else None)
 
 
-@pytest.mark.skipif(_lerobot_python() is None, reason=(
-    "no Python with lerobot: lerobot 0.4.4 cannot share autoil's venv (it needs torch<2.11; the "
-    "CUDA torchvision 0.28 the registry serves for torch 2.13 does not load beside its CPU build); "
-    "`make lerobot-venv` builds a side venv for it (~8 GB, ~5 min), or set AUTOIL_LEROBOT_PYTHON "
-    "(docs/formats.md, \"LeRobot\")"))  # fmt: skip
+@pytest.mark.skipif(
+    _lerobot_python() is None,
+    reason=(
+        "no Python with lerobot: lerobot 0.4.4 cannot share autoil's venv (it needs torch<2.11; "
+        "the CUDA torchvision 0.28 the registry serves for torch 2.13 does not load beside its CPU "
+        "build); `make lerobot-venv` builds a side venv for it (~8 GB, ~5 min), or set "
+        'AUTOIL_LEROBOT_PYTHON (docs/formats.md, "LeRobot")'
+    ),
+)
 def test_lerobots_own_loader_reads_the_export(store, tmp_path, capsys):
     root, eps = store
     data = tmp_path / "dataset"
-    rc, _, err = _cli(capsys, "export", "--format", "lerobot", "--root", str(root), "--out",
-                      str(data))  # fmt: skip
+    rc, _, err = _cli(
+        capsys, "export", "--format", "lerobot", "--root", str(root), "--out", str(data)
+    )
     assert rc == 0, err
-    proc = subprocess.run([_lerobot_python(), str(LOADER), str(data)], capture_output=True,
-                          text=True, timeout=300)  # fmt: skip
+    proc = subprocess.run(
+        [_lerobot_python(), str(LOADER), str(data)], capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     got = json.loads(proc.stdout.strip().splitlines()[-1])
     assert got["num_episodes"] == 3 and got["num_frames"] == sum(e.meta.n_steps for e in eps)
@@ -209,17 +273,36 @@ def test_lerobots_own_loader_reads_the_export(store, tmp_path, capsys):
 @pytest.mark.skipif(_lerobot_python() is None, reason="no Python with lerobot (see above)")
 def test_a_dataset_lerobot_wrote_imports(tmp_path, capsys):
     data = tmp_path / "lab"
-    proc = subprocess.run([_lerobot_python(), str(LOADER.with_name("lerobot_writer_check.py")),
-                           str(data)], capture_output=True, text=True, timeout=300)  # fmt: skip
+    proc = subprocess.run(
+        [_lerobot_python(), str(LOADER.with_name("lerobot_writer_check.py")), str(data)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     wrote = json.loads(proc.stdout.strip().splitlines()[-1])
-    rc, summary, err = _cli(capsys, "import", "--format", "lerobot", str(data), "--root",
-                            str(tmp_path / "store"), "--task", "Lift")  # fmt: skip
+    rc, summary, err = _cli(
+        capsys,
+        "import",
+        "--format",
+        "lerobot",
+        str(data),
+        "--root",
+        str(tmp_path / "store"),
+        "--task",
+        "Lift",
+    )
     assert rc == 0 and summary["imported"] == 2 and summary["checked_against_cell"], err
-    eps = sorted((read_episode(p) for p in (tmp_path / "store").rglob("*.mcap")),
-                 key=lambda e: e.meta.n_steps)  # fmt: skip
+    eps = sorted(
+        (read_episode(p) for p in (tmp_path / "store").rglob("*.mcap")),
+        key=lambda e: e.meta.n_steps,
+    )
     assert [e.meta.n_steps for e in eps] == [15, 20]
     for ep, first in zip(eps, wrote["first_actions"]):
         np.testing.assert_allclose(ep.steps.actions[0], first, rtol=1e-6)
-        assert ep.meta.source == "human" and ep.steps.obs["agentview_image"].shape[1:] == (84, 84, 3)
+        assert ep.meta.source == "human" and ep.steps.obs["agentview_image"].shape[1:] == (
+            84,
+            84,
+            3,
+        )
         assert ep.steps.obs["robot0_gripper_qpos"].shape == (ep.meta.n_steps, 2)

@@ -11,7 +11,7 @@ import json
 
 import pytest
 
-from autoil.episodes_cmd import main as episodes_main
+from autoil.commands.episodes_cmd import main as episodes_main
 from bus.messages import Tag
 from episodes.folders import NotEpisodesError, episode_files
 from episodes.format import read_episode, write_episode
@@ -60,7 +60,9 @@ def test_list_show_verify_on_a_folder(folder, capsys):
     rc, out, _ = run(capsys, "list", "--root", str(folder), "--json")
     rows = [json.loads(line) for line in out.splitlines()]
     assert rc == 0 and sorted(r["episode_id"] for r in rows) == ["ep-0", "ep-1", "ep-2"]
-    assert {r["episode_id"]: (r["latest_tag"] or {}).get("label") for r in rows}["ep-1"] == "failure"
+    assert {r["episode_id"]: (r["latest_tag"] or {}).get("label") for r in rows}[
+        "ep-1"
+    ] == "failure"
     rc, out, _ = run(capsys, "list", "--root", str(folder), "--label", "failure", "--json")
     assert [json.loads(x)["episode_id"] for x in out.splitlines()] == ["ep-1"]
     rc, out, _ = run(capsys, "show", "--root", str(folder), "ep-2")

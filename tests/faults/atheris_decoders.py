@@ -1,4 +1,5 @@
-"""libFuzzer harness (atheris) for the decoders: ``python tests/faults/atheris_decoders.py -runs=N``.
+"""libFuzzer harness (atheris) for the decoders:
+``python tests/faults/atheris_decoders.py -runs=N``.
 
 Any exception other than the typed ones is a crash; libFuzzer's ``-timeout`` catches hangs.
 
@@ -19,7 +20,8 @@ from pathlib import Path
 
 CLEAN_ENV = "AUTOIL_ATHERIS_CLEAN"
 HEADROOM_MB = 512
-"""What one input may allocate beyond the harness's own baseline before libFuzzer calls it an OOM."""
+"""What one input may allocate beyond the harness's own baseline before libFuzzer calls it an
+OOM."""
 
 
 def _restart_with_own_rss_count() -> None:
@@ -103,8 +105,11 @@ def main() -> None:
     baseline = _rss_mb()
     if not any(a.startswith("-rss_limit_mb=") for a in args):
         args.append(f"-rss_limit_mb={baseline + HEADROOM_MB}")
-    print(f"atheris harness: baseline RSS {baseline} MB; "
-          f"{next(a for a in args if a.startswith('-rss_limit_mb='))}", flush=True)  # fmt: skip
+    print(
+        f"atheris harness: baseline RSS {baseline} MB; "
+        f"{next(a for a in args if a.startswith('-rss_limit_mb='))}",
+        flush=True,
+    )
     atheris.Setup([sys.argv[0], *args, str(corpus)], one_input)
     atheris.Fuzz()
 

@@ -22,12 +22,26 @@ from replay_store.index import Index
 from tests.conftest import REPO
 
 
-def start_store(root: Path, endpoint: str, fleet: str, log: Path, *extra: str,
-                listen: bool = True) -> subprocess.Popen:  # fmt: skip
+def start_store(
+    root: Path, endpoint: str, fleet: str, log: Path, *extra: str, listen: bool = True
+) -> subprocess.Popen:
     """``autoil store`` as a process, listening on (or connecting to) ``endpoint``."""
     flag = "--listen" if listen else "--connect"
-    cmd = [sys.executable, "-m", "autoil.cli", "store", "--root", str(root), "--fleet", fleet, flag,
-           endpoint, "--set", "bus.heartbeat_interval_s=0.2", *extra]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "autoil.cli",
+        "store",
+        "--root",
+        str(root),
+        "--fleet",
+        fleet,
+        flag,
+        endpoint,
+        "--set",
+        "bus.heartbeat_interval_s=0.2",
+        *extra,
+    ]
     with open(log, "ab") as f:
         return subprocess.Popen(cmd, cwd=REPO, stdout=f, stderr=subprocess.STDOUT)
 
@@ -43,12 +57,20 @@ class ActorSide:
     acknowledged. ``produce`` runs on a thread and stops (with ``spool_full`` set) on SpoolFull,
     like an actor's control loop."""
 
-    def __init__(self, cfg: BusConfig, spool_dir: Path, name: str, *, spool_max_bytes: int = 2**30,
-                 timeout_s: float = 2.0):  # fmt: skip
+    def __init__(
+        self,
+        cfg: BusConfig,
+        spool_dir: Path,
+        name: str,
+        *,
+        spool_max_bytes: int = 2**30,
+        timeout_s: float = 2.0,
+    ):
         self.bus = Bus(cfg, "actor", name)
         self.spool = Spool(spool_dir, max_bytes=spool_max_bytes)
-        self.deliverer = Deliverer(self.bus, self.spool, timeout_s=timeout_s, backoff_max_s=1.0,
-                                   idle_poll_s=0.2)  # fmt: skip
+        self.deliverer = Deliverer(
+            self.bus, self.spool, timeout_s=timeout_s, backoff_max_s=1.0, idle_poll_s=0.2
+        )
         self.deliverer.start()
         self.sink = DeliverySink(self.spool, self.deliverer)
         self.episodes: dict[str, Episode] = {}
@@ -67,14 +89,23 @@ class ActorSide:
         self.max_backlog = max(self.max_backlog, len(self.spool.pending()))
         return True
 
-    def produce(self, prefix: str, n: int, *, n_steps: int = 20, period_s: float = 0.0,
-                images: tuple[str, ...] = (), retry_full_s: float = 0.2) -> threading.Thread:  # fmt: skip
+    def produce(
+        self,
+        prefix: str,
+        n: int,
+        *,
+        n_steps: int = 20,
+        period_s: float = 0.0,
+        images: tuple[str, ...] = (),
+        retry_full_s: float = 0.2,
+    ) -> threading.Thread:
         """Submit ``n`` episodes on a thread; on SpoolFull wait (backpressure) and retry."""
 
         def run() -> None:
             for i in range(n):
-                ep = synthetic_episode(f"{prefix}-{i:03d}", n_steps, seed=hash(prefix) % 1000 + i,
-                                       images=images)  # fmt: skip
+                ep = synthetic_episode(
+                    f"{prefix}-{i:03d}", n_steps, seed=hash(prefix) % 1000 + i, images=images
+                )
                 while not self.submit(ep):
                     time.sleep(retry_full_s)
                 time.sleep(period_s)
@@ -107,7 +138,9 @@ def assert_exactly_once(root: Path, episodes: dict[str, Episode], ids: set[str])
     assert not [e for e, n in counts.items() if n > 1], f"duplicates: {counts.most_common(3)}"
     assert total == len(counts)
     assert not any(r["path"].endswith(".partial") for r in rows)
-    files = collections.Counter(p.name.removesuffix(".mcap") for p in (root / "episodes").rglob("*.mcap"))
+    files = collections.Counter(
+        p.name.removesuffix(".mcap") for p in (root / "episodes").rglob("*.mcap")
+    )
     assert max(files.values(), default=1) == 1
     missing = ids - set(counts)
     assert not missing, f"acknowledged but missing: {sorted(missing)[:5]}"
@@ -119,7 +152,7 @@ def assert_exactly_once(root: Path, episodes: dict[str, Episode], ids: set[str])
     return len(ids)
 
 
-def wait_until(pred, timeout_s: float, what: str, step_s: float = 0.1) -> None:  # noqa: ANN001
+def wait_until(pred, timeout_s: float, what: str, step_s: float = 0.1) -> None:
     deadline = time.monotonic() + timeout_s
     while not pred():
         assert time.monotonic() < deadline, f"timed out waiting for {what}"
@@ -133,8 +166,12 @@ def log_text(path: Path) -> str:
 def spawn(log: Path, *args: str) -> subprocess.Popen:
     """``python -m autoil.cli ARGS`` with its output appended to ``log``."""
     with open(log, "ab") as f:
-        return subprocess.Popen([sys.executable, "-m", "autoil.cli", *args], cwd=REPO, stdout=f,
-                                stderr=subprocess.STDOUT)  # fmt: skip
+        return subprocess.Popen(
+            [sys.executable, "-m", "autoil.cli", *args],
+            cwd=REPO,
+            stdout=f,
+            stderr=subprocess.STDOUT,
+        )
 
 
 def wait_log(log: Path, text: str, timeout_s: float, after: int = 0) -> None:

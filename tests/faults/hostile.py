@@ -9,16 +9,42 @@ import msgpack
 from hypothesis import reject
 from hypothesis import strategies as st
 
-HOSTILE_IDS = ["../x", "..", "a/**", "**", "*", "$*", "a/b", "/abs", "", " ", "x" * 200, "é",
-               "a\x00b", "a?b", "a#b", ".hidden", "-", "con:1"]  # fmt: skip
+HOSTILE_IDS = [
+    "../x",
+    "..",
+    "a/**",
+    "**",
+    "*",
+    "$*",
+    "a/b",
+    "/abs",
+    "",
+    " ",
+    "x" * 200,
+    "é",
+    "a\x00b",
+    "a?b",
+    "a#b",
+    ".hidden",
+    "-",
+    "con:1",
+]
 HOSTILE = st.one_of(
-    st.none(), st.booleans(), st.integers(-(2**63), 2**64 - 1),
-    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=40),
-    st.sampled_from(HOSTILE_IDS), st.binary(max_size=64), st.lists(st.integers(-5, 5), max_size=6),
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**63), 2**64 - 1),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=40),
+    st.sampled_from(HOSTILE_IDS),
+    st.binary(max_size=64),
+    st.lists(st.integers(-5, 5), max_size=6),
     st.dictionaries(st.text(max_size=6), st.integers(), max_size=3),
-    st.just([[[[[[]]]]]]), st.just(["<f4", [2**31, 2**31], b""]), st.just(["<f8", [-1], b""]),
-    st.just(["O", [1], b"x"]), st.just(["<f4", [3], b"\0" * 12]),
-)  # fmt: skip
+    st.just([[[[[[]]]]]]),
+    st.just(["<f4", [2**31, 2**31], b""]),
+    st.just(["<f8", [-1], b""]),
+    st.just(["O", [1], b"x"]),
+    st.just(["<f4", [3], b"\0" * 12]),
+)
 
 
 def _paths(tree: Any, path: tuple = ()) -> list[tuple]:

@@ -29,8 +29,12 @@ WORKER = os.environ.get("PYTEST_XDIST_WORKER")
 """Set when ``make test`` runs the suite on several pytest-xdist workers: each keeps its own
 records (and partial report), so no worker truncates or renders another's."""
 RECORDS = RESULTS / (f"results-{WORKER}.jsonl" if WORKER else "results.jsonl")
-SUITES = ("tests/faults/", "tests/bus/test_acl_wildcards.py", "tests/bus/test_acl_cells.py",
-          "tests/success/test_at_least_once.py")
+SUITES = (
+    "tests/faults/",
+    "tests/bus/test_acl_wildcards.py",
+    "tests/bus/test_acl_cells.py",
+    "tests/success/test_at_least_once.py",
+)
 """What ``make test-faults`` runs and RELIABILITY.md reports."""
 
 
@@ -60,13 +64,33 @@ def record(request: pytest.FixtureRequest, fault_session: None) -> Callable[...,
     ``acked - present`` (both counted by the test)."""
     t0 = time.monotonic()
 
-    def rec(category: str, fault: str, how: str, outcome: str, *, acked: int | None = None,
-            present: int | None = None, inputs: int | None = None) -> None:  # fmt: skip
+    def rec(
+        category: str,
+        fault: str,
+        how: str,
+        outcome: str,
+        *,
+        acked: int | None = None,
+        present: int | None = None,
+        inputs: int | None = None,
+    ) -> None:
         lost = None if acked is None or present is None else acked - present
-        _append({"test": request.node.nodeid, "category": category, "fault": fault, "how": how,
-                 "outcome": outcome, "acked": acked, "present": present, "lost": lost,
-                 "inputs": inputs, "passed": True, "wall_s": round(time.monotonic() - t0, 1),
-                 "long": LONG})  # fmt: skip
+        _append(
+            {
+                "test": request.node.nodeid,
+                "category": category,
+                "fault": fault,
+                "how": how,
+                "outcome": outcome,
+                "acked": acked,
+                "present": present,
+                "lost": lost,
+                "inputs": inputs,
+                "passed": True,
+                "wall_s": round(time.monotonic() - t0, 1),
+                "long": LONG,
+            }
+        )
 
     return rec
 
@@ -77,11 +101,27 @@ def record_failure(report: pytest.TestReport) -> None:
     if not report.nodeid.replace("\\", "/").startswith(SUITES):
         return
     if report.failed:
-        _append({"test": report.nodeid, "category": "FAILED", "fault": report.nodeid,
-                 "how": report.when, "outcome": str(report.longrepr)[-300:], "passed": False,
-                 "long": LONG})  # fmt: skip
+        _append(
+            {
+                "test": report.nodeid,
+                "category": "FAILED",
+                "fault": report.nodeid,
+                "how": report.when,
+                "outcome": str(report.longrepr)[-300:],
+                "passed": False,
+                "long": LONG,
+            }
+        )
     elif report.skipped and "test_zz_record" not in report.nodeid:  # the tallies: not cases
         reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
-        _append({"test": report.nodeid, "category": "SKIPPED", "fault": report.nodeid,
-                 "how": "not run", "outcome": reason.removeprefix("Skipped: ")[:300],
-                 "passed": None, "long": LONG})  # fmt: skip
+        _append(
+            {
+                "test": report.nodeid,
+                "category": "SKIPPED",
+                "fault": report.nodeid,
+                "how": "not run",
+                "outcome": reason.removeprefix("Skipped: ")[:300],
+                "passed": None,
+                "long": LONG,
+            }
+        )

@@ -31,8 +31,13 @@ ACKED_RE = re.compile(r"episode (\S+) committed by the store")
 
 
 def status(ep: str) -> dict[str, dict]:
-    res = subprocess.run([sys.executable, "-m", "autoil.cli", "status", "--json", "--connect", ep],
-                         cwd=REPO, capture_output=True, text=True, timeout=60)  # fmt: skip
+    res = subprocess.run(
+        [sys.executable, "-m", "autoil.cli", "status", "--json", "--connect", ep],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     try:
         return {m["id"]: m for m in json.loads(res.stdout or "[]")}
     except ValueError:
@@ -46,7 +51,9 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
     root, logs = tmp_path / "store", tmp_path / "logs"
     logs.mkdir()
     toml = tmp_path / "fleet.toml"
-    toml.write_text("[actor]\nquality = 0.9\n[reset]\ntimeout_s = 60.0\n")  # wall clock: loaded 2 cores
+    toml.write_text(
+        "[actor]\nquality = 0.9\n[reset]\ntimeout_s = 60.0\n"
+    )  # wall clock: loaded 2 cores
     client = ("--mode", "client", "--connect", ep, "--set", "bus.heartbeat_interval_s=0.5")
     n_eps = 10 if LONG else 2  # cell-1: stopped after its first, collects its second meanwhile
     # cell-0's first run collects until it is killed (--episodes 0: it cannot finish before its
@@ -56,12 +63,39 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
         "router": ("router", "--listen", ep),
         "store": ("store", "--root", str(root), *client),
         "success": ("success", *client),
-        "reset": ("reset", "--config", str(toml), "--cell", "cell-0", "--cell", "cell-1",
-                  "--accounting", str(tmp_path / "reset_accounting.json"), *client),
-        **{f"cell-{i}": ("actor", "--cell", f"cell-{i}", "--env", "Lift", "--follow-resets",
-                         "--episodes", str(first_eps if i == 0 else n_eps), "--seed", str(100 * i), "--config", str(toml),
-                         "--spool", str(tmp_path / f"spool-{i}"), *client) for i in range(2)},
-    }  # fmt: skip
+        "reset": (
+            "reset",
+            "--config",
+            str(toml),
+            "--cell",
+            "cell-0",
+            "--cell",
+            "cell-1",
+            "--accounting",
+            str(tmp_path / "reset_accounting.json"),
+            *client,
+        ),
+        **{
+            f"cell-{i}": (
+                "actor",
+                "--cell",
+                f"cell-{i}",
+                "--env",
+                "Lift",
+                "--follow-resets",
+                "--episodes",
+                str(first_eps if i == 0 else n_eps),
+                "--seed",
+                str(100 * i),
+                "--config",
+                str(toml),
+                "--spool",
+                str(tmp_path / f"spool-{i}"),
+                *client,
+            )
+            for i in range(2)
+        },
+    }
     procs: dict[str, subprocess.Popen] = {}
 
     def start(name: str) -> None:
@@ -103,8 +137,12 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
             if procs[name].poll() is not None:
                 continue  # an actor that already finished
             if name == "cell-0":  # the state its kill needs: collecting, past one more episode
-                wait_log(logs / "cell-0.log", "cell-0: episode ", 240,
-                         after=len(log_text(logs / "cell-0.log")))  # fmt: skip
+                wait_log(
+                    logs / "cell-0.log",
+                    "cell-0: episode ",
+                    240,
+                    after=len(log_text(logs / "cell-0.log")),
+                )
             procs[name].kill()
             procs[name].wait(10)
             killed.append(name)
@@ -115,29 +153,57 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
             rc = procs[cell].wait(timeout=600 if LONG else 400)
             assert rc == 0, f"{cell} exited {rc}:\n{log_text(logs / f'{cell}.log')[-3000:]}"
             assert "all delivered" in log_text(logs / f"{cell}.log")[-2000:]
-        reported = {eid for cell in ("cell-0", "cell-1")
-                    for _c, eid in EPISODE_RE.findall(log_text(logs / f"{cell}.log"))}  # fmt: skip
+        reported = {
+            eid
+            for cell in ("cell-0", "cell-1")
+            for _c, eid in EPISODE_RE.findall(log_text(logs / f"{cell}.log"))
+        }
 
         def listing() -> list[dict]:
-            out = subprocess.run([sys.executable, "-m", "autoil.cli", "episodes", "list", "--root",
-                                  str(root), "--json"], cwd=REPO, capture_output=True, text=True)  # fmt: skip
+            out = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "autoil.cli",
+                    "episodes",
+                    "list",
+                    "--root",
+                    str(root),
+                    "--json",
+                ],
+                cwd=REPO,
+                capture_output=True,
+                text=True,
+            )
             return [json.loads(x) for x in out.stdout.splitlines() if x.strip()]
 
-        wait_until(lambda: {e["episode_id"] for e in listing() if e.get("latest_tag")} >= reported,
-                   90, "every reported episode tagged")  # fmt: skip
+        wait_until(
+            lambda: {e["episode_id"] for e in listing() if e.get("latest_tag")} >= reported,
+            90,
+            "every reported episode tagged",
+        )
         rows = listing()
         counts = collections.Counter(e["episode_id"] for e in rows)
         assert reported <= set(counts), f"missing {reported - set(counts)}"
         assert max(counts.values()) == 1
-        verify = subprocess.run([sys.executable, "-m", "autoil.cli", "episodes", "verify",
-                                 "--root", str(root)], cwd=REPO, capture_output=True, text=True)  # fmt: skip
+        verify = subprocess.run(
+            [sys.executable, "-m", "autoil.cli", "episodes", "verify", "--root", str(root)],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+        )
         assert verify.returncode == 0, verify.stdout[-2000:] + verify.stderr[-2000:]
         assert not list(root.rglob("*.partial"))
         for name in ("store", "success", "reset", "router"):
-            assert procs[name].poll() is None, f"{name} is down:\n{log_text(logs / f'{name}.log')[-2000:]}"
+            assert procs[name].poll() is None, (
+                f"{name} is down:\n{log_text(logs / f'{name}.log')[-2000:]}"
+            )
         # acked: what the actors' logs say the store committed; present: found once in the store
-        acked = {eid for cell in ("cell-0", "cell-1")
-                 for eid in ACKED_RE.findall(log_text(logs / f"{cell}.log"))}  # fmt: skip
+        acked = {
+            eid
+            for cell in ("cell-0", "cell-1")
+            for eid in ACKED_RE.findall(log_text(logs / f"{cell}.log"))
+        }
         present = sum(counts.get(eid) == 1 for eid in acked)
     except BaseException:  # the failure report shows each process's last lines (the tmp dir goes)
         for f in sorted(logs.glob("*.log")):
@@ -152,13 +218,17 @@ def test_kill_9_each_service_and_a_hung_actor(tmp_path: Path, record) -> None:
                     pass
                 p.kill()
                 p.wait(10)
-    record("crash", "kill -9 of each service of a running fleet; a hung actor",
-           f"router + store, success, reset and 2 Lift actors (follow resets) as client processes; "
-           f"SIGKILL at random points (seed {seed}) of {', '.join(killed)}, each restarted with the "
-           "same arguments (cell-0 asked for fewer episodes the second time); before that, "
-           "cell-1 SIGSTOPped mid-collection",
-           f"every killed service, restarted by the test, served again and the fleet went on; the "
-           f"hung actor was reported hung by autoil status after {hung_after_s:.1f} s and resumed "
-           f"on SIGCONT; both actors ended 'all delivered'; all {len(reported)} reported episodes "
-           "stored once, readable (episodes verify) and tagged",
-           acked=len(acked), present=present)
+    record(
+        "crash",
+        "kill -9 of each service of a running fleet; a hung actor",
+        f"router + store, success, reset and 2 Lift actors (follow resets) as client processes; "
+        f"SIGKILL at random points (seed {seed}) of {', '.join(killed)}, each restarted with the "
+        "same arguments (cell-0 asked for fewer episodes the second time); before that, "
+        "cell-1 SIGSTOPped mid-collection",
+        f"every killed service, restarted by the test, served again and the fleet went on; the "
+        f"hung actor was reported hung by autoil status after {hung_after_s:.1f} s and resumed "
+        f"on SIGCONT; both actors ended 'all delivered'; all {len(reported)} reported episodes "
+        "stored once, readable (episodes verify) and tagged",
+        acked=len(acked),
+        present=present,
+    )

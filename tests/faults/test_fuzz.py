@@ -37,7 +37,7 @@ def _count(what: str) -> None:
     COUNTS[what] = COUNTS.get(what, 0) + 1
 
 
-def _timed(fn, *args):  # noqa: ANN001, ANN202
+def _timed(fn, *args):
     t0 = time.monotonic()
     try:
         return fn(*args)
@@ -47,7 +47,7 @@ def _timed(fn, *args):  # noqa: ANN001, ANN202
 
 @settings(max_examples=N, deadline=None, suppress_health_check=list(HealthCheck))
 @given(data=st.data())
-def test_every_message_decoder_structure_aware(data) -> None:  # noqa: ANN001
+def test_every_message_decoder_structure_aware(data) -> None:
     cls = data.draw(st.sampled_from(m.MESSAGE_TYPES), label="type")
     msg = data.draw(bst.messages_of(cls), label="valid")
     raw = data.draw(mutated(codec.encode(msg)), label="mutated")
@@ -64,8 +64,11 @@ EPISODE = episode_bytes(synthetic_episode("fz-1", 12, images=("agentview",), ima
 
 
 @settings(max_examples=N // 3, deadline=None, suppress_health_check=list(HealthCheck))
-@given(st.lists(st.integers(0, len(EPISODE) - 1), min_size=1, max_size=8),
-       st.lists(st.integers(0, 255), min_size=8, max_size=8), st.integers(0, len(EPISODE)))  # fmt: skip
+@given(
+    st.lists(st.integers(0, len(EPISODE) - 1), min_size=1, max_size=8),
+    st.lists(st.integers(0, 255), min_size=8, max_size=8),
+    st.integers(0, len(EPISODE)),
+)
 def test_episode_file_decoder(pos: list[int], vals: list[int], cut: int) -> None:
     _count("episode files")
     data = flipped(EPISODE, pos, vals)[: max(cut, len(EPISODE) // 2) if cut % 2 else None]
@@ -85,8 +88,11 @@ CKPT = _checkpoint_blob()
 
 
 @settings(max_examples=N // 3, deadline=None, suppress_health_check=list(HealthCheck))
-@given(st.lists(st.integers(0, len(CKPT) - 1), min_size=1, max_size=6),
-       st.lists(st.integers(0, 255), min_size=6, max_size=6), st.binary(max_size=64))  # fmt: skip
+@given(
+    st.lists(st.integers(0, len(CKPT) - 1), min_size=1, max_size=6),
+    st.lists(st.integers(0, 255), min_size=6, max_size=6),
+    st.binary(max_size=64),
+)
 def test_checkpoint_header_decoders(pos: list[int], vals: list[int], tail: bytes) -> None:
     _count("checkpoint headers")
     data = flipped(CKPT, pos, vals) + tail
@@ -100,30 +106,44 @@ def test_checkpoint_header_decoders(pos: list[int], vals: list[int], tail: bytes
         pass
 
 
-def test_zz_record_decoder_fuzzing(record) -> None:  # noqa: ANN001
+def test_zz_record_decoder_fuzzing(record) -> None:
     """Runs after the fuzz tests above (file order): records how many inputs they tried."""
     n = sum(COUNTS.values())
     if n == 0:
         pytest.skip("the fuzz tests did not run in this session")
-    record("fuzz", "hostile bytes into every decoder",
-           f"hypothesis: {COUNTS.get('messages', 0)} structure-aware mutations (values replaced by "
-           f"hostile ones, fields deleted/added) of valid messages of all {len(m.MESSAGE_TYPES)} "
-           f"types; {COUNTS.get('episode files', 0)} corrupted/truncated MCAP episode files; "
-           f"{COUNTS.get('checkpoint headers', 0)} corrupted checkpoint headers",
-           f"0 crashes (only typed errors: MessageError / EpisodeFileError / CheckpointError / "
-           f"StoreError), 0 hangs (each input under {HANG_S:.0f} s)", inputs=n)
+    record(
+        "fuzz",
+        "hostile bytes into every decoder",
+        f"hypothesis: {COUNTS.get('messages', 0)} structure-aware mutations (values replaced by "
+        f"hostile ones, fields deleted/added) of valid messages of all {len(m.MESSAGE_TYPES)} "
+        f"types; {COUNTS.get('episode files', 0)} corrupted/truncated MCAP episode files; "
+        f"{COUNTS.get('checkpoint headers', 0)} corrupted checkpoint headers",
+        f"0 crashes (only typed errors: MessageError / EpisodeFileError / CheckpointError / "
+        f"StoreError), 0 hangs (each input under {HANG_S:.0f} s)",
+        inputs=n,
+    )
 
 
 ATHERIS_HARNESS = REPO / "tests" / "faults" / "atheris_decoders.py"
 
 
-def test_atheris_coverage_guided(record, tmp_path) -> None:  # noqa: ANN001
+def test_atheris_coverage_guided(record, tmp_path) -> None:
     pytest.importorskip("atheris", reason="atheris does not install on this platform")
     runs = 200_000 if LONG else 5_000  # make test: a smoke run; make test-faults: 200,000
-    res = subprocess.run([sys.executable, str(ATHERIS_HARNESS), f"-runs={runs}",
-                          f"-max_total_time={300 if LONG else 20}", "-timeout=5"],
-                         cwd=tmp_path, capture_output=True, text=True, timeout=600,
-                         env=dict(os.environ, AUTOIL_ATHERIS_CORPUS=str(tmp_path / "corpus")))  # fmt: skip
+    res = subprocess.run(
+        [
+            sys.executable,
+            str(ATHERIS_HARNESS),
+            f"-runs={runs}",
+            f"-max_total_time={300 if LONG else 20}",
+            "-timeout=5",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=dict(os.environ, AUTOIL_ATHERIS_CORPUS=str(tmp_path / "corpus")),
+    )
     out = res.stdout + res.stderr
     assert res.returncode == 0, out[-3000:]
     done = re.findall(r"Done (\d+) runs", out)
@@ -131,9 +151,13 @@ def test_atheris_coverage_guided(record, tmp_path) -> None:  # noqa: ANN001
     cov = re.findall(r"cov: (\d+)", out)
     limit = re.search(r"baseline RSS (\d+) MB; -rss_limit_mb=(\d+)", out)
     assert limit, out[-3000:]  # the harness measured its own baseline (not the parent's peak)
-    record("fuzz", "coverage-guided fuzzing (atheris / libFuzzer)",
-           "codec.decode (every type), episode_from_bytes, checkpoint header parser, seeded with "
-           "valid encodings of every message",
-           f"0 crashes, 0 timeouts (libFuzzer -timeout=5 s), 0 OOMs (RSS limit {limit[2]} MB = "
-           f"the harness's own {limit[1]} MB + headroom); {cov[-1] if cov else '?'} coverage "
-           "edges reached", inputs=n)
+    record(
+        "fuzz",
+        "coverage-guided fuzzing (atheris / libFuzzer)",
+        "codec.decode (every type), episode_from_bytes, checkpoint header parser, seeded with "
+        "valid encodings of every message",
+        f"0 crashes, 0 timeouts (libFuzzer -timeout=5 s), 0 OOMs (RSS limit {limit[2]} MB = "
+        f"the harness's own {limit[1]} MB + headroom); {cov[-1] if cov else '?'} coverage "
+        "edges reached",
+        inputs=n,
+    )

@@ -27,19 +27,31 @@ SPEC = PolicySpec(obs={"robot0_eef_pos": TensorSpec((3,), "float32")}, action_di
 
 
 def ann_of(version: str, data: bytes) -> CheckpointAnnouncement:
-    return CheckpointAnnouncement(policy="dp", version=version, sha256=hashlib.sha256(data).hexdigest(),
-                                  size_bytes=len(data), spec=SPEC, t_unix_ns=time.time_ns())  # fmt: skip
+    return CheckpointAnnouncement(
+        policy="dp",
+        version=version,
+        sha256=hashlib.sha256(data).hexdigest(),
+        size_bytes=len(data),
+        spec=SPEC,
+        t_unix_ns=time.time_ns(),
+    )
 
 
-def test_tampered_or_unsigned_announcements_are_refused(store_factory, tmp_path: Path, record) -> None:  # noqa: ANN001
+def test_tampered_or_unsigned_announcements_are_refused(
+    store_factory, tmp_path: Path, record
+) -> None:
     s = store_factory()
     signer = Signer.from_file(generate_keypair(tmp_path / "k")[0])
     other = Signer.from_file(generate_keypair(tmp_path / "other")[0])
     verifier = Verifier.from_file(tmp_path / "k" / "checkpoint-signing.pub")
     learner = s.client
-    FLEET = learner.cfg.fleet  # noqa: N806
-    with Bus(BusConfig(connect=(f"tcp/127.0.0.1:{s.port}",), fleet=learner.cfg.fleet), "actor", "a0") as actor:
-        follower = CheckpointFollower(actor, "dp", OBS_SPEC, 7, loader=FakePolicy, verifier=verifier)
+    FLEET = learner.cfg.fleet
+    with Bus(
+        BusConfig(connect=(f"tcp/127.0.0.1:{s.port}",), fleet=learner.cfg.fleet), "actor", "a0"
+    ) as actor:
+        follower = CheckpointFollower(
+            actor, "dp", OBS_SPEC, 7, loader=FakePolicy, verifier=verifier
+        )
         follower.start()
         key = learner.keys.checkpoint("dp")
         b1, b2 = blob(1), blob(2)
@@ -79,15 +91,19 @@ def test_tampered_or_unsigned_announcements_are_refused(store_factory, tmp_path:
         assert wait(lambda: fresh.stats["replayed"] == 1), fresh.stats
         assert fresh.latest()[0] == "v2" and "replay" in fresh.last_error
         fresh.stop()
-    record("security", "tampered, forged or unsigned checkpoint announcement",
-           f"{len(attacks)} forgeries of v2 ({', '.join(attacks)}) put on checkpoints/dp before the "
-           "real signed v2, to an actor's follower holding the learner's Ed25519 public key",
-           f"all {len(attacks)} refused and counted (bad_signature), v1 kept in use, then the real "
-           "v2 loaded (forgeries cannot shadow it); a fresh actor that had v2 refused the replayed "
-           "older signed v1", inputs=len(attacks) + 1)
+    record(
+        "security",
+        "tampered, forged or unsigned checkpoint announcement",
+        f"{len(attacks)} forgeries of v2 ({', '.join(attacks)}) put on checkpoints/dp before the "
+        "real signed v2, to an actor's follower holding the learner's Ed25519 public key",
+        f"all {len(attacks)} refused and counted (bad_signature), v1 kept in use, then the real "
+        "v2 loaded (forgeries cannot shadow it); a fresh actor that had v2 refused the replayed "
+        "older signed v1",
+        inputs=len(attacks) + 1,
+    )
 
 
-def test_pinned_versions_are_verified_from_the_store(store_factory, tmp_path: Path, record) -> None:  # noqa: ANN001
+def test_pinned_versions_are_verified_from_the_store(store_factory, tmp_path: Path, record) -> None:
     s = store_factory()
     signer = Signer.from_file(generate_keypair(tmp_path / "k")[0])
     other = Signer.from_file(generate_keypair(tmp_path / "o")[0])
@@ -101,20 +117,32 @@ def test_pinned_versions_are_verified_from_the_store(store_factory, tmp_path: Pa
         put_blob(c, c.keys.store_checkpoints("put"), f"dp.{version}", data, json.dumps(sidecar))
     outcome = {}
     for version in cases:
-        f = CheckpointFollower(c, "dp", OBS_SPEC, 7, loader=FakePolicy, pinned=version,
-                               verifier=verifier, fetch_timeout_s=3)  # fmt: skip
+        f = CheckpointFollower(
+            c,
+            "dp",
+            OBS_SPEC,
+            7,
+            loader=FakePolicy,
+            pinned=version,
+            verifier=verifier,
+            fetch_timeout_s=3,
+        )
         f.start()
         assert wait(lambda: f.latest() is not None or f.stats["bad_signature"] > 0)  # noqa: B023
         outcome[version] = "loaded" if f.latest() else "refused"
         assert bool(f.refused) == (outcome[version] == "refused")  # the actor stops on it
         f.stop()
     assert outcome == {"v1": "loaded", "v2": "refused", "v3": "refused"}, outcome
-    record("security", "pinned checkpoint without a valid signature",
-           "actors pinned to v1 (signed sidecar announcement), v2 (none), v3 (another key)",
-           "v1 loaded; v2 and v3 refused and counted", inputs=3)
+    record(
+        "security",
+        "pinned checkpoint without a valid signature",
+        "actors pinned to v1 (signed sidecar announcement), v2 (none), v3 (another key)",
+        "v1 loaded; v2 and v3 refused and counted",
+        inputs=3,
+    )
 
 
-def test_an_authenticated_fleet_requires_signing(tmp_path: Path, caplog) -> None:  # noqa: ANN001
+def test_an_authenticated_fleet_requires_signing(tmp_path: Path, caplog) -> None:
     """On a fleet whose Zenoh config authenticates, a learned actor without the learner's public
     key and a learner without a signing key refuse to start, naming the key and the way out;
     ``allow_unsigned...`` lets them, loudly."""
@@ -131,7 +159,9 @@ def test_an_authenticated_fleet_requires_signing(tmp_path: Path, caplog) -> None
     from learner.train import ExperimentConfig
 
     secure = SimpleNamespace(bus=SimpleNamespace(authenticated=True))  # the actor reads store.bus
-    with pytest.raises(ConfigError, match=r"actor\.checkpoint_public_key.*allow_unsigned_checkpoints"):
+    with pytest.raises(
+        ConfigError, match=r"actor\.checkpoint_public_key.*allow_unsigned_checkpoints"
+    ):
         run(ActorConfig(policy="learned"), secure, threading.Event(), "h")  # type: ignore[arg-type]
     with Bus(BusConfig(listen=("tcp/127.0.0.1:0",)), "learner", "l0") as bus:
         bus.authenticated = True
@@ -139,8 +169,10 @@ def test_an_authenticated_fleet_requires_signing(tmp_path: Path, caplog) -> None
             Learner(bus, LearnerConfig(work_dir=str(tmp_path / "w")), ExperimentConfig())
         key = generate_keypair(tmp_path / "k")[0]
         with caplog.at_level(logging.WARNING):
-            for cfg in (LearnerConfig(work_dir=str(tmp_path / "w"), signing_key=str(key)),
-                        LearnerConfig(work_dir=str(tmp_path / "w"), allow_unsigned=True)):  # fmt: skip
+            for cfg in (
+                LearnerConfig(work_dir=str(tmp_path / "w"), signing_key=str(key)),
+                LearnerConfig(work_dir=str(tmp_path / "w"), allow_unsigned=True),
+            ):
                 started = Learner(bus, cfg, ExperimentConfig())
                 started.hb.stop()
                 started.telemetry.close()

@@ -45,12 +45,13 @@ def _kill(proc: subprocess.Popen) -> None:
 
 
 @pytest.fixture
-def tmpfs(tmp_path: Path):  # noqa: ANN201
+def tmpfs(tmp_path: Path):
     """A 6 MiB tmpfs mounted for the test (root only; skips otherwise)."""
     mnt = tmp_path / "small-disk"
     mnt.mkdir()
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=6m", "tmpfs", str(mnt)],
-                         capture_output=True, text=True)  # fmt: skip
+    res = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=6m", "tmpfs", str(mnt)], capture_output=True, text=True
+    )
     if res.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {res.stderr.strip()}")
     try:
@@ -64,7 +65,9 @@ def test_store_disk_full_then_freed(tmpfs: Path, tmp_path: Path, record) -> None
     ep, fleet, log = f"tcp/127.0.0.1:{port}", f"full{port}", tmp_path / "store.log"
     root = tmpfs / "store"
     store = start_store(root, ep, fleet, log)
-    actor = ActorSide(BusConfig(connect=(ep,), fleet=fleet, query_timeout_s=3), tmp_path / "spool", "a0")
+    actor = ActorSide(
+        BusConfig(connect=(ep,), fleet=fleet, query_timeout_s=3), tmp_path / "spool", "a0"
+    )
     try:
         wait_for_store(actor.bus, 20)
         n_before = 3
@@ -96,11 +99,16 @@ def test_store_disk_full_then_freed(tmpfs: Path, tmp_path: Path, record) -> None
     finally:
         actor.close()
         _kill(store)
-    record("disk", "store disk full", f"store root on a 6 MiB tmpfs filled to the last byte while "
-           f"{n_during} episodes arrived; then the filler file deleted",
-           f"{stuck} episode(s) not acknowledged while full (store alive, 'No space left on device' "
-           "logged, actor kept them spooled); all delivered once space was back",
-           acked=len(acked), present=present)
+    record(
+        "disk",
+        "store disk full",
+        f"store root on a 6 MiB tmpfs filled to the last byte while "
+        f"{n_during} episodes arrived; then the filler file deleted",
+        f"{stuck} episode(s) not acknowledged while full (store alive, 'No space left on device' "
+        "logged, actor kept them spooled); all delivered once space was back",
+        acked=len(acked),
+        present=present,
+    )
 
 
 def test_slow_store_backpressure_reaches_the_actor(tmp_path: Path, record) -> None:
@@ -110,8 +118,13 @@ def test_slow_store_backpressure_reaches_the_actor(tmp_path: Path, record) -> No
     store = start_store(root, ep, fleet, log)
     # a spool that holds ~4 episodes: a store slower than the actor must stop collection
     one = len(episode_bytes(synthetic_episode("x", 20, images=("agentview",))))
-    actor = ActorSide(BusConfig(connect=(ep,), fleet=fleet, query_timeout_s=3), tmp_path / "spool",
-                      "a0", spool_max_bytes=5 * one, timeout_s=1.0)  # fmt: skip
+    actor = ActorSide(
+        BusConfig(connect=(ep,), fleet=fleet, query_timeout_s=3),
+        tmp_path / "spool",
+        "a0",
+        spool_max_bytes=5 * one,
+        timeout_s=1.0,
+    )
     n = 40 if LONG else 16
     try:
         wait_for_store(actor.bus, 20)
@@ -133,11 +146,16 @@ def test_slow_store_backpressure_reaches_the_actor(tmp_path: Path, record) -> No
     finally:
         actor.close()
         _kill(store)
-    record("backpressure", "slow store", f"store process SIGSTOPped 90% of the time (0.45 s of every "
-           f"0.5 s) while an actor produced {n} image episodes into a 5-episode spool",
-           f"backpressure reached the actor: spool full {full_events} time(s), backlog up to "
-           f"{backlog} episode(s), the producer waited; nothing dropped", acked=len(acked),
-           present=present)
+    record(
+        "backpressure",
+        "slow store",
+        f"store process SIGSTOPped 90% of the time (0.45 s of every "
+        f"0.5 s) while an actor produced {n} image episodes into a 5-episode spool",
+        f"backpressure reached the actor: spool full {full_events} time(s), backlog up to "
+        f"{backlog} episode(s), the producer waited; nothing dropped",
+        acked=len(acked),
+        present=present,
+    )
 
 
 def test_bus_partition_router_killed_and_restarted(tmp_path: Path, record) -> None:
@@ -177,21 +195,34 @@ def test_bus_partition_router_killed_and_restarted(tmp_path: Path, record) -> No
             actor.close()
         _kill(store)
         _kill(router)
-    record("partition", "bus partition (router down)", f"the only router (client-mode store and "
-           f"actor) SIGKILLed for {cut_s:.0f} s mid-delivery of {n} episodes, then a new one started "
-           "on the same port", f"{during} episode(s) acknowledged during the cut; both sides "
-           "reconnected by themselves; the actor resent the rest from its spool", acked=len(acked),
-           present=present)
+    record(
+        "partition",
+        "bus partition (router down)",
+        f"the only router (client-mode store and "
+        f"actor) SIGKILLed for {cut_s:.0f} s mid-delivery of {n} episodes, then a new one started "
+        "on the same port",
+        f"{during} episode(s) acknowledged during the cut; both sides "
+        "reconnected by themselves; the actor resent the rest from its spool",
+        acked=len(acked),
+        present=present,
+    )
 
 
-@settings(max_examples=60 if LONG else 12, deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])  # fmt: skip
+@settings(
+    max_examples=60 if LONG else 12,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 @given(data=st.data())
-def test_duplicated_reordered_replayed_chunks(store_factory, data, record_once) -> None:  # noqa: ANN001
+def test_duplicated_reordered_replayed_chunks(store_factory, data, record_once) -> None:
     s = record_once.store(store_factory)
     k = record_once.next_id()
-    eps = [synthetic_episode(f"dup-{k}-{j}", data.draw(st.integers(1, 30), label="n_steps"),
-                             seed=k * 10 + j) for j in range(data.draw(st.integers(1, 3)))]  # fmt: skip
+    eps = [
+        synthetic_episode(
+            f"dup-{k}-{j}", data.draw(st.integers(1, 30), label="n_steps"), seed=k * 10 + j
+        )
+        for j in range(data.draw(st.integers(1, 3)))
+    ]
     chunks = [c for ep in eps for c in sc.episode_chunks(ep, data.draw(st.integers(1, 8)))]
     # every chunk sent 1..3 times, in an arbitrary interleaving of the episodes
     sends = [c for c in chunks for _ in range(data.draw(st.integers(1, 3)))]
@@ -227,7 +258,7 @@ class _Across:
         self.ids: set[str] = set()
         self.episodes: dict = {}
 
-    def store(self, factory):  # noqa: ANN001, ANN201
+    def store(self, factory):
         if self.s is None:
             self.s = factory()
         return self.s
@@ -243,14 +274,19 @@ class _Across:
 
 
 @pytest.fixture
-def record_once(record):  # noqa: ANN001, ANN201
+def record_once(record):
     across = _Across()
     yield across
     present = assert_exactly_once(across.s.root, across.episodes, across.ids)
-    record("delivery", "duplicated, reordered and replayed chunks",
-           f"{across.n} generated cases (hypothesis): 1-3 episodes of 1-30 steps split into 1-8 "
-           "step chunks, each chunk sent 1-3 times in a random interleaving; after the commit 4 "
-           "chunks replayed and a forged chunk with a committed id sent",
-           "every episode committed once; replays re-acked ('committed' on the final chunk, "
-           "'duplicate' before it), the forgery refused ('rejected', conflict), files unchanged", acked=len(across.ids), present=present,
-           inputs=across.sent)
+    record(
+        "delivery",
+        "duplicated, reordered and replayed chunks",
+        f"{across.n} generated cases (hypothesis): 1-3 episodes of 1-30 steps split into 1-8 "
+        "step chunks, each chunk sent 1-3 times in a random interleaving; after the commit 4 "
+        "chunks replayed and a forged chunk with a committed id sent",
+        "every episode committed once; replays re-acked ('committed' on the final chunk, "
+        "'duplicate' before it), the forgery refused ('rejected', conflict), files unchanged",
+        acked=len(across.ids),
+        present=present,
+        inputs=across.sent,
+    )

@@ -73,19 +73,62 @@ def _last_json(capsys: pytest.CaptureFixture[str]) -> dict:
 
 def test_policy_from_scripted_demos_lifts_the_cube(tmp_path, capsys):
     demos = tmp_path / "demos"
-    assert demo.main(["--env", "Lift", "--episodes", str(N_DEMOS), "--out", str(demos),
-                      "--seed", "0", "--quality", "1.0"]) == 0  # fmt: skip
+    assert (
+        demo.main(
+            [
+                "--env",
+                "Lift",
+                "--episodes",
+                str(N_DEMOS),
+                "--out",
+                str(demos),
+                "--seed",
+                "0",
+                "--quality",
+                "1.0",
+            ]
+        )
+        == 0
+    )
     made = _last_json(capsys)
     assert made["successes"] == N_DEMOS  # the demonstrator is an expert on Lift
 
     config = tmp_path / "closed_loop.toml"
     config.write_text(CONFIG)
-    assert cli.main(["train", "--root", str(demos), "--config", str(config),
-                     "--out", str(tmp_path / "run"), "--no-progress"]) == 0  # fmt: skip
+    assert (
+        cli.main(
+            [
+                "train",
+                "--root",
+                str(demos),
+                "--config",
+                str(config),
+                "--out",
+                str(tmp_path / "run"),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     trained = _last_json(capsys)
 
-    assert cli.main(["eval", "--checkpoint", trained["checkpoint"], "--env", "Lift", "--trials",
-                     str(TRIALS), "--max-steps", str(HORIZON), "--json"]) == 0  # fmt: skip
+    assert (
+        cli.main(
+            [
+                "eval",
+                "--checkpoint",
+                trained["checkpoint"],
+                "--env",
+                "Lift",
+                "--trials",
+                str(TRIALS),
+                "--max-steps",
+                str(HORIZON),
+                "--json",
+            ]
+        )
+        == 0
+    )
     result = _last_json(capsys)
     loss = trained["metrics"]["losses/train"]
     print(f"closed loop: {result['successes']}/{TRIALS} successes, final loss {loss:.3f}")

@@ -17,8 +17,9 @@ def episode(
         actions=(base + np.arange(n, dtype=np.float32))[:, None].repeat(2, 1),
         obs={"x": (base + 100 + np.arange(n, dtype=np.float32))[:, None]},
     )
-    meta = EpisodeMeta(episode_id=eid, task="Lift", cell="c", source=source, n_steps=n,
-                       env_success=success)  # fmt: skip
+    meta = EpisodeMeta(
+        episode_id=eid, task="Lift", cell="c", source=source, n_steps=n, env_success=success
+    )
     return Episode(meta=meta, steps=steps)
 
 
@@ -99,13 +100,19 @@ def test_training_order_does_not_follow_commit_order(tmp_path):
         (tmp_path / run).mkdir()
         for i, seed in enumerate(order):  # ids by commit time: the first committed sorts first
             eid = f"cell-{seed % 2}-{i:03d}-{run}"
-            write_episode(tmp_path / run / f"{eid}.mcap",
-                          synthetic_episode(eid, 12 + seed % 3, seed=seed, source="human"))  # fmt: skip
-        write_episode(tmp_path / run / "cell-0-999-x.mcap",  # an autonomous one
-                      synthetic_episode("cell-0-999-x", 9, seed=5, round=1))  # fmt: skip
+            write_episode(
+                tmp_path / run / f"{eid}.mcap",
+                synthetic_episode(eid, 12 + seed % 3, seed=seed, source="human"),
+            )
+        write_episode(
+            tmp_path / run / "cell-0-999-x.mcap",  # an autonomous one
+            synthetic_episode("cell-0-999-x", 9, seed=5, round=1),
+        )
     cfg = DataConfig(sources=("human", "autonomous"), autonomous_filter="all")
     a, b = (load_episodes(tmp_path / run, cfg) for run in ("a", "b"))
     assert [e.meta.seed for e in a] == [e.meta.seed for e in b] == [5] + seeds  # by source
     keys = ["robot0_eef_pos"]
     da, db = (WindowDataset(x, keys, 4, 2, 3) for x in (a, b))
-    assert np.array_equal(da.actions, db.actions) and np.array_equal(da.obs[keys[0]], db.obs[keys[0]])
+    assert np.array_equal(da.actions, db.actions) and np.array_equal(
+        da.obs[keys[0]], db.obs[keys[0]]
+    )

@@ -21,9 +21,9 @@ from episodes import store_client as sc
 from episodes.format import write_episode
 from learner.distributed import Dist
 from tests.conftest import REPO, Procs, free_port, wait_for
+from tests.learner.test_novelty import POLICY, _episode
 from tests.learner.test_service import TINY, send_demos
 from tests.learner.test_service import train as service_train
-from tests.learner.test_novelty import POLICY, _episode
 
 CONFIG = f"""
 [policy]
@@ -58,17 +58,40 @@ def test_two_gloo_processes_train_what_one_does(tmp_path):
     env.pop("WORLD_SIZE", None)
     train = ["train", "--root", str(root), "--config", str(config), "--no-progress"]
     assert cli.main([*train, "--out", str(tmp_path / "one")]) == 0  # one process: this one
-    res = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
-                          "--nproc-per-node", "2", "-m", "autoil.cli", *train, "--out",
-                          str(tmp_path / "two")], cwd=REPO, env=env, capture_output=True,
-                         text=True, timeout=300)  # fmt: skip
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc-per-node",
+            "2",
+            "-m",
+            "autoil.cli",
+            *train,
+            "--out",
+            str(tmp_path / "two"),
+        ],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    curves = [[json.loads(x)["losses/train"] for x in (tmp_path / d / "metrics.jsonl").read_text().splitlines()]
-              for d in ("one", "two")]  # fmt: skip
+    curves = [
+        [
+            json.loads(x)["losses/train"]
+            for x in (tmp_path / d / "metrics.jsonl").read_text().splitlines()
+        ]
+        for d in ("one", "two")
+    ]
     assert len(curves[0]) == len(curves[1]) == 8
     np.testing.assert_allclose(curves[1], curves[0], rtol=LOSS_RTOL)
     assert curves[0][0] != curves[0][-1]  # it trained
-    (one,), (two,) = (list((tmp_path / d / "checkpoints").glob("*.safetensors")) for d in ("one", "two"))
+    (one,), (two,) = (
+        list((tmp_path / d / "checkpoints").glob("*.safetensors")) for d in ("one", "two")
+    )
     a, b = load_file(one), load_file(two)
     assert a.keys() == b.keys()
     for k in a:
@@ -83,7 +106,8 @@ def test_the_global_batch_must_divide_by_the_processes():
 
 
 SERVICE = TINY.replace('node_id = "learner-t"', 'node_id = "learner-ddp"').replace(
-    "steps = 4\n", "steps = 6\nnum_threads = 1\nlr = 3e-3\ncheckpoint_every = 0\n")
+    "steps = 4\n", "steps = 6\nnum_threads = 1\nlr = 3e-3\ncheckpoint_every = 0\n"
+)
 
 
 # long since 2 of 9 fresh-clone runs saw a request "unanswered in 30 s": it had ended at once, the
@@ -96,15 +120,22 @@ def test_the_learner_service_under_torchrun_trains_what_one_process_does(procs: 
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp_path / "service.toml"
     cfg.write_text(SERVICE)
-    procs.start("-m", "autoil.cli", "store", "--root", str(tmp_path / "store"), "--listen", ep,
-                wait_for="serving")  # fmt: skip
+    procs.store(str(tmp_path / "store"), ep)
     learner = ["-m", "autoil.cli", "learner", "--config", str(cfg), "--connect", ep]
     with Bus(BusConfig(connect=(ep,)), "test", "t-ddp") as bus:
         send_demos(bus, "demo", n=3)
-        ranks = procs.start("-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-                            *learner, "--work-dir", str(tmp_path / "two"),
-                            wait_for="serving policy 'tiny-lift' on 2 torchrun ranks",
-                            timeout_s=60)  # fmt: skip
+        ranks = procs.start(
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc-per-node",
+            "2",
+            *learner,
+            "--work-dir",
+            str(tmp_path / "two"),
+            wait_for="serving policy 'tiny-lift' on 2 torchrun ranks",
+            timeout_s=60,
+        )
         node = ("learner", "learner-ddp")  # one learner on the bus (rank 0), reachable from here
         wait_for(lambda: node in bus.alive(), 30, "the torchrun learner on the bus", poll_s=0.2)
         two = service_train(bus, "r-two", 0)

@@ -24,13 +24,22 @@ from learner.train import ExperimentConfig, TrainConfig, train
 from policies.checkpoint import load_checkpoint
 from policies.diffusion import DiffusionConfig
 
-POLICY = DiffusionConfig(name="tiny", obs_keys=("robot0_eef_pos", "robot0_eef_quat"), down_dims=(16, 32),
-                         diffusion_step_embed_dim=16, n_groups=8, sampler="ddim", num_inference_steps=2)  # fmt: skip
+POLICY = DiffusionConfig(
+    name="tiny",
+    obs_keys=("robot0_eef_pos", "robot0_eef_quat"),
+    down_dims=(16, 32),
+    diffusion_step_embed_dim=16,
+    n_groups=8,
+    sampler="ddim",
+    num_inference_steps=2,
+)
 TRAIN = TrainConfig(steps=3, batch_size=8, lr_warmup_steps=1, log_every=1, num_threads=1)
 DATA = DataConfig()
 # 3 human, 3 autonomous of which seed 4 failed (synthetic episodes succeed on odd seeds)
-EPISODES = [synthetic_episode(f"e{i}", 24, seed=i, source="human" if i < 3 else "autonomous")
-            for i in range(6)]  # fmt: skip
+EPISODES = [
+    synthetic_episode(f"e{i}", 24, seed=i, source="human" if i < 3 else "autonomous")
+    for i in range(6)
+]
 
 # (table, key, new value, what must differ from the baseline)
 CASES = [
@@ -74,10 +83,19 @@ CASES = [
 # test_dataset_sampler.py), train.compile (torch.compile, below, long), train.device (one device
 # here). The image-encoder knobs (cameras, crop_hw, image_feature_dim, num_keypoints) need
 # camera episodes: tests/policies/test_diffusion_policy.py.
-NOT_HERE = {("train", "mode"), ("train", "init_checkpoint"), ("train", "pretrain_steps"),
-            ("train", "compile"), ("train", "device"), ("data", "weights"), ("policy", "name"),
-            ("policy", "cameras"), ("policy", "crop_hw"), ("policy", "image_feature_dim"),
-            ("policy", "num_keypoints")}  # fmt: skip
+NOT_HERE = {
+    ("train", "mode"),
+    ("train", "init_checkpoint"),
+    ("train", "pretrain_steps"),
+    ("train", "compile"),
+    ("train", "device"),
+    ("data", "weights"),
+    ("policy", "name"),
+    ("policy", "cameras"),
+    ("policy", "crop_hw"),
+    ("policy", "image_feature_dim"),
+    ("policy", "num_keypoints"),
+}
 
 
 def configure(table: str | None = None, key: str = "", value: object = None) -> ExperimentConfig:
@@ -85,7 +103,9 @@ def configure(table: str | None = None, key: str = "", value: object = None) -> 
     if table is None:
         return cfg
     if (table, key) == ("data", "mixture"):  # weighted needs its weights
-        return replace(cfg, data=replace(DATA, mixture="weighted", weights={"human": 0.9, "autonomous": 0.1}))
+        return replace(
+            cfg, data=replace(DATA, mixture="weighted", weights={"human": 0.9, "autonomous": 0.1})
+        )
     return replace(cfg, **{table: replace(getattr(cfg, table), **{key: value})})
 
 
@@ -95,18 +115,25 @@ def run(cfg: ExperimentConfig, out: Path) -> dict:
     if not chosen:
         return {"no-data": True}
     logs: list[dict] = []
-    result = train(cfg, WindowDataset(chosen, cfg.policy.obs_keys), out, progress=False,
-                   log=logs.append)  # fmt: skip
+    result = train(
+        cfg, WindowDataset(chosen, cfg.policy.obs_keys), out, progress=False, log=logs.append
+    )
     stem = out / "checkpoints" / result.checkpoint.version
     policy, meta = load_checkpoint(stem.with_suffix(".safetensors"))
     to = policy.config.n_obs_steps
-    obs = {k: torch.from_numpy(np.asarray(EPISODES[0].steps.obs[k][:to], np.float32))[None]
-           for k in policy.config.obs_keys}  # fmt: skip
+    obs = {
+        k: torch.from_numpy(np.asarray(EPISODES[0].steps.obs[k][:to], np.float32))[None]
+        for k in policy.config.obs_keys
+    }
     actions = policy.predict_action(obs, generator=torch.Generator().manual_seed(0))
-    return {"sidecar": json.loads(stem.with_suffix(".json").read_text()),
-            "weights": load_file(stem.with_suffix(".safetensors")), "actions": actions,
-            "checkpoints": len(list((out / "checkpoints").glob("*.json"))), "logs": len(logs),
-            "metrics": result.checkpoint.metrics}  # fmt: skip
+    return {
+        "sidecar": json.loads(stem.with_suffix(".json").read_text()),
+        "weights": load_file(stem.with_suffix(".safetensors")),
+        "actions": actions,
+        "checkpoints": len(list((out / "checkpoints").glob("*.json"))),
+        "logs": len(logs),
+        "metrics": result.checkpoint.metrics,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -116,8 +143,11 @@ def baseline(tmp_path_factory):
 
 def test_every_knob_is_covered():
     """A new knob must get a case here (or a reason in NOT_HERE)."""
-    known = {(t, f.name) for t, cls in (("train", TrainConfig), ("policy", DiffusionConfig),
-                                        ("data", DataConfig)) for f in fields(cls)}  # fmt: skip
+    known = {
+        (t, f.name)
+        for t, cls in (("train", TrainConfig), ("policy", DiffusionConfig), ("data", DataConfig))
+        for f in fields(cls)
+    }
     covered = {(t, k) for t, k, _, _ in CASES} | NOT_HERE
     assert known - covered == set(), "knobs without a test case"
     assert covered - known == set(), "cases for knobs that no longer exist"
@@ -135,8 +165,9 @@ def _differs(a, b) -> bool:
     return a.shape != b.shape or not torch.equal(a, b)
 
 
-@pytest.mark.parametrize(("table", "key", "value", "effect"), CASES,
-                         ids=[f"{t}.{k}" for t, k, _, _ in CASES])  # fmt: skip
+@pytest.mark.parametrize(
+    ("table", "key", "value", "effect"), CASES, ids=[f"{t}.{k}" for t, k, _, _ in CASES]
+)
 def test_knob_is_echoed_and_changes_training(baseline, tmp_path, table, key, value, effect):
     got = run(configure(table, key, value), tmp_path)
     if effect == "no-data":  # every episode filtered out: nothing to train on
@@ -156,7 +187,9 @@ def test_knob_is_echoed_and_changes_training(baseline, tmp_path, table, key, val
     elif effect in ("checkpoints", "logs"):
         assert got[effect] != baseline[effect]
     else:
-        assert _differs(got[effect], baseline[effect]), f"{table}.{key} = {value!r} changed no {effect}"
+        assert _differs(got[effect], baseline[effect]), (
+            f"{table}.{key} = {value!r} changed no {effect}"
+        )
 
 
 @pytest.mark.long  # torch.compile's first compile of the U-Net: tens of CPU-s
@@ -173,4 +206,7 @@ def test_compile_true_compiles_on_cpu(baseline, tmp_path, monkeypatch):
         if ac.AsyncCompile.pool.cache_info().currsize:
             ac.AsyncCompile.pool().shutdown(wait=True)
             ac.AsyncCompile.pool.cache_clear()
-    assert got["metrics"]["train/compiled"] == 1.0 and got["sidecar"]["config"]["train"]["compile"] is True
+    assert (
+        got["metrics"]["train/compiled"] == 1.0
+        and got["sidecar"]["config"]["train"]["compile"] is True
+    )

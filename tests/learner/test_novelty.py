@@ -8,7 +8,6 @@ import json
 import pickle
 import tomllib
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -41,7 +40,8 @@ num_train_timesteps = 20
 sampler = "ddim"
 num_inference_steps = 4
 """
-"""A tiny low-dim Diffusion Policy on ``_episode``'s data (also tests/learner/test_distributed.py)."""
+"""A tiny low-dim Diffusion Policy on ``_episode``'s data (also
+tests/learner/test_distributed.py)."""
 CONFIG = f"""
 [policy]
 name = "nov"
@@ -68,9 +68,11 @@ def _episode(i: int, source: str, centre: float, n: int = 30):
     pos = centre + 0.5 * np.sin(2 * np.pi * (t + i / 7) * np.array([[1.0, 1.3, 0.7]]))
     action = np.concatenate([np.tanh(pos), np.cos(pos)[:, :1]], 1).astype(np.float32)
     ep = synthetic_episode(f"{source}-{i}", n, seed=i, source=source, action_dim=4)
-    return replace(ep, meta=replace(ep.meta, env_success=True),  # kept: it passed F
-                   steps=replace(ep.steps, actions=action,
-                                 obs=dict(ep.steps.obs, robot0_eef_pos=pos)))  # fmt: skip
+    return replace(
+        ep,
+        meta=replace(ep.meta, env_success=True),  # kept: it passed F
+        steps=replace(ep.steps, actions=action, obs=dict(ep.steps.obs, robot0_eef_pos=pos)),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +97,7 @@ def ensemble(tmp_path_factory):
 def test_an_ensemble_disagrees_more_off_its_training_states(ensemble, kind):
     members, _, _ = ensemble
     near = [_episode(10 + i, "autonomous", 0.0) for i in range(3)]  # where the data was
-    far = [_episode(20 + i, "autonomous", 3.0) for i in range(3)]   # never seen
+    far = [_episode(20 + i, "autonomous", 3.0) for i in range(3)]  # never seen
     ds = WindowDataset(near + far, KEYS, 8, 2, 4)
     ids = np.arange(len(ds))
     cfg = NoveltyConfig(kind=kind, samples=8)
@@ -113,7 +115,11 @@ def test_an_ensemble_disagrees_more_off_its_training_states(ensemble, kind):
 
 
 def test_weights_follow_exp_novelty_within_the_autonomous_source():
-    eps = [_episode(0, "human", 0.0), _episode(1, "autonomous", 0.0), _episode(2, "autonomous", 3.0)]
+    eps = [
+        _episode(0, "human", 0.0),
+        _episode(1, "autonomous", 0.0),
+        _episode(2, "autonomous", 3.0),
+    ]
     ds = WindowDataset(eps, KEYS, 8, 2, 4)
     auto = np.flatnonzero(ds.window_source == "autonomous")
     scores = np.linspace(0.0, 1.0, len(auto))
@@ -128,22 +134,26 @@ def test_weights_follow_exp_novelty_within_the_autonomous_source():
     # with the study's 50-50 mixture the autonomous half is drawn by weight, the human half not
     # what the learner hands the sampler: picklable, since torchrun's ranks get it in a broadcast
     weight = pickle.loads(pickle.dumps(WindowWeights(w)))
-    s = MixtureSampler(ds.window_source, weights={"human": 0.5, "autonomous": 0.5},
-                       sample_weight=weight, seed=0)  # fmt: skip
+    s = MixtureSampler(
+        ds.window_source, weights={"human": 0.5, "autonomous": 0.5}, sample_weight=weight, seed=0
+    )
     drawn = s.sample(20000)
     assert abs(np.mean(ds.window_source[drawn] == "human") - 0.5) < 0.02
-    top = auto[-len(auto) // 4:]
+    top = auto[-len(auto) // 4 :]
     assert np.isin(drawn, top).mean() > 2 * 0.5 * len(top) / len(auto)  # the novel quarter gains
     with pytest.raises(ValueError, match="scores for"):
         novelty_weights(ds, scores[:-1], beta=1.0)
 
 
-@pytest.mark.parametrize(("table", "match"), [
-    ({"kind": "surprise"}, "novelty.kind"),
-    ({"members": 1}, "at least 2"),
-    ({"beta": 0.0}, "novelty.beta"),
-    ({"samples": 0}, "must be >= 1"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("table", "match"),
+    [
+        ({"kind": "surprise"}, "novelty.kind"),
+        ({"members": 1}, "at least 2"),
+        ({"beta": 0.0}, "novelty.beta"),
+        ({"samples": 0}, "must be >= 1"),
+    ],
+)
 def test_bad_novelty_settings_are_clear_errors(table, match):
     with pytest.raises(ConfigError, match=match):
         NoveltyConfig(**table)
@@ -156,9 +166,10 @@ def test_train_cli_weights_by_the_ensemble(ensemble, tmp_path, capsys):
         write_episode(root / f"{ep.meta.episode_id}.mcap", ep)
     config = tmp_path / "nov.toml"
     config.write_text(CONFIG)
-    args = ["train", "--root", str(root), "--config", str(config), "--steps", "5",
-            "--no-progress"]  # fmt: skip
-    assert cli.main([*args, "--out", str(tmp_path / "a"), "--novelty-ensemble", *map(str, paths)]) == 0
+    args = ["train", "--root", str(root), "--config", str(config), "--steps", "5", "--no-progress"]
+    assert (
+        cli.main([*args, "--out", str(tmp_path / "a"), "--novelty-ensemble", *map(str, paths)]) == 0
+    )
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     m = out["metrics"]
     assert m["novelty/windows"] > 0 and 0 < m["novelty/ess_fraction"] < 0.9, m
@@ -168,5 +179,8 @@ def test_train_cli_weights_by_the_ensemble(ensemble, tmp_path, capsys):
     assert saved["weight"][far].mean() > saved["weight"][~far].mean()
     assert str(saved["kind"]) == "action" and float(saved["beta"]) == 0.05
     # the config says 3 members: two checkpoints are refused, in words
-    assert cli.main([*args, "--out", str(tmp_path / "b"), "--novelty-ensemble", *map(str, paths[:2])]) == 2
+    assert (
+        cli.main([*args, "--out", str(tmp_path / "b"), "--novelty-ensemble", *map(str, paths[:2])])
+        == 2
+    )
     assert "members = 3" in capsys.readouterr().err

@@ -17,23 +17,43 @@ from tests.conftest import wait_for
 from tests.replay_store.conftest import store_factory  # noqa: F401 - the in-process store
 
 
-def test_latest_trains_on_the_newest_round_only(store_factory, tmp_path):  # noqa: F811
+def test_latest_trains_on_the_newest_round_only(store_factory, tmp_path):
     s = store_factory()
     for i in range(2):
         send_episode(s.client, synthetic_episode(f"h{i}", 10, seed=i, source="human"))
     for rnd in (1, 2, 3):
         for j in range(2):
-            send_episode(s.client, synthetic_episode(f"a{rnd}-{j}", 10, seed=10 * rnd + j,
-                                                     source="autonomous", round=rnd))  # fmt: skip
-    learner = Learner(s.client, LearnerConfig(work_dir=str(tmp_path / "w"), autonomous_filter="all"),
-                      ExperimentConfig())  # fmt: skip
+            send_episode(
+                s.client,
+                synthetic_episode(
+                    f"a{rnd}-{j}", 10, seed=10 * rnd + j, source="autonomous", round=rnd
+                ),
+            )
+    learner = Learner(
+        s.client,
+        LearnerConfig(work_dir=str(tmp_path / "w"), autonomous_filter="all"),
+        ExperimentConfig(),
+    )
     try:
+
         def selected(**params: str) -> list[str]:
-            learner.sync_episodes(TrainRequest(request_id="r", policy="dp", round=3, mode="scratch",
-                                               steps=1, params=params))  # fmt: skip
+            learner.sync_episodes(
+                TrainRequest(
+                    request_id="r", policy="dp", round=3, mode="scratch", steps=1, params=params
+                )
+            )
             return learner.selection
 
-        assert selected(max_round="3") == ["a1-0", "a1-1", "a2-0", "a2-1", "a3-0", "a3-1", "h0", "h1"]
+        assert selected(max_round="3") == [
+            "a1-0",
+            "a1-1",
+            "a2-0",
+            "a2-1",
+            "a3-0",
+            "a3-1",
+            "h0",
+            "h1",
+        ]
         assert selected(max_round="3", min_round="3") == ["a3-0", "a3-1", "h0", "h1"]
         assert selected(max_round="2", min_round="2") == ["a2-0", "a2-1", "h0", "h1"]
     finally:
@@ -49,13 +69,17 @@ def test_the_recipe_asks_for_what_autonomous_data_says():
 
     latest = RecipeConfig(rounds=3)
     assert train_params(latest, 0, "run")["sources"] == "human"
-    assert train_params(latest, 2, "run") == {"run_id": "run", "max_round": "2", "min_round": "2",
-                                                   "filter": "success"}  # fmt: skip
+    assert train_params(latest, 2, "run") == {
+        "run_id": "run",
+        "max_round": "2",
+        "min_round": "2",
+        "filter": "success",
+    }
     assert "min_round" not in train_params(replace(latest, autonomous_data="all"), 2, "run")
     assert train_params(latest, 1, "run", parent="v0")["init_version"] == "v0"
 
 
-def test_kept_count_trains_on_the_first_k_kept_of_each_round(store_factory, tmp_path):  # noqa: F811
+def test_kept_count_trains_on_the_first_k_kept_of_each_round(store_factory, tmp_path):
     """recipe.n_autonomous_kept = K: the learner takes the first K rollouts F keeps in each round
     (commit order), not the ones a last batch added beyond K."""
     from bus.messages import Tag
@@ -65,23 +89,38 @@ def test_kept_count_trains_on_the_first_k_kept_of_each_round(store_factory, tmp_
     for rnd in (1, 2):
         for j in range(4):
             eid = f"a{rnd}-{j}"
-            send_episode(s.client, synthetic_episode(eid, 10, seed=10 * rnd + j,
-                                                     source="autonomous", round=rnd))  # fmt: skip
+            send_episode(
+                s.client,
+                synthetic_episode(eid, 10, seed=10 * rnd + j, source="autonomous", round=rnd),
+            )
             label = "failure" if j == 1 else "success"
-            s.client.put(s.client.keys.tag(eid), Tag(episode_id=eid, label=label, score=0.5,
-                                                     detector="env"))  # fmt: skip
+            s.client.put(
+                s.client.keys.tag(eid), Tag(episode_id=eid, label=label, score=0.5, detector="env")
+            )
     learner = Learner(s.client, LearnerConfig(work_dir=str(tmp_path / "w")), ExperimentConfig())
     try:
+
         def selected(**params: str) -> list[str]:
-            learner.sync_episodes(TrainRequest(request_id="r", policy="dp", round=2, mode="scratch",
-                                               steps=1, params=params))  # fmt: skip
+            learner.sync_episodes(
+                TrainRequest(
+                    request_id="r", policy="dp", round=2, mode="scratch", steps=1, params=params
+                )
+            )
             return learner.selection
 
         wait_for(lambda: len(selected(max_round="2")) == 7, 20, "the store indexing the tags")
         assert selected(max_round="2") == ["a1-0", "a1-2", "a1-3", "a2-0", "a2-2", "a2-3", "h0"]
         assert selected(max_round="2", max_autonomous_per_round="2") == [
-            "a1-0", "a1-2", "a2-0", "a2-2", "h0"]
-        assert selected(max_round="2", min_round="2", max_autonomous_per_round="1") == ["a2-0", "h0"]
+            "a1-0",
+            "a1-2",
+            "a2-0",
+            "a2-2",
+            "h0",
+        ]
+        assert selected(max_round="2", min_round="2", max_autonomous_per_round="1") == [
+            "a2-0",
+            "h0",
+        ]
     finally:
         learner.hb.stop()
         learner.telemetry.close()

@@ -12,7 +12,6 @@ import json
 import subprocess
 import sys
 import threading
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -47,18 +46,29 @@ node_id = "learner-t"
 
 
 def autoil(*args: str, timeout_s: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "autoil.cli", *args], cwd=REPO, text=True,
-                          capture_output=True, timeout=timeout_s)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "autoil.cli", *args],
+        cwd=REPO,
+        text=True,
+        capture_output=True,
+        timeout=timeout_s,
+    )
 
 
 def train(bus: Bus, request_id: str, round_: int, mode: str = "scratch") -> TrainResult:
     done = threading.Event()
     results: list[TrainResult] = []
-    bus.subscribe(bus.keys.train_result(request_id), TrainResult,
-                  lambda _k, r: (results.append(r), done.set()))  # fmt: skip
-    ack = bus.query(bus.keys.train_request(),
-                    TrainRequest(request_id=request_id, policy="tiny-lift", round=round_, mode=mode),
-                    TrainResult, timeout_s=30)  # fmt: skip
+    bus.subscribe(
+        bus.keys.train_result(request_id),
+        TrainResult,
+        lambda _k, r: (results.append(r), done.set()),
+    )
+    ack = bus.query(
+        bus.keys.train_request(),
+        TrainRequest(request_id=request_id, policy="tiny-lift", round=round_, mode=mode),
+        TrainResult,
+        timeout_s=30,
+    )
     assert ack.ok and ack.reason == "queued", ack
     assert done.wait(240), "no train result"
     return results[0]
@@ -69,21 +79,52 @@ def test_train_announce_and_hot_swap(procs: Procs, tmp_path: Path) -> None:
     root = tmp_path / "store"
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY)
-    procs.start("-m", "autoil.cli", "store", "--root", str(root), "--listen", ep, wait_for="serving")
+    procs.store(str(root), ep)
     with Bus(BusConfig(connect=(ep,)), "test", "t0") as bus:
         send_demos(bus, "demo")
-    procs.start("-m", "autoil.cli", "learner", "--config", str(cfg), "--work-dir",
-                str(tmp_path / "learner"), "--connect", ep, wait_for="serving")  # fmt: skip
+    procs.start(
+        "-m",
+        "autoil.cli",
+        "learner",
+        "--config",
+        str(cfg),
+        "--work-dir",
+        str(tmp_path / "learner"),
+        "--connect",
+        ep,
+        wait_for="serving",
+    )
     # --config: TINY's [actor] horizon, or the untrained policy's episodes run 200 steps
-    actor = procs.start("-m", "autoil.cli", "actor", "--cell", "cell-l", "--env", "Lift",
-                        "--policy", "learned", "--checkpoint-policy", "tiny-lift", "--episodes", "0",
-                        "--config", str(cfg), "--connect", ep,
-                        "--spool", str(tmp_path / "actor-spool"),
-                        wait_for="waiting for a checkpoint")  # fmt: skip
+    actor = procs.start(
+        "-m",
+        "autoil.cli",
+        "actor",
+        "--cell",
+        "cell-l",
+        "--env",
+        "Lift",
+        "--policy",
+        "learned",
+        "--checkpoint-policy",
+        "tiny-lift",
+        "--episodes",
+        "0",
+        "--config",
+        str(cfg),
+        "--connect",
+        ep,
+        "--spool",
+        str(tmp_path / "actor-spool"),
+        wait_for="waiting for a checkpoint",
+    )
     with Bus(BusConfig(connect=(ep,)), "test", "t") as bus:
         # peers find each other through the store (gossip)
-        wait_for(lambda: ("learner", "learner-t") in bus.alive(), 30, "the learner on the bus",
-                 poll_s=0.2)  # fmt: skip
+        wait_for(
+            lambda: ("learner", "learner-t") in bus.alive(),
+            30,
+            "the learner on the bus",
+            poll_s=0.2,
+        )
         r1 = train(bus, "req-1", 0)
         assert r1.ok and r1.version.startswith("tiny-lift-"), r1
         lines: list[str] = []
@@ -95,7 +136,10 @@ def test_train_announce_and_hot_swap(procs: Procs, tmp_path: Path) -> None:
         assert read_until(actor, "success=", 180, lines), "".join(lines)  # v2's episode ended
     actor.terminate()
     actor.wait(60)
-    rows = [json.loads(x) for x in autoil("episodes", "list", "--root", str(root), "--json").stdout.splitlines()]
+    rows = [
+        json.loads(x)
+        for x in autoil("episodes", "list", "--root", str(root), "--json").stdout.splitlines()
+    ]
     auto = [r for r in rows if r["source"] == "autonomous"]
     assert {r["policy_version"] for r in auto} >= {r1.version, r2.version}
     assert all(r["cell"] == "cell-l" for r in auto)
@@ -113,7 +157,7 @@ def send_demos(bus: Bus, prefix: str, n: int = 2) -> None:
         assert ack.status == "committed", ack
 
 
-def lift_shaped(ep, seed: int):  # noqa: ANN001, ANN201
+def lift_shaped(ep, seed: int):
     """A synthetic episode with the low-dim keys of Lift that the policy reads (a 10-D
     ``object``), float32 like the cell's."""
     n = ep.meta.n_steps
@@ -128,12 +172,23 @@ def test_trains_by_itself_when_enough_new_episodes_are_in(procs: Procs, tmp_path
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY + "auto_train_every = 2\nauto_train_check_s = 1.0\n")
-    procs.start("-m", "autoil.cli", "store", "--root", str(tmp_path / "store"), "--listen", ep,
-                wait_for="serving")  # fmt: skip
-    procs.start("-m", "autoil.cli", "learner", "--config", str(cfg), "--work-dir",
-                str(tmp_path / "learner"), "--connect", ep, wait_for="serving")  # fmt: skip
+    procs.store(str(tmp_path / "store"), ep)
+    procs.start(
+        "-m",
+        "autoil.cli",
+        "learner",
+        "--config",
+        str(cfg),
+        "--work-dir",
+        str(tmp_path / "learner"),
+        "--connect",
+        ep,
+        wait_for="serving",
+    )
     with Bus(BusConfig(connect=(ep,)), "test", "t2") as bus:
         got = threading.Event()
-        bus.subscribe(bus.keys.checkpoint("tiny-lift"), CheckpointAnnouncement, lambda _k, _m: got.set())
+        bus.subscribe(
+            bus.keys.checkpoint("tiny-lift"), CheckpointAnnouncement, lambda _k, _m: got.set()
+        )
         send_demos(bus, "auto-train")
         assert got.wait(180), "the learner did not train on its own"

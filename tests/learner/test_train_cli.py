@@ -60,8 +60,23 @@ def test_train_then_resume_then_eval(demos, tmp_path, capsys):
     lines = (out / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["charts/step"] for x in lines] == [2, 4, 5, 6, 7]
 
-    assert cli.main(["eval", "--checkpoint", first["checkpoint"], "--env", "Lift", "--trials", "2",
-                     "--max-steps", "16", "--json"]) == 0  # fmt: skip
+    assert (
+        cli.main(
+            [
+                "eval",
+                "--checkpoint",
+                first["checkpoint"],
+                "--env",
+                "Lift",
+                "--trials",
+                "2",
+                "--max-steps",
+                "16",
+                "--json",
+            ]
+        )
+        == 0
+    )
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["trials"] == 2 and 0 <= result["successes"] <= 2
     assert result["success_rule"] == "any" and result["horizon"] == 16  # recorded protocol
@@ -80,7 +95,7 @@ def test_unknown_config_key_is_an_error(demos, tmp_path, capsys):
 
 
 def test_wilson_interval():
-    from autoil.eval_cmd import wilson_interval
+    from autoil.results.stats import wilson_interval
 
     lo, hi = wilson_interval(25, 50)
     assert lo == pytest.approx(0.3664, abs=1e-3) and hi == pytest.approx(0.6336, abs=1e-3)

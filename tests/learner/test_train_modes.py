@@ -12,8 +12,14 @@ from learner.dataset import DataConfig, WindowDataset
 from learner.train import ExperimentConfig, TrainConfig, lr_factor, train
 from policies.diffusion import DiffusionConfig
 
-POLICY = DiffusionConfig(name="tiny", obs_keys=("robot0_eef_pos", "robot0_eef_quat"), down_dims=(16, 32),
-                         diffusion_step_embed_dim=16, sampler="ddim", num_inference_steps=2)  # fmt: skip
+POLICY = DiffusionConfig(
+    name="tiny",
+    obs_keys=("robot0_eef_pos", "robot0_eef_quat"),
+    down_dims=(16, 32),
+    diffusion_step_embed_dim=16,
+    sampler="ddim",
+    num_inference_steps=2,
+)
 
 
 def dataset(sources: tuple[str, ...]) -> WindowDataset:
@@ -25,23 +31,30 @@ def cfg(**train_kw) -> ExperimentConfig:
     tc = TrainConfig(
         steps=3, batch_size=8, lr_warmup_steps=1, log_every=1, num_threads=1, **train_kw
     )
-    return ExperimentConfig(POLICY, tc, DataConfig(mixture="weighted",
-                                                   weights={"human": 0.5, "autonomous": 0.5}))  # fmt: skip
+    return ExperimentConfig(
+        POLICY, tc, DataConfig(mixture="weighted", weights={"human": 0.5, "autonomous": 0.5})
+    )
 
 
 def test_finetune_records_its_parent(tmp_path):
     data = dataset(("human", "autonomous"))
     parent = train(cfg(), data, tmp_path / "a", progress=False).checkpoint
     path = tmp_path / "a" / "checkpoints" / f"{parent.version}.safetensors"
-    child = train(cfg(mode="finetune", init_checkpoint=str(path)), data, tmp_path / "b",
-                  progress=False).checkpoint  # fmt: skip
+    child = train(
+        cfg(mode="finetune", init_checkpoint=str(path)), data, tmp_path / "b", progress=False
+    ).checkpoint
     assert child.parents == (parent.version,) and child.step == 3
 
 
 def test_pretrain_then_finetune(tmp_path):
     seen = []
-    result = train(cfg(mode="pretrain_finetune", pretrain_steps=2), dataset(("human", "autonomous")),
-                   tmp_path, progress=False, log=lambda m: seen.append(m["charts/lr"]))  # fmt: skip
+    result = train(
+        cfg(mode="pretrain_finetune", pretrain_steps=2),
+        dataset(("human", "autonomous")),
+        tmp_path,
+        progress=False,
+        log=lambda m: seen.append(m["charts/lr"]),
+    )
     assert result.checkpoint.step == 5
     assert seen[2] == pytest.approx(0.0)  # warm-up restarts at the switch: step 0 of phase 2
     # the pre-trained weights are a checkpoint of their own, and the fine-tune's parent
@@ -50,13 +63,24 @@ def test_pretrain_then_finetune(tmp_path):
     assert pre["step"] == 2 and pre["parents"] == []
     final = json.loads((tmp_path / "checkpoints" / f"{result.checkpoint.version}.json").read_text())
     assert final["config"]["train"]["mode"] == "pretrain_finetune"
-    assert final["metrics"]["train/pretrain_steps"] == 2 and final["metrics"]["train/finetune_steps"] == 3
+    assert (
+        final["metrics"]["train/pretrain_steps"] == 2
+        and final["metrics"]["train/finetune_steps"] == 3
+    )
     with pytest.raises(ConfigError, match="pretrain_steps"):
-        train(cfg(mode="pretrain_finetune"), dataset(("human", "autonomous")), tmp_path / "y",
-              progress=False)  # fmt: skip
+        train(
+            cfg(mode="pretrain_finetune"),
+            dataset(("human", "autonomous")),
+            tmp_path / "y",
+            progress=False,
+        )
     with pytest.raises(ValueError, match="autonomous"):
-        train(cfg(mode="pretrain_finetune", pretrain_steps=2), dataset(("human",)), tmp_path / "x",
-              progress=False)  # fmt: skip
+        train(
+            cfg(mode="pretrain_finetune", pretrain_steps=2),
+            dataset(("human",)),
+            tmp_path / "x",
+            progress=False,
+        )
 
 
 def test_lr_schedule():
@@ -74,8 +98,11 @@ def test_resume_refuses_another_config(tmp_path):
 
 
 def test_weighted_mixture_with_an_empty_source_is_an_error(tmp_path):
-    with pytest.raises(ValueError, match=r"source 'autonomous' \(weight 0.5\) has no episodes.*"
-                                         r"data.sources = \['human', 'autonomous'\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"source 'autonomous' \(weight 0.5\) has no episodes.*"
+        r"data.sources = \['human', 'autonomous'\]",
+    ):
         train(cfg(), dataset(("human", "human")), tmp_path, progress=False)
     from learner.sampler import MixtureSampler
 

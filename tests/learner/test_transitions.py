@@ -14,11 +14,15 @@ L, TO, T, TA = 12, 2, 8, 4  # windows reach t_max = L - T + Ta + To - 2 = 8
 
 
 def episode(eid: str, success: bool | None, rewards: np.ndarray | None = None) -> Episode:
-    steps = StepBlock(t_ns=np.arange(L, dtype=np.int64), actions=np.zeros((L, 2), np.float32),
-                      obs={"x": np.arange(L, dtype=np.float32)[:, None]},
-                      rewards=rewards)  # fmt: skip
-    meta = EpisodeMeta(episode_id=eid, task="Lift", cell="c", source="autonomous", n_steps=L,
-                       env_success=success)  # fmt: skip
+    steps = StepBlock(
+        t_ns=np.arange(L, dtype=np.int64),
+        actions=np.zeros((L, 2), np.float32),
+        obs={"x": np.arange(L, dtype=np.float32)[:, None]},
+        rewards=rewards,
+    )
+    meta = EpisodeMeta(
+        episode_id=eid, task="Lift", cell="c", source="autonomous", n_steps=L, env_success=success
+    )
     return Episode(meta=meta, steps=steps)
 
 

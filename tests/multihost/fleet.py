@@ -30,8 +30,14 @@ PORT = 7447
 
 
 def child_env() -> dict[str, str]:
-    return dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1",
-                LP_NUM_THREADS="1", MKL_NUM_THREADS="1")  # fmt: skip
+    return dict(
+        os.environ,
+        PYTHONPATH=str(REPO),
+        PYTHONUNBUFFERED="1",
+        OMP_NUM_THREADS="1",
+        LP_NUM_THREADS="1",
+        MKL_NUM_THREADS="1",
+    )
 
 
 def autoil(*args: str) -> list[str]:
@@ -49,8 +55,9 @@ class Transport:
 
     def cell_flags(self, cell: str) -> list[str]:
         """Flags of the actor of ``cell``: its own identity where it has one (tls)."""
-        return self.client_flags(f"actor-{cell}" if self.name == "tls" and cell in CELL_IDENTITIES
-                                 else "actor")  # fmt: skip
+        return self.client_flags(
+            f"actor-{cell}" if self.name == "tls" and cell in CELL_IDENTITIES else "actor"
+        )
 
 
 CELL_IDENTITIES = ("cell-a", "cell-b")
@@ -62,23 +69,54 @@ def make_transport(name: str, lan: NetnsLan, secrets_dir: Path) -> Transport:
     router_ip = lan["router"].ip
     if name == "tls":
         cells = [a for cell in CELL_IDENTITIES for a in ("--cell", cell)]
-        res = subprocess.run([sys.executable, str(REPO / "broker_cfg" / "make_fleet_secrets.py"),
-                              "--out", str(secrets_dir), "--host", router_ip, *cells],
-                             capture_output=True, text=True)  # fmt: skip
+        res = subprocess.run(
+            [
+                sys.executable,
+                str(REPO / "broker_cfg" / "make_fleet_secrets.py"),
+                "--out",
+                str(secrets_dir),
+                "--host",
+                router_ip,
+                *cells,
+            ],
+            capture_output=True,
+            text=True,
+        )
         if res.returncode != 0:
             raise RuntimeError(res.stderr)
-        return Transport(name, ["--config", str(secrets_dir / "router.json5")],
-                         lambda role: ["--config", str(secrets_dir / f"client-{role}.json5")])  # fmt: skip
+        return Transport(
+            name,
+            ["--config", str(secrets_dir / "router.json5")],
+            lambda role: ["--config", str(secrets_dir / f"client-{role}.json5")],
+        )
     lan_client = str(REPO / "broker_cfg" / "lan-client.json5")
-    return Transport(name, ["--config", str(REPO / "broker_cfg" / "lan-router.json5")],
-                     lambda role: ["--config", lan_client, "--connect", f"tcp/{router_ip}:{PORT}"])  # fmt: skip
+    return Transport(
+        name,
+        ["--config", str(REPO / "broker_cfg" / "lan-router.json5")],
+        lambda role: ["--config", lan_client, "--connect", f"tcp/{router_ip}:{PORT}"],
+    )
 
 
-def actor_collector(cell: str, episodes: int, seed: int, spool: Path, flags: list[str]) -> list[str]:
+def actor_collector(
+    cell: str, episodes: int, seed: int, spool: Path, flags: list[str]
+) -> list[str]:
     """The scripted Lift demonstrator as one cell (low-dim observations)."""
-    return autoil("actor", "--cell", cell, "--env", "Lift", "--policy", "scripted",
-                  "--episodes", str(episodes), "--seed", str(seed), "--spool", str(spool),
-                  *flags)  # fmt: skip
+    return autoil(
+        "actor",
+        "--cell",
+        cell,
+        "--env",
+        "Lift",
+        "--policy",
+        "scripted",
+        "--episodes",
+        str(episodes),
+        "--seed",
+        str(seed),
+        "--spool",
+        str(spool),
+        *flags,
+    )
 
 
 COLLECTORS: dict[str, Callable[[str, int, int, Path, list[str]], list[str]]] = {
@@ -98,8 +136,14 @@ class Fleet:
     def log(self, name: str) -> Path:
         return self.work / f"{name}.log"
 
-    def start(self, name: str, host: Host, argv: list[str], ready: str | None = None,
-              timeout_s: float = 60.0) -> subprocess.Popen:  # fmt: skip
+    def start(
+        self,
+        name: str,
+        host: Host,
+        argv: list[str],
+        ready: str | None = None,
+        timeout_s: float = 60.0,
+    ) -> subprocess.Popen:
         proc = host.popen(argv, self.log(name), env=child_env(), cwd=REPO)
         self.procs[name] = proc
         if ready is not None:
@@ -126,18 +170,27 @@ class Fleet:
         root = self.work / "store"
         pub = self.work / "secrets" / "checkpoint-signing.pub"  # tls: the store keeps only signed
         keyed = ["--set", f'store.checkpoint_public_key="{pub}"'] if t.name == "tls" else []
-        self.start("store", self.lan["store"],
-                   autoil("store", "--root", str(root), *t.client_flags("store"), *keyed),
-                   "serving")  # fmt: skip
+        self.start(
+            "store",
+            self.lan["store"],
+            autoil("store", "--root", str(root), *t.client_flags("store"), *keyed),
+            "serving",
+        )
         if success:
-            self.start("success", self.lan["store"], autoil("success", *t.client_flags("success")),
-                       "tagging")  # fmt: skip
+            self.start(
+                "success",
+                self.lan["store"],
+                autoil("success", *t.client_flags("success")),
+                "tagging",
+            )
         return root
 
-    def start_collector(self, host: str, cell: str, episodes: int, seed: int,
-                        kind: str = "actor") -> subprocess.Popen:  # fmt: skip
-        argv = COLLECTORS[kind](cell, episodes, seed, self.work / f"spool-{cell}",
-                                self.transport.cell_flags(cell))  # fmt: skip
+    def start_collector(
+        self, host: str, cell: str, episodes: int, seed: int, kind: str = "actor"
+    ) -> subprocess.Popen:
+        argv = COLLECTORS[kind](
+            cell, episodes, seed, self.work / f"spool-{cell}", self.transport.cell_flags(cell)
+        )
         return self.start(cell, self.lan[host], argv)
 
     def episodes_reported(self, cell: str) -> list[str]:
@@ -163,14 +216,24 @@ class Fleet:
 
 def store_listing(root: Path) -> list[dict]:
     """``autoil episodes list --json`` of a store root (read offline)."""
-    res = subprocess.run(autoil("episodes", "list", "--root", str(root), "--json"), cwd=REPO,
-                         env=child_env(), capture_output=True, text=True)  # fmt: skip
+    res = subprocess.run(
+        autoil("episodes", "list", "--root", str(root), "--json"),
+        cwd=REPO,
+        env=child_env(),
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     return [json.loads(line) for line in res.stdout.splitlines() if line.startswith("{")]
 
 
 def store_verify(root: Path) -> str:
-    res = subprocess.run(autoil("episodes", "verify", "--root", str(root)), cwd=REPO,
-                         env=child_env(), capture_output=True, text=True)  # fmt: skip
+    res = subprocess.run(
+        autoil("episodes", "verify", "--root", str(root)),
+        cwd=REPO,
+        env=child_env(),
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     return res.stdout

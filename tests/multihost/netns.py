@@ -8,7 +8,8 @@ on a veth pair plugged into one bridge (a LAN switch). Needs root and ``ip`` (ip
     net.destroy()             # removes every namespace, veth and the bridge; idempotent
 
 Namespaces are named ``aimh<pid>x<lan>-<host>`` (the creating process and a random LAN id), links
-``aimh<lan>br`` / ``aimh<lan>p<i>``; :func:`sweep_stale` removes what a killed run left behind. Also a small command line for trying the deploy guide by hand::
+``aimh<lan>br`` / ``aimh<lan>p<i>``; :func:`sweep_stale` removes what a killed run left behind.
+Also a small command line for trying the deploy guide by hand::
 
     python -m tests.multihost.netns up router store actor-a    # prints NAME IP NAMESPACE
     ip netns exec <NAMESPACE> <command>
@@ -71,14 +72,20 @@ class Host:
     def run(self, argv: Sequence[str], **kw: object) -> subprocess.CompletedProcess:
         return subprocess.run(self.cmd(argv), capture_output=True, text=True, **kw)  # type: ignore[call-overload]
 
-    def popen(self, argv: Sequence[str], log: Path, env: dict[str, str] | None = None,
-              cwd: Path | None = None) -> subprocess.Popen:  # fmt: skip
+    def popen(
+        self,
+        argv: Sequence[str],
+        log: Path,
+        env: dict[str, str] | None = None,
+        cwd: Path | None = None,
+    ) -> subprocess.Popen:
         """Start ``argv`` in the namespace, stdout and stderr to ``log``. ``ip netns exec``
         execs the command, so the Popen's pid is the command's own."""
         f = log.open("w")
         try:
-            return subprocess.Popen(self.cmd(argv), stdout=f, stderr=subprocess.STDOUT,
-                                    env=env, cwd=cwd, text=True)  # fmt: skip
+            return subprocess.Popen(
+                self.cmd(argv), stdout=f, stderr=subprocess.STDOUT, env=env, cwd=cwd, text=True
+            )
         finally:
             f.close()
 
@@ -175,7 +182,7 @@ def sweep_stale(everything: bool = False) -> int:
     res = _ip("-o", "link", "show", check=False)
     for line in res.stdout.splitlines():
         name = line.split(":")[1].strip().split("@")[0] if ":" in line else ""
-        if name.startswith(PREFIX) and (everything or name[len(PREFIX):][:4] in lans):
+        if name.startswith(PREFIX) and (everything or name[len(PREFIX) :][:4] in lans):
             _ip("link", "del", name, check=False)
     return removed
 

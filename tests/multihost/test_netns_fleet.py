@@ -40,8 +40,18 @@ def _wait_episodes(fleet: Fleet, cell: str, n: int, timeout_s: float) -> None:
 
 
 @pytest.mark.multihost
-@pytest.mark.parametrize("transport", ["tls", pytest.param("tcp", marks=pytest.mark.skipif(
-    not LONG, reason="plain-TCP variant: make test-multihost (AUTOIL_MULTIHOST_LONG=1)"))])
+@pytest.mark.parametrize(
+    "transport",
+    [
+        "tls",
+        pytest.param(
+            "tcp",
+            marks=pytest.mark.skipif(
+                not LONG, reason="plain-TCP variant: make test-multihost (AUTOIL_MULTIHOST_LONG=1)"
+            ),
+        ),
+    ],
+)
 def test_cut_actor_link_loses_no_episode(fleet_factory, transport: str) -> None:
     fleet: Fleet = fleet_factory(transport)
     root = fleet.start_services(success=True)

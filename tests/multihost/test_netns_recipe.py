@@ -23,15 +23,29 @@ def test_tiny_recipe_across_hosts(fleet_factory, transport: str) -> None:
     fleet.start_services(success=True)
     t = fleet.transport
     # a secure fleet requires signed checkpoints: the key make_fleet_secrets.py made
-    sign = (["--set", f'learner.signing_key="{fleet.work / "secrets" / "checkpoint-signing.key"}"']
-            if transport == "tls" else [])  # fmt: skip
+    sign = (
+        ["--set", f'learner.signing_key="{fleet.work / "secrets" / "checkpoint-signing.key"}"']
+        if transport == "tls"
+        else []
+    )
     # one learner per policy the recipe trains: A (pi_0, [policy]) and B ([policy_b], rounds
     # >= 1); the conductor checks both are there before its first stage
     for name, variant in (("learner", []), ("learner-b", ["--variant", "b", "--id", "learner-b"])):
-        fleet.start(name, fleet.lan["store"],
-                    autoil("learner", "--config", str(TINY), *variant, "--work-dir",
-                           str(fleet.work / name), *t.client_flags("learner"), *sign),
-                    "serving")  # fmt: skip
+        fleet.start(
+            name,
+            fleet.lan["store"],
+            autoil(
+                "learner",
+                "--config",
+                str(TINY),
+                *variant,
+                "--work-dir",
+                str(fleet.work / name),
+                *t.client_flags("learner"),
+                *sign,
+            ),
+            "serving",
+        )
     if transport == "tls":  # one identity per role: cells actor, reset service reset, us operator
         bus = ["--fleet-secrets", str(fleet.work / "secrets")]
         router = f"tls/{fleet.lan['router'].ip}:7447"
@@ -40,8 +54,11 @@ def test_tiny_recipe_across_hosts(fleet_factory, transport: str) -> None:
         bus = ["--zenoh-config", flags[flags.index("--config") + 1]]
         router = flags[flags.index("--connect") + 1]
     out = fleet.work / "run"
-    run = fleet.start("run", fleet.lan["actor-a"],
-                      autoil("run", str(TINY), "--out", str(out), "--connect", router, *bus))
+    run = fleet.start(
+        "run",
+        fleet.lan["actor-a"],
+        autoil("run", str(TINY), "--out", str(out), "--connect", router, *bus),
+    )
     assert run.wait(timeout=600) == 0, fleet.tail("run", 6000)
     rep = json.loads((out / "report.json").read_text())
     assert [p["round"] for p in rep["policies"]] == [0, 1]

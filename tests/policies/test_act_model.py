@@ -8,9 +8,17 @@ import torch
 
 from policies.act.model import ACTModel, ACTModelConfig, act_loss, sinusoid_1d, sinusoid_2d
 
-TINY = ACTModelConfig(chunk_size=6, dim_model=32, n_heads=4, dim_feedforward=64,
-                      n_encoder_layers=2, n_decoder_layers=3, n_vae_encoder_layers=2,
-                      latent_dim=8, dropout=0.0)  # fmt: skip
+TINY = ACTModelConfig(
+    chunk_size=6,
+    dim_model=32,
+    n_heads=4,
+    dim_feedforward=64,
+    n_encoder_layers=2,
+    n_decoder_layers=3,
+    n_vae_encoder_layers=2,
+    latent_dim=8,
+    dropout=0.0,
+)
 
 
 def _batch(n: int, seed: int = 0):
@@ -52,8 +60,9 @@ def test_the_kl_term_is_in_the_loss_and_trains_the_encoder():
     state, actions = _batch(16)
     pred, dist = model(state, actions=actions)
     loss, parts = act_loss(pred, actions, None, dist, kl_weight=10.0)
-    assert parts["kl"] > 0 and loss.item() == pytest.approx(parts["l1"] + 10.0 * parts["kl"],
-                                                            rel=1e-5)  # fmt: skip
+    assert parts["kl"] > 0 and loss.item() == pytest.approx(
+        parts["l1"] + 10.0 * parts["kl"], rel=1e-5
+    )
     loss.backward()
     assert model.vae_out.weight.grad.abs().sum() > 0  # the CVAE encoder learns
     assert model.vae_action.weight.grad.abs().sum() > 0
@@ -107,9 +116,17 @@ def test_padded_steps_do_not_count():
 
 def test_cameras_become_tokens():
     torch.manual_seed(0)
-    cfg = ACTModelConfig(chunk_size=4, dim_model=32, n_heads=4, dim_feedforward=64,
-                         n_encoder_layers=1, n_decoder_layers=1, n_vae_encoder_layers=1,
-                         latent_dim=4, dropout=0.0)  # fmt: skip
+    cfg = ACTModelConfig(
+        chunk_size=4,
+        dim_model=32,
+        n_heads=4,
+        dim_feedforward=64,
+        n_encoder_layers=1,
+        n_decoder_layers=1,
+        n_vae_encoder_layers=1,
+        latent_dim=4,
+        dropout=0.0,
+    )
     model = ACTModel(cfg, state_dim=3, action_dim=2, image_keys=("agentview_image",)).eval()
     images = {"agentview_image": torch.rand(2, 3, 48, 64) * 2 - 1}
     state = torch.randn(2, 3)

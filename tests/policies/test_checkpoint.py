@@ -9,9 +9,14 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from policies.checkpoint import (
-    CheckpointError, ChecksumMismatch, SpecMismatch, check_spec, load_bytes, load_checkpoint,
+    CheckpointError,
+    ChecksumMismatch,
+    SpecMismatch,
+    check_spec,
+    load_bytes,
+    load_checkpoint,
     save_checkpoint,
-)  # fmt: skip
+)
 from policies.diffusion.normalizer import MissingStats
 from policies.runtime import DiffusionRuntime
 from tests.policies.tiny import SPEC, obs_batch, tiny_policy
@@ -20,16 +25,31 @@ from tests.policies.tiny import SPEC, obs_batch, tiny_policy
 @pytest.fixture
 def saved(tmp_path):
     policy = tiny_policy().eval()
-    meta = save_checkpoint(tmp_path, policy, step=7, config={"train": {"steps": 7}},
-                           parents=("p0",), metrics={"losses/train": 0.5})  # fmt: skip
+    meta = save_checkpoint(
+        tmp_path,
+        policy,
+        step=7,
+        config={"train": {"steps": 7}},
+        parents=("p0",),
+        metrics={"losses/train": 0.5},
+    )
     return policy, meta, tmp_path / f"{meta.version}.safetensors"
 
 
 def test_round_trip_is_bit_identical(saved):
     policy, meta, path = saved
     sidecar = json.loads(path.with_suffix(".json").read_text())
-    for key in ("policy", "version", "sha256", "n_parameters", "spec", "config", "step", "parents",
-                "metrics"):  # fmt: skip
+    for key in (
+        "policy",
+        "version",
+        "sha256",
+        "n_parameters",
+        "spec",
+        "config",
+        "step",
+        "parents",
+        "metrics",
+    ):
         assert key in sidecar
     assert sidecar["n_parameters"] == sum(p.numel() for p in policy.model.parameters())
     assert sidecar["spec"]["obs"]["object"] == {"shape": [10], "dtype": "float32"}

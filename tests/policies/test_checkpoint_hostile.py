@@ -14,16 +14,28 @@ from hypothesis import strategies as st
 from safetensors.numpy import save as np_save
 
 from policies.checkpoint import (
-    CheckpointError, NotACheckpoint, load_bytes, load_checkpoint, meta_of_bytes, save_checkpoint,
-)  # fmt: skip
+    CheckpointError,
+    NotACheckpoint,
+    load_bytes,
+    load_checkpoint,
+    meta_of_bytes,
+)
 from replay_store.blobs import check_safetensors
 from replay_store.errors import StoreError
 from tests.policies.tiny import tiny_run
 
 GOOD_META = {
-    "format": "autoil-checkpoint", "format_version": 1, "policy": "p", "algorithm": "diffusion",
-    "spec": {}, "config": {}, "step": 1, "parents": [], "metrics": {}, "n_parameters": 0,
-}  # fmt: skip
+    "format": "autoil-checkpoint",
+    "format_version": 1,
+    "policy": "p",
+    "algorithm": "diffusion",
+    "spec": {},
+    "config": {},
+    "step": 1,
+    "parents": [],
+    "metrics": {},
+    "n_parameters": 0,
+}
 
 
 def raw_file(header: object, tail: bytes = b"") -> bytes:
@@ -32,38 +44,69 @@ def raw_file(header: object, tail: bytes = b"") -> bytes:
 
 
 def with_meta(meta: object) -> bytes:
-    return raw_file({"__metadata__": {"autoil": meta if isinstance(meta, str) else json.dumps(meta)}})
+    return raw_file(
+        {"__metadata__": {"autoil": meta if isinstance(meta, str) else json.dumps(meta)}}
+    )
 
 
 def without(key: str) -> dict:
     return {k: v for k, v in GOOD_META.items() if k != key}
 
 
-@pytest.mark.parametrize(("blob", "words"), [
-    pytest.param(b"", "shorter than a header", id="empty"),
-    pytest.param(struct.pack("<Q", 2**64 - 1) + b"{}", "runs past", id="header-length-u64-max"),
-    pytest.param(raw_file(b"[" * 100_000 + b"]" * 100_000), "not JSON", id="header-nested-deep"),
-    pytest.param(raw_file(b"\xff\xfe"), "not JSON", id="header-not-utf8"),
-    pytest.param(raw_file([1, 2]), "not a JSON object", id="header-a-list"),
-    pytest.param(raw_file({"__metadata__": 5}), "without autoil's policy metadata", id="metadata-an-int"),
-    pytest.param(raw_file({"w": {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]}}, b"\0" * 4),
-                 "without autoil's policy metadata", id="foreign-safetensors"),
-    pytest.param(with_meta("not json"), "is not JSON", id="meta-not-json"),
-    pytest.param(with_meta("[" * 100_000 + "]" * 100_000), "is not JSON", id="meta-nested-deep"),
-    pytest.param(with_meta([1]), "not a JSON object", id="meta-a-list"),
-    pytest.param(with_meta({**GOOD_META, "format_version": 2}), "unsupported", id="meta-v2"),
-    pytest.param(with_meta(without("policy")), "lacks 'policy'", id="meta-missing-policy"),
-    pytest.param(with_meta(without("spec")), "lacks 'spec'", id="meta-missing-spec"),
-    pytest.param(with_meta({**GOOD_META, "step": "7"}), "'step' must be int", id="meta-step-str"),
-    pytest.param(with_meta({**GOOD_META, "step": True}), "'step' must be int", id="meta-step-bool"),
-    pytest.param(with_meta({**GOOD_META, "step": -1}), "step must be >= 0", id="meta-step-negative"),
-    pytest.param(with_meta({**GOOD_META, "parents": 3}), "'parents' must be list", id="meta-parents-int"),
-    pytest.param(with_meta({**GOOD_META, "parents": [3]}), "parents strings", id="meta-parent-int"),
-    pytest.param(with_meta({**GOOD_META, "metrics": {"a": "x"}}), "numbers", id="meta-metric-str"),
-    pytest.param(with_meta({**GOOD_META, "spec": {"obs": {"a": {"shape": [1e309], "dtype": "f"}}}}),
-                 "bad spec", id="spec-dim-infinite"),
-    pytest.param(with_meta({**GOOD_META, "spec": {"obs": []}}), "bad spec", id="spec-obs-a-list"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("blob", "words"),
+    [
+        pytest.param(b"", "shorter than a header", id="empty"),
+        pytest.param(struct.pack("<Q", 2**64 - 1) + b"{}", "runs past", id="header-length-u64-max"),
+        pytest.param(
+            raw_file(b"[" * 100_000 + b"]" * 100_000), "not JSON", id="header-nested-deep"
+        ),
+        pytest.param(raw_file(b"\xff\xfe"), "not JSON", id="header-not-utf8"),
+        pytest.param(raw_file([1, 2]), "not a JSON object", id="header-a-list"),
+        pytest.param(
+            raw_file({"__metadata__": 5}), "without autoil's policy metadata", id="metadata-an-int"
+        ),
+        pytest.param(
+            raw_file({"w": {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]}}, b"\0" * 4),
+            "without autoil's policy metadata",
+            id="foreign-safetensors",
+        ),
+        pytest.param(with_meta("not json"), "is not JSON", id="meta-not-json"),
+        pytest.param(
+            with_meta("[" * 100_000 + "]" * 100_000), "is not JSON", id="meta-nested-deep"
+        ),
+        pytest.param(with_meta([1]), "not a JSON object", id="meta-a-list"),
+        pytest.param(with_meta({**GOOD_META, "format_version": 2}), "unsupported", id="meta-v2"),
+        pytest.param(with_meta(without("policy")), "lacks 'policy'", id="meta-missing-policy"),
+        pytest.param(with_meta(without("spec")), "lacks 'spec'", id="meta-missing-spec"),
+        pytest.param(
+            with_meta({**GOOD_META, "step": "7"}), "'step' must be int", id="meta-step-str"
+        ),
+        pytest.param(
+            with_meta({**GOOD_META, "step": True}), "'step' must be int", id="meta-step-bool"
+        ),
+        pytest.param(
+            with_meta({**GOOD_META, "step": -1}), "step must be >= 0", id="meta-step-negative"
+        ),
+        pytest.param(
+            with_meta({**GOOD_META, "parents": 3}), "'parents' must be list", id="meta-parents-int"
+        ),
+        pytest.param(
+            with_meta({**GOOD_META, "parents": [3]}), "parents strings", id="meta-parent-int"
+        ),
+        pytest.param(
+            with_meta({**GOOD_META, "metrics": {"a": "x"}}), "numbers", id="meta-metric-str"
+        ),
+        pytest.param(
+            with_meta({**GOOD_META, "spec": {"obs": {"a": {"shape": [1e309], "dtype": "f"}}}}),
+            "bad spec",
+            id="spec-dim-infinite",
+        ),
+        pytest.param(
+            with_meta({**GOOD_META, "spec": {"obs": []}}), "bad spec", id="spec-obs-a-list"
+        ),
+    ],
+)
 def test_hostile_header_gives_checkpoint_error_in_words(blob: bytes, words: str) -> None:
     with pytest.raises(CheckpointError, match=words):
         meta_of_bytes(blob)
@@ -72,12 +115,20 @@ def test_hostile_header_gives_checkpoint_error_in_words(blob: bytes, words: str)
 
 
 @settings(max_examples=200, deadline=None, suppress_health_check=list(HealthCheck))
-@given(key=st.sampled_from(sorted(GOOD_META)),
-       value=st.one_of(st.none(), st.booleans(), st.integers(-(2**70), 2**70), st.text(max_size=8),
-                       st.floats(), st.lists(st.integers(), max_size=3),
-                       st.dictionaries(st.text(max_size=4), st.integers(), max_size=2)),
-       drop=st.booleans())  # fmt: skip
-def test_any_metadata_field_value_gives_checkpoint_error_or_meta(key, value, drop) -> None:  # noqa: ANN001
+@given(
+    key=st.sampled_from(sorted(GOOD_META)),
+    value=st.one_of(
+        st.none(),
+        st.booleans(),
+        st.integers(-(2**70), 2**70),
+        st.text(max_size=8),
+        st.floats(),
+        st.lists(st.integers(), max_size=3),
+        st.dictionaries(st.text(max_size=4), st.integers(), max_size=2),
+    ),
+    drop=st.booleans(),
+)
+def test_any_metadata_field_value_gives_checkpoint_error_or_meta(key, value, drop) -> None:
     meta = copy.deepcopy(GOOD_META)
     if drop:
         del meta[key]

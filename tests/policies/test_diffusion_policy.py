@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 import torch
 
+from bus.messages import PolicySpec, TensorSpec
 from policies.diffusion import DiffusionConfig, DiffusionPolicy
 from policies.diffusion.ema import EMA
 from policies.diffusion.normalizer import LinearNormalizer, MissingStats, fit_limits
 from policies.diffusion.scheduler import NoiseScheduler, make_betas
 from policies.diffusion.vision import ImageEncoder, crop
-from bus.messages import PolicySpec, TensorSpec
 from tests.policies.tiny import CONFIG, SPEC, obs_batch, tiny_policy
 
 
@@ -103,17 +103,30 @@ def test_image_encoder_and_crop():
 
 
 def test_image_policy_shapes():
-    spec = PolicySpec(obs={"agentview_image": TensorSpec((84, 84, 3), "uint8"),
-                           "robot0_eef_pos": TensorSpec((3,), "float32")}, action_dim=7)  # fmt: skip
-    cfg = DiffusionConfig(obs_keys=("robot0_eef_pos",), cameras=("agentview",), down_dims=(16, 32),
-                          diffusion_step_embed_dim=16, num_inference_steps=2, sampler="ddim")  # fmt: skip
+    spec = PolicySpec(
+        obs={
+            "agentview_image": TensorSpec((84, 84, 3), "uint8"),
+            "robot0_eef_pos": TensorSpec((3,), "float32"),
+        },
+        action_dim=7,
+    )
+    cfg = DiffusionConfig(
+        obs_keys=("robot0_eef_pos",),
+        cameras=("agentview",),
+        down_dims=(16, 32),
+        diffusion_step_embed_dim=16,
+        num_inference_steps=2,
+        sampler="ddim",
+    )
     policy = DiffusionPolicy(cfg, spec)
     policy.normalizer.fit(
         {"robot0_eef_pos": np.random.randn(10, 3), "action": np.random.randn(10, 7)}
     )
     assert policy.model.diffusion_step_encoder[1].in_features == 16
-    obs = {"agentview_image": torch.randint(0, 256, (2, 2, 84, 84, 3), dtype=torch.uint8),
-           "robot0_eef_pos": torch.randn(2, 2, 3)}  # fmt: skip
+    obs = {
+        "agentview_image": torch.randint(0, 256, (2, 2, 84, 84, 3), dtype=torch.uint8),
+        "robot0_eef_pos": torch.randn(2, 2, 3),
+    }
     loss = policy.compute_loss({"obs": obs, "action": torch.rand(2, 16, 7)})
     loss.backward()
     assert policy.obs_encoder.output_dim == 64 + 3

@@ -10,13 +10,20 @@ import numpy as np
 import pytest
 import torch
 
+from autoil.commands.eval_cmd import parse_overrides
 from bus.config import ConfigError
 from bus.messages import EpisodeMeta, StepBlock
 from episodes.format import Episode
 from learner.dataset import WindowDataset
-from learner.train import TrainConfig, load_experiment, make_optimizer, next_batch, train
-from learner.train import to_torch, with_steps
-from autoil.eval_cmd import parse_overrides
+from learner.train import (
+    TrainConfig,
+    load_experiment,
+    make_optimizer,
+    next_batch,
+    to_torch,
+    train,
+    with_steps,
+)
 from policies.algorithms import algorithm_of, set_inference
 from policies.checkpoint import load_checkpoint
 from policies.diffusion import DiffusionConfig, DiffusionPolicy
@@ -26,9 +33,19 @@ from policies.runtime import DiffusionRuntime
 
 L, TO, T, TA = 12, 2, 8, 4
 """Episode length; To, T, Ta of every tiny policy here."""
-TINY = {"obs_keys": ("robot0_eef_pos",), "n_obs_steps": TO, "horizon": T, "n_action_steps": TA,
-        "down_dims": (8, 16), "diffusion_step_embed_dim": 8, "n_groups": 4, "sampler": "ddim",
-        "num_inference_steps": 4, "critic_hidden": (64, 64), "num_samples": 4}  # fmt: skip
+TINY = {
+    "obs_keys": ("robot0_eef_pos",),
+    "n_obs_steps": TO,
+    "horizon": T,
+    "n_action_steps": TA,
+    "down_dims": (8, 16),
+    "diffusion_step_embed_dim": 8,
+    "n_groups": 4,
+    "sampler": "ddim",
+    "num_inference_steps": 4,
+    "critic_hidden": (64, 64),
+    "num_samples": 4,
+}
 CPU = torch.device("cpu")
 
 
@@ -39,10 +56,17 @@ def episode(episode_id: str, start: np.ndarray, good: bool, success: bool) -> Ep
     actions[:, 0] = 0.8 if good else -0.8
     moved = np.concatenate([np.zeros((1, 3)), np.pad(actions[:-1], ((0, 0), (0, 1)))])
     pos = (start + 0.25 * np.cumsum(moved, axis=0)).astype(np.float32)
-    steps = StepBlock(t_ns=np.arange(L, dtype=np.int64) * 50_000_000, actions=actions,
-                      obs={"robot0_eef_pos": pos})  # fmt: skip
-    meta = EpisodeMeta(episode_id=episode_id, task="Lift", cell="cell-0", source="autonomous",
-                       n_steps=L, env_success=success)  # fmt: skip
+    steps = StepBlock(
+        t_ns=np.arange(L, dtype=np.int64) * 50_000_000, actions=actions, obs={"robot0_eef_pos": pos}
+    )
+    meta = EpisodeMeta(
+        episode_id=episode_id,
+        task="Lift",
+        cell="cell-0",
+        source="autonomous",
+        n_steps=L,
+        env_success=success,
+    )
     return Episode(meta=meta, steps=steps)
 
 
@@ -50,8 +74,11 @@ def dataset(flip: bool = False, n_starts: int = 16) -> WindowDataset:
     """From each of ``n_starts`` start states a good and a bad episode; the good one succeeds
     (``flip``: the bad one does)."""
     starts = np.random.default_rng(0).uniform(-0.2, 0.2, (n_starts, 3))
-    eps = [episode(f"e{i}-{int(good)}", s, good, good != flip)
-           for i, s in enumerate(starts) for good in (True, False)]  # fmt: skip
+    eps = [
+        episode(f"e{i}-{int(good)}", s, good, good != flip)
+        for i, s in enumerate(starts)
+        for good in (True, False)
+    ]
     return WindowDataset(eps, ("robot0_eef_pos",), T, TO, TA)
 
 
@@ -107,19 +134,34 @@ def test_critic_ranks_the_successful_chunks_above_the_failed_ones():
 
 
 def test_idql_trains_checkpoints_loads_and_picks_the_best_proposal(tmp_path):
-    table = {"algorithm": "idql", "name": "idql-tiny", **{k: list(v) if isinstance(v, tuple)
-             else v for k, v in TINY.items()}, "critic_hidden": [32, 32]}  # fmt: skip
-    cfg = load_experiment({"policy": table, "data": {"autonomous_filter": "all"},
-                           "train": {"steps": 4, "batch_size": 16, "lr_warmup_steps": 1,
-                                     "log_every": 2, "num_threads": 1}})  # fmt: skip
+    table = {
+        "algorithm": "idql",
+        "name": "idql-tiny",
+        **{k: list(v) if isinstance(v, tuple) else v for k, v in TINY.items()},
+        "critic_hidden": [32, 32],
+    }
+    cfg = load_experiment(
+        {
+            "policy": table,
+            "data": {"autonomous_filter": "all"},
+            "train": {
+                "steps": 4,
+                "batch_size": 16,
+                "lr_warmup_steps": 1,
+                "log_every": 2,
+                "num_threads": 1,
+            },
+        }
+    )
     assert isinstance(cfg.policy, IDQLConfig) and algorithm_of(cfg.policy) == "idql"
     ds = dataset(n_starts=4)
     result = train(cfg, ds, tmp_path / "run", progress=False)
     meta, m = result.checkpoint, result.metrics
     assert meta.algorithm == "idql" and meta.spec.algorithm == "idql" and meta.step == 4
     # each loss term logged beside the sum (whether actor and critic have flattened)
-    assert m["losses/train"] == pytest.approx(m["losses/actor"] + m["losses/v"] + m["losses/q"],
-                                              rel=1e-5)  # fmt: skip
+    assert m["losses/train"] == pytest.approx(
+        m["losses/actor"] + m["losses/v"] + m["losses/q"], rel=1e-5
+    )
     path = tmp_path / "run" / "checkpoints" / f"{meta.version}.safetensors"
     sidecar = json.loads(path.with_suffix(".json").read_text())
     assert sidecar["config"]["policy"]["algorithm"] == "idql"
@@ -146,26 +188,32 @@ def test_idql_trains_checkpoints_loads_and_picks_the_best_proposal(tmp_path):
     object.__setattr__(policy.config, "temperature", 1e-6)
     torch.testing.assert_close(policy.predict_action(obs, torch.Generator().manual_seed(7)), a)
     object.__setattr__(policy.config, "temperature", 100.0)
-    picks = {tuple(policy.select(scores, torch.Generator().manual_seed(s)).tolist())
-             for s in range(20)}  # fmt: skip
+    picks = {
+        tuple(policy.select(scores, torch.Generator().manual_seed(s)).tolist()) for s in range(20)
+    }
     assert len(picks) > 1 and all(0 <= i < 4 for p in picks for i in p)
     # autoil eval --set: K = 1 is the actor alone; only inference fields, each validated
     set_inference(policy, {"num_samples": "1", "selection": "greedy"})
     assert policy.config.num_samples == 1 and policy.config.temperature == 100.0
-    torch.testing.assert_close(policy.predict_action(obs, torch.Generator().manual_seed(7)),
-                               DiffusionPolicy.predict_action(policy, obs,
-                                                              torch.Generator().manual_seed(7)))  # fmt: skip
-    for bad, match in (({"horizon": "8"}, "cannot be set at inference"),
-                       ({"num_samples": "0"}, "num_samples must be >= 1"),
-                       ({"num_samples": "two"}, "is not a valid int"),
-                       ({"selection": "best"}, "selection must be one of")):  # fmt: skip
+    torch.testing.assert_close(
+        policy.predict_action(obs, torch.Generator().manual_seed(7)),
+        DiffusionPolicy.predict_action(policy, obs, torch.Generator().manual_seed(7)),
+    )
+    for bad, match in (
+        ({"horizon": "8"}, "cannot be set at inference"),
+        ({"num_samples": "0"}, "num_samples must be >= 1"),
+        ({"num_samples": "two"}, "is not a valid int"),
+        ({"selection": "best"}, "selection must be one of"),
+    ):
         with pytest.raises(ValueError, match=match):
             set_inference(policy, bad)
     assert policy.config.num_samples == 1  # a refused change leaves the config as it was
     with pytest.raises(ValueError, match="settable: none"):
         set_inference(DiffusionPolicy(policy.config, policy.spec), {"num_samples": "2"})
     assert parse_overrides(["num_samples=1", " selection = softmax"]) == {
-        "num_samples": "1", "selection": "softmax"}
+        "num_samples": "1",
+        "selection": "softmax",
+    }
     for bad in (["num_samples"], ["=1"], ["k=1", "k=2"]):
         with pytest.raises(ValueError, match="--set"):
             parse_overrides(bad)
@@ -230,27 +278,31 @@ def test_transitions_reach_idql_batches_only():
     ids = np.arange(8)
     idql = next_batch(ds, ids, tiny_policy(ds), CPU)
     assert {"reward_step", "bootstrap_steps", "done", "valid", "next_obs"} <= set(idql)
-    dp_config = DiffusionConfig(**{k: v for k, v in TINY.items()
-                                   if k not in ("critic_hidden", "num_samples")})  # fmt: skip
+    dp_config = DiffusionConfig(
+        **{k: v for k, v in TINY.items() if k not in ("critic_hidden", "num_samples")}
+    )
     plain = next_batch(ds, ids, DiffusionPolicy(dp_config, ds.spec()), CPU)
     assert set(plain) == {"obs", "action"}
     with pytest.raises(KeyError, match="transition_batch"):
         tiny_policy(ds).compute_loss(to_torch(ds.batch(ids), CPU))
 
 
-@pytest.mark.parametrize("key, value, match", [
-    ("selection", "best", "is not one of"),
-    ("expectile", 0.0, r"expectile must lie in \(0, 1\)"),
-    ("expectile", 1.0, r"expectile must lie in \(0, 1\)"),
-    ("expectile", 1.5, r"expectile must lie in \(0, 1\)"),
-    ("num_samples", 0, "num_samples must be >= 1"),
-    ("temperature", 0.0, "temperature must be > 0"),
-    ("discount", 0.0, r"discount must lie in \(0, 1\]"),
-    ("target_update", 0.0, r"target_update must lie in \(0, 1\]"),
-    ("critic_hidden", [], "critic_hidden must be positive widths"),
-    ("cameras", ["agentview"], "low-dim observations only"),
-    ("num_inference_steps", 0, "num_inference_steps must lie in"),  # Diffusion Policy's checks
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "key, value, match",
+    [
+        ("selection", "best", "is not one of"),
+        ("expectile", 0.0, r"expectile must lie in \(0, 1\)"),
+        ("expectile", 1.0, r"expectile must lie in \(0, 1\)"),
+        ("expectile", 1.5, r"expectile must lie in \(0, 1\)"),
+        ("num_samples", 0, "num_samples must be >= 1"),
+        ("temperature", 0.0, "temperature must be > 0"),
+        ("discount", 0.0, r"discount must lie in \(0, 1\]"),
+        ("target_update", 0.0, r"target_update must lie in \(0, 1\]"),
+        ("critic_hidden", [], "critic_hidden must be positive widths"),
+        ("cameras", ["agentview"], "low-dim observations only"),
+        ("num_inference_steps", 0, "num_inference_steps must lie in"),  # Diffusion Policy's checks
+    ],
+)
 def test_bad_idql_tables_are_clear_errors(key, value, match):
     with pytest.raises(ConfigError, match=match):
         load_experiment({"policy": {"algorithm": "idql", key: value}})

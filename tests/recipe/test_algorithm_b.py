@@ -48,8 +48,14 @@ def _config(tmp_path: Path, extra: str = ACT_B, mode: str = "scratch") -> Path:
 
 
 def test_each_learner_reads_its_own_tables() -> None:
-    data = {"policy": {"name": "a"}, "train": {"steps": 5, "lr": 1e-3}, "data": {"mixture": "aggregate"},
-            "policy_b": {"name": "b", "algorithm": "act"}, "train_b": {"steps": 9}, "recipe": {}}
+    data = {
+        "policy": {"name": "a"},
+        "train": {"steps": 5, "lr": 1e-3},
+        "data": {"mixture": "aggregate"},
+        "policy_b": {"name": "b", "algorithm": "act"},
+        "train_b": {"steps": 9},
+        "recipe": {},
+    }
     assert experiment_tables(data) == {k: data[k] for k in ("policy", "train", "data")}
     b = experiment_tables(data, "b")
     assert b["policy"] == data["policy_b"] and b["data"] == data["data"]
@@ -71,14 +77,18 @@ def test_rounds_after_the_first_use_b(tmp_path: Path) -> None:
     assert without.state.config_hash != c.state.config_hash  # B is part of what a resume checks
 
 
-@pytest.mark.parametrize(("extra", "mode", "message"), [
-    (ACT_B.replace('name = "act-tiny"', 'name = "dp-tiny"'), "scratch", "a name of its own"),
-    (ACT_B, "finetune", "fine-tune B"),
-    (ACT_B.replace("n_heads = 2", "n_heads = 3"), "scratch", "dim_model"),
-    ("[train_b]\nsteps = 3\n", "scratch", r"no \[policy_b\]"),
-])  # fmt: skip
-def test_bad_algorithm_b_is_a_clear_error(tmp_path: Path, extra: str, mode: str,
-                                          message: str) -> None:  # fmt: skip
+@pytest.mark.parametrize(
+    ("extra", "mode", "message"),
+    [
+        (ACT_B.replace('name = "act-tiny"', 'name = "dp-tiny"'), "scratch", "a name of its own"),
+        (ACT_B, "finetune", "fine-tune B"),
+        (ACT_B.replace("n_heads = 2", "n_heads = 3"), "scratch", "dim_model"),
+        ("[train_b]\nsteps = 3\n", "scratch", r"no \[policy_b\]"),
+    ],
+)
+def test_bad_algorithm_b_is_a_clear_error(
+    tmp_path: Path, extra: str, mode: str, message: str
+) -> None:
     with pytest.raises((ConfigError, ValueError), match=message):
         Conductor(_config(tmp_path, extra, mode), tmp_path / "run")
 
@@ -89,8 +99,14 @@ class _Bus:
     def __init__(self, replies: list[TrainResult]):
         self.replies, self.keys = replies, SimpleNamespace(train_request=lambda: "learner/train")
 
-    def query_all(self, key, msg, timeout_s=None, every=False,  # noqa: ANN001, ANN201
-                  await_server=False):  # noqa: ANN001
+    def query_all(
+        self,
+        key,
+        msg,
+        timeout_s=None,
+        every=False,
+        await_server=False,
+    ):
         assert key == "learner/train" and isinstance(msg, TrainRequest) and every
         for r in self.replies:
             yield key, codec.encode(r)
@@ -108,7 +124,7 @@ def test_the_learner_of_the_policy_answers() -> None:
         stages._ask_learners(SimpleNamespace(bus=_Bus([])), req)
 
 
-def test_a_missing_learner_of_algorithm_b_is_named_at_start(procs, tmp_path: Path) -> None:  # noqa: ANN001
+def test_a_missing_learner_of_algorithm_b_is_named_at_start(procs, tmp_path: Path) -> None:
     """A fleet with a learner for algorithm A only: the conductor names the missing policy and
     how to start its learner before any stage, not at train-1 after minutes of collection."""
     from autoil.recipe.config import RecipeError
@@ -117,18 +133,32 @@ def test_a_missing_learner_of_algorithm_b_is_named_at_start(procs, tmp_path: Pat
     from tests.conftest import free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"
-    procs.start("-m", "autoil.cli", "store", "--root", str(tmp_path / "store"), "--listen", ep,
-                wait_for="serving")  # fmt: skip
-    procs.start("-m", "autoil.cli", "learner", "--config", str(TINY), "--work-dir",
-                str(tmp_path / "learner"), "--connect", ep, wait_for="serving",
-                timeout_s=120)  # fmt: skip
+    procs.store(str(tmp_path / "store"), ep)
+    procs.start(
+        "-m",
+        "autoil.cli",
+        "learner",
+        "--config",
+        str(TINY),
+        "--work-dir",
+        str(tmp_path / "learner"),
+        "--connect",
+        ep,
+        wait_for="serving",
+        timeout_s=120,
+    )
     c = Conductor(TINY, tmp_path / "run", connect=(ep,))
-    assert c.learners_needed() == {"dp-tiny": "algorithm A, [policy]",
-                                   "idql-tiny": "algorithm B, [policy_b]"}  # fmt: skip
+    assert c.learners_needed() == {
+        "dp-tiny": "algorithm A, [policy]",
+        "idql-tiny": "algorithm B, [policy_b]",
+    }
     c.bus = Bus(BusConfig(connect=(ep,)), "recipe", "recipe-test")
     try:
-        with pytest.raises(RecipeError, match=r"no learner .* trains 'idql-tiny' \(learners "
-                                              r"serve: dp-tiny\).*--variant b --id learner-b"):
+        with pytest.raises(
+            RecipeError,
+            match=r"no learner .* trains 'idql-tiny' \(learners "
+            r"serve: dp-tiny\).*--variant b --id learner-b",
+        ):
             c.wait_for_learners(timeout_s=3)
     finally:
         c.close()

@@ -35,8 +35,11 @@ def test_shipped_config_loads(path: Path) -> None:
 
 
 def test_every_algorithm_is_shipped_as_b_and_sub() -> None:
-    algorithms = {p.stem: algorithm_of(load_experiment(experiment_tables(read_toml(str(p)), "b")).policy)
-                  for p in CONFIGS if "policy_b" in read_toml(str(p))}  # fmt: skip
+    algorithms = {
+        p.stem: algorithm_of(load_experiment(experiment_tables(read_toml(str(p)), "b")).policy)
+        for p in CONFIGS
+        if "policy_b" in read_toml(str(p))
+    }
     assert algorithms == {"lift_smoke_act_b": "act", "lift_smoke_idql_b": "idql"}
     sub = read_toml(str(CONFIGS[0].parent / "lift_smoke_sub.toml"))
     assert sub["recipe"]["filter"] == "all" and "policy_b" not in sub
@@ -72,11 +75,25 @@ def test_shipped_study_grid_loads(path: Path) -> None:
 
 def test_the_study_grids_are_shipped() -> None:
     assert {p.stem for p in GRIDS} == {
-        "lift_pilot", "lift_plateau", "lift_scales", "lift_strategies", "lift_rounds",
-        "lift_offline_rl", "lift_policies", "lift_seeds", "square_image_scales", "lift_guided",
-        "lift_novelty", "lift_novelty_embedding", "lift_ood", "lift_scales_seeds",
-        "lift_rounds_seeds", "lift_scales_nh5", "lift_strategies_seeds",
-        "lift_offline_rl_seeds"}  # fmt: skip
+        "lift_pilot",
+        "lift_plateau",
+        "lift_scales",
+        "lift_strategies",
+        "lift_rounds",
+        "lift_offline_rl",
+        "lift_policies",
+        "lift_seeds",
+        "square_image_scales",
+        "lift_guided",
+        "lift_novelty",
+        "lift_novelty_embedding",
+        "lift_ood",
+        "lift_scales_seeds",
+        "lift_rounds_seeds",
+        "lift_scales_nh5",
+        "lift_strategies_seeds",
+        "lift_offline_rl_seeds",
+    }
 
 
 def test_the_gpu_grid_trains_the_studys_diffusion_policy() -> None:
@@ -87,17 +104,31 @@ def test_the_gpu_grid_trains_the_studys_diffusion_policy() -> None:
     from learner.variants import experiment_tables
 
     grid = load_grid(STUDY / "square_image_scales.toml")
-    assert {(c.data["recipe"]["n_human"], c.data["recipe"]["n_autonomous_kept"])
-            for c in grid.cells} == {(10, 100), (10, 500), (50, 100), (50, 500)}  # fmt: skip
+    assert {
+        (c.data["recipe"]["n_human"], c.data["recipe"]["n_autonomous_kept"]) for c in grid.cells
+    } == {(10, 100), (10, 500), (50, 100), (50, 500)}
     for cell in grid.cells:
         exp = load_experiment(experiment_tables(cell.data))
         p, t = exp.policy, exp.train
         assert cell.data["recipe"]["task"] == "NutAssemblySquare"
         assert cell.data["recipe"]["eval_trials"] == 200
         assert (tuple(p.down_dims), p.diffusion_step_embed_dim, p.image_feature_dim) == (
-            (256, 512, 1024), 256, 256)
+            (256, 512, 1024),
+            256,
+            256,
+        )
         assert (p.horizon, p.n_obs_steps, p.n_action_steps, p.kernel_size, p.n_groups) == (
-            16, 2, 8, 5, 8)
+            16,
+            2,
+            8,
+            5,
+            8,
+        )
         assert (p.num_train_timesteps, p.sampler, p.num_inference_steps) == (100, "ddim", 10)
         assert (t.steps, t.batch_size, t.lr, t.weight_decay, t.lr_warmup_steps) == (
-            500_000, 64, 1e-4, 1e-6, 1000)
+            500_000,
+            64,
+            1e-4,
+            1e-6,
+            1000,
+        )

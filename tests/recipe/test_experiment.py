@@ -44,24 +44,27 @@ def _shared(a: dict, b: dict) -> list[str]:
     return out
 
 
-@pytest.mark.parametrize(("table", "key", "value", "shared"), [
-    ("recipe", "n_autonomous_kept", 5, ["human", "train-0", "eval-0"]),  # data scales
-    ("recipe", "train_mode", "finetune", STAGES[:4]),                   # one autonomous round
-    ("recipe", "steps", 5, STAGES[:4]),
-    ("train_b", "lr", 1e-4, STAGES[:4]),
-    ("data", "weights", {"human": 0.75, "autonomous": 0.25}, STAGES[:4]),
-    ("data", "mixture", "weighted", STAGES[:4]),                        # round 0: human alone
-    ("policy_b", "num_samples", 8, STAGES[:4]),                         # collect-1 rolls out A's pi_0
-    ("recipe", "filter", "success", ["human", "train-0", "eval-0"]),    # what the round keeps
-    ("recipe", "eval_trials", 3, ["human", "train-0"]),                 # a new evaluation
-    ("train", "seed", 1, ["human"]),                                    # another pi_0
-    ("recipe", "steps_first", 30, ["human"]),
-    ("policy", "down_dims", [8, 16], ["human"]),
-    ("recipe", "n_human", 5, []),
-    ("actor", "horizon", 50, []),
-    ("recipe", "name", "other", STAGES),                                # names change nothing
-    ("bus", "mode", "client", STAGES),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("table", "key", "value", "shared"),
+    [
+        ("recipe", "n_autonomous_kept", 5, ["human", "train-0", "eval-0"]),  # data scales
+        ("recipe", "train_mode", "finetune", STAGES[:4]),  # one autonomous round
+        ("recipe", "steps", 5, STAGES[:4]),
+        ("train_b", "lr", 1e-4, STAGES[:4]),
+        ("data", "weights", {"human": 0.75, "autonomous": 0.25}, STAGES[:4]),
+        ("data", "mixture", "weighted", STAGES[:4]),  # round 0: human alone
+        ("policy_b", "num_samples", 8, STAGES[:4]),  # collect-1 rolls out A's pi_0
+        ("recipe", "filter", "success", ["human", "train-0", "eval-0"]),  # what the round keeps
+        ("recipe", "eval_trials", 3, ["human", "train-0"]),  # a new evaluation
+        ("train", "seed", 1, ["human"]),  # another pi_0
+        ("recipe", "steps_first", 30, ["human"]),
+        ("policy", "down_dims", [8, 16], ["human"]),
+        ("recipe", "n_human", 5, []),
+        ("actor", "horizon", 50, []),
+        ("recipe", "name", "other", STAGES),  # names change nothing
+        ("bus", "mode", "client", STAGES),
+    ],
+)
 def test_stage_keys_share_exactly_what_a_change_leaves_alone(table, key, value, shared):
     a, b = _base(), _base()
     b.setdefault(table, {})[key] = value
@@ -72,32 +75,62 @@ def test_stage_keys_share_exactly_what_a_change_leaves_alone(table, key, value, 
 def test_plan_forks_each_cell_from_the_deepest_earlier_match(tmp_path):
     grid = load_grid(_grid(tmp_path, '"train.seed" = [0, 1]\n"recipe.n_autonomous_kept" = [2, 1]'))
     assert [c.axes for c in grid.cells] == [
-        {"train.seed": 0, "recipe.n_autonomous_kept": 2}, {"train.seed": 0, "recipe.n_autonomous_kept": 1},
-        {"train.seed": 1, "recipe.n_autonomous_kept": 2}, {"train.seed": 1, "recipe.n_autonomous_kept": 1}]  # fmt: skip
+        {"train.seed": 0, "recipe.n_autonomous_kept": 2},
+        {"train.seed": 0, "recipe.n_autonomous_kept": 1},
+        {"train.seed": 1, "recipe.n_autonomous_kept": 2},
+        {"train.seed": 1, "recipe.n_autonomous_kept": 1},
+    ]
     forks, snaps = plan(grid.cells)
     assert {i: (f.stage, f.source) for i, f in forks.items()} == {
-        1: ("eval-0", 0), 2: ("human", 0), 3: ("eval-0", 2)}  # fmt: skip
-    assert snaps == {0: {"eval-0": forks[1].key, "human": forks[2].key},
-                     2: {"eval-0": forks[3].key}}  # fmt: skip
-    assert grid.cells[0].data["train"]["seed"] == 0 and grid.cells[3].data["recipe"]["n_autonomous_kept"] == 1
+        1: ("eval-0", 0),
+        2: ("human", 0),
+        3: ("eval-0", 2),
+    }
+    assert snaps == {
+        0: {"eval-0": forks[1].key, "human": forks[2].key},
+        2: {"eval-0": forks[3].key},
+    }
+    assert (
+        grid.cells[0].data["train"]["seed"] == 0
+        and grid.cells[3].data["recipe"]["n_autonomous_kept"] == 1
+    )
     assert grid.hash() == load_grid(tmp_path / "grid.toml").hash()
 
 
-@pytest.mark.parametrize(("axes", "extra", "match"), [
-    ('"recipe.n_humans" = [1, 2]', "", "unknown config key recipe.'n_humans'"),
-    ('"recipe.filter" = ["success", "some"]', "", r"cell c001 \(recipe.filter=some\)"),
-    ('"recipe.n_human" = []', "", "non-empty list"),
-    ('"recipe.n_human" = [2, 2]', "", "repeats a value"),
-    ('"n_human" = [1]', "", "name a table and a key"),
-    ('"recipe.n_human" = [1]', "baseline = 3", "experiment.baseline"),
-    ('"recipe.n_human" = [1]', "jobs = 3", "unknown key experiment.jobs"),
-    ('variant = [{"recipe.train_mode" = "finetune"}]', "", r"variant\[0\] must be a table with a name"),
-    ('variant = ["scratch"]', "", "must be a table with a name"),
-    ('variant = [{name = "a"}, {name = "a", "recipe.n_human" = 2}]', "", "two variants named 'a'"),
-    ('variant = [{name = "a", "recipe.n_humans" = 2}]', "", "unknown config key recipe.'n_humans'"),
-    ('variant = [{name = "a", tables = "none.toml"}]', "", "tables file .*none.toml does not exist"),
-    ('variant = [{name = "a", tables = 3}]', "", "tables must name a TOML file"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("axes", "extra", "match"),
+    [
+        ('"recipe.n_humans" = [1, 2]', "", "unknown config key recipe.'n_humans'"),
+        ('"recipe.filter" = ["success", "some"]', "", r"cell c001 \(recipe.filter=some\)"),
+        ('"recipe.n_human" = []', "", "non-empty list"),
+        ('"recipe.n_human" = [2, 2]', "", "repeats a value"),
+        ('"n_human" = [1]', "", "name a table and a key"),
+        ('"recipe.n_human" = [1]', "baseline = 3", "experiment.baseline"),
+        ('"recipe.n_human" = [1]', "jobs = 3", "unknown key experiment.jobs"),
+        (
+            'variant = [{"recipe.train_mode" = "finetune"}]',
+            "",
+            r"variant\[0\] must be a table with a name",
+        ),
+        ('variant = ["scratch"]', "", "must be a table with a name"),
+        (
+            'variant = [{name = "a"}, {name = "a", "recipe.n_human" = 2}]',
+            "",
+            "two variants named 'a'",
+        ),
+        (
+            'variant = [{name = "a", "recipe.n_humans" = 2}]',
+            "",
+            "unknown config key recipe.'n_humans'",
+        ),
+        (
+            'variant = [{name = "a", tables = "none.toml"}]',
+            "",
+            "tables file .*none.toml does not exist",
+        ),
+        ('variant = [{name = "a", tables = 3}]', "", "tables must name a TOML file"),
+    ],
+)
 def test_bad_grids_are_clear_errors(tmp_path, axes, extra, match):
     with pytest.raises(ConfigError, match=match):
         load_grid(_grid(tmp_path, axes, extra))
@@ -106,10 +139,15 @@ def test_bad_grids_are_clear_errors(tmp_path, axes, extra, match):
 def test_variant_axis_sets_several_keys_per_value(tmp_path):
     """The study's training modes: its "Scratch" differs from "Scratch Add" (the tiny recipe:
     aggregate) in the mixture only, pre-train + fine-tune in three keys."""
-    grid = load_grid(_grid(tmp_path, 'variant = [{name = "add"}, {name = "50-50", '
-                           '"data.mixture" = "weighted", "data.weights" = {human = 0.5, '
-                           'autonomous = 0.5}}, {name = "pretrain-ft", "recipe.pretrain_steps" = 5, '
-                           '"recipe.train_mode" = "pretrain_finetune", "train.lr" = 1e-4}]'))  # fmt: skip
+    grid = load_grid(
+        _grid(
+            tmp_path,
+            'variant = [{name = "add"}, {name = "50-50", '
+            '"data.mixture" = "weighted", "data.weights" = {human = 0.5, '
+            'autonomous = 0.5}}, {name = "pretrain-ft", "recipe.pretrain_steps" = 5, '
+            '"recipe.train_mode" = "pretrain_finetune", "train.lr" = 1e-4}]',
+        )
+    )
     assert [c.axes for c in grid.cells] == [{"variant": n} for n in ("add", "50-50", "pretrain-ft")]
     assert grid.axes == {"variant": ["add", "50-50", "pretrain-ft"]}
     assert [c.label() for c in grid.cells][1] == "variant=50-50"
@@ -128,23 +166,37 @@ def test_a_variants_tables_file_replaces_whole_tables(tmp_path):
     gone, not merged), its own dotted keys applied after the file; nothing of round 0 shared."""
     (tmp_path / "act.toml").write_text(
         '[policy]\nalgorithm = "act"\nname = "act-tiny"\nobs_keys = ["object", "robot0_eef_pos"]\n'
-        'horizon = 8\nn_action_steps = 4\ndim_model = 16\nn_heads = 2\ndim_feedforward = 32\n'
-        'n_encoder_layers = 1\nn_decoder_layers = 1\nn_vae_encoder_layers = 1\nlatent_dim = 4\n'
-        '[train]\nsteps = 20\nbatch_size = 8\nlr = 1e-4\n')
-    grid = load_grid(_grid(tmp_path, 'variant = [{name = "DP"}, {name = "ACT", tables = "act.toml", '
-                                     '"train.lr" = 3e-4}]'))  # fmt: skip
+        "horizon = 8\nn_action_steps = 4\ndim_model = 16\nn_heads = 2\ndim_feedforward = 32\n"
+        "n_encoder_layers = 1\nn_decoder_layers = 1\nn_vae_encoder_layers = 1\nlatent_dim = 4\n"
+        "[train]\nsteps = 20\nbatch_size = 8\nlr = 1e-4\n"
+    )
+    grid = load_grid(
+        _grid(
+            tmp_path,
+            'variant = [{name = "DP"}, {name = "ACT", tables = "act.toml", "train.lr" = 3e-4}]',
+        )
+    )
     dp, act = (c.data for c in grid.cells)
     assert dp == _base() and act["policy"]["algorithm"] == "act"
     assert "down_dims" not in act["policy"] and "num_threads" not in act["train"]  # replaced whole
-    assert act["train"]["lr"] == 3e-4 and act["recipe"] == dp["recipe"] and act["data"] == dp["data"]
+    assert (
+        act["train"]["lr"] == 3e-4 and act["recipe"] == dp["recipe"] and act["data"] == dp["data"]
+    )
     forks, _ = plan(grid.cells)
     assert {i: f.stage for i, f in forks.items()} == {1: "human"}  # the demos only
     with pytest.raises(ConfigError, match=r"replaces \[train\], which train.seed set before it"):
-        load_grid(_grid(tmp_path, '"train.seed" = [1]\nvariant = [{name = "ACT", tables = "act.toml"}]'))
+        load_grid(
+            _grid(tmp_path, '"train.seed" = [1]\nvariant = [{name = "ACT", tables = "act.toml"}]')
+        )
     with pytest.raises(ConfigError, match=r"replaces \[policy\], which policy.horizon set"):
-        load_grid(_grid(tmp_path, 'variant = [{name = "ACT", tables = "act.toml"}]',
-                        '[set]\n"policy.horizon" = 8'))  # fmt: skip
-    (tmp_path / "loose.toml").write_text('steps = 3\n[train]\nsteps = 4\n')
+        load_grid(
+            _grid(
+                tmp_path,
+                'variant = [{name = "ACT", tables = "act.toml"}]',
+                '[set]\n"policy.horizon" = 8',
+            )
+        )
+    (tmp_path / "loose.toml").write_text("steps = 3\n[train]\nsteps = 4\n")
     with pytest.raises(ConfigError, match="holds only tables .*'steps'"):
         load_grid(_grid(tmp_path, 'variant = [{name = "x", tables = "loose.toml"}]'))
 
@@ -153,8 +205,10 @@ def test_grid_cli_plan_and_refusals(tmp_path, capsys):
     path = _grid(tmp_path, '"recipe.n_autonomous_kept" = [2, 1]')
     assert experiment_main([str(path), "--plan"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines == ["c000 n_autonomous_kept=2: runs every stage; snapshots after: eval-0",
-                     "c001 n_autonomous_kept=1: forks after eval-0 of c000; snapshots after: -"]  # fmt: skip
+    assert lines == [
+        "c000 n_autonomous_kept=2: runs every stage; snapshots after: eval-0",
+        "c001 n_autonomous_kept=1: forks after eval-0 of c000; snapshots after: -",
+    ]
     (tmp_path / "bad.toml").write_text('[experiment]\nname = "g"\n')
     assert experiment_main([str(tmp_path / "bad.toml"), "--out", str(tmp_path / "o")]) == 2
     assert "experiment.base" in capsys.readouterr().err
@@ -164,8 +218,12 @@ def test_grid_cli_plan_and_refusals(tmp_path, capsys):
 def test_cell_configs_round_trip_through_toml():
     data = _base()
     data["data"] = {"weights": {"human": 0.25, "auto nomous": 0.75}, "sources": ["human"]}
-    data["x"] = {"f": float("inf"), "s": 'quote " and \\ backslash', "b": False,
-                 "nested": {"deeper": {"k": [1, 2.5]}}}  # fmt: skip
+    data["x"] = {
+        "f": float("inf"),
+        "s": 'quote " and \\ backslash',
+        "b": False,
+        "nested": {"deeper": {"k": [1, 2.5]}},
+    }
     assert tomllib.loads(dump_toml(data)) == data
 
 
@@ -180,8 +238,12 @@ def _run_dir(root: Path, keys: dict[str, str], done: list[str]) -> Path:
     db.commit()
     (root / "logs").mkdir()
     (root / "logs" / "store.log").write_text("x")
-    state = {"run_id": "r-1", "config_hash": "h0", "stages": {s: {"wall_s": 1} for s in done},
-             "stage_keys": {s: keys[s] for s in done}}  # fmt: skip
+    state = {
+        "run_id": "r-1",
+        "config_hash": "h0",
+        "stages": {s: {"wall_s": 1} for s in done},
+        "stage_keys": {s: keys[s] for s in done},
+    }
     (root / "state.json").write_text(json.dumps(state, sort_keys=True))
     db.close()
     return root
@@ -198,7 +260,9 @@ def test_fork_copies_a_prefix_and_refuses_anything_else(tmp_path):
     assert not (snap / "logs").exists() and not list(snap.rglob("*-wal"))
     with pytest.raises(FileExistsError):
         copy_run(src, snap)
-    got = sqlite3.connect(str(snap / "store" / "index.sqlite")).execute("SELECT x FROM t").fetchall()
+    got = (
+        sqlite3.connect(str(snap / "store" / "index.sqlite")).execute("SELECT x FROM t").fetchall()
+    )
     assert sorted(got) == [(1,), (2,), (3,)]  # the backup holds what the WAL held
     mcap = snap / "store" / "episodes" / "Lift" / "e1.mcap"
     assert os.stat(mcap).st_ino == os.stat(src / "store/episodes/Lift/e1.mcap").st_ino  # linked
@@ -223,36 +287,68 @@ def test_fork_copies_a_prefix_and_refuses_anything_else(tmp_path):
 def _report(path: Path, outcomes0: list[int], outcomes: list[int], human_s: float) -> None:
     def ev(o: list[int]) -> dict:
         k = sum(o)
-        return {"successes": k, "trials": len(o), "success_rate": k / len(o), "ci95": [0.0, 1.0],
-                "trial_seeds": list(range(100, 100 + len(o))), "outcomes": o}  # fmt: skip
+        return {
+            "successes": k,
+            "trials": len(o),
+            "success_rate": k / len(o),
+            "ci95": [0.0, 1.0],
+            "trial_seeds": list(range(100, 100 + len(o))),
+            "outcomes": o,
+        }
 
     path.mkdir(parents=True)
-    rep = {"run_id": "r", "policies": [
-        {"round": 0, "version": "v0", "evaluation": ev(outcomes0), "data": {"human": 4, "autonomous": 0}},
-        {"round": 1, "version": "v1", "algorithm": "diffusion", "evaluation": ev(outcomes),
-         "data": {"human": 4, "autonomous": 2}}],
-        "effort": {"human_demo_s": human_s, "operator_s": 0.0, "resets": 3, "wall_s": 9.0}}  # fmt: skip
+    rep = {
+        "run_id": "r",
+        "policies": [
+            {
+                "round": 0,
+                "version": "v0",
+                "evaluation": ev(outcomes0),
+                "data": {"human": 4, "autonomous": 0},
+            },
+            {
+                "round": 1,
+                "version": "v1",
+                "algorithm": "diffusion",
+                "evaluation": ev(outcomes),
+                "data": {"human": 4, "autonomous": 2},
+            },
+        ],
+        "effort": {"human_demo_s": human_s, "operator_s": 0.0, "resets": 3, "wall_s": 9.0},
+    }
     (path / "report.json").write_text(json.dumps(rep))
 
 
 def test_results_pair_each_cell_with_the_baseline_and_spread_over_seeds(tmp_path):
     axes = {"recipe.n_autonomous_kept": [2, 8], "train.seed": [0, 1]}
-    cells = [{"id": f"c00{i}", "axes": {"recipe.n_autonomous_kept": n, "train.seed": s}}
-             for i, (n, s) in enumerate([(2, 0), (2, 1), (8, 0), (8, 1)])]  # fmt: skip
-    (tmp_path / "experiment.json").write_text(json.dumps(
-        {"name": "g", "axes": axes, "baseline": 0, "sharing": True, "cells": cells}))
+    cells = [
+        {"id": f"c00{i}", "axes": {"recipe.n_autonomous_kept": n, "train.seed": s}}
+        for i, (n, s) in enumerate([(2, 0), (2, 1), (8, 0), (8, 1)])
+    ]
+    (tmp_path / "experiment.json").write_text(
+        json.dumps({"name": "g", "axes": axes, "baseline": 0, "sharing": True, "cells": cells})
+    )
     _report(tmp_path / "cells" / "c000", [0, 0, 1, 0], [0, 1, 1, 0], 60.0)
     _report(tmp_path / "cells" / "c001", [0, 0, 1, 0], [1, 1, 1, 0], 60.0)
     _report(tmp_path / "cells" / "c002", [0, 0, 1, 0], [1, 1, 1, 1], 60.0)  # c003 unfinished
     res = results.write(tmp_path)
     c0, c1, c2, c3 = res["cells"]
     assert res["done"] == 3 and not c3["done"] and "vs_baseline" not in c0
-    assert c2["vs_baseline"]["table"] == {"both": 2, "only_second": 2, "only_first": 0, "neither": 0}
+    assert c2["vs_baseline"]["table"] == {
+        "both": 2,
+        "only_second": 2,
+        "only_first": 0,
+        "neither": 0,
+    }
     assert c2["vs_baseline"]["difference"] == 0.5 and c2["success_per_human_minute"] == 1.0
     assert c1["final"]["successes"] == 3 and c1["round0"]["successes"] == 1
     assert c1["vs_round0"]["table"] == {"both": 1, "only_second": 2, "only_first": 0, "neither": 1}
     groups = {g["axes"]["recipe.n_autonomous_kept"]: g for g in res["seed_groups"]}
-    assert groups[2]["n_seeds"] == 2 and groups[2]["mean"] == 0.625 and groups[2]["sd"] == pytest.approx(0.1768, abs=1e-4)
+    assert (
+        groups[2]["n_seeds"] == 2
+        and groups[2]["mean"] == 0.625
+        and groups[2]["sd"] == pytest.approx(0.1768, abs=1e-4)
+    )
     assert groups[8]["n_seeds"] == 1 and groups[8]["sd"] is None
     md = (tmp_path / "results.md").read_text()
     assert "| c003 | 8 | 1 | not finished |" + " |" * 7 in md and "## Over training seeds" in md
@@ -265,17 +361,32 @@ def test_results_compare_cells_on_each_evaluation_variant(tmp_path):
     on that variant's trials; guided human seconds count as human effort."""
     spec = "object_xy_scale=1.5"
     cells = [{"id": f"c00{i}", "axes": {"variant": n}} for i, n in enumerate(("ID", "OOD"))]
-    (tmp_path / "experiment.json").write_text(json.dumps(
-        {"name": "g", "axes": {"variant": ["ID", "OOD"]}, "baseline": 0, "sharing": True,
-         "cells": cells}))  # fmt: skip
+    (tmp_path / "experiment.json").write_text(
+        json.dumps(
+            {
+                "name": "g",
+                "axes": {"variant": ["ID", "OOD"]},
+                "baseline": 0,
+                "sharing": True,
+                "cells": cells,
+            }
+        )
+    )
     for cid, final_ood in (("c000", [0, 1, 0, 0]), ("c001", [1, 1, 1, 0])):
         _report(tmp_path / "cells" / cid, [0, 0, 1, 0], [0, 1, 1, 0], 60.0)
         path = tmp_path / "cells" / cid / "report.json"
         rep = json.loads(path.read_text())
         for p, o in zip(rep["policies"], ([0, 0, 0, 0], final_ood)):
-            p["evaluation"]["variants"] = {spec: {
-                "successes": sum(o), "trials": 4, "success_rate": sum(o) / 4, "ci95": [0.0, 1.0],
-                "trial_seeds": [100, 101, 102, 103], "outcomes": o}}  # fmt: skip
+            p["evaluation"]["variants"] = {
+                spec: {
+                    "successes": sum(o),
+                    "trials": 4,
+                    "success_rate": sum(o) / 4,
+                    "ci95": [0.0, 1.0],
+                    "trial_seeds": [100, 101, 102, 103],
+                    "outcomes": o,
+                }
+            }
         rep["effort"]["guided_human_demo_s"] = 60.0
         path.write_text(json.dumps(rep))
     res = results.write(tmp_path)
@@ -289,10 +400,20 @@ def test_results_compare_cells_on_each_evaluation_variant(tmp_path):
 
 
 def test_run_refuses_a_stage_it_lacks_and_a_foreign_snapshot(tmp_path, capsys):
-    from autoil.run_cmd import main as run_main
+    from autoil.commands.run_cmd import main as run_main
 
-    assert run_main([str(TINY), "--out", str(tmp_path / "a"), "--snapshot-after",
-                     f"collect-2={tmp_path / 's'}"]) == 2  # fmt: skip
+    assert (
+        run_main(
+            [
+                str(TINY),
+                "--out",
+                str(tmp_path / "a"),
+                "--snapshot-after",
+                f"collect-2={tmp_path / 's'}",
+            ]
+        )
+        == 2
+    )
     assert "collect-2: not a stage of this run" in capsys.readouterr().err
     assert run_main([str(TINY), "--out", str(tmp_path / "b"), "--snapshot-after", "eval-0"]) == 2
     assert "expected STAGE=DIR" in capsys.readouterr().err
@@ -307,8 +428,8 @@ def test_run_refuses_a_stage_it_lacks_and_a_foreign_snapshot(tmp_path, capsys):
 def test_a_resumed_snapshot_owner_owes_only_the_snapshots_it_has_not_left(tmp_path):
     """The data-scales grid's c000 failed in round 1 after leaving its eval-0 snapshot; its
     resume (the same --snapshot-after) must go on, not refuse to snapshot a stage it is past."""
-    from autoil.recipe.keys import snapshots_owed
     from autoil.recipe.config import RecipeError
+    from autoil.recipe.keys import snapshots_owed
 
     done = STAGES[:4]  # through collect-1
     left, missing = tmp_path / "left", tmp_path / "missing"
@@ -344,13 +465,21 @@ def _fake_runner(grid, out, fail=(), jobs=1, log=None, resume=False):
         def command(self, i):
             log.append(("start", i, super().command(i)))
             snaps = [str(self.snapshot_dir(k)) for k in self.snaps.get(i, {}).values()]
-            return [sys.executable, "-c", _FakeCells.SCRIPT, str(self.run_dir(i)),
-                    json.dumps(snaps), "1" if i in fail else "0"]  # fmt: skip
+            return [
+                sys.executable,
+                "-c",
+                _FakeCells.SCRIPT,
+                str(self.run_dir(i)),
+                json.dumps(snaps),
+                "1" if i in fail else "0",
+            ]
 
     return Runner(grid, out, jobs=jobs, resume=resume)
 
 
-def test_runner_schedules_forks_after_their_snapshot_and_stops_only_their_dependents(tmp_path, monkeypatch):
+def test_runner_schedules_forks_after_their_snapshot_and_stops_only_their_dependents(
+    tmp_path, monkeypatch
+):
     import autoil.experiment.runner as runner_mod
 
     monkeypatch.setattr(runner_mod, "POLL_S", 0.05)
@@ -378,14 +507,17 @@ def test_runner_schedules_forks_after_their_snapshot_and_stops_only_their_depend
 def test_the_study_layout_follows_the_grid_files_axis_order(tmp_path, recorded):
     # n_human is the first axis in the file, so it must be the rows even though JSON sorts it last
     axes = {"recipe.n_autonomous_kept": [5, 20], "recipe.n_human": [3, 8]}
-    cells = [{"id": f"c00{i}", "axes": {"recipe.n_human": h, "recipe.n_autonomous_kept": k}}
-             for i, (h, k) in enumerate([(3, 5), (3, 20), (8, 5), (8, 20)])]  # fmt: skip
+    cells = [
+        {"id": f"c00{i}", "axes": {"recipe.n_human": h, "recipe.n_autonomous_kept": k}}
+        for i, (h, k) in enumerate([(3, 5), (3, 20), (8, 5), (8, 20)])
+    ]
     man = {"name": "g", "axes": axes, "baseline": 0, "sharing": True, "cells": cells}
     if recorded:
         man["axis_order"] = ["recipe.n_human", "recipe.n_autonomous_kept"]
     else:  # an older manifest: the order comes from the grid.toml copied beside it
         (tmp_path / "grid.toml").write_text(
-            '[axes]\n"recipe.n_human" = [3, 8]\n"recipe.n_autonomous_kept" = [5, 20]\n')
+            '[axes]\n"recipe.n_human" = [3, 8]\n"recipe.n_autonomous_kept" = [5, 20]\n'
+        )
     (tmp_path / "experiment.json").write_text(json.dumps(man, sort_keys=True))
     for i, o in enumerate(([0, 1], [1, 1], [0, 0], [1, 0])):
         _report(tmp_path / "cells" / f"c00{i}", [0, 0], o, 60.0)
@@ -393,6 +525,9 @@ def test_the_study_layout_follows_the_grid_files_axis_order(tmp_path, recorded):
     assert list(res["axes"]) == ["recipe.n_human", "recipe.n_autonomous_kept"]
     md = (tmp_path / "results.md").read_text()
     assert "## recipe.n_human (rows) by recipe.n_autonomous_kept (columns)" in md
-    assert "| recipe.n_human | 5 | 20 |" in md and "| cell | recipe.n_human | recipe.n_autonomous_kept |" in md
+    assert (
+        "| recipe.n_human | 5 | 20 |" in md
+        and "| cell | recipe.n_human | recipe.n_autonomous_kept |" in md
+    )
     row3 = next(line for line in md.splitlines() if line.startswith("| 3 | "))
     assert row3.startswith("| 3 | 0.50 [") and "(2/2)" in row3  # c000 then c001

@@ -14,8 +14,14 @@ from types import SimpleNamespace
 import pytest
 
 from autoil.recipe import stages
-from autoil.recipe.config import (GUIDED_BATCH, MAX_BATCHES, RecipeConfig, RecipeError,
-                                  batch_reset_seed0, seed_ranges)  # fmt: skip
+from autoil.recipe.config import (
+    GUIDED_BATCH,
+    MAX_BATCHES,
+    RecipeConfig,
+    RecipeError,
+    batch_reset_seed0,
+    seed_ranges,
+)
 
 
 @dataclass
@@ -37,7 +43,7 @@ class FakeConductor:
     def __post_init__(self) -> None:
         self.state = SimpleNamespace(stages={"train-0": {"version": "v0"}})
 
-    def rows(self, *, source: str, round: int, label: str | None = None):  # noqa: A002
+    def rows(self, *, source: str, round: int, label: str | None = None):
         out = [r for r in self.episodes if r.round == round]
         if label == "untagged":
             out = [r for r in out if r.label is None]
@@ -47,8 +53,22 @@ class FakeConductor:
         k = self.recipe.actors
         return [n // k + (1 if i < n % k else 0) for i in range(k)]
 
-    def run_cells(self, stage, rnd, policy, counts, progress, *, source, seeds, version,
-                  version_round, resets, batch=0, variant=""):  # fmt: skip
+    def run_cells(
+        self,
+        stage,
+        rnd,
+        policy,
+        counts,
+        progress,
+        *,
+        source,
+        seeds,
+        version,
+        version_round,
+        resets,
+        batch=0,
+        variant="",
+    ):
         assert policy == "learned" and version == "v0" and source == "autonomous"
         assert version_round == rnd - 1  # round i collects with pi_{i-1}
         self.batches.append((stage, counts, seeds, batch))
@@ -71,8 +91,9 @@ def test_collects_in_batches_until_k_are_kept():
     assert rec["collection_success_rate"] == pytest.approx(rec["kept"] / rec["rollouts"], abs=1e-4)
     # batch 1 assumes half succeed: 12 rollouts for 6; batch 2 sizes by the rate seen (1/3)
     assert [sum(b[1]) for b in c.batches][0] == 12
-    assert [b[0] for b in c.batches] == ["collect-1"] + [f"collect-1-b{i}"
-                                                         for i in range(1, len(c.batches))]
+    assert [b[0] for b in c.batches] == ["collect-1"] + [
+        f"collect-1-b{i}" for i in range(1, len(c.batches))
+    ]
     # no-reset seeds: each batch starts after the rollouts already taken
     assert c.batches[1][2][0] == c.batches[0][2][0] + 12
     assert stages.train_params(r, 1, "run")["max_autonomous_per_round"] == "6"
@@ -88,8 +109,9 @@ def test_filter_all_keeps_every_rollout():
 
 
 def test_a_policy_too_weak_stops_at_the_cap():
-    r = RecipeConfig(rounds=1, n_autonomous_kept=4, max_autonomous_attempts=10, actors=2,
-                     resets=False)  # fmt: skip
+    r = RecipeConfig(
+        rounds=1, n_autonomous_kept=4, max_autonomous_attempts=10, actors=2, resets=False
+    )
     c = FakeConductor(r, success_every=0)  # never succeeds
     with pytest.raises(RecipeError, match=r"0 of the 4 kept .* after 10 attempts .* too weak"):
         stages.collect(c, 1)
@@ -143,7 +165,10 @@ def test_config_and_seed_layout():
     assert max(first) < first[0] + 50_000 and first[10] == first[0]
     # the round's failure-guided collection: a ninth window, still inside the stage's seeds
     assert starts[-1] + 100_000 == batch_reset_seed0(1, False, GUIDED_BATCH, 9)
-    assert batch_reset_seed0(1, False, GUIDED_BATCH, 9) + 50_000 <= batch_reset_seed0(1, False, 0, 0) + 900_000
+    assert (
+        batch_reset_seed0(1, False, GUIDED_BATCH, 9) + 50_000
+        <= batch_reset_seed0(1, False, 0, 0) + 900_000
+    )
     with pytest.raises(ValueError):
         batch_reset_seed0(1, False, GUIDED_BATCH + 1, 0)
     with pytest.raises(ValueError):

@@ -22,8 +22,14 @@ GRID = REPO / "tests" / "recipe" / "tiny_grid.toml"
 
 def _run(*args: str, command: str = "run") -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(REPO), MUJOCO_GL="egl")
-    return subprocess.Popen([sys.executable, "-m", "autoil.cli", command, *args], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    return subprocess.Popen(
+        [sys.executable, "-m", "autoil.cli", command, *args],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 def _wait_for(proc: subprocess.Popen, text: str, timeout_s: float) -> str:
@@ -66,15 +72,21 @@ def _wait_in_file(path: Path, text: str, timeout_s: float) -> None:
 
 
 def _pid_of(marker: str) -> int:
-    (pid,) = [int(p.name) for p in Path("/proc").iterdir()
-              if p.name.isdigit() and _cmdline_has(p, marker)]  # fmt: skip
+    (pid,) = [
+        int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit() and _cmdline_has(p, marker)
+    ]
     return pid
 
 
 def _status(out: Path) -> str:
     """``autoil status --experiment OUT``'s line."""
-    res = subprocess.run([sys.executable, "-m", "autoil.cli", "status", "--experiment", str(out)],
-                         cwd=REPO, capture_output=True, text=True, timeout=60)  # fmt: skip
+    res = subprocess.run(
+        [sys.executable, "-m", "autoil.cli", "status", "--experiment", str(out)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 0, res.stderr
     return res.stdout
 
@@ -97,8 +109,9 @@ def test_grid_shares_round_0_and_resumes_a_cell_killed_in_round_1(tmp_path: Path
     its round 0. Then each cell's report and the grid's tables are checked."""
     out = tmp_path / "grid"
     first = _experiment(str(GRID), "--out", str(out))
-    log = _wait_for(first, "cell c001 (n_autonomous_kept=1) started, forked after eval-0 of c000",
-                    900)  # c000's whole recipe: ~2 min on 2 idle cores  # fmt: skip
+    log = _wait_for(
+        first, "cell c001 (n_autonomous_kept=1) started, forked after eval-0 of c000", 900
+    )  # c000's whole recipe: ~2 min on 2 idle cores
     c001 = out / "cells" / "c001"
     _wait_in_file(out / "cells" / "c001.log", "stage collect-1: started", 120)
     _wait_status(out, "1/2 done, 1 running (c001 collect-1), 0 queued, 0 failed", 30)
@@ -139,11 +152,13 @@ def test_grid_shares_round_0_and_resumes_a_cell_killed_in_round_1(tmp_path: Path
     assert not any("-train-1-" in x for x in trained)  # algorithm B's learner trains round 1
     assert "training dp-tiny" not in (c001 / "logs" / "learner.log").read_text()  # not again
     b_log = (run / "logs" / "learner-b.log").read_text()
-    assert any("-train-1-" in x and "training idql-tiny on 6 episodes" in x
-               for x in b_log.splitlines()), b_log[-3000:]  # 4 human + both rollouts (F = all)
+    assert any(
+        "-train-1-" in x and "training idql-tiny on 6 episodes" in x for x in b_log.splitlines()
+    ), b_log[-3000:]  # 4 human + both rollouts (F = all)
     b_log1 = (c001 / "logs" / "learner-b.log").read_text()
-    assert any("-train-1-" in x and "training idql-tiny on 5 episodes" in x
-               for x in b_log1.splitlines()), b_log1[-3000:]  # 4 human + its one rollout
+    assert any(
+        "-train-1-" in x and "training idql-tiny on 5 episodes" in x for x in b_log1.splitlines()
+    ), b_log1[-3000:]  # 4 human + its one rollout
 
     rep = json.loads((run / "report.json").read_text())
     rep1 = json.loads((c001 / "report.json").read_text())
@@ -168,8 +183,9 @@ def test_grid_shares_round_0_and_resumes_a_cell_killed_in_round_1(tmp_path: Path
         assert st["lifted"] == ev["successes"] and st["grasped"] >= st["lifted"]
     (cmp,) = rep["comparisons"]  # round 1 against round 0, paired on the same two seeds
     assert cmp["name"] == "round 1 vs round 0" and cmp["pairs"] == 2
-    assert cmp["difference"] == pytest.approx(r1["evaluation"]["success_rate"]
-                                              - r0["evaluation"]["success_rate"])
+    assert cmp["difference"] == pytest.approx(
+        r1["evaluation"]["success_rate"] - r0["evaluation"]["success_rate"]
+    )
     assert cmp["ci95"][0] <= cmp["difference"] <= cmp["ci95"][1]
     (col,) = rep["collection"]  # recipe.n_autonomous_kept = 2, F = all: one batch of 2
     assert (col["kept"], col["kept_for_training"], col["batches"]) == (2, 2, 1), col
@@ -186,14 +202,27 @@ def test_grid_shares_round_0_and_resumes_a_cell_killed_in_round_1(tmp_path: Path
         m = p["training"]["metrics"]
         assert m["train/bf16"] == 0.0 and m["train/compiled"] == 0.0 and "losses/tenth_10" in m
         assert f"| `{p['version']}` | {p['training']['steps']} | " in md.split("## Training")[1]
-    assert "## Configuration" in md and "- `[train]` mode = " in md and "bf16 = \"auto\"" in md
+    assert "## Configuration" in md and "- `[train]` mode = " in md and 'bf16 = "auto"' in md
     assert (run / "success_per_round.png").stat().st_size > 1000
     assert (run / "data_per_round.png").stat().st_size > 1000
     assert (run / "initial_states.png").exists() and (run / "trajectories.png").exists()
     # every id in the report is an episode in the store
-    listing = subprocess.run([sys.executable, "-m", "autoil.cli", "episodes", "list", "--root",
-                              str(run / "store"), "--json"], cwd=REPO, capture_output=True,
-                             text=True, check=True)  # fmt: skip
+    listing = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "autoil.cli",
+            "episodes",
+            "list",
+            "--root",
+            str(run / "store"),
+            "--json",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     stored = {json.loads(x)["episode_id"] for x in listing.stdout.splitlines() if x.strip()}
     for p in (r0, r1):
         assert set(p["data"]["human_ids"] + p["data"]["autonomous_ids"]) <= stored
@@ -204,27 +233,34 @@ def test_grid_shares_round_0_and_resumes_a_cell_killed_in_round_1(tmp_path: Path
     from episodes.meta_record import episode_action_space
 
     files = list((run / "store").rglob("*.mcap"))
-    assert len(files) >= len(stored) and {episode_action_space(read_meta(f).extra)
-                                           for f in files} == {"absolute"}  # fmt: skip
+    assert len(files) >= len(stored) and {
+        episode_action_space(read_meta(f).extra) for f in files
+    } == {"absolute"}
     sidecars = [json.loads(f.read_text()) for f in run.rglob("checkpoints/*.json")]
     assert {c["algorithm"] for c in sidecars} >= {"diffusion", "idql"}
-    spaces = {(c["spec"]["action_space"], c["config"]["policy"]["action_rotation"])
-              for c in sidecars}  # fmt: skip
+    spaces = {
+        (c["spec"]["action_space"], c["config"]["policy"]["action_rotation"]) for c in sidecars
+    }
     assert spaces == {("absolute", "rotation_6d")}
 
     # the grid's tables, from the two reports; rebuilt alike by `autoil experiment report`
     res = json.loads((out / "results.json").read_text())
     assert res["done"] == 2 and res["baseline"] == "c000" and res["sharing"] is True
     c0, c1 = res["cells"]
-    assert c0["final"] == {k: r1["evaluation"][k] for k in ("successes", "trials",
-                                                           "success_rate", "ci95")}  # fmt: skip
+    assert c0["final"] == {
+        k: r1["evaluation"][k] for k in ("successes", "trials", "success_rate", "ci95")
+    }
     assert c1["data"] == {"human": 4, "autonomous": 1} and c1["vs_baseline"]["pairs"] == 2
     assert c1["round0"] == c0["round0"] and c0["human_s"] > 0
     md = (out / "results.md").read_text()
     assert "| c001 | 1 | 1 | " in md and "| baseline |" in md and (out / "success.png").exists()
     assert "[trajectories](cells/c001/trajectories.png)" in md and c1["figures"]
-    rebuilt = subprocess.run([sys.executable, "-m", "autoil.cli", "experiment", "report",
-                              str(out)], cwd=REPO, capture_output=True, text=True)  # fmt: skip
+    rebuilt = subprocess.run(
+        [sys.executable, "-m", "autoil.cli", "experiment", "report", str(out)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     assert rebuilt.returncode == 0 and "2/2 cells done" in rebuilt.stdout, rebuilt.stderr
     assert json.loads((out / "results.json").read_text())["cells"] == res["cells"]
 

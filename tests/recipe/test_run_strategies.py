@@ -28,18 +28,30 @@ def test_every_strategy_in_one_run(tmp_path: Path) -> None:
 
     env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(REPO), MUJOCO_GL="egl")
     out = tmp_path / "run"
-    res = subprocess.run([sys.executable, "-m", "autoil.cli", "run", str(CONFIG), "--out", str(out)],
-                         cwd=REPO, env=env, capture_output=True, text=True, timeout=600)  # fmt: skip
+    res = subprocess.run(
+        [sys.executable, "-m", "autoil.cli", "run", str(CONFIG), "--out", str(out)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert res.returncode == 0, res.stdout[-4000:] + res.stderr[-3000:]
     st = json.loads((out / "state.json").read_text())["stages"]
     eps = {ep.meta.episode_id: ep for ep in map(read_episode, (out / "store").rglob("*.mcap"))}
 
     def of(**want: str) -> list:
-        return [e for e in eps.values()
-                if all(e.meta.extra.get(k, "") == v for k, v in want.items())]  # fmt: skip
+        return [
+            e for e in eps.values() if all(e.meta.extra.get(k, "") == v for k, v in want.items())
+        ]
 
-    collected = [e for e in eps.values() if e.meta.source == "autonomous" and e.meta.round == 1
-                 and not e.meta.extra.get("collection")]  # fmt: skip
+    collected = [
+        e
+        for e in eps.values()
+        if e.meta.source == "autonomous"
+        and e.meta.round == 1
+        and not e.meta.extra.get("collection")
+    ]
     assert len(collected) == 3
     assert all(e.meta.extra["variant"] == "object_mass_scale=2" for e in collected)
     guided = st["guide-1"]
@@ -49,8 +61,9 @@ def test_every_strategy_in_one_run(tmp_path: Path) -> None:
     assert len(guided_eps) == 2 and all(e.meta.source == "human" for e in guided_eps)
     starts = {f"ep-{t}" for t in guided["targets"]}
     assert all(e.meta.extra["reset_target"] in starts for e in guided_eps)
-    assert guided["reset_targets"] == {e.meta.episode_id: e.meta.extra["reset_target"]
-                                       for e in guided_eps}  # fmt: skip
+    assert guided["reset_targets"] == {
+        e.meta.episode_id: e.meta.extra["reset_target"] for e in guided_eps
+    }
     for e in guided_eps:  # started exactly where a failed rollout started
         src = eps[e.meta.extra["reset_target"][3:]]
         assert (e.initial_state.flat_state == src.initial_state.flat_state).all()
@@ -66,10 +79,15 @@ def test_every_strategy_in_one_run(tmp_path: Path) -> None:
     for rnd in (0, 1):
         ev = st[f"eval-{rnd}"]["variants"]["object_xy_scale=2"]
         assert ev["trials"] == 2 and ev["trial_seeds"] == st[f"eval-{rnd}"]["trial_seeds"]
-        assert all(eps[i].meta.extra["collection"] == "eval-object_xy_scale-2"
-                   for i in ev["episode_ids"])  # fmt: skip
+        assert all(
+            eps[i].meta.extra["collection"] == "eval-object_xy_scale-2" for i in ev["episode_ids"]
+        )
     assert (out / "novelty_round_1.png").is_file()  # the scores and weights, plotted
     md = (out / "report.md").read_text()
-    for heading in ("## In and out of distribution", "## Failure-guided collection",
-                    "## Novelty reweighting", "round 1 vs round 0 on object_xy_scale=2"):
+    for heading in (
+        "## In and out of distribution",
+        "## Failure-guided collection",
+        "## Novelty reweighting",
+        "round 1 vs round 0 on object_xy_scale=2",
+    ):
         assert heading in md, heading

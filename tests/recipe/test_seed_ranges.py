@@ -8,8 +8,15 @@ from autoil.recipe.config import RecipeConfig, auto_seed, human_seed, seed_range
 
 @pytest.mark.parametrize("resets", [False, True])
 def test_default_layout_is_disjoint_for_many_cells(resets):
-    r = RecipeConfig(actors=8, rounds=3, n_human=200, n_autonomous=500, eval_trials=200,
-                     eval_seed=500_000, resets=resets)  # fmt: skip
+    r = RecipeConfig(
+        actors=8,
+        rounds=3,
+        n_human=200,
+        n_autonomous=500,
+        eval_trials=200,
+        eval_seed=500_000,
+        resets=resets,
+    )
     spans = sorted((lo, hi) for _, lo, hi in seed_ranges(r))
     assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:]))
     assert len(spans) == 1 + 8 * (1 + 3)
@@ -21,8 +28,11 @@ def test_overlaps_are_errors_naming_the_ranges():
         RecipeConfig(resets=False, eval_seed=10, eval_trials=50)
     with pytest.raises(ValueError, match=r"human cell 10 \[100000, 100020\) and evaluation"):
         RecipeConfig(resets=False, actors=11)  # the 11th cell reaches the evaluation seeds
-    with pytest.raises(ValueError, match=r"autonomous round 1 cell 0 \[2100000, 2110001\) and "
-                                         r"autonomous round 1 cell 1"):
+    with pytest.raises(
+        ValueError,
+        match=r"autonomous round 1 cell 0 \[2100000, 2110001\) and "
+        r"autonomous round 1 cell 1",
+    ):
         RecipeConfig(resets=False, n_autonomous=10_001)
     with pytest.raises(ValueError, match=r"reset draws.*reset draws"):
         RecipeConfig(rounds=10)  # round 10's draws meet cell 1's human draws

@@ -11,7 +11,7 @@ import pytest
 
 from bus.config import BusConfig, free_port
 from bus.session import Bus
-from episodes.store_client import wait_for_store  # noqa: F401  (tests import it from here)
+from episodes.store_client import wait_for_store
 from replay_store.config import StoreConfig
 from replay_store.service import StoreService
 
@@ -39,8 +39,11 @@ def store_factory(tmp_path: Path) -> Iterator:
         fleet = f"t{port}"
         root = tmp_path / f"store-{port}"
         cfg = StoreConfig(root=str(root), **overrides)  # type: ignore[arg-type]
-        store_bus = Bus(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), fleet=fleet,
-                                  heartbeat_interval_s=0.2), "store", "store-0")  # fmt: skip
+        store_bus = Bus(
+            BusConfig(listen=(f"tcp/127.0.0.1:{port}",), fleet=fleet, heartbeat_interval_s=0.2),
+            "store",
+            "store-0",
+        )
         service = StoreService(cfg, store_bus)
         service.start()
         stop = threading.Event()

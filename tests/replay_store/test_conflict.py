@@ -31,11 +31,14 @@ def sha(path: Path) -> str:
 
 
 def test_conflicting_episode_is_refused_and_kept_in_the_spool(
-    store_factory, tmp_path: Path  # noqa: ANN001
-) -> None:  # fmt: skip
+    store_factory,
+    tmp_path: Path,
+) -> None:
     s = store_factory()
-    committed = {eid: synthetic_episode(eid, 20, seed=i) for i, eid in
-                 enumerate(["ep-seed", "ep-mid", "ep-meta", "ep-same"])}  # fmt: skip
+    committed = {
+        eid: synthetic_episode(eid, 20, seed=i)
+        for i, eid in enumerate(["ep-seed", "ep-mid", "ep-meta", "ep-same"])
+    }
     for ep in committed.values():
         assert sc.send_episode(s.client, ep, steps_per_chunk=5).status == "committed"
     files = {eid: s.root / "episodes" / "Lift" / f"{eid}.mcap" for eid in committed}
@@ -48,11 +51,13 @@ def test_conflicting_episode_is_refused_and_kept_in_the_spool(
         ),
         "ep-same": committed["ep-same"],  # identical, chunked differently
     }
-    chunks = {eid: sc.episode_chunks(ep, 7 if eid == "ep-same" else 5)
-              for eid, ep in resent.items()}  # fmt: skip
+    chunks = {
+        eid: sc.episode_chunks(ep, 7 if eid == "ep-same" else 5) for eid, ep in resent.items()
+    }
     spool = Spool(tmp_path / "spool")
-    deliverer = Deliverer(s.client, spool, timeout_s=5.0, backoff_initial_s=0.05,
-                          backoff_max_s=0.4, idle_poll_s=0.2)  # fmt: skip
+    deliverer = Deliverer(
+        s.client, spool, timeout_s=5.0, backoff_initial_s=0.05, backoff_max_s=0.4, idle_poll_s=0.2
+    )
     sink = DeliverySink(spool, deliverer)
     deliverer.start()
     try:
@@ -80,7 +85,7 @@ def test_conflicting_episode_is_refused_and_kept_in_the_spool(
     assert s.store_bus.errors_by_code["conflict"] >= 3  # pipelined chunks are each refused
 
 
-def test_resend_acks_per_chunk(store_factory) -> None:  # noqa: ANN001
+def test_resend_acks_per_chunk(store_factory) -> None:
     """Chunks of a committed episode: the same data is ``duplicate`` (``committed`` for the final
     one), so a sender goes on to its final chunk and every chunk is compared."""
     s = store_factory()
@@ -88,7 +93,10 @@ def test_resend_acks_per_chunk(store_factory) -> None:  # noqa: ANN001
     assert sc.send_episode(s.client, ep, steps_per_chunk=5).status == "committed"
     c0, c1, c2 = sc.episode_chunks(ep, 5)
     assert [sc.send_chunk(s.client, c).status for c in (c1, c0, c2)] == [
-        "duplicate", "duplicate", "committed"]  # fmt: skip
+        "duplicate",
+        "duplicate",
+        "committed",
+    ]
     bad = sc.episode_chunks(with_action(ep, 6), 5)[1]
     ack = sc.send_chunk(s.client, bad)
     assert ack.status == "rejected" and ack.reason.startswith("conflict:")

@@ -15,13 +15,13 @@ import threading
 import time
 from pathlib import Path
 
+from autoil.commands.episodes_cmd import main as episodes_main
 from bus.errors import BusError
 from bus.messages import EpisodeQuery
 from bus.session import Bus
+from episodes import store_client as sc
 from episodes.format import read_episode
 from episodes.synthetic import synthetic_episode
-from episodes import store_client as sc
-from autoil.episodes_cmd import main as episodes_main
 from replay_store.index import Index
 from tests.replay_store.conftest import client_config, free_port, wait_for_store
 
@@ -54,10 +54,15 @@ class Actors:
         self.bus = bus
         self.lock = threading.Lock()
         self.committed: list[str] = []
-        self.episodes = {f"w{w}-ep{i}": synthetic_episode(f"w{w}-ep{i}", n_steps, seed=w * 100 + i)
-                         for w in range(n_workers) for i in range(per_worker)}  # fmt: skip
-        self.threads = [threading.Thread(target=self._work, args=(w, per_worker), daemon=True)
-                        for w in range(n_workers)]  # fmt: skip
+        self.episodes = {
+            f"w{w}-ep{i}": synthetic_episode(f"w{w}-ep{i}", n_steps, seed=w * 100 + i)
+            for w in range(n_workers)
+            for i in range(per_worker)
+        }
+        self.threads = [
+            threading.Thread(target=self._work, args=(w, per_worker), daemon=True)
+            for w in range(n_workers)
+        ]
         for t in self.threads:
             t.start()
 

@@ -53,8 +53,9 @@ class FsyncLog:
 
 
 def test_commit_fsyncs_new_task_and_policy_dirs_in_their_parents(
-    store_factory, monkeypatch: pytest.MonkeyPatch  # noqa: ANN001
-) -> None:  # fmt: skip
+    store_factory,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     s = store_factory()
     root = s.root.resolve()
     task_dir, policy_dir = root / "episodes" / "Square", root / "checkpoints" / "newpol"
@@ -67,14 +68,18 @@ def test_commit_fsyncs_new_task_and_policy_dirs_in_their_parents(
     assert log.dir_synced_with(root / "checkpoints", policy_dir), log.calls
     # a second episode of a known task creates no directory: no fsync of episodes/ again
     n_before = sum(1 for p, _, _ in log.calls if p == root / "episodes")
-    assert sc.send_episode(s.client, synthetic_episode("ep-sq2", 12, task="Square"),
-                           steps_per_chunk=5).status == "committed"  # fmt: skip
+    assert (
+        sc.send_episode(
+            s.client, synthetic_episode("ep-sq2", 12, task="Square"), steps_per_chunk=5
+        ).status
+        == "committed"
+    )
     assert sum(1 for p, _, _ in log.calls if p == root / "episodes") == n_before
 
 
 def test_new_root_dirs_are_fsynced_in_their_parents(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:  # fmt: skip
+) -> None:
     root = (tmp_path / "fresh").resolve()
     log = FsyncLog(monkeypatch, [root, root / "episodes", root / "quarantine"])
     with StoreLock(root):
@@ -91,7 +96,7 @@ class FlakyOpen:
         self.target, self.left, self.attempts = target.resolve(), failures, 0
         real = builtins.open
 
-        def flaky(file, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        def flaky(file, *args, **kwargs):
             if isinstance(file, (str, Path)) and Path(file).resolve() == self.target:
                 self.attempts += 1
                 if self.left is None or self.left > 0:
@@ -112,15 +117,16 @@ def stray_episode(root: Path, eid: str) -> Path:
 
 def test_transient_open_error_at_startup_is_retried_not_quarantined(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:  # fmt: skip
+) -> None:
     root = tmp_path / "store"
     path = stray_episode(root, "ep-flaky")
     garbage = root / "episodes" / "Lift" / "ep-bad.mcap"
     garbage.write_bytes(b"not an mcap file")
     flaky = FlakyOpen(monkeypatch, path, failures=2)
     port = free_port()
-    with Bus(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), fleet=f"t{port}"), "store",
-             "store-0") as bus:  # fmt: skip
+    with Bus(
+        BusConfig(listen=(f"tcp/127.0.0.1:{port}",), fleet=f"t{port}"), "store", "store-0"
+    ) as bus:
         service = StoreService(StoreConfig(root=str(root)), bus)
         try:
             service.start()  # the real start-up scan, default retries
@@ -131,14 +137,15 @@ def test_transient_open_error_at_startup_is_retried_not_quarantined(
             service.telemetry.close()  # run() would close it; this test only starts the store
             bus.close()
             service.close()
-    assert path.exists() and not (root / "quarantine" / "episodes" / "Lift" / "ep-flaky.mcap"
-                                  ).exists()  # fmt: skip
+    assert (
+        path.exists() and not (root / "quarantine" / "episodes" / "Lift" / "ep-flaky.mcap").exists()
+    )
     assert (root / "quarantine" / "episodes" / "Lift" / "ep-bad.mcap").exists()  # invalid: moved
 
 
 def test_persistent_open_error_is_reported_and_left_in_place(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:  # fmt: skip
+) -> None:
     root = tmp_path / "store"
     path = stray_episode(root, "ep-eio")
     layout = Layout(root)
@@ -148,8 +155,10 @@ def test_persistent_open_error_is_reported_and_left_in_place(
         assert index.episode("ep-eio") is None
     assert flaky.attempts == 3
     assert report.unreadable == ["episodes/Lift/ep-eio.mcap"] and report.quarantined == []
-    assert any("cannot be read after 3 attempts" in p and "Input/output error" in p
-               for p in report.problems)  # fmt: skip
+    assert any(
+        "cannot be read after 3 attempts" in p and "Input/output error" in p
+        for p in report.problems
+    )
     assert path.exists() and not list((root / "quarantine").rglob("*.mcap"))
     monkeypatch.undo()  # the disk is well again: the next scan indexes it
     with StoreLock(root), Index(layout.index_path) as index:
@@ -157,7 +166,7 @@ def test_persistent_open_error_is_reported_and_left_in_place(
         assert index.episode("ep-eio") is not None
 
 
-def test_second_store_on_one_root_is_refused(store_factory) -> None:  # noqa: ANN001
+def test_second_store_on_one_root_is_refused(store_factory) -> None:
     s = store_factory()
     me = f"pid {os.getpid()} on host {socket.gethostname()}"
     with pytest.raises(StoreLocked) as info:
@@ -167,10 +176,23 @@ def test_second_store_on_one_root_is_refused(store_factory) -> None:  # noqa: AN
         reindex(s.root)  # a reindex under a running store is refused too
     port = free_port()
     out = subprocess.run(
-        [sys.executable, "-m", "autoil.cli", "store", "--root", str(s.root), "--fleet",
-         f"t{port}", "--listen", f"tcp/127.0.0.1:{port}"],
-        cwd=REPO, capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "autoil.cli",
+            "store",
+            "--root",
+            str(s.root),
+            "--fleet",
+            f"t{port}",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     text = out.stdout + out.stderr
     assert out.returncode == 2, text
     assert "in use by another store" in text and str(s.root) in text and me in text, text
@@ -182,10 +204,22 @@ def test_second_store_on_one_root_is_refused(store_factory) -> None:  # noqa: AN
 def test_lock_is_released_when_the_store_process_dies(tmp_path: Path) -> None:
     root, port = tmp_path / "store", free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "autoil.cli", "store", "--root", str(root), "--fleet",
-         f"t{port}", "--listen", f"tcp/127.0.0.1:{port}"],
-        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "autoil.cli",
+            "store",
+            "--root",
+            str(root),
+            "--fleet",
+            f"t{port}",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         lock_file, deadline = root / "store.lock", time.monotonic() + 120
         while not (lock_file.exists() and f"pid {proc.pid} " in lock_file.read_text()):

@@ -10,13 +10,16 @@ import msgpack
 
 from bus import codec
 from bus.messages import ErrorReply, IngestAck, Tag
-from episodes.synthetic import synthetic_episode
 from episodes import store_client as sc
+from episodes.synthetic import synthetic_episode
 
 
-def raw_replies(bus, key: str, payload: bytes | None) -> list[bytes]:  # noqa: ANN001
-    return [r.ok.payload.to_bytes() for r in bus.session.get(key, payload=payload, timeout=3.0)
-            if r.ok is not None]  # fmt: skip
+def raw_replies(bus, key: str, payload: bytes | None) -> list[bytes]:
+    return [
+        r.ok.payload.to_bytes()
+        for r in bus.session.get(key, payload=payload, timeout=3.0)
+        if r.ok is not None
+    ]
 
 
 def envelope(type_name: str, body: dict) -> bytes:
@@ -33,7 +36,7 @@ def error_code(replies: list[bytes]) -> str:
     return reply.code if isinstance(reply, ErrorReply) else f"ack:{reply.status}"
 
 
-def test_hostile_inputs_everywhere(store_factory) -> None:  # noqa: ANN001
+def test_hostile_inputs_everywhere(store_factory) -> None:
     s = store_factory()
     k, c = s.client.keys, s.client
     # random bytes after 0xc1, the one byte msgpack never uses: always a decode error (plain
@@ -54,13 +57,17 @@ def test_hostile_inputs_everywhere(store_factory) -> None:  # noqa: ANN001
         (k.store_episodes("list"), envelope("EpisodeQuery", {"limit": 10**9}), "validation"),
         (k.store_episodes("read"), envelope("BlobRead", {"name": "a/**"}), "id"),
         (k.store_episodes("read"), envelope("BlobRead", {"name": "nope"}), "not_found"),
-        (k.store_episodes("read"), envelope("BlobRead", {"name": "x", "length": 2**30}), "validation"),  # noqa: E501
+        (
+            k.store_episodes("read"),
+            envelope("BlobRead", {"name": "x", "length": 2**30}),
+            "validation",
+        ),
         (k.store_checkpoints("put"), garbage, "decode"),
         (k.store_checkpoints("put"), envelope("BlobPut", put_dots), "id"),
         (k.store_checkpoints("put"), envelope("BlobPut", put_nodot), "id"),
         (k.store_checkpoints("get"), envelope("BlobRead", {"name": "dp.v1"}), "not_found"),
         (k.store_checkpoints("get"), envelope("BlobRead", {"name": "dp"}), "id"),
-    ]  # fmt: skip
+    ]
     for key, payload, expected in cases:
         assert error_code(raw_replies(c, key, payload)) == expected, (key, expected)
     # wildcard query keys: nobody gets a reply, nothing crashes

@@ -50,16 +50,24 @@ def ingest_all(ing: Ingestor, chunks: list, threads: int) -> dict[str, list]:
 def test_committed_files_equal_episode_bytes(tmp_path: Path, encoders: int) -> None:
     layout = Layout(tmp_path)
     layout.make_dirs()
-    episodes = [synthetic_episode(f"ep-{i}", 40 + 7 * i, seed=i, images=("cam",),
-                                  image_hw=(16, 16)) for i in range(6)]  # fmt: skip
+    episodes = [
+        synthetic_episode(f"ep-{i}", 40 + 7 * i, seed=i, images=("cam",), image_hw=(16, 16))
+        for i in range(6)
+    ]
     rng = random.Random(encoders)
     chunks = [c for ep in episodes for c in episode_chunks(ep, 9)]
     rng.shuffle(chunks)
     finals = [c for c in chunks if c.final]
     chunks = [c for c in chunks if not c.final] + finals  # the final last: one commit each
     with Index(layout.index_path) as index:
-        ing = Ingestor(StoreConfig(root=str(tmp_path)), KEYS, index, lambda _m: None,
-                       lambda *a: None, encoders=encoders)  # fmt: skip
+        ing = Ingestor(
+            StoreConfig(root=str(tmp_path)),
+            KEYS,
+            index,
+            lambda _m: None,
+            lambda *a: None,
+            encoders=encoders,
+        )
         try:
             acks = ingest_all(ing, chunks, threads=3)
         finally:
@@ -78,12 +86,20 @@ def test_a_block_that_does_not_concatenate_rejects_its_episode(tmp_path: Path) -
     ep = synthetic_episode("ep-bad", 30, seed=3)
     chunks = episode_chunks(ep, 10)
     steps = chunks[1].steps
-    obs = {k: np.zeros((v.shape[0], v.shape[1] + 1), v.dtype) if v.ndim == 2 else v
-           for k, v in steps.obs.items()}  # fmt: skip
+    obs = {
+        k: np.zeros((v.shape[0], v.shape[1] + 1), v.dtype) if v.ndim == 2 else v
+        for k, v in steps.obs.items()
+    }
     chunks[1] = dataclasses.replace(chunks[1], steps=dataclasses.replace(steps, obs=obs))
     with Index(layout.index_path) as index:
-        ing = Ingestor(StoreConfig(root=str(tmp_path)), KEYS, index, lambda _m: None,
-                       lambda *a: None, encoders=2)  # fmt: skip
+        ing = Ingestor(
+            StoreConfig(root=str(tmp_path)),
+            KEYS,
+            index,
+            lambda _m: None,
+            lambda *a: None,
+            encoders=2,
+        )
         try:
             acks = [ing.handle(KEYS.ingest(c.episode_id, c.seq), c) for c in chunks]
         finally:

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import pytest
 
+from autoil.commands.episodes_cmd import main as episodes_main
 from bus.keys import Keys
 from bus.messages import EpisodeQuery, Tag
 from episodes.format import write_episode
-from episodes.synthetic import synthetic_episode
-from autoil.episodes_cmd import main as episodes_main
 from episodes.store_client import episode_chunks
+from episodes.synthetic import synthetic_episode
 from replay_store.config import Layout, StoreConfig
 from replay_store.index import Index
 from replay_store.ingest import Ingestor
@@ -26,8 +26,9 @@ def populate(root: Path, n: int = 3) -> None:
     layout.make_dirs()
     announced: list = []
     with Index(layout.index_path) as index:
-        ing = Ingestor(StoreConfig(root=str(root)), Keys(), index, announced.append,
-                       lambda *a: None)  # fmt: skip
+        ing = Ingestor(
+            StoreConfig(root=str(root)), Keys(), index, announced.append, lambda *a: None
+        )
         for i in range(n):
             for chunk in episode_chunks(synthetic_episode(f"ep-{i}", 12, seed=i), 5):
                 ack = ing.handle(Keys().ingest(chunk.episode_id, chunk.seq), chunk)

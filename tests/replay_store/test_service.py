@@ -14,19 +14,19 @@ import pytest
 
 from bus.messages import EpisodeCommitted, EpisodeQuery, IngestAck, Tag
 from bus.session import RemoteError
+from episodes import store_client as sc
 from episodes.format import read_episode
 from episodes.synthetic import synthetic_episode
-from episodes import store_client as sc
 
 
-def wait_until(predicate, timeout_s: float = 5.0) -> None:  # noqa: ANN001
+def wait_until(predicate, timeout_s: float = 5.0) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
         assert time.monotonic() < deadline, "timed out"
         time.sleep(0.02)
 
 
-def test_ingest_commit_list_fetch(store_factory) -> None:  # noqa: ANN001
+def test_ingest_commit_list_fetch(store_factory) -> None:
     s = store_factory()
     seen: list[EpisodeCommitted] = []
     s.client.subscribe(
@@ -50,7 +50,7 @@ def test_ingest_commit_list_fetch(store_factory) -> None:  # noqa: ANN001
     assert len(list((s.root / "episodes").rglob("*.mcap"))) == 1
 
 
-def test_idempotent_chunks_and_conflicts(store_factory) -> None:  # noqa: ANN001
+def test_idempotent_chunks_and_conflicts(store_factory) -> None:
     s = store_factory()
     ep = synthetic_episode("ep-b", 20)
     c0, c1 = sc.episode_chunks(ep, 10)
@@ -63,7 +63,7 @@ def test_idempotent_chunks_and_conflicts(store_factory) -> None:  # noqa: ANN001
     assert sc.send_chunk(s.client, c1).status == "committed"
 
 
-def test_final_first_is_incomplete_then_commits(store_factory) -> None:  # noqa: ANN001
+def test_final_first_is_incomplete_then_commits(store_factory) -> None:
     s = store_factory()
     chunks = sc.episode_chunks(synthetic_episode("ep-c", 30), 10)
     ack = sc.send_chunk(s.client, chunks[2])
@@ -73,7 +73,7 @@ def test_final_first_is_incomplete_then_commits(store_factory) -> None:  # noqa:
     assert sc.send_chunk(s.client, chunks[2]).status == "committed"
 
 
-def test_bad_episodes_are_rejected(store_factory) -> None:  # noqa: ANN001
+def test_bad_episodes_are_rejected(store_factory) -> None:
     s = store_factory(max_chunk_bytes=20_000)
     ep = synthetic_episode("ep-d", 10)
     (final,) = sc.episode_chunks(ep, 10)  # a sender that lies about n_steps
@@ -88,7 +88,7 @@ def test_bad_episodes_are_rejected(store_factory) -> None:  # noqa: ANN001
     assert sc.list_episodes(s.client) == []
 
 
-def test_memory_bound_answers_busy(store_factory) -> None:  # noqa: ANN001
+def test_memory_bound_answers_busy(store_factory) -> None:
     s = store_factory(max_pending_episodes=1)
     a0 = sc.episode_chunks(synthetic_episode("ep-g", 20), 10)[0]
     b0 = sc.episode_chunks(synthetic_episode("ep-h", 20), 10)[0]
@@ -103,7 +103,7 @@ def test_memory_bound_answers_busy(store_factory) -> None:  # noqa: ANN001
     assert sc.send_chunk(s.client, b0).status == "stored"  # room again
 
 
-def test_tags_recorded_and_filtered(store_factory) -> None:  # noqa: ANN001
+def test_tags_recorded_and_filtered(store_factory) -> None:
     s = store_factory()
     for i in range(3):
         sc.send_episode(s.client, synthetic_episode(f"ep-{i}", 5, seed=i))
@@ -142,7 +142,7 @@ def safetensors_bytes(n_floats: int) -> bytes:
     return struct.pack("<Q", len(raw)) + raw + np.arange(n_floats, dtype=np.float32).tobytes()
 
 
-def test_checkpoints_put_get_list(store_factory) -> None:  # noqa: ANN001
+def test_checkpoints_put_get_list(store_factory) -> None:
     s = store_factory()
     blob = safetensors_bytes(5000)
     assert (
@@ -164,7 +164,7 @@ def test_checkpoints_put_get_list(store_factory) -> None:  # noqa: ANN001
     assert info.value.code == "not_found"
 
 
-def test_concurrent_clients(store_factory) -> None:  # noqa: ANN001
+def test_concurrent_clients(store_factory) -> None:
     s = store_factory()
     acks: list[str] = []
 
@@ -185,7 +185,7 @@ def test_concurrent_clients(store_factory) -> None:  # noqa: ANN001
     assert len(sc.list_episodes(s.client)) == 20
 
 
-def test_a_wildcard_cannot_reach_the_checkpoint_upload(store_factory) -> None:  # noqa: ANN001
+def test_a_wildcard_cannot_reach_the_checkpoint_upload(store_factory) -> None:
     """``store/checkpoints/put`` answers its exact key only: a BlobPut on a wildcard that
     includes it (as a session with another role's credentials would try) stores nothing."""
     from bus import codec
@@ -193,14 +193,24 @@ def test_a_wildcard_cannot_reach_the_checkpoint_upload(store_factory) -> None:  
 
     s = store_factory()
     blob = safetensors_bytes(100)
-    put = BlobPut(name="dp.v7", offset=0, data=blob, total_bytes=len(blob),
-                  sha256=hashlib.sha256(blob).hexdigest(), sidecar_json="{}")  # fmt: skip
+    put = BlobPut(
+        name="dp.v7",
+        offset=0,
+        data=blob,
+        total_bytes=len(blob),
+        sha256=hashlib.sha256(blob).hexdigest(),
+        sidecar_json="{}",
+    )
     k = s.client.keys
     for wild in (k.root + "/store/checkpoints/*", k.root + "/store/**", k.root + "/**"):
-        replies = [codec.decode(p) for key, p in s.client.query_all(wild, put, every=True)
-                   if key == k.store_checkpoints("put")]  # fmt: skip
-        assert replies and all(isinstance(r, ErrorReply) and r.code == "key_mismatch"
-                               for r in replies), (wild, replies)  # fmt: skip
+        replies = [
+            codec.decode(p)
+            for key, p in s.client.query_all(wild, put, every=True)
+            if key == k.store_checkpoints("put")
+        ]
+        assert replies and all(
+            isinstance(r, ErrorReply) and r.code == "key_mismatch" for r in replies
+        ), (wild, replies)
     assert sc.list_checkpoints(s.client) == []
     assert not (s.root / "checkpoints" / "dp").exists()
     # the exact key still takes it

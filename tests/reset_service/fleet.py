@@ -47,9 +47,12 @@ class Observer:
         self.seen, self.operator_s = Observed(), operator_s
         k, b = self.bus.keys, self.bus
         b.subscribe(k.reset_plans_all(), m.ResetPlan, lambda _k, p: self._add(self.seen.plans, p))
-        b.subscribe(k.reset_results_all(), m.ResetResult,
-                    lambda _k, r: self._add(self.seen.results, r))  # fmt: skip
-        b.subscribe(k.cell_status_all(), m.CellStatus, lambda _k, s: self._add(self.seen.statuses, s))
+        b.subscribe(
+            k.reset_results_all(), m.ResetResult, lambda _k, r: self._add(self.seen.results, r)
+        )
+        b.subscribe(
+            k.cell_status_all(), m.CellStatus, lambda _k, s: self._add(self.seen.statuses, s)
+        )
         b.subscribe(k.committed_all(), m.EpisodeCommitted, self._tag)
         b.subscribe(k.operator_requests_all(), m.OperatorRequest, self._operator)
 
@@ -59,9 +62,14 @@ class Observer:
 
     def _tag(self, _key: str, c: m.EpisodeCommitted) -> None:
         ok = bool(c.meta.env_success)
-        tag = m.Tag(episode_id=c.meta.episode_id, label="success" if ok else "failure",
-                    score=1.0 if ok else 0.0, detector="env", cell=c.meta.cell,
-                    t_unix_ns=time.time_ns())  # fmt: skip
+        tag = m.Tag(
+            episode_id=c.meta.episode_id,
+            label="success" if ok else "failure",
+            score=1.0 if ok else 0.0,
+            detector="env",
+            cell=c.meta.cell,
+            t_unix_ns=time.time_ns(),
+        )
         with self.seen.lock:
             self.seen.tags[tag.episode_id] = tag
         self.bus.put(self.bus.keys.tag(tag.episode_id), tag)
@@ -72,9 +80,15 @@ class Observer:
         threading.Timer(self.operator_s, self._resolve, (req.request_id,)).start()
 
     def _resolve(self, request_id: str) -> None:
-        self.bus.put(self.bus.keys.operator_resolution(request_id), m.OperatorResolution(
-            request_id=request_id, operator="tester", seconds=self.operator_s,
-            t_unix_ns=time.time_ns()))  # fmt: skip
+        self.bus.put(
+            self.bus.keys.operator_resolution(request_id),
+            m.OperatorResolution(
+                request_id=request_id,
+                operator="tester",
+                seconds=self.operator_s,
+                t_unix_ns=time.time_ns(),
+            ),
+        )
         with self.seen.lock:
             self.seen.resolved.append(request_id)
 
@@ -92,28 +106,69 @@ def _accounted(path: Path, episodes: int, observer: Observer) -> bool:
     return total["episodes"] >= episodes and total["resets"] + total["failures"] >= n_results
 
 
-def run_fleet(procs: Procs, tmp: Path, *, episodes_per_cell: int, fail_prob: float,
-              seeds: tuple[int, ...] = (0, 11), extra_set: tuple[str, ...] = (),
-              timeout_s: float = 300.0, horizon: int = 0) -> tuple[Observed, dict, Path]:  # fmt: skip
+def run_fleet(
+    procs: Procs,
+    tmp: Path,
+    *,
+    episodes_per_cell: int,
+    fail_prob: float,
+    seeds: tuple[int, ...] = (0, 11),
+    extra_set: tuple[str, ...] = (),
+    timeout_s: float = 300.0,
+    horizon: int = 0,
+) -> tuple[Observed, dict, Path]:
     """Run the fleet until every actor is done; returns (observed, accounting JSON, store root).
     ``horizon``: the actors' episode length in steps (0: the task's default)."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     root, acct = tmp / "store", tmp / "reset_accounting.json"
     toml = tmp / "fleet.toml"
-    toml.write_text(FLEET_TOML.replace("quality = 0.0\n", f"quality = 0.0\nhorizon = {horizon}\n")
-                    if horizon else FLEET_TOML)  # fmt: skip
-    procs.start("-m", "autoil.cli", "store", "--root", str(root), "--listen", ep, wait_for="serving")
+    toml.write_text(
+        FLEET_TOML.replace("quality = 0.0\n", f"quality = 0.0\nhorizon = {horizon}\n")
+        if horizon
+        else FLEET_TOML
+    )
+    procs.store(str(root), ep)
     sets = [a for s in extra_set for a in ("--set", s)]
-    service = procs.start("-m", "autoil.cli", "reset", "--connect", ep, "--config", str(toml),
-                          "--accounting", str(acct), *sets, wait_for="serving")  # fmt: skip
+    service = procs.start(
+        "-m",
+        "autoil.cli",
+        "reset",
+        "--connect",
+        ep,
+        "--config",
+        str(toml),
+        "--accounting",
+        str(acct),
+        *sets,
+        wait_for="serving",
+    )
     observer = Observer(ep)
     try:
-        actors = [procs.start("-m", "autoil.cli", "actor", "--cell", f"cell-{i}", "--env", "Lift",
-                              "--follow-resets", "--reset-fail-prob", str(fail_prob),
-                              "--episodes", str(episodes_per_cell), "--seed", str(seed),
-                              "--connect", ep, "--config", str(toml),
-                              "--spool", str(tmp / f"spool-{i}"))
-                  for i, seed in enumerate(seeds)]  # fmt: skip
+        actors = [
+            procs.start(
+                "-m",
+                "autoil.cli",
+                "actor",
+                "--cell",
+                f"cell-{i}",
+                "--env",
+                "Lift",
+                "--follow-resets",
+                "--reset-fail-prob",
+                str(fail_prob),
+                "--episodes",
+                str(episodes_per_cell),
+                "--seed",
+                str(seed),
+                "--connect",
+                ep,
+                "--config",
+                str(toml),
+                "--spool",
+                str(tmp / f"spool-{i}"),
+            )
+            for i, seed in enumerate(seeds)
+        ]
         deadline = time.monotonic() + timeout_s
         for a in actors:
             a.wait(timeout=max(1.0, deadline - time.monotonic()))

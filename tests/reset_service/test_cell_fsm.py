@@ -8,17 +8,29 @@ import itertools
 
 from reset_service import cell_fsm as fsm
 
-LIMITS = fsm.FsmLimits(plan_timeout_s=10.0, max_retries=2, tag_timeout_s=50.0,
-                       episode_timeout_s=1000.0)  # fmt: skip
+LIMITS = fsm.FsmLimits(
+    plan_timeout_s=10.0, max_retries=2, tag_timeout_s=50.0, episode_timeout_s=1000.0
+)
 
 
 def _events(f: fsm.CellFSM) -> list[tuple[str, tuple]]:
     """Every event the world may send now, including stale and adversarial ones."""
-    out = [("waiting", ()), ("started", ()), ("ended", ("e1",)), ("ended", ("e2",)),
-           ("tag", ("e1", "success")), ("tag", ("e2", "failure")), ("gone", ()), ("tick+11", ())]
+    out = [
+        ("waiting", ()),
+        ("started", ()),
+        ("ended", ("e1",)),
+        ("ended", ("e2",)),
+        ("tag", ("e1", "success")),
+        ("tag", ("e2", "failure")),
+        ("gone", ()),
+        ("tick+11", ()),
+    ]
     if f.plan_id:
-        out += [("result", (f.plan_id, True, True)), ("result", (f.plan_id, False, False)),
-                ("result", (f.plan_id, True, False))]
+        out += [
+            ("result", (f.plan_id, True, True)),
+            ("result", (f.plan_id, False, False)),
+            ("result", (f.plan_id, True, False)),
+        ]
     out.append(("result", ("stale", True, True)))
     if f.request_id:
         out.append(("resolved", (f.request_id,)))

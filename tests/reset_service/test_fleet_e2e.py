@@ -14,13 +14,20 @@ PER_CELL = 5
 HORIZON = 60  # steps: the failed episodes (targeted by explicit resets) need not run Lift's 200
 
 
-@pytest.mark.long  # ~75 CPU-s; make test keeps the reset service end to end in the recipe and kill tests
+# ~75 CPU-s; make test keeps the reset service end to end in the recipe and kill tests
+@pytest.mark.long
 def test_two_cells_follow_resets(procs: Procs, tmp_path) -> None:
     # actor seeds 0 and 11 make the seeded 5% injection fail cell-0's plans 3 and 4 (escalated
     # with max_retries=1) and cell-1's plan 4 (retried): both paths run deterministically.
-    seen, acct, root = run_fleet(procs, tmp_path, episodes_per_cell=PER_CELL, fail_prob=0.05,
-                                 extra_set=("reset.max_retries=1",), timeout_s=300,
-                                 horizon=HORIZON)  # fmt: skip
+    seen, acct, root = run_fleet(
+        procs,
+        tmp_path,
+        episodes_per_cell=PER_CELL,
+        fail_prob=0.05,
+        extra_set=("reset.max_retries=1",),
+        timeout_s=300,
+        horizon=HORIZON,
+    )
     episodes = [read_episode(p) for p in sorted(root.rglob("*.mcap"))]
     assert len(episodes) == 2 * PER_CELL
     plans = {p.plan_id: (t, p) for t, p in seen.plans}
@@ -28,11 +35,16 @@ def test_two_cells_follow_resets(procs: Procs, tmp_path) -> None:
     total = acct["total"]
 
     # every failure was retried or escalated, and every escalation resolved
-    for pid, (t, r) in results.items():
+    for pid, (_t, r) in results.items():
         if not (r.ok and r.verified):
             plan = plans[pid][1]
-            later = [p for _, p in plans.values() if p.cell == plan.cell and
-                     p.after_episode_id == plan.after_episode_id and p.attempt == plan.attempt + 1]
+            later = [
+                p
+                for _, p in plans.values()
+                if p.cell == plan.cell
+                and p.after_episode_id == plan.after_episode_id
+                and p.attempt == plan.attempt + 1
+            ]
             operator = [q for q in seen.requests if q.cell == plan.cell]
             assert later or operator, f"failure of {pid} neither retried nor escalated"
     assert seen.requests and sorted(q.request_id for q in seen.requests) == sorted(seen.resolved)
@@ -56,8 +68,11 @@ def test_two_cells_follow_resets(procs: Procs, tmp_path) -> None:
         assert plan.cell == meta.cell and plan.target_id == meta.extra["reset_target"]
         assert res.ok and res.verified and res.t_unix_ns <= meta.started_unix_ns
         # no plan for this cell was sent while the episode ran
-        assert not [p for t, p in seen.plans if p.cell == meta.cell and
-                    meta.started_unix_ns < t < meta.ended_unix_ns]
+        assert not [
+            p
+            for t, p in seen.plans
+            if p.cell == meta.cell and meta.started_unix_ns < t < meta.ended_unix_ns
+        ]
         if plan.target is not None:  # an explicit state: reached bit-exactly
             explicit += 1
             assert np.array_equal(init.flat_state, plan.target.flat_state)

@@ -36,9 +36,14 @@ def _mess_up(cell: RobosuiteCell, seed: int) -> None:
 
 
 def _plan(primitive: str, seed: int, **params: str) -> m.ResetPlan:
-    return m.ResetPlan(plan_id=f"p-{primitive}-{seed}", cell="cell-0", primitive=primitive,
-                       target_id=f"seed-{seed}", timeout_s=30.0,
-                       params={"seed": str(seed), **params})  # fmt: skip
+    return m.ResetPlan(
+        plan_id=f"p-{primitive}-{seed}",
+        cell="cell-0",
+        primitive=primitive,
+        target_id=f"seed-{seed}",
+        timeout_s=30.0,
+        params={"seed": str(seed), **params},
+    )
 
 
 def test_pick_and_place_puts_the_cube_at_the_planned_pose_then_restores_exactly(cell, ex) -> None:
@@ -75,14 +80,17 @@ def test_replay_trajectory_plays_a_recorded_file(cell, tmp_path) -> None:
     traj = np.zeros((12, cell.action_dim))
     traj[:, 2], traj[:, -1] = 0.4, -1.0
     np.save(tmp_path / "off_hook.npy", traj)
-    e = ResetExecutor(cell, "cell-0", ResetExecConfig(
-        trajectories={"Lift": str(tmp_path / "off_hook.npy")}))  # fmt: skip
+    e = ResetExecutor(
+        cell, "cell-0", ResetExecConfig(trajectories={"Lift": str(tmp_path / "off_hook.npy")})
+    )
     _mess_up(cell, 3)
     out = e.run(_plan("replay_trajectory", 11))
     assert out.result.ok and out.result.verified and out.result.details["skill"] == "trajectory"
     np.save(tmp_path / "bad.npy", np.zeros((5, 3)))
     with pytest.raises(ValueError, match="need"):
-        ResetExecutor(cell, "cell-0", ResetExecConfig(trajectories={"Lift": str(tmp_path / "bad.npy")}))
+        ResetExecutor(
+            cell, "cell-0", ResetExecConfig(trajectories={"Lift": str(tmp_path / "bad.npy")})
+        )
 
 
 def test_verification_checks_the_distribution_ranges(cell, ex) -> None:

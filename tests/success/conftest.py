@@ -2,8 +2,8 @@
 
 The episodes come from ``autoil demo`` (scripted operator, quality 0.3, a 100-step horizon that
 cuts the slower demonstrations short, agentview 64x64): seed 500 gives 2 successes and 2
-failures. They are made once per test session (about 50 s of CPU); ``$AUTOIL_SUCCESS_DATA`` names a folder to
-keep them in across sessions instead (for working on the success tests alone).
+failures. They are made once per test session (about 50 s of CPU); ``$AUTOIL_SUCCESS_DATA`` names a
+folder to keep them in across sessions instead (for working on the success tests alone).
 """
 
 from __future__ import annotations
@@ -28,9 +28,29 @@ def lift_episodes(cache: Path) -> list[Path]:
         shutil.rmtree(cache, ignore_errors=True)
         # in this process (``autoil demo``'s own entry point): a fresh process would add ~10 CPU-s
         # of imports and mesh compiling
-        code = demo.main(["--env", "Lift", "--episodes", str(N_EPISODES), "--out", str(cache),
-                          "--quality", "0.3", "--seed", "500", "--cell", "cell-t", "--max-steps",
-                          "100", "--cameras", "agentview", "--image-size", "64", "64"])  # fmt: skip
+        code = demo.main(
+            [
+                "--env",
+                "Lift",
+                "--episodes",
+                str(N_EPISODES),
+                "--out",
+                str(cache),
+                "--quality",
+                "0.3",
+                "--seed",
+                "500",
+                "--cell",
+                "cell-t",
+                "--max-steps",
+                "100",
+                "--cameras",
+                "agentview",
+                "--image-size",
+                "64",
+                "64",
+            ]
+        )
         assert code == 0, "autoil demo failed making the success tests' episodes"
         files = sorted(cache.glob("*.mcap"))
     return files[:N_EPISODES]

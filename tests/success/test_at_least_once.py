@@ -26,14 +26,20 @@ from tests.replay_store.conftest import wait_for_store
 @contextlib.contextmanager
 def store_at(root: Path, port: int, fleet: str) -> Iterator[Bus]:
     """A store serving ``root`` on ``port`` (in this process) and a client bus to it."""
-    bus = Bus(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), fleet=fleet, heartbeat_interval_s=0.2),
-              "store", "store-0")  # fmt: skip
+    bus = Bus(
+        BusConfig(listen=(f"tcp/127.0.0.1:{port}",), fleet=fleet, heartbeat_interval_s=0.2),
+        "store",
+        "store-0",
+    )
     service, stop = StoreService(StoreConfig(root=str(root)), bus), threading.Event()
     service.start()
     thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
     thread.start()
-    client = Bus(BusConfig(connect=(f"tcp/127.0.0.1:{port}",), fleet=fleet, query_timeout_s=5.0),
-                 "test", f"client-{port}")  # fmt: skip
+    client = Bus(
+        BusConfig(connect=(f"tcp/127.0.0.1:{port}",), fleet=fleet, query_timeout_s=5.0),
+        "test",
+        f"client-{port}",
+    )
     try:
         wait_for_store(client)
         yield client
@@ -67,11 +73,14 @@ def listed(client: Bus, ids: list[str]) -> int:
     return sum(i in have for i in ids)
 
 
-def test_catch_up_no_store_answered_is_tried_again(tmp_path: Path, record) -> None:  # noqa: ANN001
+def test_catch_up_no_store_answered_is_tried_again(tmp_path: Path, record) -> None:
     port, fleet, root = free_port(), "alo-1", tmp_path / "store"
     with store_at(root, port, fleet) as client:  # committed while no success service runs
         for i in range(2):
-            assert send_episode(client, synthetic_episode(f"early-{i}", 5, seed=i)).status == "committed"
+            assert (
+                send_episode(client, synthetic_episode(f"early-{i}", 5, seed=i)).status
+                == "committed"
+            )
     # the service starts while the store is down (killed, restarting): its catch-up fails...
     with success_service(port, fleet, reconcile_every_s=0.0) as service:
         wait_for(lambda: service.catchup_failures >= 1, 30, "a failed catch-up")
@@ -79,15 +88,20 @@ def test_catch_up_no_store_answered_is_tried_again(tmp_path: Path, record) -> No
             wait_for(lambda: not untagged(client), 60, "both episodes tagged", poll_s=0.2)
             present = listed(client, ["early-0", "early-1"])
         assert service.tagged == 2
-    record("tagging", "success service started while the store was down",
-           "2 episodes committed while no success service ran (their announcements heard by "
-           "nobody); the service started with the store down, so its catch-up got no answer; "
-           "then the store restarted on the same root",
-           f"catch-up failed {service.catchup_failures} time(s), was retried until the store "
-           "answered, and tagged both episodes", acked=2, present=present)  # fmt: skip
+    record(
+        "tagging",
+        "success service started while the store was down",
+        "2 episodes committed while no success service ran (their announcements heard by "
+        "nobody); the service started with the store down, so its catch-up got no answer; "
+        "then the store restarted on the same root",
+        f"catch-up failed {service.catchup_failures} time(s), was retried until the store "
+        "answered, and tagged both episodes",
+        acked=2,
+        present=present,
+    )
 
 
-def test_a_tag_the_store_lost_is_sent_again(tmp_path: Path, record) -> None:  # noqa: ANN001
+def test_a_tag_the_store_lost_is_sent_again(tmp_path: Path, record) -> None:
     port, fleet, a, b = free_port(), "alo-2", tmp_path / "a", tmp_path / "b"
     with store_at(a, port, fleet) as client:
         assert send_episode(client, synthetic_episode("ep-0", 5, seed=1)).status == "committed"
@@ -103,16 +117,21 @@ def test_a_tag_the_store_lost_is_sent_again(tmp_path: Path, record) -> None:  # 
             wait_for(lambda: not untagged(client), 30, "the tag sent again", poll_s=0.2)
             present = listed(client, ["ep-0"])
         assert service.tagged == 1 and service.republished >= 1
-    record("tagging", "a tag the store never got",
-           "an episode tagged on one store; then a store that never received the tag (a copy "
-           "of the root from before it) served in its place",
-           f"the periodic reconciliation found the episode untagged and sent the tag again "
-           f"({service.republished} time(s)) from memory, without running the detector twice",
-           acked=1, present=present)  # fmt: skip
+    record(
+        "tagging",
+        "a tag the store never got",
+        "an episode tagged on one store; then a store that never received the tag (a copy "
+        "of the root from before it) served in its place",
+        f"the periodic reconciliation found the episode untagged and sent the tag again "
+        f"({service.republished} time(s)) from memory, without running the detector twice",
+        acked=1,
+        present=present,
+    )
 
 
 def test_lost_commit_announcements_every_episode_is_tagged_and_trained_on(
-        tmp_path: Path, record) -> None:  # noqa: ANN001
+    tmp_path: Path, record
+) -> None:
     """Autonomous rollouts committed while no success service listens (their announcements are
     gone): the learner's selection leaves them out and says so; once the service's catch-up
     has tagged them, the next training uses every one of them."""
@@ -129,9 +148,10 @@ def test_lost_commit_announcements_every_episode_is_tagged_and_trained_on(
         for i, eid in enumerate(auto):
             ep = synthetic_episode(eid, 40, seed=10 + i, source="autonomous")
             assert send_episode(client, _lift_shaped(ep, i)).status == "committed"
-        exp = ExperimentConfig(DiffusionConfig(name="alo", down_dims=(8, 16),
-                                               diffusion_step_embed_dim=8),
-                               TrainConfig(steps=2, batch_size=4, lr_warmup_steps=1, log_every=1))  # fmt: skip
+        exp = ExperimentConfig(
+            DiffusionConfig(name="alo", down_dims=(8, 16), diffusion_step_embed_dim=8),
+            TrainConfig(steps=2, batch_size=4, lr_warmup_steps=1, log_every=1),
+        )
         learner = Learner(client, LearnerConfig(node_id="l-alo", work_dir=str(tmp_path / "l")), exp)
         try:
             first = learner.run_request(TrainRequest(request_id="r-1", policy="alo", round=1))
@@ -143,20 +163,24 @@ def test_lost_commit_announcements_every_episode_is_tagged_and_trained_on(
             assert second.ok and second.metrics["data/untagged_skipped"] == 0
             assert second.metrics["data/autonomous_episodes"] == 3
             assert set(auto) <= set(learner.selection)
-            record("tagging", "commit announcements lost before training",
-                   "2 human demos and 3 successful autonomous rollouts committed while no "
-                   "success service listened; the learner trained (filter F = success), then "
-                   "the success service started, then the learner trained again",
-                   "the first training left the 3 untagged rollouts out and said so "
-                   "(data/untagged_skipped = 3, listed in data.json); the service's start-up "
-                   "catch-up tagged all 3; the second training used all 3",
-                   acked=3, present=listed(client, auto))  # fmt: skip
+            record(
+                "tagging",
+                "commit announcements lost before training",
+                "2 human demos and 3 successful autonomous rollouts committed while no "
+                "success service listened; the learner trained (filter F = success), then "
+                "the success service started, then the learner trained again",
+                "the first training left the 3 untagged rollouts out and said so "
+                "(data/untagged_skipped = 3, listed in data.json); the service's start-up "
+                "catch-up tagged all 3; the second training used all 3",
+                acked=3,
+                present=listed(client, auto),
+            )
         finally:
             learner.hb.stop()
             learner.telemetry.close()
 
 
-def _lift_shaped(ep, i: int):  # noqa: ANN001, ANN202
+def _lift_shaped(ep, i: int):
     """``send_demos``'s Lift shape, autonomous, with the simulator's success (what the env
     detector reads)."""
     from dataclasses import replace

@@ -12,7 +12,8 @@ import pytest
 from autoil.core import SuccessDetector
 from episodes.format import Episode, read_episode
 from episodes.synthetic import synthetic_episode
-from success.audit import audit, main as audit_main
+from success.audit import audit
+from success.audit import main as audit_main
 from success.config import PixelRuleConfig, SuccessConfig
 from success.detectors import DetectorError
 from success.detectors.env import EnvDetector
@@ -64,13 +65,15 @@ def test_env_detector_needs_ground_truth(lift_files: list[Path]) -> None:
         EnvDetector().detect(unknown)
 
 
-def test_env_and_pixel_audits_on_the_fleet(lift_root: Path, capsys) -> None:  # noqa: ANN001
+def test_env_and_pixel_audits_on_the_fleet(lift_root: Path, capsys) -> None:
     root = StoreRoot(lift_root)
     env = audit(root, "env", SuccessConfig(), truth="env")
     assert env["n"] == N_EPISODES and env["error"] == 0.0 and env["fp"] == env["fn"] == 0
     pixel = audit(root, "pixel", SuccessConfig(), truth="env")
-    print(f"pixel on {pixel['n']} Lift episodes: FP {pixel['fp']}/{pixel['fp'] + pixel['tn']}, "
-          f"FN {pixel['fn']}/{pixel['fn'] + pixel['tp']}")  # fmt: skip
+    print(
+        f"pixel on {pixel['n']} Lift episodes: FP {pixel['fp']}/{pixel['fp'] + pixel['tn']}, "
+        f"FN {pixel['fn']}/{pixel['fn'] + pixel['tp']}"
+    )
     assert pixel["n"] == N_EPISODES and pixel["errors"] == 0 and pixel["error"] <= 0.25
     assert audit_main(["--root", str(lift_root), "--detector", "pixel", "--json"]) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -83,8 +86,15 @@ def test_audit_reads_tags_when_the_detector_has_some(lift_root: Path) -> None:
     root = StoreRoot(lift_root)
     refs = root.episodes()
     for ref in refs:  # a detector that says "success" to everything
-        root.append_tag(Tag(episode_id=ref.episode_id, label="success", score=1.0,
-                            detector="pixel", cell=ref.cell))  # fmt: skip
+        root.append_tag(
+            Tag(
+                episode_id=ref.episode_id,
+                label="success",
+                score=1.0,
+                detector="pixel",
+                cell=ref.cell,
+            )
+        )
     report = audit(root, "pixel", SuccessConfig(), truth="env")
     failures = sum(not r.env_success for r in refs)
     assert report["source"] == "tags" and report["fp"] == failures and report["fp_rate"] == 1.0

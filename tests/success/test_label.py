@@ -15,8 +15,11 @@ from tests.success.conftest import N_EPISODES
 def test_labels_from_stdin(lift_root: Path, tmp_path: Path) -> None:
     out = io.StringIO()
     png_dir = tmp_path / "png"
-    rc = label_main(["--root", str(lift_root), "--png-dir", str(png_dir), "--operator", "ann"],
-                    inp=io.StringIO("s\nwhat\nf\nk\nq\n"), out=out)  # fmt: skip
+    rc = label_main(
+        ["--root", str(lift_root), "--png-dir", str(png_dir), "--operator", "ann"],
+        inp=io.StringIO("s\nwhat\nf\nk\nq\n"),
+        out=out,
+    )
     text = out.getvalue()
     assert rc == 0 and "please answer s, f, k or q" in text and "\x1b[38;2;" in text
     assert "labelled 1 success, 1 failure; skipped 1" in text
@@ -34,7 +37,8 @@ def test_labels_from_stdin(lift_root: Path, tmp_path: Path) -> None:
 
 
 def test_labels_published_on_the_bus_reach_the_store(
-    store_factory, lift_files  # noqa: ANN001
+    store_factory,
+    lift_files,
 ) -> None:
     from episodes.format import read_episode
     from episodes.store_client import list_episodes, send_episode
@@ -44,8 +48,19 @@ def test_labels_published_on_the_bus_reach_the_store(
     episode = read_episode(lift_files[0])
     assert send_episode(s.client, episode).status == "committed"
     out = io.StringIO()
-    rc = label_main(["--root", str(s.root), "--ascii", "--connect", f"tcp/127.0.0.1:{s.port}",
-                     "--fleet", s.client.cfg.fleet], inp=io.StringIO("f\n"), out=out)  # fmt: skip
+    rc = label_main(
+        [
+            "--root",
+            str(s.root),
+            "--ascii",
+            "--connect",
+            f"tcp/127.0.0.1:{s.port}",
+            "--fleet",
+            s.client.cfg.fleet,
+        ],
+        inp=io.StringIO("f\n"),
+        out=out,
+    )
     assert rc == 0 and "labelled 0 success, 1 failure" in out.getvalue()
     wait_until(lambda: list_episodes(s.client)[0].detector == "human")
     row = list_episodes(s.client)[0]

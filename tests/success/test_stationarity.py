@@ -9,11 +9,25 @@ from success.config import StationarityConfig
 from success.stationarity import StationarityMonitor, z_drop
 
 
-def tags(rate: float, n: int, rng: np.random.Generator, cell: str = "cell-a",
-         policy: str = "v1", start: int = 0) -> list[Tag]:  # fmt: skip
-    return [Tag(episode_id=f"ep-{policy}-{start + i}",
-                label="success" if rng.random() < rate else "failure", score=0.5,
-                detector="env", cell=cell, policy_version=policy) for i in range(n)]  # fmt: skip
+def tags(
+    rate: float,
+    n: int,
+    rng: np.random.Generator,
+    cell: str = "cell-a",
+    policy: str = "v1",
+    start: int = 0,
+) -> list[Tag]:
+    return [
+        Tag(
+            episode_id=f"ep-{policy}-{start + i}",
+            label="success" if rng.random() < rate else "failure",
+            score=0.5,
+            detector="env",
+            cell=cell,
+            policy_version=policy,
+        )
+        for i in range(n)
+    ]
 
 
 def feed(monitor: StationarityMonitor, batch: list[Tag]) -> list:

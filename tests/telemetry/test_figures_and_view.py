@@ -15,7 +15,7 @@ from PIL import Image
 from rerun.chunk import RrdReader
 
 from autoil import cli
-from autoil.plot_cmd import load_samples
+from autoil.results.figures import load_samples
 from bus.messages import Tag
 from success.store_root import StoreRoot
 from tests.conftest import REPO
@@ -30,8 +30,13 @@ def store(tmp_path_factory) -> tuple[Path, list[str]]:
 
 
 def autoil(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "autoil.cli", *args], cwd=REPO, text=True,
-                          capture_output=True, timeout=120)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "autoil.cli", *args],
+        cwd=REPO,
+        text=True,
+        capture_output=True,
+        timeout=120,
+    )
 
 
 def test_both_figures_render_from_a_store(store, tmp_path: Path) -> None:
@@ -39,8 +44,15 @@ def test_both_figures_render_from_a_store(store, tmp_path: Path) -> None:
     auto = ids[2:]
     before = {s.group for s in load_samples(root)}
     assert "human" in before
-    StoreRoot(root).append_tag(Tag(episode_id=auto[0], label="failure", score=0.0,
-                                   detector="human", t_unix_ns=time.time_ns()))  # fmt: skip
+    StoreRoot(root).append_tag(
+        Tag(
+            episode_id=auto[0],
+            label="failure",
+            score=0.0,
+            detector="human",
+            t_unix_ns=time.time_ns(),
+        )
+    )
     samples = load_samples(root)
     assert sum(s.group == "human" for s in samples) == 2 and len(samples) == 4
     assert sum(s.group == "autonomous failure" for s in samples) >= 1

@@ -40,7 +40,9 @@ def two_peers():
 def collect(bus: Bus) -> tuple[list[tuple[str, Telemetry]], threading.Event]:
     got: list[tuple[str, Telemetry]] = []
     event = threading.Event()
-    bus.subscribe(bus.keys.telemetry_all(), Telemetry, lambda k, t: (got.append((k, t)), event.set()))
+    bus.subscribe(
+        bus.keys.telemetry_all(), Telemetry, lambda k, t: (got.append((k, t)), event.set())
+    )
     return got, event
 
 
@@ -60,12 +62,16 @@ def test_samples_arrive_with_jpeg_frames(two_peers) -> None:
     image = np.random.default_rng(0).integers(0, 255, (84, 84, 3), dtype=np.uint8)
     tel.begin("ep-1", "v1")
     for i in range(5):
-        obs = {"robot0_eef_pos": np.array([0.1, 0.2, 1.0 + i], np.float32),
-               "robot0_eef_quat": np.array([0, 0, 0, 1], np.float32), "agentview_image": image}
+        obs = {
+            "robot0_eef_pos": np.array([0.1, 0.2, 1.0 + i], np.float32),
+            "robot0_eef_quat": np.array([0, 0, 0, 1], np.float32),
+            "agentview_image": image,
+        }
         tel.step(i + 1, obs, np.full(7, 0.5, np.float32))
     tel.end("ep-1", 5, True, 0.5)
-    assert wait_until(lambda: {k.rsplit("/", 1)[-1] for k, _ in got} >= {"policy", "step",
-                                                                         "camera", "episode"})
+    assert wait_until(
+        lambda: {k.rsplit("/", 1)[-1] for k, _ in got} >= {"policy", "step", "camera", "episode"}
+    )
     by_stream = {k.rsplit("/", 1)[-1]: t for k, t in got}
     cam = by_stream["camera"]
     assert "agentview.jpg" in cam.arrays and cam.arrays["agentview.jpg"][:2].tolist() == [255, 216]
@@ -104,8 +110,13 @@ def test_bridge_writes_a_recording_rerun_reads(two_peers, tmp_path: Path) -> Non
         pub.emit("train", scalars={"losses/train": 1.0 / (step + 1), "charts/lr": 1e-4})
     pub.emit("success_rates", scalars={"cell/cell-p/v1/rate": 0.5}, scope="success-p")
     pub.emit("camera", scope="cell-p", images={"agentview": np.zeros((16, 16, 3), np.uint8)})
-    pub.emit("episode", scope="cell-p", text="ep-9",
-             arrays={"eef_path": np.zeros((4, 3), np.float32)}, scalars={"success": 0.0})
+    pub.emit(
+        "episode",
+        scope="cell-p",
+        text="ep-9",
+        arrays={"eef_path": np.zeros((4, 3), np.float32)},
+        scalars={"success": 0.0},
+    )
     assert wait_until(lambda: (bridge.pump(0.05), bridge.logged)[1] >= 6)
     pub.close()
     bridge.finish()
@@ -114,8 +125,11 @@ def test_bridge_writes_a_recording_rerun_reads(two_peers, tmp_path: Path) -> Non
     reader = RrdReader(rrd)
     assert [r.recording_id for r in reader.recordings()] == ["fleet-b"] and reader.blueprints()
     entities = set(reader.stream().collect().schema().entity_paths())
-    assert {"/telemetry/learner-p/train/losses/train", "/telemetry/success-p/success_rates/cell/"
-            "cell-p/v1/rate", "/telemetry/cell-p/camera/agentview",
-            "/telemetry/cell-p/episode/eef_path"} <= entities, sorted(entities)
+    assert {
+        "/telemetry/learner-p/train/losses/train",
+        "/telemetry/success-p/success_rates/cell/cell-p/v1/rate",
+        "/telemetry/cell-p/camera/agentview",
+        "/telemetry/cell-p/episode/eef_path",
+    } <= entities, sorted(entities)
     assert bridge.layout.cells == {"cell-p": {"agentview"}}
     assert bridge.layout.learners == {"learner-p"} and bridge.layout.success == {"success-p"}

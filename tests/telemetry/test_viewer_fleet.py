@@ -52,43 +52,117 @@ def wait_alive(bus: Bus, wanted: set[tuple[str, str]], timeout_s: float) -> None
 
 def train(bus: Bus) -> TrainResult:
     done, results = threading.Event(), []
-    bus.subscribe(bus.keys.train_result("req-t"), TrainResult,
-                  lambda _k, r: (results.append(r), done.set()))  # fmt: skip
-    ack = bus.query(bus.keys.train_request(), TrainRequest(request_id="req-t", policy="tiny-lift", round=0),
-                    TrainResult, timeout_s=30)  # fmt: skip
+    bus.subscribe(
+        bus.keys.train_result("req-t"), TrainResult, lambda _k, r: (results.append(r), done.set())
+    )
+    ack = bus.query(
+        bus.keys.train_request(),
+        TrainRequest(request_id="req-t", policy="tiny-lift", round=0),
+        TrainResult,
+        timeout_s=30,
+    )
     assert ack.ok, ack
     assert done.wait(120), "no train result"
     return results[0]
 
 
-def test_viewer_saves_fleet_telemetry_and_status_watch_shows_it(procs: Procs, tmp_path: Path) -> None:
+def test_viewer_saves_fleet_telemetry_and_status_watch_shows_it(
+    procs: Procs, tmp_path: Path
+) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp_path / "fleet.toml"
     cfg.write_text(FLEET)
     rrd = tmp_path / "t.rrd"
-    procs.start("-m", "autoil.cli", "store", "--root", str(tmp_path / "store"), "--listen", ep,
-                wait_for="serving")  # fmt: skip
-    viewer = procs.start("-m", "autoil.cli", "viewer", "--save", str(rrd), "--run-id", "t",
-                         "--connect", ep, wait_for="recording")  # fmt: skip
-    procs.start("-m", "autoil.cli", "success", "--detector", "Lift=env", "--connect", ep,
-                "--config", str(cfg), wait_for="tagging")  # fmt: skip
-    procs.start("-m", "autoil.cli", "learner", "--config", str(cfg), "--work-dir",
-                str(tmp_path / "learner"), "--connect", ep, wait_for="serving", timeout_s=60)  # fmt: skip
+    procs.store(str(tmp_path / "store"), ep)
+    viewer = procs.start(
+        "-m",
+        "autoil.cli",
+        "viewer",
+        "--save",
+        str(rrd),
+        "--run-id",
+        "t",
+        "--connect",
+        ep,
+        wait_for="recording",
+    )
+    procs.start(
+        "-m",
+        "autoil.cli",
+        "success",
+        "--detector",
+        "Lift=env",
+        "--connect",
+        ep,
+        "--config",
+        str(cfg),
+        wait_for="tagging",
+    )
+    procs.start(
+        "-m",
+        "autoil.cli",
+        "learner",
+        "--config",
+        str(cfg),
+        "--work-dir",
+        str(tmp_path / "learner"),
+        "--connect",
+        ep,
+        wait_for="serving",
+        timeout_s=60,
+    )
     # collects until stopped: the first episode ends (its path, its tag) before the dashboard
     # looks, and the cell is still collecting however long the dashboard takes
-    actor = procs.start("-m", "autoil.cli", "actor", "--cell", "cell-t", "--env", "Lift",
-                        "--episodes", "0", "--telemetry", "--config", str(cfg), "--connect", ep,
-                        "--spool", str(tmp_path / "spool"), wait_for="episode 1 ", timeout_s=90)  # fmt: skip
+    actor = procs.start(
+        "-m",
+        "autoil.cli",
+        "actor",
+        "--cell",
+        "cell-t",
+        "--env",
+        "Lift",
+        "--episodes",
+        "0",
+        "--telemetry",
+        "--config",
+        str(cfg),
+        "--connect",
+        ep,
+        "--spool",
+        str(tmp_path / "spool"),
+        wait_for="episode 1 ",
+        timeout_s=90,
+    )
     watch = subprocess.run(  # while the cell collects its next episodes
-        [sys.executable, "-m", "autoil.cli", "status", "--watch", "--count", "3", "--interval",
-         "1", "--connect", ep], cwd=REPO, text=True, capture_output=True, timeout=60)  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "autoil.cli",
+            "status",
+            "--watch",
+            "--count",
+            "3",
+            "--interval",
+            "1",
+            "--connect",
+            ep,
+        ],
+        cwd=REPO,
+        text=True,
+        capture_output=True,
+        timeout=60,
+    )
     actor.send_signal(signal.SIGTERM)  # finishes its episode, delivers, exits 0
     assert actor.wait(90) == 0, actor.stdout.read()[-3000:]
     with Bus(BusConfig(connect=(ep,)), "test", "t") as bus:
         rates: list[Telemetry] = []  # the success service's rate samples that cover cell-t
-        bus.subscribe(bus.keys.telemetry("success-0", "success_rates"), Telemetry,
-                      lambda _k, t: rates.append(t) if any(k.startswith("cell/cell-t/")
-                                                           for k in t.scalars) else None)  # fmt: skip
+        bus.subscribe(
+            bus.keys.telemetry("success-0", "success_rates"),
+            Telemetry,
+            lambda _k, t: (
+                rates.append(t) if any(k.startswith("cell/cell-t/") for k in t.scalars) else None
+            ),
+        )
         wait_alive(bus, {("learner", "learner-t"), ("success", "success-0")}, 30)
         assert train(bus).ok
         # the viewer, subscribed all along, gets them as this process does: two more rate
@@ -104,12 +178,19 @@ def test_viewer_saves_fleet_telemetry_and_status_watch_shows_it(procs: Procs, tm
     assert entry.recording_id == "default-t"
     assert reader.blueprints(), "no blueprint in the file"
     entities = set(reader.stream().collect().schema().entity_paths())
-    for wanted in ("/telemetry/cell-t/camera/agentview", "/telemetry/cell-t/episode/eef_path",
-                   "/telemetry/cell-t/step/eef_pos", "/telemetry/cell-t/step/action",
-                   "/telemetry/learner-t/train/losses/train", "/telemetry/store-0/store/episodes"):
+    for wanted in (
+        "/telemetry/cell-t/camera/agentview",
+        "/telemetry/cell-t/episode/eef_path",
+        "/telemetry/cell-t/step/eef_pos",
+        "/telemetry/cell-t/step/action",
+        "/telemetry/learner-t/train/losses/train",
+        "/telemetry/store-0/store/episodes",
+    ):
         assert wanted in entities, (wanted, sorted(entities))
-    assert any(e.startswith("/telemetry/success-0/success_rates/cell/cell-t/")
-               and e.endswith("/rate") for e in entities), sorted(entities)  # fmt: skip
+    assert any(
+        e.startswith("/telemetry/success-0/success_rates/cell/cell-t/") and e.endswith("/rate")
+        for e in entities
+    ), sorted(entities)
 
     assert watch.returncode == 0, watch.stderr[-2000:]
     screen = watch.stdout

@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from autoil.import_sink import BusTarget, RootTarget, run_import
+from autoil.formats.import_sink import BusTarget, RootTarget, run_import
 from bus.errors import MessageError
 from bus.flags import add_bus_flags
 from episodes.folders import episode_files
@@ -47,8 +47,12 @@ def import_folder(args: argparse.Namespace) -> dict:
             ep = read_episode(f)
             target.put(ep)
             imported.append(eid)
-            print(f"{f.relative_to(folder)} -> {ep.meta.task}/{eid} ({ep.meta.n_steps} steps, "
-                  f"{ep.meta.source})", file=sys.stderr, flush=True)  # fmt: skip
+            print(
+                f"{f.relative_to(folder)} -> {ep.meta.task}/{eid} ({ep.meta.n_steps} steps, "
+                f"{ep.meta.source})",
+                file=sys.stderr,
+                flush=True,
+            )
         tags = 0
         if isinstance(target, RootTarget):
             log = TagLog(target.layout.tags_log)
@@ -57,13 +61,20 @@ def import_folder(args: argparse.Namespace) -> dict:
                     log.append(tag, received_ns or time.time_ns())
                     target.index.add_tag(tag, received_ns)
                     tags += 1
-    return {"folder": str(folder), "imported": len(imported), "already_there": already,
-            "tags": tags, "target": target.describe(), "episode_ids": imported}  # fmt: skip
+    return {
+        "folder": str(folder),
+        "imported": len(imported),
+        "already_there": already,
+        "tags": tags,
+        "target": target.describe(),
+        "episode_ids": imported,
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="autoil episodes import --format mcap",
-                                description=__doc__.split("\n\n")[0])  # fmt: skip
+    p = argparse.ArgumentParser(
+        prog="autoil episodes import --format mcap", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("folder", type=Path, metavar="FOLDER")
     p.add_argument("--format", required=True, choices=("mcap",))
     p.add_argument("--root", type=Path, help="store directory (offline; the store stopped)")

@@ -70,8 +70,14 @@ def _stack(frames: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return {k: np.stack([f[k] for f in frames]) for k in frames[0]}
 
 
-def _replay(cell: RobosuiteCell, init: InitialState, states: np.ndarray, actions: np.ndarray,
-            want_obs: bool, give_up_above: float) -> tuple[Resim | None, float]:  # fmt: skip
+def _replay(
+    cell: RobosuiteCell,
+    init: InitialState,
+    states: np.ndarray,
+    actions: np.ndarray,
+    want_obs: bool,
+    give_up_above: float,
+) -> tuple[Resim | None, float]:
     """Replay from ``init``; (result, deviation), result None once deviation > give_up_above."""
     cell.reset(init)
     frames, dev = [], 0.0
@@ -86,8 +92,14 @@ def _replay(cell: RobosuiteCell, init: InitialState, states: np.ndarray, actions
     return Resim(obs, cell.env_success(), "replay", dev), dev
 
 
-def _from_states(cell: RobosuiteCell, init: InitialState, states: np.ndarray,
-                 actions: np.ndarray, want_obs: bool, deviation: float) -> Resim:  # fmt: skip
+def _from_states(
+    cell: RobosuiteCell,
+    init: InitialState,
+    states: np.ndarray,
+    actions: np.ndarray,
+    want_obs: bool,
+    deviation: float,
+) -> Resim:
     """Observations of each recorded state; success after the last action from the last state."""
     frames = []
     for i in range(len(actions)) if want_obs else [len(actions) - 1]:
@@ -97,9 +109,16 @@ def _from_states(cell: RobosuiteCell, init: InitialState, states: np.ndarray,
     return Resim(_stack(frames) if want_obs else None, cell.env_success(), "states", deviation)
 
 
-def resimulate(cell: RobosuiteCell, init: InitialState, states: np.ndarray,
-               actions: np.ndarray, *, want_obs: bool, obs_from: ObsFrom = "auto",
-               tol: float = 1e-6) -> Resim:  # fmt: skip
+def resimulate(
+    cell: RobosuiteCell,
+    init: InitialState,
+    states: np.ndarray,
+    actions: np.ndarray,
+    *,
+    want_obs: bool,
+    obs_from: ObsFrom = "auto",
+    tol: float = 1e-6,
+) -> Resim:
     """Observations (when ``want_obs``) and end success of one demo (see module docstring).
 
     ``states`` (N, S) float64, ``actions`` (N, Da), N >= 1; ``cell`` must allow N steps
@@ -109,8 +128,10 @@ def resimulate(cell: RobosuiteCell, init: InitialState, states: np.ndarray,
     if obs_from not in OBS_FROM:
         raise ValueError(f"obs_from must be one of {OBS_FROM}")
     if actions.shape[1] != cell.action_dim:
-        raise ValueError(f"actions have {actions.shape[1]} dims, the {cell.config.task} cell "
-                         f"takes {cell.action_dim}")  # fmt: skip
+        raise ValueError(
+            f"actions have {actions.shape[1]} dims, the {cell.config.task} cell "
+            f"takes {cell.action_dim}"
+        )
     deviation = math.inf
     if obs_from != "states":
         give_up = tol if obs_from == "auto" else math.inf

@@ -37,7 +37,7 @@ a policy (the learner's own count is checked against them), ``evaluation.episode
 rollouts scored (``source = evaluation`` in the store, one per seed). ``autoil episodes show ID``
 opens any of them. Operator figures come from the reset service's accounting files
 (``DIR/stages/*/reset_accounting.json``). The strategies' entries (out-of-distribution
-evaluation, failure-guided collection, novelty reweighting): autoil.report_strategies.
+evaluation, failure-guided collection, novelty reweighting): autoil.results.report_strategies.
 """
 
 from __future__ import annotations
@@ -48,8 +48,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from autoil import report_strategies as strategies
-from autoil import stats
+from autoil.results import report_strategies as strategies
+from autoil.results import stats
 from bus import config as cfglib
 from policies.algorithms import algorithm_of
 
@@ -77,8 +77,12 @@ def stage_accounting(out: Path) -> dict[str, dict[str, Any]]:
 
 
 def _accounting(by_stage: dict[str, dict[str, Any]]) -> dict[str, float]:
-    total: dict[str, float] = {"operator_requests": 0, "operator_s": 0.0, "failures": 0,
-                               "resets": 0}  # fmt: skip
+    total: dict[str, float] = {
+        "operator_requests": 0,
+        "operator_s": 0.0,
+        "failures": 0,
+        "resets": 0,
+    }
     for t in by_stage.values():
         for k in total:
             total[k] += float(t.get(k, 0))
@@ -95,25 +99,69 @@ def build(c: Any) -> dict[str, Any]:
             continue
         ev = st.get(f"eval-{rnd}")
         m = tr["metrics"]
-        policies.append({
-            "round": rnd, "policy": c.policy_of(rnd), "version": tr["version"], "mode": tr["mode"],
-            "algorithm": algorithm_of(c.experiment_of(rnd).policy),
-            "data": {"human": len(tr["human_ids"]), "autonomous": len(tr["autonomous_ids"]),
-                     "autonomous_by_round": tr["autonomous_by_round"],
-                     "human_ids": tr["human_ids"], "autonomous_ids": tr["autonomous_ids"]},
-            "training": {"steps": tr["steps"], "final_loss": m.get("losses/train"),
-                         "train_s": m.get("timing/train_s"), "metrics": m},
-            "evaluation": None if ev is None else {k: ev[k] for k in (
-                "trials", "successes", "success_rate", "ci95", "seeds", "tag_agreement",
-                "episode_ids")} | {k: ev.get(k) for k in ("success_rule", "horizon", "noise_seeds",
-                                                          "trial_seeds", "outcomes", "stages")}
-            | ({"variants": v} if (v := strategies.evaluation_variants(ev)) else {}),
-        })  # fmt: skip
-    collection = [{"round": i, **{k: st[f"collect-{i}"][k] for k in (
-        "policy_version", "rollouts", "tagged_success", "env_success", "wall_s")},
-        **{k: st[f"collect-{i}"].get(k) for k in (
-            "kept", "kept_for_training", "collection_success_rate", "batches")}}
-        for i in range(1, r.rounds + 1) if f"collect-{i}" in st]  # fmt: skip
+        policies.append(
+            {
+                "round": rnd,
+                "policy": c.policy_of(rnd),
+                "version": tr["version"],
+                "mode": tr["mode"],
+                "algorithm": algorithm_of(c.experiment_of(rnd).policy),
+                "data": {
+                    "human": len(tr["human_ids"]),
+                    "autonomous": len(tr["autonomous_ids"]),
+                    "autonomous_by_round": tr["autonomous_by_round"],
+                    "human_ids": tr["human_ids"],
+                    "autonomous_ids": tr["autonomous_ids"],
+                },
+                "training": {
+                    "steps": tr["steps"],
+                    "final_loss": m.get("losses/train"),
+                    "train_s": m.get("timing/train_s"),
+                    "metrics": m,
+                },
+                "evaluation": None
+                if ev is None
+                else {
+                    k: ev[k]
+                    for k in (
+                        "trials",
+                        "successes",
+                        "success_rate",
+                        "ci95",
+                        "seeds",
+                        "tag_agreement",
+                        "episode_ids",
+                    )
+                }
+                | {
+                    k: ev.get(k)
+                    for k in (
+                        "success_rule",
+                        "horizon",
+                        "noise_seeds",
+                        "trial_seeds",
+                        "outcomes",
+                        "stages",
+                    )
+                }
+                | ({"variants": v} if (v := strategies.evaluation_variants(ev)) else {}),
+            }
+        )
+    collection = [
+        {
+            "round": i,
+            **{
+                k: st[f"collect-{i}"][k]
+                for k in ("policy_version", "rollouts", "tagged_success", "env_success", "wall_s")
+            },
+            **{
+                k: st[f"collect-{i}"].get(k)
+                for k in ("kept", "kept_for_training", "collection_success_rate", "batches")
+            },
+        }
+        for i in range(1, r.rounds + 1)
+        if f"collect-{i}" in st
+    ]
     auto_rows = c.rows(source="autonomous", collection=None)
     by_stage = stage_accounting(c.out)
     acct = _accounting(by_stage)
@@ -124,34 +172,48 @@ def build(c: Any) -> dict[str, Any]:
         "human_demo_s": st.get("human", {}).get("operator_s", 0.0),
         "operator_interventions": int(acct["operator_requests"]),
         "operator_s": round(acct["operator_s"], 2),
-        "reset_failures": int(acct["failures"]), "resets": int(acct["resets"]),
+        "reset_failures": int(acct["failures"]),
+        "resets": int(acct["resets"]),
         "autonomous_rollouts": len(auto_rows),
         "autonomous_collection_s": round(sum(x["wall_s"] for x in collection), 2),
-        "autonomous_robot_s": round(sum(max(0, x.ended_unix_ns - x.started_unix_ns)
-                                        for x in auto_rows) / 1e9, 2),
-        "compute_train_s": round(train_s, 2), "compute_eval_s": round(eval_s, 2),
+        "autonomous_robot_s": round(
+            sum(max(0, x.ended_unix_ns - x.started_unix_ns) for x in auto_rows) / 1e9, 2
+        ),
+        "compute_train_s": round(train_s, 2),
+        "compute_eval_s": round(eval_s, 2),
         "compute_s": round(train_s + eval_s, 2),
         "wall_s": round(sum(v["wall_s"] for v in st.values()), 2),
-    }  # fmt: skip
+    }
     extra = strategies.build(st, r.rounds)
     human_s, guided_s = round_human_s(by_stage), strategies.guided_human_s(extra)
     for rnd, secs in guided_s.items():
         human_s[rnd] = human_s.get(rnd, 0.0) + secs
     effort["guided_human_demo_s"] = round(sum(guided_s.values()), 2)
     return {
-        "schema": SCHEMA, "run_id": c.state.run_id, "task": r.task,
-        "generated_unix": time.time(), "policies": policies, "collection": collection,
+        "schema": SCHEMA,
+        "run_id": c.state.run_id,
+        "task": r.task,
+        "generated_unix": time.time(),
+        "policies": policies,
+        "collection": collection,
         **extra,
         "comparisons": comparisons(policies, human_s) + strategies.variant_comparisons(policies),
         "effort": effort,
         "stages": {k: {kk: v[kk] for kk in ("wall_s", "started_unix")} for k, v in st.items()},
-        "config": {"recipe": cfglib.to_plain(r),
-                   **{k: cfglib.to_plain(getattr(c.experiment, k)) for k in ("policy", "train",
-                                                                            "data")},
-                   **({"policy_b": cfglib.to_plain(c.experiment_b.policy),
-                       "train_b": cfglib.to_plain(c.experiment_b.train)} if c.experiment_b else {}),
-                   "toml": c.config_path.read_text()},
-    }  # fmt: skip
+        "config": {
+            "recipe": cfglib.to_plain(r),
+            **{k: cfglib.to_plain(getattr(c.experiment, k)) for k in ("policy", "train", "data")},
+            **(
+                {
+                    "policy_b": cfglib.to_plain(c.experiment_b.policy),
+                    "train_b": cfglib.to_plain(c.experiment_b.train),
+                }
+                if c.experiment_b
+                else {}
+            ),
+            "toml": c.config_path.read_text(),
+        },
+    }
 
 
 def round_human_s(by_stage: dict[str, dict[str, Any]]) -> dict[int, float]:
@@ -175,11 +237,12 @@ def outcomes(ev: dict[str, Any] | None) -> dict[int, bool] | None:
     return dict(zip(ev["trial_seeds"], map(bool, ev["outcomes"])))
 
 
-def comparisons(policies: list[dict[str, Any]],
-                human_s: dict[int, float] | None = None) -> list[dict[str, Any]]:  # fmt: skip
+def comparisons(
+    policies: list[dict[str, Any]], human_s: dict[int, float] | None = None
+) -> list[dict[str, Any]]:
     """Each round against round 0 (human data only) and against the round before it, paired on
-    the evaluation seeds both share (autoil/stats.py), with the human effort the later one added
-    (``human_s``: operator seconds of each round's collection) and the success gained per
+    the evaluation seeds both share (autoil/results/stats.py), with the human effort the later one
+    added (``human_s``: operator seconds of each round's collection) and the success gained per
     human-minute of it (None where no human time was added)."""
     human_s = human_s or {}
 
@@ -191,26 +254,42 @@ def comparisons(policies: list[dict[str, Any]],
             if first is None or second is None:
                 out.append({"name": name, "error": "no per-trial outcomes recorded"})
                 continue
-            cmp = stats.compare(first, second, first_name=f"round {q['round']}",
-                                second_name=f"round {p['round']}")  # fmt: skip
+            cmp = stats.compare(
+                first, second, first_name=f"round {q['round']}", second_name=f"round {p['round']}"
+            )
             added = sum(human_s.get(r, 0.0) for r in range(q["round"] + 1, p["round"] + 1))
-            out.append({"name": name, **cmp, "added_human_s": round(added, 2),
-                        "gain_per_human_minute": round(cmp["difference"] / (added / 60), 4)
-                        if added > 0 else None})  # fmt: skip
+            out.append(
+                {
+                    "name": name,
+                    **cmp,
+                    "added_human_s": round(added, 2),
+                    "gain_per_human_minute": round(cmp["difference"] / (added / 60), 4)
+                    if added > 0
+                    else None,
+                }
+            )
     return out
 
 
 def stage_lines(rep: dict[str, Any]) -> list[str]:
     """The task's stages reached by each evaluated policy (actors.sim.stages), or nothing."""
-    rows = [(p, p["evaluation"]["stages"]) for p in rep["policies"]
-            if p["evaluation"] and p["evaluation"].get("stages")]  # fmt: skip
+    rows = [
+        (p, p["evaluation"]["stages"])
+        for p in rep["policies"]
+        if p["evaluation"] and p["evaluation"].get("stages")
+    ]
     if not rows:
         return []
     names = [k for k in rows[0][1] if k != "n"]
-    lines = ["## Stages reached", "",
-             "How far each policy got in its evaluation trials (from the simulator at every step; "
-             "the last stage is success):", "",
-             "| policy | trials | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    lines = [
+        "## Stages reached",
+        "",
+        "How far each policy got in its evaluation trials (from the simulator at every step; "
+        "the last stage is success):",
+        "",
+        "| policy | trials | " + " | ".join(names) + " |",
+        "|---|---|" + "---|" * len(names),
+    ]
     for p, st in rows:
         n = st["n"]
         cells = [f"{st.get(k, 0)}/{n} ({st.get(k, 0) / n:.2f})" if n else "-" for k in names]
@@ -221,103 +300,154 @@ def stage_lines(rep: dict[str, Any]) -> list[str]:
 def training_lines(rep: dict[str, Any]) -> list[str]:
     """The loss curve of every policy (mean loss per tenth of its steps) and what training
     applied on its machine: whether the loss has flattened is read here."""
-    lines = ["## Training", "", "Mean training loss per tenth of the gradient steps (level last "
-             "tenths: the loss had flattened; \"last / 5th tenth\" near 1: the second half of "
-             "training changed it little), and what the learner applied.", "",
-             "| policy | steps | loss, tenths 1-10 | last / 5th tenth | bf16 | compiled | threads |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "## Training",
+        "",
+        "Mean training loss per tenth of the gradient steps (level last "
+        'tenths: the loss had flattened; "last / 5th tenth" near 1: the second half of '
+        "training changed it little), and what the learner applied.",
+        "",
+        "| policy | steps | loss, tenths 1-10 | last / 5th tenth | bf16 | compiled | threads |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for p in rep["policies"]:
         m = p["training"]["metrics"]
         tenths = [m.get(f"losses/tenth_{i}") for i in range(1, 11)]
         curve = " ".join("-" if x is None else f"{x:.3f}" for x in tenths)
         ratio = "-" if None in (tenths[9], tenths[4]) else f"{tenths[9] / tenths[4]:.2f}"
-        flags = ["-" if m.get(k) is None else ("yes" if m[k] else "no")
-                 for k in ("train/bf16", "train/compiled")]  # fmt: skip
+        flags = [
+            "-" if m.get(k) is None else ("yes" if m[k] else "no")
+            for k in ("train/bf16", "train/compiled")
+        ]
         threads = "-" if m.get("train/threads") is None else f"{m['train/threads']:.0f}"
-        lines.append(f"| `{p['version']}` | {p['training']['steps']} | {curve} | {ratio} | "
-                     f"{flags[0]} | {flags[1]} | {threads} |")  # fmt: skip
+        lines.append(
+            f"| `{p['version']}` | {p['training']['steps']} | {curve} | {ratio} | "
+            f"{flags[0]} | {flags[1]} | {threads} |"
+        )
     return [*lines, ""]
 
 
 def markdown(rep: dict[str, Any]) -> str:
     e = rep["effort"]
-    lines = [f"# autoil run `{rep['run_id']}` — {rep['task']}", "",
-             "| policy | round | mode | human demos | autonomous (kept, by round) | success rate "
-             "[95% CI] | trials | algorithm |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        f"# autoil run `{rep['run_id']}` — {rep['task']}",
+        "",
+        "| policy | round | mode | human demos | autonomous (kept, by round) | success rate "
+        "[95% CI] | trials | algorithm |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for p in rep["policies"]:
         ev, d = p["evaluation"], p["data"]
         by = ", ".join(f"r{k}: {v}" for k, v in d["autonomous_by_round"].items()) or "-"
-        rate = "not evaluated" if ev is None else (
-            f"**{ev['success_rate']:.2f}** [{ev['ci95'][0]:.2f}, {ev['ci95'][1]:.2f}]")  # fmt: skip
+        rate = (
+            "not evaluated"
+            if ev is None
+            else (f"**{ev['success_rate']:.2f}** [{ev['ci95'][0]:.2f}, {ev['ci95'][1]:.2f}]")
+        )
         trials = "-" if ev is None else f"{ev['successes']}/{ev['trials']}"
-        lines.append(f"| `{p['version']}` | {p['round']} | {p['mode']} | {d['human']} | "
-                     f"{d['autonomous']} ({by}) | {rate} | {trials} | "
-                     f"{p.get('algorithm', 'diffusion')} |")  # fmt: skip
+        lines.append(
+            f"| `{p['version']}` | {p['round']} | {p['mode']} | {d['human']} | "
+            f"{d['autonomous']} ({by}) | {rate} | {trials} | "
+            f"{p.get('algorithm', 'diffusion')} |"
+        )
     protocol = next((p["evaluation"] for p in rep["policies"] if p["evaluation"]), None) or {}
-    lines += ["", "Success: the simulator's ground truth on seeded trials (the same starts and "
-              "sampling-noise seeds for every policy), scored by rule "
-              f"`{protocol.get('success_rule')}` within a horizon of {protocol.get('horizon')} "
-              "steps; interval: Wilson 95%. Autonomous data: rollouts kept by filter "
-              f"`{rep['config']['recipe']['filter']}` (the success service's tags).", ""]
+    lines += [
+        "",
+        "Success: the simulator's ground truth on seeded trials (the same starts and "
+        "sampling-noise seeds for every policy), scored by rule "
+        f"`{protocol.get('success_rule')}` within a horizon of {protocol.get('horizon')} "
+        "steps; interval: Wilson 95%. Autonomous data: rollouts kept by filter "
+        f"`{rep['config']['recipe']['filter']}` (the success service's tags).",
+        "",
+    ]
     if rep.get("comparisons"):
-        lines += ["## Paired comparison", "",
-                  "Every policy ran the same seeded trials, so each pair of policies is compared "
-                  "seed by seed: the difference in success rate with its 95% interval (Newcombe's "
-                  "paired score interval) and the exact McNemar test; the human effort the later "
-                  "policy's data added (operator seconds of its rounds' collection) and the success "
-                  "it gained per human-minute.", "",
-                  "| comparison | pairs | both / only later / only earlier / neither | "
-                  "difference [95% CI] | McNemar p | verdict | human s added | gain per "
-                  "human-minute |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        lines += [
+            "## Paired comparison",
+            "",
+            "Every policy ran the same seeded trials, so each pair of policies is compared "
+            "seed by seed: the difference in success rate with its 95% interval (Newcombe's "
+            "paired score interval) and the exact McNemar test; the human effort the later "
+            "policy's data added (operator seconds of its rounds' collection) and the success "
+            "it gained per human-minute.",
+            "",
+            "| comparison | pairs | both / only later / only earlier / neither | "
+            "difference [95% CI] | McNemar p | verdict | human s added | gain per "
+            "human-minute |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for x in rep["comparisons"]:
             if "error" in x:
                 lines.append(f"| {x['name']} | - | - | - | - | {x['error']} |")
                 continue
             t = x["table"]
-            lines.append(f"| {x['name']} | {x['pairs']} | {t['both']} / {t['only_second']} / "
-                         f"{t['only_first']} / {t['neither']} | **{x['difference']:+.2f}** "
-                         f"[{x['ci95'][0]:+.2f}, {x['ci95'][1]:+.2f}] | {x['mcnemar_p']:.3g} | "
-                         f"{x['verdict']} | {x.get('added_human_s', '-')} | "
-                         f"{_gain(x.get('gain_per_human_minute'))} |")  # fmt: skip
-        lines += [""] + [f"- {stats.sentence(x)}." for x in rep["comparisons"]
-                         if "error" not in x]  # fmt: skip
+            lines.append(
+                f"| {x['name']} | {x['pairs']} | {t['both']} / {t['only_second']} / "
+                f"{t['only_first']} / {t['neither']} | **{x['difference']:+.2f}** "
+                f"[{x['ci95'][0]:+.2f}, {x['ci95'][1]:+.2f}] | {x['mcnemar_p']:.3g} | "
+                f"{x['verdict']} | {x.get('added_human_s', '-')} | "
+                f"{_gain(x.get('gain_per_human_minute'))} |"
+            )
+        lines += [""] + [f"- {stats.sentence(x)}." for x in rep["comparisons"] if "error" not in x]
         lines.append("")
     if rep["collection"]:
-        lines += ["## Autonomous collection", "",
-                  "| round | policy | attempts | tagged success | kept by F (trained on) | "
-                  "collection rate | env success | batches | wall s |",
-                  "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-        lines += [f"| {x['round']} | `{x['policy_version']}` | {x['rollouts']} | "
-                  f"{x['tagged_success']} | {_or(x.get('kept'))} "
-                  f"({_or(x.get('kept_for_training'))}) | {_or(x.get('collection_success_rate'))} "
-                  f"| {x['env_success']} | {_or(x.get('batches'))} | {x['wall_s']:.0f} |"
-                  for x in rep["collection"]]  # fmt: skip
+        lines += [
+            "## Autonomous collection",
+            "",
+            "| round | policy | attempts | tagged success | kept by F (trained on) | "
+            "collection rate | env success | batches | wall s |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        lines += [
+            f"| {x['round']} | `{x['policy_version']}` | {x['rollouts']} | "
+            f"{x['tagged_success']} | {_or(x.get('kept'))} "
+            f"({_or(x.get('kept_for_training'))}) | {_or(x.get('collection_success_rate'))} "
+            f"| {x['env_success']} | {_or(x.get('batches'))} | {x['wall_s']:.0f} |"
+            for x in rep["collection"]
+        ]
         lines.append("")
     lines += strategies.markdown_lines(rep) + stage_lines(rep) + training_lines(rep)
-    lines += ["## Effort", "", "| | |", "|---|---|",
-              f"| human demonstrations | {e['human_demos']} ({e['human_demo_s']:.0f} operator s) |",
-              *strategies.effort_lines(rep),
-              f"| operator interventions (resets) | {e['operator_interventions']} "
-              f"({e['operator_s']:.0f} s) |",
-              f"| resets / failed reset attempts | {e['resets']} / {e['reset_failures']} |",
-              f"| autonomous rollouts | {e['autonomous_rollouts']} ({e['autonomous_robot_s']:.0f} "
-              f"robot s; collection stages {e['autonomous_collection_s']:.0f} s) |",
-              f"| compute | train {e['compute_train_s']:.0f} s, eval {e['compute_eval_s']:.0f} s |",
-              f"| wall time of all stages | {e['wall_s']:.0f} s |", "",
-              "## Stages", "", "| stage | wall s |", "|---|---|"]  # fmt: skip
+    lines += [
+        "## Effort",
+        "",
+        "| | |",
+        "|---|---|",
+        f"| human demonstrations | {e['human_demos']} ({e['human_demo_s']:.0f} operator s) |",
+        *strategies.effort_lines(rep),
+        f"| operator interventions (resets) | {e['operator_interventions']} "
+        f"({e['operator_s']:.0f} s) |",
+        f"| resets / failed reset attempts | {e['resets']} / {e['reset_failures']} |",
+        f"| autonomous rollouts | {e['autonomous_rollouts']} ({e['autonomous_robot_s']:.0f} "
+        f"robot s; collection stages {e['autonomous_collection_s']:.0f} s) |",
+        f"| compute | train {e['compute_train_s']:.0f} s, eval {e['compute_eval_s']:.0f} s |",
+        f"| wall time of all stages | {e['wall_s']:.0f} s |",
+        "",
+        "## Stages",
+        "",
+        "| stage | wall s |",
+        "|---|---|",
+    ]
     lines += [f"| {k} | {v['wall_s']:.1f} |" for k, v in rep["stages"].items()]
-    lines += ["", "## Configuration", "",
-              "Every setting the learner and the recipe read, defaults included (the TOML as "
-              "written is in `report.json`):", ""]  # fmt: skip
+    lines += [
+        "",
+        "## Configuration",
+        "",
+        "Every setting the learner and the recipe read, defaults included (the TOML as "
+        "written is in `report.json`):",
+        "",
+    ]
     for table in ("recipe", "policy", "train", "data", "policy_b", "train_b"):
         if table not in rep["config"]:
             continue  # no algorithm B
         values = ", ".join(f"{k} = {json.dumps(v)}" for k, v in rep["config"][table].items())
         lines.append(f"- `[{table}]` {values}")
-    lines += ["", "![success per round](success_per_round.png) "
-              "![data per round](data_per_round.png)", "",
-              "Every figure traces to episodes: `report.json` lists the ids (`autoil episodes show "
-              "ID --root store`).", ""]  # fmt: skip
+    lines += [
+        "",
+        "![success per round](success_per_round.png) ![data per round](data_per_round.png)",
+        "",
+        "Every figure traces to episodes: `report.json` lists the ids (`autoil episodes show "
+        "ID --root store`).",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -339,10 +469,19 @@ def plots(rep: dict[str, Any], out: Path) -> list[Path]:
         hi = [p["evaluation"]["ci95"][1] - y_ for y_, p in zip(y, ev)]
         ax.errorbar(x, y, yerr=[lo, hi], fmt="o-", capsize=4)
         for xi, yi, p in zip(x, y, ev):
-            ax.annotate(f"{p['evaluation']['successes']}/{p['evaluation']['trials']}", (xi, yi),
-                        textcoords="offset points", xytext=(6, 6), fontsize=8)  # fmt: skip
-    ax.set(xlabel="round", ylabel="success rate (95% CI)", ylim=(0, 1.05),
-           title=f"{rep['task']}: success per round")  # fmt: skip
+            ax.annotate(
+                f"{p['evaluation']['successes']}/{p['evaluation']['trials']}",
+                (xi, yi),
+                textcoords="offset points",
+                xytext=(6, 6),
+                fontsize=8,
+            )
+    ax.set(
+        xlabel="round",
+        ylabel="success rate (95% CI)",
+        ylim=(0, 1.05),
+        title=f"{rep['task']}: success per round",
+    )
     ax.set_xticks([p["round"] for p in pol] or [0])
     fig.tight_layout()
     paths.append(out / "success_per_round.png")
@@ -368,13 +507,15 @@ def plots(rep: dict[str, Any], out: Path) -> list[Path]:
 def store_figures(root: Path, out: Path, task: str) -> list[Path]:
     """The study's qualitative figures from a local store (``autoil plot``): initial object
     positions of human demos vs autonomous rollouts, end-effector paths per source."""
-    from autoil.plot_cmd import load_samples, plot_initial_states, plot_trajectories
+    from autoil.results.figures import load_samples, plot_initial_states, plot_trajectories
 
     samples = load_samples(root, task)
     if not samples:
         return []
-    return [plot_initial_states(samples, out / "initial_states.png", failures=True),
-            plot_trajectories(samples, out / "trajectories.png")]
+    return [
+        plot_initial_states(samples, out / "initial_states.png", failures=True),
+        plot_trajectories(samples, out / "trajectories.png"),
+    ]
 
 
 def write(rep: dict[str, Any], out: Path, store_root: Path | None = None) -> list[Path]:
@@ -390,7 +531,8 @@ def write(rep: dict[str, Any], out: Path, store_root: Path | None = None) -> lis
         figures += store_figures(store_root, out, rep["task"])
     text = markdown(rep)
     if any(f.name == "initial_states.png" for f in figures):
-        text += ("\n![initial states](initial_states.png)\n\n"
-                 "![end-effector paths](trajectories.png)\n")  # fmt: skip
+        text += (
+            "\n![initial states](initial_states.png)\n\n![end-effector paths](trajectories.png)\n"
+        )
     paths[1].write_text(text)
     return paths + figures

@@ -12,7 +12,8 @@ robosuite install when they do not exist here). Per-step times are synthesised a
 rate (``t_ns = i * 1e9 / control_hz``); robomimic rewards/dones are not kept as rewards.
 
 Observations: the file's ``obs/`` as they are; a demo without ``obs`` (robosuite's raw
-``demo.hdf5``) gets them from the simulator (``--obs-from``, see :mod:`autoil.robomimic_resim`).
+``demo.hdf5``) gets them from the simulator (``--obs-from``, see
+:mod:`autoil.formats.robomimic_resim`).
 ``env_success``: re-checked in the simulator after the last action (default), or with
 ``--no-sim`` ``rewards[-1] > 0`` (unknown without rewards; demos without obs are then an error).
 
@@ -43,10 +44,17 @@ from actors.collect import cell_config_from_json, cell_config_json, new_episode_
 from actors.sim.initial_state import InitialState as SimInitialState
 from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
 from actors.sim.wire import to_wire
-from autoil.robomimic_io import (Demo, RobomimicFileError, cell_config_from_env_args, check_file,
-                                 parse_json_attr, read_demo, sorted_demo_names)  # fmt: skip
-from autoil.import_sink import BusTarget, RootTarget, run_import
-from autoil.robomimic_resim import OBS_FROM, localise_model_xml, resimulate
+from autoil.formats.import_sink import BusTarget, RootTarget, run_import
+from autoil.formats.robomimic_io import (
+    Demo,
+    RobomimicFileError,
+    cell_config_from_env_args,
+    check_file,
+    parse_json_attr,
+    read_demo,
+    sorted_demo_names,
+)
+from autoil.formats.robomimic_resim import OBS_FROM, localise_model_xml, resimulate
 from bus.flags import add_bus_flags
 from bus.keys import check_id
 from bus.messages import SOURCES, EpisodeMeta, StepBlock
@@ -67,8 +75,10 @@ def file_cell_config(data: h5py.Group, task: str | None) -> SimCellConfig:
     if "env_args" in attrs:
         meta = parse_json_attr(attrs["env_args"], "data attr env_args")
     elif "env_info" in attrs:
-        meta = {"env_name": attrs.get("env"),
-                "env_kwargs": parse_json_attr(attrs["env_info"], "data attr env_info")}  # fmt: skip
+        meta = {
+            "env_name": attrs.get("env"),
+            "env_kwargs": parse_json_attr(attrs["env_info"], "data attr env_info"),
+        }
         if isinstance(meta["env_name"], bytes):
             meta["env_name"] = meta["env_name"].decode()
     elif task:
@@ -80,8 +90,9 @@ def file_cell_config(data: h5py.Group, task: str | None) -> SimCellConfig:
 
 def _stored_config(cfg: SimCellConfig, obs: dict[str, np.ndarray]) -> SimCellConfig:
     """The config recorded in the episode: cameras as the observations have them."""
-    images = {k[: -len("_image")]: v for k, v in obs.items()
-              if k.endswith("_image") and v.ndim == 4}  # fmt: skip
+    images = {
+        k[: -len("_image")]: v for k, v in obs.items() if k.endswith("_image") and v.ndim == 4
+    }
     if not images:
         return dataclasses.replace(cfg, cameras=())
     shapes = {v.shape[1:3] for v in images.values()}
@@ -89,22 +100,43 @@ def _stored_config(cfg: SimCellConfig, obs: dict[str, np.ndarray]) -> SimCellCon
     return dataclasses.replace(cfg, cameras=tuple(sorted(images)), camera_hw=tuple(hw))
 
 
-def episode_of(demo: Demo, cfg: SimCellConfig, obs: dict[str, np.ndarray], init: Any,
-               env_success: bool | None, ident: dict[str, Any]) -> Episode:  # fmt: skip
+def episode_of(
+    demo: Demo,
+    cfg: SimCellConfig,
+    obs: dict[str, np.ndarray],
+    init: Any,
+    env_success: bool | None,
+    ident: dict[str, Any],
+) -> Episode:
     """The autoil episode of one demo (``ident``: cell, source, run_id, file, obs_from)."""
     n = demo.actions.shape[0]
     stored = _stored_config(cfg, obs)
     now = time.time_ns()
-    extra = {"cell_config": cell_config_json(stored), "robomimic_file": ident["file"],
-             "robomimic_demo": demo.name, "obs_from": ident["obs_from"]}  # fmt: skip
+    extra = {
+        "cell_config": cell_config_json(stored),
+        "robomimic_file": ident["file"],
+        "robomimic_demo": demo.name,
+        "obs_from": ident["obs_from"],
+    }
     if demo.origin_episode_id:
         extra["origin_episode_id"] = demo.origin_episode_id
     meta = EpisodeMeta(
-        episode_id=new_episode_id(ident["cell"]), task=cfg.task, cell=ident["cell"],
-        source=ident["source"], n_steps=n, policy_version="none", env_success=env_success,
-        seed=None, round=0, run_id=ident["run_id"], control_hz=cfg.control_hz,
-        operator_s=demo.operator_s, started_unix_ns=now, ended_unix_ns=now, extra=extra,
-    )  # fmt: skip
+        episode_id=new_episode_id(ident["cell"]),
+        task=cfg.task,
+        cell=ident["cell"],
+        source=ident["source"],
+        n_steps=n,
+        policy_version="none",
+        env_success=env_success,
+        seed=None,
+        round=0,
+        run_id=ident["run_id"],
+        control_hz=cfg.control_hz,
+        operator_s=demo.operator_s,
+        started_unix_ns=now,
+        ended_unix_ns=now,
+        extra=extra,
+    )
     t_ns = np.round(np.arange(n) * (1e9 / cfg.control_hz)).astype(np.int64)
     steps = StepBlock(t_ns=t_ns, actions=demo.actions, obs=obs, states=demo.states)
     return Episode(meta=meta, steps=steps, initial_state=init)
@@ -139,22 +171,38 @@ class Importer:
     def convert(self, demo: Demo) -> Episode:
         """One demo -> one episode (re-simulating unless ``--no-sim``). ValueError if it fails."""
         args = self.args
-        init = SimInitialState(task=self.cfg.task, flat_state=demo.states[0],
-                               model_xml=demo.model_xml, seed=None,
-                               integration_state=demo.integration_state)  # fmt: skip
+        init = SimInitialState(
+            task=self.cfg.task,
+            flat_state=demo.states[0],
+            model_xml=demo.model_xml,
+            seed=None,
+            integration_state=demo.integration_state,
+        )
         obs, success, mode = demo.obs, demo.reward_success, "file"
         if not args.no_sim:
             cell = self.ensure_cell(want_obs=obs is None)
             init = dataclasses.replace(init, model_xml=localise_model_xml(cell, init.model_xml))
-            res = resimulate(cell, init, demo.states, demo.actions, want_obs=obs is None,
-                             obs_from=args.obs_from, tol=args.tol)  # fmt: skip
+            res = resimulate(
+                cell,
+                init,
+                demo.states,
+                demo.actions,
+                want_obs=obs is None,
+                obs_from=args.obs_from,
+                tol=args.tol,
+            )
             success = res.env_success
             self.worst_deviation = max(self.worst_deviation, res.deviation)
             if obs is None:
                 obs, mode = res.obs, res.mode
         self.modes[mode] += 1
-        ident = {"cell": args.cell, "source": args.source, "run_id": args.run_id,
-                 "file": Path(args.file).name, "obs_from": mode}  # fmt: skip
+        ident = {
+            "cell": args.cell,
+            "source": args.source,
+            "run_id": args.run_id,
+            "file": Path(args.file).name,
+            "obs_from": mode,
+        }
         return episode_of(demo, self.cfg, obs or {}, to_wire(init), success, ident)
 
     def close(self) -> None:
@@ -189,17 +237,25 @@ def import_robomimic(args: argparse.Namespace) -> dict[str, Any]:
                     target.put(ep)
                     ids.append(ep.meta.episode_id)
                     verdict = {True: "success", False: "failure", None: "unknown"}
-                    print(f"{name} -> {ep.meta.episode_id}: {ep.meta.n_steps} steps, obs from "
-                          f"{ep.meta.extra['obs_from']}, {verdict[ep.meta.env_success]}",
-                          file=sys.stderr, flush=True)  # fmt: skip
+                    print(
+                        f"{name} -> {ep.meta.episode_id}: {ep.meta.n_steps} steps, obs from "
+                        f"{ep.meta.extra['obs_from']}, {verdict[ep.meta.env_success]}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
         finally:
             importer.close()
     dev = importer.worst_deviation  # inf: some demo was never replayed (--obs-from states)
-    return {"file": str(args.file), "task": cfg.task, "imported": len(ids),
-            "skipped_empty": [n for n in names if lengths[n] == 0],
-            "obs_from": dict(importer.modes),
-            "max_state_deviation": None if math.isinf(dev) else dev,
-            "target": target.describe(), "episode_ids": ids}  # fmt: skip
+    return {
+        "file": str(args.file),
+        "task": cfg.task,
+        "imported": len(ids),
+        "skipped_empty": [n for n in names if lengths[n] == 0],
+        "obs_from": dict(importer.modes),
+        "max_state_deviation": None if math.isinf(dev) else dev,
+        "target": target.describe(),
+        "episode_ids": ids,
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -211,11 +267,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--source", choices=SOURCES, default="human")
     p.add_argument("--cell", default="robomimic-import", help="cell id recorded in the episodes")
     p.add_argument("--run-id", default="robomimic-import")
-    p.add_argument("--obs-from", choices=OBS_FROM, default="auto",
-                   help="how demos without obs get them (autoil.robomimic_resim)")  # fmt: skip
+    p.add_argument(
+        "--obs-from",
+        choices=OBS_FROM,
+        default="auto",
+        help="how demos without obs get them (autoil.formats.robomimic_resim)",
+    )
     p.add_argument("--tol", type=float, default=1e-6, help="replay deviation allowed by auto")
-    p.add_argument("--no-sim", action="store_true",
-                   help="no simulator: obs must be in the file, success from rewards")  # fmt: skip
+    p.add_argument(
+        "--no-sim",
+        action="store_true",
+        help="no simulator: obs must be in the file, success from rewards",
+    )
     add_bus_flags(p)
     return p
 

@@ -21,22 +21,33 @@ SUBCOMMANDS: tuple[tuple[str, str, str], ...] = (
     ("show", "replay_store.commands:show_main", "an episode's metadata, tags, steps, shapes"),
     ("verify", "replay_store.commands:verify_main", "check files against the index (exit 1)"),
     ("reindex", "replay_store.commands:reindex_main", "rebuild the index from the files"),
-    ("replay", "actors.replay_check:main",
-     "replay episode files from their initial states; --check the states match"),
-    ("export", "autoil.formats_cmd:export_main",
-     "episodes -> robomimic HDF5, a LeRobot dataset or Foxglove-viewable MCAP (--format)"),
-    ("import", "autoil.formats_cmd:import_main",
-     "robomimic HDF5, a LeRobot dataset or a folder of episode files -> a store (--format)"),
-)  # fmt: skip
+    (
+        "replay",
+        "actors.replay_check:main",
+        "replay episode files from their initial states; --check the states match",
+    ),
+    (
+        "export",
+        "autoil.commands.formats_cmd:export_main",
+        "episodes -> robomimic HDF5, a LeRobot dataset or Foxglove-viewable MCAP (--format)",
+    ),
+    (
+        "import",
+        "autoil.commands.formats_cmd:import_main",
+        "robomimic HDF5, a LeRobot dataset or a folder of episode files -> a store (--format)",
+    ),
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
     width = max(len(n) for n, _, _ in SUBCOMMANDS)
     epilog = "subcommands:\n" + "\n".join(f"  {n:<{width}}  {h}" for n, _, h in SUBCOMMANDS)
     p = argparse.ArgumentParser(
-        prog="autoil episodes", description=__doc__.split("\n\n")[0], epilog=epilog,
+        prog="autoil episodes",
+        description=__doc__.split("\n\n")[0],
+        epilog=epilog,
         formatter_class=argparse.RawDescriptionHelpFormatter,
-    )  # fmt: skip
+    )
     p.add_argument("subcommand", choices=[n for n, _, _ in SUBCOMMANDS], metavar="SUBCOMMAND")
     p.add_argument("args", nargs=argparse.REMAINDER, help="its options (SUBCOMMAND --help)")
     return p

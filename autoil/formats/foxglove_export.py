@@ -43,20 +43,41 @@ from episodes.format import Episode, read_episode
 from episodes.meta_record import meta_to_record
 from replay_store.offline import open_index, query_all
 
-_TIME = {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
-                                          "nsec": {"type": "integer", "minimum": 0}}}  # fmt: skip
+_TIME = {
+    "type": "object",
+    "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0},
+    },
+}
 _XYZ = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
 _XYZW = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
 SCHEMAS: dict[str, dict[str, Any]] = {
-    "foxglove.CompressedImage": {"type": "object", "properties": {
-        "timestamp": _TIME, "frame_id": {"type": "string"},
-        "data": {"type": "string", "contentEncoding": "base64"}, "format": {"type": "string"}}},
-    "foxglove.PoseInFrame": {"type": "object", "properties": {
-        "timestamp": _TIME, "frame_id": {"type": "string"},
-        "pose": {"type": "object", "properties": {"position": _XYZ, "orientation": _XYZW}}}},
-    "autoil.Vector": {"type": "object", "properties": {
-        "timestamp": _TIME, "values": {"type": "array", "items": {"type": "number"}}}},
-}  # fmt: skip
+    "foxglove.CompressedImage": {
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME,
+            "frame_id": {"type": "string"},
+            "data": {"type": "string", "contentEncoding": "base64"},
+            "format": {"type": "string"},
+        },
+    },
+    "foxglove.PoseInFrame": {
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME,
+            "frame_id": {"type": "string"},
+            "pose": {"type": "object", "properties": {"position": _XYZ, "orientation": _XYZW}},
+        },
+    },
+    "autoil.Vector": {
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME,
+            "values": {"type": "array", "items": {"type": "number"}},
+        },
+    },
+}
 IMAGE_SUFFIX = "_image"
 POSE_KEYS = ("robot0_eef_pos", "robot0_eef_quat")
 
@@ -89,26 +110,53 @@ def view_channels(ep: Episode, quality: int) -> list[tuple[str, str, list[dict[s
         if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
             continue  # not an RGB camera stream: shown nowhere rather than mis-shown
         cam = key[: -len(IMAGE_SUFFIX)]
-        out.append((f"/camera/{cam}", "foxglove.CompressedImage", [
-            {"timestamp": s, "frame_id": cam, "format": "jpeg",
-             "data": base64.b64encode(jpeg(f, quality)).decode("ascii")}
-            for s, f in zip(stamps, arr)]))  # fmt: skip
+        out.append(
+            (
+                f"/camera/{cam}",
+                "foxglove.CompressedImage",
+                [
+                    {
+                        "timestamp": s,
+                        "frame_id": cam,
+                        "format": "jpeg",
+                        "data": base64.b64encode(jpeg(f, quality)).decode("ascii"),
+                    }
+                    for s, f in zip(stamps, arr)
+                ],
+            )
+        )
     if all(k in obs for k in POSE_KEYS):
         pos, quat = (np.asarray(obs[k], dtype=np.float64) for k in POSE_KEYS)
-        out.append(("/eef_pose", "foxglove.PoseInFrame", [
-            {"timestamp": s, "frame_id": "world",
-             "pose": {"position": dict(zip("xyz", map(float, p))),
-                      "orientation": dict(zip("xyzw", map(float, q)))}}
-            for s, p, q in zip(stamps, pos, quat)]))  # fmt: skip
+        out.append(
+            (
+                "/eef_pose",
+                "foxglove.PoseInFrame",
+                [
+                    {
+                        "timestamp": s,
+                        "frame_id": "world",
+                        "pose": {
+                            "position": dict(zip("xyz", map(float, p))),
+                            "orientation": dict(zip("xyzw", map(float, q))),
+                        },
+                    }
+                    for s, p, q in zip(stamps, pos, quat)
+                ],
+            )
+        )
     vectors = [("/action", ep.steps.actions)]
-    vectors += [(f"/obs/{k}", v) for k, v in sorted(obs.items())
-                if not k.endswith(IMAGE_SUFFIX) and v.ndim == 2]  # fmt: skip
+    vectors += [
+        (f"/obs/{k}", v)
+        for k, v in sorted(obs.items())
+        if not k.endswith(IMAGE_SUFFIX) and v.ndim == 2
+    ]
     if ep.steps.rewards is not None:
         vectors.append(("/reward", np.asarray(ep.steps.rewards).reshape(len(times), -1)))
     for topic, arr in vectors:
         rows = np.asarray(arr, dtype=np.float64).tolist()
-        out.append((topic, "autoil.Vector",
-                    [{"timestamp": s, "values": r} for s, r in zip(stamps, rows)]))
+        out.append(
+            (topic, "autoil.Vector", [{"timestamp": s, "values": r} for s, r in zip(stamps, rows)])
+        )
     return out
 
 
@@ -122,14 +170,20 @@ def write_view(path: Path, ep: Episode, tags: list[dict[str, Any]], quality: int
         with open(partial, "wb") as f:
             w = Writer(f, compression=CompressionType.ZSTD)
             w.start(profile="", library="autoil-foxglove/1")
-            schema_ids = {name: w.register_schema(name, "jsonschema",
-                                                  json.dumps(s).encode()) for name, s in
-                          SCHEMAS.items()}  # fmt: skip
+            schema_ids = {
+                name: w.register_schema(name, "jsonschema", json.dumps(s).encode())
+                for name, s in SCHEMAS.items()
+            }
             for topic, schema, msgs in view_channels(ep, quality):
                 cid = w.register_channel(topic, "json", schema_ids[schema])
                 for i, (t, m) in enumerate(zip(times, msgs)):
-                    w.add_message(cid, log_time=int(t), publish_time=int(t), sequence=i,
-                                  data=json.dumps(m, separators=(",", ":")).encode())  # fmt: skip
+                    w.add_message(
+                        cid,
+                        log_time=int(t),
+                        publish_time=int(t),
+                        sequence=i,
+                        data=json.dumps(m, separators=(",", ":")).encode(),
+                    )
             w.add_metadata("episode", meta_to_record(ep.meta))
             w.add_metadata("tags", {"json": json.dumps(tags, sort_keys=True)})
             w.finish()
@@ -159,17 +213,27 @@ def export_foxglove(root: Path, out: Path, query: EpisodeQuery, quality: int = 9
             sizes["data_bytes"] += row["size_bytes"]
             sizes["view_bytes"] += size
             written.append(row["episode_id"])
-            print(f"{row['episode_id']}: {ep.meta.n_steps} steps, {size / 1e6:.2f} MB",
-                  file=sys.stderr, flush=True)  # fmt: skip
-    return {"out": str(out), "format": "foxglove", "episodes": len(written),
-            "skipped_empty": skipped, **sizes}  # fmt: skip
+            print(
+                f"{row['episode_id']}: {ep.meta.n_steps} steps, {size / 1e6:.2f} MB",
+                file=sys.stderr,
+                flush=True,
+            )
+    return {
+        "out": str(out),
+        "format": "foxglove",
+        "episodes": len(written),
+        "skipped_empty": skipped,
+        **sizes,
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="autoil episodes export --format foxglove",
-                                description=__doc__.split("\n\n")[0])  # fmt: skip
-    p.add_argument("--root", required=True, type=Path,
-                   help="store root, or any folder of episode files")  # fmt: skip
+    p = argparse.ArgumentParser(
+        prog="autoil episodes export --format foxglove", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument(
+        "--root", required=True, type=Path, help="store root, or any folder of episode files"
+    )
     p.add_argument("--format", required=True, choices=("foxglove",))
     p.add_argument("--out", required=True, type=Path, metavar="VIEWDIR")
     p.add_argument("--task")
@@ -187,8 +251,13 @@ def main(argv: list[str] | None = None) -> int:
         print("autoil episodes export: --quality must be in 1..95", file=sys.stderr)
         return 2
     try:
-        query = EpisodeQuery(task=args.task, source=args.source, label=args.label,
-                             round=args.round, run_id=args.run_id)  # fmt: skip
+        query = EpisodeQuery(
+            task=args.task,
+            source=args.source,
+            label=args.label,
+            round=args.round,
+            run_id=args.run_id,
+        )
         summary = export_foxglove(args.root, args.out, query, args.quality)
     except (OSError, ValueError) as exc:
         print(f"autoil episodes export: {exc}", file=sys.stderr)

@@ -11,14 +11,23 @@ import importlib
 import sys
 
 EXPORTS: dict[str, tuple[str, str]] = {
-    "robomimic": ("autoil.robomimic_export:main", "one robomimic HDF5 file (FILE.hdf5)"),
-    "lerobot": ("autoil.lerobot_cmd:export_main", "a LeRobot dataset directory (v3.0 layout)"),
-    "foxglove": ("autoil.foxglove_export:main", "one Foxglove-viewable MCAP per episode"),
+    "robomimic": ("autoil.formats.robomimic_export:main", "one robomimic HDF5 file (FILE.hdf5)"),
+    "lerobot": (
+        "autoil.formats.lerobot_cmd:export_main",
+        "a LeRobot dataset directory (v3.0 layout)",
+    ),
+    "foxglove": ("autoil.formats.foxglove_export:main", "one Foxglove-viewable MCAP per episode"),
 }
 IMPORTS: dict[str, tuple[str, str]] = {
-    "robomimic": ("autoil.robomimic_import:main", "a robomimic HDF5 file (demos as episodes)"),
-    "lerobot": ("autoil.lerobot_cmd:import_main", "a LeRobot dataset directory (v3.0 layout)"),
-    "mcap": ("autoil.mcap_import:main", "a folder of autoil episode files -> a store root"),
+    "robomimic": (
+        "autoil.formats.robomimic_import:main",
+        "a robomimic HDF5 file (demos as episodes)",
+    ),
+    "lerobot": (
+        "autoil.formats.lerobot_cmd:import_main",
+        "a LeRobot dataset directory (v3.0 layout)",
+    ),
+    "mcap": ("autoil.formats.mcap_import:main", "a folder of autoil episode files -> a store root"),
 }
 
 
@@ -27,15 +36,20 @@ def _dispatch(verb: str, table: dict[str, tuple[str, str]], argv: list[str]) -> 
     peek.add_argument("--format")
     known, _ = peek.parse_known_args(argv)
     if known.format is not None and known.format not in table:
-        print(f"autoil episodes {verb}: unknown --format {known.format!r} (formats: "
-              f"{', '.join(table)})", file=sys.stderr)  # fmt: skip
+        print(
+            f"autoil episodes {verb}: unknown --format {known.format!r} (formats: "
+            f"{', '.join(table)})",
+            file=sys.stderr,
+        )
         return 2
     if known.format is None:
         width = max(map(len, table))
         lines = "\n".join(f"  --format {n:<{width}}  {h}" for n, (_, h) in table.items())
-        print(f"usage: autoil episodes {verb} --format FORMAT ...\n\nformats:\n{lines}\n\n"
-              f"autoil episodes {verb} --format FORMAT --help shows its options",
-              file=sys.stdout if {"-h", "--help"} & set(argv) else sys.stderr)  # fmt: skip
+        print(
+            f"usage: autoil episodes {verb} --format FORMAT ...\n\nformats:\n{lines}\n\n"
+            f"autoil episodes {verb} --format FORMAT --help shows its options",
+            file=sys.stdout if {"-h", "--help"} & set(argv) else sys.stderr,
+        )
         return 0 if {"-h", "--help"} & set(argv) else 2
     module, _, function = table[known.format][0].partition(":")
     return int(getattr(importlib.import_module(module), function)(argv) or 0)

@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
+import threading
 import time
 
 from bus.errors import BusError, ConfigError
-from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
-from bus.liveness import Heartbeat
+from bus.flags import add_bus_flags, resolve
+from bus.runner import Exit, run_command, serve
 from bus.session import Bus
 
 
@@ -39,35 +39,40 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    setup_logging(args.verbose)
-    stop = stop_on_signals()
+    return run_command(
+        "viewer",
+        args.verbose,
+        lambda stop: _bridge(args, stop),
+        exits=(Exit((BusError, ConfigError, ValueError)),),
+    )
+
+
+def _bridge(args: argparse.Namespace, stop: threading.Event) -> None:
     from telemetry.bridge import RerunBridge
     from telemetry.sinks import close_recording, open_recording, recording_id
 
-    try:
-        cfg = resolve(args).bus
-        rec_id = args.recording_id or recording_id(cfg.fleet, args.run_id)
-        rec = open_recording(args, rec_id)
-    except (ConfigError, ValueError) as exc:
-        print(f"autoil viewer: {exc}", file=sys.stderr)
-        return 2
+    cfg = resolve(args).bus
+    rec_id = args.recording_id or recording_id(cfg.fleet, args.run_id)
+    rec = open_recording(args, rec_id)
     bridge = RerunBridge(rec)
+    deadline = time.monotonic() + args.duration if args.duration else None
+
+    def step() -> dict[str, str]:
+        bridge.pump(0.1)
+        if deadline is not None and time.monotonic() >= deadline:
+            stop.set()  # --duration: as if told to stop
+        return {"logged": str(bridge.logged), "dropped": str(bridge.dropped)}
+
     try:
         with Bus(cfg, "viewer", args.node_id or f"viewer-{os.getpid()}") as bus:
-            hb = Heartbeat(bus, state="bridging")
             bridge.attach(bus)
             print(f"autoil viewer: recording {rec_id} of fleet {cfg.fleet!r}", flush=True)
-            deadline = time.monotonic() + args.duration if args.duration else None
-            while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-                bridge.pump(0.1)
-                hb.tick(logged=str(bridge.logged), dropped=str(bridge.dropped))
-            hb.stop()
-    except BusError as exc:
-        print(f"autoil viewer: {exc}", file=sys.stderr)
-        return 2
+            serve(bus, stop, step, state="bridging")
     finally:
         bridge.finish()
         close_recording(rec)
-    print(f"autoil viewer: {bridge.logged} samples logged, {bridge.dropped} dropped, "
-          f"{bridge.errors} errors", flush=True)  # fmt: skip
-    return 0
+    print(
+        f"autoil viewer: {bridge.logged} samples logged, {bridge.dropped} dropped, "
+        f"{bridge.errors} errors",
+        flush=True,
+    )

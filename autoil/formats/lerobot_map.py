@@ -34,13 +34,13 @@ from typing import Any
 
 import numpy as np
 
-from autoil.lerobot_format import LeEpisode
+from autoil.formats.lerobot_format import LeEpisode
 from bus import codec
 from bus.messages import EpisodeMeta, InitialState, StepBlock
 from episodes.format import Episode
 from episodes.meta_record import meta_from_record, meta_to_record
 
-DEFAULT_KEYMAP = Path(__file__).resolve().parent.parent / "configs" / "lerobot" / "keymap.toml"
+DEFAULT_KEYMAP = Path(__file__).resolve().parents[2] / "configs" / "lerobot" / "keymap.toml"
 IMAGE_SUFFIX = "_image"
 T_NS, STATES, REWARD = "autoil.t_ns", "autoil.state", "autoil.reward"
 
@@ -72,8 +72,9 @@ def load_keymap(path: str | Path | None = None) -> KeyMap:
         raise ValueError(f"key map {path}: {exc}") from exc
     known = set(KeyMap.__dataclass_fields__)
     if set(raw) - known:
-        raise ValueError(f"key map {path}: unknown keys {sorted(set(raw) - known)} "
-                         f"(known: {sorted(known)})")  # fmt: skip
+        raise ValueError(
+            f"key map {path}: unknown keys {sorted(set(raw) - known)} (known: {sorted(known)})"
+        )
     if "state_keys" in raw:
         raw["state_keys"] = tuple(raw["state_keys"])
     km = KeyMap(**raw)
@@ -99,12 +100,17 @@ def to_lerobot(ep: Episode, km: KeyMap, tags: list[dict[str, Any]]) -> LeEpisode
     m, s = ep.meta, ep.steps
     missing = [k for k in km.state_keys if k not in s.obs]
     if missing:
-        raise ValueError(f"{m.episode_id}: no observation {missing} for {km.state!r} (the key "
-                         f"map's state_keys); observations: {sorted(s.obs)}")  # fmt: skip
-    arrays = {km.action: np.asarray(s.actions, dtype=np.float32),
-              km.state: np.concatenate([_flat(s.obs[k]).astype(np.float32)
-                                        for k in km.state_keys], axis=1),
-              T_NS: np.asarray(s.t_ns, dtype=np.int64)[:, None]}  # fmt: skip
+        raise ValueError(
+            f"{m.episode_id}: no observation {missing} for {km.state!r} (the key "
+            f"map's state_keys); observations: {sorted(s.obs)}"
+        )
+    arrays = {
+        km.action: np.asarray(s.actions, dtype=np.float32),
+        km.state: np.concatenate(
+            [_flat(s.obs[k]).astype(np.float32) for k in km.state_keys], axis=1
+        ),
+        T_NS: np.asarray(s.t_ns, dtype=np.int64)[:, None],
+    }
     videos, spec = {}, {}
     for key, arr in sorted(s.obs.items()):
         spec[key] = [arr.dtype.str, list(arr.shape[1:])]
@@ -117,25 +123,34 @@ def to_lerobot(ep: Episode, km: KeyMap, tags: list[dict[str, Any]]) -> LeEpisode
     if s.rewards is not None:
         arrays[REWARD] = np.asarray(s.rewards, dtype=np.float64).reshape(-1, 1)
     label = tags[-1]["label"] if tags else None
-    init = (base64.b64encode(codec.encode(ep.initial_state)).decode("ascii")
-            if ep.initial_state is not None else None)  # fmt: skip
+    init = (
+        base64.b64encode(codec.encode(ep.initial_state)).decode("ascii")
+        if ep.initial_state is not None
+        else None
+    )
     columns = {
-        "autoil/episode_id": m.episode_id, "autoil/source": m.source, "autoil/round": m.round,
-        "autoil/policy_version": m.policy_version, "autoil/seed": m.seed,
-        "autoil/env_success": m.env_success, "autoil/label": label, "autoil/run_id": m.run_id,
-        "autoil/cell": m.cell, "autoil/operator_s": float(m.operator_s),
+        "autoil/episode_id": m.episode_id,
+        "autoil/source": m.source,
+        "autoil/round": m.round,
+        "autoil/policy_version": m.policy_version,
+        "autoil/seed": m.seed,
+        "autoil/env_success": m.env_success,
+        "autoil/label": label,
+        "autoil/run_id": m.run_id,
+        "autoil/cell": m.cell,
+        "autoil/operator_s": float(m.operator_s),
         "autoil/meta": json.dumps(meta_to_record(m), sort_keys=True),
-        "autoil/tags": json.dumps(tags, sort_keys=True), "autoil/obs_spec": json.dumps(spec),
+        "autoil/tags": json.dumps(tags, sort_keys=True),
+        "autoil/obs_spec": json.dumps(spec),
         "autoil/initial_state": init,
-    }  # fmt: skip
+    }
     return LeEpisode(task=km.task_text(m.task), arrays=arrays, videos=videos, columns=columns)
 
 
 def dim_names(ep: Episode, km: KeyMap) -> dict[str, list[str]]:
     """Per-dimension names for info.json: the state's from its keys, actions' generic."""
     names = [f"{k}.{i}" for k in km.state_keys for i in range(_flat(ep.steps.obs[k]).shape[1])]
-    return {km.state: names,
-            km.action: [f"a{i}" for i in range(ep.steps.actions.shape[1])]}  # fmt: skip
+    return {km.state: names, km.action: [f"a{i}" for i in range(ep.steps.actions.shape[1])]}
 
 
 @dataclass(frozen=True)
@@ -156,16 +171,20 @@ def _obs_from(le: LeEpisode, km: KeyMap, target: Target, n: int) -> dict[str, np
     obs: dict[str, np.ndarray] = {}
     for name, arr in le.videos.items():
         if name.startswith(km.image_prefix):
-            obs[name[len(km.image_prefix):] + IMAGE_SUFFIX] = np.ascontiguousarray(arr, np.uint8)
+            obs[name[len(km.image_prefix) :] + IMAGE_SUFFIX] = np.ascontiguousarray(arr, np.uint8)
     for name, arr in le.arrays.items():
         if name.startswith(km.obs_prefix):
-            obs[name[len(km.obs_prefix):]] = arr
+            obs[name[len(km.obs_prefix) :]] = arr
     if spec is None and km.state in le.arrays:  # a foreign dataset: split the state by the cell
         if target.obs_spec is None:
-            raise ValueError(f"{km.state!r} can be split into {list(km.state_keys)} only against a "
-                             "cell (pass --task; --no-sim cannot tell the key sizes)")  # fmt: skip
-        sizes = [int(np.prod(target.obs_spec[k][0])) if k in target.obs_spec else -1
-                 for k in km.state_keys]  # fmt: skip
+            raise ValueError(
+                f"{km.state!r} can be split into {list(km.state_keys)} only against a "
+                "cell (pass --task; --no-sim cannot tell the key sizes)"
+            )
+        sizes = [
+            int(np.prod(target.obs_spec[k][0])) if k in target.obs_spec else -1
+            for k in km.state_keys
+        ]
         state = le.arrays[km.state]
         if -1 in sizes or sum(sizes) != state.shape[1]:
             raise ValueError(
@@ -196,14 +215,17 @@ def check_fits(obs: dict[str, np.ndarray], actions: np.ndarray, target: Target, 
             if key not in target.obs_spec:
                 problems.append(f"the cell has no observation {key!r}")
             elif tuple(arr.shape[1:]) != tuple(target.obs_spec[key][0]):
-                problems.append(f"{key!r} has steps of {list(arr.shape[1:])}, the cell's "
-                                f"{list(target.obs_spec[key][0])}")  # fmt: skip
+                problems.append(
+                    f"{key!r} has steps of {list(arr.shape[1:])}, the cell's "
+                    f"{list(target.obs_spec[key][0])}"
+                )
     if problems:
         raise ValueError(f"{what}: the target cell cannot use it: " + "; ".join(problems))
 
 
-def from_lerobot(le: LeEpisode, km: KeyMap, target: Target, fps: int, index: int,
-                 new_id: str) -> tuple[Episode, list[dict[str, Any]]]:  # fmt: skip
+def from_lerobot(
+    le: LeEpisode, km: KeyMap, target: Target, fps: int, index: int, new_id: str
+) -> tuple[Episode, list[dict[str, Any]]]:
     """One LeRobot episode as an autoil episode and its tags (see the module doc)."""
     if km.action not in le.arrays:
         raise ValueError(f"episode {index}: no {km.action!r} feature (the key map's action)")
@@ -211,11 +233,18 @@ def from_lerobot(le: LeEpisode, km: KeyMap, target: Target, fps: int, index: int
     n = actions.shape[0]
     obs = _obs_from(le, km, target, n)
     check_fits(obs, actions, target, f"episode {index}")
-    t_ns = (le.arrays[T_NS][:, 0].astype(np.int64) if T_NS in le.arrays else
-            np.round(np.arange(n) * (1e9 / fps)).astype(np.int64))  # fmt: skip
-    steps = StepBlock(t_ns=t_ns, actions=actions, obs=obs,
-                      states=le.arrays.get(STATES),
-                      rewards=le.arrays[REWARD][:, 0] if REWARD in le.arrays else None)  # fmt: skip
+    t_ns = (
+        le.arrays[T_NS][:, 0].astype(np.int64)
+        if T_NS in le.arrays
+        else np.round(np.arange(n) * (1e9 / fps)).astype(np.int64)
+    )
+    steps = StepBlock(
+        t_ns=t_ns,
+        actions=actions,
+        obs=obs,
+        states=le.arrays.get(STATES),
+        rewards=le.arrays[REWARD][:, 0] if REWARD in le.arrays else None,
+    )
     cols = le.columns
     if cols.get("autoil/meta"):
         meta = meta_from_record(json.loads(cols["autoil/meta"]))
@@ -223,16 +252,25 @@ def from_lerobot(le: LeEpisode, km: KeyMap, target: Target, fps: int, index: int
         now = time.time_ns()
         task = target.task or km.task_of(le.task)
         if task is None:
-            raise ValueError(f"episode {index}: task {le.task!r} is in neither the key map's "
-                             "[tasks] nor given (--task)")  # fmt: skip
-        meta = EpisodeMeta(episode_id=new_id, task=task, cell=target.cell, source=target.source,
-                           n_steps=n, run_id=target.run_id, control_hz=float(fps),
-                           started_unix_ns=now, ended_unix_ns=now,
-                           extra={"lerobot_episode_index": str(index)})  # fmt: skip
+            raise ValueError(
+                f"episode {index}: task {le.task!r} is in neither the key map's "
+                "[tasks] nor given (--task)"
+            )
+        meta = EpisodeMeta(
+            episode_id=new_id,
+            task=task,
+            cell=target.cell,
+            source=target.source,
+            n_steps=n,
+            run_id=target.run_id,
+            control_hz=float(fps),
+            started_unix_ns=now,
+            ended_unix_ns=now,
+            extra={"lerobot_episode_index": str(index)},
+        )
     if target.task and meta.task != target.task:
         meta = replace(meta, task=target.task)
     init = cols.get("autoil/initial_state")
     initial = codec.decode(base64.b64decode(init), InitialState) if init else None
     tags = json.loads(cols["autoil/tags"]) if cols.get("autoil/tags") else []
     return Episode(meta=meta, steps=steps, initial_state=initial), tags
-

@@ -44,9 +44,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--watch", action="store_true", help="live dashboard until Ctrl-C")
     p.add_argument("--interval", type=float, default=2.0, help="--watch: seconds per refresh")
     p.add_argument("--count", type=int, default=0, help="--watch: stop after N screens (0: never)")
-    p.add_argument("--experiment", type=Path, metavar="DIR",
-                   help="show the progress of the grid in DIR (autoil experiment: cells done, "
-                        "running with their stage, queued, failed, ETA) instead of the bus")  # fmt: skip
+    p.add_argument(
+        "--experiment",
+        type=Path,
+        metavar="DIR",
+        help="show the progress of the grid in DIR (autoil experiment: cells done, "
+        "running with their stage, queued, failed, ETA) instead of the bus",
+    )
     add_bus_flags(p)
     return p
 
@@ -60,15 +64,20 @@ def experiment_status(args: argparse.Namespace) -> int:
         try:
             p = json.loads(path.read_text())
         except (OSError, ValueError):
-            print(f"autoil status: {args.experiment} has no progress.json (not an experiment "
-                  "directory, or its runner has not started)", file=sys.stderr)  # fmt: skip
+            print(
+                f"autoil status: {args.experiment} has no progress.json (not an experiment "
+                "directory, or its runner has not started)",
+                file=sys.stderr,
+            )
             return 1
         age = time.time() - float(p.get("updated_unix", 0))
         alive = _pid_alive(int(p.get("pid", 0)))
         line = progress_line(p) + f" (updated {age:.0f} s ago)"
         if not alive and len(p["done"]) < p["cells"]:
-            line += (f"; its runner (pid {p.get('pid')}) is not running: continue with autoil "
-                     f"experiment GRID --out {args.experiment} --resume")  # fmt: skip
+            line += (
+                f"; its runner (pid {p.get('pid')}) is not running: continue with autoil "
+                f"experiment GRID --out {args.experiment} --resume"
+            )
         print(line, flush=True)
         shown += 1
         if not args.watch or (args.count and shown >= args.count):
@@ -97,11 +106,17 @@ def success_alarms(bus: Bus, timeout_s: float) -> list[dict]:
         except MessageError as exc:
             bus.count_error(exc.code, key, str(exc))
             continue
-        out += [{"service": status.node_id, "scope": f"{a.scope}:{a.scope_id}",
-                 "policy_version": a.policy_version,
-                 "baseline": f"{a.baseline_successes}/{a.baseline_n}",
-                 "recent": f"{a.recent_successes}/{a.recent_n}", "z": round(a.z, 2)}
-                for a in status.alarms]  # fmt: skip
+        out += [
+            {
+                "service": status.node_id,
+                "scope": f"{a.scope}:{a.scope_id}",
+                "policy_version": a.policy_version,
+                "baseline": f"{a.baseline_successes}/{a.baseline_n}",
+                "recent": f"{a.recent_successes}/{a.recent_n}",
+                "z": round(a.z, 2),
+            }
+            for a in status.alarms
+        ]
     return out
 
 
@@ -132,8 +147,11 @@ def main(argv: list[str] | None = None) -> int:
         with Bus(cfg, "status", f"status-{os.getpid()}") as bus:
             time.sleep(args.wait)
             members = survey(bus, timeout_s=args.timeout)
-            alarms = (success_alarms(bus, args.timeout)
-                      if any(m.role == "success" for m in members) else [])  # fmt: skip
+            alarms = (
+                success_alarms(bus, args.timeout)
+                if any(m.role == "success" for m in members)
+                else []
+            )
     except BusError as exc:  # a client finds no router or peer at its endpoints
         print(f"autoil status: {exc}", file=sys.stderr)
         members, alarms = [], []
@@ -148,13 +166,21 @@ def main(argv: list[str] | None = None) -> int:
             print("[]")
         return 1
     if args.json:
-        print(json.dumps([dict(m.to_json(), **({"alarms": alarms} if m.role == "success" else {}))
-                          for m in members]))  # fmt: skip
+        print(
+            json.dumps(
+                [
+                    dict(m.to_json(), **({"alarms": alarms} if m.role == "success" else {}))
+                    for m in members
+                ]
+            )
+        )
         return 0
     print(render(members))
     for a in alarms:
-        print(f"DRIFT ALARM ({a['service']}): {a['scope']} policy {a['policy_version']}: success "
-              f"{a['baseline']} earlier -> {a['recent']} recently (z={a['z']})")  # fmt: skip
+        print(
+            f"DRIFT ALARM ({a['service']}): {a['scope']} policy {a['policy_version']}: success "
+            f"{a['baseline']} earlier -> {a['recent']} recently (z={a['z']})"
+        )
     return 0
 
 
@@ -184,8 +210,11 @@ def watch(cfg: object, args: argparse.Namespace) -> int:
             time.sleep(args.wait)
             while not stop.is_set():
                 members = survey(bus, timeout_s=min(args.timeout, args.interval))
-                requests = (operator_requests(bus, args.timeout)
-                            if any(m.role == "reset" for m in members) else [])  # fmt: skip
+                requests = (
+                    operator_requests(bus, args.timeout)
+                    if any(m.role == "reset" for m in members)
+                    else []
+                )
                 print(clear + render(view, members, requests, cfg.fleet), flush=True)
                 shown += 1
                 if args.count and shown >= args.count:

@@ -73,20 +73,25 @@ class BusTarget:
         assert self.bus is not None, "use BusTarget in a with block"
         ack = send_episode(self.bus, ep)
         if ack.status != "committed":
-            raise ImportRefused(f"the store did not commit {ep.meta.episode_id}: "
-                                     f"{ack.status} {ack.reason}")  # fmt: skip
+            raise ImportRefused(
+                f"the store did not commit {ep.meta.episode_id}: {ack.status} {ack.reason}"
+            )
 
     def describe(self) -> dict[str, Any]:
         return {"store": list(self.cfg.connect or self.cfg.listen)}
 
 
-def run_import(args: argparse.Namespace, run: Callable[[], dict[str, Any]],
-               errors: tuple[type[BaseException], ...]) -> int:  # fmt: skip
+def run_import(
+    args: argparse.Namespace,
+    run: Callable[[], dict[str, Any]],
+    errors: tuple[type[BaseException], ...],
+) -> int:
     """Check the target flags, call ``run`` and report: 0 with the JSON summary, 2 with the
     error (``errors`` plus bus, message, OS and refusal errors)."""
     if bool(args.root) == bool(args.connect or args.listen):
-        print("autoil episodes import: give either --root DIR or --connect ENDPOINT",
-              file=sys.stderr)  # fmt: skip
+        print(
+            "autoil episodes import: give either --root DIR or --connect ENDPOINT", file=sys.stderr
+        )
         return 2
     try:
         summary = run()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+
 def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
     """95% Wilson score interval of a binomial proportion (trials >= 1)."""
     if trials <= 0:
@@ -56,8 +57,13 @@ def paired_difference_ci(a: int, b: int, c: int, d: int, z: float = 1.96) -> tup
     return (max(-1.0, diff - lower), min(1.0, diff + upper))
 
 
-def compare(first: dict[int, bool], second: dict[int, bool], *, first_name: str = "first",
-            second_name: str = "second") -> dict[str, Any]:  # fmt: skip
+def compare(
+    first: dict[int, bool],
+    second: dict[int, bool],
+    *,
+    first_name: str = "first",
+    second_name: str = "second",
+) -> dict[str, Any]:
     """``second`` against ``first`` on the seeds both were evaluated on ({seed: success})."""
     seeds = sorted(set(first) & set(second))
     if not seeds:
@@ -68,22 +74,32 @@ def compare(first: dict[int, bool], second: dict[int, bool], *, first_name: str 
     d = len(seeds) - a - b - c
     lo, hi = paired_difference_ci(a, b, c, d)
     verdict = "helped" if lo > 0 else "hurt" if hi < 0 else "cannot be told apart"
-    return {"pairs": len(seeds), "first": first_name, "second": second_name,
-            "table": {"both": a, "only_second": b, "only_first": c, "neither": d},
-            "difference": (b - c) / len(seeds), "ci95": [round(lo, 4), round(hi, 4)],
-            "mcnemar_p": float(f"{mcnemar_exact_p(b, c):.3g}"), "verdict": verdict,  # 3 digits, not 6 places
-            "method": "Newcombe hybrid score interval (paired); exact McNemar test",
-            "unpaired_seeds": len(set(first) ^ set(second))}  # fmt: skip
+    return {
+        "pairs": len(seeds),
+        "first": first_name,
+        "second": second_name,
+        "table": {"both": a, "only_second": b, "only_first": c, "neither": d},
+        "difference": (b - c) / len(seeds),
+        "ci95": [round(lo, 4), round(hi, 4)],
+        "mcnemar_p": float(f"{mcnemar_exact_p(b, c):.3g}"),
+        "verdict": verdict,  # 3 digits, not 6 places
+        "method": "Newcombe hybrid score interval (paired); exact McNemar test",
+        "unpaired_seeds": len(set(first) ^ set(second)),
+    }
 
 
 def sentence(cmp: dict[str, Any]) -> str:
     """The comparison in words, with its numbers."""
     lo, hi = cmp["ci95"]
     t = cmp["table"]
-    what = {"helped": f"{cmp['second']} did better than {cmp['first']}",
-            "hurt": f"{cmp['second']} did worse than {cmp['first']}",
-            "cannot be told apart": f"{cmp['second']} and {cmp['first']} cannot be told apart"}
-    return (f"{what[cmp['verdict']]}: paired difference {cmp['difference']:+.3f} "
-            f"[{lo:+.3f}, {hi:+.3f}] on {cmp['pairs']} shared seeds ({t['only_second']} seeds "
-            f"only {cmp['second']} solved, {t['only_first']} only {cmp['first']}; exact McNemar "
-            f"p = {cmp['mcnemar_p']:.3g})")
+    what = {
+        "helped": f"{cmp['second']} did better than {cmp['first']}",
+        "hurt": f"{cmp['second']} did worse than {cmp['first']}",
+        "cannot be told apart": f"{cmp['second']} and {cmp['first']} cannot be told apart",
+    }
+    return (
+        f"{what[cmp['verdict']]}: paired difference {cmp['difference']:+.3f} "
+        f"[{lo:+.3f}, {hi:+.3f}] on {cmp['pairs']} shared seeds ({t['only_second']} seeds "
+        f"only {cmp['second']} solved, {t['only_first']} only {cmp['first']}; exact McNemar "
+        f"p = {cmp['mcnemar_p']:.3g})"
+    )

@@ -1,31 +1,22 @@
-"""``autoil plot``: the study's qualitative figures from a store, as PNG files.
-
-    autoil plot initial-states --root STORE [--out initial_states.png] [--task Lift] [--failures]
-    autoil plot trajectories   --root STORE [--out trajectories.png] [--max-episodes 40]
-
-``initial-states``: a top view (x, y in metres, robosuite's world frame) of every
-episode's initial object position, human demonstrations and successful autonomous rollouts
-superimposed (``--failures`` adds the failed ones). The position is the first two entries of
-the ``object`` observation at step 0 (robosuite's object-state: the first object's position,
-e.g. Lift's cube, Square's nut). ``trajectories``: the 3D end-effector paths
-(``robot0_eef_pos``) of each data source side by side. One row of panels per task.
-
-An episode is a success by its newest tag (any detector), else by the simulator's ground truth.
-``--root`` is a store root (index, tags) or any folder of episode files.
-"""
+"""The study's qualitative figures from a store (``autoil plot`` and the run report draw them):
+each episode's initial object position, human demonstrations and successful autonomous rollouts
+superimposed, and the end-effector paths of each data source. An episode is a success by its
+newest tag (any detector), else by the simulator's ground truth; a root is a store root (index,
+tags) or any folder of episode files."""
 
 from __future__ import annotations
 
-import argparse
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 GROUPS = ("human", "autonomous success", "autonomous failure")
-STYLE = {"human": ("tab:blue", "o"), "autonomous success": ("tab:green", "^"),
-         "autonomous failure": ("tab:red", "x")}  # fmt: skip
+STYLE = {
+    "human": ("tab:blue", "o"),
+    "autonomous success": ("tab:green", "^"),
+    "autonomous failure": ("tab:red", "x"),
+}
 
 
 @dataclass(frozen=True)
@@ -76,9 +67,14 @@ def load_samples(root: Path, task: str | None = None) -> list[Sample]:
             continue
         obj = ep.steps.obs.get("object")
         eef = ep.steps.obs.get("robot0_eef_pos")
-        out.append(Sample(m.task, group,
-                          None if obj is None or obj.shape[1] < 3 else obj[0, :2].astype(float),
-                          None if eef is None else eef.astype(float)))  # fmt: skip
+        out.append(
+            Sample(
+                m.task,
+                group,
+                None if obj is None or obj.shape[1] < 3 else obj[0, :2].astype(float),
+                None if eef is None else eef.astype(float),
+            )
+        )
     return out
 
 
@@ -98,13 +94,26 @@ def plot_initial_states(samples: list[Sample], out: Path, failures: bool = False
         for group in GROUPS:
             if group == "autonomous failure" and not failures:
                 continue
-            xy = np.array([s.object_xy for s in samples
-                           if s.task == task and s.group == group and s.object_xy is not None])  # fmt: skip
+            xy = np.array(
+                [
+                    s.object_xy
+                    for s in samples
+                    if s.task == task and s.group == group and s.object_xy is not None
+                ]
+            )
             if not len(xy):
                 continue
             color, marker = STYLE[group]
-            ax.scatter(xy[:, 0], xy[:, 1], c=color, marker=marker, s=36, alpha=0.75,
-                       label=f"{group} (n={len(xy)})", edgecolors="none" if marker != "x" else None)  # fmt: skip
+            ax.scatter(
+                xy[:, 0],
+                xy[:, 1],
+                c=color,
+                marker=marker,
+                s=36,
+                alpha=0.75,
+                label=f"{group} (n={len(xy)})",
+                edgecolors="none" if marker != "x" else None,
+            )
         ax.set_title(f"{task}: initial object positions (top view)")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
@@ -131,10 +140,14 @@ def plot_trajectories(samples: list[Sample], out: Path, max_episodes: int = 40) 
         lo = np.min([p.min(0) for p in paths_all], 0) if paths_all else np.zeros(3)
         hi = np.max([p.max(0) for p in paths_all], 0) if paths_all else np.ones(3)
         for col, group in enumerate(groups):
-            ax = fig.add_subplot(len(tasks), len(groups), row * len(groups) + col + 1,
-                                 projection="3d")  # fmt: skip
-            paths = [s.eef_path for s in samples if s.task == task and s.group == group
-                     and s.eef_path is not None][:max_episodes]  # fmt: skip
+            ax = fig.add_subplot(
+                len(tasks), len(groups), row * len(groups) + col + 1, projection="3d"
+            )
+            paths = [
+                s.eef_path
+                for s in samples
+                if s.task == task and s.group == group and s.eef_path is not None
+            ][:max_episodes]
             color, _ = STYLE[group]
             for p in paths:
                 ax.plot(p[:, 0], p[:, 1], p[:, 2], color=color, alpha=0.45, linewidth=1.0)
@@ -150,33 +163,3 @@ def plot_trajectories(samples: list[Sample], out: Path, max_episodes: int = 40) 
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="autoil plot", description=__doc__.split("\n\n")[0])
-    p.add_argument("figure", choices=("initial-states", "trajectories"))
-    p.add_argument("--root", required=True, type=Path, help="store root or folder of episodes")
-    p.add_argument("--out", type=Path, help="PNG file (default: initial_states.png / "
-                   "trajectories.png in the current directory)")  # fmt: skip
-    p.add_argument("--task", help="only this task")
-    p.add_argument("--failures", action="store_true",
-                   help="initial-states: also show failed autonomous rollouts")  # fmt: skip
-    p.add_argument("--max-episodes", type=int, default=40,
-                   help="trajectories: at most this many paths per panel")  # fmt: skip
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    samples = load_samples(args.root, args.task)
-    if not samples:
-        print(f"autoil plot: no human or autonomous episodes in {args.root}", file=sys.stderr)
-        return 1
-    out = args.out or Path(args.figure.replace("-", "_") + ".png")
-    if args.figure == "initial-states":
-        plot_initial_states(samples, out, args.failures)
-    else:
-        plot_trajectories(samples, out, args.max_episodes)
-    counts = {g: sum(s.group == g for s in samples) for g in GROUPS}
-    print(f"autoil plot: wrote {out} ({', '.join(f'{g}: {n}' for g, n in counts.items())})")
-    return 0

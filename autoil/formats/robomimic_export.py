@@ -5,7 +5,7 @@
 
 Works offline on a store root (its ``index.sqlite``) or any folder of episode files, never the bus
 (a running store may keep writing; the export sees the episodes indexed when it started). The
-layout is described in :mod:`autoil.robomimic_io`; demos are numbered in commit order.
+layout is described in :mod:`autoil.formats.robomimic_io`; demos are numbered in commit order.
 
 Every exported episode must be simulated (recorded ``states``, an initial state with its model
 XML and ``extra["cell_config"]``) and all of them must come from the same kind of cell (task,
@@ -32,11 +32,12 @@ import numpy as np
 from actors.collect import cell_config_from_json, cell_config_json
 from actors.sim.robosuite_cell import SimCellConfig
 from actors.sim.wire import INTEGRATION
-from autoil.robomimic_io import FORMAT, RobomimicFileError, demo_name, env_args, same_cell
+from autoil.formats.robomimic_io import FORMAT, RobomimicFileError, demo_name, env_args, same_cell
 from bus.errors import MessageError
 from bus.messages import SOURCES, EpisodeQuery
 from episodes.format import Episode, read_episode
 from replay_store.offline import open_index, query_all
+
 
 @dataclass
 class ExportReport:
@@ -118,8 +119,9 @@ def write_demo(group: h5py.Group, ep: Episode, compress: bool) -> None:
         attrs["autoil_integration_state"] = np.asarray(init.extra[INTEGRATION], dtype=np.float64)
 
 
-def _write_file(f: h5py.File, root: Path, rows: list[dict[str, Any]], cfg: SimCellConfig,
-                compress: bool) -> ExportReport:  # fmt: skip
+def _write_file(
+    f: h5py.File, root: Path, rows: list[dict[str, Any]], cfg: SimCellConfig, compress: bool
+) -> ExportReport:
     report = ExportReport(masks={s: [] for s in SOURCES})
     data = f.create_group("data")
     for row in rows:
@@ -143,8 +145,9 @@ def _write_file(f: h5py.File, root: Path, rows: list[dict[str, Any]], cfg: SimCe
     return report
 
 
-def export_robomimic(root: Path, out: Path, query: EpisodeQuery, *,
-                     compress: bool = False) -> ExportReport:  # fmt: skip
+def export_robomimic(
+    root: Path, out: Path, query: EpisodeQuery, *, compress: bool = False
+) -> ExportReport:
     """Write the episodes of ``root`` matching ``query`` to ``out`` (atomically, see module doc).
 
     Raises RobomimicFileError (nothing matches, mixed cells, not simulated), EpisodeFileError
@@ -177,14 +180,16 @@ def export_robomimic(root: Path, out: Path, query: EpisodeQuery, *,
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autoil episodes export", description=__doc__.split("\n\n")[0])
-    p.add_argument("--root", required=True, type=Path,
-                   help="store root, or any folder of episode files")  # fmt: skip
+    p.add_argument(
+        "--root", required=True, type=Path, help="store root, or any folder of episode files"
+    )
     p.add_argument("--format", required=True, choices=("robomimic",))
     p.add_argument("--out", required=True, type=Path, metavar="FILE.hdf5")
     p.add_argument("--task")
     p.add_argument("--source", choices=SOURCES)
-    p.add_argument("--label", choices=("success", "failure", "error", "untagged"),
-                   help="newest tag label")  # fmt: skip
+    p.add_argument(
+        "--label", choices=("success", "failure", "error", "untagged"), help="newest tag label"
+    )
     p.add_argument("--round", type=int)
     p.add_argument("--compress", action="store_true", help="gzip the observation datasets")
     return p
@@ -193,15 +198,21 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        query = EpisodeQuery(task=args.task, source=args.source, label=args.label,
-                             round=args.round)  # fmt: skip
+        query = EpisodeQuery(task=args.task, source=args.source, label=args.label, round=args.round)
         report = export_robomimic(args.root, args.out, query, compress=args.compress)
     except (RobomimicFileError, MessageError, OSError) as exc:  # NotEpisodesError is an OSError
         print(f"autoil episodes export: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps({
-        "out": str(args.out), "format": "robomimic", "demos": report.demos,
-        "samples": report.samples, "skipped": report.skipped,
-        "masks": {k: len(v) for k, v in report.masks.items()},
-    }))  # fmt: skip
+    print(
+        json.dumps(
+            {
+                "out": str(args.out),
+                "format": "robomimic",
+                "demos": report.demos,
+                "samples": report.samples,
+                "skipped": report.skipped,
+                "masks": {k: len(v) for k, v in report.masks.items()},
+            }
+        )
+    )
     return 0

@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from actors.sim.stages import stage_counts, stages_of
-from autoil.stats import wilson_interval
+from autoil.results.stats import wilson_interval
 from bus.messages import EpisodeChunk
 
 
@@ -58,10 +58,18 @@ def trial_reset(cell: Any, seed: int, object_xy_scale: float = 1.0) -> None:
         scale_objects(cell, object_xy_scale)
 
 
-def rollouts(checkpoint: str, task: str, seeds: list[int], horizon: int, success_rule: str,
-             sampler: str | None, steps: int | None, threads: int,
-             overrides: dict[str, str] | None = None,
-             object_xy_scale: float = 1.0) -> list[dict]:  # fmt: skip
+def rollouts(
+    checkpoint: str,
+    task: str,
+    seeds: list[int],
+    horizon: int,
+    success_rule: str,
+    sampler: str | None,
+    steps: int | None,
+    threads: int,
+    overrides: dict[str, str] | None = None,
+    object_xy_scale: float = 1.0,
+) -> list[dict]:
     """Run one trial per seed in this process (initial state and sampling noise both seeded
     with it); [{seed, success, n_steps, success_step, wall_s}]. ``overrides``: inference-time
     config fields of the checkpoint's policy (:func:`policies.algorithms.set_inference`);
@@ -81,15 +89,26 @@ def rollouts(checkpoint: str, task: str, seeds: list[int], horizon: int, success
     set_inference(runtime.policy, overrides or {})
     cams = runtime.policy.config.cameras
     hw = runtime.spec.obs[f"{cams[0]}_image"].shape[:2] if cams else (84, 84)
-    cell = RobosuiteCell(SimCellConfig(task=task, cameras=cams, camera_hw=hw, seed=seeds[0],
-                                       horizon=horizon, action_space=runtime.spec.action_space))  # fmt: skip
+    cell = RobosuiteCell(
+        SimCellConfig(
+            task=task,
+            cameras=cams,
+            camera_hw=hw,
+            seed=seeds[0],
+            horizon=horizon,
+            action_space=runtime.spec.action_space,
+        )
+    )
     pipe = ChunkPipe(NullSink())
     try:
         runtime.check_cell(cell.obs_spec, cell.action_dim, cell.action_space)
         recorder = EpisodeRecorder(pipe)
-        limits = EpisodeLimits(max_steps=horizon, n_action_steps=runtime.spec.n_action_steps,
-                               n_obs_steps=runtime.spec.n_obs_steps,
-                               success_rule=success_rule)  # type: ignore[arg-type]  # fmt: skip
+        limits = EpisodeLimits(
+            max_steps=horizon,
+            n_action_steps=runtime.spec.n_action_steps,
+            n_obs_steps=runtime.spec.n_obs_steps,
+            success_rule=success_rule,
+        )  # type: ignore[arg-type]
         out = []
         for seed in seeds:
             trial_reset(cell, seed, object_xy_scale)
@@ -97,13 +116,24 @@ def rollouts(checkpoint: str, task: str, seeds: list[int], horizon: int, success
             recorder.begin(f"eval-{seed}")
             result = run_episode(cell, runtime, recorder, limits, record_state=False)
             recorder.abandon()
-            out.append({"seed": seed, "success": bool(result.env_success),
-                        "n_steps": result.n_steps, "success_step": result.success_step,
-                        "stages": result.stages, "wall_s": round(result.wall_s, 3)})  # fmt: skip
+            out.append(
+                {
+                    "seed": seed,
+                    "success": bool(result.env_success),
+                    "n_steps": result.n_steps,
+                    "success_step": result.success_step,
+                    "stages": result.stages,
+                    "wall_s": round(result.wall_s, 3),
+                }
+            )
             # progress on stderr (stdout carries the summary, --json included)
-            print(f"trial seed {seed}: {'success' if result.env_success else 'failure'} in "
-                  f"{result.n_steps} steps ({len(out)}/{len(seeds)} of this worker, "
-                  f"{sum(r['success'] for r in out)} successes)", file=sys.stderr, flush=True)
+            print(
+                f"trial seed {seed}: {'success' if result.env_success else 'failure'} in "
+                f"{result.n_steps} steps ({len(out)}/{len(seeds)} of this worker, "
+                f"{sum(r['success'] for r in out)} successes)",
+                file=sys.stderr,
+                flush=True,
+            )
         return out
     finally:
         pipe.close()
@@ -114,11 +144,19 @@ def _worker(job: tuple) -> list[dict]:
     return rollouts(*job)
 
 
-def evaluate(checkpoint: str, task: str, trials: int, seed: int = 0, actors: int = 1,
-             max_steps: int | None = None, sampler: str | None = None,
-             steps: int | None = None, success_rule: str = "any",
-             overrides: dict[str, str] | None = None,
-             object_xy_scale: float = 1.0) -> dict:  # fmt: skip
+def evaluate(
+    checkpoint: str,
+    task: str,
+    trials: int,
+    seed: int = 0,
+    actors: int = 1,
+    max_steps: int | None = None,
+    sampler: str | None = None,
+    steps: int | None = None,
+    success_rule: str = "any",
+    overrides: dict[str, str] | None = None,
+    object_xy_scale: float = 1.0,
+) -> dict:
     """Roll out ``trials`` seeded trials over ``actors`` processes; the summary dict.
     ``max_steps`` None: the task's reference horizon (ValueError for a task without one).
     ``overrides``: {field: text} inference-time fields of the policy's config (``--set``).
@@ -134,55 +172,110 @@ def evaluate(checkpoint: str, task: str, trials: int, seed: int = 0, actors: int
     seeds = [seed + i for i in range(trials)]
     t0 = time.monotonic()
     if actors <= 1:
-        results = rollouts(checkpoint, task, seeds, horizon, success_rule, sampler, steps, 1,
-                           overrides, object_xy_scale)  # fmt: skip
+        results = rollouts(
+            checkpoint,
+            task,
+            seeds,
+            horizon,
+            success_rule,
+            sampler,
+            steps,
+            1,
+            overrides,
+            object_xy_scale,
+        )
     else:
         os.environ.setdefault("LP_NUM_THREADS", "1")
-        jobs = [(checkpoint, task, seeds[k::actors], horizon, success_rule, sampler, steps, 1,
-                 overrides, object_xy_scale) for k in range(actors) if seeds[k::actors]]  # fmt: skip
+        jobs = [
+            (
+                checkpoint,
+                task,
+                seeds[k::actors],
+                horizon,
+                success_rule,
+                sampler,
+                steps,
+                1,
+                overrides,
+                object_xy_scale,
+            )
+            for k in range(actors)
+            if seeds[k::actors]
+        ]
         with multiprocessing.get_context("spawn").Pool(len(jobs)) as pool:
             results = [r for part in pool.map(_worker, jobs) for r in part]
     results.sort(key=lambda r: r["seed"])
     k = sum(r["success"] for r in results)
     lo, hi = wilson_interval(k, len(results))
     return {
-        "trials": len(results), "successes": k, "success_rate": k / max(1, len(results)),
-        "ci95": [round(lo, 4), round(hi, 4)], "task": task, "checkpoint": checkpoint,
-        "seed": seed, "mean_steps": sum(r["n_steps"] for r in results) / max(1, len(results)),
-        "success_rule": success_rule, "horizon": horizon, "noise_seeds": "trial seed",
+        "trials": len(results),
+        "successes": k,
+        "success_rate": k / max(1, len(results)),
+        "ci95": [round(lo, 4), round(hi, 4)],
+        "task": task,
+        "checkpoint": checkpoint,
+        "seed": seed,
+        "mean_steps": sum(r["n_steps"] for r in results) / max(1, len(results)),
+        "success_rule": success_rule,
+        "horizon": horizon,
+        "noise_seeds": "trial seed",
         "overrides": dict(overrides or {}),
-        "initial_states": ("rho_0" if object_xy_scale == 1.0
-                           else f"object_xy_scale={object_xy_scale:g}"),  # fmt: skip
-        "per_trial": [{k: r[k] for k in ("seed", "success", "n_steps", "success_step", "stages")}
-                      for r in results],
+        "initial_states": (
+            "rho_0" if object_xy_scale == 1.0 else f"object_xy_scale={object_xy_scale:g}"
+        ),
+        "per_trial": [
+            {k: r[k] for k in ("seed", "success", "n_steps", "success_step", "stages")}
+            for r in results
+        ],
         "stages": stage_counts([r["stages"] for r in results], stages_of(task)),
         "wall_s": round(time.monotonic() - t0, 2),
-    }  # fmt: skip
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autoil eval", description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True,
-                   help="a policy checkpoint, RUN/checkpoints/V.safetensors (with V.json beside "
-                        "it); not RUN/state/last.safetensors, the resumable training state")  # fmt: skip
+    p.add_argument(
+        "--checkpoint",
+        required=True,
+        help="a policy checkpoint, RUN/checkpoints/V.safetensors (with V.json beside "
+        "it); not RUN/state/last.safetensors, the resumable training state",
+    )
     p.add_argument("--env", required=True, help="robosuite task, e.g. Lift")
     p.add_argument("--trials", type=int, default=50)
     p.add_argument("--actors", type=int, default=1, help="worker processes (spawned)")
     p.add_argument("--seed", type=int, default=100_000, help="trial i uses seed SEED+i")
-    p.add_argument("--max-steps", type=int,
-                   help="horizon (default: the task's reference horizon, e.g. 400 for Lift)")
-    p.add_argument("--success-rule", choices=("any", "final"), default="any",
-                   help="any: success at any step within the horizon (robomimic's; default); "
-                        "final: success at the last step, stopping after 3 in a row")  # fmt: skip
+    p.add_argument(
+        "--max-steps",
+        type=int,
+        help="horizon (default: the task's reference horizon, e.g. 400 for Lift)",
+    )
+    p.add_argument(
+        "--success-rule",
+        choices=("any", "final"),
+        default="any",
+        help="any: success at any step within the horizon (robomimic's; default); "
+        "final: success at the last step, stopping after 3 in a row",
+    )
     p.add_argument("--sampler", choices=("ddpm", "ddim"), help="override the checkpoint's sampler")
     p.add_argument("--inference-steps", type=int, help="override the number of reverse steps")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
-                   help="change an inference-time field of the checkpoint's policy (repeatable); "
-                        "IDQL: num_samples (1 = its actor alone), selection, temperature")  # fmt: skip
-    p.add_argument("--object-xy-scale", type=float, default=1.0, metavar="S",
-                   help="out-of-distribution initial states: each object's offset from its "
-                        "placement centre times S (the reset service's object_xy_scale variant; "
-                        "default 1: the task's own distribution)")  # fmt: skip
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="change an inference-time field of the checkpoint's policy (repeatable); "
+        "IDQL: num_samples (1 = its actor alone), selection, temperature",
+    )
+    p.add_argument(
+        "--object-xy-scale",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="out-of-distribution initial states: each object's offset from its "
+        "placement centre times S (the reset service's object_xy_scale variant; "
+        "default 1: the task's own distribution)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
 
@@ -208,10 +301,19 @@ def main(argv: list[str] | None = None) -> int:
     from policies.checkpoint import CheckpointError
 
     try:
-        summary = evaluate(args.checkpoint, args.env, args.trials, args.seed, args.actors,
-                           args.max_steps, args.sampler, args.inference_steps,
-                           args.success_rule, parse_overrides(args.overrides),
-                           args.object_xy_scale)  # fmt: skip
+        summary = evaluate(
+            args.checkpoint,
+            args.env,
+            args.trials,
+            args.seed,
+            args.actors,
+            args.max_steps,
+            args.sampler,
+            args.inference_steps,
+            args.success_rule,
+            parse_overrides(args.overrides),
+            args.object_xy_scale,
+        )
     except (CheckpointError, ValueError, OSError) as exc:
         print(f"autoil eval: {exc}", file=sys.stderr)
         return 2
@@ -219,14 +321,18 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(summary))
     else:
         lo, hi = summary["ci95"]
-        print(f"{args.env}: {summary['successes']}/{summary['trials']} successes, "
-              f"rate {summary['success_rate']:.3f} (95% CI {lo:.3f}-{hi:.3f}), "
-              f"rule {summary['success_rule']}, horizon {summary['horizon']}, "
-              f"initial states {summary['initial_states']}, "
-              f"{summary['wall_s']} s")  # fmt: skip
+        print(
+            f"{args.env}: {summary['successes']}/{summary['trials']} successes, "
+            f"rate {summary['success_rate']:.3f} (95% CI {lo:.3f}-{hi:.3f}), "
+            f"rule {summary['success_rule']}, horizon {summary['horizon']}, "
+            f"initial states {summary['initial_states']}, "
+            f"{summary['wall_s']} s"
+        )
         if summary["stages"]:
-            print("stages reached: " + ", ".join(f"{n} {k}/{summary['trials']}"
-                                                 for n, k in summary["stages"].items()))  # fmt: skip
+            print(
+                "stages reached: "
+                + ", ".join(f"{n} {k}/{summary['trials']}" for n, k in summary["stages"].items())
+            )
     return 0
 
 

@@ -1,5 +1,5 @@
 """LeRobot dataset format, codebase_version "v3.0" (lerobot 0.4.4): the writer (reader:
-:mod:`autoil.lerobot_read`).
+:mod:`autoil.formats.lerobot_read`).
 
 Written with pyarrow and PyAV since ``lerobot`` cannot be installed beside our torch; a dataset
 written here is meant to load with ``LeRobotDataset(repo_id, root=DIR)`` unchanged. Layout::
@@ -55,17 +55,30 @@ VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.m
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 DEFAULT_FEATURES = {
     name: {"dtype": dtype, "shape": [1], "names": None}
-    for name, dtype in (("timestamp", "float32"), ("frame_index", "int64"),
-                        ("episode_index", "int64"), ("index", "int64"), ("task_index", "int64"))
+    for name, dtype in (
+        ("timestamp", "float32"),
+        ("frame_index", "int64"),
+        ("episode_index", "int64"),
+        ("index", "int64"),
+        ("task_index", "int64"),
+    )
 }
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 QUANTILE_KEYS = tuple(f"q{int(q * 100):02d}" for q in QUANTILES)
 TOLERANCE_S = 1e-4  # LeRobotDataset's default tolerance_s for video frame timestamps
 _BINS = 5000
 _ARRAY_DTYPES = ("float32", "float64", "int64", "bool")
-_OWN_COLUMNS = {"episode_index", "tasks", "length", "data/chunk_index", "data/file_index",
-                "dataset_from_index", "dataset_to_index", "meta/episodes/chunk_index",
-                "meta/episodes/file_index"}
+_OWN_COLUMNS = {
+    "episode_index",
+    "tasks",
+    "length",
+    "data/chunk_index",
+    "data/file_index",
+    "dataset_from_index",
+    "dataset_to_index",
+    "meta/episodes/chunk_index",
+    "meta/episodes/file_index",
+}
 _OWN_PREFIXES = ("stats/", "videos/", "__index_level_")
 
 
@@ -101,11 +114,14 @@ def _signature(i: int, ep: LeEpisode) -> tuple[int, dict[str, tuple[str, tuple[i
         if not isinstance(x, np.ndarray):
             raise LeRobotFormatError(f"{where}: not a numpy array ({type(x).__name__})")
         if is_video and (x.ndim != 4 or x.shape[3] != 3 or x.dtype != np.uint8):
-            raise LeRobotFormatError(f"{where}: expected (n, H, W, 3) uint8, got {x.dtype} "
-                                     f"{x.shape}")
+            raise LeRobotFormatError(
+                f"{where}: expected (n, H, W, 3) uint8, got {x.dtype} {x.shape}"
+            )
         if not is_video and (x.ndim != 2 or x.dtype.name not in _ARRAY_DTYPES):
-            raise LeRobotFormatError(f"{where}: expected an (n, d) array of one of "
-                                     f"{_ARRAY_DTYPES}, got {x.dtype} {x.shape}")
+            raise LeRobotFormatError(
+                f"{where}: expected an (n, d) array of one of "
+                f"{_ARRAY_DTYPES}, got {x.dtype} {x.shape}"
+            )
         if x.dtype.kind == "f" and not np.isfinite(x).all():
             raise LeRobotFormatError(f"{where}: contains NaN or inf")
         sig[key], lengths[key] = ("video" if is_video else x.dtype.name, x.shape[1:]), len(x)
@@ -129,18 +145,24 @@ def _features(episodes: Sequence[LeEpisode], names: dict[str, list[str]]) -> tup
             if sig.get(key) != sigs[0].get(key):
                 raise LeRobotFormatError(
                     f"episode {i} feature {key!r} is {sig.get(key, 'missing')} but episode 0 has "
-                    f"{sigs[0].get(key, 'no such feature')} (dtype, per-step shape)")
+                    f"{sigs[0].get(key, 'no such feature')} (dtype, per-step shape)"
+                )
     features: dict[str, dict[str, Any]] = {}
     for key, (dtype, shape) in sigs[0].items():
         if "/" in key or key in DEFAULT_FEATURES:
             raise LeRobotFormatError(f"feature name {key!r} is reserved or contains '/'")
-        features[key] = {"dtype": dtype, "shape": list(shape), "names": (
-            ["height", "width", "channels"] if dtype == "video" else names.get(key))}
+        features[key] = {
+            "dtype": dtype,
+            "shape": list(shape),
+            "names": (["height", "width", "channels"] if dtype == "video" else names.get(key)),
+        }
     for key, dim_names in names.items():
         ft = features.get(key, {"dtype": "missing"})
         if ft["dtype"] in ("video", "missing") or len(dim_names) != ft["shape"][0]:
-            raise LeRobotFormatError(f"names[{key!r}]: {len(dim_names)} names do not fit feature "
-                                     f"{key!r} ({ft['dtype']} {ft.get('shape')})")
+            raise LeRobotFormatError(
+                f"names[{key!r}]: {len(dim_names)} names do not fit feature "
+                f"{key!r} ({ft['dtype']} {ft.get('shape')})"
+            )
     return list(lengths), features
 
 
@@ -153,16 +175,19 @@ def _column_types(episodes: Sequence[LeEpisode]) -> dict[str, pa.DataType]:
             raise LeRobotFormatError(f"column name {key!r} is one of lerobot's own")
     for i, ep in enumerate(episodes):
         if set(ep.columns) != set(keys):
-            raise LeRobotFormatError(f"episode {i} has columns {sorted(ep.columns)}, "
-                                     f"episode 0 has {sorted(keys)}")
+            raise LeRobotFormatError(
+                f"episode {i} has columns {sorted(ep.columns)}, episode 0 has {sorted(keys)}"
+            )
         for key, value in ep.columns.items():
             t = next((t for py, t in kinds if isinstance(value, py)), None)
             if t is None and value is not None:
-                raise LeRobotFormatError(f"episode {i} column {key!r}: unsupported type "
-                                         f"{type(value).__name__}")
+                raise LeRobotFormatError(
+                    f"episode {i} column {key!r}: unsupported type {type(value).__name__}"
+                )
             if t is not None and types.setdefault(key, t) != t:
-                raise LeRobotFormatError(f"episode {i} column {key!r} is {t}, "
-                                         f"an earlier episode's is {types[key]}")
+                raise LeRobotFormatError(
+                    f"episode {i} column {key!r} is {t}, an earlier episode's is {types[key]}"
+                )
     return {key: types.get(key, pa.null()) for key in keys}
 
 
@@ -216,17 +241,22 @@ def _aggregate(per_episode: list[dict[str, dict[str, np.ndarray]]]) -> dict[str,
         w = counts.reshape(counts.shape + (1,) * (means.ndim - counts.ndim))
         mean = (means * w).sum(axis=0) / total
         var = ((np.stack([x["std"] ** 2 for x in s]) + (means - mean) ** 2) * w).sum(axis=0)
-        agg = {"min": np.stack([x["min"] for x in s]).min(axis=0),
-               "max": np.stack([x["max"] for x in s]).max(axis=0),
-               "mean": mean, "std": np.sqrt(var / total), "count": total}
+        agg = {
+            "min": np.stack([x["min"] for x in s]).min(axis=0),
+            "max": np.stack([x["max"] for x in s]).max(axis=0),
+            "mean": mean,
+            "std": np.sqrt(var / total),
+            "count": total,
+        }
         for q in QUANTILE_KEYS:
             agg[q] = (np.stack([x[q] for x in s]) * w).sum(axis=0) / total
         out[key] = agg
     return out
 
 
-def _encode_video(path: Path, clips: list[np.ndarray], fps: int, vcodec: str, crf: int,
-                  gop: int) -> None:
+def _encode_video(
+    path: Path, clips: list[np.ndarray], fps: int, vcodec: str, crf: int, gop: int
+) -> None:
     """Encode ``clips`` back to back into one mp4 stream, frame j of the file at pts j/fps."""
     options = {"g": str(gop), "crf": str(crf)}
     if vcodec == "libsvtav1":
@@ -249,24 +279,42 @@ def _video_info(path: Path) -> dict[str, Any]:
     """The "info" dict lerobot's get_video_info stores in a video feature."""
     with av.open(str(path)) as c:
         vs = c.streams.video[0]
-        return {"video.height": vs.height, "video.width": vs.width,
-                "video.codec": vs.codec.canonical_name, "video.pix_fmt": vs.pix_fmt,
-                "video.is_depth_map": False, "video.fps": int(vs.base_rate),
-                "video.channels": 3, "has_audio": len(c.streams.audio) > 0}
+        return {
+            "video.height": vs.height,
+            "video.width": vs.width,
+            "video.codec": vs.codec.canonical_name,
+            "video.pix_fmt": vs.pix_fmt,
+            "video.is_depth_map": False,
+            "video.fps": int(vs.base_rate),
+            "video.channels": 3,
+            "has_audio": len(c.streams.audio) > 0,
+        }
 
 
 def _tasks_table(tasks: list[str]) -> pa.Table:
     """tasks.parquet as pandas writes ``DataFrame({"task_index": ...}, index=tasks)``."""
     idx, uni = "__index_level_0__", {"pandas_type": "unicode", "numpy_type": "object"}
-    meta = {"index_columns": [idx], "column_indexes": [
-                {"name": None, "field_name": None, **uni, "metadata": {"encoding": "UTF-8"}}],
-            "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-                         "numpy_type": "int64", "metadata": None},
-                        {"name": None, "field_name": idx, **uni, "metadata": None}],
-            "creator": {"library": "pyarrow", "version": pa.__version__},
-            "pandas_version": "2.2.3"}
-    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
-                      idx: pa.array(tasks, pa.string())})
+    meta = {
+        "index_columns": [idx],
+        "column_indexes": [
+            {"name": None, "field_name": None, **uni, "metadata": {"encoding": "UTF-8"}}
+        ],
+        "columns": [
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {"name": None, "field_name": idx, **uni, "metadata": None},
+        ],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
+    }
+    table = pa.table(
+        {"task_index": pa.array(range(len(tasks)), pa.int64()), idx: pa.array(tasks, pa.string())}
+    )
     return table.replace_schema_metadata({"pandas": json.dumps(meta)})
 
 
@@ -280,45 +328,66 @@ def _write_parquet(table: pa.Table, path: Path) -> None:
     pq.write_table(table, path, compression="snappy")
 
 
-def _write_all(root: Path, episodes: Sequence[LeEpisode], lengths: list[int], features: dict,
-               column_types: dict[str, pa.DataType], fps: int, robot_type: str | None,
-               video: tuple[str, int, int]) -> dict:
+def _write_all(
+    root: Path,
+    episodes: Sequence[LeEpisode],
+    lengths: list[int],
+    features: dict,
+    column_types: dict[str, pa.DataType],
+    fps: int,
+    robot_type: str | None,
+    video: tuple[str, int, int],
+) -> dict:
     """Write every file of the dataset under ``root``; return info.json's dict."""
     n_eps, starts = len(episodes), np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
     tasks = list(dict.fromkeys(ep.task for ep in episodes))
     task_of = [tasks.index(ep.task) for ep in episodes]
     zeros = [0] * n_eps
-    meta: dict[str, Any] = {"episode_index": list(range(n_eps)),
-                            "tasks": [[ep.task] for ep in episodes], "length": lengths,
-                            "data/chunk_index": zeros, "data/file_index": zeros,
-                            "dataset_from_index": starts[:-1], "dataset_to_index": starts[1:]}
+    meta: dict[str, Any] = {
+        "episode_index": list(range(n_eps)),
+        "tasks": [[ep.task] for ep in episodes],
+        "length": lengths,
+        "data/chunk_index": zeros,
+        "data/file_index": zeros,
+        "dataset_from_index": starts[:-1],
+        "dataset_to_index": starts[1:],
+    }
     data: dict[str, pa.Array] = {}
     for key, ft in features.items():
         if ft["dtype"] == "video":
             path = root / VIDEO_PATH.format(video_key=key, chunk_index=0, file_index=0)
             _encode_video(path, [ep.videos[key] for ep in episodes], fps, *video)
             ft["info"] = _video_info(path)
-            meta |= {f"videos/{key}/chunk_index": zeros, f"videos/{key}/file_index": zeros,
-                     f"videos/{key}/from_timestamp": (starts[:-1] / fps).tolist(),
-                     f"videos/{key}/to_timestamp": (starts[1:] / fps).tolist()}
+            meta |= {
+                f"videos/{key}/chunk_index": zeros,
+                f"videos/{key}/file_index": zeros,
+                f"videos/{key}/from_timestamp": (starts[:-1] / fps).tolist(),
+                f"videos/{key}/to_timestamp": (starts[1:] / fps).tolist(),
+            }
         else:
             x = np.concatenate([ep.arrays[key] for ep in episodes])
             flat = pa.array(x.reshape(-1))
-            data[key] = flat if x.shape[1] == 1 else pa.FixedSizeListArray.from_arrays(
-                flat, x.shape[1])
+            data[key] = (
+                flat if x.shape[1] == 1 else pa.FixedSizeListArray.from_arrays(flat, x.shape[1])
+            )
     frame_index = np.concatenate([np.arange(n, dtype=np.int64) for n in lengths])
-    defaults = {"timestamp": frame_index / fps, "frame_index": frame_index,
-                "episode_index": np.repeat(np.arange(n_eps, dtype=np.int64), lengths),
-                "index": np.arange(starts[-1], dtype=np.int64),
-                "task_index": np.repeat(np.array(task_of, dtype=np.int64), lengths)}
+    defaults = {
+        "timestamp": frame_index / fps,
+        "frame_index": frame_index,
+        "episode_index": np.repeat(np.arange(n_eps, dtype=np.int64), lengths),
+        "index": np.arange(starts[-1], dtype=np.int64),
+        "task_index": np.repeat(np.array(task_of, dtype=np.int64), lengths),
+    }
     data |= {k: pa.array(v.astype(DEFAULT_FEATURES[k]["dtype"])) for k, v in defaults.items()}
     _write_parquet(pa.table(data), root / DATA_PATH.format(chunk_index=0, file_index=0))
 
     ep_stats = []
     for i, ep in enumerate(episodes):
         lo, hi = starts[i], starts[i + 1]
-        st = {key: _image_stats(ep.videos[key]) if ft["dtype"] == "video"
-              else _stats(ep.arrays[key]) for key, ft in features.items()}
+        st = {
+            key: _image_stats(ep.videos[key]) if ft["dtype"] == "video" else _stats(ep.arrays[key])
+            for key, ft in features.items()
+        }
         ep_stats.append(st | {k: _stats(v[lo:hi].reshape(-1, 1)) for k, v in defaults.items()})
     for key in ep_stats[0]:
         for stat in ep_stats[0][key]:
@@ -326,20 +395,29 @@ def _write_all(root: Path, episodes: Sequence[LeEpisode], lengths: list[int], fe
     meta |= {"meta/episodes/chunk_index": zeros, "meta/episodes/file_index": zeros}
     table = pa.table({k: pa.array(v) for k, v in meta.items()})
     for key, t in column_types.items():
-        table = table.append_column(pa.field(key, t), pa.array(
-            [ep.columns[key] for ep in episodes], type=t))
+        table = table.append_column(
+            pa.field(key, t), pa.array([ep.columns[key] for ep in episodes], type=t)
+        )
     _write_parquet(table, root / EPISODES_PATH.format(chunk_index=0, file_index=0))
     _write_parquet(_tasks_table(tasks), root / "meta/tasks.parquet")
     stats = {k: {s: v.tolist() for s, v in st.items()} for k, st in _aggregate(ep_stats).items()}
     _write_json(stats, root / "meta/stats.json")
     has_video = any(ft["dtype"] == "video" for ft in features.values())
-    info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type,
-            "total_episodes": n_eps, "total_frames": int(starts[-1]), "total_tasks": len(tasks),
-            "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
-            "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB, "fps": fps,
-            "splits": {"train": f"0:{n_eps}"}, "data_path": DATA_PATH,
-            "video_path": VIDEO_PATH if has_video else None,
-            "features": {**features, **DEFAULT_FEATURES}}
+    info = {
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": robot_type,
+        "total_episodes": n_eps,
+        "total_frames": int(starts[-1]),
+        "total_tasks": len(tasks),
+        "chunks_size": CHUNKS_SIZE,
+        "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
+        "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB,
+        "fps": fps,
+        "splits": {"train": f"0:{n_eps}"},
+        "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH if has_video else None,
+        "features": {**features, **DEFAULT_FEATURES},
+    }
     _write_json(info, root / "meta/info.json")
     return json.loads(json.dumps(info))
 
@@ -352,9 +430,17 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
-def write_dataset(out: Path, episodes: Sequence[LeEpisode], *, fps: int,
-                  robot_type: str | None = None, names: dict[str, list[str]] | None = None,
-                  vcodec: str = "libsvtav1", crf: int = 30, gop: int = 2) -> dict:
+def write_dataset(
+    out: Path,
+    episodes: Sequence[LeEpisode],
+    *,
+    fps: int,
+    robot_type: str | None = None,
+    names: dict[str, list[str]] | None = None,
+    vcodec: str = "libsvtav1",
+    crf: int = 30,
+    gop: int = 2,
+) -> dict:
     """Write a v3.0 dataset to directory ``out`` (must not exist yet, else LeRobotFormatError).
     Written to ``out`` + ".partial" and renamed when complete. Returns the info.json dict.
     All episodes must have the same feature names, dtypes and per-step shapes (else a clear error
@@ -375,8 +461,9 @@ def write_dataset(out: Path, episodes: Sequence[LeEpisode], *, fps: int,
     partial = out.with_name(out.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)  # a crashed earlier write's leftovers
     try:
-        info = _write_all(partial, episodes, lengths, features, column_types, fps, robot_type,
-                          (vcodec, crf, gop))
+        info = _write_all(
+            partial, episodes, lengths, features, column_types, fps, robot_type, (vcodec, crf, gop)
+        )
         for path in sorted(p for p in partial.rglob("*") if p.is_file()):
             _fsync(path)
         if out.exists():

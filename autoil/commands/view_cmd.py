@@ -42,8 +42,11 @@ def load(args: argparse.Namespace) -> tuple[object, list[dict]]:
         refs = [r for r in store.episodes() if r.episode_id == args.episode]
         if not refs:
             raise FileNotFoundError(f"episode {args.episode} is not in {args.root}")
-        tags = [{"label": t.label, "detector": t.detector, "score": t.score}
-                for t in store.tags() if t.episode_id == args.episode]  # fmt: skip
+        tags = [
+            {"label": t.label, "detector": t.detector, "score": t.score}
+            for t in store.tags()
+            if t.episode_id == args.episode
+        ]
         return store.read(refs[0]), tags
     from bus.session import Bus
     from episodes.store_client import fetch_episode
@@ -69,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         close_recording(rec)
     m = episode.meta
-    print(f"autoil view: {m.episode_id} ({m.task}, {m.source}, {m.n_steps} steps) logged",
-          flush=True)  # fmt: skip
+    print(
+        f"autoil view: {m.episode_id} ({m.task}, {m.source}, {m.n_steps} steps) logged", flush=True
+    )
     return 0

@@ -1,8 +1,8 @@
 """robomimic HDF5 datasets <-> autoil episodes: the shared layout, env metadata and errors.
 
-``autoil episodes export --format robomimic`` (:mod:`autoil.robomimic_export`) and
-``autoil episodes import --format robomimic`` (:mod:`autoil.robomimic_import`) read and write
-robomimic's dataset layout (https://robomimic.github.io/docs/datasets/overview.html)::
+``autoil episodes export --format robomimic`` (:mod:`autoil.formats.robomimic_export`) and
+``autoil episodes import --format robomimic`` (:mod:`autoil.formats.robomimic_import`) read and
+write robomimic's dataset layout (https://robomimic.github.io/docs/datasets/overview.html)::
 
     data/                          attrs: total (sum of num_samples), env_args (JSON, below)
       demo_<i>/                    attrs: num_samples, model_file (MJCF of the initial state)
@@ -97,15 +97,23 @@ def env_args(config: SimCellConfig) -> dict[str, Any]:
         "env_version": import_robosuite().__version__,
         "type": ENV_TYPE_ROBOSUITE,
         "env_kwargs": {
-            "robots": [config.robot], "controller_configs": controller_configs(config),
-            "control_freq": config.control_hz, "horizon": config.resolved_horizon,
-            "ignore_done": True, "hard_reset": config.hard_reset, "reward_shaping": False,
-            "has_renderer": False, "has_offscreen_renderer": bool(cameras),
-            "use_camera_obs": bool(cameras), "use_object_obs": True, "camera_depths": False,
-            "camera_names": cameras or ["agentview"], "camera_heights": height,
+            "robots": [config.robot],
+            "controller_configs": controller_configs(config),
+            "control_freq": config.control_hz,
+            "horizon": config.resolved_horizon,
+            "ignore_done": True,
+            "hard_reset": config.hard_reset,
+            "reward_shaping": False,
+            "has_renderer": False,
+            "has_offscreen_renderer": bool(cameras),
+            "use_camera_obs": bool(cameras),
+            "use_object_obs": True,
+            "camera_depths": False,
+            "camera_names": cameras or ["agentview"],
+            "camera_heights": height,
             "camera_widths": width,
         },
-    }  # fmt: skip
+    }
 
 
 def _arm_part(configs: Any) -> dict[str, Any] | None:
@@ -160,16 +168,19 @@ def cell_config_from_env_args(meta: dict[str, Any], task: str | None = None) -> 
     cameras = [cameras] if isinstance(cameras, str) else list(cameras or [])
     try:
         return SimCellConfig(
-            task=name, robot=str(_first(kwargs.get("robots"), "Panda")),
+            task=name,
+            robot=str(_first(kwargs.get("robots"), "Panda")),
             controller=_arm_controller(kwargs.get("controller_configs")) or "OSC_POSE",
             action_space=_arm_action_space(kwargs.get("controller_configs")),
             control_hz=float(kwargs.get("control_freq", 20.0)),
             horizon=None if kwargs.get("horizon") is None else int(kwargs["horizon"]),
             cameras=tuple(str(c) for c in cameras),
-            camera_hw=(int(_first(kwargs.get("camera_heights"), 84)),
-                       int(_first(kwargs.get("camera_widths"), 84))),
+            camera_hw=(
+                int(_first(kwargs.get("camera_heights"), 84)),
+                int(_first(kwargs.get("camera_widths"), 84)),
+            ),
             hard_reset=bool(kwargs.get("hard_reset", True)),
-        )  # fmt: skip
+        )
     except (TypeError, ValueError) as exc:
         raise RobomimicFileError(f"env_args: {exc}") from exc
 
@@ -227,8 +238,9 @@ def _dataset(group: h5py.Group, key: str, where: str, ndim: int, kinds: str) -> 
     if not isinstance(obj, h5py.Dataset):
         raise RobomimicFileError(f"{where}: no dataset {key!r}")
     if obj.ndim != ndim or obj.dtype.kind not in kinds:
-        raise RobomimicFileError(f"{where}/{key}: {obj.dtype}{obj.shape}, expected {ndim}-D "
-                                 f"of kind {kinds!r}")  # fmt: skip
+        raise RobomimicFileError(
+            f"{where}/{key}: {obj.dtype}{obj.shape}, expected {ndim}-D of kind {kinds!r}"
+        )
     return obj
 
 
@@ -303,11 +315,13 @@ def read_demo(data: h5py.Group, name: str) -> Demo:
     obs = {k: np.asarray(v[()]) for k, v in group["obs"].items()} if "obs" in group else None
     integ = group.attrs.get("autoil_integration_state")
     return Demo(
-        name=name, actions=np.asarray(group["actions"][()]),
-        states=np.asarray(group["states"][()], dtype=np.float64), obs=obs,
+        name=name,
+        actions=np.asarray(group["actions"][()]),
+        states=np.asarray(group["states"][()], dtype=np.float64),
+        obs=obs,
         model_xml=_text(group.attrs["model_file"]),
         integration_state=None if integ is None else np.asarray(integ, dtype=np.float64),
         operator_s=float(group.attrs.get("operator_s", 0.0)),
         origin_episode_id=_text(group.attrs.get("autoil_episode_id", "")),
         reward_success=None if rewards is None or not len(rewards) else bool(rewards[-1] > 0),
-    )  # fmt: skip
+    )
