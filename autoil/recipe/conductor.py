@@ -316,27 +316,37 @@ class Conductor:
             )
 
     def _wait_for_roles(self, roles: tuple[str, ...], timeout_s: float = 60.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while True:
+        def missing() -> list[str]:
             alive = {role for role, _ in self.bus.alive()}
-            missing = [r for r in roles if r not in alive]
-            if not missing:
-                return
+            return [r for r in roles if r not in alive]
+
+        self._wait_until(
+            missing,
+            timeout_s,
+            lambda gone: (
+                f"no {', '.join(gone)} on the bus at {self.endpoint} after {timeout_s:.0f} s: "
+                "start them (see deploy/README.md) or run without --connect"
+            ),
+        )
+
+    def _wait_until(
+        self, missing: Callable[[], list[str]], timeout_s: float, error: Callable[[list[str]], str]
+    ) -> None:
+        """Until ``missing()`` is empty (while the run's own services stay up); RecipeError with
+        ``error(what is still missing)`` after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while gone := missing():
             self.procs.check(self.services)
             if time.monotonic() > deadline:
-                raise RecipeError(
-                    f"no {', '.join(missing)} on the bus at {self.endpoint} after "
-                    f"{timeout_s:.0f} s: start them (see deploy/README.md) or run "
-                    "without --connect"
-                )
+                raise RecipeError(error(gone))
             time.sleep(0.3)
 
     def learners_needed(self) -> dict[str, str]:
-        """{policy: what it is} of every policy this recipe trains (A for pi_0; B, with
-        ``[policy_b]``, for rounds >= 1): each needs a learner serving it."""
-        out = {self.experiment.policy.name: "algorithm A, [policy]"}
+        """{policy: its learner's ``--variant``} of every policy this recipe trains: ``""`` for
+        algorithm A (``[policy]``, pi_0), ``"b"`` for B (``[policy_b]``, rounds >= 1)."""
+        out = {self.experiment.policy.name: ""}
         if self.experiment_b is not None and self.recipe.rounds:
-            out.setdefault(self.experiment_b.policy.name, "algorithm B, [policy_b]")
+            out.setdefault(self.experiment_b.policy.name, "b")
         return out
 
     def wait_for_learners(self, timeout_s: float = 60.0) -> None:
@@ -345,28 +355,28 @@ class Conductor:
         minutes of collection."""
         from bus.liveness import survey
 
-        need = self.learners_needed()
-        deadline = time.monotonic() + timeout_s
-        while True:
-            served = {m.info.get("policy") for m in survey(self.bus) if m.role == "learner"}
-            missing = [p for p in need if p not in served]
-            if not missing:
-                return
-            self.procs.check(self.services)
-            if time.monotonic() > deadline:
-                have = ", ".join(sorted(p for p in served if p)) or "none"
-                start = "; ".join(
-                    f"'{p}' ({need[p]}): autoil learner --config {self.config_path}"
-                    + (" --variant b --id learner-b" if need[p].startswith("algorithm B") else "")
-                    for p in missing
-                )
-                raise RecipeError(
-                    f"no learner on the bus at {self.endpoint} trains "
-                    f"{', '.join(repr(p) for p in missing)} (learners serve: "
-                    f"{have}); this recipe needs one per policy. Start {start} "
-                    "(see deploy/README.md)"
-                )
-            time.sleep(0.5)
+        need, served = self.learners_needed(), set()
+
+        def missing() -> list[str]:
+            served.clear()  # the learners alive now
+            served.update(m.info.get("policy") for m in survey(self.bus) if m.role == "learner")
+            return [p for p in need if p not in served]
+
+        def error(gone: list[str]) -> str:
+            start = "; ".join(
+                f"for '{p}' ([policy{'_' + need[p] if need[p] else ''}]): autoil learner --config "
+                f"{self.config_path}"
+                + (f" --variant {need[p]} --id learner-{need[p]}" if need[p] else "")
+                for p in gone
+            )
+            have = ", ".join(sorted(p for p in served if p)) or "none"
+            return (
+                f"no learner on the bus at {self.endpoint} trains "
+                f"{', '.join(repr(p) for p in gone)} (learners serve: {have}); this recipe "
+                f"needs one per policy. Start one {start} (see deploy/README.md)"
+            )
+
+        self._wait_until(missing, timeout_s, error)
 
     def close(self) -> None:
         self.procs.stop_all()

@@ -148,10 +148,7 @@ def test_a_missing_learner_of_algorithm_b_is_named_at_start(procs, tmp_path: Pat
         timeout_s=120,
     )
     c = Conductor(TINY, tmp_path / "run", connect=(ep,))
-    assert c.learners_needed() == {
-        "dp-tiny": "algorithm A, [policy]",
-        "idql-tiny": "algorithm B, [policy_b]",
-    }
+    assert c.learners_needed() == {"dp-tiny": "", "idql-tiny": "b"}  # learner --variant
     c.bus = Bus(BusConfig(connect=(ep,)), "recipe", "recipe-test")
     try:
         with pytest.raises(
