@@ -51,6 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
         "autoil/experiment/k8s.py)",
     )
     p.add_argument(
+        "--image",
+        help="with --k8s: the container image the Job runs (default: autoil:VERSION, the "
+        "image deploy/README.md builds; a registry's name, e.g. registry.example/autoil:0.1.0)",
+    )
+    p.add_argument(
         "--plan", action="store_true", help="print the cells and what they share, run nothing"
     )
     return p
@@ -97,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{c.id} {c.label()}: {share}; snapshots after: {leave}")
             return 0
         out = args.out or Path("runs") / grid.name
+        if args.image and not args.k8s:
+            raise ConfigError("--image sets the Kubernetes Job's image: give it with --k8s")
         if args.k8s and len(args.connect) != 1:
             raise ConfigError(
                 "--k8s needs the fleet's router as one --connect ENDPOINT (e.g. "
@@ -113,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.k8s:
             from autoil.experiment import k8s
 
-            paths = k8s.write(grid, runner.out, args.connect[0], args.jobs)
+            paths = k8s.write(grid, runner.out, args.connect[0], args.jobs, args.image or k8s.IMAGE)
             print(
                 f"wrote {', '.join(map(str, paths))}: {len(grid.cells)} cells, {args.jobs} at "
                 f"a time. Run: kubectl -n autoil apply -f {paths[0].parent}/ ; then copy the "

@@ -24,12 +24,16 @@ Then ``kubectl -n autoil apply -f DIR/k8s/``; when the Job completes, copy the c
 from __future__ import annotations
 
 import json
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
 from autoil.experiment.grid import Grid, dump_toml
 
-IMAGE = "autoil"
+IMAGE = f"autoil:{version('autoil')}"
+"""The image the Job runs by default: the one deploy/README.md builds (``docker build -f
+deploy/Dockerfile -t autoil:0.1.0 .``), tagged with this package's version, never an untagged
+``autoil`` (which a cluster resolves to ``autoil:latest``); ``autoil experiment --image``."""
 GRID_DIR, RUNS_DIR, SECRETS_DIR = "/etc/autoil/grid", "/var/lib/autoil/grid", "/etc/autoil/zenoh"
 CLAIM = "autoil-grid-runs"
 ROLE_ITEMS = {
@@ -127,13 +131,13 @@ def resources(grid: Grid, endpoint: str, jobs: int, image: str = IMAGE) -> list[
     return [config_map, job]
 
 
-def write(grid: Grid, out: Path, endpoint: str, jobs: int) -> list[Path]:
+def write(grid: Grid, out: Path, endpoint: str, jobs: int, image: str = IMAGE) -> list[Path]:
     """``out/k8s/configmap.json`` and ``job.json`` (JSON, which kubectl reads as it reads YAML,
     without a YAML library at run time); their paths."""
     folder = Path(out) / "k8s"
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
-    for doc, fname in zip(resources(grid, endpoint, jobs), ("configmap.json", "job.json")):
+    for doc, fname in zip(resources(grid, endpoint, jobs, image), ("configmap.json", "job.json")):
         path = folder / fname
         path.write_text(json.dumps(doc, indent=1) + "\n")
         paths.append(path)

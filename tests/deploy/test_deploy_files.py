@@ -317,7 +317,7 @@ def test_experiment_k8s_job_runs_each_cell_with_its_config_and_secrets(
     assert (spec["completionMode"], spec["completions"], spec["parallelism"]) == ("Indexed", 2, 2)
     pod = spec["template"]["spec"]
     (c,) = pod["containers"]
-    assert c["image"] in {t.split(":")[0] for t in IMAGES}
+    assert c["image"] == "autoil:0.1.0" and c["image"] in IMAGES  # the documented build, tagged
     (index_env,) = [e for e in c["env"] if e["name"] == "JOB_COMPLETION_INDEX"]
     assert "job-completion-index" in index_env["valueFrom"]["fieldRef"]["fieldPath"]
     mounts = {m["name"]: m["mountPath"] for m in c["volumeMounts"]}
@@ -351,3 +351,20 @@ def test_experiment_k8s_job_runs_each_cell_with_its_config_and_secrets(
             cfg, tmp_path / f"run-{i}", connect=tuple(args.connect), secrets=pod_secrets
         )
         assert cond.public_key == (pod_secrets / "checkpoint-signing.pub").resolve()
+
+
+def test_experiment_k8s_image_is_tagged_and_can_be_set(tmp_path: Path) -> None:
+    """The Job's image is the documented build's tag by default (an untagged ``autoil`` pulls
+    ``autoil:latest``), and ``autoil experiment --k8s --image`` sets it; ``--image`` without
+    ``--k8s`` is a usage error."""
+    from autoil.experiment import k8s, main
+    from autoil.experiment.grid import load_grid
+
+    grid = load_grid(REPO / "tests" / "recipe" / "tiny_grid.toml")
+    image = "registry.example/autoil:0.1.0"
+    _, job_path = k8s.write(grid, tmp_path, "tls/router:7447", 2, image)
+    job = json.loads(job_path.read_text())
+    assert job["spec"]["template"]["spec"]["containers"][0]["image"] == image
+    grid_file = str(REPO / "tests" / "recipe" / "tiny_grid.toml")
+    assert main([grid_file, "--out", str(tmp_path / "x"), "--image", image]) == 2
+    assert not (tmp_path / "x").exists()
