@@ -12,7 +12,7 @@ import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from bus.errors import MessageError
 from bus.messages import EpisodeQuery
@@ -27,6 +27,13 @@ from replay_store.rebuild import episode_files, reindex, sha256_file
 ROOT_HELP = "store root, or any folder of episode files (episodes.folders)"
 
 
+def fail(name: str, message: str) -> NoReturn:
+    """A usage or input error of ``autoil episodes NAME``: one line on stderr, exit 2 (as every
+    command's usage and input errors)."""
+    print(f"autoil episodes {name}: {message}", file=sys.stderr, flush=True)
+    raise SystemExit(2)
+
+
 def _parser(name: str, doc: str, root_help: str = ROOT_HELP) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"autoil episodes {name}", description=doc)
     p.add_argument("--root", required=True, type=Path, help=root_help)
@@ -39,7 +46,7 @@ def _open_index(root: Path, name: str) -> Iterator[OfflineIndex]:
         with open_index(root) as off:
             yield off
     except NotEpisodesError as exc:
-        raise SystemExit(f"autoil episodes {name}: {exc}") from exc
+        fail(name, str(exc))
 
 
 def _query(args: argparse.Namespace) -> EpisodeQuery:
@@ -56,7 +63,7 @@ def _query(args: argparse.Namespace) -> EpisodeQuery:
             limit=args.limit,
         )
     except MessageError as exc:
-        raise SystemExit(f"autoil episodes list: {exc}") from exc
+        fail("list", str(exc))
 
 
 def list_main(argv: list[str]) -> int:
@@ -181,15 +188,20 @@ def reindex_main(argv: list[str]) -> int:
     )
     args = p.parse_args(argv)
     root = Path(args.root)
-    if not is_store_root(root) and root.is_dir() and any(root.rglob("*.mcap")):
-        raise SystemExit(
-            f"autoil episodes reindex: {root} is a folder of episode files, not a "
-            f"store root; make one from it with: {HOW_TO_ADOPT}"
-        )
+    if not root.is_dir():  # a typo must not become a new, empty store
+        fail("reindex", f"{root}: no such directory (want a store root: a folder with episodes/)")
+    if not is_store_root(root):
+        if any(root.rglob("*.mcap")):
+            fail(
+                "reindex",
+                f"{root} is a folder of episode files, not a store root; make one "
+                f"from it with: {HOW_TO_ADOPT}",
+            )
+        fail("reindex", f"{root} is not a store root (no episodes/ folder): nothing to reindex")
     try:
         report = reindex(Path(args.root))
     except StoreLocked as exc:
-        raise SystemExit(f"autoil episodes reindex: {exc}") from exc
+        fail("reindex", str(exc))
     for rel in report.quarantined:
         print(f"quarantined {rel}")
     for line in report.problems:

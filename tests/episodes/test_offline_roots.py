@@ -8,6 +8,7 @@ that says what it wanted; ``reindex`` on a folder says how to make a store root 
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
@@ -77,16 +78,34 @@ def test_list_show_verify_on_a_folder(folder, capsys):
     assert rc == 1 and "junk.mcap" in out
 
 
+def _usage_error(capsys, *argv: str) -> str:
+    """An input error: exit 2 with one line on stderr (as every command's); that line."""
+    with pytest.raises(SystemExit) as exc:
+        episodes_main(list(argv))
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and len(err.splitlines()) == 1, (exc.value.code, err)
+    return err
+
+
 def test_neither_is_one_clear_error(tmp_path, capsys):
     (tmp_path / "nothing").mkdir()
     for sub in ("list", "verify"):
-        with pytest.raises(SystemExit, match="neither a store root .* nor a folder of episode"):
-            episodes_main([sub, "--root", str(tmp_path / "nothing")])
+        err = _usage_error(capsys, sub, "--root", str(tmp_path / "nothing"))
+        assert re.search("neither a store root .* nor a folder of episode", err), err
+
+
+def test_reindex_on_a_typo_creates_nothing(tmp_path, capsys):
+    """``reindex --root /typo`` made an empty store there and said 0 episodes."""
+    err = _usage_error(capsys, "reindex", "--root", str(tmp_path / "typo"))
+    assert "no such directory" in err and not (tmp_path / "typo").exists()
+    (tmp_path / "empty").mkdir()
+    err = _usage_error(capsys, "reindex", "--root", str(tmp_path / "empty"))
+    assert "not a store root" in err and list((tmp_path / "empty").iterdir()) == []
 
 
 def test_reindex_on_a_folder_says_how_and_import_does_it(folder, tmp_path, capsys):
-    with pytest.raises(SystemExit, match="import --format mcap FOLDER --root STORE"):
-        episodes_main(["reindex", "--root", str(folder)])
+    err = _usage_error(capsys, "reindex", "--root", str(folder))
+    assert "import --format mcap FOLDER --root STORE" in err
     assert not (folder / "episodes").exists() and not (folder / "index.sqlite").exists()
     store = tmp_path / "store"
     rc, out, err = run(capsys, "import", "--format", "mcap", str(folder), "--root", str(store))
