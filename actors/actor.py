@@ -34,7 +34,7 @@ from actors.reset_exec import (
     ResetExecutor,
 )
 from actors.runner import SUCCESS_RULES, EpisodeLimits
-from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
+from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig, check_task
 from actors.sim.variants import parse_variant
 from actors.sinks import EXITS, StoreDelivery, default_spool_dir
 from bus import config as cfglib
@@ -227,6 +227,9 @@ def _config(args: argparse.Namespace, data: dict) -> ActorConfig:
     if args.telemetry:
         cfg = replace(cfg, telemetry=True)
     check_id(cfg.cell, "cell")
+    if cfg.episodes < 0:
+        raise ConfigError(f"--episodes must be >= 0 (0: until stopped), got {cfg.episodes}")
+    check_task(cfg.task)  # before the spool is made
     return cfg
 
 

@@ -36,7 +36,7 @@ from actors.demonstrators import DemoConfig
 from actors.policies import ScriptedPolicy
 from actors.recorder import ChunkPipe, EpisodeRecorder
 from actors.runner import EpisodeLimits
-from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
+from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig, check_task
 from actors.sinks import (
     EXITS,
     DirectorySink,
@@ -46,6 +46,7 @@ from actors.sinks import (
 )
 from actors.spool import Spool
 from bus.config import config_hash
+from bus.errors import ConfigError
 from bus.flags import add_bus_flags, resolve
 from bus.keys import check_id
 from bus.messages.policy import ACTION_SPACES
@@ -203,6 +204,9 @@ def _demo(args: argparse.Namespace, stop: threading.Event, to_bus: bool) -> int:
     """Collect (stopping between episodes on SIGINT/SIGTERM), then print the JSON summary."""
     if args.cell is not None:
         check_id(args.cell, "cell")
+    if args.episodes < 0:  # 0: only deliver what an earlier run left in the spool
+        raise ConfigError(f"--episodes must be >= 0, got {args.episodes}")
+    check_task(args.env)  # before the output folder or the spool is made
     resolved = resolve(args)
     cfg_hash = config_hash(vars(args) | {"out": str(args.out), "spool": str(args.spool)})
     t0 = time.monotonic()

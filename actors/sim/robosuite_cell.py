@@ -41,6 +41,21 @@ from bus.messages.policy import check_action_space
 _HORIZONS = {"Lift": 200, "NutAssemblySquare": 400, "PickPlaceCan": 400, "Stack": 300}
 
 
+def check_task(task: str) -> str:
+    """``task`` if robosuite registers an environment of that name; ConfigError naming the
+    closest ones otherwise (before a command creates its output folder or spool)."""
+    import difflib
+
+    from bus.errors import ConfigError
+
+    known = sorted(import_robosuite().environments.base.REGISTERED_ENVS)
+    if task not in known:
+        close = difflib.get_close_matches(task, known, n=3)
+        hint = f"did you mean {' or '.join(close)}? " if close else ""
+        raise ConfigError(f"unknown robosuite task {task!r}: {hint}(known: {', '.join(known)})")
+    return task
+
+
 def default_horizon(task: str) -> int:
     """Max steps per episode at 20 Hz for ``task`` (about 3x a scripted expert's episode)."""
     return _HORIZONS.get(task, 400)

@@ -71,3 +71,43 @@ def test_demo_writes_replayable_successful_episodes(
 def test_demo_needs_a_destination() -> None:
     out = autoil("demo", "--env", "Lift", "--episodes", "1")
     assert out.returncode == 2 and "--out" in out.stderr
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["demo", "--env", "Lfit", "--episodes", "1", "--out", "OUT"], "did you mean Lift?"),
+        (
+            ["demo", "--env", "Lift", "--episodes", "-1", "--out", "OUT"],
+            "--episodes must be >= 0, got -1",
+        ),
+        (
+            [
+                "actor",
+                "--env",
+                "Lfit",
+                "--cell",
+                "c0",
+                "--spool",
+                "OUT",
+                "--connect",
+                "tcp/127.0.0.1:9",
+            ],
+            "did you mean Lift?",
+        ),
+        (
+            ["actor", "--env", "Lift", "--cell", "c0", "--episodes", "-2", "--spool", "OUT"],
+            "--episodes must be >= 0",
+        ),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_and_leaves_nothing(
+    tmp_path: Path, argv: list[str], message: str
+) -> None:
+    """A misspelled task printed robosuite's traceback and left an empty output folder or spool;
+    ``--episodes -1`` succeeded. Now: one line on stderr, exit 2, nothing made."""
+    out = autoil(*[str(tmp_path / "out") if a == "OUT" else a for a in argv])
+    assert out.returncode == 2, out.stderr[-2000:]
+    (line,) = out.stderr.strip().splitlines()
+    assert line.startswith(f"autoil {argv[0]}: ") and message in line, line
+    assert not (tmp_path / "out").exists()
