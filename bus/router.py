@@ -16,6 +16,7 @@ import threading
 from dataclasses import replace
 
 from bus import runner
+from bus.config import DEFAULT_ENDPOINT
 from bus.flags import add_bus_flags, resolve
 from bus.runner import run_command
 from bus.session import Bus
@@ -24,7 +25,13 @@ log = logging.getLogger("autoil.router")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="autoil router", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="autoil router",
+        description=__doc__.split("\n\n")[0],
+        epilog=f"With neither --listen nor a Zenoh --config it listens on {DEFAULT_ENDPOINT}: "
+        "this machine only. For a fleet, listen where the other machines reach it, e.g. "
+        "--listen tcp/0.0.0.0:7447, or use a broker_cfg/ config (deploy/README.md).",
+    )
     p.add_argument("--id", default=f"{socket.gethostname()}-{os.getpid()}", help="router id")
     add_bus_flags(p)
     return p

@@ -74,3 +74,16 @@ def test_serve_ticks_the_heartbeat_until_stopped_then_closes() -> None:
         assert not t.is_alive() and closed == [1]
         n = len(steps)
     assert len(steps) == n  # nothing ran after the stop
+
+
+def test_router_help_says_where_it_listens_by_default(capsys: pytest.CaptureFixture[str]) -> None:
+    """The README shows ``--listen tcp/0.0.0.0:7447``; ``router --help`` now says why: by
+    default it listens on loopback only."""
+    from bus.config import DEFAULT_ENDPOINT
+    from bus.router import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert exc.value.code == 0 and f"listens on {DEFAULT_ENDPOINT}: this machine only" in out
+    assert DEFAULT_ENDPOINT.startswith("tcp/127.0.0.1:") and "--listen tcp/0.0.0.0:7447" in out
