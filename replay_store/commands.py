@@ -21,7 +21,7 @@ from episodes.format import read_episode
 from replay_store.config import Layout
 from replay_store.durable import StoreLocked
 from replay_store.index import meta_of_row
-from replay_store.offline import OfflineIndex, open_index
+from replay_store.offline import OfflineIndex, Unreadable, add_skip_flag, open_index
 from replay_store.rebuild import episode_files, reindex, sha256_file
 
 ROOT_HELP = "store root, or any folder of episode files (episodes.folders)"
@@ -41,12 +41,16 @@ def _parser(name: str, doc: str, root_help: str = ROOT_HELP) -> argparse.Argumen
 
 
 @contextmanager
-def _open_index(root: Path, name: str) -> Iterator[OfflineIndex]:
+def _open_index(root: Path, name: str, unreadable: Unreadable = "error") -> Iterator[OfflineIndex]:
     try:
-        with open_index(root) as off:
+        with open_index(root, unreadable) as off:
             yield off
     except NotEpisodesError as exc:
         fail(name, str(exc))
+
+
+def _mode(args: argparse.Namespace) -> Unreadable:
+    return "skip" if args.skip_unreadable else "error"
 
 
 def _query(args: argparse.Namespace) -> EpisodeQuery:
@@ -82,8 +86,9 @@ def list_main(argv: list[str]) -> int:
         p.add_argument(flag, type=tp)
     p.add_argument("--offset", type=int, default=0)
     p.add_argument("--limit", type=int, default=10_000)
+    add_skip_flag(p)
     args = p.parse_args(argv)
-    with _open_index(args.root, "list") as off:
+    with _open_index(args.root, "list", _mode(args)) as off:
         rows, total = off.index.query(_query(args))
     if args.json:
         for row in rows:
@@ -103,8 +108,9 @@ def list_main(argv: list[str]) -> int:
 def show_main(argv: list[str]) -> int:
     p = _parser("show", "Show one episode: metadata, tag history, steps, keys and shapes.")
     p.add_argument("episode_id")
+    add_skip_flag(p)
     args = p.parse_args(argv)
-    with _open_index(args.root, "show") as off:
+    with _open_index(args.root, "show", _mode(args)) as off:
         row, tags = off.index.episode(args.episode_id), off.index.tags(args.episode_id)
     if row is None:
         print(f"autoil episodes show: no episode {args.episode_id!r}", file=sys.stderr)
@@ -148,7 +154,7 @@ def verify_main(argv: list[str]) -> int:
     p = _parser("verify", "Check every episode and checkpoint file against the index.")
     args = p.parse_args(argv)
     root, problems = Path(args.root), []
-    with _open_index(root, "verify") as off:
+    with _open_index(root, "verify", "report") as off:  # its problems include them
         index = off.index
         problems += off.unreadable
         rows, _ = index.query(EpisodeQuery(limit=10_000))

@@ -41,7 +41,7 @@ from PIL import Image
 from bus.messages import SOURCES, EpisodeQuery
 from episodes.format import Episode, read_episode
 from episodes.meta_record import meta_to_record
-from replay_store.offline import open_index, query_all
+from replay_store.offline import Unreadable, add_skip_flag, open_index, query_all
 
 _TIME = {
     "type": "object",
@@ -195,11 +195,18 @@ def write_view(path: Path, ep: Episode, tags: list[dict[str, Any]], quality: int
     return path.stat().st_size
 
 
-def export_foxglove(root: Path, out: Path, query: EpisodeQuery, quality: int = 90) -> dict:
-    """One viewer file per matching episode of ``root`` (store root or folder) into ``out``."""
+def export_foxglove(
+    root: Path,
+    out: Path,
+    query: EpisodeQuery,
+    quality: int = 90,
+    unreadable: Unreadable = "error",
+) -> dict:
+    """One viewer file per matching episode of ``root`` (store root or folder) into ``out`` (a
+    folder's unreadable files: an error, or with ``unreadable="skip"`` left out and listed)."""
     root, out = Path(root), Path(out)
     written, skipped, sizes = [], [], {"data_bytes": 0, "view_bytes": 0}
-    with open_index(root) as off:
+    with open_index(root, unreadable) as off:
         rows = query_all(off.index, query)
         if not rows:
             raise FileNotFoundError(f"no episode in {root} matches the filters")
@@ -242,6 +249,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--round", type=int)
     p.add_argument("--run", dest="run_id", help="run id (autoil run's)")
     p.add_argument("--quality", type=int, default=90, help="JPEG quality 1-95 (default 90)")
+    add_skip_flag(p)
     return p
 
 
@@ -258,7 +266,8 @@ def main(argv: list[str] | None = None) -> int:
             round=args.round,
             run_id=args.run_id,
         )
-        summary = export_foxglove(args.root, args.out, query, args.quality)
+        mode = "skip" if args.skip_unreadable else "error"
+        summary = export_foxglove(args.root, args.out, query, args.quality, mode)
     except (OSError, ValueError) as exc:
         print(f"autoil episodes export: {exc}", file=sys.stderr)
         return 2

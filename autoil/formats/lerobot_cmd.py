@@ -47,7 +47,7 @@ from bus.flags import add_bus_flags
 from bus.keys import check_id
 from bus.messages import SOURCES, EpisodeQuery, Tag
 from episodes.format import read_episode
-from replay_store.offline import open_index, query_all
+from replay_store.offline import Unreadable, add_skip_flag, open_index, query_all
 from replay_store.rebuild import TagLog
 
 _TAG_FIELDS = [f.name for f in dataclasses.fields(Tag)]
@@ -62,13 +62,15 @@ def export_lerobot(
     *,
     vcodec: str = "libsvtav1",
     crf: int = 30,
+    unreadable: Unreadable = "error",
 ) -> dict[str, Any]:
-    """Write the matching episodes of ``root`` to the dataset directory ``out``."""
+    """Write the matching episodes of ``root`` to the dataset directory ``out`` (a folder's
+    unreadable files: an error, or with ``unreadable="skip"`` left out and listed on stderr)."""
     root, out = Path(root), Path(out)
     if out.exists():
         raise LeRobotFormatError(f"{out} exists; a dataset is written to a new directory")
     eps, skipped, rates, robots = [], [], set(), set()
-    with open_index(root) as off:
+    with open_index(root, unreadable) as off:
         rows = query_all(off.index, query)
         for row in rows:
             if row["n_steps"] == 0:
@@ -233,6 +235,7 @@ def export_main(argv: list[str] | None = None) -> int:
     p.add_argument("--keymap", type=Path, help=f"key map TOML (default {KEYMAP_NAME})")
     p.add_argument("--vcodec", default="libsvtav1", help="video codec (LeRobot's default)")
     p.add_argument("--crf", type=int, default=30, help="video quality (lower: better, larger)")
+    add_skip_flag(p)
     args = p.parse_args(argv)
     try:
         query = EpisodeQuery(
@@ -243,7 +246,13 @@ def export_main(argv: list[str] | None = None) -> int:
             run_id=args.run_id,
         )
         summary = export_lerobot(
-            args.root, args.out, query, load_keymap(args.keymap), vcodec=args.vcodec, crf=args.crf
+            args.root,
+            args.out,
+            query,
+            load_keymap(args.keymap),
+            vcodec=args.vcodec,
+            crf=args.crf,
+            unreadable="skip" if args.skip_unreadable else "error",
         )
     except (LeRobotFormatError, MessageError, OSError, ValueError) as exc:
         print(f"autoil episodes export: {exc}", file=sys.stderr)

@@ -36,7 +36,7 @@ from autoil.formats.robomimic_io import FORMAT, RobomimicFileError, demo_name, e
 from bus.errors import MessageError
 from bus.messages import SOURCES, EpisodeQuery
 from episodes.format import Episode, read_episode
-from replay_store.offline import open_index, query_all
+from replay_store.offline import Unreadable, add_skip_flag, open_index, query_all
 
 
 @dataclass
@@ -49,13 +49,14 @@ class ExportReport:
     masks: dict[str, list[str]] = field(default_factory=dict)
 
 
-def select_rows(root: Path, query: EpisodeQuery) -> list[dict[str, Any]]:
+def select_rows(
+    root: Path, query: EpisodeQuery, unreadable: Unreadable = "error"
+) -> list[dict[str, Any]]:
     """Index rows matching ``query`` (all pages), oldest commit first; ``root`` is a store root or
-    a folder of episode files (:mod:`replay_store.offline`). NotEpisodesError if it is neither or
-    a store root has no index; a folder's unreadable files are reported on stderr."""
-    with open_index(Path(root)) as off:
-        for line in off.unreadable:
-            print(f"skipped {line}", file=sys.stderr)
+    a folder of episode files (:mod:`replay_store.offline`). NotEpisodesError if it is neither, a
+    store root has no index, or a folder holds unreadable files (unless ``unreadable="skip"``:
+    then they are listed on stderr)."""
+    with open_index(Path(root), unreadable) as off:
         return query_all(off.index, query)
 
 
@@ -146,7 +147,12 @@ def _write_file(
 
 
 def export_robomimic(
-    root: Path, out: Path, query: EpisodeQuery, *, compress: bool = False
+    root: Path,
+    out: Path,
+    query: EpisodeQuery,
+    *,
+    compress: bool = False,
+    unreadable: Unreadable = "error",
 ) -> ExportReport:
     """Write the episodes of ``root`` matching ``query`` to ``out`` (atomically, see module doc).
 
@@ -154,7 +160,7 @@ def export_robomimic(
     (an unreadable episode file) or OSError; ``out`` is then untouched.
     """
     root, out = Path(root), Path(out)
-    rows = select_rows(root, query)
+    rows = select_rows(root, query, unreadable)
     if not rows:
         raise RobomimicFileError(f"no episode in {root} matches the filters")
     cfg = common_cell_config(rows)
@@ -192,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--round", type=int)
     p.add_argument("--compress", action="store_true", help="gzip the observation datasets")
+    add_skip_flag(p)
     return p
 
 
@@ -199,7 +206,13 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         query = EpisodeQuery(task=args.task, source=args.source, label=args.label, round=args.round)
-        report = export_robomimic(args.root, args.out, query, compress=args.compress)
+        report = export_robomimic(
+            args.root,
+            args.out,
+            query,
+            compress=args.compress,
+            unreadable="skip" if args.skip_unreadable else "error",
+        )
     except (RobomimicFileError, MessageError, OSError) as exc:  # NotEpisodesError is an OSError
         print(f"autoil episodes export: {exc}", file=sys.stderr)
         return 2

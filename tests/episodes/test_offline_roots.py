@@ -80,10 +80,12 @@ def test_list_show_verify_on_a_folder(folder, capsys):
 
 def _usage_error(capsys, *argv: str) -> str:
     """An input error: exit 2 with one line on stderr (as every command's); that line."""
-    with pytest.raises(SystemExit) as exc:
-        episodes_main(list(argv))
+    try:
+        code = episodes_main(list(argv))
+    except SystemExit as exc:
+        code = exc.code
     err = capsys.readouterr().err
-    assert exc.value.code == 2 and len(err.splitlines()) == 1, (exc.value.code, err)
+    assert code == 2 and len(err.splitlines()) == 1, (code, err)
     return err
 
 
@@ -147,3 +149,44 @@ def test_export_and_import_list_their_formats(capsys):
     assert rc == 0 and "--format mcap" in out
     rc, _, err = run(capsys, "export", "--format", "csv", "--root", ".")
     assert rc == 2 and "unknown --format 'csv'" in err
+
+
+@pytest.fixture()
+def damaged(folder):
+    """The folder with a truncated episode file and a garbage one beside the good ones."""
+    good = (folder / "ep0.mcap").read_bytes()
+    (folder / "cut.mcap").write_bytes(good[: len(good) // 2])
+    (folder / "junk.mcap").write_bytes(b"not an episode at all")
+    return folder
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["list"],
+        ["show", "ep-0"],
+        ["export", "--format", "foxglove", "--out", "OUT"],
+        ["export", "--format", "lerobot", "--out", "OUT"],
+        ["export", "--format", "robomimic", "--out", "OUT/x.hdf5"],
+    ],
+    ids=lambda a: "-".join(a[:3]),
+)
+def test_unreadable_files_in_a_folder_are_an_error_or_skipped_by_name(
+    damaged, tmp_path, capsys, argv
+):
+    """Such a folder listed '(3 of 3)' and exported with exit 0, silently; now one rule: an
+    error naming the files (nothing written), or with --skip-unreadable each listed on stderr."""
+    args = [str(tmp_path / "out" / a[4:]) if a.startswith("OUT") else a for a in argv]
+    args[0:1] = [args[0], "--root", str(damaged)]
+    err = _usage_error(capsys, *args)
+    assert "cut.mcap" in err and "junk.mcap" in err and "--skip-unreadable" in err, err
+    assert not (tmp_path / "out").exists()
+    rc, out, err = run(capsys, *args, "--skip-unreadable")
+    skipped = [line for line in err.splitlines() if line.startswith("skipped ")]
+    assert {line.split(":")[0] for line in skipped} == {"skipped cut.mcap", "skipped junk.mcap"}
+    if argv[0] == "list":
+        assert rc == 0 and "(3 of 3)" in out, out
+    elif argv[0] == "show":
+        assert rc == 0 and "ep-0" in out
+    else:  # synthetic episodes are not simulated: robomimic refuses them, by their own reason
+        assert rc == 0 or (argv[2] == "robomimic" and "not simulated" in err), err
