@@ -32,7 +32,7 @@ COPY broker_cfg ./broker_cfg
 COPY configs ./configs
 # robosuite without its numpy<2 pin (see docs/dependencies.md); its run-time needs are listed
 # in pyproject.toml.
-RUN pip install . && pip install --no-deps robosuite==1.5.2
+RUN pip install ".[lerobot]" && pip install --no-deps robosuite==1.5.2
 
 RUN useradd --create-home --uid 10001 autoil \
     && mkdir -p /data /var/lib/autoil/spool /etc/autoil/zenoh \

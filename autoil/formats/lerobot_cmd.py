@@ -8,16 +8,16 @@
 The dataset is LeRobot's v3.0 layout (lerobot 0.4.4's ``LeRobotDataset``), written and read by
 :mod:`autoil.formats.lerobot_format` (pyarrow + PyAV: lerobot itself cannot share autoil's torch
 pin, see docs/formats.md); features and per-episode columns follow the key map
-(:mod:`autoil.formats.lerobot_map`, ``configs/lerobot/keymap.toml``). Export: every matching episode
-of a store root or folder (0-step ones skipped), all at one control rate (LeRobot's integer
+(:mod:`autoil.formats.lerobot_map`, ``autoil/formats/lerobot_keymap.toml``). Export: every matching
+episode of a store root or folder (0-step ones skipped), all at one control rate (LeRobot's integer
 ``fps``), held in memory while the dataset is written (so: thousands of low-dim or hundreds of image
 episodes per call; narrow with the filters). Import: the whole dataset is read and every episode
-checked against the target cell first — its action size, and every observation it has must be
-one the cell makes, in the cell's shape (a simulator cell built for ``--task`` without a renderer;
-its cameras checked by name; ``--no-sim``: no check) — so a dataset that does not fit writes
-nothing; then each episode is written (``--root``, store stopped) or sent (``--connect``).
-Episodes exported by autoil come back with their ids, metadata, tags, states and initial states;
-an id the root already has is skipped. Exit status 0, or 2 with the reason on stderr.
+checked against the target cell first — its action size, and every observation it has must be one
+the cell makes, in the cell's shape (a simulator cell built for ``--task`` without a renderer; its
+cameras checked by name; ``--no-sim``: no check) — so a dataset that does not fit writes nothing;
+then each episode is written (``--root``, store stopped) or sent (``--connect``). Episodes exported
+by autoil come back with their ids, metadata, tags, states and initial states; an id the root
+already has is skipped. Exit status 0, or 2 with the reason on stderr.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ from replay_store.offline import Unreadable, add_skip_flag, open_index, query_al
 from replay_store.rebuild import TagLog
 
 _TAG_FIELDS = [f.name for f in dataclasses.fields(Tag)]
-KEYMAP_NAME = "configs/lerobot/keymap.toml"
+KEYMAP_NAME = "autoil/formats/lerobot_keymap.toml, shipped in the package"
 
 
 def export_lerobot(

@@ -1,6 +1,7 @@
 """autoil episodes <-> LeRobot dataset episodes, through a documented key map.
 
-The key map (TOML, default ``configs/lerobot/keymap.toml``; ``--keymap FILE``)::
+The key map (TOML, default ``autoil/formats/lerobot_keymap.toml``, shipped in the package;
+``--keymap FILE``)::
 
     action = "action"                   # the actions' feature
     state = "observation.state"         # the concatenation of state_keys, in this order
@@ -29,6 +30,7 @@ import json
 import time
 import tomllib
 from dataclasses import dataclass, field, replace
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +42,9 @@ from bus.messages import EpisodeMeta, InitialState, StepBlock
 from episodes.format import Episode
 from episodes.meta_record import meta_from_record, meta_to_record
 
-DEFAULT_KEYMAP = Path(__file__).resolve().parents[2] / "configs" / "lerobot" / "keymap.toml"
+DEFAULT_KEYMAP = Path(str(resources.files("autoil.formats") / "lerobot_keymap.toml"))
+"""The default key map: package data (pyproject.toml's package-data), so an installed wheel or the
+container has it too, not only a checkout."""
 IMAGE_SUFFIX = "_image"
 T_NS, STATES, REWARD = "autoil.t_ns", "autoil.state", "autoil.reward"
 

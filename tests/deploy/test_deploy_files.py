@@ -292,6 +292,8 @@ def test_dockerfiles(name: str) -> None:
     torch_pin = next(d for d in meta["project"]["dependencies"] if d.startswith("torch=="))
     assert f"pip install --index-url ${{TORCH_INDEX}} {torch_pin}" in text
     assert 'ENTRYPOINT ["autoil"]' in text
+    # the LeRobot export and import run in the image: its extra is installed
+    assert 'RUN pip install ".[lerobot]"' in text
     assert (DEPLOY / f"{name}.dockerignore").exists()
     if name == "Dockerfile":
         assert f"EXPOSE {_router_port()}" in text
@@ -368,3 +370,35 @@ def test_experiment_k8s_image_is_tagged_and_can_be_set(tmp_path: Path) -> None:
     grid_file = str(REPO / "tests" / "recipe" / "tiny_grid.toml")
     assert main([grid_file, "--out", str(tmp_path / "x"), "--image", image]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_the_wheel_ships_what_the_commands_read(tmp_path: Path) -> None:
+    """The container installs the wheel, not the checkout: the LeRobot key map must be in it
+    (the image could not run the LeRobot export: 'key map .../configs/lerobot/keymap.toml: No
+    such file')."""
+    import zipfile
+
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+            str(REPO),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    (wheel,) = tmp_path.glob("autoil-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    assert "autoil/formats/lerobot_keymap.toml" in names
+    from autoil.formats.lerobot_map import DEFAULT_KEYMAP
+
+    assert DEFAULT_KEYMAP.name == "lerobot_keymap.toml" and DEFAULT_KEYMAP.is_file()
