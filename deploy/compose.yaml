@@ -1,6 +1,7 @@
 # An autoil fleet on one Docker host (or the hub of a LAN fleet): router, store, success, reset,
-# learner (GPU) and N simulated actor cells, all clients of the router over TLS with a password
-# per role and the router's access control list (broker_cfg/lan-secure-*.json5).
+# a learner (GPU or CPU: --profile gpu|cpu) and N simulated actor cells, all clients of the
+# router over TLS with a password per role and the router's access control list
+# (broker_cfg/lan-secure-*.json5).
 #
 # Once, from the repository root (HUB_IP: the address robot-side machines use for this host):
 #   python broker_cfg/make_fleet_secrets.py --out deploy/fleet-secrets --host router \
@@ -11,7 +12,8 @@
 #   docker build -f deploy/Dockerfile -t autoil:0.1.0 .
 #   docker build -f deploy/Dockerfile.cuda -t autoil-cuda:0.1.0 .
 # Then:
-#   docker compose -f deploy/compose.yaml up -d --scale actor=4
+#   docker compose -f deploy/compose.yaml --profile gpu up -d --scale actor=4   # a GPU host
+#   docker compose -f deploy/compose.yaml --profile cpu up -d --scale actor=4   # CPU only
 #   docker compose -f deploy/compose.yaml run --rm status
 #
 # Robot-side machines join with `--config client-actor.json5 --connect tls/HUB_IP:7447`
@@ -56,9 +58,13 @@ services:
       - ./fleet-secrets/roles/reset:/etc/autoil/zenoh:ro
       - reset-data:/data
 
+  # The learner, one of two: `--profile gpu` (the CUDA image, one NVIDIA GPU reserved: `up`
+  # fails on a host without one) or `--profile cpu` (the CPU image, the smoke-size experiment).
+  # Without a profile the fleet runs no learner (collection only).
   learner:
     <<: *autoil
     image: autoil-cuda:0.1.0
+    profiles: [gpu]
     # signs every checkpoint announcement: a secure fleet accepts only signed checkpoints
     command: ["learner", "--config", "/app/configs/lift.toml", "--work-dir", "/data/learner",
               "--config", "/etc/autoil/zenoh/client-learner.json5",
@@ -73,6 +79,16 @@ services:
             - driver: nvidia
               count: 1
               capabilities: [gpu]
+
+  learner-cpu:
+    <<: *autoil
+    profiles: [cpu]
+    command: ["learner", "--config", "/app/configs/lift_smoke.toml", "--work-dir", "/data/learner",
+              "--config", "/etc/autoil/zenoh/client-learner.json5",
+              "--set", "learner.signing_key=\"/etc/autoil/zenoh/checkpoint-signing.key\""]
+    volumes:
+      - ./fleet-secrets/roles/learner:/etc/autoil/zenoh:ro
+      - learner-data:/data
 
   # One simulated cell per replica (`--scale actor=N`, or AUTOIL_ACTORS=N). The cell id comes
   # from the container's host name, so every replica is its own cell; the shell only fills it in.

@@ -147,6 +147,13 @@ def test_compose_services(secrets_dir: Path) -> None:
     assert services["learner"]["deploy"]["resources"]["reservations"]["devices"][0][
         "capabilities"
     ] == ["gpu"]
+    # a CPU-only host runs the fleet too: one learner per profile, no GPU reserved by the CPU one
+    # (one learner reserving a GPU made `up` fail on a host without one)
+    cpu = services["learner-cpu"]
+    assert services["learner"]["profiles"] == ["gpu"] and cpu["profiles"] == ["cpu"]
+    assert cpu["image"] == "autoil:0.1.0" and "deploy" not in cpu
+    by_profile = {n for n, svc in services.items() if {"cpu", "gpu"} & set(svc.get("profiles", []))}
+    assert by_profile == {"learner", "learner-cpu"}  # the rest of the fleet starts with either
     assert "replicas" in services["actor"]["deploy"]
     assert services["router"]["ports"] == [f"{_router_port()}:{_router_port()}"]
 
