@@ -44,7 +44,6 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -257,35 +256,7 @@ def plan(cells: list[Cell]) -> tuple[dict[int, Fork], dict[int, dict[str, str]]]
 
 def dump_toml(data: Mapping[str, Any]) -> str:
     """TOML text of plain parsed-TOML data (tables, str, int, float, bool, lists): a cell's
-    config file. Scalars of the top level first, then each table, sub-tables dotted."""
+    config file (tomli-w: any string, an emoji too, round-trips through ``tomllib``)."""
+    import tomli_w
 
-    def value(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, float) and not math.isfinite(v):
-            return "nan" if v != v else ("inf" if v > 0 else "-inf")
-        if isinstance(v, (int, float)):
-            return repr(v)
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        if isinstance(v, Mapping):
-            return "{" + ", ".join(f"{key(k)} = {value(x)}" for k, x in v.items()) + "}"
-        raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-    def key(k: Any) -> str:
-        return str(k) if re.fullmatch(r"[A-Za-z0-9_-]+", str(k)) else json.dumps(str(k))
-
-    def table(prefix: str, t: Mapping[str, Any], out: list[str]) -> None:
-        scalars = {k: v for k, v in t.items() if not isinstance(v, Mapping)}
-        if prefix and (scalars or not t):
-            out.append(f"\n[{prefix}]")
-        out += [f"{key(k)} = {value(v)}" for k, v in scalars.items()]
-        for k, v in t.items():
-            if isinstance(v, Mapping):
-                table(f"{prefix}.{key(k)}" if prefix else key(k), v, out)
-
-    lines: list[str] = []
-    table("", data, lines)
-    return "\n".join(lines).lstrip("\n") + "\n"
+    return tomli_w.dumps(data)

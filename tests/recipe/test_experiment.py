@@ -220,7 +220,7 @@ def test_cell_configs_round_trip_through_toml():
     data["data"] = {"weights": {"human": 0.25, "auto nomous": 0.75}, "sources": ["human"]}
     data["x"] = {
         "f": float("inf"),
-        "s": 'quote " and \\ backslash',
+        "s": 'quote " and \\ backslash, an emoji 🙂 and a tab\t',  # json.dumps wrote \\ud83d
         "b": False,
         "nested": {"deeper": {"k": [1, 2.5]}},
     }
