@@ -57,7 +57,7 @@ from learner.variants import experiment_tables
 from policies.diffusion import DiffusionConfig, DiffusionPolicy
 
 STUDY_SQUARE = {10: 0.155, 50: 0.445}
-"""The study's behaviour-cloning success on Square at low / med H (../shared/STUDY.md)."""
+"""The study's behaviour-cloning success on Square at low / med H (docs/study-protocol.md)."""
 H100_BF16_DENSE_TFLOPS = 989.0
 
 

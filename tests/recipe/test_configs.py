@@ -98,7 +98,7 @@ def test_the_study_grids_are_shipped() -> None:
 
 def test_the_gpu_grid_trains_the_studys_diffusion_policy() -> None:
     """square_image_scales.toml: the study's scales, evaluation and Diffusion Policy
-    (../shared/STUDY.md, "Defaults"), not the reference paper's larger image U-Net."""
+    (docs/study-protocol.md, "Defaults"), not the reference paper's larger image U-Net."""
     from autoil.experiment.grid import load_grid
     from learner.train import load_experiment
     from learner.variants import experiment_tables
