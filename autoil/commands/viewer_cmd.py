@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import threading
 import time
 
@@ -47,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     )
 
 
-def _bridge(args: argparse.Namespace, stop: threading.Event) -> None:
+def _bridge(args: argparse.Namespace, stop: threading.Event) -> int:
     from telemetry.bridge import RerunBridge
     from telemetry.sinks import close_recording, open_recording, recording_id
 
@@ -63,9 +64,11 @@ def _bridge(args: argparse.Namespace, stop: threading.Event) -> None:
             stop.set()  # --duration: as if told to stop
         return {"logged": str(bridge.logged), "dropped": str(bridge.dropped)}
 
+    seen: set[tuple[str, str]] = set()
     try:
         with Bus(cfg, "viewer", args.node_id or f"viewer-{os.getpid()}") as bus:
             bridge.attach(bus)
+            bus.on_liveliness(lambda role, node, alive: alive and seen.add((role, node)))
             print(f"autoil viewer: recording {rec_id} of fleet {cfg.fleet!r}", flush=True)
             serve(bus, stop, step, state="bridging")
     finally:
@@ -76,3 +79,16 @@ def _bridge(args: argparse.Namespace, stop: threading.Event) -> None:
         f"{bridge.errors} errors",
         flush=True,
     )
+    others = seen - {("viewer", args.node_id or f"viewer-{os.getpid()}")}
+    if bridge.logged == 0 and not others:  # it bridged nothing: say why, do not pass as success
+        connect, listen = cfg.endpoints()
+        where = ", ".join(connect or listen) or "(zenoh config)"
+        print(
+            f"autoil viewer: no process of fleet {cfg.fleet!r} was seen at {where} and no "
+            "telemetry arrived: is the fleet running there (autoil status --connect ...) and "
+            "this the right --connect / --fleet?",
+            file=sys.stderr,
+            flush=True,
+        )
+        return 1
+    return 0
