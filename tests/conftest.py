@@ -113,6 +113,13 @@ class Procs:
         args = ("-m", "autoil.cli", "store", "--root", str(root), "--listen", endpoint)
         return self.start(*args, wait_for="serving")
 
+    def learner(
+        self, config: object, work_dir: object, endpoint: str, timeout_s: float = 20.0
+    ) -> subprocess.Popen:
+        """``autoil learner --config CONFIG --work-dir DIR --connect ENDPOINT``, once it serves."""
+        args = ("-m", "autoil.cli", "learner", "--config", str(config), "--work-dir", str(work_dir))
+        return self.start(*args, "--connect", endpoint, wait_for="serving", timeout_s=timeout_s)
+
     def stop_all(self) -> None:
         for p in self.procs:
             if p.poll() is None:

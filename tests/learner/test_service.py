@@ -82,18 +82,7 @@ def test_train_announce_and_hot_swap(procs: Procs, tmp_path: Path) -> None:
     procs.store(str(root), ep)
     with Bus(BusConfig(connect=(ep,)), "test", "t0") as bus:
         send_demos(bus, "demo")
-    procs.start(
-        "-m",
-        "autoil.cli",
-        "learner",
-        "--config",
-        str(cfg),
-        "--work-dir",
-        str(tmp_path / "learner"),
-        "--connect",
-        ep,
-        wait_for="serving",
-    )
+    procs.learner(str(cfg), str(tmp_path / "learner"), ep)
     # --config: TINY's [actor] horizon, or the untrained policy's episodes run 200 steps
     actor = procs.start(
         "-m",
@@ -173,18 +162,7 @@ def test_trains_by_itself_when_enough_new_episodes_are_in(procs: Procs, tmp_path
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY + "auto_train_every = 2\nauto_train_check_s = 1.0\n")
     procs.store(str(tmp_path / "store"), ep)
-    procs.start(
-        "-m",
-        "autoil.cli",
-        "learner",
-        "--config",
-        str(cfg),
-        "--work-dir",
-        str(tmp_path / "learner"),
-        "--connect",
-        ep,
-        wait_for="serving",
-    )
+    procs.learner(str(cfg), str(tmp_path / "learner"), ep)
     with Bus(BusConfig(connect=(ep,)), "test", "t2") as bus:
         got = threading.Event()
         bus.subscribe(

@@ -134,19 +134,7 @@ def test_a_missing_learner_of_algorithm_b_is_named_at_start(procs, tmp_path: Pat
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     procs.store(str(tmp_path / "store"), ep)
-    procs.start(
-        "-m",
-        "autoil.cli",
-        "learner",
-        "--config",
-        str(TINY),
-        "--work-dir",
-        str(tmp_path / "learner"),
-        "--connect",
-        ep,
-        wait_for="serving",
-        timeout_s=120,
-    )
+    procs.learner(str(TINY), str(tmp_path / "learner"), ep, timeout_s=120)
     c = Conductor(TINY, tmp_path / "run", connect=(ep,))
     assert c.learners_needed() == {"dp-tiny": "", "idql-tiny": "b"}  # learner --variant
     c.bus = Bus(BusConfig(connect=(ep,)), "recipe", "recipe-test")

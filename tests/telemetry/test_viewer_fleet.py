@@ -98,19 +98,7 @@ def test_viewer_saves_fleet_telemetry_and_status_watch_shows_it(
         str(cfg),
         wait_for="tagging",
     )
-    procs.start(
-        "-m",
-        "autoil.cli",
-        "learner",
-        "--config",
-        str(cfg),
-        "--work-dir",
-        str(tmp_path / "learner"),
-        "--connect",
-        ep,
-        wait_for="serving",
-        timeout_s=60,
-    )
+    procs.learner(str(cfg), str(tmp_path / "learner"), ep, timeout_s=60)
     # collects until stopped: the first episode ends (its path, its tag) before the dashboard
     # looks, and the cell is still collecting however long the dashboard takes
     actor = procs.start(
