@@ -15,10 +15,9 @@ import socket
 import threading
 from dataclasses import replace
 
-from bus import runner
 from bus.config import DEFAULT_ENDPOINT
 from bus.flags import add_bus_flags, resolve
-from bus.runner import run_command
+from bus.runner import run_command, serve
 from bus.session import Bus
 
 log = logging.getLogger("autoil.router")
@@ -37,11 +36,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def serve(bus: Bus, stop: threading.Event) -> None:
-    """Keep the router's heartbeat ticking until ``stop`` is set."""
-    runner.serve(bus, stop, lambda: None, wait_s=bus.cfg.heartbeat_interval_s / 2)
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     return run_command("router", args.verbose, lambda stop: _route(args, stop))
@@ -57,4 +51,4 @@ def _route(args: argparse.Namespace, stop: threading.Event) -> None:
             f"autoil router {node_id} listening on {', '.join(listen) or '(zenoh config)'}",
             flush=True,
         )
-        serve(bus, stop)
+        serve(bus, stop, lambda: None, wait_s=bus.cfg.heartbeat_interval_s / 2)  # heartbeat only

@@ -21,7 +21,13 @@ from episodes.format import read_episode
 from replay_store.config import Layout
 from replay_store.durable import StoreLocked
 from replay_store.index import meta_of_row
-from replay_store.offline import OfflineIndex, Unreadable, add_skip_flag, open_index
+from replay_store.offline import (
+    OfflineIndex,
+    Unreadable,
+    add_skip_flag,
+    open_index,
+    unreadable_mode,
+)
 from replay_store.rebuild import episode_files, reindex, sha256_file
 
 ROOT_HELP = "store root, or any folder of episode files (episodes.folders)"
@@ -47,10 +53,6 @@ def _open_index(root: Path, name: str, unreadable: Unreadable = "error") -> Iter
             yield off
     except NotEpisodesError as exc:
         fail(name, str(exc))
-
-
-def _mode(args: argparse.Namespace) -> Unreadable:
-    return "skip" if args.skip_unreadable else "error"
 
 
 def _query(args: argparse.Namespace) -> EpisodeQuery:
@@ -88,7 +90,7 @@ def list_main(argv: list[str]) -> int:
     p.add_argument("--limit", type=int, default=10_000)
     add_skip_flag(p)
     args = p.parse_args(argv)
-    with _open_index(args.root, "list", _mode(args)) as off:
+    with _open_index(args.root, "list", unreadable_mode(args)) as off:
         rows, total = off.index.query(_query(args))
     if args.json:
         for row in rows:
@@ -110,7 +112,7 @@ def show_main(argv: list[str]) -> int:
     p.add_argument("episode_id")
     add_skip_flag(p)
     args = p.parse_args(argv)
-    with _open_index(args.root, "show", _mode(args)) as off:
+    with _open_index(args.root, "show", unreadable_mode(args)) as off:
         row, tags = off.index.episode(args.episode_id), off.index.tags(args.episode_id)
     if row is None:
         print(f"autoil episodes show: no episode {args.episode_id!r}", file=sys.stderr)

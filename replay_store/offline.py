@@ -54,6 +54,11 @@ def add_skip_flag(p: argparse.ArgumentParser) -> None:
     )
 
 
+def unreadable_mode(args: argparse.Namespace) -> Unreadable:
+    """What a command given :func:`add_skip_flag`'s flag does with unreadable files."""
+    return "skip" if args.skip_unreadable else "error"
+
+
 @contextmanager
 def open_index(root: str | Path, unreadable: Unreadable = "error") -> Iterator[OfflineIndex]:
     """The index of ``root`` (see the module doc). NotEpisodesError when ``root`` is neither a

@@ -41,7 +41,13 @@ from PIL import Image
 from bus.messages import SOURCES, EpisodeQuery
 from episodes.format import Episode, read_episode
 from episodes.meta_record import meta_to_record
-from replay_store.offline import Unreadable, add_skip_flag, open_index, query_all
+from replay_store.offline import (
+    Unreadable,
+    add_skip_flag,
+    open_index,
+    query_all,
+    unreadable_mode,
+)
 
 _TIME = {
     "type": "object",
@@ -266,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
             round=args.round,
             run_id=args.run_id,
         )
-        mode = "skip" if args.skip_unreadable else "error"
+        mode = unreadable_mode(args)
         summary = export_foxglove(args.root, args.out, query, args.quality, mode)
     except (OSError, ValueError) as exc:
         print(f"autoil episodes export: {exc}", file=sys.stderr)

@@ -47,7 +47,13 @@ from bus.flags import add_bus_flags
 from bus.keys import check_id
 from bus.messages import SOURCES, EpisodeQuery, Tag
 from episodes.format import read_episode
-from replay_store.offline import Unreadable, add_skip_flag, open_index, query_all
+from replay_store.offline import (
+    Unreadable,
+    add_skip_flag,
+    open_index,
+    query_all,
+    unreadable_mode,
+)
 from replay_store.rebuild import TagLog
 
 _TAG_FIELDS = [f.name for f in dataclasses.fields(Tag)]
@@ -252,7 +258,7 @@ def export_main(argv: list[str] | None = None) -> int:
             load_keymap(args.keymap),
             vcodec=args.vcodec,
             crf=args.crf,
-            unreadable="skip" if args.skip_unreadable else "error",
+            unreadable=unreadable_mode(args),
         )
     except (LeRobotFormatError, MessageError, OSError, ValueError) as exc:
         print(f"autoil episodes export: {exc}", file=sys.stderr)

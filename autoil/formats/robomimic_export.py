@@ -36,7 +36,13 @@ from autoil.formats.robomimic_io import FORMAT, RobomimicFileError, demo_name, e
 from bus.errors import MessageError
 from bus.messages import SOURCES, EpisodeQuery
 from episodes.format import Episode, read_episode
-from replay_store.offline import Unreadable, add_skip_flag, open_index, query_all
+from replay_store.offline import (
+    Unreadable,
+    add_skip_flag,
+    open_index,
+    query_all,
+    unreadable_mode,
+)
 
 
 @dataclass
@@ -211,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
             args.out,
             query,
             compress=args.compress,
-            unreadable="skip" if args.skip_unreadable else "error",
+            unreadable=unreadable_mode(args),
         )
     except (RobomimicFileError, MessageError, OSError) as exc:  # NotEpisodesError is an OSError
         print(f"autoil episodes export: {exc}", file=sys.stderr)
