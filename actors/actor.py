@@ -119,6 +119,10 @@ class ActorConfig:
     """Pose/action telemetry samples per second at most."""
     telemetry_image_hz: float = 5.0
     """Camera telemetry samples per second at most."""
+    join: bool = False
+    """Join the running recipe on the bus (``autoil run`` with ``[recipe] cells = "fleet"``) and
+    run the trials its conductor leases this cell (``actors.join``): the policy, seed, source,
+    round and checkpoint version come with each trial; ``policy`` and ``seed`` are not used."""
     follow_resets: bool = False
     """Start every episode only after running the reset plan the reset service sent for this
     cell (``autoil reset``), from the state it verified; no plan, no episode."""
@@ -174,6 +178,13 @@ def build_parser() -> argparse.ArgumentParser:
         dest="checkpoint_version",
         help="pin that checkpoint version (with --policy learned)",
     )
+    p.add_argument(
+        "--join",
+        action="store_true",
+        default=None,
+        help="run the trials of the recipe running on the bus (autoil run, [recipe] cells = "
+        '"fleet"), until stopped',
+    )
     p.add_argument("--episodes", type=int, help="episodes to collect (0: until stopped)")
     p.add_argument("--seed", type=int)
     p.add_argument("--spool", dest="spool_dir", help="spool directory")
@@ -220,6 +231,7 @@ def _config(args: argparse.Namespace, data: dict) -> ActorConfig:
             "follow_resets",
             "reset_fail_prob",
             "reset_trajectory",
+            "join",
         )
         if (v := getattr(args, k)) is not None
     }
@@ -230,6 +242,13 @@ def _config(args: argparse.Namespace, data: dict) -> ActorConfig:
     if cfg.episodes < 0:
         raise ConfigError(f"--episodes must be >= 0 (0: until stopped), got {cfg.episodes}")
     check_task(cfg.task)  # before the spool is made
+    if cfg.join and cfg.follow_resets:
+        raise ConfigError(
+            "--join and --follow-resets: a joined cell starts each trial from the trial's "
+            "seeded draw; run it without --follow-resets"
+        )
+    if cfg.join and cfg.policy in ("keyboard", "spacemouse"):
+        raise ConfigError("--join runs scripted and learned trials; a teleop cell cannot join yet")
     return cfg
 
 
@@ -245,7 +264,7 @@ def _make_policy(cfg: ActorConfig, cell: RobosuiteCell) -> object:
 def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash: str) -> int:
     """Collect until ``cfg.episodes`` are done or ``stop`` is set; returns episodes collected."""
     bus = store.bus
-    if cfg.policy == "learned":  # before the simulator is built: fail fast
+    if cfg.policy == "learned" or cfg.join:  # before the simulator is built: fail fast
         require_signing(
             bus.authenticated,
             bool(cfg.checkpoint_public_key),
@@ -265,7 +284,7 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
                 camera_hw=cfg.image_hw,
                 cheap_render=cfg.cheap_render,
                 seed=cfg.seed,
-                horizon=cfg.horizon or None,
+                horizon=_cell_horizon(cfg),
                 action_space=cfg.action_space,
                 object_mass_scale=variant.get("object_mass_scale", 1.0),
             )
@@ -273,7 +292,9 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
     collector = None
     try:
         follower = None
-        if cfg.policy == "learned":
+        if cfg.join:
+            policy = None
+        elif cfg.policy == "learned":
             import torch  # one intra-op thread: cells share cores, and spinning OpenMP threads
 
             torch.set_num_threads(max(1, cfg.torch_threads))  # of several cells starve each other
@@ -321,6 +342,13 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
             busy=hb.busy,
             object_xy_scale=variant.get("object_xy_scale", 1.0),
         )
+        if cfg.join:
+            from actors.join import run_trials
+
+            verifier = (
+                Verifier.from_file(cfg.checkpoint_public_key) if cfg.checkpoint_public_key else None
+            )
+            return run_trials(cfg, bus, cell, collector, hb, stop, verifier, cfg_hash)
         if cfg.follow_resets:
             return _follow_resets(cfg, bus, cell, collector, hb, stop, follower)
         done = 0
@@ -353,6 +381,16 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
             collector.telemetry.close()
         hb.stop()
         cell.close()
+
+
+def _cell_horizon(cfg: ActorConfig) -> int | None:
+    """The simulator's horizon: ``cfg.horizon`` (None: the task's default); a joined cell's is
+    at least ``actors.join.JOIN_HORIZON`` (each trial says how many steps it runs)."""
+    if cfg.join:
+        from actors.join import JOIN_HORIZON
+
+        return max(cfg.horizon, JOIN_HORIZON)
+    return cfg.horizon or None
 
 
 def _telemetry(cfg: ActorConfig, store: StoreDelivery) -> object:

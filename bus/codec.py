@@ -193,7 +193,8 @@ def _decode_value(raw: Any, tp: Any, path: str, limits: Limits) -> Any:
         if len(args) != len(raw):
             raise SchemaError(f"{path}: expected {len(args)} items, got {len(raw)}")
         return tuple(
-            _decode_value(v, a, f"{path}[{i}]", limits) for i, (v, a) in enumerate(zip(args, raw))
+            _decode_value(v, a, f"{path}[{i}]", limits)
+            for i, (v, a) in enumerate(zip(raw, args, strict=True))
         )
     if origin in (dict, Mapping, typing.Mapping) or tp is dict:
         key_t, val_t = typing.get_args(tp) or (str, Any)

@@ -22,6 +22,7 @@ REPLIERS = (
     ("checkpoints", "learner"),
     ("success/status", "success"),
     ("operator/queue", "reset"),
+    ("recipe/lease", "recipe"),
 )
 """Key prefix under a fleet's root -> the role whose queryables answer there (``replier_role``).
 Heartbeats are absent on purpose: their replies are how a role's sessions are learnt."""
@@ -107,6 +108,11 @@ class Keys:
     def checkpoints_all(self) -> str:
         return f"{self.root}/checkpoints/*"
 
+    def recipe_lease(self) -> str:
+        """Query to a running recipe's conductor: a joined cell asks for its next trial
+        (``LeaseRequest``; the reply is a ``LeaseReply``)."""
+        return f"{self.root}/recipe/lease"
+
     def train_request(self) -> str:
         """Query to the learner asking it to train; the reply is a ``TrainResult``."""
         return f"{self.root}/learner/train"
@@ -189,6 +195,9 @@ class Keys:
 
     def heartbeats_all(self) -> str:
         return f"{self.root}/heartbeat/**"
+
+    def heartbeats_of(self, role: str) -> str:
+        return f"{self.root}/heartbeat/{check_id(role, 'role')}/*"
 
     def replier_role(self, key: str) -> str | None:
         """The role whose sessions answer queries on ``key`` (None: any, or not this fleet's)."""

@@ -12,7 +12,9 @@ From the store's index rows (``EpisodeRow``, in commit order) and the request's 
   autonomous rollouts by their newest tag; an untagged one is left out under ``success`` (and
   reported as such);
 * ``max_autonomous_per_round``: the first K kept *ordinary* rollouts of each round by commit
-  time (``recipe.n_autonomous_kept``); rollouts of another collection are not counted in K;
+  time (leased trials of a fleet recipe by seed: which cell finished first must not matter)
+  (``recipe.n_autonomous_kept``); rollouts of another collection are not counted in K;
+* a recipe trial committed twice (``EpisodeRow.trial``) counts once: its first episode;
 * ``autonomous_collections`` (comma-separated labels, ``-`` for the ordinary collection):
   autonomous rollouts of those collections only (``EpisodeRow.collection``; the recipe's
   ``guided_only``). Human demonstrations of every collection are kept.
@@ -23,6 +25,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from episodes.trials import first_per_trial
 from learner.dataset import first_kept_per_round
 
 
@@ -36,7 +39,8 @@ def select_rows(
     filt = params.get("filter", default_filter)
     if filt not in ("success", "all"):
         raise ValueError(f"filter must be 'success' or 'all', got {filt!r}")
-    human, auto = list(human), list(auto)
+    # a trial run twice (its lease expired, the first cell delivered after all) counts once
+    human, auto = first_per_trial(human), first_per_trial(auto)
     if "max_round" in params:
         top = int(params["max_round"])
         human = [r for r in human if r.round <= top]

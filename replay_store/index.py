@@ -259,4 +259,5 @@ def to_episode_row(row: dict[str, Any]) -> EpisodeRow:
         stages=str(row["extra"].get("stages", "")),
         collection=str(row["extra"].get("collection", "")),
         reset_target=str(row["extra"].get("reset_target", "")),
+        trial=str(row["extra"].get("trial", "")),
     )

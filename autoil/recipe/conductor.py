@@ -140,6 +140,18 @@ class Conductor:
             self.public_key = (self.secrets / "checkpoint-signing.pub").resolve()
         self.train_progress: dict[str, float] = {}
         """The newest ``train`` telemetry of the learner (step, loss, samples/s)."""
+        self.dispatcher: Any = None
+        """``cells = "fleet"``: the trial leases (autoil.recipe.dispatch.Dispatcher)."""
+        self.placed: dict[str, Any] = {}
+        """``cells = "fleet"``: {rollout stage: which cells ran its trials} of the running stage."""
+        self.warnings: list[str] = []
+        """Settings this run could not honour as written, recorded in state.json and the report."""
+        if self.recipe.cells == "fleet" and self.recipe.resets:
+            self.warnings.append(
+                "recipe.resets = true with cells = 'fleet': each trial starts from its seeded "
+                "draw of rho_0, restored by the cell itself; no reset service plans, verifies "
+                "or accounts the resets of a fleet run yet"
+            )
 
     def _check_human_file(self) -> None:
         """The robomimic file's demos act in the action space of the recipe's cells: a policy
@@ -280,6 +292,17 @@ class Conductor:
         )
         self._wait_for_roles(("store", "learner", "success"))
         self.wait_for_learners()
+        if self.recipe.cells == "fleet":
+            from autoil.recipe.dispatch import Dispatcher
+
+            self.dispatcher = Dispatcher(self.bus, lease_s=self.recipe.lease_s, say=say)
+            for w in self.warnings:
+                say(f"warning: {w}")
+            say(
+                "cells = fleet: the trials go to the cells that join; add one with: autoil "
+                f"actor --join --cell CELL --env {self.recipe.task} --config {self.config_path} "
+                f"--connect {self.endpoint}"
+            )
 
     def _operator_needed(self, req: Any) -> None:
         """Print the request; in simulation, resolve it after ``sim_operator_s``."""
@@ -379,6 +402,9 @@ class Conductor:
         self._wait_until(missing, timeout_s, error)
 
     def close(self) -> None:
+        if self.dispatcher is not None:
+            self.dispatcher.close()
+            self.dispatcher = None
         self.procs.stop_all()
         if self.bus is not None:
             self.bus.close()
@@ -405,8 +431,11 @@ class Conductor:
                 kind, _, rnd = stage.partition("-")
                 t0, started = time.monotonic(), time.time()
                 say(f"stage {stage}: started")
+                self.placed = {}
                 record = {**stages_mod.STAGES, **strategies.STAGES}[kind](self, int(rnd or 0))
                 record.update(started_unix=started, wall_s=round(time.monotonic() - t0, 2))
+                if self.placed:  # fleet: which cells ran the stage's trials
+                    record["placement"] = self.placed
                 self.state.stages[stage] = record
                 self.state.stage_keys[stage] = self.keys[stage]
                 self.snapshot(stage)  # before state.json: a crash in between redoes the stage
@@ -431,10 +460,12 @@ class Conductor:
         (``EpisodeRow.collection``; "" the ordinary collections; None every one)."""
         from bus.messages import EpisodeQuery
         from episodes.store_client import list_episodes
+        from episodes.trials import first_per_trial
 
         rows = list_episodes(
             self.bus, EpisodeQuery(task=self.recipe.task, run_id=self.state.run_id, **query)
         )
+        rows = first_per_trial(rows)  # a trial that committed twice counts once
         return rows if collection is None else [x for x in rows if x.collection == collection]
 
     def experiment_of(self, rnd: int) -> Any:
@@ -480,6 +511,28 @@ class Conductor:
         ``collection``: the episodes' ``actor.collection`` label; ``explicit_ids``: the reset
         service targets only the initial states of these stored episodes, set up by a person
         with ``by_operator``) and wait for all, printing ``progress()`` every few seconds."""
+        if self.recipe.cells == "fleet":
+            if explicit_ids:
+                raise RecipeError(f"{stage}: explicit initial states need cells = 'local'")
+            from autoil.recipe import fleet
+
+            self.placed[stage] = fleet.run_stage(
+                self,
+                stage,
+                rnd,
+                policy,
+                counts,
+                seeds,
+                progress,
+                source=source,
+                version=version,
+                version_round=version_round,
+                horizon=horizon,
+                success_rule=success_rule,
+                variant=variant,
+                collection=collection,
+            )
+            return
         from actors.sim.variants import parse_variant
 
         var = parse_variant(variant)

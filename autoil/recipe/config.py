@@ -102,7 +102,16 @@ class RecipeConfig:
     any step within the horizon, the reference protocol and ``autoil eval``'s default) or
     ``final`` (success at the last step, the trial stopping after 3 consecutive successes)."""
     actors: int = 2
-    """K: cells (``autoil actor`` processes) of the run."""
+    """K: cells (``autoil actor`` processes) of the run; with ``cells = "fleet"`` only the seed
+    layout's K (a stage's trials are the seeds K local cells would run, so a local and a fleet
+    run of one config run the same trials), not how many cells join."""
+    cells: Literal["local", "fleet"] = "local"
+    """Where the rollouts run: ``local``, the run's own ``recipe.actors`` cells (subprocesses);
+    ``fleet``, every cell that joins on the bus (``autoil actor --join``, on any machine), each
+    stage's trials leased to them one at a time (``autoil.recipe.dispatch``)."""
+    lease_s: float = 30.0
+    """``cells = "fleet"``: a trial goes back to the queue when its cell's heartbeat has not
+    named it for this long (the cell died, was cut off, or stalled)."""
     resets: bool = True
     """Collection runs through ``autoil reset`` (plans, verification, accounting)."""
     reset_fail_prob: float = 0.0
@@ -161,6 +170,16 @@ class RecipeConfig:
             raise ValueError(
                 "recipe.guided needs recipe.n_guided >= 1 and recipe.resets = true "
                 "(its initial states go through the reset service)"
+            )
+        if self.cells not in ("local", "fleet"):
+            raise ValueError(f"recipe.cells must be 'local' or 'fleet', got {self.cells!r}")
+        if not 1.0 <= self.lease_s <= 3600.0:
+            raise ValueError("recipe.lease_s must lie in [1, 3600]")
+        if self.cells == "fleet" and self.guided:
+            raise ValueError(
+                "recipe.guided with cells = 'fleet': failure-guided starts restore stored "
+                "states through a reset service, which fleet trials do not use yet; run it "
+                "with cells = 'local'"
             )
         if self.guided_only and not self.guided:
             raise ValueError("recipe.guided_only needs recipe.guided")
@@ -276,7 +295,7 @@ def seed_ranges(r: RecipeConfig) -> list[tuple[str, int, int]]:
     ]
     for name, rnd, n in stages:
         for k in range(r.actors):
-            if r.resets:
+            if r.resets and r.cells == "local":
                 lo = stage_reset_seed0(rnd, name == "human") + RESET_CELL_STRIDE * k
                 out.append((f"{name} cell {k} (reset draws)", lo, lo + RESET_STAGE_SEEDS))
             else:

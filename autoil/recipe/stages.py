@@ -401,6 +401,7 @@ def _evaluate_on(
         # per trial, in seed order: what the report's paired comparisons are built from
         "trial_seeds": sorted(f),
         "outcomes": [int(bool(f[s].env_success)) for s in sorted(f)],
+        "trial_cells": [f[s].cell for s in sorted(f)],
         "stages": reached,
     }
 

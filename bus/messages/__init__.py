@@ -37,6 +37,7 @@ from bus.messages.policy import (
     TrainRequest,
     TrainResult,
 )
+from bus.messages.recipe import CellOffer, LeaseReply, LeaseRequest, Trial
 from bus.messages.reset import OperatorQueue
 from bus.messages.robot import RobotActions, RobotEStop, RobotObs
 from bus.messages.store import (
@@ -87,6 +88,10 @@ MESSAGE_TYPES: tuple[type[Any], ...] = (
     SuccessRate,
     SuccessStatus,
     OperatorQueue,
+    CellOffer,
+    LeaseRequest,
+    Trial,
+    LeaseReply,
 )
 
 REGISTRY = types.MappingProxyType({(c.TYPE, c.SCHEMA): c for c in MESSAGE_TYPES})

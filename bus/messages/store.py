@@ -60,8 +60,8 @@ class EpisodeRow:
     """One index row: the episode's metadata fields plus its newest tag."""
 
     TYPE: ClassVar[str] = "EpisodeRow"
-    SCHEMA: ClassVar[int] = 4  # 2: run_id, operator_s, started/ended; 3: stages; 4: collection,
-    # reset_target
+    SCHEMA: ClassVar[int] = 5  # 2: run_id, operator_s, started/ended; 3: stages; 4: collection,
+    # reset_target; 5: trial
     episode_id: str
     task: str
     cell: str
@@ -91,6 +91,10 @@ class EpisodeRow:
     reset_target: str = ""
     """The reset target the episode started from (its ``meta.extra["reset_target"]``: ``ep-ID``
     for an explicit state, ``seed-N`` for a rho_0 draw); empty: not started by a reset plan."""
+    trial: str = ""
+    """The recipe trial the episode ran (its ``meta.extra["trial"]``, ``<stage>-<seed>``, set by
+    a cell joined to a fleet recipe); empty: not a leased trial. The first committed episode of a
+    trial counts, later ones are duplicates (``episodes.trials.first_per_trial``)."""
 
 
 @dataclass(frozen=True)

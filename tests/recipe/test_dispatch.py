@@ -1,0 +1,215 @@
+"""The fleet recipe's dispatcher (autoil.recipe.dispatch) decision by decision: leases one trial at
+a time, renews them from heartbeats that name them, puts back what a dead, cut-off or stalled cell
+held, refuses a second process under one cell id, gives incompatible cells nothing and says why,
+and counts each trial once. The bus is a stub here (the callbacks are called directly); the
+loopback and multi-host tests run the same dispatcher over Zenoh (tests/recipe/test_fleet.py)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from types import SimpleNamespace
+
+import pytest
+
+from autoil.recipe.dispatch import Dispatcher
+from autoil.recipe.fleet import trial_seeds
+from bus.keys import Keys
+from bus.messages import CellOffer, Heartbeat, LeaseRequest, Trial
+
+
+class _Bus:
+    keys = Keys("t")
+
+    def queryable(self, *_a, **_k) -> None:
+        pass
+
+    def subscribe(self, *_a, **_k) -> None:
+        pass
+
+
+def _offer(cell: str, instance: str = "", **kw) -> CellOffer:
+    base = dict(
+        cell=cell, instance=instance or f"{cell}-1", task="Lift", action_space="delta", horizon=400
+    )
+    return CellOffer(**(base | kw))
+
+
+def _trials(n: int, stage: str = "eval-0") -> list[Trial]:
+    return [
+        Trial(
+            trial_id=f"{stage}-{100 + i}",
+            run_id="r",
+            stage=stage,
+            seed=100 + i,
+            policy="learned",
+            source="evaluation",
+            checkpoint_policy="dp",
+            version="v1",
+            horizon=60,
+        )
+        for i in range(n)
+    ]
+
+
+def _ask(d: Dispatcher, offer: CellOffer, **kw):
+    return d._on_request("k", LeaseRequest(offer=offer, **kw))
+
+
+def _beat(d: Dispatcher, offer: CellOffer, trial: str = "", state: str = "running") -> None:
+    msg = Heartbeat(
+        role="actor",
+        node_id=offer.cell,
+        seq=1,
+        interval_s=1.0,
+        unix_ns=1,
+        state=state,
+        info={"instance": offer.instance, "trial": trial},
+    )
+    d._on_heartbeat("k", msg)
+
+
+@pytest.fixture
+def d() -> Dispatcher:
+    return Dispatcher(_Bus(), lease_s=0.5, say=lambda _s: None, heartbeat=False)
+
+
+def test_trials_are_the_seed_blocks_of_the_local_cells() -> None:
+    assert trial_seeds([2, 1, 0], [0, 10_000, 20_000]) == [0, 1, 10_000]
+
+
+def test_one_trial_per_cell_at_a_time_in_seed_order(d: Dispatcher) -> None:
+    d.open_stage("eval-0", _trials(3), lambda _o, _t: "")
+    a, b = _offer("cell-a"), _offer("cell-b")
+    assert _ask(d, a).trial.seed == 100
+    assert _ask(d, b).trial.seed == 101
+    # asking again while holding a lease (the reply was lost) gets the same trial, not a second
+    assert _ask(d, a).trial.seed == 100
+    done = _ask(d, a, finished="eval-0-100", episode_id="ep-1")
+    assert done.trial.seed == 102
+    assert _ask(d, b).trial.seed == 101  # still its own
+    nothing = _ask(d, _offer("cell-c"))
+    assert nothing.trial is None and "every trial is taken" in nothing.reason
+    assert d.tick({"eval-0-100": "cell-a", "eval-0-101": "cell-b", "eval-0-102": "cell-a"}) == 0
+    assert d.placement()["cell-a"]["trials"] == 2
+    assert "between stages" in _ask(d, b).reason
+
+
+def test_a_lease_renewed_by_heartbeats_survives_and_a_silent_one_runs_again(d: Dispatcher) -> None:
+    d.open_stage("eval-0", _trials(2), lambda _o, _t: "")
+    a, b = _offer("cell-a"), _offer("cell-b")
+    assert _ask(d, a).trial.seed == 100
+    assert _ask(d, b).trial.seed == 101
+    deadline = time.monotonic() + 1.2
+    while time.monotonic() < deadline:  # a keeps beating with its trial, b falls silent
+        _beat(d, a, "eval-0-100")
+        d.tick({})
+        time.sleep(0.05)
+    assert d.trials["eval-0-100"].state == "leased"
+    assert d.trials["eval-0-101"].state == "pending"
+    assert any("cell-b's lease expired" in e for e in d.take_events())
+    c = _offer("cell-c")
+    assert _ask(d, c).trial.seed == 101  # at the head of the queue: it runs next, elsewhere
+    assert d.reissued() == 1
+
+
+def test_a_stalled_cell_loses_its_lease(d: Dispatcher) -> None:
+    d.open_stage("eval-0", _trials(1), lambda _o, _t: "")
+    a = _offer("cell-a")
+    _ask(d, a)
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:
+        _beat(d, a, "eval-0-100", state="stalled")
+        d.tick({})
+        time.sleep(0.05)
+    assert d.trials["eval-0-100"].state == "pending"
+
+
+def test_a_heartbeat_of_another_instance_or_trial_renews_nothing(d: Dispatcher) -> None:
+    d.open_stage("eval-0", _trials(1), lambda _o, _t: "")
+    a = _offer("cell-a")
+    _ask(d, a)
+    forged = replace(a, instance="other-1")
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:
+        _beat(d, forged, "eval-0-100")
+        _beat(d, a, "eval-0-999")
+        d.tick({})
+        time.sleep(0.05)
+    assert d.trials["eval-0-100"].state == "pending"
+
+
+def test_a_finished_trial_waits_for_its_commit_while_its_cell_lives(d: Dispatcher) -> None:
+    d.open_stage("eval-0", _trials(1), lambda _o, _t: "")
+    a = _offer("cell-a")
+    _ask(d, a)
+    _ask(d, a, finished="eval-0-100", episode_id="ep-1")
+    assert d.trials["eval-0-100"].state == "delivering"
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:  # alive, its spool still sending
+        _beat(d, a)
+        d.tick({})
+        time.sleep(0.05)
+    assert d.trials["eval-0-100"].state == "delivering"
+    time.sleep(0.6)  # silent: died before the store acknowledged
+    d.tick({})
+    assert d.trials["eval-0-100"].state == "pending"
+
+
+def test_a_second_process_under_one_cell_id_is_refused_until_the_first_is_gone(
+    d: Dispatcher,
+) -> None:
+    d.open_stage("eval-0", _trials(2), lambda _o, _t: "")
+    first, second = _offer("cell-a", "111-a"), _offer("cell-a", "222-b")
+    assert _ask(d, first).trial.seed == 100
+    no = _ask(d, second)
+    assert no.refused and "in use by another running actor" in no.reason
+    time.sleep(0.6)  # the first is gone (no request, no heartbeat): the new one takes over
+    yes = _ask(d, second)
+    assert not yes.refused and yes.trial.seed == 100  # the lost trial, first in the queue
+    assert d.trials["eval-0-100"].instance == "222-b"
+
+
+def test_an_incompatible_cell_gets_nothing_and_is_told_why(d: Dispatcher) -> None:
+    d.open_stage("eval-0", _trials(1), lambda o, _t: "" if o.task == "Lift" else f"task {o.task}")
+    can = _offer("cell-can", task="Can")
+    reply = _ask(d, can)
+    assert reply.trial is None and reply.reason == "task Can"
+    assert any("cell-can gets no trials of eval-0: task Can" in e for e in d.take_events())
+    assert _ask(d, _offer("cell-lift")).trial is not None
+
+
+def test_a_cell_that_gives_a_trial_back_gets_no_more_of_that_checkpoint(d: Dispatcher) -> None:
+    d.open_stage("eval-0", _trials(2), lambda _o, _t: "")
+    a, b = _offer("cell-a"), _offer("cell-b")
+    _ask(d, a)
+    back = _ask(d, a, finished="eval-0-100", failed="SpecMismatch: images 96x96")
+    assert back.trial is None and "gave back a trial of dp.v1" in back.reason
+    assert _ask(d, b).trial.seed == 100
+
+
+def test_a_late_finish_after_the_lease_moved_on_changes_nothing(d: Dispatcher) -> None:
+    d.open_stage("eval-0", _trials(1), lambda _o, _t: "")
+    a, b = _offer("cell-a"), _offer("cell-b")
+    _ask(d, a)
+    time.sleep(0.6)
+    d.tick({})
+    assert _ask(d, b).trial.seed == 100
+    _ask(d, a, finished="eval-0-100", episode_id="ep-late")  # a was only cut off
+    assert d.trials["eval-0-100"].cell == "cell-b" and d.stats["late"] == 1
+    d.tick({"eval-0-100": "cell-a"})  # a's copy committed first: it is the trial's episode
+    assert d.trials["eval-0-100"].state == "done"
+    assert d.placement() == {"cell-a": {"trials": 1, "host": "", "cpu": ""}}
+
+
+def test_rows_count_each_trial_once() -> None:
+    from episodes.trials import split_duplicates
+
+    rows = [
+        SimpleNamespace(trial="eval-0-1", n=1),
+        SimpleNamespace(trial="", n=2),
+        SimpleNamespace(trial="eval-0-1", n=3),
+        SimpleNamespace(trial="", n=4),
+    ]
+    kept, dups = split_duplicates(rows)
+    assert [r.n for r in kept] == [1, 2, 4] and [r.n for r in dups] == [3]
