@@ -164,13 +164,15 @@ def run_trials(
         hb.tick("waiting_for_trial")
         request = LeaseRequest(offer=offer, finished=finished, episode_id=episode, failed=failed)
         try:
-            reply = bus.query(bus.keys.recipe_lease(), request, LeaseReply, timeout_s=5.0)
+            reply = bus.query(bus.keys.recipe_lease(cfg.cell), request, LeaseReply, timeout_s=5.0)
         except RemoteError as exc:
             note(f"the recipe answered an error: {exc}")
             stop.wait(2.0)
             continue
         except BusError:
-            note(f"no recipe on the bus yet (nothing answers {bus.keys.recipe_lease()}); waiting")
+            note(
+                f"no recipe on the bus yet (nothing answers {bus.keys.recipe_lease(cfg.cell)}); waiting"
+            )
             stop.wait(1.0)
             continue
         finished, episode, failed = "", "", ""  # the conductor has it
@@ -204,7 +206,7 @@ def run_trials(
     if finished:  # say the last one is done (best effort: its commit says so too)
         try:
             bus.query(
-                bus.keys.recipe_lease(),
+                bus.keys.recipe_lease(cfg.cell),
                 LeaseRequest(offer=offer, finished=finished, episode_id=episode, failed=failed),
                 LeaseReply,
                 timeout_s=2.0,

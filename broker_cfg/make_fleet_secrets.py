@@ -184,6 +184,7 @@ CELL_SCOPED = {  # a key expression of the template's actor rules -> its per-cel
     '"autoil/*/heartbeat/robot-driver/*"': '"autoil/*/heartbeat/robot-driver/{cell}"',
     '"autoil/*/alive/robot-driver/*"': '"autoil/*/alive/robot-driver/{cell}"',
     '"autoil/*/store/ingest/*/*"': '"autoil/*/store/ingest/{cell}-$*/*"',  # episode ids
+    '"autoil/*/recipe/lease/*"': '"autoil/*/recipe/lease/{cell}"',
 }
 SHARED_BY_CELLS = (
     '"autoil/*/checkpoints/*"',

@@ -108,10 +108,14 @@ class Keys:
     def checkpoints_all(self) -> str:
         return f"{self.root}/checkpoints/*"
 
-    def recipe_lease(self) -> str:
-        """Query to a running recipe's conductor: a joined cell asks for its next trial
-        (``LeaseRequest``; the reply is a ``LeaseReply``)."""
-        return f"{self.root}/recipe/lease"
+    def recipe_lease(self, cell: str) -> str:
+        """Query to a running recipe's conductor: joined cell ``cell`` asks for its next trial
+        (``LeaseRequest``, whose offer must name the same cell; the reply is a ``LeaseReply``).
+        The cell is in the key, so a router can bind it to the cell's identity."""
+        return f"{self.root}/recipe/lease/{check_id(cell, 'cell')}"
+
+    def recipe_lease_all(self) -> str:
+        return f"{self.root}/recipe/lease/*"
 
     def train_request(self) -> str:
         """Query to the learner asking it to train; the reply is a ``TrainResult``."""

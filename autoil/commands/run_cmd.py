@@ -75,6 +75,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="right after STAGE (e.g. eval-0), copy the run to DIR for forks (repeatable)",
     )
     p.add_argument(
+        "--cells",
+        choices=("local", "fleet"),
+        help="where the rollouts run, overriding [recipe] cells: local (the run's own "
+        "recipe.actors cells) or fleet (every cell that joins: autoil actor --join); "
+        "pass it again with --resume",
+    )
+    p.add_argument(
         "--telemetry",
         action="store_true",
         help="cells publish live telemetry (watch with autoil viewer --spawn)",
@@ -112,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
             public_key=args.checkpoint_public_key,
             fork_from=args.fork_from,
             snapshots=snapshots,
+            cells=args.cells,
         )
     except (ConfigError, ValueError, TypeError, OSError) as exc:
         print(f"autoil run: {exc}", file=sys.stderr)

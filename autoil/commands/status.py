@@ -120,12 +120,25 @@ def success_alarms(bus: Bus, timeout_s: float) -> list[dict]:
     return out
 
 
+def doing(m: Member) -> str:
+    """What a member is at, from its heartbeat: a joined cell's trial, a fleet recipe's stage
+    and progress, a learner's policy."""
+    info = m.info
+    if info.get("trial"):
+        return f"trial {info['trial']}"
+    if info.get("stage"):
+        return f"stage {info['stage']} {info.get('progress', '')} trials".rstrip()
+    if m.role == "learner" and info.get("policy"):
+        return f"policy {info['policy']}"
+    return ""
+
+
 def render(members: list[Member]) -> str:
-    lines = [f"{'ROLE':<10} {'ID':<36} {'HEARTBEAT':<10} {'TICK AGE':>9}"]
+    lines = [f"{'ROLE':<10} {'ID':<36} {'HEARTBEAT':<18} {'TICK AGE':>9}  DOING"]
     for m in members:
         age = f"{m.tick_age_s:.2f}s" if m.tick_age_s is not None else "-"
         state = "HUNG" if m.hung else m.heartbeat
-        lines.append(f"{m.role:<10} {m.id:<36} {state:<10} {age:>9}")
+        lines.append(f"{m.role:<10} {m.id:<36} {state:<18} {age:>9}  {doing(m)}".rstrip())
     return "\n".join(lines)
 
 

@@ -45,13 +45,17 @@ class Conductor:
         public_key: Path | None = None,
         fork_from: Path | None = None,
         snapshots: dict[str, Path] | None = None,
+        cells: str | None = None,
     ):
         """``fork_from``: start a new run as a copy of that snapshot of another run's first
         stages (:func:`autoil.recipe.keys.fork`); ``snapshots``: {stage: DIR}, leave a snapshot
-        of this run in DIR right after that stage (``autoil experiment`` shares it)."""
+        of this run in DIR right after that stage (``autoil experiment`` shares it); ``cells``:
+        overrides ``[recipe] cells`` (``autoil run --cells``)."""
         # absolute: the children run in the repository, not in the caller's directory
         self.config_path, self.out = Path(config_path).resolve(), Path(out).resolve()
         self.data = cfglib.read_toml(str(self.config_path))
+        if cells is not None:
+            self.data.setdefault("recipe", {})["cells"] = cells
         self.recipe = cfglib.load(RecipeConfig, self.data, "recipe")
         from learner.train import load_experiment
         from learner.variants import experiment_tables

@@ -21,6 +21,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from bus.errors import ValidationError
 from bus.liveness import Heartbeat
 from bus.messages import CellOffer, LeaseReply, LeaseRequest, Trial
 from bus.messages import Heartbeat as HeartbeatMsg
@@ -75,12 +76,18 @@ class Dispatcher:
         """What happened since the run loop last printed (joins, expiries, refusals)."""
         self.stats = {"requests": 0, "leases": 0, "expired": 0, "late": 0, "refused_ids": 0}
         self.hb = Heartbeat(bus, state="between-stages") if heartbeat else None
-        bus.queryable(bus.keys.recipe_lease(), LeaseRequest, self._on_request, exact=True)
+        bus.queryable(bus.keys.recipe_lease_all(), LeaseRequest, self._on_request)
         bus.subscribe(bus.keys.heartbeats_of("actor"), HeartbeatMsg, self._on_heartbeat)
 
     # -- the bus side (Zenoh's threads) ----------------------------------------------------------
-    def _on_request(self, _key: str, req: LeaseRequest | None) -> LeaseReply:
+    def _on_request(self, key: str, req: LeaseRequest | None) -> LeaseReply:
         assert req is not None  # the queryable requires a payload
+        # the cell is the key's (a router binds it to the cell's identity), never only the body's
+        if self.bus.keys.parse_last(key, "cell") != req.offer.cell:
+            raise ValidationError(
+                f"a lease request on {key[:200]} names cell {req.offer.cell!r}: a cell asks "
+                "on its own key"
+            )
         now = time.monotonic()
         with self._lock:
             self.stats["requests"] += 1

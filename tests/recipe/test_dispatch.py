@@ -53,7 +53,7 @@ def _trials(n: int, stage: str = "eval-0") -> list[Trial]:
 
 
 def _ask(d: Dispatcher, offer: CellOffer, **kw):
-    return d._on_request("k", LeaseRequest(offer=offer, **kw))
+    return d._on_request(_Bus.keys.recipe_lease(offer.cell), LeaseRequest(offer=offer, **kw))
 
 
 def _beat(d: Dispatcher, offer: CellOffer, trial: str = "", state: str = "running") -> None:
@@ -200,6 +200,30 @@ def test_a_late_finish_after_the_lease_moved_on_changes_nothing(d: Dispatcher) -
     d.tick({"eval-0-100": "cell-a"})  # a's copy committed first: it is the trial's episode
     assert d.trials["eval-0-100"].state == "done"
     assert d.placement() == {"cell-a": {"trials": 1, "host": "", "cpu": ""}}
+
+
+@pytest.mark.parametrize("key", ["autoil/t/recipe/lease/cell-b", "autoil/t/recipe/lease/*"])
+def test_a_request_for_another_cells_key_or_a_wildcard_is_refused(d: Dispatcher, key: str) -> None:
+    from bus.errors import MessageError
+
+    d.open_stage("eval-0", _trials(1), lambda _o, _t: "")
+    with pytest.raises(MessageError):
+        d._on_request(key, LeaseRequest(offer=_offer("cell-a")))
+    assert d.trials["eval-0-100"].state == "pending" and not d.cells
+
+
+def test_status_names_a_cells_trial_and_the_stages_progress() -> None:
+    from autoil.commands.status import doing, render
+    from bus.liveness import Member
+
+    def member(role: str, info: dict) -> Member:
+        return Member(role, f"{role}-0", True, "running", 0.1, info)
+
+    cell = member("actor", {"instance": "1-a", "trial": "eval-1-100003"})
+    recipe = member("recipe", {"stage": "eval-1", "progress": "12/50"})
+    assert doing(cell) == "trial eval-1-100003"
+    assert doing(recipe) == "stage eval-1 12/50 trials"
+    assert "trial eval-1-100003" in render([cell, recipe])
 
 
 def test_rows_count_each_trial_once() -> None:

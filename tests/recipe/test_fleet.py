@@ -104,6 +104,26 @@ def reported(logs: list[Logged]) -> set[str]:
     return out
 
 
+def status_shows_trials_and_progress(endpoint: str, timeout_s: float = 60.0) -> None:
+    """``autoil status`` shows the recipe's stage and progress (a cell's current trial, which
+    it shows too, lasts about a second here: tests/recipe/test_dispatch.py checks that line)."""
+    deadline, seen = time.monotonic() + timeout_s, ""
+    while time.monotonic() < deadline:
+        seen = subprocess.run(
+            [sys.executable, "-m", "autoil.cli", "status", "--connect", endpoint],
+            cwd=REPO,
+            env=_env(),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        ).stdout
+        cells = [x for x in seen.splitlines() if x.startswith("actor")]
+        recipe = [x for x in seen.splitlines() if x.startswith("recipe") and "stage " in x]
+        if len(cells) >= 2 and recipe and recipe[0].endswith("trials"):
+            return
+    raise AssertionError(f"autoil status never showed the cells and the stage:\n{seen}")
+
+
 def run_fleet_with_a_kill(tmp: Path, procs: Procs, endpoint: str, config: Path = FLEET) -> dict:
     """The fleet run of this module's docstring; returns {report, state, root, cells, run}."""
     root = fleet_services(procs, tmp, endpoint, config)
@@ -119,6 +139,7 @@ def run_fleet_with_a_kill(tmp: Path, procs: Procs, endpoint: str, config: Path =
         assert "is in use by another running actor" in twin.text()
         cells[2].wait_for("running trial eval-0-", 300)  # mid-trial: it holds the lease
         cells[2].proc.send_signal(signal.SIGKILL)
+        status_shows_trials_and_progress(endpoint)
         assert run.proc.wait(420) == 0, run.text()[-5000:]
     finally:
         run.stop()

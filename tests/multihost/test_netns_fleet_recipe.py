@@ -1,0 +1,143 @@
+"""The recipe on a fleet across hosts (``[recipe] cells = "fleet"``): a router, a services host
+(store, success service, learner and the ``autoil run --connect`` conductor) and three cell
+hosts, each its own network namespace; cells-a runs two cells, cells-b and cells-c one each. In
+the middle of an evaluation trial cells-b's cable is pulled (and plugged back in later) and
+cell-c is killed with SIGKILL. The run completes, every evaluation seed counts once, what the
+cut-off cell delivers afterwards is kept as a duplicate and not counted, nothing a cell reported
+is lost, and the report names which cell ran how many trials. ``make test-multihost``."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from tests.multihost.conftest import LONG
+from tests.multihost.fleet import Fleet, autoil, make_transport
+from tests.multihost.netns import NetnsLan, NetnsUnavailable, available, sweep_stale
+from tests.recipe.test_fleet import FLEET
+
+HOSTS = ("router", "services", "cells-a", "cells-b", "cells-c")
+CELLS = {"cell-a0": "cells-a", "cell-a1": "cells-a", "cell-b": "cells-b", "cell-c": "cells-c"}
+
+
+@pytest.fixture
+def lan5() -> Iterator[NetnsLan]:
+    why = available()
+    if why:
+        pytest.skip(f"multi-host test {why}")
+    sweep_stale()
+    try:
+        net = NetnsLan.create(HOSTS)
+    except NetnsUnavailable as exc:
+        pytest.skip(f"multi-host test: cannot make network namespaces here: {exc}")
+    try:
+        yield net
+    finally:
+        net.destroy()
+
+
+def _reported(fleet: Fleet, cell: str) -> set[str]:
+    out = set()
+    for line in fleet.log(cell).read_text().splitlines():
+        parts = line.split()
+        if len(parts) >= 4 and parts[0] == f"{cell}:" and parts[1] == "trial":
+            out.add(parts[3])
+    return out
+
+
+def _stored(root: Path) -> set[str]:
+    return {p.stem for p in (root / "episodes").rglob("*.mcap")}
+
+
+@pytest.mark.multihost
+@pytest.mark.skipif(not LONG, reason="~3 min: make test-multihost (AUTOIL_MULTIHOST_LONG=1)")
+def test_fleet_recipe_across_hosts_with_a_cut_link_and_a_killed_cell(
+    lan5: NetnsLan, tmp_path: Path
+) -> None:
+    fleet = Fleet(
+        lan=lan5, transport=make_transport("tcp", lan5, tmp_path / "secrets"), work=tmp_path
+    )
+    t = fleet.transport
+    try:
+        fleet.start("router", lan5["router"], autoil("router", *t.router_flags), "listening")
+        root = tmp_path / "store"
+        svc = lan5["services"]
+        fleet.start(
+            "store", svc, autoil("store", "--root", str(root), *t.client_flags("store")), "serving"
+        )
+        fleet.start("success", svc, autoil("success", *t.client_flags("success")), "tagging")
+        fleet.start(
+            "learner",
+            svc,
+            autoil(
+                "learner",
+                "--config",
+                str(FLEET),
+                "--work-dir",
+                str(tmp_path / "learner"),
+                *t.client_flags("learner"),
+            ),
+            "serving",
+            timeout_s=120,
+        )
+        flags = t.client_flags("operator")
+        router = flags[flags.index("--connect") + 1]
+        zcfg = flags[flags.index("--config") + 1]
+        out = tmp_path / "run"
+        run = fleet.start(
+            "run",
+            svc,
+            autoil(
+                "run", str(FLEET), "--out", str(out), "--connect", router, "--zenoh-config", zcfg
+            ),
+        )
+        for cell, host in CELLS.items():
+            fleet.start(
+                cell,
+                lan5[host],
+                autoil(
+                    "actor",
+                    "--join",
+                    "--cell",
+                    cell,
+                    "--env",
+                    "Lift",
+                    "--config",
+                    str(FLEET),
+                    "--spool",
+                    str(tmp_path / f"spool-{cell}"),
+                    *t.cell_flags(cell),
+                ),
+            )
+        for cell in CELLS:
+            fleet.wait_for(cell, "joining the recipe", 180)
+        fleet.wait_for("cell-b", "running trial eval-", 400)
+        lan5["cells-b"].cut()
+        cut_at = time.monotonic()
+        fleet.wait_for("cell-c", "running trial eval-", 400)
+        fleet.procs["cell-c"].send_signal(signal.SIGKILL)
+        fleet.wait_for("run", "cell-b's lease expired", 120)
+        time.sleep(max(0.0, 15 - (time.monotonic() - cut_at)))  # a cut longer than the lease
+        lan5["cells-b"].restore()
+        assert run.wait(timeout=600) == 0, fleet.tail("run", 6000)
+        rep = json.loads((out / "report.json").read_text())
+        for p in rep["policies"]:
+            ev = p["evaluation"]
+            assert ev["trials"] == 6 and ev["trial_seeds"] == list(range(100_000, 100_006))
+        assert len(rep["cells"]["by_cell"]) >= 3, rep["cells"]
+        assert rep["cells"]["reissued"] >= 2, rep["cells"]  # cell-b's and cell-c's trials
+        text = (out / "report.md").read_text()
+        assert "## Cells" in text and "cell-a0" in text
+        # nothing acknowledged is lost; cell-b's spool delivers once its link is back
+        want = set().union(*(_reported(fleet, c) for c in CELLS))
+        deadline = time.monotonic() + 90
+        while want - _stored(root) and time.monotonic() < deadline:
+            time.sleep(1)
+        assert not want - _stored(root), want - _stored(root)
+    finally:
+        fleet.stop()
