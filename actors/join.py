@@ -170,9 +170,8 @@ def run_trials(
             stop.wait(2.0)
             continue
         except BusError:
-            note(
-                f"no recipe on the bus yet (nothing answers {bus.keys.recipe_lease(cfg.cell)}); waiting"
-            )
+            key = bus.keys.recipe_lease(cfg.cell)
+            note(f"no recipe on the bus yet (nothing answers {key}); waiting")
             stop.wait(1.0)
             continue
         finished, episode, failed = "", "", ""  # the conductor has it

@@ -21,8 +21,11 @@ from tests.multihost.fleet import Fleet, autoil, make_transport
 from tests.multihost.netns import NetnsLan, NetnsUnavailable, available, sweep_stale
 from tests.recipe.test_fleet import FLEET
 
-HOSTS = ("router", "services", "cells-a", "cells-b", "cells-c")
-CELLS = {"cell-a0": "cells-a", "cell-a1": "cells-a", "cell-b": "cells-b", "cell-c": "cells-c"}
+HOSTS = ("router", "store", "cells-a", "cells-b", "cells-c")
+"""The services host is "store": store, success service, learner and the conductor."""
+CELLS = {"cell-a": "cells-a", "cell-x": "cells-a", "cell-b": "cells-b", "cell-c": "cells-c"}
+"""cell -> host; over TLS cell-a and cell-b join under their own identities (CELL_IDENTITIES),
+the others under the shared actor one."""
 
 
 @pytest.fixture
@@ -55,22 +58,20 @@ def _stored(root: Path) -> set[str]:
 
 
 @pytest.mark.multihost
-@pytest.mark.skipif(not LONG, reason="~3 min: make test-multihost (AUTOIL_MULTIHOST_LONG=1)")
+@pytest.mark.skipif(not LONG, reason="~1 min each: make test-multihost (AUTOIL_MULTIHOST_LONG=1)")
+@pytest.mark.parametrize("transport", ["tls", "tcp"])
 def test_fleet_recipe_across_hosts_with_a_cut_link_and_a_killed_cell(
-    lan5: NetnsLan, tmp_path: Path
+    lan5: NetnsLan, tmp_path: Path, transport: str
 ) -> None:
-    fleet = Fleet(
-        lan=lan5, transport=make_transport("tcp", lan5, tmp_path / "secrets"), work=tmp_path
-    )
+    secrets = tmp_path / "secrets"
+    fleet = Fleet(lan=lan5, transport=make_transport(transport, lan5, secrets), work=tmp_path)
     t = fleet.transport
+    tls = transport == "tls"  # signed checkpoints and one credential per role (and cell)
+    sign = ["--set", f'learner.signing_key="{secrets / "checkpoint-signing.key"}"'] if tls else []
+    verify = ["--set", f'actor.checkpoint_public_key="{secrets / "checkpoint-signing.pub"}"']
     try:
-        fleet.start("router", lan5["router"], autoil("router", *t.router_flags), "listening")
-        root = tmp_path / "store"
-        svc = lan5["services"]
-        fleet.start(
-            "store", svc, autoil("store", "--root", str(root), *t.client_flags("store")), "serving"
-        )
-        fleet.start("success", svc, autoil("success", *t.client_flags("success")), "tagging")
+        root = fleet.start_services(success=True)  # router; store (keeps signed only) + success
+        svc = lan5["store"]
         fleet.start(
             "learner",
             svc,
@@ -81,20 +82,21 @@ def test_fleet_recipe_across_hosts_with_a_cut_link_and_a_killed_cell(
                 "--work-dir",
                 str(tmp_path / "learner"),
                 *t.client_flags("learner"),
+                *sign,
             ),
             "serving",
             timeout_s=120,
         )
-        flags = t.client_flags("operator")
-        router = flags[flags.index("--connect") + 1]
-        zcfg = flags[flags.index("--config") + 1]
+        if tls:  # one identity per role: the conductor operator, the cells actor (or their own)
+            bus = ["--fleet-secrets", str(secrets)]
+            router = f"tls/{lan5['router'].ip}:7447"
+        else:
+            flags = t.client_flags("operator")
+            bus = ["--zenoh-config", flags[flags.index("--config") + 1]]
+            router = flags[flags.index("--connect") + 1]
         out = tmp_path / "run"
         run = fleet.start(
-            "run",
-            svc,
-            autoil(
-                "run", str(FLEET), "--out", str(out), "--connect", router, "--zenoh-config", zcfg
-            ),
+            "run", svc, autoil("run", str(FLEET), "--out", str(out), "--connect", router, *bus)
         )
         for cell, host in CELLS.items():
             fleet.start(
@@ -112,6 +114,7 @@ def test_fleet_recipe_across_hosts_with_a_cut_link_and_a_killed_cell(
                     "--spool",
                     str(tmp_path / f"spool-{cell}"),
                     *t.cell_flags(cell),
+                    *(verify if tls else []),
                 ),
             )
         for cell in CELLS:
@@ -132,7 +135,7 @@ def test_fleet_recipe_across_hosts_with_a_cut_link_and_a_killed_cell(
         assert len(rep["cells"]["by_cell"]) >= 3, rep["cells"]
         assert rep["cells"]["reissued"] >= 2, rep["cells"]  # cell-b's and cell-c's trials
         text = (out / "report.md").read_text()
-        assert "## Cells" in text and "cell-a0" in text
+        assert "## Cells" in text and "cell-x" in text
         # nothing acknowledged is lost; cell-b's spool delivers once its link is back
         want = set().union(*(_reported(fleet, c) for c in CELLS))
         deadline = time.monotonic() + 90
