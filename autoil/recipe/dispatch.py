@@ -70,6 +70,10 @@ class Dispatcher:
         self.cells: dict[str, _Cell] = {}
         self.trials: dict[str, _Trial] = {}
         self.pending: deque[str] = deque()
+        self.active: dict[str, set[str]] = {}
+        """cell -> ids of its trials that are leased or delivering (what its heartbeats renew)."""
+        self.left = 0
+        """Trials of the stage not done."""
         self.stage = ""
         self.why_not: WhyNot = lambda _o, _t: ""
         self.events: list[str] = []
@@ -120,10 +124,9 @@ class Dispatcher:
 
     def _lease(self, c: _Cell, now: float) -> LeaseReply:
         if not self.pending:
-            left = sum(t.state != "done" for t in self.trials.values())
             why = (
-                f"stage {self.stage}: every trial is taken ({left} still running)"
-                if left
+                f"stage {self.stage}: every trial is taken ({self.left} still running)"
+                if self.left
                 else "between stages"
             )
             return LeaseReply(wait_s=1.0, reason=why)
@@ -137,6 +140,7 @@ class Dispatcher:
         c.refused = ""
         self.pending.popleft()
         t.state, t.cell, t.instance, t.renewed = "leased", c.offer.cell, c.offer.instance, now
+        self.active.setdefault(t.cell, set()).add(t.trial.trial_id)
         t.issued += 1
         c.trial = t.trial.trial_id
         self.stats["leases"] += 1
@@ -170,7 +174,8 @@ class Dispatcher:
             if c is None or msg.info.get("instance") != c.offer.instance:
                 return
             c.seen = now
-            for t in self.trials.values():
+            for tid in self.active.get(msg.node_id, ()):
+                t = self.trials[tid]
                 if t.instance != c.offer.instance:
                     continue
                 if t.state == "delivering" or (
@@ -183,17 +188,23 @@ class Dispatcher:
     # -- the run loop's side ---------------------------------------------------------------------
     def _requeue(self, t: _Trial, why: str) -> None:
         """Back at the head of the queue (the caller holds the lock)."""
-        cell = self.cells.get(t.cell)
-        if cell is not None and cell.trial == t.trial.trial_id:
-            cell.trial = ""
+        self._release(t)
         t.state, t.cell, t.instance = "pending", "", ""
         self.pending.appendleft(t.trial.trial_id)
         self.stats["expired"] += 1
         self.events.append(f"trial {t.trial.trial_id}: {why}; back in the queue")
 
+    def _release(self, t: _Trial) -> None:
+        """``t`` is no longer its cell's (the caller holds the lock)."""
+        self.active.get(t.cell, set()).discard(t.trial.trial_id)
+        cell = self.cells.get(t.cell)
+        if cell is not None and cell.trial == t.trial.trial_id:
+            cell.trial = ""
+
     def _lose_cell(self, c: _Cell, now: float, why: str) -> None:
-        for t in self.trials.values():
-            if t.instance == c.offer.instance and t.state in ("leased", "delivering"):
+        for tid in sorted(self.active.get(c.offer.cell, ())):
+            t = self.trials[tid]
+            if t.instance == c.offer.instance:
                 self._requeue(t, f"{c.offer.cell} {why}")
 
     def open_stage(self, stage: str, trials: list[Trial], why_not: WhyNot) -> None:
@@ -202,6 +213,7 @@ class Dispatcher:
             self.stage, self.why_not = stage, why_not
             self.trials = {t.trial_id: _Trial(t) for t in trials}
             self.pending = deque(t.trial_id for t in trials)
+            self.active, self.left = {}, len(self.trials)
             for c in self.cells.values():
                 c.trial, c.refused = "", ""
 
@@ -216,19 +228,24 @@ class Dispatcher:
                     continue
                 if t.state == "pending":
                     self.pending.remove(tid)
-                holder = self.cells.get(t.cell)
-                if holder is not None and holder.trial == tid:
-                    holder.trial = ""
+                self._release(t)
                 t.state, t.committed_by = "done", cell
-            for t in self.trials.values():
-                if t.state in ("leased", "delivering") and now - t.renewed > self.lease_s:
+                self.left -= 1
+            stale = [
+                self.trials[tid]
+                for held in self.active.values()
+                for tid in held
+                if now - self.trials[tid].renewed > self.lease_s
+            ]
+            for t in stale:
+                if t.state in ("leased", "delivering"):
                     what = "lease" if t.state == "leased" else "delivery"
                     self._requeue(
                         t,
                         f"{t.cell}'s {what} expired (no heartbeat from it for "
                         f"{now - t.renewed:.0f} s)",
                     )
-            left = sum(t.state != "done" for t in self.trials.values())
+            left = self.left
             if self.hb is not None:
                 self.hb.tick(
                     "dispatching" if left else "between-stages",
