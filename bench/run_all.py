@@ -59,6 +59,11 @@ SUITE: tuple[tuple[str, list[str], list[str]], ...] = (
     ),
     ("scaling.py", [], ["--actors", "1", "--followers", "1", "--clients", "1", "--episodes", "2"]),
     ("gpu_estimate.py", [], ["--sim-steps", "16"]),
+    (
+        "dispatch_bench.py",
+        ["--trials", "10000", "--cells", "64", "128", "256", "--churn-s", "1"],
+        ["--trials", "200", "--cells", "8", "--churn-s", "1"],
+    ),
 )
 
 

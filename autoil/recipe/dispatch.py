@@ -26,6 +26,9 @@ from bus.liveness import Heartbeat
 from bus.messages import CellOffer, LeaseReply, LeaseRequest, Trial
 from bus.messages import Heartbeat as HeartbeatMsg
 
+GONE_S = 5.0
+"""See ``Dispatcher.gone_s``: a restarted cell (the simulator takes ~10 s to build) is taken."""
+
 WhyNot = Callable[[CellOffer, Trial], str]
 """(a cell's offer, a trial) -> why the cell cannot run it, "" when it can."""
 
@@ -66,6 +69,9 @@ class Dispatcher:
         heartbeat: bool = True,
     ):
         self.bus, self.lease_s, self.say = bus, float(lease_s), say
+        self.gone_s = min(self.lease_s, GONE_S)
+        """A cell id's process counts as gone once silent this long (it heartbeats every
+        second): a second process under its id is refused before, takes over after."""
         self._lock = threading.Lock()
         self.cells: dict[str, _Cell] = {}
         self.trials: dict[str, _Trial] = {}
@@ -98,7 +104,7 @@ class Dispatcher:
             o = req.offer
             c = self.cells.get(o.cell)
             if c is not None and c.offer.instance != o.instance:
-                if now - c.seen < self.lease_s:
+                if now - c.seen < self.gone_s:
                     self.stats["refused_ids"] += 1
                     return LeaseReply(
                         refused=True,

@@ -16,20 +16,25 @@ LONG = os.environ.get("AUTOIL_MULTIHOST_LONG") == "1"
 """``make test-multihost`` sets it: the plain-TCP variant and longer runs too."""
 
 
-@pytest.fixture
-def lan() -> Iterator[NetnsLan]:
+def namespace_lan(hosts: tuple[str, ...]) -> Iterator[NetnsLan]:
+    """A LAN of ``hosts`` for one test (skipped where namespaces cannot be made), removed after."""
     why = available()
     if why:
         pytest.skip(f"multi-host test {why}")
     sweep_stale()
     try:
-        net = NetnsLan.create(HOSTS)
+        net = NetnsLan.create(hosts)
     except NetnsUnavailable as exc:
         pytest.skip(f"multi-host test: cannot make network namespaces here: {exc}")
     try:
         yield net
     finally:
         net.destroy()
+
+
+@pytest.fixture
+def lan() -> Iterator[NetnsLan]:
+    yield from namespace_lan(HOSTS)
 
 
 def make_fleet(lan: NetnsLan, transport: str, work: Path) -> Fleet:

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from tests.multihost.conftest import LONG
+from tests.multihost.conftest import LONG, namespace_lan
 from tests.multihost.fleet import Fleet, autoil, make_transport
-from tests.multihost.netns import NetnsLan, NetnsUnavailable, available, sweep_stale
-from tests.recipe.test_fleet import FLEET
+from tests.multihost.netns import NetnsLan
+from tests.recipe.test_fleet import FLEET, join_args
 
 HOSTS = ("router", "store", "cells-a", "cells-b", "cells-c")
 """The services host is "store": store, success service, learner and the conductor."""
@@ -30,18 +30,7 @@ the others under the shared actor one."""
 
 @pytest.fixture
 def lan5() -> Iterator[NetnsLan]:
-    why = available()
-    if why:
-        pytest.skip(f"multi-host test {why}")
-    sweep_stale()
-    try:
-        net = NetnsLan.create(HOSTS)
-    except NetnsUnavailable as exc:
-        pytest.skip(f"multi-host test: cannot make network namespaces here: {exc}")
-    try:
-        yield net
-    finally:
-        net.destroy()
+    yield from namespace_lan(HOSTS)
 
 
 def _reported(fleet: Fleet, cell: str) -> set[str]:
@@ -103,16 +92,7 @@ def test_fleet_recipe_across_hosts_with_a_cut_link_and_a_killed_cell(
                 cell,
                 lan5[host],
                 autoil(
-                    "actor",
-                    "--join",
-                    "--cell",
-                    cell,
-                    "--env",
-                    "Lift",
-                    "--config",
-                    str(FLEET),
-                    "--spool",
-                    str(tmp_path / f"spool-{cell}"),
+                    *join_args(cell, FLEET, tmp_path / f"spool-{cell}"),
                     *t.cell_flags(cell),
                     *(verify if tls else []),
                 ),
@@ -121,11 +101,9 @@ def test_fleet_recipe_across_hosts_with_a_cut_link_and_a_killed_cell(
             fleet.wait_for(cell, "joining the recipe", 180)
         fleet.wait_for("cell-b", "running trial eval-", 400)
         lan5["cells-b"].cut()
-        cut_at = time.monotonic()
         fleet.wait_for("cell-c", "running trial eval-", 400)
         fleet.procs["cell-c"].send_signal(signal.SIGKILL)
-        fleet.wait_for("run", "cell-b's lease expired", 120)
-        time.sleep(max(0.0, 15 - (time.monotonic() - cut_at)))  # a cut longer than the lease
+        fleet.wait_for("run", "cell-b's lease expired", 120)  # the cut outlasted the lease
         lan5["cells-b"].restore()
         assert run.wait(timeout=600) == 0, fleet.tail("run", 6000)
         rep = json.loads((out / "report.json").read_text())

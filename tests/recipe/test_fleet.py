@@ -18,8 +18,6 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
-
 from tests.conftest import REPO, Procs
 
 FLEET = REPO / "tests" / "recipe" / "tiny_fleet.toml"
@@ -75,9 +73,9 @@ def fleet_services(procs: Procs, tmp: Path, endpoint: str, config: Path = FLEET)
     return root
 
 
-def join(tmp: Path, cell: str, endpoint: str, config: Path = FLEET, name: str = "") -> Logged:
-    return Logged(
-        tmp / f"{name or cell}.log",
+def join_args(cell: str, config: Path, spool: Path) -> list[str]:
+    """``autoil actor --join`` for ``cell`` (bus flags to add)."""
+    return [
         "actor",
         "--join",
         "--cell",
@@ -87,9 +85,14 @@ def join(tmp: Path, cell: str, endpoint: str, config: Path = FLEET, name: str = 
         "--config",
         str(config),
         "--spool",
-        str(tmp / f"spool-{name or cell}"),
-        "--connect",
-        endpoint,
+        str(spool),
+    ]
+
+
+def join(tmp: Path, cell: str, endpoint: str, config: Path = FLEET, name: str = "") -> Logged:
+    spool = tmp / f"spool-{name or cell}"
+    return Logged(
+        tmp / f"{name or cell}.log", *join_args(cell, config, spool), "--connect", endpoint
     )
 
 
@@ -178,15 +181,18 @@ def test_a_fleet_recipe_runs_on_cells_that_join_and_survives_a_killed_cell(
     assert not missing, missing
 
 
-@pytest.mark.parametrize("cells", ["fleet"])
-def test_fleet_cells_without_connect_say_how_to_join(tmp_path: Path, cells: str) -> None:
-    """An embedded fleet run (no --connect) starts its services and prints the command that adds
-    a cell; with no cell it keeps saying so (it does not start local cells behind the user's
-    back)."""
-    run = Logged(tmp_path / "run.log", "run", str(FLEET), "--out", str(tmp_path / "run"))
+def test_fleet_cells_without_connect_say_how_to_join(tmp_path: Path) -> None:
+    """``--cells fleet`` on a config of local cells: the embedded run starts its services and
+    prints the command that adds a cell; with no cell it keeps saying so (it starts no local
+    cells behind the user's back)."""
+    local = tmp_path / "local.toml"
+    local.write_text(FLEET.read_text().replace('cells = "fleet"', 'cells = "local"'))
+    run = Logged(
+        tmp_path / "run.log", "run", str(local), "--out", str(tmp_path / "run"), "--cells", "fleet"
+    )
     try:
         run.wait_for("actor --join --cell CELL --env Lift", 120)
         run.wait_for("human: 4 trials for the fleet's cells (none yet)", 60)
-        assert not (tmp_path / "run" / "logs" / "human-cell-0.log").exists()
+        assert not list((tmp_path / "run" / "logs").glob("human-cell-*.log"))
     finally:
         run.stop()
