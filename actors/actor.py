@@ -273,6 +273,10 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
             "actor.allow_unsigned_checkpoints",
             log,
         )
+    if cfg.join:  # a clash of cell ids is refused before the simulator is built
+        from actors.join import say_hello
+
+        say_hello(bus, cfg)
     hb = Heartbeat(bus, state="starting")
     send_status = bus.publisher(bus.keys.cell_status(cfg.cell), best_effort=True)
     with hb.busy("starting", STARTUP_MAX_S):

@@ -56,11 +56,41 @@ def cpu_model() -> str:
     return (platform.processor() or platform.machine())[:200]
 
 
+INSTANCE = f"{os.getpid()}-{secrets.token_hex(4)}"
+"""This process's instance id: two processes under one cell id are told apart by it."""
+
+
+def say_hello(bus: Any, cfg: Any) -> None:
+    """Before the simulator is built (seconds): a recipe running on the bus refuses a second
+    process under a cell id in use now, not after the build (ConfigError); no recipe yet is
+    fine (the cell waits for one once it is built)."""
+    offer = CellOffer(
+        cell=cfg.cell,
+        instance=INSTANCE,
+        task=cfg.task,
+        action_space=cfg.action_space,
+        policies=(),
+        host=platform.node()[:200],
+        cpu=cpu_model(),
+    )
+    try:
+        reply = bus.query(
+            bus.keys.recipe_lease(cfg.cell),
+            LeaseRequest(offer=offer, hello=True),
+            LeaseReply,
+            timeout_s=3.0,
+        )
+    except BusError:
+        return
+    if reply.refused:
+        raise ConfigError(f"{cfg.cell}: the recipe refused this cell: {reply.reason}")
+
+
 def make_offer(cfg: Any, cell: Any) -> CellOffer:
     """What this cell can run, from its config and its built simulator."""
     return CellOffer(
         cell=cfg.cell,
-        instance=f"{os.getpid()}-{secrets.token_hex(4)}",
+        instance=INSTANCE,
         task=cfg.task,
         action_space=cell.action_space,
         obs_keys=tuple(sorted(cell.obs_spec)),

@@ -119,7 +119,10 @@ class Dispatcher:
             if c is None:
                 c = self.cells[o.cell] = _Cell(o, now)
                 self.events.append(f"cell {o.cell} joined ({o.host or '?'}, {o.cpu or '?'})")
-            c.offer, c.seen = o, now
+            c.seen = now
+            if req.hello:  # it may join; its real offer comes once its simulator is built
+                return LeaseReply(wait_s=0.0, reason="welcome")
+            c.offer = o
             if req.finished:
                 self._finished(c, req, now)
             held = self.trials.get(c.trial)

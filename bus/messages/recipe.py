@@ -79,6 +79,9 @@ class LeaseRequest:
     offer: CellOffer
     finished: str = ""
     episode_id: str = ""
+    hello: bool = False
+    """Only check that the cell may join (its id not in use by another running process): sent
+    before the cell builds its simulator, so a clash is refused at once; no trial is leased."""
     failed: str = ""
     """Why the cell could not run ``finished`` (e.g. its checkpoint does not fit the cell): the
     trial goes back to the queue and the cell gets no more of its kind."""

@@ -225,6 +225,8 @@ SAMPLES: tuple = (
         ),
         finished="eval-0-100000",
         episode_id="ep-0001",
+        hello=False,
+        failed="",
     ),
     m.LeaseReply(
         trial=m.Trial(

@@ -170,6 +170,23 @@ def test_a_second_process_under_one_cell_id_is_refused_until_the_first_is_gone(
     assert d.trials["eval-0-100"].instance == "222-b"
 
 
+def test_a_hello_checks_the_id_and_leases_nothing(d: Dispatcher) -> None:
+    d.open_stage("eval-0", _trials(1), lambda _o, _t: "")
+    first = _offer("cell-a", "111-a")
+    assert _ask(d, first).trial.seed == 100
+    twin = d._on_request(
+        _Bus.keys.recipe_lease("cell-a"),
+        LeaseRequest(offer=_offer("cell-a", "222-b", policies=()), hello=True),
+    )
+    assert twin.refused
+    other = d._on_request(
+        _Bus.keys.recipe_lease("cell-b"),
+        LeaseRequest(offer=_offer("cell-b", policies=()), hello=True),
+    )
+    assert not other.refused and other.trial is None
+    assert d.cells["cell-b"].trial == "" and d.trials["eval-0-100"].cell == "cell-a"
+
+
 def test_an_incompatible_cell_gets_nothing_and_is_told_why(d: Dispatcher) -> None:
     d.open_stage("eval-0", _trials(1), lambda o, _t: "" if o.task == "Lift" else f"task {o.task}")
     can = _offer("cell-can", task="Can")

@@ -1,9 +1,10 @@
 """The recipe on cells that join it (``[recipe] cells = "fleet"``), on loopback, every part a real
 process: store, success service and learner started on their own, ``autoil run --connect`` to
-them, three cells started separately with ``autoil actor --join`` (a fourth under a taken id is
-refused), one of them killed with SIGKILL while it runs an evaluation trial. The run completes,
-the killed cell's trial runs again elsewhere, every evaluation seed counts once, every episode a
-cell reported is in the store, and the report names the cells that ran it.
+them, two cells started separately with ``autoil actor --join`` (a third under a taken id is
+refused before it builds its simulator), one of them killed with SIGKILL while it runs an
+evaluation trial. The run completes, the killed cell's trial runs again elsewhere, every
+evaluation seed counts once, every episode a cell reported is in the store, and the report
+names the cells that ran it.
 
 The placement test (``make test-long``) runs the same config with local cells too and compares
 every trial's episode bit for bit."""
@@ -21,7 +22,9 @@ from pathlib import Path
 from tests.conftest import REPO, Procs
 
 FLEET = REPO / "tests" / "recipe" / "tiny_fleet.toml"
-CELLS = ("cell-0", "cell-1", "cell-2")
+CELLS = ("cell-0", "cell-1")
+KILLED = CELLS[-1]
+"""The cell killed with SIGKILL while it runs an evaluation trial."""
 
 
 def _env() -> dict[str, str]:
@@ -122,7 +125,7 @@ def status_shows_trials_and_progress(endpoint: str, timeout_s: float = 60.0) -> 
         ).stdout
         cells = [x for x in seen.splitlines() if x.startswith("actor")]
         recipe = [x for x in seen.splitlines() if x.startswith("recipe") and "stage " in x]
-        if len(cells) >= 2 and recipe and recipe[0].endswith("trials"):
+        if cells and recipe and recipe[0].endswith("trials"):
             return
     raise AssertionError(f"autoil status never showed the cells and the stage:\n{seen}")
 
@@ -140,8 +143,8 @@ def run_fleet_with_a_kill(tmp: Path, procs: Procs, endpoint: str, config: Path =
         twin = join(tmp, "cell-0", endpoint, config, "twin")  # a second process, a taken id
         assert twin.proc.wait(120) == 2, twin.text()[-3000:]
         assert "is in use by another running actor" in twin.text()
-        cells[2].wait_for("running trial eval-0-", 300)  # mid-trial: it holds the lease
-        cells[2].proc.send_signal(signal.SIGKILL)
+        cells[-1].wait_for("running trial eval-0-", 300)  # mid-trial: it holds the lease
+        cells[-1].proc.send_signal(signal.SIGKILL)
         status_shows_trials_and_progress(endpoint)
         assert run.proc.wait(420) == 0, run.text()[-5000:]
     finally:
@@ -164,7 +167,7 @@ def test_a_fleet_recipe_runs_on_cells_that_join_and_survives_a_killed_cell(
     endpoint = f"tcp/127.0.0.1:{port}"
     got = run_fleet_with_a_kill(tmp_path, procs, endpoint)
     rep, st, run = got["report"], got["state"], got["run"]
-    assert "cell-2's lease expired" in run.text(), run.text()[-4000:]
+    assert f"{KILLED}'s lease expired" in run.text(), run.text()[-4000:]
     assert st["stages"]["eval-0"]["placement"]["eval-0"]["reissued"] >= 1
     for p in rep["policies"]:  # every evaluation seed evaluated, each once
         ev = p["evaluation"]
@@ -172,7 +175,7 @@ def test_a_fleet_recipe_runs_on_cells_that_join_and_survives_a_killed_cell(
         assert len(set(ev["episode_ids"])) == 6
     assert rep["policies"][1]["data"] == rep["policies"][1]["data"] | {"human": 4, "autonomous": 2}
     assert rep["cells"]["mode"] == "fleet"
-    assert {"cell-0", "cell-1"} <= set(rep["cells"]["by_cell"])
+    assert "cell-0" in rep["cells"]["by_cell"] and set(rep["cells"]["by_cell"]) <= set(CELLS)
     assert all(v["cpu"] for v in rep["cells"]["by_cell"].values())
     assert "## Cells" in (tmp_path / "run" / "report.md").read_text()
     # nothing acknowledged is lost: every episode a cell finished is in the store

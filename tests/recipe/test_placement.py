@@ -1,5 +1,5 @@
 """Results do not depend on where a trial ran: one config (tests/recipe/tiny_fleet.toml) run on
-the two embedded local cells and on three fleet cells that join it, one of them killed in the
+the two embedded local cells and on two fleet cells that join it, one of them killed in the
 middle of an evaluation trial, gives the same episodes trial for trial: every human
 demonstration, autonomous rollout and evaluation trial has the same actions and simulator states,
 bit for bit (so the same successes, the same trained policies and the same report), on one
@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 
 from tests.conftest import Procs
-from tests.recipe.test_fleet import FLEET, Logged, run_fleet_with_a_kill
+from tests.recipe.test_fleet import FLEET, KILLED, Logged, run_fleet_with_a_kill
 
 
 def trials_of(root: Path) -> dict[tuple[str, int, int], tuple[Any, ...]]:
@@ -51,7 +51,7 @@ def test_per_trial_outcomes_do_not_depend_on_placement(
     fleet_dir = tmp_path / "fleet"
     fleet_dir.mkdir()
     got = run_fleet_with_a_kill(fleet_dir, procs, f"tcp/127.0.0.1:{port}")
-    assert "cell-2's lease expired" in got["run"].text()
+    assert f"{KILLED}'s lease expired" in got["run"].text()
 
     a, b = trials_of(tmp_path / "local" / "store"), trials_of(got["root"])
     assert sorted(a) == sorted(b)
