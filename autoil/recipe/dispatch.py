@@ -26,6 +26,10 @@ from bus.liveness import Heartbeat
 from bus.messages import CellOffer, LeaseReply, LeaseRequest, Trial
 from bus.messages import Heartbeat as HeartbeatMsg
 
+TOKEN_GRACE_S = 2.5
+"""After a cell's liveliness token vanished (its process died, or Zenoh dropped its cut-off
+session), its trials go back once no heartbeat of it came for this long: a twin process under
+the same id that exits drops the shared token too, and the live one's heartbeats keep its own."""
 GONE_S = 5.0
 """See ``Dispatcher.gone_s``: a restarted cell (the simulator takes ~10 s to build) is taken."""
 
@@ -44,6 +48,8 @@ class _Cell:
     barred: dict[tuple[str, str], str] = field(default_factory=dict)
     """(checkpoint policy, version) it gave back -> why."""
     finished: int = 0
+    token_lost: float | None = None
+    """When its liveliness token vanished (None: it holds one, or never did)."""
 
 
 @dataclass
@@ -88,6 +94,7 @@ class Dispatcher:
         self.hb = Heartbeat(bus, state="between-stages") if heartbeat else None
         bus.queryable(bus.keys.recipe_lease_all(), LeaseRequest, self._on_request)
         bus.subscribe(bus.keys.heartbeats_of("actor"), HeartbeatMsg, self._on_heartbeat)
+        bus.on_liveliness(self._on_token)
 
     # -- the bus side (Zenoh's threads) ----------------------------------------------------------
     def _on_request(self, key: str, req: LeaseRequest | None) -> LeaseReply:
@@ -194,6 +201,14 @@ class Dispatcher:
                 ):
                     t.renewed = now
 
+    def _on_token(self, role: str, node: str, up: bool) -> None:
+        if role != "actor":
+            return
+        with self._lock:
+            c = self.cells.get(node)
+            if c is not None:
+                c.token_lost = None if up else time.monotonic()
+
     # -- the run loop's side ---------------------------------------------------------------------
     def _requeue(self, t: _Trial, why: str) -> None:
         """Back at the head of the queue (the caller holds the lock)."""
@@ -240,6 +255,11 @@ class Dispatcher:
                 self._release(t)
                 t.state, t.committed_by = "done", cell
                 self.left -= 1
+            for c in self.cells.values():  # a process gone: no need to wait out its lease
+                lost = c.token_lost
+                if lost is not None and now - lost > TOKEN_GRACE_S and c.seen < lost:
+                    c.token_lost = None
+                    self._lose_cell(c, now, "is gone (its liveliness token dropped)")
             stale = [
                 self.trials[tid]
                 for held in self.active.values()

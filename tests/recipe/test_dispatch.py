@@ -27,6 +27,9 @@ class _Bus:
     def subscribe(self, *_a, **_k) -> None:
         pass
 
+    def on_liveliness(self, *_a, **_k) -> None:
+        pass
+
 
 def _offer(cell: str, instance: str = "", **kw) -> CellOffer:
     base = dict(
@@ -137,6 +140,28 @@ def test_a_heartbeat_of_another_instance_or_trial_renews_nothing(d: Dispatcher) 
         d.tick({})
         time.sleep(0.05)
     assert d.trials["eval-0-100"].state == "pending"
+
+
+def test_a_cell_whose_token_drops_loses_its_trial_before_the_lease_ends(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import autoil.recipe.dispatch as dispatch
+
+    monkeypatch.setattr(dispatch, "TOKEN_GRACE_S", 0.2)
+    d = Dispatcher(_Bus(), lease_s=60.0, say=lambda _s: None, heartbeat=False)
+    d.open_stage("eval-0", _trials(2), lambda _o, _t: "")
+    a, b = _offer("cell-a"), _offer("cell-b")
+    _ask(d, a), _ask(d, b)
+    d._on_token("actor", "cell-a", False)  # a died
+    d._on_token("actor", "cell-b", False)  # b's twin exited; b itself beats on
+    deadline = time.monotonic() + 0.6
+    while time.monotonic() < deadline:
+        _beat(d, b, "eval-0-101")
+        d.tick({})
+        time.sleep(0.05)
+    assert d.trials["eval-0-100"].state == "pending"  # well before the 60 s lease
+    assert d.trials["eval-0-101"].state == "leased"
+    assert any("cell-a is gone" in e for e in d.take_events())
 
 
 def test_a_finished_trial_waits_for_its_commit_while_its_cell_lives(d: Dispatcher) -> None:

@@ -27,6 +27,11 @@ KILLED = CELLS[-1]
 """The cell killed with SIGKILL while it runs an evaluation trial."""
 
 
+def lost_trial(run_log: str, cell: str) -> bool:
+    """Did the conductor put back ``cell``'s trial (its token gone, or its lease expired)?"""
+    return f"{cell} is gone" in run_log or f"{cell}'s lease expired" in run_log
+
+
 def _env() -> dict[str, str]:
     return dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(REPO), MUJOCO_GL="egl")
 
@@ -167,7 +172,7 @@ def test_a_fleet_recipe_runs_on_cells_that_join_and_survives_a_killed_cell(
     endpoint = f"tcp/127.0.0.1:{port}"
     got = run_fleet_with_a_kill(tmp_path, procs, endpoint)
     rep, st, run = got["report"], got["state"], got["run"]
-    assert f"{KILLED}'s lease expired" in run.text(), run.text()[-4000:]
+    assert lost_trial(run.text(), KILLED), run.text()[-4000:]
     assert st["stages"]["eval-0"]["placement"]["eval-0"]["reissued"] >= 1
     for p in rep["policies"]:  # every evaluation seed evaluated, each once
         ev = p["evaluation"]

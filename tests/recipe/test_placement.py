@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 
 from tests.conftest import Procs
-from tests.recipe.test_fleet import FLEET, KILLED, Logged, run_fleet_with_a_kill
+from tests.recipe.test_fleet import FLEET, KILLED, Logged, lost_trial, run_fleet_with_a_kill
 
 
 def trials_of(root: Path) -> dict[tuple[str, int, int], tuple[Any, ...]]:
@@ -51,7 +51,7 @@ def test_per_trial_outcomes_do_not_depend_on_placement(
     fleet_dir = tmp_path / "fleet"
     fleet_dir.mkdir()
     got = run_fleet_with_a_kill(fleet_dir, procs, f"tcp/127.0.0.1:{port}")
-    assert f"{KILLED}'s lease expired" in got["run"].text()
+    assert lost_trial(got["run"].text(), KILLED)
 
     a, b = trials_of(tmp_path / "local" / "store"), trials_of(got["root"])
     assert sorted(a) == sorted(b)
