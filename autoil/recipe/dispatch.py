@@ -294,6 +294,16 @@ class Dispatcher:
         with self._lock:
             return sorted(c for c, x in self.cells.items() if now - x.seen < limit)
 
+    def refusals(self) -> dict[str, str]:
+        """{live cell: why it got no trial when it last asked} of the cells that got none."""
+        now = time.monotonic()
+        with self._lock:
+            return {
+                k: c.refused
+                for k, c in sorted(self.cells.items())
+                if c.refused and now - c.seen < self.lease_s
+            }
+
     def placement(self) -> dict[str, dict[str, Any]]:
         """{cell: {trials it committed first, host, cpu}} of the current stage."""
         with self._lock:

@@ -152,11 +152,20 @@ def run_stage(
         for event in d.take_events():
             say(f"  {stage}: {event}")
         now = time.monotonic()
-        if not d.live_cells() and now - hint > NO_CELLS_HINT_S:
+        live = d.live_cells()
+        if now - hint > NO_CELLS_HINT_S and (not live or set(d.refusals()) == set(live)):
             hint = now
+            refused = d.refusals()
             say(
-                f"  {stage}: no cell has joined; start one with: autoil actor --join --cell "
-                f"CELL --env {c.recipe.task} --config {c.config_path} --connect {c.endpoint}"
+                f"  {stage}: no cell can run its trials ("
+                + "; ".join(f"{k}: {v}" for k, v in refused.items())
+                + ")"
+                if refused
+                else f"  {stage}: no cell has joined"
+            )
+            say(
+                f"  {stage}: start one with: autoil actor --join --cell CELL --env "
+                f"{c.recipe.task} --config {c.config_path} --connect {c.endpoint}"
             )
         if left and now - last > 10:
             last = now

@@ -218,6 +218,7 @@ def test_an_incompatible_cell_gets_nothing_and_is_told_why(d: Dispatcher) -> Non
     reply = _ask(d, can)
     assert reply.trial is None and reply.reason == "task Can"
     assert any("cell-can gets no trials of eval-0: task Can" in e for e in d.take_events())
+    assert d.refusals() == {"cell-can": "task Can"}  # what the stage repeats while it waits
     assert _ask(d, _offer("cell-lift")).trial is not None
 
 
