@@ -153,8 +153,9 @@ class _Policies:
                     return None, ""
         finally:
             follower.stop()
-        while len(self.loaded) >= POLICY_CACHE + 1:  # + the scripted one
-            self.loaded.pop(next(k for k in self.loaded if k[0] != "scripted"))
+        checkpoints = [k for k in self.loaded if k[0] != "scripted"]
+        for old in checkpoints[: max(0, len(checkpoints) - POLICY_CACHE + 1)]:
+            del self.loaded[old]  # the oldest first
         self.loaded[key] = latest[1]
         return latest[1], ""
 

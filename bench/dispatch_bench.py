@@ -136,7 +136,7 @@ def run_stage(
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     bus = Bus(BusConfig(listen=(endpoint,)), "recipe", "recipe-bench")
-    d = Dispatcher(bus, lease_s=lease_s, say=lambda _s: None)
+    d = Dispatcher(bus, lease_s=lease_s)
     trials = [
         Trial(
             trial_id=f"eval-0-{100_000 + i}",

@@ -32,7 +32,7 @@ def first_per_trial(rows: Iterable[R]) -> list[R]:
     return split_duplicates(rows)[0]
 
 
-def trial_order_key(row: Any) -> tuple[int, int, str]:
+def trial_order_key(row: Any) -> tuple[int, int]:
     """Leased trials by seed, others by their place in commit order afterwards (stable sort):
     where a fleet ran them must not change which ones come first."""
-    return (0, int(row.seed or 0), "") if getattr(row, "trial", "") else (1, 0, "")
+    return (0, int(row.seed or 0)) if getattr(row, "trial", "") else (1, 0)

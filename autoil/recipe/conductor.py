@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
-import signal
 import threading
 import time
 from collections.abc import Callable
@@ -19,7 +18,6 @@ from autoil.recipe.config import (
     RecipeConfig,
     RecipeError,
     RunState,
-    batch_reset_seed0,
     check_algorithm_b,
 )
 from autoil.recipe.keys import copy_run, fork, snapshots_owed, stage_keys
@@ -299,7 +297,7 @@ class Conductor:
         if self.recipe.cells == "fleet":
             from autoil.recipe.dispatch import Dispatcher
 
-            self.dispatcher = Dispatcher(self.bus, lease_s=self.recipe.lease_s, say=say)
+            self.dispatcher = Dispatcher(self.bus, lease_s=self.recipe.lease_s)
             for w in self.warnings:
                 say(f"warning: {w}")
             say(
@@ -459,9 +457,12 @@ class Conductor:
             say(f"snapshot after {stage}: {dst}")
 
     # -- for the stages --------------------------------------------------------------------------
-    def rows(self, collection: str | None = "", **query: Any) -> list[Any]:
+    def rows(
+        self, collection: str | None = "", *, duplicates: bool = False, **query: Any
+    ) -> list[Any]:
         """The run's index rows matching ``query`` (``EpisodeQuery`` fields) of ``collection``
-        (``EpisodeRow.collection``; "" the ordinary collections; None every one)."""
+        (``EpisodeRow.collection``; "" the ordinary collections; None every one), in commit
+        order; a trial committed twice once (its first row) unless ``duplicates``."""
         from bus.messages import EpisodeQuery
         from episodes.store_client import list_episodes
         from episodes.trials import first_per_trial
@@ -469,7 +470,8 @@ class Conductor:
         rows = list_episodes(
             self.bus, EpisodeQuery(task=self.recipe.task, run_id=self.state.run_id, **query)
         )
-        rows = first_per_trial(rows)  # a trial that committed twice counts once
+        if not duplicates:
+            rows = first_per_trial(rows)  # a trial that committed twice counts once
         return rows if collection is None else [x for x in rows if x.collection == collection]
 
     def experiment_of(self, rnd: int) -> Any:
@@ -537,133 +539,28 @@ class Conductor:
                 collection=collection,
             )
             return
-        from actors.sim.variants import parse_variant
+        from autoil.recipe import local
 
-        var = parse_variant(variant)
-        mass = {k: v for k, v in var.items() if k != "object_xy_scale"}
-        cell_variant = variant if not resets else ",".join(f"{k}={v:g}" for k, v in mass.items())
-        if policy == "learned" and version_round < 0:
-            raise ValueError("run_cells: a learned policy needs version_round")
-        stage_dir = self.out / "stages" / stage
-        stage_dir.mkdir(parents=True, exist_ok=True)
-        names: list[str] = []
-        if resets:
-            # fresh rho_0 seeds per stage and attempt (config.seed_ranges owns the layout)
-            counter = stage_dir / f"attempts-batch-{batch}"
-            attempt = int(counter.read_text()) if counter.exists() else 0
-            counter.write_text(str(attempt + 1))
-            seed0 = batch_reset_seed0(rnd, stage.startswith("human"), batch, attempt)
-            extra = []
-            if "object_xy_scale" in var:  # rho'_0 for every draw
-                extra += [
-                    "--set",
-                    f"reset.variant_scale={var['object_xy_scale']}",
-                    "--set",
-                    "reset.variant_fraction=1.0",
-                ]
-            if explicit_ids:  # only these initial states (failure-guided collection)
-                ids = ",".join(f'"{x}"' for x in explicit_ids)
-                extra += [
-                    "--set",
-                    f"reset.explicit_episode_ids=[{ids}]",
-                    "--set",
-                    "reset.explicit_fraction=1.0",
-                    "--set",
-                    f"reset.explicit_by_operator={str(by_operator).lower()}",
-                ]
-            self.procs.start(
-                f"reset-{stage}",
-                "reset",
-                *self.bus_flags("reset"),
-                "--config",
-                str(self.config_path),
-                "--accounting",
-                str(stage_dir / "reset_accounting.json"),
-                "--set",
-                f"reset.seed0={seed0}",
-                "--set",
-                f'reset.task="{self.recipe.task}"',
-                *extra,
-                wait_for="serving",
-            )
-            names.append(f"reset-{stage}")
-        cells = []
-        for k, n in enumerate(counts):
-            if n <= 0:
-                continue
-            name = f"{stage}-cell-{k}"
-            args = [
-                "actor",
-                "--cell",
-                f"cell-{k}",
-                "--env",
-                self.recipe.task,
-                "--policy",
-                policy,
-                "--episodes",
-                str(n),
-                "--seed",
-                str(seeds[k]),
-                "--config",
-                str(self.config_path),
-                "--spool",
-                str(self.out / "spool" / f"cell-{k}"),
-                "--set",
-                f'actor.run_id="{self.state.run_id}"',
-                "--set",
-                f"actor.round={rnd}",
-                "--set",
-                f'actor.source="{source}"',
-                "--set",
-                f"actor.quality={self.recipe.demo_quality}",
-                *self.bus_flags("actor", f"cell-{k}"),
-            ]
-            if horizon:
-                args += ["--set", f"actor.horizon={horizon}"]
-            if success_rule:
-                args += ["--set", f'actor.success_rule="{success_rule}"']
-            if cell_variant:
-                args += ["--set", f'actor.variant="{cell_variant}"']
-            if collection:
-                args += ["--set", f'actor.collection="{collection}"']
-            if policy == "learned":
-                args += [
-                    "--checkpoint-policy",
-                    self.policy_of(version_round),
-                    "--checkpoint-version",
-                    version,
-                ]
-                if self.public_key is not None:
-                    args += ["--set", f'actor.checkpoint_public_key="{self.public_key}"']
-            if resets:
-                args += ["--follow-resets", "--reset-fail-prob", str(self.recipe.reset_fail_prob)]
-            if self.telemetry:
-                args += ["--telemetry"]
-            self.procs.start(name, *args, death_signal=signal.SIGKILL)
-            cells.append(name)
-        deadline = time.monotonic() + self.recipe.stage_timeout_s
-        last = 0.0
-        try:
-            while any(self.procs.running[c].poll() is None for c in cells):
-                self.procs.check(self.services + names)
-                if time.monotonic() > deadline:
-                    raise RecipeError(
-                        f"stage {stage} ran past recipe.stage_timeout_s; logs in {self.procs.logs}"
-                    )
-                if time.monotonic() - last > 10:
-                    last = time.monotonic()
-                    with contextlib.suppress(BusError):
-                        say(f"  {stage}: {progress()}")
-                time.sleep(0.5)
-            for c in cells:
-                code = self.procs.stop(c)
-                if code != 0:
-                    raise self.procs.failure(c, code)
-        finally:
-            for c in cells:
-                self.procs.stop(c)
-            for n in names:
-                self.procs.stop(n)
+        local.run_stage(
+            self,
+            stage,
+            rnd,
+            policy,
+            counts,
+            progress,
+            source=source,
+            seeds=seeds,
+            version=version,
+            version_round=version_round,
+            resets=resets,
+            horizon=horizon,
+            success_rule=success_rule,
+            batch=batch,
+            variant=variant,
+            collection=collection,
+            explicit_ids=explicit_ids,
+            by_operator=by_operator,
+        )
 
     def wait_committed(
         self, count: Callable[[], int], want: int, what: str, timeout_s: float = 60.0

@@ -37,8 +37,11 @@ class StageContext(Protocol):
     train_progress: dict[str, float]
     """The newest learner ``train`` telemetry (step, loss, samples/s; ``_at``: when)."""
 
-    def rows(self, collection: str | None = "", **query: Any) -> list[Any]:
-        """The run's index rows matching ``query`` (``EpisodeQuery`` fields)."""
+    def rows(
+        self, collection: str | None = "", *, duplicates: bool = False, **query: Any
+    ) -> list[Any]:
+        """The run's index rows matching ``query`` (``EpisodeQuery`` fields); a trial committed
+        twice once unless ``duplicates``."""
         ...
 
     def experiment_of(self, rnd: int) -> Any:

@@ -71,10 +71,11 @@ class Dispatcher:
         bus: Any,
         *,
         lease_s: float = 30.0,
-        say: Callable[[str], None] = print,
         heartbeat: bool = True,
+        clock: Callable[[], float] = time.monotonic,
     ):
-        self.bus, self.lease_s, self.say = bus, float(lease_s), say
+        """``clock``: seconds, monotonic (tests pass their own)."""
+        self.bus, self.lease_s, self.clock = bus, float(lease_s), clock
         self.gone_s = min(self.lease_s, GONE_S)
         """A cell id's process counts as gone once silent this long (it heartbeats every
         second): a second process under its id is refused before, takes over after."""
@@ -105,7 +106,7 @@ class Dispatcher:
                 f"a lease request on {key[:200]} names cell {req.offer.cell!r}: a cell asks "
                 "on its own key"
             )
-        now = time.monotonic()
+        now = self.clock()
         with self._lock:
             self.stats["requests"] += 1
             o = req.offer
@@ -121,7 +122,7 @@ class Dispatcher:
                             f"{now - c.seen:.0f} s ago): give each cell its own --cell"
                         ),
                     )
-                self._lose_cell(c, now, f"replaced by a new process ({o.instance})")
+                self._lose_cell(c, f"replaced by a new process ({o.instance})")
                 c = None
             if c is None:
                 c = self.cells[o.cell] = _Cell(o, now)
@@ -184,7 +185,7 @@ class Dispatcher:
         c.finished += 1
 
     def _on_heartbeat(self, key: str, msg: HeartbeatMsg) -> None:
-        now = time.monotonic()
+        now = self.clock()
         with self._lock:
             c = self.cells.get(msg.node_id)
             if c is None or msg.info.get("instance") != c.offer.instance:
@@ -207,7 +208,7 @@ class Dispatcher:
         with self._lock:
             c = self.cells.get(node)
             if c is not None:
-                c.token_lost = None if up else time.monotonic()
+                c.token_lost = None if up else self.clock()
 
     # -- the run loop's side ---------------------------------------------------------------------
     def _requeue(self, t: _Trial, why: str) -> None:
@@ -225,7 +226,7 @@ class Dispatcher:
         if cell is not None and cell.trial == t.trial.trial_id:
             cell.trial = ""
 
-    def _lose_cell(self, c: _Cell, now: float, why: str) -> None:
+    def _lose_cell(self, c: _Cell, why: str) -> None:
         for tid in sorted(self.active.get(c.offer.cell, ())):
             t = self.trials[tid]
             if t.instance == c.offer.instance:
@@ -244,7 +245,7 @@ class Dispatcher:
     def tick(self, committed: Mapping[str, str]) -> int:
         """Mark ``committed`` ({trial id: cell that committed it first}) done and expire
         stale leases; returns how many trials are not done."""
-        now = time.monotonic()
+        now = self.clock()
         with self._lock:
             for tid, cell in committed.items():
                 t = self.trials.get(tid)
@@ -259,7 +260,7 @@ class Dispatcher:
                 lost = c.token_lost
                 if lost is not None and now - lost > TOKEN_GRACE_S and c.seen < lost:
                     c.token_lost = None
-                    self._lose_cell(c, now, "is gone (its liveliness token dropped)")
+                    self._lose_cell(c, "is gone (its liveliness token dropped)")
             stale = [
                 self.trials[tid]
                 for held in self.active.values()
@@ -290,13 +291,13 @@ class Dispatcher:
 
     def live_cells(self, within_s: float | None = None) -> list[str]:
         """Cells seen (a request or a heartbeat) within ``within_s`` (default ``lease_s``)."""
-        now, limit = time.monotonic(), self.lease_s if within_s is None else within_s
+        now, limit = self.clock(), self.lease_s if within_s is None else within_s
         with self._lock:
             return sorted(c for c, x in self.cells.items() if now - x.seen < limit)
 
     def refusals(self) -> dict[str, str]:
         """{live cell: why it got no trial when it last asked} of the cells that got none."""
-        now = time.monotonic()
+        now = self.clock()
         with self._lock:
             return {
                 k: c.refused

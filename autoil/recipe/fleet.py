@@ -126,11 +126,7 @@ def run_stage(
     duplicates: list[Any] = []
 
     def committed() -> dict[str, str]:
-        from bus.messages import EpisodeQuery
-        from episodes.store_client import list_episodes
-
-        raw = list_episodes(c.bus, EpisodeQuery(task=c.recipe.task, run_id=c.state.run_id, **query))
-        mine = [x for x in raw if x.trial in ids]
+        mine = [x for x in c.rows(None, duplicates=True, **query) if x.trial in ids]
         firsts, dups = split_duplicates(mine)
         duplicates[:] = dups
         return {x.trial: x.cell for x in firsts}

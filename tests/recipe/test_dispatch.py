@@ -6,7 +6,6 @@ loopback and multi-host tests run the same dispatcher over Zenoh (tests/recipe/t
 
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 from types import SimpleNamespace
 
@@ -72,9 +71,34 @@ def _beat(d: Dispatcher, offer: CellOffer, trial: str = "", state: str = "runnin
     d._on_heartbeat("k", msg)
 
 
+class Clock:
+    """The dispatcher's clock in a test: time passes when the test says so."""
+
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def advance(self, s: float) -> None:
+        self.t += s
+
+
+def _dispatcher(lease_s: float) -> Dispatcher:
+    return Dispatcher(_Bus(), lease_s=lease_s, heartbeat=False, clock=Clock())
+
+
+def _for(d: Dispatcher, seconds: float, each=lambda: None, step: float = 0.05) -> None:
+    """``seconds`` of the dispatcher's time in steps: ``each()``, then a tick."""
+    for _ in range(round(seconds / step)):
+        each()
+        d.tick({})
+        d.clock.advance(step)
+
+
 @pytest.fixture
 def d() -> Dispatcher:
-    return Dispatcher(_Bus(), lease_s=0.5, say=lambda _s: None, heartbeat=False)
+    return _dispatcher(0.5)
 
 
 def test_trials_are_the_seed_blocks_of_the_local_cells() -> None:
@@ -103,11 +127,7 @@ def test_a_lease_renewed_by_heartbeats_survives_and_a_silent_one_runs_again(d: D
     a, b = _offer("cell-a"), _offer("cell-b")
     assert _ask(d, a).trial.seed == 100
     assert _ask(d, b).trial.seed == 101
-    deadline = time.monotonic() + 1.2
-    while time.monotonic() < deadline:  # a keeps beating with its trial, b falls silent
-        _beat(d, a, "eval-0-100")
-        d.tick({})
-        time.sleep(0.05)
+    _for(d, 1.2, lambda: _beat(d, a, "eval-0-100"))  # a keeps beating, b falls silent
     assert d.trials["eval-0-100"].state == "leased"
     assert d.trials["eval-0-101"].state == "pending"
     assert any("cell-b's lease expired" in e for e in d.take_events())
@@ -120,11 +140,7 @@ def test_a_stalled_cell_loses_its_lease(d: Dispatcher) -> None:
     d.open_stage("eval-0", _trials(1), lambda _o, _t: "")
     a = _offer("cell-a")
     _ask(d, a)
-    deadline = time.monotonic() + 1.0
-    while time.monotonic() < deadline:
-        _beat(d, a, "eval-0-100", state="stalled")
-        d.tick({})
-        time.sleep(0.05)
+    _for(d, 1.0, lambda: _beat(d, a, "eval-0-100", state="stalled"))
     assert d.trials["eval-0-100"].state == "pending"
 
 
@@ -133,32 +149,19 @@ def test_a_heartbeat_of_another_instance_or_trial_renews_nothing(d: Dispatcher) 
     a = _offer("cell-a")
     _ask(d, a)
     forged = replace(a, instance="other-1")
-    deadline = time.monotonic() + 1.0
-    while time.monotonic() < deadline:
-        _beat(d, forged, "eval-0-100")
-        _beat(d, a, "eval-0-999")
-        d.tick({})
-        time.sleep(0.05)
+    _for(d, 1.0, lambda: (_beat(d, forged, "eval-0-100"), _beat(d, a, "eval-0-999")))
     assert d.trials["eval-0-100"].state == "pending"
 
 
-def test_a_cell_whose_token_drops_loses_its_trial_before_the_lease_ends(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    import autoil.recipe.dispatch as dispatch
-
-    monkeypatch.setattr(dispatch, "TOKEN_GRACE_S", 0.2)
-    d = Dispatcher(_Bus(), lease_s=60.0, say=lambda _s: None, heartbeat=False)
+def test_a_cell_whose_token_drops_loses_its_trial_before_the_lease_ends() -> None:
+    d = _dispatcher(60.0)
     d.open_stage("eval-0", _trials(2), lambda _o, _t: "")
     a, b = _offer("cell-a"), _offer("cell-b")
     _ask(d, a), _ask(d, b)
+    d.clock.advance(1.0)
     d._on_token("actor", "cell-a", False)  # a died
     d._on_token("actor", "cell-b", False)  # b's twin exited; b itself beats on
-    deadline = time.monotonic() + 0.6
-    while time.monotonic() < deadline:
-        _beat(d, b, "eval-0-101")
-        d.tick({})
-        time.sleep(0.05)
+    _for(d, 3.0, lambda: _beat(d, b, "eval-0-101"))  # past the 2.5 s grace
     assert d.trials["eval-0-100"].state == "pending"  # well before the 60 s lease
     assert d.trials["eval-0-101"].state == "leased"
     assert any("cell-a is gone" in e for e in d.take_events())
@@ -170,13 +173,9 @@ def test_a_finished_trial_waits_for_its_commit_while_its_cell_lives(d: Dispatche
     _ask(d, a)
     _ask(d, a, finished="eval-0-100", episode_id="ep-1")
     assert d.trials["eval-0-100"].state == "delivering"
-    deadline = time.monotonic() + 1.0
-    while time.monotonic() < deadline:  # alive, its spool still sending
-        _beat(d, a)
-        d.tick({})
-        time.sleep(0.05)
+    _for(d, 1.0, lambda: _beat(d, a))  # alive, its spool still sending
     assert d.trials["eval-0-100"].state == "delivering"
-    time.sleep(0.6)  # silent: died before the store acknowledged
+    d.clock.advance(0.6)  # silent: died before the store acknowledged
     d.tick({})
     assert d.trials["eval-0-100"].state == "pending"
 
@@ -189,7 +188,7 @@ def test_a_second_process_under_one_cell_id_is_refused_until_the_first_is_gone(
     assert _ask(d, first).trial.seed == 100
     no = _ask(d, second)
     assert no.refused and "in use by another running actor" in no.reason
-    time.sleep(0.6)  # the first is gone (no request, no heartbeat): the new one takes over
+    d.clock.advance(0.6)  # the first is gone (no request, no heartbeat): the new one takes over
     yes = _ask(d, second)
     assert not yes.refused and yes.trial.seed == 100  # the lost trial, first in the queue
     assert d.trials["eval-0-100"].instance == "222-b"
@@ -219,7 +218,7 @@ def test_an_incompatible_cell_gets_nothing_and_is_told_why(d: Dispatcher) -> Non
     assert reply.trial is None and reply.reason == "task Can"
     assert any("cell-can gets no trials of eval-0: task Can" in e for e in d.take_events())
     assert d.refusals() == {"cell-can": "task Can"}  # what the stage repeats while it waits
-    assert _ask(d, _offer("cell-lift")).trial is not None
+    assert _ask(d, _offer("cell-lift")).trial.seed == 100
 
 
 def test_a_cell_that_gives_a_trial_back_gets_no_more_of_that_checkpoint(d: Dispatcher) -> None:
@@ -235,7 +234,7 @@ def test_a_late_finish_after_the_lease_moved_on_changes_nothing(d: Dispatcher) -
     d.open_stage("eval-0", _trials(1), lambda _o, _t: "")
     a, b = _offer("cell-a"), _offer("cell-b")
     _ask(d, a)
-    time.sleep(0.6)
+    d.clock.advance(0.6)
     d.tick({})
     assert _ask(d, b).trial.seed == 100
     _ask(d, a, finished="eval-0-100", episode_id="ep-late")  # a was only cut off
