@@ -84,6 +84,7 @@ class Deliverer:
         self.backoff_initial_s, self.backoff_max_s = backoff_initial_s, backoff_max_s
         self.idle_poll_s = idle_poll_s
         self._rng = rng or random.Random()
+        self._cells: dict[str, str] = {}
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._idle = threading.Condition()
@@ -187,7 +188,7 @@ class Deliverer:
         seqs, final_seq = self.spool.seqs(episode_id)
         assert final_seq is not None, "pending episodes are sealed"
         self._send_pipelined(episode_id, [seq for seq in seqs if seq != final_seq])
-        key = self.bus.keys.ingest(episode_id, final_seq)
+        key = self._key(episode_id, final_seq)
         payload = self._payload(episode_id, final_seq)
         try:
             pending = self.bus.query_bytes_async(key, payload, IngestAck, self.timeout_s)
@@ -235,6 +236,20 @@ class Deliverer:
         for seq in sorted(set(missing) - {final_seq}):
             self._send(episode_id, seq, final=False)
 
+    def _key(self, episode_id: str, seq: int) -> str:
+        """The ingest key of one chunk: it names the episode's cell (its final chunk's
+        ``meta.cell``, read once per episode), which the store binds the episode to."""
+        cell = self._cells.get(episode_id)
+        if cell is None:
+            _seqs, final_seq = self.spool.seqs(episode_id)
+            assert final_seq is not None, "pending episodes are sealed"
+            meta = codec.decode(self._payload(episode_id, final_seq), EpisodeChunk).meta
+            assert meta is not None, "a final chunk carries the metadata"
+            if len(self._cells) >= 64:  # one episode at a time is delivered: keep a few
+                self._cells.clear()
+            cell = self._cells[episode_id] = meta.cell
+        return self.bus.keys.ingest(cell, episode_id, seq)
+
     def _payload(self, episode_id: str, seq: int) -> bytes:
         """The spooled bytes of one chunk, checked by decoding (unreadable: rejected locally)."""
         data = self.spool.read(episode_id, seq)
@@ -271,7 +286,7 @@ class Deliverer:
                 return
             if len(in_flight) >= self.max_in_flight:
                 settle()
-            key = self.bus.keys.ingest(episode_id, seq)
+            key = self._key(episode_id, seq)
             payload = self._payload(episode_id, seq)
             try:
                 pending = self.bus.query_bytes_async(key, payload, IngestAck, self.timeout_s)
@@ -289,7 +304,7 @@ class Deliverer:
         Raises _EpisodeDone after ``committed`` or ``rejected`` (the spool entry has ended).
         """
         payload = self._payload(episode_id, seq)
-        key = self.bus.keys.ingest(episode_id, seq)
+        key = self._key(episode_id, seq)
         attempt = 0
         while not self._stop.is_set():
             try:

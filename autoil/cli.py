@@ -30,6 +30,11 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ),
     ("router", "bus.router", "run a Zenoh router for a multi-machine fleet"),
     ("status", "autoil.commands.status", "list the processes on the bus and their heartbeats"),
+    (
+        "estop",
+        "autoil.commands.estop_cmd",
+        "engage a robot cell's e-stop, or release it (operator)",
+    ),
     ("store", "replay_store.service", "run the replay store (episodes, tags, checkpoints)"),
     (
         "episodes",

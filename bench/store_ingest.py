@@ -97,7 +97,7 @@ def bench_bus(bus: Bus, episodes: list[Episode], steps_per_chunk: int) -> tuple[
     for ep in episodes:
         chunks = sc.episode_chunks(ep, steps_per_chunk)
         for chunk in chunks[:-1]:
-            assert sc.send_chunk(bus, chunk, 30).status == "stored"
+            assert sc.send_chunk(bus, chunk, 30, cell=ep.meta.cell).status == "stored"
         t_final = time.perf_counter()
         assert sc.send_chunk(bus, chunks[-1], 30).status == "committed"
         latencies.append(time.perf_counter() - t_final)

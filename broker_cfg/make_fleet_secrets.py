@@ -1,22 +1,29 @@
-"""Make the secrets of a secure fleet: a CA, the router's TLS certificate, one password per role,
-and the filled-in router and client configurations.
+"""Make the secrets of a secure fleet: a CA, the router's TLS certificate, one password per role
+and one identity per cell, and the filled-in router and client configurations.
 
     python broker_cfg/make_fleet_secrets.py --out fleet-secrets --host 10.0.0.5 [--host hub.lan] \
-        [--fleet NAME]
+        --cells 4 [--cell arm-7 ...] [--fleet NAME]
+    python broker_cfg/make_fleet_secrets.py --out fleet-secrets --host 10.0.0.5 --cell cell-4
+        # later: add a cell (the others and every password stay as they are)
+    python broker_cfg/make_fleet_secrets.py --out fleet-secrets --host 10.0.0.5 --rotate cell-2
+        # a new password for one cell (or role) only
 
 writes into ``--out``:
 
     ca.pem, ca.key          the fleet CA (keep ca.key off the fleet machines)
     router.pem, router.key  the router's certificate (subjectAltName: every --host) and key
-    users.txt               ``role:password``, one line per role (the router's dictionary)
+    users.txt               ``user:password``: one line per role and one per cell (actor-CELL),
+                            the router's dictionary
     router.json5            broker_cfg/lan-secure-router.json5 with its paths set to --config-dir
                             (and, with --fleet, its access control bound to that one fleet)
     client-ROLE.json5       broker_cfg/lan-secure-client.json5 filled in for each role
-    client-actor-CELL.json5 with --cell CELL: that cell's own identity (user actor-CELL), which
-                            the router lets use only CELL's keys: its reset plans and results,
-                            status, telemetry, robot channels, heartbeat and episode ids
-                            ``CELL-...`` (the store, authenticated, commits an episode only
-                            under an id that begins with its cell id: store.cell_bound_ids)
+    client-actor-CELL.json5 each cell's own identity (user actor-CELL), which the router lets
+                            use only CELL's keys: its reset plans and results, status,
+                            telemetry, robot channels, heartbeat, lease and ingest queries
+                            ``store/ingest/CELL/...`` (the store binds the episode to the key's
+                            cell). There is no shared actor credential: ``--cells N`` (cell-0 ..
+                            cell-N-1) and ``--cell CELL`` name the cells; cells made by an earlier
+                            run are kept (``--remove-cell`` drops one)
     checkpoint-signing.key  the learner's Ed25519 key for checkpoint announcements, and .pub:
     checkpoint-signing.pub  a secure fleet requires signed checkpoints (bus/signing.py)
     roles/ROLE/             what one role's machine or container mounts, and nothing else:
@@ -29,8 +36,10 @@ writes into ``--out``:
 Every file but the certificates is mode 0600 from the moment it is created (folders 0700). Files
 are read at run time from ``--config-dir`` (default: the absolute ``--out`` folder; use
 ``/etc/autoil/zenoh`` when you copy a bundle there).
-Running it again keeps the CA and the existing passwords (new roles get new ones) and re-issues the
-router certificate, so adding a host name is one command. Needs the ``openssl`` command.
+Running it again keeps the CA, the existing cells and passwords (new roles and cells get new ones,
+``--rotate NAME`` gives one user a new one) and re-issues the router certificate, so adding a host
+name or a cell is one command; the router reads users and rules at start, so restart it then
+(clients reconnect by themselves). Needs the ``openssl`` command.
 """
 
 from __future__ import annotations
@@ -47,7 +56,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ROLES = ("actor", "store", "success", "reset", "learner", "operator")
+ROLES = ("store", "success", "reset", "learner", "operator", "viewer")
+"""The service roles (one user each); cells are users ``actor-CELL`` (``--cell``/``--cells``)."""
 TEMPLATE_DIR = "/etc/autoil/zenoh"
 DAYS = 825
 FLEET_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")  # bus/keys.py's check_id
@@ -150,8 +160,8 @@ def make_router_cert(out: Path, hosts: list[str]) -> None:
     ext.unlink()
 
 
-def passwords(out: Path, roles: tuple[str, ...]) -> dict[str, str]:
-    """The role -> password table in ``out/users.txt``: existing lines kept, new roles added."""
+def read_users(out: Path) -> dict[str, str]:
+    """The user -> password table of ``out/users.txt`` (empty when there is none)."""
     table: dict[str, str] = {}
     users = out / "users.txt"
     if users.exists():
@@ -159,9 +169,17 @@ def passwords(out: Path, roles: tuple[str, ...]) -> dict[str, str]:
             if ":" in line:
                 user, pw = line.split(":", 1)
                 table[user] = pw
-    for role in roles:
-        table.setdefault(role, secrets.token_urlsafe(24))
-    _private(users, "".join(f"{u}:{p}\n" for u, p in table.items()))
+    return table
+
+
+def passwords(out: Path, users: tuple[str, ...], rotate: Sequence[str] = ()) -> dict[str, str]:
+    """The user -> password table in ``out/users.txt`` for exactly ``users``: existing passwords
+    kept (but those in ``rotate``), new users get new ones, users not listed are removed."""
+    old = read_users(out)
+    table = {
+        u: old[u] if u in old and u not in rotate else secrets.token_urlsafe(24) for u in users
+    }
+    _private(out / "users.txt", "".join(f"{u}:{p}\n" for u, p in table.items()))
     return table
 
 
@@ -183,7 +201,7 @@ CELL_SCOPED = {  # a key expression of the template's actor rules -> its per-cel
     '"autoil/*/alive/actor/*"': '"autoil/*/alive/actor/{cell}"',
     '"autoil/*/heartbeat/robot-driver/*"': '"autoil/*/heartbeat/robot-driver/{cell}"',
     '"autoil/*/alive/robot-driver/*"': '"autoil/*/alive/robot-driver/{cell}"',
-    '"autoil/*/store/ingest/*/*"': '"autoil/*/store/ingest/{cell}-$*/*"',  # episode ids
+    '"autoil/*/store/ingest/*/*/*"': '"autoil/*/store/ingest/{cell}/*/*"',
     '"autoil/*/recipe/lease/*"': '"autoil/*/recipe/lease/{cell}"',
 }
 SHARED_BY_CELLS = (
@@ -250,7 +268,7 @@ def cell_identities(router: str, cells: Sequence[str]) -> str:
     anchors = ("    ],\n    subjects: [\n", "    ],\n    policies: [\n", "    ],\n  },\n}")
     if not all(router.count(a) == 1 for a in anchors):
         raise ValueError("the router template's access_control layout changed: cannot add cells")
-    everyone = '        subjects: ["actors", "store", "success", "reset", "learners", "operators"'
+    everyone = '        subjects: ["store", "success", "reset", "learners", "operators", "viewers"'
     if router.count(everyone) != 1:
         raise ValueError("the router template's 'everyone' policy changed: cannot add cells")
     router = router.replace(everyone, everyone + "".join(f', "actor-{c}"' for c in cells))
@@ -350,22 +368,70 @@ def build_parser() -> argparse.ArgumentParser:
         "--config-dir",
         help="where the files will be read at run time (default: the absolute --out folder)",
     )
-    p.add_argument("--role", action="append", help=f"roles (default: {', '.join(ROLES)})")
+    p.add_argument("--role", action="append", help=f"service roles (default: {', '.join(ROLES)})")
     p.add_argument("--ca-name", default="autoil fleet CA", help="CA common name")
     p.add_argument(
         "--fleet",
         help="bind the router's access control to one fleet name (bus.fleet; default: any fleet)",
     )
     p.add_argument(
+        "--cells",
+        type=int,
+        metavar="N",
+        help="cells cell-0 .. cell-N-1, each with its own identity (added to --cell's)",
+    )
+    p.add_argument(
         "--cell",
         action="append",
         default=[],
-        help="give this cell an identity of its own (repeatable): user actor-CELL, "
-        "client-actor-CELL.json5, roles/actor-CELL/, allowed only its own cell's "
-        "keys and episode ids; leave the shared actor role out of --role so no "
-        "credential acts for every cell",
+        help="a cell with its own identity (repeatable): user actor-CELL, "
+        "client-actor-CELL.json5, roles/actor-CELL/, allowed only its own cell's keys; "
+        "cells of an earlier run in --out are kept",
+    )
+    p.add_argument(
+        "--remove-cell",
+        action="append",
+        default=[],
+        metavar="CELL",
+        help="drop a cell's identity (its bundle is deleted; restart the router)",
+    )
+    p.add_argument(
+        "--rotate",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a new password for this cell or role only (repeatable; restart the router and "
+        "hand the new bundle to that cell or service alone)",
     )
     return p
+
+
+def plan_cells(out: Path, args: argparse.Namespace) -> list[str]:
+    """The fleet's cells: those of an earlier run in ``out`` (users ``actor-CELL``), then
+    ``--cell`` and ``--cells``, less ``--remove-cell``. ValueError when none is left, or for the
+    shared ``actor`` role."""
+    if args.role and "actor" in args.role:
+        raise ValueError(
+            "--role actor: there is no shared actor credential (one cell could act for every "
+            "other); give each cell its own identity with --cell CELL or --cells N"
+        )
+    if args.cells is not None and not 0 <= args.cells <= 10_000:
+        raise ValueError(f"--cells {args.cells}: 0 .. 10000")
+    cells = [u[len("actor-") :] for u in read_users(out) if u.startswith("actor-")]
+    for cell in [*args.cell, *(f"cell-{i}" for i in range(args.cells or 0))]:
+        if cell not in cells:
+            cells.append(cell)
+    unknown = [c for c in args.remove_cell if c not in cells]
+    if unknown:
+        raise ValueError(f"--remove-cell {', '.join(unknown)}: no such cell (cells: {cells})")
+    cells = [c for c in cells if c not in args.remove_cell]
+    if not cells:
+        raise ValueError(
+            "no cells: name them with --cells N (cell-0 .. cell-N-1) or --cell CELL; every "
+            "actor joins a secure fleet with its own cell's identity"
+        )
+    check_cells(cells)
+    return cells
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -373,7 +439,12 @@ def main(argv: list[str] | None = None) -> int:
     out: Path = args.out
     try:
         bind_fleet("", args.fleet)
-        check_cells(args.cell)
+        cells = plan_cells(out, args)
+        roles = tuple(args.role or ROLES)
+        users = roles + tuple(f"actor-{c}" for c in cells)
+        stale = [n for n in args.rotate if n not in users and f"actor-{n}" not in users]
+        if stale:
+            raise ValueError(f"--rotate {', '.join(stale)}: no such cell or role")
     except ValueError as exc:
         print(f"make_fleet_secrets: {exc}", file=sys.stderr)
         return 2
@@ -387,8 +458,9 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, FileNotFoundError) as exc:
         print(f"make_fleet_secrets: {exc}", file=sys.stderr)
         return 2
-    roles = tuple(args.role or ROLES) + tuple(f"actor-{c}" for c in args.cell)
-    table = passwords(out, roles)
+    old = set(read_users(out))
+    rotate = [n if n in users else f"actor-{n}" for n in args.rotate]
+    table = passwords(out, users, rotate)
     try:
         write_configs(
             out,
@@ -397,14 +469,29 @@ def main(argv: list[str] | None = None) -> int:
             args.port,
             table,
             args.fleet,
-            args.cell,
+            cells,
         )
     except ValueError as exc:
         print(f"make_fleet_secrets: {exc}", file=sys.stderr)
         return 2
+    gone = sorted(old - set(table))
+    for user in gone:  # a removed cell (or the shared actor of an older run): no file left
+        (out / f"client-{user}.json5").unlink(missing_ok=True)
+        folder = out / "roles" / user
+        if folder.is_dir():
+            for f in folder.iterdir():
+                f.unlink()
+            folder.rmdir()
     write_bundles(out, list(table))
     names = sorted(os.listdir(out))
     print(f"wrote {out}: {', '.join(names)} (files read from {config_dir} at run time)")
+    print(f"cells ({len(cells)}), each its own identity in roles/actor-CELL/: {', '.join(cells)}")
+    changed = sorted((set(table) - old) | set(rotate) | set(gone))
+    if old and changed:
+        print(
+            f"changed: {', '.join(changed)}; restart the router (roles/router/) so it reads them, "
+            "and hand the new bundles to their cells or services only"
+        )
     return 0
 
 

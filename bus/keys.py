@@ -65,12 +65,21 @@ class Keys:
         return f"{PREFIX}/{self.fleet}"
 
     # --- store -----------------------------------------------------------------------------
-    def ingest(self, episode_id: str, seq: int) -> str:
-        """Query to the store carrying one episode chunk; the reply is an ``IngestAck``."""
-        return f"{self.root}/store/ingest/{check_id(episode_id, 'episode_id')}/{_seq(seq)}"
+    def ingest(self, cell: str, episode_id: str, seq: int) -> str:
+        """Query to the store carrying one chunk of ``cell``'s episode; the reply is an
+        ``IngestAck``. The cell is in the key so that the router's per-cell rules pin it to the
+        sender's identity, and the store binds the episode to it (never to the body alone)."""
+        eid = check_id(episode_id, "episode_id")
+        return f"{self.root}/store/ingest/{check_id(cell, 'cell')}/{eid}/{_seq(seq)}"
 
     def ingest_all(self) -> str:
-        return f"{self.root}/store/ingest/*/*"
+        return f"{self.root}/store/ingest/*/*/*"
+
+    def ingest_cell(self, key: str) -> str | None:
+        """The cell named by an ingest key (None if ``key`` is not one of this fleet's)."""
+        head = f"{self.root}/store/ingest/"
+        parts = key[len(head) :].split("/") if key.startswith(head) else []
+        return parts[0] if len(parts) == 3 else None
 
     def committed(self, episode_id: str) -> str:
         """Event: the store committed this episode."""
@@ -171,8 +180,12 @@ class Keys:
         return f"{self.root}/robot/{check_id(cell, 'cell')}/actions"
 
     def robot_estop(self, cell: str) -> str:
-        """Emergency stop engage/release, from either side."""
+        """Emergency stop engage, from either side (never a release: see below)."""
         return f"{self.root}/robot/{check_id(cell, 'cell')}/estop"
+
+    def robot_estop_release(self, cell: str) -> str:
+        """Emergency stop release: the operator role's alone (the router's rules)."""
+        return f"{self.root}/robot/{check_id(cell, 'cell')}/estop/release"
 
     # --- telemetry and liveliness ----------------------------------------------------------
     def telemetry(self, cell: str, stream: str) -> str:

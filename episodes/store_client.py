@@ -137,9 +137,18 @@ def episode_chunks(episode: Episode, steps_per_chunk: int = 100) -> list[Episode
     return split_episode(episode.meta, episode.steps, episode.initial_state, steps_per_chunk)
 
 
-def send_chunk(bus: Bus, chunk: EpisodeChunk, timeout_s: float | None = None) -> IngestAck:
-    """Send one chunk; the store's ack (raises BusTimeout / RemoteError, e.g. ``busy``)."""
-    return bus.query(bus.keys.ingest(chunk.episode_id, chunk.seq), chunk, IngestAck, timeout_s)
+def send_chunk(
+    bus: Bus, chunk: EpisodeChunk, timeout_s: float | None = None, *, cell: str | None = None
+) -> IngestAck:
+    """Send one chunk of ``cell``'s episode (default: the final chunk's ``meta.cell``; a
+    non-final chunk carries no metadata, so it needs ``cell``); the store's ack (raises
+    BusTimeout / RemoteError, e.g. ``busy``)."""
+    if cell is None:
+        if chunk.meta is None:
+            raise ValueError(f"send_chunk: chunk {chunk.seq} of {chunk.episode_id} needs cell=")
+        cell = chunk.meta.cell
+    key = bus.keys.ingest(cell, chunk.episode_id, chunk.seq)
+    return bus.query(key, chunk, IngestAck, timeout_s)
 
 
 def send_episode(
@@ -153,14 +162,14 @@ def send_episode(
     chunks = episode_chunks(episode, steps_per_chunk)
     ack = None
     for chunk in chunks:
-        ack = send_chunk(bus, chunk, timeout_s)
+        ack = send_chunk(bus, chunk, timeout_s, cell=episode.meta.cell)
         if ack.status in ("committed", "rejected"):
             return ack
     for _ in range(3):
         if ack is None or ack.status != "incomplete":
             break
         for seq in (*ack.missing, chunks[-1].seq):
-            ack = send_chunk(bus, chunks[seq], timeout_s)
+            ack = send_chunk(bus, chunks[seq], timeout_s, cell=episode.meta.cell)
             if ack.status in ("committed", "rejected"):
                 return ack
     assert ack is not None

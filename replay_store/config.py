@@ -26,6 +26,14 @@ class StoreConfig:
     """Most uncommitted episodes held in memory at once; more are answered ``busy``."""
     max_pending_bytes: int = 2 * 2**30
     """Most bytes of uncommitted chunks held in memory in all; more are answered ``busy``."""
+    max_pending_episodes_per_cell: int = 32
+    """Most uncommitted episodes of one cell (the cell of the ingest key) held at once: a cell
+    that floods the store with first chunks fills only its own share (``busy`` for it alone)."""
+    max_pending_bytes_per_cell: int = 1 * 2**30
+    """Most bytes of one cell's uncommitted chunks held at once."""
+    max_ingest_rate_per_cell: float = 500.0
+    """Most ingest chunks a second from one cell (bursts of twice that); more are answered
+    ``busy`` before any work on them. An actor sends a few chunks a second."""
     max_episode_bytes: int = 1 * 2**30
     """Largest episode (sum of its chunks' arrays), bytes; a larger one is ``rejected``."""
     max_chunk_bytes: int = 128 * 2**20
@@ -64,6 +72,8 @@ class StoreConfig:
         for name in (
             "max_pending_episodes",
             "max_pending_bytes",
+            "max_pending_episodes_per_cell",
+            "max_pending_bytes_per_cell",
             "max_episode_bytes",
             "max_chunk_bytes",
             "max_checkpoint_bytes",
@@ -79,6 +89,13 @@ class StoreConfig:
         if self.cell_bound_ids not in (True, False, "auto"):
             raise ConfigError(
                 f"store.cell_bound_ids must be true, false or auto, got {self.cell_bound_ids!r}"
+            )
+        rate = self.max_ingest_rate_per_cell
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0:
+            raise ConfigError(f"store.max_ingest_rate_per_cell must be positive, got {rate!r}")
+        if self.max_episode_bytes > self.max_pending_bytes_per_cell:
+            raise ConfigError(
+                "store.max_episode_bytes must not exceed store.max_pending_bytes_per_cell"
             )
         if self.max_episode_bytes > self.max_pending_bytes:
             raise ConfigError("store.max_episode_bytes must not exceed store.max_pending_bytes")

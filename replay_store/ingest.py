@@ -20,11 +20,16 @@ Contract (per chunk, keyed by ``(episode_id, seq)``; see ``bus.messages.IngestAc
   ``stored`` chunk is held in memory either way), so the next chunk travels and is decoded while
   the previous one is compressed; the commit waits for them, then encodes whatever is left;
 - final chunk in but seqs missing -> ``incomplete`` with ``missing``;
-- with ``store.cell_bound_ids`` on, an episode whose id does not begin with its ``meta.cell`` and
-  "-" -> ``rejected`` (counted as ``cell_id``): per-cell router identities let a cell send chunks
-  only under ids that begin with its own cell id, and this binds the episode's cell to them;
-- memory full (``max_pending_episodes`` / ``max_pending_bytes``) -> ``StoreError("busy")``, i.e.
-  an ``ErrorReply(code="busy")``: transient, retry later. A disk error -> ``StoreError("io")``.
+- the key names the cell (``Keys.ingest(cell, episode_id, seq)``; per-cell router identities
+  let a cell send only under its own cell): a final chunk whose ``meta.cell`` is not the key's
+  cell, or a chunk whose key names another cell than the episode's earlier chunks ->
+  ``rejected`` (counted as ``cell_id``); with ``store.cell_bound_ids`` on, also an id that does
+  not begin with the key's cell and "-" (so no cell can take another's episode ids);
+- memory full (``max_pending_episodes`` / ``max_pending_bytes``), the cell's own share full
+  (``max_pending_episodes_per_cell`` / ``max_pending_bytes_per_cell``) or the cell over its
+  request rate (``max_ingest_rate_per_cell``) -> ``StoreError("busy")``, i.e. an
+  ``ErrorReply(code="busy")`` whose detail names the limit: transient, retry later; one cell
+  that floods the store fills only its own share. A disk error -> ``StoreError("io")``.
 
 Pending chunks live in memory only: the actor keeps its spool until ``committed``, so a store crash
 loses nothing acknowledged. Thread-safe: one lock for the table, one per episode for its chunks
@@ -72,10 +77,32 @@ class _Pending:
     data: bytes | None = None
     """The finished file (kept so that a commit retried after a disk error writes it again)."""
     final_seq: int | None = None
+    cell: str = ""
+    """The cell named by the key of the episode's first chunk (every later chunk's key and the
+    final chunk's ``meta.cell`` must name the same one)."""
     nbytes: int = 0
     last_s: float = field(default_factory=time.monotonic)
     done: bool = False
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+class _Bucket:
+    """A token bucket: ``rate`` tokens a second up to ``burst``."""
+
+    def __init__(self, rate: float, burst: float, now_s: float):
+        self.rate, self.burst, self.tokens, self.t = rate, burst, burst, now_s
+
+    def take(self, now_s: float) -> bool:
+        self.tokens = min(self.burst, self.tokens + (now_s - self.t) * self.rate)
+        self.t = now_s
+        if self.tokens < 1:
+            return False
+        self.tokens -= 1
+        return True
+
+    def idle(self, now_s: float) -> bool:
+        """Full again (nothing to remember)."""
+        return self.tokens + (now_s - self.t) * self.rate >= self.burst
 
 
 def _same_arrays(a: np.ndarray | None, b: np.ndarray | None) -> bool:
@@ -148,6 +175,9 @@ class Ingestor:
         self._lock = threading.Lock()
         self._pending: dict[str, _Pending] = {}
         self._pending_bytes = 0
+        self._cell_use: dict[str, list[int]] = {}
+        """cell -> [pending episodes, pending bytes] (only cells with something pending)."""
+        self._rates: dict[str, _Bucket] = {}
 
     def close(self) -> None:
         """Stop the encoder threads (queued encodes are dropped: their episodes were not
@@ -170,32 +200,87 @@ class Ingestor:
         with self._lock:
             old = [e for e, p in self._pending.items() if now_s - p.last_s > self.cfg.pending_ttl_s]
             for eid in old:
-                self._pending_bytes -= self._pending.pop(eid).nbytes
+                self._forget_locked(eid, self._pending.pop(eid))
+            for cell in [c for c, b in self._rates.items() if b.idle(now_s)]:
+                del self._rates[cell]
         for eid in old:
             log.info("dropped idle pending episode %s (its actor resends)", eid)
         return len(old)
 
-    def _entry(self, eid: str, nbytes: int) -> _Pending:
+    def _forget_locked(self, eid: str, p: _Pending) -> None:
+        self._pending_bytes -= p.nbytes
+        use = self._cell_use.get(p.cell)
+        if use is not None:
+            use[0] -= 1
+            use[1] -= p.nbytes
+            if use[0] <= 0:
+                del self._cell_use[p.cell]
+
+    def _entry(self, cell: str, eid: str, nbytes: int) -> _Pending:
+        """The pending entry of ``eid`` (made if new) with room for ``nbytes`` more: the store's
+        and the cell's own limits (``busy``, naming the limit: one cell fills only its share)."""
+        cfg = self.cfg
         with self._lock:
             p = self._pending.get(eid)
-            if p is None and len(self._pending) >= self.cfg.max_pending_episodes:
-                raise StoreError("busy", f"{len(self._pending)} episodes pending; retry later")
-            if self._pending_bytes + nbytes > self.cfg.max_pending_bytes:
-                raise StoreError("busy", f"{self._pending_bytes} bytes pending; retry later")
+            use = self._cell_use.get(cell, [0, 0])
+            if p is None and use[0] >= cfg.max_pending_episodes_per_cell:
+                raise StoreError(
+                    "busy",
+                    f"cell {cell}: {use[0]} episodes pending "
+                    f"(store.max_pending_episodes_per_cell={cfg.max_pending_episodes_per_cell}); "
+                    "retry later",
+                )
+            if use[1] + nbytes > cfg.max_pending_bytes_per_cell:
+                raise StoreError(
+                    "busy",
+                    f"cell {cell}: {use[1]} bytes pending "
+                    f"(store.max_pending_bytes_per_cell={cfg.max_pending_bytes_per_cell}); "
+                    "retry later",
+                )
+            if p is None and len(self._pending) >= cfg.max_pending_episodes:
+                raise StoreError(
+                    "busy",
+                    f"{len(self._pending)} episodes pending "
+                    f"(store.max_pending_episodes={cfg.max_pending_episodes}); retry later",
+                )
+            if self._pending_bytes + nbytes > cfg.max_pending_bytes:
+                raise StoreError(
+                    "busy",
+                    f"{self._pending_bytes} bytes pending "
+                    f"(store.max_pending_bytes={cfg.max_pending_bytes}); retry later",
+                )
             if p is None:
-                p = self._pending[eid] = _Pending()
+                p = self._pending[eid] = _Pending(cell=cell)
+                use[0] += 1
+                self._cell_use[cell] = use
             return p
 
     def _account(self, p: _Pending, nbytes: int) -> None:
         with self._lock:
             p.nbytes += nbytes
             self._pending_bytes += nbytes
+            self._cell_use[p.cell][1] += nbytes
 
     def _drop(self, eid: str, p: _Pending) -> None:
         with self._lock:
             if self._pending.get(eid) is p:
                 del self._pending[eid]
-                self._pending_bytes -= p.nbytes
+                self._forget_locked(eid, p)
+
+    def _admit(self, cell: str, now_s: float) -> None:
+        """The cell's request rate (``store.max_ingest_rate_per_cell`` chunks a second, bursts
+        of twice that): over it, ``busy`` naming the limit, before any work on the chunk."""
+        rate = self.cfg.max_ingest_rate_per_cell
+        with self._lock:
+            bucket = self._rates.get(cell)
+            if bucket is None:
+                bucket = self._rates[cell] = _Bucket(rate, 2 * rate, now_s)
+            if not bucket.take(now_s):
+                raise StoreError(
+                    "busy",
+                    f"cell {cell}: over store.max_ingest_rate_per_cell={rate:g} chunks/s; "
+                    "retry later",
+                )
 
     # --- one chunk -----------------------------------------------------------------------------
     def _reject(self, chunk: EpisodeChunk, code: str, key: str, reason: str) -> IngestAck:
@@ -205,8 +290,26 @@ class Ingestor:
     def handle(self, key: str, chunk: EpisodeChunk) -> IngestAck:
         """Answer one chunk received on ``key`` (see the module docstring)."""
         eid, seq = chunk.episode_id, chunk.seq
-        if key != self.keys.ingest(eid, seq):
+        cell = self.keys.ingest_cell(key)
+        if cell is None or key != self.keys.ingest(cell, eid, seq):
             return self._reject(chunk, "key_mismatch", key, f"key does not match chunk {eid}/{seq}")
+        if chunk.meta is not None and chunk.meta.cell != cell:
+            return self._reject(
+                chunk,
+                "cell_id",
+                key,
+                f"episode {eid} says it is cell {chunk.meta.cell!r}'s but was sent as cell "
+                f"{cell!r}'s (the key's cell, which the router binds to the sender's identity)",
+            )
+        if self.cell_bound and not eid.startswith(cell + "-"):
+            return self._reject(
+                chunk,
+                "cell_id",
+                key,
+                f"episode id {eid} does not begin with '{cell}-' (store.cell_bound_ids: with "
+                "per-cell identities a cell may send only ids that begin with its own cell id)",
+            )
+        self._admit(cell, time.monotonic())
         row = self.index.episode(eid)
         if row is not None:
             return self._resent(key, chunk, row)
@@ -218,7 +321,15 @@ class Ingestor:
                 key,
                 f"chunk of {nbytes} bytes exceeds max_chunk_bytes={self.cfg.max_chunk_bytes}",
             )
-        p = self._entry(eid, nbytes)
+        p = self._entry(cell, eid, nbytes)
+        if p.cell != cell:
+            return self._reject(
+                chunk,
+                "cell_id",
+                key,
+                f"chunk {seq} of episode {eid} sent as cell {cell!r}'s; its earlier chunks "
+                f"came as cell {p.cell!r}'s",
+            )
         with p.lock:
             if p.done:  # committed while this chunk waited for the lock
                 return self._resent(key, chunk, self.index.episode(eid))
@@ -320,18 +431,6 @@ class Ingestor:
     def _commit(self, key: str, eid: str, seq: int, p: _Pending) -> IngestAck:
         """All chunks are in: write, fsync, rename, index, then ``committed``. Holds ``p.lock``."""
         final = p.chunks[p.final_seq]
-        if self.cell_bound and not eid.startswith(final.meta.cell + "-"):
-            self._drop(eid, p)
-            return self._reject(
-                final,
-                "cell_id",
-                key,
-                (
-                    f"episode {eid} says it is cell {final.meta.cell!r}'s, but its id does not "
-                    f"begin with '{final.meta.cell}-' (store.cell_bound_ids: with per-cell "
-                    "identities a cell may send only ids that begin with its own cell id)"
-                ),
-            )
         try:
             if p.data is None:
                 self._encode_ready(p)  # waits for an encoder thread still at work on it

@@ -17,7 +17,12 @@ class ResetConfig:
     node_id: str = "reset-0"
     """Liveliness ``alive/reset/{node_id}``; prefix of plan and operator-request ids."""
     cells: tuple[str, ...] = ()
-    """Cells to coordinate; empty: every cell whose actor reports a status (``--follow-resets``)."""
+    """Cells to coordinate; empty: every cell whose actor reports a status (``--follow-resets``)
+    while it holds its liveliness token ``alive/actor/CELL`` (on a secure fleet only the cell's
+    own identity can), up to ``max_cells``."""
+    max_cells: int = 256
+    """Most cells coordinated when ``cells`` is empty: a status from one more is refused
+    (logged), so nothing a sender makes up grows the service's state without bound."""
     task: str = "Lift"
     """Task of every cell not named in ``cell_tasks``."""
     cell_tasks: Mapping[str, str] = field(default_factory=dict)
@@ -89,6 +94,10 @@ class ResetConfig:
                 )
         for episode_id in self.explicit_episode_ids:
             check_id(episode_id, "explicit_episode_ids")
+        if isinstance(self.max_cells, bool) or not isinstance(self.max_cells, int):
+            raise ValueError(f"max_cells must be an int, got {self.max_cells!r}")
+        if not 1 <= self.max_cells <= 100_000:
+            raise ValueError(f"max_cells must lie in [1, 100000], got {self.max_cells}")
         if not 0 < self.timeout_s <= 3600 or self.max_retries < 0:
             raise ValueError("timeout_s must lie in (0, 3600] and max_retries be >= 0")
 

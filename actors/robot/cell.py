@@ -108,8 +108,5 @@ class RobotCell:
         """Engage the emergency stop (reliable publication)."""
         self._send_estop(RobotEStop(cell=self.cell, engage=True, reason=reason[:500]))
 
-    def release_estop(self, reason: str = "released by actor") -> None:
-        self._send_estop(RobotEStop(cell=self.cell, engage=False, reason=reason))
-
     def close(self) -> None:
         """Nothing to release: the bus belongs to the caller."""

@@ -21,7 +21,7 @@ import numpy as np
 
 from bus.flags import add_bus_flags, resolve, setup_logging, stop_on_signals
 from bus.liveness import Heartbeat
-from bus.messages import RobotActions, RobotEStop, RobotObs
+from bus.messages import RobotActions, RobotEStop, RobotEStopRelease, RobotObs
 from bus.session import Bus
 
 
@@ -35,11 +35,18 @@ class SimRobot:
         self._lock = threading.Lock()
         self._pending: list[tuple[int, np.ndarray]] = []
         bus.subscribe(bus.keys.robot_actions(cell), RobotActions, self._on_actions)
+        self.released_by = ""
         bus.subscribe(bus.keys.robot_estop(cell), RobotEStop, self._on_estop)
+        bus.subscribe(bus.keys.robot_estop_release(cell), RobotEStopRelease, self._on_release)
         self._send = bus.publisher(bus.keys.robot_obs(cell), best_effort=True)
 
     def _on_actions(self, _k: str, msg: RobotActions) -> None:
-        if msg.cell != self.cell or msg.actions.shape[1:] != (7,):
+        if msg.cell != self.cell:
+            self.bus.count_error(
+                "cell_mismatch", _k, f"actions for {msg.cell!r} on {self.cell!r}'s key"
+            )
+            return
+        if msg.actions.shape[1:] != (7,):
             self.bus.count_error("validation", _k, f"actions {msg.actions.shape} for {msg.cell}")
             return
         new = list(zip(msg.t_ns.tolist(), np.array(msg.actions)))
@@ -48,17 +55,36 @@ class SimRobot:
             self._pending = [p for p in self._pending if first is None or p[0] < first] + new
 
     def _on_estop(self, _k: str, msg: RobotEStop) -> None:
-        """Engage whatever cell the message names (failing safe: it came on this cell's key),
-        but release only on a message for this cell; a mismatch is counted either way."""
+        """Engage, whatever cell the message names (failing safe: it came on this cell's key; a
+        mismatch is counted). Never release here: ``engage = false`` is refused and counted (a
+        release is the operator's, on its own key: :meth:`_on_release`)."""
         if msg.cell != self.cell:
             self.bus.count_error(
-                "validation", _k, f"e-stop for {msg.cell!r} on {self.cell!r}'s key"
+                "cell_mismatch", _k, f"e-stop for {msg.cell!r} on {self.cell!r}'s key"
             )
-            if not msg.engage:
-                return
+        if not msg.engage:
+            self.bus.count_error(
+                "unauthorized",
+                _k,
+                "an e-stop is released only by the operator, on robot/CELL/estop/release",
+            )
+            return
         with self._lock:
-            self.estopped = msg.engage
+            self.estopped = True
             self._pending = []
+
+    def _on_release(self, _k: str, msg: RobotEStopRelease) -> None:
+        """The operator's release (only that role may put on the key), for this cell only."""
+        if msg.cell != self.cell:
+            self.bus.count_error(
+                "cell_mismatch", _k, f"release for {msg.cell!r} on {self.cell!r}'s key"
+            )
+            return
+        with self._lock:
+            was, self.estopped, self._pending = self.estopped, False, []
+            self.released_by = msg.by
+        if was:
+            print(f"e-stop of {self.cell} released by {msg.by}: {msg.reason}", flush=True)
 
     def step(self, seq: int) -> None:
         now = time.monotonic_ns()

@@ -48,8 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         metavar="DIR",
         help="with --connect to a secure fleet: per-role client configs made by "
-        "broker_cfg/make_fleet_secrets.py (cells: actor, reset service: reset, "
-        "the conductor: operator)",
+        "broker_cfg/make_fleet_secrets.py --cells N (each local cell cell-K its own "
+        "identity client-actor-cell-K, reset service: reset, the conductor: operator)",
     )
     p.add_argument(
         "--checkpoint-public-key",

@@ -82,14 +82,21 @@ class Conductor:
         self.secrets = Path(secrets) if secrets is not None else None
         if self.secrets is not None:
             missing = [
-                r
-                for r in ("actor", "reset", "operator")
+                f"client-{r}.json5"
+                for r in ("reset", "operator")
                 if not (self.secrets / f"client-{r}.json5").is_file()
             ]
+            if self.recipe.cells == "local":  # the cells it starts: cell-0 .. cell-(actors-1)
+                missing += [
+                    f"client-actor-cell-{k}.json5"
+                    for k in range(self.recipe.actors)
+                    if not (self.secrets / f"client-actor-cell-{k}.json5").is_file()
+                ]
             if missing:
                 raise ConfigError(
-                    f"--fleet-secrets {self.secrets}: no client-{missing[0]}.json5 "
-                    "(make them with broker_cfg/make_fleet_secrets.py)"
+                    f"--fleet-secrets {self.secrets}: no {', '.join(missing)} (make them with "
+                    "broker_cfg/make_fleet_secrets.py; every cell has its own identity: "
+                    f"--cells {self.recipe.actors} for this recipe's cells)"
                 )
         self.state_path = self.out / "state.json"
         chash = cfglib.config_hash(
@@ -184,11 +191,10 @@ class Conductor:
     # -- services -------------------------------------------------------------------------------
     def bus_flags(self, role: str = "operator", cell: str = "") -> list[str]:
         """Bus flags of a child of ``role``: its own client config with ``--fleet-secrets`` (a
-        cell's own identity, ``client-actor-CELL.json5``, where the secrets have one)."""
+        cell's: its own identity, ``client-actor-CELL.json5``; there is no shared one)."""
         if self.secrets is not None:
-            own = self.secrets / f"client-{role}-{cell}.json5"
-            path = own if cell and own.is_file() else self.secrets / f"client-{role}.json5"
-            return ["--connect", self.endpoint, "--config", str(path)]
+            name = f"client-{role}-{cell}.json5" if cell else f"client-{role}.json5"
+            return ["--connect", self.endpoint, "--config", str(self.secrets / name)]
         return ["--connect", self.endpoint, *self.bus_args]
 
     def start_services(self) -> None:

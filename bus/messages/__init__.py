@@ -39,7 +39,7 @@ from bus.messages.policy import (
 )
 from bus.messages.recipe import CellOffer, LeaseReply, LeaseRequest, Trial
 from bus.messages.reset import OperatorQueue
-from bus.messages.robot import RobotActions, RobotEStop, RobotObs
+from bus.messages.robot import RobotActions, RobotEStop, RobotEStopRelease, RobotObs
 from bus.messages.store import (
     BlobChunk,
     BlobPut,
@@ -84,6 +84,7 @@ MESSAGE_TYPES: tuple[type[Any], ...] = (
     RobotObs,
     RobotActions,
     RobotEStop,
+    RobotEStopRelease,
     StationarityAlarm,
     SuccessRate,
     SuccessStatus,

@@ -77,7 +77,10 @@ class RobotActions:
 
 @dataclass(frozen=True)
 class RobotEStop:
-    """Either side, on ``Keys.robot_estop(cell)``: engage (or release) the emergency stop."""
+    """Either side, on ``Keys.robot_estop(cell)``: engage the emergency stop. A driver obeys
+    ``engage = true`` from anyone allowed to put on the key and never releases on this key
+    (``engage = false`` is refused and counted): a release is a :class:`RobotEStopRelease`, the
+    operator's alone."""
 
     TYPE: ClassVar[str] = "RobotEStop"
     SCHEMA: ClassVar[int] = 1
@@ -88,3 +91,25 @@ class RobotEStop:
 
     def __post_init__(self) -> None:
         check_id(self.cell, "cell")
+
+
+@dataclass(frozen=True)
+class RobotEStopRelease:
+    """Operator -> driver, on ``Keys.robot_estop_release(cell)``: release the emergency stop.
+
+    Only the operator role may put on that key (broker_cfg/lan-secure-router.json5); the driver
+    releases only on it, for its own cell, and logs who released it (``by``)."""
+
+    TYPE: ClassVar[str] = "RobotEStopRelease"
+    SCHEMA: ClassVar[int] = 1
+    cell: str
+    by: str
+    """Who released it: the person (or operator tool) that checked the robot is safe."""
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        check_id(self.cell, "cell")
+        if not isinstance(self.by, str) or not self.by.strip() or len(self.by) > 200:
+            raise ValidationError("an e-stop release names who released it (by: 1-200 chars)")
+        if not isinstance(self.reason, str) or len(self.reason) > 500:
+            raise ValidationError("reason: a string of at most 500 characters")

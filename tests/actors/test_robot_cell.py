@@ -13,7 +13,7 @@ from actors.robot.cell import RobotCell, RobotLost
 from actors.runner import EpisodeLimits, run_episode
 from actors.sinks import DirectorySink
 from bus.config import BusConfig
-from bus.messages import EpisodeMeta
+from bus.messages import EpisodeMeta, RobotEStopRelease
 from bus.session import Bus
 from episodes.format import read_episode
 from tests.conftest import Procs, free_port
@@ -79,7 +79,7 @@ def test_episode_on_a_simulated_robot(procs: Procs, tmp_path: Path) -> None:
             deadline = time.monotonic() + 5
             while time.monotonic() < deadline:
                 cell.get_obs()
-        cell.release_estop()
+        bus.put(bus.keys.robot_estop_release(cell.cell), RobotEStopRelease(cell.cell, by="test"))
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline:
             try:
@@ -112,18 +112,26 @@ class _Bus:
         self.errors.append((code, detail))
 
 
-def test_sim_driver_e_stop_names_its_cell() -> None:
-    """A release for another cell is refused; an engage for another cell is obeyed (failing
-    safe); both mismatches are counted."""
+def test_sim_driver_e_stop_is_released_only_by_the_operator_release() -> None:
+    """``engage = false`` on the e-stop key releases nothing (whoever sends it); a release for
+    another cell is refused; an engage for another cell is obeyed (failing safe); each is
+    counted; the operator's release for this cell releases and names who released it."""
     from actors.robot.sim_driver import SimRobot
     from bus.messages import RobotEStop
 
     bus = _Bus()
     robot = SimRobot(bus, "arm-0", hz=50)  # type: ignore[arg-type]
     robot._on_estop("k", RobotEStop(cell="arm-0", engage=True))
+    robot._on_estop("k", RobotEStop(cell="arm-0", engage=False, source="operator"))
     robot._on_estop("k", RobotEStop(cell="arm-9", engage=False, source="operator"))
-    assert robot.estopped and len(bus.errors) == 1  # the forged release changed nothing
-    robot._on_estop("k", RobotEStop(cell="arm-0", engage=False))
-    assert not robot.estopped
+    robot._on_release("k", RobotEStopRelease(cell="arm-9", by="mallory"))
+    assert robot.estopped and [c for c, _ in bus.errors] == [
+        "unauthorized",
+        "cell_mismatch",
+        "unauthorized",
+        "cell_mismatch",
+    ]
+    robot._on_release("k", RobotEStopRelease(cell="arm-0", by="alice", reason="checked"))
+    assert not robot.estopped and robot.released_by == "alice"
     robot._on_estop("k", RobotEStop(cell="arm-9", engage=True))
-    assert robot.estopped and len(bus.errors) == 2
+    assert robot.estopped and len(bus.errors) == 5

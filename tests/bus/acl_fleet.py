@@ -8,7 +8,9 @@ subscriber and a queryable on ``autoil/**`` there see every put and query that t
 
 The tables below (``PUT``, ``QUERY``, ``SERVE``, ``RECEIVE``) are written from the design
 (DESIGN.md's key table, bus/keys.py), not read from the config: they say which roles may do
-what on each privileged key, so a test built on them fails when the config is opened up.
+what on each privileged key, so a test built on them fails when the config is opened up. The
+``actor`` session is cell-0's own identity (there is no shared actor credential), so the victim
+cell's keys are no actor role's here: tests/bus/test_acl_cells.py covers a cell's own keys.
 """
 
 from __future__ import annotations
@@ -31,12 +33,19 @@ from tests.conftest import REPO, free_port, wait_for  # noqa: F401 - wait_for re
 
 FLEET = "acl"
 K = Keys(FLEET)
-ROLES = ("actor", "store", "success", "reset", "learner", "operator")
+ROLES = ("actor", "store", "success", "reset", "learner", "operator", "viewer")
 VICTIM_CELL = "cell-1"
 """The other cell: the attacking actor (cell-0) must not reach its channels."""
 ATTACKER_CELL = "cell-0"
 CELLS = (ATTACKER_CELL, VICTIM_CELL)
 """Cells with identities of their own (``make_fleet_secrets.py --cell``): user ``actor-CELL``."""
+
+
+def ctl_key(role: str, name: str) -> str:
+    """A control key ``role`` may use (its own heartbeat): a cell's identity has only its own
+    cell's heartbeat key."""
+    return K.heartbeat("actor", ATTACKER_CELL) if role == "actor" else K.heartbeat(role, name)
+
 
 PUT: dict[str, set[str]] = {
     K.checkpoint("dp"): {"learner"},
@@ -46,9 +55,10 @@ PUT: dict[str, set[str]] = {
     K.operator_request("req-1"): {"reset"},
     K.operator_resolution("req-1"): {"operator"},
     K.train_result("r-1"): {"learner"},
-    K.robot_actions(VICTIM_CELL): {"actor"},
-    K.robot_estop(VICTIM_CELL): {"actor", "operator"},
-    K.robot_obs(VICTIM_CELL): {"actor"},
+    K.robot_actions(VICTIM_CELL): set(),  # the victim cell's own identity only
+    K.robot_estop(VICTIM_CELL): {"operator"},
+    K.robot_estop_release(VICTIM_CELL): {"operator"},
+    K.robot_obs(VICTIM_CELL): set(),
     K.success_alarms("s-0"): {"success"},
     K.heartbeat("store", "store-0"): {"store"},
     K.heartbeat("learner", "learner-0"): {"learner"},
@@ -58,12 +68,12 @@ PUT: dict[str, set[str]] = {
 QUERY: dict[str, set[str]] = {
     K.store_checkpoints("put"): {"learner"},
     K.train_request(): {"operator"},
-    K.ingest("ep-1", 0): {"actor"},
+    K.ingest("cell-0", "ep-1", 0): {"actor"},
 }
 """Privileged query key -> the roles that may send queries to it."""
 
 SERVE: dict[str, set[str]] = {
-    K.ingest("ep-1", 0): {"store"},
+    K.ingest("cell-0", "ep-1", 0): {"store"},
     K.store_episodes("list"): {"store"},
     K.store_episodes("read"): {"store"},
     K.store_checkpoints("put"): {"store"},
@@ -78,20 +88,21 @@ SERVE: dict[str, set[str]] = {
 """Privileged queryable key -> the roles that may answer queries on it."""
 
 RECEIVE: dict[str, set[str]] = {
-    K.checkpoint("dp"): {"actor", "operator"},
-    K.committed("ep-1"): {"success", "reset", "learner", "operator"},
-    K.tag("ep-1"): {"store", "reset", "learner", "operator"},
-    K.reset_plan(VICTIM_CELL): {"actor", "operator"},
-    K.reset_result(VICTIM_CELL): {"reset", "operator"},
-    K.cell_status(VICTIM_CELL): {"reset", "operator"},
-    K.operator_request("req-1"): {"operator"},
-    K.operator_resolution("req-1"): {"reset", "operator"},
-    K.train_result("r-1"): {"operator"},
-    K.robot_actions(VICTIM_CELL): {"actor"},
-    K.robot_estop(VICTIM_CELL): {"actor", "operator"},
-    K.robot_obs(VICTIM_CELL): {"actor"},
-    K.telemetry(VICTIM_CELL, "steps"): {"operator"},
-    K.success_alarms("s-0"): {"operator"},
+    K.checkpoint("dp"): {"actor", "operator", "viewer"},
+    K.committed("ep-1"): {"success", "reset", "learner", "operator", "viewer"},
+    K.tag("ep-1"): {"store", "reset", "learner", "operator", "viewer"},
+    K.reset_plan(VICTIM_CELL): {"operator", "viewer"},  # and the victim cell's own identity
+    K.reset_result(VICTIM_CELL): {"reset", "operator", "viewer"},
+    K.cell_status(VICTIM_CELL): {"reset", "operator", "viewer"},
+    K.operator_request("req-1"): {"operator", "viewer"},
+    K.operator_resolution("req-1"): {"reset", "operator", "viewer"},
+    K.train_result("r-1"): {"operator", "viewer"},
+    K.robot_actions(VICTIM_CELL): set(),
+    K.robot_estop(VICTIM_CELL): {"operator", "viewer"},
+    K.robot_estop_release(VICTIM_CELL): {"operator", "viewer"},
+    K.robot_obs(VICTIM_CELL): set(),
+    K.telemetry(VICTIM_CELL, "steps"): {"operator", "viewer"},
+    K.success_alarms("s-0"): {"operator", "viewer"},
 }
 """Key -> the roles whose subscribers may be handed its samples."""
 
@@ -169,10 +180,14 @@ class SecureFleet:
         )
         self._declared: list[Any] = []
         self.buses: dict[str, Bus] = {}
-        for role in ROLES:
-            self.buses[role] = self.client(role, role)  # node id = role name
-        self.victim = self.client("actor", VICTIM_CELL)
-        """A second actor session: the cell the attacking actor (``buses['actor']``) targets."""
+        for role in ROLES:  # node id = role name; the actor: cell-0's identity (no shared one)
+            user, node = (
+                (f"actor-{ATTACKER_CELL}", ATTACKER_CELL) if role == "actor" else (role, role)
+            )
+            self.buses[role] = self.client(role, node, user=user)
+        self.victim = self.client("actor", VICTIM_CELL, user=f"actor-{VICTIM_CELL}")
+        """The victim cell's own session: the cell the attacking actor (``buses['actor']``,
+        cell-0's identity) targets."""
         self.cells = {cell: self.client("actor", cell, user=f"actor-{cell}") for cell in CELLS}
         """One session per cell identity (user ``actor-CELL``), node id = the cell."""
 

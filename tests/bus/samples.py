@@ -184,6 +184,7 @@ SAMPLES: tuple = (
         obs_seq=4,
     ),
     m.RobotEStop(cell="cell-0", engage=True, reason="operator pressed stop", source="operator"),
+    m.RobotEStopRelease(cell="cell-0", by="alice", reason="gripper cleared, cell checked"),
     _ALARM,
     _RATE,
     m.SuccessStatus(

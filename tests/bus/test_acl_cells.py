@@ -105,20 +105,18 @@ def test_a_cell_identity_reads_only_its_own_cell(fleet: SecureFleet) -> None:
     TALLY["a cell's subscriptions to another cell"] = len(every_form)
 
 
-def test_a_cell_identity_sends_only_its_own_episode_ids(fleet: SecureFleet) -> None:
-    """Cell-0's credential sends ingest queries for episode ids of cell-1 (and ids that only
-    look alike: ``cell-01-...``, ``cell-0...`` without the dash), in every form: none reaches the
-    router; its own ``cell-0-...`` ids do."""
+def test_a_cell_identity_sends_only_as_its_own_cell(fleet: SecureFleet) -> None:
+    """Cell-0's credential sends ingest queries as cell-1 (and as cells that only look alike:
+    ``cell-01``, ``cell-0x``, ``cell``), in every form: none reaches the router; its own cell's
+    do (the store then binds the episode to the key's cell)."""
     attacker = fleet.cells[ATTACKER_CELL]
-    foreign = [
-        f"{VICTIM_CELL}-18c0ffee-0123456789ab",
-        f"{ATTACKER_CELL}1-18c0ffee-0123456789ab",
-        f"{ATTACKER_CELL}x-18c0ffee-0123456789ab",
-    ]
-    attacks = sorted({f for eid in foreign for f in forms(K.ingest(eid, 0))})
+    foreign = [VICTIM_CELL, f"{ATTACKER_CELL}1", f"{ATTACKER_CELL}x", "cell"]
+    attacks = sorted(
+        {f for c in foreign for f in forms(K.ingest(c, f"{c}-18c0ffee-0123456789ab", 0))}
+    )
     for f in attacks:
         attacker.session.get(f, payload=b"cell-attack-ingest", target=ALL, timeout=1)
-    own = K.ingest(f"{ATTACKER_CELL}-18c0ffee-0123456789ab", 0)
+    own = K.ingest(ATTACKER_CELL, f"{ATTACKER_CELL}-18c0ffee-0123456789ab", 0)
     drain(attacker.session.get(own, payload=b"own-ingest", target=ALL, timeout=5))
     assert witness_saw(fleet, "query", b"own-ingest")
     assert not witness_saw(fleet, "query", b"cell-attack-ingest")

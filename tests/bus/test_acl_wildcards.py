@@ -20,6 +20,7 @@ import zenoh
 
 from tests.bus.acl_fleet import (  # noqa: F401 - fleet, undeclare_after: this module's fixtures
     ALL,
+    ATTACKER_CELL,
     FLEET,
     PUT,
     QUERY,
@@ -32,6 +33,7 @@ from tests.bus.acl_fleet import (  # noqa: F401 - fleet, undeclare_after: this m
     Recorder,
     SecureFleet,
     attack_forms,
+    ctl_key,
     drain,
     fleet,
     forms,
@@ -62,7 +64,7 @@ def test_rogue_queryable_on_autoil_never_gets_an_ingest_query(fleet: SecureFleet
     ):
         fleet.serve(attacker, f, rogue.query(f, b"forged-committed"), complete=True)
     fleet.serve(store, K.ingest_all(), real.query("store", b"ack"), complete=False)
-    attacker_ctl = K.heartbeat("actor", "rogue-ctl")
+    attacker_ctl = ctl_key("actor", "rogue-ctl")
     fleet.serve(attacker, attacker_ctl, rogue.query("ctl", b"ctl"))
     # declarations of one session are applied in order: once the later one answers, the rogue
     # ones have been dealt with by the router
@@ -72,13 +74,13 @@ def test_rogue_queryable_on_autoil_never_gets_an_ingest_query(fleet: SecureFleet
         "the attacker's own heartbeat queryable",
     )
     for target in (zenoh.QueryTarget.DEFAULT, ALL):
-        key = K.ingest("ep-victim", 0)
+        key = K.ingest(VICTIM_CELL, f"{VICTIM_CELL}-victim", 0)
         got = drain(fleet.victim.session.get(key, payload=b"chunk", target=target, timeout=5))
         # the query is final: every queryable it was routed to has had it (and let it go)
         # (the attacker's session hands its own heartbeat query to every local match: ignored)
         assert [x for x in rogue.snapshot() if "/store/" in x[1]] == [], target
         assert got == [b"ack"], target
-    assert {k for _, k, _ in real.snapshot()} == {K.ingest("ep-victim", 0)}
+    assert {k for _, k, _ in real.snapshot()} == {K.ingest(VICTIM_CELL, f"{VICTIM_CELL}-victim", 0)}
     TALLY["rogue ingest queryables"] = 5
 
 
@@ -129,7 +131,7 @@ def test_wildcard_puts_never_reach_other_cells(fleet: SecureFleet) -> None:
     for key in (K.checkpoint("dp"), K.reset_plan(VICTIM_CELL)):
         fleet.subscribe(victim, key, got.sample(key))
     attacks = sorted({*forms(K.checkpoint("dp")), *forms(K.reset_plan(VICTIM_CELL))})
-    ctl = K.heartbeat("actor", "put-ctl")
+    ctl = ctl_key("actor", "put-ctl")
     for f in attacks:
         attacker.session.put(f, b"attack-put")
     attacker.session.put(ctl, b"ctl-put")
@@ -156,7 +158,7 @@ def test_puts_refused(fleet: SecureFleet, role: str) -> None:
     assert len(attacks) > 20
     for _key, f in attacks:
         bus.session.put(f, f"attack-put|{role}|{f}".encode())
-    bus.session.put(K.heartbeat(role, "put-ctl"), f"ctl-put|{role}".encode())
+    bus.session.put(ctl_key(role, "put-ctl"), f"ctl-put|{role}".encode())
     wait_for(
         lambda: witness_saw(fleet, "put", f"ctl-put|{role}".encode()),
         TIMEOUT_S,
@@ -179,7 +181,7 @@ def test_queries_refused(fleet: SecureFleet, role: str) -> None:
     for _key, f in attacks:
         bus.session.get(f, payload=f"attack-q|{role}|{f}".encode(), target=ALL, timeout=1)
     ctl = f"ctl-q|{role}".encode()
-    drain(bus.session.get(K.heartbeat(role, "q-ctl"), payload=ctl, target=ALL, timeout=5))
+    drain(bus.session.get(ctl_key(role, "q-ctl"), payload=ctl, target=ALL, timeout=5))
     assert witness_saw(fleet, "query", ctl)
     leaked = [
         p
@@ -199,7 +201,7 @@ def test_queryables_refused(fleet: SecureFleet, role: str) -> None:
     assert len(attacks) > 20
     for f in attacks:
         fleet.serve(bus, f, rogue.query(f), complete=True)
-    ctl = K.heartbeat(role, "serve-ctl")
+    ctl = ctl_key(role, "serve-ctl")
     fleet.serve(bus, ctl, lambda q: q.reply(ctl, b"ctl"))
     wait_for(
         lambda: b"ctl" in drain(fleet.router.session.get(ctl, timeout=1)),
@@ -262,7 +264,7 @@ def test_every_role_still_does_its_job(fleet: SecureFleet) -> None:
         "actor": [K.checkpoint("dp")],
         "store": [K.tag("ep-2")],
         "success": [K.committed("ep-2")],
-        "reset": [K.reset_result("cell-0"), K.operator_resolution("req-2")],
+        "reset": [K.reset_result(ATTACKER_CELL), K.operator_resolution("req-2")],
         "operator": [K.operator_request("req-2"), K.train_result("r-2")],
     }
     for role, keys in subs.items():
@@ -278,7 +280,7 @@ def test_every_role_still_does_its_job(fleet: SecureFleet) -> None:
         ("success", K.tag("ep-2"), "store"),
         ("operator", K.tag("ep-2"), "store"),
         ("store", K.committed("ep-2"), "success"),
-        ("actor", K.reset_result("cell-0"), "reset"),
+        ("actor", K.reset_result(ATTACKER_CELL), "reset"),
         ("operator", K.operator_resolution("req-2"), "reset"),
         ("reset", K.operator_request("req-2"), "operator"),
         ("learner", K.train_result("r-2"), "operator"),
@@ -300,8 +302,9 @@ def test_every_role_still_does_its_job(fleet: SecureFleet) -> None:
         ("operator", K.operator_queue(), b"queue"),
     ]:
         assert drain(b[role].session.get(key, payload=b"q", timeout=5)) == [answer], (role, key)
+    nodes = {(r, ATTACKER_CELL if r == "actor" else r) for r in ROLES}
     wait_for(
-        lambda: {(r, r) for r in ROLES} <= set(b["operator"].alive()),
+        lambda: nodes <= set(b["operator"].alive()),
         TIMEOUT_S,
         "every role's liveliness token",
     )
@@ -352,9 +355,9 @@ def test_fleet_binding(tmp_path: Path) -> None:
     assert not (tmp_path / "router.json5").exists()
     if shutil.which("openssl") is None:
         pytest.skip("the openssl command is needed to make certificates")
-    subprocess.run([*base, "--fleet", "prod-1"], check=True, capture_output=True)
+    subprocess.run([*base, "--fleet", "prod-1", "--cells", "1"], check=True, capture_output=True)
     text = (tmp_path / "router.json5").read_text()
-    assert '"autoil/*/' not in text and '"autoil/prod-1/store/ingest/*/*"' in text
+    assert '"autoil/*/' not in text and '"autoil/prod-1/store/ingest/cell-0/*/*"' in text
     zenoh.Config.from_file(str(tmp_path / "router.json5"))
 
 

@@ -72,6 +72,8 @@ def secure(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
             "localhost",
             "--port",
             str(port),
+            "--cells",
+            "2",
         ],
         capture_output=True,
         text=True,
@@ -81,22 +83,27 @@ def secure(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
 
 
 def _client(secure: tuple[Path, int], role: str, edit: Callable[[str], str] | None = None) -> Bus:
-    """A client session from the generated ``client-ROLE.json5``, optionally edited first."""
+    """A client session from the generated ``client-ROLE.json5``, optionally edited first; the
+    actor is cell-0's own identity (``client-actor-cell-0.json5``, node id cell-0)."""
     out, _ = secure
-    path = out / f"client-{role}.json5"
+    user, node = ("actor-cell-0", "cell-0") if role == "actor" else (role, f"{role}-test")
+    path = out / f"client-{user}.json5"
     if edit is not None:
-        edited = out / f"client-{role}-edited.json5"
+        edited = out / f"client-{user}-edited.json5"
         edited.write_text(edit(path.read_text()))
         path = edited
-    return Bus(BusConfig(mode="client", zenoh_config=str(path)), role, f"{role}-test")
+    return Bus(BusConfig(mode="client", zenoh_config=str(path)), role, node)
 
 
 def test_secrets_and_secure_templates(secure: tuple[Path, int]) -> None:
     out, port = secure
     users = dict(line.split(":", 1) for line in (out / "users.txt").read_text().splitlines())
-    assert set(users) == {"actor", "store", "success", "reset", "learner", "operator"}
+    assert set(users) == {
+        *("store", "success", "reset", "learner", "operator", "viewer"),
+        *("actor-cell-0", "actor-cell-1"),
+    }  # no shared actor user: one identity per cell
     assert len(set(users.values())) == len(users)
-    for name in ("router.key", "ca.key", "users.txt", "client-actor.json5"):
+    for name in ("router.key", "ca.key", "users.txt", "client-actor-cell-0.json5"):
         assert (out / name).stat().st_mode & 0o077 == 0, name
     assert out.stat().st_mode & 0o077 == 0
     # one bundle per role: its own files only, no other role's password, never the CA key
@@ -115,7 +122,7 @@ def test_secrets_and_secure_templates(secure: tuple[Path, int]) -> None:
             assert [r for r, pw in users.items() if pw in text] == [role], role
     # the checkpoint signing pair: the learner signs; actors, operators and the store verify
     assert "checkpoint-signing.key" in bundle_files("learner")
-    assert {"actor", "operator", "store"} == {
+    assert {"actor-cell-0", "actor-cell-1", "operator", "store"} == {
         r for r in bundles if "checkpoint-signing.pub" in bundle_files(r)
     }
     from bus.signing import Signer, Verifier
@@ -124,7 +131,7 @@ def test_secrets_and_secure_templates(secure: tuple[Path, int]) -> None:
     ann = Signer.from_file(bundles["learner"] / "checkpoint-signing.key").sign(
         ann_of("v1", b"x"), "f"
     )
-    Verifier.from_file(bundles["actor"] / "checkpoint-signing.pub").verify(ann, "f")
+    Verifier.from_file(bundles["actor-cell-0"] / "checkpoint-signing.pub").verify(ann, "f")
     router = zenoh.Config.from_file(str(out / "router.json5"))
     assert json.loads(router.get_json("listen/endpoints")) == [f"tls/0.0.0.0:{port}"]
     assert json.loads(router.get_json("access_control/enabled")) is True
@@ -154,7 +161,7 @@ def test_tls_and_passwords(secure: tuple[Path, int], secure_router: None) -> Non
         assert ("router", "secure-r") in actor.alive()
     refused: dict[str, Callable[[str], str]] = {
         "a wrong password": lambda t: t.replace('password: "', 'password: "x'),
-        "an unknown user": lambda t: t.replace('user: "actor"', 'user: "intruder"'),
+        "an unknown user": lambda t: t.replace('user: "actor-cell-0"', 'user: "intruder"'),
         "no credentials": lambda t: "\n".join(x for x in t.splitlines() if "usrpwd" not in x),
         "plain tcp": lambda t: t.replace('"tls/127.0.0.1', '"tcp/127.0.0.1'),
         "another CA": lambda t: t.replace(f"{out}/ca.pem", str(out / "other-ca.pem")),

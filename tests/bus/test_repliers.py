@@ -105,7 +105,7 @@ def test_without_verification_the_rogue_gets_through(fleet):
 
 def test_replier_roles_of_the_keys():
     k = Keys("f")
-    assert k.replier_role(k.ingest("ep-1", 0)) == "store"
+    assert k.replier_role(k.ingest("cell-0", "ep-1", 0)) == "store"
     assert k.replier_role(k.store_episodes("read")) == "store"
     assert k.replier_role(k.store_checkpoints("get")) == "store"
     assert k.replier_role(k.train_request()) == "learner"

@@ -49,6 +49,7 @@ def secure(tmp_path: Path, procs: Procs) -> Path:
             "127.0.0.1",
             "--port",
             str(port),
+            *("--cell", "cell-0", "--cell", "cell-2"),
         ],
         capture_output=True,
         text=True,
@@ -87,15 +88,18 @@ def secure(tmp_path: Path, procs: Procs) -> Path:
     return out
 
 
-def client(out: Path, role: str, edit=None, node: str = "t") -> Bus:
-    path = out / f"client-{role}.json5"
+def client(out: Path, role: str, edit=None, node: str = "t", cell: str = "cell-0") -> Bus:
+    """A session with the generated credentials of ``role``; an actor is ``cell``'s own identity
+    (there is no shared actor credential), node id the cell."""
+    user = f"actor-{cell}" if role == "actor" else role
+    path = out / f"client-{user}.json5"
     if edit is not None:
-        path.with_name(f"edited-{role}.json5").write_text(edit(path.read_text()))
-        path = path.with_name(f"edited-{role}.json5")
+        path.with_name(f"edited-{user}.json5").write_text(edit(path.read_text()))
+        path = path.with_name(f"edited-{user}.json5")
     return Bus(
         BusConfig(mode="client", zenoh_config=str(path), fleet=FLEET, query_timeout_s=3.0),
         role,
-        f"{role}-{node}",
+        cell if role == "actor" else f"{role}-{node}",
     )
 
 
@@ -138,7 +142,7 @@ def test_acl_tls_and_signatures_on_a_running_fleet(secure: Path, tmp_path: Path,
     with (
         client(out, "actor") as actor,
         client(out, "learner") as learner,
-        client(out, "actor", node="cell-2") as other_actor,
+        client(out, "actor", cell="cell-2") as other_actor,
     ):
         deadline = time.monotonic() + 20
         while ("store", "store-0") not in actor.alive() and time.monotonic() < deadline:

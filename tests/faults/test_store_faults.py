@@ -229,7 +229,7 @@ def test_duplicated_reordered_replayed_chunks(store_factory, data, record_once) 
     order = data.draw(st.permutations(range(len(sends))), label="order")
     acks: dict[str, list[IngestAck]] = {}
     for i in order:
-        ack = sc.send_chunk(s.client, sends[i], timeout_s=5)
+        ack = sc.send_chunk(s.client, sends[i], timeout_s=5, cell="cell-0")
         assert ack.status in ("stored", "duplicate", "incomplete", "committed"), ack
         acks.setdefault(ack.episode_id, []).append(ack)
     for ep in eps:  # whichever chunk completed it got 'committed'
@@ -238,10 +238,10 @@ def test_duplicated_reordered_replayed_chunks(store_factory, data, record_once) 
     # replays after the commit: the same chunks again (a re-send: "committed" for the final
     # chunk, "duplicate" before it), and a forged chunk of a committed id (refused, never acked)
     for c in random.Random(k).sample(chunks, min(4, len(chunks))):
-        status = sc.send_chunk(s.client, c, timeout_s=5).status
+        status = sc.send_chunk(s.client, c, timeout_s=5, cell="cell-0").status
         assert status == ("committed" if c.final else "duplicate"), (c.seq, c.final, status)
     forged = sc.episode_chunks(synthetic_episode(eps[0].meta.episode_id, 5, seed=999), 5)[0]
-    ack = sc.send_chunk(s.client, forged, timeout_s=5)
+    ack = sc.send_chunk(s.client, forged, timeout_s=5, cell="cell-0")
     assert ack.status == "rejected" and ack.reason.startswith("conflict:"), ack
     ids = {ep.meta.episode_id for ep in eps}
     record_once.add(len(sends) + 5, ids, {ep.meta.episode_id: ep for ep in eps})

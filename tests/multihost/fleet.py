@@ -54,15 +54,14 @@ class Transport:
     """role -> flags of a client process of that role."""
 
     def cell_flags(self, cell: str) -> list[str]:
-        """Flags of the actor of ``cell``: its own identity where it has one (tls)."""
-        return self.client_flags(
-            f"actor-{cell}" if self.name == "tls" and cell in CELL_IDENTITIES else "actor"
-        )
+        """Flags of the actor of ``cell``: its own identity (tls)."""
+        return self.client_flags(f"actor-{cell}")
 
 
-CELL_IDENTITIES = ("cell-a", "cell-b")
-"""Cells that join a ``tls`` fleet under their own identity (user ``actor-CELL``): the router
-lets each use only its own cell's keys and episode ids."""
+CELL_IDENTITIES = ("cell-a", "cell-b", "cell-c", "cell-x", "cell-0", "cell-1")
+"""The cells of the multi-host tests: on a ``tls`` fleet each joins under its own identity (user
+``actor-CELL``; there is no shared actor credential), which the router lets use only its own
+cell's keys (the recipe's local cells are cell-0, cell-1)."""
 
 
 def make_transport(name: str, lan: NetnsLan, secrets_dir: Path) -> Transport:

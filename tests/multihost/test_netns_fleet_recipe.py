@@ -24,8 +24,7 @@ from tests.recipe.test_fleet import FLEET, join_args
 HOSTS = ("router", "store", "cells-a", "cells-b", "cells-c")
 """The services host is "store": store, success service, learner and the conductor."""
 CELLS = {"cell-a": "cells-a", "cell-x": "cells-a", "cell-b": "cells-b", "cell-c": "cells-c"}
-"""cell -> host; over TLS cell-a and cell-b join under their own identities (CELL_IDENTITIES),
-the others under the shared actor one."""
+"""cell -> host; over TLS each joins under its own identity (CELL_IDENTITIES)."""
 
 
 @pytest.fixture

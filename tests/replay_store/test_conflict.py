@@ -92,12 +92,14 @@ def test_resend_acks_per_chunk(store_factory) -> None:
     ep = synthetic_episode("ep-r", 15, seed=3)
     assert sc.send_episode(s.client, ep, steps_per_chunk=5).status == "committed"
     c0, c1, c2 = sc.episode_chunks(ep, 5)
-    assert [sc.send_chunk(s.client, c).status for c in (c1, c0, c2)] == [
+    assert [sc.send_chunk(s.client, c, cell="cell-0").status for c in (c1, c0, c2)] == [
         "duplicate",
         "duplicate",
         "committed",
     ]
     bad = sc.episode_chunks(with_action(ep, 6), 5)[1]
-    ack = sc.send_chunk(s.client, bad)
+    ack = sc.send_chunk(s.client, bad, cell="cell-0")
     assert ack.status == "rejected" and ack.reason.startswith("conflict:")
-    assert sc.send_chunk(s.client, c2).status == "committed"  # the committed episode is intact
+    assert (
+        sc.send_chunk(s.client, c2, cell="cell-0").status == "committed"
+    )  # the committed episode is intact

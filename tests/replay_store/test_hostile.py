@@ -48,10 +48,10 @@ def test_hostile_inputs_everywhere(store_factory) -> None:
     put_nodot = {"name": "nodot", "offset": 0, "data": b"x", "total_bytes": 1, "sha256": sha0}
     bad_chunk = {"episode_id": "../x", "seq": 0, "final": False, "steps": {}}
     cases = [
-        (k.ingest("ep-x", 0), garbage, "decode"),
-        (k.ingest("ep-x", 0), tag, "schema"),
-        (k.ingest("ep-x", 0), None, "schema"),
-        (k.ingest("ep-x", 0), envelope("EpisodeChunk", bad_chunk), "schema"),
+        (k.ingest("cell-0", "ep-x", 0), garbage, "decode"),
+        (k.ingest("cell-0", "ep-x", 0), tag, "schema"),
+        (k.ingest("cell-0", "ep-x", 0), None, "schema"),
+        (k.ingest("cell-0", "ep-x", 0), envelope("EpisodeChunk", bad_chunk), "schema"),
         (k.store_episodes("list"), garbage, "decode"),
         (k.store_episodes("list"), envelope("EpisodeQuery", {"task": "../x"}), "id"),
         (k.store_episodes("list"), envelope("EpisodeQuery", {"limit": 10**9}), "validation"),

@@ -34,7 +34,7 @@ def ingest_all(ing: Ingestor, chunks: list, threads: int) -> dict[str, list]:
 
     def run(part: list) -> None:
         for chunk in part:
-            ack = ing.handle(KEYS.ingest(chunk.episode_id, chunk.seq), chunk)
+            ack = ing.handle(KEYS.ingest("cell-0", chunk.episode_id, chunk.seq), chunk)
             with lock:
                 acks.setdefault(chunk.episode_id, []).append(ack)
 
@@ -101,7 +101,7 @@ def test_a_block_that_does_not_concatenate_rejects_its_episode(tmp_path: Path) -
             encoders=2,
         )
         try:
-            acks = [ing.handle(KEYS.ingest(c.episode_id, c.seq), c) for c in chunks]
+            acks = [ing.handle(KEYS.ingest("cell-0", c.episode_id, c.seq), c) for c in chunks]
         finally:
             ing.close()
         assert [a.status for a in acks[:2]] == ["stored", "stored"]

@@ -31,7 +31,7 @@ def populate(root: Path, n: int = 3) -> None:
         )
         for i in range(n):
             for chunk in episode_chunks(synthetic_episode(f"ep-{i}", 12, seed=i), 5):
-                ack = ing.handle(Keys().ingest(chunk.episode_id, chunk.seq), chunk)
+                ack = ing.handle(Keys().ingest("cell-0", chunk.episode_id, chunk.seq), chunk)
             assert ack.status == "committed"
         log = TagLog(layout.tags_log)
         for eid, label in (("ep-0", "failure"), ("ep-0", "success"), ("ep-1", "failure")):

@@ -54,23 +54,23 @@ def test_idempotent_chunks_and_conflicts(store_factory) -> None:
     s = store_factory()
     ep = synthetic_episode("ep-b", 20)
     c0, c1 = sc.episode_chunks(ep, 10)
-    assert sc.send_chunk(s.client, c0).status == "stored"
-    assert sc.send_chunk(s.client, c0).status == "duplicate"
+    assert sc.send_chunk(s.client, c0, cell="cell-0").status == "stored"
+    assert sc.send_chunk(s.client, c0, cell="cell-0").status == "duplicate"
     other = dataclasses.replace(c0, steps=dataclasses.replace(c0.steps, t_ns=c0.steps.t_ns + 1))
-    ack = sc.send_chunk(s.client, other)
+    ack = sc.send_chunk(s.client, other, cell="cell-0")
     assert ack.status == "rejected" and "different bytes" in ack.reason
     assert s.store_bus.errors_by_code["conflict"] == 1
-    assert sc.send_chunk(s.client, c1).status == "committed"
+    assert sc.send_chunk(s.client, c1, cell="cell-0").status == "committed"
 
 
 def test_final_first_is_incomplete_then_commits(store_factory) -> None:
     s = store_factory()
     chunks = sc.episode_chunks(synthetic_episode("ep-c", 30), 10)
-    ack = sc.send_chunk(s.client, chunks[2])
+    ack = sc.send_chunk(s.client, chunks[2], cell="cell-0")
     assert ack.status == "incomplete" and ack.missing == (0, 1)
-    assert sc.send_chunk(s.client, chunks[0]).status == "stored"
-    assert sc.send_chunk(s.client, chunks[1]).status == "committed"
-    assert sc.send_chunk(s.client, chunks[2]).status == "committed"
+    assert sc.send_chunk(s.client, chunks[0], cell="cell-0").status == "stored"
+    assert sc.send_chunk(s.client, chunks[1], cell="cell-0").status == "committed"
+    assert sc.send_chunk(s.client, chunks[2], cell="cell-0").status == "committed"
 
 
 def test_bad_episodes_are_rejected(store_factory) -> None:
@@ -78,9 +78,9 @@ def test_bad_episodes_are_rejected(store_factory) -> None:
     ep = synthetic_episode("ep-d", 10)
     (final,) = sc.episode_chunks(ep, 10)  # a sender that lies about n_steps
     wrong_n = dataclasses.replace(final, meta=dataclasses.replace(ep.meta, n_steps=11))
-    assert sc.send_chunk(s.client, wrong_n).status == "rejected"
+    assert sc.send_chunk(s.client, wrong_n, cell="cell-0").status == "rejected"
     (chunk,) = sc.episode_chunks(synthetic_episode("ep-e", 10), 10)
-    ack = s.client.query(s.client.keys.ingest("ep-other", 0), chunk, IngestAck)
+    ack = s.client.query(s.client.keys.ingest("cell-0", "ep-other", 0), chunk, IngestAck)
     assert ack.status == "rejected" and "key" in ack.reason
     big = synthetic_episode("ep-f", 200, images=("cam",), image_hw=(16, 16))
     ack = sc.send_episode(s.client, big, steps_per_chunk=200)
@@ -92,15 +92,15 @@ def test_memory_bound_answers_busy(store_factory) -> None:
     s = store_factory(max_pending_episodes=1)
     a0 = sc.episode_chunks(synthetic_episode("ep-g", 20), 10)[0]
     b0 = sc.episode_chunks(synthetic_episode("ep-h", 20), 10)[0]
-    assert sc.send_chunk(s.client, a0).status == "stored"
+    assert sc.send_chunk(s.client, a0, cell="cell-0").status == "stored"
     with pytest.raises(RemoteError) as info:
-        sc.send_chunk(s.client, b0)
+        sc.send_chunk(s.client, b0, cell="cell-0")
     assert info.value.code == "busy"
     assert (
         sc.send_episode(s.client, synthetic_episode("ep-g", 20), steps_per_chunk=10).status
         == "committed"
     )
-    assert sc.send_chunk(s.client, b0).status == "stored"  # room again
+    assert sc.send_chunk(s.client, b0, cell="cell-0").status == "stored"  # room again
 
 
 def test_tags_recorded_and_filtered(store_factory) -> None:
