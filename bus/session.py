@@ -134,10 +134,13 @@ class Bus:
         return entity
 
     def count_error(self, code: str, where: str, detail: str) -> None:
-        """Count and log one rejected input (``code`` from the MessageError family)."""
+        """Count and log one rejected input (``code`` from the MessageError family). A flood
+        logs a little: the first 20 of each code, then every 1000th (with the count)."""
         with self._lock:
             self.errors_by_code[code] += 1
-        log.warning("rejected input on %s [%s]: %s", where, code, detail[:300])
+            n = self.errors_by_code[code]
+        if n <= 20 or n % 1000 == 0:
+            log.warning("rejected input on %s [%s] (%d so far): %s", where, code, n, detail[:300])
 
     # --- publish / subscribe -----------------------------------------------------------------
     def put(self, key: str, msg: Any, *, best_effort: bool = False) -> None:

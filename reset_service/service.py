@@ -124,10 +124,9 @@ class ResetService:
         if key == key_of(msg.cell):
             return True
         self.refused["cell_mismatch"] += 1
-        self.bus.count_error(
+        self.bus.count_error(  # logs the key's and the body's cell
             "cell_mismatch", key, f"{type(msg).__name__} naming cell {msg.cell!r} refused"
         )
-        log.warning("refused a %s naming cell %r on %s", type(msg).__name__, msg.cell, key)
         return False
 
     def _enqueue(self, kind: str, msg: Any) -> None:
