@@ -26,6 +26,8 @@ writes into ``--out``:
                             run are kept (``--remove-cell`` drops one)
     checkpoint-signing.key  the learner's Ed25519 key for checkpoint announcements, and .pub:
     checkpoint-signing.pub  a secure fleet requires signed checkpoints (bus/signing.py)
+    compose.cells.yaml      one actor service per cell for deploy/compose.yaml, each mounting
+                            only roles/actor-CELL/
     roles/ROLE/             what one role's machine or container mounts, and nothing else:
                             client-ROLE.json5 + ca.pem (roles/router/: router.json5,
                             router.pem, router.key, users.txt, ca.pem); the learner's bundle
@@ -352,6 +354,42 @@ def write_bundles(out: Path, roles: list[str]) -> None:
                 _private(folder / name, text)
 
 
+COMPOSE_CELLS = "compose.cells.yaml"
+ACTOR_IMAGE = "autoil:0.1.0"
+
+
+def write_compose_cells(out: Path, cells: Sequence[str]) -> None:
+    """``out/compose.cells.yaml``: one actor service per cell for deploy/compose.yaml, each
+    mounting only its own cell's bundle (``roles/actor-CELL``, by absolute path) and keeping its
+    spool in a volume of its own:
+    ``docker compose -f deploy/compose.yaml -f OUT/compose.cells.yaml up -d``."""
+    roles = (out / "roles").resolve()
+    lines = [
+        "# Made by broker_cfg/make_fleet_secrets.py (do not edit: it is rewritten on every run).",
+        "# One simulated Lift cell per service, each with its own identity and nothing else:",
+        f"#   docker compose -f deploy/compose.yaml -f {out / COMPOSE_CELLS} up -d",
+        "services:",
+    ]
+    for cell in cells:
+        zenoh = f"{TEMPLATE_DIR}/client-actor-{cell}.json5"
+        argv = ["actor", "--cell", cell, "--env", "Lift", "--policy", "scripted"]
+        argv += ["--follow-resets", "--spool", "/var/lib/autoil/spool", "--config", zenoh]
+        argv += ["--set", f'actor.checkpoint_public_key="{TEMPLATE_DIR}/{SIGNING_PUB}"']
+        lines += [
+            f"  actor-{cell}:",
+            f"    image: {ACTOR_IMAGE}",
+            "    restart: unless-stopped",
+            "    depends_on: [router]",
+            f"    command: {json.dumps(argv)}",
+            "    volumes:",
+            f"      - {json.dumps(f'{roles}/actor-{cell}:{TEMPLATE_DIR}:ro')}",
+            f"      - spool-{cell}:/var/lib/autoil/spool",
+            "    stop_grace_period: 90s",
+        ]
+    lines += ["volumes:", *(f"  spool-{cell}:" for cell in cells)]
+    (out / COMPOSE_CELLS).write_text("\n".join(lines) + "\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="make_fleet_secrets.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, type=Path, help="output folder (created)")
@@ -483,6 +521,7 @@ def main(argv: list[str] | None = None) -> int:
                 f.unlink()
             folder.rmdir()
     write_bundles(out, list(table))
+    write_compose_cells(out, cells)
     names = sorted(os.listdir(out))
     print(f"wrote {out}: {', '.join(names)} (files read from {config_dir} at run time)")
     print(f"cells ({len(cells)}), each its own identity in roles/actor-CELL/: {', '.join(cells)}")

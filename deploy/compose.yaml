@@ -1,23 +1,28 @@
 # An autoil fleet on one Docker host (or the hub of a LAN fleet): router, store, success, reset,
-# a learner (GPU or CPU: --profile gpu|cpu) and N simulated actor cells, all clients of the
-# router over TLS with a password per role and the router's access control list
-# (broker_cfg/lan-secure-*.json5).
+# a learner (GPU or CPU: --profile gpu|cpu) and N simulated cells, all clients of the router over
+# TLS with a password per service role, an identity per cell, and the router's access control
+# list (broker_cfg/lan-secure-*.json5).
 #
 # Once, from the repository root (HUB_IP: the address robot-side machines use for this host):
 #   python broker_cfg/make_fleet_secrets.py --out deploy/fleet-secrets --host router \
-#       --host HUB_IP --config-dir /etc/autoil/zenoh
+#       --host HUB_IP --config-dir /etc/autoil/zenoh --cells 4
 #   sudo chown -R 10001:10001 deploy/fleet-secrets/roles  # the containers run as uid 10001
 # Each service mounts only its own role's bundle (fleet-secrets/roles/ROLE: its client config and
-# the CA certificate), so no container holds another role's password, and none the CA key.
+# the CA certificate), each cell only its own (roles/actor-CELL, in the generated
+# fleet-secrets/compose.cells.yaml), so no container holds another's password, none the CA key.
 #   docker build -f deploy/Dockerfile -t autoil:0.1.0 .
 #   docker build -f deploy/Dockerfile.cuda -t autoil-cuda:0.1.0 .
-# Then:
-#   docker compose -f deploy/compose.yaml --profile gpu up -d --scale actor=4   # a GPU host
-#   docker compose -f deploy/compose.yaml --profile cpu up -d --scale actor=4   # CPU only
-#   docker compose -f deploy/compose.yaml run --rm status
+# Then (C="-f deploy/compose.yaml -f deploy/fleet-secrets/compose.cells.yaml"):
+#   docker compose $C --profile gpu up -d      # a GPU host
+#   docker compose $C --profile cpu up -d      # CPU only
+#   docker compose $C run --rm status
+# Add a cell (the others keep their identities; the router rereads users and rules at start):
+#   python broker_cfg/make_fleet_secrets.py --out deploy/fleet-secrets --host router \
+#       --host HUB_IP --config-dir /etc/autoil/zenoh --cell cell-4 \
+#     && docker compose $C restart router && docker compose $C up -d
 #
-# Robot-side machines join with `--config client-actor.json5 --connect tls/HUB_IP:7447`
-# (deploy/systemd/). The official router image works instead of `autoil router`:
+# Robot-side machines join with their cell's own `--config client-actor-CELL.json5 --connect
+# tls/HUB_IP:7447` (deploy/systemd/). The official router image works instead of `autoil router`:
 #   image: eclipse/zenoh:1.10.2, command: ["-c", "/etc/autoil/zenoh/router.json5"]
 name: autoil
 
@@ -90,33 +95,20 @@ services:
       - ./fleet-secrets/roles/learner:/etc/autoil/zenoh:ro
       - learner-data:/data
 
-  # One simulated cell per replica (`--scale actor=N`, or AUTOIL_ACTORS=N). The cell id comes
-  # from the container's host name, so every replica is its own cell; the shell only fills it in.
-  # Each replica starts every episode from the reset service's verified plan. Use
-  # `--policy learned --checkpoint-policy dp-lift` to roll out the learner's checkpoints.
-  actor:
-    <<: *autoil
-    entrypoint: ["/bin/sh", "-c"]
-    command:
-      - >-
-        exec autoil actor --cell sim-$${HOSTNAME} --env Lift --policy scripted
-        --follow-resets --spool /var/lib/autoil/spool
-        --config /etc/autoil/zenoh/client-actor.json5
-        --set actor.checkpoint_public_key=\"/etc/autoil/zenoh/checkpoint-signing.pub\"
-    volumes:
-      - ./fleet-secrets/roles/actor:/etc/autoil/zenoh:ro
-    stop_grace_period: 90s
-    deploy:
-      replicas: ${AUTOIL_ACTORS:-2}
+  # The simulated cells are not here: every cell has its own identity, so each is a service of
+  # its own that mounts only its own bundle. make_fleet_secrets.py writes them into
+  # fleet-secrets/compose.cells.yaml (one per --cell / --cells), to be passed as a second file:
+  #   docker compose -f deploy/compose.yaml -f deploy/fleet-secrets/compose.cells.yaml up -d
 
-  # `docker compose run --rm status`: who is on the bus.
+  # `docker compose run --rm status`: who is on the bus (read-only credentials: a viewer may
+  # not tag episodes, resolve requests or touch an e-stop).
   status:
     <<: *autoil
     restart: "no"
     profiles: [tools]
-    command: ["status", "--config", "/etc/autoil/zenoh/client-operator.json5"]
+    command: ["status", "--config", "/etc/autoil/zenoh/client-viewer.json5"]
     volumes:
-      - ./fleet-secrets/roles/operator:/etc/autoil/zenoh:ro
+      - ./fleet-secrets/roles/viewer:/etc/autoil/zenoh:ro
 
 volumes:
   store-data:

@@ -10,9 +10,10 @@ nothing:
   /var/lib/autoil/grid/cells/k<i> --resume --connect EP --fleet-secrets /etc/autoil/zenoh``
   (``--resume``: a restarted pod continues its cell after the last finished stage; on a fresh
   directory it starts). The conductor is the operator and starts the cell's actors and reset
-  services, so the pod mounts those three roles' client configs (secrets ``autoil-zenoh-actor``,
-  ``-reset``, ``-operator``, as deploy/README.md makes them) and the actor bundle's
-  ``checkpoint-signing.pub``; run directories go to the PersistentVolumeClaim
+  services, so the pod mounts the reset and operator client configs (secrets
+  ``autoil-zenoh-reset``, ``-operator``, as deploy/README.md makes them), each local cell's own
+  identity (``autoil-zenoh-actor-cell-K``) and the operator bundle's ``checkpoint-signing.pub``;
+  run directories go to the PersistentVolumeClaim
   ``autoil-grid-runs`` (yours to provide, ReadWriteMany when J > 1);
 * ``DIR/experiment.json`` with ``layout = "k8s"`` (cell i's run: ``DIR/cells/k<i>``) and
   ``sharing = false`` (the cells use the fleet's store).
@@ -23,12 +24,14 @@ Then ``kubectl -n autoil apply -f DIR/k8s/``; when the Job completes, copy the c
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
 from autoil.experiment.grid import Grid, dump_toml
+from autoil.recipe.config import RecipeConfig
 
 IMAGE = f"autoil:{version('autoil')}"
 """The image the Job runs by default: the one deploy/README.md builds (``docker build -f
@@ -37,11 +40,19 @@ deploy/Dockerfile -t autoil:0.1.0 .``), tagged with this package's version, neve
 GRID_DIR, RUNS_DIR, SECRETS_DIR = "/etc/autoil/grid", "/var/lib/autoil/grid", "/etc/autoil/zenoh"
 CLAIM = "autoil-grid-runs"
 ROLE_ITEMS = {
-    "actor": ("client-actor.json5", "ca.pem", "checkpoint-signing.pub"),
     "reset": ("client-reset.json5",),
-    "operator": ("client-operator.json5",),
+    "operator": ("client-operator.json5", "ca.pem", "checkpoint-signing.pub"),
 }
-"""What the conductor's pod mounts from each role's secret (ca.pem once)."""
+"""What the conductor's pod mounts from each role's secret (ca.pem once); and from each of its
+local cells' own (``actor-cell-K``, K < the grid's most ``recipe.actors``): that cell's
+identity, ``client-actor-cell-K.json5`` (there is no shared actor credential)."""
+
+
+def cell_items(grid: Grid) -> dict[str, tuple[str, ...]]:
+    """The cell identities the grid's conductors start cells under: ``actor-cell-K``."""
+    default = next(f.default for f in dataclasses.fields(RecipeConfig) if f.name == "actors")
+    most = max(int(c.data.get("recipe", {}).get("actors", default)) for c in grid.cells)
+    return {f"actor-cell-{k}": (f"client-actor-cell-{k}.json5",) for k in range(most)}
 
 
 def run_dir(index: int) -> str:
@@ -78,7 +89,7 @@ def resources(grid: Grid, endpoint: str, jobs: int, image: str = IMAGE) -> list[
                 "items": [{"key": k, "path": k} for k in items],
             }
         }
-        for role, items in ROLE_ITEMS.items()
+        for role, items in {**ROLE_ITEMS, **cell_items(grid)}.items()
     ]
     container = {
         "name": "cell",

@@ -1,5 +1,5 @@
 # autoil fleet on Kubernetes: `kubectl apply -k deploy/k8s` (see deploy/README.md for the secret
-# it needs first). Scale the cells with `kubectl -n autoil scale deployment/actor --replicas=N`.
+# it needs first). Scale the cells with `kubectl -n autoil scale statefulset/cell --replicas=N`.
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 namespace: autoil

@@ -30,7 +30,10 @@ DEPLOY = REPO / "deploy"
 ZENOH_DIR = "/etc/autoil/zenoh"
 # Subcommands whose module dispatches to tools first; their service parser lives elsewhere.
 SERVICE_PARSER = {"success": "success.service"}
-ROLE_OF = {"router": "router", "status": "operator", "operator": "operator"}
+ROLE_OF = {"router": "router", "status": "viewer", "operator": "operator", "estop": "operator"}
+CELLS = ("cell-0", "cell-1", "cell-2", "cell-3")
+"""The cells the secrets fixture makes identities for (make_fleet_secrets.py --cells 4): every
+actor of the deploy files runs under its own cell's identity."""
 IMAGES = {"autoil:0.1.0": "Dockerfile", "autoil-cuda:0.1.0": "Dockerfile.cuda"}
 
 
@@ -55,6 +58,10 @@ def secrets_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
             str(out),
             "--host",
             "router",
+            "--cells",
+            str(len(CELLS)),
+            "--config-dir",
+            ZENOH_DIR,
         ],
         check=True,
         capture_output=True,
@@ -78,6 +85,8 @@ def check_autoil_argv(argv: list[str], secrets_dir: Path, where: str) -> argpars
     except SystemExit as exc:
         pytest.fail(f"{where}: autoil {shlex.join(argv)} is rejected by its parser ({exc})")
     role = ROLE_OF.get(command, command)
+    if command == "actor":  # a cell runs under its own identity alone
+        role = f"actor-{args.cell}"
     mapped = []
     for path in args.config:
         if path.startswith(ZENOH_DIR):  # what the role's own bundle (roles/ROLE/) holds
@@ -132,7 +141,8 @@ def _compose_argv(name: str, svc: dict) -> list[str]:
 
 def test_compose_services(secrets_dir: Path) -> None:
     services = _compose()["services"]
-    assert {"router", "store", "success", "reset", "learner", "actor"} <= set(services)
+    assert {"router", "store", "success", "reset", "learner"} <= set(services)
+    assert not any("actor" in name for name in services), "cells come from compose.cells.yaml"
     for name, svc in services.items():
         assert svc["image"] in IMAGES, f"compose {name}: image {svc['image']}"
         args = check_autoil_argv(_compose_argv(name, svc), secrets_dir, f"compose {name}")
@@ -154,8 +164,24 @@ def test_compose_services(secrets_dir: Path) -> None:
     assert cpu["image"] == "autoil:0.1.0" and "deploy" not in cpu
     by_profile = {n for n, svc in services.items() if {"cpu", "gpu"} & set(svc.get("profiles", []))}
     assert by_profile == {"learner", "learner-cpu"}  # the rest of the fleet starts with either
-    assert "replicas" in services["actor"]["deploy"]
     assert services["router"]["ports"] == [f"{_router_port()}:{_router_port()}"]
+
+
+def test_compose_cells_one_identity_each(secrets_dir: Path) -> None:
+    """make_fleet_secrets.py's compose.cells.yaml: one actor service per cell, each running
+    under its own cell's identity and mounting that bundle alone."""
+    cells = yaml.safe_load((secrets_dir / "compose.cells.yaml").read_text())
+    base = _compose()["services"]
+    assert set(cells["services"]) == {f"actor-{c}" for c in CELLS}
+    for name, svc in cells["services"].items():
+        cell = name.removeprefix("actor-")
+        assert svc["image"] in IMAGES and svc["depends_on"] == ["router"]
+        args = check_autoil_argv(list(svc["command"]), secrets_dir, f"compose {name}")
+        assert args.cell == cell
+        (source,) = [v.rsplit(":", 2)[0] for v in svc["volumes"] if f":{ZENOH_DIR}:" in v]
+        assert source == str((secrets_dir / "roles" / f"actor-{cell}").resolve()), source
+        assert not set(cells["services"]) & set(base)
+    assert set(cells["volumes"]) == {f"spool-{c}" for c in CELLS}
 
 
 # --- Kubernetes -------------------------------------------------------------------------------
@@ -219,27 +245,53 @@ def test_multigpu_overlay_runs_one_learner_process_per_gpu() -> None:
         assert res.returncode == 0, res.stderr
 
 
+def _cell_identity_files(w: dict, actor: dict, volumes: dict) -> set[str]:
+    """What the cell StatefulSet's actor container sees in /etc/autoil/zenoh: the files its
+    init container copies there from the cells' Secret, with the pod name as the cell (here
+    cell-0). The actor container itself never mounts that Secret."""
+    (init,) = w["spec"]["template"]["spec"]["initContainers"]
+    assert volumes["cells"]["secret"]["secretName"] == "autoil-zenoh-cells"
+    assert volumes["zenoh"]["emptyDir"]["medium"] == "Memory"
+    assert {m["name"] for m in actor["volumeMounts"]} == {"spool", "zenoh"}, "cells Secret mounted"
+    mounts = {m["name"]: m["mountPath"] for m in init["volumeMounts"]}
+    assert mounts == {"cells": "/cells", "zenoh": "/zenoh"}
+    (script,) = init["args"]
+    script = script.replace("$(POD_NAME)", "cell-0")
+    copied = re.search(r"cp (.*) /zenoh/", script)
+    assert copied, script
+    names = {
+        Path(f.replace('"$f"', "/cells/client-actor-cell-0.json5")).name
+        for f in copied.group(1).split()
+    }
+    assert "f=/cells/client-actor-cell-0.json5" in script and "exit 1" in script
+    return names
+
+
 def test_k8s_workloads(secrets_dir: Path) -> None:
     docs = _k8s_docs()
     workloads = {
         d["metadata"]["name"]: d for d in docs if d["kind"] in ("Deployment", "StatefulSet")
     }
-    assert set(workloads) == {"router", "store", "success", "reset", "learner", "actor"}
+    assert set(workloads) == {"router", "store", "success", "reset", "learner", "cell"}
     port = _router_port()
     for name, w in workloads.items():
         (c,) = w["spec"]["template"]["spec"]["containers"]
         assert c["image"] in ("autoil", "autoil-cuda"), f"k8s {name}: image {c['image']}"
         env = {e["name"] for e in c.get("env", [])}
         argv = [
-            re.sub(r"\$\((\w+)\)", lambda m: "pod-0" if m.group(1) in env else m.group(0), a)  # noqa: B023
+            re.sub(r"\$\((\w+)\)", lambda m: "cell-0" if m.group(1) in env else m.group(0), a)  # noqa: B023
             for a in c["args"]
         ]
         assert not any("$(" in a for a in argv), f"k8s {name}: undefined variable in {argv}"
         args = check_autoil_argv(argv, secrets_dir, f"k8s {name}")
         volumes = {v["name"]: v for v in w["spec"]["template"]["spec"].get("volumes", [])}
-        secret_items = {i["path"] for i in volumes["zenoh"]["secret"]["items"]}
         role = ROLE_OF.get(argv[0], argv[0])
-        assert volumes["zenoh"]["secret"]["secretName"] == f"autoil-zenoh-{role}", name
+        if argv[0] == "actor":  # the cells: the init container copies the pod's own identity
+            role = f"actor-{args.cell}"
+            secret_items = _cell_identity_files(w, c, volumes)
+        else:
+            secret_items = {i["path"] for i in volumes["zenoh"]["secret"]["items"]}
+            assert volumes["zenoh"]["secret"]["secretName"] == f"autoil-zenoh-{role}", name
         assert secret_items <= set(bundle_files(role)), f"k8s {name}: {secret_items}"
         for path in args.config:
             if path.startswith(str(secrets_dir)):
@@ -261,9 +313,7 @@ def test_k8s_workloads(secrets_dir: Path) -> None:
         learner_c["image"] == "autoil-cuda"
         and learner_c["resources"]["limits"]["nvidia.com/gpu"] == 1
     )
-    assert (
-        workloads["actor"]["kind"] == "Deployment" and workloads["actor"]["spec"]["replicas"] >= 1
-    )
+    assert workloads["cell"]["kind"] == "StatefulSet" and workloads["cell"]["spec"]["replicas"] >= 1
     (router_c,) = workloads["router"]["spec"]["template"]["spec"]["containers"]
     assert [p["containerPort"] for p in router_c["ports"]] == [port]
     services = [
