@@ -51,7 +51,10 @@ def list_episodes(
     max_rows: int | None = None,
     timeout_s: float | None = None,
 ) -> list[EpisodeRow]:
-    """Every row matching ``query`` from ``query.offset`` on, paged by ``query.limit`` rows."""
+    """Every row matching ``query`` from ``query.offset`` (and its cursor) on, paged by
+    ``query.limit`` rows: each page after the first starts after the last row read (the keyset
+    cursor of ``EpisodeQuery``), so rows that leave the set while it pages (e.g. the untagged
+    episodes being tagged) make it skip none of the others."""
     q = query or EpisodeQuery()
     rows: list[EpisodeRow] = []
     while max_rows is None or len(rows) < max_rows:
@@ -59,8 +62,15 @@ def list_episodes(
         rows.extend(page.rows)
         if not page.rows or q.offset + len(page.rows) >= page.total:
             break
-        q = replace(q, offset=q.offset + len(page.rows))
+        q = after(q, page.rows[-1])
     return rows if max_rows is None else rows[:max_rows]
+
+
+def after(query: EpisodeQuery, row: EpisodeRow) -> EpisodeQuery:
+    """``query``'s next page: the rows after ``row`` (its cursor; no offset)."""
+    return replace(
+        query, offset=0, after_unix_ns=row.committed_unix_ns, after_episode_id=row.episode_id
+    )
 
 
 def fetch_episode_bytes(

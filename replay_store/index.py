@@ -82,6 +82,9 @@ def _episode_where(q: EpisodeQuery) -> tuple[str, list[Any]]:
     if q.until_unix_ns is not None:
         clauses.append("e.committed_unix_ns < ?")
         args.append(q.until_unix_ns)
+    if q.after_unix_ns is not None:  # the keyset cursor, in the listing's order
+        clauses.append("(e.committed_unix_ns, e.episode_id) > (?, ?)")
+        args += [q.after_unix_ns, q.after_episode_id]
     if q.label == "untagged":
         clauses.append("lt.label IS NULL")
     elif q.label is not None:
@@ -151,7 +154,9 @@ class Index:
         return {r["episode_id"] for r in self._rows("SELECT episode_id FROM episodes")}
 
     def query(self, q: EpisodeQuery) -> tuple[list[dict[str, Any]], int]:
-        """(one page of rows with ``latest_tag`` {label, score, detector} or None, total)."""
+        """(one page of rows with ``latest_tag`` {label, score, detector} or None, total),
+        ordered by (commit time, episode id); ``total`` counts every row matching ``q``'s
+        filters and cursor (see ``EpisodeQuery``)."""
         where, args = _episode_where(q)
         base = f"FROM episodes e LEFT JOIN ({_LATEST}) lt ON lt.episode_id = e.episode_id{where}"
         total = self._rows(f"SELECT COUNT(*) AS n {base}", args)[0]["n"]

@@ -22,10 +22,17 @@ def check_sha256(value: str, what: str = "sha256") -> None:
 
 @dataclass(frozen=True)
 class EpisodeQuery:
-    """List committed episodes; every filter is optional; rows are ordered by commit time."""
+    """List committed episodes; every filter is optional; rows are ordered by commit time, then
+    episode id (a stable order: committed episodes never change).
+
+    Paging: a reader that pages through a listing whose rows can leave it while it reads (the
+    untagged episodes while they are tagged) passes its last row's ``(committed_unix_ns,
+    episode_id)`` as the cursor ``after_unix_ns`` / ``after_episode_id`` (keyset paging), not a
+    growing ``offset``: a row leaving the set then shifts no unread row past the reader.
+    ``episodes.store_client.list_episodes`` does this."""
 
     TYPE: ClassVar[str] = "EpisodeQuery"
-    SCHEMA: ClassVar[int] = 2  # 2: run_id
+    SCHEMA: ClassVar[int] = 3  # 2: run_id; 3: after_unix_ns, after_episode_id (cursor)
     task: str | None = None
     source: Source | None = None
     round: int | None = None
@@ -36,10 +43,21 @@ class EpisodeQuery:
     """Only episodes recorded by this run (``EpisodeMeta.run_id``)."""
     since_unix_ns: int | None = None
     until_unix_ns: int | None = None
+    after_unix_ns: int | None = None
+    """Cursor: only rows after (``after_unix_ns``, ``after_episode_id``) in the listing's order
+    (commit time, then id). Both or neither."""
+    after_episode_id: str | None = None
     offset: int = 0
+    """Rows to skip (after the cursor, when there is one)."""
     limit: int = 1000
 
     def __post_init__(self) -> None:
+        if (self.after_unix_ns is None) != (self.after_episode_id is None):
+            raise ValidationError("after_unix_ns and after_episode_id go together (the cursor)")
+        if self.after_unix_ns is not None:
+            checks.non_negative_int(self.after_unix_ns, "after_unix_ns")
+        if self.after_episode_id is not None:
+            check_id(self.after_episode_id, "after_episode_id")
         if self.task is not None:
             check_id(self.task, "task")
         if self.source is not None:
@@ -103,7 +121,8 @@ class EpisodeList:
     SCHEMA: ClassVar[int] = 1
     rows: tuple[EpisodeRow, ...]
     total: int
-    """Rows matching the filters in all (``rows`` is one page of them)."""
+    """Rows matching the query in all, its cursor included (``rows`` is one page of them, from
+    its ``offset``)."""
 
 
 @dataclass(frozen=True)

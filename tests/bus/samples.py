@@ -84,7 +84,16 @@ SAMPLES: tuple = (
     ),
     m.IngestAck(episode_id="ep-0001", seq=1, status="incomplete", missing=(0,), reason="gap"),
     m.EpisodeCommitted(meta=_META, size_bytes=1234, sha256=SHA, committed_unix_ns=5),
-    m.EpisodeQuery(task="Lift", source="human", round=1, label="success", run_id="run-1", limit=10),
+    m.EpisodeQuery(
+        task="Lift",
+        source="human",
+        round=1,
+        label="success",
+        run_id="run-1",
+        after_unix_ns=5,
+        after_episode_id="ep-0000",
+        limit=10,
+    ),
     m.EpisodeRow(
         episode_id="ep-0001",
         task="Lift",
