@@ -117,12 +117,28 @@ class SuccessConfig:
     listing the store's untagged episodes."""
     fetch_timeout_s: float = 10.0
     """Timeout of each blob query when fetching an episode."""
+    fetch_attempts: int = 3
+    """Tries of one episode's fetch in one go when it fails transiently (a timeout, the store
+    answered ``io``/``busy``...), ``fetch_backoff_s`` apart (doubling); after the last the
+    episode gets no tag and is *deferred*: a later reconciliation pass tries it again (never an
+    ``error`` tag for a read that failed)."""
+    fetch_backoff_s: float = 0.2
+    """First wait between two tries of a fetch; doubles per try, and per deferral of an episode
+    (and per re-detection of an ``error``-tagged one) up to ``retry_max_backoff_s``."""
+    retry_max_backoff_s: float = 60.0
+    """Longest wait before a deferred or error-tagged episode is tried again."""
+    error_retries: int = 3
+    """Times the reconciliation re-detects an episode whose newest tag is ``error`` (one from an
+    older run's failed read, or an undecodable file) before it leaves it (per process)."""
+    catchup_page_rows: int = 500
+    """Rows per page of a catch-up pass's listing (paged by the listing's keyset cursor)."""
     backfill_on_start: bool = True
     """At start (and after an overflow) tag the store's untagged episodes."""
     reconcile_every_s: float = 10.0
     """Also list the store's untagged episodes this often and tag (or re-publish the tag of)
     each: a tag put while no store was up, or a catch-up no store answered, is not lost (tags
-    are at-least-once). 0: only at start and after an overflow."""
+    are at-least-once); the same pass re-detects ``error``-tagged episodes (``error_retries``).
+    0: only at start, after an overflow, and when a deferred episode is due."""
 
     def __post_init__(self) -> None:
         check_id(self.node_id, "success.node_id")
@@ -139,6 +155,12 @@ class SuccessConfig:
             raise ConfigError('success.default_detector must be "" or "env"')
         if self.queue_size < 1 or self.fetch_timeout_s <= 0:
             raise ConfigError("success.queue_size >= 1 and fetch_timeout_s > 0 required")
+        if self.fetch_attempts < 1 or self.error_retries < 0:
+            raise ConfigError("success.fetch_attempts >= 1 and error_retries >= 0 required")
+        if not 1 <= self.catchup_page_rows <= 10_000:
+            raise ConfigError("success.catchup_page_rows must be in [1, 10000]")
+        if not 0 < self.fetch_backoff_s <= self.retry_max_backoff_s:
+            raise ConfigError("success: need 0 < fetch_backoff_s <= retry_max_backoff_s")
         if self.reconcile_every_s < 0:
             raise ConfigError("success.reconcile_every_s must be >= 0 (0: off)")
 

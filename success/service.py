@@ -11,7 +11,13 @@ one sent while no store was up is sent again (the tags this process made are kep
 re-published, never re-detected or counted twice by the stationarity monitor).
 ``success/status/{id}`` answers a ``SuccessStatus``. Holds ``alive/success/{id}``.
 
-Bad episodes get an ``error`` tag and the service keeps running. Runs until SIGINT/SIGTERM.
+Catch-up passes page the store's listing with its keyset cursor (``EpisodeQuery.after_*``): the
+untagged set shrinks as the pass tags it, and an offset would skip episodes. An episode that
+could not be read (``success.tagger.TagDeferred``, after the tagger's own bounded retries) gets
+no tag and stays untagged: the passes try it again with a doubling backoff
+(:mod:`success.retries`). Episodes the tagger cannot judge get an ``error`` tag and the service
+keeps running; each pass also re-detects the store's ``error``-tagged episodes, at most
+``error_retries`` times each. Runs until SIGINT/SIGTERM.
 Subcommands: ``autoil success train|audit|status`` (see ``autoil success COMMAND --help``).
 """
 
@@ -23,8 +29,7 @@ import queue
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import replace
-from typing import Any
+from typing import Any, Literal
 
 from bus import config as cfglib
 from bus.errors import BusError, ConfigError
@@ -39,10 +44,12 @@ from bus.messages import (
 )
 from bus.runner import run_command, serve
 from bus.session import Bus
+from episodes.store_client import after
 from success.config import SuccessConfig
 from success.detectors import make_detectors
+from success.retries import RetryBook
 from success.stationarity import StationarityMonitor
-from success.tagger import Job, Tagger
+from success.tagger import Job, TagDeferred, Tagger
 from telemetry.publisher import TelemetryPublisher
 from telemetry.services import SuccessTelemetry
 
@@ -61,7 +68,11 @@ class SuccessService:
 
     def __init__(self, cfg: SuccessConfig, bus: Bus, detectors: dict[str, Any]):
         self.cfg, self.bus = cfg, bus
-        self.tagger = Tagger(cfg, bus, detectors)
+        self._stop = threading.Event()
+        self.tagger = Tagger(cfg, bus, detectors, self._stop)
+        self.retries = RetryBook(cfg.fetch_backoff_s, cfg.retry_max_backoff_s, cfg.error_retries)
+        self.deferrals = self.redetected = 0
+        """Jobs that ended without a tag (a failed read); error tags replaced on re-detection."""
         self.monitor = StationarityMonitor(cfg.stationarity)
         self.jobs: queue.Queue[Job] = queue.Queue(maxsize=cfg.queue_size)
         self.tagged = self.errors = self.overflows = 0
@@ -69,7 +80,6 @@ class SuccessService:
         self._next_reconcile = 0.0
         self._recent: OrderedDict[str, tuple[int, Tag]] = OrderedDict()  # id -> (commit ns, tag)
         self.republished = self.catchup_failures = 0
-        self._stop = threading.Event()
         self._worker = threading.Thread(target=self._work, name="success-worker", daemon=True)
         self._publish_alarm = bus.publisher(bus.keys.success_alarms(cfg.node_id))
         self._publish_rates = bus.publisher(
@@ -101,23 +111,47 @@ class SuccessService:
                 msg.meta.episode_id,
             )
 
-    def process(self, job: Job) -> None:
+    def process(self, job: Job, error_retry: bool = False) -> None:
         """Tag one job, publish the tag and any alarm changes (worker thread). A commit this
         process tagged already (the same episode and commit time: its commit event after a
-        catch-up, or a tag the store never received) gets the same tag again."""
+        catch-up, or a tag the store never received) gets the same tag again. A job whose
+        episode could not be read gets no tag and is deferred (:mod:`success.retries`).
+        ``error_retry``: the store's newest tag of it is ``error``; detect again and publish
+        only a tag that is not ``error`` (one more ``error`` is counted against the episode)."""
         if not self.tagger.wants(job):
             return
-        old = self._recent.get(job.episode_id)
+        eid, old = job.episode_id, self._recent.get(job.episode_id)
         if old is not None and old[0] == job.committed_unix_ns:
-            self.bus.put(self.bus.keys.tag(job.episode_id), old[1])
-            self.republished += 1
+            if not (error_retry and old[1].label == "error"):
+                self.bus.put(self.bus.keys.tag(eid), old[1])
+                self.republished += 1
+                return
+        try:
+            tag = self.tagger.tag(job)
+        except TagDeferred as exc:  # its backoff counts from the last failed try
+            failures, wait_s = self.retries.defer(eid, time.monotonic())
+            self.deferrals += 1
+            log.warning(
+                "%s: no tag (%s); deferred %d time(s), tried again in %.1f s or later",
+                eid,
+                exc,
+                failures,
+                wait_s,
+            )
             return
-        tag = self.tagger.tag(job)
-        self._recent[job.episode_id] = (job.committed_unix_ns, tag)
-        self._recent.move_to_end(job.episode_id)
+        self.retries.done(eid)
+        if error_retry:
+            if tag.label == "error":
+                self.retries.error_again(eid, time.monotonic(), tag.reason)
+                return
+            self.retries.error_cleared(eid)
+            self.redetected += 1
+            log.info("%s: its error tag replaced by %s on re-detection", eid, tag.label)
+        self._recent[eid] = (job.committed_unix_ns, tag)
+        self._recent.move_to_end(eid)
         if len(self._recent) > RECENT_TAGS:
             self._recent.popitem(last=False)
-        self.bus.put(self.bus.keys.tag(job.episode_id), tag)
+        self.bus.put(self.bus.keys.tag(eid), tag)
         self.tagged += 1
         self.errors += tag.label == "error"
         self.telemetry.tag(tag)
@@ -142,8 +176,13 @@ class SuccessService:
             try:
                 job = self.jobs.get(timeout=0.2)
             except queue.Empty:
-                due = self.cfg.reconcile_every_s and time.monotonic() >= self._next_reconcile
-                if self._need_backfill.is_set() or due:
+                now_s, retry_s = time.monotonic(), self.retries.next_due_s()
+                due = self.cfg.reconcile_every_s and now_s >= self._next_reconcile
+                if (
+                    self._need_backfill.is_set()
+                    or due
+                    or (retry_s is not None and now_s >= retry_s)
+                ):
                     self._need_backfill.clear()
                     if self.backfill() is None:  # no store answered: again on the next idle tick
                         self._need_backfill.set()
@@ -152,9 +191,22 @@ class SuccessService:
             self.process(job)
 
     def backfill(self) -> int | None:
-        """Tag the store's untagged episodes (one paged pass): how many were sent a tag, None
-        when no store answered."""
-        q, done = EpisodeQuery(label="untagged", limit=500), 0
+        """One reconciliation: tag the store's untagged episodes (deferred ones when due), then
+        re-detect its ``error``-tagged ones (bounded); how many were processed, None when no
+        store answered."""
+        done = self._pass("untagged")
+        if done is None:
+            return None
+        again = self._pass("error")
+        if done or again:
+            log.info("catch-up: %d untagged and %d error-tagged episode(s) tried", done, again or 0)
+        return done + (again or 0)
+
+    def _pass(self, label: Literal["untagged", "error"]) -> int | None:
+        """Page through the store's episodes whose newest tag is ``label`` (keyset cursor: the
+        set shrinks as it is tagged) and process each that is due; None when no store
+        answered."""
+        q, done, seen = EpisodeQuery(label=label, limit=self.cfg.catchup_page_rows), 0, set()
         while not self._stop.is_set():
             try:
                 page = self.bus.query(
@@ -165,15 +217,21 @@ class SuccessService:
                 log.info("catch-up: no store answered (%s); trying again", exc)
                 return None
             for row in page.rows:
-                job = Job.of_row(row)
-                if self.tagger.wants(job):
-                    self.process(job)
-                    done += 1
+                job, now_s = Job.of_row(row), time.monotonic()
+                seen.add(row.episode_id)
+                if self._stop.is_set() or not self.tagger.wants(job):
+                    continue
+                if label == "untagged" and not self.retries.deferred_due(job.episode_id, now_s):
+                    continue
+                if label == "error" and not self.retries.error_due(job.episode_id, now_s):
+                    continue
+                self.process(job, error_retry=label == "error")
+                done += 1
             if not page.rows or q.offset + len(page.rows) >= page.total:
+                if label == "untagged" and not self._stop.is_set():
+                    self.retries.forget_deferred_except(seen)  # tagged elsewhere since
                 break
-            q = replace(q, offset=q.offset + len(page.rows))
-        if done:
-            log.info("catch-up: sent tags for %d untagged episode(s)", done)
+            q = after(q, page.rows[-1])
         return done
 
     def status(self) -> SuccessStatus:
@@ -217,6 +275,7 @@ class SuccessService:
                 "errors": str(self.errors),
                 "queue": str(self.jobs.qsize()),
                 "overflows": str(self.overflows),
+                "deferred": str(len(self.retries.deferred)),
             }
 
         serve(self.bus, stop, step, wait_s=period_s, on_stop=(self.stop,))

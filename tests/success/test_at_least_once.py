@@ -180,6 +180,68 @@ def test_lost_commit_announcements_every_episode_is_tagged_and_trained_on(
             learner.telemetry.close()
 
 
+def test_a_transient_read_error_while_tagging_is_retried_and_trained_on(
+    tmp_path: Path, monkeypatch, record
+) -> None:
+    """EIO on the store's reads of one rollout while the success service fetches it: the
+    service tries again (its own tries, then deferred to its reconciliation) and tags it with
+    its real label, never ``error``; the learner's selection then holds all three rollouts
+    (before issue 39 one EIO left it tagged ``error`` for good, silently out of training)."""
+    from bus.messages import TrainRequest
+    from learner.service import Learner, LearnerConfig
+    from learner.train import ExperimentConfig, TrainConfig
+    from policies.diffusion.policy import DiffusionConfig
+    from replay_store.config import Layout
+    from tests.learner.test_service import send_demos
+    from tests.replay_store.test_durability import FlakyOpen
+
+    port, fleet, root = free_port(), "alo-4", tmp_path / "store"
+    auto = [f"auto-{i}" for i in range(3)]
+    with store_at(root, port, fleet) as client:
+        send_demos(client, "human")
+        for i, eid in enumerate(auto):
+            ep = synthetic_episode(eid, 40, seed=10 + i, source="autonomous")
+            assert send_episode(client, _lift_shaped(ep, i)).status == "committed"
+        # 3 failed reads: both of the tagger's tries of one job, then one try after deferral
+        flaky = FlakyOpen(monkeypatch, Layout(root).episode("Lift", "auto-1"), failures=3)
+        with success_service(
+            port, fleet, fetch_attempts=2, fetch_backoff_s=0.05, reconcile_every_s=0.3
+        ) as service:
+            wait_for(lambda: not untagged(client), 30, "every rollout tagged", poll_s=0.2)
+            assert flaky.left == 0 and flaky.attempts >= 4
+            # one tag per episode (2 demos, 3 rollouts), none of them error (it counts those)
+            assert service.deferrals >= 1 and service.errors == 0 and service.tagged == 5
+        rows = list_episodes(client, EpisodeQuery(source="autonomous"))
+        assert {r.episode_id: r.label for r in rows} == dict.fromkeys(auto, "success")
+        exp = ExperimentConfig(
+            DiffusionConfig(name="eio", down_dims=(8, 16), diffusion_step_embed_dim=8),
+            TrainConfig(steps=2, batch_size=4, lr_warmup_steps=1, log_every=1),
+        )
+        learner = Learner(client, LearnerConfig(node_id="l-eio", work_dir=str(tmp_path / "l")), exp)
+        try:
+            res = learner.run_request(TrainRequest(request_id="r-1", policy="eio", round=1))
+            assert res.ok and res.metrics["data/autonomous_episodes"] == 3
+            assert res.metrics["data/untagged_skipped"] == 0
+            assert res.metrics["data/error_skipped"] == 0
+            assert set(auto) <= set(learner.selection)
+            record(
+                "tagging",
+                "transient read error (EIO) while tagging",
+                "3 successful autonomous rollouts committed; the store's reads of one of them "
+                "failed with EIO 3 times while the success service fetched it (it tries 2 "
+                "times per job, then defers the episode to its reconciliation); then the "
+                "learner trained (filter F = success)",
+                f"the service retried the read ({flaky.attempts} reads, deferred "
+                f"{service.deferrals} time(s)) and tagged it success, no error tag; the "
+                "training used all 3 rollouts (untagged_skipped = error_skipped = 0)",
+                acked=3,
+                present=listed(client, auto),
+            )
+        finally:
+            learner.hb.stop()
+            learner.telemetry.close()
+
+
 def _lift_shaped(ep, i: int):
     """``send_demos``'s Lift shape, autonomous, with the simulator's success (what the env
     detector reads)."""
