@@ -9,8 +9,9 @@ From the store's index rows (``EpisodeRow``, in commit order) and the request's 
   round's human demonstrations carry its round); ``min_round``: autonomous rollouts of rounds
   >= it (the recipe's ``autonomous_data = "latest"``);
 * ``filter`` (``success`` | ``all``, default the learner's ``autonomous_filter``): filter F on
-  autonomous rollouts by their newest tag; an untagged one is left out under ``success`` (and
-  reported as such);
+  autonomous rollouts by their newest tag; under ``success`` one without a usable tag (none
+  yet, or ``error``: the success service could not judge it) is left out and returned as such,
+  so that the learner and the report count and name it;
 * ``max_autonomous_per_round``: the first K kept *ordinary* rollouts of each round by commit
   time (leased trials of a fleet recipe by seed: which cell finished first must not matter)
   (``recipe.n_autonomous_kept``); rollouts of another collection are not counted in K;
@@ -35,7 +36,9 @@ def select_rows(
     params: Mapping[str, str],
     default_filter: str = "success",
 ) -> tuple[list, list, list]:
-    """(human, kept autonomous, untagged autonomous left out) rows of the selection."""
+    """(human, kept autonomous, autonomous left out for want of a usable tag) rows of the
+    selection; the last holds the untagged (``label`` None) and ``error``-tagged rows, split
+    them with :func:`split_unusable`."""
     filt = params.get("filter", default_filter)
     if filt not in ("success", "all"):
         raise ValueError(f"filter must be 'success' or 'all', got {filt!r}")
@@ -56,10 +59,17 @@ def select_rows(
         auto = [r for r in auto if getattr(r, "collection", "") in labels]
     untagged: list = []
     if filt == "success":
-        untagged = [r for r in auto if r.label is None]
+        untagged = [r for r in auto if r.label in (None, "error")]
         auto = [r for r in auto if r.label == "success"]
     if "max_autonomous_per_round" in params:
         ordinary = [r for r in auto if not getattr(r, "collection", "")]
         other = [r for r in auto if getattr(r, "collection", "")]
         auto = first_kept_per_round(ordinary, int(params["max_autonomous_per_round"])) + other
     return human, auto, untagged
+
+
+def split_unusable(rows: Sequence[Any]) -> tuple[list[str], list[str]]:
+    """(untagged ids, error-tagged ids), each sorted, of ``select_rows``'s rows left out."""
+    untagged = sorted(r.episode_id for r in rows if r.label is None)
+    errored = sorted(r.episode_id for r in rows if r.label == "error")
+    return untagged, errored

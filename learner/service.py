@@ -49,7 +49,7 @@ from learner.dataset import WindowDataset, load_episodes
 from learner.distributed import Dist
 from learner.novelty import NoveltyConfig
 from learner.requests import request_experiment
-from learner.selection import select_rows
+from learner.selection import select_rows, split_unusable
 from learner.service_ranks import Group, follow, join
 from learner.train import ExperimentConfig, load_experiment
 from learner.variants import experiment_tables
@@ -126,6 +126,8 @@ class Learner:
         """Episode ids of the newest training selection."""
         self.untagged_skipped: list[str] = []
         """Autonomous episodes the newest selection left out because no tag had reached them."""
+        self.error_skipped: list[str] = []
+        """...and those it left out because their newest tag is ``error`` (not judged)."""
         self.hb = Heartbeat(bus, state="idle", stall_after_s=cfg.stall_after_s)
         self.hb.tick(policy=self.policy)  # the conductor checks at start that each policy has one
         self.telemetry = LearnerTelemetry(TelemetryPublisher(bus, cfg.node_id))
@@ -179,7 +181,7 @@ class Learner:
         # keeps the successes, and an episode no tag has reached yet (its commit announcement
         # lost, the success service behind) is left out and said to be
         auto = list_episodes(self.bus, EpisodeQuery(task=task, source="autonomous", run_id=run_id))
-        human, auto, untagged = select_rows(human, auto, params, self.cfg.autonomous_filter)
+        human, auto, unusable = select_rows(human, auto, params, self.cfg.autonomous_filter)
         rows = human + auto
         for row in rows:
             path = self.cache / f"{row.episode_id}.mcap"
@@ -193,14 +195,19 @@ class Learner:
         self.selection = sorted(r.episode_id for r in rows)
         self.labels = {r.episode_id: r.label for r in rows if r.label is not None}
         """The newest tag of each selected episode (IDQL's rewards follow them)."""
-        self.untagged_skipped = sorted(r.episode_id for r in untagged)
-        if untagged:
-            log.warning(
-                "%d autonomous episode(s) have no tag yet and are left out of this "
-                "selection (filter F = success): %s",
-                len(untagged),
-                ", ".join(self.untagged_skipped[:10]),
-            )
+        self.untagged_skipped, self.error_skipped = split_unusable(unusable)
+        for ids, why in (
+            (self.untagged_skipped, "have no tag yet"),
+            (self.error_skipped, "are tagged error (the success service could not judge them)"),
+        ):
+            if ids:
+                log.warning(
+                    "%d autonomous episode(s) %s and are left out of this selection "
+                    "(filter F = success): %s",
+                    len(ids),
+                    why,
+                    ", ".join(ids[:10]),
+                )
         return {"human": len(human), "autonomous": len(auto)}
 
     def checkpoint_file(self, version: str) -> Path:
@@ -324,6 +331,7 @@ class Learner:
         )
         metrics["train/steps"] = float(exp.train.steps)
         metrics["data/untagged_skipped"] = float(len(self.untagged_skipped))
+        metrics["data/error_skipped"] = float(len(self.error_skipped))
         (out / "data.json").write_text(
             json.dumps(
                 {
@@ -331,6 +339,7 @@ class Learner:
                     "round": req.round,
                     "episodes": self.selection,
                     "untagged_skipped": self.untagged_skipped,
+                    "error_skipped": self.error_skipped,
                 },
                 indent=1,
             )

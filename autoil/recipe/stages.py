@@ -248,9 +248,9 @@ def train(c: StageContext, rnd: int) -> dict[str, Any]:
     if r.novelty and rnd:  # the ensemble of stage ensemble-rnd weights the autonomous windows
         params["novelty_ensemble"] = ",".join(c.state.stages[f"ensemble-{rnd}"]["versions"])
     res, request_id = request_training(c, rnd, mode, steps, params, f"train-{rnd}")
-    from learner.selection import select_rows
+    from learner.selection import select_rows, split_unusable
 
-    human, auto, _ = select_rows(
+    human, auto, unusable = select_rows(
         c.rows(source="human", collection=None),
         c.rows(source="autonomous", collection=None),
         params,
@@ -273,6 +273,8 @@ def train(c: StageContext, rnd: int) -> dict[str, Any]:
         "autonomous_ids": sorted(x.episode_id for x in auto),
         "autonomous_by_round": {str(i): sum(x.round == i for x in auto) for i in range(1, rnd + 1)},
         "guided_ids": sorted(x.episode_id for x in human + auto if x.collection),
+        # left out for want of a usable tag (untagged, or tagged error): counted and named
+        **dict(zip(("untagged_skipped_ids", "error_skipped_ids"), split_unusable(unusable))),
     }
 
 

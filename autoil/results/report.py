@@ -8,7 +8,10 @@
         {"round": int, "policy": str, "version": str, "mode": "scratch|finetune|...",
          "algorithm": "diffusion|act|idql",   # A for round 0, B ([policy_b]) after
          "data": {"human": int, "autonomous": int, "autonomous_by_round": {"1": int, ...},
-                  "human_ids": [str], "autonomous_ids": [str]},
+                  "human_ids": [str], "autonomous_ids": [str],
+                  "untagged_skipped": int, "untagged_skipped_ids": [str],
+                  "error_skipped": int, "error_skipped_ids": [str],  # left out: no usable tag
+                  "untagged_skipped_by_learner": int, "error_skipped_by_learner": int},
          "training": {"steps": int, "final_loss": float, "train_s": float, "metrics": {...}},
          "evaluation": {"trials": int, "successes": int, "success_rate": float,
                         "ci95": [lo, hi], "seeds": [first, last], "tag_agreement": float,
@@ -33,11 +36,13 @@
     }
 
 Every count names its episodes: ``human_ids`` / ``autonomous_ids`` are the exact training set of
-a policy (the learner's own count is checked against them), ``evaluation.episode_ids`` the
-rollouts scored (``source = evaluation`` in the store, one per seed). ``autoil episodes show ID``
-opens any of them. Operator figures come from the reset service's accounting files
-(``DIR/stages/*/reset_accounting.json``). The strategies' entries (out-of-distribution
-evaluation, failure-guided collection, novelty reweighting): autoil.results.report_strategies.
+a policy (the learner's own count is checked against them), ``*_skipped_ids`` the autonomous
+rollouts it left out for want of a usable tag (autoil.results.left_out),
+``evaluation.episode_ids`` the rollouts scored (``source = evaluation`` in the store, one per
+seed). ``autoil episodes show ID`` opens any of them. Operator figures come from the reset
+service's accounting files (``DIR/stages/*/reset_accounting.json``). The strategies' entries
+(out-of-distribution evaluation, failure-guided collection, novelty reweighting):
+autoil.results.report_strategies.
 """
 
 from __future__ import annotations
@@ -48,8 +53,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from autoil.results import left_out, stats
 from autoil.results import report_strategies as strategies
-from autoil.results import stats
 from autoil.results.cells import cells_lines, cells_of
 from bus import config as cfglib
 from policies.algorithms import algorithm_of
@@ -113,6 +118,7 @@ def build(c: Any) -> dict[str, Any]:
                     "autonomous_by_round": tr["autonomous_by_round"],
                     "human_ids": tr["human_ids"],
                     "autonomous_ids": tr["autonomous_ids"],
+                    **left_out.left_out_of(tr),
                 },
                 "training": {
                     "steps": tr["steps"],
@@ -337,8 +343,8 @@ def markdown(rep: dict[str, Any]) -> str:
         f"# autoil run `{rep['run_id']}` — {rep['task']}",
         "",
         "| policy | round | mode | human demos | autonomous (kept, by round) | success rate "
-        "[95% CI] | trials | algorithm |",
-        "|---|---|---|---|---|---|---|---|",
+        "[95% CI] | trials | algorithm | left out: untagged, error |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for p in rep["policies"]:
         ev, d = p["evaluation"], p["data"]
@@ -352,7 +358,7 @@ def markdown(rep: dict[str, Any]) -> str:
         lines.append(
             f"| `{p['version']}` | {p['round']} | {p['mode']} | {d['human']} | "
             f"{d['autonomous']} ({by}) | {rate} | {trials} | "
-            f"{p.get('algorithm', 'diffusion')} |"
+            f"{p.get('algorithm', 'diffusion')} | {left_out.cell(d)} |"
         )
     protocol = next((p["evaluation"] for p in rep["policies"] if p["evaluation"]), None) or {}
     lines += [
@@ -363,6 +369,7 @@ def markdown(rep: dict[str, Any]) -> str:
         "steps; interval: Wilson 95%. Autonomous data: rollouts kept by filter "
         f"`{rep['config']['recipe']['filter']}` (the success service's tags).",
         "",
+        *left_out.lines(rep["policies"]),
     ]
     if rep.get("comparisons"):
         lines += [

@@ -124,3 +124,31 @@ def test_kept_count_trains_on_the_first_k_kept_of_each_round(store_factory, tmp_
     finally:
         learner.hb.stop()
         learner.telemetry.close()
+
+
+def test_rollouts_without_a_usable_tag_are_counted_and_named(store_factory, tmp_path):
+    """Filter F = success leaves out an untagged rollout and an ``error``-tagged one; the
+    learner names each in its own list (data.json keeps both; the metrics count them)."""
+    from bus.messages import Tag
+
+    s = store_factory()
+    send_episode(s.client, synthetic_episode("h0", 10, seed=0, source="human"))
+    for eid, label in (("a-ok", "success"), ("a-err", "error"), ("a-none", None)):
+        send_episode(s.client, synthetic_episode(eid, 10, seed=3, source="autonomous"))
+        if label:
+            s.client.put(
+                s.client.keys.tag(eid), Tag(episode_id=eid, label=label, score=0.0, detector="env")
+            )
+    learner = Learner(s.client, LearnerConfig(work_dir=str(tmp_path / "w")), ExperimentConfig())
+    try:
+
+        def sync() -> list[str]:
+            learner.sync_episodes(TrainRequest(request_id="r", policy="dp", round=1, steps=1))
+            return learner.selection
+
+        wait_for(lambda: "a-ok" in sync() and learner.error_skipped, 20, "the tags indexed")
+        assert learner.selection == ["a-ok", "h0"]
+        assert learner.untagged_skipped == ["a-none"] and learner.error_skipped == ["a-err"]
+    finally:
+        learner.hb.stop()
+        learner.telemetry.close()
