@@ -35,6 +35,11 @@ placement sampler's box (scaled for the variant; 1 cm slack for settling) and th
 are within 0.15 rad of the robot's home pose. Explicit targets are checked for exactness only
 (they may come from anywhere, e.g. a failed rollout of a variant).
 
+An explicit target is data, never code (``RobosuiteCell.reset``): the cell rebuilds its own model
+and applies the target's state vectors only; a target whose model is not the one the cell builds
+itself (another task's, altered, naming local files) is refused by name (``ok=False``, reason
+``refused target T of plan P: ...``) and the cell goes on with the next plan.
+
 Failure injection: ``fail_probs[primitive]`` is the probability that the primitive reports
 ``ok=False`` (reason ``injected failure``), drawn from the executor's own seeded generator before
 anything moves. Everything blocks the actor's loop between episodes: ms for a soft restore, up to
@@ -53,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from actors.sim import reset_skills as skills
+from actors.sim.initial_state import ForeignModel, model_digest
 from actors.sim.robosuite_cell import RobosuiteCell
 from actors.sim.wire import from_wire, to_wire
 from bus import messages as m
@@ -129,6 +135,8 @@ class ResetExecutor:
             state = to_wire(self.cell.capture_initial_state())
         except PrimitiveFailed as exc:
             ok, reason = False, str(exc)
+        except ForeignModel as exc:  # a stored state is data: a model not the cell's is refused
+            ok, reason = False, f"refused target {plan.target_id} of plan {plan.plan_id}: {exc}"
         except (ValueError, KeyError, RuntimeError, LookupError) as exc:
             ok, reason = False, f"{type(exc).__name__}: {exc}"
         duration = time.monotonic() - t0
@@ -267,7 +275,7 @@ class ResetExecutor:
             return f"cell at step {self.cell.steps}, not at a fresh reset"
         exact = plan.target if plan.target is not None else expected
         if exact is not None:
-            if exact.model_xml != state.model_xml or not np.array_equal(
+            if model_digest(exact.model_xml) != model_digest(state.model_xml) or not np.array_equal(
                 exact.flat_state, state.flat_state
             ):
                 diff = (

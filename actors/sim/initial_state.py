@@ -4,7 +4,11 @@
 state live outside robosuite's flat state ``[time, qpos, qvel]`` and are handled here:
 
 1. model-level randomisation (Lift draws the cube size when it builds the model): the model XML is
-   saved and, when it differs from the loaded one, reloaded with ``env.reset_from_xml_string``;
+   saved, but only as a *check*. An initial state is data, never code: a cell never hands a
+   stored XML to MuJoCo's loader (it names local files that MuJoCo would open). The cell rebuilds
+   its model from its own config and the state's seed (``RobosuiteCell.reset``) and compares
+   :func:`model_digest` of the two; a stored model that differs is refused by name
+   (:class:`ForeignModel`), and only the state vectors are applied (:func:`restore`);
 2. the arm controllers' goal, reference joints and mass matrix: rebuilt from the set state by
    ``settle``, which ``RobosuiteCell`` also calls after every sampled reset (robosuite itself
    builds them from half-set joints and stale kinematics, which no saved state could reproduce);
@@ -25,6 +29,8 @@ msgpack-encode it (no pickle).
 
 from __future__ import annotations
 
+import hashlib
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -35,6 +41,44 @@ import numpy as np
 _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
 SCHEMA_VERSION = 1
 """Version of the ``to_dict`` layout; ``from_dict`` refuses any other."""
+
+
+_ASSET_PATH = re.compile(r'file="[^"]*?/robosuite/models/assets/')
+"""A robosuite asset path up to the assets folder: it names the install, not the model."""
+
+
+class ForeignModel(ValueError):
+    """A stored initial state's model is not the one this cell builds itself; the message says
+    what differed. The cell stays usable (in a fresh state of its own model)."""
+
+
+def canonical_model_xml(xml: str) -> str:
+    """``xml`` with robosuite's asset folder written ``file="robosuite://`` (installs differ)."""
+    return _ASSET_PATH.sub('file="robosuite://', xml)
+
+
+def model_digest(xml: str) -> str:
+    """sha256 (hex) of :func:`canonical_model_xml`: equal for the same model on any install."""
+    return hashlib.sha256(canonical_model_xml(xml).encode()).hexdigest()
+
+
+def model_difference(stored: str, own: str, context: int = 60) -> str:
+    """Where ``stored`` first differs from ``own`` (canonical forms), for an error message."""
+    a, b = canonical_model_xml(stored), canonical_model_xml(own)
+    if a == b:
+        return "no difference"
+    la, lb = a.splitlines(), b.splitlines()
+    for n, (x, y) in enumerate(zip(la, lb), start=1):
+        if x != y:
+            col = next(i for i, (p, q) in enumerate(zip(x + "\0", y + "\0")) if p != q)
+            lo = max(0, col - context // 3)
+            return (
+                f"line {n} col {col + 1}: stored {x[lo : lo + context]!r}, "
+                f"this cell's {y[lo : lo + context]!r}"
+            )
+    extra = len(la) - len(lb)
+    more, rest = ("stored", la[len(lb)]) if extra > 0 else ("this cell's", lb[len(la)])
+    return f"{more} model has {abs(extra)} more line(s), first {rest[:context]!r}"
 
 
 def _frozen_f64(array: Any) -> np.ndarray:
@@ -52,9 +96,11 @@ class InitialState:
     flat_state: np.ndarray
     """(1 + nq + nv,) float64: ``sim.get_state().flatten()`` = [time, qpos, qvel]."""
     model_xml: str
-    """The MJCF string the sim was compiled from (before robosuite's XML processors)."""
+    """The MJCF string the sim was compiled from (before robosuite's XML processors). A check
+    only: a cell compares it (``model_digest``) with the model it builds itself, never loads it."""
     seed: int | None
-    """Seed the reset was drawn with (None: drawn from the env's running rng stream)."""
+    """Seed the reset was drawn with (None: drawn from the env's running rng stream); a cell
+    whose loaded model is not the state's rebuilds its own model for this seed."""
     integration_state: np.ndarray | None = None
     """(mj_stateSize(mjSTATE_INTEGRATION),) float64 from ``mj_getState``; includes
     ``qacc_warmstart``, ``ctrl`` and ``act``. None: only ``flat_state`` is restored."""
@@ -108,32 +154,38 @@ def capture(env: Any, task: str, model_xml: str, seed: int | None) -> InitialSta
     )
 
 
-def restore(env: Any, state: InitialState, loaded_xml: str) -> str:
-    """Put ``env`` exactly into ``state``; returns the model XML now loaded.
+def restore(env: Any, state: InitialState) -> None:
+    """Put ``env`` exactly into ``state``'s vectors; blocks a few ms (a deterministic soft reset).
 
-    Reloads the model only when ``state.model_xml`` differs from ``loaded_xml`` (a hard reset,
-    0.2-2 s); otherwise a deterministic soft reset (a few ms). Blocks for that long.
+    The env's loaded model must already be the state's (``RobosuiteCell.reset`` checks that with
+    :func:`model_digest`); ``state.model_xml`` is never read here. Applies the integration state
+    (time, qpos, qvel, act, warm-start, ctrl, applied forces, mocap, ...) when the state has one,
+    else the flat state ``[time, qpos, qvel]``. ValueError when a vector's size does not fit the
+    model or the integration state's ``[time, qpos, qvel]`` is not ``flat_state``.
     """
-    if state.model_xml != loaded_xml:
-        env.reset_from_xml_string(state.model_xml)
-    else:
-        env.deterministic_reset = True
-        try:
-            env.reset()
-        finally:
-            env.deterministic_reset = False
     sim = env.sim
+    model = sim.model._model
+    env.deterministic_reset = True
+    try:
+        env.reset()
+    finally:
+        env.deterministic_reset = False
     expected = sim.get_state().flatten().shape
     if state.flat_state.shape != expected:
         raise ValueError(f"flat_state shape {state.flat_state.shape} != sim state {expected}")
     if state.integration_state is not None:
-        mujoco.mj_setState(
-            sim.model._model, sim.data._data, np.array(state.integration_state), _INTEGRATION
-        )
+        size = mujoco.mj_stateSize(model, _INTEGRATION)
+        if state.integration_state.shape != (size,):
+            raise ValueError(
+                f"integration_state shape {state.integration_state.shape} != ({size},) "
+                "of this model"
+            )
+        if not np.array_equal(state.integration_state[: expected[0]], state.flat_state):
+            raise ValueError("integration_state does not start with flat_state [time, qpos, qvel]")
+        mujoco.mj_setState(model, sim.data._data, np.array(state.integration_state), _INTEGRATION)
     else:
         sim.set_state_from_flattened(np.array(state.flat_state))
     settle(env)
-    return state.model_xml
 
 
 def settle(env: Any) -> None:

@@ -177,7 +177,8 @@ class RobosuiteCell:
     def __init__(self, config: SimCellConfig):
         self.config = config
         self.env = make_env(config)
-        self._model_xml: str = self.env.model.get_xml()
+        self._model_xml, self._model_digest = "", ""
+        self._set_model_xml(self.env.model.get_xml())
         self._raw_obs: dict[str, Any] | None = None
         self._obs_spec: dict[str, tuple[tuple[int, ...], str]] | None = None
         self._seed: int | None = None
@@ -238,19 +239,26 @@ class RobosuiteCell:
 
         ``initial_state`` None: draw one from the env's own distribution, from the running rng
         stream or, when ``seed`` is given, from ``seed`` alone (reproducible per episode).
-        Otherwise restore ``initial_state`` exactly (``seed`` must then be None).
+        Otherwise restore ``initial_state`` exactly (``seed`` must then be None): an initial
+        state is data, never code. Its ``model_xml`` is only compared (``model_digest``) with the
+        model this cell builds itself: the loaded one, else the one its own config builds for
+        the state's seed (a model rebuild, 0.1-2 s; the running rng stream is left as it was).
+        Only then are its vectors applied. ``ForeignModel`` (a ValueError) when the stored model
+        is not one of those, naming what differed; the cell is then in a fresh state of its own
+        model and stays usable.
         """
-        hard = (
-            self.config.hard_reset
-            if initial_state is None
-            else (initial_state.model_xml != self._model_xml)
-        )
+        if initial_state is None:
+            hard = self.config.hard_reset
+        else:
+            self._check_restorable(initial_state, seed)
+            hard = not self.has_model(initial_state.model_xml)
         if hard and self.config.cameras and self._keeper is None and self.env.sim is not None:
             # robosuite builds a new sim and render context. Free the old context now, with it
             # current: left to the collector it is freed later with the *new* context current,
             # deleting the new one's GL objects (garbage frames), and one rebuilt for cheap
             # rendering was never freed at all (measured: ~250 MB leaked per reset).
             release_render_context(self.env.sim._render_context_offscreen)
+        refused = ""
         if initial_state is None:
             if seed is not None:
                 self.env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
@@ -258,22 +266,55 @@ class RobosuiteCell:
             self._scale_mass()
             _initial_state.settle(self.env)
             if self.config.hard_reset:
-                self._model_xml = self.env.model.get_xml()
+                self._set_model_xml(self.env.model.get_xml())
             self._seed = seed
         else:
-            if seed is not None:
-                raise ValueError("pass either initial_state or seed, not both")
-            if initial_state.task != self.config.task:
-                raise ValueError(
-                    f"initial state of {initial_state.task!r} in a {self.config.task!r} cell"
-                )
-            self._model_xml = _initial_state.restore(self.env, initial_state, self._model_xml)
-            self._scale_mass()
-            self._seed = initial_state.seed
+            refused = self._restore(initial_state, rebuild=hard)
         if hard:
             # The old sim and its render context sit in reference cycles holding hundreds of MB
             # of C memory that never trigger Python's collector on their own.
             gc.collect()
+        self._after_reset()
+        if refused:
+            raise _initial_state.ForeignModel(refused)
+        return self.get_obs()
+
+    def _check_restorable(self, state: InitialState, seed: int | None) -> None:
+        """ValueError (ForeignModel for the model) before anything moves, when ``state`` can
+        never be restored here."""
+        if seed is not None:
+            raise ValueError("pass either initial_state or seed, not both")
+        if state.task != self.config.task:
+            raise ValueError(f"initial state of {state.task!r} in a {self.config.task!r} cell")
+        if state.seed is None and not self.has_model(state.model_xml):
+            differs = _initial_state.model_difference(state.model_xml, self._model_xml)
+            raise _initial_state.ForeignModel(
+                "the initial state's model is not this cell's and it carries no seed to "
+                f"rebuild it from ({differs})"
+            )
+
+    def _restore(self, state: InitialState, rebuild: bool) -> str:
+        """Restore ``state``, first rebuilding the cell's own model for its seed when ``rebuild``;
+        why it was refused ("" when restored; the cell is then in a fresh draw of its model)."""
+        refused = ""
+        if rebuild:
+            assert state.seed is not None  # _check_restorable
+            self._rebuild_model(state.seed)
+            if not self.has_model(state.model_xml):
+                differs = _initial_state.model_difference(state.model_xml, self._model_xml)
+                refused = (
+                    "the initial state's model differs from the one this cell builds for seed "
+                    f"{state.seed} ({differs})"
+                )
+        if not refused:
+            _initial_state.restore(self.env, state)
+        self._scale_mass()
+        if refused:
+            _initial_state.settle(self.env)
+        self._seed = state.seed
+        return refused
+
+    def _after_reset(self) -> None:
         if self.config.cameras and self.config.cheap_render and self.env.sim is not self._cheap_sim:
             # once per sim: hard resets build a new one
             apply_cheap_render(self.env.sim)
@@ -282,7 +323,41 @@ class RobosuiteCell:
             self._keeper.track()
         self.steps = 0
         self._raw_obs = self.env._get_observations(force_update=True)
-        return self.get_obs()
+
+    def _set_model_xml(self, xml: str) -> None:
+        self._model_xml, self._model_digest = xml, _initial_state.model_digest(xml)
+
+    def _rebuild_model(self, seed: int) -> None:
+        """Build this cell's own model for ``seed`` (what a seeded hard reset builds), leaving
+        the running rng stream where it was; then a fresh draw of that model."""
+        env = self.env
+        stream, hard = env.rng.bit_generator.state, env.hard_reset
+        env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+        env.hard_reset = True
+        try:
+            env.reset()
+        finally:
+            env.hard_reset = hard
+            env.rng.bit_generator.state = stream
+        self._set_model_xml(env.model.get_xml())
+
+    def has_model(self, model_xml: str) -> bool:
+        """Whether ``model_xml`` is the loaded model (``model_digest``)."""
+        return _initial_state.model_digest(model_xml) == self._model_digest
+
+    def load_trusted_model_xml(self, model_xml: str) -> None:
+        """Compile ``model_xml`` with MuJoCo and make it the cell's model (0.2-2 s); a fresh
+        reset of it follows. MuJoCo opens every file the XML names, so this is only for a model
+        file the operator named on the command line (``autoil episodes import --format
+        robomimic``), never for anything read from the store or the bus: those are initial
+        states, restored by ``reset(initial_state)``."""
+        if self.config.cameras and self._keeper is None and self.env.sim is not None:
+            release_render_context(self.env.sim._render_context_offscreen)  # as in reset
+        self.env.reset_from_xml_string(model_xml)
+        self._set_model_xml(model_xml)
+        _initial_state.settle(self.env)
+        gc.collect()
+        self._after_reset()
 
     def _scale_mass(self) -> None:
         """``object_mass_scale``: the active objects' bodies (a reset may have rebuilt the model,

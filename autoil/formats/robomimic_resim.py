@@ -122,8 +122,10 @@ def resimulate(
     """Observations (when ``want_obs``) and end success of one demo (see module docstring).
 
     ``states`` (N, S) float64, ``actions`` (N, Da), N >= 1; ``cell`` must allow N steps
-    (horizon). Blocks for one restore (ms to ~2 s, a model reload when the XML differs) plus N
-    env steps (``replay``) or N soft resets (``states``). Raises ValueError on shape mismatches.
+    (horizon). ``init.model_xml`` comes from the file the operator imports and is loaded with
+    MuJoCo when it is not the cell's model (``RobosuiteCell.load_trusted_model_xml``). Blocks for
+    one restore (ms to ~2 s, a model reload when the XML differs) plus N env steps (``replay``)
+    or N soft resets (``states``). Raises ValueError on shape mismatches.
     """
     if obs_from not in OBS_FROM:
         raise ValueError(f"obs_from must be one of {OBS_FROM}")
@@ -132,6 +134,8 @@ def resimulate(
             f"actions have {actions.shape[1]} dims, the {cell.config.task} cell "
             f"takes {cell.action_dim}"
         )
+    if not cell.has_model(init.model_xml):  # the operator's own file, never a stored state's
+        cell.load_trusted_model_xml(init.model_xml)
     deviation = math.inf
     if obs_from != "states":
         give_up = tol if obs_from == "auto" else math.inf

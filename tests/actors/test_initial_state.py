@@ -75,14 +75,16 @@ def test_restore_in_fresh_process_is_exact(recorded, tmp_path: Path):
     np.savez(
         tmp_path / "ep.npz", flat=d["flat_state"], integ=d["integration_state"], actions=actions
     )
-    (tmp_path / "meta.json").write_text(json.dumps({"task": d["task"], "xml": d["model_xml"]}))
+    (tmp_path / "meta.json").write_text(
+        json.dumps({"task": d["task"], "xml": d["model_xml"], "seed": d["seed"]})
+    )
     script = f"""
 import json, numpy as np
 from actors.sim.initial_state import InitialState
 from actors.sim.replay import replay
 from actors.sim.robosuite_cell import SimCellConfig
 z = np.load({str(tmp_path / "ep.npz")!r}); m = json.load(open({str(tmp_path / "meta.json")!r}))
-s = InitialState(m["task"], z["flat"], m["xml"], None, z["integ"])
+s = InitialState(m["task"], z["flat"], m["xml"], m["seed"], z["integ"])
 np.save({str(tmp_path / "out.npy")!r}, replay(SimCellConfig(task="Lift"), s, z["actions"]))
 """
     root = Path(__file__).resolve().parents[2]
