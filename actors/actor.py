@@ -21,7 +21,9 @@ import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
+from actors.announcements import LEDGER_NAME, AnnouncementLedger
 from actors.checkpoints import CheckpointFollower
 from actors.collect import Collector, CollectorIdentity
 from actors.demonstrators import DemoConfig
@@ -78,6 +80,11 @@ class ActorConfig:
     checkpoint_version: str = ""
     """Pin a ``learned`` actor to this version (fetched from the store; announcements of other
     versions ignored); empty: follow the newest announcement."""
+    checkpoint_max_future_s: float = 300.0
+    """Clock skew allowed for a checkpoint announcement: one dated more than this many seconds
+    ahead of the actor's clock is refused (a far-future one would otherwise make every later
+    one look like a replay). The newest accepted announcement per policy is kept in the spool
+    directory (``checkpoint-announcements.json``), so a restarted actor refuses older ones."""
     source: str = ""
     """Recorded source; empty: ``human`` for scripted/teleop policies, else ``autonomous``."""
     quality: float = 0.9
@@ -315,6 +322,8 @@ def run(cfg: ActorConfig, store: StoreDelivery, stop: threading.Event, cfg_hash:
                 pinned=cfg.checkpoint_version or None,
                 verifier=verifier,
                 action_space=cell.action_space,
+                ledger=AnnouncementLedger(Path(store.spool.root) / LEDGER_NAME),
+                max_future_s=cfg.checkpoint_max_future_s,
             )
             follower.start()
             policy = None

@@ -18,6 +18,16 @@ the learner are accepted: an unsigned or tampered one is refused (counted in
 announcement cannot shadow the real one. A pinned version is verified through the signed
 announcement the learner stored in the checkpoint's sidecar (``store/checkpoints/list``); a
 stored checkpoint without one is refused.
+
+Replays: an announcement dated before the newest one this follower accepted is refused
+(``stats["replayed"]``); with a ``ledger`` (:mod:`actors.announcements`, a file in the actor's
+spool directory) that newest one survives restarts, so a restarted actor refuses the old signed
+announcements that anyone can read from the store's checkpoint listing. One dated more than
+``max_future_s`` ahead of this actor's clock (``actor.checkpoint_max_future_s``, 5 min by
+default) is refused too (``stats["future"]``) and never becomes the newest, so a far-future one
+cannot block every later one. A pinned version is the conductor's explicit request, not an
+announcement: an older pinned version is not a replay, and pinning neither reads nor advances
+the ledger.
 """
 
 from __future__ import annotations
@@ -28,9 +38,11 @@ import json
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from actors.announcements import AnnouncementLedger
 from bus import codec
 from bus.blobs import fetch_blob
 from bus.errors import BusError, MessageError
@@ -40,6 +52,8 @@ from bus.signing import SignatureError, Verifier
 
 log = logging.getLogger("autoil.actor.checkpoints")
 
+MAX_FUTURE_S = 300.0
+"""Default clock skew allowed for an announcement's time ahead of this actor's clock (5 min)."""
 MAX_SEEN_VERSIONS = 4096
 """Versions remembered for de-duplication (oldest forgotten first): a bounded set."""
 
@@ -68,8 +82,16 @@ class CheckpointFollower:
         pinned: str | None = None,
         verifier: Verifier | None = None,
         action_space: str = "delta",
+        ledger: AnnouncementLedger | None = None,
+        max_future_s: float = MAX_FUTURE_S,
+        clock_ns: Callable[[], int] = time.time_ns,
     ):
+        """``ledger``: where the newest accepted announcement persists (None: in memory only);
+        ``max_future_s``: how far an announcement's time may be ahead of ``clock_ns()``."""
+        if not 0.0 < max_future_s < float("inf"):
+            raise ValueError(f"max_future_s must be a positive number of seconds: {max_future_s}")
         self.bus, self.policy_name, self.pinned = bus, policy, pinned
+        self.ledger, self.max_future_s, self.clock_ns = ledger, float(max_future_s), clock_ns
         self.obs_spec, self.action_dim = dict(obs_spec), int(action_dim)
         self.action_space = action_space
         self.loader, self.fetch_timeout_s = loader, fetch_timeout_s
@@ -81,8 +103,12 @@ class CheckpointFollower:
             "errors": 0,
             "bad_signature": 0,
             "replayed": 0,
+            "future": 0,
         }
-        self._newest_t = 0  # the newest announcement time offered: older ones are replays
+        accepted = None if (ledger is None or pinned is not None) else ledger.newest(policy)
+        self._newest_t = 0 if accepted is None else accepted.t_unix_ns
+        """The newest announcement time accepted (across restarts with a ledger): older ones
+        are replays."""
         self.last_error = ""
         self.refused = ""
         """Why the pinned version can never be served (unfit for this cell, unloadable, unsigned);
@@ -202,10 +228,19 @@ class CheckpointFollower:
                 self.stats["bad_signature"] += 1
                 self._refuse(ann, str(exc))
                 return
+        ahead_s = (ann.t_unix_ns - self.clock_ns()) / 1e9
+        if ahead_s > self.max_future_s:  # before _seen and _newest_t: it blocks nothing
+            self.stats["future"] += 1
+            self._refuse(
+                ann,
+                f"dated {ahead_s:.0f} s ahead of this actor's clock, beyond the allowed skew of "
+                f"{self.max_future_s:g} s (actor.checkpoint_max_future_s)",
+            )
+            return
         with self._lock:
             if ann.version in self._seen:
                 return
-            replay = ann.t_unix_ns < self._newest_t  # signed, but older than one offered before
+            replay = ann.t_unix_ns < self._newest_t  # signed, but older than one accepted before
             if not replay:
                 self._newest_t = ann.t_unix_ns
                 self._seen[ann.version] = None
@@ -215,10 +250,16 @@ class CheckpointFollower:
             self.stats["replayed"] += 1
             self._refuse(
                 ann,
-                "announced before the newest announcement this actor has seen: a "
+                "announced before the newest announcement this actor has accepted: a "
                 "replay of an old one",
             )
             return
+        if self.ledger is not None:
+            try:
+                self.ledger.record(ann)
+            except OSError as exc:  # remembered in memory; a restart would forget it
+                self.stats["errors"] += 1
+                log.error("cannot persist checkpoint announcement %s: %s", ann.version, exc)
         self.stats["announcements"] += 1
         try:
             self._todo.put_nowait(ann)
