@@ -14,11 +14,15 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import pytest
+
+from actors.announcements import LEDGER_NAME, AnnouncementLedger
 from actors.checkpoints import CheckpointFollower
 from bus import codec
 from bus.blobs import put_blob
 from bus.config import BusConfig
-from bus.messages import CheckpointAnnouncement, PolicySpec, TensorSpec
+from bus.errors import ConfigError
+from bus.messages import CheckpointAnnouncement, Ok, PolicySpec, TensorSpec
 from bus.session import Bus
 from bus.signing import Signer, Verifier, generate_keypair
 from tests.actors.test_checkpoint_follower import OBS_SPEC, FakePolicy, blob, wait
@@ -179,3 +183,126 @@ def test_an_authenticated_fleet_requires_signing(tmp_path: Path, caplog) -> None
         assert caplog.text.count("UNSIGNED CHECKPOINTS") == 1  # the allowed one only
     log = logging.getLogger("t")
     require_signing(False, False, False, "x", "a.b", log)  # an open fleet: nothing required
+
+
+def _signed_store(store_factory, tmp_path: Path, versions: tuple[str, ...]):
+    """A store holding ``dp.<v>`` for each version, each sidecar with its signed announcement
+    (as the learner stores them, readable by anyone in the checkpoint listing); and the keys."""
+    s = store_factory()
+    signer = Signer.from_file(generate_keypair(tmp_path / "k")[0])
+    verifier = Verifier.from_file(tmp_path / "k" / "checkpoint-signing.pub")
+    anns = {}
+    for i, version in enumerate(versions):
+        data = blob(20 + i)
+        ann = signer.sign(ann_of(version, data), s.client.cfg.fleet)
+        sidecar = json.dumps({"announcement": codec.encode(ann).hex()})
+        put_blob(s.client, s.client.keys.store_checkpoints("put"), f"dp.{version}", data, sidecar)
+        anns[version] = ann
+        time.sleep(0.002)  # distinct, increasing announcement times
+    return s, signer, verifier, anns
+
+
+def _listed_announcement(bus: Bus, version: str) -> CheckpointAnnouncement:
+    """What any session can read back from the store: the stored signed announcement."""
+    reply = bus.query(bus.keys.store_checkpoints("list"), None, Ok, timeout_s=5.0)
+    (row,) = [r for r in json.loads(reply.detail) if r.get("version") == version]
+    return codec.decode(bytes.fromhex(row["announcement"]), CheckpointAnnouncement)
+
+
+def test_a_far_future_announcement_cannot_block_later_ones(
+    store_factory, tmp_path: Path, record
+) -> None:
+    s, signer, verifier, anns = _signed_store(store_factory, tmp_path, ("v1", "v2"))
+    c = s.client
+    key = c.keys.checkpoint("dp")
+    follower = CheckpointFollower(c, "dp", OBS_SPEC, 7, loader=FakePolicy, verifier=verifier)
+    follower.start()
+    try:
+        c.put(key, anns["v1"])
+        assert wait(lambda: follower.latest() is not None) and follower.latest()[0] == "v1"
+        data = blob(99)
+        put_blob(c, c.keys.store_checkpoints("put"), "dp.vfuture", data, "{}")
+        year_ns = 365 * 24 * 3600 * 10**9
+        future = signer.sign(
+            replace(ann_of("vfuture", data), t_unix_ns=time.time_ns() + year_ns), c.cfg.fleet
+        )
+        c.put(key, future)  # validly signed (a learner with a wrong clock, or a stolen key)
+        assert wait(lambda: follower.stats["refused"] >= 1), follower.stats
+        assert "ahead" in follower.last_error and "skew" in follower.last_error
+        c.put(key, anns["v2"])  # the real next one, dated now
+        assert wait(lambda: follower.latest()[0] == "v2"), (follower.stats, follower.last_error)
+        assert follower.stats["replayed"] == 0 and follower.stats["loaded"] == 2
+    finally:
+        follower.stop()
+    record(
+        "security",
+        "checkpoint announcement signed with a far-future time",
+        "a validly signed announcement dated one year ahead put on checkpoints/dp between v1 "
+        "and v2, to an actor's follower (default skew 300 s)",
+        "refused as beyond the allowed clock skew (never the newest), v2 dated now loaded after "
+        "it (not taken for a replay)",
+        inputs=3,
+    )
+
+
+def test_replays_are_refused_after_an_actor_restart(store_factory, tmp_path: Path, record) -> None:
+    s, _, verifier, anns = _signed_store(store_factory, tmp_path, ("v1", "v2", "v3"))
+    c = s.client
+    key = c.keys.checkpoint("dp")
+    spool = tmp_path / "spool-cell-0"  # the actor's state directory
+
+    def follower(**kw) -> CheckpointFollower:
+        f = CheckpointFollower(
+            c,
+            "dp",
+            OBS_SPEC,
+            7,
+            loader=FakePolicy,
+            verifier=verifier,
+            ledger=AnnouncementLedger(spool / LEDGER_NAME),  # read afresh: a new process
+            fetch_timeout_s=3,
+            **kw,
+        )
+        f.start()
+        return f
+
+    first = follower()
+    try:
+        c.put(key, anns["v2"])
+        assert wait(lambda: first.latest() is not None) and first.latest()[0] == "v2"
+    finally:
+        first.stop()
+    old = _listed_announcement(c, "v1")  # any session can read every old signed one
+    restarted = follower()
+    try:
+        c.put(key, old)
+        assert wait(lambda: restarted.stats["replayed"] == 1), restarted.stats
+        assert restarted.latest() is None and "replay" in restarted.last_error
+        c.put(key, anns["v2"])  # the newest one itself is no replay after a restart
+        assert wait(lambda: restarted.latest() is not None) and restarted.latest()[0] == "v2"
+        c.put(key, anns["v3"])
+        assert wait(lambda: restarted.latest()[0] == "v3"), restarted.stats
+    finally:
+        restarted.stop()
+    persisted = json.loads((spool / LEDGER_NAME).read_text())["policies"]["dp"]
+    assert persisted["version"] == "v3" and persisted["t_unix_ns"] == anns["v3"].t_unix_ns
+    pinned = follower(pinned="v1")  # the conductor asks for an older version explicitly
+    try:
+        assert wait(lambda: pinned.latest() is not None or bool(pinned.refused))
+        assert pinned.latest()[0] == "v1" and not pinned.refused, pinned.last_error
+    finally:
+        pinned.stop()
+    assert json.loads((spool / LEDGER_NAME).read_text())["policies"]["dp"]["version"] == "v3"
+    (spool / LEDGER_NAME).write_text("{not json")
+    with pytest.raises(ConfigError, match="replay protection"):
+        AnnouncementLedger(spool / LEDGER_NAME)
+    record(
+        "security",
+        "replay of an old signed checkpoint announcement after an actor restart",
+        "an actor's follower accepts v2, stops; a new follower on the same spool directory is "
+        "offered v1's signed announcement read back from the store's checkpoint listing",
+        "refused as a replay (the newest accepted announcement persisted in the spool), v2 "
+        "and then v3 accepted; a pinned v1 (the conductor's explicit request) still loads and "
+        "leaves the record at v3; a corrupt record file is an error naming it",
+        inputs=3,
+    )
