@@ -20,6 +20,7 @@ from bus.session import Bus
 from episodes.format import Episode, write_episode
 from episodes.store_client import send_episode
 from replay_store.config import Layout
+from replay_store.durable import StoreLock, StoreLocked
 from replay_store.index import Index
 from replay_store.rebuild import index_episode_file
 
@@ -29,20 +30,35 @@ class ImportRefused(RuntimeError):
 
 
 class RootTarget:
-    """An offline store root: each episode written atomically, then indexed (store stopped)."""
+    """An offline store root: each episode written atomically, then indexed (store stopped).
+
+    Holds the root's lock (``replay_store.durable.StoreLock``, the one a serving store and
+    ``autoil episodes reindex`` take) from ``__enter__`` to ``__exit__``: StoreLocked, before
+    anything is written, while a store serves that root (import through it with ``--connect``)
+    or another offline import or reindex runs on it."""
 
     def __init__(self, root: Path):
         self.layout = Layout(Path(root))
         self.index: Index | None = None
+        self.lock: StoreLock | None = None
 
     def __enter__(self) -> RootTarget:
-        self.layout.make_dirs()
-        self.index = Index(self.layout.index_path)
+        self.lock = StoreLock(self.layout.root)
+        try:
+            self.layout.make_dirs()
+            self.index = Index(self.layout.index_path)
+        except BaseException:
+            self.lock.release()
+            raise
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self.index is not None:
-            self.index.close()
+        try:
+            if self.index is not None:
+                self.index.close()
+        finally:
+            if self.lock is not None:
+                self.lock.release()
 
     def put(self, ep: Episode) -> None:
         assert self.index is not None, "use RootTarget in a with block"
@@ -87,7 +103,8 @@ def run_import(
     errors: tuple[type[BaseException], ...],
 ) -> int:
     """Check the target flags, call ``run`` and report: 0 with the JSON summary, 2 with the
-    error (``errors`` plus bus, message, OS and refusal errors)."""
+    error (``errors`` plus bus, message, OS and refusal errors, and a ``--root`` that a store
+    serves: StoreLocked)."""
     if bool(args.root) == bool(args.connect or args.listen):
         print(
             "autoil episodes import: give either --root DIR or --connect ENDPOINT", file=sys.stderr
@@ -95,6 +112,13 @@ def run_import(
         return 2
     try:
         summary = run()
+    except StoreLocked as exc:
+        print(
+            f"autoil episodes import: {exc} To import while it serves, give --connect ENDPOINT "
+            "instead of --root.",
+            file=sys.stderr,
+        )
+        return 2
     except (*errors, BusError, MessageError, OSError, ImportRefused) as exc:
         print(f"autoil episodes import: {exc}", file=sys.stderr)
         return 2
