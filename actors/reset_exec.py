@@ -137,6 +137,7 @@ class ResetExecutor:
             ok, reason = False, str(exc)
         except ForeignModel as exc:  # a stored state is data: a model not the cell's is refused
             ok, reason = False, f"refused target {plan.target_id} of plan {plan.plan_id}: {exc}"
+            details["refused_target"] = plan.target_id  # the service drops it: it never fits
         except (ValueError, KeyError, RuntimeError, LookupError) as exc:
             ok, reason = False, f"{type(exc).__name__}: {exc}"
         duration = time.monotonic() - t0

@@ -74,6 +74,7 @@ class ExplicitStates:
         self._states: dict[str, m.InitialState] = {}
         self._order: list[str] = []
         self._i = 0
+        self._refused: set[str] = set()
         self.max_states = max_states
 
     def __len__(self) -> int:
@@ -82,10 +83,24 @@ class ExplicitStates:
     def add(self, target_id: str, state: m.InitialState) -> bool:
         """Add one state; False when the id is known or the list is full."""
         check_id(target_id, "target_id")
-        if target_id in self._states or len(self._order) >= self.max_states:
+        if (
+            target_id in self._states
+            or target_id in self._refused
+            or len(self._order) >= self.max_states
+        ):
             return False
         self._states[target_id] = state
         self._order.append(target_id)
+        return True
+
+    def discard(self, target_id: str) -> bool:
+        """Drop a state for good (a cell refused it: its model is not the cell's); an ``add``
+        of the same id later is refused too. False when it was not there."""
+        self._refused.add(target_id)
+        if target_id not in self._states:
+            return False
+        del self._states[target_id]
+        self._order.remove(target_id)
         return True
 
     def draw(self) -> Target:

@@ -236,6 +236,7 @@ class ResetService:
                 self._queue_fetch(msg.episode_id)
         elif kind == "result" and msg.cell in self.cells:
             self.telemetry.result(msg)
+            self._drop_refused(msg)
             self._apply(
                 msg.cell,
                 self.cells[msg.cell].on_result(msg.plan_id, msg.ok, msg.verified, msg.reason, now),
@@ -251,6 +252,20 @@ class ResetService:
             task, target_id, state = msg
             if self._dist(task).explicit.add(target_id, state):
                 log.info("explicit initial state %s added for %s", target_id, task)
+
+    def _drop_refused(self, res: m.ResetResult) -> None:
+        """A target the cell refused as data that does not fit its model (a stored state whose
+        model is not the cell's) never will: drop it from its task's explicit states and let the
+        cell's next plan (the retry included) draw a new target, instead of retrying it up to an
+        operator request."""
+        target_id = res.details.get("refused_target")
+        held = self.targets.get(res.cell)
+        if not target_id or held is None or held.target_id != target_id:
+            return
+        del self.targets[res.cell]
+        for dist in self.dists.values():
+            if dist.explicit.discard(target_id):
+                log.warning("%s refused target %s: dropped (%s)", res.cell, target_id, res.reason)
 
     def _ended(self, cell: str, episode_id: str, now: float) -> None:
         f = self.cells[cell]

@@ -172,8 +172,10 @@ def test_a_crafted_model_in_a_failed_episode_never_reaches_the_next_cell(
 
     results: list[m.ResetResult] = []
     committed: list[m.EpisodeMeta] = []
+    plans: list[m.ResetPlan] = []
     k = client.keys
     client.subscribe(k.reset_results_all(), m.ResetResult, lambda _k, r: results.append(r))
+    client.subscribe(k.reset_plans_all(), m.ResetPlan, lambda _k, p: plans.append(p))
     client.subscribe(k.committed_all(), m.EpisodeCommitted, lambda _k, c: committed.append(c.meta))
 
     def resolve(_k: str, req: m.OperatorRequest) -> None:  # the operator sets the scene
@@ -213,12 +215,16 @@ def test_a_crafted_model_in_a_failed_episode_never_reaches_the_next_cell(
         actor.start()
         try:
             mine = lambda: [r for r in results if r.cell == "cell-1"]  # noqa: E731
-            assert wait(lambda: len(mine()) >= 2, 60.0), results
-            for r in mine()[:2]:
-                assert not r.ok and not r.verified, r
-                assert "refused target ep-crafted-0" in r.reason and "model" in r.reason, r
+            assert wait(lambda: any(r.ok for r in mine()), 60.0), results
+            first = mine()[0]
+            assert not first.ok and not first.verified, first
+            assert "refused target ep-crafted-0" in first.reason and "model" in first.reason, first
+            assert first.details.get("refused_target") == "ep-crafted-0", first
+            # the service dropped the refused target: the operator's check plan and every later
+            # plan drew another (no refuse -> operator -> refuse loop)
+            crafted_plans = [p for p in plans if p.target_id == "ep-crafted-0"]
+            assert len(crafted_plans) == 1, [p.target_id for p in plans]
             assert actor.is_alive(), "the actor died on a crafted state"
-            assert not [c for c in committed if c.cell == "cell-1"], "an episode ran from it"
         finally:
             stop.set()
             actor.join(timeout=30)
@@ -228,7 +234,8 @@ def test_a_crafted_model_in_a_failed_episode_never_reaches_the_next_cell(
         "cell-0 uploads a failed Lift episode whose initial_state.model_xml includes a local "
         "file; the reset service (explicit_from_failures, fraction 1) plans cell-1's reset to it; "
         "cell-1 is a real in-process actor following resets",
-        "cell-1 refused the target twice (the plan, then the operator's check plan), naming the "
-        "target and the model difference; no episode ran from it; the actor stayed up",
+        "cell-1 refused the target, naming it and the model difference; the reset service "
+        "dropped it for good (one plan ever targeted it; the operator's check plan drew "
+        "another, which cell-1 restored); the actor stayed up",
         inputs=1,
     )
