@@ -159,6 +159,15 @@ class StoreService:
         if key != self.bus.keys.tag(tag.episode_id):
             self.bus.count_error("key_mismatch", key, f"tag for {tag.episode_id} on another key")
             return
+        row = self.index.episode(tag.episode_id)
+        if row is not None and tag.cell not in ("unknown", row["cell"]):  # (may precede it)
+            self.bus.count_error(
+                "cell_mismatch",
+                key,
+                f"tag of {tag.episode_id} names cell {tag.cell!r}; the episode is "
+                f"{row['cell']!r}'s",
+            )
+            return
         received_ns = time.time_ns()
         self.tag_log.append(tag, received_ns)
         self.index.add_tag(tag, received_ns)

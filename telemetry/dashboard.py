@@ -32,6 +32,12 @@ class CellView:
     seen_s: float = field(default_factory=time.monotonic)
 
 
+MAX_CELLS = 1024
+"""Most cells the dashboard remembers (the longest silent one is forgotten first)."""
+MAX_STREAMS = 8192
+"""Most telemetry streams (scope, stream) it remembers."""
+
+
 class FleetWatch:
     """What ``status --watch`` has heard since it joined; ``attach(bus)`` first."""
 
@@ -44,12 +50,20 @@ class FleetWatch:
 
     def attach(self, bus: Any) -> None:
         k = bus.keys
-        bus.subscribe(k.cell_status_all(), CellStatus, lambda _k, s: self.on_status(s))
+        bus.subscribe(  # the key's cell, never the body's (the router binds the key to the sender)
+            k.cell_status_all(),
+            CellStatus,
+            lambda key, s: self.on_status(s) if key == k.cell_status(s.cell) else None,
+        )
         bus.subscribe(k.committed_all(), EpisodeCommitted, lambda _k, c: self.on_commit(c))
         bus.subscribe(k.telemetry_all(), Telemetry, self.on_telemetry)
 
     def _cell(self, cell: str) -> CellView:
-        view = self.cells.setdefault(cell, CellView())
+        view = self.cells.get(cell)
+        if view is None:
+            if len(self.cells) >= MAX_CELLS:  # bounded: the longest silent cell makes room
+                del self.cells[min(self.cells, key=lambda c: self.cells[c].seen_s)]
+            view = self.cells[cell] = CellView()
         view.seen_s = time.monotonic()
         return view
 
@@ -67,6 +81,9 @@ class FleetWatch:
     def on_telemetry(self, key: str, t: Telemetry) -> None:
         scope, stream = key.split("/")[-2:]
         with self._lock:
+            for table in (self.scalars, self.texts):  # bounded: the oldest stream makes room
+                if (scope, stream) not in table and len(table) >= MAX_STREAMS:
+                    del table[next(iter(table))]
             self.scalars[(scope, stream)] = dict(t.scalars)
             if t.text:
                 self.texts[(scope, stream)] = t.text
