@@ -44,6 +44,30 @@ def array(
         raise ValidationError(f"{what} holds NaN or inf")
 
 
+INT64_MAX = 2**63 - 1
+
+
+def times_ns(arr: np.ndarray[Any, Any], what: str, *, increasing: bool = False) -> None:
+    """``arr`` is a 1-D int array of times in [0, 2**63) ns (an int64 clock; a uint64 array may
+    hold values past it); ``increasing``: each strictly after the one before. Compared as
+    values, never by difference: ``np.diff`` of a uint64 array wraps a decrease around to a huge
+    increase."""
+    array(arr, what, ndim=1, kinds="iu")
+    if not arr.size:
+        return
+    if int(arr.min()) < 0 or int(arr.max()) > INT64_MAX:
+        raise ValidationError(f"{what} must lie in [0, 2**63) ns")
+    if increasing and not bool(np.all(arr[1:] > arr[:-1])):
+        raise ValidationError(f"{what} must increase strictly")
+
+
+def time_ns(value: int, what: str) -> None:
+    """``value`` is an int time in [0, 2**63) ns."""
+    non_negative_int(value, what)
+    if value > INT64_MAX:
+        raise ValidationError(f"{what} must be below 2**63 ns, got {value}")
+
+
 def ids(values: Iterable[str], what: str) -> None:
     for v in values:
         check_id(v, what)

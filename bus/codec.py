@@ -6,6 +6,15 @@ the received bytes with ``np.frombuffer`` (zero-copy, read-only). Because the co
 field's type from the schema, arrays need no marker and nothing on the wire can make the decoder
 build an object it was not asked for (no pickle, no ext types).
 
+Bounded decoding: every message class declares ``MAX_BYTES``, the largest encoded message of its
+type that a legitimate sender produces, and may declare ``MAX_ITEMS``, the most entries of all its
+lists and maps together (:data:`DEFAULT_MAX_ITEMS` otherwise). :func:`decode` knows the classes
+it accepts before it unpacks anything: bytes over their ``MAX_BYTES`` are refused unread, and
+msgpack unpacks with limits taken from the same caps, so no input can make the decoder build a
+tree much larger than the cap (a 64 KiB ``Tag`` of empty maps would otherwise become ~4 MB of
+Python objects, a 256 MiB one ~17 GB). :func:`encode` refuses to build a message over its cap,
+so a sender learns of it instead of its receiver dropping it.
+
 Pure functions: :func:`encode`, :func:`decode`. Every failure raises a
 :class:`bus.errors.MessageError`.
 """
@@ -51,6 +60,37 @@ class Limits:
 
 
 DEFAULT_LIMITS = Limits()
+
+DEFAULT_MAX_ITEMS = 256
+"""``MAX_ITEMS`` of a message class that declares none: enough for the fields of any of our
+dataclasses (nested ones included) and a few short collections."""
+
+
+@dataclass(frozen=True)
+class Caps:
+    """The decode limits of one message class (its ``MAX_BYTES`` and ``MAX_ITEMS``)."""
+
+    name: str
+    max_bytes: int
+    """Largest encoded message, bytes."""
+    max_items: int
+    """Most entries of all lists and maps of one message together (the envelope's included)."""
+
+
+def caps_of(cls: type) -> Caps:
+    """``cls``'s declared caps; SchemaError when it declares no positive int ``MAX_BYTES``."""
+    max_bytes = getattr(cls, "MAX_BYTES", None)
+    max_items = getattr(cls, "MAX_ITEMS", DEFAULT_MAX_ITEMS)
+    for what, value in (("MAX_BYTES", max_bytes), ("MAX_ITEMS", max_items)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise SchemaError(f"{cls.__name__} declares no positive int {what} ({value!r})")
+    return Caps(cls.__name__, cast(int, max_bytes), cast(int, max_items))
+
+
+def _caps_of_any(classes: tuple[type, ...], name: str) -> Caps:
+    """The widest caps among ``classes`` (a decode that accepts any of them)."""
+    caps = [caps_of(c) for c in classes]
+    return Caps(name, max(c.max_bytes for c in caps), max(c.max_items for c in caps))
 
 
 @dataclass(frozen=True)
@@ -109,7 +149,14 @@ def encode(msg: Any) -> bytes:
     if not type_name or not isinstance(version, int):
         raise SchemaError(f"{cls.__name__} is not a bus message (needs TYPE and SCHEMA)")
     envelope = {"v": version, "type": type_name, "body": _encode_value(msg)}
-    return cast(bytes, msgpack.packb(envelope, use_bin_type=True))
+    data = cast(bytes, msgpack.packb(envelope, use_bin_type=True))
+    cap = caps_of(cls).max_bytes
+    if len(data) > cap:
+        raise LimitError(
+            f"{cls.__name__}: encoded message of {len(data)} bytes exceeds "
+            f"{cls.__name__}.MAX_BYTES = {cap}; its receivers would refuse it"
+        )
+    return data
 
 
 # ---------------------------------------------------------------------------------------------
@@ -259,9 +306,27 @@ def _decode_fields(raw: Any, schema: _Schema, path: str, limits: Limits) -> Any:
         raise ValidationError(f"{path}: {exc}") from exc
 
 
-def _unpack(data: bytes | bytearray | memoryview, limits: Limits) -> Any:
-    if len(data) > limits.max_message_bytes:
-        raise LimitError(f"message of {len(data)} bytes exceeds {limits.max_message_bytes}")
+class _TooManyItems(Exception):
+    """Raised by the unpack hooks of :func:`_unpack` (turned into a LimitError)."""
+
+
+def _unpack(data: bytes | bytearray | memoryview, caps: Caps, limits: Limits) -> Any:
+    """The msgpack tree of ``data``, within ``caps`` (checked before anything is unpacked) and
+    ``limits`` (the ceilings of every type)."""
+    max_bytes = min(caps.max_bytes, limits.max_message_bytes)
+    if len(data) > max_bytes:
+        raise LimitError(
+            f"{caps.name}: message of {len(data)} bytes exceeds its limit of {max_bytes} bytes"
+        )
+    max_items = min(caps.max_items, limits.max_items)
+    left = max_items  # entries of all lists and maps together (counted as each one completes)
+
+    def count(container: Any) -> Any:
+        nonlocal left
+        left -= len(container)
+        if left < 0:
+            raise _TooManyItems
+        return container
 
     def no_ext(code: int, _data: bytes) -> Any:
         raise DecodeError(f"msgpack ext type {code} is not allowed")
@@ -273,16 +338,25 @@ def _unpack(data: bytes | bytearray | memoryview, limits: Limits) -> Any:
             use_list=True,
             strict_map_key=False,
             ext_hook=no_ext,
-            max_str_len=limits.max_str_len,
-            max_bin_len=limits.max_array_bytes,
-            max_array_len=limits.max_items,
-            max_map_len=limits.max_items,
+            list_hook=count,
+            object_hook=count,
+            max_str_len=min(max_bytes, limits.max_str_len),
+            max_bin_len=min(max_bytes, limits.max_array_bytes),
+            max_array_len=max_items,
+            max_map_len=max_items,
+            max_ext_len=0,
         )
     except MessageError:
         raise
+    except _TooManyItems:
+        raise LimitError(
+            f"{caps.name}: more than {max_items} list and map entries in one message"
+        ) from None
     except ValueError as exc:
+        if "max_ext_len" in str(exc):
+            raise DecodeError("msgpack ext types are not allowed") from exc
         if "exceeds max_" in str(exc):
-            raise LimitError(f"message too large: {exc}") from exc
+            raise LimitError(f"{caps.name}: message too large: {exc}") from exc
         raise DecodeError(f"not a msgpack message: {exc}") from exc
     except (TypeError, msgpack.UnpackException, RecursionError) as exc:
         raise DecodeError(f"not a msgpack message: {type(exc).__name__}: {exc}") from exc
@@ -298,14 +372,23 @@ def decode(
     """Decode bytes into a message.
 
     ``expected``: the message class (or classes) the caller accepts; anything else is a
-    SchemaError. ``registry`` maps (type, version) to classes; by default
-    :data:`bus.messages.REGISTRY`.
+    SchemaError. Their caps (``MAX_BYTES``, ``MAX_ITEMS``) bound what is unpacked: bytes over
+    them are a LimitError before any unpacking. None accepts any class of ``registry``, within
+    the widest caps of them all (for tools and tests; what comes from the network names its
+    class); the message's own class's caps are checked once its type is read.
+    ``registry`` maps (type, version) to classes; by default :data:`bus.messages.REGISTRY`.
     Raises a :class:`MessageError` subclass on any problem; never anything else.
     """
     if registry is None:
         from bus.messages import REGISTRY as registry
     assert registry is not None  # for mypy: the import above does not narrow it
-    envelope = _unpack(data, limits)
+    if expected is None:
+        caps = _caps_of_any(tuple(registry.values()), "message")
+    elif isinstance(expected, tuple):
+        caps = _caps_of_any(expected, " or ".join(c.__name__ for c in expected))
+    else:
+        caps = caps_of(expected)
+    envelope = _unpack(data, caps, limits)
     if not isinstance(envelope, dict) or set(envelope) != {"v", "type", "body"}:
         raise DecodeError("not an autoil envelope {v, type, body}")
     type_name, version = envelope["type"], envelope["v"]
@@ -322,6 +405,12 @@ def decode(
         if cls not in allowed:
             names = ", ".join(c.__name__ for c in allowed)
             raise SchemaError(f"expected {names}, got {type_name}")
+    own = caps_of(cls)
+    if own.max_bytes < caps.max_bytes and len(data) > own.max_bytes:
+        raise LimitError(
+            f"{type_name}: message of {len(data)} bytes exceeds {type_name}.MAX_BYTES = "
+            f"{own.max_bytes}"
+        )
     try:
         return cast(T, _decode_fields(envelope["body"], schema_of(cls), type_name, limits))
     except RecursionError as exc:

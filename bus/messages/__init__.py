@@ -96,4 +96,12 @@ MESSAGE_TYPES: tuple[type[Any], ...] = (
 
 REGISTRY = types.MappingProxyType({(c.TYPE, c.SCHEMA): c for c in MESSAGE_TYPES})
 
-__all__ = [c.__name__ for c in MESSAGE_TYPES] + ["MESSAGE_TYPES", "REGISTRY", "SOURCES"]
+LARGEST_MESSAGE_BYTES: int = max(c.MAX_BYTES for c in MESSAGE_TYPES)
+"""The largest ``MAX_BYTES`` of all messages (an ``EpisodeChunk``'s)."""
+
+__all__ = [c.__name__ for c in MESSAGE_TYPES] + [
+    "LARGEST_MESSAGE_BYTES",
+    "MESSAGE_TYPES",
+    "REGISTRY",
+    "SOURCES",
+]

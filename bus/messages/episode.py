@@ -18,6 +18,15 @@ from bus.keys import check_id
 # Array fields keep a bare ``np.ndarray`` (hence ``type: ignore[type-arg]``): the codec reads
 # these annotations at run time and matches ``tp is np.ndarray``; ``np.ndarray[...]`` is not.
 
+EPISODE_CHUNK_BYTES = 64 * 2**20
+"""``EpisodeChunk.MAX_BYTES``: the largest message of the bus (the Zenoh configs' transport cap
+is this plus room for Zenoh's own headers, ``bus.session.ZENOH_MAX_MESSAGE_BYTES``). The default
+chunk (50 steps, two 84x84 cameras, states) is ~2.2 MB; the recorder cuts earlier where larger
+cameras would pass :data:`CHUNK_BYTES`."""
+CHUNK_BYTES = EPISODE_CHUNK_BYTES - 10 * 2**20
+"""``StepBlock.MAX_BYTES``: the step block of one chunk, leaving 10 MiB of the chunk to the final
+chunk's metadata (1 MiB) and initial state (8 MiB) and the envelope."""
+
 Source = Literal["human", "autonomous", "evaluation"]
 SOURCES: tuple[str, ...] = ("human", "autonomous", "evaluation")
 
@@ -28,6 +37,8 @@ class InitialState:
 
     TYPE: ClassVar[str] = "InitialState"
     SCHEMA: ClassVar[int] = 1
+    # MAX_BYTES: flat state (a few hundred float64) and the model XML (~1 MB for a scene)
+    MAX_BYTES: ClassVar[int] = 8 * 2**20
     task: str
     flat_state: np.ndarray  # type: ignore[type-arg]
     """(S,) float64: the simulator's flat state (time, qpos, qvel, act...)."""
@@ -50,6 +61,9 @@ class EpisodeMeta:
 
     TYPE: ClassVar[str] = "EpisodeMeta"
     SCHEMA: ClassVar[int] = 1
+    # MAX_BYTES: ids and a str map of extras
+    MAX_BYTES: ClassVar[int] = 1 * 2**20
+    MAX_ITEMS: ClassVar[int] = 1024
     episode_id: str
     task: str
     cell: str
@@ -87,6 +101,8 @@ class StepBlock:
 
     TYPE: ClassVar[str] = "StepBlock"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = CHUNK_BYTES
+    MAX_ITEMS: ClassVar[int] = 1024
     t_ns: np.ndarray  # type: ignore[type-arg]
     """(n,) int64 monotonic time of each observation, ns."""
     actions: np.ndarray  # type: ignore[type-arg]
@@ -99,7 +115,7 @@ class StepBlock:
     """(n,) float reward after each action, where the cell has one."""
 
     def __post_init__(self) -> None:
-        checks.array(self.t_ns, "t_ns", ndim=1, kinds="iu")
+        checks.times_ns(self.t_ns, "t_ns")
         n = self.t_ns.shape[0]
         checks.array(self.actions, "actions", ndim=2, kinds="f", finite=True)
         if self.actions.shape[0] != n:
@@ -133,6 +149,8 @@ class EpisodeChunk:
 
     TYPE: ClassVar[str] = "EpisodeChunk"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = EPISODE_CHUNK_BYTES
+    MAX_ITEMS: ClassVar[int] = 4096
     episode_id: str
     seq: int
     final: bool
@@ -162,6 +180,9 @@ class IngestAck:
 
     TYPE: ClassVar[str] = "IngestAck"
     SCHEMA: ClassVar[int] = 1
+    # MAX_BYTES: ``missing`` may list every chunk of a large episode
+    MAX_BYTES: ClassVar[int] = 2 * 2**20
+    MAX_ITEMS: ClassVar[int] = 2**17
     episode_id: str
     seq: int
     status: AckStatus
@@ -175,6 +196,8 @@ class EpisodeCommitted:
 
     TYPE: ClassVar[str] = "EpisodeCommitted"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 1 * 2**20 + 64 * 2**10
+    MAX_ITEMS: ClassVar[int] = 1024
     meta: EpisodeMeta
     size_bytes: int
     sha256: str

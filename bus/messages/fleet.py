@@ -25,6 +25,7 @@ class Tag:
 
     TYPE: ClassVar[str] = "Tag"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     episode_id: str
     label: Label
     score: float
@@ -58,6 +59,9 @@ class ResetPlan:
 
     TYPE: ClassVar[str] = "ResetPlan"
     SCHEMA: ClassVar[int] = 1
+    # MAX_BYTES: it carries an InitialState
+    MAX_BYTES: ClassVar[int] = 8 * 2**20 + 1 * 2**20
+    MAX_ITEMS: ClassVar[int] = 1024
     plan_id: str
     cell: str
     primitive: str
@@ -84,6 +88,7 @@ class ResetResult:
 
     TYPE: ClassVar[str] = "ResetResult"
     SCHEMA: ClassVar[int] = 2  # 2: details
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     plan_id: str
     cell: str
     ok: bool
@@ -112,6 +117,7 @@ CellState = Literal[
 class CellStatus:
     TYPE: ClassVar[str] = "CellStatus"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     cell: str
     state: CellState
     episode_id: str | None = None
@@ -125,6 +131,7 @@ class OperatorRequest:
 
     TYPE: ClassVar[str] = "OperatorRequest"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     request_id: str
     cell: str
     kind: str
@@ -141,6 +148,7 @@ class OperatorRequest:
 class OperatorResolution:
     TYPE: ClassVar[str] = "OperatorResolution"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     request_id: str
     operator: str
     seconds: float
@@ -160,6 +168,9 @@ class Telemetry:
 
     TYPE: ClassVar[str] = "Telemetry"
     SCHEMA: ClassVar[int] = 1
+    # MAX_BYTES: camera frames among its arrays
+    MAX_BYTES: ClassVar[int] = 16 * 2**20
+    MAX_ITEMS: ClassVar[int] = 4096
     source: str
     stream: str
     t_ns: int
@@ -174,6 +185,7 @@ class Heartbeat:
 
     TYPE: ClassVar[str] = "Heartbeat"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 256 * 2**10
     role: str
     node_id: str
     seq: int
@@ -194,6 +206,8 @@ class Heartbeat:
 class Metrics:
     TYPE: ClassVar[str] = "Metrics"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 1 * 2**20
+    MAX_ITEMS: ClassVar[int] = 16_384
     role: str
     node_id: str
     step: int

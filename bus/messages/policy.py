@@ -18,6 +18,7 @@ class TensorSpec:
 
     TYPE: ClassVar[str] = "TensorSpec"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     shape: tuple[int, ...]
     dtype: str
 
@@ -46,6 +47,8 @@ class PolicySpec:
 
     TYPE: ClassVar[str] = "PolicySpec"
     SCHEMA: ClassVar[int] = 2  # 2: action_space
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
+    MAX_ITEMS: ClassVar[int] = 1024
     obs: Mapping[str, TensorSpec]
     action_dim: int
     n_obs_steps: int = 2
@@ -73,6 +76,9 @@ class CheckpointAnnouncement:
 
     TYPE: ClassVar[str] = "CheckpointAnnouncement"
     SCHEMA: ClassVar[int] = 2  # 2: its spec's action_space
+    # MAX_BYTES: spec and the version's parents
+    MAX_BYTES: ClassVar[int] = 256 * 2**10
+    MAX_ITEMS: ClassVar[int] = 4096
     policy: str
     version: str
     sha256: str
@@ -99,6 +105,8 @@ class TrainRequest:
 
     TYPE: ClassVar[str] = "TrainRequest"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 1 * 2**20
+    MAX_ITEMS: ClassVar[int] = 4096
     request_id: str
     policy: str
     round: int
@@ -117,6 +125,8 @@ class TrainRequest:
 class TrainResult:
     TYPE: ClassVar[str] = "TrainResult"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 1 * 2**20
+    MAX_ITEMS: ClassVar[int] = 4096
     request_id: str
     ok: bool
     version: str = ""

@@ -33,6 +33,7 @@ class CellOffer:
 
     TYPE: ClassVar[str] = "CellOffer"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     cell: str
     instance: str
     """Random per actor process start: two processes under one cell id are told apart."""
@@ -76,6 +77,7 @@ class LeaseRequest:
 
     TYPE: ClassVar[str] = "LeaseRequest"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     offer: CellOffer
     finished: str = ""
     episode_id: str = ""
@@ -101,6 +103,7 @@ class Trial:
 
     TYPE: ClassVar[str] = "Trial"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     trial_id: str
     """``<stage>-<seed>``: recorded in the episode (``meta.extra["trial"]``, ``EpisodeRow.trial``);
     the first committed episode of a trial counts, later copies are duplicates."""
@@ -160,6 +163,7 @@ class LeaseReply:
 
     TYPE: ClassVar[str] = "LeaseReply"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     trial: Trial | None = None
     wait_s: float = 1.0
     reason: str = ""

@@ -15,6 +15,8 @@ class OperatorQueue:
 
     TYPE: ClassVar[str] = "OperatorQueue"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 8 * 2**20
+    MAX_ITEMS: ClassVar[int] = 2**17
     node_id: str
     requests: tuple[OperatorRequest, ...] = ()
     t_unix_ns: int = 0

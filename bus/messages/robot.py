@@ -27,6 +27,9 @@ class RobotObs:
 
     TYPE: ClassVar[str] = "RobotObs"
     SCHEMA: ClassVar[int] = 1
+    # MAX_BYTES: one step of a real cell's cameras (three 640x480 RGB frames are 2.8 MB)
+    MAX_BYTES: ClassVar[int] = 16 * 2**20
+    MAX_ITEMS: ClassVar[int] = 1024
     cell: str
     seq: int
     """Increments by one per observation; a gap means observations were dropped."""
@@ -39,6 +42,7 @@ class RobotObs:
     def __post_init__(self) -> None:
         check_id(self.cell, "cell")
         checks.non_negative_int(self.seq, "seq")
+        checks.time_ns(self.t_ns, "t_ns")
         for key, arr in self.obs.items():
             check_id(key, "observation key")
             checks.array(arr, f"obs[{key!r}]", finite=True)
@@ -55,6 +59,8 @@ class RobotActions:
 
     TYPE: ClassVar[str] = "RobotActions"
     SCHEMA: ClassVar[int] = 1
+    # MAX_BYTES: a chunk of Ta x Da actions
+    MAX_BYTES: ClassVar[int] = 1 * 2**20
     cell: str
     seq: int
     actions: np.ndarray  # type: ignore[type-arg]
@@ -68,11 +74,10 @@ class RobotActions:
         check_id(self.cell, "cell")
         checks.non_negative_int(self.seq, "seq")
         checks.array(self.actions, "actions", ndim=2, kinds="f", finite=True)
-        checks.array(self.t_ns, "t_ns", ndim=1, kinds="iu")
+        checks.times_ns(self.t_ns, "t_ns", increasing=True)
+        checks.non_negative_int(self.obs_seq, "obs_seq")
         if self.t_ns.shape[0] != self.actions.shape[0]:
             raise ValidationError("actions and t_ns differ in length")
-        if self.t_ns.shape[0] > 1 and not bool(np.all(np.diff(self.t_ns) > 0)):
-            raise ValidationError("t_ns must increase")
 
 
 @dataclass(frozen=True)
@@ -81,6 +86,7 @@ class RobotEStop:
 
     TYPE: ClassVar[str] = "RobotEStop"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     cell: str
     engage: bool
     reason: str = ""

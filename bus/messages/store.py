@@ -12,6 +12,8 @@ from bus.keys import check_id
 from bus.messages.episode import SOURCES, Source
 
 MAX_BLOB_CHUNK = 16 * 2**20
+MAX_SIDECAR_BYTES = 4 * 2**20
+"""Largest checkpoint sidecar JSON a ``BlobPut`` carries (spec, config, metrics: ~10 kB)."""
 _SHA256_RE = re.compile(r"[0-9a-f]{64}")
 
 
@@ -26,6 +28,7 @@ class EpisodeQuery:
 
     TYPE: ClassVar[str] = "EpisodeQuery"
     SCHEMA: ClassVar[int] = 2  # 2: run_id
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     task: str | None = None
     source: Source | None = None
     round: int | None = None
@@ -62,6 +65,7 @@ class EpisodeRow:
     TYPE: ClassVar[str] = "EpisodeRow"
     SCHEMA: ClassVar[int] = 5  # 2: run_id, operator_s, started/ended; 3: stages; 4: collection,
     # reset_target; 5: trial
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     episode_id: str
     task: str
     cell: str
@@ -101,6 +105,9 @@ class EpisodeRow:
 class EpisodeList:
     TYPE: ClassVar[str] = "EpisodeList"
     SCHEMA: ClassVar[int] = 1
+    # MAX_BYTES: a page of at most 10,000 rows (EpisodeQuery.limit) of ~0.35-3 kB
+    MAX_BYTES: ClassVar[int] = 32 * 2**20
+    MAX_ITEMS: ClassVar[int] = 300_000
     rows: tuple[EpisodeRow, ...]
     total: int
     """Rows matching the filters in all (``rows`` is one page of them)."""
@@ -112,6 +119,7 @@ class BlobRead:
 
     TYPE: ClassVar[str] = "BlobRead"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     name: str
     """Episode id, or ``{policy}.{version}`` for a checkpoint."""
     offset: int = 0
@@ -130,6 +138,7 @@ class BlobChunk:
 
     TYPE: ClassVar[str] = "BlobChunk"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = MAX_BLOB_CHUNK + 64 * 2**10
     name: str
     offset: int
     data: bytes
@@ -149,6 +158,7 @@ class BlobPut:
 
     TYPE: ClassVar[str] = "BlobPut"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = MAX_BLOB_CHUNK + MAX_SIDECAR_BYTES + 64 * 2**10
     name: str
     offset: int
     data: bytes
@@ -158,6 +168,8 @@ class BlobPut:
 
     def __post_init__(self) -> None:
         BlobChunk.__post_init__(self)  # type: ignore[arg-type]
+        if len(self.sidecar_json) > MAX_SIDECAR_BYTES:
+            raise ValidationError(f"sidecar_json over {MAX_SIDECAR_BYTES} characters")
         if self.offset + len(self.data) > self.total_bytes:
             raise ValidationError("chunk runs past total_bytes")
 
@@ -168,6 +180,7 @@ class Ok:
 
     TYPE: ClassVar[str] = "Ok"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     detail: str = ""
 
 
@@ -177,5 +190,6 @@ class ErrorReply:
 
     TYPE: ClassVar[str] = "ErrorReply"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     code: str
     message: str

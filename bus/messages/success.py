@@ -36,6 +36,7 @@ class StationarityAlarm:
 
     TYPE: ClassVar[str] = "StationarityAlarm"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     scope: Scope
     scope_id: str
     policy_version: str
@@ -77,6 +78,7 @@ class SuccessRate:
 
     TYPE: ClassVar[str] = "SuccessRate"
     SCHEMA: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 2**10
     scope: Scope
     scope_id: str
     policy_version: str
@@ -103,6 +105,9 @@ class SuccessStatus:
 
     TYPE: ClassVar[str] = "SuccessStatus"
     SCHEMA: ClassVar[int] = 1
+    # MAX_BYTES: rates of every cell and policy version
+    MAX_BYTES: ClassVar[int] = 8 * 2**20
+    MAX_ITEMS: ClassVar[int] = 2**17
     node_id: str
     tagged: int
     errors: int
