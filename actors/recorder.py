@@ -1,9 +1,11 @@
 """Recording an episode while it runs, and handing its chunks off the control loop.
 
 ``EpisodeRecorder.add`` appends one step to in-memory buffers (no I/O); every ``chunk_steps``
-steps it cuts an ``EpisodeChunk`` and puts it into a :class:`ChunkPipe`, a bounded queue drained by
-a writer thread that hands chunks to a :class:`ChunkSink` (the disk spool on the way to the store,
-or a local directory of MCAP files). The control loop therefore never waits for a disk or the bus.
+steps (sooner where the next step would take the chunk's arrays past ``chunk_bytes``, at most
+``bus.messages.episode.CHUNK_BYTES``: what a receiver accepts) it cuts an ``EpisodeChunk`` and
+puts it into a :class:`ChunkPipe`, a bounded queue drained by a writer thread that hands chunks
+to a :class:`ChunkSink` (the disk spool on the way to the store, or a local directory of MCAP
+files). The control loop therefore never waits for a disk or the bus.
 
 Overflow policy: episode data is never dropped. When the pipe is full (the sink is slower than
 the robot for ``capacity`` chunks in a row), ``put`` waits; the time spent waiting is counted in
@@ -24,6 +26,10 @@ from typing import Protocol
 import numpy as np
 
 from bus.messages import EpisodeChunk, EpisodeMeta, InitialState, StepBlock
+from bus.messages.episode import CHUNK_BYTES
+
+STEP_OVERHEAD_BYTES = 4096
+"""Room per step block for what its arrays' bytes leave out (t_ns, dtype and shape headers)."""
 
 log = logging.getLogger("autoil.actor.recorder")
 
@@ -109,11 +115,15 @@ class ChunkPipe:
 class EpisodeRecorder:
     """Buffers one episode's steps and emits them as ``EpisodeChunk`` s of ``chunk_steps``."""
 
-    def __init__(self, pipe: ChunkPipe, chunk_steps: int = 50):
+    def __init__(self, pipe: ChunkPipe, chunk_steps: int = 50, chunk_bytes: int = CHUNK_BYTES):
         if chunk_steps < 1:
             raise ValueError("chunk_steps must be >= 1")
+        if not STEP_OVERHEAD_BYTES < chunk_bytes <= CHUNK_BYTES:
+            raise ValueError(f"chunk_bytes must lie in ({STEP_OVERHEAD_BYTES}, {CHUNK_BYTES}]")
         self.pipe = pipe
         self.chunk_steps = chunk_steps
+        self.chunk_bytes = chunk_bytes
+        """Most bytes of one chunk's step block (its arrays plus ``STEP_OVERHEAD_BYTES``)."""
         self.episode_id: str | None = None
         self._seq = 0
         self._n = 0
@@ -121,6 +131,7 @@ class EpisodeRecorder:
 
     def _reset_buffers(self) -> None:
         self._t: list[int] = []
+        self._bytes = STEP_OVERHEAD_BYTES
         self._actions: list[np.ndarray] = []
         self._states: list[np.ndarray] = []
         self._obs: dict[str, list[np.ndarray]] = {}
@@ -153,10 +164,21 @@ class EpisodeRecorder:
             self._templates["/action"] = (np.shape(action), np.dtype(np.float32))
             if state is not None:
                 self._templates["/state"] = (np.shape(state), np.dtype(np.float64))
+        action = np.asarray(action, dtype=np.float32)
+        state = None if state is None else np.asarray(state, dtype=np.float64)
+        nbytes = 8 + action.nbytes + (0 if state is None else state.nbytes)
+        nbytes += sum(np.asarray(v).nbytes for v in obs.values())
+        if STEP_OVERHEAD_BYTES + nbytes > self.chunk_bytes:
+            raise ValueError(
+                f"one step of {nbytes} bytes does not fit a chunk of {self.chunk_bytes} bytes"
+            )
+        if self._t and self._bytes + nbytes > self.chunk_bytes:
+            self.pipe.put(self._cut(final=False))
+        self._bytes += nbytes
         self._t.append(int(t_ns))
-        self._actions.append(np.asarray(action, dtype=np.float32))
+        self._actions.append(action)
         if state is not None:
-            self._states.append(np.asarray(state, dtype=np.float64))
+            self._states.append(state)
         for key, value in obs.items():
             self._obs.setdefault(key, []).append(value)
         self._n += 1
