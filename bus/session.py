@@ -27,7 +27,7 @@ from bus import codec
 from bus.config import BusConfig
 from bus.errors import BusError, BusTimeout, ConfigError, KeyMismatch, MessageError, SchemaError
 from bus.keys import Keys, check_id
-from bus.messages import ErrorReply
+from bus.messages import LARGEST_MESSAGE_BYTES, ErrorReply
 from bus.queries import PendingReply, RemoteError, _QueryWorkers
 
 # are also imported from here (actors.delivery, callers of Bus.query)
@@ -35,9 +35,16 @@ from bus.queries import PendingReply, RemoteError, _QueryWorkers
 log = logging.getLogger("autoil.bus")
 M = TypeVar("M")
 
+ZENOH_MAX_MESSAGE_BYTES = LARGEST_MESSAGE_BYTES + 2**20
+"""Zenoh's ``transport/link/rx/max_message_size`` on every session (Zenoh's default is 1 GiB): the
+largest message of the bus plus 1 MiB for Zenoh's own headers (key, attachment). A larger message
+is dropped by the receiving transport before it is reassembled, so it never costs its size in
+memory; the shipped ``broker_cfg/*.json5`` set the same value for a stock ``zenohd``."""
+
 
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
-    """A ``zenoh.Config``: the JSON5 file first (if any), then mode, endpoints and scouting."""
+    """A ``zenoh.Config``: the JSON5 file first (if any), then mode, endpoints, scouting, lease
+    and the transport's message cap (:data:`ZENOH_MAX_MESSAGE_BYTES`)."""
     try:
         zc = zenoh.Config.from_file(cfg.zenoh_config) if cfg.zenoh_config else zenoh.Config()
     except Exception as exc:  # zenoh raises its own ZError for unreadable or invalid files
@@ -50,6 +57,7 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
         zc.insert_json5("listen/endpoints", json.dumps(list(listen)))
     zc.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     zc.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
+    zc.insert_json5("transport/link/rx/max_message_size", json.dumps(ZENOH_MAX_MESSAGE_BYTES))
     return zc
 
 
