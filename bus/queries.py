@@ -9,7 +9,7 @@ from typing import Any, Generic, TypeVar
 
 from bus import codec
 from bus.errors import BusError, BusTimeout
-from bus.messages import ErrorReply
+from bus.messages import LARGEST_MESSAGE_BYTES, ErrorReply
 
 M = TypeVar("M")
 
@@ -50,14 +50,37 @@ class PendingReply(Generic[M]):
         raise BusTimeout(f"no reply on {self.key} within {self._timeout_s:.1f} s")
 
 
+QUEUED_QUERY_BYTES = 2 * LARGEST_MESSAGE_BYTES
+"""Most payload bytes of the queries one :class:`_QueryWorkers` holds (queued or being answered):
+two of the largest messages. A query past it waits on Zenoh's thread, as a full queue does."""
+
+
+def _payload_bytes(query: Any) -> int:
+    payload = query.payload
+    return 0 if payload is None else len(payload)
+
+
 class _QueryWorkers:
     """Threads answering queued queries (``Bus.queryable(workers=N)``); ``undeclare`` stops
-    them after the queries already queued."""
+    them after the queries already queued.
+
+    Bounded twice: ``depth`` queries and ``max_bytes`` of their payloads (a query larger than
+    ``max_bytes`` on its own is let in when nothing else is held). Each held query keeps its
+    payload alive, so without the byte bound 64 queued 64 MiB ingest chunks would hold 4 GiB."""
 
     _queue: queue.Queue[Any]
 
-    def __init__(self, answer: Callable[[Any], None], n: int, name: str, depth: int = 64):
+    def __init__(
+        self,
+        answer: Callable[[Any], None],
+        n: int,
+        name: str,
+        depth: int = 64,
+        max_bytes: int = QUEUED_QUERY_BYTES,
+    ):
         self._answer, self._queue = answer, queue.Queue(maxsize=depth)
+        self._max_bytes, self._held_bytes = max_bytes, 0
+        self._released = threading.Condition()
         self._threads = [
             threading.Thread(target=self._run, name=f"{name} #{i}", daemon=True) for i in range(n)
         ]
@@ -65,14 +88,25 @@ class _QueryWorkers:
             t.start()
 
     def put(self, query: Any) -> None:
-        self._queue.put(query)  # blocks Zenoh's thread while every worker is busy: backpressure
+        """Queue ``query``; blocks Zenoh's thread while the queue or its bytes are full
+        (backpressure: nothing is dropped)."""
+        size = _payload_bytes(query)
+        with self._released:
+            while self._held_bytes and self._held_bytes + size > self._max_bytes:
+                self._released.wait()
+            self._held_bytes += size
+        self._queue.put((query, size))
 
     def _run(self) -> None:
-        while (query := self._queue.get()) is not None:
+        while (item := self._queue.get()) is not None:
+            query, size = item
             try:
                 self._answer(query)
             finally:
-                del query  # dropping the query sends its final reply marker
+                del query, item  # dropping the query sends its final reply marker
+                with self._released:
+                    self._held_bytes -= size
+                    self._released.notify_all()
 
     def undeclare(self) -> None:
         for _ in self._threads:
