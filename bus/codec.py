@@ -362,6 +362,29 @@ def _unpack(data: bytes | bytearray | memoryview, caps: Caps, limits: Limits) ->
         raise DecodeError(f"not a msgpack message: {type(exc).__name__}: {exc}") from exc
 
 
+def _expected_caps(
+    expected: type | tuple[type, ...] | None, registry: Mapping[tuple[str, int], type]
+) -> Caps:
+    if expected is None:
+        return _caps_of_any(tuple(registry.values()), "message")
+    if isinstance(expected, tuple):
+        return _caps_of_any(expected, " or ".join(c.__name__ for c in expected))
+    return caps_of(expected)
+
+
+def check_size(
+    n_bytes: int, expected: type | tuple[type, ...], limits: Limits = DEFAULT_LIMITS
+) -> None:
+    """LimitError when ``n_bytes`` is more than :func:`decode` accepts for ``expected``: for a
+    receiver that can tell the size before it copies the bytes out of its transport."""
+    caps = _expected_caps(expected, {})
+    max_bytes = min(caps.max_bytes, limits.max_message_bytes)
+    if n_bytes > max_bytes:
+        raise LimitError(
+            f"{caps.name}: message of {n_bytes} bytes exceeds its limit of {max_bytes} bytes"
+        )
+
+
 def decode(
     data: bytes | bytearray | memoryview,
     expected: type[T] | tuple[type, ...] | None = None,
@@ -382,12 +405,7 @@ def decode(
     if registry is None:
         from bus.messages import REGISTRY as registry
     assert registry is not None  # for mypy: the import above does not narrow it
-    if expected is None:
-        caps = _caps_of_any(tuple(registry.values()), "message")
-    elif isinstance(expected, tuple):
-        caps = _caps_of_any(expected, " or ".join(c.__name__ for c in expected))
-    else:
-        caps = caps_of(expected)
+    caps = _expected_caps(expected, registry)
     envelope = _unpack(data, caps, limits)
     if not isinstance(envelope, dict) or set(envelope) != {"v", "type", "body"}:
         raise DecodeError("not an autoil envelope {v, type, body}")

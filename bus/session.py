@@ -167,7 +167,9 @@ class Bus:
         def on_sample(sample: zenoh.Sample) -> None:
             k = str(sample.key_expr)
             try:
-                msg = codec.decode(sample.payload.to_bytes(), expected)
+                payload = sample.payload
+                codec.check_size(len(payload), expected)  # before copying it out of Zenoh
+                msg = codec.decode(payload.to_bytes(), expected)
             except MessageError as exc:
                 self.count_error(exc.code, k, str(exc))
                 return
@@ -214,8 +216,10 @@ class Bus:
                         f"{str(query.key_expr)[:200]!r}"
                     )
                 request = None
-                if query.payload is not None and expected is not None:
-                    request = codec.decode(query.payload.to_bytes(), expected)
+                payload = query.payload
+                if payload is not None and expected is not None:
+                    codec.check_size(len(payload), expected)  # before copying it out of Zenoh
+                    request = codec.decode(payload.to_bytes(), expected)
                 elif expected is not None:
                     raise SchemaError("this query needs a payload")
                 reply = handler(k, request)
