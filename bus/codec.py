@@ -79,6 +79,11 @@ class Caps:
 
 def caps_of(cls: type) -> Caps:
     """``cls``'s declared caps; SchemaError when it declares no positive int ``MAX_BYTES``."""
+    return _caps_of(cls)
+
+
+@functools.lru_cache(maxsize=256)
+def _caps_of(cls: Any) -> Caps:  # cached: ~1.6 us a class, twice per decode otherwise
     max_bytes = getattr(cls, "MAX_BYTES", None)
     max_items = getattr(cls, "MAX_ITEMS", DEFAULT_MAX_ITEMS)
     for what, value in (("MAX_BYTES", max_bytes), ("MAX_ITEMS", max_items)):
@@ -318,8 +323,8 @@ def _unpack(data: bytes | bytearray | memoryview, caps: Caps, limits: Limits) ->
         raise LimitError(
             f"{caps.name}: message of {len(data)} bytes exceeds its limit of {max_bytes} bytes"
         )
-    max_items = min(caps.max_items, limits.max_items)
-    left = max_items  # entries of all lists and maps together (counted as each one completes)
+    per_container = min(caps.max_items, limits.max_items)
+    left = caps.max_items  # entries of all lists and maps together (counted as each completes)
 
     def count(container: Any) -> Any:
         nonlocal left
@@ -342,15 +347,15 @@ def _unpack(data: bytes | bytearray | memoryview, caps: Caps, limits: Limits) ->
             object_hook=count,
             max_str_len=min(max_bytes, limits.max_str_len),
             max_bin_len=min(max_bytes, limits.max_array_bytes),
-            max_array_len=max_items,
-            max_map_len=max_items,
+            max_array_len=per_container,
+            max_map_len=per_container,
             max_ext_len=0,
         )
     except MessageError:
         raise
     except _TooManyItems:
         raise LimitError(
-            f"{caps.name}: more than {max_items} list and map entries in one message"
+            f"{caps.name}: more than {caps.max_items} list and map entries in one message"
         ) from None
     except ValueError as exc:
         if "max_ext_len" in str(exc):

@@ -107,7 +107,7 @@ class EpisodeList:
     SCHEMA: ClassVar[int] = 1
     # MAX_BYTES: a page of at most 10,000 rows (EpisodeQuery.limit) of ~0.35-3 kB
     MAX_BYTES: ClassVar[int] = 32 * 2**20
-    MAX_ITEMS: ClassVar[int] = 300_000
+    MAX_ITEMS: ClassVar[int] = 10_000 * 40  # 10,000 rows of up to 39 fields each
     rows: tuple[EpisodeRow, ...]
     total: int
     """Rows matching the filters in all (``rows`` is one page of them)."""

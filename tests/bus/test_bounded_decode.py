@@ -113,6 +113,36 @@ def test_encode_refuses_a_message_over_its_cap() -> None:
         codec.encode(tag)
 
 
+def test_the_largest_legitimate_pages_and_chunks_decode() -> None:
+    # a full page of the store's list (EpisodeQuery.limit = 10,000 rows), its strings at length
+    row = m.EpisodeRow(
+        *("c" * 128, "t" * 128, "c" * 128, "autonomous", 0, "v" * 128, 200, True, 3, 1, 10),
+        sha256="0" * 64,
+        stages="s" * 256,
+        collection="c" * 128,
+        reset_target="r" * 128,
+        trial="t" * 128,
+        run_id="r" * 128,
+    )
+    page = m.EpisodeList(rows=(row,) * 10_000, total=10_000)
+    assert len(codec.decode(codec.encode(page), m.EpisodeList).rows) == 10_000
+    # a chunk's step block at CHUNK_BYTES, with the final chunk's metadata and initial state
+    n = 50
+    frames = np.zeros((n, (m.StepBlock.MAX_BYTES - 2**20) // (n * 3 * 512), 512, 3), np.uint8)
+    chunk = m.EpisodeChunk(
+        episode_id="e1",
+        seq=0,
+        final=True,
+        steps=m.StepBlock(
+            t_ns=np.arange(n), actions=np.zeros((n, 7), np.float32), obs={"cam": frames}
+        ),
+        meta=m.EpisodeMeta("e1", "Lift", "c0", "human", n, extra={"k": "v" * 4096}),
+        initial_state=m.InitialState("Lift", np.zeros(71), model_xml="x" * (4 * 2**20)),
+    )
+    out = codec.decode(codec.encode(chunk), m.EpisodeChunk)
+    assert out.steps.obs["cam"].shape == frames.shape
+
+
 def test_arrays_still_decode_zero_copy() -> None:
     chunk = samples.SAMPLES[4]
     out = codec.decode(codec.encode(chunk), m.EpisodeChunk)
