@@ -2,6 +2,8 @@
 cameras (low-dim keys, actions, flat sim states), as one EpisodeChunk and as 50-step chunks.
 
 Compared against: plain msgpack of the same arrays as raw bytes (the floor of any msgpack codec).
+Also times one small control message (a ``Tag``) and a 10,000-row ``EpisodeList`` page, where
+the per-decode overhead of the size checks shows.
 Run: ``.venv/bin/python bench/codec.py [--steps 200] [--repeat 20]``.
 """
 
@@ -16,7 +18,15 @@ import msgpack
 import numpy as np
 
 from bus import codec
-from bus.messages import EpisodeChunk, EpisodeMeta, InitialState, StepBlock
+from bus.messages import (
+    EpisodeChunk,
+    EpisodeList,
+    EpisodeMeta,
+    EpisodeRow,
+    InitialState,
+    StepBlock,
+    Tag,
+)
 
 
 def episode_block(n: int, rng: np.random.Generator) -> StepBlock:
@@ -100,6 +110,22 @@ def main() -> None:
     print(
         f"baseline (plain msgpack of the image bytes): encode {base_enc[0]:.2f} ms, "
         f"decode {base_dec[0]:.2f} ms"
+    )
+
+    small_timings(max(args.repeat, 200))
+
+
+def small_timings(repeat: int) -> None:
+    tag = Tag(episode_id="c0-ep-1", label="success", score=0.9, detector="env", reason="ok")
+    tag_b = codec.encode(tag)
+    t_us = timed(lambda: codec.decode(tag_b, Tag), repeat)[0] * 1e3
+    row = EpisodeRow("c0-ep-1", "Lift", "c0", "autonomous", 0, "v1", 200, True, 3, 1, 10, "0" * 64)
+    page = EpisodeList(rows=(row,) * 10_000, total=10_000)
+    page_b = codec.encode(page)
+    p_ms = timed(lambda: codec.decode(page_b, EpisodeList), max(3, repeat // 40))[0]
+    print(
+        f"small: Tag ({len(tag_b)} B) decode {t_us:.1f} us; EpisodeList of 10,000 rows "
+        f"({len(page_b) / 1e6:.2f} MB) decode {p_ms:.1f} ms"
     )
 
 
