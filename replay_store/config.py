@@ -8,6 +8,7 @@ from typing import Literal
 
 from bus.errors import ConfigError, InvalidId
 from bus.keys import check_id
+from bus.messages.episode import EPISODE_CHUNK_BYTES
 from replay_store.durable import DurableDirs
 
 
@@ -36,8 +37,10 @@ class StoreConfig:
     ``busy`` before any work on them. An actor sends a few chunks a second."""
     max_episode_bytes: int = 1 * 2**30
     """Largest episode (sum of its chunks' arrays), bytes; a larger one is ``rejected``."""
-    max_chunk_bytes: int = 128 * 2**20
-    """Largest chunk (sum of its arrays), bytes; a larger one is ``rejected``."""
+    max_chunk_bytes: int = EPISODE_CHUNK_BYTES
+    """Largest chunk (sum of its arrays), bytes; a larger one is ``rejected``. The codec already
+    refuses an encoded chunk over ``EpisodeChunk.MAX_BYTES`` (64 MiB), so only a lower value
+    changes anything."""
     pending_ttl_s: float = 3600.0
     """An uncommitted episode that received nothing for this long is dropped from memory (its
     actor still holds the chunks in its spool and resends them)."""
