@@ -4,11 +4,14 @@ and the exactly-once check of a store root."""
 from __future__ import annotations
 
 import collections
+import shutil
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
+
+import pytest
 
 from actors.delivery import Deliverer, DeliverySink
 from actors.spool import Spool, SpoolFull
@@ -19,7 +22,40 @@ from episodes import store_client as sc
 from episodes.format import Episode, read_episode
 from episodes.synthetic import synthetic_episode
 from replay_store.index import Index
-from tests.conftest import REPO
+from tests.conftest import REPO, Procs, free_port
+
+
+def secure_router(tmp_path: Path, procs: Procs, fleet: str, *secrets_args: str) -> Path:
+    """Secrets from broker_cfg/make_fleet_secrets.py (``secrets_args``: its cell flags) and
+    ``autoil router`` on them, bound to loopback, once it listens; returns the secrets folder."""
+    if shutil.which("openssl") is None:
+        pytest.skip("the openssl command is needed to make certificates")
+    out, port = tmp_path / "secrets", free_port()
+    res = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "broker_cfg" / "make_fleet_secrets.py"),
+            *("--out", str(out), "--host", "127.0.0.1", "--port", str(port), *secrets_args),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 0, res.stderr
+    text = (out / "router.json5").read_text().replace("tls/0.0.0.0:", "tls/127.0.0.1:")
+    (out / "router-loopback.json5").write_text(text)
+    config = str(out / "router-loopback.json5")
+    procs.start(
+        "-m",
+        "autoil.cli",
+        "router",
+        "--config",
+        config,
+        "--fleet",
+        fleet,
+        wait_for="listening",
+        timeout_s=20,
+    )
+    return out
 
 
 def start_store(

@@ -20,7 +20,6 @@ and cell-1's *own* actor software releasing an operator's e-stop (only the opera
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 import threading
@@ -47,7 +46,8 @@ from episodes import store_client as sc
 from episodes.synthetic import synthetic_episode
 from reset_service.config import ResetConfig
 from reset_service.service import ResetService
-from tests.conftest import REPO, Procs, free_port, read_until, wait_for
+from tests.conftest import Procs, read_until, wait_for
+from tests.faults.fleet import secure_router
 
 FLEET = "cells"
 K = Keys(FLEET)
@@ -69,32 +69,8 @@ def _client(out: Path, user: str, role: str, node: str) -> Bus:
 
 @pytest.fixture
 def fleet(tmp_path: Path, procs: Procs) -> tuple[Path, subprocess.Popen]:
-    if shutil.which("openssl") is None:
-        pytest.skip("the openssl command is needed to make certificates")
-    out, port = tmp_path / "secrets", free_port()
-    res = subprocess.run(
-        [
-            sys.executable,
-            str(REPO / "broker_cfg" / "make_fleet_secrets.py"),
-            *("--out", str(out), "--host", "127.0.0.1", "--port", str(port), "--cells", "2"),
-        ],
-        capture_output=True,
-        text=True,
-    )
-    assert res.returncode == 0, res.stderr
+    out = secure_router(tmp_path, procs, FLEET, "--cells", "2")  # the deploy recipes' way
     assert not (out / "client-actor.json5").exists(), "a shared actor credential was made"
-    text = (out / "router.json5").read_text().replace("tls/0.0.0.0:", "tls/127.0.0.1:")
-    (out / "router-loopback.json5").write_text(text)
-    procs.start(
-        "-m",
-        "autoil.cli",
-        "router",
-        "--config",
-        str(out / "router-loopback.json5"),
-        "--fleet",
-        FLEET,
-        timeout_s=20,
-    )
     bus_flags = ["--mode", "client", "--fleet", FLEET]
     procs.start(
         "-m",

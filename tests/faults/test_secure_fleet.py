@@ -9,7 +9,6 @@ the learner and outsiders.
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 import time
@@ -28,7 +27,8 @@ from bus.signing import Signer, Verifier, generate_keypair
 from episodes import store_client as sc
 from episodes.synthetic import synthetic_episode
 from tests.actors.test_checkpoint_follower import OBS_SPEC, FakePolicy, blob, wait
-from tests.conftest import REPO, Procs, free_port
+from tests.conftest import Procs
+from tests.faults.fleet import secure_router
 from tests.faults.test_signing import ann_of
 
 FLEET = "secure"
@@ -36,38 +36,7 @@ FLEET = "secure"
 
 @pytest.fixture
 def secure(tmp_path: Path, procs: Procs) -> Path:
-    if shutil.which("openssl") is None:
-        pytest.skip("the openssl command is needed to make certificates")
-    out, port = tmp_path / "secrets", free_port()
-    res = subprocess.run(
-        [
-            sys.executable,
-            str(REPO / "broker_cfg" / "make_fleet_secrets.py"),
-            "--out",
-            str(out),
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            *("--cell", "cell-0", "--cell", "cell-2"),
-        ],
-        capture_output=True,
-        text=True,
-    )
-    assert res.returncode == 0, res.stderr
-    text = (out / "router.json5").read_text().replace("tls/0.0.0.0:", "tls/127.0.0.1:")
-    (out / "router-loopback.json5").write_text(text)
-    procs.start(
-        "-m",
-        "autoil.cli",
-        "router",
-        "--config",
-        str(out / "router-loopback.json5"),
-        "--fleet",
-        FLEET,
-        timeout_s=20,
-    )
-    time.sleep(1.0)
+    out = secure_router(tmp_path, procs, FLEET, "--cell", "cell-0", "--cell", "cell-2")
     procs.start(
         "-m",
         "autoil.cli",
