@@ -9,6 +9,7 @@ a bound that follows from the caps, and every service must still serve afterward
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import random
@@ -199,7 +200,7 @@ def flood(fl: Flooder, keys: Keys, rng: random.Random) -> int:
     """Every hostile kind on every key the services listen on; returns how many queries past
     the transport's cap were answered (the transport should have dropped them all)."""
     answered = 0
-    ingest = keys.ingest(f"{CELL}-flood", 0)
+    ingest = keys.ingest(CELL, f"{CELL}-flood", 0)
     events = {  # key -> the type its subscribers expect
         keys.tag(f"{CELL}-flood"): "Tag",
         keys.committed(f"{CELL}-flood"): "EpisodeCommitted",
@@ -218,7 +219,7 @@ def flood(fl: Flooder, keys: Keys, rng: random.Random) -> int:
     legal_bytes = codec.encode(legal)
     # the largest legal chunk, N_LEGAL queries in flight at once (as a pipelining actor sends
     # them; a duplicate after the first): the ingest queue must not hold them all
-    key = keys.ingest(legal.episode_id, 0)
+    key = keys.ingest(CELL, legal.episode_id, 0)
     in_flight = [fl.session.get(key, payload=legal_bytes, timeout=60) for _ in range(N_LEGAL)]
     fl.sent += N_LEGAL
     for replies in in_flight:
@@ -245,8 +246,9 @@ def still_serves(f: Fleet, when: str) -> None:
     episode it ingests."""
     bus, keys = f.bus, f.keys
     ep = synthetic_episode(f"{CELL}-{when}", 12)
+    ep = dataclasses.replace(ep, meta=dataclasses.replace(ep.meta, cell=CELL))  # the key's cell
     for chunk in split_episode(ep.meta, ep.steps, ep.initial_state, chunk_steps=5):
-        ack = bus.query(keys.ingest(chunk.episode_id, chunk.seq), chunk, IngestAck)
+        ack = bus.query(keys.ingest(CELL, chunk.episode_id, chunk.seq), chunk, IngestAck)
         assert ack.status in ("stored", "committed"), ack
     assert ack.status == "committed"
     rows = bus.query(keys.store_episodes("list"), EpisodeQuery(), EpisodeList).rows
