@@ -25,8 +25,12 @@ success; the chunk of Ta actions is the critic's action (a Ta-step transition pe
 * ``predict_action(obs)``: {key: (B,To,...)} -> (B,Ta,Da): each observation repeated K =
   ``num_samples`` times, K chunks sampled by the actor (with the caller's generator, so a seed
   fixes the decision), each scored by min(Q1, Q2) (:meth:`IDQLPolicy.score`; the same argmax
-  as Q - V), one picked: ``greedy`` the argmax, ``softmax`` a draw from softmax(Q / temperature)
-  with the same generator. A checkpoint's online critic is the EMA average of training's, which
+  as Q - V), one picked. ``expectile`` (the default, IDQL's own extraction): a draw from the
+  proposals with importance weights w = |tau - 1(Q < V)| / max(|Q - V|, resample_eps), the
+  implicit policy of the expectile critic (Hansen-Estruch et al. 2023, sec. 4: the behaviour
+  policy's samples resampled under the critic); ``greedy`` the argmax of min(Q1, Q2) (which
+  exploits critic error: a named option, not IDQL); ``softmax`` a draw from softmax(Q /
+  temperature). Draws use the caller's generator. A checkpoint's online critic is the EMA average of training's, which
   plays the part the reference gives its target critic at sampling. One decision costs K actor
   samples in one batch (bench/policy_latency.py --config configs/lift_idql.toml --baseline).
 """
@@ -45,7 +49,7 @@ from policies.diffusion.policy import DiffusionConfig, DiffusionPolicy
 from policies.idql.critic import IQLCritic, iql_losses
 
 ALGORITHM = "idql"
-SELECTIONS = ("greedy", "softmax")
+SELECTIONS = ("expectile", "greedy", "softmax")
 TRANSITION_KEYS = ("reward_step", "bootstrap_steps", "done", "valid", "next_obs")
 
 
@@ -68,10 +72,14 @@ class IDQLConfig(DiffusionConfig):
     """Weight of the critic's losses (V + Q) beside the actor's in compute_loss."""
     num_samples: int = 16
     """K: action chunks proposed by the actor per decision."""
-    selection: Literal["greedy", "softmax"] = "greedy"
-    """greedy: the proposal with the highest min(Q1, Q2); softmax: drawn by softmax(Q / T)."""
+    selection: Literal["expectile", "greedy", "softmax"] = "expectile"
+    """expectile: IDQL's resampling, a proposal drawn with weight |tau - 1(Q < V)| / |Q - V|;
+    greedy: the proposal with the highest min(Q1, Q2); softmax: drawn by softmax(Q / T)."""
     temperature: float = 1.0
     """T of the softmax selection (> 0)."""
+    resample_eps: float = 1e-3
+    """The expectile weights' floor on |Q - V| (> 0): a proposal scored exactly V would get an
+    infinite weight."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -94,6 +102,8 @@ class IDQLConfig(DiffusionConfig):
             raise ValueError(f"num_samples must be >= 1, got {self.num_samples}")
         if not self.temperature > 0:
             raise ValueError(f"temperature must be > 0, got {self.temperature}")
+        if not self.resample_eps > 0:
+            raise ValueError(f"resample_eps must be > 0, got {self.resample_eps}")
         if not self.critic_hidden or min(self.critic_hidden) < 1:
             raise ValueError(f"critic_hidden must be positive widths, got {self.critic_hidden}")
 
@@ -104,7 +114,7 @@ class IDQLPolicy(DiffusionPolicy):
     ALGORITHM = ALGORITHM
     NEEDS_TRANSITIONS = True
     """The learner adds WindowDataset.transition_batch to every batch."""
-    INFERENCE_KEYS = ("num_samples", "selection", "temperature")
+    INFERENCE_KEYS = ("num_samples", "selection", "temperature", "resample_eps")
     """Config fields ``autoil eval --set`` may change on a loaded checkpoint
     (:func:`policies.algorithms.set_inference`): num_samples = 1 is the actor alone."""
 
@@ -209,13 +219,35 @@ class IDQLPolicy(DiffusionPolicy):
         b = chunks.shape[0] // k
         return chunks.reshape(b, k, *chunks.shape[1:]), self.score(rep, chunks).reshape(b, k)
 
+    @torch.no_grad()
+    def value(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """{key: (B,To,...)} -> (B,) V(s)."""
+        return self.critic.value(self.critic_obs(obs)).float()
+
+    def expectile_weights(self, scores: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+        """(B,K) min(Q1, Q2) of the proposals, (B,) V -> (B,K) IDQL's importance weights
+        |tau - 1(Q < V)| / max(|Q - V|, resample_eps), unnormalised."""
+        adv = scores.float() - values.float()[:, None]
+        tau = self.config.expectile
+        return torch.where(adv < 0, 1.0 - tau, tau) / adv.abs().clamp_min(self.config.resample_eps)
+
     def select(
-        self, scores: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        scores: torch.Tensor,
+        generator: torch.Generator | None = None,
+        values: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """(B,K) scores -> (B,) index of the chosen proposal (greedy or softmax, per config)."""
-        if self.config.selection == "greedy":
+        """(B,K) scores -> (B,) index of the chosen proposal (per ``config.selection``);
+        ``values`` (B,) V(s) is what the expectile selection weighs against."""
+        sel = self.config.selection
+        if sel == "greedy":
             return scores.argmax(dim=1)
-        probs = torch.softmax(scores.float().cpu() / self.config.temperature, dim=1)
+        if sel == "expectile":
+            if values is None:
+                raise ValueError("the expectile selection needs V(s): select(..., values=)")
+            probs = self.expectile_weights(scores, values).cpu()
+        else:
+            probs = torch.softmax(scores.float().cpu() / self.config.temperature, dim=1)
         return torch.multinomial(probs, 1, generator=generator).squeeze(1).to(scores.device)
 
     @torch.no_grad()
@@ -228,5 +260,6 @@ class IDQLPolicy(DiffusionPolicy):
     ) -> torch.Tensor:
         """{key: (B,To,...)} -> (B,Ta,Da) unnormalised: the selected one of K proposals."""
         chunks, scores = self.propose(obs, generator, sampler, num_inference_steps)
-        idx = self.select(scores, generator)
+        values = self.value(obs) if self.config.selection == "expectile" else None
+        idx = self.select(scores, generator, values)
         return chunks[torch.arange(chunks.shape[0], device=chunks.device), idx]

@@ -173,6 +173,10 @@ def test_idql_trains_checkpoints_loads_and_picks_the_best_proposal(tmp_path):
     assert train(with_steps(cfg, 6), ds, tmp_path / "run", progress=False).checkpoint.step == 6
 
     obs = {k: v[:, :TO] for k, v in batch_of(ds, np.array([0, 5, 17]))["obs"].items()}
+    assert policy.config.selection == "expectile"  # IDQL's own extraction is the default
+    drawn = policy.predict_action(obs, torch.Generator().manual_seed(7))
+    torch.testing.assert_close(policy.predict_action(obs, torch.Generator().manual_seed(7)), drawn)
+    object.__setattr__(policy.config, "selection", "greedy")  # the named option
     a = policy.predict_action(obs, torch.Generator().manual_seed(7))
     assert a.shape == (3, TA, 2) and torch.isfinite(a).all()
     torch.testing.assert_close(policy.predict_action(obs, torch.Generator().manual_seed(7)), a)
@@ -224,6 +228,37 @@ def test_idql_trains_checkpoints_loads_and_picks_the_best_proposal(tmp_path):
     assert chunk.shape == (TA, 2) and chunk.dtype == np.float32
     runtime.reseed(3)
     np.testing.assert_array_equal(runtime.predict_action(first), chunk)
+
+
+def test_expectile_selection_resamples_by_the_critics_importance_weights():
+    """IDQL's extraction: proposal i of a state is drawn with probability proportional to
+    |tau - 1(Q_i < V)| / |Q_i - V| — not the argmax. Frequencies over many seeded draws follow
+    the weights (a chi-square-sized tolerance), the floor keeps a Q = V proposal finite, and a
+    greedy policy would pick one index only."""
+    ds = dataset(n_starts=2)
+    policy = tiny_policy(ds, expectile=0.7, resample_eps=1e-3)
+    scores = torch.tensor([[0.10, 0.50, 0.55, 0.90], [0.2995, 0.30, 0.20, 0.80]])
+    values = torch.tensor([0.5, 0.3])
+    w = policy.expectile_weights(scores, values)
+    expected = torch.tensor(
+        [
+            [0.3 / 0.4, 0.7 / 1e-3, 0.7 / 0.05, 0.7 / 0.4],  # Q = V: the floor, tau's side
+            [0.3 / 1e-3, 0.7 / 1e-3, 0.3 / 0.1, 0.7 / 0.5],  # |Q - V| < eps: the floor too
+        ]
+    )
+    torch.testing.assert_close(w, expected, rtol=1e-4, atol=1e-4)
+    n = 20_000
+    rep_scores, rep_values = scores.repeat(n, 1), values.repeat(n)
+    picks = policy.select(rep_scores, torch.Generator().manual_seed(0), rep_values)
+    for row in range(2):
+        got = torch.bincount(picks.view(n, 2)[:, row], minlength=4).double() / n
+        p = (w[row] / w[row].sum()).double()
+        assert torch.all((got - p).abs() <= 4 * torch.sqrt(p * (1 - p) / n) + 1e-3), (got, p)
+    assert (picks.view(n, 2)[:, 0] != scores[0].argmax()).any()  # not the argmax alone
+    with pytest.raises(ValueError, match="needs V"):
+        policy.select(scores, torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="resample_eps"):
+        IDQLConfig(resample_eps=0.0)
 
 
 def test_target_networks_move_only_by_polyak():
