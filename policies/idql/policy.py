@@ -27,12 +27,13 @@ success; the chunk of Ta actions is the critic's action (a Ta-step transition pe
   fixes the decision), each scored by min(Q1, Q2) (:meth:`IDQLPolicy.score`; the same argmax
   as Q - V), one picked. ``expectile`` (the default, IDQL's own extraction): a draw from the
   proposals with importance weights w = |tau - 1(Q < V)| / max(|Q - V|, resample_eps), the
-  implicit policy of the expectile critic (Hansen-Estruch et al. 2023, sec. 4: the behaviour
+  implicit policy of the expectile critic (Hansen-Estruch et al. 2023: the behaviour
   policy's samples resampled under the critic); ``greedy`` the argmax of min(Q1, Q2) (which
   exploits critic error: a named option, not IDQL); ``softmax`` a draw from softmax(Q /
-  temperature). Draws use the caller's generator. A checkpoint's online critic is the EMA average of training's, which
-  plays the part the reference gives its target critic at sampling. One decision costs K actor
-  samples in one batch (bench/policy_latency.py --config configs/lift_idql.toml --baseline).
+  temperature). Draws use the caller's generator. A checkpoint's online critic is the EMA
+  average of training's, which plays the part the reference gives its target critic at
+  sampling. One decision costs K actor samples in one batch (bench/policy_latency.py
+  --config configs/lift_idql.toml --baseline).
 """
 
 from __future__ import annotations
