@@ -297,10 +297,12 @@ class ResetExecutor:
         return self.in_distribution(scale)
 
     def in_distribution(self, scale: float = 1.0) -> str:
-        """Empty when every active object lies in its placement box (x ``scale``) and the arm is
-        at home; else what is wrong."""
+        """Empty when every active object lies in its placement box (with ``scale`` > 1: in the
+        ring between that box and the box x ``scale``) and the arm is at home; else what is
+        wrong."""
         env = self.cell.env
         priv = self.cell.privileged()
+        inner = skills.placement_bounds(env) if scale > 1 else {}
         for name, box in skills.placement_bounds(env, scale).items():
             pos = priv.get(f"{name}_pos")
             if pos is not None and not box.contains(pos, BOX_SLACK_M):
@@ -309,6 +311,8 @@ class ResetExecutor:
                     f"x {np.round([box.lo[0], box.hi[0]], 3).tolist()} "
                     f"y {np.round([box.lo[1], box.hi[1]], 3).tolist()}"
                 )
+            if pos is not None and name in inner and inner[name].contains(pos, -BOX_SLACK_M):
+                return f"{name} at {np.round(pos, 3).tolist()} inside rho_0's box (not rho'_0)"
         robot = env.robots[0]
         joints = env.sim.data.qpos[robot._ref_joint_pos_indexes]
         far = float(np.max(np.abs(joints - robot.init_qpos)))
@@ -318,18 +322,21 @@ class ResetExecutor:
 
 
 def scale_objects(cell: RobosuiteCell, scale: float) -> None:
-    """rho'_0: scale each object's xy offset from its sampler's reference point; re-settle
-    (reset plans with the ``object_xy_scale`` variant, and ``autoil eval --object-xy-scale``)."""
+    """rho'_0: move each object's xy offset from its sampler's reference point into the ring
+    between its placement box and that box x ``scale`` (``actors.sim.reset_skills.ring_offset``:
+    uniform over the ring, never inside rho_0's box); re-settle (reset plans with the
+    ``object_xy_scale`` variant, ``autoil eval --object-xy-scale``, collection with a variant).
+    ``scale`` <= 1 is refused: the variant is out of distribution by definition."""
     from actors.sim.initial_state import settle
 
     env = cell.env
-    refs = skills.sampler_reference(env)
-    for name in skills.active_objects(env):
+    for name, (ref, lo, hi) in skills.placement_ranges(env).items():
         start = skills.object_qpos_start(env, name)
-        if start is None or name not in refs:
+        if start is None:
             continue
-        qpos, centre = env.sim.data.qpos, refs[name][:2]
-        qpos[start : start + 2] = centre + scale * (qpos[start : start + 2] - centre)
+        qpos, centre = env.sim.data.qpos, ref[:2]
+        offset = np.asarray(qpos[start : start + 2], dtype=np.float64) - centre
+        qpos[start : start + 2] = centre + skills.ring_offset(offset, lo, hi, scale)
     settle(env)
     cell.reset(cell.capture_initial_state())  # public path: refreshes observations
 

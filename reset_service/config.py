@@ -68,8 +68,8 @@ class ResetConfig:
     """Add the initial state of every failed episode (fetched from the store) to its task's
     explicit states: resets revisit the states the policy failed from."""
     variant_scale: float = 0.0
-    """rho'_0: when > 0, ``variant_fraction`` of rho_0 draws scale the object's table offset by
-    this factor (``object_xy_scale``)."""
+    """rho'_0: when > 0 (then > 1), ``variant_fraction`` of rho_0 draws move the object into the
+    ring between its placement box and that box x this factor (``object_xy_scale``)."""
     variant_fraction: float = 0.0
     accounting_path: str = "reset_accounting.json"
     """JSON file of per-cell reset accounting, rewritten on every change (the recipe reads it)."""
@@ -98,6 +98,11 @@ class ResetConfig:
             raise ValueError(f"max_cells must be an int, got {self.max_cells!r}")
         if not 1 <= self.max_cells <= 100_000:
             raise ValueError(f"max_cells must lie in [1, 100000], got {self.max_cells}")
+        if self.variant_scale and not self.variant_scale > 1:
+            raise ValueError(
+                f"variant_scale must be 0 (none) or > 1 (the ring beyond rho_0's box), got "
+                f"{self.variant_scale}"
+            )
         if not 0 < self.timeout_s <= 3600 or self.max_retries < 0:
             raise ValueError("timeout_s must lie in (0, 3600] and max_retries be >= 0")
 

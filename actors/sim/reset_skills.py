@@ -119,6 +119,40 @@ def placement_bounds(env: Any, scale: float = 1.0) -> dict[str, Box]:
     return out
 
 
+def placement_ranges(env: Any) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per active object: its sampler's reference point (3,) and the xy offsets (lo (2,), hi
+    (2,)) of its placement box from that point."""
+    active = set(active_objects(env))
+    out = {}
+    for s in _samplers(env):
+        ref = np.asarray(s.reference_pos, dtype=np.float64)
+        lo = np.array([s.x_range[0], s.y_range[0]], dtype=np.float64)
+        hi = np.array([s.x_range[1], s.y_range[1]], dtype=np.float64)
+        for obj in s.mujoco_objects:
+            if obj.name in active:
+                out[obj.name] = (ref, np.minimum(lo, hi), np.maximum(lo, hi))
+    return out
+
+
+def ring_offset(offset: np.ndarray, lo: np.ndarray, hi: np.ndarray, scale: float) -> np.ndarray:
+    """An xy offset inside the box [lo, hi] (which holds 0) moved to the ring between that box
+    and the box scaled by ``scale`` (> 1) about 0, so that uniform draws in the box become
+    uniform draws over the ring's area, none inside the box: along its ray, the box "radius"
+    r (the largest of |o_i| / half-width on its side, in [0, 1]) becomes
+    sqrt(1 + (scale^2 - 1) r^2), in [1, scale]. The study's OOD starts come from the expanded
+    boundary, not from rho_0 again."""
+    if not scale > 1:
+        raise ValueError(f"the OOD ring needs scale > 1, got {scale}")
+    if not (np.all(lo < 0) and np.all(hi > 0)):
+        raise ValueError(f"placement box offsets {lo}..{hi} do not contain the reference point")
+    half = np.where(offset >= 0, hi, -lo)
+    r = float(np.max(np.abs(offset) / half))
+    if r < 1e-12:  # the reference point itself: onto the ring's inner edge along +x
+        return np.array([hi[0], 0.0]) * (1.0 + 1e-9)
+    r = min(r, 1.0)
+    return offset * (np.sqrt(1.0 + (scale**2 - 1.0) * r**2) / r)
+
+
 def sampler_reference(env: Any) -> dict[str, np.ndarray]:
     """Per object, the (3,) reference point of its placement sampler."""
     return {

@@ -2,8 +2,10 @@
 
 A variant spec is ``key=value[,key=value]`` with the keys
 
-* ``object_xy_scale`` (> 0): rho'_0 with every object's table offset from its placement centre
-  scaled by the value (an expanded ring of positions: 2 puts objects up to twice as far out);
+* ``object_xy_scale`` (> 1): rho'_0, every object's start drawn over the ring between its
+  placement box and that box scaled by the value about the placement centre (uniform over the
+  ring's area, none inside rho_0's box: ``actors.sim.reset_skills.ring_offset``; 2 puts objects
+  up to twice as far out);
   the reset service's ``object_xy_scale`` variant for cells that follow resets;
 * ``object_mass_scale`` (> 0): a different object, the task's own with its mass (and inertia)
   scaled by the value (``SimCellConfig.object_mass_scale``; robosuite builds Lift's cube from a
@@ -38,6 +40,11 @@ def parse_variant(spec: str) -> dict[str, float]:
             raise ValueError(f"variant {spec!r}: {key} = {value!r} is not a number") from None
         if not (math.isfinite(x) and x > 0):
             raise ValueError(f"variant {spec!r}: {key} must be a positive number, got {value}")
+        if key == "object_xy_scale" and not x > 1:
+            raise ValueError(
+                f"variant {spec!r}: object_xy_scale must be > 1 (starts in the ring between "
+                f"rho_0's placement box and that box scaled), got {value}"
+            )
         out[key] = x
     return out
 

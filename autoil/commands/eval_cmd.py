@@ -49,8 +49,9 @@ class NullSink:
 
 def trial_reset(cell: Any, seed: int, object_xy_scale: float = 1.0) -> None:
     """Start trial ``seed``: the env's own initial-state draw from ``seed`` (rho_0), with each
-    object's offset from its placement centre scaled by ``object_xy_scale`` when it is not 1
-    (rho'_0, the reset service's ``object_xy_scale`` variant: out-of-distribution positions)."""
+    object moved into the ring beyond its placement box up to ``object_xy_scale`` times it when
+    that is not 1 (rho'_0, the reset service's ``object_xy_scale`` variant: out-of-distribution
+    positions, none inside rho_0's box)."""
     cell.reset(seed=seed)
     if object_xy_scale != 1.0:
         from actors.reset_exec import scale_objects
@@ -166,8 +167,11 @@ def evaluate(
 
     if success_rule not in SUCCESS_RULES:
         raise ValueError(f"success rule must be one of {SUCCESS_RULES}, got {success_rule!r}")
-    if not (math.isfinite(object_xy_scale) and object_xy_scale > 0):
-        raise ValueError(f"--object-xy-scale must be a positive number, got {object_xy_scale}")
+    if not (math.isfinite(object_xy_scale) and (object_xy_scale > 1 or object_xy_scale == 1)):
+        raise ValueError(
+            "--object-xy-scale must be 1 (rho_0) or a number > 1 (starts in the ring between "
+            f"rho_0's placement box and that box scaled), got {object_xy_scale}"
+        )
     horizon = int(max_steps) if max_steps else reference_horizon(task)
     seeds = [seed + i for i in range(trials)]
     t0 = time.monotonic()

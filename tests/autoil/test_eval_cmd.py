@@ -30,8 +30,10 @@ def test_eval_of_a_foreign_safetensors_file_says_so(tmp_path, capsys) -> None:
 
 
 def test_object_xy_scale_starts_trials_out_of_distribution(tmp_path, capsys) -> None:
-    """--object-xy-scale S: each trial's cube starts S times as far from its placement centre
-    as the seed's own draw (so some leave rho_0's box); a scale that is no scale is refused."""
+    """--object-xy-scale S: each trial's cube starts in the ring between rho_0's placement box
+    and that box x S, along the ray of the seed's own draw (none inside rho_0's box: before
+    issue 40 the offset was only scaled, and ~1/S^2 of the starts stayed in rho_0); a scale that
+    is not out of distribution is refused."""
     from actors.sim import reset_skills as skills
     from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
     from autoil.commands.eval_cmd import trial_reset
@@ -40,15 +42,16 @@ def test_object_xy_scale_starts_trials_out_of_distribution(tmp_path, capsys) -> 
     try:
         centre = skills.sampler_reference(cell.env)["cube"][:2]
         box = skills.placement_bounds(cell.env)["cube"]
-        outside = 0
+        wide = skills.placement_bounds(cell.env, 3.0)["cube"]
         for seed in range(100_000, 100_006):
             trial_reset(cell, seed)
             near = cell.privileged()["cube_pos"][:2] - centre
             trial_reset(cell, seed, 3.0)
             far = cell.privileged()["cube_pos"][:2]
-            assert np.allclose(far - centre, 3.0 * near, atol=2e-3)
-            outside += not box.contains(np.array([*far, box.z]), 0.0)
-        assert outside >= 2, "scaled starts never left rho_0's placement box"
+            assert not box.contains(np.array([*far, box.z]), 0.0), (seed, far)  # never rho_0
+            assert wide.contains(np.array([*far, wide.z]), 2e-3), (seed, far)
+            cos = np.dot(far - centre, near) / (np.linalg.norm(far - centre) * np.linalg.norm(near))
+            assert cos > 0.99, (seed, cos)  # the seed's own direction
     finally:
         cell.close()
     checkpoint = tiny_run(tmp_path / "run")
@@ -65,4 +68,6 @@ def test_object_xy_scale_starts_trials_out_of_distribution(tmp_path, capsys) -> 
             "0",
         ]
     )
-    assert rc == 2 and "--object-xy-scale must be a positive number" in capsys.readouterr().err
+    assert (
+        rc == 2 and "--object-xy-scale must be 1 (rho_0) or a number > 1" in capsys.readouterr().err
+    )

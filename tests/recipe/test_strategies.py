@@ -140,6 +140,7 @@ def test_targeting_a_round_without_failures_is_a_clear_error(monkeypatch):
         ({"guided": "random_human", "n_guided": 2, "resets": False}, "resets = true"),
         ({"guided_only": True}, "guided_only needs recipe.guided"),
         ({"collect_variant": "object_xy_scale=0"}, "positive number"),
+        ({"collect_variant": "object_xy_scale=0.5"}, "must be > 1"),
         ({"eval_variants": ("colour=red",)}, "KEY=VALUE"),
         ({"eval_variants": ("",)}, "empty variant is rho_0"),
         ({"eval_variants": ("object_xy_scale=2", "object_xy_scale=2")}, "twice"),
@@ -401,19 +402,21 @@ def test_variant_cells_start_out_of_distribution():
         )
         box = skills.placement_bounds(plain.env)["cube"]
         ref = skills.sampler_reference(plain.env)["cube"][:2]
-        outside = 0
+        wide = skills.placement_bounds(plain.env, 3.0)["cube"]
         for seed in range(6):
             plain.reset(seed=seed)
             base = plain.privileged()["cube_pos"]
             assert box.contains(base, 1e-6)
             collector.run_one(seed=seed)
             moved = cell.privileged()["cube_pos"]
-            np.testing.assert_allclose(moved[:2] - ref, 3.0 * (base[:2] - ref), atol=3e-3)
-            outside += not box.contains(moved, 0.0)
+            # the ring beyond rho_0's box (issue 40: every start out of distribution), along the
+            # seed's own ray from the placement centre
+            assert not box.contains(moved, 0.0) and wide.contains(moved, 3e-3), (seed, moved)
+            a, b = moved[:2] - ref, base[:2] - ref
+            assert np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)) > 0.99, seed
             assert cell.env.sim.model.body_mass[body] == pytest.approx(
                 3.0 * plain.env.sim.model.body_mass[body]
             )
-        assert outside >= 4, outside
         assert rec.meta.extra["collection"] == "eval-x"
         assert rec.meta.extra["variant"] == "object_xy_scale=3,object_mass_scale=3"
     finally:
