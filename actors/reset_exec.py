@@ -35,6 +35,15 @@ placement sampler's box (scaled for the variant; 1 cm slack for settling) and th
 are within 0.15 rad of the robot's home pose. Explicit targets are checked for exactness only
 (they may come from anywhere, e.g. a failed rollout of a variant).
 
+A *near* target (``params["near_radius"]``, with a fresh ``params["seed"]``: the reset service's
+``explicit_near_radius_m``) is not restored but drawn around: a fresh rho_0 draw of that seed (the
+robot's start as rho_0 draws it, and the episode's sampling noise from the new seed) with every
+active object moved to its pose in the stored state plus a uniform xy offset within the radius
+(drawn from the seed), re-settled (:func:`near_state`). Verified: the seed, each object within
+the radius (+ 1 cm settling slack) of its stored position, the arm at home. So a rollout of the
+same checkpoint from it is a new attempt near the failure, not a replay of it (a restored state
+carries the failure's own seed, which reseeds the policy's noise: the same rollout, bit for bit).
+
 An explicit target is data, never code (``RobosuiteCell.reset``): the cell rebuilds its own model
 and applies the target's state vectors only; a target whose model is not the one the cell builds
 itself (another task's, altered, naming local files) is refused by name (``ok=False``, reason
@@ -113,6 +122,8 @@ class ResetExecutor:
         if unknown:
             raise ValueError(f"fail_probs for unknown primitives {sorted(unknown)}")
         self._trajectory = None
+        self._near: dict[str, np.ndarray] = {}
+        """Object -> the stored xy the last near plan drew around (what verify checks)."""
         if (path := config.trajectories.get(cell.config.task)) is not None:
             self._trajectory = skills.load_trajectory(path, cell.action_dim)  # fail at start
 
@@ -137,7 +148,8 @@ class ResetExecutor:
             ok, reason = False, str(exc)
         except ForeignModel as exc:  # a stored state is data: a model not the cell's is refused
             ok, reason = False, f"refused target {plan.target_id} of plan {plan.plan_id}: {exc}"
-            details["refused_target"] = plan.target_id  # the service drops it: it never fits
+            # the service drops it (a near plan: the stored state it was drawn around): never fits
+            details["refused_target"] = plan.params.get("near_of", plan.target_id)
         except (ValueError, KeyError, RuntimeError, LookupError) as exc:
             ok, reason = False, f"{type(exc).__name__}: {exc}"
         duration = time.monotonic() - t0
@@ -193,8 +205,16 @@ class ResetExecutor:
         return None
 
     def _reach(self, cell: RobosuiteCell, plan: m.ResetPlan) -> m.InitialState:
-        """Put ``cell`` into the plan's target (restore or seeded draw + variant); its state."""
-        if plan.target is not None:
+        """Put ``cell`` into the plan's target (restore, near draw, or seeded draw + variant);
+        its state."""
+        if plan.target is not None and "near_radius" in plan.params:
+            self._near = near_state(
+                cell,
+                from_wire(plan.target),
+                int(plan.params["seed"]),
+                float(plan.params["near_radius"]),
+            )
+        elif plan.target is not None:
             cell.reset(from_wire(plan.target))
         else:
             cell.reset(seed=int(plan.params["seed"]))
@@ -274,6 +294,8 @@ class ResetExecutor:
         """Empty when the cell is in a valid initial state for ``plan``; else what is wrong."""
         if self.cell.steps != 0:
             return f"cell at step {self.cell.steps}, not at a fresh reset"
+        if plan.target is not None and "near_radius" in plan.params:
+            return self._verify_near(plan, state)
         exact = plan.target if plan.target is not None else expected
         if exact is not None:
             if model_digest(exact.model_xml) != model_digest(state.model_xml) or not np.array_equal(
@@ -296,6 +318,25 @@ class ResetExecutor:
         )
         return self.in_distribution(scale)
 
+    def _verify_near(self, plan: m.ResetPlan, state: m.InitialState) -> str:
+        """A near draw: its own seed, each object within the radius of its stored position (+
+        settling slack), the arm at home."""
+        if state.seed != int(plan.params["seed"]):
+            return f"drawn with seed {state.seed}, plan names {plan.params['seed']}"
+        radius = float(plan.params["near_radius"]) + BOX_SLACK_M
+        priv = self.cell.privileged()
+        for name, xy in self._near.items():
+            pos = priv.get(f"{name}_pos")
+            if pos is not None and float(np.linalg.norm(pos[:2] - xy)) > radius:
+                return f"{name} {np.linalg.norm(pos[:2] - xy):.3f} m from its stored position"
+        return self._arm_home()
+
+    def _arm_home(self) -> str:
+        robot = self.cell.env.robots[0]
+        joints = self.cell.env.sim.data.qpos[robot._ref_joint_pos_indexes]
+        far = float(np.max(np.abs(joints - robot.init_qpos)))
+        return f"arm {far:.3f} rad from its home pose" if far > HOME_TOLERANCE_RAD else ""
+
     def in_distribution(self, scale: float = 1.0) -> str:
         """Empty when every active object lies in its placement box (with ``scale`` > 1: in the
         ring between that box and the box x ``scale``) and the arm is at home; else what is
@@ -313,12 +354,7 @@ class ResetExecutor:
                 )
             if pos is not None and name in inner and inner[name].contains(pos, -BOX_SLACK_M):
                 return f"{name} at {np.round(pos, 3).tolist()} inside rho_0's box (not rho'_0)"
-        robot = env.robots[0]
-        joints = env.sim.data.qpos[robot._ref_joint_pos_indexes]
-        far = float(np.max(np.abs(joints - robot.init_qpos)))
-        if far > HOME_TOLERANCE_RAD:
-            return f"arm {far:.3f} rad from its home pose"
-        return ""
+        return self._arm_home()
 
 
 def scale_objects(cell: RobosuiteCell, scale: float) -> None:
@@ -339,6 +375,35 @@ def scale_objects(cell: RobosuiteCell, scale: float) -> None:
         qpos[start : start + 2] = centre + skills.ring_offset(offset, lo, hi, scale)
     settle(env)
     cell.reset(cell.capture_initial_state())  # public path: refreshes observations
+
+
+def near_state(cell: RobosuiteCell, stored: Any, seed: int, radius: float) -> dict[str, np.ndarray]:
+    """Draw a start near a stored initial state: read each active object's pose from the stored
+    state (restored through the cell's checked path: data, never code), then a fresh rho_0 draw
+    with ``seed`` (the robot's start, and the seed the episode's noise comes from), each object
+    put at its stored pose plus a uniform xy offset in the disc of ``radius`` metres (drawn from
+    ``seed``), re-settled. Returns {object: stored xy}. ``radius`` 0 keeps the stored poses."""
+    from actors.sim.initial_state import settle
+
+    if not 0 <= radius <= 0.5:
+        raise ValueError(f"near radius {radius} m: 0 .. 0.5")
+    env = cell.env
+    cell.reset(stored)  # the stored state on the cell's own model (ForeignModel otherwise)
+    poses = {}
+    for name in skills.active_objects(env):
+        start = skills.object_qpos_start(env, name)
+        if start is not None:
+            poses[name] = (start, np.array(env.sim.data.qpos[start : start + 7], np.float64))
+    cell.reset(seed=seed)  # rho_0 with the new seed: the robot's start and the noise
+    rng = np.random.default_rng([seed, 7])
+    for _name, (start, pose) in poses.items():
+        angle, r = rng.uniform(0.0, 2 * np.pi), radius * np.sqrt(rng.uniform())
+        moved = pose.copy()
+        moved[:2] += r * np.array([np.cos(angle), np.sin(angle)])
+        env.sim.data.qpos[start : start + 7] = moved
+    settle(env)
+    cell.reset(cell.capture_initial_state())  # public path: refreshes observations
+    return {name: pose[:2] for name, (_start, pose) in poses.items()}
 
 
 class PlanInbox:

@@ -67,6 +67,12 @@ class ResetConfig:
     explicit_from_failures: bool = False
     """Add the initial state of every failed episode (fetched from the store) to its task's
     explicit states: resets revisit the states the policy failed from."""
+    explicit_near_radius_m: float = 0.0
+    """0: an explicit target is its stored state, restored exactly (its own seed too: a rollout
+    of the same checkpoint from it replays the episode it came from). > 0: a draw *near* it: a
+    fresh rho_0 seed (the robot's start and the sampling noise) with each object at its stored
+    pose plus a uniform xy offset within this radius, metres (the recipe's near-failure
+    collection, ``recipe.guided_radius_m``)."""
     variant_scale: float = 0.0
     """rho'_0: when > 0 (then > 1), ``variant_fraction`` of rho_0 draws move the object into the
     ring between its placement box and that box x this factor (``object_xy_scale``)."""
@@ -98,6 +104,10 @@ class ResetConfig:
             raise ValueError(f"max_cells must be an int, got {self.max_cells!r}")
         if not 1 <= self.max_cells <= 100_000:
             raise ValueError(f"max_cells must lie in [1, 100000], got {self.max_cells}")
+        if not 0 <= self.explicit_near_radius_m <= 0.5:
+            raise ValueError(
+                f"explicit_near_radius_m must lie in [0, 0.5] m, got {self.explicit_near_radius_m}"
+            )
         if self.variant_scale and not self.variant_scale > 1:
             raise ValueError(
                 f"variant_scale must be 0 (none) or > 1 (the ring beyond rho_0's box), got "

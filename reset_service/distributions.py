@@ -123,6 +123,7 @@ class TaskDistribution:
         explicit_fraction: float = 0.0,
         variant: Variant | None = None,
         variant_fraction: float = 0.0,
+        near_radius: float = 0.0,
     ):
         if not 0.0 <= explicit_fraction <= 1.0 or not 0.0 <= variant_fraction <= 1.0:
             raise ValueError("explicit_fraction and variant_fraction must lie in [0, 1]")
@@ -135,11 +136,20 @@ class TaskDistribution:
             variant_fraction,
         )
         self._rng = np.random.default_rng(seed)
+        self.near_radius = float(near_radius)
 
     def draw(self) -> Target:
-        """One target: explicit (with ``explicit_fraction``, when any), else rho_0 or rho'_0."""
+        """One target: explicit (with ``explicit_fraction``, when any), else rho_0 or rho'_0.
+        With ``near_radius`` > 0 an explicit target is a draw *near* its state (a fresh seed
+        of rho_0's sequence; objects within the radius of their stored poses), not the state
+        itself: restoring it would replay the episode it came from."""
         if len(self.explicit) and self._rng.random() < self.explicit_fraction:
-            return self.explicit.draw()
+            t = self.explicit.draw()
+            if self.near_radius <= 0:
+                return t
+            seed = self.env.draw().params["seed"]
+            params = {"seed": seed, "near_radius": f"{self.near_radius:g}", "near_of": t.target_id}
+            return Target(f"{t.target_id}-near-{seed}", t.state, params)
         target = self.env.draw()
         if self.variant is not None and self._rng.random() < self.variant_fraction:
             target = self.variant.apply(target)

@@ -152,6 +152,7 @@ class ResetService:
                 explicit_fraction=c.explicit_fraction,
                 variant=variant,
                 variant_fraction=c.variant_fraction,
+                near_radius=c.explicit_near_radius_m,
             )
         return self.dists[task]
 
@@ -260,7 +261,7 @@ class ResetService:
         operator request."""
         target_id = res.details.get("refused_target")
         held = self.targets.get(res.cell)
-        if not target_id or held is None or held.target_id != target_id:
+        if not target_id or held is None or held.params.get("near_of", held.target_id) != target_id:
             return
         del self.targets[res.cell]
         for dist in self.dists.values():
@@ -342,10 +343,12 @@ class ResetService:
             primitive = self.cfg.pick_retry
         if self.cfg.explicit_by_operator and not a.operator and target.state is not None:
             # a person sets the scene to the named state; their resolution sends the check plan
-            why = f"set the scene to {target.target_id}" + (
-                f": {self.scene_notes[target.target_id]}"
-                if target.target_id in self.scene_notes
-                else ""
+            of = target.params.get("near_of", target.target_id)
+            near = target.params.get("near_radius")
+            why = (
+                f"set the scene to {target.target_id}"
+                + (f" (within {near} m of {of}'s objects)" if near else "")
+                + (f": {self.scene_notes[of]}" if of in self.scene_notes else "")
             )
             self._apply(cell, self.cells[cell].escalate(self.clock(), a.plan_id, why))
             return False

@@ -75,6 +75,13 @@ class RecipeConfig:
     operator request naming the target state (``[reset] explicit_by_operator``; ``autoil
     operator`` lists them; in simulation ``sim_operator_s`` answers and the cell restores the
     state), its seconds counted as human effort; false: the cell restores it (simulation)."""
+    guided_radius_m: float = 0.02
+    """A targeted collection's starts are drawn *near* the failures' initial states, as the study
+    does: a fresh rho_0 seed (the robot's start and the policy's sampling noise) with each object
+    at its pose in the failed start plus a uniform xy offset within this radius, metres
+    (``[reset] explicit_near_radius_m``; recorded in the report). 0: the failed states restored
+    exactly, seed included, so a rollout of the same checkpoint replays the failure bit for bit
+    (a control, not the study's protocol)."""
     guided_only: bool = False
     """With ``guided``: round i trains on the human data and the guided episodes only (the round's
     ordinary collection then only finds the failures), not on the ordinary rollouts too."""
@@ -183,6 +190,10 @@ class RecipeConfig:
             )
         if self.guided_only and not self.guided:
             raise ValueError("recipe.guided_only needs recipe.guided")
+        if not 0 <= self.guided_radius_m <= 0.5:
+            raise ValueError(
+                f"recipe.guided_radius_m must lie in [0, 0.5] m, got {self.guided_radius_m}"
+            )
         if self.guided_by_operator and not self.guided.startswith("targeted"):
             raise ValueError("recipe.guided_by_operator needs a targeted recipe.guided mode")
         from actors.sim.variants import parse_variant

@@ -61,6 +61,7 @@ LATER_RECIPE_KEYS = (
     "n_guided",
     "guided_only",
     "guided_by_operator",
+    "guided_radius_m",
     "collect_variant",
     "novelty",
 )
@@ -85,6 +86,7 @@ TRAIN_ONLY_RECIPE_KEYS = (
     "n_guided",
     "guided_only",
     "guided_by_operator",
+    "guided_radius_m",
     "novelty",
 )
 """``[recipe]`` keys a collection stage does not read (they say how rounds train, and how many)."""

@@ -70,6 +70,8 @@ def run_stage(
                 "reset.explicit_fraction=1.0",
                 "--set",
                 f"reset.explicit_by_operator={str(by_operator).lower()}",
+                "--set",
+                f"reset.explicit_near_radius_m={c.recipe.guided_radius_m!r}",
             ]
         c.procs.start(
             f"reset-{stage}",

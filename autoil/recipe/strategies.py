@@ -2,10 +2,13 @@
 
 * ``guide-i`` (``recipe.guided``): failure-guided collection, the study's active learning. After
   round i's ordinary collection, ``targeted_human`` / ``targeted_autonomous`` collect
-  ``recipe.n_guided`` scripted demonstrations / rollouts of pi_{i-1} from the initial states of
-  that collection's *failed* rollouts: the conductor names those episodes to a reset service of
-  the stage (``reset.explicit_episode_ids``, ``explicit_fraction = 1``), which fetches them from
-  the store and plans every reset to one of their initial states, in order, cycling. The
+  ``recipe.n_guided`` scripted demonstrations / rollouts of pi_{i-1} *near* the initial states
+  of that collection's *failed* rollouts: the conductor names those episodes to a reset service
+  of the stage (``reset.explicit_episode_ids``, ``explicit_fraction = 1``,
+  ``explicit_near_radius_m = recipe.guided_radius_m``), which fetches them from the store and
+  plans every reset near one of their initial states, in order, cycling: a fresh seed (robot
+  start, sampling noise) with the objects within the radius of their failed poses, so no attempt
+  replays the failure it came from. The
   controls ``random_human`` / ``random_autonomous`` collect as many from rho_0 (fresh seeds of
   the round, :data:`autoil.recipe.config.GUIDED_BATCH`). The episodes carry round i and the
   collection label ``guided-i`` (``EpisodeRow.collection``); round i trains on them beside the
@@ -106,6 +109,7 @@ def guide(c: StageContext, rnd: int) -> dict[str, Any]:
         "kept": len(got) if human or r.filter == "all" else sum(x.label == "success" for x in got),
         "operator_s": round(sum(x.operator_s for x in got), 2) if human else 0.0,
         "by_operator": r.guided_by_operator,
+        "radius_m": r.guided_radius_m if targets else None,
         "targets": targets,
         "reset_targets": {x.episode_id: x.reset_target for x in got},
     }

@@ -118,16 +118,34 @@ def markdown_lines(rep: dict[str, Any]) -> list[str]:
             lines.append(f"| `{p['version']}` | {p['round']} | " + " | ".join(cells) + " |")
         lines.append("")
     if rep.get("guided"):
+        radii = {g.get("radius_m") for g in rep["guided"] if g["targets"]}
+        how = [
+            "Targeted starts: "
+            + (
+                "restored exactly, seeds included (a rollout replays the failure it came from)"
+                if r == 0
+                else f"drawn near the failed starts: fresh seeds, objects within {r:g} m of "
+                "their failed poses"
+                if r is not None
+                else "restored (recorded before the near-failure radius)"
+            )
+            + " (recipe.guided_radius_m)."
+            for r in sorted(radii, key=lambda x: -1 if x is None else x)
+        ]
         lines += [
             "## Failure-guided collection",
             "",
+            *([*how, ""] if how else []),
             "| round | mode | episodes | successful | kept | failed starts targeted | "
             "episodes from a targeted start | human s |",
             "|---|---|---|---|---|---|---|---|",
         ]
         for g in rep["guided"]:
             starts = {f"ep-{t}" for t in g["targets"]}
-            hit = sum(t in starts for t in g["reset_targets"].values())
+            hit = sum(
+                isinstance(t, str) and (t in starts or t.split("-near-")[0] in starts)
+                for t in g["reset_targets"].values()
+            )
             lines.append(
                 f"| {g['round']} | {g['mode']} | {g['episodes']} | {g['env_success']} | "
                 f"{g['kept']} | {len(g['targets'])} | {hit} | {g['operator_s']:.0f} |"

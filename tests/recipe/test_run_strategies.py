@@ -2,8 +2,8 @@
 run (every service a process on loopback), checked in the store, the state and the report:
 
 * the round's collection comes from the heavier cube (``collect_variant``);
-* the failure-guided demonstrations start exactly from that collection's failed rollouts and
-  train round 1, not round 0;
+* the failure-guided demonstrations start near that collection's failed rollouts' starts (fresh
+  seeds, the cube within recipe.guided_radius_m of its failed pose) and train round 1, not 0;
 * round 1 trains on the ensemble's weights (its sibling stored, not announced);
 * both policies are evaluated on rho_0 and on the expanded ring, paired."""
 
@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.conftest import REPO
@@ -60,13 +61,26 @@ def test_every_strategy_in_one_run(tmp_path: Path) -> None:
     guided_eps = of(collection="guided-1")
     assert len(guided_eps) == 2 and all(e.meta.source == "human" for e in guided_eps)
     starts = {f"ep-{t}" for t in guided["targets"]}
-    assert all(e.meta.extra["reset_target"] in starts for e in guided_eps)
+    assert all(e.meta.extra["reset_target"].split("-near-")[0] in starts for e in guided_eps)
     assert guided["reset_targets"] == {
         e.meta.episode_id: e.meta.extra["reset_target"] for e in guided_eps
     }
-    for e in guided_eps:  # started exactly where a failed rollout started
-        src = eps[e.meta.extra["reset_target"][3:]]
-        assert (e.initial_state.flat_state == src.initial_state.flat_state).all()
+    assert guided["radius_m"] == 0.02
+    from actors.sim.robosuite_cell import RobosuiteCell, SimCellConfig
+    from actors.sim.wire import from_wire
+
+    cell = RobosuiteCell(SimCellConfig(task="Lift", object_mass_scale=2.0))
+    try:
+        for e in guided_eps:  # started *near* a failed rollout's start, as a new attempt
+            src = eps[e.meta.extra["reset_target"].split("-near-")[0][3:]]
+            assert e.initial_state.seed != src.initial_state.seed  # fresh noise: no replay
+            assert not (e.initial_state.flat_state == src.initial_state.flat_state).all()
+            cell.reset(from_wire(e.initial_state))
+            near = np.array(cell.privileged()["cube_pos"][:2])
+            cell.reset(from_wire(src.initial_state))
+            assert np.linalg.norm(near - cell.privileged()["cube_pos"][:2]) <= 0.02 + 0.01
+    finally:
+        cell.close()
     acct = json.loads((out / "stages" / "guide-1" / "reset_accounting.json").read_text())
     cells = acct.get("cells", acct)
     assert sum(c["operator_requests"] for c in cells.values()) >= 2  # a person set each start

@@ -118,3 +118,70 @@ def test_variant_expands_the_placement_range(cell, ex) -> None:
     _mess_up(cell, 4)
     out = ex.run(_plan("pick_and_place", 21, variant="object_xy_scale", scale="2"))
     assert out.result.ok and out.result.verified, out.result.reason
+
+
+def test_a_near_failure_start_is_a_new_attempt_not_a_replay(cell, ex) -> None:
+    """Issue 40: restoring a failed start exactly carries the failure's own seed (which reseeds
+    the policy's noise: the same checkpoint replays the failure bit for bit); a near plan is a
+    fresh rho_0 draw of its own seed (robot start, noise) with each object within the radius of
+    its failed pose — verified, never the failed state, and different for each seed."""
+    _mess_up(cell, 5)
+    cell.reset(seed=5)
+    failed = to_wire(cell.capture_initial_state())
+    failed_cube = np.array(cell.privileged()["cube_pos"])
+    exact = ex.run(
+        m.ResetPlan(
+            plan_id="p-exact",
+            cell="cell-0",
+            primitive="restore_state",
+            target_id="ep-f",
+            target=failed,
+            timeout_s=30.0,
+        )
+    )
+    assert exact.result.verified and exact.state.seed == 5  # the replay: the failure's seed
+    starts = []
+    for seed in (1_000_123, 1_000_124):
+        plan = m.ResetPlan(
+            plan_id=f"p-near-{seed}",
+            cell="cell-0",
+            primitive="restore_state",
+            target_id=f"ep-f-near-{seed}",
+            target=failed,
+            timeout_s=30.0,
+            params={"seed": str(seed), "near_radius": "0.02", "near_of": "ep-f"},
+        )
+        out = ex.run(plan)
+        assert out.result.verified, out.result.reason
+        assert out.state.seed == seed  # fresh noise for the rollout
+        assert not np.array_equal(out.state.flat_state, failed.flat_state)
+        cube = np.array(cell.privileged()["cube_pos"])
+        assert 0 < np.linalg.norm(cube[:2] - failed_cube[:2]) <= 0.02 + 0.01, cube
+        robot = cell.env.robots[0]
+        arm = np.array(cell.env.sim.data.qpos[robot._ref_joint_pos_indexes])
+        cell.reset(seed=seed)  # the robot's start is rho_0's draw of that seed
+        np.testing.assert_allclose(
+            arm, cell.env.sim.data.qpos[robot._ref_joint_pos_indexes], atol=2e-3
+        )
+        starts.append(cube)
+    assert not np.allclose(starts[0], starts[1])
+
+
+def test_the_reset_service_draws_near_its_explicit_states_with_fresh_seeds() -> None:
+    from reset_service.distributions import TaskDistribution
+
+    cell = RobosuiteCell(SimCellConfig(task="Lift"))
+    try:
+        cell.reset(seed=9)
+        state = to_wire(cell.capture_initial_state())
+    finally:
+        cell.close()
+    d = TaskDistribution("Lift", seed=0, seed0=2_000_000, explicit_fraction=1.0, near_radius=0.03)
+    d.explicit.add("ep-x", state)
+    draws = [d.draw() for _ in range(3)]
+    assert [t.params["near_of"] for t in draws] == ["ep-x"] * 3
+    assert len({t.params["seed"] for t in draws}) == 3 and all(t.state is state for t in draws)
+    assert [t.target_id for t in draws] == [f"ep-x-near-{2_000_000 + i}" for i in range(3)]
+    exact = TaskDistribution("Lift", seed=0, seed0=2_000_000, explicit_fraction=1.0)
+    exact.explicit.add("ep-x", state)
+    assert exact.draw().target_id == "ep-x" and "near_radius" not in exact.draw().params
