@@ -155,6 +155,19 @@ class Conductor:
         """``cells = "fleet"``: {rollout stage: which cells ran its trials} of the running stage."""
         self.warnings: list[str] = []
         """Settings this run could not honour as written, recorded in state.json and the report."""
+        actor_rule = self.data.get("actor", {}).get("success_rule")
+        if actor_rule is not None and actor_rule != self.recipe.success_rule:
+            raise ConfigError(
+                f"[actor] success_rule = {actor_rule!r} but recipe.success_rule = "
+                f"{self.recipe.success_rule!r}: the recipe scores every episode (collection and "
+                "evaluation) by recipe.success_rule; set it there"
+            )
+        if self.recipe.eval_rule != self.recipe.success_rule:
+            self.warnings.append(
+                f"recipe.eval_success_rule = {self.recipe.eval_rule!r} differs from "
+                f"recipe.success_rule = {self.recipe.success_rule!r}: filter F, N_A and the "
+                "collection rate count success one way, the evaluation another"
+            )
         if self.recipe.cells == "fleet" and self.recipe.resets:
             self.warnings.append(
                 "recipe.resets = true with cells = 'fleet': each trial starts from its seeded "
@@ -517,12 +530,13 @@ class Conductor:
         """Run cell k for ``counts[k]`` episodes (seeds ``seeds[k] + j`` unless following
         resets; a ``learned`` policy runs checkpoint ``version`` of round ``version_round``'s
         policy; ``horizon`` steps at most, 0: the task's default; ``success_rule``: how episodes
-        are scored, empty: the actor's default; ``batch``: which of a stage's collection batches
+        are scored, empty: ``recipe.success_rule``; ``batch``: which of a stage's collection batches
         this is, for disjoint reset seeds; ``variant``: the cells' out-of-distribution variant,
         actors.sim.variants, positions through the reset service when following resets;
         ``collection``: the episodes' ``actor.collection`` label; ``explicit_ids``: the reset
         service targets only the initial states of these stored episodes, set up by a person
         with ``by_operator``) and wait for all, printing ``progress()`` every few seconds."""
+        success_rule = success_rule or self.recipe.success_rule
         if self.recipe.cells == "fleet":
             if explicit_ids:
                 raise RecipeError(f"{stage}: explicit initial states need cells = 'local'")

@@ -104,10 +104,17 @@ class RecipeConfig:
     eval_horizon: int = 0
     """Steps per evaluation trial; 0: the task's reference horizon
     (``actors.sim.robosuite_cell.REFERENCE_HORIZONS``, 400 for Lift, Can, Square)."""
-    eval_success_rule: str = "any"
-    """How an evaluation trial is scored, recorded in every evaluation record: ``any`` (success at
-    any step within the horizon, the reference protocol and ``autoil eval``'s default) or
-    ``final`` (success at the last step, the trial stopping after 3 consecutive successes)."""
+    success_rule: str = "any"
+    """How every episode of the run is scored — the human demonstrations, the autonomous
+    collection (the env success filter F keeps, N_A, the collection rate) and the evaluation
+    alike, recorded in the report: ``any`` (success at any step within the horizon, the episode
+    stopping there: the reference protocol and ``autoil eval``'s default) or ``final`` (success
+    at the last step, the episode stopping after 3 consecutive successes). The cells get it as
+    ``actor.success_rule``; an ``[actor] success_rule`` that differs is an error."""
+    eval_success_rule: str = ""
+    """Evaluation's rule where it must differ from ``success_rule`` (empty: the same one). A
+    different one is recorded as a warning in the report: F and the evaluation then count
+    success differently."""
     actors: int = 2
     """K: cells (``autoil actor`` processes) of the run; with ``cells = "fleet"`` only the seed
     layout's K (a stage's trials are the seeds K local cells would run, so a local and a fleet
@@ -163,9 +170,14 @@ class RecipeConfig:
                 "recipe.train_mode = 'pretrain_finetune' needs recipe.pretrain_steps "
                 ">= 1 (the pre-training phase's gradient steps)"
             )
-        if self.eval_success_rule not in ("any", "final"):
+        if self.success_rule not in ("any", "final"):
             raise ValueError(
-                f"recipe.eval_success_rule must be 'any' or 'final', got {self.eval_success_rule!r}"
+                f"recipe.success_rule must be 'any' or 'final', got {self.success_rule!r}"
+            )
+        if self.eval_success_rule not in ("", "any", "final"):
+            raise ValueError(
+                "recipe.eval_success_rule must be '' (recipe.success_rule), 'any' or 'final', "
+                f"got {self.eval_success_rule!r}"
             )
         if self.eval_horizon < 0:
             raise ValueError("recipe.eval_horizon must be >= 0 (0: the task's reference horizon)")
@@ -221,6 +233,12 @@ class RecipeConfig:
         if not self.n_autonomous_kept:
             return self.n_autonomous
         return self.max_autonomous_attempts or 10 * self.n_autonomous_kept
+
+    @property
+    def eval_rule(self) -> str:
+        """The rule evaluation trials are scored by (``eval_success_rule``, else
+        ``success_rule``)."""
+        return self.eval_success_rule or self.success_rule
 
     def stages(self) -> list[str]:
         out = ["human", "train-0", "eval-0"]

@@ -375,7 +375,7 @@ def _evaluate_on(
             version=version,
             version_round=rnd,
             horizon=c.eval_horizon,
-            success_rule=r.eval_success_rule,
+            success_rule=r.eval_rule,
             variant=variant,
             collection=collection,
         )
@@ -394,7 +394,7 @@ def _evaluate_on(
         "ci95": [round(lo, 4), round(hi, 4)],
         "seeds": [r.eval_seed, r.eval_seed + r.eval_trials - 1],
         "noise_seeds": "trial seed",
-        "success_rule": r.eval_success_rule,
+        "success_rule": r.eval_rule,
         "horizon": c.eval_horizon,
         "initial_states": variant or "rho_0",
         "tag_agreement": sum((x.label == "success") == bool(x.env_success) for x in f.values())

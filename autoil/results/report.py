@@ -15,7 +15,7 @@
          "training": {"steps": int, "final_loss": float, "train_s": float, "metrics": {...}},
          "evaluation": {"trials": int, "successes": int, "success_rate": float,
                         "ci95": [lo, hi], "seeds": [first, last], "tag_agreement": float,
-                        "success_rule": "final", "horizon": int, "noise_seeds": str,
+                        "success_rule": "any", "horizon": int, "noise_seeds": str,
                         "episode_ids": [str],
                         "stages": {"n": int, stage: int}}}  # null until evaluated; stages:
                                     # trials reaching each of the task's (actors.sim.stages)
@@ -367,7 +367,8 @@ def markdown(rep: dict[str, Any]) -> str:
         "sampling-noise seeds for every policy), scored by rule "
         f"`{protocol.get('success_rule')}` within a horizon of {protocol.get('horizon')} "
         "steps; interval: Wilson 95%. Autonomous data: rollouts kept by filter "
-        f"`{rep['config']['recipe']['filter']}` (the success service's tags).",
+        f"`{rep['config']['recipe']['filter']}` (the success service's tags), collected under "
+        f"success rule `{rep['config']['recipe'].get('success_rule', 'final')}`.",
         "",
         *left_out.lines(rep["policies"]),
     ]

@@ -44,4 +44,26 @@ def test_pretrain_finetune_needs_its_steps():
     assert RecipeConfig(train_mode="pretrain_finetune", pretrain_steps=100).pretrain_steps == 100
     with pytest.raises(ValueError, match="eval_success_rule"):
         RecipeConfig(eval_success_rule="last")
-    assert RecipeConfig().eval_success_rule == "any"  # the reference protocol by default
+    with pytest.raises(ValueError, match="recipe.success_rule"):
+        RecipeConfig(success_rule="last")
+
+
+def test_collection_and_evaluation_share_one_success_rule(tmp_path) -> None:
+    """Issue 40: filter F, N_A and the collection rate count success as the evaluation does
+    (``recipe.success_rule``, the reference's ``any`` by default); a different evaluation rule
+    is a warning in the report, a different ``[actor]`` rule an error."""
+    from autoil.recipe import Conductor
+    from bus.errors import ConfigError
+
+    r = RecipeConfig()
+    assert r.success_rule == "any" and r.eval_rule == "any"  # the reference protocol
+    assert RecipeConfig(success_rule="final").eval_rule == "final"
+    assert RecipeConfig(success_rule="final", eval_success_rule="any").eval_rule == "any"
+    (tmp_path / "a.toml").write_text('[recipe]\nsuccess_rule = "final"\n')
+    assert Conductor(tmp_path / "a.toml", tmp_path / "run-a").warnings == []
+    (tmp_path / "b.toml").write_text('[recipe]\neval_success_rule = "final"\n')
+    (warning,) = Conductor(tmp_path / "b.toml", tmp_path / "run-b").warnings
+    assert "differs from recipe.success_rule" in warning
+    (tmp_path / "c.toml").write_text('[actor]\nsuccess_rule = "final"\n')
+    with pytest.raises(ConfigError, match="scores every episode"):
+        Conductor(tmp_path / "c.toml", tmp_path / "run-c")
