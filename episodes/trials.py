@@ -33,6 +33,8 @@ def first_per_trial(rows: Iterable[R]) -> list[R]:
 
 
 def trial_order_key(row: Any) -> tuple[int, int]:
-    """Leased trials by seed, others by their place in commit order afterwards (stable sort):
-    where a fleet ran them must not change which ones come first."""
-    return (0, int(row.seed or 0)) if getattr(row, "trial", "") else (1, 0)
+    """Rollouts by their initial state's seed (a fleet's leased trials and a local run's cells
+    alike: which cell finished first must not change which ones come first), rows without a
+    seed afterwards in commit order (stable sort)."""
+    seed = getattr(row, "seed", None)
+    return (0, int(seed)) if seed is not None else (1, 0)

@@ -74,11 +74,12 @@ def select_episodes(episodes: Sequence[Episode], cfg: DataConfig) -> list[Episod
 def first_kept_per_round(rows: Sequence, k: int) -> list:
     """The first ``k`` of ``rows`` (index rows with a ``round``, in commit order) of each round:
     ``recipe.n_autonomous_kept``'s selection (a collection batch may overshoot K), applied by
-    the learner service and checked by the recipe's conductor with this one function. A fleet
-    recipe's leased trials (``EpisodeRow.trial``) come first, by seed, so that where they ran
-    does not change which K are kept."""
+    the learner service and checked by the recipe's conductor with this one function. By the
+    rollouts' seeds (a fleet's leased trials and local cells alike), so that which cell
+    committed first does not change which K are kept; rows without a seed last, in commit
+    order."""
     per_round: dict[int, list] = {}
-    for row in sorted(rows, key=trial_order_key):  # leased trials by seed: not who came first
+    for row in sorted(rows, key=trial_order_key):  # by seed: not who came first
         per_round.setdefault(row.round, []).append(row)
     return [row for rows_of in per_round.values() for row in rows_of[:k]]
 

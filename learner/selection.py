@@ -12,8 +12,9 @@ From the store's index rows (``EpisodeRow``, in commit order) and the request's 
   autonomous rollouts by their newest tag; under ``success`` one without a usable tag (none
   yet, or ``error``: the success service could not judge it) is left out and returned as such,
   so that the learner and the report count and name it;
-* ``max_autonomous_per_round``: the first K kept *ordinary* rollouts of each round by commit
-  time (leased trials of a fleet recipe by seed: which cell finished first must not matter)
+* ``max_autonomous_per_round``: the first K kept *ordinary* rollouts of each round by their
+  seeds (local cells and a fleet's leased trials alike: which cell finished first must not
+  matter; rows without a seed last, by commit time)
   (``recipe.n_autonomous_kept``); rollouts of another collection are not counted in K;
 * a recipe trial committed twice (``EpisodeRow.trial``) counts once: its first episode;
 * ``autonomous_collections`` (comma-separated labels, ``-`` for the ordinary collection):

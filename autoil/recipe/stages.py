@@ -229,7 +229,7 @@ def train_params(r: Any, rnd: int, run_id: str, parent: str = "") -> dict[str, s
         params["min_round"] = str(rnd)
     if parent:
         params["init_version"] = parent
-    if rnd and r.n_autonomous_kept:  # the first K kept of each round, by commit time
+    if rnd and r.n_autonomous_kept:  # the first K kept of each round, by seed
         params["max_autonomous_per_round"] = str(r.n_autonomous_kept)
     if rnd and r.guided_only:  # the guided rollouts, not the ordinary ones
         first = rnd if r.autonomous_data == "latest" else 1

@@ -139,6 +139,22 @@ def test_first_k_kept_per_round_is_the_learners_and_the_conductors_rule():
     assert first_kept_per_round(rows, 0) == [] and first_kept_per_round([], 5) == []
 
 
+def test_first_k_kept_are_chosen_by_seed_not_by_which_cell_committed_first():
+    """Issue 40: two local cells race; the K kept rollouts of a round are the K lowest seeds
+    among the kept, whatever order the cells committed them in (rows without a seed last)."""
+    from types import SimpleNamespace
+
+    from learner.dataset import first_kept_per_round
+
+    def rows(order: list[int | None]) -> list:
+        return [SimpleNamespace(round=1, seed=s, trial="", episode_id=f"e{s}") for s in order]
+
+    a = first_kept_per_round(rows([7, 3, 9, 1, None, 5]), 3)
+    b = first_kept_per_round(rows([1, 5, None, 9, 3, 7]), 3)
+    assert [r.seed for r in a] == [r.seed for r in b] == [1, 3, 5]
+    assert [r.seed for r in first_kept_per_round(rows([None, 2]), 2)] == [2, None]
+
+
 def test_next_batch_sizes():
     assert stages.next_batch(10, 0, 0, 100, 2, last=False) == 20  # first: half assumed
     assert stages.next_batch(10, 20, 2, 100, 2, last=False) == 50  # 1 in 10 seen: 1 in 5 assumed
