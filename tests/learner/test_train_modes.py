@@ -83,6 +83,31 @@ def test_pretrain_then_finetune(tmp_path):
         )
 
 
+def test_pretraining_samples_autonomous_windows_only(tmp_path, monkeypatch):
+    """Issue 40: the pre-training phase's batches hold autonomous windows alone, the fine-tune's
+    the mixture — checked on the window ids train() actually drew, not only on the phase
+    switch (a pre-training on all windows passed the test above)."""
+    from learner.sampler import MixtureSampler
+
+    drawn: list[np.ndarray] = []
+    real = MixtureSampler.sample
+
+    def record(self, batch_size):
+        ids = real(self, batch_size)
+        drawn.append(np.array(ids))
+        return ids
+
+    monkeypatch.setattr(MixtureSampler, "sample", record)
+    data = dataset(("human", "autonomous", "human", "autonomous"))
+    train(cfg(mode="pretrain_finetune", pretrain_steps=4), data, tmp_path, progress=False)
+    assert len(drawn) == 4 + 3
+    src = data.window_source
+    assert all(set(src[ids].tolist()) == {"autonomous"} for ids in drawn[:4]), [
+        set(src[ids].tolist()) for ids in drawn[:4]
+    ]
+    assert "human" in set(np.concatenate([src[ids] for ids in drawn[4:]]).tolist())
+
+
 def test_lr_schedule():
     assert lr_factor(0, 10, 100) == 0 and lr_factor(10, 10, 100) == 1
     assert lr_factor(55, 10, 100) == pytest.approx(0.5) and lr_factor(
