@@ -37,6 +37,13 @@ def mcnemar_exact_p(b: int, c: int) -> float:
     return min(1.0, 2.0 * tail)
 
 
+def resolved(lo: float, hi: float) -> bool:
+    """The one rule for "resolved", in code and in docs/STUDY.md alike: the difference's 95 %
+    interval excludes 0 (not a p-value threshold: Newcombe's interval and McNemar's exact test
+    can disagree at the edge). tests/autoil/test_study_doc.py holds the docs to it."""
+    return lo > 0 or hi < 0
+
+
 def paired_difference_ci(a: int, b: int, c: int, d: int, z: float = 1.96) -> tuple[float, float]:
     """95 % interval of p2 - p1 from the 2x2 table of pairs (Newcombe, method 10).
 
@@ -73,7 +80,7 @@ def compare(
     c = sum(first[s] and not second[s] for s in seeds)
     d = len(seeds) - a - b - c
     lo, hi = paired_difference_ci(a, b, c, d)
-    verdict = "helped" if lo > 0 else "hurt" if hi < 0 else "cannot be told apart"
+    verdict = ("helped" if lo > 0 else "hurt") if resolved(lo, hi) else "cannot be told apart"
     return {
         "pairs": len(seeds),
         "first": first_name,
