@@ -281,9 +281,9 @@ def test_one_cell_cannot_act_for_another(fleet, tmp_path: Path, record) -> None:
         f"'cell'; {FLOOD} one-step first chunks; a status and a reset result naming cell-1 and "
         f"{MADE_UP} statuses of made-up cells on its own keys; liveliness tokens of another "
         "actor and a store",
-        "cell-1 stayed stopped, its end effector where the stop left it, until the operator's `autoil "
-        "estop --release --by alice` (logged by the driver); the store rejected both forged "
-        f"episodes (cell_id) and answered {len(busy)} of the flood's chunks busy naming "
+        "cell-1 stayed stopped, its end effector where the stop left it, until the operator's "
+        "`autoil estop --release --by alice` (logged by the driver); the store rejected both "
+        f"forged episodes (cell_id) and answered {len(busy)} of the flood's chunks busy naming "
         "store.max_pending_episodes_per_cell, while cell-1's next episode committed at once; the "
         f"reset service refused {svc.refused['cell_mismatch']} messages naming another cell "
         f"and coordinates only cell-0 ({len(svc.cells)} state machine, no other accounting "
