@@ -25,6 +25,7 @@ from typing import Any
 
 from autoil.results import stats
 from autoil.results.report import outcomes
+from autoil.results.stats import EQUIVALENCE_MARGIN, mean_t_interval, over_seeds_verdict, tost_p
 
 SEED_AXIS = "train.seed"
 FIGURES = ("initial_states.png", "trajectories.png", "success_per_round.png", "data_per_round.png")
@@ -104,7 +105,10 @@ def cell_result(out: Path, cell: dict[str, Any], rel: str = "") -> dict[str, Any
 
 
 def seed_groups(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Rows grouped by every axis but ``train.seed``: mean, sd and n of the final rate."""
+    """Rows grouped by every axis but ``train.seed``: n, mean (with its 95 % t-interval) and sd
+    of the final rate; every group but the first also against the first, paired by seed: the
+    mean difference with its t-interval, the TOST p at +-``EQUIVALENCE_MARGIN`` and the verdict
+    (``differ`` / ``equivalent`` / ``not resolved``: autoil.results.stats.over_seeds_verdict)."""
     groups: dict[str, dict[str, Any]] = {}
     for r in rows:
         if not r["done"] or not r.get("final"):
@@ -115,17 +119,34 @@ def seed_groups(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         )
         g["rates"].append(r["final"]["success_rate"])
         g["cells"].append(r["id"])
+        g.setdefault("seeds", []).append(r["axes"].get(SEED_AXIS))
     out = []
+    base: dict[Any, float] | None = None
     for g in groups.values():
         rates = g.pop("rates")
-        out.append(
-            {
-                **g,
-                "n_seeds": len(rates),
-                "mean": round(statistics.fmean(rates), 4),
-                "sd": round(statistics.stdev(rates), 4) if len(rates) > 1 else None,
+        by_seed = dict(zip(g.pop("seeds"), rates))
+        ci = mean_t_interval(rates)
+        row = {
+            **g,
+            "n_seeds": len(rates),
+            "mean": round(statistics.fmean(rates), 4),
+            "sd": round(statistics.stdev(rates), 4) if len(rates) > 1 else None,
+            "mean_ci95": [round(ci[1], 4), round(ci[2], 4)] if ci else None,
+        }
+        if base is None:  # the grid's first setting: what the others are compared with
+            base = by_seed
+        else:
+            diffs = [by_seed[k] - base[k] for k in sorted(by_seed, key=str) if k in base]
+            dci, p = mean_t_interval(diffs), tost_p(diffs)
+            row["vs_first"] = {
+                "seeds": len(diffs),
+                "mean_diff": round(statistics.fmean(diffs), 4) if diffs else None,
+                "ci95": [round(dci[1], 4), round(dci[2], 4)] if dci else None,
+                "tost_p": round(p, 4) if p is not None else None,
+                "margin": EQUIVALENCE_MARGIN,
+                "verdict": over_seeds_verdict(diffs),
             }
-        )
+        out.append(row)
     return out
 
 
@@ -240,14 +261,36 @@ def markdown(res: dict[str, Any]) -> str:
             "",
             "## Over training seeds",
             "",
-            "| " + " | ".join(others or ["setting"]) + " | seeds | mean success | sd | cells |",
-            "|" + "---|" * (max(1, len(others)) + 4),
+            "Means with their 95 % t-interval over training seeds; against the first setting, "
+            "paired by seed: the mean difference [t 95 %], the equivalence test's p (TOST, "
+            f"margin +-{EQUIVALENCE_MARGIN:g}) and what they support (`differ`: the interval "
+            "excludes 0; `equivalent`: TOST p < 0.05; else `not resolved` — an interval that "
+            'contains 0 is not "no effect").',
+            "",
+            "| " + " | ".join(others or ["setting"]) + " | seeds | mean success [t 95%] | sd | "
+            "vs first [t 95%] | TOST p | verdict | cells |",
+            "|" + "---|" * (max(1, len(others)) + 7),
         ]
         for g in res["seed_groups"]:
             vals = " | ".join(str(g["axes"].get(a)) for a in others) or "base"
             sd = "-" if g["sd"] is None else f"{g['sd']:.3f}"
+            ci = g.get("mean_ci95")
+            mean = f"{g['mean']:.3f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
+            v = g.get("vs_first")
+            if v and v["ci95"]:
+                vs = f"{v['mean_diff']:+.3f} [{v['ci95'][0]:+.2f}, {v['ci95'][1]:+.2f}]"
+                tost, verdict = f"{v['tost_p']:.3f}", v["verdict"]
+            elif v:
+                vs, tost, verdict = (
+                    f"{v['mean_diff']:+.3f}" if v["mean_diff"] is not None else "-",
+                    "-",
+                    v["verdict"],
+                )
+            else:
+                vs, tost, verdict = "(first)", "-", "-"
             lines.append(
-                f"| {vals} | {g['n_seeds']} | {g['mean']:.3f} | {sd} | {', '.join(g['cells'])} |"
+                f"| {vals} | {g['n_seeds']} | {mean} | {sd} | {vs} | {tost} | {verdict} | "
+                f"{', '.join(g['cells'])} |"
             )
     others = [a for a in axes if a != SEED_AXIS]
     if len(others) == 2 and SEED_AXIS not in axes:

@@ -44,6 +44,55 @@ def resolved(lo: float, hi: float) -> bool:
     return lo > 0 or hi < 0
 
 
+EQUIVALENCE_MARGIN = 0.10
+"""The margin of "no effect" claims over training seeds (TOST): a difference equivalent to 0
+within +-0.10 success rate."""
+
+
+def mean_t_interval(xs: list[float], level: float = 0.95) -> tuple[float, float, float] | None:
+    """(mean, lo, hi): the mean of ``xs`` (e.g. one setting's rates over training seeds) with its
+    two-sided Student-t interval; None with fewer than 2 values (no spread to judge by)."""
+    from scipy.stats import t
+
+    n = len(xs)
+    if n < 2:
+        return None
+    mean = math.fsum(xs) / n
+    sd = math.sqrt(math.fsum((x - mean) ** 2 for x in xs) / (n - 1))
+    half = float(t.ppf(0.5 + level / 2, n - 1)) * sd / math.sqrt(n)
+    return mean, mean - half, mean + half
+
+
+def tost_p(diffs: list[float], margin: float = EQUIVALENCE_MARGIN) -> float | None:
+    """The two one-sided tests' p-value that the mean of ``diffs`` (paired per-seed differences)
+    lies inside (-margin, +margin): small means "equivalent within the margin"; None with fewer
+    than 2 differences. With no spread at all: 0 inside the margin, 1 outside."""
+    from scipy.stats import t
+
+    n = len(diffs)
+    if n < 2:
+        return None
+    mean = math.fsum(diffs) / n
+    sd = math.sqrt(math.fsum((x - mean) ** 2 for x in diffs) / (n - 1))
+    if sd == 0:
+        return 0.0 if abs(mean) < margin else 1.0
+    se = sd / math.sqrt(n)
+    p_low = 1.0 - float(t.cdf((mean + margin) / se, n - 1))  # H0: mean <= -margin
+    p_high = float(t.cdf((mean - margin) / se, n - 1))  # H0: mean >= +margin
+    return max(p_low, p_high)
+
+
+def over_seeds_verdict(diffs: list[float], margin: float = EQUIVALENCE_MARGIN) -> str:
+    """What per-seed paired differences support: ``differ`` (the mean's t-interval excludes 0),
+    ``equivalent`` (TOST at ``margin``, p < 0.05), else ``not resolved`` — never "no effect"
+    from an interval that merely contains 0."""
+    ci = mean_t_interval(diffs)
+    if ci is not None and resolved(ci[1], ci[2]):
+        return "differ"
+    p = tost_p(diffs, margin)
+    return "equivalent" if p is not None and p < 0.05 else "not resolved"
+
+
 def paired_difference_ci(a: int, b: int, c: int, d: int, z: float = 1.96) -> tuple[float, float]:
     """95 % interval of p2 - p1 from the 2x2 table of pairs (Newcombe, method 10).
 

@@ -350,9 +350,31 @@ def test_results_pair_each_cell_with_the_baseline_and_spread_over_seeds(tmp_path
         and groups[2]["sd"] == pytest.approx(0.1768, abs=1e-4)
     )
     assert groups[8]["n_seeds"] == 1 and groups[8]["sd"] is None
+    lo, hi = groups[2]["mean_ci95"]  # t with 1 dof: 0.625 -+ 12.706 * 0.1768 / sqrt 2
+    assert lo == pytest.approx(0.625 - 1.5885, abs=1e-3) and hi == pytest.approx(
+        0.625 + 1.5885, abs=1e-3
+    )
+    assert groups[8]["mean_ci95"] is None
+    vs = groups[8]["vs_first"]  # one paired seed: no interval, no equivalence claim
+    assert vs["seeds"] == 1 and vs["mean_diff"] == 0.5 and vs["verdict"] == "not resolved"
     md = (tmp_path / "results.md").read_text()
     assert "| c003 | 8 | 1 | not finished |" + " |" * 7 in md and "## Over training seeds" in md
     assert "+0.50 [" in md and (tmp_path / "success.png").stat().st_size > 1000
+
+
+def test_over_seeds_no_effect_needs_an_equivalence_test():
+    """Issue 40: an interval that contains 0 is "not resolved", not "no effect"; equivalence
+    needs TOST at the stated margin; a mean difference whose t-interval excludes 0 differs."""
+    from autoil.results.stats import mean_t_interval, over_seeds_verdict, tost_p
+
+    wide = [0.10, -0.08, 0.02]  # sd 0.09, n 3: the interval is about +-0.22
+    assert over_seeds_verdict(wide) == "not resolved" and tost_p(wide) > 0.05
+    tight = [0.01, -0.01, 0.00, 0.02, -0.02]
+    assert over_seeds_verdict(tight) == "equivalent" and tost_p(tight) < 0.05
+    assert over_seeds_verdict([0.20, 0.22, 0.18, 0.21]) == "differ"
+    mean, lo, hi = mean_t_interval([0.11, 0.03, 0.19])  # the issue's "helps mildly" numbers
+    assert mean == pytest.approx(0.11) and lo < 0 < hi  # about [-0.09, +0.31]
+    assert mean_t_interval([0.5]) is None and tost_p([0.1]) is None
 
 
 def test_results_compare_cells_on_each_evaluation_variant(tmp_path):
