@@ -86,6 +86,10 @@ class _Pending:
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
+MAX_RATE_CELLS = 4096
+"""Most cells whose request rate the store tracks at once (more are answered ``busy``)."""
+
+
 class _Bucket:
     """A token bucket: ``rate`` tokens a second up to ``burst``."""
 
@@ -274,6 +278,13 @@ class Ingestor:
         with self._lock:
             bucket = self._rates.get(cell)
             if bucket is None:
+                if len(self._rates) >= MAX_RATE_CELLS:  # bounded: forget the idle ones first
+                    for idle in [c for c, b in self._rates.items() if b.idle(now_s)]:
+                        del self._rates[idle]
+                if len(self._rates) >= MAX_RATE_CELLS:
+                    raise StoreError(
+                        "busy", f"{len(self._rates)} cells sending at once; retry later"
+                    )
                 bucket = self._rates[cell] = _Bucket(rate, 2 * rate, now_s)
             if not bucket.take(now_s):
                 raise StoreError(

@@ -215,3 +215,32 @@ def test_a_wildcard_cannot_reach_the_checkpoint_upload(store_factory) -> None:
     assert not (s.root / "checkpoints" / "dp").exists()
     # the exact key still takes it
     assert sc.put_checkpoint(s.client, "dp.v7", blob, "{}").detail == "stored"
+
+
+def test_one_cell_fills_only_its_own_share_of_the_pending_table(store_factory) -> None:
+    """Issue 39: a cell's first chunks fill its own share (busy naming the per-cell limit) while
+    another cell's episodes still commit; a chunk sent under another cell than its episode's
+    earlier chunks, or a final chunk naming another cell than its key's, is rejected."""
+    s = store_factory(max_pending_episodes_per_cell=3)
+    for i in range(3):
+        first = sc.episode_chunks(synthetic_episode(f"cell-0-f{i}", 4), 2)[0]
+        assert sc.send_chunk(s.client, first, cell="cell-0").status == "stored"
+    fourth = sc.episode_chunks(synthetic_episode("cell-0-f3", 4), 2)[0]
+    with pytest.raises(RemoteError, match="max_pending_episodes_per_cell") as info:
+        sc.send_chunk(s.client, fourth, cell="cell-0")
+    assert info.value.code == "busy"
+    other = dataclasses.replace(
+        synthetic_episode("cell-1-a", 4),
+        meta=dataclasses.replace(synthetic_episode("cell-1-a", 4).meta, cell="cell-1"),
+    )
+    assert sc.send_episode(s.client, other, steps_per_chunk=2).status == "committed"
+    c0, c1 = sc.episode_chunks(synthetic_episode("cell-0-g", 4), 2)
+    assert sc.send_chunk(s.client, c0, cell="cell-1").status == "stored"  # as cell-1's
+    ack = sc.send_chunk(s.client, c1, cell="cell-0")  # ... then as cell-0's
+    assert ack.status == "rejected" and "came as cell 'cell-1'" in ack.reason, ack
+    ack = s.client.query(
+        s.client.keys.ingest("cell-1", "cell-0-h", 0),
+        sc.episode_chunks(synthetic_episode("cell-0-h", 2), 2)[0],
+        IngestAck,
+    )
+    assert ack.status == "rejected" and "sent as cell 'cell-1'" in ack.reason, ack
