@@ -211,7 +211,15 @@ def test_a_crafted_model_in_a_failed_episode_never_reaches_the_next_cell(
     bus_cfg = BusConfig(connect=(endpoint,), fleet=client.cfg.fleet)
     stop = threading.Event()
     with StoreDelivery(bus_cfg, "cell-1", tmp_path / "spool-1", 2**28) as store:
-        actor = threading.Thread(target=run, args=(cfg, store, stop, "h"), daemon=True)
+        died: list[BaseException] = []
+
+        def actor_loop() -> None:
+            try:
+                run(cfg, store, stop, "h")
+            except BaseException as exc:
+                died.append(exc)
+
+        actor = threading.Thread(target=actor_loop, daemon=True)
         actor.start()
         try:
             mine = lambda: [r for r in results if r.cell == "cell-1"]  # noqa: E731
@@ -224,7 +232,8 @@ def test_a_crafted_model_in_a_failed_episode_never_reaches_the_next_cell(
             # plan drew another (no refuse -> operator -> refuse loop)
             crafted_plans = [p for p in plans if p.target_id == "ep-crafted-0"]
             assert len(crafted_plans) == 1, [p.target_id for p in plans]
-            assert actor.is_alive(), "the actor died on a crafted state"
+            # the actor took the next plan: alive, or done with its one episode, never crashed
+            assert not died, f"the actor died on a crafted state: {died[0]!r}"
         finally:
             stop.set()
             actor.join(timeout=30)
