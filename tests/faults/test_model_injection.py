@@ -245,6 +245,6 @@ def test_a_crafted_model_in_a_failed_episode_never_reaches_the_next_cell(
         "cell-1 is a real in-process actor following resets",
         "cell-1 refused the target, naming it and the model difference; the reset service "
         "dropped it for good (one plan ever targeted it; the operator's check plan drew "
-        "another, which cell-1 restored); the actor stayed up",
+        "another, which cell-1 restored); the actor did not crash",
         inputs=1,
     )
