@@ -8,6 +8,7 @@ the signed announcement stored in the checkpoint's sidecar.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import time
@@ -192,13 +193,15 @@ def _signed_store(store_factory, tmp_path: Path, versions: tuple[str, ...]):
     signer = Signer.from_file(generate_keypair(tmp_path / "k")[0])
     verifier = Verifier.from_file(tmp_path / "k" / "checkpoint-signing.pub")
     anns = {}
+    t0 = time.time_ns()
     for i, version in enumerate(versions):
         data = blob(20 + i)
-        ann = signer.sign(ann_of(version, data), s.client.cfg.fleet)
+        # distinct, increasing announcement times (1 ms apart), set rather than slept for
+        unsigned = dataclasses.replace(ann_of(version, data), t_unix_ns=t0 + i * 1_000_000)
+        ann = signer.sign(unsigned, s.client.cfg.fleet)
         sidecar = json.dumps({"announcement": codec.encode(ann).hex()})
         put_blob(s.client, s.client.keys.store_checkpoints("put"), f"dp.{version}", data, sidecar)
         anns[version] = ann
-        time.sleep(0.002)  # distinct, increasing announcement times
     return s, signer, verifier, anns
 
 
