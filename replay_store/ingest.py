@@ -58,6 +58,7 @@ from replay_store.config import Layout, StoreConfig
 from replay_store.durable import DurableDirs
 from replay_store.errors import StoreError
 from replay_store.index import Index
+from replay_store.quotas import CellQuotas
 from replay_store.resend import ResendCheck
 
 log = logging.getLogger("autoil.store")
@@ -84,29 +85,6 @@ class _Pending:
     last_s: float = field(default_factory=time.monotonic)
     done: bool = False
     lock: threading.Lock = field(default_factory=threading.Lock)
-
-
-MAX_RATE_CELLS = 4096
-"""Most cells whose request rate the store tracks at once (more are answered ``busy``)."""
-
-
-class _Bucket:
-    """A token bucket: ``rate`` tokens a second up to ``burst``."""
-
-    def __init__(self, rate: float, burst: float, now_s: float):
-        self.rate, self.burst, self.tokens, self.t = rate, burst, burst, now_s
-
-    def take(self, now_s: float) -> bool:
-        self.tokens = min(self.burst, self.tokens + (now_s - self.t) * self.rate)
-        self.t = now_s
-        if self.tokens < 1:
-            return False
-        self.tokens -= 1
-        return True
-
-    def idle(self, now_s: float) -> bool:
-        """Full again (nothing to remember)."""
-        return self.tokens + (now_s - self.t) * self.rate >= self.burst
 
 
 def _same_arrays(a: np.ndarray | None, b: np.ndarray | None) -> bool:
@@ -179,9 +157,7 @@ class Ingestor:
         self._lock = threading.Lock()
         self._pending: dict[str, _Pending] = {}
         self._pending_bytes = 0
-        self._cell_use: dict[str, list[int]] = {}
-        """cell -> [pending episodes, pending bytes] (only cells with something pending)."""
-        self._rates: dict[str, _Bucket] = {}
+        self._quotas = CellQuotas(cfg)
 
     def close(self) -> None:
         """Stop the encoder threads (queued encodes are dropped: their episodes were not
@@ -205,20 +181,14 @@ class Ingestor:
             old = [e for e, p in self._pending.items() if now_s - p.last_s > self.cfg.pending_ttl_s]
             for eid in old:
                 self._forget_locked(eid, self._pending.pop(eid))
-            for cell in [c for c, b in self._rates.items() if b.idle(now_s)]:
-                del self._rates[cell]
+            self._quotas.expire(now_s)
         for eid in old:
             log.info("dropped idle pending episode %s (its actor resends)", eid)
         return len(old)
 
     def _forget_locked(self, eid: str, p: _Pending) -> None:
         self._pending_bytes -= p.nbytes
-        use = self._cell_use.get(p.cell)
-        if use is not None:
-            use[0] -= 1
-            use[1] -= p.nbytes
-            if use[0] <= 0:
-                del self._cell_use[p.cell]
+        self._quotas.forget(p.cell, p.nbytes)
 
     def _entry(self, cell: str, eid: str, nbytes: int) -> _Pending:
         """The pending entry of ``eid`` (made if new) with room for ``nbytes`` more: the store's
@@ -226,21 +196,7 @@ class Ingestor:
         cfg = self.cfg
         with self._lock:
             p = self._pending.get(eid)
-            use = self._cell_use.get(cell, [0, 0])
-            if p is None and use[0] >= cfg.max_pending_episodes_per_cell:
-                raise StoreError(
-                    "busy",
-                    f"cell {cell}: {use[0]} episodes pending "
-                    f"(store.max_pending_episodes_per_cell={cfg.max_pending_episodes_per_cell}); "
-                    "retry later",
-                )
-            if use[1] + nbytes > cfg.max_pending_bytes_per_cell:
-                raise StoreError(
-                    "busy",
-                    f"cell {cell}: {use[1]} bytes pending "
-                    f"(store.max_pending_bytes_per_cell={cfg.max_pending_bytes_per_cell}); "
-                    "retry later",
-                )
+            self._quotas.check(cell, p is None, nbytes)
             if p is None and len(self._pending) >= cfg.max_pending_episodes:
                 raise StoreError(
                     "busy",
@@ -255,43 +211,20 @@ class Ingestor:
                 )
             if p is None:
                 p = self._pending[eid] = _Pending(cell=cell)
-                use[0] += 1
-                self._cell_use[cell] = use
+                self._quotas.add(cell, 1, 0)
             return p
 
     def _account(self, p: _Pending, nbytes: int) -> None:
         with self._lock:
             p.nbytes += nbytes
             self._pending_bytes += nbytes
-            self._cell_use[p.cell][1] += nbytes
+            self._quotas.add(p.cell, 0, nbytes)
 
     def _drop(self, eid: str, p: _Pending) -> None:
         with self._lock:
             if self._pending.get(eid) is p:
                 del self._pending[eid]
                 self._forget_locked(eid, p)
-
-    def _admit(self, cell: str, now_s: float) -> None:
-        """The cell's request rate (``store.max_ingest_rate_per_cell`` chunks a second, bursts
-        of twice that): over it, ``busy`` naming the limit, before any work on the chunk."""
-        rate = self.cfg.max_ingest_rate_per_cell
-        with self._lock:
-            bucket = self._rates.get(cell)
-            if bucket is None:
-                if len(self._rates) >= MAX_RATE_CELLS:  # bounded: forget the idle ones first
-                    for idle in [c for c, b in self._rates.items() if b.idle(now_s)]:
-                        del self._rates[idle]
-                if len(self._rates) >= MAX_RATE_CELLS:
-                    raise StoreError(
-                        "busy", f"{len(self._rates)} cells sending at once; retry later"
-                    )
-                bucket = self._rates[cell] = _Bucket(rate, 2 * rate, now_s)
-            if not bucket.take(now_s):
-                raise StoreError(
-                    "busy",
-                    f"cell {cell}: over store.max_ingest_rate_per_cell={rate:g} chunks/s; "
-                    "retry later",
-                )
 
     # --- one chunk -----------------------------------------------------------------------------
     def _reject(self, chunk: EpisodeChunk, code: str, key: str, reason: str) -> IngestAck:
@@ -320,7 +253,8 @@ class Ingestor:
                 f"episode id {eid} does not begin with '{cell}-' (store.cell_bound_ids: with "
                 "per-cell identities a cell may send only ids that begin with its own cell id)",
             )
-        self._admit(cell, time.monotonic())
+        with self._lock:
+            self._quotas.admit(cell, time.monotonic())
         row = self.index.episode(eid)
         if row is not None:
             return self._resent(key, chunk, row)
