@@ -106,7 +106,7 @@ class Collector:
         (``telemetry.actor.ActorTelemetry``); None costs nothing. ``on_step`` runs after every
         action; ``busy(state, max_s)`` wraps the steps that cannot call it (reset, finishing the
         episode), e.g. ``bus.liveness.Heartbeat.busy``. ``object_xy_scale``: episodes drawn
-        with a seed start from rho'_0 (``actors.reset_exec.scale_objects``), not rho_0."""
+        with a seed start from rho'_0 (``actors.sim.starts.scale_objects``), not rho_0."""
         self.cell, self.policy, self.recorder = cell, policy, recorder
         self.identity, self.limits, self.on_step = identity, limits, on_step
         self.telemetry = telemetry
@@ -128,7 +128,7 @@ class Collector:
             else:
                 self.cell.reset(seed=seed)
                 if self.object_xy_scale != 1.0:
-                    from actors.reset_exec import scale_objects
+                    from actors.sim.starts import scale_objects
 
                     scale_objects(self.cell, self.object_xy_scale)
             init = to_wire(self.cell.capture_initial_state())

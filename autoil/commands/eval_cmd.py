@@ -54,7 +54,7 @@ def trial_reset(cell: Any, seed: int, object_xy_scale: float = 1.0) -> None:
     positions, none inside rho_0's box)."""
     cell.reset(seed=seed)
     if object_xy_scale != 1.0:
-        from actors.reset_exec import scale_objects
+        from actors.sim.starts import scale_objects
 
         scale_objects(cell, object_xy_scale)
 
