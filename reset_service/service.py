@@ -30,6 +30,7 @@ from bus.runner import Exit, run_command, serve
 from bus.session import Bus
 from reset_service import cell_fsm as fsm
 from reset_service.accounting import Accounting
+from reset_service.admission import CellAdmission
 from reset_service.config import ResetConfig
 from reset_service.distributions import ObjectXYScale, Target, TaskDistribution
 from telemetry.publisher import TelemetryPublisher
@@ -41,7 +42,6 @@ SHUTDOWN_GRACE_S = 30.0
 
 log = logging.getLogger("autoil.reset")
 _SLACK_S = 5.0
-_PARKED = 64
 
 
 class ResetService:
@@ -69,32 +69,27 @@ class ResetService:
         self.scene_notes: dict[str, str] = {}
         """What an operator is shown for an explicit target (``explicit_by_operator``)."""
         self.telemetry = ResetTelemetry(TelemetryPublisher(bus, cfg.node_id))
-        self.live: set[str] = set()
-        """Cells whose actor holds its liveliness token (the fleet's known cells when
-        ``cfg.cells`` is empty)."""
-        self.parked: collections.OrderedDict[str, m.CellStatus] = collections.OrderedDict()
-        """The newest status of a cell not yet known live (its token may trail its first
-        status): replayed when the token appears; at most ``_PARKED`` cells, oldest dropped."""
-        self.refused: collections.Counter[str] = collections.Counter()
-        """Messages refused, by why: ``cell_mismatch``, ``unknown_cell``, ``max_cells``."""
+        self.admission = CellAdmission(cfg, bus.count_error)
+        self.refused = self.admission.refused
+        """Messages refused, by why (reset_service.admission)."""
         for cell in cfg.cells:
             self._fsm(cell)
 
     # --- wiring ----------------------------------------------------------------------------------
     def start(self) -> None:
         """Declare subscriptions, the operator queue and the explicit-state fetcher thread."""
-        k, put = self.bus.keys, self._enqueue
+        k, put, own = self.bus.keys, self._enqueue, self.admission.on_own_key
         self.bus.subscribe(
             k.cell_status_all(),
             m.CellStatus,
-            lambda key, s: put("status", s) if self._on_own_key(key, s, k.cell_status) else None,
+            lambda key, s: put("status", s) if own(key, s, k.cell_status) else None,
         )
         self.bus.subscribe(k.committed_all(), m.EpisodeCommitted, lambda _k, c: put("commit", c))
         self.bus.subscribe(k.tags_all(), m.Tag, lambda _k, t: put("tag", t))
         self.bus.subscribe(
             k.reset_results_all(),
             m.ResetResult,
-            lambda key, r: put("result", r) if self._on_own_key(key, r, k.reset_result) else None,
+            lambda key, r: put("result", r) if own(key, r, k.reset_result) else None,
         )
         self.bus.subscribe(
             k.operator_resolutions_all(), m.OperatorResolution, lambda _k, r: put("resolved", r)
@@ -117,17 +112,6 @@ class ResetService:
             self._add_explicit_episode(episode_id)
         if self.cfg.explicit_from_failures:
             threading.Thread(target=self._fetch_loop, name="reset-fetch", daemon=True).start()
-
-    def _on_own_key(self, key: str, msg: Any, key_of: Any) -> bool:
-        """Whether ``msg`` names the cell of the key it came on: the router binds the key to
-        the sender's identity, never the body; a mismatch is refused and logged with both."""
-        if key == key_of(msg.cell):
-            return True
-        self.refused["cell_mismatch"] += 1
-        self.bus.count_error(  # logs the key's and the body's cell
-            "cell_mismatch", key, f"{type(msg).__name__} naming cell {msg.cell!r} refused"
-        )
-        return False
 
     def _enqueue(self, kind: str, msg: Any) -> None:
         try:
@@ -176,47 +160,16 @@ class ResetService:
                 self._apply(cell, f.on_started(now))
             self._apply(cell, f.tick(now))
 
-    def _managed(self, msg: m.CellStatus) -> bool:
-        """Whether to coordinate the cell of a status: a configured cell; with none configured,
-        a cell whose actor holds its liveliness token (a status that comes first is parked until
-        the token does), while fewer than ``max_cells`` are coordinated."""
-        cell = msg.cell
-        if cell in self.cells:
-            return True
-        if self.cfg.cells:
-            self._refuse("unknown_cell", cell, "not in the reset service's cells")
-            return False
-        if cell not in self.live:
-            self.parked[cell] = msg
-            self.parked.move_to_end(cell)
-            while len(self.parked) > _PARKED:
-                self.parked.popitem(last=False)
-            return False
-        if len(self.cells) >= self.cfg.max_cells:
-            self._refuse("max_cells", cell, f"already coordinating max_cells={self.cfg.max_cells}")
-            return False
-        return True
-
-    def _refuse(self, why: str, cell: str, detail: str) -> None:
-        self.refused[why] += 1
-        if self.refused[why] <= 20 or self.refused[why] % 1000 == 0:  # a flood logs a little
-            log.warning(
-                "refused a status of cell %r: %s (%d so far)", cell, detail, self.refused[why]
-            )
-
     def _handle(self, kind: str, msg: Any) -> None:
         now = self.clock()
         if kind == "up":
-            self.live.add(msg)
-            if len(self.live) > 4 * self.cfg.max_cells:  # tokens of another fleet's size: bound
-                self.live.pop()
-            parked = self.parked.pop(msg, None)
+            parked = self.admission.up(msg)
             if parked is not None:
                 self._handle("status", parked)
             return
         if kind == "gone":
-            self.live.discard(msg)
-        if kind == "status" and self._managed(msg):
+            self.admission.gone(msg)
+        if kind == "status" and self.admission.admits(msg, self.cells, len(self.cells)):
             f = self._fsm(msg.cell)
             if msg.state == "ready":
                 self._apply(msg.cell, f.on_waiting(now))
