@@ -205,8 +205,13 @@ def test_a_crafted_model_in_a_failed_episode_never_reaches_the_next_cell(
         cell="cell-0",
         t_unix_ns=time.time_ns(),
     )
-    client.put(k.tag("crafted-0"), tag)  # the success service's verdict on cell-0's upload
-    assert read_until(service, "explicit initial state ep-crafted-0 added", 20.0)
+    # the success service's verdict on cell-0's upload, put again until the service has it (a
+    # put before the router matched the service's new subscription reaches nobody)
+    deadline, added = time.monotonic() + 60.0, False
+    while not added and time.monotonic() < deadline:
+        client.put(k.tag("crafted-0"), tag)
+        added = read_until(service, "explicit initial state ep-crafted-0 added", 2.0)
+    assert added, "the reset service never added the failed episode's initial state"
     cfg = ActorConfig(cell="cell-1", follow_resets=True, episodes=1, horizon=10, quality=0.0)
     bus_cfg = BusConfig(connect=(endpoint,), fleet=client.cfg.fleet)
     stop = threading.Event()
